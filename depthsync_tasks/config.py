@@ -1,0 +1,279 @@
+"""Method configuration and named presets.
+
+The values of the ``paper`` preset are those of the DepthSync paper (main text and supplement,
+``DESIGN.md`` §2). Every other preset is the paper preset with some switches changed; its accuracy
+is measured against ``paper`` by the benchmark.
+
+A configuration is a tree of dataclasses. ``Config.override({"scale.max_iters": 200})`` changes
+values by dotted key, ``Config.to_dict()`` is what is stored beside the results, and
+``Config.section_hash(...)`` gives the hash of the part of the configuration that one task reads
+(so a change to guidance settings does not recompute decoded frames or tracks).
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+#: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
+PAPER_LATENT_ELEMENTS = 90 * 4 * 56 * 80
+
+
+@dataclass
+class WindowConfig:
+    """Sliding windows over the video (frames)."""
+
+    size: int = 90  # the paper: 90 frames for indoor sets (ScanNet, GMU), 110 for KITTI/Bonn
+    overlap: int = 25  # DepthCrafter's default overlap; the paper's ablations use 30
+
+
+@dataclass
+class SamplerConfig:
+    """Euler sampler (EDM / Karras sigmas) as DepthCrafter runs it."""
+
+    num_steps: int = 5
+    seed: int = 0
+
+
+@dataclass
+class ScaleGuidanceConfig:
+    """Forward scale guidance across windows (supplement, "Hyperparameters")."""
+
+    enabled: bool = True
+    #: step indices (negative: from the end) at which scale guidance runs, with their base lr.
+    steps: list[int] = field(default_factory=lambda: [-2, -1])
+    lr: dict[str, float] = field(default_factory=lambda: {"-2": 6e4, "-1": 1e6})
+    max_iters: int = 1000
+    decay: float = 0.98
+    decay_every: int = 100
+    early_stop: float = 5e-4
+    #: "paper": use lr as written with the mean-over-elements MSE (the paper's normalisation);
+    #: "contraction": rescale lr by n / PAPER_LATENT_ELEMENTS so that each iteration shrinks the
+    #: residual by the same factor as in the paper's 90x4x56x80 window.
+    lr_mode: str = "paper"
+    #: use the exact closed form of the iterations (see guidance.scale_guidance_closed_form).
+    closed_form: bool = True
+
+
+@dataclass
+class GeometryGuidanceConfig:
+    """Backward geometry guidance within a window (supplement, "Loss Terms")."""
+
+    enabled: bool = True
+    steps: list[int] = field(default_factory=lambda: [-2, -1])
+    lr: dict[str, float] = field(default_factory=lambda: {"-2": 0.01, "-1": 0.02})
+    iters: int = 80
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 1e-4
+    eta_min_factor: float = 0.01
+    w_reprojection: float = 35.0
+    w_tracking: float = 2.0
+    w_normal: float = 0.1
+    w_smoothness: float = 1.0
+    reprojection_max_gap: int = 3
+    #: solvePnPRansac settings
+    pnp_reprojection_error: float = 2.0
+    pnp_iterations: int = 200
+    pnp_min_points: int = 12
+    #: explicit conversion between model-space disparity and depth for the geometric losses:
+    #: depth = 1 / max(disparity + disparity_shift, min_disparity * max(disparity)).
+    disparity_shift: float = 0.0
+    min_disparity: float = 0.01
+
+
+@dataclass
+class PostConfig:
+    """Regularisation applied after denoising (the paper's Table 3 comparison)."""
+
+    scale: bool = False
+    geometry: bool = False
+    #: iterations of the post geometry optimisation (AdamW, the last step's lr)
+    geometry_iters: int = 80
+
+
+@dataclass
+class Config:
+    """The complete method configuration."""
+
+    preset: str = "paper"
+    window: WindowConfig = field(default_factory=WindowConfig)
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    scale: ScaleGuidanceConfig = field(default_factory=ScaleGuidanceConfig)
+    geometry: GeometryGuidanceConfig = field(default_factory=GeometryGuidanceConfig)
+    post: PostConfig = field(default_factory=PostConfig)
+
+    # ------------------------------------------------------------------ conversion
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Config":
+        cfg = cls()
+        flat = _flatten(data)
+        return cfg.override(flat)
+
+    def override(self, values: dict[str, Any]) -> "Config":
+        """Return a copy with values changed by dotted key, e.g. ``{"window.size": 60}``.
+
+        Raises ``KeyError`` naming the key when it does not exist, ``TypeError`` when the value
+        cannot be converted to the field's type.
+        """
+        new = copy.deepcopy(self)
+        for key, value in values.items():
+            parts = key.split(".")
+            obj: Any = new
+            for p in parts[:-1]:
+                if not dataclasses.is_dataclass(obj) or not hasattr(obj, p):
+                    raise KeyError(f"unknown configuration key {key!r}")
+                obj = getattr(obj, p)
+            leaf = parts[-1]
+            if not dataclasses.is_dataclass(obj) or leaf not in {f.name for f in dataclasses.fields(obj)}:
+                raise KeyError(f"unknown configuration key {key!r}")
+            current = getattr(obj, leaf)
+            if dataclasses.is_dataclass(current):
+                if not isinstance(value, dict):
+                    raise TypeError(f"configuration key {key!r} expects a mapping, got {value!r}")
+                new = new.override({f"{key}.{k}": v for k, v in _flatten(value).items()})
+                continue
+            setattr(obj, leaf, _coerce(key, current, value))
+        return new
+
+    # ------------------------------------------------------------------ hashing
+    def section_hash(self, *sections: str) -> str:
+        """Hash of the named parts of the configuration (dotted names), for cache keys."""
+        d = self.to_dict()
+        picked = {}
+        for s in sections:
+            node: Any = d
+            for p in s.split("."):
+                node = node[p]
+            picked[s] = node
+        return stable_hash(picked)
+
+    def window_hash(self) -> str:
+        """Everything a window task reads (not the post-processing, not the preset's name)."""
+        return self.section_hash("window", "sampler", "scale", "geometry")
+
+    def summary(self) -> str:
+        return (
+            f"preset={self.preset} window={self.window.size}/{self.window.overlap} "
+            f"steps={self.sampler.num_steps} scale={'on ' + str(self.scale.steps) if self.scale.enabled else 'off'} "
+            f"geometry={'on ' + str(self.geometry.steps) if self.geometry.enabled else 'off'} "
+            f"post={'+'.join(k for k in ('scale', 'geometry') if getattr(self.post, k)) or 'none'}"
+        )
+
+
+def stable_hash(obj: Any, n: int = 16) -> str:
+    """sha256 of a canonical JSON encoding, truncated to ``n`` hex characters."""
+    text = json.dumps(_jsonable(obj), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:n]
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return _jsonable(dataclasses.asdict(obj))
+    if hasattr(obj, "item") and callable(obj.item):  # numpy / torch scalars
+        return obj.item()
+    return obj
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        # dict-valued leaves (learning rates per step) stay whole
+        if isinstance(v, dict) and key not in ("scale.lr", "geometry.lr") and not k == "lr":
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _coerce(key: str, current: Any, value: Any) -> Any:
+    try:
+        if isinstance(current, bool):
+            if isinstance(value, str):
+                low = value.strip().lower()
+                if low in ("1", "true", "yes", "on"):
+                    return True
+                if low in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if isinstance(current, int):
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        if isinstance(current, float):
+            return float(value)
+        if isinstance(current, tuple):
+            if isinstance(value, str):
+                value = json.loads(value)
+            return tuple(type(c)(v) for c, v in zip(current, value, strict=True))
+        if isinstance(current, list):
+            if isinstance(value, str):
+                value = json.loads(value)
+            return [int(v) for v in value]
+        if isinstance(current, dict):
+            if isinstance(value, str):
+                value = json.loads(value)
+            return {str(k): float(v) for k, v in dict(value).items()}
+        if isinstance(current, str):
+            return str(value)
+    except (ValueError, TypeError, json.JSONDecodeError) as exc:
+        raise TypeError(
+            f"configuration key {key!r} expects {type(current).__name__} like {current!r}, got {value!r}"
+        ) from exc
+    return value
+
+
+# ---------------------------------------------------------------------- presets
+def _preset(name: str, **overrides: Any) -> Config:
+    return Config(preset=name).override(overrides)
+
+
+PRESET_DESCRIPTIONS: dict[str, str] = {
+    "baseline": "DepthCrafter's procedure: overlap initialised from the previous window, linear blending, no guidance",
+    "scale": "scale guidance only (last 2 steps)",
+    "geometry": "geometry guidance only (last 2 steps)",
+    "paper": "DepthSync as in the paper: geometry then scale guidance in the last 2 of 5 steps",
+    "lite": "the paper's Ours-S: scale guidance at the second-to-last step only, no geometry guidance",
+    "post-scale": "baseline, then per-window least-squares scale alignment to the previous window after denoising",
+    "post-geometry": "baseline, then geometry optimisation of each window's final depth after denoising",
+    "post-both": "baseline, then post scale alignment and post geometry optimisation",
+}
+
+
+def presets() -> dict[str, Config]:
+    """All named presets (fresh copies)."""
+    return {
+        "baseline": _preset("baseline", **{"scale.enabled": False, "geometry.enabled": False}),
+        "scale": _preset("scale", **{"geometry.enabled": False}),
+        "geometry": _preset("geometry", **{"scale.enabled": False}),
+        "paper": _preset("paper"),
+        "lite": _preset("lite", **{"geometry.enabled": False, "scale.steps": [-2]}),
+        "post-scale": _preset(
+            "post-scale", **{"scale.enabled": False, "geometry.enabled": False, "post.scale": True}
+        ),
+        "post-geometry": _preset(
+            "post-geometry", **{"scale.enabled": False, "geometry.enabled": False, "post.geometry": True}
+        ),
+        "post-both": _preset(
+            "post-both",
+            **{"scale.enabled": False, "geometry.enabled": False, "post.scale": True, "post.geometry": True},
+        ),
+    }
+
+
+def get_preset(name: str) -> Config:
+    all_presets = presets()
+    if name not in all_presets:
+        raise KeyError(f"unknown preset {name!r}; expected one of {', '.join(all_presets)}")
+    return all_presets[name]

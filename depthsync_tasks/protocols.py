@@ -1,0 +1,150 @@
+"""Typed protocols for the three kinds of pluggable components.
+
+Conventions (shared by the whole package, see ``DESIGN.md`` §4):
+
+* RGB ``[T,3,H,W]`` float32 in ``[0,1]``.
+* depth and disparity ``[T,H,W]`` float32; every prediction states whether it is
+  ``metric``, ``scale``-invariant or ``affine``-invariant, and whether it is depth or disparity.
+* normals ``[T,3,H,W]`` unit vectors in camera axes: x right, y down, z forward.
+* tracks ``[N,T,2]`` pixel (x, y) with ``visible [N,T]`` bool.
+* latents ``[T,C,h,w]``.
+* poses camera-to-world ``[T,4,4]``; intrinsics ``[3,3]``.
+
+The protocols are ``runtime_checkable`` so the plugin manager can reject objects that do not
+satisfy them at start-up, with a message naming the plugin.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+OutputSpace = Literal["disparity", "depth"]
+Invariance = Literal["affine", "scale", "metric"]
+
+
+@dataclass(frozen=True)
+class SigmaSchedule:
+    """EDM / Karras noise schedule of a variance-exploding (``z = x0 + sigma * n``) model.
+
+    ``sigmas(num_steps)`` returns ``num_steps + 1`` values, descending, the last one 0.
+    """
+
+    sigma_min: float = 0.002
+    sigma_max: float = 700.0
+    rho: float = 7.0
+
+    def sigmas(self, num_steps: int) -> torch.Tensor:
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        ramp = torch.linspace(0, 1, num_steps, dtype=torch.float64)
+        min_inv = self.sigma_min ** (1 / self.rho)
+        max_inv = self.sigma_max ** (1 / self.rho)
+        s = (max_inv + ramp * (min_inv - max_inv)) ** self.rho
+        return torch.cat([s, torch.zeros(1, dtype=torch.float64)])
+
+
+@runtime_checkable
+class BaseDepthModel(Protocol):
+    """A video depth diffusion model in variance-exploding form (SVD / DepthCrafter family).
+
+    The windowed sampler (``depthsync_tasks.sampler``) only ever talks to a base model through
+    these members, so any model that implements them gets the baseline stitching and both
+    guidance terms unchanged.
+
+    Attributes:
+        name, version: identify the model in cache keys and store attributes.
+        output_space: ``"disparity"`` (DepthCrafter) or ``"depth"``; what ``decode`` returns.
+        invariance: ``"affine"``, ``"scale"`` or ``"metric"``.
+        latent_channels: ``C`` of the latents ``[T,C,h,w]``.
+        latent_scale: ``H / h`` (and ``W / w``).
+        resolution_multiple: processing height and width must be multiples of this.
+        default_resolution: ``(H, W)`` the model was made for.
+        schedule: the noise schedule used by the Euler sampler.
+    """
+
+    name: str
+    version: str
+    output_space: OutputSpace
+    invariance: Invariance
+    latent_channels: int
+    latent_scale: int
+    resolution_multiple: int
+    default_resolution: tuple[int, int]
+    schedule: SigmaSchedule
+
+    def encode_condition(self, rgb: torch.Tensor) -> Any:
+        """RGB ``[T,3,H,W]`` in ``[0,1]`` -> opaque conditioning for ``predict_clean``."""
+
+    def predict_clean(self, z: torch.Tensor, sigma: float, cond: Any) -> torch.Tensor:
+        """Noisy latents ``z [T,C,h,w]`` at noise level ``sigma`` -> predicted clean latents
+        ``x0_hat [T,C,h,w]`` (the model's preconditioning, e.g. v-prediction, is applied inside)."""
+
+    def encode(self, values: torch.Tensor) -> torch.Tensor:
+        """Model-space values ``[T,H,W]`` (disparity or depth, normalised to ``[0,1]``) ->
+        latents ``[T,C,h,w]``."""
+
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        """Latents ``[T,C,h,w]`` -> model-space values ``[T,H,W]`` (channel mean after decode)."""
+
+
+@dataclass
+class Tracks:
+    """Point tracks through a window.
+
+    points: ``[N,T,2]`` float32 pixel coordinates (x, y) at processing resolution.
+    visible: ``[N,T]`` bool.
+    """
+
+    points: np.ndarray
+    visible: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.points.ndim != 3 or self.points.shape[-1] != 2:
+            raise ValueError(f"tracks.points must be [N,T,2], got shape {tuple(self.points.shape)}")
+        if self.visible.shape != self.points.shape[:2]:
+            raise ValueError(
+                f"tracks.visible must be [N,T] = {tuple(self.points.shape[:2])}, got {tuple(self.visible.shape)}"
+            )
+
+
+@runtime_checkable
+class PointTracker(Protocol):
+    """Tracks points through a window of frames.
+
+    ``track(rgb)``: RGB ``[T,3,H,W]`` float in ``[0,1]`` -> :class:`Tracks` with points ``[N,T,2]``
+    and ``visible [N,T]``.
+    """
+
+    name: str
+    version: str
+
+    def track(self, rgb: torch.Tensor) -> Tracks: ...
+
+
+@runtime_checkable
+class NormalEstimator(Protocol):
+    """Estimates surface normals.
+
+    ``estimate(rgb)``: RGB ``[T,3,H,W]`` in ``[0,1]`` -> unit normals ``[T,3,H,W]`` in camera axes
+    (x right, y down, z forward), or ``None`` when the estimator disables the normal loss.
+    """
+
+    name: str
+    version: str
+
+    def estimate(self, rgb: torch.Tensor) -> torch.Tensor | None: ...
+
+
+@dataclass
+class ComponentInfo:
+    """What the plugin manager knows of one registered component."""
+
+    kind: Literal["model", "tracker", "normals"]
+    name: str
+    version: str
+    package: str
+    factory: Any = field(repr=False, default=None)
+    description: str = ""

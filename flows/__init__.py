@@ -1,0 +1,1 @@
+"""Prefect tasks, flows and the command line (import name ``depthsync_flows``)."""

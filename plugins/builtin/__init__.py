@@ -1,0 +1,78 @@
+"""The built-in components, registered as an ordinary plugin before any third-party one.
+
+Factories import their modules lazily so that ``depthsync plugins`` stays fast and a missing
+optional library only matters when its component is used.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+from depthsync_plugins.hookspecs import Registration, hookimpl
+
+
+def _toy_svd(**options: Any):
+    from depthsync_plugins.builtin.svd import ToySVDDepthModel
+
+    return ToySVDDepthModel(**options)
+
+
+def _depthcrafter(**options: Any):
+    from depthsync_plugins.builtin.depthcrafter import DepthCrafterModel
+
+    return DepthCrafterModel.from_pretrained(**options)
+
+
+def _lk(**options: Any):
+    from depthsync_tasks.tracking import LucasKanadeTracker
+
+    return LucasKanadeTracker(**options)
+
+
+def _dis(**options: Any):
+    from depthsync_tasks.tracking import DISFlowTracker
+
+    return DISFlowTracker(**options)
+
+
+def _no_normals(**options: Any):
+    from depthsync_plugins.builtin.normals import NoNormals
+
+    return NoNormals(**options)
+
+
+@hookimpl
+def depthsync_register_models() -> list[Registration]:
+    from depthsync_plugins.builtin.svd import TOY_SVD_VERSION
+    from depthsync_plugins.builtin.depthcrafter import DEPTHCRAFTER_VERSION
+
+    return [
+        Registration(
+            "toy-svd",
+            TOY_SVD_VERSION,
+            _toy_svd,
+            "SVD-family video depth model (diffusers UNet + temporal VAE, DepthCrafter conditioning) at toy size, seeded random weights: for tests",
+        ),
+        Registration(
+            "depthcrafter",
+            DEPTHCRAFTER_VERSION,
+            _depthcrafter,
+            "DepthCrafter (tencent/DepthCrafter UNet + SVD-xt VAE and image encoder) from local folders or the hub cache",
+        ),
+    ]
+
+
+@hookimpl
+def depthsync_register_trackers() -> list[Registration]:
+    from depthsync_tasks.tracking import DIS_VERSION, LK_VERSION
+
+    return [
+        Registration("lk", LK_VERSION, _lk, "OpenCV pyramidal Lucas-Kanade on good features, forward-backward check, re-seeding"),
+        Registration("dis", DIS_VERSION, _dis, "OpenCV DIS dense optical flow chained along a grid, forward-backward check"),
+    ]
+
+
+@hookimpl
+def depthsync_register_normal_estimators() -> list[Registration]:
+    from depthsync_plugins.builtin.normals import NO_NORMALS_VERSION
+
+    return [Registration("none", NO_NORMALS_VERSION, _no_normals, "no normal estimator: disables the normal loss")]

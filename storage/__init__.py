@@ -1,0 +1,1 @@
+"""Zarr layout of depthsync stores (import name ``depthsync_storage``)."""
