@@ -9,6 +9,9 @@ from typing import Any
 
 from depthsync_plugins.hookspecs import Registration, hookimpl
 
+#: the embedded default base model of `depthsync run` and `depthsync demo`
+DEFAULT_MODEL = "toy-svd"
+
 
 def _toy_svd(**options: Any):
     from depthsync_plugins.builtin.svd import ToySVDDepthModel
