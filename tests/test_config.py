@@ -1,0 +1,48 @@
+"""Configuration, overrides and presets."""
+import pytest
+
+from depthsync_tasks.config import PAPER_LATENT_ELEMENTS, Config, get_preset, presets
+
+
+def test_paper_preset_has_the_papers_values():
+    c = get_preset("paper")
+    assert c.sampler.num_steps == 5
+    assert c.scale.enabled and c.geometry.enabled
+    assert c.scale.steps == [-2, -1] and c.geometry.steps == [-2, -1]
+    assert c.scale.lr == {"-2": 6e4, "-1": 1e6}
+    assert (c.scale.max_iters, c.scale.decay, c.scale.decay_every, c.scale.early_stop) == (1000, 0.98, 100, 5e-4)
+    assert c.scale.lr_mode == "paper"
+    g = c.geometry
+    assert g.lr == {"-2": 0.01, "-1": 0.02} and g.iters == 80
+    assert g.betas == (0.9, 0.999) and g.weight_decay == 1e-4 and g.eta_min_factor == 0.01
+    assert (g.w_reprojection, g.w_tracking, g.w_normal, g.w_smoothness) == (35, 2, 0.1, 1)
+    assert g.reprojection_max_gap == 3
+    assert PAPER_LATENT_ELEMENTS == 90 * 4 * 56 * 80
+
+
+def test_presets_differ_only_in_switches():
+    p = presets()
+    assert set(p) == {"baseline", "scale", "geometry", "paper", "lite", "post-scale", "post-geometry", "post-both"}
+    assert not p["baseline"].scale.enabled and not p["baseline"].geometry.enabled
+    assert p["lite"].scale.steps == [-2] and not p["lite"].geometry.enabled
+    assert p["post-both"].post.scale and p["post-both"].post.geometry
+    # the windows of baseline and post-* presets are identical, so post presets can share them
+    assert p["baseline"].window_hash() == p["post-scale"].window_hash() == p["post-both"].window_hash()
+    assert p["baseline"].window_hash() != p["paper"].window_hash()
+
+
+def test_override_by_dotted_key_and_roundtrip():
+    c = get_preset("paper").override({"window.size": "60", "scale.lr": '{"-2": 1, "-1": 2}', "geometry.enabled": "off"})
+    assert c.window.size == 60 and c.scale.lr == {"-2": 1.0, "-1": 2.0} and c.geometry.enabled is False
+    assert Config.from_dict(c.to_dict()).to_dict() == c.to_dict()
+    assert c.section_hash("window") != get_preset("paper").section_hash("window")
+    assert c.section_hash("sampler") == get_preset("paper").section_hash("sampler")
+
+
+def test_override_errors_name_the_key():
+    with pytest.raises(KeyError, match="window.sise"):
+        Config().override({"window.sise": 3})
+    with pytest.raises(TypeError, match="window.size.*int"):
+        Config().override({"window.size": "big"})
+    with pytest.raises(KeyError, match="unknown preset 'fast'"):
+        get_preset("fast")
