@@ -1,0 +1,111 @@
+"""The names, dimensions, units and chunking of a depthsync store.
+
+One Zarr 3 group per video; inside it (``<key>`` is the cache key of the task that wrote the node,
+so results of different settings sit side by side)::
+
+    <video>/                      attrs: name, source, kind, layout_version
+        frames                    uint8 [T,H,W,3]   (frame, y, x, channel)  processing resolution
+        intrinsics                float64 [3,3]     (row, col)              pixels, at processing resolution
+        gt/depth                  float32 [T,H,W]   metres (z-depth), when the input has it
+        gt/poses                  float64 [T,4,4]   camera-to-world, when the input has it
+        normals/<key>             float32 [T,3,H,W] unit, camera axes x right, y down, z forward
+                                  (a group with ``available: false`` when the estimator gives none)
+        tracks/<key>/w000/points  float32 [N,T,2]   pixel (x, y), one group per window
+        tracks/<key>/w000/visible bool    [N,T]
+        windows/<key>/w000/latents float32 [T,C,h,w]
+        windows/<key>/w000/values float32 [T,H,W]   model space (disparity or depth), timing in attrs
+        stitched/<key>/disparity  float32 [T,H,W]   (or ``depth`` when the model predicts depth)
+        stitched/<key>/depth      float32 [T,H,W]   converted explicitly, conversion in attrs
+        metrics/<key>             group, the metrics in attrs
+
+Every array is chunked per frame (the frame axis is chunked by 1, the others whole), compressed
+with zstd, and has ``dimension_names`` so that ``xarray.open_zarr(store, group=...,
+consolidated=False)`` names its axes. Metadata is never consolidated (it would go stale while
+tasks write).
+
+Completion records: a node is complete when its attributes hold ``complete: true`` and the
+``cache_key`` its reader expects. Writers create the node with ``complete: false``, write all the
+data, and set the record last (one atomic rewrite of ``zarr.json``); readers treat anything
+without a matching record as absent and overwrite it.
+"""
+from __future__ import annotations
+
+import hashlib
+import re
+
+#: version of this layout, stored in every video group
+LAYOUT_VERSION = "1"
+
+FRAMES = "frames"
+INTRINSICS = "intrinsics"
+GT_DEPTH = "gt/depth"
+GT_POSES = "gt/poses"
+NORMALS = "normals"
+TRACKS = "tracks"
+WINDOWS = "windows"
+STITCHED = "stitched"
+METRICS = "metrics"
+
+#: dimension names by array name (the last path component)
+DIMS: dict[str, tuple[str, ...]] = {
+    "frames": ("frame", "y", "x", "channel"),
+    "intrinsics": ("row", "col"),
+    "depth": ("frame", "y", "x"),
+    "disparity": ("frame", "y", "x"),
+    "poses": ("frame", "row4", "col4"),
+    "normals": ("frame", "axis", "y", "x"),
+    "points": ("track", "frame", "xy"),
+    "visible": ("track", "frame"),
+    "latents": ("frame", "latent_channel", "latent_y", "latent_x"),
+    "values": ("frame", "y", "x"),
+}
+
+#: units by array name
+UNITS: dict[str, str] = {
+    "frames": "8-bit sRGB",
+    "intrinsics": "pixels",
+    "poses": "metres (camera-to-world)",
+    "normals": "unit vector, camera axes x right, y down, z forward",
+    "points": "pixels (x, y)",
+    "visible": "boolean",
+    "latents": "model latent units",
+}
+
+#: arrays whose axis 0 is not the frame axis, and which axis is the frame axis
+FRAME_AXIS: dict[str, int | None] = {"intrinsics": None, "points": 1, "visible": 1}
+
+_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def window_name(index: int) -> str:
+    """``w000``, ``w001``, ...: the group name of window ``index``."""
+    if index < 0:
+        raise ValueError(f"window index must be >= 0, got {index}")
+    return f"w{index:03d}"
+
+
+def sanitise_name(name: str, max_len: int = 64) -> str:
+    """A group name made from an input name: letters, digits, ``.``, ``_`` and ``-`` only.
+
+    ``"My Video (1).mp4"`` -> ``"My_Video_1"``; a name with nothing usable gives ``"video"``.
+    """
+    base = name.rstrip("/\\").replace("\\", "/").rsplit("/", 1)[-1]
+    for ext in (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".gif"):
+        if base.lower().endswith(ext):
+            base = base[: -len(ext)]
+            break
+    safe = _SAFE.sub("_", base).strip("._-")
+    return (safe or "video")[:max_len]
+
+
+def disambiguate(name: str, source: str) -> str:
+    """``name`` with a short hash of ``source`` appended: the id of a second input with the same name."""
+    return f"{name}-{hashlib.sha1(source.encode()).hexdigest()[:6]}"
+
+
+def chunks_for(array_name: str, shape: tuple[int, ...]) -> tuple[int, ...]:
+    """Per-frame chunks: the frame axis in chunks of 1, every other axis whole."""
+    axis = FRAME_AXIS.get(array_name, 0)
+    if axis is None or len(shape) == 0:
+        return tuple(max(1, s) for s in shape)
+    return tuple(1 if i == axis else max(1, s) for i, s in enumerate(shape))
