@@ -1,0 +1,307 @@
+"""The windowed, guided Euler sampler (DepthCrafter's procedure plus DepthSync's guidance).
+
+Letters used in the shape comments: ``T`` frames of the window, ``C`` latent channels,
+``h, w`` latent height and width, ``H, W`` image height and width, ``o`` frames shared with the
+previous window (``overlap``).
+
+One window (:func:`denoise_window`):
+
+1. check the inputs;
+2. encode the condition (RGB latents and per-frame image embeddings);
+3. sigmas: ``model.schedule.sigmas(num_steps)``, ``num_steps + 1`` values ending at 0;
+4. initial latents: ``z = randn * sigma_0``. DepthCrafter / SVD scale the noise by the scheduler's
+   ``init_noise_sigma = sqrt(sigma_max^2 + 1)`` (SVD-xt: 700.0007) and then, for the overlap,
+   re-scale the same noise to ``sigmas[0]``; we use ``sigma_0`` for the whole window (relative
+   difference 1e-6 at sigma_max = 700). For window ``k > 0`` the first ``o`` frames are
+   ``prev.latents[-o:] + randn * sigma_0`` (DepthCrafter's "noise init from previous window");
+5. denoising loop, for each step ``i`` with noise level ``sigma``:
+   a. ``x0_hat = model.predict_clean(z, sigma, cond)``;
+   b. at a geometry-guided step: backward geometry guidance (``x0_hat`` replaced by the encoding
+      of the optimised depth);
+   c. at a scale-guided step and when ``prev`` is given: forward scale guidance on ``x0_hat``;
+   d. Euler step ``z <- z + (sigma_next - sigma) * (z - x0_hat) / sigma`` (the last step, to
+      ``sigma = 0``, gives ``z = x0_hat``);
+6. post-processing (``config.post``): least-squares scale+shift of the decoded window to
+   ``prev``'s final values on the overlap, applied to the whole window; geometry optimisation of
+   the final depth; re-encoded to latents;
+7. decode the final latents to values ``[T,H,W]``.
+
+Guided steps are indices into the ``num_steps`` steps, negative from the end (``[-2, -1]`` = the
+last two of five); their learning rates are looked up by the same index as written in the
+configuration (``lr["-2"]``).
+
+Timing (seconds, ``WindowResult.timing``) is split into disjoint parts: ``condition`` (RGB VAE
+encode and image embeddings), ``denoiser`` (``predict_clean``), ``vae`` (every ``decode`` /
+``encode`` of depth, including those inside guidance and post-processing), ``scale_guidance``,
+``geometry_guidance`` and ``post`` (their work apart from the VAE) and ``total``.
+
+Stitching (:func:`stitch_windows`): latents of consecutive windows are blended linearly across
+each overlap (the current window's weight rising from 0 to 1) and the video is decoded once, as
+DepthCrafter does.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from depthsync_tasks import guidance
+from depthsync_tasks.config import Config
+from depthsync_tasks.protocols import BaseDepthModel, Tracks
+from depthsync_tasks.windows import blend_weights, window_overlaps
+
+
+@dataclass
+class WindowResult:
+    """The result of one window.
+
+    latents: ``[T,C,h,w]`` final (denoised, post-processed) latents, float32 on the CPU.
+    values: ``[T,H,W]`` ``model.decode(latents)``, model space (``model.output_space``).
+    timing: seconds per part (see the module docstring).
+    info: json-able record: per guided step the sigma, the fitted scale/shift, iterations, losses
+        and contraction factor of scale guidance and the optimiser's info of geometry guidance.
+    """
+
+    latents: torch.Tensor
+    values: torch.Tensor
+    timing: dict[str, float] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class _TimedVAE:
+    """Passes everything through to the model and adds the time of ``encode`` / ``decode`` calls
+    to ``timing["vae"]``, so guidance can call the VAE without knowing about timing."""
+
+    def __init__(self, model: BaseDepthModel, timing: dict[str, float]):
+        self._model = model
+        self._timing = timing
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._model, name)
+
+    def encode(self, values: torch.Tensor) -> torch.Tensor:
+        t0 = time.perf_counter()
+        out = self._model.encode(values)
+        self._timing["vae"] += time.perf_counter() - t0
+        return out
+
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        t0 = time.perf_counter()
+        out = self._model.decode(latents)
+        self._timing["vae"] += time.perf_counter() - t0
+        return out
+
+
+def resolve_steps(steps: list[int], num_steps: int, what: str) -> dict[int, int]:
+    """Configured step indices -> ``{absolute index: configured index}``; errors name ``what``."""
+    out: dict[int, int] = {}
+    for s in steps:
+        i = s + num_steps if s < 0 else s
+        if not 0 <= i < num_steps:
+            raise ValueError(f"{what} step {s} is outside the {num_steps} denoising steps")
+        out[i] = s
+    return out
+
+
+def _lr(table: dict[str, float], step: int, what: str) -> float:
+    if str(step) not in table:
+        raise KeyError(f"{what}.lr has no learning rate for step {step} (keys: {sorted(table)})")
+    return float(table[str(step)])
+
+
+def _check_inputs(model, rgb, prev, overlap, K, normals) -> None:
+    if not isinstance(model, BaseDepthModel):
+        raise TypeError(f"model must satisfy depthsync_tasks.protocols.BaseDepthModel, got {type(model).__name__}")
+    if not isinstance(rgb, torch.Tensor) or rgb.ndim != 4 or rgb.shape[1] != 3:
+        raise ValueError(f"rgb must be a tensor [T,3,H,W], got {getattr(rgb, 'shape', type(rgb))}")
+    T, _, H, W = rgb.shape
+    m = model.resolution_multiple
+    if H % m or W % m:
+        raise ValueError(f"rgb height and width must be multiples of {m} for model {model.name!r}, got {H}x{W}")
+    if overlap < 0 or (prev is not None and overlap >= T):
+        raise ValueError(f"overlap must be in [0, {T}) for a window of {T} frames, got {overlap}")
+    if prev is not None and overlap > 0:
+        if prev.latents.shape[0] < overlap or tuple(prev.values.shape[1:]) != (H, W):
+            raise ValueError(
+                f"prev must hold at least overlap={overlap} frames of size {H}x{W}, got latents "
+                f"{tuple(prev.latents.shape)} and values {tuple(prev.values.shape)}"
+            )
+    if K is not None and tuple(K.shape) != (3, 3):
+        raise ValueError(f"K must be [3,3], got {tuple(K.shape)}")
+    if normals is not None and tuple(normals.shape) != (T, 3, H, W):
+        raise ValueError(f"normals must be [T,3,H,W] = {(T, 3, H, W)}, got {tuple(normals.shape)}")
+
+
+@torch.no_grad()
+def denoise_window(
+    model: BaseDepthModel,
+    rgb: torch.Tensor,
+    config: Config,
+    prev: WindowResult | None,
+    overlap: int,
+    K: torch.Tensor | None,
+    tracks: Tracks | None,
+    normals: torch.Tensor | None,
+    seed: int,
+) -> WindowResult:
+    """Denoise one window with the configured guidance.
+
+    Args:
+        model: a :class:`~depthsync_tasks.protocols.BaseDepthModel`.
+        rgb: ``[T,3,H,W]`` float in ``[0,1]`` at processing resolution.
+        config: method configuration (``sampler``, ``scale``, ``geometry``, ``post`` are read).
+        prev: the previous window's result, or ``None`` for the first window.
+        overlap: ``o``, frames shared with ``prev`` (its last ``o`` = this window's first ``o``).
+        K: intrinsics ``[3,3]`` at processing resolution, or ``None`` for
+            ``geometry.default_intrinsics(H, W)`` (only read by geometry guidance / post).
+        tracks: point tracks of this window (``[N,T,2]``) or ``None``.
+        normals: ``[T,3,H,W]`` unit normals or ``None`` (normal loss off).
+        seed: seed of this window's initial noise.
+    Returns:
+        :class:`WindowResult` with latents ``[T,C,h,w]`` and values ``[T,H,W]`` on the CPU.
+    """
+    t_start = time.perf_counter()
+    timing = {k: 0.0 for k in ("condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post")}
+    vae = _TimedVAE(model, timing)
+
+    # 1. check inputs
+    _check_inputs(model, rgb, prev, overlap, K, normals)
+    device = getattr(model, "device", None) or rgb.device
+    rgb = rgb.to(device=device, dtype=torch.float32)  # [T,3,H,W]
+    T, _, H, W = rgb.shape
+    h, w = H // model.latent_scale, W // model.latent_scale
+    C = model.latent_channels
+    o = overlap if prev is not None else 0
+    num_steps = config.sampler.num_steps
+    scale_steps = resolve_steps(config.scale.steps, num_steps, "scale") if config.scale.enabled else {}
+    geometry_steps = resolve_steps(config.geometry.steps, num_steps, "geometry") if config.geometry.enabled else {}
+    need_geometry = bool(geometry_steps) or config.post.geometry
+    if need_geometry and K is None:
+        from depthsync_tasks.geometry import default_intrinsics
+
+        K = default_intrinsics(H, W)
+    if K is not None:
+        K = torch.as_tensor(K, dtype=torch.float32, device=device)  # [3,3]
+    if normals is not None:
+        normals = normals.to(device=device, dtype=torch.float32)  # [T,3,H,W]
+    prev_values = prev.values[-o:].to(device=device, dtype=torch.float32) if o > 0 else None  # [o,H,W]
+
+    # 2. encode the condition
+    t0 = time.perf_counter()
+    cond = model.encode_condition(rgb)
+    timing["condition"] += time.perf_counter() - t0
+
+    # 3. sigmas
+    sigmas = model.schedule.sigmas(num_steps).tolist()  # num_steps + 1 values, sigmas[-1] = 0
+
+    # 4. initial latents
+    generator = torch.Generator(device="cpu").manual_seed(int(seed))
+    noise = torch.randn((T, C, h, w), generator=generator, dtype=torch.float32).to(device)  # [T,C,h,w]
+    z = noise * sigmas[0]  # [T,C,h,w]
+    if o > 0:
+        z[:o] = prev.latents[-o:].to(z) + noise[:o] * sigmas[0]  # [o,C,h,w] noise init from prev
+
+    # 5. denoising loop
+    steps_info: list[dict[str, Any]] = []
+    x0_hat = z
+    for i in range(num_steps):
+        sigma, sigma_next = sigmas[i], sigmas[i + 1]
+        # 5a. clean prediction
+        t0 = time.perf_counter()
+        x0_hat = model.predict_clean(z, sigma, cond)  # [T,C,h,w]
+        timing["denoiser"] += time.perf_counter() - t0
+        step_info: dict[str, Any] = {"step": i, "sigma": sigma}
+
+        # 5b. geometry guidance (backward): substitute the encoding of the optimised depth
+        if i in geometry_steps:
+            t0, vae0 = time.perf_counter(), timing["vae"]
+            lr = _lr(config.geometry.lr, geometry_steps[i], "geometry")
+            with torch.enable_grad():
+                x0_hat, ginfo = guidance.geometry_guidance(
+                    vae, x0_hat, rgb, K, tracks, normals, config.geometry, lr, config.geometry.iters
+                )
+            timing["geometry_guidance"] += time.perf_counter() - t0 - (timing["vae"] - vae0)
+            step_info["geometry"] = {"lr": lr, **ginfo}
+
+        # 5c. scale guidance (forward), only after the first window
+        if i in scale_steps and o > 0:
+            t0, vae0 = time.perf_counter(), timing["vae"]
+            base_lr = _lr(config.scale.lr, scale_steps[i], "scale")
+            x0_hat, sinfo = guidance.scale_guidance(vae, x0_hat, sigma, prev_values, o, config.scale, base_lr)
+            timing["scale_guidance"] += time.perf_counter() - t0 - (timing["vae"] - vae0)
+            step_info["scale"] = sinfo
+
+        # 5d. Euler step (VE form)
+        z = z + (sigma_next - sigma) * (z - x0_hat) / sigma  # [T,C,h,w]
+        if len(step_info) > 2:
+            steps_info.append(step_info)
+    latents = z  # sigmas[-1] == 0: z == x0_hat of the last step
+
+    # 6. post-processing
+    post_info: dict[str, Any] = {}
+    if config.post.scale or config.post.geometry:
+        t0, vae0 = time.perf_counter(), timing["vae"]
+        from depthsync_tasks.alignment import lstsq_scale_shift
+
+        values = vae.decode(latents)  # [T,H,W]
+        if config.post.scale and o > 0:
+            s, t = lstsq_scale_shift(values[:o], prev_values)
+            values = float(s) * values + float(t)  # [T,H,W] applied to the whole window
+            post_info["scale"] = {"scale": float(s), "shift": float(t)}
+        if config.post.geometry:
+            lr = _lr(config.geometry.lr, -1, "geometry")
+            with torch.enable_grad():
+                values, ginfo = guidance.optimize_values(
+                    values, model.output_space, rgb, K, tracks, normals, config.geometry, lr, config.post.geometry_iters
+                )
+            post_info["geometry"] = {"lr": lr, **ginfo}
+        if post_info:
+            latents = vae.encode(values).to(latents)  # [T,C,h,w] re-encoded
+        timing["post"] += time.perf_counter() - t0 - (timing["vae"] - vae0)
+
+    # 7. decode
+    values = vae.decode(latents)  # [T,H,W]
+    timing["total"] = time.perf_counter() - t_start
+    info = {
+        "seed": int(seed),
+        "overlap": int(o),
+        "sigmas": sigmas,
+        "num_frames": int(T),
+        "output_space": model.output_space,
+        "steps": steps_info,
+        "post": post_info,
+    }
+    return WindowResult(
+        latents=latents.detach().float().cpu(), values=values.detach().float().cpu(), timing=timing, info=guidance.jsonable(info)
+    )
+
+
+@torch.no_grad()
+def stitch_windows(
+    model: BaseDepthModel, results: list[WindowResult], windows: list[tuple[int, int]]
+) -> torch.Tensor:
+    """Blend the windows' latents linearly across each overlap and decode the whole video.
+
+    Args:
+        model: the model that produced ``results``.
+        results: one :class:`WindowResult` per window, latents ``[T_k,C,h,w]``.
+        windows: the ``(start, end)`` frame ranges of ``results`` (``windows.plan_windows``).
+    Returns:
+        values ``[T,H,W]`` in model space, ``T = windows[-1][1]``, on the CPU.
+    """
+    if len(results) != len(windows):
+        raise ValueError(f"results and windows must have the same length, got {len(results)} and {len(windows)}")
+    overlaps = window_overlaps(windows)
+    for (s, e), r in zip(windows, results):
+        if r.latents.shape[0] != e - s:
+            raise ValueError(f"window {(s, e)} has {e - s} frames but its result has {r.latents.shape[0]}")
+    latents_all = results[0].latents.clone()  # [T_0,C,h,w]
+    for r, o in zip(results[1:], overlaps[1:]):
+        cur = r.latents.to(latents_all)  # [T_k,C,h,w]
+        if o > 0:
+            wts = blend_weights(o).to(latents_all).view(o, 1, 1, 1)  # [o,1,1,1] current window's weight
+            latents_all[-o:] = cur[:o] * wts + latents_all[-o:] * (1 - wts)
+        latents_all = torch.cat([latents_all, cur[o:]], dim=0)
+    return model.decode(latents_all).detach().float().cpu()  # [T,H,W]

@@ -1,0 +1,149 @@
+"""The windowed Euler sampler: DepthCrafter's baseline procedure, the order of the guidance terms,
+every preset on the toy SVD model, timing and info records, input errors."""
+import json
+
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+from test_guidance import AffineDriftModel, drifting_video
+
+from depthsync_tasks import guidance
+from depthsync_tasks.config import presets
+from depthsync_tasks.sampler import WindowResult, denoise_window, resolve_steps, stitch_windows
+from depthsync_tasks.windows import plan_windows
+
+TIMING_KEYS = {"condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post", "total"}
+
+
+class RecordingModel(AffineDriftModel):
+    """Clean prediction that depends on z, recording every (z, sigma, x0_hat)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def predict_clean(self, z, sigma, cond):
+        x0 = 0.5 * cond + 0.5 * z / (1 + sigma**2)
+        self.calls.append((z.clone(), sigma, x0.clone()))
+        return x0
+
+
+def test_initial_latents_and_euler_steps_follow_depthcrafter():
+    model = RecordingModel()
+    cfg = presets()["baseline"]
+    rgb = drifting_video(8)
+    prev = WindowResult(latents=torch.randn(8, 4, 8, 8), values=torch.rand(8, 16, 16))
+    r = denoise_window(model, rgb, cfg, prev, 3, None, None, None, seed=5)
+    sigmas = model.schedule.sigmas(5).tolist()
+    noise = torch.randn((8, 4, 8, 8), generator=torch.Generator().manual_seed(5))
+    z0 = model.calls[0][0]
+    assert torch.allclose(z0[:3], prev.latents[-3:] + noise[:3] * sigmas[0])  # noise init from prev
+    assert torch.allclose(z0[3:], noise[3:] * sigmas[0])
+    assert [c[1] for c in model.calls] == sigmas[:-1]
+    for i in range(4):
+        z, s, x0 = model.calls[i]
+        assert torch.allclose(model.calls[i + 1][0], z + (sigmas[i + 1] - s) * (z - x0) / s, rtol=1e-5, atol=1e-4)
+    assert torch.allclose(r.latents, model.calls[-1][2], atol=1e-4)  # last step to sigma 0 gives x0_hat
+    assert torch.allclose(r.values, model.decode(r.latents))
+    assert r.info["overlap"] == 3 and r.info["output_space"] == "disparity"
+
+
+def test_first_window_is_pure_noise():
+    model = RecordingModel()
+    denoise_window(model, drifting_video(8), presets()["baseline"], None, 3, None, None, None, seed=1)
+    noise = torch.randn((8, 4, 8, 8), generator=torch.Generator().manual_seed(1))
+    assert torch.allclose(model.calls[0][0], noise * 700.0, rtol=1e-6)
+
+
+def test_geometry_runs_before_scale_at_the_guided_steps(monkeypatch):
+    order = []
+    geo, sca = guidance.geometry_guidance, guidance.scale_guidance
+    monkeypatch.setattr(guidance, "geometry_guidance", lambda *a, **k: (order.append("geometry"), geo(*a, **k))[1])
+    monkeypatch.setattr(guidance, "scale_guidance", lambda *a, **k: (order.append("scale"), sca(*a, **k))[1])
+    cfg = presets()["paper"].override({"scale.lr_mode": "contraction", "geometry.iters": 2})
+    model = AffineDriftModel()
+    rgb = drifting_video(12)
+    first = denoise_window(model, rgb[:8], cfg, None, 0, None, None, None, seed=0)
+    assert order == ["geometry", "geometry"]  # no scale guidance without a previous window
+    order.clear()
+    second = denoise_window(model, rgb[4:], cfg, first, 4, None, None, None, seed=1)
+    assert order == ["geometry", "scale", "geometry", "scale"]
+    steps = second.info["steps"]
+    assert [s["step"] for s in steps] == [3, 4]
+    assert steps[0]["geometry"]["lr"] == 0.01 and steps[1]["geometry"]["lr"] == 0.02
+    assert steps[0]["scale"]["base_lr"] == 6e4 and steps[1]["scale"]["base_lr"] == 1e6
+    assert {"scale", "shift", "iters", "loss_final", "contraction"} <= set(steps[1]["scale"])
+
+
+def test_resolve_steps():
+    assert resolve_steps([-2, -1], 5, "scale") == {3: -2, 4: -1}
+    assert resolve_steps([0, 4], 5, "scale") == {0: 0, 4: 4}
+    with pytest.raises(ValueError, match="scale step -6 is outside the 5"):
+        resolve_steps([-6], 5, "scale")
+
+
+def test_missing_lr_key_is_named():
+    cfg = presets()["scale"].override({"scale.steps": [-3], "scale.lr_mode": "contraction"})
+    model = AffineDriftModel()
+    rgb = drifting_video(12)
+    first = denoise_window(model, rgb[:8], cfg, None, 0, None, None, None, seed=0)
+    with pytest.raises(KeyError, match="scale.lr has no learning rate for step -3"):
+        denoise_window(model, rgb[4:], cfg, first, 4, None, None, None, seed=1)
+
+
+def test_input_errors():
+    model = AffineDriftModel()
+    cfg = presets()["baseline"]
+    with pytest.raises(ValueError, match=r"rgb must be a tensor \[T,3,H,W\]"):
+        denoise_window(model, torch.rand(8, 16, 16), cfg, None, 0, None, None, None, seed=0)
+    with pytest.raises(ValueError, match="multiples of 2"):
+        denoise_window(model, torch.rand(8, 3, 15, 16), cfg, None, 0, None, None, None, seed=0)
+    with pytest.raises(TypeError, match="BaseDepthModel"):
+        denoise_window(object(), torch.rand(8, 3, 16, 16), cfg, None, 0, None, None, None, seed=0)
+    prev = WindowResult(latents=torch.zeros(2, 4, 8, 8), values=torch.zeros(2, 16, 16))
+    with pytest.raises(ValueError, match="prev must hold at least overlap=3"):
+        denoise_window(model, torch.rand(8, 3, 16, 16), cfg, prev, 3, None, None, None, seed=0)
+    with pytest.raises(ValueError, match="results and windows"):
+        stitch_windows(model, [prev], [(0, 2), (1, 3)])
+
+
+# ---------------------------------------------------------------------- toy SVD model
+@pytest.fixture(scope="module")
+def toy():
+    from depthsync_plugins.builtin.svd import ToySVDDepthModel
+
+    return ToySVDDepthModel(seed=0)
+
+
+@pytest.mark.parametrize("name", list(presets()))
+def test_every_preset_runs_on_toy_model(toy, name):
+    # toy window: n = 8*4*4*4 latent elements, far below the paper's 1.6 M, so the paper's lr
+    # would diverge: keep the paper's per-iteration contraction instead (documented in guidance.py)
+    cfg = presets()[name].override({"scale.lr_mode": "contraction", "geometry.iters": 3, "post.geometry_iters": 3})
+    rgb = drifting_video(12, 32, 32)
+    wins = plan_windows(12, 8, 4)
+    results, prev = [], None
+    for k, (s, e) in enumerate(wins):
+        r = denoise_window(toy, rgb[s:e], cfg, prev, 4 if k else 0, None, None, None, seed=k)
+        assert r.latents.shape == (e - s, 4, 4, 4) and r.values.shape == (e - s, 32, 32)
+        assert set(r.timing) == TIMING_KEYS and r.timing["total"] >= r.timing["denoiser"] > 0
+        json.dumps(r.info)
+        results.append(r)
+        prev = r
+    out = stitch_windows(toy, results, wins)
+    assert out.shape == (12, 32, 32) and torch.isfinite(out).all()
+    if cfg.scale.enabled:
+        assert all("scale" in s for s in results[1].info["steps"])
+    if cfg.post.scale:
+        assert "scale" in results[1].info["post"]
+    if cfg.post.geometry:
+        assert "geometry" in results[1].info["post"]
+
+
+def test_paper_lr_on_toy_window_raises_divergence(toy):
+    rgb = drifting_video(12, 32, 32)
+    cfg = presets()["scale"]
+    first = denoise_window(toy, rgb[:8], cfg, None, 0, None, None, None, seed=0)
+    with pytest.raises(guidance.ScaleGuidanceDivergenceError, match="contraction"):
+        denoise_window(toy, rgb[4:], cfg, first, 4, None, None, None, seed=1)
