@@ -246,7 +246,7 @@ def warp_depth(
 
 
 # ---------------------------------------------------------------------- normals
-def normals_from_depth(depth: torch.Tensor, K: Any, eps: float = 1e-12) -> torch.Tensor:
+def normals_from_depth(depth: torch.Tensor, K: Any, eps: float = 1e-20) -> torch.Tensor:
     """Surface normals of z-depth ``[T,H,W]`` -> unit normals ``[T,3,H,W]``.
 
     Tangents are central differences of the back-projected points (one-sided at the image
@@ -255,10 +255,15 @@ def normals_from_depth(depth: torch.Tensor, K: Any, eps: float = 1e-12) -> torch
     normal ``(0, 0, -1)``. Exact for planes (differences of points on a plane lie in it).
     """
     _check_tensor("depth", depth, 3, "[T,H,W]")
+    Kt = _as_K(K, depth)
     pts = depth_to_points(depth, K).permute(0, 3, 1, 2)  # [T,3,H,W]
     padded = F.pad(pts, (1, 1, 1, 1), mode="replicate")
-    du = padded[:, :, 1:-1, 2:] - padded[:, :, 1:-1, :-2]
-    dv = padded[:, :, 2:, 1:-1] - padded[:, :, :-2, 1:-1]
+    # tangents rescaled by f / z (a positive factor per pixel, so the normal's direction is
+    # unchanged) to be of order 1 whatever the depth's units and the resolution: ``eps`` below
+    # then never biases the normalisation
+    z = depth.detach().abs().clamp_min(torch.finfo(depth.dtype).tiny)[:, None]
+    du = (padded[:, :, 1:-1, 2:] - padded[:, :, 1:-1, :-2]) * (Kt[0, 0].abs() / z)
+    dv = (padded[:, :, 2:, 1:-1] - padded[:, :, :-2, 1:-1]) * (Kt[1, 1].abs() / z)
     n = torch.cross(dv, du, dim=1)
     facing = (n * pts).sum(dim=1, keepdim=True)
     sign = torch.where(facing > 0, -torch.ones_like(facing), torch.ones_like(facing))
