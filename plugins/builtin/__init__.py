@@ -19,6 +19,12 @@ def _toy_svd(**options: Any):
     return ToySVDDepthModel(**options)
 
 
+def _small(**options: Any):
+    from depthsync_plugins.builtin.small import SmallDepthModel
+
+    return SmallDepthModel(**options)
+
+
 def _depthcrafter(**options: Any):
     from depthsync_plugins.builtin.depthcrafter import DepthCrafterModel
 
@@ -47,8 +53,16 @@ def _no_normals(**options: Any):
 def depthsync_register_models() -> list[Registration]:
     from depthsync_plugins.builtin.svd import TOY_SVD_VERSION
     from depthsync_plugins.builtin.depthcrafter import DEPTHCRAFTER_VERSION
+    from depthsync_plugins.builtin.small import SMALL_VERSION
 
     return [
+        Registration(
+            "depthsync-small",
+            SMALL_VERSION,
+            _small,
+            "the project's own small video depth diffusion model (pixel-unshuffle disparity latents, RGB-conditioned "
+            "EDM denoiser with temporal layers, 5 Euler steps), trained with `depthsync train`, weights shipped in the package",
+        ),
         Registration(
             "toy-svd",
             TOY_SVD_VERSION,

@@ -1,0 +1,195 @@
+"""Accuracy and speed of the small base model (``depthsync-small``) on the real sequences.
+
+Single-model windowed baseline (DepthCrafter's procedure: overlap initialised from the previous
+window, latents blended linearly, no guidance) through ``depthsync_tasks.sampler``, on the first
+``--frames`` frames of 7-Scenes RedKitchen (evaluation only) and TUM fr1_rpy (used in training of
+the shipped weights: its figures are training-set figures). Prediction at the model's
+resolution, upsampled bilinearly to the ground truth's 480x640, then the protocol of DESIGN.md §5:
+one least-squares scale and shift per video in disparity space (prediction to 1/GT), depth
+clipped to [1e-3, max depth], AbsRel and delta1 (and the per-window alignment variant).
+
+Reference priors through the same alignment: ``constant`` (the same disparity everywhere, i.e. the
+mean-disparity depth) and ``bottom`` (disparity growing linearly toward the bottom of the image).
+
+    python benchmarks/small_model_eval.py --frames 300 --out runs/small_eval.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _data_root(arg: str | None) -> Path:
+    if arg:
+        return Path(arg)
+    here = Path(__file__).resolve().parent.parent
+    for cand in (here.parent / "shared" / "data", here / "shared" / "data", Path.cwd().parent / "shared" / "data"):
+        if cand.exists():
+            return cand
+    raise SystemExit("small_model_eval: cannot find the shared data folder; pass --data-root")
+
+
+def load_sequence(name: str, root: Path, frames: int):
+    from depthsync_tasks.training import read_frames_folder, read_tum
+
+    if name == "7scenes":
+        seq = read_frames_folder(root / "7scenes_redkitchen", max_frames=frames, intrinsics=np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]]))
+    elif name == "tum":
+        seq = read_tum(root / "tum_fr1_rpy", max_frames=frames)
+    else:
+        raise ValueError(name)
+    return seq
+
+
+def _resize_rgb(rgb_u8: np.ndarray, hw: tuple[int, int]) -> torch.Tensor:
+    import cv2
+
+    h, w = hw
+    out = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in rgb_u8])
+    return torch.from_numpy(out).permute(0, 3, 1, 2).float() / 255.0  # [T,3,h,w]
+
+
+def run_windowed(model, rgb: torch.Tensor, window: int, overlap: int, seed: int = 0):
+    """Baseline windowed sampling -> (values [T,H,W] numpy, windows, seconds, sampler used)."""
+    from depthsync_tasks.config import get_preset
+    from depthsync_tasks.windows import plan_windows
+
+    T = rgb.shape[0]
+    windows = plan_windows(T, window, overlap)
+    t0 = time.perf_counter()
+    try:
+        from depthsync_tasks.sampler import denoise_window, stitch_windows
+    except ImportError:
+        denoise_window = None
+    if denoise_window is not None:
+        cfg = get_preset("baseline")
+        results, prev = [], None
+        for k, (s, e) in enumerate(windows):
+            o = (windows[k - 1][1] - s) if k > 0 else 0
+            r = denoise_window(model, rgb[s:e], cfg, prev, o, None, None, None, seed + k)
+            results.append(r)
+            prev = r
+        values = stitch_windows(model, results, windows)
+        used = "depthsync_tasks.sampler.denoise_window + stitch_windows"
+    else:  # own 5-step Euler loop per window, no stitching beyond overwrite
+        out = torch.zeros(T, *rgb.shape[2:])
+        for s, e in windows:
+            cond = model.encode_condition(rgb[s:e])
+            sig = model.schedule.sigmas(5).tolist()
+            g = torch.Generator().manual_seed(seed)
+            z = torch.randn((e - s, model.latent_channels, rgb.shape[2] // model.latent_scale, rgb.shape[3] // model.latent_scale), generator=g) * sig[0]
+            for i in range(5):
+                x0 = model.predict_clean(z, sig[i], cond)
+                z = z + (sig[i + 1] - sig[i]) * (z - x0) / sig[i]
+            out[s:e] = model.decode(z)
+        values = out
+        used = "own Euler loop"
+    seconds = time.perf_counter() - t0
+    return values.numpy(), windows, seconds, used
+
+
+def _upsample(values: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    return np.stack([cv2.resize(v.astype(np.float32), (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR) for v in values])
+
+
+def priors(T: int, hw: tuple[int, int]) -> dict[str, np.ndarray]:
+    H, W = hw
+    rows = np.linspace(0.0, 1.0, H, dtype=np.float32)[:, None] * np.ones((1, W), np.float32)
+    return {
+        "constant": np.ones((T, H, W), np.float32),
+        "bottom": np.broadcast_to(rows, (T, H, W)).copy(),
+    }
+
+
+def evaluate(pred_disp: np.ndarray, gt: np.ndarray, windows=None) -> dict:
+    from depthsync_tasks.metrics import evaluate_depth
+
+    try:
+        r = evaluate_depth(pred_disp, gt, pred_space="disparity", windows=windows)
+        return {"abs_rel": r["abs_rel"], "delta1": r["delta1"], **({"per_window": {k: r["per_window"][k] for k in ("abs_rel", "delta1")}} if windows else {})}
+    except ValueError:
+        # a constant prediction: the scale is undetermined; the least-squares fit is the shift alone
+        valid = gt > 0
+        md = float(gt[valid].max())
+        shift = float(np.mean(1.0 / gt[valid]))
+        depth = np.clip(1.0 / max(shift, 1.0 / md), 1e-3, md)
+        gv = gt[valid]
+        rel = float(np.mean(np.abs(depth - gv) / gv))
+        d1 = float(np.mean(np.maximum(depth / gv, gv / depth) < 1.25))
+        return {"abs_rel": rel, "delta1": d1}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--frames", type=int, default=300, help="first N frames of each sequence")
+    p.add_argument("--datasets", default="7scenes,tum")
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--weights", default=None, help="a .safetensors of depthsync-small (default: the shipped one)")
+    p.add_argument("--window", type=int, default=90)
+    p.add_argument("--overlap", type=int, default=25)
+    p.add_argument("--precision", default="auto")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    root = _data_root(args.data_root)
+
+    from depthsync_plugins.builtin.small import SmallDepthModel
+
+    model = SmallDepthModel(weights=args.weights, precision=args.precision)
+    hw = model.default_resolution
+    report = {
+        "model": model.name,
+        "version": model.version,
+        "weights": str(model.weights_path),
+        "resolution": list(hw),
+        "window": args.window,
+        "overlap": args.overlap,
+        "frames": args.frames,
+        "precision": "bf16 autocast" if model._autocast else "fp32",
+        "threads": args.threads,
+        "protocol": "global least-squares scale+shift per video in disparity space (pred to 1/GT), depth clipped to [1e-3, max depth]",
+        "results": {},
+    }
+    for name in args.datasets.split(","):
+        seq = load_sequence(name, root, args.frames)
+        gt = seq.depth  # [T,480,640] metres
+        rgb = _resize_rgb(seq.rgb, hw)
+        values, windows, seconds, used = run_windowed(model, rgb, args.window, args.overlap, args.seed)
+        pred = _upsample(values, gt.shape[1:])
+        res = {
+            "frames": int(len(gt)),
+            "sampler": used,
+            "seconds": seconds,
+            "fps": len(gt) / seconds,
+            "model": evaluate(pred, gt, windows),
+            "note": "evaluation only, never used for training or selection" if name == "7scenes" else "TUM fr1_rpy was part of the training data",
+        }
+        for pname, pd in priors(len(gt), gt.shape[1:]).items():
+            res[f"prior_{pname}"] = evaluate(pd, gt)
+        report["results"][name] = res
+        m = res["model"]
+        print(
+            f"{name}: {len(gt)} frames, AbsRel {m['abs_rel']:.4f} delta1 {m['delta1']:.3f} "
+            f"(per-window alignment AbsRel {m['per_window']['abs_rel']:.4f}); "
+            f"priors: constant {res['prior_constant']['abs_rel']:.4f}, bottom {res['prior_bottom']['abs_rel']:.4f}; "
+            f"{res['fps']:.2f} frames/s ({used})",
+            flush=True,
+        )
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

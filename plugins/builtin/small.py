@@ -1,0 +1,151 @@
+"""``depthsync-small``: the project's own small video depth diffusion model, the embedded default.
+
+Architecture and latent space: ``depthsync_tasks.small_model`` (pixel-unshuffle latents of
+affine-invariant disparity, EDM-preconditioned denoiser conditioned on RGB, 5 Euler steps).
+Weights ship in the package (``depthsync_plugins/weights/depthsync-small.safetensors`` with its
+``depthsync-small.json``: model configuration, training configuration and validation figures);
+they were trained with ``depthsync train`` on this project's synthetic scenes and the real
+training sequences, and are loaded with no network access.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from depthsync_tasks.protocols import SigmaSchedule
+from depthsync_tasks.small_model import SmallModelConfig, SmallVideoDepthNet, decode_latents, encode_values
+
+#: code version of the wrapper; the registered version adds a digest of the shipped weights
+SMALL_CODE_VERSION = "1"
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+WEIGHTS_STEM = "depthsync-small"
+
+
+def weights_paths(weights: str | Path | None = None) -> tuple[Path, Path]:
+    """(``.safetensors``, ``.json``) of ``weights`` (a path with or without suffix) or of the shipped ones."""
+    stem = Path(weights) if weights is not None else WEIGHTS_DIR / WEIGHTS_STEM
+    if stem.suffix in (".safetensors", ".json"):
+        stem = stem.with_suffix("")
+    return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+
+
+@lru_cache(maxsize=8)
+def _digest(path: str, mtime: float) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:12]
+
+
+def small_version(weights: str | Path | None = None) -> str:
+    """``"<code version>+<sha256[:12] of the weights>"`` (``+noweights`` when the file is absent)."""
+    st, _ = weights_paths(weights)
+    if not st.exists():
+        return f"{SMALL_CODE_VERSION}+noweights"
+    return f"{SMALL_CODE_VERSION}+{_digest(str(st), st.stat().st_mtime)}"
+
+
+#: version of the shipped model (part of every cache key that uses it)
+SMALL_VERSION = small_version()
+
+
+def _bf16_fast() -> bool:
+    try:
+        cap = torch.backends.cpu.get_cpu_capability()
+    except Exception:  # older torch
+        return False
+    return cap in ("AVX512", "AMX") or "AMX" in str(cap).upper()
+
+
+class SmallDepthModel:
+    """:class:`~depthsync_tasks.protocols.BaseDepthModel` around :class:`SmallVideoDepthNet`.
+
+    Args:
+        weights: path of a ``.safetensors`` file (its ``.json`` beside it); default the shipped one.
+        precision: ``"auto"`` (bfloat16 autocast on CPUs with AVX-512, else float32), ``"bf16"``
+            or ``"fp32"``.
+        device: torch device (``"cpu"`` default).
+        threads: if given, ``torch.set_num_threads(threads)``.
+    """
+
+    name = "depthsync-small"
+    output_space = "disparity"
+    invariance = "affine"
+
+    def __init__(self, weights: str | Path | None = None, precision: str = "auto", device: str = "cpu", threads: int | None = None):
+        st_path, json_path = weights_paths(weights)
+        if not st_path.exists() or not json_path.exists():
+            raise FileNotFoundError(
+                f"depthsync-small: weights not found ({st_path} and {json_path}); train them with "
+                "`depthsync train` and export with `depthsync train --out RUN --export`, or pass weights=PATH"
+            )
+        if precision not in ("auto", "bf16", "fp32"):
+            raise ValueError(f"depthsync-small: precision must be 'auto', 'bf16' or 'fp32', got {precision!r}")
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        from safetensors.torch import load_file
+
+        self.meta: dict[str, Any] = json.loads(json_path.read_text())
+        self.cfg = SmallModelConfig.from_dict(self.meta["model"])
+        self.net = SmallVideoDepthNet(self.cfg)
+        state = load_file(str(st_path), device="cpu")
+        missing, unexpected = self.net.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ValueError(f"depthsync-small: {st_path} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
+        self.device = torch.device(device)
+        self.net.to(self.device).eval().requires_grad_(False)
+        self.precision = precision
+        self._autocast = precision == "bf16" or (precision == "auto" and self.device.type == "cpu" and _bf16_fast())
+        self.version = small_version(weights)
+        self.latent_channels = self.cfg.latent_channels
+        self.latent_scale = self.cfg.latent_scale
+        self.resolution_multiple = self.cfg.resolution_multiple
+        self.default_resolution = (self.cfg.height, self.cfg.width)
+        self.schedule = SigmaSchedule(self.cfg.sigma_min, self.cfg.sigma_max, self.cfg.rho)
+        self.weights_path = st_path
+
+    # ------------------------------------------------------------------ protocol
+    def _ac(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._autocast)
+
+    def encode_condition(self, rgb: torch.Tensor) -> dict[str, Any]:
+        """RGB ``[T,3,H,W]`` in [0,1] (H, W multiples of ``resolution_multiple``) -> RGB feature pyramid."""
+        if rgb.ndim != 4 or rgb.shape[1] != 3:
+            raise ValueError(f"depthsync-small: rgb must be [T,3,H,W], got shape {tuple(rgb.shape)}")
+        T, _, H, W = rgb.shape
+        m = self.resolution_multiple
+        if H % m or W % m:
+            raise ValueError(f"depthsync-small: height and width must be multiples of {m}, got {H}x{W}")
+        with torch.no_grad(), self._ac():
+            feats = self.net.condition(rgb.to(self.device, torch.float32).unsqueeze(0))
+        return {"feats": feats, "T": T, "H": H, "W": W}
+
+    def predict_clean(self, z: torch.Tensor, sigma: float, cond: Any) -> torch.Tensor:
+        """Noisy latents ``z [T,C,h,w]`` at ``sigma`` -> x0_hat ``[T,C,h,w]`` float32 (EDM preconditioning inside)."""
+        T, C, h, w = z.shape
+        if C != self.latent_channels or T != cond["T"] or h * self.latent_scale != cond["H"] or w * self.latent_scale != cond["W"]:
+            raise ValueError(
+                f"depthsync-small: z must be [T,{self.latent_channels},H/{self.latent_scale},W/{self.latent_scale}] "
+                f"= [{cond['T']},{self.latent_channels},{cond['H'] // self.latent_scale},{cond['W'] // self.latent_scale}], got {tuple(z.shape)}"
+            )
+        s = torch.as_tensor(float(sigma), dtype=torch.float32, device=self.device).view(1)
+        if float(sigma) <= 0:
+            raise ValueError(f"depthsync-small: sigma must be > 0, got {sigma}")
+        grad = z.requires_grad and torch.is_grad_enabled()
+        with torch.set_grad_enabled(grad), self._ac():
+            x0 = self.net.denoise(z.to(self.device, torch.float32).unsqueeze(0), s, cond["feats"])
+        return x0[0].float()
+
+    def encode(self, values: torch.Tensor) -> torch.Tensor:
+        """Model-space disparity ``[T,H,W]`` in [0,1] -> latents ``[T,64,H/8,W/8]`` (pixel unshuffle of 2v-1)."""
+        return encode_values(values, self.latent_scale)
+
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        """Latents ``[T,64,h,w]`` -> model-space disparity ``[T,8h,8w]`` (exact inverse of ``encode``)."""
+        return decode_latents(latents, self.latent_scale)

@@ -1,0 +1,151 @@
+"""Training of the small model: data readers, loss decrease, exact checkpoint + resume."""
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+from depthsync_tasks.small_model import SmallModelConfig
+from depthsync_tasks import training as tr
+
+DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+TINY_MODEL = SmallModelConfig(
+    height=32, width=48, enc_channels=(8, 8, 16, 16, 16), enc_blocks=(1, 1, 1, 1, 1),
+    dec_channels=(8, 8, 16, 16, 16), heads=2, emb_dim=16,
+).to_dict()
+
+
+def _fake_sequences(n: int = 2) -> list:
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        T, H, W = 10, 40, 56
+        yy = np.linspace(1.0, 4.0, H, dtype=np.float32)[None, :, None]
+        depth = np.broadcast_to(1.0 / yy * 3, (T, H, W)).astype(np.float32).copy()
+        rgb = (rng.random((T, H, W, 3)) * 80 + (depth[..., None] * 40)).clip(0, 255).astype(np.uint8)
+        depth[:, :3, :5] = 0.0  # some invalid pixels
+        seq = tr.RGBDSequence(f"fake{i}", rgb, depth, np.eye(3), None, True)
+        out.append(tr.prepare_sequence(seq))
+    return out
+
+
+def _cfg(out: Path, **kw) -> tr.TrainConfig:
+    cfg = tr.TrainConfig(
+        out_dir=str(out), steps=6, lr=2e-3, warmup=2, frames_per_batch=4, clip_lengths=(2, 4),
+        height=32, width=48, val_every=0, val_synthetic=0, autocast=False, log_every=100,
+        model=TINY_MODEL, synthetic={**asdict(tr.SyntheticConfig()), "enabled": False},
+    )
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+def test_normalise_disparity():
+    d = np.linspace(0.1, 2.0, 1000, dtype=np.float32).reshape(10, 100)
+    v = tr.normalise_disparity(d, np.ones_like(d, bool))
+    assert v.min() == 0.0 and v.max() == 1.0
+    assert np.all(np.diff(v.ravel()) >= 0)
+    assert np.all(tr.normalise_disparity(np.ones((4, 4), np.float32), np.ones((4, 4), bool)) == 0.5)
+
+
+def test_sample_clip_shapes_and_ranges():
+    seq = _fake_sequences(1)[0]
+    rng = np.random.default_rng(1)
+    rgb, values, valid = tr.sample_clip_from(seq, rng, 4, (32, 48), tr.AugmentConfig())
+    assert rgb.shape == (4, 3, 32, 48) and values.shape == (4, 32, 48) and valid.shape == (4, 32, 48)
+    assert rgb.min() >= 0 and rgb.max() <= 1 and values.min() >= 0 and values.max() <= 1
+    # longer clips than the sequence: ping-pong, no error
+    rgb, _, _ = tr.sample_clip_from(seq, rng, 16, (32, 48), None)
+    assert rgb.shape[0] == 16
+
+
+def test_few_steps_reduce_loss(tmp_path):
+    cfg = _cfg(tmp_path, steps=40, lr=3e-3, warmup=1, clip_lengths=(2,))
+    trainer = tr.Trainer(cfg, real=_fake_sequences(), val_real=[], log=lambda m: None)
+    batch = trainer.batch(0)
+    rgb, values, valid, _, noise = batch
+    sigma = torch.full((rgb.shape[0],), 5.0)
+
+    def loss_now():
+        with torch.no_grad():
+            return float(tr.diffusion_loss(trainer.state.net, rgb, values, valid, sigma, noise)[0])
+
+    before = loss_now()
+    net, opt = trainer.state.net, trainer.state.opt
+    for g in opt.param_groups:
+        g["lr"] = 3e-3
+    for _ in range(40):
+        loss, _ = tr.diffusion_loss(net, rgb, values, valid, sigma, noise)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss_now() < 0.7 * before
+
+
+def _state(trainer):
+    st = trainer.state
+    return st.net.state_dict(), st.ema.state_dict(), st.opt.state_dict(), st.step
+
+
+def test_checkpoint_resume_equals_uninterrupted(tmp_path):
+    seqs = _fake_sequences()
+    a = tr.Trainer(_cfg(tmp_path / "a"), real=seqs, val_real=[], log=lambda m: None)
+    a.run()
+    b1 = tr.Trainer(_cfg(tmp_path / "b"), real=seqs, val_real=[], log=lambda m: None)
+    b1.run(stop_after=3)
+    assert b1.state.step == 3 and (tmp_path / "b" / "last.pt").exists()
+    b2 = tr.Trainer(_cfg(tmp_path / "b"), real=seqs, val_real=[], log=lambda m: None)  # a fresh process
+    b2.run(resume=True)
+    na, ea, oa, sa = _state(a)
+    nb, eb, ob, sb = _state(b2)
+    assert sa == sb == 6
+    for k in na:
+        assert torch.equal(na[k], nb[k]), k
+        assert torch.equal(ea[k], eb[k]), k
+    for k, v in oa["state"].items():
+        for name in v:
+            assert torch.equal(v[name], ob["state"][k][name])
+
+
+def test_train_cli_resume(tmp_path):
+    from depthsync_flows.train import main
+
+    out = tmp_path / "run"
+    args = ["--out", str(out), "--steps", "2", "--no-synthetic", "--no-autocast", "--val-every", "0",
+            "--set", f"model={__import__('json').dumps(TINY_MODEL)}", "--set", "height=32", "--set", "width=48",
+            "--set", "frames_per_batch=4", "--set", "clip_lengths=[2]", "--set", "val_synthetic=0",
+            "--set", "val_real=[]", "--set", "real_base_size=[40,60]", "--set", "include_tum_rpy=false"]
+    if not DATA.exists():
+        pytest.skip("shared data not present")
+    assert main(args + ["--data-root", str(DATA)]) == 0
+    assert (out / "last.pt").exists() and (out / "train_config.json").exists()
+    assert main(["--out", str(out), "--resume", "--steps", "3"]) == 0
+    ck = torch.load(out / "last.pt", weights_only=False)
+    assert ck["step"] == 3
+    assert "resumed from" in (out / "log.txt").read_text()
+
+
+@pytest.mark.skipif(not DATA.exists(), reason="shared data not present")
+def test_real_readers_counts_and_units():
+    t = DATA / "train"
+    red = tr.read_redwood(t / "redwood_livingroom1", size=(30, 40))
+    assert len(red) == 211 and red.poses.shape == (211, 4, 4) and red.dense
+    f1 = tr.read_frames_folder(t / "sun3d_mit_76_studyroom" / "fragment-1-rgbd-frames", size=(30, 40))
+    f2 = tr.read_frames_folder(t / "sun3d_mit_76_studyroom" / "fragment-2-rgbd-frames", size=(30, 40))
+    s1 = tr.read_frames_folder(t / "sun3d_mit_76_studyroom" / "seq-01", size=(30, 40))
+    assert (len(f1), len(f2), len(s1)) == (50, 50, 5) and f1.dense and not s1.dense
+    cab = tr.read_tum(t / "tum_fr3_cabinet_keyframes", size=(30, 40))
+    assert len(cab) == 58 and cab.poses.shape == (58, 4, 4) and not cab.dense
+    assert cab.intrinsics[0, 0] == pytest.approx(535.4 * 40 / 640)
+    for seq in (red, f1, f2, s1, cab):
+        d = seq.depth[seq.depth > 0]
+        assert seq.rgb.shape[1:] == (30, 40, 3) and seq.rgb.dtype == np.uint8
+        # metres: indoor scenes, median between 0.5 m and 5 m
+        assert 0.5 < float(np.median(d)) < 5.0, seq.name
+        assert float(d.max()) < 12.0
+    assert red.intrinsics[0, 0] == pytest.approx(525 * 40 / 640)
