@@ -234,14 +234,34 @@ def warp_depth(
         Tt = Tt.expand(B, 4, 4)
     if Tt.shape != (B, 4, 4):
         raise ValueError(f"T_target_to_source must be [4,4] or [{B},4,4], got {tuple(Tt.shape)}")
-    pts_t = depth_to_points(depth_target, K)  # [B,H,W,3]
-    pts_in_s = transform_points(Tt, pts_t)
-    xy_s, z_s = project_points(pts_in_s, K, eps=eps)
-    sampled = sample_bilinear(depth_source, xy_s)  # [B,H,W]
-    back_s = pixels_to_points(xy_s, sampled, K)
-    back_t = transform_points(invert_pose(Tt), back_s)
-    warped = back_t[..., 2]
-    valid = _inside(xy_s, H, W) & (z_s > eps) & (depth_target > eps) & (sampled > eps)
+    # Written out per component (the same maths as depth_to_points -> transform_points ->
+    # project_points -> sample_bilinear -> pixels_to_points -> transform_points(inverse)), which
+    # is several times faster on CPU than the stacked [...,3] tensors.
+    Kt = _as_K(K, depth_target)
+    fx, fy, cx, cy, sk = Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], Kt[0, 1]
+    grid = _pixel_grid(H, W, depth_target)
+    yb = (grid[..., 1] - cy) / fy
+    xb = (grid[..., 0] - cx - sk * yb) / fx
+    R, t = Tt[:, :3, :3], Tt[:, :3, 3]
+    ray = torch.stack([xb, yb, torch.ones_like(xb)])  # [3,H,W]
+    A = torch.einsum("bkc,chw->bkhw", R, ray)  # R @ ray per pixel, [B,3,H,W]
+    Xs = depth_target * A[:, 0] + t[:, 0, None, None]
+    Ys = depth_target * A[:, 1] + t[:, 1, None, None]
+    Zs = depth_target * A[:, 2] + t[:, 2, None, None]
+    Zc = Zs.clamp_min(eps)
+    xs, ys = Xs / Zc, Ys / Zc
+    u = fx * xs + sk * ys + cx
+    v = fy * ys + cy
+    g = torch.stack([u * (2.0 / max(W - 1, 1)) - 1.0, v * (2.0 / max(H - 1, 1)) - 1.0], dim=-1)
+    sampled = F.grid_sample(
+        depth_source[:, None], g, mode="bilinear", padding_mode="border", align_corners=True
+    )[:, 0]
+    # the sampled source point sampled * (xs, ys, 1), brought back: z_t = (R^T p - R^T t)_z
+    c = (R[:, :, 2] * t).sum(-1)
+    warped = sampled * (R[:, 0, 2, None, None] * xs + R[:, 1, 2, None, None] * ys + R[:, 2, 2, None, None])
+    warped = warped - c[:, None, None]
+    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    valid = inside & (Zs > eps) & (depth_target > eps) & (sampled > eps)
     return warped, valid
 
 
@@ -255,20 +275,34 @@ def normals_from_depth(depth: torch.Tensor, K: Any, eps: float = 1e-20) -> torch
     normal ``(0, 0, -1)``. Exact for planes (differences of points on a plane lie in it).
     """
     _check_tensor("depth", depth, 3, "[T,H,W]")
+    T, H, W = depth.shape
     Kt = _as_K(K, depth)
-    pts = depth_to_points(depth, K).permute(0, 3, 1, 2)  # [T,3,H,W]
-    padded = F.pad(pts, (1, 1, 1, 1), mode="replicate")
+    fx, fy, cx, cy, sk = Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], Kt[0, 1]
+    grid = _pixel_grid(H, W, depth)
+    yb = (grid[..., 1] - cy) / fy
+    xb = (grid[..., 0] - cx - sk * yb) / fx
+    X, Y, Z = xb * depth, yb * depth, depth  # [T,H,W] each
+    # central differences, one-sided at the border (= replicate padding)
+    dev = depth.device
+    up = torch.clamp(torch.arange(W, device=dev) + 1, max=W - 1)
+    um = torch.clamp(torch.arange(W, device=dev) - 1, min=0)
+    vp = torch.clamp(torch.arange(H, device=dev) + 1, max=H - 1)
+    vm = torch.clamp(torch.arange(H, device=dev) - 1, min=0)
     # tangents rescaled by f / z (a positive factor per pixel, so the normal's direction is
     # unchanged) to be of order 1 whatever the depth's units and the resolution: ``eps`` below
     # then never biases the normalisation
-    z = depth.detach().abs().clamp_min(torch.finfo(depth.dtype).tiny)[:, None]
-    du = (padded[:, :, 1:-1, 2:] - padded[:, :, 1:-1, :-2]) * (Kt[0, 0].abs() / z)
-    dv = (padded[:, :, 2:, 1:-1] - padded[:, :, :-2, 1:-1]) * (Kt[1, 1].abs() / z)
-    n = torch.cross(dv, du, dim=1)
-    facing = (n * pts).sum(dim=1, keepdim=True)
+    z = depth.detach().abs().clamp_min(torch.finfo(depth.dtype).tiny)
+    su, sv = fx.abs() / z, fy.abs() / z
+    du = [(c[:, :, up] - c[:, :, um]) * su for c in (X, Y, Z)]
+    dv = [(c[:, vp, :] - c[:, vm, :]) * sv for c in (X, Y, Z)]
+    # n = dv x du
+    nx = dv[1] * du[2] - dv[2] * du[1]
+    ny = dv[2] * du[0] - dv[0] * du[2]
+    nz = dv[0] * du[1] - dv[1] * du[0]
+    facing = nx * X + ny * Y + nz * Z
     sign = torch.where(facing > 0, -torch.ones_like(facing), torch.ones_like(facing))
-    n = n * sign
-    return n / torch.sqrt((n * n).sum(dim=1, keepdim=True) + eps)
+    inv_len = sign / torch.sqrt(nx * nx + ny * ny + nz * nz + eps)
+    return torch.stack([nx * inv_len, ny * inv_len, nz * inv_len], dim=1)
 
 
 # ---------------------------------------------------------------------- poses

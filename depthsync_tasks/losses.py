@@ -204,16 +204,18 @@ def normal_loss(depth: torch.Tensor, K: Any, normals_pre: torch.Tensor, mask: to
         shape = tuple(normals_pre.shape) if hasattr(normals_pre, "shape") else type(normals_pre).__name__
         raise ValueError(f"normals_pre must be a torch.Tensor [T,3,H,W] = {(T, 3, H, W)}, got {shape}")
     n_pre = normals_pre.to(depth)
-    length = torch.linalg.vector_norm(n_pre, dim=1)
-    valid = torch.isfinite(n_pre).all(dim=1) & (length > 0.5)
+    length = torch.sqrt((n_pre * n_pre).sum(dim=1))
+    valid = torch.isfinite(length) & (length > 0.5)
     if mask is not None:
         valid = valid & mask.to(device=depth.device).bool()
-    if not bool(valid.any()):
+    count = valid.sum()
+    if int(count) == 0:
         return _zero(depth)
     n = normals_from_depth(depth, K)
-    n_pre_safe = torch.where(valid[:, None], n_pre, torch.zeros_like(n_pre))
-    cos = (n * n_pre_safe).sum(dim=1) / torch.where(valid, length, torch.ones_like(length))
-    return (1.0 - cos)[valid].mean()
+    # unit estimate where valid, zero elsewhere (so the excluded pixels carry no NaN)
+    unit_pre = torch.where(valid[:, None], n_pre / torch.where(valid, length, torch.ones_like(length))[:, None], 0.0)
+    cos = (n * unit_pre).sum(dim=1)
+    return ((1.0 - cos) * valid.to(depth.dtype)).sum() / count.to(depth.dtype)
 
 
 def smoothness_loss(depth: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
