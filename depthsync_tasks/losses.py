@@ -374,17 +374,17 @@ def optimize_depth(
     if iters > 0:
         opt = torch.optim.AdamW([var], lr=lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=iters, eta_min=lr * cfg.eta_min_factor)
-        for _ in range(iters):
-            opt.zero_grad(set_to_none=True)
-            total, terms = loss_fn(var)
-            if initial is None:
-                initial = as_floats(total, terms)
-            if total.requires_grad:
+        with torch.enable_grad():  # also when called from inside a no_grad sampling loop
+            for _ in range(iters):
+                opt.zero_grad(set_to_none=True)
+                total, terms = loss_fn(var)
+                if initial is None:
+                    initial = as_floats(total, terms)
                 total.backward()
                 opt.step()
-            sched.step()
-            with torch.no_grad():
-                var.clamp_(min=floor)
+                sched.step()
+                with torch.no_grad():
+                    var.clamp_(min=floor)
     with torch.no_grad():
         final = as_floats(*loss_fn(var.detach()))
     if initial is None:

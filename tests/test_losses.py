@@ -258,7 +258,11 @@ def test_optimize_depth_without_tracks_or_normals_skips_those_terms_and_keeps_de
     rgb = torch.rand(3, 3, 12, 16)
     depth = s["depth"].float()
     cfg = GeometryGuidanceConfig()
-    out, info = optimize_depth(depth, rgb, s["K"], None, None, cfg, lr=50.0, iters=5)
+    with torch.no_grad():  # the sampler may call it inside no_grad: it must still optimise
+        rough = depth + 0.2 * torch.rand(depth.shape, generator=torch.Generator().manual_seed(0))
+        _, info = optimize_depth(rough, rgb, s["K"], None, None, cfg, lr=0.01, iters=5)
+    assert info["final"]["smoothness"] < info["initial"]["smoothness"]
+    out, info = optimize_depth(depth, rgb, s["K"], None, None, cfg, lr=50.0, iters=5)  # huge steps: clamp
     assert set(info["final"]) == {"smoothness", "total"} and info["poses_found"] == 0 and info["iters"] == 5
     assert float(out.min()) >= info["min_depth"] == pytest.approx(0.1 * float(depth.min()))
     # tracks that give no pose: tracking and reprojection are skipped as well
