@@ -262,6 +262,38 @@ class VideoGroup:
             self._create_array(g, arr_name, np.asarray(data), dict((array_attrs or {}).get(arr_name, {})))
         self._finish(g, cache_key)
 
+    def create_array(
+        self, path: str, shape: tuple[int, ...], dtype: Any, *, cache_key: str, attrs: dict[str, Any] | None = None
+    ) -> zarr.Array:
+        """Pre-size an array (replacing whatever was there) for a writer that fills it in parts;
+        call :meth:`finish` with the same ``cache_key`` once every part is written."""
+        parent, name = self._parent(path)
+        dims = layout.DIMS.get(name)
+        if dims is not None and len(dims) != len(shape):
+            raise ValueError(f"array {name!r} must have {len(dims)} dimensions {dims}, got shape {tuple(shape)}")
+        meta = {"units": layout.UNITS.get(name, "")}
+        meta.update(attrs or {})
+        meta.update({"complete": False, "cache_key": cache_key})
+        return parent.create_array(
+            name,
+            shape=tuple(shape),
+            chunks=layout.chunks_for(name, tuple(shape)),
+            dtype=dtype,
+            compressors=COMPRESSORS,
+            dimension_names=dims,
+            attributes=json_safe(meta),
+            overwrite=True,
+        )
+
+    def finish(self, path: str, cache_key: str, attrs: dict[str, Any] | None = None) -> None:
+        """Set the completion record of ``path`` (after all its data is written)."""
+        node = self.node(path)
+        if node is None:
+            raise StoreError(f"store {self.store_url!r}, video {self.video_id!r}: nothing at {path!r} to finish")
+        if attrs:
+            node.attrs.update(json_safe(attrs))
+        self._finish(node, cache_key)
+
     def invalidate(self, path: str) -> None:
         """Drop the completion record of ``path`` (its data is overwritten by the next writer)."""
         node = self.node(path)
@@ -269,12 +301,15 @@ class VideoGroup:
             node.attrs.update({"complete": False})
 
     # ------------------------------------------------------------------ reading
-    def read(self, path: str) -> np.ndarray:
-        """The whole array at ``path``; ``StoreError`` naming it when absent."""
+    def read(self, path: str, frames: slice | None = None) -> np.ndarray:
+        """The array at ``path`` (only ``frames`` along axis 0 when given); ``StoreError`` naming
+        it when absent."""
         node = self.node(path)
         if not isinstance(node, zarr.Array):
             raise StoreError(f"store {self.store_url!r}, video {self.video_id!r}: no array {path!r}")
-        return node[...]
+        if node.size == 0:
+            return np.zeros(node.shape, dtype=node.dtype)
+        return node[frames] if frames is not None else node[...]
 
     def read_attrs(self, path: str) -> dict[str, Any]:
         node = self.node(path)

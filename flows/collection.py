@@ -1,0 +1,199 @@
+"""The ``collection`` flow: many videos, failures isolated per video, a summary table at the end.
+
+Inputs are paths of videos or sequence folders, folders of them, or glob patterns
+(:func:`expand_inputs`). With the default runner the videos run one after another in this
+process; with ``runner="dask"`` (a local cluster of worker processes) or ``"dask://HOST:PORT"``
+(an existing cluster) they run in parallel on Dask workers, each as its own ``video`` flow run.
+The store must then be on storage every worker sees (a shared path or an fsspec URL).
+"""
+from __future__ import annotations
+
+import glob
+import os
+import time
+from typing import Any
+
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+
+from depthsync_flows import tasks
+from depthsync_flows.settings import RunSettings
+from depthsync_flows.video import input_name, video_flow
+from depthsync_storage import DepthStore
+
+VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
+
+
+class CollectionInputError(ValueError):
+    """An argument names nothing that exists; the message names it."""
+
+
+def _is_single_input(path: str) -> bool:
+    """Whether a folder is one sequence (the input reader opens it) rather than a folder of them."""
+    from depthsync_tasks.inputs import open_input
+
+    try:
+        open_input(path, max_frames=1)
+        return True
+    except Exception:
+        return False
+
+
+def expand_inputs(args: list[str]) -> list[str]:
+    """Paths of the individual inputs named by ``args`` (files, folders, globs), in order, unique.
+
+    A folder that the input reader opens as a sequence is one input; any other folder stands for
+    the video files and sub-folders it holds. Files are kept even when they are not readable
+    videos (the run reports them as failed). ``CollectionInputError`` for an argument that matches
+    nothing.
+    """
+    out: list[str] = []
+    for arg in args:
+        if any(c in arg for c in "*?[") and not os.path.exists(arg):
+            matches = sorted(glob.glob(arg, recursive=True))
+            if not matches:
+                raise CollectionInputError(f"input pattern {arg!r} matches no file or folder")
+            out.extend(os.path.abspath(m) for m in matches)
+        elif os.path.isfile(arg):
+            out.append(os.path.abspath(arg))
+        elif os.path.isdir(arg):
+            if _is_single_input(arg):
+                out.append(os.path.abspath(arg))
+                continue
+            children = []
+            for name in sorted(os.listdir(arg)):
+                if name.startswith("."):
+                    continue
+                p = os.path.join(arg, name)
+                if os.path.isdir(p) or name.lower().endswith(VIDEO_EXTENSIONS):
+                    children.append(os.path.abspath(p))
+            if not children:
+                raise CollectionInputError(
+                    f"input folder {arg!r} holds no frames, no videos ({', '.join(VIDEO_EXTENSIONS)}) and no sequence folders"
+                )
+            out.extend(children)
+        else:
+            raise CollectionInputError(f"input {arg!r} does not exist; expected a video file, a folder or a glob pattern")
+    seen: set[str] = set()
+    return [p for p in out if not (p in seen or seen.add(p))]
+
+
+def failure_reason(exc: BaseException) -> str:
+    """One line: the message of input errors as they are, others with their type."""
+    from depthsync_tasks.inputs import InputError
+
+    msg = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, (InputError, FileNotFoundError)):
+        return msg
+    return f"{type(exc).__name__}: {msg}"
+
+
+def _row(source: str, video_id: str, result: dict[str, Any] | None, seconds: float, error: str) -> dict[str, Any]:
+    if result is not None:
+        return {**result, "seconds": round(seconds, 3)}
+    return {"video": video_id, "source": source, "frames": None, "windows": None, "status": "failed",
+            "seconds": round(seconds, 3), "metrics": {}, "computed": [], "cached": [], "error": error}
+
+
+@task(name="process-video", cache_policy=NO_CACHE)
+def process_video(source: str, settings: dict[str, Any], video_id: str) -> dict[str, Any]:
+    """One video on a (Dask) worker: the ``video`` flow as a nested flow run."""
+    import torch
+
+    torch.set_num_threads(max(1, int(os.environ.get("DEPTHSYNC_WORKER_THREADS", "1"))))
+    return video_flow(source, settings, video_id, name=video_id)
+
+
+def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool) -> list[dict[str, Any]]:
+    log = tasks.log()
+    s = RunSettings.from_dict(settings)
+    store = DepthStore.open(s.store)
+    ids: list[str] = []
+    for src in sources:
+        ids.append(store.claim_video(input_name(src), src, taken=ids))
+    log.info("collection: %d videos -> %s (%s)", len(sources), s.store, "parallel on Dask" if parallel else "in turn")
+    rows: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    if parallel:
+        futures = [(src, vid, time.perf_counter(), process_video.submit(src, settings, vid)) for src, vid in zip(sources, ids)]
+        for src, vid, started, fut in futures:
+            try:
+                result = fut.result()
+                rows.append(_row(src, vid, result, result.get("seconds", time.perf_counter() - started), ""))
+            except Exception as exc:  # isolate the failure: the other videos go on
+                rows.append(_row(src, vid, None, time.perf_counter() - started, failure_reason(exc)))
+                log.error("video %s failed: %s", vid, rows[-1]["error"])
+    else:
+        for i, (src, vid) in enumerate(zip(sources, ids)):
+            started = time.perf_counter()
+            try:
+                result = video_flow(src, settings, vid, name=vid)
+                rows.append(_row(src, vid, result, time.perf_counter() - started, ""))
+            except Exception as exc:
+                rows.append(_row(src, vid, None, time.perf_counter() - started, failure_reason(exc)))
+                log.error("video %s failed: %s", vid, rows[-1]["error"])
+            left = len(sources) - i - 1
+            el = time.perf_counter() - t0
+            log.info("collection: %d/%d done, elapsed %.1fs, ETA %.1fs", i + 1, len(sources), el, el / (i + 1) * left)
+    log.info("collection summary:\n%s", format_summary(rows))
+    return rows
+
+
+def format_summary(rows: list[dict[str, Any]]) -> str:
+    """The summary table: video, frames, windows, status, seconds, AbsRel / delta1, error."""
+    header = ["video", "frames", "windows", "status", "seconds", "AbsRel", "d1", "error"]
+    table = [header]
+    for r in rows:
+        m = r.get("metrics") or {}
+        absrel = _metric(m, "abs_rel")
+        d1 = _metric(m, "delta1")
+        table.append([
+            str(r.get("video", "")), "" if r.get("frames") is None else str(r["frames"]),
+            "" if r.get("windows") is None else str(r["windows"]), str(r.get("status", "")),
+            f"{r.get('seconds', 0.0):.1f}", "" if absrel is None else f"{absrel:.4f}",
+            "" if d1 is None else f"{d1:.4f}",
+            (f"{r.get('source', '')}: {r['error']}" if r.get("error") else ""),
+        ])
+    widths = [max(len(row[i]) for row in table) for i in range(len(header) - 1)]
+    lines = []
+    for row in table:
+        lines.append("  ".join(c.ljust(w) for c, w in zip(row[:-1], widths)) + ("  " + row[-1] if row[-1] else ""))
+    return "\n".join(line.rstrip() for line in lines)
+
+
+def _metric(m: dict[str, Any], name: str) -> float | None:
+    """The global-alignment value of metric ``name`` from flattened metrics (``depth.abs_rel``...)."""
+    for k in (f"depth.{name}", f"depth.global.{name}", name):
+        if isinstance(m.get(k), float):
+            return m[k]
+    for k, v in m.items():
+        if k.endswith("." + name) and "window" not in k and isinstance(v, float):
+            return v
+    return None
+
+
+def make_task_runner(runner: str):
+    """A Prefect task runner for ``runner``: ``dask`` (local cluster of worker processes, one
+    thread each) or ``dask://HOST:PORT`` (an existing scheduler)."""
+    from prefect_dask import DaskTaskRunner
+
+    if runner == "dask":
+        n = int(os.environ.get("DEPTHSYNC_DASK_WORKERS", "2"))
+        return DaskTaskRunner(cluster_kwargs={"n_workers": n, "threads_per_worker": 1, "processes": True,
+                                              "dashboard_address": None})
+    if runner.startswith("dask://"):
+        return DaskTaskRunner(address="tcp://" + runner[len("dask://"):])
+    raise ValueError(f"runner {runner!r}: expected 'local', 'dask' or 'dask://HOST:PORT'")
+
+
+@flow(name="collection", validate_parameters=False)
+def collection_flow(sources: list[str], settings: dict[str, Any], parallel: bool = False) -> list[dict[str, Any]]:
+    """Every input of the collection through the ``video`` flow; a summary row per video."""
+    return run_collection(sources, settings, parallel)
+
+
+def run(sources: list[str], settings: dict[str, Any], runner: str = "local") -> list[dict[str, Any]]:
+    """Run the collection flow with the task runner named by ``runner``."""
+    if runner in ("local", "", None):
+        return collection_flow(sources, settings, parallel=False)
+    return collection_flow.with_options(task_runner=make_task_runner(runner))(sources, settings, parallel=True)

@@ -1,0 +1,115 @@
+"""Run settings (what to run, where) beside the method configuration (how), and the cache keys.
+
+Cache keys are short hashes of exactly what a task reads:
+
+====================  ==========================================================================
+task                  key made of
+====================  ==========================================================================
+decode                the input's fingerprint (path, sizes, mtimes), resolution request, stride,
+                      max frames; it records the input's content hash (``VideoInput.content_hash``)
+normals               content hash, processing size, normal estimator name + version + options
+tracks (window k)     content hash, size, window plan, tracker name + version + options, k
+window k              content hash, size, model name + version + options, the configuration the
+                      sampler reads (``Config.window_hash`` and ``post``), the tracks and normals
+                      keys when geometry is used, and window k-1's key
+stitch                the last window's key and the disparity -> depth conversion
+evaluate              the stitch key and the metrics' version
+====================  ==========================================================================
+
+So swapping the tracker recomputes tracks and what reads them (windows, stitch, metrics), and
+changing the preset recomputes windows and after, never decode, normals or tracks.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from depthsync_flows.components import ComponentSpec
+from depthsync_tasks.config import Config, stable_hash
+
+#: bump when what a task writes changes, so old results are recomputed
+TASK_VERSIONS = {"decode": "1", "normals": "1", "tracks": "1", "window": "1", "stitch": "1", "evaluate": "1"}
+
+
+@dataclass
+class RunSettings:
+    """Everything a video run needs apart from the input path; JSON-able (``to_dict``)."""
+
+    store: str
+    config: dict[str, Any] = field(default_factory=lambda: Config().to_dict())
+    model: dict[str, Any] = field(default_factory=lambda: {"kind": "model", "name": "toy-svd", "options": {}})
+    tracker: dict[str, Any] = field(default_factory=lambda: {"kind": "tracker", "name": "lk", "options": {}})
+    normals: dict[str, Any] = field(default_factory=lambda: {"kind": "normals", "name": "none", "options": {}})
+    #: ``[H, W]``, ``[None, W]`` (height from the aspect ratio) or None (the model's default)
+    resolution: list[int | None] | None = None
+    stride: int = 1
+    max_frames: int | None = None
+
+    def method(self) -> Config:
+        return Config.from_dict(self.config)
+
+    def spec(self, kind: str) -> ComponentSpec:
+        return ComponentSpec.from_dict({"model": self.model, "tracker": self.tracker, "normals": self.normals}[kind])
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RunSettings":
+        return cls(**d)
+
+
+def key(*parts: Any) -> str:
+    """A 16-hex-digit cache key of ``parts`` (canonical JSON)."""
+    return stable_hash(list(parts))
+
+
+def fingerprint(path: str, max_entries: int = 100_000) -> str:
+    """A cheap identity of an input on disk: resolved path, and size + mtime of every file in it.
+
+    It decides whether decoding can be skipped; everything downstream is keyed on the decoded
+    content's hash, so touching a file re-decodes it but recomputes nothing else.
+    """
+    p = os.path.realpath(path)
+    h = hashlib.sha256(p.encode())
+    if os.path.isfile(p):
+        st = os.stat(p)
+        h.update(f"{st.st_size}:{st.st_mtime_ns}".encode())
+    else:
+        n = 0
+        for root, dirs, files in os.walk(p):
+            dirs.sort()
+            for f in sorted(files):
+                fp = os.path.join(root, f)
+                try:
+                    st = os.stat(fp)
+                except OSError:
+                    continue
+                h.update(f"{os.path.relpath(fp, p)}:{st.st_size}:{st.st_mtime_ns};".encode())
+                n += 1
+                if n >= max_entries:
+                    break
+    return h.hexdigest()[:16]
+
+
+def resolve_resolution(
+    request: list[int | None] | None,
+    native: tuple[int, int],
+    default: tuple[int, int],
+    multiple: int,
+) -> tuple[int, int]:
+    """Processing ``(H, W)``: the request (``[H, W]`` or ``[None, W]`` keeping the input's aspect
+    ratio) or else the model's ``default``, each side rounded to the nearest ``multiple`` (at
+    least one multiple)."""
+
+    def rnd(v: float) -> int:
+        return max(multiple, int(round(v / multiple)) * multiple)
+
+    if request is None:
+        return rnd(default[0]), rnd(default[1])
+    h, w = request
+    if h is None:
+        h = native[0] * w / native[1]
+    return rnd(h), rnd(w)

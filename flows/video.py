@@ -1,0 +1,139 @@
+"""The ``video`` flow: decode -> normals -> tracks -> windows in order -> stitch -> evaluate."""
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+from prefect import flow
+
+from depthsync_flows import tasks
+from depthsync_flows.settings import RunSettings
+from depthsync_storage import DepthStore
+
+
+def _fmt(seconds: float) -> str:
+    seconds = max(0.0, float(seconds))
+    if seconds < 60:
+        return f"{seconds:.1f}s"
+    m, s = divmod(int(round(seconds)), 60)
+    return f"{m}m{s:02d}s" if m < 60 else f"{m // 60}h{m % 60:02d}m"
+
+
+def input_name(source: str) -> str:
+    return os.path.basename(os.path.normpath(source)) or source
+
+
+class Progress:
+    """Elapsed time and an ETA over the window tasks (computed windows only set the pace)."""
+
+    def __init__(self, total: int):
+        self.total = total
+        self.t0 = time.perf_counter()
+        self.done = 0
+        self.computed_seconds = 0.0
+        self.computed = 0
+
+    def step(self, seconds: float, cached: bool) -> str:
+        self.done += 1
+        if not cached:
+            self.computed += 1
+            self.computed_seconds += seconds
+        left = self.total - self.done
+        pace = self.computed_seconds / self.computed if self.computed else 0.0
+        return f"elapsed {_fmt(time.perf_counter() - self.t0)}, ETA {_fmt(left * pace)}"
+
+
+def run_video(source: str, settings: dict[str, Any], video_id: str | None = None) -> dict[str, Any]:
+    """The body of the flow (inside a flow run: its tasks are Prefect task runs)."""
+    from depthsync_tasks.windows import plan_windows, window_overlaps
+
+    t_start = time.perf_counter()
+    log = tasks.log()
+    s = RunSettings.from_dict(settings)
+    cfg = s.method()
+    source = os.path.abspath(source) if "://" not in source else source
+    store = DepthStore.open(s.store)
+    if video_id is None:
+        video_id = store.claim_video(input_name(source), source)
+    log.info("video %s: %s -> %s [%s; model %s, tracker %s, normals %s]", video_id, source, s.store, cfg.summary(),
+             s.model["name"], s.tracker["name"], s.normals["name"])
+    done: list[tuple[str, bool]] = []
+
+    t = time.perf_counter()
+    frames = tasks.decode_frames(settings, source, video_id)
+    done.append(("decode", frames["cached"]))
+    log.info("progress: decode %s in %s", "cached" if frames["cached"] else "done", _fmt(time.perf_counter() - t))
+
+    windows = plan_windows(frames["frames"], cfg.window.size, cfg.window.overlap)
+    overlaps = window_overlaps(windows)
+    log.info("plan: %d frames at %dx%d, %d windows of %d (overlap %d)", frames["frames"], frames["height"],
+             frames["width"], len(windows), cfg.window.size, cfg.window.overlap)
+
+    t = time.perf_counter()
+    normals = tasks.estimate_normals(settings, video_id, frames)
+    done.append(("normals", normals["cached"]))
+    log.info("progress: normals %s in %s", "cached" if normals["cached"] else "done", _fmt(time.perf_counter() - t))
+
+    tracks_set = tasks.tracks_key(s, frames, windows)
+    tracks_refs = []
+    prog = Progress(len(windows))
+    for i, w in enumerate(windows):
+        t = time.perf_counter()
+        ref = tasks.track_window(settings, video_id, tracks_set, i, w)
+        tracks_refs.append(ref)
+        done.append(("tracks", ref["cached"]))
+        log.info("progress: tracks %d/%d %s, %s", i + 1, len(windows), "cached" if ref["cached"] else "done",
+                 prog.step(time.perf_counter() - t, ref["cached"]))
+
+    windows_set = tasks.windows_key(s, frames, windows, tracks_set, normals)
+    prev_key = None
+    prog = Progress(len(windows))
+    timings = []
+    for i, (w, o) in enumerate(zip(windows, overlaps)):
+        t = time.perf_counter()
+        ref = tasks.denoise(settings, video_id, windows_set, i, w, o, prev_key, tracks_refs[i], normals)
+        prev_key = ref["key"]
+        timings.append(ref["timing"])
+        done.append(("window", ref["cached"]))
+        tm = ref["timing"] or {}
+        parts = ", ".join(f"{name} {tm.get(name, 0.0):.2f}s" for name in
+                          ("denoiser", "vae", "scale_guidance", "geometry_guidance", "post"))
+        log.info("progress: window %d/%d frames %d-%d %s (%s; total %.2fs), %s", i + 1, len(windows), w[0], w[1],
+                 "cached" if ref["cached"] else "done", parts, tm.get("total", 0.0),
+                 prog.step(time.perf_counter() - t, ref["cached"]))
+
+    stitched = tasks.stitch(settings, video_id, windows_set, [list(w) for w in windows], prev_key)
+    done.append(("stitch", stitched["cached"]))
+    metrics: dict[str, Any] = {}
+    if frames["has_gt"]:
+        ev = tasks.evaluate(settings, video_id, frames, stitched, [list(w) for w in windows], tracks_refs)
+        done.append(("evaluate", ev["cached"]))
+        metrics = tasks.flatten_metrics(ev["metrics"])
+    seconds = time.perf_counter() - t_start
+    computed = [name for name, c in done if not c]
+    cached = [name for name, c in done if c]
+    log.info("video %s: finished in %s; %d tasks computed, %d cached%s", video_id, _fmt(seconds), len(computed),
+             len(cached), " (recomputed nothing)" if not computed else "")
+    return {
+        "video": video_id,
+        "source": source,
+        "store": s.store,
+        "frames": frames["frames"],
+        "resolution": [frames["height"], frames["width"]],
+        "windows": len(windows),
+        "status": "completed",
+        "seconds": round(seconds, 3),
+        "stitched": stitched["path"],
+        "metrics": metrics,
+        "computed": computed,
+        "cached": cached,
+        "timings": timings,
+        "error": "",
+    }
+
+
+@flow(name="video", flow_run_name="video-{name}", validate_parameters=False)
+def video_flow(source: str, settings: dict[str, Any], video_id: str | None = None, name: str = "") -> dict[str, Any]:
+    """Consistent depth for one video into the store (every step cached in the store)."""
+    return run_video(source, settings, video_id)
