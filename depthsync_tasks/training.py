@@ -501,6 +501,8 @@ class TrainConfig:
     height: int = 96
     width: int = 128
     real_fraction: float = 0.5
+    #: read the real training sequences (False: synthetic scenes only)
+    use_real: bool = True
     include_tum_rpy: bool = True
     real_base_size: tuple[int, int] = (120, 160)
     #: real sequences held out for validation (names as in read_training_sets)
@@ -725,6 +727,9 @@ class Trainer:
         self.aug = AugmentConfig(**cfg.augment)
         self.syn_cfg = SyntheticConfig(**cfg.synthetic)
         self.pool = SyntheticPool(self.syn_cfg) if self.syn_cfg.enabled else None
+        if not cfg.use_real:
+            real = [] if real is None else real
+            val_real = [] if val_real is None else val_real
         if real is None or val_real is None:
             real_seqs, val_seqs = self._load_real()
             real = real if real is not None else real_seqs

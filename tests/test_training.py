@@ -1,6 +1,7 @@
 """Training of the small model: data readers, loss decrease, exact checkpoint + resume."""
 from __future__ import annotations
 
+import json
 from dataclasses import asdict
 from pathlib import Path
 
@@ -116,13 +117,12 @@ def test_train_cli_resume(tmp_path):
     from depthsync_flows.train import main
 
     out = tmp_path / "run"
-    args = ["--out", str(out), "--steps", "2", "--no-synthetic", "--no-autocast", "--val-every", "0",
-            "--set", f"model={__import__('json').dumps(TINY_MODEL)}", "--set", "height=32", "--set", "width=48",
+    syn = {"initial": 1, "every": 100, "frames": 4, "height": 40, "width": 60}
+    args = ["--out", str(out), "--steps", "2", "--no-autocast", "--val-every", "0",
+            "--set", f"model={json.dumps(TINY_MODEL)}", "--set", "height=32", "--set", "width=48",
             "--set", "frames_per_batch=4", "--set", "clip_lengths=[2]", "--set", "val_synthetic=0",
-            "--set", "val_real=[]", "--set", "real_base_size=[40,60]", "--set", "include_tum_rpy=false"]
-    if not DATA.exists():
-        pytest.skip("shared data not present")
-    assert main(args + ["--data-root", str(DATA)]) == 0
+            "--set", "use_real=false", "--set", f"synthetic={json.dumps(syn)}"]
+    assert main(args) == 0
     assert (out / "last.pt").exists() and (out / "train_config.json").exists()
     assert main(["--out", str(out), "--resume", "--steps", "3"]) == 0
     ck = torch.load(out / "last.pt", weights_only=False)
