@@ -325,8 +325,10 @@ def _report_collection(rows: list[dict[str, Any]], as_json: bool) -> int:
         print(format_summary(rows))
     failed = [r for r in rows if r["status"] != "completed"]
     if failed:
-        print(f"{PROG}: error: {len(failed)} of {len(rows)} videos failed: "
-              + "; ".join(f"{r['source']}: {r['error']}" for r in failed), file=sys.stderr)
+        from depthsync_flows.collection import _error_text
+
+        print(f"{PROG}: error: {len(failed)} of {len(rows)} videos failed: " + "; ".join(_error_text(r) for r in failed),
+              file=sys.stderr)
         return EXIT_FAILED_VIDEOS
     return 0
 

@@ -152,13 +152,21 @@ def format_summary(rows: list[dict[str, Any]]) -> str:
             "" if r.get("windows") is None else str(r["windows"]), str(r.get("status", "")),
             f"{r.get('seconds', 0.0):.1f}", "" if absrel is None else f"{absrel:.4f}",
             "" if d1 is None else f"{d1:.4f}",
-            (f"{r.get('source', '')}: {r['error']}" if r.get("error") else ""),
+            _error_text(r),
         ])
     widths = [max(len(row[i]) for row in table) for i in range(len(header) - 1)]
     lines = []
     for row in table:
         lines.append("  ".join(c.ljust(w) for c, w in zip(row[:-1], widths)) + ("  " + row[-1] if row[-1] else ""))
     return "\n".join(line.rstrip() for line in lines)
+
+
+def _error_text(r: dict[str, Any]) -> str:
+    """The reason of a failed row, naming the input (once)."""
+    err, src = r.get("error") or "", str(r.get("source", ""))
+    if not err:
+        return ""
+    return err if src and src in err else f"{src}: {err}"
 
 
 def _metric(m: dict[str, Any], name: str) -> float | None:
@@ -192,8 +200,37 @@ def collection_flow(sources: list[str], settings: dict[str, Any], parallel: bool
     return run_collection(sources, settings, parallel)
 
 
+def _api_for_workers():
+    """A context in which worker processes started from here report to this process's API.
+
+    Without ``PREFECT_API_URL`` Prefect runs a temporary server inside this process's session;
+    worker processes would each start their own. So start it now (Prefect's own singleton, the one
+    the flow would use) and export its URL to the environment the workers inherit.
+    """
+    from contextlib import nullcontext
+
+    from prefect.settings import PREFECT_API_URL, get_current_settings, temporary_settings
+
+    url = get_current_settings().api.url
+    if url:
+        os.environ.setdefault("PREFECT_API_URL", str(url))
+        return nullcontext()
+    from prefect.server.api.server import SubprocessASGIServer
+
+    server = SubprocessASGIServer()
+    server.start()
+    os.environ["PREFECT_API_URL"] = server.api_url
+    return temporary_settings(updates={PREFECT_API_URL: server.api_url})
+
+
 def run(sources: list[str], settings: dict[str, Any], runner: str = "local") -> list[dict[str, Any]]:
-    """Run the collection flow with the task runner named by ``runner``."""
+    """Run the collection flow with the task runner named by ``runner``.
+
+    ``dask://HOST:PORT``: the cluster's workers must see the store and have ``PREFECT_API_URL``
+    set to the same Prefect API as this process.
+    """
     if runner in ("local", "", None):
         return collection_flow(sources, settings, parallel=False)
-    return collection_flow.with_options(task_runner=make_task_runner(runner))(sources, settings, parallel=True)
+    task_runner = make_task_runner(runner)
+    with _api_for_workers():
+        return collection_flow.with_options(task_runner=task_runner)(sources, settings, parallel=True)

@@ -105,7 +105,7 @@ def resolve_resolution(
     least one multiple)."""
 
     def rnd(v: float) -> int:
-        return max(multiple, int(round(v / multiple)) * multiple)
+        return max(multiple, int(v / multiple + 0.5) * multiple)  # halves round up
 
     if request is None:
         return rnd(default[0]), rnd(default[1])

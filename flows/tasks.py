@@ -420,7 +420,11 @@ def video_metrics(v: VideoGroup, pred, gt, space, windows, tracks_refs, reproj, 
     aligned = np.asarray(aligned, np.float32)
     poses_gt = v.read(layout.GT_POSES)
     K = v.read(layout.INTRINSICS)
-    out: dict[str, Any] = {"mfc": M.mfc(aligned, poses_gt, K)}
+    out: dict[str, Any] = {}
+    try:
+        out["mfc"] = M.mfc(aligned, poses_gt, K)
+    except ValueError as exc:  # degenerate input: recorded, the video still completes
+        out["mfc"] = {"error": " ".join(str(exc).split())}
     T = aligned.shape[0]
     if len(tracks_refs) == len(windows):
         rel = np.tile(np.eye(4), (T - 1, 1, 1))
@@ -437,8 +441,11 @@ def video_metrics(v: VideoGroup, pred, gt, space, windows, tracks_refs, reproj, 
         poses = np.asarray(chain_relative_poses(rel))
         out["poses"] = {"source": "PnP-RANSAC on tracks and the globally aligned predicted depth, chained",
                         "pairs_found": int(have.sum()), "pairs": int(T - 1)}
-        out["ate"] = M.ate(poses, poses_gt)
-        out["rpe"] = M.rpe(poses, poses_gt)
+        for name, fn in (("ate", M.ate), ("rpe", M.rpe)):
+            try:
+                out[name] = fn(poses, poses_gt)
+            except ValueError as exc:  # e.g. no pose found: the trajectory is a point
+                out[name] = {"error": " ".join(str(exc).split())}
     return out
 
 

@@ -96,7 +96,21 @@ def prefect_harness(prefect_server):
     os.environ["PREFECT_API_URL"] = prefect_server
     with temporary_settings(updates={PREFECT_API_URL: prefect_server}):
         yield prefect_server
+        _drain_prefect_services()
     os.environ.pop("PREFECT_API_URL", None)
+
+
+def _drain_prefect_services() -> None:
+    """Send queued logs and events while the server is still up (else the interpreter's exit
+    retries them against a stopped server for a minute)."""
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+
+    for worker in (APILogWorker, EventsWorker):
+        try:
+            worker.drain_all(timeout=15)
+        except Exception:
+            pass
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,202 @@
+"""Tasks (through ``task.fn()`` on the session's decoded store) and the video flow (through the
+session's Prefect harness): cache keys, completion records, what is recomputed when."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zarr
+
+from conftest import SMALL, small_settings
+from depthsync_flows import tasks
+from depthsync_flows.settings import RunSettings, resolve_resolution
+from depthsync_storage import DepthStore, layout
+
+
+# ---------------------------------------------------------------------- pure helpers
+def test_resolve_resolution_rounds_to_the_model_multiple():
+    assert resolve_resolution([70, 90], (480, 640), (64, 64), 16) == (64, 96)
+    assert resolve_resolution([None, 128], (480, 640), (64, 64), 16) == (96, 128)
+    assert resolve_resolution(None, (480, 640), (56, 72), 16) == (64, 80)
+    assert resolve_resolution([3, 3], (480, 640), (64, 64), 16) == (16, 16)
+
+
+def test_rgb_float_layout():
+    frames = np.zeros((2, 4, 5, 3), np.uint8)
+    frames[..., 1] = 255
+    rgb = tasks.rgb_float(frames)
+    assert tuple(rgb.shape) == (2, 3, 4, 5) and float(rgb[:, 1].min()) == 1.0 and float(rgb[:, 0].max()) == 0.0
+
+
+# ---------------------------------------------------------------------- cache keys
+def _keys(s: RunSettings, d):
+    frames = d["frames"]
+    windows = d["windows"]
+    normals = {"key": tasks.normals_key(s, frames)}
+    tr = tasks.tracks_key(s, frames, windows)
+    return {
+        "decode": tasks.decode_key(s, d["source"]),
+        "normals": normals["key"],
+        "tracks": tr,
+        "windows": tasks.windows_key(s, frames, windows, tr, normals),
+    }
+
+
+def test_swapping_the_tracker_changes_tracks_and_windows_keys_only(decoded_store):
+    d = decoded_store
+    base = _keys(RunSettings.from_dict(d["settings"]), d)
+    swapped = RunSettings.from_dict(d["settings"])
+    swapped.tracker = {"kind": "tracker", "name": "dis", "options": {}}
+    other = _keys(swapped, d)
+    assert other["decode"] == base["decode"] and other["normals"] == base["normals"]
+    assert other["tracks"] != base["tracks"] and other["windows"] != base["windows"]
+
+
+def test_changing_the_preset_changes_windows_keys_only(decoded_store):
+    d = decoded_store
+    base = _keys(RunSettings.from_dict(d["settings"]), d)
+    for preset in ("baseline", "lite", "post-scale"):
+        s = small_settings(d["store"], preset=preset)
+        other = _keys(s, d)
+        assert {k: other[k] for k in ("decode", "normals", "tracks")} == {k: base[k] for k in ("decode", "normals", "tracks")}
+        assert other["windows"] != base["windows"], preset
+
+
+def test_plugin_version_is_part_of_the_key(decoded_store, monkeypatch):
+    d = decoded_store
+    s = RunSettings.from_dict(d["settings"])
+    before = tasks.tracks_key(s, d["frames"], d["windows"])
+    from depthsync_flows import components
+
+    entry = components.registry().get("tracker", "lk")
+    monkeypatch.setattr(type(entry), "version", property(lambda self: "999"))
+    assert tasks.tracks_key(s, d["frames"], d["windows"]) != before
+
+
+def test_window_key_chains_the_previous_window():
+    a = tasks.window_key("W", 1, (8, 20), "k0")
+    assert a != tasks.window_key("W", 1, (8, 20), "k0-other")
+    assert a == tasks.window_key("W", 1, (8, 20), "k0")
+
+
+# ---------------------------------------------------------------------- tasks on the cached store
+def test_decoded_store_layout(decoded_store):
+    d = decoded_store
+    v = DepthStore.open(d["store"]).video(d["video_id"])
+    f = d["frames"]
+    assert (f["frames"], f["height"], f["width"]) == (SMALL["frames"], SMALL["height"], SMALL["width"])
+    assert f["has_gt"] and f["has_gt_poses"]
+    assert v.shape("frames") == (SMALL["frames"], SMALL["height"], SMALL["width"], 3)
+    assert v.shape("gt/depth") == (SMALL["frames"], SMALL["height"], SMALL["width"])
+    assert v.shape("gt/poses") == (SMALL["frames"], 4, 4)
+    assert v.read_attrs("gt/depth")["units"] == "metres"
+    K = v.read("intrinsics")
+    assert K.shape == (3, 3) and K[2, 2] == 1.0
+    assert v.record("frames")["input_hash"] == f["input_hash"]
+    # normal estimator 'none': a record that says so
+    assert d["normals"]["available"] is False and v.record(d["normals"]["path"])["available"] is False
+    # tracks: one group per window with points [N,T,2] and visible [N,T]
+    for (start, end), ref in zip(d["windows"], d["tracks"]):
+        pts = v.read(f"{ref['path']}/points")
+        vis = v.read(f"{ref['path']}/visible")
+        assert pts.shape[1:] == (end - start, 2) and vis.shape == pts.shape[:2] and vis.dtype == bool
+        assert v.read_attrs(ref["path"])["plugins"]["tracker"]["name"] == "lk"
+
+
+def test_tasks_return_cached_references(decoded_store, caplog):
+    d = decoded_store
+    caplog.set_level("INFO", logger="depthsync.flows")
+    again = tasks.decode_frames.fn(d["settings"], d["source"], d["video_id"])
+    assert again["cached"] and again["key"] == d["frames"]["key"]
+    ref = tasks.track_window.fn(d["settings"], d["video_id"], d["tracks_set"], 0, d["windows"][0])
+    assert ref["cached"] and ref["key"] == d["tracks"][0]["key"]
+    assert f"cached: decode {d['frames']['key']}" in caplog.text
+    assert f"cached: tracks {d['tracks'][0]['key']}" in caplog.text
+
+
+def test_window_tasks_in_order_and_stitch(store_copy):
+    """Two windows and the stitch of a 2-window plan on a copy of the cached store."""
+    d = store_copy
+    s = RunSettings.from_dict(d["settings"])
+    windows = d["windows"][:2]
+    wset = tasks.windows_key(s, d["frames"], windows, d["tracks_set"], d["normals"])
+    r0 = tasks.denoise.fn(d["settings"], d["video_id"], wset, 0, windows[0], 0, None, d["tracks"][0], d["normals"])
+    assert not r0["cached"]
+    # window 1 refuses to run after a window 0 that is not there under that key
+    with pytest.raises(RuntimeError, match="needs window 0"):
+        tasks.denoise.fn(d["settings"], d["video_id"], wset, 1, windows[1], SMALL["overlap"], "wrong-key",
+                         d["tracks"][1], d["normals"])
+    r1 = tasks.denoise.fn(d["settings"], d["video_id"], wset, 1, windows[1], SMALL["overlap"], r0["key"],
+                          d["tracks"][1], d["normals"])
+    v = DepthStore.open(d["store"]).video(d["video_id"])
+    rec = v.record(r1["path"])
+    assert rec["prev_key"] == r0["key"] and rec["cache_key"] == r1["key"]
+    for part in ("denoiser", "vae", "scale_guidance", "geometry_guidance", "total"):
+        assert part in rec["timing"]
+    T = windows[1][1] - windows[1][0]
+    assert v.shape(f"{r1['path']}/values") == (T, SMALL["height"], SMALL["width"])
+    assert v.shape(f"{r1['path']}/latents")[0] == T
+    assert rec["config_hash"] == s.method().window_hash() and "config_json" in rec
+    assert rec["plugins"]["model"]["name"] == "toy-svd" and rec["plugins"]["model"]["version"]
+    # cached on the second call
+    assert tasks.denoise.fn(d["settings"], d["video_id"], wset, 1, windows[1], SMALL["overlap"], r0["key"],
+                            d["tracks"][1], d["normals"])["cached"]
+    st = tasks.stitch.fn(d["settings"], d["video_id"], wset, [list(w) for w in windows], r1["key"])
+    srec = v.record(st["path"])
+    assert srec["space"] == "disparity" and srec["conversion"]["shift"] == s.method().geometry.disparity_shift
+    disp = v.read(f"{st['path']}/disparity")
+    depth = v.read(f"{st['path']}/depth")
+    assert disp.shape == (windows[1][1], SMALL["height"], SMALL["width"])
+    from depthsync_tasks.alignment import depth_from_disparity
+
+    g = s.method().geometry
+    np.testing.assert_allclose(depth, depth_from_disparity(disp, g.disparity_shift, g.min_disparity), rtol=1e-6)
+
+
+# ---------------------------------------------------------------------- the flow
+@pytest.fixture(scope="session")
+def flow_run(prefect_harness, scene_folder, tmp_path_factory):
+    """One run of the video flow on the scene (shared by the flow tests)."""
+    from depthsync_flows.video import video_flow
+
+    store = tmp_path_factory.mktemp("flow") / "store.zarr"
+    s = small_settings(store).to_dict()
+    result = video_flow(str(scene_folder), s, name="room")
+    return {"settings": s, "result": result, "store": str(store), "source": str(scene_folder)}
+
+
+def test_video_flow_end_to_end(flow_run):
+    r = flow_run["result"]
+    assert r["status"] == "completed" and r["windows"] == 3 and r["frames"] == SMALL["frames"]
+    assert r["cached"] == [] and r["computed"][0] == "decode" and r["computed"].count("window") == 3
+    m = r["metrics"]
+    assert 0 < m["depth.abs_rel"] < 10 and 0 <= m["depth.delta1"] <= 1
+    assert "depth.per_window.abs_rel" in m and "video.mfc.mfc" in m and "video.ate.ate" in m
+    g = zarr.open_group(flow_run["store"], mode="r")
+    st = g[f"{r['video']}/{r['stitched']}"]
+    assert st.attrs["complete"] is True and st["depth"].shape == (SMALL["frames"], SMALL["height"], SMALL["width"])
+    assert st["depth"].metadata.dimension_names == ("frame", "y", "x")
+    assert st.attrs["plugins"]["model"]["name"] == "toy-svd"
+    mkey = [k for k in g[f"{r['video']}/metrics"].group_keys()][0]
+    assert g[f"{r['video']}/metrics/{mkey}"].attrs["summary"]["depth.abs_rel"] == m["depth.abs_rel"]
+
+
+def test_video_flow_second_run_recomputes_nothing(flow_run):
+    from depthsync_flows.video import video_flow
+
+    again = video_flow(flow_run["source"], flow_run["settings"], name="room")
+    assert again["computed"] == []
+    assert set(again["cached"]) == {"decode", "normals", "tracks", "window", "stitch", "evaluate"}
+    assert again["stitched"] == flow_run["result"]["stitched"]
+
+
+def test_video_flow_tracker_swap_recomputes_tracks_and_downstream(flow_run):
+    from depthsync_flows.video import video_flow
+
+    s = RunSettings.from_dict(flow_run["settings"])
+    s.tracker = {"kind": "tracker", "name": "dis", "options": {}}
+    r = video_flow(flow_run["source"], s.to_dict(), name="room-dis")
+    assert set(r["cached"]) == {"decode", "normals"}
+    assert set(r["computed"]) == {"tracks", "window", "stitch", "evaluate"}
+    # both results sit side by side in the store
+    v = DepthStore.open(flow_run["store"]).video(r["video"])
+    assert len(v.children(layout.STITCHED)) == 2 and len(v.children(layout.TRACKS)) == 2
