@@ -29,7 +29,7 @@ EXIT_FAILED_VIDEOS = 3
 
 #: the demo's defaults; they differ from the paper preset's 90-frame windows so that the demo's
 #: short synthetic video spans several windows on a CPU in well under 3 minutes
-DEMO_DEFAULTS = {"frames": 64, "resolution": "64x64", "window": 16, "overlap": 4, "seed": 3}
+DEMO_DEFAULTS = {"frames": 64, "resolution": "96x128", "window": 16, "overlap": 4, "seed": 3}
 
 
 class UsageError(Exception):
@@ -62,6 +62,9 @@ def _common(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one configuration value")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--runner", default="local", help="local (default), dask (local cluster) or dask://HOST:PORT")
+    p.add_argument("--always-flow", action="store_true",
+                   help="start the Prefect flow even when the store already holds every result of the run "
+                        "(by default such a run is answered from the store, without starting Prefect)")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
 
 
@@ -306,14 +309,37 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         rows = collection.run([source], settings.to_dict(), runner=args.runner)
         return _report_collection(rows, args.json)
-    from depthsync_flows.video import input_name, video_flow
+    from depthsync_flows.video import input_name
 
-    result = video_flow(source, settings.to_dict(), name=input_name(source))
+    result = run_one(source, settings.to_dict(), input_name(source), args.always_flow)
     if args.json:
         _print_json(result)
     else:
         print(_video_report(result))
     return 0
+
+
+def _stderr_log(msg: str) -> None:
+    now = time.time()
+    stamp = time.strftime("%H:%M:%S", time.localtime(now)) + f".{int(now % 1 * 1000):03d}"
+    print(f"{stamp} | INFO    | depthsync - {msg}", file=sys.stderr, flush=True)
+
+
+def run_one(source: str, settings: dict[str, Any], name: str, always_flow: bool = False) -> dict[str, Any]:
+    """The video flow, or, when the store already holds every result of it, the answer read
+    from the store (each task's "cached: <task> <key>" logged) without starting Prefect."""
+    from depthsync_flows.video import answer_from_store, video_flow
+
+    if not always_flow:
+        found = answer_from_store(source, settings)
+        if found is not None:
+            result, lines = found
+            for line in lines:
+                _stderr_log(line)
+            _stderr_log(f"video {result['video']}: every result is in the store ({len(lines)} tasks cached, "
+                        "recomputed nothing); no flow started (--always-flow starts one)")
+            return result
+    return video_flow(source, settings, name=name)
 
 
 def _report_collection(rows: list[dict[str, Any]], as_json: bool) -> int:
@@ -384,9 +410,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         f"90/25 at full resolution; the demo's short video needs shorter windows to span several), "
         f"scale.lr_mode={cfg.scale.lr_mode}")
     source = render_demo_input(out, frames, seed, log)
-    from depthsync_flows.video import video_flow
-
-    result = video_flow(source, settings.to_dict(), name="demo")
+    result = run_one(source, settings.to_dict(), "demo", args.always_flow)
     video_path = write_depth_video(settings.store, result, os.path.join(out, "depth.mp4"))
     result["depth_video"] = video_path
     result["total_seconds"] = round(time.perf_counter() - t0, 3)
@@ -498,6 +522,19 @@ COMMANDS = {"run": cmd_run, "collection": cmd_collection, "demo": cmd_demo, "eva
             "plugins": cmd_plugins, "presets": cmd_presets, "train": cmd_train}
 
 
+def _setup_threads() -> None:
+    """torch threads: ``DEPTHSYNC_THREADS`` (default 1). The small models of this project run no
+    faster on more threads, and on a busy machine several threads per process spin and slow a
+    window down many times over (measured: 5 s with 1 thread, 144 s with 2 on a loaded 2-core box)."""
+    import torch
+
+    try:
+        n = int(os.environ.get("DEPTHSYNC_THREADS", "1"))
+    except ValueError:
+        raise UsageError(f"DEPTHSYNC_THREADS={os.environ['DEPTHSYNC_THREADS']!r}: expected a positive integer") from None
+    torch.set_num_threads(max(1, n))
+
+
 def _setup_environment() -> None:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
@@ -521,6 +558,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_INPUT
+        if args.command in ("run", "collection", "demo"):
+            _setup_threads()
         return COMMANDS[args.command](args)
     except UsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

@@ -8,6 +8,8 @@ returns at once. Every task can be called without Prefect as ``task.fn(...)``.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import logging
 import time
 from typing import Any
@@ -62,8 +64,42 @@ def provenance(task_name: str, settings: RunSettings, uses: tuple[str, ...], con
     return out
 
 
+#: set by :func:`probe`: the cache hits seen so far (the tasks then compute nothing)
+_PROBE: contextvars.ContextVar[list[str] | None] = contextvars.ContextVar("depthsync_probe", default=None)
+
+
+class NotCached(Exception):
+    """Raised in :func:`probe` mode by the first task whose result is not in the store."""
+
+    def __init__(self, task_name: str, cache_key: str):
+        super().__init__(f"{task_name} {cache_key} is not in the store")
+        self.task_name, self.cache_key = task_name, cache_key
+
+
+@contextlib.contextmanager
+def probe():
+    """Within this context tasks only answer from the store: a task whose result is not there
+    raises :class:`NotCached` instead of computing. Yields the list of "cached: ..." lines."""
+    lines: list[str] = []
+    token = _PROBE.set(lines)
+    try:
+        yield lines
+    finally:
+        _PROBE.reset(token)
+
+
 def _cached(name: str, cache_key: str, what: str = "") -> None:
-    log().info("cached: %s %s%s", name, cache_key, f" ({what})" if what else "")
+    line = f"cached: {name} {cache_key}{f' ({what})' if what else ''}"
+    probing = _PROBE.get()
+    if probing is not None:
+        probing.append(line)
+    else:
+        log().info("%s", line)
+
+
+def _miss(name: str, cache_key: str) -> None:
+    if _PROBE.get() is not None:
+        raise NotCached(name, cache_key)
 
 
 # ---------------------------------------------------------------------- decode
@@ -91,6 +127,7 @@ def decode_frames(settings: dict[str, Any], source: str, video_id: str) -> dict[
     if rec is not None and rec.get("cache_key") == k:
         _cached("decode", k, video_id)
         return {**rec["ref"], "cached": True}
+    _miss("decode", k)
     t0 = time.perf_counter()
     model = components.load(s.spec("model"))
     model_default, multiple = tuple(model.default_resolution), int(model.resolution_multiple)
@@ -146,6 +183,7 @@ def estimate_normals(settings: dict[str, Any], video_id: str, frames_ref: dict[s
     if rec is not None and rec.get("cache_key") == k:
         _cached("normals", k, s.normals["name"])
         return {"key": k, "path": path, "available": bool(rec.get("available")), "cached": True}
+    _miss("normals", k)
     t0 = time.perf_counter()
     est = components.load(s.spec("normals"))
     T, H, W = frames_ref["frames"], frames_ref["height"], frames_ref["width"]
@@ -192,6 +230,7 @@ def track_window(
     if rec is not None and rec.get("cache_key") == k:
         _cached("tracks", k, f"window {index}")
         return {"key": k, "path": path, "points": rec.get("num_points"), "cached": True}
+    _miss("tracks", k)
     t0 = time.perf_counter()
     tracker = components.load(s.spec("tracker"))
     tr = tracker.track(rgb_float(v.read(layout.FRAMES, slice(start, end))))
@@ -267,6 +306,7 @@ def denoise(
     if rec is not None and rec.get("cache_key") == k:
         _cached("window", k, f"window {index}")
         return {"key": k, "path": path, "timing": rec.get("timing", {}), "cached": True}
+    _miss("window", k)
     prev = None
     if index > 0:
         prev_path = f"{layout.WINDOWS}/{windows_set}/{layout.window_name(index - 1)}"
@@ -328,6 +368,7 @@ def stitch(
     if rec is not None and rec.get("cache_key") == k:
         _cached("stitch", k)
         return {"key": k, "path": path, "space": rec.get("space"), "cached": True}
+    _miss("stitch", k)
     t0 = time.perf_counter()
     model = components.load(s.spec("model"))
     results = [_read_window(v, f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}") for i in range(len(windows))]
@@ -383,6 +424,7 @@ def evaluate(
     if rec is not None and rec.get("cache_key") == k:
         _cached("evaluate", k)
         return {"key": k, "path": path, "metrics": rec.get("metrics", {}), "cached": True}
+    _miss("evaluate", k)
     t0 = time.perf_counter()
     space = stitch_ref["space"]
     pred = v.read(f"{stitch_ref['path']}/{space}")  # [T,H,W]

@@ -38,6 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
     p.add_argument("--no-autocast", action="store_true", help="train in float32 instead of bfloat16 autocast")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="any TrainConfig field, e.g. model={...}")
+    p.add_argument("--init-from", default=None, help="warm start from a run's last.pt (its EMA weights) or a .safetensors")
     p.add_argument("--stop-after", type=int, default=None, help="stop after this many steps in this invocation")
     p.add_argument("--export", action="store_true", help="copy OUT/best.* to the package weights and exit")
     return p
@@ -95,6 +96,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             v = getattr(args, key)
             if v is not None:
                 setattr(cfg, attr, v)
+        if args.init_from:
+            cfg.init_from = args.init_from
         if args.no_synthetic:
             cfg.synthetic = {**cfg.synthetic, "enabled": False}
         if args.no_tum_rpy:

@@ -1,6 +1,7 @@
 """The ``video`` flow: decode -> normals -> tracks -> windows in order -> stitch -> evaluate."""
 from __future__ import annotations
 
+import logging
 import os
 import time
 from typing import Any
@@ -24,6 +25,18 @@ def input_name(source: str) -> str:
     return os.path.basename(os.path.normpath(source)) or source
 
 
+_QUIET = logging.getLogger("depthsync.flows.probe")
+_QUIET.addHandler(logging.NullHandler())
+_QUIET.propagate = False
+
+
+class _Plain:
+    """The tasks' plain functions (``task.fn``) under the tasks' names."""
+
+    def __getattr__(self, name: str):
+        return getattr(tasks, name).fn
+
+
 class Progress:
     """Elapsed time and an ETA over the window tasks (computed windows only set the pace)."""
 
@@ -44,12 +57,20 @@ class Progress:
         return f"elapsed {_fmt(time.perf_counter() - self.t0)}, ETA {_fmt(left * pace)}"
 
 
-def run_video(source: str, settings: dict[str, Any], video_id: str | None = None) -> dict[str, Any]:
-    """The body of the flow (inside a flow run: its tasks are Prefect task runs)."""
+def run_video(
+    source: str, settings: dict[str, Any], video_id: str | None = None, probe_only: bool = False
+) -> dict[str, Any]:
+    """The body of the flow (inside a flow run: its tasks are Prefect task runs).
+
+    ``probe_only``: call the tasks' plain functions inside ``tasks.probe()``, which answers only
+    from the store and raises ``tasks.NotCached`` at the first result that is missing (how the
+    command line finds, without starting Prefect, that a run is already complete).
+    """
     from depthsync_tasks.windows import plan_windows, window_overlaps
 
     t_start = time.perf_counter()
-    log = tasks.log()
+    log = _QUIET if probe_only else tasks.log()
+    task_calls = _Plain() if probe_only else tasks
     s = RunSettings.from_dict(settings)
     cfg = s.method()
     source = os.path.abspath(source) if "://" not in source else source
@@ -61,7 +82,7 @@ def run_video(source: str, settings: dict[str, Any], video_id: str | None = None
     done: list[tuple[str, bool]] = []
 
     t = time.perf_counter()
-    frames = tasks.decode_frames(settings, source, video_id)
+    frames = task_calls.decode_frames(settings, source, video_id)
     done.append(("decode", frames["cached"]))
     log.info("progress: decode %s in %s", "cached" if frames["cached"] else "done", _fmt(time.perf_counter() - t))
 
@@ -71,7 +92,7 @@ def run_video(source: str, settings: dict[str, Any], video_id: str | None = None
              frames["width"], len(windows), cfg.window.size, cfg.window.overlap)
 
     t = time.perf_counter()
-    normals = tasks.estimate_normals(settings, video_id, frames)
+    normals = task_calls.estimate_normals(settings, video_id, frames)
     done.append(("normals", normals["cached"]))
     log.info("progress: normals %s in %s", "cached" if normals["cached"] else "done", _fmt(time.perf_counter() - t))
 
@@ -80,7 +101,7 @@ def run_video(source: str, settings: dict[str, Any], video_id: str | None = None
     prog = Progress(len(windows))
     for i, w in enumerate(windows):
         t = time.perf_counter()
-        ref = tasks.track_window(settings, video_id, tracks_set, i, w)
+        ref = task_calls.track_window(settings, video_id, tracks_set, i, w)
         tracks_refs.append(ref)
         done.append(("tracks", ref["cached"]))
         log.info("progress: tracks %d/%d %s, %s", i + 1, len(windows), "cached" if ref["cached"] else "done",
@@ -92,7 +113,7 @@ def run_video(source: str, settings: dict[str, Any], video_id: str | None = None
     timings = []
     for i, (w, o) in enumerate(zip(windows, overlaps)):
         t = time.perf_counter()
-        ref = tasks.denoise(settings, video_id, windows_set, i, w, o, prev_key, tracks_refs[i], normals)
+        ref = task_calls.denoise(settings, video_id, windows_set, i, w, o, prev_key, tracks_refs[i], normals)
         prev_key = ref["key"]
         timings.append(ref["timing"])
         done.append(("window", ref["cached"]))
@@ -103,11 +124,11 @@ def run_video(source: str, settings: dict[str, Any], video_id: str | None = None
                  "cached" if ref["cached"] else "done", parts, tm.get("total", 0.0),
                  prog.step(time.perf_counter() - t, ref["cached"]))
 
-    stitched = tasks.stitch(settings, video_id, windows_set, [list(w) for w in windows], prev_key)
+    stitched = task_calls.stitch(settings, video_id, windows_set, [list(w) for w in windows], prev_key)
     done.append(("stitch", stitched["cached"]))
     metrics: dict[str, Any] = {}
     if frames["has_gt"]:
-        ev = tasks.evaluate(settings, video_id, frames, stitched, [list(w) for w in windows], tracks_refs)
+        ev = task_calls.evaluate(settings, video_id, frames, stitched, [list(w) for w in windows], tracks_refs)
         done.append(("evaluate", ev["cached"]))
         metrics = tasks.flatten_metrics(ev["metrics"])
     seconds = time.perf_counter() - t_start
@@ -137,3 +158,15 @@ def run_video(source: str, settings: dict[str, Any], video_id: str | None = None
 def video_flow(source: str, settings: dict[str, Any], video_id: str | None = None, name: str = "") -> dict[str, Any]:
     """Consistent depth for one video into the store (every step cached in the store)."""
     return run_video(source, settings, video_id)
+
+
+def answer_from_store(source: str, settings: dict[str, Any]) -> tuple[dict[str, Any], list[str]] | None:
+    """The result of a run whose every task result is already complete in the store, with the
+    "cached: <task> <key>" lines, read without starting Prefect; None when anything is missing."""
+    try:
+        with tasks.probe() as lines:
+            result = run_video(source, settings, probe_only=True)
+    except tasks.NotCached:
+        return None
+    result["answered_from_store"] = True
+    return result, lines
