@@ -18,11 +18,19 @@ Model-space values
     disparity (see ``depthsync_tasks.training.normalise_disparity``). Predictions are therefore
     affine-invariant disparity.
 
-Preconditioning (EDM, Karras et al. 2022), ``sigma_data = 0.5``::
+Preconditioning, ``sigma_data = 0.5``::
 
     x0_hat = c_skip(s) z + c_out(s) F(c_in(s) z, c_noise(s); rgb)
-    c_skip = sd^2 / (s^2 + sd^2), c_out = s sd / sqrt(s^2 + sd^2), c_in = 1 / sqrt(s^2 + sd^2),
-    c_noise = ln(s) / 4
+    "edm" (Karras et al. 2022): c_skip = sd^2 / (s^2 + sd^2), c_out = s sd / sqrt(s^2 + sd^2)
+    "x0" (the shipped model):   c_skip = 0,                  c_out = sd
+    both: c_in = 1 / sqrt(s^2 + sd^2), c_noise = ln(s) / 4
+
+    With "edm", at the small sigmas of the last Euler steps (0.17, 0.002 with 5 steps) the network
+    must cancel the noise of ``z`` pixel by pixel; a small network trained for an hour on a CPU
+    does not, and 5-step samples kept visible noise (validation AbsRel 0.213 after 5 steps against
+    0.187 after 1-2 steps, same weights). "x0" predicts the clean disparity at every level (the two
+    forms coincide for large sigma, so "edm" weights warm-start an "x0" model), and the Euler
+    update ``z <- x0_hat + (s_next / s) (z - x0_hat)`` is unchanged.
 
 Network ``F`` (shapes ``[B,T,...]`` inside, ``[T,...]`` at the protocol boundary)
     * an RGB encoder run **once per window** (``encode_condition``): per-frame residual CNN at
@@ -67,6 +75,9 @@ class SmallModelConfig:
     sigma_max: float = 80.0
     rho: float = 7.0
     sigma_data: float = 0.5
+    #: "edm": x0_hat = c_skip z + c_out F (Karras et al.); "x0": x0_hat = sigma_data * F (no skip
+    #: of the noisy input; equal to "edm" in the limit of large sigma) -- see module docstring
+    precond: str = "edm"
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -110,12 +121,22 @@ def decode_latents(latents: torch.Tensor, scale: int) -> torch.Tensor:
     return (F.pixel_shuffle(latents, scale).squeeze(1) + 1.0) * 0.5
 
 
-def edm_coefficients(sigma: torch.Tensor, sigma_data: float) -> tuple[torch.Tensor, ...]:
-    """``(c_skip, c_out, c_in, c_noise)`` of EDM preconditioning for noise levels ``sigma``."""
+def edm_coefficients(sigma: torch.Tensor, sigma_data: float, precond: str = "edm") -> tuple[torch.Tensor, ...]:
+    """``(c_skip, c_out, c_in, c_noise)`` of the preconditioning for noise levels ``sigma``.
+
+    ``"edm"``: Karras et al.; ``"x0"``: ``c_skip = 0``, ``c_out = sigma_data`` (the network predicts
+    the clean sample itself at every noise level, as Lotus / DepthFM-style dense predictors do).
+    """
+    if precond not in ("edm", "x0"):
+        raise ValueError(f"precond must be 'edm' or 'x0', got {precond!r}")
     sd2 = sigma_data**2
     s2 = sigma**2
-    c_skip = sd2 / (s2 + sd2)
-    c_out = sigma * sigma_data / torch.sqrt(s2 + sd2)
+    if precond == "edm":
+        c_skip = sd2 / (s2 + sd2)
+        c_out = sigma * sigma_data / torch.sqrt(s2 + sd2)
+    else:
+        c_skip = torch.zeros_like(sigma)
+        c_out = torch.full_like(sigma, sigma_data)
     c_in = 1.0 / torch.sqrt(s2 + sd2)
     c_noise = torch.log(sigma.clamp_min(1e-12)) / 4.0
     return c_skip, c_out, c_in, c_noise
@@ -336,7 +357,7 @@ class SmallVideoDepthNet(nn.Module):
         B, T, C, h, w = z.shape
         s = self.cfg.latent_scale
         sig = sigma.to(torch.float32).view(B, 1).expand(B, T).reshape(B * T)
-        c_skip, c_out, c_in, c_noise = edm_coefficients(sig, self.cfg.sigma_data)
+        c_skip, c_out, c_in, c_noise = edm_coefficients(sig, self.cfg.sigma_data, self.cfg.precond)
         zf = z.reshape(B * T, C, h, w).to(torch.float32)
         x_img = F.pixel_shuffle(zf * c_in.view(-1, 1, 1, 1), s)
         out = self.denoiser(x_img.to(feats[0].dtype), c_noise, feats, T)

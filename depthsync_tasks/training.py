@@ -518,7 +518,9 @@ class TrainConfig:
     p_sigma_max: float = 0.25
     autocast: bool = True
     threads: int = 1
-    model: dict[str, Any] = field(default_factory=lambda: SmallModelConfig().to_dict())
+    model: dict[str, Any] = field(default_factory=lambda: SmallModelConfig(precond="x0").to_dict())
+    #: warm start: a checkpoint (last.pt) or .safetensors whose network weights initialise this run
+    init_from: str | None = None
     augment: dict[str, Any] = field(default_factory=lambda: asdict(AugmentConfig()))
     synthetic: dict[str, Any] = field(default_factory=lambda: asdict(SyntheticConfig()))
 
@@ -588,7 +590,10 @@ def diffusion_loss(
     tgt = (values * 2 - 1).reshape(B * T, 1, H, W)
     m = valid.reshape(B * T, 1, H, W).float()
     sd = cfg.sigma_data
-    lam = (sigma**2 + sd**2) / (sigma * sd) ** 2  # [B]
+    if cfg.precond == "x0":
+        lam = torch.full_like(sigma, 1.0 / sd**2)  # [B] = 1 / c_out^2
+    else:
+        lam = (sigma**2 + sd**2) / (sigma * sd) ** 2  # [B] = 1 / c_out^2
     lam_t = lam.view(B, 1).expand(B, T).reshape(B * T, 1, 1, 1)
     se = (pred - tgt) ** 2 * m
     per = se.flatten(1).sum(1) / m.flatten(1).sum(1).clamp_min(1.0)
@@ -711,6 +716,19 @@ def export_weights(net: SmallVideoDepthNet, meta: dict[str, Any], stem: str | Pa
     stem.with_suffix(".json").write_text(json.dumps(info, indent=2, sort_keys=True))
 
 
+def init_weights(state: TrainState, path: str | Path) -> None:
+    """Warm start: network (and EMA) weights from a ``last.pt`` checkpoint (its EMA) or a ``.safetensors``."""
+    path = Path(path)
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        sd = load_file(str(path))
+    else:
+        sd = torch.load(path, map_location="cpu", weights_only=False)["ema"]
+    state.net.load_state_dict(sd)
+    state.ema.load_state_dict(sd)
+
+
 class Trainer:
     """Holds the data and the state; :meth:`run` trains until ``cfg.steps`` or ``stop_after``."""
 
@@ -826,6 +844,9 @@ class Trainer:
         if resume and ck.exists():
             load_checkpoint(st, ck)
             self.log(f"resumed from {ck} at step {st.step} (best score {st.best:.4f} at step {st.best_step})")
+        elif cfg.init_from:
+            init_weights(st, cfg.init_from)
+            self.log(f"network initialised from {cfg.init_from}")
         (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
         self.log(
             f"model: {count_parameters(st.net) / 1e6:.2f} M parameters; steps {st.step} -> {cfg.steps}; "

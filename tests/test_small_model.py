@@ -139,3 +139,31 @@ def test_registered_as_builtin():
     regs = {r.name: r for r in builtin.depthsync_register_models()}
     assert "depthsync-small" in regs
     assert regs["depthsync-small"].version.startswith("1+")
+
+
+def test_flip_tta_is_mirror_symmetric(tiny_model):
+    from depthsync_plugins.builtin.small import SmallDepthModel
+
+    m = SmallDepthModel(weights=tiny_model.weights_path, precision="fp32", flip_tta=True)
+    rgb = torch.rand(2, 3, 32, 48)
+    z = torch.randn(2, 64, 4, 6) * 2.0
+    a = m.decode(m.predict_clean(z, 2.0, m.encode_condition(rgb)))
+    zf = m._flip_latents(z)
+    b = m.decode(m.predict_clean(zf, 2.0, m.encode_condition(rgb.flip(-1))))
+    assert torch.allclose(a, b.flip(-1), atol=1e-5)
+    assert m.version.endswith("+flip")
+
+
+def test_preconditioning_forms():
+    from depthsync_tasks.small_model import edm_coefficients
+
+    s = torch.tensor([1e-3, 0.5, 80.0, 1e4])
+    cs, co, ci, cn = edm_coefficients(s, 0.5, "edm")
+    xs, xo, xi, xn = edm_coefficients(s, 0.5, "x0")
+    assert torch.allclose(cs[0], torch.tensor(1.0), atol=1e-5) and torch.all(xs == 0)
+    assert torch.allclose(xo, torch.full_like(s, 0.5))
+    # the forms coincide for large sigma (warm start of "x0" from "edm" weights)
+    assert abs(float(cs[-1])) < 1e-8 and abs(float(co[-1]) - 0.5) < 1e-6
+    assert torch.equal(ci, xi) and torch.equal(cn, xn)
+    with pytest.raises(ValueError, match="precond"):
+        edm_coefficients(s, 0.5, "eps")

@@ -72,13 +72,22 @@ class SmallDepthModel:
             or ``"fp32"``.
         device: torch device (``"cpu"`` default).
         threads: if given, ``torch.set_num_threads(threads)``.
+        flip_tta: average every clean prediction with that of the horizontally mirrored window
+            (twice the cost).
     """
 
     name = "depthsync-small"
     output_space = "disparity"
     invariance = "affine"
 
-    def __init__(self, weights: str | Path | None = None, precision: str = "auto", device: str = "cpu", threads: int | None = None):
+    def __init__(
+        self,
+        weights: str | Path | None = None,
+        precision: str = "auto",
+        device: str = "cpu",
+        threads: int | None = None,
+        flip_tta: bool | str = False,
+    ):
         st_path, json_path = weights_paths(weights)
         if not st_path.exists() or not json_path.exists():
             raise FileNotFoundError(
@@ -102,7 +111,8 @@ class SmallDepthModel:
         self.net.to(self.device).eval().requires_grad_(False)
         self.precision = precision
         self._autocast = precision == "bf16" or (precision == "auto" and self.device.type == "cpu" and _bf16_fast())
-        self.version = small_version(weights)
+        self.flip_tta = str(flip_tta).lower() in ("1", "true", "yes", "on")
+        self.version = small_version(weights) + ("+flip" if self.flip_tta else "")
         self.latent_channels = self.cfg.latent_channels
         self.latent_scale = self.cfg.latent_scale
         self.resolution_multiple = self.cfg.resolution_multiple
@@ -122,9 +132,11 @@ class SmallDepthModel:
         m = self.resolution_multiple
         if H % m or W % m:
             raise ValueError(f"depthsync-small: height and width must be multiples of {m}, got {H}x{W}")
+        x = rgb.to(self.device, torch.float32).unsqueeze(0)
         with torch.no_grad(), self._ac():
-            feats = self.net.condition(rgb.to(self.device, torch.float32).unsqueeze(0))
-        return {"feats": feats, "T": T, "H": H, "W": W}
+            feats = self.net.condition(x)
+            flipped = self.net.condition(x.flip(-1)) if self.flip_tta else None
+        return {"feats": feats, "feats_flipped": flipped, "T": T, "H": H, "W": W}
 
     def predict_clean(self, z: torch.Tensor, sigma: float, cond: Any) -> torch.Tensor:
         """Noisy latents ``z [T,C,h,w]`` at ``sigma`` -> x0_hat ``[T,C,h,w]`` float32 (EDM preconditioning inside)."""
@@ -138,9 +150,21 @@ class SmallDepthModel:
         if float(sigma) <= 0:
             raise ValueError(f"depthsync-small: sigma must be > 0, got {sigma}")
         grad = z.requires_grad and torch.is_grad_enabled()
+        zz = z.to(self.device, torch.float32)
         with torch.set_grad_enabled(grad), self._ac():
-            x0 = self.net.denoise(z.to(self.device, torch.float32).unsqueeze(0), s, cond["feats"])
-        return x0[0].float()
+            x0 = self.net.denoise(zz.unsqueeze(0), s, cond["feats"])[0].float()
+            if cond.get("feats_flipped") is not None:
+                zf = self._flip_latents(zz)
+                x0f = self.net.denoise(zf.unsqueeze(0), s, cond["feats_flipped"])[0].float()
+                x0 = 0.5 * (x0 + self._flip_latents(x0f))
+        return x0
+
+    def _flip_latents(self, z: torch.Tensor) -> torch.Tensor:
+        """Latents of the horizontally mirrored values (exact: decode, flip, encode)."""
+        import torch.nn.functional as F
+
+        s = self.latent_scale
+        return F.pixel_unshuffle(F.pixel_shuffle(z, s).flip(-1), s)
 
     def encode(self, values: torch.Tensor) -> torch.Tensor:
         """Model-space disparity ``[T,H,W]`` in [0,1] -> latents ``[T,64,H/8,W/8]`` (pixel unshuffle of 2v-1)."""
