@@ -183,3 +183,14 @@ def store_copy(decoded_store, tmp_path):
     shutil.copytree(decoded_store["store"], dst)
     settings = dict(decoded_store["settings"], store=str(dst))
     return {**decoded_store, "store": str(dst), "settings": settings}
+
+
+@pytest.fixture(scope="session")
+def flow_run(prefect_harness, scene_folder, tmp_path_factory):
+    """One run of the video flow on the scene through the session harness (shared by the flow and CLI tests)."""
+    from depthsync_flows.video import video_flow
+
+    store = tmp_path_factory.mktemp("flow") / "store.zarr"
+    s = small_settings(store).to_dict()
+    result = video_flow(str(scene_folder), s, name="room")
+    return {"settings": s, "result": result, "store": str(store), "source": str(scene_folder)}

@@ -153,17 +153,6 @@ def test_window_tasks_in_order_and_stitch(store_copy):
 
 
 # ---------------------------------------------------------------------- the flow
-@pytest.fixture(scope="session")
-def flow_run(prefect_harness, scene_folder, tmp_path_factory):
-    """One run of the video flow on the scene (shared by the flow tests)."""
-    from depthsync_flows.video import video_flow
-
-    store = tmp_path_factory.mktemp("flow") / "store.zarr"
-    s = small_settings(store).to_dict()
-    result = video_flow(str(scene_folder), s, name="room")
-    return {"settings": s, "result": result, "store": str(store), "source": str(scene_folder)}
-
-
 def test_video_flow_end_to_end(flow_run):
     r = flow_run["result"]
     assert r["status"] == "completed" and r["windows"] == 3 and r["frames"] == SMALL["frames"]
