@@ -61,6 +61,8 @@ def provenance(task_name: str, settings: RunSettings, uses: tuple[str, ...], con
     if config_hash is not None:
         out["config_hash"] = config_hash
         out["config_json"] = dumps(settings.config)
+        out["run_settings"] = {"resolution": settings.resolution, "stride": settings.stride,
+                               "max_frames": settings.max_frames}
     return out
 
 

@@ -155,7 +155,7 @@ def run_video(
 
 
 @flow(name="video", flow_run_name="video-{name}", validate_parameters=False)
-def video_flow(source: str, settings: dict[str, Any], video_id: str | None = None, name: str = "") -> dict[str, Any]:
+def video_flow(source: str, settings: dict[str, Any], video_id: str | None = None, name: str = "run") -> dict[str, Any]:
     """Consistent depth for one video into the store (every step cached in the store)."""
     return run_video(source, settings, video_id)
 

@@ -165,6 +165,16 @@ def test_video_flow_end_to_end(flow_run):
     assert st.attrs["complete"] is True and st["depth"].shape == (SMALL["frames"], SMALL["height"], SMALL["width"])
     assert st["depth"].metadata.dimension_names == ("frame", "y", "x")
     assert st.attrs["plugins"]["model"]["name"] == "toy-svd"
+    rec = dict(st.attrs)
+    assert rec["run_settings"]["resolution"] == [SMALL["height"], SMALL["width"]]
+    assert '"window"' in rec["config_json"] and rec["conversion"]["function"].endswith("depth_from_disparity")
+    # the store opens in xarray without this package's help
+    xr = pytest.importorskip("xarray")
+    ds = xr.open_zarr(flow_run["store"], group=f"{r['video']}/{r['stitched']}", consolidated=False)
+    assert ds["depth"].dims == ("frame", "y", "x") and ds.attrs["space"] == "disparity"
+    np.testing.assert_array_equal(ds["depth"].values, st["depth"][...])
+    vds = xr.open_zarr(flow_run["store"], group=r["video"], consolidated=False)
+    assert vds["frames"].shape == (SMALL["frames"], SMALL["height"], SMALL["width"], 3)
     mkey = [k for k in g[f"{r['video']}/metrics"].group_keys()][0]
     assert g[f"{r['video']}/metrics/{mkey}"].attrs["summary"]["depth.abs_rel"] == m["depth.abs_rel"]
 
@@ -189,3 +199,27 @@ def test_video_flow_tracker_swap_recomputes_tracks_and_downstream(flow_run):
     # both results sit side by side in the store
     v = DepthStore.open(flow_run["store"]).video(r["video"])
     assert len(v.children(layout.STITCHED)) == 2 and len(v.children(layout.TRACKS)) == 2
+
+
+def test_tasks_on_an_fsspec_store(scene_folder):
+    """The same tasks against a ``memory://`` store (any fsspec URL works the same way)."""
+    s = small_settings("unused")
+    s.store = "memory://depthsync-flows-test/store.zarr"
+    settings = s.to_dict()
+    vid = DepthStore.open(s.store).claim_video("room", str(scene_folder))
+    frames = tasks.decode_frames.fn(settings, str(scene_folder), vid)
+    assert not frames["cached"] and tasks.decode_frames.fn(settings, str(scene_folder), vid)["cached"]
+    normals = tasks.estimate_normals.fn(settings, vid, frames)
+    assert DepthStore.open(s.store, mode="r").video(vid).is_complete(normals["path"], normals["key"])
+
+
+def test_dask_runner_names():
+    from prefect_dask import DaskTaskRunner
+
+    from depthsync_flows.collection import make_task_runner
+
+    assert isinstance(make_task_runner("dask"), DaskTaskRunner)
+    remote = make_task_runner("dask://10.0.0.5:8786")
+    assert remote.address == "tcp://10.0.0.5:8786"
+    with pytest.raises(ValueError, match="expected 'local', 'dask'"):
+        make_task_runner("spark")

@@ -1,0 +1,260 @@
+"""The ``benchmark`` flow: presets x video lengths x datasets, cached, with a report.
+
+For each dataset the video is run once per preset at its longest length through the ``video``
+flow (every task cached in the store). The shorter lengths are **prefixes**: with windows of
+``size`` frames and stride ``size - overlap``, a video of ``L = size + k * stride`` frames is cut
+into exactly the first ``k + 1`` windows of the longest run, and every window depends only on its
+own frames, the previous window and its seed (``sampler.seed + index``). So the result of an
+``L``-frame run is the stitch of those windows, and only the stitch and the evaluation are
+computed per length (a test checks the equivalence against a direct ``L``-frame run). A rerun with
+one more preset computes only that preset; a rerun with nothing new recomputes nothing.
+
+The report (``depthsync_flows.report``) is written to ``--out``: the paper's Tables 1, 3 and 6 as
+markdown, metric against length, per-window scale against window index, a time slice like the
+paper's Fig. 4, and absolute-error maps.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from prefect import flow
+
+#: the presets of the paper's comparison (issue: Tables 1 and 3)
+DEFAULT_PRESETS = ["baseline", "lite", "scale", "geometry", "paper", "post-both"]
+#: the paper's Table 1 lengths for 90-frame windows with overlap 30 (2 to 7 windows)
+DEFAULT_LENGTHS = [150, 210, 270, 330, 390, 450]
+
+
+@dataclass
+class Dataset:
+    name: str
+    path: str
+    max_frames: int
+
+
+class PeakRSS:
+    """Peak resident memory of this process (MB) while the block runs, sampled every 50 ms."""
+
+    def __init__(self) -> None:
+        self.peak = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    @staticmethod
+    def rss_mb() -> float:
+        try:
+            with open("/proc/self/status") as fh:
+                for line in fh:
+                    if line.startswith("VmRSS:"):
+                        return float(line.split()[1]) / 1024.0
+        except OSError:
+            pass
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self.rss_mb())
+            self._stop.wait(0.05)
+
+    def __enter__(self) -> "PeakRSS":
+        self.peak = self.rss_mb()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self.rss_mb())
+
+
+def prefix_lengths(lengths: list[int], num_frames: int, size: int, overlap: int) -> list[int]:
+    """The lengths that can be answered from the windows of a ``num_frames`` run: ``num_frames``
+    itself and every ``L < num_frames`` of the form ``size + k * (size - overlap)``.
+
+    Raises ``ValueError`` naming a length that is not of that form."""
+    stride = size - overlap
+    out = []
+    for L in sorted(set(int(x) for x in lengths)):
+        if L > num_frames:
+            continue
+        if L != num_frames and (L < size or (L - size) % stride):
+            raise ValueError(
+                f"--lengths: {L} frames is not a prefix of the windows (expected {size} + k*{stride}, "
+                f"e.g. {', '.join(str(size + k * stride) for k in range(1, 5))}, or the full length)"
+            )
+        out.append(L)
+    if num_frames not in out:
+        out.append(num_frames)
+    return out
+
+
+def _entry(metrics: dict[str, Any], windows: int) -> dict[str, Any]:
+    """The numbers of one (preset, length) cell from the evaluate task's metrics."""
+    depth = metrics.get("depth", {})
+    pw = depth.get("per_window") or {}
+    video = metrics.get("video", {})
+    g = depth.get("scale")
+    scales = pw.get("scales") or []
+    rel_scales = [(s / g) if (s is not None and g) else None for s in scales]
+
+    def num(d: dict[str, Any], k: str) -> float | None:
+        v = (d or {}).get(k)
+        return float(v) if isinstance(v, (int, float)) else None
+
+    return {
+        "windows": windows,
+        "abs_rel": num(depth, "abs_rel"),
+        "delta1": num(depth, "delta1"),
+        "abs_rel_pw": num(pw, "abs_rel"),
+        "delta1_pw": num(pw, "delta1"),
+        "mfc": num(video.get("mfc", {}), "mfc"),
+        "ate": num(video.get("ate", {}), "ate"),
+        "rpe_trans": num(video.get("rpe", {}), "rpe_trans"),
+        "rpe_rot": num(video.get("rpe", {}), "rpe_rot_deg"),
+        "window_scales": rel_scales,
+    }
+
+
+def _visuals(store_url: str, video_id: str, stitched: dict[str, str], frame: int | None = None) -> dict[str, Any]:
+    """Image column over time and one frame's error maps, from the stored results."""
+    from depthsync_storage import DepthStore, layout
+    from depthsync_tasks import metrics as M
+
+    v = DepthStore.open(store_url).video(video_id)
+    rgb = v.read(layout.FRAMES)  # [T,H,W,3] uint8
+    gt = v.read(layout.GT_DEPTH)  # [T,H,W]
+    T, H, W = gt.shape
+    col = W // 2
+    frame = T // 2 if frame is None else frame
+    out: dict[str, Any] = {"column": col, "frame": frame, "rgb_slice": rgb[:, :, col].transpose(1, 0, 2),
+                           "gt_slice": gt[:, :, col].T, "rgb_frame": rgb[frame], "pred_slices": {}, "error_maps": {}}
+    for preset, (path, space) in stitched.items():
+        pred = v.read(f"{path}/{space}")
+        aligned, _ = M.align_disparity_global(pred, gt, None, space, None)
+        aligned = np.asarray(aligned, np.float32)
+        out["pred_slices"][preset] = aligned[:, :, col].T
+        g = gt[frame]
+        err = np.where(g > 0, np.abs(aligned[frame] - g) / np.where(g > 0, g, 1), np.nan)
+        out["error_maps"][preset] = err
+    return out
+
+
+def run_benchmark(
+    datasets: list[Dataset],
+    presets: list[str],
+    lengths: list[int],
+    settings: dict[str, Any],
+    overrides: dict[str, Any] | None = None,
+    log=None,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The benchmark's body (inside a flow run). ``settings`` are the run settings of the CLI
+    (store, model, tracker, normals, resolution); ``overrides`` change every preset's config
+    (window size and overlap, ``--set``). Returns ``(results, visuals)``."""
+    from depthsync_flows import tasks
+    from depthsync_flows.settings import RunSettings
+    from depthsync_flows.video import run_video
+    from depthsync_tasks.config import get_preset
+    from depthsync_tasks.windows import plan_windows
+
+    log = log or tasks.log()
+    results: dict[str, Any] = {"datasets": {}}
+    visuals: dict[str, Any] = {}
+    for ds in datasets:
+        d: dict[str, Any] = {"path": ds.path, "presets": {}}
+        stitched_full: dict[str, tuple[str, str]] = {}
+        video_id = None
+        for preset in presets:
+            cfg = get_preset(preset).override(overrides or {})
+            s = RunSettings.from_dict({**settings, "config": cfg.to_dict(), "max_frames": ds.max_frames})
+            log.info("benchmark: %s, preset %s, up to %d frames", ds.name, preset, ds.max_frames)
+            t0 = time.perf_counter()
+            with PeakRSS() as mem:
+                res = run_video(ds.path, s.to_dict())
+            wall = time.perf_counter() - t0
+            video_id = res["video"]
+            T = res["frames"]
+            size, overlap = cfg.window.size, cfg.window.overlap
+            full = [tuple(w) for w in res["internals"]["windows"]]
+            lens = prefix_lengths(lengths, T, size, overlap)
+            d["lengths"] = lens
+            timing_sum: dict[str, float] = {}
+            for tm in res["timings"]:
+                for k, val in (tm or {}).items():
+                    timing_sum[k] = timing_sum.get(k, 0.0) + float(val)
+            entry: dict[str, Any] = {
+                "lengths": {},
+                "cost": {"frames": T, "wall_s": wall if res["computed"] else None,
+                         "windows_s": timing_sum.get("total"), "timing": timing_sum,
+                         "peak_rss_mb": mem.peak if res["computed"] else None,
+                         "cached": not res["computed"]},
+                "config_hash": cfg.window_hash(),
+            }
+            if not res["computed"]:
+                # wall time of a cached run says nothing: keep the stored per-window timings only
+                entry["cost"]["note"] = "all windows cached in this run: wall time and memory not measured"
+            stitched_full[preset] = (res["stitched"], res["internals"]["space"])
+            frames_ref = res["internals"]["frames_ref"]
+            for L in lens:
+                wl = plan_windows(L, size, overlap)
+                n = len(wl)
+                if [tuple(w) for w in wl] != full[:n]:
+                    raise RuntimeError(f"windows of {L} frames are not a prefix of the {T}-frame run: {wl} vs {full[:n]}")
+                if L == T:
+                    metrics = res["internals"]["metrics_raw"]
+                else:
+                    st = tasks.stitch(s.to_dict(), video_id, res["internals"]["windows_set"], [list(w) for w in wl],
+                                      res["internals"]["window_keys"][n - 1])
+                    ev = tasks.evaluate(s.to_dict(), video_id, frames_ref, st, [list(w) for w in wl],
+                                        res["internals"]["tracks_refs"][:n])
+                    metrics = ev["metrics"]
+                entry["lengths"][str(L)] = _entry(metrics, n)
+            d["presets"][preset] = entry
+        if video_id is not None and stitched_full:
+            try:
+                visuals[ds.name] = _visuals(settings["store"], video_id, stitched_full)
+            except Exception as exc:  # pictures are a courtesy; the tables stand without them
+                log.warning("benchmark: no pictures for %s: %s", ds.name, exc)
+        results["datasets"][ds.name] = d
+    return results, visuals
+
+
+@flow(name="benchmark", validate_parameters=False)
+def benchmark_flow(datasets: list[dict[str, Any]], presets: list[str], lengths: list[int], settings: dict[str, Any],
+                   overrides: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Presets x lengths x datasets into the store; returns (results, visuals)."""
+    return run_benchmark([Dataset(**d) for d in datasets], presets, lengths, settings, overrides)
+
+
+def default_datasets(root: str | None = None) -> list[Dataset]:
+    """The real sequences beside the checkout: 7-Scenes RedKitchen (600 frames) and TUM fr1_rpy
+    (300 frames)."""
+    root = root or os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "data")
+    return [Dataset("7scenes_redkitchen", os.path.normpath(os.path.join(root, "7scenes_redkitchen")), 600),
+            Dataset("tum_fr1_rpy", os.path.normpath(os.path.join(root, "tum_fr1_rpy")), 300)]
+
+
+def parse_dataset(text: str) -> Dataset:
+    """``NAME=PATH[:MAX_FRAMES]``."""
+    if "=" not in text:
+        raise ValueError(f"--dataset {text!r}: expected NAME=PATH or NAME=PATH:MAX_FRAMES")
+    name, rest = text.split("=", 1)
+    path, _, mx = rest.rpartition(":") if rest.rpartition(":")[2].isdigit() else (rest, "", "")
+    if not os.path.exists(path):
+        raise ValueError(f"--dataset {text!r}: no such path {path!r}")
+    return Dataset(name.strip(), os.path.abspath(path), int(mx) if mx else 10**9)
+
+
+def findings_for(results: dict[str, Any]) -> list[str]:
+    from depthsync_flows.report import findings
+
+    out = []
+    for ds, d in results["datasets"].items():
+        out += findings(results, ds, max(d["lengths"]))
+    return out
