@@ -1,0 +1,77 @@
+"""Geometry guidance on a window with injected per-frame misalignment: the multi-frame
+consistency (MFC, with true poses) of the result is better than that of its input.
+
+The window is a synthetic scene with exact depth; each frame's depth is multiplied by its own
+factor (a per-frame scale misalignment, as windows of a diffusion model produce), tracks come from
+the built-in Lucas-Kanade tracker, poses from PnP on the misaligned depth, as in the sampler."""
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+torch.set_num_threads(1)
+
+from depthsync_tasks import guidance, metrics
+from depthsync_tasks.config import get_preset
+from depthsync_tasks.losses import optimize_depth
+from depthsync_tasks.synthetic import render_scene
+from depthsync_tasks.tracking import LucasKanadeTracker
+
+
+@pytest.fixture(scope="module")
+def window():
+    scene = render_scene(seed=5, num_frames=8, height=96, width=128)
+    rgb = scene.rgb_float()
+    depth = torch.from_numpy(scene.depth.copy())
+    factors = torch.tensor([1.0, 1.12, 0.9, 1.08, 0.88, 1.15, 0.92, 1.1]).view(-1, 1, 1)
+    tracks = LucasKanadeTracker().track(rgb)
+    return scene, rgb, depth, depth * factors, tracks
+
+
+def relative_mfc(depth, scene):
+    """MFC after the evaluation protocol's global alignment (so a uniform scale change is free)."""
+    aligned, _ = metrics.align_disparity_global(depth.numpy(), scene.depth, None, "depth", None)
+    return metrics.mfc(np.asarray(aligned, np.float32), scene.poses, scene.intrinsics)["mfc"]
+
+
+def test_injected_misalignment_raises_mfc(window):
+    scene, _, depth, bad, _ = window
+    assert relative_mfc(bad, scene) > 3 * relative_mfc(depth, scene)
+
+
+def test_optimize_depth_reduces_mfc(window):
+    scene, rgb, depth, bad, tracks = window
+    cfg = get_preset("paper").geometry
+    K = torch.as_tensor(scene.intrinsics, dtype=torch.float32)
+    out, info = optimize_depth(bad, rgb, K, tracks, None, cfg, lr=cfg.lr["-1"], iters=cfg.iters)
+    before, after = relative_mfc(bad, scene), relative_mfc(out.detach(), scene)
+    assert info["poses_found"] == scene.depth.shape[0] - 1
+    assert info["final"]["reprojection"] < info["initial"]["reprojection"]
+    assert after < 0.8 * before, (before, after)
+
+
+class DisparityUnshuffle:
+    """Lossless disparity model: latents = pixel unshuffle of 2 v - 1 (v = disparity / max)."""
+
+    name, version = "unshuffle", "0"
+    output_space, invariance = "disparity", "scale"
+    latent_channels, latent_scale, resolution_multiple = 4, 2, 2
+
+    def encode(self, values):
+        return F.pixel_unshuffle((values * 2 - 1)[:, None], 2)
+
+    def decode(self, latents):
+        return (F.pixel_shuffle(latents, 2)[:, 0] + 1) / 2
+
+
+def test_backward_geometry_guidance_reduces_mfc_through_the_latent(window):
+    scene, rgb, depth, bad, tracks = window
+    model = DisparityUnshuffle()
+    disp = 1.0 / bad
+    x0 = model.encode(disp / disp.max())
+    cfg = get_preset("paper").geometry
+    K = torch.as_tensor(scene.intrinsics, dtype=torch.float32)
+    x0_new, info = guidance.geometry_guidance(model, x0, rgb, K, tracks, None, cfg, cfg.lr["-1"])
+    depth_new = 1.0 / model.decode(x0_new).clamp_min(1e-6)
+    assert x0_new.shape == x0.shape
+    assert relative_mfc(depth_new, scene) < 0.8 * relative_mfc(1.0 / (disp / disp.max()), scene)
