@@ -587,7 +587,14 @@ def _known_error(exc: BaseException) -> str | None:
         InputError = ()  # type: ignore[assignment]
     from depthsync_storage import StoreError
 
-    if isinstance(exc, (InputError, StoreError)) if InputError else isinstance(exc, StoreError):
+    known: tuple[type, ...] = (StoreError,) + ((InputError,) if InputError else ())
+    try:  # a configuration whose scale-guidance lr diverges at this window size: the message says what to set
+        from depthsync_tasks.guidance import ScaleGuidanceDivergenceError
+
+        known += (ScaleGuidanceDivergenceError,)
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(exc, known):
         return " ".join(str(exc).split())
     return None
 

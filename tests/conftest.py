@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import atexit
 import os
 import shutil
 import socket
@@ -23,6 +24,7 @@ from pathlib import Path
 import pytest
 
 _PREFECT_HOME = tempfile.mkdtemp(prefix="depthsync-test-prefect-")
+atexit.register(shutil.rmtree, _PREFECT_HOME, True)
 _ENV = {
     "PREFECT_HOME": _PREFECT_HOME,
     "PREFECT_SERVER_ANALYTICS_ENABLED": "false",

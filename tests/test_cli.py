@@ -146,8 +146,9 @@ def test_parse_helpers():
 def test_eval_prints_the_stored_metrics(flow_run, capsys):
     assert cli.main(["eval", flow_run["store"], "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    assert len(rows) >= 1 and rows[0]["video"] == flow_run["result"]["video"]
-    assert rows[0]["preset"] == "paper" and rows[0]["metrics"]["depth.abs_rel"] > 0
+    assert rows and all(r["video"] == flow_run["result"]["video"] for r in rows)
+    paper = [r for r in rows if r["preset"] == "paper" and r["tracker"] == "lk"]
+    assert paper and paper[0]["metrics"]["depth.abs_rel"] == flow_run["result"]["metrics"]["depth.abs_rel"]
     assert cli.main(["eval", flow_run["store"], "--video", flow_run["result"]["video"]]) == 0
     out = capsys.readouterr().out
     assert "AbsRel" in out.splitlines()[0] and flow_run["result"]["video"] in out

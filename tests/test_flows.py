@@ -223,3 +223,12 @@ def test_dask_runner_names():
     assert remote.address == "tcp://10.0.0.5:8786"
     with pytest.raises(ValueError, match="expected 'local', 'dask'"):
         make_task_runner("spark")
+
+
+def test_video_flow_preset_change_recomputes_windows_only(flow_run):
+    from depthsync_flows.video import video_flow
+
+    s = small_settings(flow_run["store"], preset="lite")
+    r = video_flow(flow_run["source"], s.to_dict(), name="room-lite")
+    assert set(r["cached"]) == {"decode", "normals", "tracks"}
+    assert set(r["computed"]) == {"window", "stitch", "evaluate"}
