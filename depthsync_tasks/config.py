@@ -154,8 +154,9 @@ class Config:
         return stable_hash(picked)
 
     def window_hash(self) -> str:
-        """Everything a window task reads (not the post-processing, not the preset's name)."""
-        return self.section_hash("window", "sampler", "scale", "geometry")
+        """Everything a window task reads (the post-processing runs inside the window task too;
+        the preset's name is not read)."""
+        return self.section_hash("window", "sampler", "scale", "geometry", "post")
 
     def summary(self) -> str:
         return (

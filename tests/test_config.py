@@ -26,9 +26,10 @@ def test_presets_differ_only_in_switches():
     assert not p["baseline"].scale.enabled and not p["baseline"].geometry.enabled
     assert p["lite"].scale.steps == [-2] and not p["lite"].geometry.enabled
     assert p["post-both"].post.scale and p["post-both"].post.geometry
-    # the windows of baseline and post-* presets are identical, so post presets can share them
-    assert p["baseline"].window_hash() == p["post-scale"].window_hash() == p["post-both"].window_hash()
-    assert p["baseline"].window_hash() != p["paper"].window_hash()
+    # post-processing runs inside the window task, so it is part of the window hash
+    assert len({c.window_hash() for c in p.values()}) == len(p)
+    # the preset's name is not: a preset equal to another by value shares its windows
+    assert Config(preset="x").override({}).window_hash() == Config(preset="paper").window_hash()
 
 
 def test_override_by_dotted_key_and_roundtrip():

@@ -51,8 +51,7 @@ def _no_normals(**options: Any):
 
 @hookimpl
 def depthsync_register_models() -> list[Registration]:
-    from depthsync_plugins.builtin.svd import TOY_SVD_VERSION
-    from depthsync_plugins.builtin.depthcrafter import DEPTHCRAFTER_VERSION
+    from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION, TOY_SVD_VERSION
     from depthsync_plugins.builtin.small import SMALL_VERSION
 
     return [

@@ -40,7 +40,7 @@ from diffusers.models.unets.unet_spatio_temporal_condition import UNetSpatioTemp
 
 from depthsync_tasks.protocols import SigmaSchedule
 
-DEPTHCRAFTER_VERSION = "1.0"
+from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION  # noqa: E402,F401
 UNET_REPO = "tencent/DepthCrafter"
 SVD_REPO = "stabilityai/stable-video-diffusion-img2vid-xt"
 #: SVD's micro-conditioning as DepthCrafter passes it
