@@ -148,19 +148,18 @@ def _visuals(store_url: str, video_id: str, stitched: dict[str, str], frame: int
 
 def run_benchmark(
     datasets: list[Dataset],
-    presets: list[str],
+    configs: dict[str, dict[str, Any]],
     lengths: list[int],
     settings: dict[str, Any],
-    overrides: dict[str, Any] | None = None,
     log=None,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The benchmark's body (inside a flow run). ``settings`` are the run settings of the CLI
-    (store, model, tracker, normals, resolution); ``overrides`` change every preset's config
-    (window size and overlap, ``--set``). Returns ``(results, visuals)``."""
+    """The benchmark's body (inside a flow run). ``configs``: preset name -> its effective
+    configuration (``Config.to_dict()``, overrides applied); ``settings``: the run settings of the
+    CLI (store, model, tracker, normals, resolution). Returns ``(results, visuals)``."""
     from depthsync_flows import tasks
     from depthsync_flows.settings import RunSettings
     from depthsync_flows.video import run_video
-    from depthsync_tasks.config import get_preset
+    from depthsync_tasks.config import Config
     from depthsync_tasks.windows import plan_windows
 
     log = log or tasks.log()
@@ -170,8 +169,8 @@ def run_benchmark(
         d: dict[str, Any] = {"path": ds.path, "presets": {}}
         stitched_full: dict[str, tuple[str, str]] = {}
         video_id = None
-        for preset in presets:
-            cfg = get_preset(preset).override(overrides or {})
+        for preset, cfg_dict in configs.items():
+            cfg = Config.from_dict(cfg_dict)
             s = RunSettings.from_dict({**settings, "config": cfg.to_dict(), "max_frames": ds.max_frames})
             log.info("benchmark: %s, preset %s, up to %d frames", ds.name, preset, ds.max_frames)
             t0 = time.perf_counter()
@@ -226,10 +225,10 @@ def run_benchmark(
 
 
 @flow(name="benchmark", validate_parameters=False)
-def benchmark_flow(datasets: list[dict[str, Any]], presets: list[str], lengths: list[int], settings: dict[str, Any],
-                   overrides: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+def benchmark_flow(datasets: list[dict[str, Any]], configs: dict[str, dict[str, Any]], lengths: list[int],
+                   settings: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """Presets x lengths x datasets into the store; returns (results, visuals)."""
-    return run_benchmark([Dataset(**d) for d in datasets], presets, lengths, settings, overrides)
+    return run_benchmark([Dataset(**d) for d in datasets], configs, lengths, settings)
 
 
 def default_datasets(root: str | None = None) -> list[Dataset]:

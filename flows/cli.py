@@ -4,6 +4,7 @@
     depthsync collection INPUTS... [options]   many videos (files, folders, globs), a summary table
     depthsync demo [options]                   synthetic video -> depth video + metrics
     depthsync eval STORE [--video ID] [--json] the stored metrics as a table
+    depthsync benchmark [options]              presets x lengths x datasets, cached, with a report
     depthsync plugins [--json]                 registered models, trackers, normal estimators
     depthsync presets [--json]                 the named method presets
     depthsync train ...                        training (``depthsync_flows.train``)
@@ -29,6 +30,9 @@ EXIT_FAILED_VIDEOS = 3
 
 #: the demo's defaults; they differ from the paper preset's 90-frame windows so that the demo's
 #: short synthetic video spans several windows on a CPU in well under 3 minutes
+#: the benchmark's defaults: the paper's comparison, its Table 1 lengths, 90-frame windows with overlap 30
+BENCH_PRESETS = ["baseline", "lite", "scale", "geometry", "paper", "post-both"]
+BENCH_LENGTHS = [150, 210, 270, 330, 390, 450]
 DEMO_DEFAULTS = {"frames": 64, "resolution": "96x128", "window": 16, "overlap": 4, "seed": 3}
 
 
@@ -83,6 +87,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="depthsync-demo", help="folder for the rendered input and the depth video")
     p.add_argument("--frames", type=str, default=str(DEMO_DEFAULTS["frames"]), help="frames of the synthetic video")
     p.add_argument("--seed", type=str, default=str(DEMO_DEFAULTS["seed"]), help="synthetic scene seed")
+    p = sub.add_parser("benchmark", help="presets x video lengths x datasets, a cached flow and a report")
+    _common(p)
+    p.add_argument("--dataset", action="append", default=[], metavar="NAME=PATH[:MAX_FRAMES]",
+                   help="a sequence with ground truth (default: 7-Scenes RedKitchen up to 600 frames and TUM "
+                        "fr1_rpy up to 300, from ../shared/data beside the checkout)")
+    p.add_argument("--presets", default=",".join(BENCH_PRESETS), help="comma-separated presets")
+    p.add_argument("--lengths", default=",".join(str(x) for x in BENCH_LENGTHS),
+                   help="comma-separated video lengths (window + k*stride; each dataset's full length is added)")
+    p.add_argument("--out", default="benchmarks/report", help="report folder (markdown and PNGs)")
     p = sub.add_parser("eval", help="the metrics held in a store")
     p.add_argument("store")
     p.add_argument("--video", default=None)
@@ -437,6 +450,67 @@ def write_depth_video(store_url: str, result: dict[str, Any], path: str) -> str:
     return str(visualize.write_video(visualize.side_by_side(rgb, colour), path, fps=fps))
 
 
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    from depthsync_flows import benchmark as B
+    from depthsync_flows.report import write_report
+
+    try:
+        datasets = [B.parse_dataset(d) for d in args.dataset] if args.dataset else B.default_datasets()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    for ds in datasets:
+        check_input(ds.path)
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
+    if not presets:
+        raise UsageError(f"--presets {args.presets!r}: expected a comma-separated list of presets")
+    try:
+        lengths = [int(x) for x in args.lengths.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"--lengths {args.lengths!r}: expected comma-separated frame counts") from None
+    if args.window is None:
+        args.window = "90"
+    if args.overlap is None:
+        args.overlap = "30"
+    configs = {}
+    for p in presets:
+        args.preset = p
+        configs[p] = build_config(args).to_dict()
+    args.preset = presets[0]
+    settings = build_settings(args, "benchmark.zarr")
+    size, overlap = int(args.window), int(args.overlap)
+    for ds in datasets:
+        try:
+            B.prefix_lengths(lengths, min(ds.max_frames, max(lengths + [size])), size, overlap)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    results, visuals = B.benchmark_flow([vars(d) for d in datasets], configs, lengths, settings.to_dict())
+    import platform
+
+    import torch
+
+    results["command"] = "depthsync " + " ".join(sys.argv[1:] if args.argv is None else args.argv)
+    results["meta"] = {
+        "model": settings.model["name"], "tracker": settings.tracker["name"], "normals": settings.normals["name"],
+        "resolution": "model default" if settings.resolution is None else "x".join(str(v) for v in settings.resolution),
+        "window / overlap": f"{size} / {overlap}", "torch threads": torch.get_num_threads(),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores", "store": settings.store,
+    }
+    results["findings"] = B.findings_for(results)
+    path = write_report(results, args.out, visuals)
+    if args.json:
+        _print_json(results)
+    else:
+        from depthsync_flows.report import length_table
+
+        for ds in results["datasets"]:
+            print(f"## {ds}")
+            print(length_table(results, ds))
+        for f in results["findings"]:
+            print("-", f)
+        print(f"report: {path}")
+    return 0
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from depthsync_storage import DepthStore, StoreError
 
@@ -518,7 +592,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     return int(rc or 0)
 
 
-COMMANDS = {"run": cmd_run, "collection": cmd_collection, "demo": cmd_demo, "eval": cmd_eval,
+COMMANDS = {"run": cmd_run, "collection": cmd_collection, "demo": cmd_demo, "eval": cmd_eval, "benchmark": cmd_benchmark,
             "plugins": cmd_plugins, "presets": cmd_presets, "train": cmd_train}
 
 
@@ -555,10 +629,11 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_train(argparse.Namespace(args=argv[argv.index("train") + 1:]))
         parser = build_parser()
         args = parser.parse_args(argv)
+        args.argv = argv
         if args.command is None:
             parser.print_help()
             return EXIT_INPUT
-        if args.command in ("run", "collection", "demo"):
+        if args.command in ("run", "collection", "demo", "benchmark"):
             _setup_threads()
         return COMMANDS[args.command](args)
     except UsageError as exc:

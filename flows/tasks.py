@@ -430,7 +430,8 @@ def evaluate(
     t0 = time.perf_counter()
     space = stitch_ref["space"]
     pred = v.read(f"{stitch_ref['path']}/{space}")  # [T,H,W]
-    gt = v.read(layout.GT_DEPTH)  # [T,H,W] metres
+    # the stitch may cover a prefix of the video (the benchmark's shorter lengths)
+    gt = v.read(layout.GT_DEPTH, slice(0, pred.shape[0]))  # [T,H,W] metres
     wins = [tuple(int(a) for a in w) for w in windows]
     result: dict[str, Any] = {"depth": M.evaluate_depth(pred, gt, pred_space=space, windows=wins)}
     if frames_ref.get("has_gt_poses") and pred.shape[0] >= 3:
@@ -462,7 +463,7 @@ def video_metrics(v: VideoGroup, pred, gt, space, windows, tracks_refs, reproj, 
 
     aligned, _ = M.align_disparity_global(pred, gt, None, space, None)
     aligned = np.asarray(aligned, np.float32)
-    poses_gt = v.read(layout.GT_POSES)
+    poses_gt = v.read(layout.GT_POSES, slice(0, pred.shape[0]))
     K = v.read(layout.INTRINSICS)
     out: dict[str, Any] = {}
     try:

@@ -111,10 +111,12 @@ def run_video(
     prev_key = None
     prog = Progress(len(windows))
     timings = []
+    window_keys = []
     for i, (w, o) in enumerate(zip(windows, overlaps)):
         t = time.perf_counter()
         ref = task_calls.denoise(settings, video_id, windows_set, i, w, o, prev_key, tracks_refs[i], normals)
         prev_key = ref["key"]
+        window_keys.append(prev_key)
         timings.append(ref["timing"])
         done.append(("window", ref["cached"]))
         tm = ref["timing"] or {}
@@ -127,10 +129,12 @@ def run_video(
     stitched = task_calls.stitch(settings, video_id, windows_set, [list(w) for w in windows], prev_key)
     done.append(("stitch", stitched["cached"]))
     metrics: dict[str, Any] = {}
+    metrics_raw: dict[str, Any] = {}
     if frames["has_gt"]:
         ev = task_calls.evaluate(settings, video_id, frames, stitched, [list(w) for w in windows], tracks_refs)
         done.append(("evaluate", ev["cached"]))
-        metrics = tasks.flatten_metrics(ev["metrics"])
+        metrics_raw = ev["metrics"]
+        metrics = tasks.flatten_metrics(metrics_raw)
     seconds = time.perf_counter() - t_start
     computed = [name for name, c in done if not c]
     cached = [name for name, c in done if c]
@@ -151,6 +155,12 @@ def run_video(
         "cached": cached,
         "timings": timings,
         "error": "",
+        # references for callers that build on the run (the benchmark stitches prefixes of it)
+        "internals": {
+            "frames_ref": frames, "windows": [list(w) for w in windows], "windows_set": windows_set,
+            "window_keys": window_keys, "tracks_refs": tracks_refs, "space": stitched["space"],
+            "metrics_raw": metrics_raw,
+        },
     }
 
 
