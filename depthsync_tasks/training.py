@@ -514,6 +514,8 @@ class TrainConfig:
     ckpt_minutes: float = 5.0
     log_every: int = 10
     grad_weight: float = 0.5
+    #: weight of the scale-and-shift-invariant MSE (see diffusion_loss)
+    ssi_weight: float = 0.0
     #: probability of training at exactly sigma_max (the sampler's first step)
     p_sigma_max: float = 0.25
     autocast: bool = True
@@ -572,12 +574,17 @@ def diffusion_loss(
     noise: torch.Tensor,
     grad_weight: float = 0.5,
     autocast: bool = False,
+    ssi_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """EDM loss of one batch.
 
     rgb ``[B,T,3,H,W]``, values ``[B,T,H,W]`` in [0,1], valid ``[B,T,H,W]`` bool, sigma ``[B]``,
     noise ``[B,T,C,h,w]``. ``lambda(sigma) |x0_hat - x0|^2`` (= unit-weighted F-target MSE) over
-    valid pixels, plus ``grad_weight * min(lambda, lambda(sigma_data))`` times the gradient-matching loss.
+    valid pixels, plus ``grad_weight * min(lambda, lambda(sigma_data))`` times the gradient-matching loss,
+    plus ``ssi_weight * sigma^2 / (sigma^2 + 1)`` times the scale-and-shift-invariant MSE (MiDaS): the
+    prediction of each clip is aligned to the target by least squares (differentiably) before the
+    MSE, so at high noise, where the normalisation of a clip cannot be guessed from RGB and plain MSE
+    rewards low-contrast hedging, the loss rewards the relative structure that the evaluation measures.
     """
     cfg = net.cfg
     B, T, H, W = values.shape
@@ -601,7 +608,20 @@ def diffusion_loss(
     gw = torch.clamp(lam_t, max=2.0 / sd**2)
     g = _grad_loss((pred - tgt) * gw.sqrt(), m) if grad_weight > 0 else pred.new_zeros(())
     loss = mse + grad_weight * g
-    return loss, {"mse": float(mse.detach()), "grad": float(g.detach()), "x0_mse": float(per.detach().mean())}
+    parts = {"mse": float(mse.detach()), "grad": float(g.detach()), "x0_mse": float(per.detach().mean())}
+    if ssi_weight > 0:
+        pc, tc, mc = pred.reshape(B, -1), tgt.reshape(B, -1), m.reshape(B, -1)
+        n = mc.sum(1).clamp_min(1.0)
+        mp, mt = (pc * mc).sum(1) / n, (tc * mc).sum(1) / n
+        dp, dt = (pc - mp[:, None]) * mc, (tc - mt[:, None]) * mc
+        scale = (dp * dt).sum(1) / (dp * dp).sum(1).clamp_min(1e-6)
+        res = (scale[:, None] * dp - dt) * mc
+        ssi = (res**2).sum(1) / n  # [B]
+        w = sigma**2 / (sigma**2 + 1.0)
+        ssi_loss = (w * ssi).mean()
+        loss = loss + ssi_weight * ssi_loss
+        parts["ssi"] = float(ssi_loss.detach())
+    return loss, parts
 
 
 # ============================================================================ metrics for validation
@@ -864,7 +884,9 @@ class Trainer:
             for g in st.opt.param_groups:
                 g["lr"] = _lr_at(step, cfg)
             st.net.train()
-            loss, parts = diffusion_loss(st.net, rgb, values, valid, sigma, noise, cfg.grad_weight, cfg.autocast)
+            loss, parts = diffusion_loss(
+                st.net, rgb, values, valid, sigma, noise, cfg.grad_weight, cfg.autocast, cfg.ssi_weight
+            )
             st.opt.zero_grad(set_to_none=True)
             loss.backward()
             gn = torch.nn.utils.clip_grad_norm_(st.net.parameters(), cfg.grad_clip)

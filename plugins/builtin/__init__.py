@@ -10,7 +10,7 @@ from typing import Any
 from depthsync_plugins.hookspecs import Registration, hookimpl
 
 #: the embedded default base model of `depthsync run` and `depthsync demo`
-DEFAULT_MODEL = "toy-svd"
+DEFAULT_MODEL = "depthsync-small"
 
 
 def _toy_svd(**options: Any):
