@@ -450,6 +450,12 @@ def write_depth_video(store_url: str, result: dict[str, Any], path: str) -> str:
     return str(visualize.write_video(visualize.side_by_side(rgb, colour), path, fps=fps))
 
 
+def _version(kind: str, name: str) -> str:
+    from depthsync_flows import components
+
+    return components.registry().get(kind, name).version
+
+
 def cmd_benchmark(args: argparse.Namespace) -> int:
     from depthsync_flows import benchmark as B
     from depthsync_flows.report import write_report
@@ -490,7 +496,9 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
     results["command"] = "depthsync " + " ".join(sys.argv[1:] if args.argv is None else args.argv)
     results["meta"] = {
-        "model": settings.model["name"], "tracker": settings.tracker["name"], "normals": settings.normals["name"],
+        "model": f"{settings.model['name']} {_version('model', settings.model['name'])}",
+        "tracker": f"{settings.tracker['name']} {_version('tracker', settings.tracker['name'])}",
+        "normals": settings.normals["name"],
         "resolution": "model default" if settings.resolution is None else "x".join(str(v) for v in settings.resolution),
         "window / overlap": f"{size} / {overlap}", "torch threads": torch.get_num_threads(),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores", "store": settings.store,

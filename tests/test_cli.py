@@ -80,7 +80,9 @@ def test_bad_input_is_one_line_naming_it(argv, expected, bad_inputs, scene_folde
 def test_bad_model_option_is_checked_before_the_flow(scene_folder, tmp_path, capsys):
     rc = cli.main(["run", str(scene_folder), "--store", str(tmp_path / "s.zarr"), "--model-option", "nosuch=1"])
     line = _err_line(capsys)
-    assert rc == cli.EXIT_INPUT and "base model 'toy-svd' rejected its options" in line and "nosuch" in line
+    from depthsync_plugins.builtin import DEFAULT_MODEL
+
+    assert rc == cli.EXIT_INPUT and f"base model '{DEFAULT_MODEL}' rejected its options" in line and "nosuch" in line
 
 
 def test_internal_errors_are_one_line_with_a_hint(monkeypatch, capsys):
