@@ -1,5 +1,4 @@
 """Camera geometry: hand-computed values, round trips, warping and PnP on analytic scenes."""
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -7,64 +6,9 @@ import torch
 from depthsync_tasks import geometry as G
 from depthsync_tasks.protocols import Tracks
 
+from scenes_helpers import box_tracks, camera_path, render_box, tracks_from_world
+
 torch.set_num_threads(1)
-
-
-# ---------------------------------------------------------------------- analytic scene
-BOX = np.array([2.0, 1.5, 3.0])  # half extents of a closed room: no occlusion from inside
-
-
-def _rot(rvec):
-    R, _ = cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))
-    return R
-
-
-def camera_path(T, seed=0, step=0.08, turn=0.03):
-    """c2w [T,4,4]: a random walk of position and rotation inside the room."""
-    rng = np.random.default_rng(seed)
-    poses, c, r = [], np.zeros(3), np.zeros(3)
-    for _ in range(T):
-        P = np.eye(4)
-        P[:3, :3], P[:3, 3] = _rot(r), c
-        poses.append(P)
-        c, r = c + rng.normal(0, step, 3), r + rng.normal(0, turn, 3)
-    return np.stack(poses)
-
-
-def cast(c2w, K, uv):
-    """Ray-cast pixels uv [M,2] of camera c2w into the box room -> (z-depth [M], world points [M,3])."""
-    rc = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(K).T
-    d, o = rc @ c2w[:3, :3].T, c2w[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(np.abs(d) > 1e-12, (np.sign(d) * BOX - o) / d, np.inf).min(-1)
-    return t, o + t[:, None] * d
-
-
-def render_box(c2w, K, H, W):
-    """Exact z-depth [T,H,W] and camera-frame normals [T,3,H,W] of the box room."""
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    uv = np.stack([u, v], -1).reshape(-1, 2)
-    rc = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(K).T
-    depth, normals = [], []
-    for P in c2w:
-        d, o = rc @ P[:3, :3].T, P[:3, 3]
-        t = np.where(np.abs(d) > 1e-12, (np.sign(d) * BOX - o) / np.where(np.abs(d) > 1e-12, d, 1), np.inf)
-        a = t.argmin(-1)
-        depth.append(t[np.arange(len(a)), a].reshape(H, W))
-        nw = -np.sign(d[np.arange(len(a)), a])[:, None] * np.eye(3)[a]
-        normals.append((nw @ P[:3, :3]).T.reshape(3, H, W))
-    return np.stack(depth), np.stack(normals)
-
-
-def tracks_from_world(c2w, K, Xw, H, W):
-    pts, vis = [], []
-    for P in c2w:
-        Xc = (Xw - P[:3, 3]) @ P[:3, :3]
-        p = Xc @ K.T
-        p = p[:, :2] / p[:, 2:]
-        pts.append(p)
-        vis.append((Xc[:, 2] > 0) & (p[:, 0] >= 0) & (p[:, 0] <= W - 1) & (p[:, 1] >= 0) & (p[:, 1] <= H - 1))
-    return Tracks(np.stack(pts, 1).astype(np.float32), np.stack(vis, 1))
 
 
 def pose_error(A, B):
@@ -226,17 +170,10 @@ def test_compose_pair_poses_matches_ground_truth_and_skips_failed_links():
     assert (0, 1) in pairs and (2, 4) in pairs
 
 
-def _box_tracks(c2w, n=300, seed=1):
-    rng = np.random.default_rng(seed)
-    uv = np.stack([rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)], -1)
-    _, Xw = cast(c2w[0], K, uv)
-    return tracks_from_world(c2w, K, Xw, H, W)
-
-
 def test_relative_poses_pnp_recovers_true_poses():
     c2w = camera_path(5, seed=0)
     depth = render_box(c2w, K, H, W)[0]
-    tracks = _box_tracks(c2w)
+    tracks = box_tracks(c2w, K, H, W)
     rel, ok = G.relative_poses_pnp(torch.tensor(depth, dtype=torch.float32), tracks, K, 2.0, 200, 12)
     assert rel.shape == (4, 4, 4) and ok.dtype == bool and ok.all()
     true = G.relative_poses_from_c2w(c2w)
@@ -249,7 +186,7 @@ def test_relative_poses_pnp_recovers_true_poses():
 def test_relative_poses_pnp_robust_to_outlier_tracks():
     c2w = camera_path(3, seed=5)
     depth = render_box(c2w, K, H, W)[0]
-    tracks = _box_tracks(c2w, n=400, seed=2)
+    tracks = box_tracks(c2w, K, H, W, n=400, seed=2)
     rng = np.random.default_rng(0)
     bad = rng.random(400) < 0.3
     pts = tracks.points.copy()
@@ -268,7 +205,7 @@ def test_relative_poses_pnp_robust_to_outlier_tracks():
 def test_relative_poses_pnp_too_few_points_gives_identity_not_ok():
     c2w = camera_path(3, seed=0)
     depth = render_box(c2w, K, H, W)[0]
-    tracks = _box_tracks(c2w, n=300)
+    tracks = box_tracks(c2w, K, H, W, n=300)
     vis = tracks.visible.copy()
     vis[8:, 1] = False  # only 8 tracks survive into frame 1
     rel, ok = G.relative_poses_pnp(depth, Tracks(tracks.points, vis), K, 2.0, 200, 12)

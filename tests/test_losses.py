@@ -1,7 +1,6 @@
 """Geometry-guidance losses and the depth optimisation."""
 import json
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -18,57 +17,9 @@ from depthsync_tasks.losses import (
 )
 from depthsync_tasks.protocols import Tracks
 
+from scenes_helpers import box_tracks, camera_path, render_box
+
 torch.set_num_threads(1)
-
-# ---------------------------------------------------------------------- analytic scene (box room)
-BOX = np.array([2.0, 1.5, 3.0])
-
-
-def camera_path(T, seed=0, step=0.08, turn=0.03):
-    rng = np.random.default_rng(seed)
-    poses, c, r = [], np.zeros(3), np.zeros(3)
-    for _ in range(T):
-        P = np.eye(4)
-        P[:3, :3], P[:3, 3] = cv2.Rodrigues(r.reshape(3, 1))[0], c
-        poses.append(P)
-        c, r = c + rng.normal(0, step, 3), r + rng.normal(0, turn, 3)
-    return np.stack(poses)
-
-
-def cast(c2w, K, uv):
-    rc = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(K).T
-    d, o = rc @ c2w[:3, :3].T, c2w[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(np.abs(d) > 1e-12, (np.sign(d) * BOX - o) / d, np.inf)
-    a = t.argmin(-1)
-    tt = t[np.arange(len(a)), a]
-    normal_w = -np.sign(d[np.arange(len(a)), a])[:, None] * np.eye(3)[a]
-    return tt, o + tt[:, None] * d, normal_w @ c2w[:3, :3]
-
-
-def render_box(c2w, K, H, W):
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    uv = np.stack([u, v], -1).reshape(-1, 2)
-    depth, normals = [], []
-    for P in c2w:
-        z, _, n = cast(P, K, uv)
-        depth.append(z.reshape(H, W))
-        normals.append(n.T.reshape(3, H, W))
-    return np.stack(depth), np.stack(normals)
-
-
-def box_tracks(c2w, K, H, W, n=300, seed=1):
-    rng = np.random.default_rng(seed)
-    uv = np.stack([rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)], -1)
-    Xw = cast(c2w[0], K, uv)[1]
-    pts, vis = [], []
-    for P in c2w:
-        Xc = (Xw - P[:3, 3]) @ P[:3, :3]
-        p = Xc @ K.T
-        p = p[:, :2] / p[:, 2:]
-        pts.append(p)
-        vis.append((Xc[:, 2] > 0) & (p[:, 0] >= 0) & (p[:, 0] <= W - 1) & (p[:, 1] >= 0) & (p[:, 1] <= H - 1))
-    return Tracks(np.stack(pts, 1).astype(np.float32), np.stack(vis, 1))
 
 
 def scene(T=4, H=24, W=32, seed=0):

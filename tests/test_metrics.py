@@ -1,7 +1,6 @@
 """Metrics: alignment as a named step, AbsRel/delta1, per-window alignment, MFC, ATE, RPE."""
 import json
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -18,37 +17,10 @@ from depthsync_tasks.metrics import (
     poses_from_depth,
     rpe,
 )
-from depthsync_tasks.protocols import Tracks
+
+from scenes_helpers import _rot, camera_path, render_box, tracks_from_world
 
 torch.set_num_threads(1)
-
-BOX = np.array([2.0, 1.5, 3.0])
-
-
-def _rot(rvec):
-    return cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))[0]
-
-
-def camera_path(T, seed=0, step=0.08, turn=0.03):
-    rng = np.random.default_rng(seed)
-    poses, c, r = [], np.zeros(3), np.zeros(3)
-    for _ in range(T):
-        P = np.eye(4)
-        P[:3, :3], P[:3, 3] = _rot(r), c
-        poses.append(P)
-        c, r = c + rng.normal(0, step, 3), r + rng.normal(0, turn, 3)
-    return np.stack(poses)
-
-
-def render_box(c2w, K, H, W):
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    rc = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-    out = []
-    for P in c2w:
-        d, o = rc @ P[:3, :3].T, P[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            out.append(np.where(np.abs(d) > 1e-12, (np.sign(d) * BOX - o) / d, np.inf).min(-1))
-    return np.stack(out)
 
 
 def gt_depth(T=6, H=10, W=12, seed=0):
@@ -125,7 +97,7 @@ def test_mfc_vanishes_for_exact_depth_and_grows_with_inconsistency():
     H, W = 24, 32
     K = G.default_intrinsics(H, W)
     c2w = camera_path(5, seed=1)
-    depth = render_box(c2w, K, H, W)
+    depth = render_box(c2w, K, H, W)[0]
     res = mfc(depth, c2w, K, max_gap=2)
     assert res["pairs"] == 4 + 3 and res["valid_pixels"] > 0.7 * 7 * H * W
     assert res["mfc"] < 1e-4
@@ -224,14 +196,7 @@ def test_poses_from_depth_on_synthetic_scene_give_small_ate():
     rng = np.random.default_rng(0)
     uv = np.stack([rng.uniform(2, W - 3, 500), rng.uniform(2, H - 3, 500)], -1)
     _, Xw, _ = scene.cast(0, uv)
-    pts, vis = [], []
-    for P in scene.poses:
-        Xc = (Xw - P[:3, 3]) @ P[:3, :3]
-        p = Xc @ scene.intrinsics.T
-        p = p[:, :2] / p[:, 2:]
-        pts.append(p)
-        vis.append((Xc[:, 2] > 0) & (p[:, 0] >= 0) & (p[:, 0] <= W - 1) & (p[:, 1] >= 0) & (p[:, 1] <= H - 1))
-    tracks = Tracks(np.stack(pts, 1).astype(np.float32), np.stack(vis, 1))
+    tracks = tracks_from_world(scene.poses, scene.intrinsics, Xw, H, W)
     est, ok = poses_from_depth(scene.depth, tracks, scene.intrinsics)
     assert ok.all() and est.shape == (8, 4, 4)
     np.testing.assert_allclose(est[0], np.eye(4))
