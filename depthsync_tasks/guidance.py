@@ -116,6 +116,17 @@ def _check_convergent(lr: float, c: float, n: int) -> float:
     return factor
 
 
+def _prepare(x0, target, sigma, lr, max_iters, decay, decay_every) -> tuple[float, int, float, list[float]]:
+    """Checks and constants shared by both scale-guidance paths: ``(c(sigma), n, factor, steps)``."""
+    if x0.shape != target.shape:
+        raise ValueError(f"target must have the shape of x0 {tuple(x0.shape)}, got {tuple(target.shape)}")
+    c = forward_guidance_factor(sigma)
+    n = x0.numel()
+    factor = _check_convergent(lr, c, n)
+    steps = step_sizes(lr, max_iters, decay, decay_every)
+    return c, n, factor, steps
+
+
 def _info(iters, loss0, loss, lr, c, n, factor, total, early_stop) -> dict[str, Any]:
     return {
         "iters": int(iters),
@@ -148,12 +159,7 @@ def scale_guidance_iterative(
     Returns:
         updated ``x0 [T,C,h,w]`` and an info dict (iterations used, initial/final loss, contraction).
     """
-    if x0.shape != target.shape:
-        raise ValueError(f"target must have the shape of x0 {tuple(x0.shape)}, got {tuple(target.shape)}")
-    c = forward_guidance_factor(sigma)
-    n = x0.numel()
-    factor = _check_convergent(lr, c, n)
-    steps = step_sizes(lr, max_iters, decay, decay_every)
+    c, n, factor, steps = _prepare(x0, target, sigma, lr, max_iters, decay, decay_every)
     x = x0.detach().clone()
     target = target.detach()
     iters = 0
@@ -190,12 +196,7 @@ def scale_guidance_closed_form(
     ``L_k = L_0 * P_k^2`` with ``P_k = prod_{j<k} (1 - 2 s_j c / n)``; the loop stops at the first
     ``k`` with ``L_k < early_stop`` or at ``max_iters``; ``x0 <- target + P_K * (x0 - target)``.
     """
-    if x0.shape != target.shape:
-        raise ValueError(f"target must have the shape of x0 {tuple(x0.shape)}, got {tuple(target.shape)}")
-    c = forward_guidance_factor(sigma)
-    n = x0.numel()
-    factor = _check_convergent(lr, c, n)
-    steps = step_sizes(lr, max_iters, decay, decay_every)
+    c, n, factor, steps = _prepare(x0, target, sigma, lr, max_iters, decay, decay_every)
     residual = (x0.detach() - target.detach()).to(torch.float64)
     loss0 = torch.mean(residual**2).item()
     total = 1.0

@@ -160,27 +160,27 @@ def align_disparity_global(
     return depth, params
 
 
-def abs_rel(pred_depth: Any, gt_depth: Any, mask: Any = None) -> float:
-    """Mean absolute relative error ``mean(|pred - gt| / gt)`` over valid pixels (gt > 0, finite)."""
+def _pixelwise_inputs(pred_depth: Any, gt_depth: Any, mask: Any, fn: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(pred, gt, valid)`` of a per-pixel depth metric ``fn``; raises where no pixel is valid."""
     p = _np(pred_depth, "pred_depth")
     g = _np(gt_depth, "gt_depth")
     if p.shape != g.shape:
         raise ValueError(f"pred_depth {p.shape} and gt_depth {g.shape} must have the same shape")
     valid = _valid_mask(g, p, mask, None)
     if not valid.any():
-        raise ValueError("abs_rel: no valid ground-truth pixels (gt > 0 and finite)")
+        raise ValueError(f"{fn}: no valid ground-truth pixels (gt > 0 and finite)")
+    return p, g, valid
+
+
+def abs_rel(pred_depth: Any, gt_depth: Any, mask: Any = None) -> float:
+    """Mean absolute relative error ``mean(|pred - gt| / gt)`` over valid pixels (gt > 0, finite)."""
+    p, g, valid = _pixelwise_inputs(pred_depth, gt_depth, mask, "abs_rel")
     return float(np.mean(np.abs(p[valid] - g[valid]) / g[valid]))
 
 
 def delta1(pred_depth: Any, gt_depth: Any, mask: Any = None, threshold: float = 1.25) -> float:
     """Fraction of valid pixels with ``max(pred / gt, gt / pred) < threshold`` (1.25)."""
-    p = _np(pred_depth, "pred_depth")
-    g = _np(gt_depth, "gt_depth")
-    if p.shape != g.shape:
-        raise ValueError(f"pred_depth {p.shape} and gt_depth {g.shape} must have the same shape")
-    valid = _valid_mask(g, p, mask, None)
-    if not valid.any():
-        raise ValueError("delta1: no valid ground-truth pixels (gt > 0 and finite)")
+    p, g, valid = _pixelwise_inputs(pred_depth, gt_depth, mask, "delta1")
     pv, gv = p[valid], g[valid]
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.maximum(pv / gv, gv / np.where(pv > 0, pv, np.nan))

@@ -208,6 +208,12 @@ class _Prim:
     centre: np.ndarray
     yaw: float = 0.0
 
+    def set_path(self, centres, yaws) -> None:
+        """Make the object move: its centre [T,3] and yaw [T] at every frame."""
+        self.moving = True
+        self.centres = np.asarray(centres, np.float64)
+        self.yaws = np.asarray(yaws, np.float64)
+
     def motion_at(self, frame: int):
         """(centre (3,), yaw) of the object at ``frame``."""
         if self.moving:
@@ -237,9 +243,7 @@ class _Box(_Prim):
         self.yaw = float(yaw)
         self.materials = [material]
         if centres is not None:
-            self.moving = True
-            self.centres = np.asarray(centres, np.float64)
-            self.yaws = np.asarray(yaws, np.float64)
+            self.set_path(centres, yaws)
         # boxes turned by a multiple of 90 degrees are intersected as axis-aligned boxes
         q = self.yaw / (np.pi / 2)
         self.axis_aligned = not self.moving and abs(q - round(q)) < 1e-9
@@ -306,9 +310,7 @@ class _Sphere(_Prim):
         self.radius = float(radius)
         self.materials = [material]
         if centres is not None:
-            self.moving = True
-            self.centres = np.asarray(centres, np.float64)
-            self.yaws = np.zeros(len(self.centres))
+            self.set_path(centres, np.zeros(len(centres)))
 
     def intersect(self, o, d, inv, frame):
         c, _ = self.motion_at(frame)

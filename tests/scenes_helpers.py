@@ -69,3 +69,13 @@ def box_tracks(c2w, K, H, W, n=300, seed=1):
     uv = np.stack([rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)], -1)
     Xw = cast(c2w[0], K, uv)[1]
     return tracks_from_world(c2w, K, Xw, H, W)
+
+
+def scene_tracks(scene, n, seed=0):
+    """Tracks of the points seen at n random pixels (2 px off the border) of frame 0 of a
+    ``synthetic.render_scene`` scene."""
+    H, W = scene.depth.shape[1:]
+    rng = np.random.default_rng(seed)
+    uv = np.stack([rng.uniform(2, W - 3, n), rng.uniform(2, H - 3, n)], -1)
+    _, Xw, _ = scene.cast(0, uv)
+    return tracks_from_world(scene.poses, scene.intrinsics, Xw, H, W)

@@ -6,7 +6,7 @@ import torch
 from depthsync_tasks import geometry as G
 from depthsync_tasks.protocols import Tracks
 
-from scenes_helpers import box_tracks, camera_path, render_box, tracks_from_world
+from scenes_helpers import box_tracks, camera_path, render_box, scene_tracks
 
 torch.set_num_threads(1)
 
@@ -224,11 +224,7 @@ def test_relative_poses_pnp_checks_inputs():
 def test_relative_poses_pnp_on_synthetic_scene():
     synthetic = pytest.importorskip("depthsync_tasks.synthetic")
     scene = synthetic.render_scene(3, num_frames=4, height=48, width=64)
-    Hs, Ws = scene.depth.shape[1:]
-    rng = np.random.default_rng(0)
-    uv = np.stack([rng.uniform(2, Ws - 3, 400), rng.uniform(2, Hs - 3, 400)], -1)
-    _, Xw, _ = scene.cast(0, uv)
-    tracks = tracks_from_world(scene.poses, scene.intrinsics, Xw, Hs, Ws)
+    tracks = scene_tracks(scene, 400)
     rel, ok = G.relative_poses_pnp(scene.depth, tracks, scene.intrinsics, 2.0, 200, 12)
     assert ok.all()
     true = G.relative_poses_from_c2w(scene.poses)

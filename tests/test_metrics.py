@@ -18,7 +18,7 @@ from depthsync_tasks.metrics import (
     rpe,
 )
 
-from scenes_helpers import _rot, camera_path, render_box, tracks_from_world
+from scenes_helpers import _rot, camera_path, render_box, scene_tracks
 
 torch.set_num_threads(1)
 
@@ -192,11 +192,7 @@ def test_pose_metrics_degenerate_inputs_raise():
 def test_poses_from_depth_on_synthetic_scene_give_small_ate():
     synthetic = pytest.importorskip("depthsync_tasks.synthetic")
     scene = synthetic.render_scene(1, num_frames=8, height=48, width=64)
-    H, W = scene.depth.shape[1:]
-    rng = np.random.default_rng(0)
-    uv = np.stack([rng.uniform(2, W - 3, 500), rng.uniform(2, H - 3, 500)], -1)
-    _, Xw, _ = scene.cast(0, uv)
-    tracks = tracks_from_world(scene.poses, scene.intrinsics, Xw, H, W)
+    tracks = scene_tracks(scene, 500)
     est, ok = poses_from_depth(scene.depth, tracks, scene.intrinsics)
     assert ok.all() and est.shape == (8, 4, 4)
     np.testing.assert_allclose(est[0], np.eye(4))
