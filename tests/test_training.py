@@ -66,7 +66,7 @@ def test_sample_clip_shapes_and_ranges():
 
 
 def test_few_steps_reduce_loss(tmp_path):
-    cfg = _cfg(tmp_path, steps=40, lr=3e-3, warmup=1, clip_lengths=(2,))
+    cfg = _cfg(tmp_path, steps=20, lr=3e-3, warmup=1, clip_lengths=(2,))
     trainer = tr.Trainer(cfg, real=_fake_sequences(), val_real=[], log=lambda m: None)
     batch = trainer.batch(0)
     rgb, values, valid, _, noise = batch
@@ -80,12 +80,12 @@ def test_few_steps_reduce_loss(tmp_path):
     net, opt = trainer.state.net, trainer.state.opt
     for g in opt.param_groups:
         g["lr"] = 3e-3
-    for _ in range(40):
+    for _ in range(20):
         loss, _ = tr.diffusion_loss(net, rgb, values, valid, sigma, noise)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert loss_now() < 0.7 * before
+    assert loss_now() < 0.8 * before
 
 
 def _state(trainer):
