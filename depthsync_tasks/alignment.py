@@ -12,6 +12,8 @@ import torch
 
 __all__ = [
     "lstsq_scale_shift",
+    "symmetric_scale_shift",
+    "fit_scale_shift",
     "lstsq_scale",
     "umeyama",
     "depth_from_disparity",
@@ -79,6 +81,51 @@ def lstsq_scale_shift(pred: Any, target: Any, mask: Any = None) -> tuple[Any, An
     if isinstance(p, torch.Tensor):
         return s, b
     return float(s), float(b)
+
+
+def symmetric_scale_shift(pred: Any, target: Any, mask: Any = None) -> tuple[Any, Any]:
+    """Scale and shift of the reduced-major-axis (geometric mean) regression of ``target`` on
+    ``pred``: ``s = sign(cov) * std(target) / std(pred)``, ``b = mean(target) - s * mean(pred)``.
+
+    Unlike :func:`lstsq_scale_shift`, which minimises the error in ``target`` only and so shrinks
+    ``s`` toward 0 when ``pred`` is noisy too (regression dilution, ``s = cov / var(pred)``), this
+    fit treats both sides alike: fitting ``pred`` to ``target`` gives the inverse of fitting
+    ``target`` to ``pred``. Chained window to window, least squares compounds the shrinkage; this
+    does not. Same arguments, returns and errors as :func:`lstsq_scale_shift`.
+    """
+    p, t = _valid("symmetric_scale_shift", pred, target, mask)
+    n = int(p.shape[0])
+    if n < 2:
+        raise ValueError(f"symmetric_scale_shift: needs at least 2 valid pixels, got {n}")
+    pm, tm = p.mean(), t.mean()
+    pc, tc = p - pm, t - tm
+    vp, vt, cov = (pc * pc).mean(), (tc * tc).mean(), (pc * tc).mean()
+    vp_f = float(vp.detach()) if isinstance(vp, torch.Tensor) else float(vp)
+    ref = (p * p).mean()
+    ref_f = float(ref.detach()) if isinstance(ref, torch.Tensor) else float(ref)
+    if vp_f <= 1e-12 * max(ref_f, 1e-300):
+        raise ValueError(
+            f"symmetric_scale_shift: pred is constant over the {n} valid pixels (variance {vp_f:.3g}); "
+            "a scale and shift cannot be fitted"
+        )
+    cov_f = float(cov.detach()) if isinstance(cov, torch.Tensor) else float(cov)
+    sign = 1.0 if cov_f >= 0 else -1.0
+    s = sign * (vt / vp) ** 0.5
+    b = tm - s * pm
+    if isinstance(p, torch.Tensor):
+        return s, b
+    return float(s), float(b)
+
+
+#: the scale-and-shift fits by name (``ScaleGuidanceConfig.fit``)
+FITS = {"lstsq": lstsq_scale_shift, "symmetric": symmetric_scale_shift}
+
+
+def fit_scale_shift(pred: Any, target: Any, mask: Any = None, method: str = "lstsq") -> tuple[Any, Any]:
+    """``FITS[method](pred, target, mask)``; ``ValueError`` naming ``method`` when unknown."""
+    if method not in FITS:
+        raise ValueError(f"scale fit {method!r} is unknown; expected one of {', '.join(FITS)}")
+    return FITS[method](pred, target, mask)
 
 
 def lstsq_scale(pred: Any, target: Any, mask: Any = None) -> Any:

@@ -56,6 +56,10 @@ class ScaleGuidanceConfig:
     lr_mode: str = "paper"
     #: use the exact closed form of the iterations (see guidance.scale_guidance_closed_form).
     closed_form: bool = True
+    #: how the scale and shift of a window's overlap to the previous window are fitted (also by
+    #: the post-scale presets): "lstsq" (the paper's least squares) or "symmetric" (reduced major
+    #: axis: no shrinkage when both windows are noisy, so no compounding over many windows).
+    fit: str = "lstsq"
 
 
 @dataclass

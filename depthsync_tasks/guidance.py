@@ -223,11 +223,15 @@ class ScaleTarget:
     shift: float
 
 
-def scale_target(model: Any, x0_hat: torch.Tensor, prev_values: torch.Tensor, overlap: int) -> ScaleTarget:
+def scale_target(
+    model: Any, x0_hat: torch.Tensor, prev_values: torch.Tensor, overlap: int, fit: str = "lstsq"
+) -> ScaleTarget:
     """Decode ``x0_hat``, fit scale+shift of its first ``overlap`` frames to ``prev_values`` (the
     previous window's final decoded values of those frames, ``[overlap,H,W]``), apply it to the
-    whole window and encode: the target latent ``[T,C,h,w]`` (computed once per guided step)."""
-    from depthsync_tasks.alignment import lstsq_scale_shift
+    whole window and encode: the target latent ``[T,C,h,w]`` (computed once per guided step).
+    ``fit``: ``"lstsq"`` (the paper's least squares) or ``"symmetric"`` (see
+    ``alignment.symmetric_scale_shift``)."""
+    from depthsync_tasks.alignment import fit_scale_shift
 
     values = model.decode(x0_hat)  # [T,H,W]
     if overlap < 1 or overlap > values.shape[0]:
@@ -236,7 +240,7 @@ def scale_target(model: Any, x0_hat: torch.Tensor, prev_values: torch.Tensor, ov
         raise ValueError(
             f"prev_values must be [overlap,H,W] = {(overlap, *values.shape[1:])}, got {tuple(prev_values.shape)}"
         )
-    scale, shift = lstsq_scale_shift(values[:overlap], prev_values.to(values))
+    scale, shift = fit_scale_shift(values[:overlap], prev_values.to(values), method=fit)
     scale, shift = float(scale), float(shift)
     aligned = scale * values + shift  # [T,H,W] the whole window
     return ScaleTarget(latents=model.encode(aligned), values=values, scale=scale, shift=shift)
@@ -254,7 +258,7 @@ def scale_guidance(
     """One guided step of forward scale guidance: target once, then the latent-space iterations
     (closed form when ``cfg.closed_form``). Returns the new ``x0_hat [T,C,h,w]`` and info with the
     fitted ``scale``/``shift``, iterations, losses and the contraction factor."""
-    target = scale_target(model, x0_hat, prev_values, overlap)
+    target = scale_target(model, x0_hat, prev_values, overlap, cfg.fit)
     lr = effective_lr(cfg, base_lr, x0_hat.numel())
     run = scale_guidance_closed_form if cfg.closed_form else scale_guidance_iterative
     x0_new, info = run(

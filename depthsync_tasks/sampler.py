@@ -243,11 +243,11 @@ def denoise_window(
     post_info: dict[str, Any] = {}
     if config.post.scale or config.post.geometry:
         t0, vae0 = time.perf_counter(), timing["vae"]
-        from depthsync_tasks.alignment import lstsq_scale_shift
+        from depthsync_tasks.alignment import fit_scale_shift
 
         values = vae.decode(latents)  # [T,H,W]
         if config.post.scale and o > 0:
-            s, t = lstsq_scale_shift(values[:o], prev_values)
+            s, t = fit_scale_shift(values[:o], prev_values, method=config.scale.fit)
             values = float(s) * values + float(t)  # [T,H,W] applied to the whole window
             post_info["scale"] = {"scale": float(s), "shift": float(t)}
         if config.post.geometry:

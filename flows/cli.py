@@ -209,6 +209,12 @@ def build_config(args: argparse.Namespace, extra: dict[str, Any] | None = None):
         raise UsageError(
             f"--overlap {cfg.window.overlap}: expected fewer frames than the window size {cfg.window.size}"
         )
+    from depthsync_tasks.alignment import FITS
+
+    if cfg.scale.fit not in FITS:
+        raise UsageError(f"scale.fit {cfg.scale.fit!r}: expected one of {', '.join(FITS)}")
+    if cfg.scale.lr_mode not in ("paper", "contraction"):
+        raise UsageError(f"scale.lr_mode {cfg.scale.lr_mode!r}: expected paper or contraction")
     if cfg.sampler.num_steps < 1:
         raise UsageError(f"sampler.num_steps {cfg.sampler.num_steps}: expected >= 1")
     return cfg

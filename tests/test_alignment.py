@@ -142,3 +142,38 @@ def test_conversion_errors():
         depth_from_disparity(np.ones((1, 2, 2)), min_disparity=0.0)
     with pytest.raises(ValueError, match="depth must be positive everywhere"):
         disparity_from_depth(torch.tensor([1.0, 0.0]))
+
+
+# ---------------------------------------------------------------------- symmetric fit
+def test_symmetric_fit_recovers_known_scale_and_shift():
+    from depthsync_tasks.alignment import fit_scale_shift, symmetric_scale_shift
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.2, 1.0, 5000)
+    s, b = symmetric_scale_shift(x, 1.7 * x - 0.3)
+    assert s == pytest.approx(1.7, rel=1e-9) and b == pytest.approx(-0.3, abs=1e-9)
+    st, bt = symmetric_scale_shift(torch.from_numpy(x), torch.from_numpy(-2.0 * x + 1.0))
+    assert float(st) == pytest.approx(-2.0, rel=1e-9) and float(bt) == pytest.approx(1.0, rel=1e-9)
+    assert fit_scale_shift(x, 2 * x, method="symmetric")[0] == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="scale fit 'median' is unknown"):
+        fit_scale_shift(x, x, method="median")
+    with pytest.raises(ValueError, match="symmetric_scale_shift: pred is constant"):
+        symmetric_scale_shift(np.ones(10), x[:10])
+
+
+def test_symmetric_fit_has_no_regression_dilution():
+    """Two noisy views of one signal: least squares shrinks the scale (cov / var(pred) < 1) and is
+    not inverse-consistent; the symmetric fit is, so chaining it over windows does not drift."""
+    from depthsync_tasks.alignment import lstsq_scale_shift, symmetric_scale_shift
+
+    rng = np.random.default_rng(1)
+    signal = rng.uniform(0, 1, 20000)
+    a = signal + rng.normal(0, 0.1, signal.size)
+    b = signal + rng.normal(0, 0.1, signal.size)
+    s_ls, _ = lstsq_scale_shift(a, b)
+    s_sym, _ = symmetric_scale_shift(a, b)
+    assert s_ls < 0.92  # var(signal) / (var(signal) + 0.01) = 0.89
+    assert s_sym == pytest.approx(1.0, abs=0.02)
+    s_back, _ = symmetric_scale_shift(b, a)
+    assert s_sym * s_back == pytest.approx(1.0, rel=1e-9)
+    assert s_ls * lstsq_scale_shift(b, a)[0] < 0.85
