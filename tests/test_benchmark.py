@@ -100,3 +100,19 @@ def test_report(bench, tmp_path):
     assert any("`paper` AbsRel" in f for f in res["findings"])
     assert length_table(res, "room").count("\n") == 1 + 2 * len(presets())
     assert ablation_table(res, "room", 24).count("\n") == 1 + len(presets())
+
+
+def test_eval_json_gives_the_reports_figures(bench, capsys):
+    """`depthsync eval STORE --json` on the benchmark's store shows the numbers of the report."""
+    from depthsync_flows import cli
+
+    assert cli.main(["eval", bench["store"], "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    d = bench["results"]["datasets"]["room"]["presets"]
+    for name, entry in d.items():
+        for L, cell in entry["lengths"].items():
+            match = [r for r in rows if r["preset"] == name and r["frames"] == int(L)]
+            assert match, (name, L)
+            assert match[0]["metrics"]["depth.abs_rel"] == cell["abs_rel"]
+            assert match[0]["metrics"]["depth.delta1"] == cell["delta1"]
+            assert match[0]["metrics"].get("video.mfc.mfc") == cell["mfc"]
