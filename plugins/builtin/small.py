@@ -5,7 +5,14 @@ affine-invariant disparity, EDM-preconditioned denoiser conditioned on RGB, 5 Eu
 Weights ship in the package (``depthsync_plugins/weights/depthsync-small.safetensors`` with its
 ``depthsync-small.json``: model configuration, training configuration and validation figures);
 they were trained with ``depthsync train`` on this project's synthetic scenes and the real
-training sequences, and are loaded with no network access.
+training sequences, and are loaded with no network access. Their lineage (runs, commands, steps)
+is in the ``.json``.
+
+Measured (``python benchmarks/small_model_eval.py --frames 300``, baseline windows 90/25, one
+scale+shift per video in disparity): 7-Scenes RedKitchen AbsRel 0.263, delta1 0.390 (the
+"disparity grows toward the bottom" prior: 0.213 / 0.580); TUM fr1_rpy (a training sequence)
+0.320 / 0.476. This model makes the pipeline run and be measured on a CPU; it is not an accurate
+depth estimator.
 """
 from __future__ import annotations
 
