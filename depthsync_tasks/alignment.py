@@ -61,26 +61,9 @@ def lstsq_scale_shift(pred: Any, target: Any, mask: Any = None) -> tuple[Any, An
     Raises:
         ValueError: fewer than 2 valid pixels, or ``pred`` constant over them.
     """
-    p, t = _valid("lstsq_scale_shift", pred, target, mask)
-    n = int(p.shape[0])
-    if n < 2:
-        raise ValueError(f"lstsq_scale_shift: needs at least 2 valid pixels, got {n}")
-    pm, tm = p.mean(), t.mean()
-    pc, tc = p - pm, t - tm
-    var = (pc * pc).mean()
-    var_f = float(var.detach()) if isinstance(var, torch.Tensor) else float(var)
-    ref = (p * p).mean()
-    ref_f = float(ref.detach()) if isinstance(ref, torch.Tensor) else float(ref)
-    if var_f <= 1e-12 * max(ref_f, 1e-300):
-        raise ValueError(
-            f"lstsq_scale_shift: pred is constant over the {n} valid pixels (variance {var_f:.3g}); "
-            "a scale and shift cannot be fitted"
-        )
+    pm, tm, pc, tc, var = _centred("lstsq_scale_shift", pred, target, mask)
     s = (pc * tc).mean() / var
-    b = tm - s * pm
-    if isinstance(p, torch.Tensor):
-        return s, b
-    return float(s), float(b)
+    return _out(pc, s, tm - s * pm)
 
 
 def symmetric_scale_shift(pred: Any, target: Any, mask: Any = None) -> tuple[Any, Any]:
@@ -93,26 +76,37 @@ def symmetric_scale_shift(pred: Any, target: Any, mask: Any = None) -> tuple[Any
     ``target`` to ``pred``. Chained window to window, least squares compounds the shrinkage; this
     does not. Same arguments, returns and errors as :func:`lstsq_scale_shift`.
     """
-    p, t = _valid("symmetric_scale_shift", pred, target, mask)
+    pm, tm, pc, tc, vp = _centred("symmetric_scale_shift", pred, target, mask)
+    cov = (pc * tc).mean()
+    sign = 1.0 if float(cov.detach() if isinstance(cov, torch.Tensor) else cov) >= 0 else -1.0
+    s = sign * ((tc * tc).mean() / vp) ** 0.5
+    return _out(pc, s, tm - s * pm)
+
+
+def _centred(name: str, pred: Any, target: Any, mask: Any):
+    """Valid values centred: ``(mean pred, mean target, pred - mean, target - mean, var pred)``;
+    ``ValueError`` naming ``name`` on fewer than 2 valid pixels or a constant ``pred``."""
+    p, t = _valid(name, pred, target, mask)
     n = int(p.shape[0])
     if n < 2:
-        raise ValueError(f"symmetric_scale_shift: needs at least 2 valid pixels, got {n}")
+        raise ValueError(f"{name}: needs at least 2 valid pixels, got {n}")
     pm, tm = p.mean(), t.mean()
     pc, tc = p - pm, t - tm
-    vp, vt, cov = (pc * pc).mean(), (tc * tc).mean(), (pc * tc).mean()
-    vp_f = float(vp.detach()) if isinstance(vp, torch.Tensor) else float(vp)
+    var = (pc * pc).mean()
+    var_f = float(var.detach()) if isinstance(var, torch.Tensor) else float(var)
     ref = (p * p).mean()
     ref_f = float(ref.detach()) if isinstance(ref, torch.Tensor) else float(ref)
-    if vp_f <= 1e-12 * max(ref_f, 1e-300):
+    if var_f <= 1e-12 * max(ref_f, 1e-300):
         raise ValueError(
-            f"symmetric_scale_shift: pred is constant over the {n} valid pixels (variance {vp_f:.3g}); "
+            f"{name}: pred is constant over the {n} valid pixels (variance {var_f:.3g}); "
             "a scale and shift cannot be fitted"
         )
-    cov_f = float(cov.detach()) if isinstance(cov, torch.Tensor) else float(cov)
-    sign = 1.0 if cov_f >= 0 else -1.0
-    s = sign * (vt / vp) ** 0.5
-    b = tm - s * pm
-    if isinstance(p, torch.Tensor):
+    return pm, tm, pc, tc, var
+
+
+def _out(like: Any, s: Any, b: Any) -> tuple[Any, Any]:
+    """0-dim tensors for torch input, floats for numpy input."""
+    if isinstance(like, torch.Tensor):
         return s, b
     return float(s), float(b)
 
