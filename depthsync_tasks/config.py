@@ -111,7 +111,7 @@ class Config:
 
     # ------------------------------------------------------------------ conversion
     def to_dict(self) -> dict[str, Any]:
-        return _jsonable(dataclasses.asdict(self))
+        return jsonable(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "Config":
@@ -173,20 +173,24 @@ class Config:
 
 def stable_hash(obj: Any, n: int = 16) -> str:
     """sha256 of a canonical JSON encoding, truncated to ``n`` hex characters."""
-    text = json.dumps(_jsonable(obj), sort_keys=True, separators=(",", ":"))
+    text = json.dumps(jsonable(obj), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:n]
 
 
-def _jsonable(obj: Any) -> Any:
+def jsonable(obj: Any) -> Any:
+    """Plain Python for JSON: dataclasses, tuples, tensors, arrays and numpy scalars become dicts,
+    lists and numbers (used for configurations, cache keys and ``WindowResult.info``)."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return _jsonable(dataclasses.asdict(obj))
-    if hasattr(obj, "item") and callable(obj.item):  # numpy / torch scalars
-        return obj.item()
+        return jsonable(dataclasses.asdict(obj))
+    if hasattr(obj, "tolist") and callable(obj.tolist):  # tensors, numpy arrays and scalars
+        return obj.tolist()
     return obj
+
+
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

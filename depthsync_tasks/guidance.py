@@ -336,14 +336,4 @@ def optimize_values(
     return out, jsonable(info)
 
 
-def jsonable(obj: Any) -> Any:
-    """Tensors, arrays and numpy scalars -> plain Python (lists, floats) for ``WindowResult.info``."""
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, torch.Tensor):
-        return obj.item() if obj.numel() == 1 else obj.detach().cpu().tolist()
-    if hasattr(obj, "tolist") and callable(obj.tolist):  # numpy arrays and scalars
-        return obj.tolist()
-    return obj
+from depthsync_tasks.config import jsonable  # noqa: E402  (re-exported: sampler uses guidance.jsonable)
