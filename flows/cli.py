@@ -8,6 +8,7 @@
     depthsync plugins [--json]                 registered models, trackers, normal estimators
     depthsync presets [--json]                 the named method presets
     depthsync train ...                        training (``depthsync_flows.train``)
+    depthsync train-normals ...                normal estimator training (``depthsync_flows.train_normals``)
 
 Bad input (a missing or unreadable input, an unknown plugin or preset, a bad option value) is
 checked before any flow starts and ends in one line ``depthsync: error: ...`` and exit status 2;
@@ -108,6 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--debug", action="store_true")
     p = sub.add_parser("train", help="train a base model (depthsync_flows.train)", add_help=False)
+    p.add_argument("args", nargs=argparse.REMAINDER)
+    p = sub.add_parser("train-normals", help="train the small normal estimator (depthsync_flows.train_normals)", add_help=False)
     p.add_argument("args", nargs=argparse.REMAINDER)
     return parser
 
@@ -606,8 +609,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     return int(rc or 0)
 
 
+def cmd_train_normals(args: argparse.Namespace) -> int:
+    from depthsync_flows import train_normals
+
+    return int(train_normals.main(list(args.args)) or 0)
+
+
 COMMANDS = {"run": cmd_run, "collection": cmd_collection, "demo": cmd_demo, "eval": cmd_eval, "benchmark": cmd_benchmark,
-            "plugins": cmd_plugins, "presets": cmd_presets, "train": cmd_train}
+            "plugins": cmd_plugins, "presets": cmd_presets, "train": cmd_train,
+            "train-normals": cmd_train_normals}
 
 
 def _setup_threads() -> None:
@@ -639,8 +649,9 @@ def main(argv: list[str] | None = None) -> int:
     _setup_environment()
     try:
         rest = [a for a in argv if a != "--debug"]
-        if rest and rest[0] == "train":  # everything after `train` belongs to the trainer
-            return cmd_train(argparse.Namespace(args=argv[argv.index("train") + 1:]))
+        if rest and rest[0] in ("train", "train-normals"):  # everything after it belongs to the trainer
+            cmd = COMMANDS[rest[0]]
+            return cmd(argparse.Namespace(args=argv[argv.index(rest[0]) + 1:]))
         parser = build_parser()
         args = parser.parse_args(argv)
         args.argv = argv

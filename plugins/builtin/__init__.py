@@ -49,6 +49,12 @@ def _no_normals(**options: Any):
     return NoNormals(**options)
 
 
+def _small_normals(**options: Any):
+    from depthsync_plugins.builtin.normals import SmallNormals
+
+    return SmallNormals(**options)
+
+
 @hookimpl
 def depthsync_register_models() -> list[Registration]:
     from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION, TOY_SVD_VERSION
@@ -89,6 +95,15 @@ def depthsync_register_trackers() -> list[Registration]:
 
 @hookimpl
 def depthsync_register_normal_estimators() -> list[Registration]:
-    from depthsync_plugins.builtin.normals import NO_NORMALS_VERSION
+    from depthsync_plugins.builtin.normals import NO_NORMALS_VERSION, small_normals_version
 
-    return [Registration("none", NO_NORMALS_VERSION, _no_normals, "no normal estimator: disables the normal loss")]
+    return [
+        Registration("none", NO_NORMALS_VERSION, _no_normals, "no normal estimator: disables the normal loss"),
+        Registration(
+            "depthsync-small-normals",
+            small_normals_version(),
+            _small_normals,
+            "the project's own small per-frame normal estimator (U-Net on RGB + pixel coordinates), trained with "
+            "`depthsync train-normals` on synthetic scenes and real training depth, weights shipped in the package",
+        ),
+    ]

@@ -1,0 +1,128 @@
+"""``depthsync train-normals``: train the small normal estimator (``depthsync-small-normals``).
+
+Example (background, resumable)::
+
+    nohup depthsync train-normals --out train_runs/normals --steps 1500 > train_runs/normals.log 2>&1 &
+    nohup depthsync train-normals --out train_runs/normals --resume >> train_runs/normals.log 2>&1 &
+    depthsync train-normals --out train_runs/normals --export
+
+The run directory holds ``last.pt`` (full state, every ``--ckpt-minutes`` and at the end),
+``best.safetensors`` + ``best.json`` (EMA weights best on validation, with the model config, the
+validation figures and the training configuration), ``train_config.json``, ``history.json`` and
+``log.txt``. ``--export`` copies ``best`` into the package as the built-in estimator's weights.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from depthsync_flows.train import _default_data_root
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="depthsync train-normals", description="train the small normal estimator (depthsync-small-normals)")
+    p.add_argument("--out", default="train_runs/normals", help="run directory (checkpoints, best weights, log)")
+    p.add_argument("--data-root", default=None, help="the shared data folder (default: ../shared/data next to the checkout)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt with the configuration stored there")
+    p.add_argument("--steps", type=int, default=None, help="total optimiser steps (default 2000)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--batch", type=int, default=None, help="frames per batch (default 16)")
+    p.add_argument("--real-fraction", type=float, default=None, help="fraction of frames from real sequences")
+    p.add_argument("--no-real", action="store_true", help="train on synthetic scenes only")
+    p.add_argument("--val-every", type=int, default=None)
+    p.add_argument("--ckpt-minutes", type=float, default=None)
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="any NormalTrainConfig field")
+    p.add_argument("--stop-after", type=int, default=None, help="stop after this many steps in this invocation")
+    p.add_argument("--export", action="store_true", help="copy OUT/best.* to the package weights and exit")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(list(argv) if argv is not None else None)
+    out = Path(args.out)
+    if args.export:
+        from depthsync_plugins.builtin.normals import NORMALS_WEIGHTS_STEM, WEIGHTS_DIR
+
+        src = out / "best"
+        if not src.with_suffix(".safetensors").exists():
+            print(f"depthsync train-normals: no {src}.safetensors to export", file=sys.stderr)
+            return 2
+        dst = Path(WEIGHTS_DIR) / NORMALS_WEIGHTS_STEM
+        shutil.copyfile(src.with_suffix(".safetensors"), dst.with_suffix(".safetensors"))
+        shutil.copyfile(src.with_suffix(".json"), dst.with_suffix(".json"))
+        print(f"exported {src}.* -> {dst}.*")
+        return 0
+
+    import torch
+
+    from depthsync_tasks.normal_training import NormalTrainConfig, NormalTrainer
+
+    threads = args.threads or 1
+    torch.set_num_threads(threads)
+    if args.resume and (out / "last.pt").exists():
+        cfg = NormalTrainConfig.from_dict(torch.load(out / "last.pt", map_location="cpu", weights_only=False)["config"])
+        if args.steps is not None:
+            cfg.steps = args.steps
+    else:
+        if args.resume:
+            print(f"depthsync train-normals: --resume given but {out / 'last.pt'} does not exist: starting a new run")
+        cfg = NormalTrainConfig(out_dir=str(out), data_root=args.data_root or _default_data_root())
+        for name in ("steps", "seed", "lr", "batch", "real_fraction", "val_every", "ckpt_minutes"):
+            v = getattr(args, name)
+            if v is not None:
+                setattr(cfg, name, v)
+        if args.no_real:
+            cfg.use_real = False
+        for item in args.set:
+            if "=" not in item:
+                print(f"depthsync train-normals: --set expects KEY=JSON, got {item!r}", file=sys.stderr)
+                return 2
+            k, v = item.split("=", 1)
+            if k not in NormalTrainConfig.__dataclass_fields__:
+                print(f"depthsync train-normals: unknown training setting {k!r}", file=sys.stderr)
+                return 2
+            try:
+                val = json.loads(v)
+            except json.JSONDecodeError:
+                print(f"depthsync train-normals: --set {k}: {v!r} is not JSON", file=sys.stderr)
+                return 2
+            cur = getattr(cfg, k)
+            if isinstance(cur, dict) and isinstance(val, dict):
+                val = {**cur, **val}
+            elif isinstance(cur, tuple) and isinstance(val, list):
+                val = tuple(val)
+            setattr(cfg, k, val)
+    cfg.out_dir = str(out)
+    cfg.threads = threads
+    out.mkdir(parents=True, exist_ok=True)
+    log_file = open(out / "log.txt", "a", buffering=1)
+
+    def log(msg: str) -> None:
+        line = f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {msg}"
+        print(line, flush=True)
+        log_file.write(line + "\n")
+
+    try:
+        tr = NormalTrainer(cfg, log=log)
+        tr.run(resume=args.resume, stop_after=args.stop_after)
+        log(f"stopped at step {tr.step}; best validation score {tr.best:.3f} deg at step {tr.best_step}")
+    except (ValueError, FileNotFoundError) as exc:
+        log(f"error: {exc}")
+        return 2
+    except KeyboardInterrupt:
+        log("interrupted: resume with --resume (the last checkpoint is OUT/last.pt)")
+        return 130
+    finally:
+        log_file.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
