@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,6 +37,9 @@ from depthsync_tasks.training import (
     _colour_jitter,
     _lr_at,
     _step_generators,
+    atomic_torch_save,
+    config_from_dict,
+    ema_update_,
     export_weights,
     read_training_sets,
     synthetic_scene_options,
@@ -173,12 +175,7 @@ class NormalTrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "NormalTrainConfig":
-        kw = {}
-        for f in cls.__dataclass_fields__.values():
-            if f.name in d:
-                v = d[f.name]
-                kw[f.name] = tuple(v) if isinstance(v, list) else v
-        return cls(**kw)
+        return config_from_dict(cls, d)
 
 
 def normal_loss_train(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -283,16 +280,12 @@ class NormalTrainer:
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: str | Path) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        torch.save(
+        atomic_torch_save(
             {"net": self.net.state_dict(), "ema": self.ema.state_dict(), "opt": self.opt.state_dict(), "step": self.step,
              "best": self.best, "best_step": self.best_step, "history": self.history, "elapsed": self.elapsed,
              "config": self.cfg.to_dict()},
-            tmp,
+            path,
         )
-        os.replace(tmp, path)
 
     def load(self, path: str | Path) -> None:
         ck = torch.load(path, map_location="cpu", weights_only=False)
@@ -333,10 +326,7 @@ class NormalTrainer:
             gn = torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
             if torch.isfinite(gn):
                 self.opt.step()
-            decay = min(cfg.ema, (1 + step) / (10 + step))
-            with torch.no_grad():
-                for pe, pn in zip(self.ema.parameters(), self.net.parameters()):
-                    pe.lerp_(pn, 1 - decay)
+            ema_update_(self.ema, self.net, step, cfg.ema)
             self.step += 1
             acc += float(loss.detach())
             nacc += 1

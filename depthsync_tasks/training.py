@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from depthsync_tasks.small_model import SmallModelConfig, SmallVideoDepthNet, count_parameters, euler_sample
 
@@ -532,12 +533,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        kw = {}
-        for f in cls.__dataclass_fields__.values():
-            if f.name in d:
-                v = d[f.name]
-                kw[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
-        return cls(**kw)
+        return config_from_dict(cls, d)
 
 
 # ============================================================================ loss
@@ -688,11 +684,38 @@ def build_state(cfg: TrainConfig) -> TrainState:
     return TrainState(net, ema, opt)
 
 
-def save_checkpoint(state: TrainState, cfg: TrainConfig, path: str | Path) -> None:
+def atomic_torch_save(obj: Any, path: str | Path) -> None:
+    """``torch.save`` to a temporary name, then rename: a killed process never leaves a partial file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    torch.save(
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def ema_update_(ema: nn.Module, net: nn.Module, step: int, max_decay: float) -> None:
+    """In place: ``ema <- decay * ema + (1 - decay) * net`` with the warm-up decay
+    ``min(max_decay, (1 + step) / (10 + step))``; buffers are copied."""
+    decay = min(max_decay, (1 + step) / (10 + step))
+    with torch.no_grad():
+        for pe, pn in zip(ema.parameters(), net.parameters()):
+            pe.lerp_(pn, 1 - decay)
+        for be, bn in zip(ema.buffers(), net.buffers()):
+            be.copy_(bn)
+
+
+def config_from_dict(cls, d: dict[str, Any]):
+    """A config dataclass from its stored JSON form (lists back to tuples; unknown keys ignored)."""
+    kw = {}
+    for f in cls.__dataclass_fields__.values():
+        if f.name in d:
+            v = d[f.name]
+            kw[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+    return cls(**kw)
+
+
+def save_checkpoint(state: TrainState, cfg: TrainConfig, path: str | Path) -> None:
+    atomic_torch_save(
         {
             "net": state.net.state_dict(),
             "ema": state.ema.state_dict(),
@@ -704,9 +727,8 @@ def save_checkpoint(state: TrainState, cfg: TrainConfig, path: str | Path) -> No
             "elapsed": state.elapsed,
             "config": cfg.to_dict(),
         },
-        tmp,
+        path,
     )
-    os.replace(tmp, path)
 
 
 def load_checkpoint(state: TrainState, path: str | Path) -> dict[str, Any]:
@@ -892,12 +914,7 @@ class Trainer:
             gn = torch.nn.utils.clip_grad_norm_(st.net.parameters(), cfg.grad_clip)
             if torch.isfinite(gn):
                 st.opt.step()
-            decay = min(cfg.ema, (1 + step) / (10 + step))
-            with torch.no_grad():
-                for pe, pn in zip(st.ema.parameters(), st.net.parameters()):
-                    pe.lerp_(pn, 1 - decay)
-                for be, bn in zip(st.ema.buffers(), st.net.buffers()):
-                    be.copy_(bn)
+            ema_update_(st.ema, st.net, step, cfg.ema)
             st.step += 1
             for k, v in {"loss": float(loss.detach()), **parts}.items():
                 acc[k] = acc.get(k, 0.0) + v

@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -52,22 +53,77 @@ def _default_data_root() -> str:
     return str(here.parent / "shared" / "data")
 
 
+def export_best(out: Path, stem: str, prog: str) -> int:
+    """Copy ``out/best.{safetensors,json}`` to the package's ``weights/<stem>.*`` (exit status)."""
+    from depthsync_plugins.builtin.weights import WEIGHTS_DIR
+
+    src = out / "best"
+    if not src.with_suffix(".safetensors").exists() or not src.with_suffix(".json").exists():
+        print(f"{prog}: no {src}.safetensors and {src}.json to export", file=sys.stderr)
+        return 2
+    dst = Path(WEIGHTS_DIR) / stem
+    for suffix in (".safetensors", ".json"):  # each copy lands under a temporary name first
+        tmp = dst.with_name(dst.name + ".tmp" + suffix)
+        shutil.copyfile(src.with_suffix(suffix), tmp)
+        os.replace(tmp, dst.with_suffix(suffix))
+    print(f"exported {src}.* -> {dst}.*")
+    return 0
+
+
+def apply_settings(cfg: Any, items: Sequence[str]) -> str | None:
+    """``--set KEY=JSON`` items onto the dataclass ``cfg`` (dicts merge, lists become tuples where the
+    field is a tuple); returns an error message, or None."""
+    for item in items:
+        if "=" not in item:
+            return f"--set expects KEY=JSON, got {item!r}"
+        k, v = item.split("=", 1)
+        if k not in type(cfg).__dataclass_fields__:
+            return f"unknown training setting {k!r}"
+        try:
+            val = json.loads(v)
+        except json.JSONDecodeError:
+            return f"--set {k}: {v!r} is not JSON"
+        cur = getattr(cfg, k)
+        if isinstance(cur, dict) and isinstance(val, dict):
+            val = {**cur, **val}
+        elif isinstance(cur, tuple) and isinstance(val, list):
+            val = tuple(tuple(x) if isinstance(x, list) else x for x in val)
+        setattr(cfg, k, val)
+    return None
+
+
+def run_logged(out: Path, body: Callable[[Callable[[str], None]], str]) -> int:
+    """Run ``body(log)`` with a log that prints and appends to ``out/log.txt``; ``body`` returns the
+    closing line. Bad input ends in exit status 2, Ctrl-C in 130, both logged."""
+    out.mkdir(parents=True, exist_ok=True)
+    log_file = open(out / "log.txt", "a", buffering=1)
+
+    def log(msg: str) -> None:
+        line = f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {msg}"
+        print(line, flush=True)
+        log_file.write(line + "\n")
+
+    try:
+        log(body(log))
+    except (ValueError, FileNotFoundError) as exc:
+        log(f"error: {exc}")
+        return 2
+    except KeyboardInterrupt:
+        log("interrupted: resume with --resume (the last checkpoint is OUT/last.pt)")
+        return 130
+    finally:
+        log_file.close()
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(list(argv) if argv is not None else None)
     out = Path(args.out)
 
     if args.export:
-        from depthsync_plugins.builtin.small import WEIGHTS_DIR, WEIGHTS_STEM
+        from depthsync_plugins.builtin.small import WEIGHTS_STEM
 
-        src = out / "best"
-        if not src.with_suffix(".safetensors").exists():
-            print(f"depthsync train: no {src}.safetensors to export", file=sys.stderr)
-            return 2
-        dst = Path(WEIGHTS_DIR) / WEIGHTS_STEM
-        shutil.copyfile(src.with_suffix(".safetensors"), dst.with_suffix(".safetensors"))
-        shutil.copyfile(src.with_suffix(".json"), dst.with_suffix(".json"))
-        print(f"exported {src}.* -> {dst}.*")
-        return 0
+        return export_best(out, WEIGHTS_STEM, "depthsync train")
 
     import torch
 
@@ -104,47 +160,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg.include_tum_rpy = False
         if args.no_autocast:
             cfg.autocast = False
-        for item in args.set:
-            if "=" not in item:
-                print(f"depthsync train: --set expects KEY=JSON, got {item!r}", file=sys.stderr)
-                return 2
-            k, v = item.split("=", 1)
-            if k not in TrainConfig.__dataclass_fields__:
-                print(f"depthsync train: unknown training setting {k!r}", file=sys.stderr)
-                return 2
-            val = json.loads(v)
-            cur = getattr(cfg, k)
-            if isinstance(cur, dict) and isinstance(val, dict):
-                val = {**cur, **val}
-            elif isinstance(cur, tuple):
-                val = tuple(tuple(x) if isinstance(x, list) else x for x in val)
-            setattr(cfg, k, val)
+        err = apply_settings(cfg, args.set)
+        if err:
+            print(f"depthsync train: {err}", file=sys.stderr)
+            return 2
     cfg.out_dir = str(out)
     cfg.threads = threads
     if cfg.synthetic.get("cache_dir") is None:
         cfg.synthetic = {**cfg.synthetic, "cache_dir": str(out / "synthetic_cache")}
-    out.mkdir(parents=True, exist_ok=True)
-    log_file = open(out / "log.txt", "a", buffering=1)
 
-    def log(msg: str) -> None:
-        line = f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {msg}"
-        print(line, flush=True)
-        log_file.write(line + "\n")
+    def body(log: Callable[[str], None]) -> str:
+        st = Trainer(cfg, log=log).run(resume=args.resume, stop_after=args.stop_after)
+        return f"stopped at step {st.step}; best validation score {st.best:.4f} at step {st.best_step}"
 
-    try:
-        trainer = Trainer(cfg, log=log)
-        st = trainer.run(resume=args.resume, stop_after=args.stop_after)
-        log(f"stopped at step {st.step}; best validation score {st.best:.4f} at step {st.best_step}")
-    except (ValueError, FileNotFoundError) as exc:
-        log(f"error: {exc}")
-        return 2
-    except KeyboardInterrupt:
-        log("interrupted: resume with --resume (the last checkpoint is OUT/last.pt)")
-        return 130
-    finally:
-        log_file.close()
-    return 0
-
+    return run_logged(out, body)
 
 if __name__ == "__main__":
     sys.exit(main())

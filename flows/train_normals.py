@@ -14,14 +14,11 @@ validation figures and the training configuration), ``train_config.json``, ``his
 from __future__ import annotations
 
 import argparse
-import json
-import shutil
 import sys
-import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
-from depthsync_flows.train import _default_data_root
+from depthsync_flows.train import _default_data_root, apply_settings, export_best, run_logged
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -48,17 +45,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(list(argv) if argv is not None else None)
     out = Path(args.out)
     if args.export:
-        from depthsync_plugins.builtin.normals import NORMALS_WEIGHTS_STEM, WEIGHTS_DIR
+        from depthsync_plugins.builtin.normals import NORMALS_WEIGHTS_STEM
 
-        src = out / "best"
-        if not src.with_suffix(".safetensors").exists():
-            print(f"depthsync train-normals: no {src}.safetensors to export", file=sys.stderr)
-            return 2
-        dst = Path(WEIGHTS_DIR) / NORMALS_WEIGHTS_STEM
-        shutil.copyfile(src.with_suffix(".safetensors"), dst.with_suffix(".safetensors"))
-        shutil.copyfile(src.with_suffix(".json"), dst.with_suffix(".json"))
-        print(f"exported {src}.* -> {dst}.*")
-        return 0
+        return export_best(out, NORMALS_WEIGHTS_STEM, "depthsync train-normals")
 
     import torch
 
@@ -80,48 +69,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                 setattr(cfg, name, v)
         if args.no_real:
             cfg.use_real = False
-        for item in args.set:
-            if "=" not in item:
-                print(f"depthsync train-normals: --set expects KEY=JSON, got {item!r}", file=sys.stderr)
-                return 2
-            k, v = item.split("=", 1)
-            if k not in NormalTrainConfig.__dataclass_fields__:
-                print(f"depthsync train-normals: unknown training setting {k!r}", file=sys.stderr)
-                return 2
-            try:
-                val = json.loads(v)
-            except json.JSONDecodeError:
-                print(f"depthsync train-normals: --set {k}: {v!r} is not JSON", file=sys.stderr)
-                return 2
-            cur = getattr(cfg, k)
-            if isinstance(cur, dict) and isinstance(val, dict):
-                val = {**cur, **val}
-            elif isinstance(cur, tuple) and isinstance(val, list):
-                val = tuple(val)
-            setattr(cfg, k, val)
+        err = apply_settings(cfg, args.set)
+        if err:
+            print(f"depthsync train-normals: {err}", file=sys.stderr)
+            return 2
     cfg.out_dir = str(out)
     cfg.threads = threads
-    out.mkdir(parents=True, exist_ok=True)
-    log_file = open(out / "log.txt", "a", buffering=1)
 
-    def log(msg: str) -> None:
-        line = f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {msg}"
-        print(line, flush=True)
-        log_file.write(line + "\n")
+    def body(log: Callable[[str], None]) -> str:
+        tr = NormalTrainer(cfg, log=log).run(resume=args.resume, stop_after=args.stop_after)
+        return f"stopped at step {tr.step}; best validation score {tr.best:.3f} deg at step {tr.best_step}"
 
-    try:
-        tr = NormalTrainer(cfg, log=log)
-        tr.run(resume=args.resume, stop_after=args.stop_after)
-        log(f"stopped at step {tr.step}; best validation score {tr.best:.3f} deg at step {tr.best_step}")
-    except (ValueError, FileNotFoundError) as exc:
-        log(f"error: {exc}")
-        return 2
-    except KeyboardInterrupt:
-        log("interrupted: resume with --resume (the last checkpoint is OUT/last.pt)")
-        return 130
-    finally:
-        log_file.close()
-    return 0
+    return run_logged(out, body)
 
 
 if __name__ == "__main__":

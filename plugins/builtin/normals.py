@@ -16,10 +16,11 @@ from typing import Any
 
 import torch
 
+from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files, weights_version  # noqa: F401 (WEIGHTS_DIR: re-exported)
+
 NO_NORMALS_VERSION = "1"
 #: code version of the small estimator's wrapper; the registered version adds the weights' digest
 SMALL_NORMALS_CODE_VERSION = "1"
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 NORMALS_WEIGHTS_STEM = "depthsync-small-normals"
 log = logging.getLogger("depthsync.normals")
 
@@ -39,20 +40,13 @@ class NoNormals:
 
 
 def small_normals_paths(weights: str | Path | None = None) -> tuple[Path, Path]:
-    stem = Path(weights) if weights is not None else WEIGHTS_DIR / NORMALS_WEIGHTS_STEM
-    if stem.suffix in (".safetensors", ".json"):
-        stem = stem.with_suffix("")
-    return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+    """(``.safetensors``, ``.json``) of ``weights`` or of the shipped estimator."""
+    return weight_files(weights, NORMALS_WEIGHTS_STEM)
 
 
 def small_normals_version(weights: str | Path | None = None) -> str:
     """``"<code version>+<sha256[:12] of the weights>"`` (``+noweights`` when the file is absent)."""
-    from depthsync_plugins.builtin.small import _digest
-
-    st, _ = small_normals_paths(weights)
-    if not st.exists():
-        return f"{SMALL_NORMALS_CODE_VERSION}+noweights"
-    return f"{SMALL_NORMALS_CODE_VERSION}+{_digest(str(st), st.stat().st_mtime)}"
+    return weights_version(SMALL_NORMALS_CODE_VERSION, weights, NORMALS_WEIGHTS_STEM)
 
 
 class SmallNormals:

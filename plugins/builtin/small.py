@@ -16,49 +16,31 @@ depth estimator.
 """
 from __future__ import annotations
 
-import hashlib
 import json
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files, weights_version  # noqa: F401 (WEIGHTS_DIR: re-exported)
 from depthsync_tasks.protocols import SigmaSchedule
 from depthsync_tasks.small_model import SmallModelConfig, SmallVideoDepthNet, decode_latents, encode_values
 
 #: code version of the wrapper; the registered version adds a digest of the shipped weights
 SMALL_CODE_VERSION = "1"
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 WEIGHTS_STEM = "depthsync-small"
 
 
 def weights_paths(weights: str | Path | None = None) -> tuple[Path, Path]:
     """(``.safetensors``, ``.json``) of ``weights`` (a path with or without suffix) or of the shipped ones."""
-    stem = Path(weights) if weights is not None else WEIGHTS_DIR / WEIGHTS_STEM
-    if stem.suffix in (".safetensors", ".json"):
-        stem = stem.with_suffix("")
-    return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
-
-
-@lru_cache(maxsize=8)
-def _digest(path: str, mtime: float) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:12]
+    return weight_files(weights, WEIGHTS_STEM)
 
 
 def small_version(weights: str | Path | None = None) -> str:
     """``"<code version>+<sha256[:12] of the weights>"`` (``+noweights`` when the file is absent)."""
-    st, _ = weights_paths(weights)
-    if not st.exists():
-        return f"{SMALL_CODE_VERSION}+noweights"
-    return f"{SMALL_CODE_VERSION}+{_digest(str(st), st.stat().st_mtime)}"
+    return weights_version(SMALL_CODE_VERSION, weights, WEIGHTS_STEM)
 
 
-#: version of the shipped model (part of every cache key that uses it)
 SMALL_VERSION = small_version()
 
 
