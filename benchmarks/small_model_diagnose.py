@@ -1,0 +1,152 @@
+"""What limits the small base model: its accuracy against the "bottom" prior on the real training and
+validation sequences (never 7-Scenes), per clip, and how much a motion cue could add.
+
+Three checks, each printed as a table:
+
+``clips``   per 24-frame clip (one least-squares scale and shift per clip in disparity, the
+            protocol's alignment), the model's AbsRel (5 Euler steps, and 1 step) against the prior
+            "disparity grows linearly toward the bottom of the image" on every real sequence of
+            ``depthsync_tasks.training.read_training_sets``: on training sequences a model that
+            fits its data should beat the prior clearly; on the validation fragments, the gap is
+            what transfers.
+``motion``  the same prior against a purely geometric cue: DIS optical flow between frames ``t`` and
+            ``t + k``, relative pose from the essential matrix (focal length guessed as 0.9 x width),
+            inverse depth triangulated per pixel, normalised per frame; rank correlation with the
+            ground-truth disparity and AbsRel after per-frame alignment. It tells whether feeding
+            motion to the model could help on hand-held video.
+
+    python benchmarks/small_model_diagnose.py [--weights PATH] [--checks clips,motion]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from small_model_eval import _data_root  # noqa: E402
+
+
+def _rank_corr(a: np.ndarray, b: np.ndarray) -> float:
+    ra = np.argsort(np.argsort(a)).astype(np.float64)
+    rb = np.argsort(np.argsort(b)).astype(np.float64)
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def check_clips(net, seqs, clip: int = 24, max_frames: int = 240) -> dict:
+    from depthsync_tasks.small_model import euler_sample
+    from depthsync_tasks.training import aligned_depth_metrics, resize_rgbd
+
+    H, W = net.cfg.height, net.cfg.width
+    rows = np.linspace(0, 1, H)[:, None] * np.ones((1, W))
+    out = {}
+    print(f"{'sequence':32s} clips  model(5 steps)  model(1 step)  bottom prior")
+    for s in seqs:
+        small = [resize_rgbd(r, d, (H, W)) for r, d in zip(s.rgb[:max_frames], s.depth[:max_frames])]
+        rgb = np.stack([a for a, _ in small])
+        dep = np.stack([b for _, b in small])
+        m5, m1, pb = [], [], []
+        for a in range(0, len(rgb), clip):
+            x = torch.from_numpy(rgb[a : a + clip]).permute(0, 3, 1, 2).float() / 255
+            d = dep[a : a + clip]
+            for steps, acc in ((5, m5), (1, m1)):
+                p = euler_sample(net, x, steps, generator=torch.Generator().manual_seed(a), autocast=True).numpy()
+                acc.append(aligned_depth_metrics(p, d)["abs_rel"])
+            pb.append(aligned_depth_metrics(np.broadcast_to(rows, d.shape).copy(), d)["abs_rel"])
+        out[s.name] = {"clips": len(m5), "model_5": float(np.nanmean(m5)), "model_1": float(np.nanmean(m1)), "bottom": float(np.nanmean(pb))}
+        r = out[s.name]
+        print(f"{s.name:32s} {r['clips']:5d}  {r['model_5']:14.3f}  {r['model_1']:13.3f}  {r['bottom']:12.3f}", flush=True)
+    return out
+
+
+def motion_inverse_depth(g0: np.ndarray, g1: np.ndarray, focal_frac: float = 0.9):
+    """Inverse depth (up to scale) of gray frame ``g0`` from DIS flow to ``g1`` and the essential
+    matrix; returns (inverse depth [H,W], parallax sensitivity [H,W]) or zeros when no pose is found."""
+    import cv2
+
+    H, W = g0.shape
+    K = np.array([[focal_frac * W, 0, (W - 1) / 2], [0, focal_frac * W, (H - 1) / 2], [0, 0, 1.0]])
+    flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(g0, g1, None).reshape(-1, 2)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    src = np.stack([xx.ravel(), yy.ravel()], 1)
+    dst = src + flow
+    sel = np.arange(0, H * W, 5)
+    E, inl = cv2.findEssentialMat(src[sel], dst[sel], K, cv2.RANSAC, 0.999, 0.5)
+    if E is None or E.shape != (3, 3):
+        return np.zeros((H, W)), np.zeros((H, W))
+    _, R, t, _ = cv2.recoverPose(E, src[sel], dst[sel], K, mask=inl)
+    pix = np.stack([src[:, 0], src[:, 1], np.ones(H * W)])
+    a = K @ R @ np.linalg.inv(K) @ pix
+    b = (K @ t).ravel()
+    xp = dst.T
+    A = a[:2] - xp * a[2]
+    B = b[:2, None] - xp * b[2]
+    rho = -(A * B).sum(0) / np.maximum((B * B).sum(0), 1e-9)
+    return rho.reshape(H, W), np.sqrt((B * B).sum(0)).reshape(H, W)
+
+
+def check_motion(seqs, ks=(4, 8), every: int = 3) -> dict:
+    import cv2
+
+    from depthsync_tasks.training import aligned_depth_metrics
+
+    out = {}
+    print(f"{'sequence':32s}  k  rank corr motion / bottom   AbsRel motion / bottom (per-frame alignment)")
+    for s in seqs:
+        g = [cv2.cvtColor(r, cv2.COLOR_RGB2GRAY) for r in s.rgb]
+        H, W = g[0].shape
+        rows = np.mgrid[0:H, 0:W][0].astype(np.float64)
+        for k in ks:
+            cm, cb, am, ab = [], [], [], []
+            for t in range(0, len(g) - k, every):
+                r1, c1 = motion_inverse_depth(g[t], g[t + k])
+                r2, c2 = motion_inverse_depth(g[t], g[t - k]) if t >= k else (np.zeros_like(r1), np.zeros_like(c1))
+                rho = (r1 * c1 + r2 * c2) / np.maximum(c1 + c2, 1e-9)
+                d = s.depth[t]
+                v = d > 0
+                if v.sum() < 100:
+                    continue
+                cm.append(_rank_corr(rho[v], 1 / d[v]))
+                cb.append(_rank_corr(rows[v], 1 / d[v]))
+                pred = np.clip(rho / max(float(np.median(rho)), 1e-6), 0, 5)
+                am.append(aligned_depth_metrics(pred[None], d[None])["abs_rel"])
+                ab.append(aligned_depth_metrics(rows[None], d[None])["abs_rel"])
+            r = {"corr_motion": float(np.nanmean(cm)), "corr_bottom": float(np.nanmean(cb)), "absrel_motion": float(np.nanmean(am)), "absrel_bottom": float(np.nanmean(ab))}
+            out[f"{s.name}/k{k}"] = r
+            print(f"{s.name:32s} {k:2d}  {r['corr_motion']:6.3f} / {r['corr_bottom']:6.3f}          {r['absrel_motion']:6.3f} / {r['absrel_bottom']:6.3f}", flush=True)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--weights", default=None, help="a .safetensors of depthsync-small (default: the shipped one)")
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--checks", default="clips,motion")
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    from depthsync_plugins.builtin.small import SmallDepthModel
+    from depthsync_tasks.training import read_training_sets
+
+    root = _data_root(args.data_root)
+    checks = set(args.checks.split(","))
+    res: dict = {}
+    if "clips" in checks:
+        model = SmallDepthModel(weights=args.weights, precision="fp32")
+        res["weights"] = model.version
+        res["clips"] = check_clips(model.net, read_training_sets(root, size=(120, 160)))
+    if "motion" in checks:
+        seqs = [s for s in read_training_sets(root, size=(96, 128)) if s.name != "sun3d_seq-01" and s.dense]
+        res["motion"] = check_motion(seqs)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
