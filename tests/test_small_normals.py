@@ -181,3 +181,25 @@ def test_geometry_guidance_runs_all_four_losses_with_learned_normals(scene):
     _, info = optimize_depth(depth, rgb, torch.from_numpy(scene.intrinsics).float(), tracks, normals, cfg, 0.01, 3)
     assert set(info["initial"]) >= {"reprojection", "tracking", "normal", "smoothness"}, info["initial"]
     assert all(np.isfinite(v) and v > 0 for k, v in info["initial"].items() if k != "total"), info["initial"]
+
+
+def test_normals_task_stores_learned_normals_and_caches_them(tmp_path, scene_folder):
+    from conftest import small_settings
+
+    from depthsync_flows import tasks
+    from depthsync_storage import DepthStore
+
+    s = small_settings(tmp_path / "store.zarr", normals={"kind": "normals", "name": "depthsync-small-normals", "options": {}})
+    settings = s.to_dict()
+    vid = DepthStore.open(s.store).claim_video("room", str(scene_folder))
+    frames = tasks.decode_frames.fn(settings, str(scene_folder), vid)
+    ref = tasks.estimate_normals.fn(settings, vid, frames)
+    v = DepthStore.open(s.store, mode="r").video(vid)
+    assert v.is_complete(ref["path"], ref["key"]) and ref["available"]
+    n = torch.from_numpy(np.asarray(v.read(ref["path"], slice(0, frames["frames"])), np.float32))
+    assert n.shape[0] == frames["frames"] and n.shape[1] == 3
+    assert torch.allclose(n.norm(dim=1), torch.ones_like(n[:, 0]), atol=1e-3)
+    assert tasks.estimate_normals.fn(settings, vid, frames)["cached"]
+    # a different estimator is a different cache entry
+    none = tasks.estimate_normals.fn(small_settings(s.store).to_dict(), vid, frames)
+    assert none["key"] != ref["key"] and not none["available"]
