@@ -41,8 +41,10 @@ class ComponentSpec:
         return json.dumps(self.options, sort_keys=True, default=str)
 
     def version(self) -> str:
-        """The registered version (no instance is built)."""
-        return registry().get(self.kind, self.name).version
+        """The version of the component with these options (no instance is built): the registered
+        version, or what its ``version_for`` gives, e.g. a digest of the weights file named by a
+        ``weights`` option, so that a cache key follows the weights actually used."""
+        return registry().get(self.kind, self.name).version_for(**self.options)
 
     def package(self) -> str:
         return registry().get(self.kind, self.name).package

@@ -39,12 +39,18 @@ class Registration:
             estimators ``NormalEstimator``. Options come from the command line
             (``--model-option key=value``) and are passed through unchanged.
         description: one line shown by ``depthsync plugins``.
+        version_for: optional ``version_for(**options) -> str``, the version of the component built
+            with these options, for components whose output depends on a file the options name
+            (e.g. ``weights=PATH``): return something that changes with the file's content, so a
+            cache key follows the weights actually used. Called without building the component;
+            when absent, ``version`` is used for every option set.
     """
 
     name: str
     version: str
     factory: Callable[..., Any] = field(compare=False)
     description: str = ""
+    version_for: Callable[..., str] | None = field(default=None, compare=False)
 
 
 @hookspec

@@ -103,6 +103,19 @@ class Entry:
     def version(self) -> str:
         return self.registration.version
 
+    def version_for(self, **options: Any) -> str:
+        """The version with these options (``Registration.version_for``, else ``version``)."""
+        fn = self.registration.version_for
+        if fn is None:
+            return self.version
+        try:
+            v = fn(**options)
+        except TypeError as exc:
+            raise PluginError(f"{self.kind} {self.name!r}: bad options {sorted(options)}: {exc}") from None
+        if not isinstance(v, str) or not v:
+            raise PluginError(f"{self.kind} {self.name!r}: version_for returned {v!r}, expected a non-empty string")
+        return v
+
     def as_dict(self) -> dict[str, str]:
         return {
             "kind": self.kind,

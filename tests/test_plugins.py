@@ -225,3 +225,38 @@ def test_every_hook_has_a_test():
 def test_public_names_exported():
     for n in depthsync_plugins.__all__:
         assert hasattr(depthsync_plugins, n)
+
+
+def test_version_for_options_follows_the_weights_file(tmp_path):
+    """A cache key must follow the weights a ``weights=`` option names, not the shipped ones."""
+    import shutil
+
+    from depthsync_flows.components import ComponentSpec
+    from depthsync_plugins.builtin.small import SMALL_VERSION, weights_paths
+
+    st, js = weights_paths()
+    assert ComponentSpec("model", "depthsync-small").version() == SMALL_VERSION
+    copy = tmp_path / "copy.safetensors"
+    shutil.copyfile(st, copy)
+    shutil.copyfile(js, tmp_path / "copy.json")
+    spec = ComponentSpec("model", "depthsync-small", {"weights": str(copy)})
+    assert spec.version() == SMALL_VERSION  # same bytes, same version
+    data = bytearray(copy.read_bytes())
+    data[-1] ^= 0xFF
+    copy.write_bytes(bytes(data))
+    changed = spec.version()
+    assert changed != SMALL_VERSION and changed.startswith("1+")
+    assert ComponentSpec("model", "depthsync-small", {"weights": str(tmp_path / "none")}).version() == "1+noweights"
+    assert ComponentSpec("normals", "depthsync-small-normals", {"weights": str(copy)}).version().split("+")[1] == changed.split("+")[1]
+    assert ComponentSpec("tracker", "lk", {"max_points": 10}).version() == get_registry().get("tracker", "lk").version
+
+
+def test_version_for_must_return_a_string(pm):
+    class P:
+        @hookimpl
+        def depthsync_register_trackers(self):
+            return [Registration("t-bad-version", "1", lambda **o: None, version_for=lambda **o: 3)]
+
+    pm.register(P(), name="bad-version-plugin")
+    with pytest.raises(PluginError, match="t-bad-version.*non-empty string"):
+        get_registry(pm).get("tracker", "t-bad-version").version_for()

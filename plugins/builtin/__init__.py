@@ -55,6 +55,18 @@ def _small_normals(**options: Any):
     return SmallNormals(**options)
 
 
+def _small_version_for(weights: Any = None, **_: Any) -> str:
+    from depthsync_plugins.builtin.small import small_version
+
+    return small_version(weights)
+
+
+def _small_normals_version_for(weights: Any = None, **_: Any) -> str:
+    from depthsync_plugins.builtin.normals import small_normals_version
+
+    return small_normals_version(weights)
+
+
 @hookimpl
 def depthsync_register_models() -> list[Registration]:
     from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION, TOY_SVD_VERSION
@@ -65,7 +77,8 @@ def depthsync_register_models() -> list[Registration]:
             "depthsync-small",
             SMALL_VERSION,
             _small,
-            "the project's own small video depth diffusion model (pixel-unshuffle disparity latents, RGB-conditioned "
+            version_for=_small_version_for,
+            description="the project's own small video depth diffusion model (pixel-unshuffle disparity latents, RGB-conditioned "
             "EDM denoiser with temporal layers, 5 Euler steps), trained with `depthsync train`, weights shipped in the package",
         ),
         Registration(
@@ -103,7 +116,8 @@ def depthsync_register_normal_estimators() -> list[Registration]:
             "depthsync-small-normals",
             small_normals_version(),
             _small_normals,
-            "the project's own small per-frame normal estimator (U-Net on RGB + pixel coordinates), trained with "
+            version_for=_small_normals_version_for,
+            description="the project's own small per-frame normal estimator (U-Net on RGB + pixel coordinates), trained with "
             "`depthsync train-normals` on synthetic scenes and real training depth, weights shipped in the package",
         ),
     ]
