@@ -45,6 +45,17 @@ torch.set_num_threads(1)
 BIN = Path(sys.executable).parent
 
 
+@pytest.fixture(autouse=True)
+def _seeded_global_rngs():
+    """Every test starts from the same global torch and numpy random state, so a test that draws
+    unseeded random inputs sees the same inputs on every run (no flaky passes or failures)."""
+    import numpy as np
+
+    torch.manual_seed(0)
+    np.random.seed(0)
+    yield
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
