@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     from depthsync_plugins.builtin.normals import SmallNormals
     from depthsync_tasks.normal_training import normals_from_gt_depth, render_synthetic_normals
-    from depthsync_tasks.small_normals import normal_metrics
+    from depthsync_tasks.small_normals import camera_facing, normal_metrics
 
     est = SmallNormals(weights=args.weights)
     hw = (est.net.cfg.height, est.net.cfg.width)
@@ -61,8 +61,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         pred = est.estimate(rgb)
         ms = 1000 * (time.perf_counter() - t0) / len(rgb)
-        facing = torch.zeros_like(pred)
-        facing[:, 2] = -1.0
+        facing = camera_facing(pred)
         g, v = torch.from_numpy(np.asarray(gt, np.float32)), torch.from_numpy(valid)
         rows[name] = {"frames": len(rgb), "learned": normal_metrics(pred, g, v), "facing_prior": normal_metrics(facing, g, v), "ms_per_frame": ms}
         r = rows[name]

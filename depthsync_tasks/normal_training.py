@@ -42,6 +42,7 @@ from depthsync_tasks.training import (
     ema_update_,
     export_weights,
     read_training_sets,
+    sampling_probabilities,
     synthetic_scene_options,
 )
 
@@ -201,6 +202,7 @@ class NormalTrainer:
         if real is None and cfg.use_real:
             real, val_real = self._load_real()
         self.real = list(real or [])
+        self._real_p = sampling_probabilities(self.real)
         self.val_real = list(val_real or [])
         self.val_syn = [
             render_synthetic_normals(cfg.val_synthetic_seed + i, cfg.synthetic_frames, cfg.height, cfg.width)
@@ -248,8 +250,7 @@ class NormalTrainer:
         rgbs, ns, vs = [], [], []
         for _ in range(cfg.batch):
             if self.real and rng.random() < cfg.real_fraction:
-                w = np.array([p.weight for p in self.real])
-                s = self.real[int(rng.choice(len(self.real), p=w / w.sum()))]
+                s = self.real[int(rng.choice(len(self.real), p=self._real_p))]
             else:
                 s = self._scene(int(rng.integers(0, cfg.synthetic_scenes)))
             t = int(rng.integers(0, len(s.rgb)))
@@ -353,13 +354,3 @@ class NormalTrainer:
                 last_ck = time.time()
         return self
 
-
-def facing_prior_metrics(samples: list[NormalSample]) -> dict[str, float]:
-    """Reference: every normal facing the camera, ``(0, 0, -1)``, scored like :meth:`NormalTrainer.validate`."""
-    out = {}
-    for s in samples:
-        gt = torch.from_numpy(s.normals.astype(np.float32))
-        pred = torch.zeros_like(gt)
-        pred[:, 2] = -1.0
-        out[s.name] = normal_metrics(pred, gt, torch.from_numpy(s.valid))["mean_deg"]
-    return out

@@ -91,6 +91,13 @@ class SmallNormalNet(nn.Module):
         return n / n.norm(dim=1, keepdim=True).clamp_min(1e-6)
 
 
+def camera_facing(like: torch.Tensor) -> torch.Tensor:
+    """The reference prior: every normal facing the camera, ``(0, 0, -1)``, shaped like ``like [T,3,H,W]``."""
+    out = torch.zeros_like(like)
+    out[:, 2] = -1.0
+    return out
+
+
 def angular_errors_deg(pred: torch.Tensor | np.ndarray, gt: torch.Tensor | np.ndarray, valid=None) -> np.ndarray:
     """Angles in degrees between unit normals ``[T,3,H,W]`` at the valid pixels (a flat array)."""
     p = torch.as_tensor(np.asarray(pred) if not isinstance(pred, torch.Tensor) else pred).float()

@@ -704,6 +704,12 @@ def ema_update_(ema: nn.Module, net: nn.Module, step: int, max_decay: float) -> 
             be.copy_(bn)
 
 
+def sampling_probabilities(items: list[Any]) -> np.ndarray:
+    """Probabilities proportional to each item's ``weight`` (an empty array for no items)."""
+    w = np.array([x.weight for x in items], dtype=np.float64)
+    return w / w.sum() if len(w) else w
+
+
 def config_from_dict(cls, d: dict[str, Any]):
     """A config dataclass from its stored JSON form (lists back to tuples; unknown keys ignored)."""
     kw = {}
@@ -795,6 +801,7 @@ class Trainer:
             real = real if real is not None else real_seqs
             val_real = val_real if val_real is not None else val_seqs
         self.real = real
+        self._real_p = sampling_probabilities(real)
         self.val_real = val_real
         self.val_syn: list[tuple[str, np.ndarray, np.ndarray]] = []
         for i in range(cfg.val_synthetic):
@@ -832,8 +839,7 @@ class Trainer:
         for _ in range(B):
             use_real = self.real and (syn_range[1] <= syn_range[0] or rng.random() < cfg.real_fraction)
             if use_real:
-                w = np.array([p.weight for p in self.real])
-                seq = self.real[int(rng.choice(len(self.real), p=w / w.sum()))]
+                seq = self.real[int(rng.choice(len(self.real), p=self._real_p))]
             else:
                 seq = self.pool.scenes[int(rng.integers(syn_range[0], syn_range[1]))]
             r, v, m = sample_clip_from(seq, rng, T, (cfg.height, cfg.width), self.aug)

@@ -53,6 +53,23 @@ def _default_data_root() -> str:
     return str(here.parent / "shared" / "data")
 
 
+def stored_config(cls: Any, out: Path, resume: bool, steps: int | None, prog: str) -> Any | None:
+    """With ``--resume`` and ``out/last.pt`` present: the configuration stored there (``steps``, when
+    given, extends the run); otherwise None, saying so when ``--resume`` found nothing to resume."""
+    import torch
+
+    ck = out / "last.pt"
+    if not resume:
+        return None
+    if not ck.exists():
+        print(f"{prog}: --resume given but {ck} does not exist: starting a new run")
+        return None
+    cfg = cls.from_dict(torch.load(ck, map_location="cpu", weights_only=False)["config"])
+    if steps is not None:  # allow extending a run
+        cfg.steps = steps
+    return cfg
+
+
 def export_best(out: Path, stem: str, prog: str) -> int:
     """Copy ``out/best.{safetensors,json}`` to the package's ``weights/<stem>.*`` (exit status)."""
     from depthsync_plugins.builtin.weights import WEIGHTS_DIR
@@ -131,14 +148,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     threads = args.threads or 1
     torch.set_num_threads(threads)
-    if args.resume and (out / "last.pt").exists():
-        stored = torch.load(out / "last.pt", map_location="cpu", weights_only=False)["config"]
-        cfg = TrainConfig.from_dict(stored)
-        if args.steps is not None:  # allow extending a run
-            cfg.steps = args.steps
-    else:
-        if args.resume:
-            print(f"depthsync train: --resume given but {out / 'last.pt'} does not exist: starting a new run")
+    cfg = stored_config(TrainConfig, out, args.resume, args.steps, "depthsync train")
+    if cfg is None:
         cfg = TrainConfig(out_dir=str(out), data_root=args.data_root or _default_data_root())
         for key, attr in (
             ("steps", "steps"),

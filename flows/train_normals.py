@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
-from depthsync_flows.train import _default_data_root, apply_settings, export_best, run_logged
+from depthsync_flows.train import _default_data_root, apply_settings, export_best, run_logged, stored_config
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -55,13 +55,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     threads = args.threads or 1
     torch.set_num_threads(threads)
-    if args.resume and (out / "last.pt").exists():
-        cfg = NormalTrainConfig.from_dict(torch.load(out / "last.pt", map_location="cpu", weights_only=False)["config"])
-        if args.steps is not None:
-            cfg.steps = args.steps
-    else:
-        if args.resume:
-            print(f"depthsync train-normals: --resume given but {out / 'last.pt'} does not exist: starting a new run")
+    cfg = stored_config(NormalTrainConfig, out, args.resume, args.steps, "depthsync train-normals")
+    if cfg is None:
         cfg = NormalTrainConfig(out_dir=str(out), data_root=args.data_root or _default_data_root())
         for name in ("steps", "seed", "lr", "batch", "real_fraction", "val_every", "ckpt_minutes"):
             v = getattr(args, name)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from depthsync_tasks.small_normals import SmallNormalConfig, SmallNormalNet, normal_metrics, predict_normals
+from depthsync_tasks.small_normals import SmallNormalConfig, SmallNormalNet, camera_facing, normal_metrics, predict_normals
 
 TINY = SmallNormalConfig(height=32, width=32, channels=(8, 16), blocks=(1, 1), heads=2)
 
@@ -150,9 +150,7 @@ def test_builtin_estimator_is_registered_and_beats_the_camera_facing_prior(scene
     assert n.shape == (4, 3, 96, 128)
     assert torch.allclose(n.norm(dim=1), torch.ones(4, 96, 128), atol=1e-4)
     learned = normal_metrics(n, scene.normals)["mean_deg"]
-    facing = torch.zeros_like(n)
-    facing[:, 2] = -1.0
-    prior = normal_metrics(facing, scene.normals)["mean_deg"]
+    prior = normal_metrics(camera_facing(n), scene.normals)["mean_deg"]
     assert learned < 0.8 * prior, (learned, prior)
 
 
