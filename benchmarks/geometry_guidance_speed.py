@@ -27,9 +27,9 @@ import time
 import numpy as np
 import torch
 
-from depthsync_tasks.config import GeometryGuidanceConfig
-from depthsync_tasks.losses import optimize_depth
-from depthsync_tasks.synthetic import render_scene
+from depthsync_tasks.inputs.synthetic import render_scene
+from depthsync_tasks.method.config import GeometryGuidanceConfig
+from depthsync_tasks.method.losses import optimize_depth
 from depthsync_tasks.tracking import LucasKanadeTracker
 
 

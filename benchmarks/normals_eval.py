@@ -1,7 +1,7 @@
 """Accuracy and speed of the small normal estimator (``depthsync-small-normals``).
 
 Reference normals: exact ones on held-out synthetic scenes; on real sequences, normals of the
-ground-truth depth (``depthsync_tasks.normal_training.normals_from_gt_depth``: median-filtered
+ground-truth depth (``depthsync_tasks.training.normals.normals_from_gt_depth``: median-filtered
 depth, edges and holes left out). Sequences: SUN3D's two fragments (the validation split of
 training), 7-Scenes RedKitchen (evaluation only, never trained on) and TUM fr1_rpy (used in
 training: a training-set figure). Reference prior: every normal facing the camera ``(0,0,-1)``.
@@ -48,8 +48,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     from depthsync_plugins.builtin.normals import SmallNormals
-    from depthsync_tasks.normal_training import normals_from_gt_depth, render_synthetic_normals
-    from depthsync_tasks.small_normals import camera_facing, normal_metrics
+
+    from depthsync_tasks.models.small_normals import camera_facing, normal_metrics
+    from depthsync_tasks.training.normals import normals_from_gt_depth, render_synthetic_normals
 
     est = SmallNormals(weights=args.weights)
     hw = (est.net.cfg.height, est.net.cfg.width)

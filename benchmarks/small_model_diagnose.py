@@ -38,7 +38,7 @@ def _rank_corr(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def check_clips(net, seqs, clip: int = 24, max_frames: int = 240) -> dict:
-    from depthsync_tasks.small_model import euler_sample
+    from depthsync_tasks.models.small_depth import euler_sample
     from depthsync_tasks.training import aligned_depth_metrics, resize_rgbd
 
     H, W = net.cfg.height, net.cfg.width
@@ -130,6 +130,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     from depthsync_plugins.builtin.small import SmallDepthModel
+
     from depthsync_tasks.training import read_training_sets
 
     root = _data_root(args.data_root)

@@ -1,7 +1,7 @@
 """Accuracy and speed of the small base model (``depthsync-small``) on the real sequences.
 
 Single-model windowed baseline (DepthCrafter's procedure: overlap initialised from the previous
-window, latents blended linearly, no guidance) through ``depthsync_tasks.sampler``, on the first
+window, latents blended linearly, no guidance) through ``depthsync_tasks.method.sampler``, on the first
 ``--frames`` frames of 7-Scenes RedKitchen (evaluation only) and TUM fr1_rpy (used in training of
 the shipped weights: its figures are training-set figures). Prediction at the model's
 resolution, upsampled bilinearly to the ground truth's 480x640, then the protocol of DESIGN.md §5:
@@ -57,14 +57,14 @@ def _resize_rgb(rgb_u8: np.ndarray, hw: tuple[int, int]) -> torch.Tensor:
 
 def run_windowed(model, rgb: torch.Tensor, window: int, overlap: int, seed: int = 0):
     """Baseline windowed sampling -> (values [T,H,W] numpy, windows, seconds, sampler used)."""
-    from depthsync_tasks.config import get_preset
-    from depthsync_tasks.windows import plan_windows
+    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.windows import plan_windows
 
     T = rgb.shape[0]
     windows = plan_windows(T, window, overlap)
     t0 = time.perf_counter()
     try:
-        from depthsync_tasks.sampler import denoise_window, stitch_windows
+        from depthsync_tasks.method.sampler import denoise_window, stitch_windows
     except ImportError:
         denoise_window = None
     if denoise_window is not None:
@@ -76,7 +76,7 @@ def run_windowed(model, rgb: torch.Tensor, window: int, overlap: int, seed: int 
             results.append(r)
             prev = r
         values = stitch_windows(model, results, windows)
-        used = "depthsync_tasks.sampler.denoise_window + stitch_windows"
+        used = "depthsync_tasks.method.sampler.denoise_window + stitch_windows"
     else:  # own 5-step Euler loop per window, no stitching beyond overwrite
         out = torch.zeros(T, *rgb.shape[2:])
         for s, e in windows:
@@ -110,7 +110,7 @@ def priors(T: int, hw: tuple[int, int]) -> dict[str, np.ndarray]:
 
 
 def evaluate(pred_disp: np.ndarray, gt: np.ndarray, windows=None) -> dict:
-    from depthsync_tasks.metrics import evaluate_depth
+    from depthsync_tasks.evaluation.metrics import evaluate_depth
 
     try:
         r = evaluate_depth(pred_disp, gt, pred_space="disparity", windows=windows)

@@ -17,7 +17,7 @@ import time
 import numpy as np
 import torch
 
-from depthsync_tasks.synthetic import render_scene, true_correspondences
+from depthsync_tasks.inputs.synthetic import render_scene, true_correspondences
 from depthsync_tasks.tracking import DISFlowTracker, LucasKanadeTracker, endpoint_errors
 
 

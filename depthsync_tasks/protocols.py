@@ -50,7 +50,7 @@ class SigmaSchedule:
 class BaseDepthModel(Protocol):
     """A video depth diffusion model in variance-exploding form (SVD / DepthCrafter family).
 
-    The windowed sampler (``depthsync_tasks.sampler``) only ever talks to a base model through
+    The windowed sampler (``depthsync_tasks.method.sampler``) only ever talks to a base model through
     these members, so any model that implements them gets the baseline stitching and both
     guidance terms unchanged.
 

@@ -125,7 +125,8 @@ def _entry(metrics: dict[str, Any], windows: int) -> dict[str, Any]:
 def _visuals(store_url: str, video_id: str, stitched: dict[str, str], frame: int | None = None) -> dict[str, Any]:
     """Image column over time and one frame's error maps, from the stored results."""
     from depthsync_storage import DepthStore, layout
-    from depthsync_tasks import metrics as M
+
+    from depthsync_tasks.evaluation import metrics as M
 
     v = DepthStore.open(store_url).video(video_id)
     rgb = v.read(layout.FRAMES)  # [T,H,W,3] uint8
@@ -159,8 +160,9 @@ def run_benchmark(
     from depthsync_flows import tasks
     from depthsync_flows.settings import RunSettings
     from depthsync_flows.video import run_video
-    from depthsync_tasks.config import Config
-    from depthsync_tasks.windows import plan_windows
+
+    from depthsync_tasks.method.config import Config
+    from depthsync_tasks.method.windows import plan_windows
 
     log = log or tasks.log()
     results: dict[str, Any] = {"datasets": {}}

@@ -180,7 +180,7 @@ def load_config_file(path: str) -> dict[str, Any]:
 
 def build_config(args: argparse.Namespace, extra: dict[str, Any] | None = None):
     """Preset, then the config file, then ``--window``/``--overlap``, then ``--set``; checked."""
-    from depthsync_tasks.config import get_preset
+    from depthsync_tasks.method.config import get_preset
 
     file_data = load_config_file(args.config) if args.config else {}
     preset = args.preset or file_data.pop("preset", None) or "paper"
@@ -212,7 +212,7 @@ def build_config(args: argparse.Namespace, extra: dict[str, Any] | None = None):
         raise UsageError(
             f"--overlap {cfg.window.overlap}: expected fewer frames than the window size {cfg.window.size}"
         )
-    from depthsync_tasks.alignment import FITS
+    from depthsync_tasks.geometry.alignment import FITS
 
     if cfg.scale.fit not in FITS:
         raise UsageError(f"scale.fit {cfg.scale.fit!r}: expected one of {', '.join(FITS)}")
@@ -395,7 +395,7 @@ def cmd_collection(args: argparse.Namespace) -> int:
 
 def render_demo_input(out: str, frames: int, seed: int, log) -> str:
     """The synthetic demo video as a folder with ground truth, rendered once (a marker written last)."""
-    from depthsync_tasks.synthetic import render_scene
+    from depthsync_tasks.inputs.synthetic import render_scene
 
     folder = os.path.join(out, f"input-seed{seed}-{frames}f")
     marker = os.path.join(folder, ".complete")
@@ -448,7 +448,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def write_depth_video(store_url: str, result: dict[str, Any], path: str) -> str:
     """RGB and colour-mapped stitched disparity side by side as an mp4."""
     from depthsync_storage import DepthStore
-    from depthsync_tasks import visualize
+
+    from depthsync_tasks.outputs import visualize
 
     v = DepthStore.open(store_url, mode="r").video(result["video"])
     rgb = v.read("frames")
@@ -584,7 +585,7 @@ def cmd_plugins(args: argparse.Namespace) -> int:
 
 
 def cmd_presets(args: argparse.Namespace) -> int:
-    from depthsync_tasks.config import PRESET_DESCRIPTIONS, presets
+    from depthsync_tasks.method.config import PRESET_DESCRIPTIONS, presets
 
     all_p = presets()
     if args.json:
@@ -689,7 +690,7 @@ def _known_error(exc: BaseException) -> str | None:
 
     known: tuple[type, ...] = (StoreError,) + ((InputError,) if InputError else ())
     try:  # a configuration whose scale-guidance lr diverges at this window size: the message says what to set
-        from depthsync_tasks.guidance import ScaleGuidanceDivergenceError
+        from depthsync_tasks.method.guidance import ScaleGuidanceDivergenceError
 
         known += (ScaleGuidanceDivergenceError,)
     except ImportError:  # pragma: no cover

@@ -13,13 +13,12 @@ import os
 import time
 from typing import Any
 
-from prefect import flow, task
-from prefect.cache_policies import NO_CACHE
-
 from depthsync_flows import tasks
 from depthsync_flows.settings import RunSettings
 from depthsync_flows.video import input_name, video_flow
 from depthsync_storage import DepthStore
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
 

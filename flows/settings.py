@@ -27,7 +27,8 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from depthsync_flows.components import ComponentSpec
-from depthsync_tasks.config import Config, stable_hash
+
+from depthsync_tasks.method.config import Config, stable_hash
 
 #: bump when what a task writes changes, so old results are recomputed
 TASK_VERSIONS = {"decode": "1", "normals": "1", "tracks": "1", "window": "1", "stitch": "1", "evaluate": "1"}

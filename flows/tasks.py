@@ -16,14 +16,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from depthsync_flows import components
+from depthsync_flows.settings import TASK_VERSIONS, RunSettings, fingerprint, key, resolve_resolution
+from depthsync_storage import DepthStore, VideoGroup, dumps, layout
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 from prefect.exceptions import MissingContextError
 from prefect.logging import get_run_logger
 
-from depthsync_flows import components
-from depthsync_flows.settings import TASK_VERSIONS, RunSettings, fingerprint, key, resolve_resolution
-from depthsync_storage import DepthStore, VideoGroup, dumps, layout
 from depthsync_tasks import __version__ as TASKS_VERSION
 
 _fallback_log = logging.getLogger("depthsync.flows")
@@ -272,7 +272,7 @@ def window_key(windows_set: str, index: int, window: tuple[int, int], prev_key: 
 
 
 def _read_window(v: VideoGroup, path: str):
-    from depthsync_tasks.sampler import WindowResult
+    from depthsync_tasks.method.sampler import WindowResult
 
     rec = v.record(path) or {}
     return WindowResult(
@@ -296,7 +296,7 @@ def denoise(
     normals_ref: dict[str, Any] | None,
 ) -> dict[str, Any]:
     """Denoise window ``index`` (after window ``index-1``) into ``windows/<key>/w###``."""
-    from depthsync_tasks.sampler import denoise_window
+    from depthsync_tasks.method.sampler import denoise_window
 
     s = RunSettings.from_dict(settings)
     cfg = s.method()
@@ -358,8 +358,8 @@ def stitch(
     settings: dict[str, Any], video_id: str, windows_set: str, windows: list[tuple[int, int]], last_window_key: str
 ) -> dict[str, Any]:
     """Blend the windows into the video's values and convert them explicitly to depth."""
-    from depthsync_tasks.alignment import depth_from_disparity
-    from depthsync_tasks.sampler import stitch_windows
+    from depthsync_tasks.geometry.alignment import depth_from_disparity
+    from depthsync_tasks.method.sampler import stitch_windows
 
     s = RunSettings.from_dict(settings)
     cfg = s.method()
@@ -381,7 +381,7 @@ def stitch(
         shift, min_disp = cfg.geometry.disparity_shift, cfg.geometry.min_disparity
         depth = np.asarray(depth_from_disparity(values, shift=shift, min_disparity=min_disp), np.float32)
         conversion = {
-            "function": "depthsync_tasks.alignment.depth_from_disparity",
+            "function": "depthsync_tasks.geometry.alignment.depth_from_disparity",
             "formula": "depth = 1 / max(disparity + shift, min_disparity * max(disparity))",
             "shift": shift, "min_disparity": min_disp, "max_over": "all frames of the video",
         }
@@ -415,7 +415,7 @@ def evaluate(
     """Metrics of the stitched prediction against the input's ground truth into ``metrics/<key>``:
     AbsRel/delta1 (global and per-window alignment) and, with GT poses, MFC and the ATE/RPE of
     poses from the predicted depth and the tracks."""
-    from depthsync_tasks import metrics as M
+    from depthsync_tasks.evaluation import metrics as M
 
     s = RunSettings.from_dict(settings)
     cfg = s.method()
@@ -457,7 +457,7 @@ def video_metrics(v: VideoGroup, pred, gt, space, windows, tracks_refs, reproj, 
     """MFC of the globally aligned depth under GT poses; ATE / RPE of poses from that depth and the
     tracks (PnP-RANSAC per adjacent pair inside each window, the first window holding a pair
     gives it, chained)."""
-    from depthsync_tasks import metrics as M
+    from depthsync_tasks.evaluation import metrics as M
     from depthsync_tasks.geometry import chain_relative_poses, relative_poses_pnp
     from depthsync_tasks.protocols import Tracks
 

@@ -51,7 +51,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     import torch
 
-    from depthsync_tasks.normal_training import NormalTrainConfig, NormalTrainer
+    from depthsync_tasks.training.normals import NormalTrainConfig, NormalTrainer
 
     threads = args.threads or 1
     torch.set_num_threads(threads)

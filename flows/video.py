@@ -6,11 +6,10 @@ import os
 import time
 from typing import Any
 
-from prefect import flow
-
 from depthsync_flows import tasks
 from depthsync_flows.settings import RunSettings
 from depthsync_storage import DepthStore
+from prefect import flow
 
 
 def _fmt(seconds: float) -> str:
@@ -66,7 +65,7 @@ def run_video(
     from the store and raises ``tasks.NotCached`` at the first result that is missing (how the
     command line finds, without starting Prefect, that a run is already complete).
     """
-    from depthsync_tasks.windows import plan_windows, window_overlaps
+    from depthsync_tasks.method.windows import plan_windows, window_overlaps
 
     t_start = time.perf_counter()
     log = _QUIET if probe_only else tasks.log()

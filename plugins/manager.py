@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable
 
 import pluggy
-
 from depthsync_plugins import hookspecs
 from depthsync_plugins.hookspecs import PROJECT, Registration
+
 from depthsync_tasks.protocols import BaseDepthModel, NormalEstimator, PointTracker
 
 DISABLE_AUTOLOAD_ENV = "DEPTHSYNC_DISABLE_PLUGIN_AUTOLOAD"

@@ -13,9 +13,8 @@ from typing import Any, Iterable
 
 import numpy as np
 import zarr
-from zarr.codecs import ZstdCodec
-
 from depthsync_storage import layout
+from zarr.codecs import ZstdCodec
 
 #: the compressor of every array
 COMPRESSORS = (ZstdCodec(level=3),)

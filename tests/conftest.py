@@ -146,7 +146,8 @@ SMALL = {"frames": 24, "height": 64, "width": 64, "window": 12, "overlap": 4}
 def small_settings(store: str | os.PathLike, **changes):
     """RunSettings of the small run (paper preset at the paper's per-iteration contraction)."""
     from depthsync_flows.settings import RunSettings
-    from depthsync_tasks.config import get_preset
+
+    from depthsync_tasks.method.config import get_preset
 
     preset = changes.pop("preset", "paper")
     cfg = get_preset(preset).override(
@@ -162,7 +163,7 @@ def small_settings(store: str | os.PathLike, **changes):
 @pytest.fixture(scope="session")
 def scene_folder(tmp_path_factory) -> Path:
     """A synthetic scene with ground truth in the generic folder format (rendered once)."""
-    from depthsync_tasks.synthetic import render_scene
+    from depthsync_tasks.inputs.synthetic import render_scene
 
     path = tmp_path_factory.mktemp("scene") / "room"
     render_scene(seed=1, num_frames=SMALL["frames"], height=SMALL["height"], width=SMALL["width"]).write_folder(path)
@@ -174,7 +175,8 @@ def decoded_store(tmp_path_factory, scene_folder):
     """A store holding the scene's decoded frames, normals and per-window tracks (computed once)."""
     from depthsync_flows import tasks
     from depthsync_storage import DepthStore
-    from depthsync_tasks.windows import plan_windows
+
+    from depthsync_tasks.method.windows import plan_windows
 
     store = tmp_path_factory.mktemp("decoded") / "store.zarr"
     s = small_settings(store)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from depthsync_tasks.alignment import (
+from depthsync_tasks.geometry.alignment import (
     depth_from_disparity,
     disparity_from_depth,
     lstsq_scale,
@@ -146,7 +146,7 @@ def test_conversion_errors():
 
 # ---------------------------------------------------------------------- symmetric fit
 def test_symmetric_fit_recovers_known_scale_and_shift():
-    from depthsync_tasks.alignment import fit_scale_shift, symmetric_scale_shift
+    from depthsync_tasks.geometry.alignment import fit_scale_shift, symmetric_scale_shift
 
     rng = np.random.default_rng(0)
     x = rng.uniform(0.2, 1.0, 5000)
@@ -164,7 +164,7 @@ def test_symmetric_fit_recovers_known_scale_and_shift():
 def test_symmetric_fit_has_no_regression_dilution():
     """Two noisy views of one signal: least squares shrinks the scale (cov / var(pred) < 1) and is
     not inverse-consistent; the symmetric fit is, so chaining it over windows does not drift."""
-    from depthsync_tasks.alignment import lstsq_scale_shift, symmetric_scale_shift
+    from depthsync_tasks.geometry.alignment import lstsq_scale_shift, symmetric_scale_shift
 
     rng = np.random.default_rng(1)
     signal = rng.uniform(0, 1, 20000)

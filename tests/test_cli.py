@@ -6,7 +6,6 @@ import json
 import time
 
 import pytest
-
 from conftest import run_cli
 from depthsync_flows import cli
 

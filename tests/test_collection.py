@@ -7,7 +7,6 @@ import shutil
 import urllib.request
 
 import pytest
-
 from conftest import run_cli
 from depthsync_flows import collection
 

@@ -12,9 +12,10 @@ from depthsync_plugins.builtin.depthcrafter import (
     WeightsNotFoundError,
 )
 from depthsync_plugins.builtin.svd import ToySVDDepthModel
-from depthsync_tasks.config import presets
+
+from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.sampler import denoise_window
 from depthsync_tasks.protocols import BaseDepthModel
-from depthsync_tasks.sampler import denoise_window
 
 
 @pytest.fixture()

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import zarr
-
 from conftest import SMALL, small_settings
 from depthsync_flows import tasks
 from depthsync_flows.settings import RunSettings, resolve_resolution
@@ -146,7 +145,7 @@ def test_window_tasks_in_order_and_stitch(store_copy):
     disp = v.read(f"{st['path']}/disparity")
     depth = v.read(f"{st['path']}/depth")
     assert disp.shape == (windows[1][1], SMALL["height"], SMALL["width"])
-    from depthsync_tasks.alignment import depth_from_disparity
+    from depthsync_tasks.geometry.alignment import depth_from_disparity
 
     g = s.method().geometry
     np.testing.assert_allclose(depth, depth_from_disparity(disp, g.disparity_shift, g.min_disparity), rtol=1e-6)
@@ -214,9 +213,8 @@ def test_tasks_on_an_fsspec_store(scene_folder):
 
 
 def test_dask_runner_names():
-    from prefect_dask import DaskTaskRunner
-
     from depthsync_flows.collection import make_task_runner
+    from prefect_dask import DaskTaskRunner
 
     assert isinstance(make_task_runner("dask"), DaskTaskRunner)
     remote = make_task_runner("dask://10.0.0.5:8786")

@@ -2,11 +2,10 @@
 import numpy as np
 import pytest
 import torch
+from scenes_helpers import box_tracks, camera_path, render_box, scene_tracks
 
 from depthsync_tasks import geometry as G
 from depthsync_tasks.protocols import Tracks
-
-from scenes_helpers import box_tracks, camera_path, render_box, scene_tracks
 
 torch.set_num_threads(1)
 
@@ -224,7 +223,7 @@ def test_relative_poses_pnp_checks_inputs():
 
 
 def test_relative_poses_pnp_on_synthetic_scene():
-    synthetic = pytest.importorskip("depthsync_tasks.synthetic")
+    synthetic = pytest.importorskip("depthsync_tasks.inputs.synthetic")
     scene = synthetic.render_scene(3, num_frames=4, height=48, width=64)
     tracks = scene_tracks(scene, 400)
     rel, ok = G.relative_poses_pnp(scene.depth, tracks, scene.intrinsics, 2.0, 200, 12)

@@ -11,10 +11,11 @@ import torch.nn.functional as F
 
 torch.set_num_threads(1)
 
-from depthsync_tasks import guidance, metrics
-from depthsync_tasks.config import get_preset
-from depthsync_tasks.losses import optimize_depth
-from depthsync_tasks.synthetic import render_scene
+from depthsync_tasks.evaluation import metrics
+from depthsync_tasks.inputs.synthetic import render_scene
+from depthsync_tasks.method import guidance
+from depthsync_tasks.method.config import get_preset
+from depthsync_tasks.method.losses import optimize_depth
 from depthsync_tasks.tracking import LucasKanadeTracker
 
 

@@ -8,12 +8,12 @@ import torch.nn.functional as F
 
 torch.set_num_threads(1)
 
-from depthsync_tasks import guidance
-from depthsync_tasks.alignment import lstsq_scale_shift
-from depthsync_tasks.config import PAPER_LATENT_ELEMENTS, GeometryGuidanceConfig, ScaleGuidanceConfig, presets
+from depthsync_tasks.geometry.alignment import lstsq_scale_shift
+from depthsync_tasks.method import guidance
+from depthsync_tasks.method.config import PAPER_LATENT_ELEMENTS, GeometryGuidanceConfig, ScaleGuidanceConfig, presets
+from depthsync_tasks.method.sampler import denoise_window, stitch_windows
+from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel, SigmaSchedule
-from depthsync_tasks.sampler import denoise_window, stitch_windows
-from depthsync_tasks.windows import plan_windows
 
 
 class AffineDriftModel:

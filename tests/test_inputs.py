@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from depthsync_tasks.inputs import InputError, VideoInput, open_input
-from depthsync_tasks.synthetic import render_scene
+from depthsync_tasks.inputs.synthetic import render_scene
 
 torch.set_num_threads(1)
 
@@ -287,7 +287,7 @@ def test_bad_arguments(tmp_path, scene):
 # visualisation writers read back through open_input
 # ---------------------------------------------------------------------------------------------
 def test_write_video_pads_odd_sizes_and_reads_back(tmp_path):
-    from depthsync_tasks.visualize import colorize, side_by_side, write_video
+    from depthsync_tasks.outputs.visualize import colorize, side_by_side, write_video
 
     depth = np.linspace(1.0, 5.0, 3 * 33 * 45, dtype=np.float32).reshape(3, 33, 45)
     col = colorize(depth)

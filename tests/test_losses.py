@@ -4,10 +4,11 @@ import json
 import numpy as np
 import pytest
 import torch
+from scenes_helpers import box_tracks, camera_path, render_box
 
 from depthsync_tasks import geometry as G
-from depthsync_tasks.config import GeometryGuidanceConfig
-from depthsync_tasks.losses import (
+from depthsync_tasks.method.config import GeometryGuidanceConfig
+from depthsync_tasks.method.losses import (
     geometry_loss,
     normal_loss,
     optimize_depth,
@@ -16,8 +17,6 @@ from depthsync_tasks.losses import (
     tracking_loss,
 )
 from depthsync_tasks.protocols import Tracks
-
-from scenes_helpers import box_tracks, camera_path, render_box
 
 torch.set_num_threads(1)
 

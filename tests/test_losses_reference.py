@@ -3,17 +3,17 @@ straightforward autograd reference: the per-pair ``geometry.warp_depth`` formula
 were first written in. Same values and gradients in float64, including chunked evaluation
 (pairs split into row blocks), masks, skewed intrinsics, pixels that leave the image, missing
 normal estimates and invisible tracks."""
+import cv2
 import numpy as np
 import pytest
 import torch
-
-from depthsync_tasks import _geometry_kernels
-from depthsync_tasks import geometry as G
-from depthsync_tasks import losses as L
-from depthsync_tasks.config import GeometryGuidanceConfig
-from depthsync_tasks.protocols import Tracks
-
 from test_losses import scene, smooth_noise
+
+from depthsync_tasks import geometry as G
+from depthsync_tasks.method import losses as L
+from depthsync_tasks.method.config import GeometryGuidanceConfig
+from depthsync_tasks.method.losses import _kernels as _geometry_kernels
+from depthsync_tasks.protocols import Tracks
 
 torch.set_num_threads(1)
 
@@ -86,7 +86,7 @@ def backend(request, monkeypatch):
     else:
         monkeypatch.setenv("DEPTHSYNC_NO_C_KERNELS", "1")
     if request.param == "torch-rows":
-        monkeypatch.setattr(L, "_CHUNK_ELEMENTS", 70)
+        monkeypatch.setattr(L._common, "_CHUNK_ELEMENTS", 70)
     return request.param
 
 
@@ -125,7 +125,7 @@ def test_reprojection_matches_reference(backend, seed):
     # a large rotation for one pair sends many pixels out of view or behind the camera
     pairs = dict(s["pairs"])
     turn = np.eye(4)
-    turn[:3, :3] = G.cv2.Rodrigues(np.array([[0.0], [0.6], [0.1]]))[0]
+    turn[:3, :3] = cv2.Rodrigues(np.array([[0.0], [0.6], [0.1]]))[0]
     pairs[(0, 1)] = turn @ pairs[(0, 1)]
     assert_same(lambda x: L.reprojection_loss(x, s["K"], pairs), lambda x: ref_reprojection(x, s["K"], pairs), s["noisy"])
 

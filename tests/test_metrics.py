@@ -4,9 +4,10 @@ import json
 import numpy as np
 import pytest
 import torch
+from scenes_helpers import _rot, camera_path, render_box, scene_tracks
 
 from depthsync_tasks import geometry as G
-from depthsync_tasks.metrics import (
+from depthsync_tasks.evaluation.metrics import (
     Statistic,
     abs_rel,
     align_disparity_global,
@@ -17,8 +18,6 @@ from depthsync_tasks.metrics import (
     poses_from_depth,
     rpe,
 )
-
-from scenes_helpers import _rot, camera_path, render_box, scene_tracks
 
 torch.set_num_threads(1)
 
@@ -190,7 +189,7 @@ def test_pose_metrics_degenerate_inputs_raise():
 
 
 def test_poses_from_depth_on_synthetic_scene_give_small_ate():
-    synthetic = pytest.importorskip("depthsync_tasks.synthetic")
+    synthetic = pytest.importorskip("depthsync_tasks.inputs.synthetic")
     scene = synthetic.render_scene(1, num_frames=8, height=48, width=64)
     tracks = scene_tracks(scene, 500)
     est, ok = poses_from_depth(scene.depth, tracks, scene.intrinsics)

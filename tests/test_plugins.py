@@ -7,11 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 import depthsync_plugins
-from depthsync_plugins import Registration, get_plugin_manager, get_registry, hookimpl
-from depthsync_plugins import hookspecs
+import pytest
+from depthsync_plugins import Registration, get_plugin_manager, get_registry, hookimpl, hookspecs
 from depthsync_plugins.manager import DISABLE_AUTOLOAD_ENV, PluginError
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,7 +10,6 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import BIN, run_cli
 from depthsync_storage import DepthStore, layout
 

@@ -9,10 +9,10 @@ torch.set_num_threads(1)
 
 from test_guidance import AffineDriftModel, drifting_video
 
-from depthsync_tasks import guidance
-from depthsync_tasks.config import presets
-from depthsync_tasks.sampler import WindowResult, denoise_window, resolve_steps, stitch_windows
-from depthsync_tasks.windows import plan_windows
+from depthsync_tasks.method import guidance
+from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.sampler import WindowResult, denoise_window, resolve_steps, stitch_windows
+from depthsync_tasks.method.windows import plan_windows
 
 TIMING_KEYS = {"condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post", "total"}
 

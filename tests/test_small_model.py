@@ -8,14 +8,14 @@ import torch
 
 torch.set_num_threads(1)
 
-from depthsync_tasks.protocols import BaseDepthModel
-from depthsync_tasks.small_model import (
+from depthsync_tasks.models.small_depth import (
     SmallModelConfig,
     SmallVideoDepthNet,
     decode_latents,
     encode_values,
     euler_sample,
 )
+from depthsync_tasks.protocols import BaseDepthModel
 from depthsync_tasks.training import export_weights
 
 TINY = SmallModelConfig(
@@ -101,8 +101,8 @@ def test_missing_weights_clear_error(tmp_path):
 
 
 def test_runs_in_windowed_sampler(tiny_model):
-    sampler = pytest.importorskip("depthsync_tasks.sampler")
-    from depthsync_tasks.config import get_preset
+    sampler = pytest.importorskip("depthsync_tasks.method.sampler")
+    from depthsync_tasks.method.config import get_preset
 
     rgb = torch.rand(6, 3, 32, 48)
     cfg = get_preset("baseline")
@@ -155,7 +155,7 @@ def test_flip_tta_is_mirror_symmetric(tiny_model):
 
 
 def test_preconditioning_forms():
-    from depthsync_tasks.small_model import edm_coefficients
+    from depthsync_tasks.models.small_depth import edm_coefficients
 
     s = torch.tensor([1e-3, 0.5, 80.0, 1e4])
     cs, co, ci, cn = edm_coefficients(s, 0.5, "edm")

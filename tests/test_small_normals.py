@@ -9,14 +9,20 @@ import numpy as np
 import pytest
 import torch
 
-from depthsync_tasks.small_normals import SmallNormalConfig, SmallNormalNet, camera_facing, normal_metrics, predict_normals
+from depthsync_tasks.models.small_normals import (
+    SmallNormalConfig,
+    SmallNormalNet,
+    camera_facing,
+    normal_metrics,
+    predict_normals,
+)
 
 TINY = SmallNormalConfig(height=32, width=32, channels=(8, 16), blocks=(1, 1), heads=2)
 
 
 @pytest.fixture(scope="module")
 def scene():
-    from depthsync_tasks.synthetic import render_scene
+    from depthsync_tasks.inputs.synthetic import render_scene
 
     return render_scene(seed=4, num_frames=4, height=96, width=128)
 
@@ -61,7 +67,7 @@ def test_normal_metrics_hand_computed():
 
 
 def test_ground_truth_normals_of_depth_match_exact_synthetic_normals(scene):
-    from depthsync_tasks.normal_training import normals_from_gt_depth
+    from depthsync_tasks.training.normals import normals_from_gt_depth
 
     n, ok = normals_from_gt_depth(scene.depth, scene.intrinsics)
     assert ok.mean() > 0.7  # edges and the image border are left out
@@ -75,8 +81,8 @@ def test_ground_truth_normals_of_depth_match_exact_synthetic_normals(scene):
 
 
 def test_flip_augmentation_negates_x(scene):
-    from depthsync_tasks.normal_training import NormalSample, sample_frame
     from depthsync_tasks.training import AugmentConfig
+    from depthsync_tasks.training.normals import NormalSample, sample_frame
 
     s = NormalSample("s", scene.rgb, scene.normals, np.ones(scene.depth.shape, bool))
     aug = AugmentConfig(min_crop=1.0, aspect_jitter=0.0, flip=1.0, brightness=0, contrast=0, saturation=0,
@@ -89,7 +95,7 @@ def test_flip_augmentation_negates_x(scene):
 
 
 def _tiny_cfg(out, **kw):
-    from depthsync_tasks.normal_training import NormalTrainConfig
+    from depthsync_tasks.training.normals import NormalTrainConfig
 
     base = dict(out_dir=str(out), steps=6, batch=2, height=32, width=32, use_real=False, val_synthetic=1, val_every=3,
                 synthetic_scenes=3, synthetic_frames=2, synthetic_size=(40, 40), log_every=3, ckpt_minutes=100.0,
@@ -99,7 +105,7 @@ def _tiny_cfg(out, **kw):
 
 
 def test_training_resume_equals_uninterrupted(tmp_path):
-    from depthsync_tasks.normal_training import NormalTrainer
+    from depthsync_tasks.training.normals import NormalTrainer
 
     a = NormalTrainer(_tiny_cfg(tmp_path / "a"), log=lambda m: None).run()
     b1 = NormalTrainer(_tiny_cfg(tmp_path / "b"), log=lambda m: None)
@@ -116,7 +122,7 @@ def test_training_resume_equals_uninterrupted(tmp_path):
 
 
 def test_training_lowers_the_angle_on_a_fixed_scene(tmp_path):
-    from depthsync_tasks.normal_training import NormalTrainer
+    from depthsync_tasks.training.normals import NormalTrainer
 
     cfg = _tiny_cfg(tmp_path / "fit", steps=40, synthetic_scenes=1, val_every=0, lr=3e-3,
                     augment={"flip": 0.0, "min_crop": 1.0, "aspect_jitter": 0.0, "blur": 0.0, "noise": 0.0})
@@ -167,8 +173,9 @@ def test_builtin_estimator_bad_options(tmp_path):
 
 def test_geometry_guidance_runs_all_four_losses_with_learned_normals(scene):
     from depthsync_plugins.builtin.normals import SmallNormals
-    from depthsync_tasks.config import get_preset
-    from depthsync_tasks.losses import optimize_depth
+
+    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.losses import optimize_depth
     from depthsync_tasks.tracking import LucasKanadeTracker
 
     rgb = torch.from_numpy(scene.rgb).permute(0, 3, 1, 2).float() / 255.0
@@ -183,7 +190,6 @@ def test_geometry_guidance_runs_all_four_losses_with_learned_normals(scene):
 
 def test_normals_task_stores_learned_normals_and_caches_them(tmp_path, scene_folder):
     from conftest import small_settings
-
     from depthsync_flows import tasks
     from depthsync_storage import DepthStore
 

@@ -6,7 +6,6 @@ import json
 import numpy as np
 import pytest
 import zarr
-
 from depthsync_storage import DepthStore, StoreError, layout
 
 

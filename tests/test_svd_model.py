@@ -7,14 +7,14 @@ import torch
 
 torch.set_num_threads(1)
 
-from diffusers import EulerDiscreteScheduler, UNetSpatioTemporalConditionModel
-
 from depthsync_plugins.builtin.depthcrafter import precondition
 from depthsync_plugins.builtin.svd import SVD_SCHEDULER_CONFIG, TOY_SVD_VERSION, ToySVDDepthModel
-from depthsync_tasks.config import presets
+from diffusers import EulerDiscreteScheduler, UNetSpatioTemporalConditionModel
+
+from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.sampler import denoise_window, stitch_windows
+from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel
-from depthsync_tasks.sampler import denoise_window, stitch_windows
-from depthsync_tasks.windows import plan_windows
 
 
 @pytest.fixture(scope="module")

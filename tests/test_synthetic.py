@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from depthsync_tasks.synthetic import TEXTURE_KINDS, render_scene, true_correspondences
+from depthsync_tasks.inputs.synthetic import TEXTURE_KINDS, render_scene, true_correspondences
 
 torch.set_num_threads(1)
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+from depthsync_tasks.inputs.synthetic import render_scene, true_correspondences
 from depthsync_tasks.protocols import PointTracker, Tracks
-from depthsync_tasks.synthetic import render_scene, true_correspondences
 from depthsync_tasks.tracking import (
     DIS_VERSION,
     LK_VERSION,

@@ -11,8 +11,8 @@ import torch
 
 torch.set_num_threads(1)
 
-from depthsync_tasks.small_model import SmallModelConfig
 from depthsync_tasks import training as tr
+from depthsync_tasks.models.small_depth import SmallModelConfig
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 TINY_MODEL = SmallModelConfig(

@@ -4,7 +4,7 @@ import torch
 
 torch.set_num_threads(1)
 
-from depthsync_tasks.windows import blend_weights, plan_windows, window_overlaps
+from depthsync_tasks.method.windows import blend_weights, plan_windows, window_overlaps
 
 
 def depthcrafter_loop(T, size, overlap):

@@ -69,8 +69,8 @@ def _small_normals_version_for(weights: Any = None, **_: Any) -> str:
 
 @hookimpl
 def depthsync_register_models() -> list[Registration]:
-    from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION, TOY_SVD_VERSION
     from depthsync_plugins.builtin.small import SMALL_VERSION
+    from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION, TOY_SVD_VERSION
 
     return [
         Registration(

@@ -35,12 +35,12 @@ from typing import Any, Iterator
 
 import torch
 import torch.nn.functional as F
+from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION  # noqa: E402,F401
 from diffusers import AutoencoderKLTemporalDecoder, UNetSpatioTemporalConditionModel
 from diffusers.models.unets.unet_spatio_temporal_condition import UNetSpatioTemporalConditionOutput
 
 from depthsync_tasks.protocols import SigmaSchedule
 
-from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION  # noqa: E402,F401
 UNET_REPO = "tencent/DepthCrafter"
 SVD_REPO = "stabilityai/stable-video-diffusion-img2vid-xt"
 #: SVD's micro-conditioning as DepthCrafter passes it

@@ -2,7 +2,7 @@
 
 * ``none``: disables the normal loss of geometry guidance (the default).
 * ``depthsync-small-normals``: the project's own small per-frame normal estimator
-  (``depthsync_tasks.small_normals``), trained with ``depthsync train-normals`` on synthetic scenes
+  (``depthsync_tasks.models.small_normals``), trained with ``depthsync train-normals`` on synthetic scenes
   (exact normals) and on normals of the real training sequences' ground-truth depth; weights ship
   in the package (``depthsync_plugins/weights/depthsync-small-normals.safetensors`` and its
   ``.json``: model and training configuration, validation figures) and load with no network.
@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-
 from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files, weights_version  # noqa: F401 (WEIGHTS_DIR: re-exported)
 
 NO_NORMALS_VERSION = "1"
@@ -60,7 +59,7 @@ class SmallNormals:
     def __init__(self, weights: str | Path | None = None, chunk: int = 16, precision: str = "fp32"):
         from safetensors.torch import load_file
 
-        from depthsync_tasks.small_normals import SmallNormalConfig, SmallNormalNet
+        from depthsync_tasks.models.small_normals import SmallNormalConfig, SmallNormalNet
 
         st, js = small_normals_paths(weights)
         if not st.exists() or not js.exists():
@@ -87,6 +86,6 @@ class SmallNormals:
         self.version = small_normals_version(weights)
 
     def estimate(self, rgb: torch.Tensor) -> torch.Tensor | None:
-        from depthsync_tasks.small_normals import predict_normals
+        from depthsync_tasks.models.small_normals import predict_normals
 
         return predict_normals(self.net, rgb, chunk=self.chunk, autocast=self.autocast)

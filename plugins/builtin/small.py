@@ -1,6 +1,6 @@
 """``depthsync-small``: the project's own small video depth diffusion model, the embedded default.
 
-Architecture and latent space: ``depthsync_tasks.small_model`` (pixel-unshuffle latents of
+Architecture and latent space: ``depthsync_tasks.models.small_depth`` (pixel-unshuffle latents of
 affine-invariant disparity, EDM-preconditioned denoiser conditioned on RGB, 5 Euler steps).
 Weights ship in the package (``depthsync_plugins/weights/depthsync-small.safetensors`` with its
 ``depthsync-small.json``: model configuration, training configuration and validation figures);
@@ -21,10 +21,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-
 from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files, weights_version  # noqa: F401 (WEIGHTS_DIR: re-exported)
+
+from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet, decode_latents, encode_values
 from depthsync_tasks.protocols import SigmaSchedule
-from depthsync_tasks.small_model import SmallModelConfig, SmallVideoDepthNet, decode_latents, encode_values
 
 #: code version of the wrapper; the registered version adds a digest of the shipped weights
 SMALL_CODE_VERSION = "1"

@@ -21,12 +21,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from depthsync_plugins.builtin.depthcrafter import DepthCrafterFamilyModel, DepthCrafterUNet
+from depthsync_plugins.builtin.versions import TOY_SVD_VERSION  # noqa: E402,F401
 from diffusers import AutoencoderKLTemporalDecoder, EulerDiscreteScheduler
 
-from depthsync_plugins.builtin.depthcrafter import DepthCrafterFamilyModel, DepthCrafterUNet
 from depthsync_tasks.protocols import SigmaSchedule
-
-from depthsync_plugins.builtin.versions import TOY_SVD_VERSION  # noqa: E402,F401
 
 #: SVD-xt's scheduler configuration (the fields that matter for sampling)
 SVD_SCHEDULER_CONFIG: dict[str, Any] = {

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-
 from depthsync_plugins import Registration, hookimpl
+
 from depthsync_tasks.protocols import Tracks
 
 

@@ -29,9 +29,9 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .alignment import lstsq_scale_shift, umeyama
-from .geometry import chain_relative_poses, relative_pose, relative_poses_pnp, warp_depth
-from .protocols import Tracks
+from depthsync_tasks.geometry import chain_relative_poses, relative_pose, relative_poses_pnp, warp_depth
+from depthsync_tasks.geometry.alignment import lstsq_scale_shift, umeyama
+from depthsync_tasks.protocols import Tracks
 
 __all__ = [
     "Statistic",

@@ -46,7 +46,7 @@ Network ``F`` (shapes ``[B,T,...]`` inside, ``[T,...]`` at the protocol boundary
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch

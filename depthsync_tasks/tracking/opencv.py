@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import torch
 
-from .protocols import Tracks
+from depthsync_tasks.protocols import Tracks
 
 __all__ = ["LucasKanadeTracker", "DISFlowTracker", "LK_VERSION", "DIS_VERSION", "to_gray_uint8"]
 

@@ -60,7 +60,7 @@ from typing import Any
 
 import torch
 
-from depthsync_tasks.config import PAPER_LATENT_ELEMENTS, GeometryGuidanceConfig, ScaleGuidanceConfig
+from depthsync_tasks.method.config import PAPER_LATENT_ELEMENTS, GeometryGuidanceConfig, ScaleGuidanceConfig
 
 
 class ScaleGuidanceDivergenceError(ValueError):
@@ -231,7 +231,7 @@ def scale_target(
     whole window and encode: the target latent ``[T,C,h,w]`` (computed once per guided step).
     ``fit``: ``"lstsq"`` (the paper's least squares) or ``"symmetric"`` (see
     ``alignment.symmetric_scale_shift``)."""
-    from depthsync_tasks.alignment import fit_scale_shift
+    from depthsync_tasks.geometry.alignment import fit_scale_shift
 
     values = model.decode(x0_hat)  # [T,H,W]
     if overlap < 1 or overlap > values.shape[0]:
@@ -275,7 +275,7 @@ def depth_from_model_values(values: torch.Tensor, output_space: str, cfg: Geomet
     ``"disparity"`` (DepthCrafter): ``depth = 1 / max(disparity + cfg.disparity_shift,
     cfg.min_disparity * max(disparity))`` (``alignment.depth_from_disparity``); ``"depth"``: unchanged.
     """
-    from depthsync_tasks.alignment import depth_from_disparity
+    from depthsync_tasks.geometry.alignment import depth_from_disparity
 
     if output_space == "disparity":
         return depth_from_disparity(values, cfg.disparity_shift, cfg.min_disparity)
@@ -287,7 +287,7 @@ def depth_from_model_values(values: torch.Tensor, output_space: str, cfg: Geomet
 def model_values_from_depth(depth: torch.Tensor, output_space: str, cfg: GeometryGuidanceConfig) -> torch.Tensor:
     """Inverse of :func:`depth_from_model_values`: ``disparity = 1 / depth - cfg.disparity_shift``
     (pixels clamped at the minimum disparity come back at that minimum)."""
-    from depthsync_tasks.alignment import disparity_from_depth
+    from depthsync_tasks.geometry.alignment import disparity_from_depth
 
     if output_space == "disparity":
         return disparity_from_depth(depth, cfg.disparity_shift)
@@ -328,7 +328,7 @@ def optimize_values(
 ) -> tuple[torch.Tensor, dict[str, Any]]:
     """Geometry optimisation of model-space values ``[T,H,W]`` (disparity or depth): returns the
     optimised values ``[T,H,W]`` in the same space and the optimiser's info (json-able)."""
-    from depthsync_tasks.losses import optimize_depth
+    from depthsync_tasks.method.losses import optimize_depth
 
     depth = depth_from_model_values(values, output_space, cfg)
     depth_opt, info = optimize_depth(depth, rgb, K, tracks, normals, cfg, lr, iters)
@@ -336,4 +336,4 @@ def optimize_values(
     return out, jsonable(info)
 
 
-from depthsync_tasks.config import jsonable  # noqa: E402  (re-exported: sampler uses guidance.jsonable)
+from depthsync_tasks.method.config import jsonable  # noqa: E402  (re-exported: sampler uses guidance.jsonable)

@@ -7,7 +7,7 @@ camera axes), residual blocks at 1, 1/2, 1/4, 1/8 of the resolution with spatial
 ``[T,3,H,W]`` in camera axes (x right, y down, z forward) facing the camera, the convention of
 ``depthsync_tasks.geometry.normals_from_depth`` and of the synthetic scenes.
 
-Trained with ``depthsync train-normals`` (``depthsync_tasks.normal_training``) on synthetic scenes,
+Trained with ``depthsync train-normals`` (``depthsync_tasks.training.normals``) on synthetic scenes,
 whose normals are exact, and on normals computed from the real training sequences' ground-truth
 depth. The camera's field of view is not an input: the network learns the typical one of its
 training data (50-75 degrees horizontally).
@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from depthsync_tasks.small_model import Attention, ResBlock, _coords
+from depthsync_tasks.models.small_depth import Attention, ResBlock, _coords
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """Training of the small normal estimator (``depthsync train-normals``), pure torch + numpy.
 
 Data
-    * synthetic scenes (``depthsync_tasks.synthetic``), whose normals are exact: scene ``i`` is
+    * synthetic scenes (``depthsync_tasks.inputs.synthetic``), whose normals are exact: scene ``i`` is
       rendered from seed ``seed_offset + i`` (``i < synthetic_scenes``) the first time a batch
       draws it and kept in memory;
     * the real training sequences of ``depthsync_tasks.training.read_training_sets`` (never
@@ -30,19 +30,21 @@ import numpy as np
 import torch
 
 from depthsync_tasks.geometry import normals_from_depth
-from depthsync_tasks.small_normals import SmallNormalConfig, SmallNormalNet, normal_metrics, predict_normals
-from depthsync_tasks.training import (
-    AugmentConfig,
-    RGBDSequence,
-    _colour_jitter,
+from depthsync_tasks.models.small_normals import SmallNormalConfig, SmallNormalNet, normal_metrics, predict_normals
+from depthsync_tasks.training.common import (
     _lr_at,
     _step_generators,
     atomic_torch_save,
     config_from_dict,
     ema_update_,
     export_weights,
-    read_training_sets,
     sampling_probabilities,
+)
+from depthsync_tasks.training.data import (
+    AugmentConfig,
+    RGBDSequence,
+    _colour_jitter,
+    read_training_sets,
     synthetic_scene_options,
 )
 
@@ -90,7 +92,7 @@ def prepare_real(seq: RGBDSequence) -> NormalSample:
 
 
 def render_synthetic_normals(seed: int, frames: int, height: int, width: int) -> NormalSample:
-    from depthsync_tasks.synthetic import render_scene
+    from depthsync_tasks.inputs.synthetic import render_scene
 
     opts = synthetic_scene_options(seed)
     movers = opts.pop("moving_objects")

@@ -47,10 +47,10 @@ from typing import Any
 
 import torch
 
-from depthsync_tasks import guidance
-from depthsync_tasks.config import Config
+from depthsync_tasks.method import guidance
+from depthsync_tasks.method.config import Config
+from depthsync_tasks.method.windows import blend_weights, window_overlaps
 from depthsync_tasks.protocols import BaseDepthModel, Tracks
-from depthsync_tasks.windows import blend_weights, window_overlaps
 
 
 @dataclass
@@ -243,7 +243,7 @@ def denoise_window(
     post_info: dict[str, Any] = {}
     if config.post.scale or config.post.geometry:
         t0, vae0 = time.perf_counter(), timing["vae"]
-        from depthsync_tasks.alignment import fit_scale_shift
+        from depthsync_tasks.geometry.alignment import fit_scale_shift
 
         values = vae.decode(latents)  # [T,H,W]
         if config.post.scale and o > 0:

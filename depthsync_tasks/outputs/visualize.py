@@ -101,8 +101,9 @@ def write_video(frames, path, fps: float = 15.0, crf: int = 18) -> Path:
 
     Uses libx264 (``crf`` quality, yuv420p) or mpeg4 when libx264 is not available. Odd heights or
     widths are padded by replicating the last row/column. Returns the path."""
-    import av
     from fractions import Fraction
+
+    import av
 
     arr = to_uint8_rgb(frames)
     if arr.shape[0] == 0:

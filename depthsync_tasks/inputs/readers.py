@@ -1,0 +1,101 @@
+"""Reading videos and RGB-D sequences into one in-memory form, :class:`VideoInput`.
+
+``open_input(path, resolution=None, stride=1, max_frames=None)`` recognises, in this order:
+
+1. **Video files** ``.mp4 .mov .avi .mkv .webm .m4v``: decoded with PyAV, falling back to OpenCV.
+2. **TUM RGB-D folders** (also the Bonn RGB-D Dynamic format): ``rgb.txt`` (``timestamp filename``),
+   optional ``depth.txt`` and ``groundtruth.txt`` (``timestamp tx ty tz qx qy qz qw``, camera-to-world).
+   Each colour frame takes the depth frame nearest in time and the pose interpolated between the two
+   nearest ground-truth samples (linear in translation, slerp in rotation; nearest sample at the
+   ends; no pose when the nearest sample is more than 0.1 s away). Depth is ``value / 5000`` metres.
+   Intrinsics: ``intrinsics.txt`` if present, else TUM's calibration picked from the folder name
+   (``fr1``/``freiburg1``: 517.3 516.5 318.6 255.3; ``fr2``: 520.9 521.0 325.1 249.7;
+   ``fr3``: 535.4 539.2 320.1 247.6), else the ROS default 525 525 319.5 239.5.
+3. **7-Scenes folders** (also SUN3D / 3DMatch ``seq-XX`` folders): ``frame-XXXXXX.color.jpg|png``,
+   optional ``frame-XXXXXX.depth.png`` (uint16 millimetres, 0 and 65535 invalid) and
+   ``frame-XXXXXX.pose.txt`` (4x4 camera-to-world). Intrinsics from ``camera-intrinsics.txt``
+   (3x3 matrix or ``fx fy cx cy``), else 585 585 320 240.
+4. **The generic folder format** (written by ``synthetic.SyntheticScene.write_folder``)::
+
+       folder/
+         rgb/ or color/    colour frames, .png / .jpg / .jpeg, in sorted (natural) name order
+         depth/            optional: one 16-bit PNG per colour frame, in the same order;
+                           metres = value / depth_scale, 0 = invalid
+         meta.json         optional: {"depth_scale": 1000.0, "fps": 30.0}; depth_scale defaults to
+                           1000 (millimetres), fps to 30
+         poses.txt         optional: one camera-to-world 4x4 matrix per line, row-major, 16 numbers,
+                           one line per colour frame
+         intrinsics.txt    optional: "fx fy cx cy" (or a 3x3 matrix) at the colour frames' resolution
+
+   Camera axes: x right, y down, z forward; pixel centres at integer coordinates (OpenCV).
+5. **Folders of images**: ``.png .jpg .jpeg`` at the top level, in natural name order, with an optional
+   ``intrinsics.txt``.
+
+``stride`` keeps every ``stride``-th frame and ``max_frames`` caps the count (after the stride);
+only the kept frames are read. ``resolution`` is ``(H, W)`` or an int (the target width, aspect kept):
+colour is resized with ``INTER_AREA``, depth with nearest neighbour, and the intrinsics are scaled
+(``f' = f * s``, ``c' = (c + 0.5) * s - 0.5`` for pixel centres at integers). Invalid ground-truth depth
+is 0. Bad input raises :class:`InputError` (a ``ValueError``) naming the path and what was expected.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from depthsync_tasks.inputs.base import (
+    _EXPECTED,
+    IMAGE_SUFFIXES,
+    VIDEO_SUFFIXES,
+    InputError,
+    VideoInput,
+    _check_args,
+    _list_images,
+    _resize,
+)
+from depthsync_tasks.inputs.folders import _SEVEN_RE, _open_7scenes, _open_generic, _open_images, _open_tum
+from depthsync_tasks.inputs.video import _open_video
+
+__all__ = ["InputError", "VideoInput", "open_input", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES"]
+
+
+
+def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = None) -> VideoInput:
+    """Read a video file or a frame folder (see the module docstring for the formats).
+
+    Args:
+        path: video file or folder.
+        resolution: None (keep), an int (target width, aspect kept) or ``(H, W)``.
+        stride: keep every ``stride``-th frame.
+        max_frames: keep at most this many frames (after the stride).
+
+    Returns:
+        :class:`VideoInput` with frames ``[T,H,W,3]`` uint8 and what ground truth the format has.
+
+    Raises:
+        InputError: missing path, unknown kind of file, corrupt or empty video, folder without
+            frames, inconsistent ground truth; the message names the path and what was expected.
+    """
+    p = Path(path).expanduser()
+    _check_args(p, resolution, stride, max_frames)
+    if not p.exists():
+        raise InputError(f"{p}: no such file or folder; expected {_EXPECTED}")
+    if p.is_file():
+        if p.suffix.lower() not in VIDEO_SUFFIXES:
+            raise InputError(f"{p}: not a video file (suffix {p.suffix or 'none'!r}); expected {_EXPECTED}")
+        vi = _open_video(p, stride, max_frames)
+    elif (p / "rgb.txt").is_file():
+        vi = _open_tum(p, stride, max_frames)
+    elif any(_SEVEN_RE.match(q.name) for q in p.iterdir()):
+        vi = _open_7scenes(p, stride, max_frames)
+    elif (p / "rgb").is_dir() or (p / "color").is_dir():
+        vi = _open_generic(p, stride, max_frames)
+    else:
+        images = _list_images(p)
+        if not images:
+            raise InputError(f"{p}: folder with no frames; expected {_EXPECTED}")
+        vi = _open_images(p, images, stride, max_frames)
+    vi.settings = {"resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
+                   "stride": int(stride), "max_frames": max_frames}
+    if vi.gt_depth is not None and vi.gt_depth.shape != vi.frames.shape[:3]:
+        raise InputError(f"{p}: depth frames of size {vi.gt_depth.shape[1:]} do not match colour frames of size "
+                         f"{vi.frames.shape[1:3]}; expected registered depth at the colour resolution")
+    return _resize(vi, resolution)

@@ -1,0 +1,210 @@
+"""The weighted geometry loss (:func:`geometry_loss`) and the depth optimisation geometry guidance
+runs on a decoded window (:func:`optimize_depth`: poses from PnP, AdamW with cosine annealing).
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from depthsync_tasks.geometry import (
+    compose_pair_poses,
+    relative_poses_pnp,
+)
+from depthsync_tasks.method.config import GeometryGuidanceConfig
+from depthsync_tasks.method.losses._common import _apply, _check_depth, _check_normals, _check_rgb, _pair_list, _zero
+from depthsync_tasks.method.losses.normal import _NormalPlan
+from depthsync_tasks.method.losses.reprojection import _ReprojectionPlan
+from depthsync_tasks.method.losses.smoothness import _SmoothnessPlan
+from depthsync_tasks.method.losses.tracking import _TrackingPlan
+from depthsync_tasks.protocols import Tracks
+
+
+# ---------------------------------------------------------------------- combined
+class _GeometryObjective:
+    """The weighted geometry loss with every term's plan built once (for a fixed shape, dtype,
+    inputs and poses); calling it on a depth gives ``(total, terms)`` like :func:`geometry_loss`."""
+
+    def __init__(self, shape: tuple[int, int, int], like: torch.Tensor, rgb: torch.Tensor | None, K: Any,
+                 cfg: GeometryGuidanceConfig, pair_poses: Any = None, tracks: Tracks | None = None,
+                 rel: Any = None, ok: Any = None, normals: torch.Tensor | None = None):
+        T, H, W = shape
+        self.weights = {
+            "reprojection": cfg.w_reprojection,
+            "tracking": cfg.w_tracking,
+            "normal": cfg.w_normal,
+            "smoothness": cfg.w_smoothness,
+        }
+        self.plans: dict[str, Any] = {}
+        if pair_poses is not None and len(pair_poses) > 0 and cfg.w_reprojection != 0:
+            pairs = _pair_list(pair_poses, T, cfg.reprojection_max_gap)
+            self.plans["reprojection"] = (
+                _ReprojectionPlan(shape, K, pairs, None, like.dtype, like.device) if pairs else None
+            )
+        if tracks is not None and rel is not None and cfg.w_tracking != 0:
+            if ok is None or bool(np.asarray(ok).any()):
+                self.plans["tracking"] = _TrackingPlan(shape, tracks, K, rel, ok, like, 1e-12) if T >= 2 else None
+        if normals is not None and cfg.w_normal != 0:
+            _check_normals(normals, T, H, W)
+            plan = _NormalPlan(shape, K, normals, None, like)
+            self.plans["normal"] = plan if plan.count > 0 else None
+        if rgb is not None and cfg.w_smoothness != 0:
+            _check_rgb(rgb, T, H, W)
+            self.plans["smoothness"] = _SmoothnessPlan(rgb, like) if (W > 1 or H > 1) else None
+
+    def __call__(self, depth: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        terms: dict[str, torch.Tensor] = {}
+        for name, plan in self.plans.items():
+            if plan is None:
+                terms[name] = _zero(depth)
+            elif name == "tracking":
+                terms[name] = plan(depth)
+            else:
+                terms[name] = _apply(plan, depth)
+        total = _zero(depth)
+        for name, value in terms.items():
+            total = total + self.weights[name] * value
+        return total, terms
+
+
+
+def geometry_loss(
+    depth: torch.Tensor,
+    rgb: torch.Tensor | None,
+    K: Any,
+    cfg: GeometryGuidanceConfig,
+    pair_poses: Any = None,
+    tracks: Tracks | None = None,
+    rel: Any = None,
+    ok: Any = None,
+    normals: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``L = w_reprojection L_d + w_tracking L_t + w_normal L_n + w_smoothness L_s`` (weights from cfg).
+
+    A term is left out (absent from the returned dict) when its inputs are missing: ``L_d``
+    without ``pair_poses`` (or with none), ``L_t`` without ``tracks`` and ``rel``, ``L_n``
+    without ``normals``, ``L_s`` without ``rgb``; also when its weight is 0.
+
+    Returns:
+        (total 0-dim tensor, ``{"reprojection"|"tracking"|"normal"|"smoothness": 0-dim tensor}``
+        unweighted terms).
+    """
+    _check_depth(depth)
+    return _GeometryObjective(tuple(depth.shape), depth, rgb, K, cfg, pair_poses, tracks, rel, ok, normals)(depth)
+
+
+
+def optimize_depth(
+    depth: torch.Tensor,
+    rgb: torch.Tensor,
+    K: Any,
+    tracks: Tracks | None,
+    normals: torch.Tensor | None,
+    cfg: GeometryGuidanceConfig,
+    lr: float,
+    iters: int | None = None,
+    *,
+    min_depth: float | None = None,
+) -> tuple[torch.Tensor, dict[str, Any]]:
+    """Optimise a window's depth under the geometry losses (the backward geometry guidance).
+
+    1. Poses: ``geometry.relative_poses_pnp`` on ``tracks`` with the input depth (detached, once
+       per call), composed into all pairs ``|i-j| <= cfg.reprojection_max_gap``.
+    2. AdamW (``cfg.betas``, ``cfg.weight_decay``) on the depth tensor itself, learning rate
+       ``lr`` with CosineAnnealingLR(``T_max = iters``, ``eta_min = lr * cfg.eta_min_factor``),
+       ``iters`` (default ``cfg.iters``) steps of :func:`geometry_loss`.
+    3. Positivity: after every step depth is clamped to ``min_depth`` (default ``0.1 * min`` of
+       the input depth).
+
+    Reprojection and tracking terms need poses: they are skipped when ``tracks`` is None or
+    no pose is found; the normal term is skipped when ``normals`` is None.
+
+    Args:
+        depth: ``[T,H,W]`` positive z-depth (the caller converts from/to disparity).
+        rgb: ``[T,3,H,W]`` float in ``[0,1]``.
+        K: ``[3,3]``.
+        tracks: :class:`Tracks` or None.
+        normals: ``[T,3,H,W]`` estimated normals or None.
+        cfg: :class:`GeometryGuidanceConfig`.
+        lr: base learning rate (the paper: 0.01 at the second-to-last step, 0.02 at the last).
+        iters: number of steps (default ``cfg.iters``).
+
+    Returns:
+        (optimised depth ``[T,H,W]`` detached, same dtype/device, info json-able dict:
+        ``initial`` / ``final`` unweighted terms and ``total``, ``poses_found``, ``pairs``,
+        ``iters``, ``lr``, ``min_depth``, ``seconds``).
+    """
+    t0 = time.perf_counter()
+    _check_depth(depth)
+    T, H, W = depth.shape
+    iters = cfg.iters if iters is None else int(iters)
+    if iters < 0:
+        raise ValueError(f"iters must be >= 0, got {iters}")
+    if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+        raise ValueError(f"lr must be a positive number, got {lr!r}")
+    d0 = depth.detach()
+    dmin = float(d0.min())
+    if not dmin > 0 or not bool(torch.isfinite(d0).all()):
+        raise ValueError(f"depth must be finite and positive, got min {dmin:.4g}")
+    floor_t = 0.1 * d0.min() if min_depth is None else torch.tensor(float(min_depth), dtype=d0.dtype)
+    floor = float(floor_t)
+
+    rel = ok = None
+    pairs: dict[tuple[int, int], Any] = {}
+    if tracks is not None and T >= 2:
+        rel, ok = relative_poses_pnp(
+            d0, tracks, K, cfg.pnp_reprojection_error, cfg.pnp_iterations, cfg.pnp_min_points
+        )
+        if ok.any():
+            pairs = compose_pair_poses(rel, ok, cfg.reprojection_max_gap)
+        else:
+            rel = ok = None
+    use_tracks = tracks if rel is not None else None
+
+    var = d0.clone().requires_grad_(True)
+
+    # everything that does not depend on the optimised depth, once per call
+    loss_fn = _GeometryObjective(
+        (T, H, W), d0, rgb, K, cfg, pair_poses=pairs, tracks=use_tracks, rel=rel, ok=ok, normals=normals
+    )
+
+    def as_floats(total: torch.Tensor, terms: dict[str, torch.Tensor]) -> dict[str, float]:
+        out = {k: float(v.detach()) for k, v in terms.items()}
+        out["total"] = float(total.detach())
+        return out
+
+    initial: dict[str, float] | None = None
+    if iters > 0:
+        opt = torch.optim.AdamW([var], lr=lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=iters, eta_min=lr * cfg.eta_min_factor)
+        with torch.enable_grad():  # also when called from inside a no_grad sampling loop
+            for _ in range(iters):
+                opt.zero_grad(set_to_none=True)
+                total, terms = loss_fn(var)
+                if initial is None:
+                    initial = as_floats(total, terms)
+                total.backward()
+                opt.step()
+                sched.step()
+                with torch.no_grad():
+                    var.clamp_(min=floor)
+    with torch.no_grad():
+        final = as_floats(*loss_fn(var.detach()))
+    if initial is None:
+        initial = dict(final)
+    info = {
+        "initial": initial,
+        "final": final,
+        "poses_found": int(np.asarray(ok).sum()) if ok is not None else 0,
+        "pose_pairs": max(T - 1, 0),
+        "pairs": len(pairs),
+        "iters": iters,
+        "lr": float(lr),
+        "min_depth": floor,
+        "depth_positivity": "clamp",
+        "seconds": time.perf_counter() - t0,
+    }
+    return var.detach(), info
