@@ -6,8 +6,8 @@ import sys
 CODE = r"""
 import importlib, pkgutil, sys
 import depthsync_tasks
-for m in pkgutil.iter_modules(depthsync_tasks.__path__):
-    importlib.import_module("depthsync_tasks." + m.name)
+for m in pkgutil.walk_packages(depthsync_tasks.__path__, "depthsync_tasks."):
+    importlib.import_module(m.name)
 bad = sorted({n.split(".")[0] for n in sys.modules} & {"prefect", "zarr", "pluggy", "diffusers"})
 print(",".join(bad))
 """

@@ -45,13 +45,11 @@ def _check_tensor(name: str, x: Any, ndim: int, shape_text: str) -> torch.Tensor
     return x
 
 
-
 def _as_K(K: Any, like: torch.Tensor) -> torch.Tensor:
     Kt = torch.as_tensor(np.asarray(K) if not isinstance(K, torch.Tensor) else K)
     if Kt.shape != (3, 3):
         raise ValueError(f"K (intrinsics) must have shape [3,3], got {tuple(Kt.shape)}")
     return Kt.to(dtype=like.dtype, device=like.device)
-
 
 
 def _as_pose(T: Any, like: torch.Tensor, name: str) -> torch.Tensor:
@@ -72,7 +70,6 @@ def default_intrinsics(height: int, width: int) -> np.ndarray:
         raise ValueError(f"height and width must be positive, got height={height}, width={width}")
     f = (width + height) / 2.0
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]], dtype=np.float64)
-
 
 
 def scale_intrinsics(K: Any, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:
@@ -112,7 +109,6 @@ def pixels_to_points(xy: torch.Tensor, depth: torch.Tensor, K: Any) -> torch.Ten
     return torch.stack([x_n * depth, y_n * depth, depth], dim=-1)
 
 
-
 def _pixel_grid(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
     v, u = torch.meshgrid(
         torch.arange(height, dtype=like.dtype, device=like.device),
@@ -122,14 +118,12 @@ def _pixel_grid(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
     return torch.stack([u, v], dim=-1)  # [H,W,2]
 
 
-
 def depth_to_points(depth: torch.Tensor, K: Any) -> torch.Tensor:
     """Back-project z-depth ``[T,H,W]`` with intrinsics ``K [3,3]`` -> camera points ``[T,H,W,3]``."""
     _check_tensor("depth", depth, 3, "[T,H,W]")
     T, H, W = depth.shape
     grid = _pixel_grid(H, W, depth).expand(T, H, W, 2)
     return pixels_to_points(grid, depth, K)
-
 
 
 def transform_points(T_a_to_b: Any, points: torch.Tensor) -> torch.Tensor:
@@ -153,7 +147,6 @@ def transform_points(T_a_to_b: Any, points: torch.Tensor) -> torch.Tensor:
     return out.reshape(points.shape)
 
 
-
 def project_points(points: torch.Tensor, K: Any, eps: float = 1e-8) -> tuple[torch.Tensor, torch.Tensor]:
     """Project camera points ``[...,3]`` -> (pixels ``[...,2]`` (x, y), z-depth ``[...]``).
 
@@ -169,7 +162,6 @@ def project_points(points: torch.Tensor, K: Any, eps: float = 1e-8) -> tuple[tor
     u = Kt[0, 0] * x_n + Kt[0, 1] * y_n + Kt[0, 2]
     v = Kt[1, 1] * y_n + Kt[1, 2]
     return torch.stack([u, v], dim=-1), z
-
 
 
 def sample_bilinear(image: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
@@ -191,10 +183,8 @@ def sample_bilinear(image: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     return out.reshape(B, *rest)
 
 
-
 def _inside(xy: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return (xy[..., 0] >= 0) & (xy[..., 0] <= width - 1) & (xy[..., 1] >= 0) & (xy[..., 1] <= height - 1)
-
 
 
 def warp_depth(

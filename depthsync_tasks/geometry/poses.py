@@ -26,10 +26,8 @@ def _to_torch64(x: Any, name: str) -> tuple[torch.Tensor, bool]:
     return t, was_numpy
 
 
-
 def _back(t: torch.Tensor, was_numpy: bool) -> Any:
     return t.detach().cpu().numpy() if was_numpy else t
-
 
 
 def invert_pose(T: Any) -> Any:
@@ -43,7 +41,6 @@ def invert_pose(T: Any) -> Any:
     return _back(torch.cat([top, bottom], dim=-2), was_numpy)
 
 
-
 def relative_pose(c2w_i: Any, c2w_j: Any) -> Any:
     """``T_i_to_j = inv(c2w_j) @ c2w_i`` from camera-to-world poses ``[...,4,4]``."""
     a, was_numpy = _to_torch64(c2w_i, "c2w_i")
@@ -52,14 +49,12 @@ def relative_pose(c2w_i: Any, c2w_j: Any) -> Any:
     return _back(invert_pose(b) @ a, was_numpy)
 
 
-
 def relative_poses_from_c2w(c2w: Any) -> Any:
     """Adjacent relative poses ``[T-1,4,4]`` (``T_i_to_(i+1)``) from camera-to-world ``[T,4,4]``."""
     t, was_numpy = _to_torch64(c2w, "c2w")
     if t.ndim != 3 or t.shape[0] < 2:
         raise ValueError(f"c2w must have shape [T,4,4] with T >= 2, got {tuple(t.shape)}")
     return _back(invert_pose(t[1:]) @ t[:-1], was_numpy)
-
 
 
 def chain_relative_poses(rel: Any) -> Any:
@@ -75,7 +70,6 @@ def chain_relative_poses(rel: Any) -> Any:
     for k in range(t.shape[0]):
         poses.append(poses[-1] @ inv[k])
     return _back(torch.stack(poses), was_numpy)
-
 
 
 def compose_pair_poses(rel: Any, ok: Any, max_gap: int) -> dict[tuple[int, int], Any]:
@@ -102,7 +96,6 @@ def compose_pair_poses(rel: Any, ok: Any, max_gap: int) -> dict[tuple[int, int],
             out[(i, j)] = _back(acc, was_numpy)
             out[(j, i)] = _back(invert_pose(acc), was_numpy)
     return dict(sorted(out.items()))
-
 
 
 def relative_poses_pnp(

@@ -44,10 +44,8 @@ _EXPECTED = ("a video file (" + ", ".join(VIDEO_SUFFIXES) + ") or a folder of fr
              "(images, TUM RGB-D, 7-Scenes, or the generic rgb/ + depth/ format)")
 
 
-
 class InputError(ValueError):
     """An input video or folder that cannot be read; the message names the path and what was expected."""
-
 
 
 @dataclass
@@ -103,11 +101,9 @@ def _natural_key(p: Path):
     return [int(s) if s.isdigit() else s.lower() for s in re.split(r"(\d+)", p.name)]
 
 
-
 def _list_images(folder: Path) -> list[Path]:
     return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
                    and not p.name.startswith(".")), key=_natural_key)
-
 
 
 def _select(n: int, stride: int, max_frames: int | None) -> list[int]:
@@ -115,10 +111,8 @@ def _select(n: int, stride: int, max_frames: int | None) -> list[int]:
     return idx[:max_frames] if max_frames is not None else idx
 
 
-
 def _K(fx, fy, cx, cy) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
-
 
 
 def _read_intrinsics(path: Path) -> np.ndarray:
@@ -133,13 +127,11 @@ def _read_intrinsics(path: Path) -> np.ndarray:
     raise InputError(f"{path}: expected 4 numbers (fx fy cx cy) or 9 (a 3x3 matrix), found {vals.size}")
 
 
-
 def _read_rgb(path: Path) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"{path}: unreadable image; expected a PNG or JPEG colour frame")
     return img[..., ::-1]
-
 
 
 def _read_depth_png(path: Path) -> np.ndarray:
@@ -151,14 +143,12 @@ def _read_depth_png(path: Path) -> np.ndarray:
     return d
 
 
-
 def _stack_same(frames: list[np.ndarray], files: Sequence[Path], what: str) -> np.ndarray:
     shape0 = frames[0].shape
     for f, p in zip(frames, files):
         if f.shape != shape0:
             raise InputError(f"{p}: {what} of shape {f.shape[:2]}, expected {shape0[:2]} like {files[0].name}")
     return np.stack(frames)
-
 
 
 def _target_size(resolution, H: int, W: int) -> tuple[int, int]:
@@ -169,7 +159,6 @@ def _target_size(resolution, H: int, W: int) -> tuple[int, int]:
         return max(1, int(round(H * w / W))), w
     h, w = resolution
     return int(h), int(w)
-
 
 
 def _resize(vi: VideoInput, resolution) -> VideoInput:
@@ -189,7 +178,6 @@ def _resize(vi: VideoInput, resolution) -> VideoInput:
         K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
         vi.intrinsics = K
     return vi
-
 
 
 def _check_args(path, resolution, stride, max_frames) -> None:

@@ -44,7 +44,6 @@ def _read_tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
     return np.asarray(ts, np.float64), names
 
 
-
 def _quat_to_rot(q: np.ndarray) -> np.ndarray:
     """Quaternions ``[N,4]`` (x, y, z, w) -> rotations ``[N,3,3]``."""
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -54,7 +53,6 @@ def _quat_to_rot(q: np.ndarray) -> np.ndarray:
         np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
         np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
     ], -2)
-
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -68,7 +66,6 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
     w0 = np.where(small, 1 - a, np.sin((1 - a) * theta) / np.where(small, 1, s))
     w1 = np.where(small, a, np.sin(a * theta) / np.where(small, 1, s))
     return w0 * q0 + w1 * q1
-
 
 
 def _tum_poses(gt_path: Path, times: np.ndarray) -> np.ndarray | None:
@@ -105,14 +102,12 @@ def _tum_poses(gt_path: Path, times: np.ndarray) -> np.ndarray | None:
     return P
 
 
-
 def _tum_default_intrinsics(folder: Path) -> np.ndarray:
     name = folder.resolve().name.lower()
     for key, full in (("fr1", "freiburg1"), ("fr2", "freiburg2"), ("fr3", "freiburg3")):
         if re.search(rf"(^|[^a-z0-9]){key}([^0-9]|$)", name) or full in name:
             return _K(*TUM_INTRINSICS[key])
     return _K(*ROS_DEFAULT_INTRINSICS)
-
 
 
 def _open_tum(folder: Path, stride, max_frames) -> VideoInput:
@@ -166,7 +161,6 @@ def _open_tum(folder: Path, stride, max_frames) -> VideoInput:
 _SEVEN_RE = re.compile(r"^frame-(\d+)\.color\.(png|jpg|jpeg)$", re.IGNORECASE)
 
 
-
 def _open_7scenes(folder: Path, stride, max_frames) -> VideoInput:
     colour = sorted((p for p in folder.iterdir() if _SEVEN_RE.match(p.name)), key=_natural_key)
     sel = _select(len(colour), stride, max_frames)
@@ -214,7 +208,6 @@ def _open_7scenes(folder: Path, stride, max_frames) -> VideoInput:
         K = _K(*SEVEN_SCENES_INTRINSICS)
     return VideoInput(frames=frames, intrinsics=K, gt_depth=depth, gt_poses=poses, kind="7scenes",
                       source=str(folder), fps=30.0 / stride, files=used)
-
 
 
 def _open_generic(folder: Path, stride, max_frames) -> VideoInput:
@@ -268,7 +261,6 @@ def _open_generic(folder: Path, stride, max_frames) -> VideoInput:
     fps = float(meta.get("fps", 30.0))
     return VideoInput(frames=frames, intrinsics=K, gt_depth=depth, gt_poses=poses, kind="generic",
                       source=str(folder), fps=fps / stride, files=used)
-
 
 
 def _open_images(folder: Path, images: list[Path], stride, max_frames) -> VideoInput:

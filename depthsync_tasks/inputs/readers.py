@@ -57,7 +57,6 @@ from depthsync_tasks.inputs.video import _open_video
 __all__ = ["InputError", "VideoInput", "open_input", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES"]
 
 
-
 def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = None) -> VideoInput:
     """Read a video file or a frame folder (see the module docstring for the formats).
 

@@ -59,7 +59,6 @@ def _read_video(path: Path, stride: int, max_frames: int | None) -> tuple[np.nda
     return np.stack(keep), fps
 
 
-
 def _open_video(path: Path, stride, max_frames) -> VideoInput:
     frames, fps = _read_video(path, stride, max_frames)
     return VideoInput(frames=frames, intrinsics=None, gt_depth=None, gt_poses=None, kind="video",

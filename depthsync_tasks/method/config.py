@@ -191,8 +191,6 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
-
-
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in d.items():

@@ -24,12 +24,10 @@ def _lr_at(step: int, cfg: Any) -> float:
     return cfg.lr * (cfg.min_lr_frac + (1 - cfg.min_lr_frac) * 0.5 * (1 + math.cos(math.pi * t)))
 
 
-
 def _step_generators(seed: int, step: int) -> tuple[np.random.Generator, torch.Generator]:
     rng = np.random.default_rng([seed, step])
     gen = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(step) + 17)
     return rng, gen
-
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
@@ -39,7 +37,6 @@ def atomic_torch_save(obj: Any, path: str | Path) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
-
 
 
 def ema_update_(ema: nn.Module, net: nn.Module, step: int, max_decay: float) -> None:
@@ -53,12 +50,10 @@ def ema_update_(ema: nn.Module, net: nn.Module, step: int, max_decay: float) -> 
             be.copy_(bn)
 
 
-
 def sampling_probabilities(items: list[Any]) -> np.ndarray:
     """Probabilities proportional to each item's ``weight`` (an empty array for no items)."""
     w = np.array([x.weight for x in items], dtype=np.float64)
     return w / w.sum() if len(w) else w
-
 
 
 def config_from_dict(cls, d: dict[str, Any]):
@@ -69,7 +64,6 @@ def config_from_dict(cls, d: dict[str, Any]):
             v = d[f.name]
             kw[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
     return cls(**kw)
-
 
 
 def export_weights(net: nn.Module, meta: dict[str, Any], stem: str | Path) -> None:

@@ -46,10 +46,8 @@ class RGBDSequence:
         return int(self.rgb.shape[0])
 
 
-
 def _K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
-
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -57,7 +55,6 @@ def _read_rgb(path: Path) -> np.ndarray:
     if img is None:
         raise ValueError(f"cannot read colour image {path}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
 
 
 def _read_depth(path: Path, units_per_metre: float, invalid: tuple[int, ...] = (0,)) -> np.ndarray:
@@ -68,7 +65,6 @@ def _read_depth(path: Path, units_per_metre: float, invalid: tuple[int, ...] = (
     out = d.astype(np.float32) / float(units_per_metre)
     out[bad] = 0.0
     return out
-
 
 
 def resize_rgbd(rgb: np.ndarray, depth: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -91,12 +87,10 @@ def resize_rgbd(rgb: np.ndarray, depth: np.ndarray, size: tuple[int, int]) -> tu
     return rgb_s, depth_s
 
 
-
 def _stack(frames: list[tuple[np.ndarray, np.ndarray]], size: tuple[int, int] | None):
     if size is not None:
         frames = [resize_rgbd(r, d, size) for r, d in frames]
     return np.stack([f[0] for f in frames]), np.stack([f[1] for f in frames])
-
 
 
 def _scale_K(K: np.ndarray, src_hw: tuple[int, int], size: tuple[int, int] | None) -> np.ndarray:
@@ -109,7 +103,6 @@ def _scale_K(K: np.ndarray, src_hw: tuple[int, int], size: tuple[int, int] | Non
     K[1, 1] *= sy
     K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
     return K
-
 
 
 def read_redwood(root: str | Path, size: tuple[int, int] | None = None, max_frames: int | None = None) -> RGBDSequence:
@@ -138,7 +131,6 @@ def read_redwood(root: str | Path, size: tuple[int, int] | None = None, max_fram
 
 
 _FRAME_RE = re.compile(r"frame-(\d+)\.color\.(jpg|png)$")
-
 
 
 def read_frames_folder(
@@ -177,10 +169,8 @@ def read_frames_folder(
     return RGBDSequence(root.name, rgb, depth, _scale_K(np.asarray(intrinsics, np.float64), src, size), P, dense)
 
 
-
 def _read_list(path: Path) -> list[list[str]]:
     return [ln.split() for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-
 
 
 def _tum_pose(t: list[float]) -> np.ndarray:
@@ -198,7 +188,6 @@ def _tum_pose(t: list[float]) -> np.ndarray:
     P[:3, :3] = R
     P[:3, 3] = [tx, ty, tz]
     return P
-
 
 
 def read_tum(
@@ -246,7 +235,6 @@ def read_tum(
     return RGBDSequence(root.name, rgb, depth, _scale_K(_K(*intrinsics), src, size), poses, dense)
 
 
-
 def read_training_sets(data_root: str | Path, size: tuple[int, int] | None = None, include_tum_rpy: bool = True) -> list[RGBDSequence]:
     """All real training sequences under ``data_root`` (the shared ``data/`` folder):
     ``train/redwood_livingroom1``, the three folders of ``train/sun3d_mit_76_studyroom``,
@@ -278,7 +266,6 @@ def normalise_disparity(disparity: np.ndarray, valid: np.ndarray, lo_pct: float 
     return np.clip((disparity - lo) / (hi - lo), 0.0, 1.0).astype(np.float32)
 
 
-
 @dataclass
 class _Prepared:
     """A sequence prepared for sampling: rgb uint8 [T,H,W,3], disparity float32 [T,H,W] with invalid
@@ -292,7 +279,6 @@ class _Prepared:
     weight: float = 1.0
 
 
-
 def prepare_sequence(seq: RGBDSequence, weight: float = 1.0) -> _Prepared:
     valid = seq.depth > 0
     disp = np.zeros(seq.depth.shape, np.float32)
@@ -304,7 +290,6 @@ def prepare_sequence(seq: RGBDSequence, weight: float = 1.0) -> _Prepared:
         elif not valid[t].any():
             disp[t] = 1.0
     return _Prepared(seq.name, seq.rgb, disp, valid, seq.dense, weight)
-
 
 
 @dataclass
@@ -324,7 +309,6 @@ class AugmentConfig:
     blur: float = 0.2  # probability of a small Gaussian blur
 
 
-
 def _colour_jitter(rgb: np.ndarray, rng: np.random.Generator, a: AugmentConfig) -> np.ndarray:
     """rgb float32 [T,H,W,3] in [0,1] -> jittered (same parameters for the whole clip)."""
     x = rgb
@@ -339,7 +323,6 @@ def _colour_jitter(rgb: np.ndarray, rng: np.random.Generator, a: AugmentConfig) 
     if a.noise > 0:
         x = x + rng.normal(0, rng.uniform(0, a.noise), size=x.shape).astype(np.float32)
     return np.clip(x, 0.0, 1.0).astype(np.float32)
-
 
 
 def sample_clip_from(
@@ -424,7 +407,6 @@ class SyntheticConfig:
     cache_dir: str | None = None
 
 
-
 def synthetic_scene_options(seed: int) -> dict[str, Any]:
     """Render options of synthetic training scene ``seed`` (varied: speed, FOV, noise, blur, movers)."""
     r = np.random.default_rng([7919, seed])
@@ -437,7 +419,6 @@ def synthetic_scene_options(seed: int) -> dict[str, Any]:
         flicker=float(r.choice([0.0, 0.0, 0.03])),
         motion_scale=float(r.uniform(0.5, 2.0)),
     )
-
 
 
 def render_synthetic(seed: int, frames: int, height: int, width: int, cache_dir: str | None = None) -> _Prepared:
@@ -461,7 +442,6 @@ def render_synthetic(seed: int, frames: int, height: int, width: int, cache_dir:
         np.savez(tmp, rgb=scene.rgb, disp=disp.astype(np.float16))
         os.replace(tmp, path)
     return _Prepared(f"synthetic_{seed}", scene.rgb, disp.astype(np.float16).astype(np.float32), np.ones(disp.shape, bool), True)
-
 
 
 class SyntheticPool:

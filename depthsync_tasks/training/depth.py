@@ -108,7 +108,6 @@ def sample_sigmas(gen: torch.Generator, n: int, mcfg: SmallModelConfig, p_max: f
     return torch.where(pick, torch.full_like(s, mcfg.sigma_max), s)
 
 
-
 def _grad_loss(diff: torch.Tensor, mask: torch.Tensor, scales: int = 3) -> torch.Tensor:
     """Multi-scale gradient matching of ``diff = pred - target`` ``[N,1,H,W]`` over valid ``mask``."""
     total = diff.new_zeros(())
@@ -121,7 +120,6 @@ def _grad_loss(diff: torch.Tensor, mask: torch.Tensor, scales: int = 3) -> torch
         gy = (d[..., 1:, :] - d[..., :-1, :]).abs() * m[..., 1:, :] * m[..., :-1, :]
         total = total + (gx.sum() + gy.sum()) / m.sum().clamp_min(1.0)
     return total / scales
-
 
 
 def diffusion_loss(
@@ -203,7 +201,6 @@ def aligned_depth_metrics(pred_disp: np.ndarray, gt_depth: np.ndarray, max_depth
     return {"abs_rel": abs_rel, "delta1": float(np.mean(ratio < 1.25))}
 
 
-
 @dataclass
 class TrainState:
     net: SmallVideoDepthNet
@@ -214,7 +211,6 @@ class TrainState:
     best_step: int = -1
     history: list[dict[str, Any]] = field(default_factory=list)
     elapsed: float = 0.0
-
 
 
 def build_state(cfg: TrainConfig) -> TrainState:
@@ -235,7 +231,6 @@ def build_state(cfg: TrainConfig) -> TrainState:
     return TrainState(net, ema, opt)
 
 
-
 def save_checkpoint(state: TrainState, cfg: TrainConfig, path: str | Path) -> None:
     atomic_torch_save(
         {
@@ -253,7 +248,6 @@ def save_checkpoint(state: TrainState, cfg: TrainConfig, path: str | Path) -> No
     )
 
 
-
 def load_checkpoint(state: TrainState, path: str | Path) -> dict[str, Any]:
     ck = torch.load(path, map_location="cpu", weights_only=False)
     state.net.load_state_dict(ck["net"])
@@ -267,7 +261,6 @@ def load_checkpoint(state: TrainState, path: str | Path) -> dict[str, Any]:
     return ck["config"]
 
 
-
 def init_weights(state: TrainState, path: str | Path) -> None:
     """Warm start: network (and EMA) weights from a ``last.pt`` checkpoint (its EMA) or a ``.safetensors``."""
     path = Path(path)
@@ -279,7 +272,6 @@ def init_weights(state: TrainState, path: str | Path) -> None:
         sd = torch.load(path, map_location="cpu", weights_only=False)["ema"]
     state.net.load_state_dict(sd)
     state.ema.load_state_dict(sd)
-
 
 
 class Trainer:

@@ -25,7 +25,6 @@ def _rotation_c2w(yaw, pitch, roll):
     return np.stack([r2, d2, f], -1)
 
 
-
 def _smooth_signal(rng, times, amp, omega_range, n=3):
     """Sum of ``n`` sinusoids with total amplitude ``amp``: bounded, smooth, random."""
     w = rng.dirichlet(np.ones(n))
@@ -34,7 +33,6 @@ def _smooth_signal(rng, times, amp, omega_range, n=3):
         om = rng.uniform(*omega_range)
         out += amp * w[k] * np.sin(om * times + rng.uniform(0, 2 * np.pi))
     return out
-
 
 
 def _camera_path(rng, T, fps, region_lo, region_hi, motion_scale, jitter):
@@ -56,7 +54,6 @@ def _camera_path(rng, T, fps, region_lo, region_hi, motion_scale, jitter):
     poses[:, :3, :3] = _rotation_c2w(yaw, pitch, roll)
     poses[:, :3, 3] = pos
     return poses
-
 
 
 class _Builder:

@@ -28,7 +28,6 @@ def _safe_inv(d: np.ndarray) -> np.ndarray:
     return 1.0 / np.where(np.abs(d) < 1e-12, np.float32(1e-12), d)
 
 
-
 def _slab(o, inv, lo, hi):
     """Entry / exit ray parameters of the axis-aligned box [lo, hi]."""
     tn = tf = None
@@ -41,7 +40,6 @@ def _slab(o, inv, lo, hi):
             np.maximum(tn, np.minimum(t1, t2), out=tn)
             np.minimum(tf, np.maximum(t1, t2), out=tf)
     return tn, tf
-
 
 
 class _Prim:
@@ -75,7 +73,6 @@ class _Prim:
         _, yaw = self.motion_at(frame)
         cy, sy = math.cos(yaw), math.sin(yaw)
         return np.stack([cy * n[:, 0] - sy * n[:, 1], sy * n[:, 0] + cy * n[:, 1], n[:, 2]], -1)
-
 
 
 class _Box(_Prim):
@@ -122,7 +119,6 @@ class _Box(_Prim):
         return c - ext, c + ext
 
 
-
 class _Room(_Prim):
     """The inside of an axis-aligned box; faces: 0 floor, 1 ceiling, 2..5 walls."""
 
@@ -147,7 +143,6 @@ class _Room(_Prim):
         uv = np.stack([p[rows, others[:, 0]], p[rows, others[:, 1]]], -1)
         face = np.where(axis == 2, (sgn > 0).astype(np.int64), 2 + 2 * axis + (sgn > 0))
         return n, uv, face
-
 
 
 class _Sphere(_Prim):
@@ -179,7 +174,6 @@ class _Sphere(_Prim):
     def aabb(self, frame: int = 0):
         c, _ = self.motion_at(frame)
         return c - self.radius, c + self.radius
-
 
 
 class _Cylinder(_Prim):
@@ -239,10 +233,8 @@ class _Light:
     ambient: np.ndarray
 
 
-
 def _box_corners(lo, hi):
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-
 
 
 @dataclass
@@ -295,7 +287,6 @@ class _World:
                 ps = np.where(m, prim.pid, ps)
             best[cand], pid[cand] = bs, ps
         return best, pid
-
 
 
 def _project_rect(lo, hi, K, pose, H, W):

@@ -199,7 +199,6 @@ def render_scene(
                           fps=float(opt["fps"]), seed=seed, settings=settings, _world=world)
 
 
-
 def _to_uint8(lin: np.ndarray, exposure: float, opt: dict, rng: np.random.Generator) -> np.ndarray:
     img = np.clip(lin * exposure, 0.0, 1.0) ** (1 / 2.2)
     if opt["blur"] > 0:
@@ -209,7 +208,6 @@ def _to_uint8(lin: np.ndarray, exposure: float, opt: dict, rng: np.random.Genera
     if opt["noise"] > 0:
         img = img + rng.normal(0.0, float(opt["noise"]), img.shape).astype(np.float32)
     return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
-
 
 
 def true_correspondences(scene: SyntheticScene, i: int, j: int, pixels: np.ndarray):

@@ -29,7 +29,6 @@ def _hash01(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
     return h.astype(np.float32) * np.float32(1.0 / 4294967296.0)
 
 
-
 def _value_noise(u: np.ndarray, v: np.ndarray, seed: int) -> np.ndarray:
     fu, fv = np.floor(u), np.floor(v)
     iu, iv = fu.astype(np.int64), fv.astype(np.int64)
@@ -41,7 +40,6 @@ def _value_noise(u: np.ndarray, v: np.ndarray, seed: int) -> np.ndarray:
     c = _hash01(iu, iv + 1, seed)
     d = _hash01(iu + 1, iv + 1, seed)
     return a + (b - a) * su + (c - a) * sv + (a - b - c + d) * su * sv
-
 
 
 def _fbm(u, v, freq: float, octaves: int, seed: int, fp) -> np.ndarray:
@@ -59,14 +57,12 @@ def _fbm(u, v, freq: float, octaves: int, seed: int, fp) -> np.ndarray:
     return total * (1.6 / (2.0 - 2.0 ** (1 - octaves)))
 
 
-
 def _square(x, fpx):
     """Anti-aliased square wave of period 1 in ``x``; ``fpx`` is the pixel footprint in periods."""
     fpx = np.maximum(fpx, 1e-6)
     s = np.sin(2 * np.pi * x)
     w = np.clip(s / (np.pi * fpx), -1.0, 1.0)
     return w * np.clip(2.0 - 4.0 * fpx, 0.0, 1.0)
-
 
 
 @dataclass
@@ -125,7 +121,6 @@ class _Material:
         return np.clip(col, 0.0, 1.0).astype(np.float32)
 
 
-
 def _random_colour(rng: np.random.Generator) -> np.ndarray:
     h = rng.uniform(0, 1)
     s = rng.choice([rng.uniform(0.0, 0.15), rng.uniform(0.15, 0.8)])
@@ -135,7 +130,6 @@ def _random_colour(rng: np.random.Generator) -> np.ndarray:
     p, q, t = val * (1 - s), val * (1 - s * f), val * (1 - s * (1 - f))
     rgb = [(val, t, p), (q, val, p), (p, val, t), (p, q, val), (t, p, val), (val, p, q)][i]
     return np.asarray(rgb, dtype=np.float32) ** 2.2  # sRGB-ish -> linear albedo
-
 
 
 def _random_material(rng: np.random.Generator, kinds, scale: float = 1.0) -> _Material:

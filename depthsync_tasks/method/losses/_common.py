@@ -22,7 +22,6 @@ _WARP_EPS = 1e-6
 _NORMAL_EPS = 1e-20
 
 
-
 def _check_depth(depth: Any) -> torch.Tensor:
     if not isinstance(depth, torch.Tensor) or depth.ndim != 3:
         shape = tuple(depth.shape) if hasattr(depth, "shape") else type(depth).__name__
@@ -30,11 +29,9 @@ def _check_depth(depth: Any) -> torch.Tensor:
     return depth
 
 
-
 def _zero(depth: torch.Tensor) -> torch.Tensor:
     """A zero connected to ``depth``'s graph (so ``backward`` works when a term has no data)."""
     return depth.sum() * 0.0
-
 
 
 def _pair_list(pair_poses: Any, num_frames: int, max_gap: int) -> list[tuple[int, int, Any]]:
@@ -51,7 +48,6 @@ def _pair_list(pair_poses: Any, num_frames: int, max_gap: int) -> list[tuple[int
         if i != j and abs(i - j) <= max_gap:
             out.append((i, j, T))
     return out
-
 
 
 class _FusedLoss(torch.autograd.Function):
@@ -76,17 +72,14 @@ class _FusedLoss(torch.autograd.Function):
         return grad * grad_out, None, None
 
 
-
 def _apply(plan: Any, depth: torch.Tensor) -> torch.Tensor:
     need_grad = torch.is_grad_enabled() and depth.requires_grad
     return _FusedLoss.apply(depth, plan, need_grad)
 
 
-
 def _as_float64(x: Any) -> torch.Tensor:
     t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
     return t.to(device="cpu", dtype=torch.float64)
-
 
 
 def _shift_add_(out: torch.Tensor, src: torch.Tensor, dx: int, dy: int) -> None:
@@ -98,12 +91,10 @@ def _shift_add_(out: torch.Tensor, src: torch.Tensor, dx: int, dy: int) -> None:
     out[..., sy:, sx:].add_(src[..., : H - sy, : W - sx])
 
 
-
 def _check_normals(normals_pre: Any, T: int, H: int, W: int) -> None:
     if not isinstance(normals_pre, torch.Tensor) or tuple(normals_pre.shape) != (T, 3, H, W):
         shape = tuple(normals_pre.shape) if hasattr(normals_pre, "shape") else type(normals_pre).__name__
         raise ValueError(f"normals_pre must be a torch.Tensor [T,3,H,W] = {(T, 3, H, W)}, got {shape}")
-
 
 
 def _check_rgb(rgb: Any, T: int, H: int, W: int) -> None:

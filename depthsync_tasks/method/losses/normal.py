@@ -29,7 +29,6 @@ def _central_diff(x: torch.Tensor, dim: int) -> torch.Tensor:
     return out
 
 
-
 def _central_diff_adjoint_(out: torch.Tensor, g: torch.Tensor, dim: int) -> None:
     """``out += D^T g`` for ``D`` = :func:`_central_diff` along ``dim``."""
     n = g.shape[dim]
@@ -39,7 +38,6 @@ def _central_diff_adjoint_(out: torch.Tensor, g: torch.Tensor, dim: int) -> None
     out.narrow(dim, 0, n - 1).sub_(g.narrow(dim, 1, n - 1))
     out.narrow(dim, n - 1, 1).add_(g.narrow(dim, n - 1, 1))
     out.narrow(dim, 0, 1).sub_(g.narrow(dim, 0, 1))
-
 
 
 class _NormalPlan:
@@ -112,7 +110,6 @@ class _NormalPlan:
             _central_diff_adjoint_(dP, ga, 2)
             torch.sum(dP.mul_(self.rays), dim=1, out=grad[f0:f1])
         return total / self.count, grad
-
 
 
 def normal_loss(depth: torch.Tensor, K: Any, normals_pre: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:

@@ -70,7 +70,6 @@ class _GeometryObjective:
         return total, terms
 
 
-
 def geometry_loss(
     depth: torch.Tensor,
     rgb: torch.Tensor | None,
@@ -94,7 +93,6 @@ def geometry_loss(
     """
     _check_depth(depth)
     return _GeometryObjective(tuple(depth.shape), depth, rgb, K, cfg, pair_poses, tracks, rel, ok, normals)(depth)
-
 
 
 def optimize_depth(

@@ -199,7 +199,6 @@ class _ReprojectionPlan:
         return value, grad
 
 
-
 def reprojection_loss(
     depth: torch.Tensor,
     K: Any,

@@ -47,7 +47,6 @@ class _SmoothnessPlan:
         return value, grad
 
 
-
 def smoothness_loss(depth: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
     """Edge-aware smoothness ``L_s = mean|dx d| e^{-|dx I|} + mean|dy d| e^{-|dy I|}``.
 

@@ -27,7 +27,6 @@ def _tracks_tensor(tracks: Tracks, T: int, like: torch.Tensor) -> tuple[torch.Te
     return xy, vis  # [T,N,2], [T,N]
 
 
-
 class _TrackingPlan:
     """Precomputed tracking term ``L_t``: the tracked pixels' bilinear corners and weights (fixed
     positions, so the sampled depth is linear in ``depth``), their rays ``K^-1 (x, y, 1)``, the
@@ -83,7 +82,6 @@ class _TrackingPlan:
         back = pts[1:] @ self.R_back + self.t_back  # points of i+1 in camera i, [T-1,N,3]
         dist = torch.sqrt(((pts[:-1] - back) ** 2).sum(dim=-1) + self.eps)
         return ((dist * self.w).sum(dim=1)[self.has] / self.count[self.has]).mean()
-
 
 
 def tracking_loss(

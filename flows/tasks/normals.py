@@ -1,0 +1,59 @@
+"""The normals task: surface normals of every frame with the configured estimator.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from depthsync_flows import components
+from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
+from depthsync_flows.tasks._common import NORMALS_BATCH, _cached, _miss, log, open_video, provenance, rgb_float
+from depthsync_storage import layout
+
+
+# ---------------------------------------------------------------------- normals
+def normals_key(settings: RunSettings, frames_ref: dict[str, Any]) -> str:
+    return key("normals", TASK_VERSIONS["normals"], frames_ref["content"], settings.spec("normals").identity())
+
+
+@task(name="normals", cache_policy=NO_CACHE)
+def estimate_normals(settings: dict[str, Any], video_id: str, frames_ref: dict[str, Any]) -> dict[str, Any]:
+    """Surface normals of every frame with the configured estimator into ``normals/<key>``."""
+    s = RunSettings.from_dict(settings)
+    v = open_video(s.store, video_id)
+    k = normals_key(s, frames_ref)
+    path = f"{layout.NORMALS}/{k}"
+    rec = v.record(path)
+    if rec is not None and rec.get("cache_key") == k:
+        _cached("normals", k, s.normals["name"])
+        return {"key": k, "path": path, "available": bool(rec.get("available")), "cached": True}
+    _miss("normals", k)
+    t0 = time.perf_counter()
+    est = components.load(s.spec("normals"))
+    T, H, W = frames_ref["frames"], frames_ref["height"], frames_ref["width"]
+    attrs = provenance("normals", s, ("normals",), None)
+    arr = None
+    for start in range(0, T, NORMALS_BATCH):
+        end = min(T, start + NORMALS_BATCH)
+        n = est.estimate(rgb_float(v.read(layout.FRAMES, slice(start, end))))
+        if n is None:
+            if arr is not None:
+                raise RuntimeError(f"normal estimator {s.normals['name']!r} returned None after returning normals")
+            v.write_group(path, {}, cache_key=k, attrs={**attrs, "available": False})
+            log().info("normals: %s gives none (normal loss off)", s.normals["name"])
+            return {"key": k, "path": path, "available": False, "cached": False}
+        n = n.detach().float().cpu().numpy()  # [t,3,H,W]
+        if n.shape != (end - start, 3, H, W):
+            raise ValueError(
+                f"normal estimator {s.normals['name']!r} returned shape {n.shape}, expected {(end - start, 3, H, W)}"
+            )
+        if arr is None:
+            arr = v.create_array(path, (T, 3, H, W), np.float32, cache_key=k, attrs={**attrs, "available": True})
+        arr[start:end] = n
+    v.finish(path, k)
+    log().info("normals: %s in %.2fs", s.normals["name"], time.perf_counter() - t0)
+    return {"key": k, "path": path, "available": True, "cached": False}

@@ -1,0 +1,169 @@
+"""The window task (guided denoising of one window after the previous one) and the stitch task
+(blend the windows, convert disparity to depth explicitly).
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from depthsync_flows import components
+from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
+from depthsync_flows.tasks._common import _cached, _miss, log, open_video, provenance, rgb_float
+from depthsync_storage import VideoGroup, layout
+
+
+# ---------------------------------------------------------------------- windows
+def uses_geometry(cfg) -> bool:
+    return bool(cfg.geometry.enabled or cfg.post.geometry)
+
+
+def windows_key(
+    settings: RunSettings, frames_ref: dict[str, Any], windows: list[tuple[int, int]], tracks_set: str,
+    normals_ref: dict[str, Any],
+) -> str:
+    cfg = settings.method()
+    geo = uses_geometry(cfg)
+    return key("windows", TASK_VERSIONS["window"], frames_ref["content"], [list(w) for w in windows], settings.spec("model").identity(),
+               cfg.window_hash(), cfg.section_hash("post"),
+               tracks_set if geo else None, normals_ref["key"] if geo else None)
+
+
+def window_key(windows_set: str, index: int, window: tuple[int, int], prev_key: str | None) -> str:
+    """Window ``index``'s key: the run's windows key, the window and the previous window's key."""
+    return key(windows_set, index, int(window[0]), int(window[1]), prev_key)
+
+
+def _read_window(v: VideoGroup, path: str):
+    from depthsync_tasks.method.sampler import WindowResult
+
+    rec = v.record(path) or {}
+    return WindowResult(
+        latents=torch.from_numpy(v.read(f"{path}/latents")),
+        values=torch.from_numpy(v.read(f"{path}/values")),
+        timing=dict(rec.get("timing") or {}),
+        info=dict(rec.get("info") or {}),
+    )
+
+
+@task(name="window", cache_policy=NO_CACHE)
+def denoise(
+    settings: dict[str, Any],
+    video_id: str,
+    windows_set: str,
+    index: int,
+    window: tuple[int, int],
+    overlap: int,
+    prev_key: str | None,
+    tracks_ref: dict[str, Any] | None,
+    normals_ref: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """Denoise window ``index`` (after window ``index-1``) into ``windows/<key>/w###``."""
+    from depthsync_tasks.method.sampler import denoise_window
+
+    s = RunSettings.from_dict(settings)
+    cfg = s.method()
+    v = open_video(s.store, video_id)
+    start, end = int(window[0]), int(window[1])
+    k = window_key(windows_set, index, window, prev_key)
+    path = f"{layout.WINDOWS}/{windows_set}/{layout.window_name(index)}"
+    rec = v.record(path)
+    if rec is not None and rec.get("cache_key") == k:
+        _cached("window", k, f"window {index}")
+        return {"key": k, "path": path, "timing": rec.get("timing", {}), "cached": True}
+    _miss("window", k)
+    prev = None
+    if index > 0:
+        prev_path = f"{layout.WINDOWS}/{windows_set}/{layout.window_name(index - 1)}"
+        if not v.is_complete(prev_path, prev_key):
+            raise RuntimeError(f"window {index} needs window {index - 1} ({prev_path}, key {prev_key}), which is not complete")
+        prev = _read_window(v, prev_path)
+    model = components.load(s.spec("model"))
+    rgb = rgb_float(v.read(layout.FRAMES, slice(start, end)))  # [T,3,H,W]
+    K = torch.from_numpy(v.read(layout.INTRINSICS))
+    tracks = normals = None
+    if uses_geometry(cfg):
+        from depthsync_tasks.protocols import Tracks
+
+        if tracks_ref is not None:
+            tracks = Tracks(v.read(f"{tracks_ref['path']}/points"), v.read(f"{tracks_ref['path']}/visible"))
+        if normals_ref is not None and normals_ref.get("available"):
+            normals = torch.from_numpy(v.read(normals_ref["path"], slice(start, end)))
+    seed = int(cfg.sampler.seed) + index
+    result = denoise_window(model, rgb, cfg, prev, overlap if prev is not None else 0, K, tracks, normals, seed)
+    timing = {kk: float(vv) for kk, vv in result.timing.items()}
+    v.write_group(
+        path,
+        {"latents": result.latents.detach().float().cpu().numpy(), "values": result.values.detach().float().cpu().numpy()},
+        cache_key=k,
+        attrs={**provenance("window", s, ("model", "tracker", "normals") if uses_geometry(cfg) else ("model",),
+                            cfg.window_hash()),
+               "start": start, "end": end, "overlap": overlap, "prev_key": prev_key, "seed": seed,
+               "timing": timing, "info": result.info, "space": model.output_space, "invariance": model.invariance},
+        array_attrs={"values": {"units": f"model space ({model.output_space}, normalised)", "space": model.output_space,
+                                "invariance": model.invariance}},
+    )
+    log().info("window %d frames %d-%d: %s", index, start, end,
+               ", ".join(f"{name} {timing.get(name, 0.0):.2f}s" for name in
+                         ("condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post", "total")))
+    return {"key": k, "path": path, "timing": timing, "cached": False}
+
+
+# ---------------------------------------------------------------------- stitch
+def stitch_key(settings: RunSettings, last_window_key: str, windows: list[tuple[int, int]]) -> str:
+    g = settings.method().geometry
+    return key("stitch", TASK_VERSIONS["stitch"], last_window_key, [list(w) for w in windows],
+               g.disparity_shift, g.min_disparity)
+
+
+@task(name="stitch", cache_policy=NO_CACHE)
+def stitch(
+    settings: dict[str, Any], video_id: str, windows_set: str, windows: list[tuple[int, int]], last_window_key: str
+) -> dict[str, Any]:
+    """Blend the windows into the video's values and convert them explicitly to depth."""
+    from depthsync_tasks.geometry.alignment import depth_from_disparity
+    from depthsync_tasks.method.sampler import stitch_windows
+
+    s = RunSettings.from_dict(settings)
+    cfg = s.method()
+    v = open_video(s.store, video_id)
+    k = stitch_key(s, last_window_key, windows)
+    path = f"{layout.STITCHED}/{k}"
+    rec = v.record(path)
+    if rec is not None and rec.get("cache_key") == k:
+        _cached("stitch", k)
+        return {"key": k, "path": path, "space": rec.get("space"), "cached": True}
+    _miss("stitch", k)
+    t0 = time.perf_counter()
+    model = components.load(s.spec("model"))
+    results = [_read_window(v, f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}") for i in range(len(windows))]
+    values = stitch_windows(model, results, [tuple(w) for w in windows]).detach().float().cpu().numpy()  # [T,H,W]
+    attrs = {**provenance("stitch", s, ("model",), cfg.window_hash()), "windows": [list(w) for w in windows],
+             "windows_set": windows_set, "space": model.output_space, "invariance": model.invariance}
+    if model.output_space == "disparity":
+        shift, min_disp = cfg.geometry.disparity_shift, cfg.geometry.min_disparity
+        depth = np.asarray(depth_from_disparity(values, shift=shift, min_disparity=min_disp), np.float32)
+        conversion = {
+            "function": "depthsync_tasks.geometry.alignment.depth_from_disparity",
+            "formula": "depth = 1 / max(disparity + shift, min_disparity * max(disparity))",
+            "shift": shift, "min_disparity": min_disp, "max_over": "all frames of the video",
+        }
+        arrays = {"disparity": values, "depth": depth}
+        array_attrs = {
+            "disparity": {"units": "relative disparity (model space)", "space": "disparity",
+                          "invariance": model.invariance},
+            "depth": {"units": "relative depth (1 / disparity units)", "space": "depth",
+                      "invariance": "affine in disparity: depth up to the unknown disparity shift (taken as 'shift') and a scale",
+                      "conversion": conversion},
+        }
+    else:
+        conversion = None
+        arrays = {"depth": values}
+        array_attrs = {"depth": {"units": "model depth units", "space": "depth", "invariance": model.invariance}}
+    v.write_group(path, arrays, cache_key=k, attrs={**attrs, "conversion": conversion}, array_attrs=array_attrs)
+    log().info("stitch: %d windows, %d frames in %.2fs", len(windows), values.shape[0], time.perf_counter() - t0)
+    return {"key": k, "path": path, "space": model.output_space, "cached": False}

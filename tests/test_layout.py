@@ -1,0 +1,157 @@
+"""The layout of the code: imports between the sub-packages of ``depthsync_tasks`` go one way, no
+module grows past 500 lines without a reason at its top, the README's layout table names every
+sub-package, and the layout change left every cache key as it was."""
+from __future__ import annotations
+
+import ast
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ROOT / "depthsync_tasks"
+
+#: sub-package -> the sub-packages it may import (besides itself); the same table is in
+#: depthsync_tasks/__init__.py and the README
+ALLOWED = {
+    "protocols": set(),
+    "geometry": {"protocols"},
+    "tracking": {"protocols"},
+    "method": {"protocols", "geometry"},
+    "evaluation": {"protocols", "geometry"},
+    "outputs": {"protocols", "geometry"},
+    "inputs": {"protocols", "geometry", "outputs"},
+    "models": {"protocols"},
+    "training": {"protocols", "geometry", "method", "evaluation", "outputs", "inputs", "tracking", "models"},
+}
+MAX_LINES = 500
+#: flows/, plugins/ and storage/ are held to the same size rule
+SIZE_CHECKED = [TASKS, ROOT / "flows", ROOT / "plugins", ROOT / "storage"]
+
+
+def _part(path: Path) -> str:
+    rel = path.relative_to(TASKS)
+    return rel.parts[0].removesuffix(".py")
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    """Every ``depthsync_tasks.<part>`` a module imports, module level or inside functions."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        names: list[str] = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module] if node.module != "depthsync_tasks" else [f"depthsync_tasks.{a.name}" for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level:
+            raise AssertionError(f"{path}:{node.lineno}: relative import; depthsync_tasks uses absolute imports")
+        for n in names:
+            parts = n.split(".")
+            if parts[0] == "depthsync_tasks" and len(parts) > 1:
+                out.append((node.lineno, parts[1]))
+    return out
+
+
+def test_every_module_belongs_to_a_known_subpackage():
+    parts = {_part(p) for p in TASKS.rglob("*.py") if p.name != "__init__.py" or p.parent != TASKS}
+    assert parts <= set(ALLOWED), f"modules outside the declared sub-packages: {sorted(parts - set(ALLOWED))}"
+
+
+def test_imports_between_subpackages_go_one_way():
+    bad = []
+    for path in TASKS.rglob("*.py"):
+        if path.parent == TASKS and path.name == "__init__.py":
+            continue  # the package's lazy re-exports
+        part = _part(path)
+        for line, target in _imports(path):
+            if target != part and target not in ALLOWED[part] and target != "__version__":
+                bad.append(f"{path.relative_to(ROOT)}:{line}: {part} imports {target}")
+    assert not bad, "imports against the allowed directions:\n" + "\n".join(bad)
+
+
+def test_allowed_directions_have_no_cycle():
+    def visit(n: str, stack: tuple[str, ...]) -> None:
+        assert n not in stack, f"cycle: {' -> '.join(stack + (n,))}"
+        for m in ALLOWED[n]:
+            visit(m, stack + (n,))
+
+    for n in ALLOWED:
+        visit(n, ())
+
+
+def test_the_pipeline_never_imports_training():
+    users = []
+    for folder in (ROOT / "flows", ROOT / "plugins", ROOT / "storage"):
+        for path in folder.rglob("*.py"):
+            if "cli" in path.relative_to(ROOT).parts or path.stem.startswith("train"):
+                continue  # the training subcommands are the tools' own front end
+            if re.search(r"depthsync_tasks\.training\b|from depthsync_tasks import training", path.read_text()):
+                users.append(str(path.relative_to(ROOT)))
+    assert not users, f"pipeline modules importing the training tools: {users}"
+
+
+def test_no_module_past_500_lines_without_a_reason():
+    long = []
+    for folder in SIZE_CHECKED:
+        for path in folder.rglob("*.py"):
+            n = len(path.read_text().splitlines())
+            if n > MAX_LINES and "Why this module is long:" not in path.read_text()[:3000]:
+                long.append(f"{path.relative_to(ROOT)} ({n} lines)")
+    assert not long, f"modules over {MAX_LINES} lines without 'Why this module is long:' at the top: {long}"
+
+
+def test_readme_layout_table_names_every_subpackage():
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("## Layout"):]
+    section = section[: section.index("\n## ", 4)]
+    for part in ALLOWED:
+        assert f"`{part}" in section, f"the README's layout section does not mention depthsync_tasks/{part}"
+    for folder in ("flows", "plugins", "storage", "tests", "benchmarks", "docs", "depthsync_tasks"):
+        assert f"`{folder}/`" in section, f"the README's layout table does not list {folder}/"
+
+
+def test_public_names_stay_importable():
+    import depthsync_tasks
+
+    for name in depthsync_tasks.__all__:
+        assert getattr(depthsync_tasks, name) is not None
+    from depthsync_tasks.inputs import InputError, VideoInput, open_input  # noqa: F401
+    from depthsync_tasks.protocols import BaseDepthModel, NormalEstimator, PointTracker, Tracks  # noqa: F401
+    from depthsync_tasks.training import Trainer, TrainConfig  # noqa: F401
+    from depthsync_tasks.geometry import relative_poses_pnp, warp_depth  # noqa: F401
+    with pytest.raises(AttributeError):
+        depthsync_tasks.no_such_name  # noqa: B018
+
+
+def test_cache_keys_are_those_recorded_before_the_layout_change():
+    """tests/data/demo_cache_keys.json holds the keys `depthsync demo` computed with the code before
+    the sub-package layout; the same settings and decoded input must give the same keys, so a store
+    made before the change answers a rerun without computing anything."""
+    from depthsync_flows import tasks
+    from depthsync_flows.settings import RunSettings
+    from depthsync_tasks.method.windows import plan_windows
+
+    g = json.loads((ROOT / "tests" / "data" / "demo_cache_keys.json").read_text())
+    s = RunSettings.from_dict({**g["settings"], "store": "memory://unused"})
+    fr = g["frames_ref"]
+    cfg = s.method()
+    windows = plan_windows(fr["frames"], cfg.window.size, cfg.window.overlap)
+    assert tasks.normals_key(s, fr) == g["normals_key"]
+    tracks_set = tasks.tracks_key(s, fr, windows)
+    assert tracks_set == g["tracks_set"]
+    from depthsync_flows.settings import key
+
+    assert [key(tracks_set, i, a, b) for i, (a, b) in enumerate(windows)] == g["tracks_keys"]
+    windows_set = tasks.windows_key(s, fr, windows, tracks_set, {"key": g["normals_key"]})
+    assert windows_set == g["windows_set"]
+    prev = None
+    keys = []
+    for i, w in enumerate(windows):
+        prev = tasks.window_key(windows_set, i, w, prev)
+        keys.append(prev)
+    assert keys == g["window_keys"]
+    stitch = tasks.stitch_key(s, prev, windows)
+    assert f"stitched/{stitch}" == g["stitched"]
+    assert tasks.evaluate_key({"key": stitch}, fr) == g["evaluate_key"]
