@@ -1,11 +1,14 @@
 """depthsync's plugin surface: hook specifications, the plugin manager and the built-ins.
 
-Import name ``depthsync_plugins`` (folder ``plugins/``). See ``hookspecs`` for the contract.
+Import name ``depthsync_plugins`` (folder ``plugins/``). See ``hookspecs`` for the contract and
+``docs/plugins.md`` for the plugin author's guide. A plugin imports ``Registration`` and ``hookimpl``
+from here: ``from depthsync_plugins import Registration, hookimpl``.
 """
 from depthsync_plugins.hookspecs import Registration, hookimpl, hookspec
 from depthsync_plugins.manager import (
     DISABLE_AUTOLOAD_ENV,
     PluginError,
+    PluginFailure,
     Registry,
     get_plugin_manager,
     get_registry,
@@ -14,6 +17,7 @@ from depthsync_plugins.manager import (
 __all__ = [
     "DISABLE_AUTOLOAD_ENV",
     "PluginError",
+    "PluginFailure",
     "Registration",
     "Registry",
     "get_plugin_manager",

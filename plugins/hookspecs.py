@@ -10,8 +10,10 @@ registered either as a built-in or through the entry point group ``depthsync``::
 Every hook is a ``register_*`` hook: it takes no arguments and returns a list of
 :class:`Registration`; depthsync collects the lists of all plugins. Hooks only ever gain
 arguments in later versions (an implementation may accept a subset), so plugins keep working.
-Names must be unique within a kind: two plugins registering the same name fail at start-up with
-a message naming both.
+Names must be unique within a kind: when two plugins register the same name both stay listed by
+``depthsync plugins`` (marked as a clash) and only a run that uses that name fails, naming both.
+``Registration`` and ``hookimpl`` are imported from ``depthsync_plugins``; the plugin author's guide
+is ``docs/plugins.md``.
 """
 from __future__ import annotations
 
@@ -37,7 +39,10 @@ class Registration:
         factory: ``factory(**options) -> component``. For models the component satisfies
             ``depthsync_tasks.protocols.BaseDepthModel``; for trackers ``PointTracker``; for normal
             estimators ``NormalEstimator``. Options come from the command line
-            (``--model-option key=value``) and are passed through unchanged.
+            (``--model-option key=value``), each value parsed as JSON when it parses (``3`` -> int,
+            ``0.5`` -> float, ``true`` -> bool, ``[1,2]`` -> list), else the string; validate
+            them in the factory and raise ``TypeError``/``ValueError`` (a missing file:
+            ``FileNotFoundError``) with a message naming the option: the user sees it as one line.
         description: one line shown by ``depthsync plugins``.
         version_for: optional ``version_for(**options) -> str``, the version of the component built
             with these options, for components whose output depends on a file the options name

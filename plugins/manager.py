@@ -1,13 +1,29 @@
-"""The plugin manager: built-ins first, then the ``depthsync`` entry point group.
+"""The plugin manager: built-ins first, then the ``depthsync`` entry point group, one by one.
+
+* A plugin whose entry point fails to import, that implements a hook depthsync does not know
+  (a misspelt name gets a "did you mean ..." suggestion), or whose ``register_*`` hook raises or
+  returns something other than a list of :class:`Registration` is **broken**: it is skipped with
+  one warning naming its entry point and package, and ``depthsync plugins`` lists it as broken.
+  Asking for a component that is not registered while a plugin is broken names the broken plugin.
+* Two plugins registering one name **clash**: both stay listed (``depthsync plugins`` marks the
+  clash) and only using that name fails, naming both plugins and packages.
+* A component is checked against its protocol when it is built (:meth:`Registry.create`): every
+  attribute and method, the values of ``output_space`` / ``invariance`` / the latent geometry, and
+  for a base model one tiny encode / condition / denoise / decode round trip; the message names the
+  attribute, the plugin, its package and what was expected.
 
 Set ``DEPTHSYNC_DISABLE_PLUGIN_AUTOLOAD=1`` to skip entry points (only the built-ins and plugins
-registered by hand are used). Set ``DEPTHSYNC_TRACE_HOOKS=1`` to log every hook call.
+registered by hand are used). Set ``DEPTHSYNC_TRACE_HOOKS=1`` to print every hook call and what
+was loaded to stderr.
 """
 from __future__ import annotations
 
+import difflib
 import logging
+import math
 import os
 import re
+import sys
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
@@ -28,6 +44,8 @@ KINDS = {
     "tracker": ("depthsync_register_trackers", PointTracker),
     "normals": ("depthsync_register_normal_estimators", NormalEstimator),
 }
+KIND_LABEL = {"model": "base model", "tracker": "tracker", "normals": "normal estimator"}
+HOOK_NAMES = tuple(h for h, _ in KINDS.values())
 _NAME_RE = re.compile(r"^[a-z0-9][a-z0-9._-]*$")
 
 
@@ -35,36 +53,145 @@ class PluginError(RuntimeError):
     """A plugin is broken or two plugins conflict; the message names them."""
 
 
+class PluginFailure(PluginError):
+    """A plugin failed while it ran (it raised, or returned output that breaks its contract).
+
+    The message is the one line the user sees:
+    ``tracker 'X' (package P V) failed on video Y: <message>``. Exit status 3 on the command line.
+    """
+
+    def __init__(self, message: str, kind: str = "", name: str = "", package: str = "", video: str = ""):
+        super().__init__(message)
+        self.kind, self.name, self.package, self.video = kind, name, package, video
+
+    def __reduce__(self):  # picklable across Dask workers
+        return (type(self), (str(self), self.kind, self.name, self.package, self.video))
+
+
+def _trace(msg: str) -> None:
+    print(f"depthsync: trace: {msg.rstrip()}", file=sys.stderr, flush=True)
+
+
+def _warn(msg: str) -> None:
+    log.warning("depthsync: warning: %s", msg)
+
+
+@dataclass
+class BrokenPlugin:
+    """A plugin that was skipped: its entry point, package and why."""
+
+    entry_point: str
+    package: str
+    error: str
+    kinds: tuple[str, ...] = ()
+
+    def describe(self) -> str:
+        return f"plugin entry point {self.entry_point!r} (package {self.package}) is broken: {self.error}"
+
+    def as_dict(self) -> dict[str, str]:
+        return {"kind": "plugin", "name": self.entry_point, "version": "?", "package": self.package,
+                "plugin": self.entry_point, "description": self.error, "status": "broken"}
+
+
+def _one_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+
+
+def _suggest(name: str) -> str:
+    close = difflib.get_close_matches(name, HOOK_NAMES, n=1, cutoff=0.6)
+    return f" (did you mean {close[0]}?)" if close else f"; expected one of {', '.join(HOOK_NAMES)}"
+
+
+def _unknown_hooks(pm: pluggy.PluginManager, plugin: Any) -> list[str]:
+    out = []
+    for impl_caller in pm.get_hookcallers(plugin) or []:
+        if not impl_caller.has_spec():
+            out.append(impl_caller.name)
+    return sorted(out)
+
+
+def _broken_list(pm: pluggy.PluginManager) -> list[BrokenPlugin]:
+    if not hasattr(pm, "depthsync_broken"):
+        pm.depthsync_broken = []  # type: ignore[attr-defined]
+    return pm.depthsync_broken  # type: ignore[attr-defined]
+
+
+def _dist_label(dist: Any) -> str:
+    try:
+        return f"{dist.metadata['name']} {dist.version}"
+    except Exception:  # pragma: no cover - odd metadata
+        return "?"
+
+
+def _load_entrypoints(pm: pluggy.PluginManager) -> None:
+    """pluggy's ``load_setuptools_entrypoints``, one entry point at a time: a failing one is
+    recorded as broken and skipped instead of stopping every other plugin."""
+    import importlib.metadata
+
+    for dist in list(importlib.metadata.distributions()):
+        for ep in dist.entry_points:
+            if ep.group != ENTRY_POINT_GROUP or pm.has_plugin(ep.name) or pm.is_blocked(ep.name):
+                continue
+            label = f"{ep.name} = {ep.value}"
+            package = _dist_label(dist)
+            try:
+                plugin = ep.load()
+            except BaseException as exc:  # an import that fails, even with SystemExit, must not stop us
+                if isinstance(exc, KeyboardInterrupt):
+                    raise
+                _mark_broken(pm, BrokenPlugin(label, package, f"import failed: {_one_line(exc)}"))
+                continue
+            try:
+                pm.register(plugin, name=ep.name)
+            except Exception as exc:
+                _mark_broken(pm, BrokenPlugin(label, package, f"cannot be registered: {_one_line(exc)}"))
+                continue
+            pm._plugin_distinfo.append((plugin, dist))  # what list_plugin_distinfo() reports
+            unknown = _unknown_hooks(pm, plugin)
+            if unknown:
+                pm.unregister(plugin)
+                _mark_broken(pm, BrokenPlugin(label, package, "; ".join(
+                    f"unknown hook {u}{_suggest(u)}" for u in unknown)))
+
+
+def _mark_broken(pm: pluggy.PluginManager, broken: BrokenPlugin) -> None:
+    _broken_list(pm).append(broken)
+    _warn(f"{broken.describe()}; skipped")
+
+
 def get_plugin_manager(load_entrypoints: bool | None = None, extra: Iterable[Any] = ()) -> pluggy.PluginManager:
     """A fresh plugin manager with the hook specifications, the built-ins and (unless disabled) the
-    plugins of the ``depthsync`` entry point group; ``extra`` plugins are registered last."""
+    plugins of the ``depthsync`` entry point group; ``extra`` plugins are registered last.
+
+    Broken entry points are skipped (``pm.depthsync_broken``); a plugin registered by hand through
+    ``extra`` that is invalid (e.g. a misspelt hook) raises :class:`PluginError` at once."""
     from depthsync_plugins import builtin
 
     pm = pluggy.PluginManager(PROJECT)
     pm.add_hookspecs(hookspecs)
     pm.register(builtin, name="depthsync.builtin")
+    _broken_list(pm)
     if load_entrypoints is None:
         load_entrypoints = not os.environ.get(DISABLE_AUTOLOAD_ENV)
     if load_entrypoints:
-        try:
-            pm.load_setuptools_entrypoints(ENTRY_POINT_GROUP)
-        except pluggy.PluginValidationError as exc:
-            raise PluginError(f"plugin {exc.plugin!r} from entry point group {ENTRY_POINT_GROUP!r}: {exc}") from exc
-        except Exception as exc:  # an entry point that fails to import
-            raise PluginError(f"loading a plugin of entry point group {ENTRY_POINT_GROUP!r} failed: {exc}") from exc
+        _load_entrypoints(pm)
     for plugin in extra:
         try:
             pm.register(plugin)
         except pluggy.PluginValidationError as exc:
             raise PluginError(f"plugin {_plugin_label(pm, plugin)}: {exc}") from exc
+        unknown = _unknown_hooks(pm, plugin)
+        if unknown:
+            label = _plugin_label(pm, plugin)
+            pm.unregister(plugin)
+            raise PluginError(f"plugin {label}: " + "; ".join(f"unknown hook {u}{_suggest(u)}" for u in unknown))
     if os.environ.get(TRACE_ENV):
-        pm.trace.root.setwriter(lambda msg: log.info("hook: %s", msg.rstrip()))
+        pm.trace.root.setwriter(lambda msg: _trace(f"hook: {msg}"))
         pm.enable_tracing()
-    # unknown hooks (typos such as depthsync_register_model) fail at start-up
-    try:
-        pm.check_pending()
-    except pluggy.PluginValidationError as exc:
-        raise PluginError(f"plugin {_plugin_label(pm, exc.plugin)}: {exc}") from exc
+        for p in pm.get_plugins():
+            _trace(f"plugin loaded: {pm.get_name(p)} ({_plugin_package(pm, p)})")
+        for b in _broken_list(pm):
+            _trace(f"plugin skipped: {b.describe()}")
     return pm
 
 
@@ -103,6 +230,11 @@ class Entry:
     def version(self) -> str:
         return self.registration.version
 
+    @property
+    def label(self) -> str:
+        """``tracker 'lk' (package depthsync 0.1.0)``: how messages name the component."""
+        return f"{KIND_LABEL[self.kind]} {self.name!r} (package {self.package})"
+
     def version_for(self, **options: Any) -> str:
         """The version with these options (``Registration.version_for``, else ``version``)."""
         fn = self.registration.version_for
@@ -124,44 +256,109 @@ class Entry:
             "package": self.package,
             "plugin": self.plugin_name,
             "description": self.registration.description,
+            "status": "ok",
         }
 
 
 @dataclass
 class Registry:
-    """Every registered component, by kind and name."""
+    """Every registered component, by kind and name; the broken plugins and the name clashes."""
 
     entries: dict[str, dict[str, Entry]] = field(default_factory=lambda: {k: {} for k in KINDS})
+    #: kind -> name -> every entry registering that name (two or more)
+    clashes: dict[str, dict[str, list[Entry]]] = field(default_factory=lambda: {k: {} for k in KINDS})
+    broken: list[BrokenPlugin] = field(default_factory=list)
 
     def names(self, kind: str) -> list[str]:
         return sorted(self.entries[kind])
 
+    def clash_message(self, kind: str, name: str) -> str:
+        who = " and by ".join(f"plugin {e.plugin_name!r} ({e.package})" for e in self.clashes[kind][name])
+        return (f"{KIND_LABEL[kind]} name {name!r} is registered twice: by {who}; uninstall one of the packages "
+                "or block one plugin")
+
     def get(self, kind: str, name: str) -> Entry:
+        """The entry of ``name``; ``KeyError`` for an unknown name (naming broken plugins that may
+        have offered it), :class:`PluginError` for a name two plugins register."""
         if kind not in self.entries:
             raise KeyError(f"unknown plugin kind {kind!r}; expected one of {', '.join(KINDS)}")
+        if name in self.clashes[kind]:
+            raise PluginError(self.clash_message(kind, name))
         try:
             return self.entries[kind][name]
         except KeyError:
-            label = {"model": "base model", "tracker": "tracker", "normals": "normal estimator"}[kind]
-            raise KeyError(
-                f"unknown {label} {name!r}; expected one of {', '.join(self.names(kind)) or '(none registered)'}"
-            ) from None
+            label = KIND_LABEL[kind]
+            msg = f"unknown {label} {name!r}; expected one of {', '.join(self.names(kind)) or '(none registered)'}"
+            suspects = [b for b in self.broken if not b.kinds or kind in b.kinds]
+            if suspects:
+                msg += "; it may come from a plugin that failed to load: " + "; ".join(b.describe() for b in suspects)
+            raise KeyError(msg) from None
 
     def create(self, kind: str, name: str, **options: Any) -> Any:
-        """Build the component and check it satisfies its protocol."""
+        """Build the component and check it satisfies its protocol (see :func:`check_component`)."""
         entry = self.get(kind, name)
         obj = entry.registration.factory(**options)
-        protocol = KINDS[kind][1]
-        if not isinstance(obj, protocol):
-            missing = [m for m in _protocol_members(protocol) if not hasattr(obj, m)]
-            raise PluginError(
-                f"{kind} {name!r} from plugin {entry.plugin_name!r} does not satisfy {protocol.__name__}: "
-                f"missing {', '.join(missing)}"
-            )
+        check_component(entry, obj, options)
         return obj
 
     def all(self) -> list[Entry]:
-        return [e for kind in KINDS for _, e in sorted(self.entries[kind].items())]
+        """Every entry (clashing ones included), by kind then name."""
+        out = []
+        for kind in KINDS:
+            for name in sorted(set(self.entries[kind]) | set(self.clashes[kind])):
+                out.extend(self.clashes[kind].get(name) or [self.entries[kind][name]])
+        return out
+
+    def rows(self) -> list[dict[str, str]]:
+        """What ``depthsync plugins`` lists: every entry with its status (``ok`` or ``clash: ...``),
+        then every broken plugin (status ``broken``)."""
+        rows = []
+        for e in self.all():
+            d = e.as_dict()
+            if e.name in self.clashes[e.kind]:
+                others = [o for o in self.clashes[e.kind][e.name] if o is not e]
+                d["status"] = "clash with " + ", ".join(f"{o.plugin_name!r} ({o.package})" for o in others)
+            rows.append(d)
+        return rows + [b.as_dict() for b in self.broken]
+
+    def check_all(self) -> list[dict[str, str]]:
+        """Build every component with its default options and check it (``depthsync plugins --check``):
+        one row per component with ``result`` ``ok``, ``broken``, ``clash`` or ``failed`` and a message."""
+        out = []
+        for e in self.all():
+            row = {"kind": e.kind, "name": e.name, "version": e.version, "package": e.package}
+            if e.name in self.clashes[e.kind]:
+                out.append({**row, "result": "clash", "message": self.clash_message(e.kind, e.name)})
+                continue
+            try:
+                with _collect_warnings() as seen:
+                    self.create(e.kind, e.name)
+            except PluginError as exc:
+                out.append({**row, "result": "failed", "message": " ".join(str(exc).split())})
+            except Exception as exc:
+                out.append({**row, "result": "failed",
+                            "message": f"{e.label}: building it with default options failed: {_one_line(exc)}"})
+            else:
+                out.append({**row, "result": "ok", "message": "; ".join(seen)})
+        for b in self.broken:
+            out.append({"kind": "plugin", "name": b.entry_point, "version": "?", "package": b.package,
+                        "result": "broken", "message": b.describe()})
+        return out
+
+
+class _collect_warnings:
+    """Collect the warnings :func:`check_component` logs (for ``plugins --check``), still logging them."""
+
+    def __enter__(self):
+        self.seen: list[str] = []
+        self.handler = logging.Handler()
+        self.handler.emit = lambda rec: self.seen.append(rec.getMessage().replace("depthsync: warning: ", ""))
+        log.addHandler(self.handler)
+        return self.seen
+
+    def __exit__(self, *exc):
+        log.removeHandler(self.handler)
+        return False
 
 
 def _protocol_members(protocol: type) -> list[str]:
@@ -170,36 +367,143 @@ def _protocol_members(protocol: type) -> list[str]:
     return sorted(names)
 
 
+def _is_pos_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v > 0
+
+
+def check_component(entry: Entry, obj: Any, options: dict[str, Any] | None = None) -> None:
+    """Check a built component against its kind's protocol; :class:`PluginError` naming the
+    attribute, the plugin, its package and what was expected. A ``.version`` that disagrees with
+    the registration's (what cache keys use) is a warning."""
+    kind = entry.kind
+    protocol = KINDS[kind][1]
+    where = f"{KIND_LABEL[kind]} {entry.name!r} from plugin {entry.plugin_name!r} (package {entry.package})"
+
+    def fail(attr: str, expected: str, got: Any = None, show: bool = True) -> None:
+        got_s = f", got {got!r}" if show else ""
+        raise PluginError(f"{where} does not satisfy {protocol.__name__}: {attr}: expected {expected}{got_s}")
+
+    missing = [m for m in _protocol_members(protocol) if not hasattr(obj, m)]
+    if missing:
+        raise PluginError(f"{where} does not satisfy {protocol.__name__}: missing {', '.join(missing)}")
+    for m in _protocol_members(protocol):
+        if callable(getattr(protocol, m, None)) and not callable(getattr(obj, m)):
+            fail(m, "a method", getattr(obj, m))
+    for attr in ("name", "version"):
+        if not isinstance(getattr(obj, attr), str) or not getattr(obj, attr):
+            fail(attr, "a non-empty string", getattr(obj, attr))
+    if kind == "model":
+        _check_model(obj, fail)
+    registered = entry.version_for(**(options or {}))
+    if obj.version != registered:
+        _warn(f"{where}: the component's .version {obj.version!r} differs from its registration's {registered!r}; "
+              "cache keys use the registration's, so bump it there when the output changes")
+
+
+def _check_model(m: Any, fail) -> None:
+    import torch
+
+    from depthsync_tasks.protocols import SigmaSchedule
+
+    if m.output_space not in ("disparity", "depth"):
+        fail("output_space", "'disparity' or 'depth'", m.output_space)
+    if m.invariance not in ("affine", "scale", "metric"):
+        fail("invariance", "'affine', 'scale' or 'metric'", m.invariance)
+    for attr in ("latent_channels", "latent_scale", "resolution_multiple"):
+        if not _is_pos_int(getattr(m, attr)):
+            fail(attr, "a positive int", getattr(m, attr))
+    if m.resolution_multiple % m.latent_scale:
+        fail("resolution_multiple", f"a multiple of latent_scale {m.latent_scale}", m.resolution_multiple)
+    dr = m.default_resolution
+    if not (isinstance(dr, (tuple, list)) and len(dr) == 2 and all(_is_pos_int(v) for v in dr)):
+        fail("default_resolution", "(height, width) as two positive ints", dr)
+    if not hasattr(m.schedule, "sigmas") or not callable(m.schedule.sigmas):
+        fail("schedule", "a SigmaSchedule (with sigmas(num_steps))", m.schedule)
+    try:
+        s = torch.as_tensor(m.schedule.sigmas(3), dtype=torch.float64)
+    except Exception as exc:
+        fail("schedule.sigmas(3)", f"4 descending noise levels ending in 0 (it raised {_one_line(exc)})", show=False)
+    if s.shape != (4,) or not torch.isfinite(s).all() or float(s[-1]) != 0.0 or not bool((s[:-1] > s[1:]).all()):
+        fail("schedule.sigmas(3)", "4 descending finite noise levels ending in 0", [round(float(v), 6) for v in s.flatten()])
+    if not isinstance(m.schedule, SigmaSchedule) and not math.isfinite(float(s[0])):  # pragma: no cover
+        fail("schedule", "finite sigmas", m.schedule)
+    # one tiny round trip: 2 frames at one resolution multiple
+    n = m.resolution_multiple
+    h = n // m.latent_scale
+    try:
+        with torch.no_grad():
+            lat = m.encode(torch.full((2, n, n), 0.5))
+            if tuple(lat.shape) != (2, m.latent_channels, h, h):
+                fail("encode", f"latents [T,C,h,w] = (2, {m.latent_channels}, {h}, {h}) for values (2, {n}, {n}) "
+                     "(latent_channels, latent_scale)", tuple(lat.shape))
+            cond = m.encode_condition(torch.full((2, 3, n, n), 0.5))
+            x0 = m.predict_clean(lat + float(s[1]) * torch.randn_like(lat), float(s[1]), cond)
+            if tuple(x0.shape) != tuple(lat.shape):
+                fail("predict_clean", f"clean latents of the input's shape {tuple(lat.shape)}", tuple(x0.shape))
+            out = m.decode(x0)
+            if tuple(out.shape) != (2, n, n):
+                fail("decode", f"model-space values [T,H,W] = (2, {n}, {n})", tuple(out.shape))
+            if not torch.isfinite(out).all():
+                fail("decode", "finite values", "non-finite values", show=False)
+    except PluginError:
+        raise
+    except Exception as exc:
+        fail("encode/encode_condition/predict_clean/decode", "a round trip on 2 frames at "
+             f"{n}x{n} to work (it raised {_one_line(exc)})", show=False)
+
+
 def get_registry(pm: pluggy.PluginManager | None = None) -> Registry:
-    """Collect the registrations of every plugin; duplicate names fail naming both plugins."""
+    """Collect the registrations of every plugin. A plugin whose hook raises or returns something
+    that is not a list of valid :class:`Registration` is broken (skipped, one warning); a name
+    registered twice is a clash (both kept, :meth:`Registry.get` of that name fails)."""
     pm = pm or get_plugin_manager()
-    reg = Registry()
+    reg = Registry(broken=list(_broken_list(pm)))
+    collected: list[tuple[str, Any, list[Registration]]] = []
+    bad: dict[int, str] = {}
     for kind, (hook_name, _) in KINDS.items():
         hook = getattr(pm.hook, hook_name)
-        for impl in hook.get_hookimpls():
-            plugin_name = impl.plugin_name
+        for impl in hook.get_hookimpls():  # registration order: built-ins first
+            if id(impl.plugin) in bad:
+                continue
             try:
                 result = impl.function()
+                if result is None:
+                    result = []
+                if isinstance(result, Registration):
+                    result = [result]
+                result = list(result)
+                for item in result:
+                    if not isinstance(item, Registration):
+                        raise PluginError(f"{hook_name}() must return a list of Registration, got {item!r}")
+                    if not isinstance(item.name, str) or not _NAME_RE.match(item.name):
+                        raise PluginError(f"{kind} name {item.name!r} must be lower case letters, digits, '.', '-', '_'")
+                    if not isinstance(item.version, str) or not item.version:
+                        raise PluginError(f"{kind} {item.name!r}: version must be a non-empty string, got {item.version!r}")
+                    if not callable(item.factory):
+                        raise PluginError(f"{kind} {item.name!r}: factory must be callable, got {item.factory!r}")
             except Exception as exc:
-                raise PluginError(f"plugin {plugin_name!r} failed in {hook_name}(): {exc}") from exc
-            if result is None:
+                why = str(exc) if isinstance(exc, PluginError) else f"{hook_name}() raised {_one_line(exc)}"
+                bad[id(impl.plugin)] = impl.plugin_name
+                b = BrokenPlugin(impl.plugin_name, _plugin_package(pm, impl.plugin), why, (kind,))
+                reg.broken.append(b)
+                _warn(f"{b.describe()}; skipped")
                 continue
-            if isinstance(result, Registration):
-                result = [result]
-            for item in result:
-                if not isinstance(item, Registration):
-                    raise PluginError(
-                        f"plugin {plugin_name!r}: {hook_name}() must return a list of Registration, got {item!r}"
-                    )
-                if not _NAME_RE.match(item.name):
-                    raise PluginError(
-                        f"plugin {plugin_name!r}: {kind} name {item.name!r} must be lower case letters, digits, '.', '-', '_'"
-                    )
-                if item.name in reg.entries[kind]:
-                    other = reg.entries[kind][item.name]
-                    raise PluginError(
-                        f"{kind} name {item.name!r} is registered twice: by plugin {other.plugin_name!r} "
-                        f"({other.package}) and by plugin {plugin_name!r} ({_plugin_package(pm, impl.plugin)})"
-                    )
-                reg.entries[kind][item.name] = Entry(kind, item, plugin_name, _plugin_package(pm, impl.plugin))
+            if os.environ.get(TRACE_ENV):
+                _trace(f"hook: {hook_name}() of plugin {impl.plugin_name!r} -> {', '.join(r.name for r in result) or 'nothing'}")
+            collected.append((kind, impl, result))
+    for kind, impl, result in collected:
+        if id(impl.plugin) in bad:  # broken in another hook: skip all of it
+            continue
+        package = _plugin_package(pm, impl.plugin)
+        for item in result:
+            entry = Entry(kind, item, impl.plugin_name, package)
+            if item.name in reg.clashes[kind]:
+                reg.clashes[kind][item.name].append(entry)
+            elif item.name in reg.entries[kind]:
+                reg.clashes[kind][item.name] = [reg.entries[kind][item.name], entry]
+            else:
+                reg.entries[kind][item.name] = entry
+    for kind in KINDS:
+        for name in reg.clashes[kind]:
+            _warn(reg.clash_message(kind, name) + f"; a run that uses {name!r} fails")
     return reg
