@@ -9,7 +9,7 @@ import numpy as np
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from depthsync_flows import components
+from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
 from depthsync_flows.tasks._common import NORMALS_BATCH, _cached, _miss, log, open_video, provenance, rgb_float
 from depthsync_storage import layout
@@ -39,18 +39,14 @@ def estimate_normals(settings: dict[str, Any], video_id: str, frames_ref: dict[s
     arr = None
     for start in range(0, T, NORMALS_BATCH):
         end = min(T, start + NORMALS_BATCH)
-        n = est.estimate(rgb_float(v.read(layout.FRAMES, slice(start, end))))
+        n = validate.call(s.spec("normals"), video_id, est.estimate, rgb_float(v.read(layout.FRAMES, slice(start, end))))
         if n is None:
             if arr is not None:
                 raise RuntimeError(f"normal estimator {s.normals['name']!r} returned None after returning normals")
             v.write_group(path, {}, cache_key=k, attrs={**attrs, "available": False})
             log().info("normals: %s gives none (normal loss off)", s.normals["name"])
             return {"key": k, "path": path, "available": False, "cached": False}
-        n = n.detach().float().cpu().numpy()  # [t,3,H,W]
-        if n.shape != (end - start, 3, H, W):
-            raise ValueError(
-                f"normal estimator {s.normals['name']!r} returned shape {n.shape}, expected {(end - start, 3, H, W)}"
-            )
+        n = validate.normals(s.spec("normals"), video_id, n, (end - start, H, W))  # [t,3,H,W] float32, checked
         if arr is None:
             arr = v.create_array(path, (T, 3, H, W), np.float32, cache_key=k, attrs={**attrs, "available": True})
         arr[start:end] = n

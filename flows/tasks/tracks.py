@@ -9,7 +9,7 @@ import numpy as np
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from depthsync_flows import components
+from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
 from depthsync_flows.tasks._common import _cached, _miss, log, open_video, provenance, rgb_float
 from depthsync_storage import layout
@@ -37,9 +37,8 @@ def track_window(
     _miss("tracks", k)
     t0 = time.perf_counter()
     tracker = components.load(s.spec("tracker"))
-    tr = tracker.track(rgb_float(v.read(layout.FRAMES, slice(start, end))))
-    points = np.asarray(tr.points, np.float32)
-    visible = np.asarray(tr.visible, bool)
+    rgb = rgb_float(v.read(layout.FRAMES, slice(start, end)))
+    points, visible = validate.tracks(s.spec("tracker"), video_id, validate.call(s.spec("tracker"), video_id, tracker.track, rgb), rgb.shape)
     seconds = time.perf_counter() - t0
     v.write_group(
         path,

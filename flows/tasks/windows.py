@@ -11,7 +11,7 @@ import torch
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from depthsync_flows import components
+from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
 from depthsync_flows.tasks._common import _cached, _miss, log, open_video, provenance, rgb_float
 from depthsync_storage import VideoGroup, layout
@@ -94,7 +94,9 @@ def denoise(
         if normals_ref is not None and normals_ref.get("available"):
             normals = torch.from_numpy(v.read(normals_ref["path"], slice(start, end)))
     seed = int(cfg.sampler.seed) + index
-    result = denoise_window(model, rgb, cfg, prev, overlap if prev is not None else 0, K, tracks, normals, seed)
+    with validate.attributed(s.spec("model"), video_id, model):
+        result = denoise_window(model, rgb, cfg, prev, overlap if prev is not None else 0, K, tracks, normals, seed)
+    validate.window(s.spec("model"), video_id, result, model, rgb.shape)
     timing = {kk: float(vv) for kk, vv in result.timing.items()}
     v.write_group(
         path,
