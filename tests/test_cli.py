@@ -131,9 +131,9 @@ def test_train_is_delegated(capsys, monkeypatch):
     import types
 
     seen = {}
-    fake = types.ModuleType("depthsync_flows.train")
+    fake = types.ModuleType("depthsync_flows.cli.train")
     fake.main = lambda argv: seen.setdefault("argv", argv) and 0
-    monkeypatch.setitem(sys.modules, "depthsync_flows.train", fake)
+    monkeypatch.setitem(sys.modules, "depthsync_flows.cli.train", fake)
     assert cli.main(["train", "--steps", "3", "--help"]) == 0
     assert seen["argv"] == ["--steps", "3", "--help"]
 

@@ -137,7 +137,7 @@ def test_training_lowers_the_angle_on_a_fixed_scene(tmp_path):
 
 
 def test_train_normals_cli_errors_and_export(tmp_path, monkeypatch):
-    from depthsync_flows import train_normals
+    from depthsync_flows.cli import train_normals
 
     assert train_normals.main(["--out", str(tmp_path / "r"), "--set", "nosuch=1"]) == 2
     assert train_normals.main(["--out", str(tmp_path / "r"), "--set", "steps"]) == 2

@@ -114,7 +114,7 @@ def test_checkpoint_resume_equals_uninterrupted(tmp_path):
 
 
 def test_train_cli_resume(tmp_path):
-    from depthsync_flows.train import main
+    from depthsync_flows.cli.train import main
 
     out = tmp_path / "run"
     syn = {"initial": 1, "every": 100, "frames": 4, "height": 40, "width": 60}

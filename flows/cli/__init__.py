@@ -1,0 +1,163 @@
+"""The ``depthsync`` command line.
+
+    depthsync run INPUT [options]              one video (file or sequence folder) into the store
+    depthsync collection INPUTS... [options]   many videos (files, folders, globs), a summary table
+    depthsync demo [options]                   synthetic video -> depth video + metrics
+    depthsync eval STORE [--video ID] [--json] the stored metrics as a table
+    depthsync benchmark [options]              presets x lengths x datasets, cached, with a report
+    depthsync plugins [--json]                 registered models, trackers, normal estimators
+    depthsync presets [--json]                 the named method presets
+    depthsync train ...                        training (``depthsync_flows.cli.train``)
+    depthsync train-normals ...                normal estimator training (``depthsync_flows.cli.train_normals``)
+
+One module per subcommand, each with ``add_parser(subparsers)`` and ``command(args) -> int``:
+
+    run            ``depthsync_flows.cli.run`` (also the one-video report and metrics line)
+    collection     ``depthsync_flows.cli.collection``
+    demo           ``depthsync_flows.cli.demo``
+    benchmark      ``depthsync_flows.cli.benchmark``
+    eval           ``depthsync_flows.cli.eval_cmd``
+    plugins        ``depthsync_flows.cli.plugins``
+    presets        ``depthsync_flows.cli.presets``
+    train          ``depthsync_flows.cli.train`` (the trainer's own command line)
+    train-normals  ``depthsync_flows.cli.train_normals`` (the normal estimator trainer's command line)
+
+``depthsync_flows.cli.common`` is the layer they share: the run options, value parsing, the
+configuration and run settings built from the options, the exit codes and :class:`UsageError`.
+This module assembles the parser and runs a command: the environment and torch threads, and every
+error turned into one line.
+
+Bad input (a missing or unreadable input, an unknown plugin or preset, a bad option value) is
+checked before any flow starts and ends in one line ``depthsync: error: ...`` and exit status 2;
+an unexpected error prints one line and "run with --debug for the traceback" (exit status 1).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from depthsync_flows.cli import benchmark, collection, demo, eval_cmd, plugins, presets, run, train, train_normals
+from depthsync_flows.cli.benchmark import BENCH_LENGTHS, BENCH_PRESETS
+from depthsync_flows.cli.common import (
+    EXIT_FAILED_VIDEOS,
+    EXIT_INPUT,
+    EXIT_INTERNAL,
+    PROG,
+    UsageError,
+    _Parser,
+    add_run_options,
+    build_config,
+    build_settings,
+    check_component,
+    check_input,
+    load_config_file,
+    parse_int,
+    parse_pairs,
+    parse_resolution,
+    parse_value,
+    print_json,
+)
+from depthsync_flows.cli.demo import DEMO_DEFAULTS, render_demo_input, write_depth_video
+from depthsync_flows.cli.run import metrics_line, run_one
+
+__all__ = [
+    "BENCH_LENGTHS", "BENCH_PRESETS", "COMMANDS", "DEMO_DEFAULTS", "EXIT_FAILED_VIDEOS", "EXIT_INPUT", "EXIT_INTERNAL",
+    "PROG", "UsageError", "add_run_options", "build_config", "build_parser", "build_settings", "check_component",
+    "check_input", "load_config_file", "main", "metrics_line", "parse_int", "parse_pairs", "parse_resolution",
+    "parse_value", "print_json", "render_demo_input", "run_one", "write_depth_video",
+]
+
+#: the subcommand modules, in the order of ``depthsync --help``
+_MODULES = {"run": run, "collection": collection, "demo": demo, "benchmark": benchmark, "eval": eval_cmd,
+            "plugins": plugins, "presets": presets, "train": train, "train-normals": train_normals}
+
+COMMANDS = {name: module.command for name, module in _MODULES.items()}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Scale- and geometry-consistent video depth (DepthSync) as resumable flows")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for module in _MODULES.values():
+        module.add_parser(sub)
+    return parser
+
+
+def _setup_threads() -> None:
+    """torch threads: ``DEPTHSYNC_THREADS`` (default 1). The small models of this project run no
+    faster on more threads, and on a busy machine several threads per process spin and slow a
+    window down many times over (measured: 5 s with 1 thread, 144 s with 2 on a loaded 2-core box)."""
+    import torch
+
+    try:
+        n = int(os.environ.get("DEPTHSYNC_THREADS", "1"))
+    except ValueError:
+        raise UsageError(f"DEPTHSYNC_THREADS={os.environ['DEPTHSYNC_THREADS']!r}: expected a positive integer") from None
+    torch.set_num_threads(max(1, n))
+
+
+def _setup_environment() -> None:
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DO_NOT_TRACK", "1")
+    # FFmpeg's own messages (e.g. "moov atom not found") would add lines to a one-line error
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+    # Prefect's console logs go to stderr so that --json output on stdout stays clean
+    os.environ.setdefault("PREFECT_LOGGING_TO_API_BATCH_INTERVAL", "0.5")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    _setup_environment()
+    try:
+        rest = [a for a in argv if a != "--debug"]
+        if rest and rest[0] in ("train", "train-normals"):  # everything after it belongs to the trainer
+            cmd = COMMANDS[rest[0]]
+            return cmd(argparse.Namespace(args=argv[argv.index(rest[0]) + 1:]))
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        args.argv = argv
+        if args.command is None:
+            parser.print_help()
+            return EXIT_INPUT
+        if args.command in ("run", "collection", "demo", "benchmark"):
+            _setup_threads()
+        return COMMANDS[args.command](args)
+    except UsageError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if debug:
+            raise
+        msg = _known_error(exc)
+        if msg is not None:
+            print(f"{PROG}: error: {msg}", file=sys.stderr)
+            return EXIT_INPUT
+        print(f"{PROG}: internal error: {type(exc).__name__}: {' '.join(str(exc).split())[:500]}; "
+              "run with --debug for the traceback", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def _known_error(exc: BaseException) -> str | None:
+    """Input errors that surface inside a flow (e.g. a video that fails past its first frame)."""
+    try:
+        from depthsync_tasks.inputs import InputError
+    except Exception:  # pragma: no cover - inputs missing
+        InputError = ()  # type: ignore[assignment]
+    from depthsync_storage import StoreError
+
+    known: tuple[type, ...] = (StoreError,) + ((InputError,) if InputError else ())
+    try:  # a configuration whose scale-guidance lr diverges at this window size: the message says what to set
+        from depthsync_tasks.method.guidance import ScaleGuidanceDivergenceError
+
+        known += (ScaleGuidanceDivergenceError,)
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(exc, known):
+        return " ".join(str(exc).split())
+    return None

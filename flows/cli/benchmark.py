@@ -1,0 +1,102 @@
+"""``depthsync benchmark``: presets x video lengths x datasets as one cached flow, and its report
+(markdown and PNGs)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Any
+
+from depthsync_flows.cli.common import (
+    UsageError,
+    add_run_options,
+    build_config,
+    build_settings,
+    check_input,
+    print_json,
+)
+
+#: the benchmark's defaults: the paper's comparison, its Table 1 lengths, 90-frame windows with overlap 30
+BENCH_PRESETS = ["baseline", "lite", "scale", "geometry", "paper", "post-both"]
+BENCH_LENGTHS = [150, 210, 270, 330, 390, 450]
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("benchmark", help="presets x video lengths x datasets, a cached flow and a report")
+    add_run_options(p)
+    p.add_argument("--dataset", action="append", default=[], metavar="NAME=PATH[:MAX_FRAMES]",
+                   help="a sequence with ground truth (default: 7-Scenes RedKitchen up to 600 frames and TUM "
+                        "fr1_rpy up to 300, from ../shared/data beside the checkout)")
+    p.add_argument("--presets", default=",".join(BENCH_PRESETS), help="comma-separated presets")
+    p.add_argument("--lengths", default=",".join(str(x) for x in BENCH_LENGTHS),
+                   help="comma-separated video lengths (window + k*stride; each dataset's full length is added)")
+    p.add_argument("--out", default="benchmarks/report", help="report folder (markdown and PNGs)")
+
+
+def _version(kind: str, name: str) -> str:
+    from depthsync_flows import components
+
+    return components.registry().get(kind, name).version
+
+
+def command(args: argparse.Namespace) -> int:
+    from depthsync_flows import benchmark as B
+    from depthsync_flows.report import write_report
+
+    try:
+        datasets = [B.parse_dataset(d) for d in args.dataset] if args.dataset else B.default_datasets()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    for ds in datasets:
+        check_input(ds.path)
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
+    if not presets:
+        raise UsageError(f"--presets {args.presets!r}: expected a comma-separated list of presets")
+    try:
+        lengths = [int(x) for x in args.lengths.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"--lengths {args.lengths!r}: expected comma-separated frame counts") from None
+    if args.window is None:
+        args.window = "90"
+    if args.overlap is None:
+        args.overlap = "30"
+    configs = {}
+    for p in presets:
+        args.preset = p
+        configs[p] = build_config(args).to_dict()
+    args.preset = presets[0]
+    settings = build_settings(args, "benchmark.zarr")
+    size, overlap = int(args.window), int(args.overlap)
+    for ds in datasets:
+        try:
+            B.prefix_lengths(lengths, min(ds.max_frames, max(lengths + [size])), size, overlap)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    results, visuals = B.benchmark_flow([vars(d) for d in datasets], configs, lengths, settings.to_dict())
+    import platform
+
+    import torch
+
+    results["command"] = "depthsync " + " ".join(sys.argv[1:] if args.argv is None else args.argv)
+    results["meta"] = {
+        "model": f"{settings.model['name']} {_version('model', settings.model['name'])}",
+        "tracker": f"{settings.tracker['name']} {_version('tracker', settings.tracker['name'])}",
+        "normals": settings.normals["name"],
+        "resolution": "model default" if settings.resolution is None else "x".join(str(v) for v in settings.resolution),
+        "window / overlap": f"{size} / {overlap}", "torch threads": torch.get_num_threads(),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores", "store": settings.store,
+    }
+    results["findings"] = B.findings_for(results)
+    path = write_report(results, args.out, visuals)
+    if args.json:
+        print_json(results)
+    else:
+        from depthsync_flows.report import length_table
+
+        for ds in results["datasets"]:
+            print(f"## {ds}")
+            print(length_table(results, ds))
+        for f in results["findings"]:
+            print("-", f)
+        print(f"report: {path}")
+    return 0

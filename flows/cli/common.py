@@ -1,0 +1,249 @@
+"""The layer every subcommand shares: the parser class, the run options, value parsing, the
+configuration and settings built from the options (each checked, bad input a :class:`UsageError`),
+and the output helpers.
+
+Nothing here imports a heavy module at import time: ``depthsync --help`` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import time
+from typing import Any
+
+PROG = "depthsync"
+EXIT_INPUT = 2
+EXIT_INTERNAL = 1
+EXIT_FAILED_VIDEOS = 3
+
+
+class UsageError(Exception):
+    """Bad input from the user; the message names it and what was expected."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        raise UsageError(message)
+
+
+# ---------------------------------------------------------------------- argument parsing
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """The options of the commands that run the method (run, collection, demo, benchmark)."""
+    from depthsync_plugins.builtin import DEFAULT_MODEL
+
+    p.add_argument("--store", default=None, help="Zarr store: a folder or an fsspec URL (default depthsync.zarr)")
+    p.add_argument("--preset", default=None, help="method preset (default paper; see `depthsync presets`)")
+    p.add_argument("--model", default=DEFAULT_MODEL, help=f"base model (default {DEFAULT_MODEL})")
+    p.add_argument("--model-option", action="append", default=[], metavar="K=V", help="option of the base model")
+    p.add_argument("--tracker", default="lk", help="point tracker (default lk)")
+    p.add_argument("--tracker-option", action="append", default=[], metavar="K=V")
+    p.add_argument("--normals", default="none", help="normal estimator (default none: normal loss off)")
+    p.add_argument("--normals-option", action="append", default=[], metavar="K=V")
+    p.add_argument("--window", type=str, default=None, help="window size in frames (config window.size)")
+    p.add_argument("--overlap", type=str, default=None, help="window overlap in frames (config window.overlap)")
+    p.add_argument("--resolution", default=None, help="processing resolution HxW or a width W (default: the model's)")
+    p.add_argument("--stride", type=str, default=None, help="use every n-th frame (default 1)")
+    p.add_argument("--max-frames", type=str, default=None, help="use at most this many frames")
+    p.add_argument("--config", default=None, metavar="FILE", help="configuration overrides, JSON or TOML")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one configuration value")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--runner", default="local", help="local (default), dask (local cluster) or dask://HOST:PORT")
+    p.add_argument("--always-flow", action="store_true",
+                   help="start the Prefect flow even when the store already holds every result of the run "
+                        "(by default such a run is answered from the store, without starting Prefect)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+
+
+def parse_value(text: str) -> Any:
+    """``--model-option``/``--set`` values: JSON when they parse as JSON, else the string."""
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, ValueError):
+        return text
+
+
+def parse_pairs(items: list[str], flag: str) -> dict[str, Any]:
+    out = {}
+    for item in items:
+        if "=" not in item or not item.split("=", 1)[0].strip():
+            raise UsageError(f"{flag} {item!r}: expected KEY=VALUE")
+        k, v = item.split("=", 1)
+        out[k.strip()] = parse_value(v.strip())
+    return out
+
+
+def parse_int(text: str | None, flag: str, minimum: int = 1) -> int | None:
+    if text is None:
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise UsageError(f"{flag} {text!r}: expected an integer >= {minimum}") from None
+    if value < minimum:
+        raise UsageError(f"{flag} {text!r}: expected an integer >= {minimum}")
+    return value
+
+
+def parse_resolution(text: str | None) -> list[int | None] | None:
+    """``"448x640"`` -> ``[448, 640]``; ``"640"`` -> ``[None, 640]`` (height from the aspect ratio)."""
+    if text is None:
+        return None
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if m and int(m.group(1)) > 0 and int(m.group(2)) > 0:
+        return [int(m.group(1)), int(m.group(2))]
+    m = re.fullmatch(r"\s*(\d+)\s*", text)
+    if m and int(m.group(1)) > 0:
+        return [None, int(m.group(1))]
+    raise UsageError(f"--resolution {text!r}: expected HxW (e.g. 448x640) or a width (e.g. 640)")
+
+
+def load_config_file(path: str) -> dict[str, Any]:
+    if not os.path.isfile(path):
+        raise UsageError(f"--config {path!r}: no such file; expected a JSON or TOML file")
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+        if path.lower().endswith(".toml"):
+            import tomllib
+
+            data = tomllib.loads(raw.decode())
+        else:
+            data = json.loads(raw.decode())
+    except Exception as exc:
+        kind = "TOML" if path.lower().endswith(".toml") else "JSON"
+        raise UsageError(f"--config {path!r}: not valid {kind} ({' '.join(str(exc).split())})") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"--config {path!r}: expected a mapping of configuration sections, got {type(data).__name__}")
+    return data
+
+
+def build_config(args: argparse.Namespace, extra: dict[str, Any] | None = None):
+    """Preset, then the config file, then ``--window``/``--overlap``, then ``--set``; checked."""
+    from depthsync_tasks.method.config import get_preset
+
+    file_data = load_config_file(args.config) if args.config else {}
+    preset = args.preset or file_data.pop("preset", None) or "paper"
+    file_data.pop("preset", None)
+    try:
+        cfg = get_preset(preset)
+    except KeyError as exc:
+        raise UsageError(f"--preset: {exc.args[0]}") from None
+    try:
+        cfg = cfg.override(file_data)
+    except (KeyError, TypeError) as exc:
+        raise UsageError(f"--config {args.config!r}: {exc.args[0]}") from None
+    values: dict[str, Any] = dict(extra or {})
+    if args.window is not None:
+        values["window.size"] = parse_int(args.window, "--window")
+    if args.overlap is not None:
+        values["window.overlap"] = parse_int(args.overlap, "--overlap", minimum=0)
+    try:
+        cfg = cfg.override(values)
+    except (KeyError, TypeError) as exc:
+        raise UsageError(str(exc.args[0])) from None
+    for item in args.set:
+        pair = parse_pairs([item], "--set")
+        try:
+            cfg = cfg.override(pair)
+        except (KeyError, TypeError) as exc:
+            raise UsageError(f"--set {item!r}: {exc.args[0]}") from None
+    if cfg.window.overlap >= cfg.window.size:
+        raise UsageError(
+            f"--overlap {cfg.window.overlap}: expected fewer frames than the window size {cfg.window.size}"
+        )
+    from depthsync_tasks.geometry.alignment import FITS
+
+    if cfg.scale.fit not in FITS:
+        raise UsageError(f"scale.fit {cfg.scale.fit!r}: expected one of {', '.join(FITS)}")
+    if cfg.scale.lr_mode not in ("paper", "contraction"):
+        raise UsageError(f"scale.lr_mode {cfg.scale.lr_mode!r}: expected paper or contraction")
+    if cfg.sampler.num_steps < 1:
+        raise UsageError(f"sampler.num_steps {cfg.sampler.num_steps}: expected >= 1")
+    return cfg
+
+
+def check_component(kind: str, name: str, options: dict[str, Any], flag: str, build: bool) -> dict[str, Any]:
+    """The plugin exists (and, when ``build``, accepts its options); its spec as a dict."""
+    from depthsync_flows import components
+    from depthsync_plugins import PluginError
+
+    reg = components.registry()
+    try:
+        reg.get(kind, name)
+    except KeyError as exc:
+        raise UsageError(f"{flag} {name!r}: {exc.args[0]}") from None
+    spec = components.ComponentSpec(kind, name, options)
+    if build:
+        try:
+            components.load(spec)
+        except PluginError as exc:
+            raise UsageError(f"{flag} {name!r}: {exc}") from None
+        except (TypeError, ValueError, KeyError) as exc:
+            raise UsageError(
+                f"{flag}-option {json.dumps(options)}: {components.KIND_LABEL[kind]} {name!r} rejected its options "
+                f"({' '.join(str(exc).split())})"
+            ) from None
+    return spec.to_dict()
+
+
+def check_input(path: str) -> None:
+    """The input exists and the reader opens it (one frame read)."""
+    from depthsync_tasks.inputs import InputError, open_input
+
+    if not os.path.exists(path):
+        raise UsageError(f"input {path!r} does not exist; expected a video file or a folder of frames")
+    try:
+        open_input(path, max_frames=1)
+    except InputError as exc:
+        raise UsageError(str(exc)) from None
+    except Exception as exc:
+        raise UsageError(f"input {path!r} cannot be read ({' '.join(str(exc).split())}); expected a video file or "
+                         "a folder of frames") from None
+
+
+def build_settings(args: argparse.Namespace, store_default: str, config_extra: dict[str, Any] | None = None):
+    from depthsync_flows.settings import RunSettings
+    from depthsync_storage import DepthStore, StoreError
+
+    cfg = build_config(args, config_extra)
+    model_opts = parse_pairs(args.model_option, "--model-option")
+    model = check_component("model", args.model, model_opts, "--model", build=bool(model_opts))
+    tracker = check_component("tracker", args.tracker, parse_pairs(args.tracker_option, "--tracker-option"),
+                              "--tracker", build=True)
+    normals = check_component("normals", args.normals, parse_pairs(args.normals_option, "--normals-option"),
+                              "--normals", build=True)
+    store = args.store or store_default
+    try:
+        DepthStore.open(store)
+    except StoreError as exc:
+        raise UsageError(str(exc)) from None
+    if args.runner not in ("local", "dask") and not re.fullmatch(r"dask://[^:/\s]+:\d+", args.runner):
+        raise UsageError(f"--runner {args.runner!r}: expected local, dask or dask://HOST:PORT")
+    from depthsync_storage import normalise_url
+
+    return RunSettings(
+        store=normalise_url(store),
+        config=cfg.to_dict(),
+        model=model,
+        tracker=tracker,
+        normals=normals,
+        resolution=parse_resolution(args.resolution),
+        stride=parse_int(args.stride, "--stride") or 1,
+        max_frames=parse_int(args.max_frames, "--max-frames"),
+    )
+
+
+# ---------------------------------------------------------------------- output
+def print_json(obj: Any) -> None:
+    from depthsync_storage import json_safe
+
+    print(json.dumps(json_safe(obj), indent=2, sort_keys=True))
+
+
+def stderr_log(msg: str) -> None:
+    now = time.time()
+    stamp = time.strftime("%H:%M:%S", time.localtime(now)) + f".{int(now % 1 * 1000):03d}"
+    print(f"{stamp} | INFO    | depthsync - {msg}", file=sys.stderr, flush=True)

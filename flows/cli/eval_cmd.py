@@ -1,0 +1,55 @@
+"""``depthsync eval STORE [--video ID] [--json]``: the metrics held in a store, as a table."""
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from depthsync_flows.cli.common import UsageError, print_json
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("eval", help="the metrics held in a store")
+    p.add_argument("store")
+    p.add_argument("--video", default=None)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--debug", action="store_true")
+
+
+def command(args: argparse.Namespace) -> int:
+    from depthsync_storage import DepthStore, StoreError
+
+    try:
+        store = DepthStore.open(args.store, mode="r")
+        ids = [args.video] if args.video else store.video_ids()
+        rows = []
+        for vid in ids:
+            v = store.video(vid)
+            for key in v.children("metrics"):
+                rec = v.record(f"metrics/{key}")
+                if rec is None:
+                    continue
+                rows.append({"video": vid, "key": key, "preset": rec.get("preset"), "model": rec.get("model"),
+                             "tracker": rec.get("tracker"), "frames": rec.get("frames"),
+                             "windows": len(rec.get("windows") or []), "completed_at": rec.get("completed_at"),
+                             "metrics": rec.get("summary") or {}})
+    except StoreError as exc:
+        raise UsageError(str(exc)) from None
+    if args.json:
+        print_json(rows)
+        return 0
+    if not rows:
+        print(f"no metrics in {args.store}" + (f" for video {args.video!r}" if args.video else ""))
+        return 0
+    cols = [("depth.abs_rel", "AbsRel"), ("depth.delta1", "d1"), ("depth.per_window.abs_rel", "AbsRel/w"),
+            ("depth.per_window.delta1", "d1/w"), ("video.mfc.mfc", "MFC"), ("video.ate.ate", "ATE"),
+            ("video.rpe.rpe_trans", "RPE-t"), ("video.rpe.rpe_rot_deg", "RPE-r")]
+    header = ["video", "preset", "model", "tracker", "frames", "windows"] + [c[1] for c in cols]
+    table = [header]
+    for r in rows:
+        m = r["metrics"]
+        table.append([str(r["video"]), str(r["preset"]), str(r["model"]), str(r["tracker"]), str(r["frames"]),
+                      str(r["windows"])] + [f"{m[k]:.4f}" if isinstance(m.get(k), float) else "" for k, _ in cols])
+    widths = [max(len(row[i]) for row in table) for i in range(len(header))]
+    for row in table:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
+    return 0
