@@ -5,6 +5,6 @@ gives a :class:`VideoGroup` whose writes set a completion record after the data 
 readers treat anything without a matching record as absent. ``layout`` holds the names.
 """
 from depthsync_storage import layout
-from depthsync_storage.store import DepthStore, StoreError, VideoGroup, dumps, json_safe, normalise_url
+from depthsync_storage.store import DepthStore, StoreError, VideoGroup, VideoInUse, dumps, json_safe, normalise_url
 
-__all__ = ["DepthStore", "StoreError", "VideoGroup", "dumps", "json_safe", "layout", "normalise_url"]
+__all__ = ["DepthStore", "StoreError", "VideoGroup", "VideoInUse", "dumps", "json_safe", "layout", "normalise_url"]

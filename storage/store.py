@@ -5,15 +5,20 @@ module touches ``zarr``; the flows call :class:`DepthStore` and :class:`VideoGro
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import functools
 import json
 import math
 import os
-from typing import Any, Iterable
+import socket
+import uuid
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 import zarr
 from depthsync_storage import layout
+from depthsync_storage import lock as _lock
 from zarr.codecs import ZstdCodec
 
 #: the compressor of every array
@@ -22,6 +27,34 @@ COMPRESSORS = (ZstdCodec(level=3),)
 
 class StoreError(ValueError):
     """The store cannot be opened or does not hold what was asked for; the message names both."""
+
+
+class VideoInUse(StoreError):
+    """Another process holds the video's lock (the message: "video X is in use by process N since T")."""
+
+
+def _oserror_text(exc: OSError) -> str:
+    parts = [f"[Errno {exc.errno}] {exc.strerror}" if exc.errno is not None and exc.strerror else str(exc)]
+    if exc.filename is not None:
+        parts.append(repr(os.fspath(exc.filename)) if not isinstance(exc.filename, int) else str(exc.filename))
+    return ": ".join(parts)
+
+
+def _store_errors(what: str) -> Callable:
+    """Turn an ``OSError`` inside a ``VideoGroup`` method into a ``StoreError`` naming the store,
+    the video and the array (``what`` is formatted with the method's ``path`` argument)."""
+
+    def wrap(fn: Callable) -> Callable:
+        @functools.wraps(fn)
+        def inner(self: "VideoGroup", path: str, *args: Any, **kwargs: Any) -> Any:
+            try:
+                return fn(self, path, *args, **kwargs)
+            except OSError as exc:
+                raise self.error(f"cannot {what} {path!r}: {_oserror_text(exc)}") from exc
+
+        return inner
+
+    return wrap
 
 
 def normalise_url(url: str | os.PathLike[str]) -> str:
@@ -59,6 +92,11 @@ def json_safe(obj: Any) -> Any:
 
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _writer_token() -> str:
+    """Who writes a node: host, pid and a fresh id (a record vouches only for its own writer's arrays)."""
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:12]}"
 
 
 class DepthStore:
@@ -130,25 +168,109 @@ class DepthStore:
         The id is ``name`` sanitised; when a group of that id already belongs to another source (or
         the id is in ``taken``), a short hash of the source is appended. The same source always
         gets the same id back, which is what makes a rerun find its earlier results.
+
+        One source maps to one group also when two processes claim it at once (local stores: the
+        claim holds ``<store>.locks/claim.lock``; the group is created with its attributes in one
+        write, never with ``overwrite``) and after a process died between creating a group and
+        writing its attributes (a bare group, no ``source``, is reused, not shadowed).
         """
         base = layout.sanitise_name(name)
         taken = set(taken)
-        for candidate in (base, layout.disambiguate(base, source)):
-            if candidate in taken:
-                continue
-            existing = self._group_or_none(candidate)
-            if existing is None:
-                if self.read_only:
-                    raise StoreError(f"store {self.url!r} is read-only; cannot add video {candidate!r}")
-                g = self.root.create_group(candidate, overwrite=True)
-                g.attrs.update(
-                    {"name": name, "source": source, "kind": kind, "layout_version": layout.LAYOUT_VERSION,
-                     "created": _now()}
-                )
-                return candidate
-            if existing.attrs.get("source") == source:
-                return candidate
+        candidates = [c for c in (base, layout.disambiguate(base, source)) if c not in taken]
+        claim = self._lock("claim.lock", f"store {self.url!r} (claiming a video id)")
+        try:
+            ctx = claim.hold() if claim is not None and not self.read_only else contextlib.nullcontext()
+            with ctx:
+                return self._claim(name, source, kind, base, candidates)
+        except _lock.LockError as exc:  # pragma: no cover - only with a timeout
+            raise StoreError(str(exc)) from None
+        except OSError as exc:
+            raise StoreError(f"store {self.url!r}: cannot claim a video group for {source!r}: "
+                             f"{_oserror_text(exc)}") from exc
+
+    def _claim(self, name: str, source: str, kind: str, base: str, candidates: list[str]) -> str:
+        groups = {c: self._group_or_none(c) for c in candidates}
+        # the group that already belongs to this source wins (also over a bare group before it)
+        for c, g in groups.items():
+            if g is not None and g.attrs.get("source") == source:
+                return c
+        attrs = {"name": name, "source": source, "kind": kind, "layout_version": layout.LAYOUT_VERSION,
+                 "created": _now()}
+        for c in candidates:
+            g = groups[c]
+            if g is not None and "source" in g.attrs:
+                continue  # another source's
+            if self.read_only:
+                raise StoreError(f"store {self.url!r} is read-only; cannot add video {c!r}")
+            if g is None:
+                try:  # group and attributes in one write of its zarr.json
+                    self.root.create_group(c, attributes=json_safe(attrs))
+                except zarr.errors.ContainsArrayError:  # an array of that name: not ours to replace
+                    continue
+                except zarr.errors.ContainsGroupError:  # created meanwhile (object stores: no claim lock)
+                    g = self._group_or_none(c)
+                    if g is not None and g.attrs.get("source") not in (None, source):
+                        continue
+                    if g is not None and g.attrs.get("source") == source:
+                        return c
+                    if g is None:
+                        continue
+                else:
+                    return c
+            # a bare group (a process died between creating it and writing its attributes): reuse it
+            g.attrs.update(json_safe({**attrs, "reused_bare_group": True}))
+            return c
         raise StoreError(f"store {self.url!r}: cannot find a free video id for {source!r} (tried {base!r})")
+
+    # ------------------------------------------------------------------ locks
+    def _lock(self, filename: str, what: str) -> "_lock.FileLock | None":
+        if not is_local(self.url):
+            return None
+        return _lock.FileLock(os.path.join(_lock.lock_dir(self.url), filename), what)
+
+    def video_lock(self, video_id: str) -> "_lock.FileLock | None":
+        """The lock of ``video_id``'s writers (``<store>.locks/<video_id>.lock``); None for fsspec
+        URLs (object stores have no lock: see the README, "Concurrent runs")."""
+        return self._lock(f"{video_id}.lock", f"video {video_id!r} in store {self.url!r}")
+
+    @contextlib.contextmanager
+    def lock_video(
+        self, video_id: str, timeout: float | None = None, on_wait: Callable[[str], None] | None = None
+    ) -> Iterator[None]:
+        """Hold the lock of ``video_id``'s writers for the ``with`` block (a no-op on object stores).
+
+        Waits up to ``timeout`` seconds for another holder (None: no limit; 0: one try), calling
+        ``on_wait("waiting for process N (since T) ...")`` once when it has to wait; past the
+        timeout raises :class:`VideoInUse` ("video X is in use by process N since T").
+        """
+        lk = self.video_lock(video_id)
+        if lk is None or self.read_only:
+            yield
+            return
+
+        def waiting(holder: dict[str, Any] | None) -> None:
+            if on_wait is not None:
+                who = (f"process {holder.get('pid')} (host {holder.get('host')}, since {holder.get('started')})"
+                       if holder else "another process")
+                on_wait(f"video {video_id}: waiting for {who}, which is writing it (lock {lk.path}; "
+                        f"{_lock.TIMEOUT_ENV} sets how long to wait)")
+
+        try:
+            lk.acquire(timeout, waiting)
+        except _lock.LockError as exc:
+            raise VideoInUse(str(exc)) from None
+        except OSError as exc:
+            raise StoreError(f"store {self.url!r}, video {video_id!r}: cannot lock {lk.path!r}: "
+                             f"{_oserror_text(exc)}") from exc
+        try:
+            yield
+        finally:
+            lk.release()
+
+    def video_in_use(self, video_id: str) -> bool:
+        """Whether another process (or another lock of this one) holds ``video_id``'s lock now."""
+        lk = self.video_lock(video_id)
+        return lk is not None and lk.is_locked()
 
     def _group_or_none(self, name: str) -> zarr.Group | None:
         try:
@@ -158,13 +280,49 @@ class DepthStore:
         return node if isinstance(node, zarr.Group) else None
 
 
+class _WritableArray:
+    """A pre-sized array handed to a writer that fills it in parts: ``arr[a:b] = data`` with store
+    failures (``OSError``) raised as ``StoreError`` naming the store, the video and the array."""
+
+    def __init__(self, video: "VideoGroup", path: str, array: zarr.Array):
+        self._video, self._path, self._array = video, path, array
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        try:
+            self._array[key] = value
+        except OSError as exc:
+            raise self._video.error(f"cannot write array {self._path!r}: {_oserror_text(exc)}") from exc
+
+    def __getitem__(self, key: Any) -> Any:
+        try:
+            return self._array[key]
+        except OSError as exc:
+            raise self._video.error(f"cannot read array {self._path!r}: {_oserror_text(exc)}") from exc
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._array, name)
+
+
 class VideoGroup:
-    """The group of one video: typed reads and writes with completion records."""
+    """The group of one video: typed reads and writes with completion records.
+
+    A completion record holds ``complete: true``, the ``cache_key``, the ``writer`` (host, pid, a
+    fresh id) and what the data is: an array's ``shape``; a group's ``arrays`` (name -> shape;
+    every array also carries the same ``writer``); optionally ``requires`` (path -> cache key of
+    other results that belong to this one). :meth:`record` checks all of it against the store's
+    metadata (no chunk is read) and answers None when anything is missing or different, so a
+    record never stands for data that is not there.
+    """
 
     def __init__(self, group: zarr.Group, store_url: str, video_id: str):
         self.group = group
         self.store_url = store_url
         self.video_id = video_id
+        self._tokens: dict[str, str] = {}  # path -> writer token of the arrays this object pre-sized
+
+    def error(self, what: str) -> StoreError:
+        """A ``StoreError`` whose one line names the store and the video, then ``what``."""
+        return StoreError(f"store {self.store_url!r}, video {self.video_id!r}: {' '.join(what.split())}")
 
     @property
     def attrs(self) -> dict[str, Any]:
@@ -179,12 +337,38 @@ class VideoGroup:
             return None
 
     def record(self, path: str) -> dict[str, Any] | None:
-        """The attributes of ``path`` when it carries a completion record, else None."""
+        """The attributes of ``path`` when it carries a completion record that the store's
+        metadata bears out (see the class), else None."""
         node = self.node(path)
         if node is None:
             return None
         attrs = dict(node.attrs)
-        return attrs if attrs.get("complete") is True else None
+        if attrs.get("complete") is not True:
+            return None
+        return attrs if self._bears_out(path, node, attrs) else None
+
+    def _bears_out(self, path: str, node: zarr.Array | zarr.Group, rec: dict[str, Any]) -> bool:
+        if isinstance(node, zarr.Array):
+            shape = rec.get("shape")
+            if shape is not None and [int(x) for x in shape] != [int(x) for x in node.shape]:
+                return False
+        else:
+            arrays = rec.get("arrays")
+            if not isinstance(arrays, dict):  # a group record that does not say what it holds
+                return False
+            writer = rec.get("writer")
+            for name, shape in arrays.items():
+                child = self.node(f"{path}/{name}")
+                if not isinstance(child, zarr.Array):
+                    return False
+                if [int(x) for x in shape] != [int(x) for x in child.shape]:
+                    return False
+                if writer is not None and child.attrs.get("writer") != writer:
+                    return False  # replaced by another writer since this record was set
+        for other, other_key in (rec.get("requires") or {}).items():
+            if not self.is_complete(other, other_key):
+                return False
+        return True
 
     def is_complete(self, path: str, cache_key: str) -> bool:
         """Whether ``path`` holds complete data written under ``cache_key``."""
@@ -206,40 +390,58 @@ class VideoGroup:
             g = g.require_group(p)
         return g, parts[-1]
 
-    def _create_array(self, parent: zarr.Group, name: str, data: np.ndarray, attrs: dict[str, Any]) -> zarr.Array:
-        data = np.ascontiguousarray(data)
+    def _new_array(self, parent: zarr.Group, name: str, shape: tuple[int, ...], dtype: Any,
+                   attrs: dict[str, Any]) -> zarr.Array:
         dims = layout.DIMS.get(name)
-        if dims is not None and len(dims) != data.ndim:
-            raise ValueError(f"array {name!r} must have {len(dims)} dimensions {dims}, got shape {data.shape}")
+        if dims is not None and len(dims) != len(shape):
+            raise ValueError(f"array {name!r} must have {len(dims)} dimensions {dims}, got shape {tuple(shape)}")
         meta = {"units": layout.UNITS.get(name, "")}
         meta.update(attrs)
-        arr = parent.create_array(
+        return parent.create_array(
             name,
-            shape=data.shape,
-            chunks=layout.chunks_for(name, data.shape),
-            dtype=data.dtype,
+            shape=tuple(shape),
+            chunks=layout.chunks_for(name, tuple(shape)),
+            dtype=dtype,
             compressors=COMPRESSORS,
             dimension_names=dims,
             attributes=json_safe(meta),
-            overwrite=True,
+            overwrite=True,  # only ever over an incomplete node: writers of one video hold its lock
         )
+
+    def _create_array(self, parent: zarr.Group, name: str, data: np.ndarray, attrs: dict[str, Any]) -> zarr.Array:
+        data = np.ascontiguousarray(data)
+        arr = self._new_array(parent, name, data.shape, data.dtype, attrs)
         if data.size:
             arr[...] = data
         return arr
 
-    @staticmethod
-    def _finish(node: zarr.Array | zarr.Group, cache_key: str) -> None:
-        # the completion record, written last: one atomic rewrite of the node's zarr.json
-        node.attrs.update({"complete": True, "cache_key": cache_key, "completed_at": _now()})
+    def _same_writer(self, path: str, token: str) -> None:
+        """The node at ``path`` still carries this writer's token (re-read from the store), or a
+        ``StoreError``: another writer replaced it meanwhile (possible only without the lock)."""
+        fresh = self.node(path)
+        found = None if fresh is None else fresh.attrs.get("writer")
+        if found != token:
+            raise self.error(
+                f"{path!r} was replaced by another writer ({found or 'none'}) while {token} wrote it; two runs of "
+                "one video wrote at once (object stores have no lock: run one process per video)")
 
+    def _finish(self, node: zarr.Array | zarr.Group, cache_key: str, fields: dict[str, Any]) -> None:
+        # the completion record, written last: one atomic rewrite of the node's zarr.json
+        node.attrs.update(json_safe({**fields, "complete": True, "cache_key": cache_key, "completed_at": _now()}))
+
+    @_store_errors("write array")
     def write_array(self, path: str, data: np.ndarray, *, cache_key: str, attrs: dict[str, Any] | None = None) -> None:
         """Write one array (replacing whatever was there) and then its completion record."""
         parent, name = self._parent(path)
+        data = np.asarray(data)
+        token = _writer_token()
         a = dict(attrs or {})
-        a.update({"complete": False, "cache_key": cache_key})
-        arr = self._create_array(parent, name, np.asarray(data), a)
-        self._finish(arr, cache_key)
+        a.update({"complete": False, "cache_key": cache_key, "writer": token})
+        arr = self._create_array(parent, name, data, a)
+        self._same_writer(path, token)
+        self._finish(arr, cache_key, {"shape": list(data.shape)})
 
+    @_store_errors("write group")
     def write_group(
         self,
         path: str,
@@ -249,50 +451,71 @@ class VideoGroup:
         attrs: dict[str, Any] | None = None,
         array_attrs: dict[str, dict[str, Any]] | None = None,
     ) -> None:
-        """Write a group of arrays (replacing the group) and then the group's completion record.
+        """Write a group of arrays (replacing the group) and then the group's completion record,
+        which names the arrays and their shapes.
 
         With ``arrays={}`` this writes a record only (metrics, an absent normal map).
         """
         parent, name = self._parent(path)
+        token = _writer_token()
         a = dict(attrs or {})
-        a.update({"complete": False, "cache_key": cache_key})
+        a.update({"complete": False, "cache_key": cache_key, "writer": token})
         g = parent.create_group(name, overwrite=True, attributes=json_safe(a))
+        shapes = {}
         for arr_name, data in arrays.items():
-            self._create_array(g, arr_name, np.asarray(data), dict((array_attrs or {}).get(arr_name, {})))
-        self._finish(g, cache_key)
+            data = np.asarray(data)
+            extra = dict((array_attrs or {}).get(arr_name, {}))
+            extra["writer"] = token
+            self._create_array(g, arr_name, data, extra)
+            shapes[arr_name] = list(data.shape)
+        self._same_writer(path, token)
+        self._finish(g, cache_key, {"arrays": shapes, "writer": token})
 
+    @_store_errors("create array")
     def create_array(
         self, path: str, shape: tuple[int, ...], dtype: Any, *, cache_key: str, attrs: dict[str, Any] | None = None
-    ) -> zarr.Array:
+    ) -> _WritableArray:
         """Pre-size an array (replacing whatever was there) for a writer that fills it in parts;
         call :meth:`finish` with the same ``cache_key`` once every part is written."""
         parent, name = self._parent(path)
-        dims = layout.DIMS.get(name)
-        if dims is not None and len(dims) != len(shape):
-            raise ValueError(f"array {name!r} must have {len(dims)} dimensions {dims}, got shape {tuple(shape)}")
-        meta = {"units": layout.UNITS.get(name, "")}
-        meta.update(attrs or {})
-        meta.update({"complete": False, "cache_key": cache_key})
-        return parent.create_array(
-            name,
-            shape=tuple(shape),
-            chunks=layout.chunks_for(name, tuple(shape)),
-            dtype=dtype,
-            compressors=COMPRESSORS,
-            dimension_names=dims,
-            attributes=json_safe(meta),
-            overwrite=True,
-        )
+        token = _writer_token()
+        meta = dict(attrs or {})
+        meta.update({"complete": False, "cache_key": cache_key, "writer": token})
+        arr = self._new_array(parent, name, tuple(shape), dtype, meta)
+        self._tokens[path] = token
+        return _WritableArray(self, path, arr)
 
-    def finish(self, path: str, cache_key: str, attrs: dict[str, Any] | None = None) -> None:
-        """Set the completion record of ``path`` (after all its data is written)."""
+    @_store_errors("finish")
+    def finish(
+        self, path: str, cache_key: str, attrs: dict[str, Any] | None = None, requires: Iterable[str] = ()
+    ) -> None:
+        """Set the completion record of ``path`` (after all its data is written).
+
+        ``requires``: paths of other results written by the same task under the same
+        ``cache_key`` (e.g. the decode's ``intrinsics``); the record is then complete only while
+        they are.
+        """
         node = self.node(path)
         if node is None:
-            raise StoreError(f"store {self.store_url!r}, video {self.video_id!r}: nothing at {path!r} to finish")
-        if attrs:
-            node.attrs.update(json_safe(attrs))
-        self._finish(node, cache_key)
+            raise self.error(f"nothing at {path!r} to finish")
+        token = self._tokens.pop(path, None)
+        if token is not None:
+            self._same_writer(path, token)
+        fields: dict[str, Any] = dict(json_safe(attrs or {}))
+        if isinstance(node, zarr.Array):
+            fields["shape"] = list(node.shape)
+        else:
+            fields["arrays"] = {n: list(m.shape) for n, m in node.members() if isinstance(m, zarr.Array)}
+        need = {}
+        for other in requires:
+            if not self.is_complete(other, cache_key):
+                raise self.error(f"{path!r} requires {other!r} under key {cache_key}, which is not complete")
+            need[other] = cache_key
+        if need:
+            fields["requires"] = need
+        self._finish(node, cache_key, fields)
 
+    @_store_errors("invalidate")
     def invalidate(self, path: str) -> None:
         """Drop the completion record of ``path`` (its data is overwritten by the next writer)."""
         node = self.node(path)
@@ -300,12 +523,13 @@ class VideoGroup:
             node.attrs.update({"complete": False})
 
     # ------------------------------------------------------------------ reading
+    @_store_errors("read array")
     def read(self, path: str, frames: slice | None = None) -> np.ndarray:
         """The array at ``path`` (only ``frames`` along axis 0 when given); ``StoreError`` naming
         it when absent."""
         node = self.node(path)
         if not isinstance(node, zarr.Array):
-            raise StoreError(f"store {self.store_url!r}, video {self.video_id!r}: no array {path!r}")
+            raise self.error(f"no array {path!r}")
         if node.size == 0:
             return np.zeros(node.shape, dtype=node.dtype)
         return node[frames] if frames is not None else node[...]
@@ -313,13 +537,13 @@ class VideoGroup:
     def read_attrs(self, path: str) -> dict[str, Any]:
         node = self.node(path)
         if node is None:
-            raise StoreError(f"store {self.store_url!r}, video {self.video_id!r}: nothing at {path!r}")
+            raise self.error(f"nothing at {path!r}")
         return dict(node.attrs)
 
     def shape(self, path: str) -> tuple[int, ...]:
         node = self.node(path)
         if not isinstance(node, zarr.Array):
-            raise StoreError(f"store {self.store_url!r}, video {self.video_id!r}: no array {path!r}")
+            raise self.error(f"no array {path!r}")
         return tuple(node.shape)
 
 

@@ -1,0 +1,180 @@
+"""Exclusive writers of one video in a local store: one lock file per video beside the store.
+
+``<store>.locks/<video_id>.lock`` (and ``<store>.locks/claim.lock`` for creating video groups) is
+locked with ``fcntl.flock``; the holder writes its pid, host, start time and command into the
+file. The kernel releases a ``flock`` when its holder dies (SIGKILL included), so a lock left by a
+killed run is recovered by the next run at once; the file itself stays (deleting a lock file
+while another process waits on it would let two processes hold "the" lock).
+
+The locks live beside the store, not inside it, so that plain Zarr readers of the store never
+see them. fsspec URLs (object stores) get no lock: see the README ("Concurrent runs").
+"""
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import errno
+import json
+import os
+import socket
+import sys
+import time
+from typing import Any, Callable, Iterator
+
+try:  # POSIX
+    import fcntl
+except ImportError:  # pragma: no cover - Windows: no locks (documented)
+    fcntl = None  # type: ignore[assignment]
+
+#: environment variable: seconds a run waits for another run of the same video (unset: wait
+#: without limit; 0: stop at once with "video X is in use by process N since T")
+TIMEOUT_ENV = "DEPTHSYNC_LOCK_TIMEOUT"
+
+
+class LockError(Exception):
+    """Base of lock failures (the store module turns them into ``StoreError``)."""
+
+
+def lock_dir(store_url: str) -> str:
+    """The folder of a local store's lock files: ``<store>.locks`` beside the store folder."""
+    return os.path.normpath(store_url) + ".locks"
+
+
+def timeout_from_env(default: float | None = None) -> float | None:
+    """``DEPTHSYNC_LOCK_TIMEOUT`` in seconds (None: no limit); a value that is not a number raises."""
+    text = os.environ.get(TIMEOUT_ENV, "").strip()
+    if not text:
+        return default
+    if text.lower() in ("none", "inf", "infinite", "forever"):
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{TIMEOUT_ENV}={text!r}: expected seconds (a number >= 0) or 'none'") from None
+    if value < 0:
+        raise ValueError(f"{TIMEOUT_ENV}={text!r}: expected seconds (a number >= 0) or 'none'")
+    return value
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process of this id exists on this host."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, another user's
+        return True
+    return True
+
+
+class FileLock:
+    """One exclusive lock file. ``acquire`` waits up to ``timeout`` seconds (None: no limit, 0:
+    one try), calling ``on_wait(holder)`` once when it has to wait; ``holder()`` reads who holds it."""
+
+    def __init__(self, path: str, what: str):
+        self.path = path
+        self.what = what  # e.g. "video 'clip'" (for messages)
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def holder(self) -> dict[str, Any] | None:
+        """The holder's record (pid, host, started, command) as last written, None when unreadable/empty."""
+        try:
+            with open(self.path, encoding="utf-8") as f:
+                text = f.read()
+        except OSError:
+            return None
+        try:
+            info = json.loads(text) if text.strip() else None
+        except ValueError:
+            return None
+        return info if isinstance(info, dict) else None
+
+    def describe(self, holder: dict[str, Any] | None) -> str:
+        if not holder:
+            return f"{self.what} is in use by another process (lock {self.path})"
+        host = holder.get("host")
+        here = host == socket.gethostname()
+        return (f"{self.what} is in use by process {holder.get('pid')}"
+                f"{'' if here or not host else f' on host {host}'} since {holder.get('started')} "
+                f"(lock {self.path})")
+
+    def _try(self, fd: int) -> bool:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except OSError as exc:
+            if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                return False
+            raise
+
+    def acquire(self, timeout: float | None = None, on_wait: Callable[[dict[str, Any] | None], None] | None = None,
+                poll: float = 0.1) -> "FileLock":
+        if self._fd is not None:
+            raise LockError(f"{self.what}: lock {self.path} is already held by this object")
+        if fcntl is None:  # pragma: no cover
+            return self
+        os.makedirs(os.path.dirname(self.path), exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+            waited = False
+            while not self._try(fd):
+                holder = self.holder()
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise LockError(self.describe(holder))
+                if not waited:
+                    waited = True
+                    if on_wait is not None:
+                        on_wait(holder)
+                time.sleep(poll)
+            info = {"pid": os.getpid(), "host": socket.gethostname(),
+                    "started": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
+                    "command": " ".join(sys.argv)[:300]}
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(info).encode(), 0)
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:
+            os.ftruncate(fd, 0)  # nobody holds it: the file says so
+        except OSError:
+            pass
+        finally:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            finally:
+                os.close(fd)
+
+    @contextlib.contextmanager
+    def hold(self, timeout: float | None = None, on_wait=None) -> Iterator["FileLock"]:
+        self.acquire(timeout, on_wait)
+        try:
+            yield self
+        finally:
+            self.release()
+
+    def is_locked(self) -> bool:
+        """Whether another holder has it now (one non-blocking try, released at once)."""
+        if fcntl is None or not os.path.exists(self.path):
+            return False
+        fd = os.open(self.path, os.O_RDWR)
+        try:
+            if self._try(fd):
+                fcntl.flock(fd, fcntl.LOCK_UN)
+                return False
+            return True
+        finally:
+            os.close(fd)
