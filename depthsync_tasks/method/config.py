@@ -123,7 +123,8 @@ class Config:
         """Return a copy with values changed by dotted key, e.g. ``{"window.size": 60}``.
 
         Raises ``KeyError`` naming the key when it does not exist, ``TypeError`` when the value
-        cannot be converted to the field's type.
+        cannot be converted to the field's type, :class:`ConfigValueError` (a ``TypeError`` and a
+        ``ValueError``) when it lies outside the key's declared range (:data:`RANGES`).
         """
         new = copy.deepcopy(self)
         for key, value in values.items():
@@ -142,7 +143,7 @@ class Config:
                     raise TypeError(f"configuration key {key!r} expects a mapping, got {value!r}")
                 new = new.override({f"{key}.{k}": v for k, v in _flatten(value).items()})
                 continue
-            setattr(obj, leaf, _coerce(key, current, value))
+            setattr(obj, leaf, check_range(key, _coerce(key, current, value)))
         return new
 
     # ------------------------------------------------------------------ hashing
@@ -239,6 +240,103 @@ def _coerce(key: str, current: Any, value: Any) -> Any:
             f"configuration key {key!r} expects {type(current).__name__} like {current!r}, got {value!r}"
         ) from exc
     return value
+
+
+# ---------------------------------------------------------------------- declared ranges
+class ConfigValueError(TypeError, ValueError):
+    """A configuration value of the right type outside its declared range; the message names the
+    key, the range and the value (the same one line as a value of the wrong type)."""
+
+
+_INF = float("inf")
+_STEP = (-1000, 999)  # step indices: negative from the end
+_CHOICES = {"scale.lr_mode": ("paper", "contraction"), "scale.fit": ("lstsq", "symmetric")}
+
+#: every configuration value's declared range, ``(low, high, low_open, high_open)`` (for lists,
+#: tuples and dicts: of each element / value); strings are free text or one of :data:`_CHOICES`.
+#: ``tests/test_bad_inputs.py`` checks that every key of :class:`Config` has an entry.
+RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
+    "preset": None,
+    "window.size": (2, 100_000, False, False),
+    "window.overlap": (0, 99_999, False, False),
+    "sampler.num_steps": (1, 1000, False, False),
+    "sampler.seed": (0, 2**63 - 1, False, False),
+    "scale.enabled": None,
+    "scale.steps": (*_STEP, False, False),
+    "scale.lr": (0, 1e12, True, False),
+    "scale.max_iters": (0, 10_000_000, False, False),
+    "scale.decay": (0, 1, True, False),
+    "scale.decay_every": (1, 10_000_000, False, False),
+    "scale.early_stop": (0, _INF, False, True),
+    "scale.lr_mode": None,
+    "scale.closed_form": None,
+    "scale.fit": None,
+    "geometry.enabled": None,
+    "geometry.steps": (*_STEP, False, False),
+    "geometry.lr": (0, 1e6, True, False),
+    "geometry.iters": (0, 1_000_000, False, False),
+    "geometry.betas": (0, 1, False, True),
+    "geometry.weight_decay": (0, 1e3, False, False),
+    "geometry.eta_min_factor": (0, 1, False, False),
+    "geometry.w_reprojection": (0, 1e9, False, False),
+    "geometry.w_tracking": (0, 1e9, False, False),
+    "geometry.w_normal": (0, 1e9, False, False),
+    "geometry.w_smoothness": (0, 1e9, False, False),
+    "geometry.reprojection_max_gap": (1, 1000, False, False),
+    "geometry.pnp_reprojection_error": (0, 1e6, True, False),
+    "geometry.pnp_iterations": (1, 1_000_000, False, False),
+    "geometry.pnp_min_points": (4, 1_000_000, False, False),
+    "geometry.disparity_shift": (-1e6, 1e6, False, False),
+    "geometry.min_disparity": (0, 1, True, False),
+    "post.scale": None,
+    "post.geometry": None,
+    "post.geometry_iters": (0, 1_000_000, False, False),
+}
+
+
+def _range_text(r: tuple[float, float, bool, bool]) -> str:
+    lo, hi, lo_open, hi_open = r
+    lo_s = f"{lo:g}" if isinstance(lo, float) else str(lo)
+    hi_s = f"{hi:g}" if isinstance(hi, float) else str(hi)
+    if hi == _INF:
+        return f"{'>' if lo_open else '>='} {lo_s}"
+    return f"in {'(' if lo_open else '['}{lo_s}, {hi_s}{')' if hi_open else ']'}"
+
+
+def check_range(key: str, value: Any) -> Any:
+    """``value`` if it lies in ``key``'s declared range, else :class:`ConfigValueError`."""
+    if key in _CHOICES:
+        if value not in _CHOICES[key]:
+            raise ConfigValueError(f"configuration key {key!r} expects one of {', '.join(_CHOICES[key])}, got {value!r}")
+        return value
+    if key not in RANGES:
+        raise KeyError(f"configuration key {key!r} has no declared range")  # a new field must declare one
+    r = RANGES[key]
+    if r is None or isinstance(value, bool):
+        return value
+    items = list(value.values()) if isinstance(value, dict) else list(value) if isinstance(value, (list, tuple)) else [value]
+    lo, hi, lo_open, hi_open = r
+    for v in items:
+        ok = isinstance(v, (int, float)) and v == v and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+        if hi == _INF and isinstance(v, float) and v == _INF:
+            ok = False
+        if not ok:
+            what = "values" if isinstance(value, (dict, list, tuple)) else "a value"
+            raise ConfigValueError(f"configuration key {key!r} expects {what} {_range_text(r)}, got {value!r}")
+    if isinstance(value, dict):
+        for k in value:
+            try:
+                step = int(k)
+            except ValueError:
+                step = None
+            if step is None or not _STEP[0] <= step <= _STEP[1]:
+                raise ConfigValueError(f"configuration key {key!r} expects step indices as keys (e.g. \"-1\"), got {k!r}")
+    return value
+
+
+def leaf_keys(cfg: "Config | None" = None) -> list[str]:
+    """Every dotted configuration key of :class:`Config`."""
+    return sorted(_flatten(Config().to_dict() if cfg is None else cfg.to_dict()))
 
 
 # ---------------------------------------------------------------------- presets
