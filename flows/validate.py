@@ -133,9 +133,11 @@ def tracks(spec: ComponentSpec, video_id: str, tr: Any, rgb_shape: tuple[int, ..
             "point and frame (an invisible point holds its nearest known position)")
     vx, vy = points[..., 0][visible], points[..., 1][visible]
     outside = (vx < -BORDER) | (vx > W - 1 + BORDER) | (vy < -BORDER) | (vy > H - 1 + BORDER)
-    _expect(not outside.any(), spec, video_id,
-            f"track() returned {int(outside.sum())} visible points outside the {W}x{H} frame (e.g. x={float(vx[outside][0]):.1f}, "
-            f"y={float(vy[outside][0]):.1f}); expected pixel coordinates 0 <= x <= {W - 1}, 0 <= y <= {H - 1} or visible=False")
+    if outside.any():  # the message indexes the first offender, so it is built only when there is one
+        raise failure(spec, video_id,
+                      f"track() returned {int(outside.sum())} visible points outside the {W}x{H} frame (e.g. "
+                      f"x={float(vx[outside][0]):.1f}, y={float(vy[outside][0]):.1f}); expected pixel coordinates "
+                      f"0 <= x <= {W - 1}, 0 <= y <= {H - 1} or visible=False")
     return points, visible
 
 
