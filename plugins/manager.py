@@ -377,6 +377,12 @@ def check_component(entry: Entry, obj: Any, options: dict[str, Any] | None = Non
     the registration's (what cache keys use) is a warning."""
     kind = entry.kind
     protocol = KINDS[kind][1]
+    from depthsync_tasks import protocols as _protocols
+
+    is_regression = getattr(_protocols, "is_regression", None)  # the other kind of base model (no schedule)
+    regression = kind == "model" and is_regression is not None and bool(is_regression(obj))
+    if regression:
+        protocol = _protocols.RegressionDepthModel
     where = f"{KIND_LABEL[kind]} {entry.name!r} from plugin {entry.plugin_name!r} (package {entry.package})"
 
     def fail(attr: str, expected: str, got: Any = None, show: bool = True) -> None:
@@ -392,7 +398,7 @@ def check_component(entry: Entry, obj: Any, options: dict[str, Any] | None = Non
     for attr in ("name", "version"):
         if not isinstance(getattr(obj, attr), str) or not getattr(obj, attr):
             fail(attr, "a non-empty string", getattr(obj, attr))
-    if kind == "model":
+    if kind == "model" and not regression:
         _check_model(obj, fail)
     registered = entry.version_for(**(options or {}))
     if obj.version != registered:
