@@ -8,6 +8,6 @@ procedural synthetic scenes used by tests, the demo and training (``synthetic``)
 * ``synthetic`` :func:`~depthsync_tasks.inputs.synthetic.render_scene` and :class:`SyntheticScene`
 """
 from depthsync_tasks.inputs.base import IMAGE_SUFFIXES, VIDEO_SUFFIXES, InputError, VideoInput
-from depthsync_tasks.inputs.readers import open_input
+from depthsync_tasks.inputs.readers import check_input, open_input
 
-__all__ = ["InputError", "VideoInput", "open_input", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES"]
+__all__ = ["InputError", "VideoInput", "check_input", "open_input", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES"]

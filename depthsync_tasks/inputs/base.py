@@ -4,9 +4,12 @@ resizing with the intrinsics scaled.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import hashlib
 import json
 import re
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -120,6 +123,8 @@ def _read_intrinsics(path: Path) -> np.ndarray:
         vals = np.array(path.read_text().split(), dtype=np.float64)
     except ValueError:
         raise InputError(f"{path}: could not parse intrinsics; expected 'fx fy cx cy' or a 3x3 matrix") from None
+    if not np.isfinite(vals).all():
+        raise InputError(f"{path}: non-finite intrinsics; expected finite 'fx fy cx cy' or a 3x3 matrix")
     if vals.size == 4:
         return _K(*vals)
     if vals.size == 9:
@@ -127,7 +132,71 @@ def _read_intrinsics(path: Path) -> np.ndarray:
     raise InputError(f"{path}: expected 4 numbers (fx fy cx cy) or 9 (a 3x3 matrix), found {vals.size}")
 
 
+# ----------------------------------------------------------------------------------------------
+# headers only: the cheap up-front check (``readers.check_input``) runs the readers on image headers
+# ----------------------------------------------------------------------------------------------
+#: set inside :func:`headers_only`: path -> (H, W) of every image seen, and (what -> shape)
+_HEADERS: contextvars.ContextVar[dict | None] = contextvars.ContextVar("depthsync_headers_only", default=None)
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+@contextlib.contextmanager
+def headers_only():
+    """Within this context the image readers read only headers (PNG IHDR and its IEND trailer,
+    JPEG SOF) and return tiny placeholder arrays; sizes are compared as in a full read. Yields
+    the record ``{"shapes": {path: (H, W)}, "what": {what: (H, W)}}``."""
+    state: dict = {"shapes": {}, "what": {}}
+    token = _HEADERS.set(state)
+    try:
+        yield state
+    finally:
+        _HEADERS.reset(token)
+
+
+def image_header(path: Path) -> dict:
+    """``{"format", "height", "width", "bit_depth", "channels"}`` from a PNG or JPEG header;
+    :class:`InputError` for anything else or a PNG cut short (no IEND trailer)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(65536)
+            f.seek(0, 2)
+            size = f.tell()
+            f.seek(max(0, size - 12))
+            tail = f.read(12)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot be read ({exc.strerror}); expected a PNG or JPEG image") from None
+    if head.startswith(_PNG_SIG) and len(head) >= 29 and head[12:16] == b"IHDR":
+        w, h, depth, colour = struct.unpack(">IIBB", head[16:26])
+        if tail != _PNG_END:
+            raise InputError(f"{path}: truncated or corrupt PNG (no IEND trailer after {size} bytes); expected a complete image")
+        channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}.get(colour, 0)
+        return {"format": "png", "height": h, "width": w, "bit_depth": depth, "channels": channels}
+    if head.startswith(b"\xff\xd8"):
+        i = 2
+        while i + 9 < len(head):
+            if head[i] != 0xFF:
+                i += 1
+                continue
+            marker = head[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+                i += 1 if marker == 0xFF else 2
+                continue
+            seg = struct.unpack(">H", head[i + 2:i + 4])[0]
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                depth, h, w, channels = struct.unpack(">BHHB", head[i + 4:i + 10])
+                return {"format": "jpeg", "height": h, "width": w, "bit_depth": depth, "channels": channels}
+            i += 2 + seg
+        raise InputError(f"{path}: corrupt JPEG (no frame header); expected a PNG or JPEG image")
+    raise InputError(f"{path}: not a PNG or JPEG image (unknown header); expected a PNG or JPEG colour frame")
+
+
 def _read_rgb(path: Path) -> np.ndarray:
+    state = _HEADERS.get()
+    if state is not None:
+        info = image_header(path)
+        state["shapes"][str(path)] = (info["height"], info["width"])
+        return np.zeros((1, 1, 3), np.uint8)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"{path}: unreadable image; expected a PNG or JPEG colour frame")
@@ -135,6 +204,14 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 
 def _read_depth_png(path: Path) -> np.ndarray:
+    state = _HEADERS.get()
+    if state is not None:
+        info = image_header(path)
+        if info["format"] != "png" or info["bit_depth"] != 16 or info["channels"] != 1:
+            raise InputError(f"{path}: depth must be a single-channel 16-bit PNG, got a {info['format']} with "
+                             f"{info['channels']} channel(s) of {info['bit_depth']} bits")
+        state["shapes"][str(path)] = (info["height"], info["width"])
+        return np.zeros((1, 1), np.uint16)
     d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if d is None:
         raise InputError(f"{path}: unreadable depth image; expected a 16-bit PNG")
@@ -144,6 +221,14 @@ def _read_depth_png(path: Path) -> np.ndarray:
 
 
 def _stack_same(frames: list[np.ndarray], files: Sequence[Path], what: str) -> np.ndarray:
+    state = _HEADERS.get()
+    if state is not None:
+        shapes = [state["shapes"][str(p)] for p in files]
+        for shp, p in zip(shapes, files):
+            if shp != shapes[0]:
+                raise InputError(f"{p}: {what} of shape {shp}, expected {shapes[0]} like {files[0].name}")
+        state["what"][what] = shapes[0]
+        return np.zeros((len(frames),) + frames[0].shape, frames[0].dtype)
     shape0 = frames[0].shape
     for f, p in zip(frames, files):
         if f.shape != shape0:

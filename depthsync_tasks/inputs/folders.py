@@ -80,6 +80,8 @@ def _tum_poses(gt_path: Path, times: np.ndarray) -> np.ndarray | None:
             raise InputError(f"{gt_path}:{n}: expected 'timestamp tx ty tz qx qy qz qw', got {line!r}") from None
         if len(vals) != 8:
             raise InputError(f"{gt_path}:{n}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(vals)}")
+        if not all(np.isfinite(vals)):
+            raise InputError(f"{gt_path}:{n}: non-finite number in {line!r}; expected finite 'timestamp tx ty tz qx qy qz qw'")
         rows.append(vals)
     if not rows:
         raise InputError(f"{gt_path}: no poses; expected lines 'timestamp tx ty tz qx qy qz qw'")
@@ -196,6 +198,10 @@ def _open_7scenes(folder: Path, stride, max_frames) -> VideoInput:
                 raise InputError(f"{p}: could not parse; expected a 4x4 camera-to-world matrix") from None
             if m.size != 16:
                 raise InputError(f"{p}: {m.size} numbers; expected a 4x4 camera-to-world matrix (16 numbers)")
+            if not np.isfinite(m).all():
+                bad = next(n for n, ln in enumerate(p.read_text().splitlines(), 1)
+                           if ln.split() and not np.isfinite(np.array(ln.split(), dtype=np.float64)).all())
+                raise InputError(f"{p}:{bad}: non-finite number; expected a finite 4x4 camera-to-world matrix")
             mats.append(m.reshape(4, 4))
         poses = np.stack(mats)
         used += pfiles
@@ -244,11 +250,17 @@ def _open_generic(folder: Path, stride, max_frames) -> VideoInput:
     poses = None
     if (folder / "poses.txt").is_file():
         pp = folder / "poses.txt"
-        lines = [ln for ln in pp.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-        try:
-            rows = [np.array(ln.split(), dtype=np.float64) for ln in lines]
-        except ValueError:
-            raise InputError(f"{pp}: could not parse; expected one row-major 4x4 matrix (16 numbers) per line") from None
+        numbered = [(n, ln) for n, ln in enumerate(pp.read_text().splitlines(), 1)
+                    if ln.strip() and not ln.lstrip().startswith("#")]
+        rows = []
+        for n, ln in numbered:
+            try:
+                rows.append(np.array(ln.split(), dtype=np.float64))
+            except ValueError:
+                raise InputError(f"{pp}:{n}: could not parse; expected one row-major 4x4 matrix (16 numbers) per line") from None
+            if not np.isfinite(rows[-1]).all():
+                raise InputError(f"{pp}:{n}: non-finite number (nan or inf); expected a finite row-major 4x4 "
+                                 "camera-to-world matrix (16 numbers) per line")
         if len(rows) != len(colour) or any(r.size != 16 for r in rows):
             raise InputError(f"{pp}: {len(rows)} lines for {len(colour)} colour frames; expected one line of "
                              "16 numbers (row-major 4x4 camera-to-world) per frame")

@@ -57,7 +57,41 @@ from depthsync_tasks.inputs.video import _open_video
 __all__ = ["InputError", "VideoInput", "open_input", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES"]
 
 
-def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = None) -> VideoInput:
+def check_input(path, stride: int = 1, max_frames: int | None = None, strict: bool = False) -> list[str]:
+    """The cheap up-front check of an input, before any flow starts: every frame the run would
+    read has a readable PNG/JPEG header (PNGs complete to their IEND trailer), colour frames share
+    one size, depth frames are 16-bit single-channel PNGs of the colour frames' size, poses and
+    intrinsics parse and are finite, and a video's container holds the frames it states (demuxed,
+    not decoded). Returns the warnings (a video shorter than it states); :class:`InputError` for
+    anything wrong, and for a short video when ``strict``."""
+    from depthsync_tasks.inputs.base import headers_only
+    from depthsync_tasks.inputs.video import probe_video, truncated
+
+    p = Path(path).expanduser()
+    _check_args(p, None, stride, max_frames)
+    if not p.exists():
+        raise InputError(f"{p}: no such file or folder; expected {_EXPECTED}")
+    if p.is_file():
+        if p.suffix.lower() not in VIDEO_SUFFIXES:
+            raise InputError(f"{p}: not a video file (suffix {p.suffix or 'none'!r}); expected {_EXPECTED}")
+        stated, got = probe_video(p)
+        if got == 0:
+            raise InputError(f"{p}: unreadable, corrupt or empty video (no frames); expected a video with at least one frame")
+        if max_frames is not None and (got + stride - 1) // stride >= max_frames:
+            return []
+        msg = truncated(p, stated, got, strict, log=False)  # the decode that reads it says so, once
+        return [msg] if msg else []
+    with headers_only() as state:
+        open_input(p, stride=stride, max_frames=max_frames)
+    colour = next((state["what"][w] for w in ("colour frame", "image") if w in state["what"]), None)
+    depth = state["what"].get("depth frame")
+    if colour is not None and depth is not None and colour != depth:
+        raise InputError(f"{p}: depth frames of size {depth} do not match colour frames of size {colour}; "
+                         "expected registered depth at the colour resolution")
+    return []
+
+
+def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = None, strict: bool = False) -> VideoInput:
     """Read a video file or a frame folder (see the module docstring for the formats).
 
     Args:
@@ -65,6 +99,9 @@ def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = 
         resolution: None (keep), an int (target width, aspect kept) or ``(H, W)``.
         stride: keep every ``stride``-th frame.
         max_frames: keep at most this many frames (after the stride).
+        strict: a video whose decoding ends before the frame count its container states is an
+            :class:`InputError` (by default a warning naming both numbers, logged on
+            ``depthsync.inputs``).
 
     Returns:
         :class:`VideoInput` with frames ``[T,H,W,3]`` uint8 and what ground truth the format has.
@@ -80,7 +117,7 @@ def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = 
     if p.is_file():
         if p.suffix.lower() not in VIDEO_SUFFIXES:
             raise InputError(f"{p}: not a video file (suffix {p.suffix or 'none'!r}); expected {_EXPECTED}")
-        vi = _open_video(p, stride, max_frames)
+        vi = _open_video(p, stride, max_frames, strict)
     elif (p / "rgb.txt").is_file():
         vi = _open_tum(p, stride, max_frames)
     elif any(_SEVEN_RE.match(q.name) for q in p.iterdir()):

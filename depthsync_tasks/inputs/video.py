@@ -2,6 +2,7 @@
 """
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import cv2
@@ -9,14 +10,76 @@ import numpy as np
 
 from depthsync_tasks.inputs.base import _EXPECTED, InputError, VideoInput
 
+_log = logging.getLogger("depthsync.inputs")
+
+
+def _stated_frames(stream, container=None) -> int | None:
+    """The frame count the container states (its index, else duration x frame rate), or None."""
+    try:
+        if stream.frames and stream.frames > 0:
+            return int(stream.frames)
+        rate = float(stream.average_rate) if stream.average_rate else None
+        if rate and stream.duration and stream.time_base:
+            return int(round(float(stream.duration * stream.time_base) * rate))
+        if rate and container is not None and container.duration:
+            return int(round(container.duration / 1_000_000 * rate))
+    except Exception:  # pragma: no cover - odd containers state nothing usable
+        return None
+    return None
+
+
+def truncation_message(path: Path, stated: int, got: int) -> str:
+    return (f"{path}: the container states {stated} frames but decoding ended after {got} "
+            "(truncated or damaged file)")
+
+
+def truncated(path: Path, stated: int | None, got: int, strict: bool, log: bool = True) -> str | None:
+    """The warning for a video that ended early (logged unless ``log`` is false), or
+    :class:`InputError` when ``strict``."""
+    if stated is None or got >= stated:
+        return None
+    msg = truncation_message(path, stated, got)
+    if strict:
+        raise InputError(f"{msg}; --strict makes this an error")
+    if log:
+        _log.warning("depthsync: warning: %s", msg)
+    return msg
+
+
+def probe_video(path: Path) -> tuple[int | None, int]:
+    """Cheap truncation check without decoding: the frame count the container states and the
+    number of video packets that can actually be read (demuxing only)."""
+    import av
+
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.video:
+                raise InputError(f"{path}: the file has no video stream; expected {_EXPECTED}")
+            stream = container.streams.video[0]
+            stated = _stated_frames(stream, container)
+            got = 0
+            try:
+                for packet in container.demux(stream):
+                    if packet.size:
+                        got += 1
+            except av.error.FFmpegError:
+                pass
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(f"{path}: unreadable, corrupt or empty video ({type(exc).__name__}: {exc}); "
+                         "expected a video with at least one frame") from None
+    return stated, got
+
 
 # ----------------------------------------------------------------------------------------------
 # readers
 # ----------------------------------------------------------------------------------------------
-def _read_video(path: Path, stride: int, max_frames: int | None) -> tuple[np.ndarray, float]:
+def _read_video(path: Path, stride: int, max_frames: int | None, strict: bool = False) -> tuple[np.ndarray, float]:
     keep = []
     fps = 30.0
     error = None
+    stated, decoded, complete = None, 0, False
     try:
         import av
 
@@ -27,11 +90,19 @@ def _read_video(path: Path, stride: int, max_frames: int | None) -> tuple[np.nda
             stream = streams[0]
             if stream.average_rate:
                 fps = float(stream.average_rate)
-            for k, frame in enumerate(container.decode(stream)):
-                if k % stride == 0:
-                    keep.append(frame.to_ndarray(format="rgb24"))
-                    if max_frames is not None and len(keep) >= max_frames:
-                        break
+            stated = _stated_frames(stream, container)
+            complete = True
+            try:
+                for k, frame in enumerate(container.decode(stream)):
+                    decoded = k + 1
+                    if k % stride == 0:
+                        keep.append(frame.to_ndarray(format="rgb24"))
+                        if max_frames is not None and len(keep) >= max_frames:
+                            complete = False  # stopped on purpose: nothing to compare
+                            break
+            except av.error.FFmpegError:
+                if not keep:
+                    raise  # nothing decoded: let OpenCV try
     except InputError:
         raise
     except Exception as exc:  # PyAV failed: try OpenCV's decoders
@@ -56,10 +127,12 @@ def _read_video(path: Path, stride: int, max_frames: int | None) -> tuple[np.nda
     if not keep:
         why = f" ({type(error).__name__}: {error})" if error is not None else " (no frames decoded)"
         raise InputError(f"{path}: unreadable, corrupt or empty video{why}; expected a video with at least one frame")
+    if complete and error is None:
+        truncated(path, stated, decoded, strict)
     return np.stack(keep), fps
 
 
-def _open_video(path: Path, stride, max_frames) -> VideoInput:
-    frames, fps = _read_video(path, stride, max_frames)
+def _open_video(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:
+    frames, fps = _read_video(path, stride, max_frames, strict)
     return VideoInput(frames=frames, intrinsics=None, gt_depth=None, gt_poses=None, kind="video",
                       source=str(path), fps=fps / stride, files=[path])
