@@ -27,15 +27,23 @@ configuration and run settings built from the options, the exit codes and :class
 This module assembles the parser and runs a command: the environment and torch threads, and every
 error turned into one line.
 
-Bad input (a missing or unreadable input, an unknown plugin or preset, a bad option value) is
-checked before any flow starts and ends in one line ``depthsync: error: ...`` and exit status 2;
-an unexpected error prints one line and "run with --debug for the traceback" (exit status 1).
+Exit status: 0 success; 1 an internal error (our bug: one line and "run with --debug for the
+traceback"); 2 bad input (a missing or unreadable input, an unknown plugin or preset, a bad option
+or configuration value, a missing file an option names, a resolution that does not fit in memory;
+checked before any flow starts where it can be, one line ``depthsync: error: ...``); 3 a plugin
+failed (it raised, returned output that breaks its contract or does not satisfy its protocol:
+``depthsync: error: tracker 'X' (package P V) failed on video Y: <message>``), or some videos of a
+collection failed; 130 interrupted (SIGINT or SIGTERM: one line, the run stops within seconds).
+Tracebacks, ours and Prefect's, only with ``--debug``.
 """
 from __future__ import annotations
 
 import argparse
+import logging
 import os
+import signal
 import sys
+import threading
 
 from depthsync_flows.cli import benchmark, collection, demo, eval_cmd, plugins, presets, run, train, train_normals
 from depthsync_flows.cli.benchmark import BENCH_LENGTHS, BENCH_PRESETS
@@ -63,7 +71,7 @@ from depthsync_flows.cli.run import metrics_line, run_one
 
 __all__ = [
     "BENCH_LENGTHS", "BENCH_PRESETS", "COMMANDS", "DEMO_DEFAULTS", "EXIT_FAILED_VIDEOS", "EXIT_INPUT", "EXIT_INTERNAL",
-    "PROG", "UsageError", "add_run_options", "build_config", "build_parser", "build_settings", "check_component",
+    "EXIT_INTERRUPTED", "EXIT_PLUGIN", "PROG", "UsageError", "add_run_options", "build_config", "build_parser", "build_settings", "check_component",
     "check_input", "load_config_file", "main", "metrics_line", "parse_int", "parse_pairs", "parse_resolution",
     "parse_value", "print_json", "render_demo_input", "run_one", "write_depth_video",
 ]
@@ -107,10 +115,66 @@ def _setup_environment() -> None:
     os.environ.setdefault("PREFECT_LOGGING_TO_API_BATCH_INTERVAL", "0.5")
 
 
+EXIT_PLUGIN = 3
+EXIT_INTERRUPTED = 130
+
+
+class _NoTracebacks(logging.Filter):
+    """Prefect's console lines without their tracebacks (they come back with ``--debug``)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.exc_info, record.exc_text, record.stack_info = None, None, None
+        msg = record.getMessage()
+        if "Traceback (most recent call last)" in msg:
+            record.msg, record.args = msg.split("Traceback (most recent call last)")[0].rstrip(), ()
+        return True
+
+
+def _quiet_tracebacks() -> None:
+    import prefect  # noqa: F401  (sets up Prefect's logging, whose handlers get the filter)
+
+    loggers = [logging.getLogger()] + [lg for name, lg in logging.Logger.manager.loggerDict.items()
+                                       if isinstance(lg, logging.Logger) and name.startswith("prefect")]
+    for lg in loggers:
+        for h in lg.handlers:
+            if not any(isinstance(f, _NoTracebacks) for f in h.filters):
+                h.addFilter(_NoTracebacks())
+
+
+def _on_signal(signum, frame):  # SIGTERM stops like Ctrl-C: one line, exit status 130
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def _drain_prefect(timeout: float = 3.0) -> None:
+    """Send or drop Prefect's queued events and logs within ``timeout`` (else the interpreter's
+    exit waits on them, for minutes when the server is gone)."""
+    if "prefect" not in sys.modules:
+        return
+    try:
+        from prefect.events.worker import EventsWorker
+        from prefect.logging.handlers import APILogWorker
+
+        for worker in (APILogWorker, EventsWorker):
+            worker.drain_all(timeout=timeout)
+    except Exception:
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     _setup_environment()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        return _main(argv, debug)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _main(argv: list[str], debug: bool) -> int:
     try:
         rest = [a for a in argv if a != "--debug"]
         if rest and rest[0] in ("train", "train-normals"):  # everything after it belongs to the trainer
@@ -124,16 +188,32 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_INPUT
         if args.command in ("run", "collection", "demo", "benchmark"):
             _setup_threads()
+            if not debug:
+                _quiet_tracebacks()
+        if os.environ.get("DEPTHSYNC_TRACE_HOOKS"):  # every command shows what the plugin hooks gave
+            from depthsync_flows import components
+
+            components.registry()
         return COMMANDS[args.command](args)
     except UsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        _drain_prefect()
+        why = f" by {exc.args[0]}" if exc.args and str(exc.args[0]).startswith("SIG") else ""
+        print(f"{PROG}: interrupted{why}; finished results stay in the store, a rerun resumes", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except Exception as exc:
         if debug:
             raise
+        from depthsync_plugins import PluginError
+
+        if isinstance(exc, PluginError):
+            print(f"{PROG}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+            return EXIT_PLUGIN
+        if isinstance(exc, OSError) and getattr(exc, "filename", None):  # a file the user named is missing
+            print(f"{PROG}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+            return EXIT_INPUT
         msg = _known_error(exc)
         if msg is not None:
             print(f"{PROG}: error: {msg}", file=sys.stderr)

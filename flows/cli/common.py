@@ -54,6 +54,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--always-flow", action="store_true",
                    help="start the Prefect flow even when the store already holds every result of the run "
                         "(by default such a run is answered from the store, without starting Prefect)")
+    p.add_argument("--strict", action="store_true",
+                   help="a video that holds fewer frames than its container states is an error, not a warning")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
 
 
@@ -181,7 +183,7 @@ def check_component(kind: str, name: str, options: dict[str, Any], flag: str, bu
             components.load(spec)
         except PluginError as exc:
             raise UsageError(f"{flag} {name!r}: {exc}") from None
-        except (TypeError, ValueError, KeyError) as exc:
+        except (TypeError, ValueError, KeyError, OSError) as exc:  # OSError: a file the options name is missing
             raise UsageError(
                 f"{flag}-option {json.dumps(options)}: {components.KIND_LABEL[kind]} {name!r} rejected its options "
                 f"({' '.join(str(exc).split())})"
@@ -189,14 +191,17 @@ def check_component(kind: str, name: str, options: dict[str, Any], flag: str, bu
     return spec.to_dict()
 
 
-def check_input(path: str) -> None:
-    """The input exists and the reader opens it (one frame read)."""
+def check_input(path: str, strict: bool = False) -> None:
+    """The input exists, the reader opens it (one frame read) and every frame passes the cheap
+    check of headers and sizes (``depthsync_tasks.inputs.check_input``)."""
     from depthsync_tasks.inputs import InputError, open_input
+    from depthsync_tasks.inputs import check_input as check_frames
 
     if not os.path.exists(path):
         raise UsageError(f"input {path!r} does not exist; expected a video file or a folder of frames")
     try:
         open_input(path, max_frames=1)
+        check_frames(path, strict=strict)
     except InputError as exc:
         raise UsageError(str(exc)) from None
     except Exception as exc:
@@ -224,16 +229,38 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
         raise UsageError(f"--runner {args.runner!r}: expected local, dask or dask://HOST:PORT")
     from depthsync_storage import normalise_url
 
+    resolution = check_resolution(parse_resolution(args.resolution), model, cfg.window.size, args.resolution)
     return RunSettings(
         store=normalise_url(store),
         config=cfg.to_dict(),
         model=model,
         tracker=tracker,
         normals=normals,
-        resolution=parse_resolution(args.resolution),
+        resolution=resolution,
         stride=parse_int(args.stride, "--stride") or 1,
         max_frames=parse_int(args.max_frames, "--max-frames"),
     )
+
+
+def check_resolution(request, model: dict[str, Any], window: int, text: str | None):
+    """A ``--resolution`` request: its rounding to the model's multiple announced (once, here),
+    and refused when one window at that size would need more memory than there is."""
+    if request is None:
+        return None
+    from depthsync_flows import components
+
+    plan = components.resolution_plan(components.ComponentSpec.from_dict(model), request, window)
+    have = components.available_memory()
+    if plan["need_bytes"] > have:
+        raise UsageError(
+            f"--resolution {text}: a window of {window} frames at {'x'.join(str(v) for v in plan['hw'] if v)} would need "
+            f"about {plan['need_bytes'] / 2**30:.1f} GiB of memory with base model {model['name']!r}, "
+            f"and {have / 2**30:.1f} GiB is available; expected a smaller --resolution or --window")
+    if plan["rounded"]:
+        got = "x".join(str(v) for v in plan["hw"]) if plan["hw"][0] else f"width {plan['hw'][1]}"
+        print(f"{PROG}: note: --resolution {text} rounded to {got} (base model {model['name']!r} needs "
+              f"multiples of {plan['multiple']})", file=sys.stderr)
+    return request
 
 
 # ---------------------------------------------------------------------- output

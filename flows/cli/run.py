@@ -39,7 +39,7 @@ def metrics_line(m: dict[str, Any]) -> str:
 
 def command(args: argparse.Namespace) -> int:
     settings = build_settings(args, "depthsync.zarr")
-    check_input(args.input)
+    check_input(args.input, strict=args.strict)
     source = os.path.abspath(args.input)
     if args.runner != "local":
         from depthsync_flows import collection
