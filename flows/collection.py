@@ -94,13 +94,86 @@ def _row(source: str, video_id: str, result: dict[str, Any] | None, seconds: flo
             "seconds": round(seconds, 3), "metrics": {}, "computed": [], "cached": [], "error": error}
 
 
-@task(name="process-video", cache_policy=NO_CACHE)
+#: retries of a video after a transient failure (I/O: a dropped connection, a timeout, an
+#: unreachable store), never after bad input, which fails the same way every time
+IO_RETRIES = 2
+IO_RETRY_DELAY_S = 2.0
+
+#: OSErrors that name a problem with the input or the path, not a passing one
+_PERMANENT_OS_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+
+
+def is_transient(exc: BaseException | None) -> bool:
+    """Whether a video that failed with ``exc`` may succeed when run again: I/O errors
+    (``OSError``, ``ConnectionError``, ``TimeoutError``, ``EOFError``) anywhere in its cause
+    chain, unless it is bad input (``InputError``, ``StoreError``, any ``ValueError``), a missing
+    path or a permission error."""
+    from depthsync_tasks.inputs import InputError
+
+    seen = 0
+    while exc is not None and seen < 10:
+        if isinstance(exc, (InputError, ValueError, TypeError, KeyError) + _PERMANENT_OS_ERRORS):
+            return False
+        if isinstance(exc, (OSError, ConnectionError, TimeoutError, EOFError)):
+            return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False
+
+
+def _retry_on_transient(task, task_run, state) -> bool:
+    """Prefect's ``retry_condition_fn``: retry only transient failures (:func:`is_transient`)."""
+    exc = state.data if isinstance(state.data, BaseException) else None
+    if exc is None:
+        try:
+            exc = state.result(raise_on_failure=False)
+        except Exception as e:  # the result could not be read: treat as the failure itself
+            exc = e
+    return is_transient(exc if isinstance(exc, BaseException) else None)
+
+
+def _video_with_worker_info(source: str, settings: dict[str, Any], video_id: str) -> dict[str, Any]:
+    """The ``video`` flow on one input; the row says which process ran it and how many base
+    models it loaded for it (0 when the process had already loaded it for an earlier video)."""
+    from depthsync_flows import worker_cache
+
+    with worker_cache.running(video_id) as info:
+        result = video_flow(source, settings, video_id, name=video_id)
+    result = dict(result)
+    result["worker"] = info
+    return result
+
+
+@task(name="process-video", cache_policy=NO_CACHE, retries=IO_RETRIES, retry_delay_seconds=IO_RETRY_DELAY_S,
+      retry_condition_fn=_retry_on_transient)
 def process_video(source: str, settings: dict[str, Any], video_id: str) -> dict[str, Any]:
-    """One video on a (Dask) worker: the ``video`` flow as a nested flow run."""
+    """One video on a (Dask) worker: the ``video`` flow as a nested flow run.
+
+    A Dask worker keeps its process between tasks, so the base model it loads for its first video
+    serves every later one (``row["worker"]["model_loads"]``). A worker that dies mid-video makes
+    the scheduler run the task again on another worker (up to Dask's
+    ``distributed.scheduler.allowed-failures``, then the row says ``KilledWorker``); windows the
+    dead worker finished are in the store and are not recomputed.
+    """
     import torch
 
     torch.set_num_threads(max(1, int(os.environ.get("DEPTHSYNC_WORKER_THREADS", "1"))))
-    return video_flow(source, settings, video_id, name=video_id)
+    return _video_with_worker_info(source, settings, video_id)
+
+
+def _local_video(source: str, settings: dict[str, Any], video_id: str) -> dict[str, Any]:
+    """One video in this process, retried like :func:`process_video` after transient failures."""
+    log = tasks.log()
+    for attempt in range(IO_RETRIES + 1):
+        try:
+            return _video_with_worker_info(source, settings, video_id)
+        except Exception as exc:
+            if attempt == IO_RETRIES or not is_transient(exc):
+                raise
+            log.warning("video %s: transient failure (%s), retry %d of %d in %.0fs", video_id,
+                        failure_reason(exc), attempt + 1, IO_RETRIES, IO_RETRY_DELAY_S)
+            time.sleep(IO_RETRY_DELAY_S)
+    raise AssertionError("unreachable")
 
 
 def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool) -> list[dict[str, Any]]:
@@ -126,7 +199,7 @@ def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool)
         for i, (src, vid) in enumerate(zip(sources, ids)):
             started = time.perf_counter()
             try:
-                result = video_flow(src, settings, vid, name=vid)
+                result = _local_video(src, settings, vid)
                 rows.append(_row(src, vid, result, time.perf_counter() - started, ""))
             except Exception as exc:
                 rows.append(_row(src, vid, None, time.perf_counter() - started, failure_reason(exc)))
@@ -135,6 +208,10 @@ def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool)
             el = time.perf_counter() - t0
             log.info("collection: %d/%d done, elapsed %.1fs, ETA %.1fs", i + 1, len(sources), el, el / (i + 1) * left)
     log.info("collection summary:\n%s", format_summary(rows))
+    from depthsync_flows import worker_cache
+
+    for name, n in worker_cache.loads_per_worker(rows).items():
+        log.info("worker %s: %d videos, %d model loads", name, n["videos"], n["model_loads"])
     return rows
 
 

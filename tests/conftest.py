@@ -209,3 +209,101 @@ def flow_run(prefect_harness, scene_folder, tmp_path_factory):
     s = small_settings(store).to_dict()
     result = video_flow(str(scene_folder), s, name="room")
     return {"settings": s, "result": result, "store": str(store), "source": str(scene_folder)}
+
+
+# ---------------------------------------------------------------- scale: Dask cluster, S3 endpoint
+def _stop(proc: subprocess.Popen, timeout: float = 20) -> None:
+    """Stop a process this session started (terminate, then kill) and reap it."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+class DaskCluster:
+    """A scheduler and workers started with Dask's own command line as separate processes
+    (``dask scheduler``, ``dask worker --no-nanny``: a killed worker stays dead)."""
+
+    def __init__(self, env: dict[str, str], logdir: Path):
+        self.env, self.logdir = env, logdir
+        self.port = _free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        self.workers: list[subprocess.Popen] = []
+        self.scheduler = self._spawn("scheduler", [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port",
+                                                   str(self.port), "--no-dashboard", "--no-show"])
+        self._wait(lambda info: True, "the scheduler")
+
+    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+        logf = open(self.logdir / f"{name}.log", "a")
+        try:
+            return subprocess.Popen(argv, env=self.env, stdout=logf, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL)
+        finally:
+            logf.close()
+
+    def _wait(self, ready, what: str, timeout: float = 120):
+        from distributed import Client
+
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            if self.scheduler.poll() is not None:
+                raise RuntimeError(f"dask scheduler exited:\n{(self.logdir / 'scheduler.log').read_text()[-3000:]}")
+            try:
+                with Client(f"tcp://{self.address}", timeout=5) as c:
+                    info = c.scheduler_info(n_workers=-1)
+                if ready(info):
+                    return info
+            except OSError:
+                pass
+            time.sleep(0.5)
+        raise RuntimeError(f"{what} did not come up in {timeout}s")
+
+    def live_workers(self) -> list[subprocess.Popen]:
+        return [w for w in self.workers if w.poll() is None]
+
+    def ensure_workers(self, n: int) -> dict:
+        """Start workers until ``n`` are alive; the scheduler's view of them."""
+        while len(self.live_workers()) < n:
+            i = len(self.workers)
+            self.workers.append(self._spawn(f"worker{i}", [
+                str(BIN / "dask"), "worker", f"tcp://{self.address}", "--nthreads", "1", "--no-nanny",
+                "--no-dashboard", "--name", f"w{i}", "--local-directory", str(self.logdir / f"w{i}")]))
+        return self._wait(lambda info: len(info["workers"]) >= n, f"{n} dask workers")
+
+    def stop(self) -> None:
+        for w in self.workers:
+            _stop(w)
+        _stop(self.scheduler)
+
+
+@pytest.fixture(scope="session")
+def dask_cluster(cli_env, tmp_path_factory):
+    """A real Dask cluster on 127.0.0.1 (a ``dask scheduler`` process and 2 ``dask worker``
+    processes, one thread each) whose workers report to the session's Prefect server."""
+    env = {**cli_env, "DEPTHSYNC_THREADS": "1", "DEPTHSYNC_WORKER_THREADS": "1"}
+    cluster = DaskCluster(env, tmp_path_factory.mktemp("dask-cluster"))
+    try:
+        cluster.ensure_workers(2)
+        yield cluster
+    finally:
+        cluster.stop()
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint():
+    """A real S3 HTTP endpoint on loopback (moto's standalone server in a thread, as s3fs's own
+    tests use it), with dummy credentials; yields the environment a client needs."""
+    from moto.server import ThreadedMotoServer
+
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=_free_port(), verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
+           "AWS_ENDPOINT_URL": f"http://{host}:{port}"}
+    try:
+        yield env
+    finally:
+        server.stop()
