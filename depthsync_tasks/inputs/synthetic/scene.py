@@ -11,6 +11,12 @@ import numpy as np
 import torch
 
 
+#: the generator's name written into ``meta.json`` (hashed with the folder's files, so part of
+#: every cache key of a rendered input); kept as recorded before the sub-package layout, so a
+#: scene rendered now hashes exactly as one rendered before it (``render_scene`` now lives in
+#: ``depthsync_tasks.inputs.synthetic``)
+GENERATOR_ID = "depthsync_tasks.synthetic.render_scene"
+
 @dataclass
 class SyntheticScene:
     """A rendered synthetic sequence with exact ground truth (see the module docstring for units)."""
@@ -56,7 +62,7 @@ class SyntheticScene:
         meta = {
             "depth_scale": depth_scale,
             "fps": self.fps,
-            "source": "depthsync_tasks.inputs.synthetic.render_scene",
+            "source": GENERATOR_ID,
             "seed": self.seed,
             "settings": self.settings,
         }
