@@ -57,25 +57,49 @@ class Progress:
 
 
 def run_video(
-    source: str, settings: dict[str, Any], video_id: str | None = None, probe_only: bool = False
+    source: str, settings: dict[str, Any], video_id: str | None = None, probe_only: bool = False,
+    plain: bool = False,
 ) -> dict[str, Any]:
     """The body of the flow (inside a flow run: its tasks are Prefect task runs).
 
     ``probe_only``: call the tasks' plain functions inside ``tasks.probe()``, which answers only
     from the store and raises ``tasks.NotCached`` at the first result that is missing (how the
     command line finds, without starting Prefect, that a run is already complete).
-    """
-    from depthsync_tasks.method.windows import plan_windows, window_overlaps
+    ``plain``: compute with the tasks' plain functions (``task.fn``), no Prefect task runs (the
+    same results and store writes; for callers outside a flow run, e.g. worker processes).
 
+    Outside probe mode the run holds the video's lock (``DepthStore.lock_video``, local stores)
+    from here to its last result: a second run of the same video waits for it (logging "waiting
+    for process N") and then finds its results in the store; ``DEPTHSYNC_LOCK_TIMEOUT`` bounds
+    the wait.
+    """
     t_start = time.perf_counter()
     log = _QUIET if probe_only else tasks.log()
-    task_calls = _Plain() if probe_only else tasks
     s = RunSettings.from_dict(settings)
-    cfg = s.method()
     source = os.path.abspath(source) if "://" not in source else source
     store = DepthStore.open(s.store)
     if video_id is None:
         video_id = store.claim_video(input_name(source), source)
+    if probe_only:  # reads only: no lock
+        return _run_claimed(source, settings, s, video_id, log, _Plain(), t_start)
+    # one writer per video: a second run of it waits here (then finds its results in the store)
+    with store.lock_video(video_id, timeout=lock_timeout(), on_wait=lambda line: log.info("%s", line)):
+        return _run_claimed(source, settings, s, video_id, log, _Plain() if plain else tasks, t_start)
+
+
+def lock_timeout() -> float | None:
+    """How long a run waits for another run of the same video: ``DEPTHSYNC_LOCK_TIMEOUT`` seconds
+    (unset: no limit; 0: stop at once with "video X is in use by process N since T")."""
+    from depthsync_storage.lock import timeout_from_env
+
+    return timeout_from_env()
+
+
+def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id: str, log, task_calls,
+                 t_start: float) -> dict[str, Any]:
+    from depthsync_tasks.method.windows import plan_windows, window_overlaps
+
+    cfg = s.method()
     log.info("video %s: %s -> %s [%s; model %s, tracker %s, normals %s]", video_id, source, s.store, cfg.summary(),
              s.model["name"], s.tracker["name"], s.normals["name"])
     done: list[tuple[str, bool]] = []
@@ -171,7 +195,26 @@ def video_flow(source: str, settings: dict[str, Any], video_id: str | None = Non
 
 def answer_from_store(source: str, settings: dict[str, Any]) -> tuple[dict[str, Any], list[str]] | None:
     """The result of a run whose every task result is already complete in the store, with the
-    "cached: <task> <key>" lines, read without starting Prefect; None when anything is missing."""
+    "cached: <task> <key>" lines, read without starting Prefect; None when anything is missing.
+
+    When something is missing while another process holds the video's lock (a second run of an
+    input being processed), this waits for that run (logging "waiting for process N") and looks
+    again, so the second run answers from the store and computes nothing."""
+    found = _probe(source, settings)
+    if found is None:
+        # another run of this video may be writing it: wait for it, then look again
+        s = RunSettings.from_dict(settings)
+        store = DepthStore.open(s.store)
+        src = os.path.abspath(source) if "://" not in source else source
+        video_id = store.claim_video(input_name(src), src)
+        if store.video_in_use(video_id):
+            with store.lock_video(video_id, timeout=lock_timeout(), on_wait=_stderr_line):
+                pass
+            found = _probe(source, settings)
+    return found
+
+
+def _probe(source: str, settings: dict[str, Any]) -> tuple[dict[str, Any], list[str]] | None:
     try:
         with tasks.probe() as lines:
             result = run_video(source, settings, probe_only=True)
@@ -179,3 +222,12 @@ def answer_from_store(source: str, settings: dict[str, Any]) -> tuple[dict[str, 
         return None
     result["answered_from_store"] = True
     return result, lines
+
+
+def _stderr_line(msg: str) -> None:
+    """A log line on stderr before any flow (and its logger) exists, in the command line's format."""
+    import sys
+
+    now = time.time()
+    stamp = time.strftime("%H:%M:%S", time.localtime(now)) + f".{int(now % 1 * 1000):03d}"
+    print(f"{stamp} | INFO    | depthsync - {msg}", file=sys.stderr, flush=True)

@@ -75,6 +75,8 @@ def decode_frames(settings: dict[str, Any], source: str, video_id: str) -> dict[
              "task": "decode", "task_version": TASK_VERSIONS["decode"]}
     arr = v.create_array(layout.FRAMES, frames.shape, np.uint8, cache_key=k, attrs=attrs)
     arr[...] = frames
-    v.finish(layout.FRAMES, k)
+    # the frames' record stands for the whole decode: complete only while its other arrays are
+    v.finish(layout.FRAMES, k, requires=[layout.INTRINSICS] + ([layout.GT_DEPTH] if has_gt else [])
+             + ([layout.GT_POSES] if vi.gt_poses is not None else []))
     log().info("decode: %s, %d frames at %dx%d (%s) in %.2fs", video_id, T, H, W, vi.kind, time.perf_counter() - t0)
     return {**ref, "cached": False}

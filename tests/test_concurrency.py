@@ -1,0 +1,171 @@
+"""Two runs of one input into one store (issue 15): they exclude each other through the video's
+lock, the store stays consistent (no completion record outlives its data), a rerun computes
+nothing, and a damaged result is recomputed alone.
+
+The runs are worker processes (``spawn``) calling the video flow's body with the tasks' plain
+functions (``run_video(..., plain=True)``: the same code and store writes as the flow, no
+Prefect), on a 12-frame 32x48 clip with windows of 8 (overlap 2): two windows, the paper preset
+with few guidance iterations (the protocol under test, not the method, sets the pace).
+"""
+from __future__ import annotations
+
+import multiprocessing
+import os
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+from depthsync_storage import DepthStore, layout
+
+FRAMES, HEIGHT, WIDTH, WINDOW, OVERLAP = 12, 32, 48, 8, 2
+NUM_WINDOWS = 2  # (0, 8) (6, 12)
+TRIALS = 10
+
+
+def _settings(store: str | os.PathLike) -> dict:
+    from depthsync_flows.settings import RunSettings
+
+    from depthsync_tasks.method.config import get_preset
+
+    cfg = get_preset("paper").override(
+        {"window.size": WINDOW, "window.overlap": OVERLAP, "scale.lr_mode": "contraction", "geometry.iters": 4,
+         "scale.max_iters": 50})
+    return RunSettings(store=os.path.abspath(os.fspath(store)), config=cfg.to_dict(),
+                       resolution=[HEIGHT, WIDTH]).to_dict()
+
+
+def _run(source: str, store: str, delay: float = 0.0) -> dict:
+    """One run of the video flow's body in this (worker) process; the summary of its result."""
+    import torch
+
+    torch.set_num_threads(1)
+    from depthsync_flows.video import run_video
+
+    time.sleep(delay)
+    t0 = time.time()
+    r = run_video(source, _settings(store), plain=True)
+    return {"video": r["video"], "computed": r["computed"], "cached": r["cached"], "stitched": r["stitched"],
+            "start": t0, "end": time.time(), "pid": os.getpid()}
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory) -> str:
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    path = tmp_path_factory.mktemp("clip") / "clip"
+    render_scene(seed=1, num_frames=FRAMES, height=HEIGHT, width=WIDTH).write_folder(path)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def pool():
+    """Two worker processes, kept for the whole module (each loads torch and the models once)."""
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(2) as p:
+        yield p
+
+
+def inconsistent_records(store: str) -> list[str]:
+    """Every node whose attributes say ``complete: true`` but whose record the store's metadata
+    does not bear out (an array it names is absent or of another size), as ``video/path``."""
+    bad = []
+    s = DepthStore.open(store, mode="r")
+    for vid in s.video_ids():
+        v = s.video(vid)
+
+        def walk(group: zarr.Group, prefix: str) -> None:
+            for name, node in group.members():
+                path = f"{prefix}{name}"
+                if node.attrs.get("complete") is True and v.record(path) is None:
+                    bad.append(f"{vid}/{path}")
+                if isinstance(node, zarr.Group):
+                    walk(node, path + "/")
+
+        walk(v.group, "")
+    return bad
+
+
+def _stitched(store: str, video: str, path: str) -> dict[str, np.ndarray]:
+    v = DepthStore.open(store, mode="r").video(video)
+    return {name: v.read(f"{path}/{name}") for name in ("disparity", "depth")}
+
+
+def test_two_runs_of_one_input_at_once_ten_times(clip, pool, tmp_path):
+    single_store = str(tmp_path / "single.zarr")
+    single = pool.apply(_run, (clip, single_store))
+    assert single["computed"].count("window") == NUM_WINDOWS
+    reference = _stitched(single_store, single["video"], single["stitched"])
+    rng = random.Random(15)
+    for trial in range(TRIALS):
+        store = str(tmp_path / f"trial{trial}.zarr")
+        delay = rng.uniform(0.0, 0.5)
+        a = pool.apply_async(_run, (clip, store))
+        b = pool.apply_async(_run, (clip, store, delay))
+        ra, rb = a.get(timeout=300), b.get(timeout=300)
+        what = f"trial {trial} (second run {delay:.2f}s after the first): {ra} / {rb}"
+        assert ra["pid"] != rb["pid"], what  # really two processes
+        assert ra["video"] == rb["video"] == single["video"], what
+        assert DepthStore.open(store, mode="r").video_ids() == [single["video"]], what
+        # one run computed everything, the other waited for it and computed nothing
+        assert sorted([ra["computed"] == [], rb["computed"] == []]) == [False, True], what
+        assert max(ra["computed"], rb["computed"], key=len).count("window") == NUM_WINDOWS, what
+        assert inconsistent_records(store) == [], what
+        third = pool.apply(_run, (clip, store))
+        assert third["computed"] == [], f"{what}; third run computed {third['computed']}"
+        assert ra["stitched"] == rb["stitched"] == third["stitched"] == single["stitched"], what
+        got = _stitched(store, ra["video"], ra["stitched"])
+        for name in reference:
+            np.testing.assert_array_equal(got[name], reference[name], err_msg=f"{what}: stitched {name}")
+
+
+def test_rerun_reuses_a_bare_group_left_by_a_crash(clip, pool, tmp_path):
+    store = str(tmp_path / "crashed.zarr")
+    DepthStore.open(store)
+    # the crash state: the video's group was created, the process died before its attributes
+    zarr.open_group(store, mode="a").create_group("clip")
+    r = pool.apply(_run, (clip, store))
+    assert r["video"] == "clip"
+    s = DepthStore.open(store, mode="r")
+    assert s.video_ids() == ["clip"]
+    assert sorted(name for name, _ in s.root.members()) == ["clip"]  # nothing written under a suffixed name
+    assert s.video("clip").attrs["source"] == clip
+    assert s.video("clip").record(layout.FRAMES) is not None
+
+
+def _damage(store: str, video: str, path: str) -> None:
+    Path(store, video, path, "zarr.json").unlink()
+
+
+def test_a_damaged_result_is_recomputed_alone(clip, pool, tmp_path):
+    store = str(tmp_path / "damaged.zarr")
+    first = pool.apply(_run, (clip, store))
+    vid = first["video"]
+    v = DepthStore.open(store, mode="r").video(vid)
+    wset = v.children(layout.WINDOWS)[0]
+    tset = v.children(layout.TRACKS)[0]
+    w1 = f"{layout.WINDOWS}/{wset}/{layout.window_name(1)}"
+    before = {name: v.read(f"{w1}/{name}") for name in ("latents", "values")}
+    stitched_before = _stitched(store, vid, first["stitched"])
+    cases = [
+        (f"{w1}/latents", ["window"]),  # the second window only (its key and so the stitch's are unchanged)
+        (f"{layout.TRACKS}/{tset}/{layout.window_name(0)}/points", ["tracks"]),
+        (layout.INTRINSICS, ["decode"]),  # written by the decode task: the frames' record requires it
+        (f"{first['stitched']}/depth", ["stitch"]),
+    ]
+    for damaged, expected in cases:
+        _damage(store, vid, damaged)
+        assert inconsistent_records(store) != [], f"deleting {damaged}/zarr.json left every record intact"
+        r = pool.apply(_run, (clip, store))
+        assert r["computed"] == expected, f"after deleting {damaged}/zarr.json: computed {r['computed']}"
+        assert inconsistent_records(store) == [], damaged
+        assert r["stitched"] == first["stitched"], damaged
+    v = DepthStore.open(store, mode="r").video(vid)
+    for name, arr in before.items():  # the recomputed window equals the first bit for bit
+        np.testing.assert_array_equal(v.read(f"{w1}/{name}"), arr, err_msg=name)
+    got = _stitched(store, vid, first["stitched"])
+    for name, arr in stitched_before.items():
+        np.testing.assert_array_equal(got[name], arr, err_msg=name)
+    assert pool.apply(_run, (clip, store))["computed"] == []
