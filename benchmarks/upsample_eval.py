@@ -1,0 +1,157 @@
+"""Guided vs bilinear upsampling of the default model's prediction to the input's 480x640,
+against ground truth on the shared 7-Scenes RedKitchen and TUM fr1_rpy frames.
+
+The prediction: the ``baseline`` preset with the default model (``depthsync-small``, 96x128),
+windows 90 / overlap 25, through ``depthsync_tasks.method.sampler`` on the first ``--frames``
+frames. The same disparity is then upsampled two ways to 480x640:
+
+* ``bilinear``: ``depthsync_tasks.outputs.upsample.upsample_bilinear``;
+* ``guided``: ``upsample_guided`` (bilinear, then the colour guided filter with the
+  full-resolution RGB as guide; the export's default radius and eps).
+
+Metrics, for each: the standard global alignment (one least-squares scale and shift per video in
+disparity space, ``evaluation.metrics.align_disparity_global``), then AbsRel and delta1 over all
+valid pixels, and the **edge AbsRel**: AbsRel over the valid pixels within 2 px (a 5x5
+neighbourhood) of a ground-truth depth edge, an edge being a pair of 4-neighbours whose valid
+GT depths differ by more than 10 %.
+
+    python benchmarks/upsample_eval.py --frames 80 --out benchmarks/results/upsample_eval.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _data_root(arg: str | None) -> Path:
+    if arg:
+        return Path(arg)
+    here = Path(__file__).resolve().parent.parent
+    for cand in (here.parent / "shared" / "data", Path.cwd().parent / "shared" / "data"):
+        if cand.exists():
+            return cand
+    raise SystemExit("upsample_eval: cannot find the shared data folder; pass --data-root")
+
+
+SEQUENCES = {"7scenes_redkitchen": "7scenes_redkitchen", "tum_fr1_rpy": "tum_fr1_rpy"}
+
+
+def edge_band(gt: np.ndarray, jump: float = 0.10, radius: int = 2) -> np.ndarray:
+    """bool ``[T,H,W]``: valid GT pixels within ``radius`` px of a depth edge (4-neighbours
+    whose valid depths differ by more than ``jump``, relative to the nearer one)."""
+    import cv2
+
+    valid = np.isfinite(gt) & (gt > 0)
+    edges = np.zeros(gt.shape, bool)
+    for axis in (1, 2):
+        a = np.take(gt, range(0, gt.shape[axis] - 1), axis=axis)
+        b = np.take(gt, range(1, gt.shape[axis]), axis=axis)
+        va = np.take(valid, range(0, gt.shape[axis] - 1), axis=axis)
+        vb = np.take(valid, range(1, gt.shape[axis]), axis=axis)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = va & vb & (np.abs(a - b) / np.minimum(a, b) > jump)
+        sl_a = [slice(None)] * 3
+        sl_b = [slice(None)] * 3
+        sl_a[axis] = slice(0, gt.shape[axis] - 1)
+        sl_b[axis] = slice(1, gt.shape[axis])
+        edges[tuple(sl_a)] |= e
+        edges[tuple(sl_b)] |= e
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    band = np.stack([cv2.dilate(f.astype(np.uint8), kernel) > 0 for f in edges])
+    return band & valid
+
+
+def metrics(pred_disp: np.ndarray, gt: np.ndarray, band: np.ndarray) -> dict:
+    from depthsync_tasks.evaluation.metrics import abs_rel, align_disparity_global, delta1
+
+    aligned, params = align_disparity_global(pred_disp, gt, None, "disparity", None)
+    valid = np.isfinite(gt) & (gt > 0) & (gt <= params["max_depth"])
+    return {"abs_rel": abs_rel(aligned, gt, valid), "delta1": delta1(aligned, gt, valid),
+            "edge_abs_rel": abs_rel(aligned, gt, band & valid), "edge_delta1": delta1(aligned, gt, band & valid)}
+
+
+def predict(model, frames_u8: np.ndarray, window: int, overlap: int) -> tuple[np.ndarray, float]:
+    """Baseline windowed prediction at the model's resolution -> (disparity [T,h,w], seconds)."""
+    import cv2
+
+    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.sampler import denoise_window, stitch_windows
+    from depthsync_tasks.method.windows import plan_windows, window_overlaps
+
+    h, w = model.default_resolution
+    small = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames_u8])
+    rgb = torch.from_numpy(small).permute(0, 3, 1, 2).float() / 255.0
+    windows = plan_windows(rgb.shape[0], window, overlap)
+    overlaps = window_overlaps(windows)
+    cfg = get_preset("baseline")
+    t0 = time.perf_counter()
+    results, prev = [], None
+    for k, ((s, e), o) in enumerate(zip(windows, overlaps)):
+        prev = denoise_window(model, rgb[s:e], cfg, prev, o if prev is not None else 0, None, None, None, k)
+        results.append(prev)
+    values = stitch_windows(model, results, windows).numpy()
+    return values, time.perf_counter() - t0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--frames", type=int, default=80, help="first N frames of each sequence (default 80)")
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--window", type=int, default=90)
+    p.add_argument("--overlap", type=int, default=25)
+    p.add_argument("--radius", type=int, default=None, help="guided filter radius in processing pixels (default: the export's)")
+    p.add_argument("--eps", type=float, default=None, help="guided filter eps (default: the export's)")
+    p.add_argument("--out", default="benchmarks/results/upsample_eval.json")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    root = _data_root(args.data_root)
+
+    from depthsync_plugins.builtin.small import SmallDepthModel
+
+    from depthsync_tasks.inputs import open_input
+    from depthsync_tasks.outputs.upsample import GUIDED_DEFAULTS, upsample_bilinear, upsample_guided
+
+    model = SmallDepthModel()
+    eps = GUIDED_DEFAULTS["eps"] if args.eps is None else args.eps
+    report = {"command": "python benchmarks/upsample_eval.py " + " ".join(sys.argv[1:] if argv is None else argv),
+              "model": f"{model.name} {model.version}", "preset": "baseline", "processing": list(model.default_resolution),
+              "window": args.window, "overlap": args.overlap, "frames": args.frames,
+              "alignment": "global least-squares scale+shift in disparity space per method",
+              "edge": "valid GT pixels within 2 px of a 4-neighbour GT depth jump > 10 %", "results": {}}
+    for name, folder in SEQUENCES.items():
+        vi = open_input(root / folder, max_frames=args.frames)
+        gt = vi.gt_depth
+        H, W = vi.frames.shape[1:3]
+        disp, seconds = predict(model, vi.frames, args.window, args.overlap)
+        band = edge_band(gt)
+        radius = GUIDED_DEFAULTS["radius"] if args.radius is None else args.radius
+        t0 = time.perf_counter()
+        bil = upsample_bilinear(disp, H, W)
+        t_bil = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        gui = upsample_guided(disp, vi.frames, radius=radius, eps=eps)
+        t_gui = time.perf_counter() - t0
+        res = {"frames": int(gt.shape[0]), "resolution": [int(H), int(W)], "edge_pixels": int(band.sum()),
+               "predict_seconds": round(seconds, 1), "radius": radius, "eps": eps,
+               "bilinear": {**metrics(bil, gt, band), "seconds": round(t_bil, 2)},
+               "guided": {**metrics(gui, gt, band), "seconds": round(t_gui, 2)}}
+        report["results"][name] = res
+        for method in ("bilinear", "guided"):
+            m = res[method]
+            print(f"{name} {H}x{W} {res['frames']} frames  {method:8s}  AbsRel {m['abs_rel']:.4f}  d1 {m['delta1']:.4f}  "
+                  f"edge AbsRel {m['edge_abs_rel']:.4f}  edge d1 {m['edge_delta1']:.4f}  ({m['seconds']:.1f}s)", flush=True)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+        print(f"saved {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

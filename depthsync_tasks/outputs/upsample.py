@@ -1,0 +1,153 @@
+"""Depth at the input's resolution: guided upsampling of a low-resolution prediction by the
+full-resolution RGB frames (pure torch; no OpenCV contrib).
+
+Why not OpenCV's ``ximgproc.guidedFilter``: it ships only in ``opencv-contrib-python(-headless)``,
+which installs the same ``cv2`` module as the project's ``opencv-python-headless`` (pip lets
+both be installed and one overwrites the other's files; OpenCV's own packaging notes say to
+install only one of them), and its latest registry release (5.0.0.93) is older than the 5.1 the
+project runs. The colour guided filter is short in torch:
+
+* :func:`box_mean` ``(x [B,C,H,W], r)``: mean over the ``(2r+1)^2`` window, clipped at the
+  borders (each pixel divided by the number of pixels its window covers), by cumulative sums;
+* :func:`guided_filter` ``(guide [B,3,H,W], src [B,1,H,W], r, eps)``: He, Sun and Tang's guided
+  filter with a colour guide (per-pixel 3x3 covariance solve): ``q = mean(a) . I + mean(b)``,
+  where ``a = (Sigma_I + eps U)^-1 cov(I, p)`` and ``b = mean(p) - a . mean(I)`` in each window;
+* :func:`upsample_guided` ``(values [T,h,w], rgb uint8 [T,H,W,3])``: the fast guided filter as a
+  joint upsampler: coefficients fitted at the values' resolution against the area-averaged RGB,
+  upsampled, applied to the full-resolution RGB (depth edges move onto the colour edges that
+  bilinear interpolation smears over several pixels);
+* :func:`upsample_bilinear`: the plain baseline (``align_corners=False``, like ``cv2.resize``).
+
+Values are filtered in the model's space (disparity: smooth, bounded, the space the prediction
+was made in); callers convert to depth afterwards.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+__all__ = ["box_mean", "guided_filter", "upsample_bilinear", "upsample_guided", "guided_coefficients",
+           "GUIDED_DEFAULTS"]
+
+#: the defaults of :func:`upsample_guided` (recorded with every upsampled result)
+GUIDED_DEFAULTS = {"radius": 4, "eps": 1e-3, "chunk": 8}
+
+
+def _box_sum_axis(x: torch.Tensor, r: int, dim: int) -> torch.Tensor:
+    n = x.shape[dim]
+    c = torch.cumsum(x, dim=dim)
+    zero = torch.zeros_like(c.narrow(dim, 0, 1))
+    c = torch.cat([zero, c], dim=dim)  # c[k] = sum of x[:k]
+    idx = torch.arange(n, device=x.device)
+    hi = torch.clamp(idx + r + 1, max=n)
+    lo = torch.clamp(idx - r, min=0)
+    return c.index_select(dim, hi) - c.index_select(dim, lo)
+
+
+def box_mean(x: torch.Tensor, r: int) -> torch.Tensor:
+    """Mean of ``x [B,C,H,W]`` over the ``(2r+1) x (2r+1)`` window around each pixel, the window
+    clipped to the image (divided by the number of pixels it covers)."""
+    if x.ndim != 4:
+        raise ValueError(f"box_mean expects [B,C,H,W], got shape {tuple(x.shape)}")
+    if r < 0:
+        raise ValueError(f"radius must be >= 0, got {r}")
+    H, W = x.shape[-2:]
+    s = _box_sum_axis(_box_sum_axis(x, r, 2), r, 3)
+    ones = torch.ones((1, 1, H, W), dtype=x.dtype, device=x.device)
+    n = _box_sum_axis(_box_sum_axis(ones, r, 2), r, 3)
+    return s / n
+
+
+def guided_filter(guide: torch.Tensor, src: torch.Tensor, r: int, eps: float) -> torch.Tensor:
+    """Colour guided filter: ``guide [B,3,H,W]`` (float, e.g. RGB in [0,1]), ``src [B,1,H,W]``
+    -> filtered ``[B,1,H,W]`` = ``mean(a) . I + mean(b)`` (:func:`guided_coefficients`)."""
+    ma, mb = guided_coefficients(guide, src, r, eps)
+    return ((ma * guide.float()).sum(1, keepdim=True) + mb).to(src.dtype)
+
+
+def guided_coefficients(guide: torch.Tensor, src: torch.Tensor, r: int, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The window-averaged linear coefficients of the colour guided filter: ``(mean(a) [B,3,H,W],
+    mean(b) [B,1,H,W])`` of ``guide [B,3,H,W]`` and ``src [B,1,H,W]``. ``r`` window radius in
+    pixels, ``eps`` regularisation (in guide variance units: a window whose colour varies less than ``sqrt(eps)`` is smoothed like a box
+    filter, one with strong colour edges follows them). Computed in float32."""
+    if guide.ndim != 4 or guide.shape[1] != 3:
+        raise ValueError(f"guide must be [B,3,H,W], got shape {tuple(guide.shape)}")
+    if src.ndim != 4 or src.shape[1] != 1 or src.shape[0] != guide.shape[0] or src.shape[2:] != guide.shape[2:]:
+        raise ValueError(f"src must be [B,1,H,W] matching the guide {tuple(guide.shape)}, got {tuple(src.shape)}")
+    if not eps > 0:
+        raise ValueError(f"eps must be > 0, got {eps}")
+    I, p = guide.float(), src.float()
+    mI = box_mean(I, r)  # [B,3,H,W]
+    mp = box_mean(p, r)  # [B,1,H,W]
+    cov_Ip = box_mean(I * p, r) - mI * mp  # [B,3,H,W]
+    # the 3x3 colour covariance per pixel (6 distinct entries)
+    pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    prods = torch.cat([I[:, i:i + 1] * I[:, j:j + 1] for i, j in pairs], dim=1)
+    m_prod = box_mean(prods, r)
+    var = {}
+    for k, (i, j) in enumerate(pairs):
+        var[i, j] = m_prod[:, k] - mI[:, i] * mI[:, j] + (eps if i == j else 0.0)  # [B,H,W]
+    # (Sigma + eps U)^-1 cov by the symmetric 3x3 inverse (cofactors), per pixel
+    s00, s01, s02, s11, s12, s22 = var[0, 0], var[0, 1], var[0, 2], var[1, 1], var[1, 2], var[2, 2]
+    c00 = s11 * s22 - s12 * s12
+    c01 = s02 * s12 - s01 * s22
+    c02 = s01 * s12 - s02 * s11
+    c11 = s00 * s22 - s02 * s02
+    c12 = s01 * s02 - s00 * s12
+    c22 = s00 * s11 - s01 * s01
+    det = s00 * c00 + s01 * c01 + s02 * c02
+    v0, v1, v2 = cov_Ip[:, 0], cov_Ip[:, 1], cov_Ip[:, 2]
+    a = torch.stack([c00 * v0 + c01 * v1 + c02 * v2, c01 * v0 + c11 * v1 + c12 * v2,
+                     c02 * v0 + c12 * v1 + c22 * v2], dim=1) / det[:, None]  # [B,3,H,W]
+    b = mp - (a * mI).sum(1, keepdim=True)  # [B,1,H,W]
+    return box_mean(a, r), box_mean(b, r)
+
+
+def _as_tensor(values) -> torch.Tensor:
+    v = values.detach().cpu() if isinstance(values, torch.Tensor) else torch.from_numpy(np.asarray(values))
+    if v.ndim != 3:
+        raise ValueError(f"values must be [T,h,w], got shape {tuple(v.shape)}")
+    return v.float()
+
+
+def upsample_bilinear(values, height: int, width: int) -> np.ndarray:
+    """``values [T,h,w]`` -> float32 ``[T,height,width]``, bilinear (half-pixel centres, as
+    ``cv2.resize`` and ``torch`` with ``align_corners=False``)."""
+    v = _as_tensor(values)
+    out = F.interpolate(v[:, None], size=(int(height), int(width)), mode="bilinear", align_corners=False)
+    return out[:, 0].numpy().astype(np.float32)
+
+
+def upsample_guided(values, rgb, radius: int = GUIDED_DEFAULTS["radius"], eps: float = GUIDED_DEFAULTS["eps"],
+                    chunk: int = GUIDED_DEFAULTS["chunk"], progress=None) -> np.ndarray:
+    """Guided upsampling of ``values [T,h,w]`` (model space) by ``rgb`` (uint8 ``[T,H,W,3]``, the
+    full-resolution frames) -> float32 ``[T,H,W]``.
+
+    He and Sun's fast guided filter used for joint upsampling: the RGB is area-averaged to
+    ``h x w`` (each low-resolution value is an area average too, so a pixel that straddles an
+    edge mixes colour and value with the same weights and the local linear model holds across
+    it); the guided filter's coefficients are computed there (``radius`` in low-resolution
+    pixels, ``eps``), upsampled bilinearly and applied to the full-resolution RGB:
+    ``q = mean(a)_up . I + mean(b)_up``. A depth edge then follows the colour edge at full
+    resolution instead of the several-pixel ramp of bilinear interpolation. ``chunk`` frames are
+    done at a time; ``progress(done_frames)`` is called after each chunk."""
+    v = _as_tensor(values)
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.shape[0] != v.shape[0]:
+        raise ValueError(f"rgb must be [T,H,W,3] with T={v.shape[0]} frames like values, got shape {rgb.shape}")
+    T, H, W = rgb.shape[:3]
+    h, w = v.shape[1:]
+    out = np.empty((T, H, W), np.float32)
+    step = max(1, int(chunk))
+    for s in range(0, T, step):
+        e = min(T, s + step)
+        guide = torch.from_numpy(np.ascontiguousarray(rgb[s:e])).permute(0, 3, 1, 2).float() / 255.0  # [t,3,H,W]
+        low = F.adaptive_avg_pool2d(guide, (h, w))  # [t,3,h,w] area average
+        ma, mb = guided_coefficients(low, v[s:e, None], int(radius), eps)
+        ma = F.interpolate(ma, size=(H, W), mode="bilinear", align_corners=False)
+        mb = F.interpolate(mb, size=(H, W), mode="bilinear", align_corners=False)
+        out[s:e] = ((ma * guide).sum(1) + mb[:, 0]).numpy()
+        if progress is not None:
+            progress(e)
+    return out

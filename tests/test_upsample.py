@@ -1,0 +1,69 @@
+"""Guided upsampling (``depthsync_tasks.outputs.upsample``): the box mean and the colour guided
+filter against direct definitions, and upsampling that puts a depth edge back on the colour edge."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from depthsync_tasks.outputs.upsample import box_mean, guided_filter, upsample_bilinear, upsample_guided
+
+
+def test_box_mean_matches_a_direct_window_mean_with_clipped_borders():
+    x = torch.rand(1, 2, 7, 9, dtype=torch.float64)
+    r = 2
+    got = box_mean(x, r)
+    want = torch.empty_like(x)
+    for i in range(7):
+        for j in range(9):
+            want[..., i, j] = x[..., max(0, i - r):i + r + 1, max(0, j - r):j + r + 1].mean(dim=(-1, -2))
+    assert torch.allclose(got, want, atol=1e-12)
+
+
+def test_guided_filter_with_a_constant_guide_is_a_box_filter():
+    p = torch.rand(1, 1, 12, 10)
+    guide = torch.full((1, 3, 12, 10), 0.5)
+    # a = 0, b = mean(p): the result is the window mean of the window means
+    assert torch.allclose(guided_filter(guide, p, 3, 1e-3), box_mean(box_mean(p, 3), 3), atol=1e-5)
+
+
+def test_guided_filter_keeps_a_source_that_is_linear_in_the_guide():
+    guide = torch.rand(2, 3, 16, 16)
+    p = (0.3 * guide[:, 0] - 0.2 * guide[:, 1] + 0.5 * guide[:, 2] + 0.1)[:, None]
+    q = guided_filter(guide, p, 2, 1e-8)
+    assert torch.allclose(q, p, atol=1e-3)
+
+
+def _edge_scene(T=2, h=12, w=16, f=4):
+    """Low-res disparity with a vertical step that falls between low-res pixels, and RGB whose
+    colour edge is at the step's true position at full resolution."""
+    H, W = h * f, w * f
+    edge = W // 2 + 2  # not on a low-res pixel boundary
+    hi = np.where(np.arange(W) < edge, 1.0, 0.25)[None, None, :].repeat(H, 1).repeat(T, 0).astype(np.float32)
+    low = hi.reshape(T, h, f, w, f).mean(axis=(2, 4))
+    rgb = np.zeros((T, H, W, 3), np.uint8)
+    rgb[:, :, :edge] = (200, 60, 40)
+    rgb[:, :, edge:] = (30, 90, 210)
+    return low, rgb, hi
+
+
+def test_guided_upsampling_puts_the_edge_back_on_the_colour_edge():
+    low, rgb, hi = _edge_scene()
+    H, W = hi.shape[1:]
+    bil = upsample_bilinear(low, H, W)
+    gui = upsample_guided(low, rgb, radius=2, eps=1e-4)
+    assert gui.shape == hi.shape and gui.dtype == np.float32
+    err_b, err_g = np.abs(bil - hi).mean(), np.abs(gui - hi).mean()
+    assert err_g < 0.5 * err_b, (err_g, err_b)
+
+
+def test_upsample_guided_checks_shapes_and_reports_progress():
+    low, rgb, _ = _edge_scene(T=3)
+    seen = []
+    upsample_guided(low, rgb, radius=2, chunk=2, progress=seen.append)
+    assert seen == [2, 3]
+    try:
+        upsample_guided(low, rgb[:2])
+    except ValueError as exc:
+        assert "3 frames" in str(exc)
+    else:
+        raise AssertionError("mismatched frame counts must raise")
