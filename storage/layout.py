@@ -24,9 +24,12 @@ consolidated=False)`` names its axes. Metadata is never consolidated (it would g
 tasks write).
 
 Completion records: a node is complete when its attributes hold ``complete: true`` and the
-``cache_key`` its reader expects. Writers create the node with ``complete: false``, write all the
-data, and set the record last (one atomic rewrite of ``zarr.json``); readers treat anything
-without a matching record as absent and overwrite it.
+``cache_key`` its reader expects, and the store's metadata bears out what the record names (an
+array's ``shape``; a group's ``arrays`` name -> shape, each carrying the record's ``writer``; the
+results in ``requires``). Writers create the node with ``complete: false``, write all the data,
+and set the record last (one atomic rewrite of ``zarr.json``); readers treat anything without a
+matching record as absent and overwrite it. Writers of one video hold its lock
+(``<store>.locks/<video>.lock``, local stores; see ``depthsync_storage.lock``).
 """
 from __future__ import annotations
 

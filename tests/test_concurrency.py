@@ -169,3 +169,33 @@ def test_a_damaged_result_is_recomputed_alone(clip, pool, tmp_path):
     for name, arr in stitched_before.items():
         np.testing.assert_array_equal(got[name], arr, err_msg=name)
     assert pool.apply(_run, (clip, store))["computed"] == []
+
+
+def test_cli_second_run_stops_or_waits_with_one_line(clip, tmp_path):
+    """A ``depthsync run`` of an input another process is writing: with ``DEPTHSYNC_LOCK_TIMEOUT=0``
+    it stops at once with one line naming the video, the process and since when; with a timeout it
+    logs "waiting for process N" first. (The lock is held here, as a run in progress holds it.)"""
+    import subprocess
+    import sys
+
+    store = str(tmp_path / "busy.zarr")
+    s = DepthStore.open(store)
+    vid = s.claim_video("clip", clip)
+    args = [str(Path(sys.executable).parent / "depthsync"), "run", clip, "--store", store, "--window", str(WINDOW),
+            "--overlap", str(OVERLAP), "--resolution", f"{HEIGHT}x{WIDTH}", "--set", "scale.lr_mode=contraction"]
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect"), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+           "DO_NOT_TRACK": "1"}
+    env.pop("PREFECT_API_URL", None)
+    with s.lock_video(vid):
+        now = subprocess.run(args, env={**env, "DEPTHSYNC_LOCK_TIMEOUT": "0"}, capture_output=True, text=True,
+                             timeout=300, stdin=subprocess.DEVNULL)
+        waited = subprocess.run(args, env={**env, "DEPTHSYNC_LOCK_TIMEOUT": "1"}, capture_output=True, text=True,
+                                timeout=300, stdin=subprocess.DEVNULL)
+    assert now.returncode == 2, now.stderr[-3000:]
+    errors = [line for line in now.stderr.splitlines() if line.startswith("depthsync:")]
+    assert len(errors) == 1 and "Traceback" not in now.stderr, now.stderr[-3000:]
+    assert f"depthsync: error: video {vid!r} in store {store!r} is in use by process {os.getpid()} since " in errors[0]
+    assert waited.returncode == 2, waited.stderr[-3000:]
+    assert f"video {vid}: waiting for process {os.getpid()}" in waited.stderr
+    assert f"is in use by process {os.getpid()} since" in waited.stderr.splitlines()[-1]
+    assert DepthStore.open(store, mode="r").video(vid).record(layout.FRAMES) is None  # nothing was written
