@@ -177,7 +177,7 @@ def get_plugin_manager(load_entrypoints: bool | None = None, extra: Iterable[Any
         _load_entrypoints(pm)
     for plugin in extra:
         try:
-            pm.register(plugin)
+            pm.register(plugin, name=getattr(plugin, "__name__", None) or type(plugin).__name__)
         except pluggy.PluginValidationError as exc:
             raise PluginError(f"plugin {_plugin_label(pm, plugin)}: {exc}") from exc
         unknown = _unknown_hooks(pm, plugin)
