@@ -46,9 +46,25 @@ class SigmaSchedule:
         return torch.cat([s, torch.zeros(1, dtype=torch.float64)])
 
 
+class _BaseDepthModelMeta(type(Protocol)):
+    """``isinstance(obj, BaseDepthModel)`` holds for both kinds of base model: a diffusion model
+    with the members below, or a :class:`RegressionDepthModel` (no schedule). The plugin manager
+    checks models against ``BaseDepthModel``; the sampler tells the kinds apart with
+    :func:`is_regression`."""
+
+    def __instancecheck__(cls, obj: Any) -> bool:
+        if super().__instancecheck__(obj):
+            return True
+        return cls is BaseDepthModel and is_regression(obj)
+
+
 @runtime_checkable
-class BaseDepthModel(Protocol):
+class BaseDepthModel(Protocol, metaclass=_BaseDepthModelMeta):
     """A video depth diffusion model in variance-exploding form (SVD / DepthCrafter family).
+
+    The other kind of base model, a per-frame regression network without a diffusion schedule,
+    satisfies :class:`RegressionDepthModel` instead; ``isinstance(m, BaseDepthModel)`` is true for
+    both kinds.
 
     The windowed sampler (``depthsync_tasks.method.sampler``) only ever talks to a base model through
     these members, so any model that implements them gets the baseline stitching and both
@@ -88,6 +104,46 @@ class BaseDepthModel(Protocol):
 
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
         """Latents ``[T,C,h,w]`` -> model-space values ``[T,H,W]`` (channel mean after decode)."""
+
+
+@runtime_checkable
+class RegressionDepthModel(Protocol):
+    """A base model without a diffusion schedule (e.g. Depth Anything V2): one forward pass per frame.
+
+    The smallest contract that runs through the same flows: the windowed sampler calls
+    ``predict(rgb)`` once per window and uses the values themselves as the window's "latents"
+    ``[T,1,H,W]`` (an exact, identity latent space), so DepthCrafter's stitching (linear blending
+    of the overlap), the post-processing presets (``post-scale``, ``post-geometry``, ``post-both``)
+    and the evaluation run unchanged. In-loop guidance (``scale``, ``geometry``, ``paper``,
+    ``lite``) needs a denoising loop and is refused for these models.
+
+    Attributes:
+        name, version, output_space, invariance, resolution_multiple, default_resolution: as for
+            :class:`BaseDepthModel`.
+        schedule: always ``None`` (this is what marks the kind).
+        latent_channels, latent_scale: ``1`` and ``1``, the shape of the values-as-latents ``[T,1,H,W]``.
+
+    A plugin's factory may carry ``factory.kind = "regression"`` so that the command line refuses
+    in-loop guidance presets before loading weights; the sampler refuses them in any case.
+    """
+
+    name: str
+    version: str
+    output_space: OutputSpace
+    invariance: Invariance
+    resolution_multiple: int
+    default_resolution: tuple[int, int]
+    schedule: None
+    latent_channels: int
+    latent_scale: int
+
+    def predict(self, rgb: torch.Tensor) -> torch.Tensor:
+        """RGB ``[T,3,H,W]`` in ``[0,1]`` -> values ``[T,H,W]`` (``output_space``) at the input's size."""
+
+
+def is_regression(model: Any) -> bool:
+    """Whether ``model`` is a :class:`RegressionDepthModel` (no diffusion schedule)."""
+    return getattr(model, "schedule", 0) is None and isinstance(model, RegressionDepthModel)
 
 
 @dataclass

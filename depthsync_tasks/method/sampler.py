@@ -50,7 +50,7 @@ import torch
 from depthsync_tasks.method import guidance
 from depthsync_tasks.method.config import Config
 from depthsync_tasks.method.windows import blend_weights, window_overlaps
-from depthsync_tasks.protocols import BaseDepthModel, Tracks
+from depthsync_tasks.protocols import BaseDepthModel, Tracks, is_regression
 
 
 @dataclass
@@ -162,6 +162,8 @@ def denoise_window(
     Returns:
         :class:`WindowResult` with latents ``[T,C,h,w]`` and values ``[T,H,W]`` on the CPU.
     """
+    if is_regression(model):  # no diffusion schedule: one forward pass, then the same post-processing
+        return _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed)
     t_start = time.perf_counter()
     timing = {k: 0.0 for k in ("condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post")}
     vae = _TimedVAE(model, timing)
@@ -240,6 +242,27 @@ def denoise_window(
     latents = z  # sigmas[-1] == 0: z == x0_hat of the last step
 
     # 6. post-processing
+    latents, post_info = _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing)
+
+    # 7. decode
+    values = vae.decode(latents)  # [T,H,W]
+    timing["total"] = time.perf_counter() - t_start
+    info = {
+        "seed": int(seed),
+        "overlap": int(o),
+        "sigmas": sigmas,
+        "num_frames": int(T),
+        "output_space": model.output_space,
+        "steps": steps_info,
+        "post": post_info,
+    }
+    return WindowResult(
+        latents=latents.detach().float().cpu(), values=values.detach().float().cpu(), timing=timing, info=guidance.jsonable(info)
+    )
+
+
+def _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing):
+    """Step 6: ``post.scale`` / ``post.geometry`` on the decoded window, re-encoded to latents."""
     post_info: dict[str, Any] = {}
     if config.post.scale or config.post.geometry:
         t0, vae0 = time.perf_counter(), timing["vae"]
@@ -260,22 +283,86 @@ def denoise_window(
         if post_info:
             latents = vae.encode(values).to(latents)  # [T,C,h,w] re-encoded
         timing["post"] += time.perf_counter() - t0 - (timing["vae"] - vae0)
+    return latents, post_info
 
-    # 7. decode
-    values = vae.decode(latents)  # [T,H,W]
+
+# ---------------------------------------------------------------------- regression models
+class InLoopGuidanceError(ValueError):
+    """In-loop guidance asked of a base model that has no denoising loop; one line saying why."""
+
+
+def in_loop_guidance_refusal(name: str, config: Config) -> str | None:
+    """The one-line reason a regression model ``name`` cannot run ``config``'s in-loop guidance
+    (``None`` when ``config`` has none)."""
+    guided = [n for n, sec in (("scale", config.scale), ("geometry", config.geometry)) if sec.enabled]
+    if not guided:
+        return None
+    return (f"base model {name!r} is a per-frame regression network without a diffusion schedule, so in-loop "
+            f"{' and '.join(guided)} guidance (which steers denoising steps) cannot apply; use --preset baseline, "
+            "post-scale, post-geometry or post-both")
+
+
+def check_guidance_applies(model: Any, config: Config) -> None:
+    """Raise :class:`InLoopGuidanceError` when ``config`` guides denoising steps of a regression
+    model (:class:`~depthsync_tasks.protocols.RegressionDepthModel`), which has none."""
+    why = in_loop_guidance_refusal(model.name, config) if is_regression(model) else None
+    if why:
+        raise InLoopGuidanceError(why)
+
+
+class _ValueLatents:
+    """The latent space of a regression model: the values themselves, ``[T,H,W] <-> [T,1,H,W]``
+    (exact, so post-processing and stitching see no reconstruction error)."""
+
+    def __init__(self, model: Any, timing: dict[str, float] | None = None):
+        self._model = model
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._model, name)
+
+    @staticmethod
+    def encode(values: torch.Tensor) -> torch.Tensor:
+        return values[:, None]
+
+    @staticmethod
+    def decode(latents: torch.Tensor) -> torch.Tensor:
+        return latents[:, 0]
+
+
+def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed) -> WindowResult:
+    """One window of a regression model: ``predict`` once (the "denoiser" time), then the same
+    post-processing and decode as a diffusion model's window, in the identity latent space."""
+    t_start = time.perf_counter()
+    timing = {k: 0.0 for k in ("condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post")}
+    _check_inputs(model, rgb, prev, overlap, K, normals)
+    check_guidance_applies(model, config)
+    device = getattr(model, "device", None) or rgb.device
+    rgb = rgb.to(device=device, dtype=torch.float32)  # [T,3,H,W]
+    T, _, H, W = rgb.shape
+    o = overlap if prev is not None else 0
+    if config.post.geometry and K is None:
+        from depthsync_tasks.geometry import default_intrinsics
+
+        K = default_intrinsics(H, W)
+    if K is not None:
+        K = torch.as_tensor(K, dtype=torch.float32, device=device)
+    if normals is not None:
+        normals = normals.to(device=device, dtype=torch.float32)
+    prev_values = prev.values[-o:].to(device=device, dtype=torch.float32) if o > 0 else None  # [o,H,W]
+    t0 = time.perf_counter()
+    values = model.predict(rgb).float()  # [T,H,W]
+    timing["denoiser"] += time.perf_counter() - t0
+    if tuple(values.shape) != (T, H, W):
+        raise ValueError(f"model {model.name!r}: predict returned {tuple(values.shape)}, expected {(T, H, W)}")
+    space = _ValueLatents(model)
+    latents, post_info = _post_process(space, model, space.encode(values), config, o, prev_values, rgb, K, tracks,
+                                       normals, timing)
+    values = space.decode(latents)
     timing["total"] = time.perf_counter() - t_start
-    info = {
-        "seed": int(seed),
-        "overlap": int(o),
-        "sigmas": sigmas,
-        "num_frames": int(T),
-        "output_space": model.output_space,
-        "steps": steps_info,
-        "post": post_info,
-    }
-    return WindowResult(
-        latents=latents.detach().float().cpu(), values=values.detach().float().cpu(), timing=timing, info=guidance.jsonable(info)
-    )
+    info = {"seed": int(seed), "overlap": int(o), "sigmas": [], "num_frames": int(T), "output_space": model.output_space,
+            "steps": [], "post": post_info, "kind": "regression"}
+    return WindowResult(latents=latents.detach().float().cpu(), values=values.detach().float().cpu(), timing=timing,
+                        info=guidance.jsonable(info))
 
 
 @torch.no_grad()
@@ -304,4 +391,5 @@ def stitch_windows(
             wts = blend_weights(o).to(latents_all).view(o, 1, 1, 1)  # [o,1,1,1] current window's weight
             latents_all[-o:] = cur[:o] * wts + latents_all[-o:] * (1 - wts)
         latents_all = torch.cat([latents_all, cur[o:]], dim=0)
-    return model.decode(latents_all).detach().float().cpu()  # [T,H,W]
+    decoder = _ValueLatents(model) if is_regression(model) else model
+    return decoder.decode(latents_all).detach().float().cpu()  # [T,H,W]

@@ -209,6 +209,18 @@ def check_input(path: str, strict: bool = False) -> None:
                          "a folder of frames") from None
 
 
+def _check_guidance_applies(name: str, cfg) -> None:
+    """In-loop guidance asked of a regression base model (its factory says ``kind = "regression"``)
+    is refused before any flow starts, with the sampler's one-line reason."""
+    from depthsync_flows import components
+    from depthsync_tasks.method.sampler import in_loop_guidance_refusal
+
+    if getattr(components.registry().get("model", name).registration.factory, "kind", None) == "regression":
+        why = in_loop_guidance_refusal(name, cfg)
+        if why:
+            raise UsageError(why)
+
+
 def build_settings(args: argparse.Namespace, store_default: str, config_extra: dict[str, Any] | None = None):
     from depthsync_flows.settings import RunSettings
     from depthsync_storage import DepthStore, StoreError
@@ -216,6 +228,7 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
     cfg = build_config(args, config_extra)
     model_opts = parse_pairs(args.model_option, "--model-option")
     model = check_component("model", args.model, model_opts, "--model", build=bool(model_opts))
+    _check_guidance_applies(args.model, cfg)
     tracker = check_component("tracker", args.tracker, parse_pairs(args.tracker_option, "--tracker-option"),
                               "--tracker", build=True)
     normals = check_component("normals", args.normals, parse_pairs(args.normals_option, "--normals-option"),
