@@ -67,6 +67,82 @@ def _small_normals_version_for(weights: Any = None, **_: Any) -> str:
     return small_normals_version(weights)
 
 
+# ---------------------------------------------------------------------- library-backed adapters
+# (issue 14). Versions are literals here so that building the registry imports no library; each
+# module checks its own constant against them in the tests.
+MARIGOLD_VERSION = CHRONODEPTH_VERSION = DEPTH_ANYTHING_VERSION = COTRACKER_VERSION = MARIGOLD_NORMALS_VERSION = "1.0"
+
+
+def _lib(dist: str) -> str:
+    from depthsync_plugins.builtin.locate import library_version
+
+    return library_version(dist)
+
+
+def _marigold(**options: Any):
+    from depthsync_plugins.builtin.marigold import MarigoldDepthModel
+
+    return MarigoldDepthModel.from_pretrained(**options)
+
+
+def _marigold_version_for(**options: Any) -> str:
+    from depthsync_plugins.builtin.marigold import depth_version_for
+
+    return depth_version_for(**options)
+
+
+def _chronodepth(**options: Any):
+    from depthsync_plugins.builtin.chronodepth import ChronoDepthModel
+
+    return ChronoDepthModel.from_pretrained(**options)
+
+
+def _chronodepth_version_for(**options: Any) -> str:
+    from depthsync_plugins.builtin.chronodepth import version_for
+
+    return version_for(**options)
+
+
+def _depth_anything(**options: Any):
+    from depthsync_plugins.builtin.depth_anything import DepthAnythingModel
+
+    return DepthAnythingModel.from_pretrained(**options)
+
+
+#: a regression base model: the command line refuses in-loop guidance presets before loading it
+_depth_anything.kind = "regression"  # type: ignore[attr-defined]
+
+
+def _depth_anything_version_for(**options: Any) -> str:
+    from depthsync_plugins.builtin.depth_anything import version_for
+
+    return version_for(**options)
+
+
+def _cotracker3(**options: Any):
+    from depthsync_plugins.builtin.cotracker import CoTracker3
+
+    return CoTracker3(**options)
+
+
+def _cotracker3_version_for(**options: Any) -> str:
+    from depthsync_plugins.builtin.cotracker import version_for
+
+    return version_for(**options)
+
+
+def _marigold_normals(**options: Any):
+    from depthsync_plugins.builtin.marigold import MarigoldNormals
+
+    return MarigoldNormals.from_pretrained(**options)
+
+
+def _marigold_normals_version_for(**options: Any) -> str:
+    from depthsync_plugins.builtin.marigold import normals_version_for
+
+    return normals_version_for(**options)
+
+
 @hookimpl
 def depthsync_register_models() -> list[Registration]:
     from depthsync_plugins.builtin.small import SMALL_VERSION
@@ -93,6 +169,32 @@ def depthsync_register_models() -> list[Registration]:
             _depthcrafter,
             "DepthCrafter (tencent/DepthCrafter UNet + SVD-xt VAE and image encoder) from local folders or the hub cache",
         ),
+        Registration(
+            "marigold",
+            MARIGOLD_VERSION,
+            _marigold,
+            version_for=_marigold_version_for,
+            description=f"Marigold depth (prs-eth/marigold-depth-v1-1; MarigoldDepthPipeline's UNet2DConditionModel + "
+            f"AutoencoderKL, DDIM as VE sigmas), frames denoised together per window, guidance in the loop; "
+            f"library: {_lib('diffusers')}",
+        ),
+        Registration(
+            "chronodepth",
+            CHRONODEPTH_VERSION,
+            _chronodepth,
+            version_for=_chronodepth_version_for,
+            description=f"ChronoDepth (jhshao/ChronoDepth-v1 UNet + SVD-xt), DepthCrafter's SVD-family machinery with "
+            f"ChronoDepth's conditioning; suggested --window 10 --overlap 5; library: {_lib('diffusers')}",
+        ),
+        Registration(
+            "depth-anything-v2",
+            DEPTH_ANYTHING_VERSION,
+            _depth_anything,
+            version_for=_depth_anything_version_for,
+            description=f"Depth Anything V2 (depth-anything/Depth-Anything-V2-Small-hf; DepthAnythingForDepthEstimation), "
+            f"per-frame regression without a diffusion schedule: baseline and post-* presets only; "
+            f"library: {_lib('transformers')}",
+        ),
     ]
 
 
@@ -103,6 +205,14 @@ def depthsync_register_trackers() -> list[Registration]:
     return [
         Registration("lk", LK_VERSION, _lk, "OpenCV pyramidal Lucas-Kanade on good features, forward-backward check, re-seeding"),
         Registration("dis", DIS_VERSION, _dis, "OpenCV DIS dense optical flow chained along a grid, forward-backward check"),
+        Registration(
+            "cotracker3",
+            COTRACKER_VERSION,
+            _cotracker3,
+            version_for=_cotracker3_version_for,
+            description="CoTracker3 (the paper's tracker) via torch.hub.load(repo, 'cotracker3_offline', source='local') "
+            f"from a local clone and checkpoint, grid queries, chunked; library: torch.hub, {_lib('torch')}",
+        ),
     ]
 
 
@@ -119,5 +229,13 @@ def depthsync_register_normal_estimators() -> list[Registration]:
             version_for=_small_normals_version_for,
             description="the project's own small per-frame normal estimator (U-Net on RGB + pixel coordinates), trained with "
             "`depthsync train-normals` on synthetic scenes and real training depth, weights shipped in the package",
+        ),
+        Registration(
+            "marigold-normals",
+            MARIGOLD_NORMALS_VERSION,
+            _marigold_normals,
+            version_for=_marigold_normals_version_for,
+            description="Marigold normals (prs-eth/marigold-normals-v1-1; MarigoldNormalsPipeline), converted to camera "
+            f"axes x right, y down, z forward, facing the camera; library: {_lib('diffusers')}",
         ),
     ]
