@@ -1,0 +1,354 @@
+"""Exports of a stored result: mp4, npz, png16, exr, ply, at the processing resolution or the
+input's (guided upsampling, cached in the store as its own task), relative or metric.
+
+    export(store, formats=["mp4", "npz"], out="exports/", video=None, output_resolution="native")
+
+Everything a request can get wrong (unknown format, unknown video, a store without a finished
+result, an output folder that cannot be written, an input that is gone) is checked before the
+first file is written and raises :class:`ExportError` with one line naming it. Files are written
+under temporary names and renamed into place (``depthsync_tasks.outputs.exports``).
+
+The stitched result exported is the one ``stitched`` names (a path or key), else the latest
+completed one whose configuration equals ``config`` (when given), else the latest completed one.
+
+The ``upsample`` task: ``upsampled/<key>/disparity`` float32 [T,H,W] at the target resolution,
+key = stitch key + target size + the input's decoded content + the filter's parameters.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from depthsync_flows.settings import key
+from depthsync_storage import DepthStore, StoreError, VideoGroup, dumps, layout
+
+FORMATS = ("mp4", "npz", "png16", "exr", "ply")
+UPSAMPLED = "upsampled"
+UPSAMPLE_VERSION = "1"
+
+
+class ExportError(ValueError):
+    """A bad export request; the message is one line naming what was wrong."""
+
+
+def _log(msg: str) -> None:
+    from depthsync_flows.tasks import log
+
+    log().info("%s", msg)
+
+
+# ---------------------------------------------------------------------- finding the result
+def find_stitched(v: VideoGroup, stitched: str | None = None, config: dict[str, Any] | None = None) -> str:
+    """The path of the stitched result to export (see the module docstring)."""
+    keys = v.children(layout.STITCHED)
+    done = [(v.record(f"{layout.STITCHED}/{k}"), k) for k in keys]
+    done = [(rec, k) for rec, k in done if rec is not None]
+    if stitched:
+        k = stitched.rstrip("/").rsplit("/", 1)[-1]
+        if any(kk == k for _, kk in done):
+            return f"{layout.STITCHED}/{k}"
+        raise ExportError(f"video {v.video_id!r} in store {v.store_url!r} has no finished stitched result {k!r}")
+    if config is not None:
+        want = dumps(config)
+        done = [(rec, k) for rec, k in done if rec.get("config_json") == want]
+        if not done:
+            raise ExportError(f"video {v.video_id!r} in store {v.store_url!r} has no finished result for "
+                              f"preset {config.get('preset')!r} with these settings; run it first (depthsync run)")
+    if not done:
+        raise ExportError(f"video {v.video_id!r} in store {v.store_url!r} has no finished stitched result; "
+                          "run it to the end first (depthsync run)")
+    done.sort(key=lambda rk: str(rk[0].get("completed_at", "")))
+    return f"{layout.STITCHED}/{done[-1][1]}"
+
+
+def _check_out(out: str) -> None:
+    try:
+        os.makedirs(out, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".depthsync-write-check.", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ExportError(f"output folder {out!r} cannot be written ({exc.strerror or exc})") from None
+
+
+def parse_output_resolution(text: str | None) -> str | tuple[int, int]:
+    """``native`` (the input's), ``processing`` (the store's) or ``HxW``."""
+    import re
+
+    if text is None or text == "native":
+        return "native"
+    if text == "processing":
+        return "processing"
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if m and int(m.group(1)) >= 8 and int(m.group(2)) >= 8:
+        return int(m.group(1)), int(m.group(2))
+    raise ExportError(f"--output-resolution {text!r}: expected native, processing or HxW (e.g. 480x640)")
+
+
+def read_anchors(path: str) -> np.ndarray:
+    """An anchors file: one ``frame x y depth`` per line (pixels of the input at its own
+    resolution, depth in metres; ``#`` comments, commas allowed) -> float64 ``[N,4]``."""
+    try:
+        with open(path) as f:
+            rows = [ln.split("#", 1)[0].replace(",", " ").split() for ln in f]
+        a = np.array([r for r in rows if r], dtype=np.float64)
+    except (OSError, ValueError) as exc:
+        raise ExportError(f"--anchors {path!r}: cannot read ({' '.join(str(exc).split())}); expected lines "
+                          "'frame x y depth_in_metres'") from None
+    if a.ndim != 2 or a.shape[1] != 4 or len(a) < 2:
+        raise ExportError(f"--anchors {path!r}: expected at least 2 lines of 'frame x y depth_in_metres'")
+    return a
+
+
+# ---------------------------------------------------------------------- the upsample task
+def upsample_key(stitch_path: str, content: str, hw: tuple[int, int], radius: int, eps: float) -> str:
+    return key("upsample", UPSAMPLE_VERSION, stitch_path, content, list(hw), radius, eps)
+
+
+@task(name="upsample", cache_policy=NO_CACHE)
+def upsample(store_url: str, video_id: str, stitch_path: str, hw: tuple[int, int], radius: int | None = None,
+             eps: float | None = None) -> dict[str, Any]:
+    """The stitched disparity guided-upsampled to ``hw`` by the input's RGB read at that size,
+    into ``upsampled/<key>``; cached under its key."""
+    from depthsync_tasks.inputs import open_input
+    from depthsync_tasks.outputs.upsample import GUIDED_DEFAULTS, upsample_guided
+
+    radius = GUIDED_DEFAULTS["radius"] if radius is None else int(radius)
+    eps = GUIDED_DEFAULTS["eps"] if eps is None else float(eps)
+    v = DepthStore.open(store_url).video(video_id)
+    fattrs = v.read_attrs(layout.FRAMES)
+    ref = fattrs.get("ref") or {}
+    k = upsample_key(stitch_path, str(ref.get("content")), hw, radius, eps)
+    path = f"{UPSAMPLED}/{k}"
+    if v.is_complete(path, k):
+        _log(f"cached: upsample {k}")
+        return {"key": k, "path": path, "cached": True}
+    t0 = time.perf_counter()
+    src = fattrs.get("source") or v.attrs.get("source")
+    vi = open_input(src, resolution=tuple(hw), stride=int(fattrs.get("stride") or 1), max_frames=fattrs.get("max_frames"))
+    disp = v.read(f"{stitch_path}/disparity")
+    n = disp.shape[0]
+    up = upsample_guided(disp, vi.frames[:n], radius=radius, eps=eps)
+    v.write_group(path, {"disparity": up}, cache_key=k,
+                  attrs={"task": "upsample", "task_version": UPSAMPLE_VERSION, "stitched": stitch_path,
+                         "method": "fast guided filter (coefficients at processing resolution, applied to the input's RGB)",
+                         "radius": radius, "eps": eps, "resolution": list(hw), "source": src},
+                  array_attrs={"disparity": {"units": "relative disparity (model space)", "space": "disparity"}})
+    _log(f"upsample: {n} frames to {hw[0]}x{hw[1]} in {time.perf_counter() - t0:.1f}s")
+    return {"key": k, "path": path, "cached": False}
+
+
+# ---------------------------------------------------------------------- export
+def _plan(store_url: str, video: str | None, formats: list[str], out: str) -> tuple[DepthStore, list[str]]:
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        raise ExportError(f"format {', '.join(repr(b) for b in bad) or 'none given'}: expected one of {', '.join(FORMATS)}")
+    try:
+        store = DepthStore.open(store_url, mode="r")
+    except StoreError as exc:
+        raise ExportError(str(exc)) from None
+    ids = store.video_ids()
+    if video is not None and video not in ids:
+        raise ExportError(f"store {store_url!r} has no video {video!r}; it has {', '.join(ids) or 'none'}")
+    if not ids:
+        raise ExportError(f"store {store_url!r} holds no video; run one first (depthsync run)")
+    return store, [video] if video is not None else ids
+
+
+def export(store_url: str, formats: list[str], out: str, video: str | None = None, *, stitched: str | None = None,
+           config: dict[str, Any] | None = None, output_resolution: str | tuple[int, int] = "native",
+           align_to_gt: bool = False, anchors: str | None = None, ply_every: int = 10) -> list[dict[str, Any]]:
+    """Export every requested format of one video (or of each video in the store) into ``out``.
+    Returns one record per video: files written, what the values are, the resolution."""
+    formats = list(dict.fromkeys(formats))
+    store, ids = _plan(store_url, video, formats, out)
+    if isinstance(output_resolution, str) and output_resolution not in ("native", "processing"):
+        output_resolution = parse_output_resolution(output_resolution)
+    jobs = []
+    for vid in ids:  # everything checked before the first file is written
+        v = DepthStore.open(store.url).video(vid)
+        path = find_stitched(v, stitched, config)
+        if align_to_gt and v.node(layout.GT_DEPTH) is None:
+            raise ExportError(f"--align-to-gt: video {vid!r} has no ground-truth depth in the store")
+        if output_resolution == "native" or anchors not in (None, "gt"):
+            src = (v.read_attrs(layout.FRAMES).get("source") or v.attrs.get("source"))
+            if "://" not in str(src) and not os.path.exists(str(src)):
+                raise ExportError(f"video {vid!r}: its input {src!r} is gone; the input's resolution needs its frames "
+                                  "(use --output-resolution processing)")
+        jobs.append((v, path))
+    anchor_rows = read_anchors(anchors) if anchors not in (None, "gt") else None
+    _check_out(out)
+    return [_export_one(v, path, formats, out, output_resolution, align_to_gt, anchors, anchor_rows, ply_every)
+            for v, path in jobs]
+
+
+def _native_hw(v: VideoGroup) -> tuple[int, int]:
+    from depthsync_tasks.inputs import open_input
+
+    src = v.read_attrs(layout.FRAMES).get("source") or v.attrs.get("source")
+    return tuple(open_input(src, max_frames=1).frames.shape[1:3])
+
+
+def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution, align_to_gt, anchors, anchor_rows,
+                ply_every) -> dict[str, Any]:
+    from depthsync_tasks.geometry.alignment import depth_from_disparity
+    from depthsync_tasks.geometry.camera import scale_intrinsics
+    from depthsync_tasks.outputs import exports as X
+
+    t0 = time.perf_counter()
+    srec = v.read_attrs(stitch_path)
+    disp_p = v.read(f"{stitch_path}/disparity")  # [T,h,w] processing resolution
+    T, h, w = disp_p.shape
+    frames_p = v.read(layout.FRAMES, slice(0, T))
+    K_p = v.read(layout.INTRINSICS)
+    fattrs = v.read_attrs(layout.FRAMES)
+    fps = float((fattrs.get("ref") or {}).get("fps") or 0.0) or 30.0
+    if output_resolution == "processing":
+        hw = (h, w)
+    elif output_resolution == "native":
+        hw = _native_hw(v)
+    else:
+        hw = tuple(output_resolution)
+    if hw == (h, w):
+        disp, rgb, resampling = disp_p, frames_p, "none (processing resolution)"
+    else:
+        from depthsync_tasks.inputs import open_input
+
+        ref = upsample.fn(v.store_url, v.video_id, stitch_path, hw)
+        disp = v.read(f"{ref['path']}/disparity")
+        src = fattrs.get("source") or v.attrs.get("source")
+        rgb = open_input(src, resolution=tuple(hw), stride=int(fattrs.get("stride") or 1),
+                         max_frames=fattrs.get("max_frames")).frames[:T]
+        resampling = f"guided upsampling ({ref['path']}) from {h}x{w}"
+    K = scale_intrinsics(K_p, (h, w), hw)
+    conv = srec.get("conversion") or {}
+    shift, min_disp = float(conv.get("shift", 0.0)), float(conv.get("min_disparity", 0.01))
+    # relative, or metric from a scale and shift in disparity space
+    fit = None
+    if align_to_gt:
+        from depthsync_tasks.evaluation.metrics import align_disparity_global
+
+        _, p = align_disparity_global(disp_p, v.read(layout.GT_DEPTH, slice(0, T)), None, "disparity", None)
+        fit = {"scale": p["scale"], "shift": p["shift"], "max_depth": p["max_depth"]}
+        meaning = "metric (aligned to the ground truth: evaluation only, not available for a new video)"
+    elif anchors is not None:
+        if anchors == "gt":
+            gt = v.read(layout.GT_DEPTH, slice(0, T))
+            idx = np.argwhere(np.isfinite(gt) & (gt > 0))
+            idx = idx[np.random.default_rng(0).permutation(len(idx))[:20000]]
+            at, ay, ax = idx.T
+            x, z, what = disp_p[at, ay, ax], gt[at, ay, ax], "the input's depth/ (sparse metric anchors)"
+        else:
+            nh, nw = _native_hw(v)
+            a = anchor_rows
+            keep = (a[:, 0] >= 0) & (a[:, 0] < T)
+            a = a[keep]
+            xs = np.clip(np.round((a[:, 1] + 0.5) * w / nw - 0.5), 0, w - 1).astype(int)
+            ys = np.clip(np.round((a[:, 2] + 0.5) * h / nh - 0.5), 0, h - 1).astype(int)
+            x, z, what = disp_p[a[:, 0].astype(int), ys, xs], a[:, 3], f"anchors file {anchors}"
+        try:
+            r = X.fit_anchors(x, z)
+        except ValueError as exc:
+            raise ExportError(f"--anchors: {exc}") from None
+        fit = {"scale": r["scale"], "shift": r["shift"], "max_depth": float(np.max(z)) * 2.0, **r}
+        meaning = f"metric (scale and shift fitted robustly to {r['inliers']} of {r['anchors']} anchors from {what})"
+    if fit is not None:
+        a_disp = fit["scale"] * disp + fit["shift"]
+        depth = np.clip(1.0 / np.maximum(a_disp, 1.0 / fit["max_depth"]), 1e-3, fit["max_depth"]).astype(np.float32)
+        disparity = (1.0 / depth).astype(np.float32)
+        metric, unit = True, "m"
+        conversion = {"formula": "depth = 1 / clip(scale * disparity + shift, 1/max_depth)", **fit}
+    else:
+        depth = np.asarray(depth_from_disparity(disp, shift=shift, min_disparity=min_disp), np.float32)
+        disparity = np.asarray(disp, np.float32)
+        metric, unit = False, "rel."
+        meaning = "relative (affine-invariant: depth up to an unknown scale, from disparity up to scale and shift)"
+        conversion = {"formula": "depth = 1 / max(disparity + shift, min_disparity * max(disparity))", "shift": shift,
+                      "min_disparity": min_disp}
+    meta = {"values": "metric" if metric else "relative", "meaning": meaning,
+            "units": "metres" if metric else "relative depth (1 / disparity units)", "conversion": conversion,
+            "video": v.video_id, "store": v.store_url, "stitched": stitch_path, "resolution": list(hw),
+            "resampling": resampling, "fps": fps, "depth": "z-depth along the camera's forward axis",
+            "preset": json.loads(srec.get("config_json", "{}")).get("preset")}
+    files: dict[str, str] = {}
+    base = os.path.join(out, v.video_id)
+    for fmt in formats:
+        t = time.perf_counter()
+        if fmt == "mp4":
+            from depthsync_tasks.outputs.visualize import write_video
+
+            frames, info = X.depth_colour_video(depth, rgb, unit)
+            meta_mp4 = {**meta, **info}
+            dst = f"{base}_depth.mp4"
+            with X.atomic_file(dst) as tmp:
+                write_video(frames, tmp, fps=fps)
+            with X.atomic_file(f"{base}_depth.mp4.json") as tmp:
+                tmp.write_text(json.dumps(meta_mp4, indent=2, sort_keys=True, default=str) + "\n")
+        elif fmt == "npz":
+            dst = str(X.write_npz(f"{base}_depth.npz", depth, disparity, K, fps, meta))
+        elif fmt == "png16":
+            dst = str(X.write_png16(f"{base}_png16", depth, {**meta, "quantity": "depth"}, metric))
+        elif fmt == "exr":
+            dst = str(X.write_exr(f"{base}_exr", depth, {**meta, "quantity": "depth"}))
+        else:
+            dst = _write_ply(v, base, depth, rgb, K, metric, meta, ply_every, T)
+        files[fmt] = dst
+        _log(f"export: {fmt} -> {dst} in {time.perf_counter() - t:.1f}s")
+    return {"video": v.video_id, "files": files, "values": meta["values"], "meaning": meaning,
+            "resolution": list(hw), "stitched": stitch_path, "seconds": round(time.perf_counter() - t0, 2)}
+
+
+def _pnp_poses(v: VideoGroup, depth_p: np.ndarray) -> np.ndarray:
+    """Camera-to-world poses from the exported depth (processing resolution) and LK tracks on the
+    stored frames: PnP-RANSAC per adjacent pair, chained (as the evaluation does)."""
+    import torch
+
+    from depthsync_tasks.geometry import chain_relative_poses, relative_poses_pnp
+    from depthsync_tasks.tracking import LucasKanadeTracker
+
+    T = depth_p.shape[0]
+    frames = v.read(layout.FRAMES, slice(0, T))
+    rgb = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
+    tracks = LucasKanadeTracker().track(rgb)
+    rel, ok = relative_poses_pnp(depth_p, tracks, v.read(layout.INTRINSICS), 2.0, 100, 8)
+    rel = np.asarray(rel)
+    rel[~np.asarray(ok, bool)] = np.eye(4)
+    return np.asarray(chain_relative_poses(rel))
+
+
+def _write_ply(v, base, depth, rgb, K, metric, meta, every, T) -> str:
+    from depthsync_tasks.outputs import exports as X
+
+    folder = f"{base}_ply"
+    have_gt = v.node(layout.GT_POSES) is not None
+    if have_gt and metric:
+        poses, pose_src = v.read(layout.GT_POSES, slice(0, T)), "ground-truth poses"
+    else:
+        # poses at the depth's own scale: PnP on the processing-resolution depth
+        import cv2
+
+        h, w = v.shape(layout.FRAMES)[1:3]
+        depth_p = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA) for d in depth])
+        poses = _pnp_poses(v, depth_p)
+        pose_src = ("PnP-RANSAC chain on LK tracks and the exported depth"
+                    + (" (ground-truth poses are metric; this depth is relative)" if have_gt else ""))
+    comments = [f"depthsync {v.video_id}: {meta['values']} depth, units {meta['units']}",
+                "camera axes x right, y down, z forward"]
+    with X.atomic_folder(folder) as tmp:
+        for t in range(T):
+            p, c = X.frame_points(depth[t], rgb[t], K)
+            X.write_ply(tmp / f"{t:06d}.ply", p, c, comments + [f"frame {t}, camera coordinates"])
+        pts, cols, voxel = X.fused_points(depth, rgb, K, poses, every=every)
+        X.write_ply(tmp / "fused.ply", pts, cols,
+                    comments + [f"world coordinates, every {every}th frame, voxel {voxel:.4g}, poses: {pose_src}"])
+        np.savetxt(tmp / "poses.txt", np.asarray(poses).reshape(T, 16), fmt="%.9g",
+                   header=f"camera-to-world, row-major 4x4 per line; {pose_src}")
+        np.savetxt(tmp / "intrinsics.txt", K.reshape(1, 9), fmt="%.9g", header="3x3 row-major, pixels")
+    return folder
