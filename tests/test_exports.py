@@ -204,3 +204,18 @@ def test_an_interrupted_export_leaves_nothing_under_the_final_names(stitched_sto
         E.export(stitched_store["store"], ["npz", "ply"], str(tmp_path), output_resolution="processing")
     names = _files(tmp_path)
     assert names == [f"{stitched_store['video']}_depth.npz"], names  # npz finished, no ply folder, no temporaries
+
+
+def test_export_command_writes_files_and_bad_requests_exit_2_with_one_line(stitched_store, tmp_path, capsys):
+    from depthsync_flows.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["export", stitched_store["store"], "--format", "npz", "--out", str(out),
+                 "--output-resolution", "processing"]) == 0
+    assert "relative depth at 64x64" in capsys.readouterr().out
+    assert os.path.isfile(out / f"{stitched_store['video']}_depth.npz")
+    for argv, text in ((["--format", "gif"], "format 'gif'"), (["--format", "npz", "--video", "nosuch"], "no video 'nosuch'")):
+        assert main(["export", stitched_store["store"], *argv, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and text in err[0] and err[0].startswith("depthsync: error:")
+        assert not (tmp_path / "bad").exists() or os.listdir(tmp_path / "bad") == []

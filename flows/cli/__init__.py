@@ -45,7 +45,7 @@ import signal
 import sys
 import threading
 
-from depthsync_flows.cli import benchmark, collection, demo, eval_cmd, plugins, presets, run, train, train_normals
+from depthsync_flows.cli import benchmark, collection, demo, eval_cmd, export, plugins, presets, run, train, train_normals
 from depthsync_flows.cli.benchmark import BENCH_LENGTHS, BENCH_PRESETS
 from depthsync_flows.cli.common import (
     EXIT_FAILED_VIDEOS,
@@ -77,7 +77,7 @@ __all__ = [
 ]
 
 #: the subcommand modules, in the order of ``depthsync --help``
-_MODULES = {"run": run, "collection": collection, "demo": demo, "benchmark": benchmark, "eval": eval_cmd,
+_MODULES = {"run": run, "collection": collection, "demo": demo, "benchmark": benchmark, "eval": eval_cmd, "export": export,
             "plugins": plugins, "presets": presets, "train": train, "train-normals": train_normals}
 
 COMMANDS = {name: module.command for name, module in _MODULES.items()}

@@ -1,0 +1,45 @@
+"""``depthsync export STORE [--video NAME] --format F [--format F ...] --out DIR``: the stitched
+result as files (mp4, npz, png16, exr, ply; ``depthsync_flows.export``)."""
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from depthsync_flows.cli.common import UsageError, print_json
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("export", help="the stitched depth as files: mp4, npz, png16, exr, ply")
+    p.add_argument("store", help="the Zarr store a run wrote (a folder or an fsspec URL)")
+    p.add_argument("--video", default=None, help="the video's name in the store (default: every video)")
+    p.add_argument("--format", action="append", default=[], metavar="F", required=True,
+                   help="mp4, npz, png16, exr or ply (repeatable)")
+    p.add_argument("--out", required=True, help="folder for the files (created when absent)")
+    p.add_argument("--stitched", default=None, help="the stitched result's key (default: the latest finished one)")
+    p.add_argument("--output-resolution", default="native",
+                   help="native (the input's, guided upsampling; default), processing, or HxW")
+    p.add_argument("--align-to-gt", action="store_true",
+                   help="evaluation only: metric depth aligned to the input's ground truth")
+    p.add_argument("--anchors", default=None, metavar="FILE|gt",
+                   help="metric depth from sparse anchors: a file of 'frame x y depth_m' lines, or gt for the input's depth/")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+
+
+def command(args: argparse.Namespace) -> int:
+    from depthsync_flows import export as E
+
+    try:
+        res = E.parse_output_resolution(args.output_resolution)
+        records = E.export(args.store, args.format, args.out, args.video, stitched=args.stitched,
+                           output_resolution=res, align_to_gt=args.align_to_gt, anchors=args.anchors)
+    except E.ExportError as exc:
+        raise UsageError(str(exc)) from None
+    if args.json:
+        print_json(records)
+        return 0
+    for r in records:
+        print(f"video {r['video']}: {r['values']} depth at {r['resolution'][0]}x{r['resolution'][1]} ({r['meaning']})")
+        for fmt, path in r["files"].items():
+            print(f"  {fmt}: {path}")
+    return 0
