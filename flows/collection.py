@@ -87,11 +87,13 @@ def failure_reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {msg}"
 
 
-def _row(source: str, video_id: str, result: dict[str, Any] | None, seconds: float, error: str) -> dict[str, Any]:
+def _row(source: str, video_id: str, result: dict[str, Any] | None, seconds: float, error: str,
+         attempts: int | None = None) -> dict[str, Any]:
     if result is not None:
         return {**result, "seconds": round(seconds, 3)}
     return {"video": video_id, "source": source, "frames": None, "windows": None, "status": "failed",
-            "seconds": round(seconds, 3), "metrics": {}, "computed": [], "cached": [], "error": error}
+            "seconds": round(seconds, 3), "metrics": {}, "computed": [], "cached": [], "error": error,
+            "attempts": attempts}
 
 
 #: retries of a video after a transient failure (I/O: a dropped connection, a timeout, an
@@ -103,22 +105,54 @@ IO_RETRY_DELAY_S = 2.0
 _PERMANENT_OS_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
 
 
+#: names of exception classes (anywhere in the MRO) of passing failures of remote storage
+_TRANSIENT_NAMES = ("Connection", "Timeout", "Throttl", "SlowDown", "ServiceUnavailable", "TemporarilyUnavailable")
+
+
 def is_transient(exc: BaseException | None) -> bool:
-    """Whether a video that failed with ``exc`` may succeed when run again: I/O errors
-    (``OSError``, ``ConnectionError``, ``TimeoutError``, ``EOFError``) anywhere in its cause
-    chain, unless it is bad input (``InputError``, ``StoreError``, any ``ValueError``), a missing
-    path or a permission error."""
+    """Whether a video that failed with ``exc`` may succeed when run again.
+
+    Walks the cause/context chain: bad input (``InputError``) and the path errors of
+    ``_PERMANENT_OS_ERRORS`` (a missing file, a permission) are permanent wherever they appear;
+    the first I/O error (``OSError``, ``TimeoutError``, ``EOFError``, or a class named like a
+    connection, timeout or throttling error, e.g. botocore's ``EndpointConnectionError``) makes it
+    transient, also under a wrapper such as ``StoreError`` ("cannot open the store" because the
+    endpoint did not answer). Anything else (a ``ValueError`` of its own, a plugin's error, Dask's
+    ``KilledWorker``) is not retried."""
     from depthsync_tasks.inputs import InputError
 
     seen = 0
     while exc is not None and seen < 10:
-        if isinstance(exc, (InputError, ValueError, TypeError, KeyError) + _PERMANENT_OS_ERRORS):
+        if isinstance(exc, (InputError,) + _PERMANENT_OS_ERRORS):
             return False
-        if isinstance(exc, (OSError, ConnectionError, TimeoutError, EOFError)):
+        if isinstance(exc, (OSError, TimeoutError, EOFError)) or any(
+                n in c.__name__ for c in type(exc).__mro__ for n in _TRANSIENT_NAMES):
             return True
         exc = exc.__cause__ or exc.__context__
         seen += 1
     return False
+
+
+def with_io_retries(fn, what: str, retries: int | None = None):
+    """``fn()`` retried after transient failures (:func:`is_transient`), ``retries`` times at most
+    (default ``IO_RETRIES``), ``IO_RETRY_DELAY_S`` apart; ``(result, attempts)``. The exception
+    that ends it carries ``depthsync_attempts``."""
+    log = tasks.log()
+    retries = IO_RETRIES if retries is None else retries
+    for attempt in range(1, retries + 2):
+        try:
+            return fn(), attempt
+        except Exception as exc:
+            if attempt > retries or not is_transient(exc):
+                try:
+                    exc.depthsync_attempts = attempt
+                except AttributeError:  # an exception type without a __dict__
+                    pass
+                raise
+            log.warning("%s: transient failure (%s), retry %d of %d in %.0fs", what, failure_reason(exc), attempt,
+                        retries, IO_RETRY_DELAY_S)
+            time.sleep(IO_RETRY_DELAY_S)
+    raise AssertionError("unreachable")
 
 
 def _retry_on_transient(task, task_run, state) -> bool:
@@ -157,32 +191,31 @@ def process_video(source: str, settings: dict[str, Any], video_id: str) -> dict[
     """
     import torch
 
+    from prefect.runtime import task_run
+
     torch.set_num_threads(max(1, int(os.environ.get("DEPTHSYNC_WORKER_THREADS", "1"))))
-    return _video_with_worker_info(source, settings, video_id)
+    return {**_video_with_worker_info(source, settings, video_id), "attempts": task_run.run_count}
 
 
 def _local_video(source: str, settings: dict[str, Any], video_id: str) -> dict[str, Any]:
     """One video in this process, retried like :func:`process_video` after transient failures."""
-    log = tasks.log()
-    for attempt in range(IO_RETRIES + 1):
-        try:
-            return _video_with_worker_info(source, settings, video_id)
-        except Exception as exc:
-            if attempt == IO_RETRIES or not is_transient(exc):
-                raise
-            log.warning("video %s: transient failure (%s), retry %d of %d in %.0fs", video_id,
-                        failure_reason(exc), attempt + 1, IO_RETRIES, IO_RETRY_DELAY_S)
-            time.sleep(IO_RETRY_DELAY_S)
-    raise AssertionError("unreachable")
+    result, attempts = with_io_retries(lambda: _video_with_worker_info(source, settings, video_id),
+                                       f"video {video_id}")
+    return {**result, "attempts": attempts}
 
 
 def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool) -> list[dict[str, Any]]:
     log = tasks.log()
     s = RunSettings.from_dict(settings)
-    store = DepthStore.open(s.store)
-    ids: list[str] = []
-    for src in sources:
-        ids.append(store.claim_video(input_name(src), src, taken=ids))
+
+    def claim() -> list[str]:
+        store = DepthStore.open(s.store)
+        ids: list[str] = []
+        for src in sources:
+            ids.append(store.claim_video(input_name(src), src, taken=ids))
+        return ids
+
+    ids, _ = with_io_retries(claim, f"store {s.store}")
     log.info("collection: %d videos -> %s (%s)", len(sources), s.store, "parallel on Dask" if parallel else "in turn")
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
@@ -202,7 +235,8 @@ def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool)
                 result = _local_video(src, settings, vid)
                 rows.append(_row(src, vid, result, time.perf_counter() - started, ""))
             except Exception as exc:
-                rows.append(_row(src, vid, None, time.perf_counter() - started, failure_reason(exc)))
+                rows.append(_row(src, vid, None, time.perf_counter() - started, failure_reason(exc),
+                                 getattr(exc, "depthsync_attempts", None)))
                 log.error("video %s failed: %s", vid, rows[-1]["error"])
             left = len(sources) - i - 1
             el = time.perf_counter() - t0

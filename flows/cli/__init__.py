@@ -2,6 +2,7 @@
 
     depthsync run INPUT [options]              one video (file or sequence folder) into the store
     depthsync collection INPUTS... [options]   many videos (files, folders, globs), a summary table
+    depthsync deploy [INPUTS...] [options]     the collection flow as a Prefect deployment (process work pool)
     depthsync demo [options]                   synthetic video -> depth video + metrics
     depthsync eval STORE [--video ID] [--json] the stored metrics as a table
     depthsync benchmark [options]              presets x lengths x datasets, cached, with a report
@@ -81,6 +82,7 @@ _MODULES = {"run": run, "collection": collection, "demo": demo, "benchmark": ben
             "plugins": plugins, "presets": presets, "train": train, "train-normals": train_normals}
 
 COMMANDS = {name: module.command for name, module in _MODULES.items()}
+COMMANDS["deploy"] = collection.deploy_command  # its parser is added by cli/collection.py
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -13,6 +13,12 @@ def add_parser(sub: Any) -> None:
     p = sub.add_parser("collection", help="many videos: files, folders of them, glob patterns")
     p.add_argument("inputs", nargs="+")
     add_run_options(p)
+    d = sub.add_parser("deploy", help="the collection flow as a Prefect deployment on a process work pool")
+    d.add_argument("inputs", nargs="*", help="default inputs of the deployment's runs (a run may name others)")
+    d.add_argument("--name", default="default", help="deployment name: depthsync-collection/NAME (default default)")
+    d.add_argument("--pool", default="depthsync", help="process work pool, created when absent (default depthsync)")
+    d.add_argument("--run", action="store_true", help="also trigger one run and print its id (does not wait)")
+    add_run_options(d)
 
 
 def report_collection(rows: list[dict[str, Any]], as_json: bool) -> int:
@@ -42,3 +48,26 @@ def command(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     rows = collection.run(sources, settings.to_dict(), runner=args.runner)
     return report_collection(rows, args.json)
+
+
+def deploy_command(args: argparse.Namespace) -> int:
+    """``depthsync deploy``: register the deployment (and with ``--run`` trigger a run); JSON of
+    the deployment and the commands that start a worker and trigger runs."""
+    from depthsync_flows import collection, deploy
+
+    settings = build_settings(args, "depthsync.zarr")
+    if args.inputs:  # checked here; a run expands them again on its worker
+        try:
+            collection.expand_inputs(args.inputs)
+        except collection.CollectionInputError as exc:
+            raise UsageError(str(exc)) from None
+    dep_id = deploy.deploy(args.name, args.pool, settings.to_dict(), inputs=args.inputs, runner=args.runner)
+    out: dict[str, Any] = {
+        "deployment": f"{deploy.FLOW_NAME}/{args.name}", "deployment_id": dep_id, "pool": args.pool,
+        "worker": f"prefect worker start --pool {args.pool} --type process",
+        "trigger": f"prefect deployment run '{deploy.FLOW_NAME}/{args.name}' --param inputs='[\"VIDEOS/\"]'",
+    }
+    if args.run:
+        out["flow_run_id"] = str(deploy.run_deployment(args.name, inputs=args.inputs or None, timeout=0).id)
+    print_json(out)
+    return 0
