@@ -362,6 +362,8 @@ def save_toy(root: str | Path, kind: str = "depth", seed: int = 0, prediction_ty
         text = CLIPTextModel(CLIPTextConfig(vocab_size=4, hidden_size=32, intermediate_size=64, num_hidden_layers=1,
                                             num_attention_heads=2, max_position_embeddings=8, bos_token_id=0,
                                             eos_token_id=1, pad_token_id=1))
+        with torch.no_grad():  # decoded depth around 0.75 +- 0.3, positive as a trained Marigold's
+            vae.decoder.conv_out.bias.add_(1.0)
     tok = _toy_tokenizer(root / "_tok_src")
     sched = DDIMScheduler(**TOY_SCHEDULER, prediction_type=prediction_type)
     common = dict(unet=unet, vae=vae, scheduler=sched, text_encoder=text, tokenizer=tok, default_denoising_steps=4,
