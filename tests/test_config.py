@@ -16,13 +16,14 @@ def test_paper_preset_has_the_papers_values():
     assert g.lr == {"-2": 0.01, "-1": 0.02} and g.iters == 80
     assert g.betas == (0.9, 0.999) and g.weight_decay == 1e-4 and g.eta_min_factor == 0.01
     assert (g.w_reprojection, g.w_tracking, g.w_normal, g.w_smoothness) == (35, 2, 0.1, 1)
-    assert g.reprojection_max_gap == 3
+    assert g.reprojection_max_gap == 3 and g.resolution_factor == 1
     assert PAPER_LATENT_ELEMENTS == 90 * 4 * 56 * 80
 
 
 def test_presets_differ_only_in_switches():
     p = presets()
-    assert set(p) == {"baseline", "scale", "geometry", "paper", "lite", "post-scale", "post-geometry", "post-both"}
+    assert set(p) == {"baseline", "scale", "geometry", "paper", "lite", "fast", "post-scale", "post-geometry",
+                      "post-both"}
     assert not p["baseline"].scale.enabled and not p["baseline"].geometry.enabled
     assert p["lite"].scale.steps == [-2] and not p["lite"].geometry.enabled
     assert p["post-both"].post.scale and p["post-both"].post.geometry
@@ -45,5 +46,5 @@ def test_override_errors_name_the_key():
         Config().override({"window.sise": 3})
     with pytest.raises(TypeError, match="window.size.*int"):
         Config().override({"window.size": "big"})
-    with pytest.raises(KeyError, match="unknown preset 'fast'"):
-        get_preset("fast")
+    with pytest.raises(KeyError, match="unknown preset 'fastest'"):
+        get_preset("fastest")

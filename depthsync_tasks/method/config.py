@@ -18,6 +18,11 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+#: Fields added after stores with cache keys existed, with their defaults: a section's hash leaves
+#: such a field out while it holds that default, so every configuration written before the field
+#: existed keeps its hash (and its cached results), and setting the field changes the hash.
+ADDED_AT_DEFAULT: dict[str, Any] = {"geometry.resolution_factor": 1}
+
 #: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
 PAPER_LATENT_ELEMENTS = 90 * 4 * 56 * 80
 
@@ -86,6 +91,11 @@ class GeometryGuidanceConfig:
     #: depth = 1 / max(disparity + disparity_shift, min_disparity * max(disparity)).
     disparity_shift: float = 0.0
     min_disparity: float = 0.01
+    #: optimise at ``1 / resolution_factor`` of the window's resolution (the ``fast`` preset: 2):
+    #: depth, images, normals, intrinsics and tracks are area-downsampled, the losses and AdamW run
+    #: there, and the per-pixel correction ``d_opt / d`` is upsampled bilinearly onto the
+    #: full-resolution depth (``losses.optimize_depth``). 1: the paper (full resolution).
+    resolution_factor: int = 1
 
 
 @dataclass
@@ -150,6 +160,13 @@ class Config:
     def section_hash(self, *sections: str) -> str:
         """Hash of the named parts of the configuration (dotted names), for cache keys."""
         d = self.to_dict()
+        for dotted, default in ADDED_AT_DEFAULT.items():
+            *parents, leaf = dotted.split(".")
+            node: Any = d
+            for p in parents:
+                node = node[p]
+            if leaf in node and node[leaf] == default:
+                del node[leaf]
         picked = {}
         for s in sections:
             node: Any = d
@@ -349,6 +366,7 @@ PRESET_DESCRIPTIONS: dict[str, str] = {
     "geometry": "geometry guidance only (last 2 steps)",
     "paper": "DepthSync as in the paper: geometry then scale guidance in the last 2 of 5 steps",
     "lite": "the paper's Ours-S: scale guidance at the second-to-last step only, no geometry guidance",
+    "fast": "paper with a cheaper geometry guidance: half resolution, 20 iterations at 4x the lr (0.04 / 0.08)",
     "post-scale": "baseline, then per-window least-squares scale alignment to the previous window after denoising",
     "post-geometry": "baseline, then geometry optimisation of each window's final depth after denoising",
     "post-both": "baseline, then post scale alignment and post geometry optimisation",
@@ -363,6 +381,10 @@ def presets() -> dict[str, Config]:
         "geometry": _preset("geometry", **{"scale.enabled": False}),
         "paper": _preset("paper"),
         "lite": _preset("lite", **{"geometry.enabled": False, "scale.steps": [-2]}),
+        "fast": _preset(
+            "fast",
+            **{"geometry.resolution_factor": 2, "geometry.iters": 20, "geometry.lr": {"-2": 0.04, "-1": 0.08}},
+        ),
         "post-scale": _preset(
             "post-scale", **{"scale.enabled": False, "geometry.enabled": False, "post.scale": True}
         ),

@@ -1,5 +1,6 @@
 """The weighted geometry loss (:func:`geometry_loss`) and the depth optimisation geometry guidance
-runs on a decoded window (:func:`optimize_depth`: poses from PnP, AdamW with cosine annealing).
+runs on a decoded window (:func:`optimize_depth`: poses from PnP, AdamW with cosine annealing;
+optionally on a coarser grid, :func:`coarse_problem`).
 """
 from __future__ import annotations
 
@@ -95,6 +96,46 @@ def geometry_loss(
     return _GeometryObjective(tuple(depth.shape), depth, rgb, K, cfg, pair_poses, tracks, rel, ok, normals)(depth)
 
 
+def coarse_problem(
+    depth: torch.Tensor, rgb: torch.Tensor, K: Any, tracks: Tracks | None, normals: torch.Tensor | None, factor: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, Tracks | None, torch.Tensor | None]:
+    """The geometry problem of a window on a grid ``factor`` times coarser in each axis.
+
+    Size ``h = max(1, H // factor)``, ``w = max(1, W // factor)``; depth ``[T,h,w]``, images
+    ``[T,3,h,w]`` and normals (renormalised) are area averages (``F.interpolate(mode="area")``);
+    with ``sx = w / W``, ``sy = h / H`` a full-resolution pixel centre ``x`` maps to
+    ``(x + 0.5) sx - 0.5`` (likewise ``y``), so ``fx, skew <- fx sx, skew sx``,
+    ``cx <- (cx + 0.5) sx - 0.5``, ``fy <- fy sy``, ``cy <- (cy + 0.5) sy - 0.5`` and the tracks'
+    points move the same way (visibility unchanged).
+
+    Returns ``(depth, rgb, K [3,3] float64, tracks, normals)`` on the coarse grid.
+    """
+    import torch.nn.functional as F
+
+    T, H, W = depth.shape
+    h, w = max(1, H // int(factor)), max(1, W // int(factor))
+    sx, sy = w / W, h / H
+    d = F.interpolate(depth.detach()[:, None], size=(h, w), mode="area")[:, 0]
+    img = F.interpolate(rgb.to(depth.dtype), size=(h, w), mode="area")
+    Kc = torch.as_tensor(np.asarray(K.detach().cpu() if isinstance(K, torch.Tensor) else K), dtype=torch.float64).clone()
+    Kc[0, 0] *= sx
+    Kc[0, 1] *= sx
+    Kc[0, 2] = (Kc[0, 2] + 0.5) * sx - 0.5
+    Kc[1, 1] *= sy
+    Kc[1, 2] = (Kc[1, 2] + 0.5) * sy - 0.5
+    tr = None
+    if tracks is not None:
+        pts = np.array(tracks.points, dtype=np.float64, copy=True)
+        pts[..., 0] = (pts[..., 0] + 0.5) * sx - 0.5
+        pts[..., 1] = (pts[..., 1] + 0.5) * sy - 0.5
+        tr = Tracks(pts.astype(np.asarray(tracks.points).dtype), tracks.visible)
+    n = None
+    if normals is not None:
+        n = F.interpolate(normals.to(depth.dtype), size=(h, w), mode="area")
+        n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    return d, img, Kc, tr, n
+
+
 def optimize_depth(
     depth: torch.Tensor,
     rgb: torch.Tensor,
@@ -116,6 +157,12 @@ def optimize_depth(
        ``iters`` (default ``cfg.iters``) steps of :func:`geometry_loss`.
     3. Positivity: after every step depth is clamped to ``min_depth`` (default ``0.1 * min`` of
        the input depth).
+
+    With ``cfg.resolution_factor = f > 1`` steps 1-3 run on the window's :func:`coarse_problem`
+    (``f`` times coarser per axis: about ``f^2`` times fewer pixels and pair-pixels per
+    iteration), and the result is ``depth * up(d_opt / d_coarse)`` with ``up`` bilinear
+    (``align_corners=False``) to the full resolution, clamped to ``min_depth``: the correction is
+    smooth at the coarse pixel's scale, the full-resolution detail of the input is kept.
 
     Reprojection and tracking terms need poses: they are skipped when ``tracks`` is None or
     no pose is found; the normal term is skipped when ``normals`` is None.
@@ -149,6 +196,22 @@ def optimize_depth(
         raise ValueError(f"depth must be finite and positive, got min {dmin:.4g}")
     floor_t = 0.1 * d0.min() if min_depth is None else torch.tensor(float(min_depth), dtype=d0.dtype)
     floor = float(floor_t)
+    factor = int(getattr(cfg, "resolution_factor", 1))
+    if factor < 1:
+        raise ValueError(f"geometry.resolution_factor must be an integer >= 1, got {factor}")
+    if factor > 1 and (H > 1 or W > 1):
+        import dataclasses
+
+        import torch.nn.functional as F
+
+        dc, rc, Kc, tc, nc = coarse_problem(d0, rgb, K, tracks, normals, factor)
+        full_cfg = dataclasses.replace(cfg, resolution_factor=1)
+        opt_c, info = optimize_depth(dc, rc, Kc, tc, nc, full_cfg, lr, iters, min_depth=0.1 * float(dc.min()))
+        ratio = F.interpolate((opt_c / dc)[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
+        out = (d0 * ratio.to(d0)).clamp_min(floor)
+        info.update(resolution_factor=factor, coarse_shape=[int(v) for v in dc.shape], min_depth=floor,
+                    seconds=time.perf_counter() - t0)
+        return out, info
 
     rel = ok = None
     pairs: dict[tuple[int, int], Any] = {}

@@ -1,0 +1,99 @@
+"""The ``fast`` preset's geometry guidance: optimisation on a coarser grid (``geometry.resolution_factor``),
+the coarse problem's camera, and cache keys that stay valid for configurations written before the field."""
+import numpy as np
+import pytest
+import torch
+
+from depthsync_tasks import geometry as G
+from depthsync_tasks.inputs.synthetic import render_scene
+from depthsync_tasks.method.config import Config, get_preset, stable_hash
+from depthsync_tasks.method.losses import optimize_depth, reprojection_loss
+from depthsync_tasks.method.losses.objective import coarse_problem
+from depthsync_tasks.protocols import Tracks
+
+torch.set_num_threads(1)
+
+
+def test_fast_preset_is_paper_with_a_cheaper_geometry_guidance():
+    fast, paper = get_preset("fast"), get_preset("paper")
+    assert fast.geometry.resolution_factor == 2 and fast.geometry.iters == 20
+    assert fast.geometry.lr == {"-2": 0.04, "-1": 0.08}
+    assert paper.geometry.resolution_factor == 1 and paper.geometry.iters == 80
+    # everything else is the paper's
+    f, p = fast.to_dict(), paper.to_dict()
+    for k in ("resolution_factor", "iters", "lr"):
+        del f["geometry"][k], p["geometry"][k]
+    del f["preset"], p["preset"]
+    assert f == p
+    assert fast.window_hash() != paper.window_hash()
+
+
+def test_a_field_at_its_default_leaves_the_hash_of_older_configurations_unchanged():
+    cfg = get_preset("paper")
+    old = cfg.to_dict()
+    del old["geometry"]["resolution_factor"]  # what a configuration looked like before the field
+    assert cfg.section_hash("geometry") == stable_hash({"geometry": old["geometry"]})
+    assert Config.from_dict(old).window_hash() == cfg.window_hash()
+    assert cfg.override({"geometry.resolution_factor": 2}).section_hash("geometry") != cfg.section_hash("geometry")
+
+
+def test_coarse_problem_keeps_the_camera_geometry():
+    T, H, W, f = 3, 12, 16, 2
+    K = torch.tensor([[14.0, 0.3, 7.6], [0.0, 13.0, 5.2], [0.0, 0.0, 1.0]])
+    depth = torch.rand(T, H, W) + 1.0
+    rgb = torch.rand(T, 3, H, W)
+    pts = np.random.default_rng(0).uniform(0, 11, (5, T, 2)).astype(np.float32)
+    normals = torch.nn.functional.normalize(torch.randn(T, 3, H, W), dim=1)
+    d, img, Kc, tr, n = coarse_problem(depth, rgb, K, Tracks(pts, np.ones((5, T), bool)), normals, f)
+    assert d.shape == (T, H // f, W // f) and img.shape == (T, 3, H // f, W // f) and n.shape == (T, 3, H // f, W // f)
+    torch.testing.assert_close(d[0, 0, 0], depth[0, :2, :2].mean())
+    torch.testing.assert_close(n.norm(dim=1), torch.ones(T, H // f, W // f))
+    # a 3D point projects to the full-resolution pixel x and to (x + 0.5) / f - 0.5 on the coarse grid
+    X = torch.tensor([0.3, -0.2, 2.5], dtype=torch.float64)
+    full = K.double() @ X
+    coarse = Kc @ X
+    np.testing.assert_allclose((coarse[:2] / coarse[2]).numpy(), ((full[:2] / full[2] + 0.5) / f - 0.5).numpy(), rtol=1e-12)
+    np.testing.assert_allclose(tr.points, (pts + 0.5) / f - 0.5, rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def window():
+    sc = render_scene(7, num_frames=8, height=48, width=64)
+    gt = torch.from_numpy(sc.depth).float()
+    g = torch.Generator().manual_seed(0)
+    coarse = torch.randn(8, 1, 2, 3, generator=g)
+    err = torch.nn.functional.interpolate(coarse, size=(48, 64), mode="bilinear", align_corners=True)[:, 0]
+    noisy = gt * (1.0 + 0.08 * err)
+    from depthsync_tasks.tracking import LucasKanadeTracker
+
+    rgb = sc.rgb_float()
+    pairs = {}
+    for i in range(8):
+        for j in range(8):
+            if i != j and abs(i - j) <= 3:
+                pairs[(i, j)] = G.relative_pose(torch.from_numpy(sc.poses[i]), torch.from_numpy(sc.poses[j]))
+    return noisy, rgb, torch.as_tensor(sc.intrinsics).float(), LucasKanadeTracker().track(rgb), pairs, gt
+
+
+def test_coarse_optimisation_makes_the_full_resolution_depth_more_consistent(window):
+    noisy, rgb, K, tracks, pairs, gt = window
+    cfg = get_preset("fast").geometry
+    out, info = optimize_depth(noisy, rgb, K, tracks, None, cfg, lr=0.08, iters=cfg.iters)
+    assert out.shape == noisy.shape and info["resolution_factor"] == 2 and info["coarse_shape"] == [8, 24, 32]
+    assert info["poses_found"] > 0 and info["final"]["total"] < info["initial"]["total"]
+    # judged at full resolution with the true poses (which the optimisation never saw)
+    before = float(reprojection_loss(noisy, K, pairs))
+    after = float(reprojection_loss(out, K, pairs))
+    assert after < 0.9 * before
+    # resolution_factor 1 is the paper's full-resolution optimisation
+    full, finfo = optimize_depth(noisy, rgb, K, tracks, None, get_preset("paper").geometry, lr=0.02, iters=3)
+    assert "resolution_factor" not in finfo and full.shape == noisy.shape
+
+
+def test_resolution_factor_must_be_positive(window):
+    noisy, rgb, K, tracks, _, _ = window
+    cfg = get_preset("fast").geometry
+    import dataclasses
+
+    with pytest.raises(ValueError, match="resolution_factor"):
+        optimize_depth(noisy, rgb, K, tracks, None, dataclasses.replace(cfg, resolution_factor=0), lr=0.01, iters=1)
