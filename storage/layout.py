@@ -112,3 +112,21 @@ def chunks_for(array_name: str, shape: tuple[int, ...]) -> tuple[int, ...]:
     if axis is None or len(shape) == 0:
         return tuple(max(1, s) for s in shape)
     return tuple(1 if i == axis else max(1, s) for i, s in enumerate(shape))
+
+
+def legacy_arrays(path: str, record: dict) -> list[str] | None:
+    """The arrays a group result written before records listed their arrays (layout 1, depthsync
+    0.1 before the concurrency change) must hold, from its place in the layout; None for a path
+    this layout does not know (such a record is then treated as absent). Lets stores made before
+    that change keep answering from the store, with the same check on read as new records."""
+    parts = path.split("/")
+    if parts[0] in (TRACKS,) and len(parts) == 3:
+        return ["points", "visible"]
+    if parts[0] == WINDOWS and len(parts) == 3:
+        return ["latents", "values"]
+    if parts[0] == STITCHED and len(parts) == 2:
+        return ["depth"] + (["disparity"] if record.get("space") == "disparity" else [])
+    if parts[0] in (METRICS, NORMALS) and len(parts) == 2:
+        return []
+    return None
+

@@ -354,8 +354,21 @@ class VideoGroup:
                 return False
         else:
             arrays = rec.get("arrays")
-            if not isinstance(arrays, dict):  # a group record that does not say what it holds
-                return False
+            if not isinstance(arrays, dict):  # a record from before records listed their arrays
+                names = layout.legacy_arrays(path, rec)
+                if names is None:
+                    return False
+                for name in names:
+                    if not isinstance(self.node(f"{path}/{name}"), zarr.Array):
+                        return False
+                frames = (int(rec["end"]) - int(rec["start"])) if "start" in rec and "end" in rec else None
+                if frames is not None:  # windows and tracks: every array spans the window's frames
+                    for name in names:
+                        child = self.node(f"{path}/{name}")
+                        axis = layout.FRAME_AXIS.get(name, 0)
+                        if axis is not None and int(child.shape[axis]) != frames:
+                            return False
+                arrays = {}
             writer = rec.get("writer")
             for name, shape in arrays.items():
                 child = self.node(f"{path}/{name}")

@@ -179,11 +179,27 @@ def test_group_record_names_its_arrays_and_is_checked_on_read(tmp_path):
     v.write_group("tracks/t/w000", {"points": pts, "visible": vis}, cache_key="k")
     g.create_array("visible", shape=(4, 5), dtype=bool, overwrite=True, attributes={"writer": "someone-else"})
     assert v.record("tracks/t/w000") is None
-    # a group record that does not say what it holds (an older writer's) is recomputed
-    v.write_group("tracks/t/w001", {"points": pts, "visible": vis}, cache_key="k1")
+    # a group record from before records listed their arrays (an older writer's, no 'arrays' or
+    # 'writer'): checked against the arrays the layout puts there, so old stores keep answering
+    v.write_group("tracks/t/w001", {"points": pts, "visible": vis}, cache_key="k1", attrs={"start": 0, "end": 5})
     node = zarr.open_group(store.url)[f"{v.video_id}/tracks/t/w001"]
-    node.attrs.update({"arrays": None})
+    attrs = dict(node.attrs)
+    attrs.pop("arrays"), attrs.pop("writer")
+    node.attrs.clear()
+    node.attrs.update(attrs)
+    assert v.is_complete("tracks/t/w001", "k1")
+    node.attrs.update({"end": 7})  # the arrays do not span the window the record claims
     assert v.record("tracks/t/w001") is None
+    node.attrs.update({"end": 5})
+    _zarr_json(tmp_path, v, "tracks/t/w001/visible").unlink()  # the broken state
+    assert v.record("tracks/t/w001") is None
+    v.write_group("windows/x/w000", {"latents": np.zeros((5, 2, 1, 1), np.float32)}, cache_key="w")
+    node = zarr.open_group(store.url)[f"{v.video_id}/windows/x/w000"]
+    node.attrs.update({"arrays": None})  # an old window record whose 'values' array is missing
+    assert v.record("windows/x/w000") is None
+    v.write_group("elsewhere/g", {"a": pts}, cache_key="e")
+    zarr.open_group(store.url)[f"{v.video_id}/elsewhere/g"].attrs.update({"arrays": None})
+    assert v.record("elsewhere/g") is None  # a place the layout does not know: absent
     # record-only groups stay complete
     v.write_group("metrics/m", {}, cache_key="m", attrs={"metrics": {}})
     assert v.is_complete("metrics/m", "m") and v.record("metrics/m")["arrays"] == {}
