@@ -100,6 +100,7 @@ def _entry(metrics: dict[str, Any], windows: int) -> dict[str, Any]:
     depth = metrics.get("depth", {})
     pw = depth.get("per_window") or {}
     video = metrics.get("video", {})
+    cons = metrics.get("consistency", {})
     g = depth.get("scale")
     scales = pw.get("scales") or []
     rel_scales = [(s / g) if (s is not None and g) else None for s in scales]
@@ -115,6 +116,8 @@ def _entry(metrics: dict[str, Any], windows: int) -> dict[str, Any]:
         "abs_rel_pw": num(pw, "abs_rel"),
         "delta1_pw": num(pw, "delta1"),
         "mfc": num(video.get("mfc", {}), "mfc"),
+        "frame_scale_spread": num(cons, "frame_scale_spread"),
+        "disparity_corr": num(cons, "disparity_corr"),
         "ate": num(video.get("ate", {}), "ate"),
         "rpe_trans": num(video.get("rpe", {}), "rpe_trans"),
         "rpe_rot": num(video.get("rpe", {}), "rpe_rot_deg"),
@@ -191,7 +194,7 @@ def run_benchmark(
                     timing_sum[k] = timing_sum.get(k, 0.0) + float(val)
             entry: dict[str, Any] = {
                 "lengths": {},
-                "cost": {"frames": T, "wall_s": wall if res["computed"] else None,
+                "cost": {"frames": T, "windows": len(full), "wall_s": wall if res["computed"] else None,
                          "windows_s": timing_sum.get("total"), "timing": timing_sum,
                          "peak_rss_mb": mem.peak if res["computed"] else None,
                          "cached": not res["computed"]},

@@ -20,11 +20,15 @@ LENGTH_COLUMNS = [
     ("delta1", "δ1↑", False),
     ("abs_rel_pw", "AbsRel per-window↓", True),
     ("mfc", "MFC↓", True),
+    ("frame_scale_spread", "frame scale spread↓", True),
+    ("disparity_corr", "disparity r↑", False),
 ]
 ABLATION_COLUMNS = [
     ("abs_rel", "AbsRel↓", True),
     ("delta1", "δ1↑", False),
     ("mfc", "MFC↓", True),
+    ("frame_scale_spread", "frame scale spread↓", True),
+    ("disparity_corr", "disparity r↑", False),
     ("ate", "ATE↓", True),
     ("rpe_trans", "RPE t↓", True),
     ("rpe_rot", "RPE r (deg)↓", True),
@@ -91,7 +95,7 @@ def ablation_table(results: dict[str, Any], dataset: str, length: int) -> str:
         cells = []
         for k, _, _ in ABLATION_COLUMNS:
             v = r.get(k)
-            text = _fmt(v, 4 if k in ("mfc", "scale_spread", "rpe_trans") else 3)
+            text = _fmt(v, 4 if k in ("mfc", "scale_spread", "frame_scale_spread", "rpe_trans") else 3)
             cells.append(f"**{text}**" if v is not None and v == best[k] and len(presets) > 1 else text)
         lines.append(f"| {p} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -101,17 +105,20 @@ def cost_table(results: dict[str, Any], dataset: str) -> str:
     """Markdown: wall time and peak memory per preset (the paper's Table 6 analogue)."""
     presets = results["datasets"][dataset]["presets"]
     lines = ["| preset | frames | wall time (s) | s / frame | denoiser (s) | VAE (s) | scale guidance (s) | "
-             "geometry guidance (s) | post (s) | peak RSS (MB) |", "|" + "---|" * 10]
+             "geometry guidance (s) | guidance per window (s) | post (s) | peak RSS (MB) |", "|" + "---|" * 11]
     for p, d in presets.items():
         c = d.get("cost", {})
         frames = c.get("frames") or 0
         wall = c.get("wall_s")
         per = wall / frames if wall is not None and frames else None
         t = c.get("timing", {})
+        n_win = c.get("windows")
+        guid = float(t.get("scale_guidance") or 0.0) + float(t.get("geometry_guidance") or 0.0)
+        per_win = guid / n_win if n_win else None
         lines.append(
             f"| {p} | {frames} | {_fmt(wall, 1)} | {_fmt(per, 3)} | {_fmt(t.get('denoiser'), 1)} | "
             f"{_fmt(t.get('vae'), 1)} | {_fmt(t.get('scale_guidance'), 1)} | {_fmt(t.get('geometry_guidance'), 1)} | "
-            f"{_fmt(t.get('post'), 1)} | {_fmt(c.get('peak_rss_mb'), 0)} |"
+            f"{_fmt(per_win, 2)} | {_fmt(t.get('post'), 1)} | {_fmt(c.get('peak_rss_mb'), 0)} |"
         )
     return "\n".join(lines)
 
@@ -241,6 +248,9 @@ def write_report(results: dict[str, Any], out_dir: str, visuals: dict[str, dict[
         "frame's aligned depth warped to its neighbour with ground-truth poses, mean relative difference. "
         "ATE / RPE: poses from the predicted depth and the tracks (PnP-RANSAC per adjacent pair, chained) "
         "against ground truth, similarity-aligned. Scale spread: std / mean of the per-window fitted scales. "
+        "Frame scale spread: std over frames of the log of each frame's own scale to GT after the global "
+        "alignment (a flat prediction, which MFC rewards, cannot win it). Disparity r: mean over frames of "
+        "the Pearson correlation of predicted and true disparity (a constant frame counts 0). "
         "Best value per length in bold."
     )
     md.append("")

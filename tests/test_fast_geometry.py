@@ -97,3 +97,23 @@ def test_resolution_factor_must_be_positive(window):
 
     with pytest.raises(ValueError, match="resolution_factor"):
         optimize_depth(noisy, rgb, K, tracks, None, dataclasses.replace(cfg, resolution_factor=0), lr=0.01, iters=1)
+
+
+def test_report_shows_guidance_per_window_and_the_consistency_columns():
+    from depthsync_flows.benchmark import _entry
+    from depthsync_flows.report import ablation_table, cost_table, length_table
+
+    metrics = {"depth": {"abs_rel": 0.2, "delta1": 0.7, "scale": 1.0, "per_window": {"abs_rel": 0.19, "scales": [1.0, 1.1]}},
+               "consistency": {"frame_scale_spread": 0.0421, "disparity_corr": 0.8125},
+               "video": {"mfc": {"mfc": 0.013}}}
+    cell = _entry(metrics, 2)
+    assert cell["frame_scale_spread"] == 0.0421 and cell["disparity_corr"] == 0.8125
+    res = {"datasets": {"d": {"lengths": [150], "presets": {
+        p: {"lengths": {"150": cell}, "cost": {"frames": 150, "windows": 2, "wall_s": 10.0,
+                                             "timing": {"geometry_guidance": g, "scale_guidance": 1.0}}}
+        for p, g in (("paper", 30.0), ("fast", 4.0))}}}}
+    cost = cost_table(res, "d")
+    assert "guidance per window (s)" in cost
+    assert "| paper | 150 | 10.0 |" in cost and "| 15.50 |" in cost and "| 2.50 |" in cost
+    for table in (length_table(res, "d"), ablation_table(res, "d", 150)):
+        assert "frame scale spread" in table and "disparity r" in table and "0.812" in table

@@ -199,3 +199,68 @@ def test_poses_from_depth_on_synthetic_scene_give_small_ate():
     res = ate(est, scene.poses)
     assert res["ate"] < 0.02 * path + 1e-3
     assert res["scale"] == pytest.approx(1.0, abs=0.05)  # metric GT depth gives metric poses
+
+
+# ---------------------------------------------------------------------- consistency a flat prediction cannot win
+def test_frame_scale_spread_and_correlation_on_exact_and_scaled_predictions():
+    from depthsync_tasks.evaluation.metrics import consistency, frame_scales
+
+    g = gt_depth(T=6, seed=3)
+    exact = consistency(1.0 / g, g)
+    assert exact["frame_scale_spread"] < 1e-9 and exact["frame_scale_frames"] == 6
+    assert exact["disparity_corr"] == pytest.approx(1.0) and exact["disparity_corr_flat_frames"] == 0
+    # any one affine map of the disparity is removed by the global alignment
+    assert consistency(3.0 / g + 0.2, g)["frame_scale_spread"] < 1e-9
+    # frame i's own scale to GT: depth k_i * GT has disparity 1 / (k_i GT), so s_i = k_i
+    k = np.array([1.0, 1.25, 0.8, 1.0, 1.25, 0.8])
+    s = frame_scales(g * k[:, None, None], g)
+    np.testing.assert_allclose(s, k, rtol=1e-12)
+    flicker = consistency(k[:, None, None] / g, g)
+    assert flicker["frame_scale_spread"] > 0.1
+    assert flicker["disparity_corr"] == pytest.approx(1.0)  # per-frame scale does not change r
+    # an anticorrelated prediction stays anticorrelated only if the alignment cannot flip it
+    assert consistency(-1.0 / g, g)["disparity_corr"] == pytest.approx(1.0)
+
+
+def test_constant_prediction_wins_mfc_but_not_the_consistency_measures():
+    """A constant disparity scores a far better MFC than a good noisy prediction (MFC rewards flat
+    depth); it must lose on the frame scale spread and the disparity correlation."""
+    from depthsync_tasks.evaluation.metrics import consistency
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    sc = render_scene(3, num_frames=24, height=48, width=64)
+    g = sc.depth.astype(np.float64)
+    rng = np.random.default_rng(0)
+    noisy = (1.0 / g) * (1.0 + 0.05 * rng.standard_normal(g.shape))  # right scale, 5 % pixel noise
+    flat = np.full_like(g, 0.5)
+    m_noisy = mfc(align_disparity_global(noisy, g)[0], sc.poses, sc.intrinsics)["mfc"]
+    c_flat = consistency(flat, g)  # aligned to the constant 1 / mean(1 / GT)
+    m_flat = mfc(np.full_like(g, 1.0 / np.mean(1.0 / g)), sc.poses, sc.intrinsics)["mfc"]
+    c_noisy = consistency(noisy, g)
+    assert m_flat < 0.2 * m_noisy  # MFC prefers the flat prediction
+    assert c_flat["frame_scale_spread"] > 5 * c_noisy["frame_scale_spread"]
+    assert c_flat["disparity_corr"] == 0.0 and c_flat["disparity_corr_flat_frames"] == 24
+    assert c_noisy["disparity_corr"] > 0.9
+    # the constant prediction's scales follow the frames' true disparity level
+    levels = np.array([np.sum(1.0 / f) / f.size for f in g])
+    np.testing.assert_allclose(c_flat["frame_scales"] / levels, c_flat["frame_scales"][0] / levels[0], rtol=1e-9)
+    json.dumps(c_flat)
+
+
+def test_correlation_leaves_out_frames_with_constant_truth_and_handles_none():
+    from depthsync_tasks.evaluation.metrics import consistency
+
+    g = gt_depth(T=4, seed=5)
+    g[1] = 2.0  # a frame of constant truth: no correlation defined
+    pred = 1.0 / g
+    pred[2] = 0.7  # a constant predicted frame: counts 0
+    c = consistency(pred, g)
+    assert c["disparity_corr_frames"] == 3 and c["disparity_corr_flat_frames"] == 1
+    assert c["disparity_corr"] == pytest.approx(2.0 / 3.0)
+    one = consistency(1.0 / g[:1], g[:1])
+    assert one["frame_scale_spread"] is None and one["disparity_corr"] == pytest.approx(1.0)
+    gc = np.full((3, 4, 5), 2.0)
+    with pytest.raises(ValueError, match="constant"):
+        align_disparity_global(np.full((3, 4, 5), 1.0), gc)
+    none = consistency(np.full((3, 4, 5), 1.0), gc)
+    assert none["disparity_corr"] is None and none["disparity_corr_frames"] == 0

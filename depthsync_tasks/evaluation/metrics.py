@@ -16,10 +16,21 @@ Consistency and poses:
   (``geometry.warp_depth``), and compared with ``d_j``: the **relative** difference
   ``|d_j - d_{i->j}| / d_j``, averaged over all valid pixels of all pairs (``mfc``); the mean
   absolute difference in depth units is reported too (``mfc_abs``).
+* :func:`consistency`: measures a flat prediction cannot win (MFC rewards one: a constant depth
+  warps onto itself). ``frame_scale_spread``: after the global alignment, each frame's own
+  least-squares scale of the ground-truth disparity from the aligned disparity, and the standard
+  deviation of the logarithms of those scales over the video (0 when every frame sits on the one
+  global scale; a constant prediction gets the spread of the frames' true disparity levels).
+  ``disparity_corr``: the mean over frames of the Pearson correlation of predicted and true
+  disparity on the frame's valid pixels (a constant frame counts as 0).
 * :func:`poses_from_depth`: PnP-RANSAC per adjacent pair on tracks, chained.
 * :func:`ate`: camera-position error after Umeyama Sim(3) alignment of the estimate to GT.
 * :func:`rpe`: relative pose error over ``delta`` frames, translation after scaling the estimate
   by the Sim(3) scale of the same Umeyama alignment, rotation in degrees.
+
+Why this module is long: it is the whole evaluation protocol of ``DESIGN.md`` §5 in one place, every
+metric beside the alignment and validity rules it shares with the others (``_valid_mask``,
+``align_disparity_global``), so that ``eval``, the benchmark and the tests read one definition.
 """
 from __future__ import annotations
 
@@ -40,6 +51,8 @@ __all__ = [
     "delta1",
     "evaluate_depth",
     "mfc",
+    "consistency",
+    "frame_scales",
     "poses_from_depth",
     "ate",
     "rpe",
@@ -347,6 +360,115 @@ def mfc(
         "max_gap": int(max_gap),
         "pairs": pairs,
         "valid_pixels": count,
+    }
+
+
+def frame_scales(aligned_depth: Any, gt_depth: Any, mask: Any = None, min_pixels: int = 2) -> np.ndarray:
+    """Per-frame scale of the ground truth against an (already globally aligned) prediction.
+
+    For frame ``i`` with aligned disparity ``a = 1 / aligned_depth`` and true disparity
+    ``g = 1 / gt_depth`` over its valid pixels (gt finite and > 0, prediction finite and > 0,
+    ``mask``): ``s_i = sum(a g) / sum(a^2)``, the least-squares scale (no shift) that maps the
+    frame onto the truth. ``NaN`` for a frame with fewer than ``min_pixels`` valid pixels.
+
+    Returns ``[T]`` float64.
+    """
+    p, g = _check_pair(aligned_depth, gt_depth)
+    valid = _valid_mask(g, p, mask, None) & (p > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = np.where(valid, 1.0 / np.where(valid, p, 1.0), 0.0)
+        gd = np.where(valid, 1.0 / np.where(valid, g, 1.0), 0.0)
+    num = (a * gd).sum(axis=(1, 2))
+    den = (a * a).sum(axis=(1, 2))
+    n = valid.sum(axis=(1, 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where((n >= min_pixels) & (den > 0), num / np.where(den > 0, den, 1.0), np.nan)
+    return s
+
+
+def consistency(
+    pred: Any,
+    gt_depth: Any,
+    pred_space: str = "disparity",
+    max_depth: float | None = None,
+    mask: Any = None,
+) -> dict[str, Any]:
+    """Temporal consistency against the ground truth, which a flat prediction cannot win.
+
+    1. ``frame_scale_spread``: the prediction is aligned once per video
+       (:func:`align_disparity_global`); for every frame :func:`frame_scales` gives the scale
+       ``s_i`` that would move that frame onto the truth; the spread is the population standard
+       deviation of ``log s_i`` over the frames that have one. A prediction that is right up to
+       the video's one scale and shift has spread 0 however its depth varies in time; scale
+       drift or flicker between frames or windows raises it (0.1 is about 10 % relative scale
+       error per frame). A constant prediction gets the spread of the frames' mean true
+       disparity, however well MFC scores it.
+    2. ``disparity_corr``: per frame the Pearson correlation between the prediction's disparity
+       (``pred``, or ``1 / pred`` for ``pred_space="depth"``, times the sign of the global scale,
+       so a prediction that the alignment has to flip counts as anticorrelated) and the true
+       disparity over the frame's valid pixels, then the mean over frames. Frames whose true
+       disparity is constant are left out (``r`` undefined, nothing to correlate with); frames
+       whose prediction is constant count as ``r = 0`` (``disparity_corr_flat_frames`` of them).
+       ``None`` when no frame has a defined value.
+
+    A constant prediction (which the global alignment cannot fit: any scale and shift with
+    ``scale * c + shift = mean(1 / GT)`` is optimal) is aligned to that constant.
+
+    Returns a json-able dict: ``frame_scale_spread``, ``frame_scale_frames``, ``frame_scales``
+    (``[T]``, ``None`` where undefined), ``disparity_corr``, ``disparity_corr_frames``,
+    ``disparity_corr_flat_frames``, ``disparity_corr_min`` and ``definitions``.
+    """
+    p, g = _check_pair(pred, gt_depth)
+    try:
+        aligned, params = align_disparity_global(p, g, mask, pred_space, max_depth)
+    except ValueError:
+        valid = _valid_mask(g, p, mask, max_depth)
+        disp = _to_disparity(p, valid, pred_space)[valid] if valid.sum() >= 2 else np.zeros(0)
+        if disp.size < 2 or np.ptp(disp) > 0:
+            raise
+        # a constant prediction: every (scale, shift) with scale * c + shift = mean(1/GT) fits
+        # best; the aligned prediction is that constant (scale 0)
+        md = float(g[valid].max()) if max_depth is None else float(max_depth)
+        level = float(np.mean(1.0 / g[valid]))
+        aligned = np.full(g.shape, np.clip(1.0 / max(level, 1.0 / md), MIN_DEPTH, md))
+        params = {"scale": 0.0, "max_depth": md}
+    valid = _valid_mask(g, p, mask, params["max_depth"])
+    scales = frame_scales(aligned, g, valid)
+    ok = np.isfinite(scales) & (scales > 0)
+    spread = float(np.std(np.log(scales[ok]))) if ok.sum() >= 2 else None
+    disp = _to_disparity(p, valid, pred_space) * (1.0 if params["scale"] >= 0 else -1.0)
+    rs: list[float] = []
+    flat = 0
+    for i in range(p.shape[0]):
+        v = valid[i] & np.isfinite(disp[i])
+        if v.sum() < 2:
+            continue
+        x = disp[i][v]
+        y = 1.0 / g[i][v]
+        y = y - y.mean()
+        if not np.sqrt(np.mean(y * y)) > 1e-9 * max(float(np.abs(1.0 / g[i][v]).mean()), 1e-300):
+            continue  # the truth is constant: no correlation to measure
+        x = x - x.mean()
+        sx = np.sqrt(np.mean(x * x))
+        if not sx > 1e-9 * max(float(np.abs(disp[i][v]).mean()), 1e-300):
+            rs.append(0.0)
+            flat += 1
+            continue
+        rs.append(float(np.mean(x * y) / (sx * np.sqrt(np.mean(y * y)))))
+    return {
+        "frame_scale_spread": spread,
+        "frame_scale_frames": int(ok.sum()),
+        "frame_scales": [float(x) if np.isfinite(x) else None for x in scales],
+        "disparity_corr": float(np.mean(rs)) if rs else None,
+        "disparity_corr_min": float(np.min(rs)) if rs else None,
+        "disparity_corr_frames": len(rs),
+        "disparity_corr_flat_frames": flat,
+        "definitions": {
+            "frame_scale_spread": "std over frames of log s_i, s_i = sum(a g) / sum(a^2) per frame, a = disparity "
+            "after one global scale+shift alignment, g = 1/GT (0: every frame on the one global scale)",
+            "disparity_corr": "mean over frames of Pearson r(predicted disparity x sign(global scale), 1/GT) on "
+            "valid pixels; a constant predicted frame counts 0, frames with constant GT are left out",
+        },
     }
 
 

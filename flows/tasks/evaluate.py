@@ -25,7 +25,8 @@ def evaluate(
     windows: list[tuple[int, int]], tracks_refs: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Metrics of the stitched prediction against the input's ground truth into ``metrics/<key>``:
-    AbsRel/delta1 (global and per-window alignment) and, with GT poses, MFC and the ATE/RPE of
+    AbsRel/delta1 (global and per-window alignment), the frame scale spread and the per-frame
+    disparity correlation (``metrics.consistency``) and, with GT poses, MFC and the ATE/RPE of
     poses from the predicted depth and the tracks."""
     from depthsync_tasks.evaluation import metrics as M
 
@@ -46,6 +47,10 @@ def evaluate(
     gt = v.read(layout.GT_DEPTH, slice(0, pred.shape[0]))  # [T,H,W] metres
     wins = [tuple(int(a) for a in w) for w in windows]
     result: dict[str, Any] = {"depth": M.evaluate_depth(pred, gt, pred_space=space, windows=wins)}
+    try:  # consistency a flat prediction cannot win (MFC can be won by one), beside MFC
+        result["consistency"] = M.consistency(pred, gt, pred_space=space)
+    except ValueError as exc:  # degenerate input: recorded, the video still completes
+        result["consistency"] = {"error": " ".join(str(exc).split())}
     if frames_ref.get("has_gt_poses") and pred.shape[0] >= 3:
         result["video"] = video_metrics(
             v, pred, gt, space, wins, tracks_refs or [], cfg.geometry.pnp_reprojection_error,
