@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
@@ -306,12 +306,13 @@ def geometry_guidance(
     cfg: GeometryGuidanceConfig,
     lr: float,
     iters: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[torch.Tensor, dict[str, Any]]:
     """Backward geometry guidance: decode ``x0_hat [T,C,h,w]`` -> values -> depth, optimise the depth
     (``losses.optimize_depth``), back to model values, encode: the substitute clean prediction
-    ``[T,C,h,w]``, and the optimiser's info."""
+    ``[T,C,h,w]``, and the optimiser's info. ``progress(iter, iters)`` after every iteration."""
     values = model.decode(x0_hat)  # [T,H,W]
-    depth, info = optimize_values(values, model.output_space, rgb, K, tracks, normals, cfg, lr, iters)
+    depth, info = optimize_values(values, model.output_space, rgb, K, tracks, normals, cfg, lr, iters, progress)
     return model.encode(depth).to(x0_hat), info
 
 
@@ -325,13 +326,14 @@ def optimize_values(
     cfg: GeometryGuidanceConfig,
     lr: float,
     iters: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[torch.Tensor, dict[str, Any]]:
     """Geometry optimisation of model-space values ``[T,H,W]`` (disparity or depth): returns the
     optimised values ``[T,H,W]`` in the same space and the optimiser's info (json-able)."""
     from depthsync_tasks.method.losses import optimize_depth
 
     depth = depth_from_model_values(values, output_space, cfg)
-    depth_opt, info = optimize_depth(depth, rgb, K, tracks, normals, cfg, lr, iters)
+    depth_opt, info = optimize_depth(depth, rgb, K, tracks, normals, cfg, lr, iters, progress=progress)
     out = model_values_from_depth(depth_opt.to(values), output_space, cfg)
     return out, jsonable(info)
 

@@ -35,6 +35,14 @@ encode and image embeddings), ``denoiser`` (``predict_clean``), ``vae`` (every `
 ``encode`` of depth, including those inside guidance and post-processing), ``scale_guidance``,
 ``geometry_guidance`` and ``post`` (their work apart from the VAE) and ``total``.
 
+Progress (``progress``, optional): a callable given one dict per event, never required to
+return anything, called synchronously from the loop (a consumer throttles itself). Every event
+has ``stage`` (``"denoiser"``, ``"geometry"``, ``"scale"``, ``"post"``, ``"step_done"``,
+``"done"``), ``step`` (1-based denoising step, 0 before the loop and in post-processing),
+``num_steps`` and ``elapsed`` (seconds since the window began); geometry and post-processing
+events also ``iter`` / ``iters`` (one event per optimiser iteration), ``step_done`` events
+``seconds`` (that step's time), ``done`` events ``timing``.
+
 Stitching (:func:`stitch_windows`): latents of consecutive windows are blended linearly across
 each overlap (the current window's weight rising from 0 to 1) and the video is decoded once, as
 DepthCrafter does.
@@ -43,7 +51,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
@@ -145,6 +153,7 @@ def denoise_window(
     tracks: Tracks | None,
     normals: torch.Tensor | None,
     seed: int,
+    progress: Callable[[dict[str, Any]], None] | None = None,
 ) -> WindowResult:
     """Denoise one window with the configured guidance.
 
@@ -159,11 +168,13 @@ def denoise_window(
         tracks: point tracks of this window (``[N,T,2]``) or ``None``.
         normals: ``[T,3,H,W]`` unit normals or ``None`` (normal loss off).
         seed: seed of this window's initial noise.
+        progress: optional callback, one dict per denoising step and guidance iteration (see the
+            module docstring).
     Returns:
         :class:`WindowResult` with latents ``[T,C,h,w]`` and values ``[T,H,W]`` on the CPU.
     """
     if is_regression(model):  # no diffusion schedule: one forward pass, then the same post-processing
-        return _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed)
+        return _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress)
     t_start = time.perf_counter()
     timing = {k: 0.0 for k in ("condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post")}
     vae = _TimedVAE(model, timing)
@@ -177,6 +188,7 @@ def denoise_window(
     C = model.latent_channels
     o = overlap if prev is not None else 0
     num_steps = config.sampler.num_steps
+    report = _reporter(progress, num_steps, t_start)
     scale_steps = resolve_steps(config.scale.steps, num_steps, "scale") if config.scale.enabled else {}
     geometry_steps = resolve_steps(config.geometry.steps, num_steps, "geometry") if config.geometry.enabled else {}
     need_geometry = bool(geometry_steps) or config.post.geometry
@@ -210,10 +222,12 @@ def denoise_window(
     x0_hat = z
     for i in range(num_steps):
         sigma, sigma_next = sigmas[i], sigmas[i + 1]
+        t_step = time.perf_counter()
         # 5a. clean prediction
         t0 = time.perf_counter()
         x0_hat = model.predict_clean(z, sigma, cond)  # [T,C,h,w]
         timing["denoiser"] += time.perf_counter() - t0
+        report("denoiser", i + 1, sigma=sigma)
         step_info: dict[str, Any] = {"step": i, "sigma": sigma}
 
         # 5b. geometry guidance (backward): substitute the encoding of the optimised depth
@@ -222,7 +236,8 @@ def denoise_window(
             lr = _lr(config.geometry.lr, geometry_steps[i], "geometry")
             with torch.enable_grad():
                 x0_hat, ginfo = guidance.geometry_guidance(
-                    vae, x0_hat, rgb, K, tracks, normals, config.geometry, lr, config.geometry.iters
+                    vae, x0_hat, rgb, K, tracks, normals, config.geometry, lr, config.geometry.iters,
+                    progress=report.iterations("geometry", i + 1),
                 )
             timing["geometry_guidance"] += time.perf_counter() - t0 - (timing["vae"] - vae0)
             step_info["geometry"] = {"lr": lr, **ginfo}
@@ -234,19 +249,23 @@ def denoise_window(
             x0_hat, sinfo = guidance.scale_guidance(vae, x0_hat, sigma, prev_values, o, config.scale, base_lr)
             timing["scale_guidance"] += time.perf_counter() - t0 - (timing["vae"] - vae0)
             step_info["scale"] = sinfo
+            report("scale", i + 1, iters=int(sinfo.get("iters", 0)))
 
         # 5d. Euler step (VE form)
         z = z + (sigma_next - sigma) * (z - x0_hat) / sigma  # [T,C,h,w]
         if len(step_info) > 2:
             steps_info.append(step_info)
+        report("step_done", i + 1, seconds=time.perf_counter() - t_step)
     latents = z  # sigmas[-1] == 0: z == x0_hat of the last step
 
     # 6. post-processing
-    latents, post_info = _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing)
+    latents, post_info = _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing,
+                                       report)
 
     # 7. decode
     values = vae.decode(latents)  # [T,H,W]
     timing["total"] = time.perf_counter() - t_start
+    report("done", num_steps, timing=dict(timing))
     info = {
         "seed": int(seed),
         "overlap": int(o),
@@ -261,7 +280,31 @@ def denoise_window(
     )
 
 
-def _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing):
+class _Reporter:
+    """The ``progress`` callback with the common fields filled in (a no-op without one)."""
+
+    def __init__(self, progress, num_steps: int, t_start: float):
+        self.progress, self.num_steps, self.t_start = progress, int(num_steps), t_start
+
+    def __call__(self, stage: str, step: int, **extra: Any) -> None:
+        if self.progress is not None:
+            self.progress({"stage": stage, "step": int(step), "num_steps": self.num_steps,
+                           "elapsed": time.perf_counter() - self.t_start, **extra})
+
+    def iterations(self, stage: str, step: int) -> Callable[[int, int], None] | None:
+        """A per-iteration callback ``(iter, iters)`` for the geometry optimiser, or None."""
+        if self.progress is None:
+            return None
+        return lambda it, iters: self(stage, step, iter=int(it), iters=int(iters))
+
+
+def _reporter(progress, num_steps: int, t_start: float) -> _Reporter:
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress must be callable or None, got {type(progress).__name__}")
+    return _Reporter(progress, num_steps, t_start)
+
+
+def _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing, report=None):
     """Step 6: ``post.scale`` / ``post.geometry`` on the decoded window, re-encoded to latents."""
     post_info: dict[str, Any] = {}
     if config.post.scale or config.post.geometry:
@@ -277,7 +320,8 @@ def _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, n
             lr = _lr(config.geometry.lr, -1, "geometry")
             with torch.enable_grad():
                 values, ginfo = guidance.optimize_values(
-                    values, model.output_space, rgb, K, tracks, normals, config.geometry, lr, config.post.geometry_iters
+                    values, model.output_space, rgb, K, tracks, normals, config.geometry, lr, config.post.geometry_iters,
+                    progress=report.iterations("post", 0) if report is not None else None,
                 )
             post_info["geometry"] = {"lr": lr, **ginfo}
         if post_info:
@@ -329,10 +373,11 @@ class _ValueLatents:
         return latents[:, 0]
 
 
-def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed) -> WindowResult:
+def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress=None) -> WindowResult:
     """One window of a regression model: ``predict`` once (the "denoiser" time), then the same
     post-processing and decode as a diffusion model's window, in the identity latent space."""
     t_start = time.perf_counter()
+    report = _reporter(progress, 1, t_start)
     timing = {k: 0.0 for k in ("condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post")}
     _check_inputs(model, rgb, prev, overlap, K, normals)
     check_guidance_applies(model, config)
@@ -352,13 +397,16 @@ def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed)
     t0 = time.perf_counter()
     values = model.predict(rgb).float()  # [T,H,W]
     timing["denoiser"] += time.perf_counter() - t0
+    report("denoiser", 1)
+    report("step_done", 1, seconds=time.perf_counter() - t0)
     if tuple(values.shape) != (T, H, W):
         raise ValueError(f"model {model.name!r}: predict returned {tuple(values.shape)}, expected {(T, H, W)}")
     space = _ValueLatents(model)
     latents, post_info = _post_process(space, model, space.encode(values), config, o, prev_values, rgb, K, tracks,
-                                       normals, timing)
+                                       normals, timing, report)
     values = space.decode(latents)
     timing["total"] = time.perf_counter() - t_start
+    report("done", 1, timing=dict(timing))
     info = {"seed": int(seed), "overlap": int(o), "sigmas": [], "num_frames": int(T), "output_space": model.output_space,
             "steps": [], "post": post_info, "kind": "regression"}
     return WindowResult(latents=latents.detach().float().cpu(), values=values.detach().float().cpu(), timing=timing,

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -147,6 +147,7 @@ def optimize_depth(
     iters: int | None = None,
     *,
     min_depth: float | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[torch.Tensor, dict[str, Any]]:
     """Optimise a window's depth under the geometry losses (the backward geometry guidance).
 
@@ -176,6 +177,7 @@ def optimize_depth(
         cfg: :class:`GeometryGuidanceConfig`.
         lr: base learning rate (the paper: 0.01 at the second-to-last step, 0.02 at the last).
         iters: number of steps (default ``cfg.iters``).
+        progress: optional ``progress(iter, iters)`` called after every optimiser step.
 
     Returns:
         (optimised depth ``[T,H,W]`` detached, same dtype/device, info json-able dict:
@@ -206,7 +208,8 @@ def optimize_depth(
 
         dc, rc, Kc, tc, nc = coarse_problem(d0, rgb, K, tracks, normals, factor)
         full_cfg = dataclasses.replace(cfg, resolution_factor=1)
-        opt_c, info = optimize_depth(dc, rc, Kc, tc, nc, full_cfg, lr, iters, min_depth=0.1 * float(dc.min()))
+        opt_c, info = optimize_depth(dc, rc, Kc, tc, nc, full_cfg, lr, iters, min_depth=0.1 * float(dc.min()),
+                                     progress=progress)
         ratio = F.interpolate((opt_c / dc)[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
         out = (d0 * ratio.to(d0)).clamp_min(floor)
         info.update(resolution_factor=factor, coarse_shape=[int(v) for v in dc.shape], min_depth=floor,
@@ -242,7 +245,7 @@ def optimize_depth(
         opt = torch.optim.AdamW([var], lr=lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=iters, eta_min=lr * cfg.eta_min_factor)
         with torch.enable_grad():  # also when called from inside a no_grad sampling loop
-            for _ in range(iters):
+            for it in range(iters):
                 opt.zero_grad(set_to_none=True)
                 total, terms = loss_fn(var)
                 if initial is None:
@@ -252,6 +255,8 @@ def optimize_depth(
                 sched.step()
                 with torch.no_grad():
                     var.clamp_(min=floor)
+                if progress is not None:
+                    progress(it + 1, iters)
     with torch.no_grad():
         final = as_floats(*loss_fn(var.detach()))
     if initial is None:
