@@ -92,7 +92,8 @@ DEFAULT_BYTES_PER_PIXEL = 256
 
 def resolution_plan(spec: ComponentSpec, request: list[int | None], window: int) -> dict[str, Any]:
     """What a ``--resolution`` request becomes with this base model, before anything runs:
-    ``{"hw": [H or None, W], "rounded": bool, "multiple": m, "need_bytes": n}``, each side rounded
+    ``{"hw": [H or None, W], "rounded": bool, "multiple": m, "need_bytes": n, "default": [H, W]}``
+    (``default``: the model's default resolution, the one it was trained at), each side rounded
     to the model's ``resolution_multiple`` as the decode task does, and the estimated memory of
     one window at that size."""
     from depthsync_flows.settings import resolve_resolution
@@ -108,7 +109,8 @@ def resolution_plan(spec: ComponentSpec, request: list[int | None], window: int)
         est_h = hw[0]
     per_pixel = int(getattr(model, "memory_bytes_per_pixel", DEFAULT_BYTES_PER_PIXEL))
     need = int(window) * int(est_h) * int(hw[1]) * per_pixel
-    return {"hw": hw, "rounded": hw != list(request), "multiple": multiple, "need_bytes": need}
+    return {"hw": hw, "rounded": hw != list(request), "multiple": multiple, "need_bytes": need,
+            "default": list(model.default_resolution)}
 
 
 def available_memory() -> int:

@@ -1,6 +1,7 @@
 """The ``video`` flow: decode -> normals -> tracks -> windows in order -> stitch -> evaluate."""
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -22,6 +23,16 @@ def _fmt(seconds: float) -> str:
 
 def input_name(source: str) -> str:
     return os.path.basename(os.path.normpath(source)) or source
+
+
+def input_kind(source: str) -> str:
+    """The input's kind as its reader names it (``video``, ``tum``, ``7scenes``, ``generic``,
+    ``images``; empty for a URL), the ``kind`` attribute of its video group."""
+    if "://" in source:
+        return ""
+    from depthsync_tasks.inputs.readers import input_kind as kind_of
+
+    return kind_of(source)
 
 
 _QUIET = logging.getLogger("depthsync.flows.probe")
@@ -79,7 +90,7 @@ def run_video(
     source = os.path.abspath(source) if "://" not in source else source
     store = DepthStore.open(s.store)
     if video_id is None:
-        video_id = store.claim_video(input_name(source), source)
+        video_id = store.claim_video(input_name(source), source, kind=input_kind(source))
     if probe_only:  # reads only: no lock
         return _run_claimed(source, settings, s, video_id, log, _Plain(), t_start)
     # one writer per video: a second run of it waits here (then finds its results in the store)
@@ -104,6 +115,11 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
              s.model["name"], s.tracker["name"], s.normals["name"])
     done: list[tuple[str, bool]] = []
 
+    from depthsync_flows import progress
+
+    probing = log is _QUIET
+    if not probing:
+        progress.set_phase("decode")
     t = time.perf_counter()
     frames = task_calls.decode_frames(settings, source, video_id)
     done.append(("decode", frames["cached"]))
@@ -111,8 +127,10 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
 
     windows = plan_windows(frames["frames"], cfg.window.size, cfg.window.overlap)
     overlaps = window_overlaps(windows)
-    log.info("plan: %d frames at %dx%d, %d windows of %d (overlap %d)", frames["frames"], frames["height"],
-             frames["width"], len(windows), cfg.window.size, cfg.window.overlap)
+    log.info("plan: %d frames at %dx%d, %s of %d (overlap %d)", frames["frames"], frames["height"],
+             frames["width"], plural(len(windows), "window"), cfg.window.size, cfg.window.overlap)
+    if not probing:
+        progress.set_phase("normals and tracks")
 
     t = time.perf_counter()
     normals = task_calls.estimate_normals(settings, video_id, frames)
@@ -135,19 +153,18 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     prog = Progress(len(windows))
     timings = []
     window_keys = []
-    for i, (w, o) in enumerate(zip(windows, overlaps)):
-        t = time.perf_counter()
-        ref = task_calls.denoise(settings, video_id, windows_set, i, w, o, prev_key, tracks_refs[i], normals)
-        prev_key = ref["key"]
-        window_keys.append(prev_key)
-        timings.append(ref["timing"])
-        done.append(("window", ref["cached"]))
-        tm = ref["timing"] or {}
-        parts = ", ".join(f"{name} {tm.get(name, 0.0):.2f}s" for name in
-                          ("denoiser", "vae", "scale_guidance", "geometry_guidance", "post"))
-        log.info("progress: window %d/%d frames %d-%d %s (%s; total %.2fs), %s", i + 1, len(windows), w[0], w[1],
-                 "cached" if ref["cached"] else "done", parts, tm.get("total", 0.0),
-                 prog.step(time.perf_counter() - t, ref["cached"]))
+    bar_ctx = contextlib.nullcontext() if probing else progress.window_bar(len(windows), cfg.sampler.num_steps, video_id)
+    with bar_ctx as bar:
+        for i, (w, o) in enumerate(zip(windows, overlaps)):
+            if bar is not None:
+                bar.start_window(i, w)
+            t = time.perf_counter()
+            ref = task_calls.denoise(settings, video_id, windows_set, i, w, o, prev_key, tracks_refs[i], normals)
+            if bar is not None:
+                bar.end_window(i, ref["timing"], ref["cached"])
+            prev_key = _after_window(log, prog, i, w, ref, windows, window_keys, timings, done, t)
+    if not probing:
+        progress.set_phase("stitch and evaluate")
 
     stitched = task_calls.stitch(settings, video_id, windows_set, [list(w) for w in windows], prev_key)
     done.append(("stitch", stitched["cached"]))
@@ -187,6 +204,25 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     }
 
 
+def _after_window(log, prog, i, w, ref, windows, window_keys, timings, done, t) -> str:
+    """Record window ``i``'s result and log its line (time split, elapsed, ETA); its key."""
+    window_keys.append(ref["key"])
+    timings.append(ref["timing"])
+    done.append(("window", ref["cached"]))
+    tm = ref["timing"] or {}
+    parts = ", ".join(f"{name} {tm.get(name, 0.0):.2f}s" for name in
+                      ("denoiser", "vae", "scale_guidance", "geometry_guidance", "post"))
+    log.info("progress: window %d/%d frames %d-%d %s (%s; total %.2fs), %s", i + 1, len(windows), w[0], w[1],
+             "cached" if ref["cached"] else "done", parts, tm.get("total", 0.0),
+             prog.step(time.perf_counter() - t, ref["cached"]))
+    return ref["key"]
+
+
+def plural(n: int, word: str) -> str:
+    """``1 window``, ``3 windows``."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
 @flow(name="video", flow_run_name="video-{name}", validate_parameters=False)
 def video_flow(source: str, settings: dict[str, Any], video_id: str | None = None, name: str = "run") -> dict[str, Any]:
     """Consistent depth for one video into the store (every step cached in the store)."""
@@ -206,7 +242,7 @@ def answer_from_store(source: str, settings: dict[str, Any]) -> tuple[dict[str, 
         s = RunSettings.from_dict(settings)
         store = DepthStore.open(s.store)
         src = os.path.abspath(source) if "://" not in source else source
-        video_id = store.claim_video(input_name(src), src)
+        video_id = store.claim_video(input_name(src), src, kind=input_kind(src))
         if store.video_in_use(video_id):
             with store.lock_video(video_id, timeout=lock_timeout(), on_wait=_stderr_line):
                 pass

@@ -143,6 +143,86 @@ def _quiet_tracebacks() -> None:
                 h.addFilter(_NoTracebacks())
 
 
+#: the starts of Prefect's own console lines, shown only with --verbose
+PREFECT_BANNERS = ("Starting temporary server", "Stopping temporary server", "See https://", "Beginning flow run",
+                   "Beginning subflow run", "Created flow run", "Created task run", "View at ", "Finished in state",
+                   "Executing flow", "Running on ")
+
+
+class _NoBanners(logging.Filter):
+    """Prefect's own lines (its temporary server, flow and task run states) off the console."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            msg = record.getMessage().lstrip()
+        except Exception:  # pragma: no cover - a record whose arguments do not format
+            return True
+        return not msg.startswith(PREFECT_BANNERS)
+
+
+def _console_handlers() -> list[logging.Handler]:
+    from prefect.logging.configuration import ensure_logging_setup
+
+    ensure_logging_setup()  # (``import prefect`` alone does not configure its handlers)
+
+    loggers = [logging.getLogger()] + [lg for name, lg in logging.Logger.manager.loggerDict.items()
+                                       if isinstance(lg, logging.Logger) and (name.startswith("prefect")
+                                                                              or name.startswith("depthsync"))]
+    return [h for lg in loggers for h in lg.handlers if isinstance(h, logging.StreamHandler)]
+
+
+def _setup_output(quiet: bool, verbose: bool) -> None:
+    """--quiet (errors and the result only), default (a progress bar, depthsync's log lines, no
+    Prefect banners), --verbose (Prefect's lines too)."""
+    from depthsync_flows import progress
+    from depthsync_flows.cli import common
+
+    if quiet and verbose:
+        raise UsageError("--quiet and --verbose: expected at most one of them")
+    common.QUIET["on"] = quiet
+    progress.configure("off" if quiet else "bar")
+    for h in _console_handlers():  # (main() may run again in one process: each call sets its own)
+        if quiet:
+            h.__dict__.setdefault("_depthsync_level", h.level)
+            h.setLevel(logging.ERROR)
+        elif "_depthsync_level" in h.__dict__:
+            h.setLevel(h.__dict__.pop("_depthsync_level"))
+        banners = [f for f in h.filters if isinstance(f, _NoBanners)]
+        if verbose:
+            for f in banners:
+                h.removeFilter(f)
+        elif not banners:
+            h.addFilter(_NoBanners())
+        if not getattr(h, "_depthsync_bar_aware", False):  # a log line clears the bar and redraws it after
+            h._depthsync_bar_aware = True
+            h.emit = _bar_aware(h.emit)
+
+
+def _reset_output() -> None:
+    """Back to the library's defaults after a command (main() may run again in one process)."""
+    from depthsync_flows.cli import common
+
+    common.QUIET["on"] = False
+    if "depthsync_flows.progress" in sys.modules:
+        sys.modules["depthsync_flows.progress"].configure("log")
+
+
+def _bar_aware(emit):
+    def wrapped(record):
+        from depthsync_flows import progress
+
+        bar = progress.active_bar()
+        if bar is None:
+            return emit(record)
+        bar.clear()
+        try:
+            return emit(record)
+        finally:
+            bar.redraw()
+
+    return wrapped
+
+
 def _on_signal(signum, frame):  # SIGTERM stops like Ctrl-C: one line, exit status 130
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
@@ -174,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        _reset_output()
 
 
 def _main(argv: list[str], debug: bool) -> int:
@@ -190,6 +271,7 @@ def _main(argv: list[str], debug: bool) -> int:
             return EXIT_INPUT
         if args.command in ("run", "collection", "demo", "benchmark"):
             _setup_threads()
+            _setup_output(bool(getattr(args, "quiet", False)), bool(getattr(args, "verbose", False)))
             if not debug:
                 _quiet_tracebacks()
         if os.environ.get("DEPTHSYNC_TRACE_HOOKS"):  # every command shows what the plugin hooks gave

@@ -56,6 +56,9 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                         "(by default such a run is answered from the store, without starting Prefect)")
     p.add_argument("--strict", action="store_true",
                    help="a video that holds fewer frames than its container states is an error, not a warning")
+    p.add_argument("--quiet", action="store_true", help="for scripts: no progress or log lines, only errors and the result")
+    p.add_argument("--verbose", action="store_true",
+                   help="also Prefect's own lines (server start, flow and task run states)")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
 
 
@@ -271,9 +274,25 @@ def check_resolution(request, model: dict[str, Any], window: int, text: str | No
             f"and {have / 2**30:.1f} GiB is available; expected a smaller --resolution or --window")
     if plan["rounded"]:
         got = "x".join(str(v) for v in plan["hw"]) if plan["hw"][0] else f"width {plan['hw'][1]}"
-        print(f"{PROG}: note: --resolution {text} rounded to {got} (base model {model['name']!r} needs "
-              f"multiples of {plan['multiple']})", file=sys.stderr)
+        note(f"--resolution {text} rounded to {got} (base model {model['name']!r} needs "
+             f"multiples of {plan['multiple']})")
+    trained = [int(v) for v in plan.get("default") or []]
+    got_hw = [v for v in plan["hw"]]
+    if trained and (got_hw[1] != trained[1] or (got_hw[0] is not None and got_hw[0] != trained[0])):
+        got = "x".join(str(v) for v in got_hw) if got_hw[0] else f"width {got_hw[1]}"
+        note(f"processing resolution {got} differs from {trained[0]}x{trained[1]}, the resolution base "
+             f"model {model['name']!r} was trained at (its default); expect lower quality", "warning")
     return request
+
+
+#: set by the command line's ``--quiet``: notes and log lines are not printed
+QUIET = {"on": False}
+
+
+def note(msg: str, level: str = "note") -> None:
+    """One line on stderr, ``depthsync: note: ...`` (or ``warning``); nothing under --quiet."""
+    if not QUIET["on"]:
+        print(f"{PROG}: {level}: {msg}", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------- output
@@ -284,6 +303,8 @@ def print_json(obj: Any) -> None:
 
 
 def stderr_log(msg: str) -> None:
+    if QUIET["on"]:
+        return
     now = time.time()
     stamp = time.strftime("%H:%M:%S", time.localtime(now)) + f".{int(now % 1 * 1000):03d}"
     print(f"{stamp} | INFO    | depthsync - {msg}", file=sys.stderr, flush=True)

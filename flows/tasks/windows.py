@@ -94,8 +94,12 @@ def denoise(
         if normals_ref is not None and normals_ref.get("available"):
             normals = torch.from_numpy(v.read(normals_ref["path"], slice(start, end)))
     seed = int(cfg.sampler.seed) + index
+    from depthsync_flows import progress
+
+    report = progress.window_callback(index, lambda line: log().info("%s", line))
     with validate.attributed(s.spec("model"), video_id, model):
-        result = denoise_window(model, rgb, cfg, prev, overlap if prev is not None else 0, K, tracks, normals, seed)
+        result = denoise_window(model, rgb, cfg, prev, overlap if prev is not None else 0, K, tracks, normals, seed,
+                                progress=report)
     validate.window(s.spec("model"), video_id, result, model, rgb.shape)
     timing = {kk: float(vv) for kk, vv in result.timing.items()}
     v.write_group(
