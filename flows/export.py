@@ -78,6 +78,9 @@ def _check_out(out: str) -> None:
         raise ExportError(f"output folder {out!r} cannot be written ({exc.strerror or exc})") from None
 
 
+check_out = _check_out  # the run command checks its --export-dir before the run
+
+
 def parse_output_resolution(text: str | None) -> str | tuple[int, int]:
     """``native`` (the input's), ``processing`` (the store's) or ``HxW``."""
     import re
@@ -143,6 +146,28 @@ def upsample(store_url: str, video_id: str, stitch_path: str, hw: tuple[int, int
                   array_attrs={"disparity": {"units": "relative disparity (model space)", "space": "disparity"}})
     _log(f"upsample: {n} frames to {hw[0]}x{hw[1]} in {time.perf_counter() - t0:.1f}s")
     return {"key": k, "path": path, "cached": False}
+
+
+def upsample_to(store_url: str, video: str, stitched: str | None,
+                output_resolution: str | tuple[int, int]) -> dict[str, Any]:
+    """The stitched disparity upsampled into the store (the ``upsample`` task) without writing
+    files (``depthsync run --output-resolution`` without ``--export``): the task's reference
+    plus ``resolution``; at the processing resolution nothing is computed."""
+    store, _ = _plan(store_url, video, ["npz"], ".")
+    v = DepthStore.open(store.url).video(video)
+    path = find_stitched(v, stitched)
+    if v.node(f"{path}/disparity") is None:
+        raise ExportError(f"video {video!r}: the stitched result holds no disparity to upsample")
+    _, h, w = v.shape(f"{path}/disparity")
+    if output_resolution == "processing":
+        hw = (h, w)
+    elif output_resolution == "native":
+        hw = _native_hw(v)
+    else:
+        hw = tuple(output_resolution)
+    if tuple(hw) == (h, w):
+        return {"path": path, "cached": True, "resolution": [h, w]}
+    return {**upsample.fn(v.store_url, v.video_id, path, tuple(hw)), "resolution": list(hw)}
 
 
 # ---------------------------------------------------------------------- export

@@ -54,7 +54,7 @@ from depthsync_tasks.inputs.base import (
 from depthsync_tasks.inputs.folders import _SEVEN_RE, _open_7scenes, _open_generic, _open_images, _open_tum
 from depthsync_tasks.inputs.video import _open_video
 
-__all__ = ["InputError", "VideoInput", "open_input", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES"]
+__all__ = ["InputError", "VideoInput", "input_kind", "open_input", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES"]
 
 
 def check_input(path, stride: int = 1, max_frames: int | None = None, strict: bool = False) -> list[str]:
@@ -89,6 +89,23 @@ def check_input(path, stride: int = 1, max_frames: int | None = None, strict: bo
         raise InputError(f"{p}: depth frames of size {depth} do not match colour frames of size {colour}; "
                          "expected registered depth at the colour resolution")
     return []
+
+
+def input_kind(path) -> str:
+    """The kind :func:`open_input` reads ``path`` as (the same order of checks), without reading
+    frames: ``video``, ``tum``, ``7scenes``, ``generic`` or ``images``; ``""`` when it is none."""
+    p = Path(path).expanduser()
+    if p.is_file():
+        return "video" if p.suffix.lower() in VIDEO_SUFFIXES else ""
+    if not p.is_dir():
+        return ""
+    if (p / "rgb.txt").is_file():
+        return "tum"
+    if any(_SEVEN_RE.match(q.name) for q in p.iterdir()):
+        return "7scenes"
+    if (p / "rgb").is_dir() or (p / "color").is_dir():
+        return "generic"
+    return "images" if _list_images(p) else ""
 
 
 def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = None, strict: bool = False) -> VideoInput:

@@ -9,10 +9,17 @@ from depthsync_flows.cli.common import UsageError, print_json
 
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("eval", help="the metrics held in a store")
-    p.add_argument("store")
-    p.add_argument("--video", default=None)
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--debug", action="store_true")
+    p.add_argument("store", help="the Zarr store a run wrote (a folder or an fsspec URL)")
+    p.add_argument("--video", default=None, help="only this video (default: every video in the store)")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+
+
+LEGEND = ("AbsRel: mean |d - gt| / gt; d1: share of pixels with max(d/gt, gt/d) < 1.25; both after one scale and "
+          "shift fitted over the whole video in disparity, /w: fitted per window instead; MFC: multi-frame "
+          "consistency, mean |d_j - d_(i->j)| / d_j of each frame's aligned depth warped into the next frames with the "
+          "ground-truth poses (lower is better); ATE: absolute trajectory error of the poses estimated from the depth, RPE-t "
+          "/ RPE-r: relative pose error, translation and rotation (degrees); windows: windows of the run")
 
 
 def command(args: argparse.Namespace) -> int:
@@ -22,8 +29,11 @@ def command(args: argparse.Namespace) -> int:
         store = DepthStore.open(args.store, mode="r")
         ids = [args.video] if args.video else store.video_ids()
         rows = []
+        sizes = {}
         for vid in ids:
             v = store.video(vid)
+            if v.node("frames") is not None:
+                sizes[vid] = "x".join(str(n) for n in v.shape("frames")[1:3])
             for key in v.children("metrics"):
                 rec = v.record(f"metrics/{key}")
                 if rec is None:
@@ -52,4 +62,6 @@ def command(args: argparse.Namespace) -> int:
     widths = [max(len(row[i]) for row in table) for i in range(len(header))]
     for row in table:
         print("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
+    at = sorted({sizes[r["video"]] for r in rows if r["video"] in sizes})
+    print(f"{LEGEND}. Computed at the processing resolution: {', '.join(at) or 'unknown'} (HxW).")
     return 0

@@ -7,19 +7,66 @@ import os
 from typing import Any
 
 from depthsync_flows.cli.collection import report_collection
-from depthsync_flows.cli.common import add_run_options, build_settings, check_input, print_json, stderr_log
+from depthsync_flows.cli.common import UsageError, add_run_options, build_settings, check_input, print_json, stderr_log
 
 
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("run", help="one video or sequence folder")
-    p.add_argument("input")
+    p.add_argument("input", help="a video file (mp4, mov, avi, mkv) or a folder: TUM RGB-D, 7-Scenes, the generic "
+                                 "rgb/ depth/ layout or plain images")
     add_run_options(p)
+    e = p.add_argument_group("exports after the run (as `depthsync export`)")
+    e.add_argument("--export", action="append", default=[], metavar="F",
+                   help="write the result as F: mp4, npz, png16, exr or ply (repeatable)")
+    e.add_argument("--export-dir", default=None, metavar="DIR",
+                   help="folder for the exports (default <store without .zarr>-exports next to the store)")
+    e.add_argument("--output-resolution", default=None, metavar="native|processing|HxW",
+                   help="resolution of the exports (default native: the input's, by guided upsampling); without "
+                        "--export, the upsampled depth is only computed into the store")
+    e.add_argument("--align-to-gt", action="store_true",
+                   help="evaluation only: exports hold metric depth aligned to the input's ground truth")
+    e.add_argument("--anchors", default=None, metavar="FILE|gt",
+                   help="exports hold metric depth fitted to sparse anchors: 'frame x y depth_m' lines, or gt for "
+                        "the input's depth/")
+
+
+def default_export_dir(store: str) -> str:
+    """``<store without .zarr>-exports`` beside a local store (``./<name>-exports`` for a URL)."""
+    base = store.rstrip("/")
+    if "://" in base:
+        base = base.rsplit("/", 1)[-1] or "store"
+    if base.endswith(".zarr"):
+        base = base[: -len(".zarr")]
+    return f"{base}-exports"
+
+
+def plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def values_line(store: str, video: str, stitched: str) -> str:
+    """What the stored depth is: relative (1/disparity units) or metric, read from its attributes."""
+    from depthsync_storage import DepthStore
+
+    try:
+        v = DepthStore.open(store, mode="r").video(video)
+        attrs = v.read_attrs(stitched)
+    except Exception:  # the line is a label; a store that cannot say gets the generic one
+        attrs = {}
+    space, inv = attrs.get("space"), attrs.get("invariance")
+    if inv == "metric":
+        return f"stored depth is metric (metres; model output space {space})"
+    if space == "disparity":
+        return ("stored depth is relative (1/disparity units: depth up to an unknown scale, from affine-invariant "
+                "disparity; not metres)")
+    return f"stored depth is relative ({inv or 'unknown'}-invariant model depth units, not metres)"
 
 
 def video_report(result: dict[str, Any]) -> str:
     lines = [
         f"video {result['video']}: {result['frames']} frames at {result['resolution'][0]}x{result['resolution'][1]}, "
-        f"{result['windows']} windows, {result['seconds']:.1f}s",
+        f"{plural(result['windows'], 'window')}, {result['seconds']:.1f}s; "
+        + values_line(result["store"], result["video"], result["stitched"]),
         f"  tasks: {len(result['computed'])} computed, {len(result['cached'])} cached"
         + (" (recomputed nothing)" if not result["computed"] else ""),
         f"  stitched depth: {result['store']} :: {result['video']}/{result['stitched']}",
@@ -27,6 +74,14 @@ def video_report(result: dict[str, Any]) -> str:
     m = result.get("metrics") or {}
     if m:
         lines.append("  " + metrics_line(m))
+    for r in result.get("exports") or []:
+        h, w = r["resolution"]
+        lines.append(f"  exports: {r['values']} depth at {h}x{w} ({r['meaning']}):")
+        lines.extend(f"    {fmt}: {path}" for fmt, path in r["files"].items())
+    up = result.get("upsampled")
+    if up:
+        lines.append(f"  upsampled depth: {result['store']} :: {result['video']}/{up['path']} at "
+                     f"{up['resolution'][0]}x{up['resolution'][1]} (relative disparity; `depthsync export` writes files)")
     return "\n".join(lines)
 
 
@@ -37,18 +92,77 @@ def metrics_line(m: dict[str, Any]) -> str:
     return "metrics: " + ", ".join(f"{label} {m[k]:.4f}" for k, label in names if isinstance(m.get(k), float))
 
 
-def command(args: argparse.Namespace) -> int:
-    settings = build_settings(args, "depthsync.zarr")
-    check_input(args.input, strict=args.strict)
-    source = os.path.abspath(args.input)
+def check_export_request(args: argparse.Namespace, store: str) -> dict[str, Any] | None:
+    """The run's export options checked before anything runs (one line, exit 2, when wrong);
+    None when the run exports nothing."""
+    from depthsync_flows import export as E
+
+    wants = bool(args.export) or args.output_resolution is not None
+    if not wants:
+        extra = [f for f, on in (("--align-to-gt", args.align_to_gt), ("--anchors", args.anchors is not None),
+                                 ("--export-dir", args.export_dir is not None)) if on]
+        if extra:
+            raise UsageError(f"{', '.join(extra)}: only with --export F")
+        return None
     if args.runner != "local":
-        from depthsync_flows import collection
+        raise UsageError("--export and --output-resolution: only with --runner local (use `depthsync export` after "
+                         "a collection)")
+    try:
+        bad = [f for f in args.export if f not in E.FORMATS]
+        if bad:
+            raise E.ExportError(f"--export {', '.join(repr(b) for b in bad)}: expected one of {', '.join(E.FORMATS)}")
+        res = E.parse_output_resolution(args.output_resolution)
+        if args.anchors not in (None, "gt"):
+            if not os.path.isfile(args.anchors):
+                raise E.ExportError(f"--anchors {args.anchors!r}: no such file; expected lines 'frame x y depth_m' or gt")
+            E.read_anchors(args.anchors)
+        out = os.path.abspath(args.export_dir or default_export_dir(store))
+        if args.export:
+            E.check_out(out)
+    except E.ExportError as exc:
+        raise UsageError(str(exc)) from None
+    return {"formats": list(args.export), "out": out, "resolution": res}
 
-        rows = collection.run([source], settings.to_dict(), runner=args.runner)
-        return report_collection(rows, args.json)
-    from depthsync_flows.video import input_name
 
-    result = run_one(source, settings.to_dict(), input_name(source), args.always_flow)
+def run_exports(result: dict[str, Any], request: dict[str, Any], args: argparse.Namespace) -> None:
+    """The run's exports (``depthsync_flows.export``), or, without --export, the upsampled depth
+    computed into the store; recorded in ``result``."""
+    from depthsync_flows import export as E
+
+    try:
+        if request["formats"]:
+            stderr_log(f"export: {', '.join(request['formats'])} -> {request['out']}")
+            result["exports"] = E.export(result["store"], request["formats"], request["out"], result["video"],
+                                         stitched=result["stitched"], output_resolution=request["resolution"],
+                                         align_to_gt=args.align_to_gt, anchors=args.anchors)
+        else:
+            result["upsampled"] = E.upsample_to(result["store"], result["video"], result["stitched"],
+                                                request["resolution"])
+    except E.ExportError as exc:
+        raise UsageError(f"{exc} (the run's results are in the store; `depthsync export` retries the export)") from None
+
+
+def command(args: argparse.Namespace) -> int:
+    from depthsync_flows import progress
+
+    with progress.heartbeat():
+        progress.set_phase("checking the input and loading the model")
+        settings = build_settings(args, "depthsync.zarr")
+        check_input(args.input, strict=args.strict)
+        request = check_export_request(args, settings.store)
+        source = os.path.abspath(args.input)
+        if args.runner != "local":
+            from depthsync_flows import collection
+
+            rows = collection.run([source], settings.to_dict(), runner=args.runner)
+            return report_collection(rows, args.json)
+        from depthsync_flows.video import input_name
+
+        progress.set_phase("starting Prefect (a temporary local server unless PREFECT_API_URL is set)")
+        result = run_one(source, settings.to_dict(), input_name(source), args.always_flow)
+        if request is not None:
+            progress.set_phase("exports")
+            run_exports(result, request, args)
     if args.json:
         print_json(result)
     else:

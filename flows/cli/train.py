@@ -27,7 +27,7 @@ def add_parser(sub: Any) -> None:
     """``depthsync train ...``: every argument after the subcommand goes to :func:`main` (the
     command line's ``main`` hands them over before its own parser sees them)."""
     p = sub.add_parser("train", help="train a base model (depthsync_flows.cli.train)", add_help=False)
-    p.add_argument("args", nargs=argparse.REMAINDER)
+    p.add_argument("args", nargs=argparse.REMAINDER, help="the trainer's own arguments (see its --help)")
 
 
 def command(args: argparse.Namespace) -> int:

@@ -26,7 +26,7 @@ def add_parser(sub: Any) -> None:
     """``depthsync train-normals ...``: every argument after the subcommand goes to :func:`main`."""
     p = sub.add_parser("train-normals", help="train the small normal estimator (depthsync_flows.cli.train_normals)",
                        add_help=False)
-    p.add_argument("args", nargs=argparse.REMAINDER)
+    p.add_argument("args", nargs=argparse.REMAINDER, help="the trainer's own arguments (see its --help)")
 
 
 def command(args: argparse.Namespace) -> int:
