@@ -15,7 +15,7 @@ from typing import Any
 
 from depthsync_flows import tasks
 from depthsync_flows.settings import RunSettings
-from depthsync_flows.video import input_name, video_flow
+from depthsync_flows.video import input_kind, input_name, video_flow
 from depthsync_storage import DepthStore
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
@@ -212,7 +212,7 @@ def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool)
         store = DepthStore.open(s.store)
         ids: list[str] = []
         for src in sources:
-            ids.append(store.claim_video(input_name(src), src, taken=ids))
+            ids.append(store.claim_video(input_name(src), src, kind=input_kind(src), taken=ids))
         return ids
 
     ids, _ = with_io_retries(claim, f"store {s.store}")

@@ -11,7 +11,7 @@ from depthsync_flows.cli.common import EXIT_FAILED_VIDEOS, PROG, UsageError, add
 
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("collection", help="many videos: files, folders of them, glob patterns")
-    p.add_argument("inputs", nargs="+")
+    p.add_argument("inputs", nargs="+", help="video files, folders of them or of frames (TUM, 7-Scenes, generic), glob patterns")
     add_run_options(p)
     d = sub.add_parser("deploy", help="the collection flow as a Prefect deployment on a process work pool")
     d.add_argument("inputs", nargs="*", help="default inputs of the deployment's runs (a run may name others)")
