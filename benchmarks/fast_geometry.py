@@ -8,7 +8,8 @@ Every preset runs through the ``benchmark`` flow (``depthsync_flows.benchmark.ru
 ``video`` flow, every task cached in ``--store``), windows 90 / overlap 30 as ``depthsync
 benchmark``, the embedded default model, the ``lk`` tracker, no normals. ``--synthetic SEED ...``
 renders ``synthetic.render_scene(SEED, num_frames=--frames)`` at the model's 96x128, writes it as
-a generic folder and adds it as a dataset (the scenes ``fast``'s settings were chosen on: 9101,
+a generic folder beside the store (``STORE.inputs/``, once, so a rerun on the same store is
+cached) and adds it as a dataset (the scenes ``fast``'s settings were chosen on: 9101,
 9102, 9103). ``--preset-set NAME=KEY=VALUE,...`` adds a variant (the ``paper`` preset with those
 ``--set`` values) for selection runs.
 
@@ -131,14 +132,16 @@ def main(argv=None) -> int:
     from depthsync_flows import benchmark as B
     from depthsync_flows.settings import RunSettings
 
-    work = tempfile.mkdtemp(prefix="fast_geometry_")
+    store = args.store or os.path.join(tempfile.mkdtemp(prefix="fast_geometry_"), "store.zarr")
     datasets = [B.parse_dataset(d) for d in args.dataset]
     if args.synthetic:
         from depthsync_tasks.inputs.synthetic import render_scene
 
         for seed in args.synthetic:
-            path = os.path.join(work, f"synthetic_{seed}")
-            render_scene(seed, num_frames=args.frames, height=96, width=128).write_folder(path)
+            # beside the store and written once, so a rerun on the same store finds its input unchanged
+            path = os.path.join(f"{store.rstrip('/')}.inputs", f"synthetic_{seed}_{args.frames}")
+            if not os.path.isdir(path):
+                render_scene(seed, num_frames=args.frames, height=96, width=128).write_folder(path)
             datasets.append(B.Dataset(f"synthetic_{seed}", path, args.frames))
     if not datasets:
         ap.error("give --dataset and/or --synthetic")
@@ -146,7 +149,7 @@ def main(argv=None) -> int:
     configs = _configs(presets, args.preset_set, args.window, args.overlap)
     lengths = [int(x) for x in args.lengths.split(",") if x.strip()] or [min(d.max_frames, 10**6) for d in datasets]
     comp = lambda kind, name: {"kind": kind, "name": name, "options": {}}  # noqa: E731
-    settings = RunSettings(store=args.store or os.path.join(work, "store.zarr"),
+    settings = RunSettings(store=store,
                            config=configs[presets[0] if presets else next(iter(configs))],
                            model=comp("model", "depthsync-small"), tracker=comp("tracker", "lk"),
                            normals=comp("normals", "none"))
