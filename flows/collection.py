@@ -166,13 +166,18 @@ def _retry_on_transient(task, task_run, state) -> bool:
     return is_transient(exc if isinstance(exc, BaseException) else None)
 
 
-def _video_with_worker_info(source: str, settings: dict[str, Any], video_id: str) -> dict[str, Any]:
-    """The ``video`` flow on one input; the row says which process ran it and how many base
-    models it loaded for it (0 when the process had already loaded it for an earlier video)."""
+def _video_with_worker_info(source: str, settings: dict[str, Any], video_id: str, plain: bool = False) -> dict[str, Any]:
+    """The ``video`` flow on one input (``plain``: its body with the tasks' plain functions, no
+    flow or task runs); the row says which process ran it and how many base models it loaded for
+    it (0 when the process had already loaded it for an earlier video)."""
     from depthsync_flows import worker_cache
+    from depthsync_flows.video import run_video
 
     with worker_cache.running(video_id) as info:
-        result = video_flow(source, settings, video_id, name=video_id)
+        if plain:
+            result = run_video(source, settings, video_id, plain=True)
+        else:
+            result = video_flow(source, settings, video_id, name=video_id)
     result = dict(result)
     result["worker"] = info
     return result
@@ -204,7 +209,38 @@ def _local_video(source: str, settings: dict[str, Any], video_id: str) -> dict[s
     return {**result, "attempts": attempts}
 
 
-def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool) -> list[dict[str, Any]]:
+def _batch_rows(items: list[tuple[str, str]], settings: dict[str, Any]) -> list[dict[str, Any]]:
+    """The rows of a batch of videos run one after another with the tasks' plain functions."""
+    rows = []
+    for src, vid in items:
+        started = time.perf_counter()
+        try:
+            result, attempts = with_io_retries(
+                lambda: _video_with_worker_info(src, settings, vid, plain=True), f"video {vid}")
+            rows.append(_row(src, vid, {**result, "attempts": attempts}, time.perf_counter() - started, ""))
+        except Exception as exc:  # isolated: the batch goes on
+            rows.append(_row(src, vid, None, time.perf_counter() - started, failure_reason(exc),
+                             getattr(exc, "depthsync_attempts", None)))
+            tasks.log().error("video %s failed: %s", vid, rows[-1]["error"])
+    return rows
+
+
+@task(name="process-batch", cache_policy=NO_CACHE)
+def process_batch(items: list[tuple[str, str]], settings: dict[str, Any]) -> list[dict[str, Any]]:
+    """Several videos in one task run: no flow run and no task runs per video or per step, which
+    is what Prefect's per-run cost demands for collections of many short clips (``batch=N``).
+    Every result still goes through the store with its completion record, so a batch killed
+    midway (or rerun by Dask on another worker) recomputes only what was not finished; videos
+    fail and are retried one by one, as with one flow run each."""
+    import torch
+
+    torch.set_num_threads(max(1, int(os.environ.get("DEPTHSYNC_WORKER_THREADS", "1"))))
+    return _batch_rows(items, settings)
+
+
+def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool, batch: int = 0) -> list[dict[str, Any]]:
+    """The rows of every input: one ``video`` flow run each (``batch=0``), or ``batch`` videos
+    per ``process-batch`` task run (on Dask workers when ``parallel``)."""
     log = tasks.log()
     s = RunSettings.from_dict(settings)
 
@@ -219,7 +255,22 @@ def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool)
     log.info("collection: %d videos -> %s (%s)", len(sources), s.store, "parallel on Dask" if parallel else "in turn")
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-    if parallel:
+    if batch and batch > 0:
+        groups = [list(zip(sources, ids))[i:i + batch] for i in range(0, len(sources), batch)]
+        if parallel:
+            bfutures = [(g, time.perf_counter(), process_batch.submit(g, settings)) for g in groups]
+            for g, started, fut in bfutures:
+                try:
+                    rows.extend(fut.result())
+                except Exception as exc:  # the batch's task itself failed (e.g. Dask gave up on it)
+                    rows.extend(_row(src, vid, None, time.perf_counter() - started, failure_reason(exc))
+                                for src, vid in g)
+        else:
+            for i, g in enumerate(groups):
+                rows.extend(process_batch(g, settings))
+                el = time.perf_counter() - t0
+                log.info("collection: %d/%d done, elapsed %.1fs", len(rows), len(sources), el)
+    elif parallel:
         futures = [(src, vid, time.perf_counter(), process_video.submit(src, settings, vid)) for src, vid in zip(sources, ids)]
         for src, vid, started, fut in futures:
             try:
@@ -305,9 +356,10 @@ def make_task_runner(runner: str):
 
 
 @flow(name="collection", validate_parameters=False)
-def collection_flow(sources: list[str], settings: dict[str, Any], parallel: bool = False) -> list[dict[str, Any]]:
+def collection_flow(sources: list[str], settings: dict[str, Any], parallel: bool = False,
+                    batch: int = 0) -> list[dict[str, Any]]:
     """Every input of the collection through the ``video`` flow; a summary row per video."""
-    return run_collection(sources, settings, parallel)
+    return run_collection(sources, settings, parallel, batch)
 
 
 def _api_for_workers():
@@ -333,14 +385,15 @@ def _api_for_workers():
     return temporary_settings(updates={PREFECT_API_URL: server.api_url})
 
 
-def run(sources: list[str], settings: dict[str, Any], runner: str = "local") -> list[dict[str, Any]]:
-    """Run the collection flow with the task runner named by ``runner``.
+def run(sources: list[str], settings: dict[str, Any], runner: str = "local", batch: int = 0) -> list[dict[str, Any]]:
+    """Run the collection flow with the task runner named by ``runner`` (``batch``: see
+    :func:`run_collection`).
 
     ``dask://HOST:PORT``: the cluster's workers must see the store and have ``PREFECT_API_URL``
     set to the same Prefect API as this process.
     """
     if runner in ("local", "", None):
-        return collection_flow(sources, settings, parallel=False)
+        return collection_flow(sources, settings, parallel=False, batch=batch)
     task_runner = make_task_runner(runner)
     with _api_for_workers():
-        return collection_flow.with_options(task_runner=task_runner)(sources, settings, parallel=True)
+        return collection_flow.with_options(task_runner=task_runner)(sources, settings, parallel=True, batch=batch)

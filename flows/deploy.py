@@ -34,18 +34,18 @@ def _absolute(inputs: list[str]) -> list[str]:
 
 
 @flow(name=FLOW_NAME, validate_parameters=False, log_prints=True)
-def collection_deployment(inputs: list[str], settings: dict[str, Any], runner: str = "local"):
+def collection_deployment(inputs: list[str], settings: dict[str, Any], runner: str = "local", batch: int = 0):
     """A deployment run: expand ``inputs`` on the worker, run every video (``runner`` as for
     ``depthsync collection``), the summary rows as the result."""
     from prefect.states import Completed, Failed
 
     sources = collection.expand_inputs(list(inputs))
     if runner in ("local", "", None):
-        rows = collection.run_collection(sources, settings, parallel=False)
+        rows = collection.run_collection(sources, settings, parallel=False, batch=batch)
     else:
         with collection._api_for_workers():
             rows = collection.collection_flow.with_options(task_runner=collection.make_task_runner(runner))(
-                sources, settings, parallel=True)
+                sources, settings, parallel=True, batch=batch)
     failed = [r for r in rows if r["status"] != "completed"]
     if failed:
         return Failed(message=f"{len(failed)} of {len(rows)} videos failed: "
@@ -70,12 +70,12 @@ def ensure_process_pool(pool: str) -> None:
 
 
 def deploy(name: str, pool: str, settings: dict[str, Any], inputs: list[str] | None = None,
-           runner: str = "local") -> str:
+           runner: str = "local", batch: int = 0) -> str:
     """Register ``depthsync-collection/<name>`` on the process pool ``pool``; its id."""
     from prefect.types.entrypoint import EntrypointType
 
     ensure_process_pool(pool)
-    params: dict[str, Any] = {"settings": settings, "runner": runner}
+    params: dict[str, Any] = {"settings": settings, "runner": runner, "batch": int(batch or 0)}
     if inputs:
         params["inputs"] = _absolute(list(inputs))
     # Prefect prints a table of the deployments to stdout: send it to stderr (stdout stays JSON)

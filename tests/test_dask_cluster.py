@@ -74,6 +74,33 @@ def test_collection_on_a_separate_process_cluster(dask_cluster, scene_folder, tm
         assert runs.get(f"video-{name}") == ["COMPLETED"], runs.get(f"video-{name}")
 
 
+@pytest.mark.slow
+def test_batched_collection_on_the_cluster(dask_cluster, scene_folder, tmp_path, cli_env, prefect_server):
+    """``--batch 2``: two videos per task run on the workers, no flow run per video; a corrupt
+    video fails alone, its batch-mate completes."""
+    dask_cluster.ensure_workers(2)
+    videos = _copies(tmp_path / "videos", scene_folder, ["b1", "b2", "b3"])
+    (videos / "b0.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"\x13" * 4000)
+    store = tmp_path / "batched.zarr"
+    r = run_cli(["collection", str(videos), "--store", str(store), "--runner", f"dask://{dask_cluster.address}",
+                 "--batch", "2", *QUICK], cli_env, timeout=300)
+    assert r.returncode == 3, r.stderr[-3000:]
+    rows = {row["video"]: row for row in json.loads(r.stdout)}
+    assert list(rows) == ["b0", "b1", "b2", "b3"]
+    assert rows["b0"]["status"] == "failed" and "expected a video" in rows["b0"]["error"]
+    assert rows["b0"]["attempts"] == 1
+    for name in ("b1", "b2", "b3"):
+        assert rows[name]["status"] == "completed" and rows[name]["windows"] == 3, rows[name]
+        assert rows[name]["worker"]["pid"] != os.getpid()
+    runs = _flow_run_states(prefect_server)
+    assert not any(f"video-{n}" in runs for n in rows)  # no flow run per video
+    # the same results as an unbatched run: a rerun without --batch computes nothing
+    again = run_cli(["collection", str(videos / "b1"), str(videos / "b2"), str(videos / "b3"), "--store", str(store),
+                     *QUICK], cli_env, timeout=300)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert all(row["computed"] == [] for row in json.loads(again.stdout))
+
+
 def _windows_done(store: str, video_id: str) -> int:
     try:
         v = DepthStore.open(store, mode="r").video(video_id)

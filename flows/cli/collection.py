@@ -12,12 +12,15 @@ from depthsync_flows.cli.common import EXIT_FAILED_VIDEOS, PROG, UsageError, add
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("collection", help="many videos: files, folders of them, glob patterns")
     p.add_argument("inputs", nargs="+", help="video files, folders of them or of frames (TUM, 7-Scenes, generic), glob patterns")
+    p.add_argument("--batch", type=int, default=0, metavar="N",
+                   help="N videos per Prefect task run, no flow/task runs per video (for many short clips)")
     add_run_options(p)
     d = sub.add_parser("deploy", help="the collection flow as a Prefect deployment on a process work pool")
     d.add_argument("inputs", nargs="*", help="default inputs of the deployment's runs (a run may name others)")
     d.add_argument("--name", default="default", help="deployment name: depthsync-collection/NAME (default default)")
     d.add_argument("--pool", default="depthsync", help="process work pool, created when absent (default depthsync)")
     d.add_argument("--run", action="store_true", help="also trigger one run and print its id (does not wait)")
+    d.add_argument("--batch", type=int, default=0, metavar="N", help="N videos per Prefect task run (see collection)")
     add_run_options(d)
 
 
@@ -46,7 +49,9 @@ def command(args: argparse.Namespace) -> int:
         sources = collection.expand_inputs(args.inputs)
     except collection.CollectionInputError as exc:
         raise UsageError(str(exc)) from None
-    rows = collection.run(sources, settings.to_dict(), runner=args.runner)
+    if args.batch < 0:
+        raise UsageError(f"--batch {args.batch}: expected 0 (a flow run per video) or a positive number")
+    rows = collection.run(sources, settings.to_dict(), runner=args.runner, batch=args.batch)
     return report_collection(rows, args.json)
 
 
@@ -61,7 +66,8 @@ def deploy_command(args: argparse.Namespace) -> int:
             collection.expand_inputs(args.inputs)
         except collection.CollectionInputError as exc:
             raise UsageError(str(exc)) from None
-    dep_id = deploy.deploy(args.name, args.pool, settings.to_dict(), inputs=args.inputs, runner=args.runner)
+    dep_id = deploy.deploy(args.name, args.pool, settings.to_dict(), inputs=args.inputs, runner=args.runner,
+                           batch=args.batch)
     out: dict[str, Any] = {
         "deployment": f"{deploy.FLOW_NAME}/{args.name}", "deployment_id": dep_id, "pool": args.pool,
         "worker": f"prefect worker start --pool {args.pool} --type process",
