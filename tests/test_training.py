@@ -149,3 +149,58 @@ def test_real_readers_counts_and_units():
         assert 0.5 < float(np.median(d)) < 5.0, seq.name
         assert float(d.max()) < 12.0
     assert red.intrinsics[0, 0] == pytest.approx(525 * 40 / 640)
+
+
+def test_crop_keeps_output_aspect_on_wide_sources():
+    """A 16:9 source is cropped to the output's 4:3 before resizing, never stretched: a depth ramp
+    along x keeps its slope per output pixel whatever the source width."""
+    T, H, W = 3, 36, 64
+    xx = np.linspace(1.0, 2.0, W, dtype=np.float32)[None, None, :]
+    depth = np.broadcast_to(xx, (T, H, W)).astype(np.float32).copy()
+    rgb = np.zeros((T, H, W, 3), np.uint8)
+    seq = tr.prepare_sequence(tr.RGBDSequence("wide", rgb, depth, np.eye(3), None, True))
+    _, values, valid = tr.sample_clip_from(seq, np.random.default_rng(0), 2, (24, 32), None)
+    assert valid.all()
+    # the centre crop of width 36 * 4/3 = 48 of 64 columns: the disparity ramp spans 48/64 of its range
+    disp = 1.0 / depth[0, 0]
+    lo, hi = disp[8], disp[55]
+    assert abs(values[0, 0, 0] - values[0, 0, -1]) == pytest.approx(1.0, abs=0.05)  # normalised per clip
+    assert disp[0] > lo > hi > disp[-1]
+    for s in range(20):  # augmented crops: aspect within the jitter of the output's
+        rng = np.random.default_rng(s)
+        a = tr.AugmentConfig(min_crop=0.6, aspect_jitter=0.1)
+        r, v, m = tr.sample_clip_from(seq, rng, 2, (24, 32), a)
+        assert r.shape == (2, 3, 24, 32)
+
+
+@pytest.mark.skipif(not (DATA / "train" / "realsense_office").exists(), reason="generic training sets not present")
+def test_generic_training_sets_units_and_aspect():
+    t = DATA / "train"
+    for name, frames, dense in (("dttd_lab_scene002", 181, True), ("realsense_office", 193, True),
+                                ("replica_office0_keyframes", 81, False)):
+        seq = tr.read_generic_folder(t / name, size=(60, 80), dense=tr.GENERIC_TRAINING_SETS[name])
+        assert len(seq) == frames and seq.dense == dense and seq.rgb.dtype == np.uint8
+        src = tr.read_generic_folder(t / name)
+        H0, W0 = src.rgb.shape[1:3]
+        assert seq.rgb.shape[1] == 60 and seq.rgb.shape[2] == round(60 * W0 / H0)  # aspect kept
+        d = seq.depth[seq.depth > 0]
+        assert 0.5 < float(np.median(d)) < 5.0, name  # metres (depth_scale 1000)
+        fx_src = float(np.loadtxt(t / name / "intrinsics.txt")[0])
+        assert seq.intrinsics[0, 0] == pytest.approx(fx_src * seq.rgb.shape[2] / W0)
+    assert tr.read_generic_folder(t / "replica_office0_keyframes").poses.shape == (81, 4, 4)
+    names = [s.name for s in tr.read_training_sets(DATA, size=(30, 40), include_tum_rpy=False)]
+    assert set(tr.GENERIC_TRAINING_SETS) <= set(names) and not any("7scenes" in n for n in names)
+    old = [s.name for s in tr.read_training_sets(DATA, size=(30, 40), include_tum_rpy=False, generic=())]
+    assert not set(tr.GENERIC_TRAINING_SETS) & set(old)
+
+
+def test_val_initial_sets_the_score_to_beat(tmp_path):
+    seqs = _fake_sequences()
+    rng = np.random.default_rng(3)
+    val = [("fakeval", (rng.random((4, 32, 48, 3)) * 255).astype(np.uint8), np.full((4, 32, 48), 2.0, np.float32) + rng.random((4, 32, 48)).astype(np.float32))]
+    cfg = _cfg(tmp_path, steps=2, val_every=2, val_initial=True, val_window=4, exclude_real=("fake1",))
+    trainer = tr.Trainer(cfg, real=seqs, val_real=val, log=lambda m: None)
+    st = trainer.run()
+    assert st.history[0]["step"] == 0 and st.history[0]["initial"] and st.history[1]["step"] == 2
+    assert st.best == min(h["score"] for h in st.history)
+    assert (tmp_path / "best.safetensors").exists() == (st.best_step == 2)

@@ -23,7 +23,9 @@ from depthsync_tasks.training.data import (
     SyntheticPool,
     normalise_disparity,
     prepare_sequence,
+    GENERIC_TRAINING_SETS,
     read_frames_folder,
+    read_generic_folder,
     read_redwood,
     read_training_sets,
     read_tum,
@@ -49,6 +51,6 @@ __all__ = [
     "AugmentConfig", "RGBDSequence", "SyntheticConfig", "SyntheticPool", "TrainConfig", "TrainState", "Trainer",
     "aligned_depth_metrics", "atomic_torch_save", "build_state", "config_from_dict", "diffusion_loss", "ema_update_",
     "export_weights", "init_weights", "load_checkpoint", "normalise_disparity", "prepare_sequence",
-    "read_frames_folder", "read_redwood", "read_training_sets", "read_tum", "render_synthetic", "resize_rgbd",
+    "GENERIC_TRAINING_SETS", "read_frames_folder", "read_generic_folder", "read_redwood", "read_training_sets", "read_tum", "render_synthetic", "resize_rgbd",
     "sample_clip_from", "sample_sigmas", "sampling_probabilities", "save_checkpoint", "synthetic_scene_options",
 ]

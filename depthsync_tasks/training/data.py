@@ -4,7 +4,8 @@ augmentation, and the deterministic pool of synthetic scenes.
 * readers of the RGB-D training formats (``data/train/README.md``): Redwood / Augmented ICL-NUIM
   (``image/``, ``depth/`` mm, ``trajectory.log``), 3DMatch / SUN3D and 7-Scenes
   (``frame-XXXXXX.color.jpg/.depth.png/.pose.txt``, mm), TUM RGB-D (``associations.txt`` or
-  ``rgb.txt`` + ``depth.txt``, value / 5000 m), and the generic folder format. Every reader returns
+  ``rgb.txt`` + ``depth.txt``, value / 5000 m), and the generic folder format (:func:`read_generic_folder`,
+  through the pipeline's reader; aspect ratio kept). Every reader returns
   an :class:`RGBDSequence` with depth in **metres** (0 = invalid).
 * the target: per-clip affine-normalised disparity (:func:`normalise_disparity`).
 * :func:`sample_clip_from`: random clips from real sequences with augmentation (crop / scale,
@@ -235,10 +236,51 @@ def read_tum(
     return RGBDSequence(root.name, rgb, depth, _scale_K(_K(*intrinsics), src, size), poses, dense)
 
 
-def read_training_sets(data_root: str | Path, size: tuple[int, int] | None = None, include_tum_rpy: bool = True) -> list[RGBDSequence]:
+#: the real sets in the generic folder format under ``data/train`` (``data/train/README.md``,
+#: "Added later"), with whether they are consecutive video frames (temporal stride allowed)
+GENERIC_TRAINING_SETS: dict[str, bool] = {
+    "dttd_lab_scene002": True,  # every 2nd frame of a hand-held recording
+    "realsense_office": True,
+    "replica_office0_keyframes": False,  # every 10th frame: large motion between frames
+}
+
+
+def _fit_size(src_hw: tuple[int, int], size: tuple[int, int] | None) -> tuple[int, int] | None:
+    """``size=(h, w)`` with the width changed to keep the source's aspect ratio (None: keep)."""
+    if size is None:
+        return None
+    h = int(size[0])
+    return h, max(1, int(round(h * src_hw[1] / src_hw[0])))
+
+
+def read_generic_folder(root: str | Path, size: tuple[int, int] | None = None, max_frames: int | None = None,
+                        dense: bool = True, keep_aspect: bool = True) -> RGBDSequence:
+    """The generic folder format (``rgb/``, ``depth/`` uint16 PNG / ``meta.json``'s ``depth_scale``,
+    ``intrinsics.txt`` ``fx fy cx cy``, optional ``poses.txt``), read by the pipeline's own reader
+    (:func:`depthsync_tasks.inputs.open_input`). ``size=(h, w)``: with ``keep_aspect`` only the
+    height is taken and the width follows the source's aspect ratio (a 320x180 set becomes 213x120
+    for ``(120, 160)``), so the clip sampler's crops never stretch the image."""
+    from depthsync_tasks.inputs.readers import open_input
+
+    root = Path(root)
+    vi = open_input(root, max_frames=max_frames)
+    if vi.kind != "generic" or vi.gt_depth is None or vi.intrinsics is None:
+        raise ValueError(f"{root}: expected a generic folder with depth/ and intrinsics.txt")
+    src = tuple(vi.frames.shape[1:3])
+    tgt = _fit_size(src, size) if keep_aspect else size
+    rgb, depth = _stack(list(zip(vi.frames, vi.gt_depth.astype(np.float32))), tgt)
+    K = _scale_K(np.asarray(vi.intrinsics, np.float64), src, tgt)
+    poses = None if vi.gt_poses is None else np.asarray(vi.gt_poses, np.float64)
+    return RGBDSequence(root.name, rgb, depth.astype(np.float32), K, poses, dense)
+
+
+def read_training_sets(data_root: str | Path, size: tuple[int, int] | None = None, include_tum_rpy: bool = True,
+                       generic: tuple[str, ...] | None = None) -> list[RGBDSequence]:
     """All real training sequences under ``data_root`` (the shared ``data/`` folder):
     ``train/redwood_livingroom1``, the three folders of ``train/sun3d_mit_76_studyroom``,
-    ``train/tum_fr3_cabinet_keyframes`` and (optionally) ``tum_fr1_rpy``. Never 7-Scenes."""
+    ``train/tum_fr3_cabinet_keyframes``, (optionally) ``tum_fr1_rpy``, and the generic-format sets
+    named in ``generic`` (default: all of :data:`GENERIC_TRAINING_SETS` that exist; ``()`` for
+    none, the first generation's data). Never 7-Scenes."""
     root = Path(data_root)
     tr = root / "train"
     seqs = [read_redwood(tr / "redwood_livingroom1", size)]
@@ -250,6 +292,11 @@ def read_training_sets(data_root: str | Path, size: tuple[int, int] | None = Non
     seqs.append(read_tum(tr / "tum_fr3_cabinet_keyframes", size))
     if include_tum_rpy and (root / "tum_fr1_rpy").exists():
         seqs.append(read_tum(root / "tum_fr1_rpy", size))
+    names = tuple(n for n in GENERIC_TRAINING_SETS if (tr / n).is_dir()) if generic is None else tuple(generic)
+    for n in names:
+        if "7scenes" in n.lower():
+            raise ValueError(f"{n}: 7-Scenes is for evaluation only")
+        seqs.append(read_generic_folder(tr / n, size, dense=GENERIC_TRAINING_SETS.get(n, True)))
     return seqs
 
 
@@ -351,16 +398,19 @@ def sample_clip_from(
         idx = idx[::-1]
     H0, W0 = seq.rgb.shape[1:3]
     h, w = out_hw
+    # the largest crop of the output's aspect ratio (the whole frame when the aspects agree)
+    Hf, Wf = (float(H0), float(W0)) if H0 * w == W0 * h else (min(float(H0), W0 * h / w), min(float(W0), H0 * w / h))
     if aug is not None:
         frac = rng.uniform(aug.min_crop, 1.0)
         ar = math.exp(rng.uniform(-aug.aspect_jitter, aug.aspect_jitter))
-        ch = int(round(min(H0, H0 * frac * math.sqrt(ar))))
-        cw = int(round(min(W0, W0 * frac / math.sqrt(ar))))
+        ch = int(round(min(H0, Hf * frac * math.sqrt(ar))))
+        cw = int(round(min(W0, Wf * frac / math.sqrt(ar))))
         y0 = int(rng.integers(0, H0 - ch + 1))
         x0 = int(rng.integers(0, W0 - cw + 1))
         flip = rng.random() < aug.flip
     else:
-        ch, cw, y0, x0, flip = H0, W0, 0, 0, False
+        ch, cw = int(round(Hf)), int(round(Wf))
+        y0, x0, flip = (H0 - ch) // 2, (W0 - cw) // 2, False
     rgbs, disps, valids = [], [], []
     for t in idx:
         r = seq.rgb[t, y0 : y0 + ch, x0 : x0 + cw]

@@ -67,6 +67,15 @@ class TrainConfig:
     use_real: bool = True
     include_tum_rpy: bool = True
     real_base_size: tuple[int, int] = (120, 160)
+    #: generic-format sets under data/train to train on (None: all of GENERIC_TRAINING_SETS that
+    #: exist; [] for the first generation's data)
+    generic_real: tuple[str, ...] | None = None
+    #: real sequences left out of training altogether (e.g. ``sun3d_seq-01``: 5 frames of the
+    #: validation fragments' room)
+    exclude_real: tuple[str, ...] = ()
+    #: validate the initial (``init_from``) weights before the first step: step 0 of the history,
+    #: and the score a saved ``best`` must beat
+    val_initial: bool = False
     #: real sequences held out for validation (names as in read_training_sets)
     val_real: tuple[str, ...] = ("sun3d_fragment-1-rgbd-frames", "sun3d_fragment-2-rgbd-frames")
     val_synthetic: int = 4
@@ -313,9 +322,14 @@ class Trainer:
 
     def _load_real(self):
         cfg = self.cfg
-        seqs = read_training_sets(cfg.data_root, size=tuple(cfg.real_base_size), include_tum_rpy=cfg.include_tum_rpy)
+        generic = None if cfg.generic_real is None else tuple(cfg.generic_real)
+        seqs = read_training_sets(
+            cfg.data_root, size=tuple(cfg.real_base_size), include_tum_rpy=cfg.include_tum_rpy, generic=generic
+        )
         train, val = [], []
         for s in seqs:
+            if s.name in cfg.exclude_real and s.name not in cfg.val_real:
+                continue
             if s.name in cfg.val_real:
                 small = [resize_rgbd(r, d, (cfg.height, cfg.width)) for r, d in zip(s.rgb, s.depth)]
                 val.append((s.name, np.stack([a for a, _ in small]), np.stack([b for _, b in small])))
@@ -397,6 +411,17 @@ class Trainer:
             f"model: {count_parameters(st.net) / 1e6:.2f} M parameters; steps {st.step} -> {cfg.steps}; "
             f"{cfg.frames_per_batch} frames per batch at {cfg.height}x{cfg.width}"
         )
+        if cfg.val_initial and cfg.val_every and st.step == 0 and not st.history:
+            tv = time.time()
+            metrics = self.validate(st.ema)
+            st.history.append({"step": 0, "initial": True, **metrics})
+            st.best, st.best_step = metrics["score"], 0
+            (out / "history.json").write_text(json.dumps(st.history, indent=1))
+            self.log(
+                f"val step 0 (initial weights): real AbsRel {metrics['real_abs_rel']:.4f} synthetic AbsRel "
+                f"{metrics['syn_abs_rel']:.4f} delta1 {metrics['delta1']:.3f} score {metrics['score']:.4f} "
+                f"[{time.time() - tv:.0f} s]"
+            )
         last_ck = time.time()
         t_run = time.time()
         t_log = time.time()
