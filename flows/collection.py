@@ -5,6 +5,12 @@ Inputs are paths of videos or sequence folders, folders of them, or glob pattern
 process; with ``runner="dask"`` (a local cluster of worker processes) or ``"dask://HOST:PORT"``
 (an existing cluster) they run in parallel on Dask workers, each as its own ``video`` flow run.
 The store must then be on storage every worker sees (a shared path or an fsspec URL).
+
+``batch=N`` runs N videos per ``process-batch`` task run with the tasks' plain functions (no flow
+run or task runs per video: Prefect's per-run cost would dominate collections of short clips).
+A video that fails with a transient I/O error is retried (:func:`is_transient`), bad input never;
+each row says ``attempts`` and, under ``worker``, which process ran it and how many base models it
+loaded for it (``depthsync_flows.worker_cache``).
 """
 from __future__ import annotations
 
