@@ -39,6 +39,22 @@ ENTRY_POINT_GROUP = PROJECT
 
 log = logging.getLogger("depthsync.plugins")
 
+
+class _StderrHandler(logging.Handler):
+    """Plugin warnings as plain lines on the stderr of the moment (not through whatever handlers
+    Prefect or a host application put on the root logger)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            print(record.getMessage(), file=sys.stderr, flush=True)
+        except Exception:  # pragma: no cover - a closed stderr
+            pass
+
+
+if not any(isinstance(h, _StderrHandler) for h in log.handlers):
+    log.addHandler(_StderrHandler())
+log.propagate = False
+
 KINDS = {
     "model": ("depthsync_register_models", BaseDepthModel),
     "tracker": ("depthsync_register_trackers", PointTracker),

@@ -13,11 +13,12 @@ import os
 import shutil
 import signal
 import subprocess
-
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import prefect  # noqa: F401  (Prefect configures logging on import: at collection, not inside a case)
 import pytest
 from conftest import BIN
 from depthsync_flows import cli, components
@@ -293,8 +294,10 @@ def test_the_table_is_large_enough():
 def test_bad_input_is_one_line(case, argv, status, expected, bad, good, scene_folder, tmp_path, capsys, request):
     if case in _PLUGIN_CASES:
         request.getfixturevalue("misbehaving")
+        assert "registered twice" in capsys.readouterr().err  # the clash is announced when the plugins load
     if status == 3:
         request.getfixturevalue("prefect_harness")
+        _console_to_capsys()
     argv = [a.format(d=bad, scene=scene_folder, store=good["store"]) for a in argv]
     if argv[0] in ("run", "collection") and "--store" not in argv and len(argv) > 1:
         argv += ["--store", good["store"]]  # every case aims at the store holding the good result
@@ -315,9 +318,26 @@ def test_bad_input_is_one_line(case, argv, status, expected, bad, good, scene_fo
         assert text in line, line
 
 
+def _console_to_capsys() -> None:
+    """Prefect's console handlers hold the stderr of the test that configured them (closed by now
+    under capsys): point them at this test's."""
+    import logging
+
+    for lg in [logging.getLogger()] + [v for k, v in logging.Logger.manager.loggerDict.items()
+                                       if isinstance(v, logging.Logger) and k.startswith("prefect")]:
+        for h in lg.handlers:
+            if not type(h).__module__.startswith("prefect"):
+                continue
+            if getattr(getattr(h, "stream", None), "closed", False):
+                h.stream = sys.stderr  # (setStream would flush the closed one)
+            if hasattr(getattr(h, "console", None), "file"):  # Prefect's rich console handler
+                h.console.file = sys.stderr
+
+
 def test_a_plugin_failure_is_never_stored_as_complete(good, scene_folder, misbehaving, prefect_harness, capsys):
     """The tracker returning tracks of the wrong length fails the same way again: its result was
     never written as complete (before, a rerun failed later, in the window task)."""
+    _console_to_capsys()
     argv = ["run", str(scene_folder), *SMALL_RUN, "--tracker", "short", "--store", good["store"]]
     for _ in range(2):
         assert cli.main(argv) == 3

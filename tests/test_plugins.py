@@ -80,7 +80,7 @@ def test_autoload_can_be_turned_off(sample_plugin_path, monkeypatch):
     assert "sample-static" in get_registry(get_plugin_manager(load_entrypoints=True)).names("tracker")
 
 
-def test_duplicate_names_are_listed_and_only_using_the_name_fails(pm, caplog):
+def test_duplicate_names_are_listed_and_only_using_the_name_fails(pm, capsys):
     class Clash:
         @hookimpl
         def depthsync_register_trackers(self):
@@ -95,7 +95,7 @@ def test_duplicate_names_are_listed_and_only_using_the_name_fails(pm, caplog):
     assert "'lk'" in msg and "depthsync.builtin" in msg and "clashing-plugin" in msg and "registered twice" in msg
     rows = [r for r in reg.rows() if r["name"] == "lk"]
     assert len(rows) == 2 and all(r["status"].startswith("clash with") for r in rows)
-    assert any("registered twice" in r.getMessage() for r in caplog.records)
+    assert "registered twice" in capsys.readouterr().err
 
 
 def test_misspelt_hook_fails_at_startup_with_a_suggestion(monkeypatch):
@@ -110,7 +110,7 @@ def test_misspelt_hook_fails_at_startup_with_a_suggestion(monkeypatch):
         get_plugin_manager(extra=[Typo()])
 
 
-def test_wrong_return_type_makes_the_plugin_broken(pm, caplog):
+def test_wrong_return_type_makes_the_plugin_broken(pm, capsys):
     class Bad:
         @hookimpl
         def depthsync_register_models(self):
@@ -125,7 +125,8 @@ def test_wrong_return_type_makes_the_plugin_broken(pm, caplog):
     assert [b.entry_point for b in reg.broken] == ["bad-plugin"] and "Registration" in reg.broken[0].error
     assert "from-bad" not in reg.names("tracker")  # a broken plugin is skipped whole
     assert "toy-svd" in reg.names("model")
-    assert sum("bad-plugin" in r.getMessage() and "broken" in r.getMessage() for r in caplog.records) == 1
+    err = capsys.readouterr().err.splitlines()
+    assert sum("bad-plugin" in ln and "broken" in ln for ln in err) == 1
     assert reg.rows()[-1]["status"] == "broken"
     with pytest.raises(KeyError, match="unknown base model 'mine'.*bad-plugin.*broken"):
         reg.get("model", "mine")
@@ -312,7 +313,7 @@ def fake_site(tmp_path, monkeypatch):
     importlib.invalidate_caches()
 
 
-def test_broken_entry_point_is_skipped_with_one_warning(fake_site, caplog):
+def test_broken_entry_point_is_skipped_with_one_warning(fake_site, capsys):
     _fake_distribution(fake_site, "depthsync-flowplug", "0.3.0", "flowplug", "dsfake_flowplug",
                        "import no_such_module_anywhere\n")
     _fake_distribution(fake_site, "depthsync-typo", "1.0", "typo", "dsfake_typo",
@@ -328,7 +329,7 @@ def test_broken_entry_point_is_skipped_with_one_warning(fake_site, caplog):
     assert broken["flowplug = dsfake_flowplug"].package == "depthsync-flowplug 0.3.0"
     assert "no_such_module_anywhere" in broken["flowplug = dsfake_flowplug"].error
     assert "did you mean depthsync_register_trackers?" in broken["typo = dsfake_typo"].error
-    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "broken" in r.getMessage()]
+    warnings = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("depthsync: warning: ") and "broken" in ln]
     assert len(warnings) == 2 and any("flowplug = dsfake_flowplug" in w and "depthsync-flowplug 0.3.0" in w for w in warnings)
     # asking for a component that is not there names the broken plugin
     with pytest.raises(KeyError, match="unknown tracker 'farneback'.*flowplug.*depthsync-flowplug 0.3.0"):
@@ -412,7 +413,7 @@ def test_model_missing_a_method_is_named(pm):
         reg.create("model", "m-proto")
 
 
-def test_a_disagreeing_version_is_flagged(pm, caplog):
+def test_a_disagreeing_version_is_flagged(pm, capsys):
     sample = _load_sample_module()
 
     class P:
@@ -422,7 +423,7 @@ def test_a_disagreeing_version_is_flagged(pm, caplog):
 
     pm.register(P(), name="ver-plugin")
     get_registry(pm).create("tracker", "t-ver")
-    assert any("'0.2.0' differs from its registration's '1.0'" in r.getMessage() for r in caplog.records)
+    assert "'0.2.0' differs from its registration's '1.0'" in capsys.readouterr().err
 
 
 def test_check_all_builds_every_component(pm):
