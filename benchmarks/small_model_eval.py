@@ -3,13 +3,17 @@
 Single-model windowed baseline (DepthCrafter's procedure: overlap initialised from the previous
 window, latents blended linearly, no guidance) through ``depthsync_tasks.method.sampler``, on the first
 ``--frames`` frames of 7-Scenes RedKitchen (evaluation only) and TUM fr1_rpy (used in training of
-the shipped weights: its figures are training-set figures). Prediction at the model's
-resolution, upsampled bilinearly to the ground truth's 480x640, then the protocol of DESIGN.md §5:
+the shipped weights: its figures are training-set figures) and, with ``--datasets sun3d1,sun3d2``, the
+SUN3D fragments that the training runs validate on (held out of training). Prediction at the model's
+resolution, upsampled bilinearly to the ground truth's 480x640, then the protocol of docs/CONTRACTS.md (Evaluation protocol):
 one least-squares scale and shift per video in disparity space (prediction to 1/GT), depth
 clipped to [1e-3, max depth], AbsRel and delta1 (and the per-window alignment variant).
 
 Reference priors through the same alignment: ``constant`` (the same disparity everywhere, i.e. the
 mean-disparity depth) and ``bottom`` (disparity growing linearly toward the bottom of the image).
+Beside AbsRel / delta1: the per-frame correlation with the true disparity and the frame scale spread
+(``depthsync_tasks.evaluation.metrics.consistency``); a prior that follows the image rows can score
+well on AbsRel and still correlates poorly frame by frame.
 
     python benchmarks/small_model_eval.py --frames 300 --out runs/small_eval.json
 """
@@ -42,6 +46,8 @@ def load_sequence(name: str, root: Path, frames: int):
         seq = read_frames_folder(root / "7scenes_redkitchen", max_frames=frames, intrinsics=np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]]))
     elif name == "tum":
         seq = read_tum(root / "tum_fr1_rpy", max_frames=frames)
+    elif name in ("sun3d1", "sun3d2"):  # the training runs' validation fragments (held out of training)
+        seq = read_frames_folder(root / "train" / "sun3d_mit_76_studyroom" / f"fragment-{name[-1]}-rgbd-frames", max_frames=frames)
     else:
         raise ValueError(name)
     return seq
@@ -109,12 +115,22 @@ def priors(T: int, hw: tuple[int, int]) -> dict[str, np.ndarray]:
     }
 
 
+def _corr(pred_disp: np.ndarray, gt: np.ndarray) -> dict:
+    """Per-frame Pearson correlation with the true disparity and the frame scale spread
+    (``depthsync_tasks.evaluation.metrics.consistency``)."""
+    from depthsync_tasks.evaluation.metrics import consistency
+
+    c = consistency(pred_disp, gt, pred_space="disparity")
+    return {"disparity_corr": c["disparity_corr"], "frame_scale_spread": c["frame_scale_spread"]}
+
+
 def evaluate(pred_disp: np.ndarray, gt: np.ndarray, windows=None) -> dict:
     from depthsync_tasks.evaluation.metrics import evaluate_depth
 
+    corr = _corr(pred_disp, gt)
     try:
         r = evaluate_depth(pred_disp, gt, pred_space="disparity", windows=windows)
-        return {"abs_rel": r["abs_rel"], "delta1": r["delta1"], **({"per_window": {k: r["per_window"][k] for k in ("abs_rel", "delta1")}} if windows else {})}
+        return {"abs_rel": r["abs_rel"], "delta1": r["delta1"], **corr, **({"per_window": {k: r["per_window"][k] for k in ("abs_rel", "delta1")}} if windows else {})}
     except ValueError:
         # a constant prediction: the scale is undetermined; the least-squares fit is the shift alone
         valid = gt > 0
@@ -124,7 +140,7 @@ def evaluate(pred_disp: np.ndarray, gt: np.ndarray, windows=None) -> dict:
         gv = gt[valid]
         rel = float(np.mean(np.abs(depth - gv) / gv))
         d1 = float(np.mean(np.maximum(depth / gv, gv / depth) < 1.25))
-        return {"abs_rel": rel, "delta1": d1}
+        return {"abs_rel": rel, "delta1": d1, **corr}
 
 
 def main(argv=None) -> int:
@@ -172,16 +188,21 @@ def main(argv=None) -> int:
             "seconds": seconds,
             "fps": len(gt) / seconds,
             "model": evaluate(pred, gt, windows),
-            "note": "evaluation only, never used for training or selection" if name == "7scenes" else "TUM fr1_rpy was part of the training data",
+            "note": {
+                "7scenes": "evaluation only, never used for training or selection",
+                "tum": "TUM fr1_rpy was part of the training data",
+            }.get(name, "SUN3D validation fragment: held out of training, used for selection"),
         }
         for pname, pd in priors(len(gt), gt.shape[1:]).items():
             res[f"prior_{pname}"] = evaluate(pd, gt)
         report["results"][name] = res
         m = res["model"]
         print(
-            f"{name}: {len(gt)} frames, AbsRel {m['abs_rel']:.4f} delta1 {m['delta1']:.3f} "
+            f"{name}: {len(gt)} frames, AbsRel {m['abs_rel']:.4f} delta1 {m['delta1']:.3f} corr {m['disparity_corr']:.3f} "
             f"(per-window alignment AbsRel {m['per_window']['abs_rel']:.4f}); "
-            f"priors: constant {res['prior_constant']['abs_rel']:.4f}, bottom {res['prior_bottom']['abs_rel']:.4f}; "
+            f"priors AbsRel / delta1 / corr: constant {res['prior_constant']['abs_rel']:.4f} / {res['prior_constant']['delta1']:.3f} / "
+            f"{res['prior_constant']['disparity_corr']:.3f}, bottom {res['prior_bottom']['abs_rel']:.4f} / "
+            f"{res['prior_bottom']['delta1']:.3f} / {res['prior_bottom']['disparity_corr']:.3f}; "
             f"{res['fps']:.2f} frames/s ({used})",
             flush=True,
         )

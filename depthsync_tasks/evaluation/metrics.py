@@ -1,4 +1,4 @@
-"""Evaluation metrics (``DESIGN.md`` §5), in evo's manner: alignment is a separate, named step, and
+"""Evaluation metrics (``docs/CONTRACTS.md``, Evaluation protocol), in evo's manner: alignment is a separate, named step, and
 every result says which alignment it used and what its units are.
 
 Depth (DepthCrafter's benchmark protocol):
@@ -28,7 +28,7 @@ Consistency and poses:
 * :func:`rpe`: relative pose error over ``delta`` frames, translation after scaling the estimate
   by the Sim(3) scale of the same Umeyama alignment, rotation in degrees.
 
-Why this module is long: it is the whole evaluation protocol of ``DESIGN.md`` §5 in one place, every
+Why this module is long: it is the whole evaluation protocol of ``docs/CONTRACTS.md``, Evaluation protocol in one place, every
 metric beside the alignment and validity rules it shares with the others (``_valid_mask``,
 ``align_disparity_global``), so that ``eval``, the benchmark and the tests read one definition.
 """

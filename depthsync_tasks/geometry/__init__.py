@@ -5,7 +5,7 @@
 * ``poses``     rigid poses: inversion, relative poses, chaining, PnP-RANSAC on tracks and depth
 * ``alignment`` least-squares and symmetric scale/shift fits, Umeyama similarity, depth <-> disparity
 
-Conventions (``DESIGN.md`` §4): camera axes x right, y down, z forward; pixel centres at integer
+Conventions (``docs/CONTRACTS.md``, Conventions): camera axes x right, y down, z forward; pixel centres at integer
 coordinates (OpenCV); intrinsics ``[3,3]``; poses camera-to-world ``[T,4,4]``; ``T_i_to_j`` maps points
 in camera ``i`` to camera ``j``. The names of ``camera`` and ``poses`` are re-exported here.
 """

@@ -1,7 +1,7 @@
 """Method configuration and named presets.
 
 The values of the ``paper`` preset are those of the DepthSync paper (main text and supplement,
-``DESIGN.md`` §2). Every other preset is the paper preset with some switches changed; its accuracy
+the paper's table of parameters, README "The method and its presets"). Every other preset is the paper preset with some switches changed; its accuracy
 is measured against ``paper`` by the benchmark.
 
 A configuration is a tree of dataclasses. ``Config.override({"scale.max_iters": 200})`` changes
