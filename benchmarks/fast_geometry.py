@@ -10,7 +10,7 @@ benchmark``, the embedded default model, the ``lk`` tracker, no normals. ``--syn
 renders ``synthetic.render_scene(SEED, num_frames=--frames)`` at the model's 96x128, writes it as
 a generic folder beside the store (``STORE.inputs/``, once, so a rerun on the same store is
 cached) and adds it as a dataset (the scenes ``fast``'s settings were chosen on: 9101,
-9102, 9103). ``--preset-set NAME=KEY=VALUE,...`` adds a variant (the ``paper`` preset with those
+9102, 9103). ``--preset-set "NAME=KEY=JSON;KEY=JSON"`` adds a variant (the ``paper`` preset with those
 ``--set`` values) for selection runs.
 
 Printed and written (``--out``, JSON): per dataset and preset the guidance seconds (geometry,
