@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import difflib
 import logging
-import math
 import os
 import re
 import sys
@@ -28,16 +27,22 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable
 
 import pluggy
+
 from depthsync_plugins import hookspecs
 from depthsync_plugins.hookspecs import PROJECT, Registration
-
 from depthsync_tasks.protocols import BaseDepthModel, NormalEstimator, PointTracker
 
 DISABLE_AUTOLOAD_ENV = "DEPTHSYNC_DISABLE_PLUGIN_AUTOLOAD"
+
+
 TRACE_ENV = "DEPTHSYNC_TRACE_HOOKS"
+
+
 ENTRY_POINT_GROUP = PROJECT
 
+
 log = logging.getLogger("depthsync.plugins")
+
 
 
 class _StderrHandler(logging.Handler):
@@ -60,13 +65,21 @@ KINDS = {
     "tracker": ("depthsync_register_trackers", PointTracker),
     "normals": ("depthsync_register_normal_estimators", NormalEstimator),
 }
+
+
 KIND_LABEL = {"model": "base model", "tracker": "tracker", "normals": "normal estimator"}
+
+
 HOOK_NAMES = tuple(h for h, _ in KINDS.values())
+
+
 _NAME_RE = re.compile(r"^[a-z0-9][a-z0-9._-]*$")
+
 
 
 class PluginError(RuntimeError):
     """A plugin is broken or two plugins conflict; the message names them."""
+
 
 
 class PluginFailure(PluginError):
@@ -84,12 +97,15 @@ class PluginFailure(PluginError):
         return (type(self), (str(self), self.kind, self.name, self.package, self.video))
 
 
+
 def _trace(msg: str) -> None:
     print(f"depthsync: trace: {msg.rstrip()}", file=sys.stderr, flush=True)
 
 
+
 def _warn(msg: str) -> None:
     log.warning("depthsync: warning: %s", msg)
+
 
 
 @dataclass
@@ -109,13 +125,16 @@ class BrokenPlugin:
                 "plugin": self.entry_point, "description": self.error, "status": "broken"}
 
 
+
 def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+
 
 
 def _suggest(name: str) -> str:
     close = difflib.get_close_matches(name, HOOK_NAMES, n=1, cutoff=0.6)
     return f" (did you mean {close[0]}?)" if close else f"; expected one of {', '.join(HOOK_NAMES)}"
+
 
 
 def _unknown_hooks(pm: pluggy.PluginManager, plugin: Any) -> list[str]:
@@ -126,10 +145,12 @@ def _unknown_hooks(pm: pluggy.PluginManager, plugin: Any) -> list[str]:
     return sorted(out)
 
 
+
 def _broken_list(pm: pluggy.PluginManager) -> list[BrokenPlugin]:
     if not hasattr(pm, "depthsync_broken"):
         pm.depthsync_broken = []  # type: ignore[attr-defined]
     return pm.depthsync_broken  # type: ignore[attr-defined]
+
 
 
 def _dist_label(dist: Any) -> str:
@@ -137,6 +158,7 @@ def _dist_label(dist: Any) -> str:
         return f"{dist.metadata['name']} {dist.version}"
     except Exception:  # pragma: no cover - odd metadata
         return "?"
+
 
 
 def _load_entrypoints(pm: pluggy.PluginManager) -> None:
@@ -170,9 +192,11 @@ def _load_entrypoints(pm: pluggy.PluginManager) -> None:
                     f"unknown hook {u}{_suggest(u)}" for u in unknown)))
 
 
+
 def _mark_broken(pm: pluggy.PluginManager, broken: BrokenPlugin) -> None:
     _broken_list(pm).append(broken)
     _warn(f"{broken.describe()}; skipped")
+
 
 
 def get_plugin_manager(load_entrypoints: bool | None = None, extra: Iterable[Any] = ()) -> pluggy.PluginManager:
@@ -211,9 +235,11 @@ def get_plugin_manager(load_entrypoints: bool | None = None, extra: Iterable[Any
     return pm
 
 
+
 def _plugin_label(pm: pluggy.PluginManager, plugin: Any) -> str:
     name = pm.get_name(plugin) if pm.is_registered(plugin) else None
     return name or getattr(plugin, "__name__", None) or repr(plugin)
+
 
 
 def _plugin_package(pm: pluggy.PluginManager, plugin: Any) -> str:
@@ -229,6 +255,7 @@ def _plugin_package(pm: pluggy.PluginManager, plugin: Any) -> str:
             return "depthsync"
     mod = getattr(plugin, "__module__", None) or getattr(plugin, "__name__", "")
     return str(mod).split(".")[0] or "?"
+
 
 
 @dataclass
@@ -276,6 +303,7 @@ class Entry:
         }
 
 
+
 @dataclass
 class Registry:
     """Every registered component, by kind and name; the broken plugins and the name clashes."""
@@ -314,6 +342,8 @@ class Registry:
         """Build the component and check it satisfies its protocol (see :func:`check_component`)."""
         entry = self.get(kind, name)
         obj = entry.registration.factory(**options)
+        from depthsync_plugins.checks import check_component
+
         check_component(entry, obj, options)
         return obj
 
@@ -362,6 +392,7 @@ class Registry:
         return out
 
 
+
 class _collect_warnings:
     """Collect the warnings :func:`check_component` logs (for ``plugins --check``), still logging them."""
 
@@ -376,102 +407,6 @@ class _collect_warnings:
         log.removeHandler(self.handler)
         return False
 
-
-def _protocol_members(protocol: type) -> list[str]:
-    names = set(getattr(protocol, "__annotations__", {}))
-    names |= {n for n, v in vars(protocol).items() if callable(v) and not n.startswith("_")}
-    return sorted(names)
-
-
-def _is_pos_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v > 0
-
-
-def check_component(entry: Entry, obj: Any, options: dict[str, Any] | None = None) -> None:
-    """Check a built component against its kind's protocol; :class:`PluginError` naming the
-    attribute, the plugin, its package and what was expected. A ``.version`` that disagrees with
-    the registration's (what cache keys use) is a warning."""
-    kind = entry.kind
-    protocol = KINDS[kind][1]
-    from depthsync_tasks import protocols as _protocols
-
-    is_regression = getattr(_protocols, "is_regression", None)  # the other kind of base model (no schedule)
-    regression = kind == "model" and is_regression is not None and bool(is_regression(obj))
-    if regression:
-        protocol = _protocols.RegressionDepthModel
-    where = f"{KIND_LABEL[kind]} {entry.name!r} from plugin {entry.plugin_name!r} (package {entry.package})"
-
-    def fail(attr: str, expected: str, got: Any = None, show: bool = True) -> None:
-        got_s = f", got {got!r}" if show else ""
-        raise PluginError(f"{where} does not satisfy {protocol.__name__}: {attr}: expected {expected}{got_s}")
-
-    missing = [m for m in _protocol_members(protocol) if not hasattr(obj, m)]
-    if missing:
-        raise PluginError(f"{where} does not satisfy {protocol.__name__}: missing {', '.join(missing)}")
-    for m in _protocol_members(protocol):
-        if callable(getattr(protocol, m, None)) and not callable(getattr(obj, m)):
-            fail(m, "a method", getattr(obj, m))
-    for attr in ("name", "version"):
-        if not isinstance(getattr(obj, attr), str) or not getattr(obj, attr):
-            fail(attr, "a non-empty string", getattr(obj, attr))
-    if kind == "model" and not regression:
-        _check_model(obj, fail)
-    registered = entry.version_for(**(options or {}))
-    if obj.version != registered:
-        _warn(f"{where}: the component's .version {obj.version!r} differs from its registration's {registered!r}; "
-              "cache keys use the registration's, so bump it there when the output changes")
-
-
-def _check_model(m: Any, fail) -> None:
-    import torch
-
-    from depthsync_tasks.protocols import SigmaSchedule
-
-    if m.output_space not in ("disparity", "depth"):
-        fail("output_space", "'disparity' or 'depth'", m.output_space)
-    if m.invariance not in ("affine", "scale", "metric"):
-        fail("invariance", "'affine', 'scale' or 'metric'", m.invariance)
-    for attr in ("latent_channels", "latent_scale", "resolution_multiple"):
-        if not _is_pos_int(getattr(m, attr)):
-            fail(attr, "a positive int", getattr(m, attr))
-    if m.resolution_multiple % m.latent_scale:
-        fail("resolution_multiple", f"a multiple of latent_scale {m.latent_scale}", m.resolution_multiple)
-    dr = m.default_resolution
-    if not (isinstance(dr, (tuple, list)) and len(dr) == 2 and all(_is_pos_int(v) for v in dr)):
-        fail("default_resolution", "(height, width) as two positive ints", dr)
-    if not hasattr(m.schedule, "sigmas") or not callable(m.schedule.sigmas):
-        fail("schedule", "a SigmaSchedule (with sigmas(num_steps))", m.schedule)
-    try:
-        s = torch.as_tensor(m.schedule.sigmas(3), dtype=torch.float64)
-    except Exception as exc:
-        fail("schedule.sigmas(3)", f"4 descending noise levels ending in 0 (it raised {_one_line(exc)})", show=False)
-    if s.shape != (4,) or not torch.isfinite(s).all() or float(s[-1]) != 0.0 or not bool((s[:-1] > s[1:]).all()):
-        fail("schedule.sigmas(3)", "4 descending finite noise levels ending in 0", [round(float(v), 6) for v in s.flatten()])
-    if not isinstance(m.schedule, SigmaSchedule) and not math.isfinite(float(s[0])):  # pragma: no cover
-        fail("schedule", "finite sigmas", m.schedule)
-    # one tiny round trip: 2 frames at one resolution multiple
-    n = m.resolution_multiple
-    h = n // m.latent_scale
-    try:
-        with torch.no_grad():
-            lat = m.encode(torch.full((2, n, n), 0.5))
-            if tuple(lat.shape) != (2, m.latent_channels, h, h):
-                fail("encode", f"latents [T,C,h,w] = (2, {m.latent_channels}, {h}, {h}) for values (2, {n}, {n}) "
-                     "(latent_channels, latent_scale)", tuple(lat.shape))
-            cond = m.encode_condition(torch.full((2, 3, n, n), 0.5))
-            x0 = m.predict_clean(lat + float(s[1]) * torch.randn_like(lat), float(s[1]), cond)
-            if tuple(x0.shape) != tuple(lat.shape):
-                fail("predict_clean", f"clean latents of the input's shape {tuple(lat.shape)}", tuple(x0.shape))
-            out = m.decode(x0)
-            if tuple(out.shape) != (2, n, n):
-                fail("decode", f"model-space values [T,H,W] = (2, {n}, {n})", tuple(out.shape))
-            if not torch.isfinite(out).all():
-                fail("decode", "finite values", "non-finite values", show=False)
-    except PluginError:
-        raise
-    except Exception as exc:
-        fail("encode/encode_condition/predict_clean/decode", "a round trip on 2 frames at "
-             f"{n}x{n} to work (it raised {_one_line(exc)})", show=False)
 
 
 def get_registry(pm: pluggy.PluginManager | None = None) -> Registry:
