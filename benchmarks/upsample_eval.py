@@ -1,4 +1,4 @@
-"""Guided vs bilinear upsampling of the default model's prediction to the input's 480x640,
+"""Joint bilateral and guided vs bilinear upsampling of the default model's prediction to the input's 480x640,
 against ground truth on the shared 7-Scenes RedKitchen and TUM fr1_rpy frames.
 
 The prediction: the ``baseline`` preset with the default model (``depthsync-small``, 96x128),
@@ -6,8 +6,14 @@ windows 90 / overlap 25, through ``depthsync_tasks.method.sampler`` on the first
 frames. The same disparity is then upsampled two ways to 480x640:
 
 * ``bilinear``: ``depthsync_tasks.outputs.upsample.upsample_bilinear``;
-* ``guided``: ``upsample_guided`` (bilinear, then the colour guided filter with the
-  full-resolution RGB as guide; the export's default radius and eps).
+* ``joint_bilateral``: ``upsample_joint_bilateral`` at ``JBU_DEFAULTS`` (what the export uses;
+  its parameters were chosen on training sequences by ``benchmarks/upsample_tune.py``);
+* ``guided``: ``upsample_guided``, the colour guided filter's coefficients applied to the
+  full-resolution RGB (radius 4, eps 1e-3), for comparison.
+
+The same three upsamplers are also applied to the **oracle**: the ground-truth disparity
+area-averaged to the model's resolution (what a perfect model would give), which shows what each
+upsampler does where the low-resolution input has real depth edges.
 
 Metrics, for each: the standard global alignment (one least-squares scale and shift per video in
 disparity space, ``evaluation.metrics.align_disparity_global``), then AbsRel and delta1 over all
@@ -27,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def _data_root(arg: str | None) -> Path:
@@ -115,7 +123,13 @@ def main(argv=None) -> int:
     from depthsync_plugins.builtin.small import SmallDepthModel
 
     from depthsync_tasks.inputs import open_input
-    from depthsync_tasks.outputs.upsample import GUIDED_DEFAULTS, upsample_bilinear, upsample_guided
+    from depthsync_tasks.outputs.upsample import (
+        GUIDED_DEFAULTS,
+        JBU_DEFAULTS,
+        upsample_bilinear,
+        upsample_guided,
+        upsample_joint_bilateral,
+    )
 
     model = SmallDepthModel()
     eps = GUIDED_DEFAULTS["eps"] if args.eps is None else args.eps
@@ -137,15 +151,27 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         gui = upsample_guided(disp, vi.frames, radius=radius, eps=eps)
         t_gui = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        jbu = upsample_joint_bilateral(disp, vi.frames)
+        t_jbu = time.perf_counter() - t0
         res = {"frames": int(gt.shape[0]), "resolution": [int(H), int(W)], "edge_pixels": int(band.sum()),
-               "predict_seconds": round(seconds, 1), "radius": radius, "eps": eps,
+               "predict_seconds": round(seconds, 1), "radius": radius, "eps": eps, "jbu": dict(JBU_DEFAULTS),
                "bilinear": {**metrics(bil, gt, band), "seconds": round(t_bil, 2)},
+               "joint_bilateral": {**metrics(jbu, gt, band), "seconds": round(t_jbu, 2)},
                "guided": {**metrics(gui, gt, band), "seconds": round(t_gui, 2)}}
+        from upsample_tune import oracle_disparity
+
+        h, w = disp.shape[1:]
+        oracle = oracle_disparity(gt, h, w)
+        res["oracle"] = {"bilinear": metrics(upsample_bilinear(oracle, H, W), gt, band),
+                         "joint_bilateral": metrics(upsample_joint_bilateral(oracle, vi.frames), gt, band),
+                         "guided": metrics(upsample_guided(oracle, vi.frames, radius=radius, eps=eps), gt, band)}
         report["results"][name] = res
-        for method in ("bilinear", "guided"):
-            m = res[method]
-            print(f"{name} {H}x{W} {res['frames']} frames  {method:8s}  AbsRel {m['abs_rel']:.4f}  d1 {m['delta1']:.4f}  "
-                  f"edge AbsRel {m['edge_abs_rel']:.4f}  edge d1 {m['edge_delta1']:.4f}  ({m['seconds']:.1f}s)", flush=True)
+        for label, rows in (("model", res), ("oracle", res["oracle"])):
+            for method in ("bilinear", "joint_bilateral", "guided"):
+                m = rows[method]
+                print(f"{name} {H}x{W} {res['frames']} frames  {label:6s} {method:15s}  AbsRel {m['abs_rel']:.5f}  "
+                      f"d1 {m['delta1']:.4f}  edge AbsRel {m['edge_abs_rel']:.5f}  edge d1 {m['edge_delta1']:.4f}", flush=True)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(report, indent=2) + "\n")

@@ -1,5 +1,5 @@
 """Exports of a stored result: mp4, npz, png16, exr, ply, at the processing resolution or the
-input's (guided upsampling, cached in the store as its own task), relative or metric.
+input's (joint bilateral upsampling guided by the RGB, cached in the store as its own task), relative or metric.
 
     export(store, formats=["mp4", "npz"], out="exports/", video=None, output_resolution="native")
 
@@ -31,7 +31,7 @@ from depthsync_storage import DepthStore, StoreError, VideoGroup, dumps, layout
 
 FORMATS = ("mp4", "npz", "png16", "exr", "ply")
 UPSAMPLED = "upsampled"
-UPSAMPLE_VERSION = "1"
+UPSAMPLE_VERSION = "2"  # 2: joint bilateral upsampling (1 was the colour guided filter)
 
 
 class ExportError(ValueError):
@@ -111,24 +111,24 @@ def read_anchors(path: str) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- the upsample task
-def upsample_key(stitch_path: str, content: str, hw: tuple[int, int], radius: int, eps: float) -> str:
-    return key("upsample", UPSAMPLE_VERSION, stitch_path, content, list(hw), radius, eps)
+def upsample_key(stitch_path: str, content: str, hw: tuple[int, int], params: dict[str, Any]) -> str:
+    return key("upsample", UPSAMPLE_VERSION, stitch_path, content, list(hw), params)
 
 
 @task(name="upsample", cache_policy=NO_CACHE)
-def upsample(store_url: str, video_id: str, stitch_path: str, hw: tuple[int, int], radius: int | None = None,
-             eps: float | None = None) -> dict[str, Any]:
-    """The stitched disparity guided-upsampled to ``hw`` by the input's RGB read at that size,
-    into ``upsampled/<key>``; cached under its key."""
+def upsample(store_url: str, video_id: str, stitch_path: str, hw: tuple[int, int],
+             params: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The stitched disparity upsampled to ``hw`` by joint bilateral upsampling with the input's
+    RGB read at that size (``depthsync_tasks.outputs.upsample.upsample_joint_bilateral``; ``params``
+    override ``JBU_DEFAULTS``), into ``upsampled/<key>``; cached under its key."""
     from depthsync_tasks.inputs import open_input
-    from depthsync_tasks.outputs.upsample import GUIDED_DEFAULTS, upsample_guided
+    from depthsync_tasks.outputs.upsample import JBU_DEFAULTS, upsample_joint_bilateral
 
-    radius = GUIDED_DEFAULTS["radius"] if radius is None else int(radius)
-    eps = GUIDED_DEFAULTS["eps"] if eps is None else float(eps)
+    p = {k: v for k, v in {**JBU_DEFAULTS, **(params or {})}.items() if k != "chunk"}
     v = DepthStore.open(store_url).video(video_id)
     fattrs = v.read_attrs(layout.FRAMES)
     ref = fattrs.get("ref") or {}
-    k = upsample_key(stitch_path, str(ref.get("content")), hw, radius, eps)
+    k = upsample_key(stitch_path, str(ref.get("content")), hw, p)
     path = f"{UPSAMPLED}/{k}"
     if v.is_complete(path, k):
         _log(f"cached: upsample {k}")
@@ -138,11 +138,11 @@ def upsample(store_url: str, video_id: str, stitch_path: str, hw: tuple[int, int
     vi = open_input(src, resolution=tuple(hw), stride=int(fattrs.get("stride") or 1), max_frames=fattrs.get("max_frames"))
     disp = v.read(f"{stitch_path}/disparity")
     n = disp.shape[0]
-    up = upsample_guided(disp, vi.frames[:n], radius=radius, eps=eps)
+    up = upsample_joint_bilateral(disp, vi.frames[:n], **p)
     v.write_group(path, {"disparity": up}, cache_key=k,
                   attrs={"task": "upsample", "task_version": UPSAMPLE_VERSION, "stitched": stitch_path,
-                         "method": "fast guided filter (coefficients at processing resolution, applied to the input's RGB)",
-                         "radius": radius, "eps": eps, "resolution": list(hw), "source": src},
+                         "method": "joint bilateral upsampling guided by the input's RGB (Kopf et al. 2007)",
+                         "params": p, "resolution": list(hw), "source": src},
                   array_attrs={"disparity": {"units": "relative disparity (model space)", "space": "disparity"}})
     _log(f"upsample: {n} frames to {hw[0]}x{hw[1]} in {time.perf_counter() - t0:.1f}s")
     return {"key": k, "path": path, "cached": False}
@@ -251,7 +251,7 @@ def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution
         src = fattrs.get("source") or v.attrs.get("source")
         rgb = open_input(src, resolution=tuple(hw), stride=int(fattrs.get("stride") or 1),
                          max_frames=fattrs.get("max_frames")).frames[:T]
-        resampling = f"guided upsampling ({ref['path']}) from {h}x{w}"
+        resampling = f"joint bilateral upsampling ({ref['path']}) from {h}x{w}"
     K = scale_intrinsics(K_p, (h, w), hw)
     conv = srec.get("conversion") or {}
     shift, min_disp = float(conv.get("shift", 0.0)), float(conv.get("min_disparity", 0.01))

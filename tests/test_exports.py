@@ -1,6 +1,6 @@
 """Exports (``depthsync_flows.export``, ``depthsync_tasks.outputs.exports``): each format read back
 with its own library (PyAV for mp4, numpy for npz, OpenCV for 16-bit PNG, OpenEXR for exr, plyfile
-for ply) and compared with the store; guided upsampling cached under its own key; metric labels;
+for ply) and compared with the store; joint bilateral upsampling cached under its own key; metric labels;
 bad requests end in one ExportError with nothing written."""
 from __future__ import annotations
 
@@ -115,7 +115,7 @@ def test_ply_points_reproject_to_the_stored_depth(exported):
     assert np.loadtxt(os.path.join(folder, "poses.txt")).shape == (SMALL["frames"], 16)
 
 
-def test_guided_upsampling_is_cached_under_its_own_key(stitched_store, tmp_path):
+def test_upsampling_is_cached_under_its_own_key(stitched_store, tmp_path):
     rec = E.export(stitched_store["store"], ["npz"], str(tmp_path), output_resolution=(128, 128))[0]
     z = np.load(rec["files"]["npz"])
     assert z["depth"].shape == (SMALL["frames"], 128, 128) and z["intrinsics"][0, 0] == pytest.approx(2 * stitched_store["K"][0, 0])

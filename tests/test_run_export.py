@@ -83,7 +83,7 @@ def test_npz_holds_the_upsampled_store_result(tum_run):
     v = tum_run["v"]
     stored = v.read(f"{tum_run['stitched']}/disparity")  # [T,64,64] processing resolution
     area = np.stack([cv2.resize(d, (64, 64), interpolation=cv2.INTER_AREA) for d in z["disparity"]])
-    # the same depth on a finer grid (the guided filter moves values near colour edges)
+    # the same depth on a finer grid (the upsampler moves values near colour edges)
     assert np.corrcoef(area.ravel(), stored.ravel())[0, 1] > 0.9
     assert np.abs(area - stored).mean() < 0.2 * np.abs(stored).mean()
     meta = json.loads(str(z["meta"]))

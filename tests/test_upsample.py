@@ -1,11 +1,20 @@
 """Guided upsampling (``depthsync_tasks.outputs.upsample``): the box mean and the colour guided
-filter against direct definitions, and upsampling that puts a depth edge back on the colour edge."""
+filter against direct definitions, joint bilateral upsampling against a direct per-pixel sum, and
+upsampling that puts a depth edge back on the colour edge."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from depthsync_tasks.outputs.upsample import box_mean, guided_filter, upsample_bilinear, upsample_guided
+import pytest
+
+from depthsync_tasks.outputs.upsample import (
+    box_mean,
+    guided_filter,
+    upsample_bilinear,
+    upsample_guided,
+    upsample_joint_bilateral,
+)
 
 
 def test_box_mean_matches_a_direct_window_mean_with_clipped_borders():
@@ -67,3 +76,54 @@ def test_upsample_guided_checks_shapes_and_reports_progress():
         assert "3 frames" in str(exc)
     else:
         raise AssertionError("mismatched frame counts must raise")
+
+
+def test_joint_bilateral_upsampling_puts_the_edge_back_on_the_colour_edge():
+    low, rgb, hi = _edge_scene()
+    H, W = hi.shape[1:]
+    bil = upsample_bilinear(low, H, W)
+    jbu = upsample_joint_bilateral(low, rgb)
+    assert jbu.shape == hi.shape and jbu.dtype == np.float32
+    err_b, err_j = np.abs(bil - hi).mean(), np.abs(jbu - hi).mean()
+    assert err_j < 0.2 * err_b, (err_j, err_b)
+
+
+def test_joint_bilateral_upsampling_equals_its_definition():
+    rng = np.random.default_rng(0)
+    T, h, w, f = 1, 5, 6, 3
+    low = rng.uniform(0.2, 1.0, (T, h, w)).astype(np.float32)
+    rgb = rng.integers(0, 256, (T, h * f, w * f, 3), dtype=np.uint8)
+    ss, sr, r = 0.8, 0.2, 2
+    got = upsample_joint_bilateral(low, rgb, sigma_spatial=ss, sigma_range=sr, radius=r)
+    guide = rgb.astype(np.float64) / 255.0
+    lowc = guide.reshape(T, h, f, w, f, 3).mean(axis=(2, 4))  # area average
+    want = np.empty_like(got)
+    for y in range(h * f):
+        for x in range(w * f):
+            uy, ux = (y + 0.5) / f - 0.5, (x + 0.5) / f - 0.5
+            num = den = nums = dens = 0.0
+            for qy in range(int(np.floor(uy)) - r + 1, int(np.floor(uy)) + r + 1):
+                for qx in range(int(np.floor(ux)) - r + 1, int(np.floor(ux)) + r + 1):
+                    cy, cx = min(max(qy, 0), h - 1), min(max(qx, 0), w - 1)
+                    ws = np.exp(-((uy - qy) ** 2 + (ux - qx) ** 2) / (2 * ss ** 2))
+                    wr = np.exp(-((guide[0, y, x] - lowc[0, cy, cx]) ** 2).sum() / (2 * sr ** 2))
+                    num += ws * wr * low[0, cy, cx]
+                    den += ws * wr
+                    nums += ws * low[0, cy, cx]
+                    dens += ws
+            fl = 1e-3 * dens
+            want[0, y, x] = (num + fl * nums / dens) / (den + fl)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    # a convex combination of the predicted values: never outside their range
+    assert got.min() >= low.min() - 1e-6 and got.max() <= low.max() + 1e-6
+
+
+def test_joint_bilateral_upsampling_checks_its_arguments_and_reports_progress():
+    low, rgb, _ = _edge_scene(T=3)
+    seen = []
+    upsample_joint_bilateral(low, rgb, chunk=2, progress=seen.append)
+    assert seen == [2, 3]
+    with pytest.raises(ValueError, match="3 frames"):
+        upsample_joint_bilateral(low, rgb[:2])
+    with pytest.raises(ValueError, match="sigma_range"):
+        upsample_joint_bilateral(low, rgb, sigma_range=0)

@@ -28,10 +28,14 @@ import torch
 import torch.nn.functional as F
 
 __all__ = ["box_mean", "guided_filter", "upsample_bilinear", "upsample_guided", "guided_coefficients",
-           "GUIDED_DEFAULTS"]
+           "upsample_joint_bilateral", "GUIDED_DEFAULTS", "JBU_DEFAULTS"]
 
 #: the defaults of :func:`upsample_guided` (recorded with every upsampled result)
 GUIDED_DEFAULTS = {"radius": 4, "eps": 1e-3, "chunk": 8}
+#: the defaults of :func:`upsample_joint_bilateral`: spatial sigma in low-resolution pixels, range
+#: sigma in RGB units of [0,1], the low-resolution window radius; chosen on training sequences
+#: (``benchmarks/upsample_tune.py``), never on the evaluation sequences
+JBU_DEFAULTS = {"sigma_spatial": 0.5, "sigma_range": 0.04, "radius": 2, "chunk": 4}
 
 
 def _box_sum_axis(x: torch.Tensor, r: int, dim: int) -> torch.Tensor:
@@ -151,3 +155,78 @@ def upsample_guided(values, rgb, radius: int = GUIDED_DEFAULTS["radius"], eps: f
         if progress is not None:
             progress(e)
     return out
+
+
+def _lowres_taps(n_high: int, n_low: int, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """For each of ``n_high`` output positions: the indices ``[2r, n_high]`` of the low-resolution
+    samples around it (clamped to the border) and their signed distances in low-resolution pixels
+    (half-pixel centres, as bilinear interpolation with ``align_corners=False``)."""
+    u = (torch.arange(n_high, dtype=torch.float64) + 0.5) * (n_low / n_high) - 0.5  # [n_high]
+    base = torch.floor(u).long()
+    offs = torch.arange(-radius + 1, radius + 1)  # 2r taps: radius-1 below .. radius above
+    idx = base[None, :] + offs[:, None]  # [2r, n_high]
+    dist = u[None, :] - idx.double()
+    return idx.clamp(0, n_low - 1), dist.float()
+
+
+def upsample_joint_bilateral(values, rgb, sigma_spatial: float = JBU_DEFAULTS["sigma_spatial"],
+                             sigma_range: float = JBU_DEFAULTS["sigma_range"], radius: int = JBU_DEFAULTS["radius"],
+                             chunk: int = JBU_DEFAULTS["chunk"], progress=None) -> np.ndarray:
+    """Joint bilateral upsampling (Kopf et al., 2007) of ``values [T,h,w]`` by ``rgb`` (uint8
+    ``[T,H,W,3]``, the full-resolution frames) -> float32 ``[T,H,W]``.
+
+    Each output pixel ``p`` is a weighted mean of the ``(2*radius)^2`` low-resolution values ``q``
+    around it: ``w = exp(-|u_p - q|^2 / 2 sigma_spatial^2) * exp(-|I_p - I_q|^2 / 2 sigma_range^2)``,
+    with ``u_p`` the position of ``p`` in low-resolution pixels, ``I_p`` its full-resolution colour
+    and ``I_q`` the area-averaged colour of the low-resolution pixel ``q`` (each low-resolution
+    value is an area average too). The result is a convex combination of predicted values, so it
+    cannot imprint image texture into the depth (the guided filter's linear colour model can); at
+    a colour edge the samples on the other side get little weight, so a depth edge follows the
+    colour edge instead of bilinear interpolation's several-pixel ramp. A pixel whose colour
+    matches no neighbour falls back to the spatial weights. ``chunk`` frames at a time;
+    ``progress(done_frames)`` after each chunk."""
+    v = _as_tensor(values)
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.shape[0] != v.shape[0]:
+        raise ValueError(f"rgb must be [T,H,W,3] with T={v.shape[0]} frames like values, got shape {rgb.shape}")
+    if not (sigma_spatial > 0 and sigma_range > 0 and int(radius) >= 1):
+        raise ValueError(f"sigma_spatial and sigma_range must be > 0 and radius >= 1, got {sigma_spatial}, "
+                         f"{sigma_range}, {radius}")
+    T, H, W = rgb.shape[:3]
+    h, w = v.shape[1:]
+    iy, dy = _lowres_taps(H, h, int(radius))  # [k,H]
+    ix, dx = _lowres_taps(W, w, int(radius))  # [k,W]
+    wy = torch.exp(-dy ** 2 / (2 * sigma_spatial ** 2))
+    wx = torch.exp(-dx ** 2 / (2 * sigma_spatial ** 2))
+    inv2r = 1.0 / (2 * sigma_range ** 2)
+    out = np.empty((T, H, W), np.float32)
+    step = max(1, int(chunk))
+    for s in range(0, T, step):
+        e = min(T, s + step)
+        guide = torch.from_numpy(np.ascontiguousarray(rgb[s:e])).permute(0, 3, 1, 2).float() / 255.0  # [t,3,H,W]
+        low = F.adaptive_avg_pool2d(guide, (h, w))  # [t,3,h,w]
+        val = v[s:e]  # [t,h,w]
+        num = torch.zeros((e - s, H, W))
+        den = torch.zeros((e - s, H, W))
+        num_s = torch.zeros((e - s, H, W))
+        den_s = torch.zeros((e - s, H, W))
+        for a in range(iy.shape[0]):
+            rows_v = val[:, iy[a]]  # [t,H,w]
+            rows_c = low[:, :, iy[a]]  # [t,3,H,w]
+            for b in range(ix.shape[0]):
+                q_v = rows_v[:, :, ix[b]]  # [t,H,W]
+                q_c = rows_c[:, :, :, ix[b]]  # [t,3,H,W]
+                ws = (wy[a][:, None] * wx[b][None, :])[None]  # [1,H,W]
+                wr = torch.exp(-((guide - q_c) ** 2).sum(1) * inv2r)  # [t,H,W]
+                wgt = ws * wr
+                num += wgt * q_v
+                den += wgt
+                num_s += ws * q_v
+                den_s += ws
+        # where the colour matches no neighbour (den ~ 0) the spatial weights take over smoothly
+        floor = 1e-3 * den_s
+        out[s:e] = ((num + floor * num_s / den_s) / (den + floor)).numpy()
+        if progress is not None:
+            progress(e)
+    return out
+

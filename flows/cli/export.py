@@ -17,7 +17,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--out", required=True, help="folder for the files (created when absent)")
     p.add_argument("--stitched", default=None, help="the stitched result's key (default: the latest finished one)")
     p.add_argument("--output-resolution", default="native",
-                   help="native (the input's, guided upsampling; default), processing, or HxW")
+                   help="native (the input's, joint bilateral upsampling; default), processing, or HxW")
     p.add_argument("--align-to-gt", action="store_true",
                    help="evaluation only: metric depth aligned to the input's ground truth")
     p.add_argument("--anchors", default=None, metavar="FILE|gt",

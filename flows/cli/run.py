@@ -21,7 +21,7 @@ def add_parser(sub: Any) -> None:
     e.add_argument("--export-dir", default=None, metavar="DIR",
                    help="folder for the exports (default <store without .zarr>-exports next to the store)")
     e.add_argument("--output-resolution", default=None, metavar="native|processing|HxW",
-                   help="resolution of the exports (default native: the input's, by guided upsampling); without "
+                   help="resolution of the exports (default native: the input's, by joint bilateral upsampling); without "
                         "--export, the upsampled depth is only computed into the store")
     e.add_argument("--align-to-gt", action="store_true",
                    help="evaluation only: exports hold metric depth aligned to the input's ground truth")
