@@ -24,10 +24,12 @@ rasterised depth), moves points on moving objects with their objects, and checks
 
 Modules: ``textures`` (materials), ``primitives`` (shapes and ray casting), ``builder`` (a furnished
 room and a camera path from a seed), ``scene`` (:class:`SyntheticScene`), ``render``
-(:func:`render_scene`, :func:`true_correspondences`).
+(:func:`render_scene`, :func:`true_correspondences`), ``walkthrough`` (:func:`render_walkthrough`: a
+long camera walk through several connected rooms, the benchmark's long-video regime).
 """
 from depthsync_tasks.inputs.synthetic.render import render_scene, true_correspondences
 from depthsync_tasks.inputs.synthetic.scene import SyntheticScene
 from depthsync_tasks.inputs.synthetic.textures import TEXTURE_KINDS
+from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
 
-__all__ = ["SyntheticScene", "render_scene", "true_correspondences", "TEXTURE_KINDS"]
+__all__ = ["SyntheticScene", "render_scene", "render_walkthrough", "true_correspondences", "TEXTURE_KINDS"]

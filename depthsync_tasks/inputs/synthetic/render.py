@@ -134,6 +134,23 @@ def render_scene(
 
     # 5. render frame by frame
     flicker = 1.0 + float(opt["flicker"]) * rng.uniform(0.5, 1.0) * np.sin(times * rng.uniform(3, 9) + rng.uniform(0, 6))
+    rgb, depth, normals, mmask = _render_frames(world, [light], poses, K, H, W, opt, seed, flicker, moving_ids)
+    nn = np.linalg.norm(normals, axis=1, keepdims=True)
+    normals /= np.maximum(nn, 1e-12)
+    settings = {"seed": seed, "num_frames": T, "height": H, "width": W, "moving_objects": moving_objects,
+                **{k: (list(v) if isinstance(v, tuple) else v) for k, v in opt.items()}}
+    return SyntheticScene(rgb=rgb, depth=depth, normals=normals, poses=poses, intrinsics=K, motion_mask=mmask,
+                          fps=float(opt["fps"]), seed=seed, settings=settings, _world=world)
+
+
+
+def _render_frames(world, lights, poses, K, H, W, opt, seed, flicker, moving_ids):
+    """Ray-cast and shade every frame: (rgb uint8 [T,H,W,3], depth [T,H,W], normals [T,3,H,W]
+    (not yet renormalised), motion mask [T,H,W]). ``lights``: point lights summed (with their
+    shadows); fill and ambient light are the first one's."""
+    T = len(poses)
+    prims = world.prims
+    f = K[0, 0]
     ys, xs = np.mgrid[0:H, 0:W]
     dcam = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones((H, W))], -1).reshape(-1, 3)
     rgb = np.empty((T, H, W, 3), np.uint8)
@@ -142,7 +159,8 @@ def render_scene(
     mmask = np.zeros((T, H, W), bool)
     exposure = None
     noise_rng = np.random.default_rng([seed, 1])
-    lpos = light.position.astype(np.float32)
+    light = lights[0]  # fill and ambient come from the first light
+    lposs = [li.position.astype(np.float32) for li in lights]
     fill_dir = light.fill_dir.astype(np.float32)
     for fr in range(T):
         P = poses[fr]
@@ -171,16 +189,19 @@ def render_scene(
         flip = np.einsum("ij,ij->i", n_world, dw) > 0  # orient toward the camera
         n_world[flip] *= -1
         # lighting: point light (with shadows), directional fill, hemispherical ambient
-        Lv = lpos[None] - p
-        dist2 = np.einsum("ij,ij->i", Lv, Lv)
-        lam = np.maximum(np.einsum("ij,ij->i", n_world, Lv) / np.sqrt(dist2), 0.0)
-        if opt["shadows"]:
-            lit = np.nonzero(lam > 0)[0]
-            so = p[lit] + 2e-3 * n_world[lit]
-            ts, _ = world.trace(tuple(np.ascontiguousarray(so[:, a]) for a in range(3)),
-                                tuple(np.ascontiguousarray(Lv[lit, a]) for a in range(3)), fr, include_room=False)
-            lam[lit[ts < 1.0]] *= 0.15
-        diffuse = (light.intensity * flicker[fr] * lam / (1.0 + dist2 / light.falloff**2))[:, None] * light.colour[None]
+        diffuse = None
+        for li, lpos in zip(lights, lposs):
+            Lv = lpos[None] - p
+            dist2 = np.einsum("ij,ij->i", Lv, Lv)
+            lam = np.maximum(np.einsum("ij,ij->i", n_world, Lv) / np.sqrt(dist2), 0.0)
+            if opt["shadows"]:
+                lit = np.nonzero(lam > 0)[0]
+                so = p[lit] + 2e-3 * n_world[lit]
+                ts, _ = world.trace(tuple(np.ascontiguousarray(so[:, a]) for a in range(3)),
+                                    tuple(np.ascontiguousarray(Lv[lit, a]) for a in range(3)), fr, include_room=False)
+                lam[lit[ts < 1.0]] *= 0.15
+            dl = (li.intensity * flicker[fr] * lam / (1.0 + dist2 / li.falloff**2))[:, None] * li.colour[None]
+            diffuse = dl if diffuse is None else diffuse + dl
         fillv = np.maximum(n_world @ fill_dir, 0.0)[:, None] * light.fill[None]
         amb = light.ambient[None] * (0.8 + 0.2 * n_world[:, 2:3])
         lin = (albedo * (diffuse + fillv + amb)).reshape(H, W, 3)
@@ -191,13 +212,7 @@ def render_scene(
         normals[fr] = (n_world @ P[:3, :3].astype(np.float32)).reshape(H, W, 3).transpose(2, 0, 1)  # R^T n
         if len(moving_ids):
             mmask[fr] = np.isin(pid, moving_ids).reshape(H, W)
-    nn = np.linalg.norm(normals, axis=1, keepdims=True)
-    normals /= np.maximum(nn, 1e-12)
-    settings = {"seed": seed, "num_frames": T, "height": H, "width": W, "moving_objects": moving_objects,
-                **{k: (list(v) if isinstance(v, tuple) else v) for k, v in opt.items()}}
-    return SyntheticScene(rgb=rgb, depth=depth, normals=normals, poses=poses, intrinsics=K, motion_mask=mmask,
-                          fps=float(opt["fps"]), seed=seed, settings=settings, _world=world)
-
+    return rgb, depth, normals, mmask
 
 def _to_uint8(lin: np.ndarray, exposure: float, opt: dict, rng: np.random.Generator) -> np.ndarray:
     img = np.clip(lin * exposure, 0.0, 1.0) ** (1 / 2.2)
