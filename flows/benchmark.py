@@ -244,8 +244,57 @@ def default_datasets(root: str | None = None) -> list[Dataset]:
             Dataset("tum_fr1_rpy", os.path.normpath(os.path.join(root, "tum_fr1_rpy")), 300)]
 
 
-def parse_dataset(text: str) -> Dataset:
-    """``NAME=PATH[:MAX_FRAMES]``."""
+#: the built-in synthetic walkthrough: ``synthetic-walk=SEED:FRAMES[:ROOMS]``
+SYNTHETIC_WALK = "synthetic-walk"
+#: its rendering resolution: the default model's processing resolution, so ground truth is exact there
+WALK_SIZE = (96, 128)
+
+
+def walk_rooms(frames: int) -> int:
+    """Rooms of a walkthrough of ``frames`` frames when not given: one per about 250 frames, 2 to 8."""
+    return int(min(8, max(2, round(frames / 250))))
+
+
+def synthetic_walk_folder(seed: int, frames: int, rooms: int, root: str) -> str:
+    """Render ``render_walkthrough(seed, frames, rooms=rooms)`` at ``WALK_SIZE`` once into a generic
+    folder under ``root`` and return it. A folder counts as rendered only with its completion marker
+    (written last, after an atomic rename of the finished folder), so an interrupted render is redone,
+    never half-used; a rendered one is reused as it is (same seed, same bytes, same cache keys)."""
+    import json
+    import shutil
+
+    name = f"walk_s{seed}_f{frames}_r{rooms}_{WALK_SIZE[0]}x{WALK_SIZE[1]}"
+    path = os.path.join(root, name)
+    marker = os.path.join(path, ".complete")
+    if os.path.exists(marker):
+        return path
+    from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
+
+    tmp = f"{path}.tmp{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    scene = render_walkthrough(seed, num_frames=frames, height=WALK_SIZE[0], width=WALK_SIZE[1], rooms=rooms)
+    scene.write_folder(tmp)
+    shutil.rmtree(path, ignore_errors=True)
+    os.makedirs(root, exist_ok=True)
+    os.replace(tmp, path)
+    with open(marker, "w") as fh:
+        json.dump({"seed": seed, "frames": frames, "rooms": rooms, "size": list(WALK_SIZE)}, fh)
+    return path
+
+
+def parse_dataset(text: str, synthetic_root: str | None = None) -> Dataset:
+    """``NAME=PATH[:MAX_FRAMES]``, or ``synthetic-walk=SEED:FRAMES[:ROOMS]``: a walkthrough rendered
+    (once, see :func:`synthetic_walk_folder`) into ``synthetic_root`` (default ``./synthetic``)."""
+    if text.startswith(SYNTHETIC_WALK + "="):
+        parts = text.split("=", 1)[1].split(":")
+        if not (2 <= len(parts) <= 3 and all(p.strip().isdigit() for p in parts)):
+            raise ValueError(f"--dataset {text!r}: expected {SYNTHETIC_WALK}=SEED:FRAMES or {SYNTHETIC_WALK}=SEED:FRAMES:ROOMS")
+        seed, frames = int(parts[0]), int(parts[1])
+        rooms = int(parts[2]) if len(parts) == 3 else walk_rooms(frames)
+        if frames < 2 or rooms < 1:
+            raise ValueError(f"--dataset {text!r}: FRAMES must be >= 2 and ROOMS >= 1")
+        root = synthetic_root or os.path.abspath("synthetic")
+        return Dataset(f"synthetic_walk_{seed}", synthetic_walk_folder(seed, frames, rooms, root), frames)
     if "=" not in text:
         raise ValueError(f"--dataset {text!r}: expected NAME=PATH or NAME=PATH:MAX_FRAMES")
     name, rest = text.split("=", 1)

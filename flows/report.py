@@ -19,6 +19,8 @@ LENGTH_COLUMNS = [
     ("abs_rel", "AbsRel↓", True),
     ("delta1", "δ1↑", False),
     ("abs_rel_pw", "AbsRel per-window↓", True),
+    ("drift", "drift (global − per-window)↓", True),
+    ("scale_spread", "window scale spread↓", True),
     ("mfc", "MFC↓", True),
     ("frame_scale_spread", "frame scale spread↓", True),
     ("disparity_corr", "disparity r↑", False),
@@ -33,6 +35,7 @@ ABLATION_COLUMNS = [
     ("rpe_trans", "RPE t↓", True),
     ("rpe_rot", "RPE r (deg)↓", True),
     ("scale_spread", "scale spread↓", True),
+    ("drift", "drift↓", True),
 ]
 
 
@@ -59,6 +62,16 @@ def scale_spread(scales: list[float | None]) -> float | None:
     return float(s.std() / abs(s.mean()))
 
 
+def derived(entry: dict[str, Any]) -> dict[str, Any]:
+    """A length entry with the figures computed from it: ``scale_spread`` of its per-window scales
+    and ``drift``, global minus per-window AbsRel (the error that only cross-window scale drift adds)."""
+    out = dict(entry)
+    out["scale_spread"] = scale_spread(entry.get("window_scales") or [])
+    g, pw = entry.get("abs_rel"), entry.get("abs_rel_pw")
+    out["drift"] = float(g - pw) if isinstance(g, (int, float)) and isinstance(pw, (int, float)) else None
+    return out
+
+
 def length_table(results: dict[str, Any], dataset: str) -> str:
     """Markdown: rows preset x video length (the paper's Table 1 layout)."""
     presets = list(results["datasets"][dataset]["presets"])
@@ -66,13 +79,13 @@ def length_table(results: dict[str, Any], dataset: str) -> str:
     header = "| length | windows | preset | " + " | ".join(h for _, h, _ in LENGTH_COLUMNS) + " |"
     lines = [header, "|" + "---|" * (3 + len(LENGTH_COLUMNS))]
     for L in lengths:
-        rows = [results["datasets"][dataset]["presets"][p]["lengths"].get(str(L), {}) for p in presets]
+        rows = [derived(results["datasets"][dataset]["presets"][p]["lengths"].get(str(L), {})) for p in presets]
         best = {k: _best([r.get(k) for r in rows], lower) for k, _, lower in LENGTH_COLUMNS}
         for i, (p, r) in enumerate(zip(presets, rows)):
             cells = []
             for k, _, _ in LENGTH_COLUMNS:
                 v = r.get(k)
-                text = _fmt(v)
+                text = _fmt(v, 4 if k in ("scale_spread", "drift") else 3)
                 cells.append(f"**{text}**" if v is not None and v == best[k] and len(presets) > 1 else text)
             first = f"{L}" if i == 0 else ""
             wins = f"{r.get('windows', '–')}" if i == 0 else ""
@@ -85,9 +98,7 @@ def ablation_table(results: dict[str, Any], dataset: str, length: int) -> str:
     presets = list(results["datasets"][dataset]["presets"])
     rows = []
     for p in presets:
-        entry = dict(results["datasets"][dataset]["presets"][p]["lengths"].get(str(length), {}))
-        entry["scale_spread"] = scale_spread(entry.get("window_scales") or [])
-        rows.append(entry)
+        rows.append(derived(results["datasets"][dataset]["presets"][p]["lengths"].get(str(length), {})))
     best = {k: _best([r.get(k) for r in rows], lower) for k, _, lower in ABLATION_COLUMNS}
     lines = ["| preset | " + " | ".join(h for _, h, _ in ABLATION_COLUMNS) + " |",
              "|" + "---|" * (1 + len(ABLATION_COLUMNS))]
@@ -95,7 +106,7 @@ def ablation_table(results: dict[str, Any], dataset: str, length: int) -> str:
         cells = []
         for k, _, _ in ABLATION_COLUMNS:
             v = r.get(k)
-            text = _fmt(v, 4 if k in ("mfc", "scale_spread", "frame_scale_spread", "rpe_trans") else 3)
+            text = _fmt(v, 4 if k in ("mfc", "scale_spread", "frame_scale_spread", "rpe_trans", "drift") else 3)
             cells.append(f"**{text}**" if v is not None and v == best[k] and len(presets) > 1 else text)
         lines.append(f"| {p} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -251,6 +262,7 @@ def write_report(results: dict[str, Any], out_dir: str, visuals: dict[str, dict[
         "Frame scale spread: std over frames of the log of each frame's own scale to GT after the global "
         "alignment (a flat prediction, which MFC rewards, cannot win it). Disparity r: mean over frames of "
         "the Pearson correlation of predicted and true disparity (a constant frame counts 0). "
+        "Drift: global minus per-window AbsRel. Window scale spread: the scale spread at that length. "
         "Best value per length in bold."
     )
     md.append("")
@@ -325,6 +337,16 @@ def findings(results: dict[str, Any], dataset: str, length: int) -> list[str]:
     if get(pb, "abs_rel") is not None and get(pp, "abs_rel") is not None:
         out.append(f"{dataset}, {length} frames: `paper` AbsRel {get(pp, 'abs_rel'):.3f} vs `post-both` "
                    f"{get(pb, 'abs_rel'):.3f}: {'paper is better' if get(pp, 'abs_rel') < get(pb, 'abs_rel') else 'paper is not better'}.")
+    if get(b, "mfc") is not None and get(pp, "mfc") is not None and get(b, "mfc") > 0:
+        r = get(pp, "mfc") / get(b, "mfc")
+        out.append(f"{dataset}, {length} frames: `paper` MFC is {r:.2f}x `baseline`'s (target ≤ 0.5x, halved): "
+                   f"{'holds' if r <= 0.5 else 'does not hold'}.")
+    db, dp = derived(pres.get(b, {}).get("lengths", {}).get(str(length), {}))["drift"], \
+        derived(pres.get(pp, {}).get("lengths", {}).get(str(length), {}))["drift"]
+    if db is not None and dp is not None:
+        ok = db > 0 and dp <= 0.5 * db
+        out.append(f"{dataset}, {length} frames: drift (global − per-window AbsRel) `paper` {dp:.4f} vs `baseline` "
+                   f"{db:.4f} (target: halved): {'holds' if ok else 'does not hold'}.")
     sb, ss = scale_spread(get(b, "window_scales") or []), scale_spread(get("scale", "window_scales") or [])
     if sb is not None and ss is not None:
         out.append(f"{dataset}, {length} frames: spread of per-window scales `scale` {ss:.4f} vs `baseline` {sb:.4f}: "

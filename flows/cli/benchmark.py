@@ -26,7 +26,9 @@ def add_parser(sub: Any) -> None:
     add_run_options(p)
     p.add_argument("--dataset", action="append", default=[], metavar="NAME=PATH[:MAX_FRAMES]",
                    help="a sequence with ground truth (default: 7-Scenes RedKitchen up to 600 frames and TUM "
-                        "fr1_rpy up to 300, from ../shared/data beside the checkout)")
+                        "fr1_rpy up to 300, from ../shared/data beside the checkout), or "
+                        "synthetic-walk=SEED:FRAMES[:ROOMS]: a walk through connected synthetic rooms rendered "
+                        "once into synthetic/ beside the store (rooms default: one per 250 frames)")
     p.add_argument("--presets", default=",".join(BENCH_PRESETS), help="comma-separated presets")
     p.add_argument("--lengths", default=",".join(str(x) for x in BENCH_LENGTHS),
                    help="comma-separated video lengths (window + k*stride; each dataset's full length is added)")
@@ -43,12 +45,6 @@ def command(args: argparse.Namespace) -> int:
     from depthsync_flows import benchmark as B
     from depthsync_flows.report import write_report
 
-    try:
-        datasets = [B.parse_dataset(d) for d in args.dataset] if args.dataset else B.default_datasets()
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    for ds in datasets:
-        check_input(ds.path)
     presets = [p.strip() for p in args.presets.split(",") if p.strip()]
     if not presets:
         raise UsageError(f"--presets {args.presets!r}: expected a comma-separated list of presets")
@@ -66,6 +62,14 @@ def command(args: argparse.Namespace) -> int:
         configs[p] = build_config(args).to_dict()
     args.preset = presets[0]
     settings = build_settings(args, "benchmark.zarr")
+    # synthetic walkthroughs are rendered once into a folder beside the store
+    root = os.path.join(os.path.dirname(settings.store), "synthetic") if "://" not in settings.store else None
+    try:
+        datasets = [B.parse_dataset(d, root) for d in args.dataset] if args.dataset else B.default_datasets()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    for ds in datasets:
+        check_input(ds.path)
     size, overlap = int(args.window), int(args.overlap)
     for ds in datasets:
         try:
