@@ -125,3 +125,13 @@ def test_benchmark_walk_seed_is_held_out_of_the_default_models_training():
     train = range(syn["seed_offset"], syn["seed_offset"] + syn["max_scenes"])
     val = range(cfg["val_synthetic_seed"], cfg["val_synthetic_seed"] + cfg.get("val_synthetic", 4))
     assert SEED not in train and SEED not in val
+
+
+def test_cli_refuses_a_bad_walk_spec_in_one_line(tmp_path, capsys):
+    from depthsync_flows import cli
+
+    rc = cli.main(["benchmark", "--dataset", "synthetic-walk=7", "--store", str(tmp_path / "s.zarr"),
+                   "--out", str(tmp_path / "report")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "depthsync: error:" in err and "synthetic-walk=SEED:FRAMES" in err
+    assert not (tmp_path / "synthetic").exists() and not (tmp_path / "report").exists()
