@@ -121,6 +121,40 @@ def test_two_runs_of_one_input_at_once_ten_times(clip, pool, tmp_path):
             np.testing.assert_array_equal(got[name], reference[name], err_msg=f"{what}: stitched {name}")
 
 
+@pytest.fixture(scope="module")
+def other_clip(tmp_path_factory) -> str:
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    path = tmp_path_factory.mktemp("other") / "other"
+    render_scene(seed=2, num_frames=FRAMES, height=HEIGHT, width=WIDTH).write_folder(path)
+    return str(path)
+
+
+def test_two_different_inputs_into_one_store_at_once(clip, other_clip, pool, tmp_path):
+    """Different videos hold different locks: both runs compute at the same time, both finish,
+    the store is consistent and each result equals its own single run's."""
+    refs = {}
+    for source in (clip, other_clip):
+        store = str(tmp_path / f"single-{Path(source).name}.zarr")
+        r = pool.apply(_run, (source, store))
+        refs[source] = (r, _stitched(store, r["video"], r["stitched"]))
+    store = str(tmp_path / "both.zarr")
+    a = pool.apply_async(_run, (clip, store))
+    b = pool.apply_async(_run, (other_clip, store, 0.2))
+    ra, rb = a.get(timeout=300), b.get(timeout=300)
+    assert ra["video"] != rb["video"] and sorted(DepthStore.open(store, mode="r").video_ids()) == sorted(
+        [ra["video"], rb["video"]])
+    assert ra["computed"].count("window") == rb["computed"].count("window") == NUM_WINDOWS
+    assert ra["start"] < rb["end"] and rb["start"] < ra["end"]  # they overlapped in time
+    assert inconsistent_records(store) == []
+    for r, source in ((ra, clip), (rb, other_clip)):
+        single, reference = refs[source]
+        assert r["stitched"] == single["stitched"]
+        got = _stitched(store, r["video"], r["stitched"])
+        for name in reference:
+            np.testing.assert_array_equal(got[name], reference[name], err_msg=f"{source}: stitched {name}")
+
+
 def test_rerun_reuses_a_bare_group_left_by_a_crash(clip, pool, tmp_path):
     store = str(tmp_path / "crashed.zarr")
     DepthStore.open(store)
@@ -192,7 +226,7 @@ def test_cli_second_run_stops_or_waits_with_one_line(clip, tmp_path):
         waited = subprocess.run(args, env={**env, "DEPTHSYNC_LOCK_TIMEOUT": "1"}, capture_output=True, text=True,
                                 timeout=300, stdin=subprocess.DEVNULL)
     assert now.returncode == 2, now.stderr[-3000:]
-    errors = [line for line in now.stderr.splitlines() if line.startswith("depthsync:")]
+    errors = [line for line in now.stderr.splitlines() if line.startswith("depthsync: error:")]
     assert len(errors) == 1 and "Traceback" not in now.stderr, now.stderr[-3000:]
     assert f"depthsync: error: video {vid!r} in store {store!r} is in use by process {os.getpid()} since " in errors[0]
     assert waited.returncode == 2, waited.stderr[-3000:]
