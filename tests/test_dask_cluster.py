@@ -177,3 +177,61 @@ def test_a_worker_killed_mid_video(dask_cluster, scene_folder, tmp_path, cli_env
     again = run_cli(cmd[1:], cli_env, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
     assert all(r["computed"] == [] for r in json.loads(again.stdout))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_signal_during_a_collection_on_the_cluster(sig, dask_cluster, scene_folder, tmp_path, cli_env):
+    """SIGTERM / SIGINT while the videos run on the cluster's workers: the command stops within
+    seconds with one line and exit 130, leaves no child process, the workers stay up, and a rerun
+    completes the collection (nothing half-written stands in its way)."""
+    import psutil
+    from depthsync_flows import worker_cache
+    from distributed import Client
+
+    dask_cluster.ensure_workers(2)
+    videos = _copies(tmp_path / "videos", scene_folder, ["s1", "s2", "s3"])
+    store = str(tmp_path / "shared.zarr")
+    cmd = [str(BIN / "depthsync"), "collection", str(videos), "--store", store, "--runner",
+           f"dask://{dask_cluster.address}", *LONG]
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as err:
+        proc = subprocess.Popen(cmd, env=cli_env, stdout=subprocess.PIPE, stderr=err, text=True,
+                                stdin=subprocess.DEVNULL)
+    try:
+        with Client(f"tcp://{dask_cluster.address}", timeout=30) as client:
+            deadline = time.time() + 180
+            running = False
+            while not running:  # until a worker is inside a video
+                assert proc.poll() is None, log.read_text()[-3000:]
+                assert time.time() < deadline, log.read_text()[-3000:]
+                try:
+                    running = any(st["running"] for st in client.run(worker_cache.current).values())
+                except OSError:
+                    pass
+                time.sleep(0.1)
+            children = psutil.Process(proc.pid).children(recursive=True)
+            t0 = time.time()
+            proc.send_signal(sig)
+            proc.wait(timeout=60)
+            stopped = time.time() - t0
+            # the cluster is still there for the next user
+            assert len(client.scheduler_info()["workers"]) == 2
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    text = log.read_text()
+    assert proc.returncode == 130, text[-3000:]
+    assert stopped < 15, stopped
+    assert "Traceback" not in text and "EventsWorker" not in text, text[-3000:]
+    assert text.rstrip().splitlines()[-1].startswith(f"depthsync: interrupted by {sig.name}"), text[-3000:]
+    time.sleep(0.5)
+    assert not [c for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
+    # a rerun completes every video
+    time.sleep(5.0)  # let the workers finish the task they were in
+    again = run_cli(cmd[1:], cli_env, timeout=300)
+    assert again.returncode == 0, again.stderr[-3000:]
+    rows = {r["video"]: r for r in json.loads(again.stdout)}
+    assert set(rows) == {"s1", "s2", "s3"} and all(r["status"] == "completed" for r in rows.values())
+    assert DepthStore.open(store, mode="r").video(next(iter(rows))).record(layout.FRAMES) is not None
