@@ -472,3 +472,17 @@ def test_the_good_result_stayed_complete_and_byte_identical(good):
     assert not changed, changed[:10]
     v = DepthStore.open(good["store"]).video(good["result"]["video"])
     assert v.record(good["result"]["stitched"])["complete"] is True
+
+
+def test_collection_strict_stops_on_a_truncated_video_before_any_run(bad, tmp_path, capsys):
+    from depthsync_flows.cli import main
+
+    store = tmp_path / "strict.zarr"
+    rc = main(["collection", str(bad / "full.mp4"), str(bad / "truncated.mp4"), "--store", str(store), "--strict"])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("depthsync: error:")]
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err
+    assert "truncated.mp4" in lines[0] and "states 40 frames" in lines[0] and "--strict" in lines[0]
+    from depthsync_storage import DepthStore
+
+    assert DepthStore.open(str(store), mode="r").video_ids() == []  # nothing ran

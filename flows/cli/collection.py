@@ -6,7 +6,15 @@ import argparse
 import sys
 from typing import Any
 
-from depthsync_flows.cli.common import EXIT_FAILED_VIDEOS, PROG, UsageError, add_run_options, build_settings, print_json
+from depthsync_flows.cli.common import (
+    EXIT_FAILED_VIDEOS,
+    PROG,
+    UsageError,
+    add_run_options,
+    build_settings,
+    check_input,
+    print_json,
+)
 
 
 def add_parser(sub: Any) -> None:
@@ -51,6 +59,9 @@ def command(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     if args.batch < 0:
         raise UsageError(f"--batch {args.batch}: expected 0 (a flow run per video) or a positive number")
+    if args.strict:  # every input checked up front (headers, sizes, stated frame counts); the first bad one stops
+        for source in sources:
+            check_input(source, strict=True)
     rows = collection.run(sources, settings.to_dict(), runner=args.runner, batch=args.batch)
     return report_collection(rows, args.json)
 

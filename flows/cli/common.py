@@ -55,7 +55,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                    help="start the Prefect flow even when the store already holds every result of the run "
                         "(by default such a run is answered from the store, without starting Prefect)")
     p.add_argument("--strict", action="store_true",
-                   help="a video that holds fewer frames than its container states is an error, not a warning")
+                   help="a video that holds fewer frames than its container states is an error, not a warning "
+                        "(collection: every input is checked before any runs; the first bad one stops the command)")
     p.add_argument("--quiet", action="store_true", help="for scripts: no progress or log lines, only errors and the result")
     p.add_argument("--verbose", action="store_true",
                    help="also Prefect's own lines (server start, flow and task run states)")
