@@ -81,3 +81,22 @@ def test_cpu_offload_keeps_networks_on_cpu_and_gives_same_result(tmp_path):
     b_model = ToySVDDepthModel(seed=0)
     b = b_model.predict_clean(torch.ones(4, 4, 4, 4), 1.0, b_model.encode_condition(rgb))
     assert torch.allclose(a, b) and next(toy.unet.parameters()).device.type == "cpu"
+
+
+def test_run_without_weights_stops_before_any_flow_in_one_line(empty_hub, tmp_path, capsys):
+    """``depthsync run --model depthcrafter`` with no weights anywhere: one line naming the paths
+    tried and how to get them, exit 2, before any flow starts (nothing in the store)."""
+    from depthsync_flows.cli import main
+    from depthsync_storage import DepthStore
+
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    src = tmp_path / "clip"
+    render_scene(seed=0, num_frames=4, height=32, width=32).write_folder(src)
+    store = tmp_path / "s.zarr"
+    rc = main(["run", str(src), "--model", "depthcrafter", "--store", str(store)])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("depthsync: error:")]
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert "DepthCrafter weights not found" in lines[0] and "huggingface-cli download tencent/DepthCrafter" in lines[0]
+    assert not store.exists() or DepthStore.open(str(store), mode="r").video_ids() == []  # nothing was run

@@ -192,6 +192,11 @@ def check_component(kind: str, name: str, options: dict[str, Any], flag: str, bu
                 f"{flag}-option {json.dumps(options)}: {components.KIND_LABEL[kind]} {name!r} rejected its options "
                 f"({' '.join(str(exc).split())})"
             ) from None
+    else:  # not built: its version (what cache keys use) is computed now, which finds its weights
+        try:
+            spec.identity()
+        except FileNotFoundError as exc:  # e.g. WeightsNotFoundError: every path tried, how to get them
+            raise UsageError(" ".join(str(exc).split())) from None
     return spec.to_dict()
 
 

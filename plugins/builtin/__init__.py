@@ -85,6 +85,12 @@ def _marigold(**options: Any):
     return MarigoldDepthModel.from_pretrained(**options)
 
 
+def _depthcrafter_version_for(**options: Any) -> str:
+    from depthsync_plugins.builtin.depthcrafter import version_for
+
+    return version_for(**options)
+
+
 def _marigold_version_for(**options: Any) -> str:
     from depthsync_plugins.builtin.marigold import depth_version_for
 
@@ -168,6 +174,7 @@ def depthsync_register_models() -> list[Registration]:
             DEPTHCRAFTER_VERSION,
             _depthcrafter,
             "DepthCrafter (tencent/DepthCrafter UNet + SVD-xt VAE and image encoder) from local folders or the hub cache",
+            version_for=_depthcrafter_version_for,
         ),
         Registration(
             "marigold",

@@ -39,6 +39,7 @@ from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION  # noqa: E40
 from diffusers import AutoencoderKLTemporalDecoder, UNetSpatioTemporalConditionModel
 from diffusers.models.unets.unet_spatio_temporal_condition import UNetSpatioTemporalConditionOutput
 
+from depthsync_plugins.builtin.locate import WeightsNotFoundError as _WeightsNotFoundError
 from depthsync_tasks.protocols import SigmaSchedule
 
 UNET_REPO = "tencent/DepthCrafter"
@@ -48,9 +49,10 @@ FPS_ID = 7
 MOTION_BUCKET_ID = 127
 
 
-class WeightsNotFoundError(FileNotFoundError):
+class WeightsNotFoundError(_WeightsNotFoundError):
     """DepthCrafter / SVD-xt weights are not where they were looked for; the message lists every
-    path tried and how to obtain them."""
+    path tried and how to obtain them (a ``FileNotFoundError``: the command line reports it in one
+    line, exit status 2)."""
 
 
 # ---------------------------------------------------------------------- the UNet
@@ -347,6 +349,38 @@ def _variant(folder: Path, dtype: torch.dtype) -> str | None:
     return None
 
 
+def locate_weights(unet_path: str | os.PathLike | None = None, svd_path: str | os.PathLike | None = None,
+                   local_files_only: bool = True) -> tuple[Path, Path]:
+    """The DepthCrafter UNet folder and the SVD-xt folder (local folders or the hub cache), found
+    without loading anything; raises :class:`WeightsNotFoundError` naming every path tried."""
+    tried: list[str] = []
+    if unet_path is not None and (Path(unet_path) / "config.json").is_file():
+        unet_root, unet_sub = Path(unet_path), None
+        tried.append(str(unet_path))
+    else:
+        unet_root, unet_sub = _find(unet_path, UNET_REPO, ["unet"], local_files_only, tried), "unet"
+    svd_root = _find(svd_path, SVD_REPO, ["vae", "image_encoder", "feature_extractor", "scheduler"], local_files_only, tried)
+    if unet_root is None or svd_root is None:
+        raise WeightsNotFoundError(
+            "DepthCrafter weights not found. Tried:\n  - "
+            + "\n  - ".join(tried)
+            + "\nObtain them with\n"
+            f"  huggingface-cli download {UNET_REPO}\n"
+            f"  huggingface-cli download {SVD_REPO}\n"
+            "(into the hub cache), or pass local folders: --model-option unet_path=DIR (holding unet/) "
+            "and --model-option svd_path=DIR (holding vae/, image_encoder/, feature_extractor/, scheduler/)."
+        )
+    return (unet_root / unet_sub if unet_sub else unet_root), svd_root
+
+
+def version_for(unet_path: str | os.PathLike | None = None, svd_path: str | os.PathLike | None = None,
+                local_files_only: bool = True, **_: object) -> str:
+    """The registered version, after checking that the weights the options name can be found (so a
+    run without them stops before any flow starts, in one line)."""
+    locate_weights(unet_path, svd_path, local_files_only)
+    return DEPTHCRAFTER_VERSION
+
+
 class DepthCrafterModel(DepthCrafterFamilyModel):
     """DepthCrafter (``tencent/DepthCrafter`` UNet + SVD-xt VAE, CLIP image encoder, scheduler)."""
 
@@ -392,25 +426,7 @@ class DepthCrafterModel(DepthCrafterFamilyModel):
             dtype = getattr(torch, names.get(dtype, dtype))
         dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         dtype = dtype or (torch.float16 if dev.type == "cuda" else torch.float32)
-        tried: list[str] = []
-        unet_root = None
-        if unet_path is not None and (Path(unet_path) / "config.json").is_file():
-            unet_root, unet_sub = Path(unet_path), None
-            tried.append(str(unet_path))
-        else:
-            unet_root, unet_sub = _find(unet_path, UNET_REPO, ["unet"], local_files_only, tried), "unet"
-        svd_root = _find(svd_path, SVD_REPO, ["vae", "image_encoder", "feature_extractor", "scheduler"], local_files_only, tried)
-        if unet_root is None or svd_root is None:
-            raise WeightsNotFoundError(
-                "DepthCrafter weights not found. Tried:\n  - "
-                + "\n  - ".join(tried)
-                + "\nObtain them with\n"
-                f"  huggingface-cli download {UNET_REPO}\n"
-                f"  huggingface-cli download {SVD_REPO}\n"
-                "(into the hub cache), or pass local folders: --model-option unet_path=DIR (holding unet/) "
-                "and --model-option svd_path=DIR (holding vae/, image_encoder/, feature_extractor/, scheduler/)."
-            )
-        unet_dir = unet_root / unet_sub if unet_sub else unet_root
+        unet_dir, svd_root = locate_weights(unet_path, svd_path, local_files_only)
         unet = DepthCrafterUNet.from_pretrained(unet_dir, torch_dtype=dtype, variant=_variant(unet_dir, dtype))
         vae = AutoencoderKLTemporalDecoder.from_pretrained(
             svd_root / "vae", torch_dtype=dtype, variant=_variant(svd_root / "vae", dtype)
