@@ -115,11 +115,24 @@ def priors(T: int, hw: tuple[int, int]) -> dict[str, np.ndarray]:
     }
 
 
-def _corr(pred_disp: np.ndarray, gt: np.ndarray) -> dict:
+def _nearest(gt: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    return np.stack([cv2.resize(g, (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST) for g in gt])
+
+
+def _corr(pred_disp: np.ndarray, gt: np.ndarray, corr_hw: tuple[int, int] = (96, 128)) -> dict:
     """Per-frame Pearson correlation with the true disparity and the frame scale spread
-    (``depthsync_tasks.evaluation.metrics.consistency``)."""
+    (``depthsync_tasks.evaluation.metrics.consistency``), at ``corr_hw`` (the processing
+    resolution: prediction area-resized, ground truth by nearest neighbour, as the benchmark does;
+    at 480x640 a 600-frame video needs more memory than these machines have)."""
+    import cv2
+
     from depthsync_tasks.evaluation.metrics import consistency
 
+    if pred_disp.shape[1:] != tuple(corr_hw):
+        pred_disp = np.stack([cv2.resize(p.astype(np.float32), (corr_hw[1], corr_hw[0]), interpolation=cv2.INTER_AREA) for p in pred_disp])
+        gt = _nearest(gt, corr_hw)
     c = consistency(pred_disp, gt, pred_space="disparity")
     return {"disparity_corr": c["disparity_corr"], "frame_scale_spread": c["frame_scale_spread"]}
 
@@ -154,6 +167,10 @@ def main(argv=None) -> int:
     p.add_argument("--precision", default="auto")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resolution", choices=("native", "processing"), default="native",
+                   help="native: prediction upsampled bilinearly to the ground truth's 480x640; processing: "
+                   "ground truth resized by nearest neighbour to the model's resolution (the benchmark's convention; "
+                   "needed for 600 frames within 24 GB)")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -173,6 +190,7 @@ def main(argv=None) -> int:
         "frames": args.frames,
         "precision": "bf16 autocast" if model._autocast else "fp32",
         "threads": args.threads,
+        "evaluation_resolution": args.resolution,
         "protocol": "global least-squares scale+shift per video in disparity space (pred to 1/GT), depth clipped to [1e-3, max depth]",
         "results": {},
     }
@@ -180,8 +198,13 @@ def main(argv=None) -> int:
         seq = load_sequence(name, root, args.frames)
         gt = seq.depth  # [T,480,640] metres
         rgb = _resize_rgb(seq.rgb, hw)
+        del seq
         values, windows, seconds, used = run_windowed(model, rgb, args.window, args.overlap, args.seed)
-        pred = _upsample(values, gt.shape[1:])
+        if args.resolution == "processing":
+            gt = _nearest(gt, hw)
+            pred = values.astype(np.float32)
+        else:
+            pred = _upsample(values, gt.shape[1:])
         res = {
             "frames": int(len(gt)),
             "sampler": used,
