@@ -16,7 +16,7 @@ from depthsync_tasks.models.small_depth import (
     euler_sample,
 )
 from depthsync_tasks.protocols import BaseDepthModel
-from depthsync_tasks.training import export_weights
+from depthsync_tasks.training.common import export_weights
 
 TINY = SmallModelConfig(
     height=32, width=48, enc_channels=(8, 8, 16, 16, 16), enc_blocks=(1, 1, 1, 1, 1),

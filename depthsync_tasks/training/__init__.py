@@ -7,23 +7,19 @@ pipeline (``depthsync train`` and ``depthsync train-normals`` call them).
 * ``depth``   the small depth model's loss and :class:`Trainer`
 * ``normals`` the small normal estimator's data, loss and :class:`NormalTrainer`
 
-The depth trainer's names are re-exported here (``from depthsync_tasks.training import Trainer``).
+The data and depth trainer's names are re-exported here (``from depthsync_tasks.training import Trainer``);
+the shared helpers are imported from ``depthsync_tasks.training.common``.
 """
-from depthsync_tasks.training.common import (
-    atomic_torch_save,
-    config_from_dict,
-    ema_update_,
-    export_weights,
-    sampling_probabilities,
-)
-from depthsync_tasks.training.data import (
+import sys
+
+from depthsync_tasks.training.data import (  # noqa: F401  (re-exported)
+    GENERIC_TRAINING_SETS,
     AugmentConfig,
     RGBDSequence,
     SyntheticConfig,
     SyntheticPool,
     normalise_disparity,
     prepare_sequence,
-    GENERIC_TRAINING_SETS,
     read_frames_folder,
     read_generic_folder,
     read_redwood,
@@ -34,7 +30,7 @@ from depthsync_tasks.training.data import (
     sample_clip_from,
     synthetic_scene_options,
 )
-from depthsync_tasks.training.depth import (
+from depthsync_tasks.training.depth import (  # noqa: F401  (re-exported)
     TrainConfig,
     Trainer,
     TrainState,
@@ -47,10 +43,5 @@ from depthsync_tasks.training.depth import (
     save_checkpoint,
 )
 
-__all__ = [
-    "AugmentConfig", "RGBDSequence", "SyntheticConfig", "SyntheticPool", "TrainConfig", "TrainState", "Trainer",
-    "aligned_depth_metrics", "atomic_torch_save", "build_state", "config_from_dict", "diffusion_loss", "ema_update_",
-    "export_weights", "init_weights", "load_checkpoint", "normalise_disparity", "prepare_sequence",
-    "GENERIC_TRAINING_SETS", "read_frames_folder", "read_generic_folder", "read_redwood", "read_training_sets", "read_tum", "render_synthetic", "resize_rgbd",
-    "sample_clip_from", "sample_sigmas", "sampling_probabilities", "save_checkpoint", "synthetic_scene_options",
-]
+#: the names of ``data`` and ``depth`` imported above (the shared helpers stay in ``common``)
+__all__ = sorted(n for n, v in dict(globals()).items() if not n.startswith("_") and not isinstance(v, type(sys)))

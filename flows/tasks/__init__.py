@@ -10,7 +10,9 @@ Modules: ``_common`` (logging, provenance, probe mode), ``decode``, ``normals``,
 ``windows`` (window and stitch), ``evaluate``; every name is re-exported here
 (``from depthsync_flows import tasks; tasks.denoise``).
 """
-from depthsync_flows.tasks._common import (
+import sys
+
+from depthsync_flows.tasks._common import (  # noqa: F401  (re-exported)
     NORMALS_BATCH,
     NotCached,
     log,
@@ -19,15 +21,11 @@ from depthsync_flows.tasks._common import (
     provenance,
     rgb_float,
 )
-from depthsync_flows.tasks.decode import decode_frames, decode_key
-from depthsync_flows.tasks.evaluate import evaluate, evaluate_key, flatten_metrics, video_metrics
-from depthsync_flows.tasks.normals import estimate_normals, normals_key
-from depthsync_flows.tasks.tracks import track_window, tracks_key
-from depthsync_flows.tasks.windows import denoise, stitch, stitch_key, uses_geometry, window_key, windows_key
+from depthsync_flows.tasks.decode import decode_frames, decode_key  # noqa: F401
+from depthsync_flows.tasks.evaluate import evaluate, evaluate_key, flatten_metrics, video_metrics  # noqa: F401
+from depthsync_flows.tasks.normals import estimate_normals, normals_key  # noqa: F401
+from depthsync_flows.tasks.tracks import track_window, tracks_key  # noqa: F401
+from depthsync_flows.tasks.windows import denoise, stitch, stitch_key, uses_geometry, window_key, windows_key  # noqa: F401
 
-__all__ = [
-    "NORMALS_BATCH", "NotCached", "decode_frames", "decode_key", "denoise", "estimate_normals", "evaluate",
-    "evaluate_key", "flatten_metrics", "log", "normals_key", "open_video", "probe", "provenance", "rgb_float",
-    "stitch", "stitch_key", "track_window", "tracks_key", "uses_geometry", "video_metrics", "window_key",
-    "windows_key",
-]
+#: every task and key function imported above
+__all__ = sorted(n for n, v in dict(globals()).items() if not n.startswith("_") and not isinstance(v, type(sys)))
