@@ -125,7 +125,7 @@ def test_public_names_stay_importable():
         depthsync_tasks.no_such_name  # noqa: B018
 
 
-def test_cache_keys_are_those_recorded_before_the_layout_change():
+def test_cache_keys_are_those_recorded_before_the_layout_change(monkeypatch):
     """tests/data/demo_cache_keys.json holds the keys `depthsync demo` computed with the code before
     the sub-package layout; the same settings and decoded input must give the same keys, so a store
     made before the change answers a rerun without computing anything."""
@@ -134,6 +134,12 @@ def test_cache_keys_are_those_recorded_before_the_layout_change():
     from depthsync_tasks.method.windows import plan_windows
 
     g = json.loads((ROOT / "tests" / "data" / "demo_cache_keys.json").read_text())
+    # the components' versions as recorded (new weights change keys on purpose; this test is about
+    # how keys are made from settings, inputs and versions)
+    from depthsync_flows import components
+
+    recorded = g["plugin_versions"]
+    monkeypatch.setattr(components.ComponentSpec, "version", lambda self: recorded[self.kind])
     s = RunSettings.from_dict({**g["settings"], "store": "memory://unused"})
     fr = g["frames_ref"]
     cfg = s.method()
