@@ -15,7 +15,10 @@ Three checks, each printed as a table:
             ground-truth disparity and AbsRel after per-frame alignment. It tells whether feeding
             motion to the model could help on hand-held video.
 
-    python benchmarks/small_model_diagnose.py [--weights PATH] [--checks clips,motion]
+``val``     the training runs' validation (SUN3D fragments + held-out synthetic seeds) of each
+            ``--weights`` with three sampling-noise seeds: how much of a validation gain is noise.
+
+    python benchmarks/small_model_diagnose.py [--weights PATH] [--checks clips,motion,val]
 """
 from __future__ import annotations
 
@@ -121,9 +124,44 @@ def check_motion(seqs, ks=(4, 8), every: int = 3) -> dict:
     return out
 
 
+def check_val(weights: list[str | None], data_root: Path, offsets=(0, 1, 2)) -> dict:
+    """The training runs' validation (SUN3D fragments + held-out synthetic seeds, the Trainer's own
+    protocol) of each weights file, with the sampler's noise seeds offset by ``7919 * k``: offset 0
+    is the figure a run records; the spread over offsets is the sampling noise of that figure."""
+    import depthsync_tasks.training.depth as D
+    from depthsync_plugins.builtin.small import SmallDepthModel
+
+    cfg = D.TrainConfig(data_root=str(data_root), exclude_real=("sun3d_seq-01",))
+    cfg.synthetic = {**cfg.synthetic, "enabled": False}
+    trainer = D.Trainer(cfg, log=lambda m: None)
+    orig = D.euler_sample
+    out = {}
+    try:
+        for w in weights:
+            model = SmallDepthModel(weights=w, precision="fp32")
+            runs = []
+            for k in offsets:
+                def sample(net, rgb, steps, generator=None, autocast=False, _k=k):
+                    g = torch.Generator().manual_seed(int(generator.initial_seed()) + 7919 * _k)
+                    return orig(net, rgb, steps, generator=g, autocast=autocast)
+
+                D.euler_sample = sample
+                m = trainer.validate(model.net)
+                runs.append(m)
+                print(f"{model.version:24s} offset {k}: real AbsRel {m['real_abs_rel']:.4f} synthetic {m['syn_abs_rel']:.4f} "
+                      f"score {m['score']:.4f} delta1 {m['delta1']:.3f}", flush=True)
+            mean = {key: float(np.mean([r[key] for r in runs])) for key in ("real_abs_rel", "syn_abs_rel", "score", "delta1")}
+            print(f"{model.version:24s} mean: " + ", ".join(f"{k} {v:.4f}" for k, v in mean.items()), flush=True)
+            out[model.version] = {"weights": str(model.weights_path), "runs": runs, "mean": mean}
+    finally:
+        D.euler_sample = orig
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--weights", default=None, help="a .safetensors of depthsync-small (default: the shipped one)")
+    p.add_argument("--weights", default=None, action="append",
+                   help="a .safetensors of depthsync-small (default: the shipped one; repeat for --checks val)")
     p.add_argument("--data-root", default=None)
     p.add_argument("--checks", default="clips,motion")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
@@ -136,8 +174,10 @@ def main(argv=None) -> int:
     root = _data_root(args.data_root)
     checks = set(args.checks.split(","))
     res: dict = {}
+    if "val" in checks:
+        res["val"] = check_val(args.weights or [None], root)
     if "clips" in checks:
-        model = SmallDepthModel(weights=args.weights, precision="fp32")
+        model = SmallDepthModel(weights=(args.weights or [None])[0], precision="fp32")
         res["weights"] = model.version
         res["clips"] = check_clips(model.net, read_training_sets(root, size=(120, 160)))
     if "motion" in checks:
