@@ -1,8 +1,8 @@
 """Training of the built-in small models: tools that make the shipped weights, never imported by the
 pipeline (``depthsync train`` and ``depthsync train-normals`` call them).
 
-* ``data``    RGB-D readers of the training sets, the per-clip target, clip sampling with
-              augmentation, the synthetic scene pool
+* ``readers`` RGB-D readers of the training sets (Redwood, SUN3D / 7-Scenes layout, TUM, generic)
+* ``data``    the per-clip target, clip sampling with augmentation, the synthetic scene pool
 * ``common``  what both trainers share: schedule, seeded generators, EMA, checkpoints, weight export
 * ``depth``   the small depth model's loss and :class:`Trainer`
 * ``normals`` the small normal estimator's data, loss and :class:`NormalTrainer`
@@ -13,20 +13,12 @@ the shared helpers are imported from ``depthsync_tasks.training.common``.
 import sys
 
 from depthsync_tasks.training.data import (  # noqa: F401  (re-exported)
-    GENERIC_TRAINING_SETS,
     AugmentConfig,
-    RGBDSequence,
     SyntheticConfig,
     SyntheticPool,
     normalise_disparity,
     prepare_sequence,
-    read_frames_folder,
-    read_generic_folder,
-    read_redwood,
-    read_training_sets,
-    read_tum,
     render_synthetic,
-    resize_rgbd,
     sample_clip_from,
     synthetic_scene_options,
 )
@@ -42,6 +34,16 @@ from depthsync_tasks.training.depth import (  # noqa: F401  (re-exported)
     sample_sigmas,
     save_checkpoint,
 )
+from depthsync_tasks.training.readers import (  # noqa: F401  (re-exported)
+    GENERIC_TRAINING_SETS,
+    RGBDSequence,
+    read_frames_folder,
+    read_generic_folder,
+    read_redwood,
+    read_training_sets,
+    read_tum,
+    resize_rgbd,
+)
 
-#: the names of ``data`` and ``depth`` imported above (the shared helpers stay in ``common``)
+#: the names of ``readers``, ``data`` and ``depth`` imported above (the shared helpers stay in ``common``)
 __all__ = sorted(n for n, v in dict(globals()).items() if not n.startswith("_") and not isinstance(v, type(sys)))

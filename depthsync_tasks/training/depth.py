@@ -36,10 +36,12 @@ from depthsync_tasks.training.data import (
     SyntheticPool,
     _Prepared,
     prepare_sequence,
-    read_training_sets,
-    resize_rgbd,
     sample_clip_from,
     synthetic_scene_options,
+)
+from depthsync_tasks.training.readers import (
+    read_training_sets,
+    resize_rgbd,
 )
 
 

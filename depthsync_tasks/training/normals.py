@@ -42,10 +42,12 @@ from depthsync_tasks.training.common import (
 )
 from depthsync_tasks.training.data import (
     AugmentConfig,
-    RGBDSequence,
     _colour_jitter,
-    read_training_sets,
     synthetic_scene_options,
+)
+from depthsync_tasks.training.readers import (
+    RGBDSequence,
+    read_training_sets,
 )
 
 
