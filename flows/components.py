@@ -77,6 +77,12 @@ def load(spec: ComponentSpec | dict[str, Any]) -> Any:
         return obj
 
 
+def built(kind: str) -> set[tuple[str, str, str]]:
+    """The ``(kind, name, options)`` keys of the components of ``kind`` this process has built."""
+    with _LOCK:
+        return {k for k in _INSTANCES if k[0] == kind}
+
+
 def clear() -> None:
     """Forget the built components (tests)."""
     global _REGISTRY

@@ -24,8 +24,7 @@ _STATE: dict[str, Any] = {"videos": 0, "model_loads": 0, "current": []}
 
 def _model_keys() -> set[tuple[str, str, str]]:
     """The keys of the base models this process has built and keeps (``components.load``)."""
-    with components._LOCK:
-        return {k for k in components._INSTANCES if k[0] == "model"}
+    return components.built("model")
 
 
 def _worker_address() -> str:

@@ -29,12 +29,11 @@ def check_component(entry: Entry, obj: Any, options: dict[str, Any] | None = Non
     the registration's (what cache keys use) is a warning."""
     kind = entry.kind
     protocol = KINDS[kind][1]
-    from depthsync_tasks import protocols as _protocols
+    from depthsync_tasks.protocols import RegressionDepthModel, is_regression
 
-    is_regression = getattr(_protocols, "is_regression", None)  # the other kind of base model (no schedule)
-    regression = kind == "model" and is_regression is not None and bool(is_regression(obj))
+    regression = kind == "model" and is_regression(obj)  # the other kind of base model (no schedule)
     if regression:
-        protocol = _protocols.RegressionDepthModel
+        protocol = RegressionDepthModel
     where = f"{KIND_LABEL[kind]} {entry.name!r} from plugin {entry.plugin_name!r} (package {entry.package})"
 
     def fail(attr: str, expected: str, got: Any = None, show: bool = True) -> None:
