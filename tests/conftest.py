@@ -133,6 +133,26 @@ def cli_env(prefect_server):
     return env
 
 
+def complete_windows(open_store) -> list[int]:
+    """Indices of the windows with a completion record (any run key) in the store ``open_store()``
+    opens, read as a reader would; empty while the store cannot be opened yet."""
+    from depthsync_storage import layout
+
+    try:
+        s = open_store()
+        ids = s.video_ids()
+    except Exception:
+        return []
+    done = []
+    for vid in ids:
+        v = s.video(vid)
+        for wset in v.children(layout.WINDOWS):
+            for name in v.children(f"{layout.WINDOWS}/{wset}"):
+                if v.record(f"{layout.WINDOWS}/{wset}/{name}") is not None:
+                    done.append(int(name[1:]))
+    return sorted(done)
+
+
 def run_cli(args, env, timeout=300, **kw) -> subprocess.CompletedProcess:
     """Run the installed ``depthsync`` console script."""
     return subprocess.run([str(BIN / "depthsync"), *args], env=env, capture_output=True, text=True,

@@ -10,8 +10,8 @@ import time
 
 import numpy as np
 import pytest
-from conftest import BIN, run_cli
-from depthsync_storage import DepthStore, layout
+from conftest import BIN, complete_windows, run_cli
+from depthsync_storage import DepthStore
 
 #: 24 frames, windows of 8 with overlap 2: (0,8) (6,14) (12,20) (18,24)
 ARGS = ["--window", "8", "--overlap", "2", "--resolution", "64x64", "--set", "scale.lr_mode=contraction", "--json"]
@@ -19,20 +19,7 @@ NUM_WINDOWS = 4
 
 
 def _complete_windows(store: str) -> list[int]:
-    """Indices of the windows with a completion record (any run key), read as a reader would."""
-    try:
-        s = DepthStore.open(store, mode="r")
-        ids = s.video_ids()
-    except Exception:
-        return []
-    done = []
-    for vid in ids:
-        v = s.video(vid)
-        for wset in v.children(layout.WINDOWS):
-            for name in v.children(f"{layout.WINDOWS}/{wset}"):
-                if v.record(f"{layout.WINDOWS}/{wset}/{name}") is not None:
-                    done.append(int(name[1:]))
-    return sorted(done)
+    return complete_windows(lambda: DepthStore.open(store, mode="r"))
 
 
 @pytest.mark.slow

@@ -12,8 +12,8 @@ import uuid
 
 import numpy as np
 import pytest
-from conftest import BIN, run_cli
-from depthsync_storage import DepthStore, layout
+from conftest import BIN, complete_windows, run_cli
+from depthsync_storage import DepthStore
 
 #: 16 frames at 64x64, windows of 6 with overlap 2: (0,6) (4,10) (8,14) (12,16)
 ARGS = ["--window", "6", "--overlap", "2", "--resolution", "64x64", "--max-frames", "16", "--preset", "lite",
@@ -71,19 +71,7 @@ def test_completion_records_on_s3(s3_env):
 
 
 def _complete_windows(url: str) -> list[int]:
-    try:
-        s = _fresh(url)
-        ids = s.video_ids()
-    except Exception:
-        return []
-    done = []
-    for vid in ids:
-        v = s.video(vid)
-        for wset in v.children(layout.WINDOWS):
-            for name in v.children(f"{layout.WINDOWS}/{wset}"):
-                if v.record(f"{layout.WINDOWS}/{wset}/{name}") is not None:
-                    done.append(int(name[1:]))
-    return sorted(done)
+    return complete_windows(lambda: _fresh(url))
 
 
 @pytest.mark.slow
