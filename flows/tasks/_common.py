@@ -94,3 +94,12 @@ def _cached(name: str, cache_key: str, what: str = "") -> None:
 def _miss(name: str, cache_key: str) -> None:
     if _PROBE.get() is not None:
         raise NotCached(name, cache_key)
+
+
+def decoded_path(frames_ref: dict[str, Any] | str | None, name: str) -> str:
+    """Where array ``name`` (``layout.FRAMES``, ``INTRINSICS``, ``GT_DEPTH``, ``GT_POSES``) of one
+    decode lives: ``decoded/<decode key>/<name>``. ``frames_ref`` is the decode task's answer (its
+    ``path``) or that path itself; a reference without a path (a store written before decodes were
+    keyed) names the video's top-level arrays."""
+    base = frames_ref.get("path") if isinstance(frames_ref, dict) else frames_ref
+    return f"{base}/{name}" if base else name
