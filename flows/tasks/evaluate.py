@@ -10,7 +10,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks._common import _cached, _miss, log, open_video, provenance
+from depthsync_flows.tasks._common import _cached, _miss, decoded_path, log, open_video, provenance
 from depthsync_storage import VideoGroup, layout
 
 
@@ -44,7 +44,7 @@ def evaluate(
     space = stitch_ref["space"]
     pred = v.read(f"{stitch_ref['path']}/{space}")  # [T,H,W]
     # the stitch may cover a prefix of the video (the benchmark's shorter lengths)
-    gt = v.read(layout.GT_DEPTH, slice(0, pred.shape[0]))  # [T,H,W] metres
+    gt = v.read(decoded_path(frames_ref, layout.GT_DEPTH), slice(0, pred.shape[0]))  # [T,H,W] metres
     wins = [tuple(int(a) for a in w) for w in windows]
     result: dict[str, Any] = {"depth": M.evaluate_depth(pred, gt, pred_space=space, windows=wins)}
     try:  # consistency a flat prediction cannot win (MFC can be won by one), beside MFC
@@ -53,7 +53,7 @@ def evaluate(
         result["consistency"] = {"error": " ".join(str(exc).split())}
     if frames_ref.get("has_gt_poses") and pred.shape[0] >= 3:
         result["video"] = video_metrics(
-            v, pred, gt, space, wins, tracks_refs or [], cfg.geometry.pnp_reprojection_error,
+            v, frames_ref, pred, gt, space, wins, tracks_refs or [], cfg.geometry.pnp_reprojection_error,
             cfg.geometry.pnp_iterations, cfg.geometry.pnp_min_points,
         )
     flat = flatten_metrics(result)
@@ -70,7 +70,8 @@ def evaluate(
     return {"key": k, "path": path, "metrics": result, "cached": False}
 
 
-def video_metrics(v: VideoGroup, pred, gt, space, windows, tracks_refs, reproj, iters, min_points) -> dict[str, Any]:
+def video_metrics(v: VideoGroup, frames_ref, pred, gt, space, windows, tracks_refs, reproj, iters,
+                  min_points) -> dict[str, Any]:
     """MFC of the globally aligned depth under GT poses; ATE / RPE of poses from that depth and the
     tracks (PnP-RANSAC per adjacent pair inside each window, the first window holding a pair
     gives it, chained)."""
@@ -80,8 +81,8 @@ def video_metrics(v: VideoGroup, pred, gt, space, windows, tracks_refs, reproj, 
 
     aligned, _ = M.align_disparity_global(pred, gt, None, space, None)
     aligned = np.asarray(aligned, np.float32)
-    poses_gt = v.read(layout.GT_POSES, slice(0, pred.shape[0]))
-    K = v.read(layout.INTRINSICS)
+    poses_gt = v.read(decoded_path(frames_ref, layout.GT_POSES), slice(0, pred.shape[0]))
+    K = v.read(decoded_path(frames_ref, layout.INTRINSICS))
     out: dict[str, Any] = {}
     try:
         out["mfc"] = M.mfc(aligned, poses_gt, K)
