@@ -125,15 +125,17 @@ def _entry(metrics: dict[str, Any], windows: int) -> dict[str, Any]:
     }
 
 
-def _visuals(store_url: str, video_id: str, stitched: dict[str, str], frame: int | None = None) -> dict[str, Any]:
+def _visuals(store_url: str, video_id: str, stitched: dict[str, str], frames_ref: dict[str, Any],
+             frame: int | None = None) -> dict[str, Any]:
     """Image column over time and one frame's error maps, from the stored results."""
     from depthsync_storage import DepthStore, layout
 
     from depthsync_tasks.evaluation import metrics as M
+    from depthsync_flows import tasks
 
     v = DepthStore.open(store_url).video(video_id)
-    rgb = v.read(layout.FRAMES)  # [T,H,W,3] uint8
-    gt = v.read(layout.GT_DEPTH)  # [T,H,W]
+    rgb = v.read(tasks.decoded_path(frames_ref, layout.FRAMES))  # [T,H,W,3] uint8
+    gt = v.read(tasks.decoded_path(frames_ref, layout.GT_DEPTH))  # [T,H,W]
     T, H, W = gt.shape
     col = W // 2
     frame = T // 2 if frame is None else frame
@@ -214,7 +216,7 @@ def run_benchmark(
                     metrics = res["internals"]["metrics_raw"]
                 else:
                     st = tasks.stitch(s.to_dict(), video_id, res["internals"]["windows_set"], [list(w) for w in wl],
-                                      res["internals"]["window_keys"][n - 1])
+                                      res["internals"]["window_keys"][n - 1], frames_ref)
                     ev = tasks.evaluate(s.to_dict(), video_id, frames_ref, st, [list(w) for w in wl],
                                         res["internals"]["tracks_refs"][:n])
                     metrics = ev["metrics"]
@@ -222,7 +224,7 @@ def run_benchmark(
             d["presets"][preset] = entry
         if video_id is not None and stitched_full:
             try:
-                visuals[ds.name] = _visuals(settings["store"], video_id, stitched_full)
+                visuals[ds.name] = _visuals(settings["store"], video_id, stitched_full, frames_ref)
             except Exception as exc:  # pictures are a courtesy; the tables stand without them
                 log.warning("benchmark: no pictures for %s: %s", ds.name, exc)
         results["datasets"][ds.name] = d

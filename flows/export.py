@@ -45,6 +45,14 @@ def _log(msg: str) -> None:
 
 
 # ---------------------------------------------------------------------- finding the result
+def _dp(v: VideoGroup, stitch_path: str, name: str) -> str:
+    """Where decoded array ``name`` of the decode the stitched result was made from lives (its
+    record's ``decode``; a result made before decodes were keyed names none: the top-level arrays)."""
+    from depthsync_flows.tasks import decoded_path
+
+    return decoded_path(v.read_attrs(stitch_path).get("decode") or None, name)
+
+
 def find_stitched(v: VideoGroup, stitched: str | None = None, config: dict[str, Any] | None = None) -> str:
     """The path of the stitched result to export (see the module docstring)."""
     keys = v.children(layout.STITCHED)
@@ -126,7 +134,7 @@ def upsample(store_url: str, video_id: str, stitch_path: str, hw: tuple[int, int
 
     p = {k: v for k, v in {**JBU_DEFAULTS, **(params or {})}.items() if k != "chunk"}
     v = DepthStore.open(store_url).video(video_id)
-    fattrs = v.read_attrs(layout.FRAMES)
+    fattrs = v.read_attrs(_dp(v, stitch_path, layout.FRAMES))
     ref = fattrs.get("ref") or {}
     k = upsample_key(stitch_path, str(ref.get("content")), hw, p)
     path = f"{UPSAMPLED}/{k}"
@@ -162,7 +170,7 @@ def upsample_to(store_url: str, video: str, stitched: str | None,
     if output_resolution == "processing":
         hw = (h, w)
     elif output_resolution == "native":
-        hw = _native_hw(v)
+        hw = _native_hw(v, path)
     else:
         hw = tuple(output_resolution)
     if tuple(hw) == (h, w):
@@ -200,10 +208,10 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
     for vid in ids:  # everything checked before the first file is written
         v = DepthStore.open(store.url).video(vid)
         path = find_stitched(v, stitched, config)
-        if align_to_gt and v.node(layout.GT_DEPTH) is None:
+        if align_to_gt and v.node(_dp(v, path, layout.GT_DEPTH)) is None:
             raise ExportError(f"--align-to-gt: video {vid!r} has no ground-truth depth in the store")
         if output_resolution == "native" or anchors not in (None, "gt"):
-            src = (v.read_attrs(layout.FRAMES).get("source") or v.attrs.get("source"))
+            src = (v.read_attrs(_dp(v, path, layout.FRAMES)).get("source") or v.attrs.get("source"))
             if "://" not in str(src) and not os.path.exists(str(src)):
                 raise ExportError(f"video {vid!r}: its input {src!r} is gone; the input's resolution needs its frames "
                                   "(use --output-resolution processing)")
@@ -214,10 +222,10 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
             for v, path in jobs]
 
 
-def _native_hw(v: VideoGroup) -> tuple[int, int]:
+def _native_hw(v: VideoGroup, stitch_path: str) -> tuple[int, int]:
     from depthsync_tasks.inputs import open_input
 
-    src = v.read_attrs(layout.FRAMES).get("source") or v.attrs.get("source")
+    src = v.read_attrs(_dp(v, stitch_path, layout.FRAMES)).get("source") or v.attrs.get("source")
     return tuple(open_input(src, max_frames=1).frames.shape[1:3])
 
 
@@ -231,14 +239,14 @@ def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution
     srec = v.read_attrs(stitch_path)
     disp_p = v.read(f"{stitch_path}/disparity")  # [T,h,w] processing resolution
     T, h, w = disp_p.shape
-    frames_p = v.read(layout.FRAMES, slice(0, T))
-    K_p = v.read(layout.INTRINSICS)
-    fattrs = v.read_attrs(layout.FRAMES)
+    frames_p = v.read(_dp(v, stitch_path, layout.FRAMES), slice(0, T))
+    K_p = v.read(_dp(v, stitch_path, layout.INTRINSICS))
+    fattrs = v.read_attrs(_dp(v, stitch_path, layout.FRAMES))
     fps = float((fattrs.get("ref") or {}).get("fps") or 0.0) or 30.0
     if output_resolution == "processing":
         hw = (h, w)
     elif output_resolution == "native":
-        hw = _native_hw(v)
+        hw = _native_hw(v, stitch_path)
     else:
         hw = tuple(output_resolution)
     if hw == (h, w):
@@ -260,18 +268,18 @@ def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution
     if align_to_gt:
         from depthsync_tasks.evaluation.metrics import align_disparity_global
 
-        _, p = align_disparity_global(disp_p, v.read(layout.GT_DEPTH, slice(0, T)), None, "disparity", None)
+        _, p = align_disparity_global(disp_p, v.read(_dp(v, stitch_path, layout.GT_DEPTH), slice(0, T)), None, "disparity", None)
         fit = {"scale": p["scale"], "shift": p["shift"], "max_depth": p["max_depth"]}
         meaning = "metric (aligned to the ground truth: evaluation only, not available for a new video)"
     elif anchors is not None:
         if anchors == "gt":
-            gt = v.read(layout.GT_DEPTH, slice(0, T))
+            gt = v.read(_dp(v, stitch_path, layout.GT_DEPTH), slice(0, T))
             idx = np.argwhere(np.isfinite(gt) & (gt > 0))
             idx = idx[np.random.default_rng(0).permutation(len(idx))[:20000]]
             at, ay, ax = idx.T
             x, z, what = disp_p[at, ay, ax], gt[at, ay, ax], "the input's depth/ (sparse metric anchors)"
         else:
-            nh, nw = _native_hw(v)
+            nh, nw = _native_hw(v, stitch_path)
             a = anchor_rows
             keep = (a[:, 0] >= 0) & (a[:, 0] < T)
             a = a[keep]
@@ -323,14 +331,14 @@ def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution
         elif fmt == "exr":
             dst = str(X.write_exr(f"{base}_exr", depth, {**meta, "quantity": "depth"}))
         else:
-            dst = _write_ply(v, base, depth, rgb, K, metric, meta, ply_every, T)
+            dst = _write_ply(v, stitch_path, base, depth, rgb, K, metric, meta, ply_every, T)
         files[fmt] = dst
         _log(f"export: {fmt} -> {dst} in {time.perf_counter() - t:.1f}s")
     return {"video": v.video_id, "files": files, "values": meta["values"], "meaning": meaning,
             "resolution": list(hw), "stitched": stitch_path, "seconds": round(time.perf_counter() - t0, 2)}
 
 
-def _pnp_poses(v: VideoGroup, depth_p: np.ndarray) -> np.ndarray:
+def _pnp_poses(v: VideoGroup, stitch_path: str, depth_p: np.ndarray) -> np.ndarray:
     """Camera-to-world poses from the exported depth (processing resolution) and LK tracks on the
     stored frames: PnP-RANSAC per adjacent pair, chained (as the evaluation does)."""
     import torch
@@ -339,29 +347,29 @@ def _pnp_poses(v: VideoGroup, depth_p: np.ndarray) -> np.ndarray:
     from depthsync_tasks.tracking import LucasKanadeTracker
 
     T = depth_p.shape[0]
-    frames = v.read(layout.FRAMES, slice(0, T))
+    frames = v.read(_dp(v, stitch_path, layout.FRAMES), slice(0, T))
     rgb = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
     tracks = LucasKanadeTracker().track(rgb)
-    rel, ok = relative_poses_pnp(depth_p, tracks, v.read(layout.INTRINSICS), 2.0, 100, 8)
+    rel, ok = relative_poses_pnp(depth_p, tracks, v.read(_dp(v, stitch_path, layout.INTRINSICS)), 2.0, 100, 8)
     rel = np.asarray(rel)
     rel[~np.asarray(ok, bool)] = np.eye(4)
     return np.asarray(chain_relative_poses(rel))
 
 
-def _write_ply(v, base, depth, rgb, K, metric, meta, every, T) -> str:
+def _write_ply(v, stitch_path, base, depth, rgb, K, metric, meta, every, T) -> str:
     from depthsync_tasks.outputs import exports as X
 
     folder = f"{base}_ply"
-    have_gt = v.node(layout.GT_POSES) is not None
+    have_gt = v.node(_dp(v, stitch_path, layout.GT_POSES)) is not None
     if have_gt and metric:
-        poses, pose_src = v.read(layout.GT_POSES, slice(0, T)), "ground-truth poses"
+        poses, pose_src = v.read(_dp(v, stitch_path, layout.GT_POSES), slice(0, T)), "ground-truth poses"
     else:
         # poses at the depth's own scale: PnP on the processing-resolution depth
         import cv2
 
-        h, w = v.shape(layout.FRAMES)[1:3]
+        h, w = v.shape(_dp(v, stitch_path, layout.FRAMES))[1:3]
         depth_p = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA) for d in depth])
-        poses = _pnp_poses(v, depth_p)
+        poses = _pnp_poses(v, stitch_path, depth_p)
         pose_src = ("PnP-RANSAC chain on LK tracks and the exported depth"
                     + (" (ground-truth poses are metric; this depth is relative)" if have_gt else ""))
     comments = [f"depthsync {v.video_id}: {meta['values']} depth, units {meta['units']}",

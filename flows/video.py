@@ -142,7 +142,7 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     prog = Progress(len(windows))
     for i, w in enumerate(windows):
         t = time.perf_counter()
-        ref = task_calls.track_window(settings, video_id, tracks_set, i, w)
+        ref = task_calls.track_window(settings, video_id, tracks_set, i, w, frames)
         tracks_refs.append(ref)
         done.append(("tracks", ref["cached"]))
         log.info("progress: tracks %d/%d %s, %s", i + 1, len(windows), "cached" if ref["cached"] else "done",
@@ -159,14 +159,15 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
             if bar is not None:
                 bar.start_window(i, w)
             t = time.perf_counter()
-            ref = task_calls.denoise(settings, video_id, windows_set, i, w, o, prev_key, tracks_refs[i], normals)
+            ref = task_calls.denoise(settings, video_id, windows_set, i, w, o, prev_key, tracks_refs[i], normals,
+                                     frames)
             if bar is not None:
                 bar.end_window(i, ref["timing"], ref["cached"])
             prev_key = _after_window(log, prog, i, w, ref, windows, window_keys, timings, done, t)
     if not probing:
         progress.set_phase("stitch and evaluate")
 
-    stitched = task_calls.stitch(settings, video_id, windows_set, [list(w) for w in windows], prev_key)
+    stitched = task_calls.stitch(settings, video_id, windows_set, [list(w) for w in windows], prev_key, frames)
     done.append(("stitch", stitched["cached"]))
     metrics: dict[str, Any] = {}
     metrics_raw: dict[str, Any] = {}

@@ -4,10 +4,13 @@ One Zarr 3 group per video; inside it (``<key>`` is the cache key of the task th
 so results of different settings sit side by side)::
 
     <video>/                      attrs: name, source, kind, layout_version
-        frames                    uint8 [T,H,W,3]   (frame, y, x, channel)  processing resolution
-        intrinsics                float64 [3,3]     (row, col)              pixels, at processing resolution
-        gt/depth                  float32 [T,H,W]   metres (z-depth), when the input has it
-        gt/poses                  float64 [T,4,4]   camera-to-world, when the input has it
+        decoded/<key>/            one decode: the input at one processing resolution, stride, cap
+            frames                uint8 [T,H,W,3]   (frame, y, x, channel)  processing resolution
+            intrinsics            float64 [3,3]     (row, col)              pixels, at processing resolution
+            gt/depth              float32 [T,H,W]   metres (z-depth), when the input has it
+            gt/poses              float64 [T,4,4]   camera-to-world, when the input has it
+        decode_requests/<key>     a record: which decode a run's request (resolution request, model,
+                                  stride, cap) resolved to
         normals/<key>             float32 [T,3,H,W] unit, camera axes x right, y down, z forward
                                   (a group with ``available: false`` when the estimator gives none)
         tracks/<key>/w000/points  float32 [N,T,2]   pixel (x, y), one group per window
@@ -17,6 +20,12 @@ so results of different settings sit side by side)::
         stitched/<key>/disparity  float32 [T,H,W]   (or ``depth`` when the model predicts depth)
         stitched/<key>/depth      float32 [T,H,W]   converted explicitly, conversion in attrs
         metrics/<key>             group, the metrics in attrs
+
+Every result computed from a decode records it (``requires``: ``decoded/<key>/frames`` -> key), so
+it is answered from the store only while that decode is there. Stores written before decodes were
+keyed hold one decode as top-level ``frames``, ``intrinsics``, ``gt/*``; it is left in place and
+no longer read (a run decodes again under ``decoded/``; every later result is keyed by the decoded
+content, so it is still found).
 
 Every array is chunked per frame (the frame axis is chunked by 1, the others whole), compressed
 with zstd, and has ``dimension_names`` so that ``xarray.open_zarr(store, group=...,
@@ -39,6 +48,8 @@ import re
 #: version of this layout, stored in every video group
 LAYOUT_VERSION = "1"
 
+DECODED = "decoded"
+DECODE_REQUESTS = "decode_requests"
 FRAMES = "frames"
 INTRINSICS = "intrinsics"
 GT_DEPTH = "gt/depth"

@@ -153,6 +153,13 @@ def complete_windows(open_store) -> list[int]:
     return sorted(done)
 
 
+def decoded(v) -> str:
+    """The path (``decoded/<key>``) of the one decode a test's video group holds."""
+    keys = v.children("decoded")
+    assert len(keys) == 1, f"expected one decode in {v.video_id}, found {keys}"
+    return f"decoded/{keys[0]}"
+
+
 def run_cli(args, env, timeout=300, **kw) -> subprocess.CompletedProcess:
     """Run the installed ``depthsync`` console script."""
     return subprocess.run([str(BIN / "depthsync"), *args], env=env, capture_output=True, text=True,
@@ -206,7 +213,7 @@ def decoded_store(tmp_path_factory, scene_folder):
     windows = plan_windows(frames["frames"], SMALL["window"], SMALL["overlap"])
     normals = tasks.estimate_normals.fn(settings, vid, frames)
     tracks_set = tasks.tracks_key(s, frames, windows)
-    tracks = [tasks.track_window.fn(settings, vid, tracks_set, i, w) for i, w in enumerate(windows)]
+    tracks = [tasks.track_window.fn(settings, vid, tracks_set, i, w, frames) for i, w in enumerate(windows)]
     return {"store": str(store), "settings": settings, "video_id": vid, "frames": frames, "windows": windows,
             "normals": normals, "tracks_set": tracks_set, "tracks": tracks, "source": str(scene_folder)}
 

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import zarr
 from depthsync_storage import DepthStore, layout
+from conftest import decoded
 
 FRAMES, HEIGHT, WIDTH, WINDOW, OVERLAP = 12, 32, 48, 8, 2
 NUM_WINDOWS = 2  # (0, 8) (6, 12)
@@ -166,7 +167,7 @@ def test_rerun_reuses_a_bare_group_left_by_a_crash(clip, pool, tmp_path):
     assert s.video_ids() == ["clip"]
     assert sorted(name for name, _ in s.root.members()) == ["clip"]  # nothing written under a suffixed name
     assert s.video("clip").attrs["source"] == clip
-    assert s.video("clip").record(layout.FRAMES) is not None
+    assert s.video("clip").record(f"{decoded(s.video('clip'))}/{layout.FRAMES}") is not None
 
 
 def _damage(store: str, video: str, path: str) -> None:
@@ -186,7 +187,7 @@ def test_a_damaged_result_is_recomputed_alone(clip, pool, tmp_path):
     cases = [
         (f"{w1}/latents", ["window"]),  # the second window only (its key and so the stitch's are unchanged)
         (f"{layout.TRACKS}/{tset}/{layout.window_name(0)}/points", ["tracks"]),
-        (layout.INTRINSICS, ["decode"]),  # written by the decode task: the frames' record requires it
+        (f"{decoded(v)}/{layout.INTRINSICS}", ["decode"]),  # written by the decode task: the frames' record requires it
         (f"{first['stitched']}/depth", ["stitch"]),
     ]
     for damaged, expected in cases:
@@ -232,4 +233,4 @@ def test_cli_second_run_stops_or_waits_with_one_line(clip, tmp_path):
     assert waited.returncode == 2, waited.stderr[-3000:]
     assert f"video {vid}: waiting for process {os.getpid()}" in waited.stderr
     assert f"is in use by process {os.getpid()} since" in waited.stderr.splitlines()[-1]
-    assert DepthStore.open(store, mode="r").video(vid).record(layout.FRAMES) is None  # nothing was written
+    assert DepthStore.open(store, mode="r").video(vid).children(layout.DECODED) == []  # nothing was written

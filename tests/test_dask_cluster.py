@@ -11,7 +11,7 @@ import subprocess
 import time
 
 import pytest
-from conftest import BIN, run_cli
+from conftest import BIN, decoded, run_cli
 from depthsync_storage import DepthStore, layout
 
 #: 16 frames at 64x64, windows of 8 with overlap 2: 3 windows per video
@@ -234,4 +234,5 @@ def test_signal_during_a_collection_on_the_cluster(sig, dask_cluster, scene_fold
     assert again.returncode == 0, again.stderr[-3000:]
     rows = {r["video"]: r for r in json.loads(again.stdout)}
     assert set(rows) == {"s1", "s2", "s3"} and all(r["status"] == "completed" for r in rows.values())
-    assert DepthStore.open(store, mode="r").video(next(iter(rows))).record(layout.FRAMES) is not None
+    v = DepthStore.open(store, mode="r").video(next(iter(rows)))
+    assert v.record(f"{decoded(v)}/{layout.FRAMES}") is not None

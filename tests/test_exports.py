@@ -28,12 +28,12 @@ def stitched_store(decoded_store, tmp_path_factory):
     for i, w in enumerate(d["windows"]):
         o = SMALL["overlap"] if i else 0
         prev = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, i, w, o, prev and prev["key"], d["tracks"][i],
-                                d["normals"])
-    st = tasks.stitch.fn(s.to_dict(), d["video_id"], wset, [list(w) for w in d["windows"]], prev["key"])
+                                d["normals"], d["frames"])
+    st = tasks.stitch.fn(s.to_dict(), d["video_id"], wset, [list(w) for w in d["windows"]], prev["key"], d["frames"])
     v = DepthStore.open(dst).video(d["video_id"])
     return {"store": str(dst), "video": d["video_id"], "path": st["path"], "depth": v.read(f"{st['path']}/depth"),
-            "disparity": v.read(f"{st['path']}/disparity"), "K": v.read("intrinsics"), "frames": v.read("frames"),
-            "gt": v.read("gt/depth"), "config": s.config}
+            "disparity": v.read(f"{st['path']}/disparity"), "K": v.read(f"{d['frames']['path']}/intrinsics"),
+            "frames": v.read(f"{d['frames']['path']}/frames"), "gt": v.read(f"{d['frames']['path']}/gt/depth"), "config": s.config}
 
 
 @pytest.fixture(scope="module")

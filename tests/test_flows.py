@@ -33,7 +33,7 @@ def _keys(s: RunSettings, d):
     normals = {"key": tasks.normals_key(s, frames)}
     tr = tasks.tracks_key(s, frames, windows)
     return {
-        "decode": tasks.decode_key(s, d["source"]),
+        "decode": tasks.decode_request_key(s, d["source"]),
         "normals": normals["key"],
         "tracks": tr,
         "windows": tasks.windows_key(s, frames, windows, tr, normals),
@@ -84,13 +84,15 @@ def test_decoded_store_layout(decoded_store):
     f = d["frames"]
     assert (f["frames"], f["height"], f["width"]) == (SMALL["frames"], SMALL["height"], SMALL["width"])
     assert f["has_gt"] and f["has_gt_poses"]
-    assert v.shape("frames") == (SMALL["frames"], SMALL["height"], SMALL["width"], 3)
-    assert v.shape("gt/depth") == (SMALL["frames"], SMALL["height"], SMALL["width"])
-    assert v.shape("gt/poses") == (SMALL["frames"], 4, 4)
-    assert v.read_attrs("gt/depth")["units"] == "metres"
-    K = v.read("intrinsics")
+    base = f["path"]
+    assert base == f"decoded/{f['key']}" and v.children("decoded") == [f["key"]]
+    assert v.shape(f"{base}/frames") == (SMALL["frames"], SMALL["height"], SMALL["width"], 3)
+    assert v.shape(f"{base}/gt/depth") == (SMALL["frames"], SMALL["height"], SMALL["width"])
+    assert v.shape(f"{base}/gt/poses") == (SMALL["frames"], 4, 4)
+    assert v.read_attrs(f"{base}/gt/depth")["units"] == "metres"
+    K = v.read(f"{base}/intrinsics")
     assert K.shape == (3, 3) and K[2, 2] == 1.0
-    assert v.record("frames")["input_hash"] == f["input_hash"]
+    assert v.record(f"{base}/frames")["input_hash"] == f["input_hash"]
     # normal estimator 'none': a record that says so
     assert d["normals"]["available"] is False and v.record(d["normals"]["path"])["available"] is False
     # tracks: one group per window with points [N,T,2] and visible [N,T]
@@ -106,7 +108,7 @@ def test_tasks_return_cached_references(decoded_store, caplog):
     caplog.set_level("INFO", logger="depthsync.flows")
     again = tasks.decode_frames.fn(d["settings"], d["source"], d["video_id"])
     assert again["cached"] and again["key"] == d["frames"]["key"]
-    ref = tasks.track_window.fn(d["settings"], d["video_id"], d["tracks_set"], 0, d["windows"][0])
+    ref = tasks.track_window.fn(d["settings"], d["video_id"], d["tracks_set"], 0, d["windows"][0], d["frames"])
     assert ref["cached"] and ref["key"] == d["tracks"][0]["key"]
     assert f"cached: decode {d['frames']['key']}" in caplog.text
     assert f"cached: tracks {d['tracks'][0]['key']}" in caplog.text
@@ -118,14 +120,15 @@ def test_window_tasks_in_order_and_stitch(store_copy):
     s = RunSettings.from_dict(d["settings"])
     windows = d["windows"][:2]
     wset = tasks.windows_key(s, d["frames"], windows, d["tracks_set"], d["normals"])
-    r0 = tasks.denoise.fn(d["settings"], d["video_id"], wset, 0, windows[0], 0, None, d["tracks"][0], d["normals"])
+    r0 = tasks.denoise.fn(d["settings"], d["video_id"], wset, 0, windows[0], 0, None, d["tracks"][0], d["normals"],
+                         d["frames"])
     assert not r0["cached"]
     # window 1 refuses to run after a window 0 that is not there under that key
     with pytest.raises(RuntimeError, match="needs window 0"):
         tasks.denoise.fn(d["settings"], d["video_id"], wset, 1, windows[1], SMALL["overlap"], "wrong-key",
-                         d["tracks"][1], d["normals"])
+                         d["tracks"][1], d["normals"], d["frames"])
     r1 = tasks.denoise.fn(d["settings"], d["video_id"], wset, 1, windows[1], SMALL["overlap"], r0["key"],
-                          d["tracks"][1], d["normals"])
+                          d["tracks"][1], d["normals"], d["frames"])
     v = DepthStore.open(d["store"]).video(d["video_id"])
     rec = v.record(r1["path"])
     assert rec["prev_key"] == r0["key"] and rec["cache_key"] == r1["key"]
@@ -138,8 +141,8 @@ def test_window_tasks_in_order_and_stitch(store_copy):
     assert rec["plugins"]["model"]["name"] == "toy-svd" and rec["plugins"]["model"]["version"]
     # cached on the second call
     assert tasks.denoise.fn(d["settings"], d["video_id"], wset, 1, windows[1], SMALL["overlap"], r0["key"],
-                            d["tracks"][1], d["normals"])["cached"]
-    st = tasks.stitch.fn(d["settings"], d["video_id"], wset, [list(w) for w in windows], r1["key"])
+                            d["tracks"][1], d["normals"], d["frames"])["cached"]
+    st = tasks.stitch.fn(d["settings"], d["video_id"], wset, [list(w) for w in windows], r1["key"], d["frames"])
     srec = v.record(st["path"])
     assert srec["space"] == "disparity" and srec["conversion"]["shift"] == s.method().geometry.disparity_shift
     disp = v.read(f"{st['path']}/disparity")
@@ -172,7 +175,7 @@ def test_video_flow_end_to_end(flow_run):
     ds = xr.open_zarr(flow_run["store"], group=f"{r['video']}/{r['stitched']}", consolidated=False)
     assert ds["depth"].dims == ("frame", "y", "x") and ds.attrs["space"] == "disparity"
     np.testing.assert_array_equal(ds["depth"].values, st["depth"][...])
-    vds = xr.open_zarr(flow_run["store"], group=r["video"], consolidated=False)
+    vds = xr.open_zarr(flow_run["store"], group=f"{r['video']}/{rec['decode']}", consolidated=False)
     assert vds["frames"].shape == (SMALL["frames"], SMALL["height"], SMALL["width"], 3)
     mkey = [k for k in g[f"{r['video']}/metrics"].group_keys()][0]
     assert g[f"{r['video']}/metrics/{mkey}"].attrs["summary"]["depth.abs_rel"] == m["depth.abs_rel"]

@@ -10,7 +10,7 @@ import os
 import cv2
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import decoded, run_cli
 
 from depthsync_flows import cli
 from depthsync_storage import DepthStore
@@ -88,7 +88,7 @@ def test_npz_holds_the_upsampled_store_result(tum_run):
     assert np.abs(area - stored).mean() < 0.2 * np.abs(stored).mean()
     meta = json.loads(str(z["meta"]))
     assert meta["values"] == "relative" and meta["resolution"] == [H, W]
-    K64 = v.read("intrinsics")
+    K64 = v.read(f"{decoded(v)}/intrinsics")
     np.testing.assert_allclose(z["intrinsics"][0, 0], K64[0, 0] * W / 64, rtol=1e-6)
 
 
@@ -101,7 +101,7 @@ def test_mp4_has_every_frame_at_the_native_height(tum_run):
         rate = float(stream.average_rate)
     assert len(frames) == FRAMES and abs(rate - 30.0) < 0.5
     assert frames[0].shape[0] == H and frames[0].shape[1] > 2 * W
-    rgb = tum_run["v"].read("frames")  # the left panel is the input's RGB (at the native size here)
+    rgb = tum_run["v"].read(f"{decoded(tum_run['v'])}/frames")  # the left panel is the input's RGB (at the native size here)
     left = cv2.resize(frames[3][:H, :W], (rgb.shape[2], rgb.shape[1]), interpolation=cv2.INTER_AREA).astype(int)
     assert np.abs(left - rgb[3].astype(int)).mean() < 12
 

@@ -79,7 +79,7 @@ class VideoInput:
 
     def rgb_float(self) -> torch.Tensor:
         """Frames as torch float32 ``[T,3,H,W]`` in ``[0,1]``."""
-        return torch.from_numpy(self.frames).permute(0, 3, 1, 2).float().div_(255.0).contiguous()
+        return torch.from_numpy(np.asarray(self.frames)).permute(0, 3, 1, 2).float().div_(255.0).contiguous()
 
     def content_hash(self) -> str:
         """sha256 (hex) over the bytes of the files read (frames, depth, poses, calibration; for a
@@ -236,6 +236,34 @@ def _stack_same(frames: list[np.ndarray], files: Sequence[Path], what: str) -> n
     return np.stack(frames)
 
 
+def _read_frames(files: Sequence[Path], reader, what: str):
+    """The frames of ``files`` (one ``reader(path)`` each) stacked, checked to share one size; inside
+    ``lazy.lazy_reading()`` a :class:`~depthsync_tasks.inputs.lazy.LazyFrames` that reads a range of
+    them when asked (the same check on each read)."""
+    from depthsync_tasks.inputs.lazy import LazyFrames, is_lazy
+
+    files = list(files)
+    if not is_lazy() or _HEADERS.get() is not None:
+        return _stack_same([reader(p) for p in files], files, what)
+    first = reader(files[0])
+
+    def read(a: int, b: int) -> np.ndarray:
+        out = [first if k == 0 else reader(files[k]) for k in range(a, b)]
+        for f, p in zip(out, files[a:b]):
+            if f.shape != first.shape:
+                raise InputError(f"{p}: {what} of shape {f.shape[:2]}, expected {first.shape[:2]} like {files[0].name}")
+        return np.stack(out)
+
+    return LazyFrames(len(files), first.shape, first.dtype, read)
+
+
+def _apply(frames, fn):
+    """``fn(frames)`` for an array; for lazy frames, ``fn`` applied on read."""
+    from depthsync_tasks.inputs.lazy import LazyFrames
+
+    return frames.map(fn) if isinstance(frames, LazyFrames) else fn(frames)
+
+
 def _target_size(resolution, H: int, W: int) -> tuple[int, int]:
     if resolution is None:
         return H, W
@@ -251,9 +279,10 @@ def _resize(vi: VideoInput, resolution) -> VideoInput:
     h, w = _target_size(resolution, H, W)
     if (h, w) == (H, W):
         return vi
-    vi.frames = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in vi.frames])
+    vi.frames = _apply(vi.frames, lambda x: np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in x]))
     if vi.gt_depth is not None:
-        vi.gt_depth = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in vi.gt_depth])
+        vi.gt_depth = _apply(vi.gt_depth,
+                             lambda x: np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in x]))
     if vi.intrinsics is not None:
         sx, sy = w / W, h / H
         K = vi.intrinsics.copy()

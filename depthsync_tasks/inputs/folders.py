@@ -24,8 +24,9 @@ from depthsync_tasks.inputs.base import (
     _read_depth_png,
     _read_intrinsics,
     _read_rgb,
+    _apply,
+    _read_frames,
     _select,
-    _stack_same,
 )
 
 
@@ -124,7 +125,7 @@ def _open_tum(folder: Path, stride, max_frames) -> VideoInput:
     for p in files:
         if not p.is_file():
             raise InputError(f"{p}: listed in {rgb_list} but missing; expected the colour frame")
-    frames = _stack_same([_read_rgb(p) for p in files], files, "colour frame")
+    frames = _read_frames(files, _read_rgb, "colour frame")
     used = [rgb_list, *files]
     depth = None
     if (folder / "depth.txt").is_file():
@@ -142,8 +143,8 @@ def _open_tum(folder: Path, stride, max_frames) -> VideoInput:
         for p in dfiles:
             if not p.is_file():
                 raise InputError(f"{p}: listed in {folder / 'depth.txt'} but missing; expected the depth frame")
-        depth = _stack_same([_read_depth_png(p) for p in dfiles], dfiles, "depth frame").astype(np.float32)
-        depth /= TUM_DEPTH_SCALE
+        depth = _apply(_read_frames(dfiles, _read_depth_png, "depth frame"),
+                       lambda raw: raw.astype(np.float32) / np.float32(TUM_DEPTH_SCALE))
         used += [folder / "depth.txt", *dfiles]
     poses = None
     if (folder / "groundtruth.txt").is_file():
@@ -168,7 +169,7 @@ def _open_7scenes(folder: Path, stride, max_frames) -> VideoInput:
     sel = _select(len(colour), stride, max_frames)
     files = [colour[k] for k in sel]
     stems = [p.name.split(".color.")[0] for p in files]
-    frames = _stack_same([_read_rgb(p) for p in files], files, "colour frame")
+    frames = _read_frames(files, _read_rgb, "colour frame")
     used = list(files)
     n_depth = sum(1 for p in folder.iterdir() if p.name.endswith(".depth.png"))
     depth = None
@@ -180,8 +181,8 @@ def _open_7scenes(folder: Path, stride, max_frames) -> VideoInput:
         for p in dfiles:
             if not p.is_file():
                 raise InputError(f"{p}: missing; expected the depth frame of {p.name.split('.')[0]}")
-        raw = _stack_same([_read_depth_png(p) for p in dfiles], dfiles, "depth frame")
-        depth = np.where((raw == 0) | (raw == 65535), 0, raw).astype(np.float32) / 1000.0
+        depth = _apply(_read_frames(dfiles, _read_depth_png, "depth frame"),
+                       lambda raw: np.where((raw == 0) | (raw == 65535), 0, raw).astype(np.float32) / 1000.0)
         used += dfiles
     poses = None
     pfiles = [folder / f"{s}.pose.txt" for s in stems]
@@ -233,7 +234,7 @@ def _open_generic(folder: Path, stride, max_frames) -> VideoInput:
         used.append(folder / "meta.json")
     sel = _select(len(colour), stride, max_frames)
     files = [colour[k] for k in sel]
-    frames = _stack_same([_read_rgb(p) for p in files], files, "colour frame")
+    frames = _read_frames(files, _read_rgb, "colour frame")
     used += files
     depth = None
     if (folder / "depth").is_dir():
@@ -245,7 +246,7 @@ def _open_generic(folder: Path, stride, max_frames) -> VideoInput:
         if not scale > 0:
             raise InputError(f"{folder / 'meta.json'}: depth_scale must be > 0, got {meta.get('depth_scale')!r}")
         dfiles = [dall[k] for k in sel]
-        depth = _stack_same([_read_depth_png(p) for p in dfiles], dfiles, "depth frame").astype(np.float32) / scale
+        depth = _apply(_read_frames(dfiles, _read_depth_png, "depth frame"), lambda raw: raw.astype(np.float32) / scale)
         used += dfiles
     poses = None
     if (folder / "poses.txt").is_file():
@@ -278,7 +279,7 @@ def _open_generic(folder: Path, stride, max_frames) -> VideoInput:
 def _open_images(folder: Path, images: list[Path], stride, max_frames) -> VideoInput:
     sel = _select(len(images), stride, max_frames)
     files = [images[k] for k in sel]
-    frames = _stack_same([_read_rgb(p) for p in files], files, "image")
+    frames = _read_frames(files, _read_rgb, "image")
     used = list(files)
     K = None
     if (folder / "intrinsics.txt").is_file():

@@ -108,7 +108,8 @@ def input_kind(path) -> str:
     return "images" if _list_images(p) else ""
 
 
-def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = None, strict: bool = False) -> VideoInput:
+def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = None, strict: bool = False,
+               lazy: bool = False) -> VideoInput:
     """Read a video file or a frame folder (see the module docstring for the formats).
 
     Args:
@@ -119,6 +120,11 @@ def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = 
         strict: a video whose decoding ends before the frame count its container states is an
             :class:`InputError` (by default a warning naming both numbers, logged on
             ``depthsync.inputs``).
+        lazy: return frames and ground-truth depth as
+            :class:`~depthsync_tasks.inputs.lazy.LazyFrames` that read (and resize) only the frames
+            asked for, so that no input is held whole in memory (``frames.chunks(n)``); the same
+            values as the eager read. A video's frame count is then the container's packet count
+            until a full pass has decoded it (``frames.decoded``).
 
     Returns:
         :class:`VideoInput` with frames ``[T,H,W,3]`` uint8 and what ground truth the format has.
@@ -129,12 +135,20 @@ def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = 
     """
     p = Path(path).expanduser()
     _check_args(p, resolution, stride, max_frames)
+    if lazy:
+        from depthsync_tasks.inputs.lazy import lazy_reading
+
+        with lazy_reading():
+            return open_input(p, resolution, stride, max_frames, strict)
     if not p.exists():
         raise InputError(f"{p}: no such file or folder; expected {_EXPECTED}")
     if p.is_file():
         if p.suffix.lower() not in VIDEO_SUFFIXES:
             raise InputError(f"{p}: not a video file (suffix {p.suffix or 'none'!r}); expected {_EXPECTED}")
-        vi = _open_video(p, stride, max_frames, strict)
+        from depthsync_tasks.inputs.lazy import is_lazy
+        from depthsync_tasks.inputs.video import _open_video_lazy
+
+        vi = (_open_video_lazy if is_lazy() else _open_video)(p, stride, max_frames, strict)
     elif (p / "rgb.txt").is_file():
         vi = _open_tum(p, stride, max_frames)
     elif any(_SEVEN_RE.match(q.name) for q in p.iterdir()):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -75,11 +76,17 @@ def probe_video(path: Path) -> tuple[int | None, int]:
 # ----------------------------------------------------------------------------------------------
 # readers
 # ----------------------------------------------------------------------------------------------
-def _read_video(path: Path, stride: int, max_frames: int | None, strict: bool = False) -> tuple[np.ndarray, float]:
-    keep = []
-    fps = 30.0
-    error = None
-    stated, decoded, complete = None, 0, False
+def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | None = None) -> Iterator[np.ndarray]:
+    """The kept frames of a video (every ``stride``-th, at most ``max_frames``), RGB uint8
+    ``[H,W,3]``, decoded one at a time: PyAV, or OpenCV when PyAV gives no frame at all.
+
+    ``status`` (filled as decoding goes): ``fps``, ``stated`` (the container's frame count),
+    ``decoded`` (frames decoded, kept or not), ``complete`` (decoding ran to the end of the
+    stream, not stopped by ``max_frames``) and ``error`` (what ended PyAV early, or None).
+    """
+    st = status if status is not None else {}
+    st.update({"fps": 30.0, "stated": None, "decoded": 0, "complete": False, "error": None})
+    kept = 0
     try:
         import av
 
@@ -89,47 +96,76 @@ def _read_video(path: Path, stride: int, max_frames: int | None, strict: bool = 
                 raise InputError(f"{path}: the file has no video stream; expected {_EXPECTED}")
             stream = streams[0]
             if stream.average_rate:
-                fps = float(stream.average_rate)
-            stated = _stated_frames(stream, container)
-            complete = True
+                st["fps"] = float(stream.average_rate)
+            st["stated"] = _stated_frames(stream, container)
+            st["complete"] = True
             try:
                 for k, frame in enumerate(container.decode(stream)):
-                    decoded = k + 1
+                    st["decoded"] = k + 1
                     if k % stride == 0:
-                        keep.append(frame.to_ndarray(format="rgb24"))
-                        if max_frames is not None and len(keep) >= max_frames:
-                            complete = False  # stopped on purpose: nothing to compare
-                            break
+                        kept += 1
+                        yield frame.to_ndarray(format="rgb24")
+                        if max_frames is not None and kept >= max_frames:
+                            st["complete"] = False  # stopped on purpose: nothing to compare
+                            return
             except av.error.FFmpegError:
-                if not keep:
+                if not kept:
                     raise  # nothing decoded: let OpenCV try
     except InputError:
         raise
-    except Exception as exc:  # PyAV failed: try OpenCV's decoders
-        error, keep = exc, []
-    if not keep:
-        cap = cv2.VideoCapture(str(path))
-        try:
-            if cap.isOpened():
-                fps = float(cap.get(cv2.CAP_PROP_FPS) or fps) or fps
-                k = 0
-                while True:
-                    ok, frame = cap.read()
-                    if not ok:
+    except Exception as exc:  # PyAV failed
+        st["error"] = exc
+        if kept:  # frames already handed out: the stream ends here
+            _log.warning("depthsync: warning: %s: decoding stopped after %d frames (%s: %s)", path, kept,
+                         type(exc).__name__, exc)
+            return
+    if kept:
+        return
+    cap = cv2.VideoCapture(str(path))  # PyAV gave nothing: try OpenCV's decoders
+    try:
+        if cap.isOpened():
+            st["fps"] = float(cap.get(cv2.CAP_PROP_FPS) or st["fps"]) or st["fps"]
+            k = 0
+            while True:
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                if k % stride == 0:
+                    kept += 1
+                    yield frame[..., ::-1].copy()
+                    if max_frames is not None and kept >= max_frames:
                         break
-                    if k % stride == 0:
-                        keep.append(frame[..., ::-1].copy())
-                        if max_frames is not None and len(keep) >= max_frames:
-                            break
-                    k += 1
-        finally:
-            cap.release()
-    if not keep:
+                k += 1
+    finally:
+        cap.release()
+    if not kept:
+        error = st["error"]
         why = f" ({type(error).__name__}: {error})" if error is not None else " (no frames decoded)"
         raise InputError(f"{path}: unreadable, corrupt or empty video{why}; expected a video with at least one frame")
-    if complete and error is None:
-        truncated(path, stated, decoded, strict)
-    return np.stack(keep), fps
+
+
+def _read_video(path: Path, stride: int, max_frames: int | None, strict: bool = False) -> tuple[np.ndarray, float]:
+    status: dict = {}
+    frames = np.stack(list(iter_video(path, stride, max_frames, status)))
+    if status["complete"] and status["error"] is None:
+        truncated(path, status["stated"], status["decoded"], strict)
+    return frames, status["fps"]
+
+
+def _open_video_lazy(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:
+    """The video as :class:`~depthsync_tasks.inputs.lazy.VideoFrames`: the frame count from the
+    container's packets (demuxed, not decoded), the size and rate from its first frame."""
+    from depthsync_tasks.inputs.lazy import VideoFrames
+
+    stated, packets = probe_video(path)
+    status: dict = {}
+    first = next(iter_video(path, 1, 1, status))
+    count = max(1, (max(packets, 1) + stride - 1) // stride)
+    if max_frames is not None:
+        count = min(count, max_frames)
+    frames = VideoFrames(path, stride, max_frames, strict, count, first.shape, stated)
+    return VideoInput(frames=frames, intrinsics=None, gt_depth=None, gt_poses=None, kind="video",
+                      source=str(path), fps=status["fps"] / stride, files=[path])
 
 
 def _open_video(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:

@@ -15,13 +15,15 @@ import sys
 from depthsync_flows.tasks._common import (  # noqa: F401  (re-exported)
     NORMALS_BATCH,
     NotCached,
+    decoded_path,
     log,
+    made_from,
     open_video,
     probe,
     provenance,
     rgb_float,
 )
-from depthsync_flows.tasks.decode import decode_frames, decode_key  # noqa: F401
+from depthsync_flows.tasks.decode import decode_frames, decode_key, decode_request_key  # noqa: F401
 from depthsync_flows.tasks.evaluate import evaluate, evaluate_key, flatten_metrics, video_metrics  # noqa: F401
 from depthsync_flows.tasks.normals import estimate_normals, normals_key  # noqa: F401
 from depthsync_flows.tasks.tracks import track_window, tracks_key  # noqa: F401

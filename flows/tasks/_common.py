@@ -103,3 +103,11 @@ def decoded_path(frames_ref: dict[str, Any] | str | None, name: str) -> str:
     keyed) names the video's top-level arrays."""
     base = frames_ref.get("path") if isinstance(frames_ref, dict) else frames_ref
     return f"{base}/{name}" if base else name
+
+
+def made_from(frames_ref: dict[str, Any]) -> dict[str, str]:
+    """The ``requires`` of a result computed from the decode ``frames_ref``: its frames' record, so
+    that the result is answered from the store only while that decode is there."""
+    if not frames_ref.get("path"):
+        return {}
+    return {decoded_path(frames_ref, "frames"): frames_ref["key"]}

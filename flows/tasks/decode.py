@@ -1,4 +1,13 @@
-"""The decode task: the input at processing resolution into ``frames``, ``intrinsics`` and ``gt/*``.
+"""The decode task: the input at processing resolution into ``decoded/<key>/`` (``frames``,
+``intrinsics``, ``gt/depth``, ``gt/poses``), streamed in chunks so that no input is ever whole in
+memory.
+
+A decode is keyed by what determines it: the input on disk (``settings.fingerprint``), the
+processing resolution ``H x W``, the stride and the frame cap. Decodes at two resolutions sit side
+by side; switching the model, tracker or preset at one resolution finds the same decode. What a
+run asks for (the resolution request, which the model's default resolution and multiple resolve)
+is mapped to its decode by a record under ``decode_requests/<request key>``, so that a run whose
+request was seen before finds its decode without building the model.
 """
 from __future__ import annotations
 
@@ -11,72 +20,133 @@ from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, fingerprint, key, resolve_resolution
-from depthsync_flows.tasks._common import _cached, _miss, log, open_video
-from depthsync_storage import layout
+from depthsync_flows.tasks._common import _cached, _miss, decoded_path, log, open_video
+from depthsync_storage import VideoGroup, layout
+
+#: frames decoded, resized and written at a time (bounded memory whatever the input's length)
+DECODE_CHUNK = 32
 
 
-# ---------------------------------------------------------------------- decode
-def decode_key(settings: RunSettings, source: str) -> str:
-    # the model's identity stands for its default resolution and resolution multiple, so that a
-    # cached decode does not need to build the model
-    return key("decode", TASK_VERSIONS["decode"], fingerprint(source), settings.resolution,
+def decode_request_key(settings: RunSettings, source: str) -> str:
+    """The key of what a run asks for: the input, the resolution request, the model (whose
+    default resolution and multiple resolve the request), stride and frame cap."""
+    return key("decode-request", TASK_VERSIONS["decode"], fingerprint(source), settings.resolution,
                settings.spec("model").identity(), settings.stride, settings.max_frames)
+
+
+def decode_key(source_fingerprint: str, hw: tuple[int, int], stride: int, max_frames: int | None) -> str:
+    """The key of one decode: the input on disk, the processing ``(H, W)``, stride and frame cap."""
+    return key("decode", TASK_VERSIONS["decode"], source_fingerprint, [int(hw[0]), int(hw[1])], stride, max_frames)
+
+
+def _request_path(request_key: str) -> str:
+    return f"{layout.DECODE_REQUESTS}/{request_key}"
+
+
+def _complete_decode(v: VideoGroup, dkey: str) -> dict[str, Any] | None:
+    """The decode task's answer for decode ``dkey`` when it is complete in the store, else None."""
+    path = f"{layout.DECODED}/{dkey}"
+    rec = v.record(decoded_path(path, layout.FRAMES))
+    if rec is None or rec.get("cache_key") != dkey or "ref" not in rec:
+        return None
+    return {**rec["ref"], "key": dkey, "path": path}
 
 
 @task(name="decode", cache_policy=NO_CACHE)
 def decode_frames(settings: dict[str, Any], source: str, video_id: str) -> dict[str, Any]:
-    """Decode the input at processing resolution into ``frames``, ``intrinsics`` and ``gt/*``.
+    """Decode the input at processing resolution into ``decoded/<key>/`` (see the module).
 
     Processing resolution: the settings' ``[H, W]`` or ``[None, W]`` (keeping the aspect ratio),
     else the model's ``default_resolution``, rounded to the model's ``resolution_multiple``.
+    Returns the decode's reference (``key``, ``path``, ``content``, ``frames``, ``height``,
+    ``width``, ``has_gt``, ...) that every later task reads its inputs through.
     """
-    from depthsync_tasks.geometry import default_intrinsics
-    from depthsync_tasks.inputs import open_input
-
     s = RunSettings.from_dict(settings)
     v = open_video(s.store, video_id)
-    k = decode_key(s, source)
-    rec = v.record(layout.FRAMES)
-    if rec is not None and rec.get("cache_key") == k:
-        _cached("decode", k, video_id)
-        return {**rec["ref"], "cached": True}
-    _miss("decode", k)
+    rk = decode_request_key(s, source)
+    req = v.record(_request_path(rk))
+    if req is not None and req.get("cache_key") == rk:
+        ref = _complete_decode(v, str(req.get("decode")))
+        if ref is not None:
+            _cached("decode", ref["key"], video_id)
+            return {**ref, "cached": True}
+    _miss("decode", rk)
     t0 = time.perf_counter()
+    hw = _resolve(s, source)
+    fp = fingerprint(source)
+    dk = decode_key(fp, hw, s.stride, s.max_frames)
+    ref = _complete_decode(v, dk)
+    cached = ref is not None
+    if cached:  # another request (model, tracker, preset) made this decode already
+        _cached("decode", dk, video_id)
+    else:
+        ref = _decode(v, s, source, dk, hw)
+        log().info("decode: %s, %d frames at %dx%d (%s) in %.2fs", video_id, ref["frames"], ref["height"],
+                   ref["width"], ref["kind"], time.perf_counter() - t0)
+    frames_path = decoded_path(ref, layout.FRAMES)
+    v.write_group(_request_path(rk), {}, cache_key=rk, attrs={"decode": dk, "source": source},
+                  requires={frames_path: dk})
+    return {**ref, "cached": cached}
+
+
+def _resolve(s: RunSettings, source: str) -> tuple[int, int]:
+    from depthsync_tasks.inputs import open_input
+
     model = components.load(s.spec("model"))
     model_default, multiple = tuple(model.default_resolution), int(model.resolution_multiple)
     native = None
     if s.resolution is not None and s.resolution[0] is None:
-        probe = open_input(source, max_frames=1)
-        native = tuple(probe.frames.shape[1:3])
-    hw = resolve_resolution(s.resolution, native or model_default, model_default, multiple)
-    vi = open_input(source, resolution=hw, stride=s.stride, max_frames=s.max_frames)
-    frames = np.asarray(vi.frames, dtype=np.uint8)  # [T,H,W,3]
-    T, H, W = frames.shape[:3]
-    input_hash = vi.content_hash()
+        native = tuple(open_input(source, max_frames=1).frames.shape[1:3])
+    return resolve_resolution(s.resolution, native or model_default, model_default, multiple)
+
+
+def _decode(v: VideoGroup, s: RunSettings, source: str, dk: str, hw: tuple[int, int]) -> dict[str, Any]:
+    """Stream the input into ``decoded/<dk>/``, ``DECODE_CHUNK`` frames at a time, into pre-sized
+    per-frame-chunked arrays; the frames' record (set last) stands for the whole decode."""
+    from depthsync_tasks.geometry import default_intrinsics
+    from depthsync_tasks.inputs import open_input
+
+    base = f"{layout.DECODED}/{dk}"
+    vi = open_input(source, resolution=hw, stride=s.stride, max_frames=s.max_frames, lazy=True)
+    T, H, W = (int(x) for x in vi.frames.shape[:3])
+    input_hash = vi.content_hash()  # reads the files once, a block at a time
     if vi.intrinsics is not None:
-        K = np.asarray(vi.intrinsics, np.float64)
-        k_source = "input"
+        K, k_source = np.asarray(vi.intrinsics, np.float64), "input"
     else:
         K = np.asarray(default_intrinsics(H, W), np.float64)
         k_source = "default: f = (w + h) / 2, principal point (w/2, h/2)"
-    v.write_array(layout.INTRINSICS, K, cache_key=k, attrs={"intrinsics_source": k_source})
+    v.write_array(decoded_path(base, layout.INTRINSICS), K, cache_key=dk, attrs={"intrinsics_source": k_source})
+    frames = v.create_array(decoded_path(base, layout.FRAMES), (T, H, W, 3), np.uint8, cache_key=dk,
+                            attrs={"task": "decode", "task_version": TASK_VERSIONS["decode"]})
     has_gt = vi.gt_depth is not None
+    gt = None
     if has_gt:
-        v.write_array(layout.GT_DEPTH, np.asarray(vi.gt_depth, np.float32), cache_key=k,
-                      attrs={"units": "metres", "space": "depth", "invariance": "metric"})
+        gt = v.create_array(decoded_path(base, layout.GT_DEPTH), (T, H, W), np.float32, cache_key=dk,
+                            attrs={"units": "metres", "space": "depth", "invariance": "metric"})
+    n = 0
+    for a, chunk in vi.frames.chunks(DECODE_CHUNK):
+        if a + len(chunk) > T:  # a video holding more frames than its packets said (grow)
+            frames.resize((a + len(chunk), H, W, 3))
+        frames[a:a + len(chunk)] = chunk
+        if gt is not None:
+            gt[a:a + len(chunk)] = np.asarray(vi.gt_depth[a:a + len(chunk)], np.float32)
+        n = a + len(chunk)
+    if n != T:  # a video that decoded to fewer frames than its container holds packets
+        frames.resize((n, H, W, 3))
+        T = n
+    requires = [decoded_path(base, layout.INTRINSICS)]
+    if gt is not None:
+        v.finish(decoded_path(base, layout.GT_DEPTH), dk)
+        requires.append(decoded_path(base, layout.GT_DEPTH))
     if vi.gt_poses is not None:
-        v.write_array(layout.GT_POSES, np.asarray(vi.gt_poses, np.float64), cache_key=k)
+        v.write_array(decoded_path(base, layout.GT_POSES), np.asarray(vi.gt_poses, np.float64)[:T], cache_key=dk)
+        requires.append(decoded_path(base, layout.GT_POSES))
     # what every later key is made of: the decoded content, not the file's fingerprint
     content = key(input_hash, T, H, W, s.stride, s.max_frames)
-    ref = {"key": k, "content": content, "input_hash": input_hash, "frames": T, "height": H, "width": W, "has_gt": has_gt,
-           "has_gt_poses": vi.gt_poses is not None, "kind": vi.kind, "fps": float(vi.fps or 0.0)}
+    ref = {"key": dk, "path": base, "content": content, "input_hash": input_hash, "frames": T, "height": H,
+           "width": W, "has_gt": has_gt, "has_gt_poses": vi.gt_poses is not None, "kind": vi.kind,
+           "fps": float(vi.fps or 0.0)}
     attrs = {"source": source, "input_kind": vi.kind, "input_hash": input_hash, "stride": s.stride,
-             "max_frames": s.max_frames, "resolution_request": s.resolution, "ref": ref,
-             "task": "decode", "task_version": TASK_VERSIONS["decode"]}
-    arr = v.create_array(layout.FRAMES, frames.shape, np.uint8, cache_key=k, attrs=attrs)
-    arr[...] = frames
-    # the frames' record stands for the whole decode: complete only while its other arrays are
-    v.finish(layout.FRAMES, k, requires=[layout.INTRINSICS] + ([layout.GT_DEPTH] if has_gt else [])
-             + ([layout.GT_POSES] if vi.gt_poses is not None else []))
-    log().info("decode: %s, %d frames at %dx%d (%s) in %.2fs", video_id, T, H, W, vi.kind, time.perf_counter() - t0)
-    return {**ref, "cached": False}
+             "max_frames": s.max_frames, "resolution_request": s.resolution, "ref": ref}
+    v.finish(decoded_path(base, layout.FRAMES), dk, attrs=attrs, requires=requires)
+    return ref

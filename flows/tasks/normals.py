@@ -11,7 +11,17 @@ from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks._common import NORMALS_BATCH, _cached, _miss, log, open_video, provenance, rgb_float
+from depthsync_flows.tasks._common import (
+    NORMALS_BATCH,
+    _cached,
+    _miss,
+    decoded_path,
+    log,
+    made_from,
+    open_video,
+    provenance,
+    rgb_float,
+)
 from depthsync_storage import layout
 
 
@@ -36,20 +46,21 @@ def estimate_normals(settings: dict[str, Any], video_id: str, frames_ref: dict[s
     est = components.load(s.spec("normals"))
     T, H, W = frames_ref["frames"], frames_ref["height"], frames_ref["width"]
     attrs = provenance("normals", s, ("normals",), None)
+    frames_path = decoded_path(frames_ref, layout.FRAMES)
     arr = None
     for start in range(0, T, NORMALS_BATCH):
         end = min(T, start + NORMALS_BATCH)
-        n = validate.call(s.spec("normals"), video_id, est.estimate, rgb_float(v.read(layout.FRAMES, slice(start, end))))
+        n = validate.call(s.spec("normals"), video_id, est.estimate, rgb_float(v.read(frames_path, slice(start, end))))
         if n is None:
             if arr is not None:
                 raise RuntimeError(f"normal estimator {s.normals['name']!r} returned None after returning normals")
-            v.write_group(path, {}, cache_key=k, attrs={**attrs, "available": False})
+            v.write_group(path, {}, cache_key=k, attrs={**attrs, "available": False}, requires=made_from(frames_ref))
             log().info("normals: %s gives none (normal loss off)", s.normals["name"])
             return {"key": k, "path": path, "available": False, "cached": False}
         n = validate.normals(s.spec("normals"), video_id, n, (end - start, H, W))  # [t,3,H,W] float32, checked
         if arr is None:
             arr = v.create_array(path, (T, 3, H, W), np.float32, cache_key=k, attrs={**attrs, "available": True})
         arr[start:end] = n
-    v.finish(path, k)
+    v.finish(path, k, requires=made_from(frames_ref))
     log().info("normals: %s in %.2fs", s.normals["name"], time.perf_counter() - t0)
     return {"key": k, "path": path, "available": True, "cached": False}

@@ -13,7 +13,16 @@ from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks._common import _cached, _miss, log, open_video, provenance, rgb_float
+from depthsync_flows.tasks._common import (
+    _cached,
+    _miss,
+    decoded_path,
+    log,
+    made_from,
+    open_video,
+    provenance,
+    rgb_float,
+)
 from depthsync_storage import VideoGroup, layout
 
 
@@ -61,8 +70,10 @@ def denoise(
     prev_key: str | None,
     tracks_ref: dict[str, Any] | None,
     normals_ref: dict[str, Any] | None,
+    frames_ref: dict[str, Any],
 ) -> dict[str, Any]:
-    """Denoise window ``index`` (after window ``index-1``) into ``windows/<key>/w###``."""
+    """Denoise window ``index`` (after window ``index-1``) of the decode ``frames_ref`` into
+    ``windows/<key>/w###``."""
     from depthsync_tasks.method.sampler import denoise_window
 
     s = RunSettings.from_dict(settings)
@@ -83,8 +94,8 @@ def denoise(
             raise RuntimeError(f"window {index} needs window {index - 1} ({prev_path}, key {prev_key}), which is not complete")
         prev = _read_window(v, prev_path)
     model = components.load(s.spec("model"))
-    rgb = rgb_float(v.read(layout.FRAMES, slice(start, end)))  # [T,3,H,W]
-    K = torch.from_numpy(v.read(layout.INTRINSICS))
+    rgb = rgb_float(v.read(decoded_path(frames_ref, layout.FRAMES), slice(start, end)))  # [T,3,H,W]
+    K = torch.from_numpy(v.read(decoded_path(frames_ref, layout.INTRINSICS)))
     tracks = normals = None
     if uses_geometry(cfg):
         from depthsync_tasks.protocols import Tracks
@@ -112,6 +123,7 @@ def denoise(
                "timing": timing, "info": result.info, "space": model.output_space, "invariance": model.invariance},
         array_attrs={"values": {"units": f"model space ({model.output_space}, normalised)", "space": model.output_space,
                                 "invariance": model.invariance}},
+        requires=made_from(frames_ref),
     )
     log().info("window %d frames %d-%d: %s", index, start, end,
                ", ".join(f"{name} {timing.get(name, 0.0):.2f}s" for name in
@@ -128,9 +140,11 @@ def stitch_key(settings: RunSettings, last_window_key: str, windows: list[tuple[
 
 @task(name="stitch", cache_policy=NO_CACHE)
 def stitch(
-    settings: dict[str, Any], video_id: str, windows_set: str, windows: list[tuple[int, int]], last_window_key: str
+    settings: dict[str, Any], video_id: str, windows_set: str, windows: list[tuple[int, int]], last_window_key: str,
+    frames_ref: dict[str, Any],
 ) -> dict[str, Any]:
-    """Blend the windows into the video's values and convert them explicitly to depth."""
+    """Blend the windows into the video's values and convert them explicitly to depth (the
+    record names the decode ``frames_ref`` the windows were made from: ``decode``)."""
     from depthsync_tasks.geometry.alignment import depth_from_disparity
     from depthsync_tasks.method.sampler import stitch_windows
 
@@ -149,7 +163,8 @@ def stitch(
     results = [_read_window(v, f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}") for i in range(len(windows))]
     values = stitch_windows(model, results, [tuple(w) for w in windows]).detach().float().cpu().numpy()  # [T,H,W]
     attrs = {**provenance("stitch", s, ("model",), cfg.window_hash()), "windows": [list(w) for w in windows],
-             "windows_set": windows_set, "space": model.output_space, "invariance": model.invariance}
+             "windows_set": windows_set, "space": model.output_space, "invariance": model.invariance,
+             "decode": frames_ref.get("path")}
     if model.output_space == "disparity":
         shift, min_disp = cfg.geometry.disparity_shift, cfg.geometry.min_disparity
         depth = np.asarray(depth_from_disparity(values, shift=shift, min_disparity=min_disp), np.float32)
@@ -170,6 +185,7 @@ def stitch(
         conversion = None
         arrays = {"depth": values}
         array_attrs = {"depth": {"units": "model depth units", "space": "depth", "invariance": model.invariance}}
-    v.write_group(path, arrays, cache_key=k, attrs={**attrs, "conversion": conversion}, array_attrs=array_attrs)
+    v.write_group(path, arrays, cache_key=k, attrs={**attrs, "conversion": conversion}, array_attrs=array_attrs,
+                  requires=made_from(frames_ref))
     log().info("stitch: %d windows, %d frames in %.2fs", len(windows), values.shape[0], time.perf_counter() - t0)
     return {"key": k, "path": path, "space": model.output_space, "cached": False}

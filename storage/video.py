@@ -1,0 +1,331 @@
+"""One video's group in a depthsync store: typed reads and writes with completion records.
+
+See ``depthsync_storage.layout`` for the names and the completion-record protocol. Only this
+module and ``depthsync_storage.store`` touch ``zarr``.
+"""
+from __future__ import annotations
+
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import zarr
+from zarr.codecs import ZstdCodec
+
+from depthsync_storage import layout
+from depthsync_storage.base import StoreError, _now, _oserror_text, _store_errors, _writer_token, json_safe
+
+#: the compressor of every array
+COMPRESSORS = (ZstdCodec(level=3),)
+
+
+class _WritableArray:
+    """A pre-sized array handed to a writer that fills it in parts: ``arr[a:b] = data`` with store
+    failures (``OSError``) raised as ``StoreError`` naming the store, the video and the array."""
+
+    def __init__(self, video: "VideoGroup", path: str, array: zarr.Array):
+        self._video, self._path, self._array = video, path, array
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        try:
+            self._array[key] = value
+        except OSError as exc:
+            raise self._video.error(f"cannot write array {self._path!r}: {_oserror_text(exc)}") from exc
+
+    def __getitem__(self, key: Any) -> Any:
+        try:
+            return self._array[key]
+        except OSError as exc:
+            raise self._video.error(f"cannot read array {self._path!r}: {_oserror_text(exc)}") from exc
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._array, name)
+
+
+
+class VideoGroup:
+    """The group of one video: typed reads and writes with completion records.
+
+    A completion record holds ``complete: true``, the ``cache_key``, the ``writer`` (host, pid, a
+    fresh id) and what the data is: an array's ``shape``; a group's ``arrays`` (name -> shape;
+    every array also carries the same ``writer``); optionally ``requires`` (path -> cache key of
+    other results that belong to this one). :meth:`record` checks all of it against the store's
+    metadata (no chunk is read) and answers None when anything is missing or different, so a
+    record never stands for data that is not there.
+    """
+
+    def __init__(self, group: zarr.Group, store_url: str, video_id: str):
+        self.group = group
+        self.store_url = store_url
+        self.video_id = video_id
+        self._tokens: dict[str, str] = {}  # path -> writer token of the arrays this object pre-sized
+
+    def error(self, what: str) -> StoreError:
+        """A ``StoreError`` whose one line names the store and the video, then ``what``."""
+        return StoreError(f"store {self.store_url!r}, video {self.video_id!r}: {' '.join(what.split())}")
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return dict(self.group.attrs)
+
+    # ------------------------------------------------------------------ records
+    def node(self, path: str) -> zarr.Array | zarr.Group | None:
+        """The array or group at ``path`` (relative to the video), or None when absent/unreadable."""
+        try:
+            return self.group[path]
+        except Exception:  # absent, or metadata half-written by a killed writer
+            return None
+
+    def record(self, path: str) -> dict[str, Any] | None:
+        """The attributes of ``path`` when it carries a completion record that the store's
+        metadata bears out (see the class), else None."""
+        node = self.node(path)
+        if node is None:
+            return None
+        attrs = dict(node.attrs)
+        if attrs.get("complete") is not True:
+            return None
+        return attrs if self._bears_out(path, node, attrs) else None
+
+    def _bears_out(self, path: str, node: zarr.Array | zarr.Group, rec: dict[str, Any]) -> bool:
+        if isinstance(node, zarr.Array):
+            shape = rec.get("shape")
+            if shape is not None and [int(x) for x in shape] != [int(x) for x in node.shape]:
+                return False
+        else:
+            arrays = rec.get("arrays")
+            if not isinstance(arrays, dict):  # a record from before records listed their arrays
+                names = layout.legacy_arrays(path, rec)
+                if names is None:
+                    return False
+                for name in names:
+                    if not isinstance(self.node(f"{path}/{name}"), zarr.Array):
+                        return False
+                frames = (int(rec["end"]) - int(rec["start"])) if "start" in rec and "end" in rec else None
+                if frames is not None:  # windows and tracks: every array spans the window's frames
+                    for name in names:
+                        child = self.node(f"{path}/{name}")
+                        axis = layout.FRAME_AXIS.get(name, 0)
+                        if axis is not None and int(child.shape[axis]) != frames:
+                            return False
+                arrays = {}
+            writer = rec.get("writer")
+            for name, shape in arrays.items():
+                child = self.node(f"{path}/{name}")
+                if not isinstance(child, zarr.Array):
+                    return False
+                if [int(x) for x in shape] != [int(x) for x in child.shape]:
+                    return False
+                if writer is not None and child.attrs.get("writer") != writer:
+                    return False  # replaced by another writer since this record was set
+        for other, other_key in (rec.get("requires") or {}).items():
+            if not self.is_complete(other, other_key):
+                return False
+        return True
+
+    def is_complete(self, path: str, cache_key: str) -> bool:
+        """Whether ``path`` holds complete data written under ``cache_key``."""
+        rec = self.record(path)
+        return rec is not None and rec.get("cache_key") == cache_key
+
+    def children(self, path: str) -> list[str]:
+        """Names of the members of the group at ``path`` (empty when absent)."""
+        node = self.node(path)
+        if not isinstance(node, zarr.Group):
+            return []
+        return sorted(name for name, _ in node.members())
+
+    # ------------------------------------------------------------------ writing
+    def _parent(self, path: str) -> tuple[zarr.Group, str]:
+        parts = path.strip("/").split("/")
+        g = self.group
+        for p in parts[:-1]:
+            g = g.require_group(p)
+        return g, parts[-1]
+
+    def _new_array(self, parent: zarr.Group, name: str, shape: tuple[int, ...], dtype: Any,
+                   attrs: dict[str, Any]) -> zarr.Array:
+        dims = layout.DIMS.get(name)
+        if dims is not None and len(dims) != len(shape):
+            raise ValueError(f"array {name!r} must have {len(dims)} dimensions {dims}, got shape {tuple(shape)}")
+        meta = {"units": layout.UNITS.get(name, "")}
+        meta.update(attrs)
+        return parent.create_array(
+            name,
+            shape=tuple(shape),
+            chunks=layout.chunks_for(name, tuple(shape)),
+            dtype=dtype,
+            compressors=COMPRESSORS,
+            dimension_names=dims,
+            attributes=json_safe(meta),
+            overwrite=True,  # only ever over an incomplete node: writers of one video hold its lock
+        )
+
+    def _create_array(self, parent: zarr.Group, name: str, data: np.ndarray, attrs: dict[str, Any]) -> zarr.Array:
+        data = np.ascontiguousarray(data)
+        arr = self._new_array(parent, name, data.shape, data.dtype, attrs)
+        if data.size:
+            arr[...] = data
+        return arr
+
+    def _same_writer(self, path: str, token: str) -> None:
+        """The node at ``path`` still carries this writer's token (re-read from the store), or a
+        ``StoreError``: another writer replaced it meanwhile (possible only without the lock)."""
+        fresh = self.node(path)
+        found = None if fresh is None else fresh.attrs.get("writer")
+        if found != token:
+            raise self.error(
+                f"{path!r} was replaced by another writer ({found or 'none'}) while {token} wrote it; two runs of "
+                "one video wrote at once (object stores have no lock: run one process per video)")
+
+    def _finish(self, node: zarr.Array | zarr.Group, cache_key: str, fields: dict[str, Any]) -> None:
+        # the completion record, written last: one atomic rewrite of the node's zarr.json
+        node.attrs.update(json_safe({**fields, "complete": True, "cache_key": cache_key, "completed_at": _now()}))
+
+    @_store_errors("write array")
+    def write_array(self, path: str, data: np.ndarray, *, cache_key: str, attrs: dict[str, Any] | None = None,
+                    requires: Iterable[str] | Mapping[str, str] = ()) -> None:
+        """Write one array (replacing whatever was there) and then its completion record
+        (``requires`` as in :meth:`finish`)."""
+        parent, name = self._parent(path)
+        data = np.asarray(data)
+        token = _writer_token()
+        a = dict(attrs or {})
+        a.update({"complete": False, "cache_key": cache_key, "writer": token})
+        arr = self._create_array(parent, name, data, a)
+        self._same_writer(path, token)
+        self._finish(arr, cache_key, {"shape": list(data.shape), **self._requires(path, cache_key, requires)})
+
+    @_store_errors("write group")
+    def write_group(
+        self,
+        path: str,
+        arrays: dict[str, np.ndarray],
+        *,
+        cache_key: str,
+        attrs: dict[str, Any] | None = None,
+        array_attrs: dict[str, dict[str, Any]] | None = None,
+        requires: Iterable[str] | Mapping[str, str] = (),
+    ) -> None:
+        """Write a group of arrays (replacing the group) and then the group's completion record,
+        which names the arrays and their shapes (``requires`` as in :meth:`finish`).
+
+        With ``arrays={}`` this writes a record only (metrics, an absent normal map).
+        """
+        parent, name = self._parent(path)
+        token = _writer_token()
+        a = dict(attrs or {})
+        a.update({"complete": False, "cache_key": cache_key, "writer": token})
+        g = parent.create_group(name, overwrite=True, attributes=json_safe(a))
+        shapes = {}
+        for arr_name, data in arrays.items():
+            data = np.asarray(data)
+            extra = dict((array_attrs or {}).get(arr_name, {}))
+            extra["writer"] = token
+            self._create_array(g, arr_name, data, extra)
+            shapes[arr_name] = list(data.shape)
+        self._same_writer(path, token)
+        self._finish(g, cache_key, {"arrays": shapes, "writer": token, **self._requires(path, cache_key, requires)})
+
+    @_store_errors("create group")
+    def create_group(self, path: str, *, cache_key: str, attrs: dict[str, Any] | None = None) -> None:
+        """Start a group (replacing whatever was there) for a writer that fills its arrays in parts:
+        :meth:`create_array` under ``path`` pre-sizes them, :meth:`finish` of ``path`` sets the
+        group's record (naming the arrays, each carrying this writer's token) once all are written."""
+        parent, name = self._parent(path)
+        token = _writer_token()
+        a = dict(attrs or {})
+        a.update({"complete": False, "cache_key": cache_key, "writer": token})
+        parent.create_group(name, overwrite=True, attributes=json_safe(a))
+        self._tokens[path.strip("/")] = token
+
+    @_store_errors("create array")
+    def create_array(
+        self, path: str, shape: tuple[int, ...], dtype: Any, *, cache_key: str, attrs: dict[str, Any] | None = None
+    ) -> _WritableArray:
+        """Pre-size an array (replacing whatever was there) for a writer that fills it in parts;
+        call :meth:`finish` with the same ``cache_key`` once every part is written."""
+        parent, name = self._parent(path)
+        group_path = path.strip("/").rpartition("/")[0]
+        # an array of a group started by create_group carries the group's token (its record checks it)
+        token = self._tokens.get(group_path) if group_path else None
+        meta = dict(attrs or {})
+        meta.update({"complete": False, "cache_key": cache_key, "writer": token or _writer_token()})
+        arr = self._new_array(parent, name, tuple(shape), dtype, meta)
+        if token is None:
+            self._tokens[path] = meta["writer"]
+        return _WritableArray(self, path, arr)
+
+    @_store_errors("finish")
+    def finish(
+        self, path: str, cache_key: str, attrs: dict[str, Any] | None = None,
+        requires: Iterable[str] | Mapping[str, str] = (),
+    ) -> None:
+        """Set the completion record of ``path`` (after all its data is written).
+
+        ``requires``: other results this one belongs to or was made from: paths written by the same
+        task under the same ``cache_key`` (e.g. the decode's ``intrinsics``), or a mapping path ->
+        cache key (e.g. the decode a result was computed from); the record is then complete only
+        while they are.
+        """
+        path = path.strip("/")
+        node = self.node(path)
+        if node is None:
+            raise self.error(f"nothing at {path!r} to finish")
+        token = self._tokens.pop(path, None)
+        if token is not None:
+            self._same_writer(path, token)
+        fields: dict[str, Any] = dict(json_safe(attrs or {}))
+        if isinstance(node, zarr.Array):
+            fields["shape"] = list(node.shape)
+        else:
+            members = [(n, m) for n, m in node.members() if isinstance(m, zarr.Array)]
+            fields["arrays"] = {n: list(m.shape) for n, m in members}
+            if token is not None:  # a group started by create_group: every array must be this writer's
+                for n, m in members:
+                    if m.attrs.get("writer") != token:
+                        raise self.error(f"{path}/{n!r} was not written by this writer ({token}); "
+                                         "pre-size a group's arrays with create_array after create_group")
+                fields["writer"] = token
+        fields.update(self._requires(path, cache_key, requires))
+        self._finish(node, cache_key, fields)
+
+    def _requires(self, path: str, cache_key: str, requires: Iterable[str] | Mapping[str, str]) -> dict[str, Any]:
+        """The record's ``requires`` field, each named result checked complete now."""
+        pairs = requires.items() if isinstance(requires, Mapping) else ((other, cache_key) for other in requires)
+        need = {}
+        for other, other_key in pairs:
+            if not self.is_complete(other, other_key):
+                raise self.error(f"{path!r} requires {other!r} under key {other_key}, which is not complete")
+            need[other] = other_key
+        return {"requires": need} if need else {}
+
+    @_store_errors("invalidate")
+    def invalidate(self, path: str) -> None:
+        """Drop the completion record of ``path`` (its data is overwritten by the next writer)."""
+        node = self.node(path)
+        if node is not None:
+            node.attrs.update({"complete": False})
+
+    # ------------------------------------------------------------------ reading
+    @_store_errors("read array")
+    def read(self, path: str, frames: slice | None = None) -> np.ndarray:
+        """The array at ``path`` (only ``frames`` along axis 0 when given); ``StoreError`` naming
+        it when absent."""
+        node = self.node(path)
+        if not isinstance(node, zarr.Array):
+            raise self.error(f"no array {path!r}")
+        if node.size == 0:
+            return np.zeros(node.shape, dtype=node.dtype)
+        return node[frames] if frames is not None else node[...]
+
+    def read_attrs(self, path: str) -> dict[str, Any]:
+        node = self.node(path)
+        if node is None:
+            raise self.error(f"nothing at {path!r}")
+        return dict(node.attrs)
+
+    def shape(self, path: str) -> tuple[int, ...]:
+        node = self.node(path)
+        if not isinstance(node, zarr.Array):
+            raise self.error(f"no array {path!r}")
+        return tuple(node.shape)
