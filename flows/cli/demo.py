@@ -81,10 +81,13 @@ def write_depth_video(store_url: str, result: dict[str, Any], path: str) -> str:
 
     from depthsync_tasks.outputs import visualize
 
+    from depthsync_flows.tasks import decoded_path
+
     v = DepthStore.open(store_url, mode="r").video(result["video"])
-    rgb = v.read("frames")
+    decode = v.read_attrs(result["stitched"]).get("decode")
+    rgb = v.read(decoded_path(decode, "frames"))
     names = v.children(result["stitched"])
     values = v.read(f"{result['stitched']}/{'disparity' if 'disparity' in names else 'depth'}")
     colour = visualize.colorize(values, invert="disparity" not in names)
-    fps = float(v.read_attrs("frames").get("ref", {}).get("fps") or 10.0) or 10.0
+    fps = float(v.read_attrs(decoded_path(decode, "frames")).get("ref", {}).get("fps") or 10.0) or 10.0
     return str(visualize.write_video(visualize.side_by_side(rgb, colour), path, fps=fps))

@@ -32,12 +32,13 @@ def command(args: argparse.Namespace) -> int:
         sizes = {}
         for vid in ids:
             v = store.video(vid)
-            if v.node("frames") is not None:
-                sizes[vid] = "x".join(str(n) for n in v.shape("frames")[1:3])
             for key in v.children("metrics"):
                 rec = v.record(f"metrics/{key}")
                 if rec is None:
                     continue
+                stitched = str(rec.get("stitched") or "")
+                if v.node(f"{stitched}/depth") is not None:  # the resolution the metrics were computed at
+                    sizes[(vid, key)] = "x".join(str(n) for n in v.shape(f"{stitched}/depth")[1:3])
                 rows.append({"video": vid, "key": key, "preset": rec.get("preset"), "model": rec.get("model"),
                              "tracker": rec.get("tracker"), "frames": rec.get("frames"),
                              "windows": len(rec.get("windows") or []), "completed_at": rec.get("completed_at"),
@@ -62,6 +63,6 @@ def command(args: argparse.Namespace) -> int:
     widths = [max(len(row[i]) for row in table) for i in range(len(header))]
     for row in table:
         print("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
-    at = sorted({sizes[r["video"]] for r in rows if r["video"] in sizes})
+    at = sorted({sizes[(r["video"], r["key"])] for r in rows if (r["video"], r["key"]) in sizes})
     print(f"{LEGEND}. Computed at the processing resolution: {', '.join(at) or 'unknown'} (HxW).")
     return 0
