@@ -10,7 +10,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks._common import _cached, _miss, decoded_path, log, open_video, provenance
+from depthsync_flows.tasks._common import _cached, _miss, decoded_path, log, made_from, open_video, provenance
 from depthsync_storage import VideoGroup, layout
 
 #: frames per read of the streaming evaluation (memory is O(chunk + one window), not O(T))
@@ -57,6 +57,7 @@ def evaluate(
                "metrics": result, "summary": flat, "stitched": stitch_ref["path"], "preset": cfg.preset,
                "model": s.model["name"], "tracker": s.tracker["name"], "normals": s.normals["name"],
                "frames": T, "windows": [list(w) for w in wins]},
+        requires=made_from(frames_ref),
     )
     log().info("evaluate: %s in %.2fs",
                ", ".join(f"{a}={b:.4g}" for a, b in flat.items() if isinstance(b, float) and a.count(".") == 1),
