@@ -376,6 +376,28 @@ def test_truncated_video_warns_with_both_numbers(bad, caplog):
     assert len(check_input(bad / "truncated.mp4")) == 1
 
 
+def test_truncated_video_streams_what_decodes_and_the_decode_is_trimmed(bad, tmp_path):
+    """Streamed, a damaged video is pre-sized from its packets and trimmed to what decoded."""
+    from conftest import small_settings
+    from depthsync_flows import tasks
+    from depthsync_storage import DepthStore
+
+    from depthsync_tasks.inputs import open_input
+
+    eager = open_input(bad / "truncated.mp4")
+    lazy = open_input(bad / "truncated.mp4", lazy=True)
+    np.testing.assert_array_equal(np.concatenate([c for _, c in lazy.frames.chunks(8)]), eager.frames)
+    assert lazy.frames.decoded == eager.num_frames and "states 40 frames" in lazy.frames.warning
+    store = tmp_path / "s.zarr"
+    s = small_settings(store, resolution=[32, 32])
+    vid = DepthStore.open(store).claim_video("t", str(bad / "truncated.mp4"))
+    ref = tasks.decode_frames.fn(s.to_dict(), str(bad / "truncated.mp4"), vid)
+    v = DepthStore.open(store).video(vid)
+    assert ref["frames"] == eager.num_frames
+    assert v.record(f"{ref['path']}/frames")["shape"] == [eager.num_frames, 32, 32, 3]
+    assert tasks.decode_frames.fn(s.to_dict(), str(bad / "truncated.mp4"), vid)["cached"]
+
+
 def test_resolution_rounding_is_announced_once(scene_folder, tmp_path, capsys, monkeypatch):
     seen = {}
 
