@@ -103,7 +103,14 @@ class BaseDepthModel(Protocol, metaclass=_BaseDepthModelMeta):
         latents ``[T,C,h,w]``."""
 
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
-        """Latents ``[T,C,h,w]`` -> model-space values ``[T,H,W]`` (channel mean after decode)."""
+        """Latents ``[T,C,h,w]`` -> model-space values ``[T,H,W]`` (channel mean after decode).
+
+        decode must be frame-wise (frame ``t`` of the output depends on latent ``t`` only) unless
+        the model states ``decode_chunk_size``: then it decodes consecutive chunks of that many
+        frames starting at frame 0 (a temporal decoder, DepthCrafter's). The stitch streams the
+        video through decode in pieces cut on those chunks
+        (``depthsync_tasks.method.stitching``), which gives the same values as one decode of the
+        whole video only under this rule."""
 
 
 @runtime_checkable

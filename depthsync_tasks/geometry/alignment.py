@@ -189,7 +189,8 @@ def _is_torch(x: Any) -> bool:
     return isinstance(x, torch.Tensor)
 
 
-def depth_from_disparity(disparity: Any, shift: float = 0.0, min_disparity: float = 0.01) -> Any:
+def depth_from_disparity(disparity: Any, shift: float = 0.0, min_disparity: float = 0.01,
+                         max_disparity: float | None = None) -> Any:
     """Depth from (relative) disparity: ``1 / max(disparity + shift, min_disparity * max(disparity))``.
 
     This is the explicit conversion that the geometry guidance uses (``GeometryGuidanceConfig``'s
@@ -203,6 +204,10 @@ def depth_from_disparity(disparity: Any, shift: float = 0.0, min_disparity: floa
         disparity: ``[T,H,W]`` (or any shape) tensor or array with a positive maximum.
         shift: added to disparity before inversion.
         min_disparity: floor as a fraction of the maximum disparity, in ``(0, 1]``.
+        max_disparity: the maximum the floor is taken from, when it is not that of ``disparity``
+            itself: a video converted in pieces passes the maximum over all its frames, and each
+            piece then equals the same frames of the whole video's conversion, bit for bit.
+            Default: ``disparity``'s own maximum.
 
     Returns:
         depth, same shape and kind (differentiable for tensors).
@@ -210,13 +215,16 @@ def depth_from_disparity(disparity: Any, shift: float = 0.0, min_disparity: floa
     if not 0.0 < min_disparity <= 1.0:
         raise ValueError(f"min_disparity must be in (0, 1], got {min_disparity}")
     if _is_torch(disparity):
-        dmax = disparity.max()
+        if max_disparity is None:
+            dmax = disparity.max()
+        else:  # the same float32 product as for the array's own maximum
+            dmax = torch.as_tensor(float(max_disparity), dtype=disparity.dtype, device=disparity.device)
         if not float(dmax.detach()) > 0.0:
             raise ValueError(f"disparity must have a positive maximum, got max {float(dmax):.4g}")
         floor = min_disparity * dmax
         return 1.0 / torch.maximum(disparity + shift, floor)
     disp = np.asarray(disparity)
-    dmax = float(disp.max())
+    dmax = float(disp.max()) if max_disparity is None else float(max_disparity)
     if not dmax > 0.0:
         raise ValueError(f"disparity must have a positive maximum, got max {dmax:.4g}")
     return 1.0 / np.maximum(disp + shift, min_disparity * dmax)

@@ -419,6 +419,9 @@ def stitch_windows(
 ) -> torch.Tensor:
     """Blend the windows' latents linearly across each overlap and decode the whole video.
 
+    Holds the whole video; :func:`depthsync_tasks.method.stitching.iter_stitched` gives the same
+    values in pieces, window by window (what the stitch task uses).
+
     Args:
         model: the model that produced ``results``.
         results: one :class:`WindowResult` per window, latents ``[T_k,C,h,w]``.

@@ -138,15 +138,48 @@ def stitch_key(settings: RunSettings, last_window_key: str, windows: list[tuple[
                g.disparity_shift, g.min_disparity)
 
 
+#: frames per read of the stitched disparity when writing depth (the second pass)
+DEPTH_CHUNK = 32
+
+
+def _read_latents(v: VideoGroup, path: str) -> torch.Tensor:
+    """A window's latents ``[T_k,C,h,w]`` (all the stitch needs of it)."""
+    return torch.from_numpy(v.read(f"{path}/latents"))
+
+
+def _stitch_attrs(model, shift: float, min_disp: float) -> tuple[dict[str, Any] | None, dict[str, dict[str, Any]]]:
+    """The record's ``conversion`` and the arrays' attributes, by the model's output space."""
+    if model.output_space != "disparity":
+        return None, {"depth": {"units": "model depth units", "space": "depth", "invariance": model.invariance}}
+    conversion = {
+        "function": "depthsync_tasks.geometry.alignment.depth_from_disparity",
+        "formula": "depth = 1 / max(disparity + shift, min_disparity * max(disparity))",
+        "shift": shift, "min_disparity": min_disp, "max_over": "all frames of the video",
+    }
+    return conversion, {
+        "disparity": {"units": "relative disparity (model space)", "space": "disparity",
+                      "invariance": model.invariance},
+        "depth": {"units": "relative depth (1 / disparity units)", "space": "depth",
+                  "invariance": "affine in disparity: depth up to the unknown disparity shift (taken as 'shift') and a scale",
+                  "conversion": conversion},
+    }
+
+
 @task(name="stitch", cache_policy=NO_CACHE)
 def stitch(
     settings: dict[str, Any], video_id: str, windows_set: str, windows: list[tuple[int, int]], last_window_key: str,
     frames_ref: dict[str, Any],
 ) -> dict[str, Any]:
     """Blend the windows into the video's values and convert them explicitly to depth (the
-    record names the decode ``frames_ref`` the windows were made from: ``decode``)."""
+    record names the decode ``frames_ref`` the windows were made from: ``decode``).
+
+    Streams (memory flat in the video's length): the windows are read one after the other and
+    their blend decoded in pieces (``stitching.iter_stitched``, the same values as one decode of
+    the whole video) into pre-sized arrays, keeping the running maximum of the disparity; a second
+    pass reads the disparity back in chunks and writes depth with the floor from that maximum
+    over all frames. The group's record is set last, so a killed stitch leaves none."""
     from depthsync_tasks.geometry.alignment import depth_from_disparity
-    from depthsync_tasks.method.sampler import stitch_windows
+    from depthsync_tasks.method.stitching import iter_stitched
 
     s = RunSettings.from_dict(settings)
     cfg = s.method()
@@ -160,32 +193,36 @@ def stitch(
     _miss("stitch", k)
     t0 = time.perf_counter()
     model = components.load(s.spec("model"))
-    results = [_read_window(v, f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}") for i in range(len(windows))]
-    values = stitch_windows(model, results, [tuple(w) for w in windows]).detach().float().cpu().numpy()  # [T,H,W]
+    wins = [(int(a), int(b)) for a, b in windows]
+    T = wins[-1][1]
+    shift, min_disp = cfg.geometry.disparity_shift, cfg.geometry.min_disparity
+    conversion, array_attrs = _stitch_attrs(model, shift, min_disp)
     attrs = {**provenance("stitch", s, ("model",), cfg.window_hash()), "windows": [list(w) for w in windows],
              "windows_set": windows_set, "space": model.output_space, "invariance": model.invariance,
-             "decode": frames_ref.get("path")}
-    if model.output_space == "disparity":
-        shift, min_disp = cfg.geometry.disparity_shift, cfg.geometry.min_disparity
-        depth = np.asarray(depth_from_disparity(values, shift=shift, min_disparity=min_disp), np.float32)
-        conversion = {
-            "function": "depthsync_tasks.geometry.alignment.depth_from_disparity",
-            "formula": "depth = 1 / max(disparity + shift, min_disparity * max(disparity))",
-            "shift": shift, "min_disparity": min_disp, "max_over": "all frames of the video",
-        }
-        arrays = {"disparity": values, "depth": depth}
-        array_attrs = {
-            "disparity": {"units": "relative disparity (model space)", "space": "disparity",
-                          "invariance": model.invariance},
-            "depth": {"units": "relative depth (1 / disparity units)", "space": "depth",
-                      "invariance": "affine in disparity: depth up to the unknown disparity shift (taken as 'shift') and a scale",
-                      "conversion": conversion},
-        }
-    else:
-        conversion = None
-        arrays = {"depth": values}
-        array_attrs = {"depth": {"units": "model depth units", "space": "depth", "invariance": model.invariance}}
-    v.write_group(path, arrays, cache_key=k, attrs={**attrs, "conversion": conversion}, array_attrs=array_attrs,
-                  requires=made_from(frames_ref))
-    log().info("stitch: %d windows, %d frames in %.2fs", len(windows), values.shape[0], time.perf_counter() - t0)
+             "decode": frames_ref.get("path"), "conversion": conversion}
+    first = "disparity" if conversion is not None else "depth"  # what the decode gives
+    v.create_group(path, cache_key=k, attrs=attrs)
+    arrays: dict[str, Any] = {}
+    vmax: float | None = None  # running maximum of the values (NaN once any piece has one)
+
+    def read(i: int) -> torch.Tensor:
+        return _read_latents(v, f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}")
+
+    for a, b, piece in iter_stitched(model, read, wins):
+        values = piece.numpy()  # [b-a,H,W] float32
+        if not arrays:
+            for name in array_attrs:
+                arrays[name] = v.create_array(f"{path}/{name}", (T, *values.shape[1:]), np.float32, cache_key=k,
+                                              attrs=array_attrs[name])
+        arrays[first][a:b] = values
+        m = float(values.max())
+        vmax = m if vmax is None or m != m or m > vmax else vmax
+    if conversion is not None:  # depth from the disparity, floor from the maximum over all frames
+        for a in range(0, T, DEPTH_CHUNK):
+            b = min(T, a + DEPTH_CHUNK)
+            disp = np.asarray(arrays["disparity"][a:b], np.float32)
+            arrays["depth"][a:b] = np.asarray(depth_from_disparity(disp, shift=shift, min_disparity=min_disp,
+                                                                   max_disparity=vmax), np.float32)
+    v.finish(path, k, requires=made_from(frames_ref))
+    log().info("stitch: %d windows, %d frames in %.2fs", len(windows), T, time.perf_counter() - t0)
     return {"key": k, "path": path, "space": model.output_space, "cached": False}
