@@ -249,7 +249,10 @@ class VideoGroup:
         # an array of a group started by create_group carries the group's token (its record checks it)
         token = self._tokens.get(group_path) if group_path else None
         meta = dict(attrs or {})
-        meta.update({"complete": False, "cache_key": cache_key, "writer": token or _writer_token()})
+        if token is not None:  # a member: the group's record speaks for it (as write_group's arrays)
+            meta["writer"] = token
+        else:
+            meta.update({"complete": False, "cache_key": cache_key, "writer": _writer_token()})
         arr = self._new_array(parent, name, tuple(shape), dtype, meta)
         if token is None:
             self._tokens[path] = meta["writer"]

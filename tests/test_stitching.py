@@ -247,9 +247,6 @@ def _old_stitch(v, s, model, windows_set, windows, frames_ref, path, k):
 
 #: what differs between two writes of one result: the writer's token and the time
 _VOLATILE = {"writer", "completed_at"}
-#: the arrays pre-sized by create_array also carry ``complete: False`` and the key (the group's
-#: record stands for them), which write_group's arrays did not
-_PRESIZED = _VOLATILE | {"complete", "cache_key"}
 
 
 @pytest.mark.parametrize("model_name", ["toy-svd", "depthsync-small"])
@@ -282,9 +279,9 @@ def test_stitch_task_writes_what_the_one_shot_stitch_wrote(store_copy, model_nam
         a, b = v.read(f"{st['path']}/{name}"), v.read(f"{layout.STITCHED}/old/{name}")
         assert a.dtype == b.dtype == np.float32 and np.array_equal(a, b), name
         na, nb = v.read_attrs(f"{st['path']}/{name}"), v.read_attrs(f"{layout.STITCHED}/old/{name}")
-        assert ({k: x for k, x in na.items() if k not in _PRESIZED}
-                == {k: x for k, x in nb.items() if k not in _VOLATILE})
-        assert na["cache_key"] == st["key"] and na["writer"] == new["writer"]
+        # the same attributes as write_group's arrays (the group's record speaks for them)
+        assert {k: x for k, x in na.items() if k != "writer"} == {k: x for k, x in nb.items() if k != "writer"}
+        assert na["writer"] == new["writer"] and "complete" not in na
     # answered from the store the second time
     assert tasks.stitch.fn(settings, d["video_id"], wset, [list(w) for w in windows], "last-key", d["frames"])["cached"]
 
