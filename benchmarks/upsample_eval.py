@@ -6,8 +6,10 @@ windows 90 / overlap 25, through ``depthsync_tasks.method.sampler`` on the first
 frames. The same disparity is then upsampled two ways to 480x640:
 
 * ``bilinear``: ``depthsync_tasks.outputs.upsample.upsample_bilinear``;
-* ``joint_bilateral``: ``upsample_joint_bilateral`` at ``JBU_DEFAULTS`` (what the export uses;
-  its parameters were chosen on training sequences by ``benchmarks/upsample_tune.py``);
+* ``joint_bilateral``: ``upsample_joint_bilateral`` at ``JBU_DEFAULTS`` (what the export uses:
+  gated, bilinear on smooth surfaces; its parameters were chosen on training sequences by
+  ``benchmarks/upsample_tune.py``);
+* ``joint_bilateral_plain``: the same without the gate (``gate_tau=None``), Kopf et al.'s method;
 * ``guided``: ``upsample_guided``, the colour guided filter's coefficients applied to the
   full-resolution RGB (radius 4, eps 1e-3), for comparison.
 
@@ -154,10 +156,12 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         jbu = upsample_joint_bilateral(disp, vi.frames)
         t_jbu = time.perf_counter() - t0
+        jbp = upsample_joint_bilateral(disp, vi.frames, gate_tau=None)
         res = {"frames": int(gt.shape[0]), "resolution": [int(H), int(W)], "edge_pixels": int(band.sum()),
                "predict_seconds": round(seconds, 1), "radius": radius, "eps": eps, "jbu": dict(JBU_DEFAULTS),
                "bilinear": {**metrics(bil, gt, band), "seconds": round(t_bil, 2)},
                "joint_bilateral": {**metrics(jbu, gt, band), "seconds": round(t_jbu, 2)},
+               "joint_bilateral_plain": metrics(jbp, gt, band),
                "guided": {**metrics(gui, gt, band), "seconds": round(t_gui, 2)}}
         from upsample_tune import oracle_disparity
 
@@ -165,12 +169,13 @@ def main(argv=None) -> int:
         oracle = oracle_disparity(gt, h, w)
         res["oracle"] = {"bilinear": metrics(upsample_bilinear(oracle, H, W), gt, band),
                          "joint_bilateral": metrics(upsample_joint_bilateral(oracle, vi.frames), gt, band),
+                         "joint_bilateral_plain": metrics(upsample_joint_bilateral(oracle, vi.frames, gate_tau=None), gt, band),
                          "guided": metrics(upsample_guided(oracle, vi.frames, radius=radius, eps=eps), gt, band)}
         report["results"][name] = res
         for label, rows in (("model", res), ("oracle", res["oracle"])):
-            for method in ("bilinear", "joint_bilateral", "guided"):
+            for method in ("bilinear", "joint_bilateral", "joint_bilateral_plain", "guided"):
                 m = rows[method]
-                print(f"{name} {H}x{W} {res['frames']} frames  {label:6s} {method:15s}  AbsRel {m['abs_rel']:.5f}  "
+                print(f"{name} {H}x{W} {res['frames']} frames  {label:6s} {method:21s}  AbsRel {m['abs_rel']:.5f}  "
                       f"d1 {m['delta1']:.4f}  edge AbsRel {m['edge_abs_rel']:.5f}  edge d1 {m['edge_delta1']:.4f}", flush=True)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

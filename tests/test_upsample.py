@@ -14,6 +14,7 @@ from depthsync_tasks.outputs.upsample import (
     upsample_bilinear,
     upsample_guided,
     upsample_joint_bilateral,
+    edge_gate,
 )
 
 
@@ -94,7 +95,7 @@ def test_joint_bilateral_upsampling_equals_its_definition():
     low = rng.uniform(0.2, 1.0, (T, h, w)).astype(np.float32)
     rgb = rng.integers(0, 256, (T, h * f, w * f, 3), dtype=np.uint8)
     ss, sr, r = 0.8, 0.2, 2
-    got = upsample_joint_bilateral(low, rgb, sigma_spatial=ss, sigma_range=sr, radius=r)
+    got = upsample_joint_bilateral(low, rgb, sigma_spatial=ss, sigma_range=sr, radius=r, gate_tau=None)
     guide = rgb.astype(np.float64) / 255.0
     lowc = guide.reshape(T, h, f, w, f, 3).mean(axis=(2, 4))  # area average
     want = np.empty_like(got)
@@ -127,3 +128,47 @@ def test_joint_bilateral_upsampling_checks_its_arguments_and_reports_progress():
         upsample_joint_bilateral(low, rgb[:2])
     with pytest.raises(ValueError, match="sigma_range"):
         upsample_joint_bilateral(low, rgb, sigma_range=0)
+    with pytest.raises(ValueError, match="gate_tau"):
+        upsample_joint_bilateral(low, rgb, gate_tau=0)
+
+
+def test_edge_gate_equals_its_definition_and_ignores_the_affine_ambiguity():
+    rng = np.random.default_rng(1)
+    low = rng.uniform(0.2, 1.0, (2, 6, 7)).astype(np.float64)
+    tau = 0.3
+    got = edge_gate(torch.from_numpy(low), tau).numpy()
+    want = np.empty_like(low)
+    for t in range(2):
+        spread = np.quantile(low[t], 0.95) - np.quantile(low[t], 0.05)
+        for y in range(6):
+            for x in range(7):
+                win = low[t, max(0, y - 1):y + 2, max(0, x - 1):x + 2]
+                want[t, y, x] = 1 / (1 + np.exp(-5.0 * ((win.max() - win.min()) / spread / tau - 1)))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # a relative disparity's scale and shift do not change the gate
+    np.testing.assert_allclose(edge_gate(torch.from_numpy(3.0 * low + 7.0), tau).numpy(), got, rtol=1e-4, atol=1e-5)
+
+
+def test_gated_joint_bilateral_blends_the_plain_result_with_bilinear_by_the_gate():
+    rng = np.random.default_rng(2)
+    T, h, w, f = 2, 6, 8, 4
+    low = rng.uniform(0.2, 1.0, (T, h, w)).astype(np.float32)
+    low[:, :, :3] = 0.3  # a flat part: the gate closes there
+    rgb = rng.integers(0, 256, (T, h * f, w * f, 3), dtype=np.uint8)
+    tau = 0.2
+    plain = upsample_joint_bilateral(low, rgb, gate_tau=None)
+    bil = upsample_bilinear(low, h * f, w * f)
+    alpha = edge_gate(torch.from_numpy(low), tau)[:, None]
+    alpha = torch.nn.functional.interpolate(alpha, size=(h * f, w * f), mode="bilinear", align_corners=False)[:, 0].numpy()
+    got = upsample_joint_bilateral(low, rgb, gate_tau=tau)
+    np.testing.assert_allclose(got, alpha * plain + (1 - alpha) * bil, rtol=1e-5, atol=1e-6)
+    # on the flat part (away from its border) the result is the flat value, the texture is not printed
+    np.testing.assert_allclose(got[:, :, :4], 0.3, atol=1e-5)
+
+
+def test_gated_joint_bilateral_still_puts_a_depth_step_on_the_colour_edge():
+    low, rgb, hi = _edge_scene()
+    H, W = hi.shape[1:]
+    err_b = np.abs(upsample_bilinear(low, H, W) - hi).mean()
+    err_g = np.abs(upsample_joint_bilateral(low, rgb) - hi).mean()  # the default: gated
+    assert err_g < 0.3 * err_b, (err_g, err_b)

@@ -16,6 +16,9 @@ project runs. The colour guided filter is short in torch:
   joint upsampler: coefficients fitted at the values' resolution against the area-averaged RGB,
   upsampled, applied to the full-resolution RGB (depth edges move onto the colour edges that
   bilinear interpolation smears over several pixels);
+* :func:`upsample_joint_bilateral`: Kopf et al.'s joint bilateral upsampling, by default with a
+  depth-edge gate (Chan et al. 2008's noise-aware blend): bilinear where the low-resolution values
+  are smooth, joint bilateral only near their discontinuities (:func:`edge_gate`);
 * :func:`upsample_bilinear`: the plain baseline (``align_corners=False``, like ``cv2.resize``).
 
 Values are filtered in the model's space (disparity: smooth, bounded, the space the prediction
@@ -28,14 +31,17 @@ import torch
 import torch.nn.functional as F
 
 __all__ = ["box_mean", "guided_filter", "upsample_bilinear", "upsample_guided", "guided_coefficients",
-           "upsample_joint_bilateral", "GUIDED_DEFAULTS", "JBU_DEFAULTS"]
+           "upsample_joint_bilateral", "edge_gate", "GUIDED_DEFAULTS", "JBU_DEFAULTS"]
 
 #: the defaults of :func:`upsample_guided` (recorded with every upsampled result)
 GUIDED_DEFAULTS = {"radius": 4, "eps": 1e-3, "chunk": 8}
 #: the defaults of :func:`upsample_joint_bilateral`: spatial sigma in low-resolution pixels, range
-#: sigma in RGB units of [0,1], the low-resolution window radius; chosen on training sequences
-#: (``benchmarks/upsample_tune.py``), never on the evaluation sequences
-JBU_DEFAULTS = {"sigma_spatial": 0.5, "sigma_range": 0.04, "radius": 2, "chunk": 4}
+#: sigma in RGB units of [0,1], the low-resolution window radius, the edge gate's threshold
+#: (:func:`edge_gate`; ``None``: no gate, plain joint bilateral everywhere); chosen on training
+#: sequences (``benchmarks/upsample_tune.py``), never on the evaluation sequences
+JBU_DEFAULTS = {"sigma_spatial": 0.5, "sigma_range": 0.04, "radius": 2, "gate_tau": 0.06, "chunk": 4}
+#: the gate's slope: alpha = sigmoid(GATE_SLOPE * (range / tau - 1)), 0.007 at range 0, 0.993 at 2 tau
+GATE_SLOPE = 5.0
 
 
 def _box_sum_axis(x: torch.Tensor, r: int, dim: int) -> torch.Tensor:
@@ -169,8 +175,26 @@ def _lowres_taps(n_high: int, n_low: int, radius: int) -> tuple[torch.Tensor, to
     return idx.clamp(0, n_low - 1), dist.float()
 
 
+def edge_gate(values: torch.Tensor, tau: float) -> torch.Tensor:
+    """The weight of the joint bilateral result, ``[T,h,w]`` in (0, 1), from ``values [T,h,w]``:
+    ``alpha = sigmoid(GATE_SLOPE * (range / tau - 1))``, ``range`` the max minus min of the 3x3
+    neighbourhood (clipped at the border) divided by the frame's 5-95 % spread of values (so the
+    gate is invariant to the affine ambiguity of a relative disparity). Near 0 on smooth surfaces,
+    where bilinear interpolation is already right and colour texture would only add noise; near 1
+    at the values' discontinuities, where the colour edge tells which side a pixel is on."""
+    if not tau > 0:
+        raise ValueError(f"gate_tau must be > 0 (or None for no gate), got {tau}")
+    x = values.float()
+    q = torch.quantile(x.reshape(x.shape[0], -1), torch.tensor([0.05, 0.95]), dim=1)  # [2,T]
+    spread = (q[1] - q[0]).clamp_min(1e-12)[:, None, None]
+    x4 = x[:, None]
+    rng = (F.max_pool2d(x4, 3, 1, 1) + F.max_pool2d(-x4, 3, 1, 1))[:, 0] / spread  # max - min
+    return torch.sigmoid(GATE_SLOPE * (rng / tau - 1.0))
+
+
 def upsample_joint_bilateral(values, rgb, sigma_spatial: float = JBU_DEFAULTS["sigma_spatial"],
                              sigma_range: float = JBU_DEFAULTS["sigma_range"], radius: int = JBU_DEFAULTS["radius"],
+                             gate_tau: float | None = JBU_DEFAULTS["gate_tau"],
                              chunk: int = JBU_DEFAULTS["chunk"], progress=None) -> np.ndarray:
     """Joint bilateral upsampling (Kopf et al., 2007) of ``values [T,h,w]`` by ``rgb`` (uint8
     ``[T,H,W,3]``, the full-resolution frames) -> float32 ``[T,H,W]``.
@@ -183,12 +207,19 @@ def upsample_joint_bilateral(values, rgb, sigma_spatial: float = JBU_DEFAULTS["s
     cannot imprint image texture into the depth (the guided filter's linear colour model can); at
     a colour edge the samples on the other side get little weight, so a depth edge follows the
     colour edge instead of bilinear interpolation's several-pixel ramp. A pixel whose colour
-    matches no neighbour falls back to the spatial weights. ``chunk`` frames at a time;
-    ``progress(done_frames)`` after each chunk."""
+    matches no neighbour falls back to the spatial weights.
+
+    With ``gate_tau`` (the default), the result is ``alpha * JBU + (1 - alpha) * bilinear`` with
+    ``alpha`` = :func:`edge_gate` at low resolution, upsampled bilinearly (Chan et al. 2008, blended
+    on the outputs): plain joint bilateral degrades smooth, textured surfaces of a sharp input
+    (measured on an oracle input); ``gate_tau=None`` is plain joint bilateral. ``chunk`` frames at a
+    time; ``progress(done_frames)`` after each chunk."""
     v = _as_tensor(values)
     rgb = np.asarray(rgb)
     if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.shape[0] != v.shape[0]:
         raise ValueError(f"rgb must be [T,H,W,3] with T={v.shape[0]} frames like values, got shape {rgb.shape}")
+    if gate_tau is not None and not gate_tau > 0:
+        raise ValueError(f"gate_tau must be > 0 (or None for no gate), got {gate_tau}")
     if not (sigma_spatial > 0 and sigma_range > 0 and int(radius) >= 1):
         raise ValueError(f"sigma_spatial and sigma_range must be > 0 and radius >= 1, got {sigma_spatial}, "
                          f"{sigma_range}, {radius}")
@@ -225,7 +256,12 @@ def upsample_joint_bilateral(values, rgb, sigma_spatial: float = JBU_DEFAULTS["s
                 den_s += ws
         # where the colour matches no neighbour (den ~ 0) the spatial weights take over smoothly
         floor = 1e-3 * den_s
-        out[s:e] = ((num + floor * num_s / den_s) / (den + floor)).numpy()
+        res = (num + floor * num_s / den_s) / (den + floor)
+        if gate_tau is not None:
+            alpha = F.interpolate(edge_gate(val, gate_tau)[:, None], size=(H, W), mode="bilinear", align_corners=False)
+            bil = F.interpolate(val[:, None], size=(H, W), mode="bilinear", align_corners=False)
+            res = alpha[:, 0] * res + (1 - alpha[:, 0]) * bil[:, 0]
+        out[s:e] = res.numpy()
         if progress is not None:
             progress(e)
     return out
