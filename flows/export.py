@@ -13,6 +13,24 @@ completed one whose configuration equals ``config`` (when given), else the lates
 
 The ``upsample`` task: ``upsampled/<key>/disparity`` float32 [T,H,W] at the target resolution,
 key = stitch key + target size + the input's decoded content + the filter's parameters.
+
+Memory is flat in the video's length: nothing reads a whole video. The upsample task reads the
+input lazily and filters :data:`UPSAMPLE_CHUNK` frames at a time into a pre-sized array (the group's
+record set last); every export pass reads :data:`EXPORT_CHUNK` frames of the (stored or upsampled)
+disparity and of the RGB, converts and writes them (mp4 encoded as it goes, npz members written in
+chunks, png16 / exr / ply one file per frame). What needs the whole video comes from passes before
+the writing: the disparity's maximum (the relative conversion's floor), the largest depth (png16
+scale) and exact order statistics of the depth (``exports.OrderStats``: the mp4's 2nd-98th
+percentile range and the fused cloud's voxel from the median, the values ``np.percentile`` /
+``np.median`` give on all frames). Metric fits read chunks too: ``--align-to-gt`` is the evaluate
+task's streamed global fit (``evaluation.streaming.scan_global`` in chunks of ``EVAL_CHUNK``: the
+in-memory least squares up to float rounding, rtol 1e-9); ``--anchors FILE`` reads the anchors'
+frames; ``--anchors gt`` draws the pixels it drew before it streamed up to
+:data:`ANCHOR_EXACT_PIXELS` valid ones, another uniform draw beyond (``exports.sample_valid``).
+The files are the same whatever the chunk sizes (byte for byte; the mp4: the same frames encoded).
+Left whole: the ply export's PnP pose chain without ground-truth poses tracks LK points over the
+whole video at the processing resolution (``LucasKanadeTracker.track`` carries its live points from
+frame to frame and cannot resume, so windows tracked apart would give other poses).
 """
 from __future__ import annotations
 
@@ -32,6 +50,15 @@ from depthsync_storage import DepthStore, StoreError, VideoGroup, dumps, layout
 FORMATS = ("mp4", "npz", "png16", "exr", "ply")
 UPSAMPLED = "upsampled"
 UPSAMPLE_VERSION = "2"  # 2: joint bilateral upsampling (1 was the colour guided filter)
+#: frames per chunk of every pass of an export (memory flat in the video's length; any size gives the same files)
+EXPORT_CHUNK = 16
+#: frames per chunk of the upsample task, rounded down to whole chunks of the filter (at least one), so that
+#: the filter sees the same batches as one call on all frames: the same values, bit for bit
+UPSAMPLE_CHUNK = 16
+#: ``--anchors gt``: anchors drawn from the ground truth, and the valid pixels up to which they are drawn
+#: exactly as before the export streamed (a permutation of all of them: 4 bytes per valid pixel)
+GT_ANCHORS = 20000
+ANCHOR_EXACT_PIXELS = 1 << 23
 
 
 class ExportError(ValueError):
@@ -130,6 +157,7 @@ def upsample(store_url: str, video_id: str, stitch_path: str, hw: tuple[int, int
     RGB read at that size (``depthsync_tasks.outputs.upsample.upsample_joint_bilateral``; ``params``
     override ``JBU_DEFAULTS``), into ``upsampled/<key>``; cached under its key."""
     from depthsync_tasks.inputs import open_input
+    from depthsync_tasks.outputs import exports as X
     from depthsync_tasks.outputs.upsample import JBU_DEFAULTS, upsample_joint_bilateral
 
     p = {k: v for k, v in {**JBU_DEFAULTS, **(params or {})}.items() if k != "chunk"}
@@ -143,15 +171,25 @@ def upsample(store_url: str, video_id: str, stitch_path: str, hw: tuple[int, int
         return {"key": k, "path": path, "cached": True}
     t0 = time.perf_counter()
     src = fattrs.get("source") or v.attrs.get("source")
-    vi = open_input(src, resolution=tuple(hw), stride=int(fattrs.get("stride") or 1), max_frames=fattrs.get("max_frames"))
-    disp = v.read(f"{stitch_path}/disparity")
-    n = disp.shape[0]
-    up = upsample_joint_bilateral(disp, vi.frames[:n], **p)
-    v.write_group(path, {"disparity": up}, cache_key=k,
-                  attrs={"task": "upsample", "task_version": UPSAMPLE_VERSION, "stitched": stitch_path,
-                         "method": "joint bilateral upsampling guided by the input's RGB (Kopf et al. 2007)",
-                         "params": p, "resolution": list(hw), "source": src},
-                  array_attrs={"disparity": {"units": "relative disparity (model space)", "space": "disparity"}})
+    vi = open_input(src, resolution=tuple(hw), stride=int(fattrs.get("stride") or 1),
+                    max_frames=fattrs.get("max_frames"), lazy=True)
+    dpath = f"{stitch_path}/disparity"
+    n = v.shape(dpath)[0]
+    c = int(JBU_DEFAULTS["chunk"])  # the filter's batches; whole ones per read keep its values bit for bit
+    step = max(1, int(UPSAMPLE_CHUNK) // c) * c
+    attrs = {"task": "upsample", "task_version": UPSAMPLE_VERSION, "stitched": stitch_path,
+             "method": "joint bilateral upsampling guided by the input's RGB (Kopf et al. 2007)",
+             "params": p, "resolution": list(hw), "source": src}
+    v.create_group(path, cache_key=k, attrs=attrs)
+    out = v.create_array(f"{path}/disparity", (n, int(hw[0]), int(hw[1])), np.float32, cache_key=k,
+                         attrs={"units": "relative disparity (model space)", "space": "disparity"})
+    done = 0
+    for a, rgb in X.frame_chunks(vi.frames, n, step):
+        done = a + len(rgb)
+        out[a:done] = upsample_joint_bilateral(v.read(dpath, slice(a, done)), rgb, chunk=c, **p)
+    if done != n:  # the input gave fewer frames than the stitched result has (the whole-video call's error)
+        raise ValueError(f"rgb must be [T,H,W,3] with T={n} frames like values, got shape {(done, *hw, 3)}")
+    v.finish(path, k, attrs=attrs)
     _log(f"upsample: {n} frames to {hw[0]}x{hw[1]} in {time.perf_counter() - t0:.1f}s")
     return {"key": k, "path": path, "cached": False}
 
@@ -229,20 +267,73 @@ def _native_hw(v: VideoGroup, stitch_path: str) -> tuple[int, int]:
     return tuple(open_input(src, max_frames=1).frames.shape[1:3])
 
 
+class _Video:
+    """The video being exported, read :data:`EXPORT_CHUNK` frames at a time: the disparity at the
+    output resolution (``disp_path``: stored or upsampled), the depth and disparity the files hold
+    (``convert``, set once the conversion is known) and the RGB (``rgb``: lazy frames or an array)."""
+
+    def __init__(self, v: VideoGroup, disp_path: str, T: int, rgb, src: Any):
+        self.v, self.disp_path, self.T, self.rgb, self.src = v, disp_path, T, rgb, src
+        self.convert = None
+
+    def disparity(self, a: int, b: int) -> np.ndarray:
+        return np.asarray(self.v.read(self.disp_path, slice(a, b)), np.float32)
+
+    def chunks(self, rgb: bool = False):
+        """``(start, depth [t,H,W] float32, disparity [t,H,W] float32, rgb uint8 [t,H,W,3] or None)``."""
+        from depthsync_tasks.outputs import exports as X
+
+        n = int(EXPORT_CHUNK)
+        walk = X.frame_chunks(self.rgb, self.T, n) if rgb else ((a, None) for a in range(0, self.T, n))
+        end = 0
+        for a, frames in walk:
+            end = a + (len(frames) if frames is not None else min(n, self.T - a))
+            depth, disparity = self.convert(self.disparity(a, end))
+            yield a, depth, disparity, frames
+        if end != self.T:
+            raise ExportError(f"video {self.v.video_id!r}: its input {self.src!r} gave {end} frames, expected "
+                              f"{self.T} like the stitched result")
+
+    def depth(self):
+        return (d for _, d, _, _ in self.chunks())
+
+
+def _ranges(T: int, n: int):
+    return ((a, min(T, a + n)) for a in range(0, T, n))
+
+
+def _file_anchors(v: VideoGroup, disp_path: str, T: int, h: int, w: int, nh: int, nw: int,
+                  a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An anchors file's rows in frames ``[0:T]``: the processing-resolution disparity at their
+    pixels (scaled from the input's ``nh x nw``) and their depth, reading only their frames."""
+    a = a[(a[:, 0] >= 0) & (a[:, 0] < T)]
+    xs = np.clip(np.round((a[:, 1] + 0.5) * w / nw - 0.5), 0, w - 1).astype(int)
+    ys = np.clip(np.round((a[:, 2] + 0.5) * h / nh - 0.5), 0, h - 1).astype(int)
+    fr = a[:, 0].astype(int)
+    x = np.empty(len(a), np.float32)
+    for s, e in _ranges(T, EXPORT_CHUNK):
+        sel = np.flatnonzero((fr >= s) & (fr < e))
+        if sel.size:
+            x[sel] = v.read(disp_path, slice(s, e))[fr[sel] - s, ys[sel], xs[sel]]
+    return x, a[:, 3]
+
+
 def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution, align_to_gt, anchors, anchor_rows,
                 ply_every) -> dict[str, Any]:
-    from depthsync_tasks.geometry.alignment import depth_from_disparity
     from depthsync_tasks.geometry.camera import scale_intrinsics
+    from depthsync_tasks.inputs.lazy import LazyFrames
     from depthsync_tasks.outputs import exports as X
 
     t0 = time.perf_counter()
     srec = v.read_attrs(stitch_path)
-    disp_p = v.read(f"{stitch_path}/disparity")  # [T,h,w] processing resolution
-    T, h, w = disp_p.shape
-    frames_p = v.read(_dp(v, stitch_path, layout.FRAMES), slice(0, T))
+    disp_p_path = f"{stitch_path}/disparity"  # [T,h,w] processing resolution
+    T, h, w = v.shape(disp_p_path)
+    read_disp, gt_path = (lambda a, b: v.read(disp_p_path, slice(a, b))), _dp(v, stitch_path, layout.GT_DEPTH)
+    fpath = _dp(v, stitch_path, layout.FRAMES)
     K_p = v.read(_dp(v, stitch_path, layout.INTRINSICS))
-    fattrs = v.read_attrs(_dp(v, stitch_path, layout.FRAMES))
+    fattrs = v.read_attrs(fpath)
     fps = float((fattrs.get("ref") or {}).get("fps") or 0.0) or 30.0
+    src = fattrs.get("source") or v.attrs.get("source")
     if output_resolution == "processing":
         hw = (h, w)
     elif output_resolution == "native":
@@ -250,15 +341,15 @@ def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution
     else:
         hw = tuple(output_resolution)
     if hw == (h, w):
-        disp, rgb, resampling = disp_p, frames_p, "none (processing resolution)"
+        rgb = LazyFrames(T, (h, w, 3), np.uint8, lambda a, b: v.read(fpath, slice(a, b)))
+        video, resampling = _Video(v, disp_p_path, T, rgb, src), "none (processing resolution)"
     else:
         from depthsync_tasks.inputs import open_input
 
         ref = upsample.fn(v.store_url, v.video_id, stitch_path, hw)
-        disp = v.read(f"{ref['path']}/disparity")
-        src = fattrs.get("source") or v.attrs.get("source")
         rgb = open_input(src, resolution=tuple(hw), stride=int(fattrs.get("stride") or 1),
-                         max_frames=fattrs.get("max_frames")).frames[:T]
+                         max_frames=fattrs.get("max_frames"), lazy=True).frames
+        video = _Video(v, f"{ref['path']}/disparity", T, rgb, src)
         resampling = f"joint bilateral upsampling ({ref['path']}) from {h}x{w}"
     K = scale_intrinsics(K_p, (h, w), hw)
     conv = srec.get("conversion") or {}
@@ -266,26 +357,22 @@ def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution
     # relative, or metric from a scale and shift in disparity space
     fit = None
     if align_to_gt:
-        from depthsync_tasks.evaluation.metrics import align_disparity_global
+        from depthsync_flows.tasks.evaluate import EVAL_CHUNK
+        from depthsync_tasks.evaluation.streaming import scan_global
 
-        _, p = align_disparity_global(disp_p, v.read(_dp(v, stitch_path, layout.GT_DEPTH), slice(0, T)), None, "disparity", None)
-        fit = {"scale": p["scale"], "shift": p["shift"], "max_depth": p["max_depth"]}
+        st = scan_global(read_disp, lambda a, b: v.read(gt_path, slice(a, b)), T, "disparity", EVAL_CHUNK)
+        if st.error is not None:
+            raise st.error
+        fit = {"scale": st.scale, "shift": st.shift, "max_depth": st.max_depth}
         meaning = "metric (aligned to the ground truth: evaluation only, not available for a new video)"
     elif anchors is not None:
         if anchors == "gt":
-            gt = v.read(_dp(v, stitch_path, layout.GT_DEPTH), slice(0, T))
-            idx = np.argwhere(np.isfinite(gt) & (gt > 0))
-            idx = idx[np.random.default_rng(0).permutation(len(idx))[:20000]]
-            at, ay, ax = idx.T
-            x, z, what = disp_p[at, ay, ax], gt[at, ay, ax], "the input's depth/ (sparse metric anchors)"
+            x, z = X.sample_valid(lambda a, b: v.read(gt_path, slice(a, b)), read_disp, T, GT_ANCHORS,
+                                  ANCHOR_EXACT_PIXELS, EXPORT_CHUNK)
+            what = "the input's depth/ (sparse metric anchors)"
         else:
-            nh, nw = _native_hw(v, stitch_path)
-            a = anchor_rows
-            keep = (a[:, 0] >= 0) & (a[:, 0] < T)
-            a = a[keep]
-            xs = np.clip(np.round((a[:, 1] + 0.5) * w / nw - 0.5), 0, w - 1).astype(int)
-            ys = np.clip(np.round((a[:, 2] + 0.5) * h / nh - 0.5), 0, h - 1).astype(int)
-            x, z, what = disp_p[a[:, 0].astype(int), ys, xs], a[:, 3], f"anchors file {anchors}"
+            x, z = _file_anchors(v, disp_p_path, T, h, w, *_native_hw(v, stitch_path), anchor_rows)
+            what = f"anchors file {anchors}"
         try:
             r = X.fit_anchors(x, z)
         except ValueError as exc:
@@ -293,14 +380,15 @@ def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution
         fit = {"scale": r["scale"], "shift": r["shift"], "max_depth": float(np.max(z)) * 2.0, **r}
         meaning = f"metric (scale and shift fitted robustly to {r['inliers']} of {r['anchors']} anchors from {what})"
     if fit is not None:
-        a_disp = fit["scale"] * disp + fit["shift"]
-        depth = np.clip(1.0 / np.maximum(a_disp, 1.0 / fit["max_depth"]), 1e-3, fit["max_depth"]).astype(np.float32)
-        disparity = (1.0 / depth).astype(np.float32)
+        video.convert = X.metric_depth(fit)
         metric, unit = True, "m"
         conversion = {"formula": "depth = 1 / clip(scale * disparity + shift, 1/max_depth)", **fit}
     else:
-        depth = np.asarray(depth_from_disparity(disp, shift=shift, min_disparity=min_disp), np.float32)
-        disparity = np.asarray(disp, np.float32)
+        dmax = None  # the maximum over all frames, NaN once any chunk has one (as disparity.max())
+        for a, b in _ranges(T, EXPORT_CHUNK):
+            m = float(np.max(video.disparity(a, b)))
+            dmax = m if dmax is None or m != m or m > dmax else dmax
+        video.convert = X.relative_depth(float("nan") if dmax is None else dmax, shift, min_disp)
         metric, unit = False, "rel."
         meaning = "relative (affine-invariant: depth up to an unknown scale, from disparity up to scale and shift)"
         conversion = {"formula": "depth = 1 / max(disparity + shift, min_disparity * max(disparity))", "shift": shift,
@@ -310,28 +398,42 @@ def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution
             "video": v.video_id, "store": v.store_url, "stitched": stitch_path, "resolution": list(hw),
             "resampling": resampling, "fps": fps, "depth": "z-depth along the camera's forward axis",
             "preset": json.loads(srec.get("config_json", "{}")).get("preset")}
+    # what needs the whole video: the largest depth (png16), its order statistics (mp4 range, ply voxel)
+    stats, top = X.OrderStats(), None
+    if {"mp4", "ply", "png16"} & set(formats):
+        for d in video.depth():
+            m = float(np.max(np.where(np.isfinite(d), d, 0.0))) if d.size else 0.0
+            top = m if top is None else max(top, m)
+            stats.add(d)
+        if stats.want(percentiles=(2.0, 98.0) if "mp4" in formats else (), median="ply" in formats):
+            for d in video.depth():
+                stats.refine(d)
     files: dict[str, str] = {}
     base = os.path.join(out, v.video_id)
     for fmt in formats:
         t = time.perf_counter()
         if fmt == "mp4":
-            from depthsync_tasks.outputs.visualize import write_video
+            from depthsync_tasks.outputs.visualize import VideoWriter
 
-            frames, info = X.depth_colour_video(depth, rgb, unit)
-            meta_mp4 = {**meta, **info}
+            vmin, vmax = stats.robust_range()
+            meta_mp4 = {**meta, **X.colour_info(vmin, vmax)}
             dst = f"{base}_depth.mp4"
-            with X.atomic_file(dst) as tmp:
-                write_video(frames, tmp, fps=fps)
+            with X.atomic_file(dst) as tmp, VideoWriter(tmp, fps=fps) as mp4:
+                for _, d, _, frames in video.chunks(rgb=True):
+                    mp4.write(X.depth_colour_frames(d, frames, vmin, vmax, unit))
             with X.atomic_file(f"{base}_depth.mp4.json") as tmp:
                 tmp.write_text(json.dumps(meta_mp4, indent=2, sort_keys=True, default=str) + "\n")
         elif fmt == "npz":
-            dst = str(X.write_npz(f"{base}_depth.npz", depth, disparity, K, fps, meta))
+            dst = str(X.write_npz_frames(f"{base}_depth.npz", (T, *hw), video.depth(),
+                                         (p for _, _, p, _ in video.chunks()), K, fps, meta))
         elif fmt == "png16":
-            dst = str(X.write_png16(f"{base}_png16", depth, {**meta, "quantity": "depth"}, metric))
+            dst = str(X.write_png16_frames(f"{base}_png16", video.depth(), X.png16_scale_for_max(top or 0.0, metric),
+                                           {**meta, "quantity": "depth"}))
         elif fmt == "exr":
-            dst = str(X.write_exr(f"{base}_exr", depth, {**meta, "quantity": "depth"}))
+            dst = str(X.write_exr_frames(f"{base}_exr", video.depth(), {**meta, "quantity": "depth"}))
         else:
-            dst = _write_ply(v, stitch_path, base, depth, rgb, K, metric, meta, ply_every, T)
+            voxel = float(stats.median()) * 0.01 if stats.n else 0.0
+            dst = _write_ply(v, stitch_path, base, video, K, metric, meta, ply_every, T, voxel)
         files[fmt] = dst
         _log(f"export: {fmt} -> {dst} in {time.perf_counter() - t:.1f}s")
     return {"video": v.video_id, "files": files, "values": meta["values"], "meaning": meaning,
@@ -356,7 +458,8 @@ def _pnp_poses(v: VideoGroup, stitch_path: str, depth_p: np.ndarray) -> np.ndarr
     return np.asarray(chain_relative_poses(rel))
 
 
-def _write_ply(v, stitch_path, base, depth, rgb, K, metric, meta, every, T) -> str:
+def _write_ply(v, stitch_path, base, video: _Video, K, metric, meta, every, T, voxel) -> str:
+    """Per-frame clouds and the fused one (every ``every``-th frame, voxel ``voxel``), frame by frame."""
     from depthsync_tasks.outputs import exports as X
 
     folder = f"{base}_ply"
@@ -364,21 +467,29 @@ def _write_ply(v, stitch_path, base, depth, rgb, K, metric, meta, every, T) -> s
     if have_gt and metric:
         poses, pose_src = v.read(_dp(v, stitch_path, layout.GT_POSES), slice(0, T)), "ground-truth poses"
     else:
-        # poses at the depth's own scale: PnP on the processing-resolution depth
+        # poses at the depth's own scale: PnP on the processing-resolution depth (whole: see the module docstring)
         import cv2
 
         h, w = v.shape(_dp(v, stitch_path, layout.FRAMES))[1:3]
-        depth_p = np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA) for d in depth])
+        depth_p = np.empty((T, h, w), np.float32)
+        for a, d, _, _ in video.chunks():
+            depth_p[a:a + len(d)] = [cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in d]
         poses = _pnp_poses(v, stitch_path, depth_p)
+        del depth_p
         pose_src = ("PnP-RANSAC chain on LK tracks and the exported depth"
                     + (" (ground-truth poses are metric; this depth is relative)" if have_gt else ""))
     comments = [f"depthsync {v.video_id}: {meta['values']} depth, units {meta['units']}",
                 "camera axes x right, y down, z forward"]
+    step = max(1, int(every))
     with X.atomic_folder(folder) as tmp:
-        for t in range(T):
-            p, c = X.frame_points(depth[t], rgb[t], K)
-            X.write_ply(tmp / f"{t:06d}.ply", p, c, comments + [f"frame {t}, camera coordinates"])
-        pts, cols, voxel = X.fused_points(depth, rgb, K, poses, every=every)
+        cloud = X.FusedCloud(voxel)
+        for a, depth, _, rgb in video.chunks(rgb=True):
+            for i in range(len(depth)):
+                p, c = X.frame_points(depth[i], rgb[i], K)
+                X.write_ply(tmp / f"{a + i:06d}.ply", p, c, comments + [f"frame {a + i}, camera coordinates"])
+                if (a + i) % step == 0:
+                    cloud.add(depth[i], rgb[i], K, poses[a + i])
+        pts, cols = cloud.result()
         X.write_ply(tmp / "fused.ply", pts, cols,
                     comments + [f"world coordinates, every {every}th frame, voxel {voxel:.4g}, poses: {pose_src}"])
         np.savetxt(tmp / "poses.txt", np.asarray(poses).reshape(T, 16), fmt="%.9g",

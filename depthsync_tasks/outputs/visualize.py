@@ -4,6 +4,7 @@
   any matplotlib colour map by name), applied through a 256-entry lookup table in numpy.
 * ``write_video(frames uint8 [T,H,W,3], path, fps)``: mp4 through PyAV (H.264, or MPEG-4 part 2 when
   libx264 is not available); odd sizes are padded by one pixel (edge replicated) to even.
+  ``VideoWriter(path, fps)`` writes the same file from frames given in parts (``write(frames)``).
 * ``side_by_side(*videos)``: frames of several ``[T,H,W,3]`` uint8 videos next to each other.
 """
 from __future__ import annotations
@@ -13,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["colorize", "write_video", "side_by_side", "to_uint8_rgb"]
+__all__ = ["colorize", "write_video", "VideoWriter", "side_by_side", "to_uint8_rgb"]
 
 
 @lru_cache(maxsize=16)
@@ -100,35 +101,88 @@ def write_video(frames, path, fps: float = 15.0, crf: int = 18) -> Path:
     """Write ``frames`` (``[T,H,W,3]`` uint8, or ``[T,3,H,W]`` float in [0,1]) as an mp4 via PyAV.
 
     Uses libx264 (``crf`` quality, yuv420p) or mpeg4 when libx264 is not available. Odd heights or
-    widths are padded by replicating the last row/column. Returns the path."""
-    from fractions import Fraction
-
-    import av
-
+    widths are padded by replicating the last row/column. Returns the path. (:class:`VideoWriter`
+    writes the same file from frames given in parts.)"""
     arr = to_uint8_rgb(frames)
     if arr.shape[0] == 0:
         raise ValueError("write_video needs at least one frame")
-    if fps <= 0:
-        raise ValueError(f"fps must be > 0, got {fps}")
-    T, H, W, _ = arr.shape
-    ph, pw = H % 2, W % 2
-    if ph or pw:
-        arr = np.pad(arr, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="edge")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rate = Fraction(fps).limit_denominator(1001)
-    with av.open(str(path), mode="w") as container:
+    with VideoWriter(path, fps=fps, crf=crf) as out:
+        out.write(arr)
+    return Path(path)
+
+
+class VideoWriter:
+    """``with VideoWriter(path, fps) as out: out.write(frames) ...``: the mp4 of :func:`write_video`
+    from frames given in parts (each ``[t,H,W,3]`` uint8 or ``[t,3,H,W]`` float, all of one size),
+    encoded as they come, so that a video of any length is never held whole in memory. The file
+    is the same as :func:`write_video` of all the frames at once. The container is opened at the
+    first frame; closing without any frame is the same ``ValueError`` as :func:`write_video`'s."""
+
+    def __init__(self, path, fps: float = 15.0, crf: int = 18):
+        if fps <= 0:
+            raise ValueError(f"fps must be > 0, got {fps}")
+        self.path, self.fps, self.crf = Path(path), fps, crf
+        self.frames = 0
+        self._container = self._stream = None
+        self._size: tuple[int, int] | None = None
+
+    def _open(self, H: int, W: int) -> None:
+        from fractions import Fraction
+
+        import av
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        rate = Fraction(self.fps).limit_denominator(1001)
+        self._container = av.open(str(self.path), mode="w")
         if "libx264" in av.codecs_available:
-            stream = container.add_stream("libx264", rate=rate)
-            stream.options = {"crf": str(crf), "preset": "fast"}
+            stream = self._container.add_stream("libx264", rate=rate)
+            stream.options = {"crf": str(self.crf), "preset": "fast"}
         else:
-            stream = container.add_stream("mpeg4", rate=rate)
+            stream = self._container.add_stream("mpeg4", rate=rate)
             stream.bit_rate = 8_000_000
-        stream.width, stream.height = W + pw, H + ph
+        stream.width, stream.height = W + W % 2, H + H % 2
         stream.pix_fmt = "yuv420p"
+        self._stream, self._size = stream, (H, W)
+
+    def write(self, frames) -> None:
+        """Encode ``frames`` (``[t,H,W,3]`` uint8 or ``[t,3,H,W]`` float in [0,1]) after those written."""
+        import av
+
+        arr = to_uint8_rgb(frames)
+        if arr.shape[0] == 0:
+            return
+        H, W = arr.shape[1:3]
+        if self._container is None:
+            self._open(H, W)
+        elif (H, W) != self._size:
+            raise ValueError(f"frames of size {H}x{W} after frames of size {self._size[0]}x{self._size[1]}; "
+                             "a video has one frame size")
+        ph, pw = H % 2, W % 2
+        if ph or pw:
+            arr = np.pad(arr, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="edge")
         for frame in arr:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    return path
+            for packet in self._stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")):
+                self._container.mux(packet)
+        self.frames += arr.shape[0]
+
+    def close(self) -> Path:
+        """Flush the encoder and close the file; ``ValueError`` when no frame was written."""
+        if self._container is None:
+            raise ValueError("write_video needs at least one frame")
+        try:
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+        finally:
+            self._container.close()
+            self._container = None
+        return self.path
+
+    def __enter__(self) -> "VideoWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        elif self._container is not None:
+            self._container.close()
+            self._container = None
