@@ -178,7 +178,8 @@ def upsample(store_url: str, video_id: str, stitch_path: str, hw: tuple[int, int
     c = int(JBU_DEFAULTS["chunk"])  # the filter's batches; whole ones per read keep its values bit for bit
     step = max(1, int(UPSAMPLE_CHUNK) // c) * c
     attrs = {"task": "upsample", "task_version": UPSAMPLE_VERSION, "stitched": stitch_path,
-             "method": "joint bilateral upsampling guided by the input's RGB (Kopf et al. 2007)",
+             "method": "joint bilateral upsampling guided by the input's RGB (Kopf et al. 2007), blended with "
+                       "bilinear away from the prediction's depth edges (gate_tau; Chan et al. 2008)",
              "params": p, "resolution": list(hw), "source": src}
     v.create_group(path, cache_key=k, attrs=attrs)
     out = v.create_array(f"{path}/disparity", (n, int(hw[0]), int(hw[1])), np.float32, cache_key=k,

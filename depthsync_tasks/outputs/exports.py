@@ -122,14 +122,13 @@ def frame_chunks(frames: Any, T: int, size: int) -> Iterator[tuple[int, np.ndarr
 def relative_depth(max_disparity: float, shift: float, min_disparity: float):
     """``convert(disparity [t,H,W] float32) -> (depth float32, disparity)``: the video's
     ``geometry.alignment.depth_from_disparity(disparity, shift, min_disparity)`` chunk by chunk, its
-    floor from ``max_disparity`` (the maximum over all frames), its checks and messages; each chunk's
-    depth is the same frames of the whole video's conversion, bit for bit."""
-    if not 0.0 < min_disparity <= 1.0:
-        raise ValueError(f"min_disparity must be in (0, 1], got {min_disparity}")
-    if not max_disparity > 0.0:
-        raise ValueError(f"disparity must have a positive maximum, got max {max_disparity:.4g}")
-    floor = min_disparity * max_disparity
-    return lambda disp: ((1.0 / np.maximum(disp + shift, floor)).astype(np.float32), disp)
+    floor from ``max_disparity`` (the maximum over all frames); each chunk's depth is the same
+    frames of the whole video's conversion, bit for bit. Checks the arguments once, up front."""
+    from depthsync_tasks.geometry.alignment import depth_from_disparity
+
+    depth_from_disparity(np.ones(1, np.float32), shift, min_disparity, max_disparity=max_disparity)  # the checks
+    return lambda disp: (np.asarray(depth_from_disparity(disp, shift, min_disparity, max_disparity=max_disparity),
+                                    np.float32), disp)
 
 
 def metric_depth(fit: dict[str, Any]):
