@@ -207,6 +207,49 @@ DEPTH_UNITS = {
 }
 
 
+class WindowTally:
+    """The per-window part of :func:`evaluate_depth`: each window's AbsRel, delta1, scale and
+    shift after its own alignment, and the pooled values over every window's valid pixels."""
+
+    def __init__(self) -> None:
+        self.each_abs: list[float | None] = []
+        self.each_d1: list[float | None] = []
+        self.scales: list[float | None] = []
+        self.shifts: list[float | None] = []
+        self.err_sum, self.good_sum, self.count = 0.0, 0.0, 0
+
+    def add(self, fitted: tuple[np.ndarray, dict[str, Any]] | None, gt: np.ndarray, valid: np.ndarray) -> None:
+        """One window: ``fitted`` is ``align_disparity_global``'s answer on it (None: no fit)."""
+        if fitted is None:
+            for lst in (self.each_abs, self.each_d1, self.scales, self.shifts):
+                lst.append(None)
+            return
+        aligned, params = fitted
+        pv, gv = aligned[valid], gt[valid]
+        rel = np.abs(pv - gv) / gv
+        good = np.maximum(pv / gv, gv / pv) < 1.25
+        self.each_abs.append(float(rel.mean()))
+        self.each_d1.append(float(good.mean()))
+        self.scales.append(params["scale"])
+        self.shifts.append(params["shift"])
+        self.err_sum += float(rel.sum())
+        self.good_sum += float(good.sum())
+        self.count += int(valid.sum())
+
+    def result(self, windows: Sequence[tuple[int, int]]) -> dict[str, Any]:
+        n = self.count
+        return {
+            "alignment": "per_window_disparity_lstsq",
+            "windows": [[int(a), int(b)] for a, b in windows],
+            "abs_rel": self.err_sum / n if n else None,
+            "delta1": self.good_sum / n if n else None,
+            "abs_rel_each": self.each_abs,
+            "delta1_each": self.each_d1,
+            "scales": self.scales,
+            "shifts": self.shifts,
+        }
+
+
 def evaluate_depth(
     pred: Any,
     gt_depth: Any,
@@ -252,47 +295,20 @@ def evaluate_depth(
     }
     if windows is not None:
         T = p.shape[0]
-        each_abs, each_d1, scales, shifts = [], [], [], []
-        err_sum, good_sum, count = 0.0, 0.0, 0
+        tally = WindowTally()
         for w in windows:
             s, e = int(w[0]), int(w[1])
             if not 0 <= s < e <= T:
                 raise ValueError(f"windows: ({s}, {e}) is not a half-open range inside 0..{T}")
             vw = valid[s:e]
-            if vw.sum() < 2:
-                each_abs.append(None)
-                each_d1.append(None)
-                scales.append(None)
-                shifts.append(None)
-                continue
-            try:
-                aw, pw = align_disparity_global(p[s:e], g[s:e], vw, pred_space, md)
-            except ValueError:
-                each_abs.append(None)
-                each_d1.append(None)
-                scales.append(None)
-                shifts.append(None)
-                continue
-            pv, gv = aw[vw], g[s:e][vw]
-            rel = np.abs(pv - gv) / gv
-            good = np.maximum(pv / gv, gv / pv) < 1.25
-            each_abs.append(float(rel.mean()))
-            each_d1.append(float(good.mean()))
-            scales.append(pw["scale"])
-            shifts.append(pw["shift"])
-            err_sum += float(rel.sum())
-            good_sum += float(good.sum())
-            count += int(vw.sum())
-        result["per_window"] = {
-            "alignment": "per_window_disparity_lstsq",
-            "windows": [[int(a), int(b)] for a, b in windows],
-            "abs_rel": err_sum / count if count else None,
-            "delta1": good_sum / count if count else None,
-            "abs_rel_each": each_abs,
-            "delta1_each": each_d1,
-            "scales": scales,
-            "shifts": shifts,
-        }
+            fitted = None
+            if vw.sum() >= 2:
+                try:
+                    fitted = align_disparity_global(p[s:e], g[s:e], vw, pred_space, md)
+                except ValueError:
+                    pass
+            tally.add(fitted, g[s:e], vw)
+        result["per_window"] = tally.result(windows)
     return result
 
 

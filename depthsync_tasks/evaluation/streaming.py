@@ -438,8 +438,7 @@ def _windows_pass(read_pred: Reader, read_gt: Reader, T: int, st: GlobalScan, pr
     """Pass 3: ``evaluate_depth``'s per-window alignment into ``depth["per_window"]`` and, with
     ``read_tracks``, the chained PnP poses ``([T,4,4], pairs found)``, one read of each window."""
     md = st.max_depth
-    each_abs, each_d1, scales, shifts = [], [], [], []
-    err_sum, good_sum, count = 0.0, 0.0, 0
+    tally = M.WindowTally()
     rel = np.tile(np.eye(4), (max(T - 1, 0), 1, 1))
     have = np.zeros(max(T - 1, 0), bool)
     for i, (s, e) in enumerate(wins or []):
@@ -451,21 +450,7 @@ def _windows_pass(read_pred: Reader, read_gt: Reader, T: int, st: GlobalScan, pr
                 fitted = M.align_disparity_global(p, g, vw, pred_space, md)
             except ValueError:
                 pass
-        if fitted is None:
-            for lst in (each_abs, each_d1, scales, shifts):
-                lst.append(None)
-        else:
-            aw, pw = fitted
-            pv, gv = aw[vw], g[vw]
-            r = np.abs(pv - gv) / gv
-            good = np.maximum(pv / gv, gv / pv) < 1.25
-            each_abs.append(float(r.mean()))
-            each_d1.append(float(good.mean()))
-            scales.append(pw["scale"])
-            shifts.append(pw["shift"])
-            err_sum += float(r.sum())
-            good_sum += float(good.sum())
-            count += int(vw.sum())
+        tally.add(fitted, g, vw)
         if read_tracks is not None and e - s >= 2:
             aligned = st.align(p, vw, pred_space).astype(np.float32)
             r_, ok = relative_poses_pnp(aligned, read_tracks(i), K, *pnp)
@@ -474,12 +459,7 @@ def _windows_pass(read_pred: Reader, read_gt: Reader, T: int, st: GlobalScan, pr
                 if not have[s + j] and ok[j]:
                     rel[s + j], have[s + j] = r_[j], True
     if wins is not None:
-        depth["per_window"] = {
-            "alignment": "per_window_disparity_lstsq",
-            "windows": [[int(a), int(b)] for a, b in wins],
-            "abs_rel": err_sum / count if count else None, "delta1": good_sum / count if count else None,
-            "abs_rel_each": each_abs, "delta1_each": each_d1, "scales": scales, "shifts": shifts,
-        }
+        depth["per_window"] = tally.result(wins)
     if read_tracks is None:
         return None
     return np.asarray(chain_relative_poses(rel)), int(have.sum())
