@@ -69,21 +69,39 @@ def test_store_endpoint_down_at_start_is_retried_bad_input_is_not(prefect_harnes
         s3fs.S3FileSystem(skip_instance_cache=True).mkdir("late-bucket")
         started.set()
 
-    timer = threading.Timer(0.5, start_late)
+    # the endpoint comes up right after the first attempt to open the store has failed (not after
+    # a fixed delay, which a loaded machine can outrun: the first attempt must meet it down)
+    real_retries = collection.with_io_retries
+    failures = []
+
+    def endpoint_up_after_first_failure(fn, what, retries=None):
+        if not what.startswith("store "):
+            return real_retries(fn, what, retries)
+
+        def attempt():
+            try:
+                return fn()
+            except Exception:
+                failures.append(what)
+                if not started.is_set():
+                    start_late()
+                raise
+
+        return real_retries(attempt, what, retries)
+
+    monkeypatch.setattr(collection, "with_io_retries", endpoint_up_after_first_failure)
     broken = tmp_path / "broken.mp4"
     broken.write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"\x13" * 4000)
     settings = small_settings(tmp_path / "unused.zarr").to_dict()
     settings["store"] = "s3://late-bucket/results.zarr"
     t0 = time.perf_counter()
-    timer.start()
     try:
         rows = collection.collection_flow([str(broken)], settings)
     finally:
-        timer.cancel()
-        if started.wait(timeout=30):
+        if started.is_set():
             late.stop()
         s3fs.S3FileSystem.clear_instance_cache()
-    assert started.is_set()
+    assert started.is_set() and len(failures) == 1, failures
     assert time.perf_counter() - t0 >= collection.IO_RETRY_DELAY_S  # at least one retry waited
     (row,) = rows
     assert row["status"] == "failed" and "broken.mp4" in row["error"] and "expected a video" in row["error"]
