@@ -4,8 +4,8 @@ writer also takes a video in parts (the ``*_frames`` writers, :class:`NpzWriter`
 :class:`OrderStats`), so that a video of any length is exported with memory flat in its length,
 to the same files as the whole-array writers.
 
-Why this module is long: each format's whole-array writer and its writer of a video in parts sit
-side by side (the first calls the second), so that the two cannot drift apart.
+The colours live in ``outputs.colour``, the point clouds in ``outputs.clouds`` and the atomic
+writing in ``outputs.files``; their names are importable from here too.
 
 Every writer writes under a temporary name in the destination folder and renames it into place
 (``os.replace``; per-frame formats write a temporary folder and swap it in), so an interrupted
@@ -39,14 +39,23 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from depthsync_tasks.outputs.visualize import _lut, colorize
+from depthsync_tasks.outputs.clouds import FusedCloud, VoxelGrid, frame_points, fused_points, voxel_subsample, write_ply
+from depthsync_tasks.outputs.colour import (
+    COLOUR_MAP,
+    COLOUR_RANGE,
+    OrderStats,
+    colour_bar,
+    colour_info,
+    depth_colour_frames,
+    depth_colour_video,
+    robust_range,
+)
+from depthsync_tasks.outputs.files import atomic_file, atomic_folder
 
 __all__ = ["COLOUR_MAP", "COLOUR_RANGE", "robust_range", "OrderStats", "colour_bar", "depth_colour_video",
            "depth_colour_frames", "colour_info", "write_npz", "write_npz_frames", "NpzWriter", "write_png16",
@@ -54,57 +63,6 @@ __all__ = ["COLOUR_MAP", "COLOUR_RANGE", "robust_range", "OrderStats", "colour_b
            "png16_scale", "png16_scale_for_max", "write_exr", "write_exr_frames", "read_exr", "write_ply",
            "frame_points", "fused_points", "FusedCloud", "voxel_subsample", "VoxelGrid", "fit_anchors",
            "atomic_file", "atomic_folder", "frame_chunks", "relative_depth", "metric_depth", "sample_valid"]
-
-#: the colour map of the mp4 export (matplotlib name); near is warm
-COLOUR_MAP = "turbo"
-#: what the mp4's colour range is (its side file's ``range``)
-COLOUR_RANGE = "2nd-98th percentile of the valid depths of all frames (one range per video)"
-
-
-# ---------------------------------------------------------------------- atomic writing
-class atomic_file:
-    """``with atomic_file(path) as tmp: write(tmp)``: ``tmp`` is a hidden name in the same folder
-    with the same suffix; renamed onto ``path`` on success, removed on error."""
-
-    def __init__(self, path: str | os.PathLike[str]):
-        self.path = Path(path)
-
-    def __enter__(self) -> Path:
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=f".tmp{self.path.suffix}", dir=self.path.parent)
-        os.close(fd)
-        self.tmp = Path(tmp)
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            os.replace(self.tmp, self.path)
-        else:
-            self.tmp.unlink(missing_ok=True)
-
-
-class atomic_folder:
-    """``with atomic_folder(path) as tmp: fill(tmp)``: a hidden temporary folder beside ``path``,
-    swapped in for ``path`` on success (an older ``path`` is removed after the swap), removed on error."""
-
-    def __init__(self, path: str | os.PathLike[str]):
-        self.path = Path(path)
-
-    def __enter__(self) -> Path:
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent))
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            return
-        old = None
-        if self.path.exists():
-            old = self.path.parent / f".{self.path.name}.old-{os.getpid()}"
-            os.replace(self.path, old)
-        os.replace(self.tmp, self.path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-
 
 # ---------------------------------------------------------------------- a video in chunks
 def frame_chunks(frames: Any, T: int, size: int) -> Iterator[tuple[int, np.ndarray]]:
@@ -175,158 +133,6 @@ def sample_valid(read_depth: Callable[[int, int], np.ndarray], read_values: Call
             pix = np.flatnonzero(np.isfinite(g) & (g > 0))[ranks[sel] - first[a]]
             x[sel], z[sel] = d.reshape(-1)[pix], g.reshape(-1)[pix]
     return x, z
-
-
-# ---------------------------------------------------------------------- colour
-def robust_range(values: np.ndarray, lo: float = 2.0, hi: float = 98.0) -> tuple[float, float]:
-    """The ``lo``/``hi`` percentiles of the finite, positive values of all frames."""
-    v = np.asarray(values, np.float64)
-    ok = v[np.isfinite(v) & (v > 0)]
-    if ok.size == 0:
-        return 0.0, 1.0
-    a, b = np.percentile(ok, [lo, hi])
-    return float(a), float(b if b > a else a + 1e-6)
-
-
-class OrderStats:
-    """Exact order statistics of the valid (finite, > 0) float32 values of a video seen in chunks,
-    with memory independent of its length: the values ``np.percentile`` / ``np.median`` give on all
-    of them at once, bit for bit.
-
-    Pass 1, :meth:`add` on every chunk: counts by the high 16 bits of the float32 bit pattern (for
-    positive floats the pattern's order is the value's order). :meth:`want` then names the
-    percentiles / the median asked for; pass 2, :meth:`refine` on the same chunks again: counts by the
-    low 16 bits inside the (at most six) bins holding their ranks. :meth:`percentile`,
-    :meth:`median` and :meth:`robust_range` are then exact (numpy's ``linear`` interpolation between
-    the two ranks around ``(n - 1) * q / 100``, as ``np.percentile`` computes it)."""
-
-    _BINS = 1 << 16
-
-    def __init__(self) -> None:
-        self.n = 0
-        self._hi = np.zeros(self._BINS, np.int64)
-        self._where: dict[int, tuple[int, int]] = {}  # rank -> (high bin, rank inside it)
-        self._lo: dict[int, np.ndarray] = {}  # high bin -> counts by the low 16 bits
-
-    @staticmethod
-    def _bits(values: np.ndarray) -> np.ndarray:
-        v = np.asarray(values, np.float32).reshape(-1)
-        return v[np.isfinite(v) & (v > 0)].view(np.uint32)
-
-    def add(self, values: np.ndarray) -> None:
-        """Pass 1: count ``values`` (any shape, float32; invalid ones left out)."""
-        b = self._bits(values)
-        self.n += int(b.size)
-        self._hi += np.bincount(b >> 16, minlength=self._BINS)
-
-    def _ranks(self, q: float) -> tuple[int, int, float]:
-        """The ranks below and above ``np.percentile``'s virtual index of ``q`` and the weight."""
-        v = (self.n - 1) * (float(q) / 100)
-        if v >= self.n - 1:
-            return self.n - 1, self.n - 1, v + 1.0
-        i = int(np.floor(v))
-        return i, i + 1, v - i
-
-    def want(self, percentiles: tuple[float, ...] = (), median: bool = False) -> bool:
-        """Name what is asked for after pass 1; True when pass 2 (:meth:`refine`) is needed."""
-        ranks: list[int] = []
-        if self.n:
-            for q in percentiles:
-                ranks += self._ranks(q)[:2]
-            if median:
-                ranks += [self.n // 2 - 1, self.n // 2] if self.n % 2 == 0 else [(self.n - 1) // 2]
-        cum = np.cumsum(self._hi)
-        for r in ranks:
-            k = int(np.searchsorted(cum, r, side="right"))
-            self._where[r] = (k, r - (int(cum[k - 1]) if k else 0))
-            self._lo.setdefault(k, np.zeros(self._BINS, np.int64))
-        return bool(self._lo)
-
-    def refine(self, values: np.ndarray) -> None:
-        """Pass 2: count ``values`` (the chunks of pass 1 again) inside the bins asked for."""
-        if not self._lo:
-            return
-        b = self._bits(values)
-        hi = b >> 16
-        for k, counts in self._lo.items():
-            counts += np.bincount(b[hi == k] & 0xFFFF, minlength=self._BINS)
-
-    def value(self, rank: int) -> np.float32:
-        """The value of ``rank`` (0 = the smallest), as ``np.sort(values)[rank]``."""
-        k, r = self._where[rank]
-        lo = int(np.searchsorted(np.cumsum(self._lo[k]), r, side="right"))
-        return np.array([(k << 16) | lo], np.uint32).view(np.float32)[0]
-
-    def percentile(self, q: float) -> float:
-        """``np.percentile(values.astype(np.float64), q)`` (``linear``)."""
-        i, j, t = self._ranks(q)
-        a, b = float(self.value(i)), float(self.value(j))
-        d = b - a
-        return b - d * (1 - t) if t >= 0.5 else a + d * t  # numpy's _lerp
-
-    def median(self) -> np.float32:
-        """``np.median(values)`` of the float32 values (the mean of the two middle ones in float32)."""
-        if self.n % 2:
-            return self.value((self.n - 1) // 2)
-        return np.float32(self.value(self.n // 2 - 1) + self.value(self.n // 2)) / np.float32(2)
-
-    def robust_range(self, lo: float = 2.0, hi: float = 98.0) -> tuple[float, float]:
-        """:func:`robust_range` of the values (``want(percentiles=(lo, hi))`` and pass 2 first)."""
-        if self.n == 0:
-            return 0.0, 1.0
-        a, b = self.percentile(lo), self.percentile(hi)
-        return float(a), float(b if b > a else a + 1e-6)
-
-
-def colour_bar(height: int, vmin: float, vmax: float, unit: str, width: int = 16, label_width: int = 76) -> np.ndarray:
-    """uint8 ``[height, width + label_width, 3]``: the colour map top = near (``vmin``, warm) to
-    bottom = far (``vmax``), with the two values and the unit written beside it."""
-    import cv2
-
-    t = np.linspace(1.0, 0.0, height)  # top warm
-    bar = _lut(COLOUR_MAP)[np.round(t * 255).astype(np.int64)]  # [height,3]
-    out = np.zeros((height, width + label_width, 3), np.uint8)
-    out[:, :width] = bar[:, None, :]
-    scale = max(0.3, min(0.45, height / 400))
-    for text, y in ((f"{vmin:.3g}", int(14 * scale / 0.4)), (f"{vmax:.3g}", height - 4), (unit, height // 2)):
-        cv2.putText(out, text, (width + 3, max(10, y)), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
-    return out
-
-
-def depth_colour_video(depth: np.ndarray, rgb: np.ndarray, unit: str, valid: np.ndarray | None = None,
-                       gap: int = 2) -> tuple[np.ndarray, dict[str, Any]]:
-    """RGB, colour-mapped depth (near warm) and a colour bar side by side -> (uint8 ``[T,H,W',3]``,
-    ``{"colour_map", "vmin", "vmax", "range"}``). ``depth [T,H,W]``; ``rgb`` uint8 ``[T,H,W,3]``."""
-    d = np.asarray(depth, np.float64)
-    rgb = np.asarray(rgb, np.uint8)
-    if d.ndim != 3 or rgb.shape != d.shape + (3,):
-        raise ValueError(f"depth [T,H,W] and rgb [T,H,W,3] must match, got {d.shape} and {rgb.shape}")
-    ok = np.isfinite(d) & (d > 0) if valid is None else np.asarray(valid, bool)
-    vmin, vmax = robust_range(np.where(ok, d, np.nan))
-    return depth_colour_frames(d, rgb, vmin, vmax, unit, valid=ok, gap=gap), colour_info(vmin, vmax)
-
-
-def colour_info(vmin: float, vmax: float) -> dict[str, Any]:
-    """What :func:`depth_colour_video` says about its colours: ``{"colour_map", "vmin", "vmax", "range"}``."""
-    return {"colour_map": f"matplotlib {COLOUR_MAP}, near = warm (red), far = cold (blue)", "vmin": vmin,
-            "vmax": vmax, "range": COLOUR_RANGE}
-
-
-def depth_colour_frames(depth: np.ndarray, rgb: np.ndarray, vmin: float, vmax: float, unit: str,
-                        valid: np.ndarray | None = None, gap: int = 2) -> np.ndarray:
-    """The frames of :func:`depth_colour_video` for a part of the video (``depth [t,H,W]``, ``rgb``
-    uint8 ``[t,H,W,3]``) with the video's colour range ``vmin``/``vmax`` -> uint8 ``[t,H,W',3]``."""
-    d = np.asarray(depth, np.float64)
-    rgb = np.asarray(rgb, np.uint8)
-    if d.ndim != 3 or rgb.shape != d.shape + (3,):
-        raise ValueError(f"depth [T,H,W] and rgb [T,H,W,3] must match, got {d.shape} and {rgb.shape}")
-    ok = np.isfinite(d) & (d > 0) if valid is None else np.asarray(valid, bool)
-    colour = colorize(d, invert=True, vmin=vmin, vmax=vmax, cmap=COLOUR_MAP, mask=ok)  # near (small) = warm
-    T, H, W = d.shape
-    bar = colour_bar(H, vmin, vmax, unit)
-    sep = np.zeros((T, H, gap, 3), np.uint8)
-    frames = np.concatenate([rgb, sep, colour, sep, np.broadcast_to(bar, (T,) + bar.shape)], axis=2)
-    return np.ascontiguousarray(frames)
 
 
 # ---------------------------------------------------------------------- npz
@@ -488,143 +294,6 @@ def read_exr(path: str | os.PathLike[str], channel: str = "Z") -> np.ndarray:
 
     with OpenEXR.File(str(path)) as exr:
         return np.asarray(exr.channels()[channel].pixels, np.float32)
-
-
-# ---------------------------------------------------------------------- ply
-def frame_points(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Back-projection of one frame: ``depth [H,W]``, ``rgb`` uint8 ``[H,W,3]``, ``K [3,3]`` ->
-    (points float32 ``[N,3]`` camera axes, colours uint8 ``[N,3]``) of the valid pixels (finite,
-    > 0), every ``step``-th pixel in x and y."""
-    d = np.asarray(depth, np.float64)[::step, ::step]
-    v, u = np.mgrid[0:depth.shape[0]:step, 0:depth.shape[1]:step].astype(np.float64)
-    ok = np.isfinite(d) & (d > 0)
-    z = d[ok]
-    x = (u[ok] - K[0, 2]) * z / K[0, 0]
-    y = (v[ok] - K[1, 2]) * z / K[1, 1]
-    return np.stack([x, y, z], -1).astype(np.float32), np.asarray(rgb)[::step, ::step][ok].astype(np.uint8)
-
-
-def voxel_subsample(points: np.ndarray, colours: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """One point per occupied voxel of size ``voxel``: the mean position and colour of its points
-    (voxels in ``np.unique``'s order of their integer coordinates)."""
-    if voxel <= 0 or len(points) == 0:
-        return points, colours
-    grid = VoxelGrid(voxel)
-    grid.add(points, colours)
-    return grid.result()
-
-
-class VoxelGrid:
-    """:func:`voxel_subsample` of points given in parts (``add(points [n,3], colours [n,3])`` in
-    order, then ``result()``): the same cloud as one call on all the points, bit for bit. Each
-    voxel's sums are float64 additions in the points' order (``np.add.at``, continued from part to
-    part) and the voxels come in ``np.unique``'s order. Parts are merged when ``batch`` points are
-    pending (memory: the occupied voxels plus one batch, whatever the number of parts)."""
-
-    def __init__(self, voxel: float, batch: int = 1 << 21):
-        if not voxel > 0:
-            raise ValueError(f"voxel must be > 0, got {voxel}")
-        self.voxel, self.batch = float(voxel), int(batch)
-        self._keys = np.zeros((0, 3), np.int64)
-        self._pos, self._col, self._count = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
-        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
-        self._n = 0
-
-    def add(self, points: np.ndarray, colours: np.ndarray) -> None:
-        if len(points):
-            self._pending.append((points, colours))
-            self._n += len(points)
-            if self._n >= self.batch:
-                self._merge()
-
-    def _merge(self) -> None:
-        if not self._pending:
-            return
-        points = np.concatenate([p for p, _ in self._pending])
-        colours = np.concatenate([c for _, c in self._pending])
-        self._pending, self._n = [], 0
-        idx = np.floor(points / self.voxel).astype(np.int64)
-        keys, inverse = np.unique(np.concatenate([self._keys, idx]), axis=0, return_inverse=True)
-        inverse = inverse.reshape(-1)
-        old, new = inverse[:len(self._keys)], inverse[len(self._keys):]
-        pos, col, count = np.zeros((len(keys), 3)), np.zeros((len(keys), 3)), np.zeros(len(keys), np.int64)
-        pos[old], col[old], count[old] = self._pos, self._col, self._count
-        np.add.at(pos, new, points)
-        np.add.at(col, new, colours.astype(np.float64))
-        count += np.bincount(new, minlength=len(keys))
-        self._keys, self._pos, self._col, self._count = keys, pos, col, count
-
-    def result(self) -> tuple[np.ndarray, np.ndarray]:
-        """(points float32 ``[M,3]``, colours uint8 ``[M,3]``): one per occupied voxel."""
-        self._merge()
-        c = self._count[:, None]
-        return (self._pos / c).astype(np.float32), np.round(self._col / c).astype(np.uint8)
-
-
-class FusedCloud:
-    """:func:`fused_points` built frame by frame: ``add(depth [H,W], rgb [H,W,3], K, c2w [4,4])`` for
-    frames ``0, every, 2*every...`` in order, then ``result()`` -> (points, colours), the same cloud.
-    ``voxel`` is the video's (1 % of the median valid depth of all frames: :class:`OrderStats`); with
-    ``voxel`` 0 (no valid depth) the points are kept as they are."""
-
-    def __init__(self, voxel: float, step: int = 2):
-        self.voxel, self.step = float(voxel), int(step)
-        self._grid = VoxelGrid(self.voxel) if self.voxel > 0 else None
-        self._raw: list[tuple[np.ndarray, np.ndarray]] = []
-
-    def add(self, depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> None:
-        p, c = frame_points(depth, rgb, K, self.step)
-        P = np.asarray(c2w, np.float64)
-        p = (p.astype(np.float64) @ P[:3, :3].T + P[:3, 3]).astype(np.float32)
-        if self._grid is not None:
-            self._grid.add(p, c)
-        else:
-            self._raw.append((p, c))
-
-    def result(self) -> tuple[np.ndarray, np.ndarray]:
-        if self._grid is not None:
-            return self._grid.result()
-        if not self._raw:
-            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
-        return np.concatenate([p for p, _ in self._raw]), np.concatenate([c for _, c in self._raw])
-
-
-def fused_points(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, c2w: np.ndarray, every: int = 10,
-                 voxel: float | None = None, step: int = 2) -> tuple[np.ndarray, np.ndarray, float]:
-    """One cloud over the video in the world frame of ``c2w [T,4,4]``: frames ``0, every, 2*every...``
-    back-projected (every ``step``-th pixel), moved by their poses, voxel-subsampled. ``voxel``
-    defaults to 1 % of the median valid depth. Returns (points, colours, voxel)."""
-    d = np.asarray(depth)
-    if voxel is None:
-        ok = d[np.isfinite(d) & (d > 0)]
-        voxel = float(np.median(ok)) * 0.01 if ok.size else 0.0
-    cloud = FusedCloud(voxel, step)
-    for t in range(0, d.shape[0], max(1, int(every))):
-        cloud.add(d[t], rgb[t], K, c2w[t])
-    points, colours = cloud.result()
-    return points, colours, float(voxel)
-
-
-def write_ply(path: str | os.PathLike[str], points: np.ndarray, colours: np.ndarray, comments: list[str] = ()) -> Path:
-    """Binary little-endian PLY: vertex ``x y z`` float32, ``red green blue`` uint8."""
-    pts = np.asarray(points, np.float32)
-    cols = np.asarray(colours, np.uint8)
-    if pts.ndim != 2 or pts.shape[1] != 3 or cols.shape != pts.shape:
-        raise ValueError(f"points and colours must both be [N,3], got {pts.shape} and {cols.shape}")
-    rec = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
-                                    ("blue", "u1")])
-    rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-    rec["red"], rec["green"], rec["blue"] = cols[:, 0], cols[:, 1], cols[:, 2]
-    head = ["ply", "format binary_little_endian 1.0"]
-    head += [f"comment {' '.join(str(c).split())}" for c in comments]
-    head += [f"element vertex {len(pts)}", "property float x", "property float y", "property float z",
-             "property uchar red", "property uchar green", "property uchar blue", "end_header"]
-    path = Path(path)
-    with atomic_file(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(("\n".join(head) + "\n").encode("ascii"))
-            f.write(rec.tobytes())
-    return path
 
 
 # ---------------------------------------------------------------------- anchors
