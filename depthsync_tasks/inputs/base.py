@@ -257,11 +257,12 @@ def _read_frames(files: Sequence[Path], reader, what: str):
     return LazyFrames(len(files), first.shape, first.dtype, read)
 
 
-def _apply(frames, fn):
-    """``fn(frames)`` for an array; for lazy frames, ``fn`` applied on read."""
+def _apply(frames, fn, frame_shape=None, dtype=None):
+    """``fn(frames)`` for an array; for lazy frames, ``fn`` applied on read (``frame_shape`` and
+    ``dtype`` of the result when known, else ``LazyFrames.map`` reads the first frame for them)."""
     from depthsync_tasks.inputs.lazy import LazyFrames
 
-    return frames.map(fn) if isinstance(frames, LazyFrames) else fn(frames)
+    return frames.map(fn, frame_shape, dtype) if isinstance(frames, LazyFrames) else fn(frames)
 
 
 def _target_size(resolution, H: int, W: int) -> tuple[int, int]:
@@ -279,10 +280,12 @@ def _resize(vi: VideoInput, resolution) -> VideoInput:
     h, w = _target_size(resolution, H, W)
     if (h, w) == (H, W):
         return vi
-    vi.frames = _apply(vi.frames, lambda x: np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in x]))
+    vi.frames = _apply(vi.frames, lambda x: np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in x]),
+                       (h, w) + tuple(vi.frames.shape[3:]), vi.frames.dtype)
     if vi.gt_depth is not None:
         vi.gt_depth = _apply(vi.gt_depth,
-                             lambda x: np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in x]))
+                             lambda x: np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in x]),
+                             (h, w), vi.gt_depth.dtype)
     if vi.intrinsics is not None:
         sx, sy = w / W, h / H
         K = vi.intrinsics.copy()

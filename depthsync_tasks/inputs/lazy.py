@@ -93,12 +93,16 @@ class LazyFrames:
         for a in range(0, self.count, size):
             yield a, self._read(a, min(self.count, a + size))
 
-    def map(self, fn: Callable[[np.ndarray], np.ndarray]) -> "LazyFrames":
-        """These frames with ``fn`` (frame-wise: ``fn(x)[i]`` depends on ``x[i]`` only) applied on read."""
-        probe = fn(self[0:1]) if self.count else None
-        shape = probe.shape[1:] if probe is not None else self.frame_shape
-        dtype = probe.dtype if probe is not None else self.dtype
-        return _Mapped(self, fn, shape, dtype)
+    def map(self, fn: Callable[[np.ndarray], np.ndarray], frame_shape: tuple[int, ...] | None = None,
+            dtype=None) -> "LazyFrames":
+        """These frames with ``fn`` (frame-wise: ``fn(x)[i]`` depends on ``x[i]`` only) applied on read.
+        The result's frame shape and dtype: as given, else from ``fn`` on the first frame (one read;
+        for a video, one more decode of its first frame)."""
+        if frame_shape is None or dtype is None:
+            probe = fn(self[0:1]) if self.count else None
+            frame_shape = probe.shape[1:] if probe is not None else self.frame_shape
+            dtype = probe.dtype if probe is not None else self.dtype
+        return _Mapped(self, fn, frame_shape, dtype)
 
     def __array__(self, dtype=None, copy=None):
         out = self._read(0, self.count) if self.count else np.zeros(self.shape, self.dtype)

@@ -14,7 +14,7 @@ from prefect.exceptions import MissingContextError
 from prefect.logging import get_run_logger
 
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings
-from depthsync_storage import DepthStore, VideoGroup, dumps
+from depthsync_storage import DepthStore, VideoGroup, dumps, layout
 from depthsync_tasks import __version__ as TASKS_VERSION
 
 _fallback_log = logging.getLogger("depthsync.flows")
@@ -110,4 +110,4 @@ def made_from(frames_ref: dict[str, Any]) -> dict[str, str]:
     that the result is answered from the store only while that decode is there."""
     if not frames_ref.get("path"):
         return {}
-    return {decoded_path(frames_ref, "frames"): frames_ref["key"]}
+    return {decoded_path(frames_ref, layout.FRAMES): frames_ref["key"]}

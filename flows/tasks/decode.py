@@ -27,10 +27,12 @@ from depthsync_storage import VideoGroup, layout
 DECODE_CHUNK = 32
 
 
-def decode_request_key(settings: RunSettings, source: str) -> str:
+def decode_request_key(settings: RunSettings, source: str, source_fingerprint: str | None = None) -> str:
     """The key of what a run asks for: the input, the resolution request, the model (whose
-    default resolution and multiple resolve the request), stride and frame cap."""
-    return key("decode-request", TASK_VERSIONS["decode"], fingerprint(source), settings.resolution,
+    default resolution and multiple resolve the request), stride and frame cap
+    (``source_fingerprint``: ``fingerprint(source)`` when the caller has it already)."""
+    fp = fingerprint(source) if source_fingerprint is None else source_fingerprint
+    return key("decode-request", TASK_VERSIONS["decode"], fp, settings.resolution,
                settings.spec("model").identity(), settings.stride, settings.max_frames)
 
 
@@ -63,7 +65,8 @@ def decode_frames(settings: dict[str, Any], source: str, video_id: str) -> dict[
     """
     s = RunSettings.from_dict(settings)
     v = open_video(s.store, video_id)
-    rk = decode_request_key(s, source)
+    fp = fingerprint(source)  # one walk over the input's files, for both keys
+    rk = decode_request_key(s, source, fp)
     req = v.record(_request_path(rk))
     if req is not None and req.get("cache_key") == rk:
         ref = _complete_decode(v, str(req.get("decode")))
@@ -73,7 +76,6 @@ def decode_frames(settings: dict[str, Any], source: str, video_id: str) -> dict[
     _miss("decode", rk)
     t0 = time.perf_counter()
     hw = _resolve(s, source)
-    fp = fingerprint(source)
     dk = decode_key(fp, hw, s.stride, s.max_frames)
     ref = _complete_decode(v, dk)
     cached = ref is not None
