@@ -204,3 +204,38 @@ def test_val_initial_sets_the_score_to_beat(tmp_path):
     assert st.history[0]["step"] == 0 and st.history[0]["initial"] and st.history[1]["step"] == 2
     assert st.best == min(h["score"] for h in st.history)
     assert (tmp_path / "best.safetensors").exists() == (st.best_step == 2)
+
+
+def test_pool_mixes_walkthroughs_by_seed_and_caches_them(tmp_path):
+    base = dict(frames=4, height=24, width=32, initial=8, every=1000, walk_frames=12, walk_rooms=1)
+    cfg = tr.SyntheticConfig(walkthrough=0.5, cache_dir=str(tmp_path / "cache"), **base)
+    pool = tr.SyntheticPool(cfg)
+    lo, hi = pool.advance(0)
+    names = [pool.scenes[i].name for i in range(lo, hi)]
+    walks = [i for i, n in zip(range(lo, hi), names) if n.startswith("walk_")]
+    assert 0 < len(walks) < len(names)  # both kinds at fraction 0.5 over 8 scenes
+    for i in walks:
+        assert pool.scenes[i].name == f"walk_{cfg.walk_seed_offset + i}"
+        assert pool.scenes[i].rgb.shape == (12, 24, 32, 3)
+        assert np.isfinite(pool.scenes[i].disp).all() and (pool.scenes[i].disp > 0).all()
+    assert len(list((tmp_path / "cache").glob("walk_*.npz"))) == len(walks)
+    # the same config renders (or reads back from the cache) the same scenes
+    again = tr.SyntheticPool(tr.SyntheticConfig(walkthrough=0.5, **base))
+    again.advance(0)
+    for i in range(lo, hi):
+        assert again.scenes[i].name == pool.scenes[i].name
+        np.testing.assert_array_equal(again.scenes[i].rgb, pool.scenes[i].rgb)
+        np.testing.assert_allclose(again.scenes[i].disp, pool.scenes[i].disp, rtol=1e-3)
+    # fraction 0: rooms only, as before the option existed
+    rooms = tr.SyntheticPool(tr.SyntheticConfig(**base))
+    rooms.advance(0)
+    assert all(s.name.startswith("synthetic_") for s in rooms.scenes.values())
+
+
+def test_walkthrough_validation_enters_the_score(tmp_path):
+    cfg = _cfg(tmp_path, steps=1, val_every=1, val_window=4, val_walkthrough=1, val_walk_frames=8, val_walk_rooms=1)
+    trainer = tr.Trainer(cfg, real=_fake_sequences(), val_real=[], log=lambda m: None)
+    m = trainer.validate(trainer.state.ema)
+    assert 0 < m["walk_abs_rel"] < 10 and np.isnan(m["real_abs_rel"]) and np.isnan(m["syn_abs_rel"])
+    assert m["score"] == pytest.approx(m["walk_abs_rel"])
+    assert f"walk_{cfg.val_walk_seed}/abs_rel" in m

@@ -181,6 +181,16 @@ class SyntheticConfig:
     max_in_memory: int = 500
     seed_offset: int = 0
     cache_dir: str | None = None
+    #: fraction of the pool's scenes that are walkthroughs through connected rooms
+    #: (``render_walkthrough``; the benchmark's long-video regime) instead of ``render_scene`` rooms;
+    #: which scenes are walkthroughs is decided by their seed
+    walkthrough: float = 0.0
+    walk_frames: int = 300
+    walk_rooms: int = 2
+    #: walkthrough ``i`` of the pool is rendered from seed ``walk_seed_offset + seed_offset + i``: far
+    #: from the benchmark's held-out walkthroughs (``synthetic-walk=910001:...``) and the validation
+    #: walkthroughs (``TrainConfig.val_walk_seed``)
+    walk_seed_offset: int = 5_000_000
 
 
 
@@ -223,6 +233,42 @@ def render_synthetic(seed: int, frames: int, height: int, width: int, cache_dir:
 
 
 
+def is_walkthrough(seed: int, fraction: float) -> bool:
+    """Whether pool scene ``seed`` is a walkthrough when ``fraction`` of the scenes are."""
+    return fraction > 0 and float(np.random.default_rng([7927, seed]).random()) < fraction
+
+
+
+def render_synthetic_walk(seed: int, frames: int, rooms: int, height: int, width: int, cache_dir: str | None = None) -> _Prepared:
+    """Walkthrough ``seed`` (``render_walkthrough``, varied FOV, noise and blur) as a prepared sequence,
+    cached like :func:`render_synthetic`'s scenes."""
+    path = Path(cache_dir) / f"walk_{seed:07d}_{frames}x{height}x{width}_r{rooms}.npz" if cache_dir else None
+    if path is not None and path.exists():
+        try:
+            z = np.load(path)
+            return _Prepared(f"walk_{seed}", z["rgb"], z["disp"].astype(np.float32), np.ones(z["disp"].shape, bool), True)
+        except Exception:  # a truncated cache file: render again
+            pass
+    from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
+
+    r = np.random.default_rng([7933, seed])
+    opts = dict(
+        fov_deg=float(r.uniform(50, 75)),
+        noise=float(r.choice([0.0, 0.0, 0.01, 0.02])),
+        blur=float(r.choice([0.0, 0.0, 0.5, 0.8])),
+        look_around=float(r.uniform(0.4, 0.9)),
+    )
+    scene = render_walkthrough(seed, num_frames=frames, height=height, width=width, rooms=rooms, **opts)
+    disp = (1.0 / np.maximum(scene.depth, 1e-3)).astype(np.float16)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, rgb=scene.rgb, disp=disp)
+        os.replace(tmp, path)
+    return _Prepared(f"walk_{seed}", scene.rgb, disp.astype(np.float32), np.ones(disp.shape, bool), True)
+
+
+
 class SyntheticPool:
     """Deterministic growing pool: at step ``n`` it holds scenes ``[max(0, m - max_in_memory), m)``
     with ``m = min(initial + n // every, max_scenes)``; scene ``i`` is rendered from seed
@@ -245,5 +291,39 @@ class SyntheticPool:
                 del self.scenes[i]
         for i in range(lo, m):
             if i not in self.scenes:
-                self.scenes[i] = render_synthetic(self.cfg.seed_offset + i, self.cfg.frames, self.cfg.height, self.cfg.width, self.cfg.cache_dir)
+                self.scenes[i] = self.render(i)
         return lo, m
+
+    def render(self, i: int) -> _Prepared:
+        """Scene ``i`` of the pool: a walkthrough or a room, as its seed decides."""
+        c = self.cfg
+        seed = c.seed_offset + i
+        if is_walkthrough(seed, c.walkthrough):
+            return render_synthetic_walk(c.walk_seed_offset + seed, c.walk_frames, c.walk_rooms, c.height, c.width, c.cache_dir)
+        return render_synthetic(seed, c.frames, c.height, c.width, c.cache_dir)
+
+
+
+# ============================================================================ held-out synthetic validation
+def validation_rooms(seed: int, n: int, frames: int, height: int, width: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``n`` held-out synthetic rooms (seeds ``seed .. seed + n - 1``) as (name, rgb uint8, depth)."""
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    out = []
+    for sd in range(seed, seed + n):
+        opts = synthetic_scene_options(sd)
+        movers = opts.pop("moving_objects")
+        sc = render_scene(sd, num_frames=frames, height=height, width=width, moving_objects=movers, **opts)
+        out.append((f"synthetic_{sd}", sc.rgb, sc.depth))
+    return out
+
+
+def validation_walks(seed: int, n: int, frames: int, rooms: int, height: int, width: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``n`` held-out walkthroughs (seeds ``seed ..``) as (name, rgb uint8, depth)."""
+    from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
+
+    out = []
+    for sd in range(seed, seed + n):
+        sc = render_walkthrough(sd, num_frames=frames, height=height, width=width, rooms=rooms)
+        out.append((f"walk_{sd}", sc.rgb, sc.depth))
+    return out

@@ -37,7 +37,8 @@ from depthsync_tasks.training.data import (
     _Prepared,
     prepare_sequence,
     sample_clip_from,
-    synthetic_scene_options,
+    validation_rooms,
+    validation_walks,
 )
 from depthsync_tasks.training.readers import (
     read_training_sets,
@@ -82,6 +83,12 @@ class TrainConfig:
     val_real: tuple[str, ...] = ("sun3d_fragment-1-rgbd-frames", "sun3d_fragment-2-rgbd-frames")
     val_synthetic: int = 4
     val_synthetic_seed: int = 9_000_000
+    #: held-out walkthroughs (``render_walkthrough``) validated like the real sequences: 24-frame
+    #: chunks, one alignment over the whole walk (so drift between chunks counts); 0 for none
+    val_walkthrough: int = 0
+    val_walk_seed: int = 9_100_000
+    val_walk_frames: int = 240
+    val_walk_rooms: int = 2
     val_every: int = 250
     val_window: int = 24
     ckpt_minutes: float = 5.0
@@ -285,6 +292,11 @@ def init_weights(state: TrainState, path: str | Path) -> None:
     state.ema.load_state_dict(sd)
 
 
+def _walk_text(metrics: dict[str, float]) -> str:
+    return f" walkthrough AbsRel {metrics['walk_abs_rel']:.4f}" if "walk_abs_rel" in metrics else ""
+
+
+
 class Trainer:
     """Holds the data and the state; :meth:`run` trains until ``cfg.steps`` or ``stop_after``."""
 
@@ -311,15 +323,8 @@ class Trainer:
         self.real = real
         self._real_p = sampling_probabilities(real)
         self.val_real = val_real
-        self.val_syn: list[tuple[str, np.ndarray, np.ndarray]] = []
-        for i in range(cfg.val_synthetic):
-            from depthsync_tasks.inputs.synthetic import render_scene
-
-            sd = cfg.val_synthetic_seed + i
-            opts = synthetic_scene_options(sd)
-            movers = opts.pop("moving_objects")
-            sc = render_scene(sd, num_frames=cfg.val_window, height=cfg.height, width=cfg.width, moving_objects=movers, **opts)
-            self.val_syn.append((f"synthetic_{sd}", sc.rgb, sc.depth))
+        self.val_syn = validation_rooms(cfg.val_synthetic_seed, cfg.val_synthetic, cfg.val_window, cfg.height, cfg.width)
+        self.val_walk = validation_walks(cfg.val_walk_seed, cfg.val_walkthrough, cfg.val_walk_frames, cfg.val_walk_rooms, cfg.height, cfg.width)
         self.state = build_state(cfg)
 
     def _load_real(self):
@@ -372,8 +377,9 @@ class Trainer:
         cfg = self.cfg
         net.eval()
         out: dict[str, float] = {}
-        real_rel, syn_rel, d1 = [], [], []
-        for kind, items in (("real", self.val_real), ("syn", self.val_syn)):
+        rels: dict[str, list[float]] = {"real": [], "syn": [], "walk": []}
+        d1 = []
+        for kind, items in (("real", self.val_real), ("syn", self.val_syn), ("walk", getattr(self, "val_walk", []))):
             for name, rgb_u8, depth in items:
                 n = len(rgb_u8)
                 preds = []
@@ -384,12 +390,15 @@ class Trainer:
                     preds.append(euler_sample(net, rgb, 5, generator=g, autocast=cfg.autocast).numpy())
                 m = aligned_depth_metrics(np.concatenate(preds), depth)
                 out[f"{name}/abs_rel"] = m["abs_rel"]
-                (real_rel if kind == "real" else syn_rel).append(m["abs_rel"])
+                rels[kind].append(m["abs_rel"])
                 d1.append(m["delta1"])
-        out["real_abs_rel"] = float(np.mean(real_rel)) if real_rel else float("nan")
-        out["syn_abs_rel"] = float(np.mean(syn_rel)) if syn_rel else float("nan")
-        # selection score: real held-out sequences count as much as all synthetic ones together
-        parts = [x for x in (out["real_abs_rel"], out["syn_abs_rel"]) if not math.isnan(x)]
+        out["real_abs_rel"] = float(np.mean(rels["real"])) if rels["real"] else float("nan")
+        out["syn_abs_rel"] = float(np.mean(rels["syn"])) if rels["syn"] else float("nan")
+        if rels["walk"]:
+            out["walk_abs_rel"] = float(np.mean(rels["walk"]))
+        # selection score: each kind of held-out data present (real sequences, synthetic rooms,
+        # walkthroughs) counts as much as each other
+        parts = [x for x in (out["real_abs_rel"], out["syn_abs_rel"], out.get("walk_abs_rel", float("nan"))) if not math.isnan(x)]
         out["score"] = float(np.mean(parts)) if parts else float("nan")
         out["delta1"] = float(np.mean(d1)) if d1 else float("nan")
         return out
@@ -421,7 +430,7 @@ class Trainer:
             (out / "history.json").write_text(json.dumps(st.history, indent=1))
             self.log(
                 f"val step 0 (initial weights): real AbsRel {metrics['real_abs_rel']:.4f} synthetic AbsRel "
-                f"{metrics['syn_abs_rel']:.4f} delta1 {metrics['delta1']:.3f} score {metrics['score']:.4f} "
+                f"{metrics['syn_abs_rel']:.4f}{_walk_text(metrics)} delta1 {metrics['delta1']:.3f} score {metrics['score']:.4f} "
                 f"[{time.time() - tv:.0f} s]"
             )
         last_ck = time.time()
@@ -475,7 +484,7 @@ class Trainer:
                 (out / "history.json").write_text(json.dumps(st.history, indent=1))
                 self.log(
                     f"val step {st.step}: real AbsRel {metrics['real_abs_rel']:.4f} synthetic AbsRel "
-                    f"{metrics['syn_abs_rel']:.4f} delta1 {metrics['delta1']:.3f} score {metrics['score']:.4f}"
+                    f"{metrics['syn_abs_rel']:.4f}{_walk_text(metrics)} delta1 {metrics['delta1']:.3f} score {metrics['score']:.4f}"
                     f"{' (best, saved)' if improved else ''} [{time.time() - tv:.0f} s]"
                 )
             if time.time() - last_ck > cfg.ckpt_minutes * 60 or st.step == end:
