@@ -83,8 +83,9 @@ class TrainConfig:
     val_real: tuple[str, ...] = ("sun3d_fragment-1-rgbd-frames", "sun3d_fragment-2-rgbd-frames")
     val_synthetic: int = 4
     val_synthetic_seed: int = 9_000_000
-    #: held-out walkthroughs (``render_walkthrough``) validated like the real sequences: 24-frame
-    #: chunks, one alignment over the whole walk (so drift between chunks counts); 0 for none
+    #: held-out walkthroughs (``render_walkthrough``), sampled in ``val_window``-frame chunks like
+    #: the real sequences but each chunk aligned on its own (what a window of that length gets
+    #: right, not the drift between independent chunks); 0 for none
     val_walkthrough: int = 0
     val_walk_seed: int = 9_100_000
     val_walk_frames: int = 240
@@ -388,7 +389,11 @@ class Trainer:
                     rgb = torch.from_numpy(rgb_u8[a:b]).permute(0, 3, 1, 2).float() / 255.0
                     g = torch.Generator().manual_seed(1234 + a)
                     preds.append(euler_sample(net, rgb, 5, generator=g, autocast=cfg.autocast).numpy())
-                m = aligned_depth_metrics(np.concatenate(preds), depth)
+                if kind == "walk":  # each chunk aligned on its own: the model's competence per window
+                    ms = [aligned_depth_metrics(q, depth[i * cfg.val_window : i * cfg.val_window + len(q)]) for i, q in enumerate(preds)]
+                    m = {k: float(np.nanmean([x[k] for x in ms])) for k in ("abs_rel", "delta1")}
+                else:
+                    m = aligned_depth_metrics(np.concatenate(preds), depth)
                 out[f"{name}/abs_rel"] = m["abs_rel"]
                 rels[kind].append(m["abs_rel"])
                 d1.append(m["delta1"])
