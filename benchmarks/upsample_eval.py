@@ -17,6 +17,15 @@ The same three upsamplers are also applied to the **oracle**: the ground-truth d
 area-averaged to the model's resolution (what a perfect model would give), which shows what each
 upsampler does where the low-resolution input has real depth edges.
 
+Besides the two real sequences, ``--synthetic N`` (default 2) held-out synthetic rooms rendered at
+480x640 (seeds 9,200,000 + i, far from the training scenes), whose depth is exactly registered to
+the RGB; the real sensors' is not. ``registration`` reports, per sequence, where the ground-truth
+depth edges best meet the image edges: the shift (dx, dy) of the depth-edge pixels, within
++-25 px, that maximises the mean image gradient magnitude there (normalised by the frame's mean),
+and that mean at the best shift and at no shift. An RGB-guided upsampler puts depth edges on the
+image edges, so where the sensor's depth is offset from the image, the ground truth marks its
+edges as errors.
+
 Metrics, for each: the standard global alignment (one least-squares scale and shift per video in
 disparity space, ``evaluation.metrics.align_disparity_global``), then AbsRel and delta1 over all
 valid pixels, and the **edge AbsRel**: AbsRel over the valid pixels within 2 px (a 5x5
@@ -86,6 +95,44 @@ def metrics(pred_disp: np.ndarray, gt: np.ndarray, band: np.ndarray) -> dict:
             "edge_abs_rel": abs_rel(aligned, gt, band & valid), "edge_delta1": delta1(aligned, gt, band & valid)}
 
 
+def registration(frames_u8: np.ndarray, gt: np.ndarray, radius: int = 25, every: int = 6) -> dict:
+    """Where the GT depth edges best meet the image edges (see the module docstring), over every
+    ``every``-th frame: ``{"best_shift": [dx, dy], "gradient_at_best": g, "gradient_at_zero": g0}``."""
+    import cv2
+
+    idx = np.arange(0, len(frames_u8), every)
+    band = edge_band(gt[idx], radius=0)
+    R = radius
+    acc = np.zeros((2 * R + 1, 2 * R + 1))
+    for k, t in enumerate(idx):
+        g = cv2.cvtColor(frames_u8[t], cv2.COLOR_RGB2GRAY).astype(np.float32)
+        mag = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))
+        mag /= mag.mean() + 1e-6
+        ys, xs = np.nonzero(band[k])
+        H, W = g.shape
+        for i, dy in enumerate(range(-R, R + 1)):
+            for j, dx in enumerate(range(-R, R + 1)):
+                y, x = ys + dy, xs + dx
+                ok = (y >= 0) & (y < H) & (x >= 0) & (x < W)
+                if ok.any():
+                    acc[i, j] += mag[y[ok], x[ok]].mean()
+    acc /= max(len(idx), 1)
+    i, j = np.unravel_index(int(acc.argmax()), acc.shape)
+    return {"best_shift": [int(j - R), int(i - R)], "gradient_at_best": round(float(acc[i, j]), 3),
+            "gradient_at_zero": round(float(acc[R, R]), 3)}
+
+
+def synthetic_sequences(n: int, frames: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``n`` held-out synthetic rooms at 480x640: (name, rgb uint8, depth)."""
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    out = []
+    for i in range(n):
+        sc = render_scene(9_200_000 + i, num_frames=frames, height=480, width=640)
+        out.append((f"synthetic_{9_200_000 + i}", sc.rgb, sc.depth.astype(np.float32)))
+    return out
+
+
 def predict(model, frames_u8: np.ndarray, window: int, overlap: int) -> tuple[np.ndarray, float]:
     """Baseline windowed prediction at the model's resolution -> (disparity [T,h,w], seconds)."""
     import cv2
@@ -117,6 +164,8 @@ def main(argv=None) -> int:
     p.add_argument("--overlap", type=int, default=25)
     p.add_argument("--radius", type=int, default=None, help="guided filter radius in processing pixels (default: the export's)")
     p.add_argument("--eps", type=float, default=None, help="guided filter eps (default: the export's)")
+    p.add_argument("--synthetic", type=int, default=2, help="held-out synthetic rooms at 480x640 (default 2; 0 for none)")
+    p.add_argument("--synthetic-frames", type=int, default=24, help="frames of each synthetic room (default 24)")
     p.add_argument("--out", default="benchmarks/results/upsample_eval.json")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -140,38 +189,45 @@ def main(argv=None) -> int:
               "window": args.window, "overlap": args.overlap, "frames": args.frames,
               "alignment": "global least-squares scale+shift in disparity space per method",
               "edge": "valid GT pixels within 2 px of a 4-neighbour GT depth jump > 10 %", "results": {}}
-    for name, folder in SEQUENCES.items():
-        vi = open_input(root / folder, max_frames=args.frames)
-        gt = vi.gt_depth
-        H, W = vi.frames.shape[1:3]
-        disp, seconds = predict(model, vi.frames, args.window, args.overlap)
+    def sequences():
+        for name, folder in SEQUENCES.items():
+            vi = open_input(root / folder, max_frames=args.frames)
+            yield name, vi.frames, vi.gt_depth
+        yield from synthetic_sequences(args.synthetic, args.synthetic_frames)
+
+    for name, frames, gt in sequences():
+        H, W = frames.shape[1:3]
+        disp, seconds = predict(model, frames, args.window, args.overlap)
         band = edge_band(gt)
         radius = GUIDED_DEFAULTS["radius"] if args.radius is None else args.radius
         t0 = time.perf_counter()
         bil = upsample_bilinear(disp, H, W)
         t_bil = time.perf_counter() - t0
         t0 = time.perf_counter()
-        gui = upsample_guided(disp, vi.frames, radius=radius, eps=eps)
+        gui = upsample_guided(disp, frames, radius=radius, eps=eps)
         t_gui = time.perf_counter() - t0
         t0 = time.perf_counter()
-        jbu = upsample_joint_bilateral(disp, vi.frames)
+        jbu = upsample_joint_bilateral(disp, frames)
         t_jbu = time.perf_counter() - t0
-        jbp = upsample_joint_bilateral(disp, vi.frames, gate_tau=None)
+        jbp = upsample_joint_bilateral(disp, frames, gate_tau=None)
         res = {"frames": int(gt.shape[0]), "resolution": [int(H), int(W)], "edge_pixels": int(band.sum()),
                "predict_seconds": round(seconds, 1), "radius": radius, "eps": eps, "jbu": dict(JBU_DEFAULTS),
                "bilinear": {**metrics(bil, gt, band), "seconds": round(t_bil, 2)},
                "joint_bilateral": {**metrics(jbu, gt, band), "seconds": round(t_jbu, 2)},
                "joint_bilateral_plain": metrics(jbp, gt, band),
-               "guided": {**metrics(gui, gt, band), "seconds": round(t_gui, 2)}}
+               "guided": {**metrics(gui, gt, band), "seconds": round(t_gui, 2)},
+               "registration": registration(frames, gt)}
         from upsample_tune import oracle_disparity
 
         h, w = disp.shape[1:]
         oracle = oracle_disparity(gt, h, w)
         res["oracle"] = {"bilinear": metrics(upsample_bilinear(oracle, H, W), gt, band),
-                         "joint_bilateral": metrics(upsample_joint_bilateral(oracle, vi.frames), gt, band),
-                         "joint_bilateral_plain": metrics(upsample_joint_bilateral(oracle, vi.frames, gate_tau=None), gt, band),
-                         "guided": metrics(upsample_guided(oracle, vi.frames, radius=radius, eps=eps), gt, band)}
+                         "joint_bilateral": metrics(upsample_joint_bilateral(oracle, frames), gt, band),
+                         "joint_bilateral_plain": metrics(upsample_joint_bilateral(oracle, frames, gate_tau=None), gt, band),
+                         "guided": metrics(upsample_guided(oracle, frames, radius=radius, eps=eps), gt, band)}
         report["results"][name] = res
+        print(f"{name}: GT depth edges meet the image edges best at shift {res['registration']['best_shift']} px "
+              f"(gradient {res['registration']['gradient_at_best']} there, {res['registration']['gradient_at_zero']} at no shift)")
         for label, rows in (("model", res), ("oracle", res["oracle"])):
             for method in ("bilinear", "joint_bilateral", "joint_bilateral_plain", "guided"):
                 m = rows[method]
