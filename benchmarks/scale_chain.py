@@ -1,0 +1,124 @@
+"""Why scale guidance does or does not remove drift: how well a window's overlap with the previous
+window tells their relative scale, measured on the windows a benchmark run stored.
+
+For every pair of consecutive windows ``k-1, k`` of a run (one preset), from the stored final
+window values (the model's disparity, before stitching):
+
+* the **true** relative scale: ``a_k / a_(k-1)``, ``a_k`` the least-squares scale of window ``k``'s
+  values to the ground-truth disparity over its frames (what scale alignment should find: with it,
+  both windows map to the ground truth by the same scale);
+* the scale that the overlap gives, fitted as scale guidance fits it (window ``k``'s first overlap
+  frames to window ``k-1``'s values of the same frames): by least squares (``lstsq``, the paper's)
+  and by the symmetric fit (``symmetric``), and their log errors against the true one;
+* the correlation of the two windows' values on the overlap (1: the windows agree up to an affine
+  map; near 0: the overlap cannot tell the scale).
+
+Chained over the video, the fitted scales multiply: ``chain`` is the log of the product of the
+fitted over the true relative scales up to each window (0 everywhere for a perfect fit), whose
+spread is the drift that chained alignment adds.
+
+    python benchmarks/scale_chain.py STORE [--video NAME] [--presets baseline] [--out FILE.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def _fit(pred: np.ndarray, target: np.ndarray, method: str) -> tuple[float, float]:
+    from depthsync_tasks.geometry.alignment import fit_scale_shift
+
+    s, t = fit_scale_shift(pred.astype(np.float64), target.astype(np.float64), method=method)
+    return float(s), float(t)
+
+
+def analyse_windows(windows: list[tuple[int, int, np.ndarray]], gt_depth: np.ndarray) -> dict:
+    """``windows``: (start, end, values ``[end-start,H,W]``) in order; ``gt_depth [T,H,W]`` (0: none).
+    Returns the per-pair figures and their summary (see the module docstring)."""
+    pairs = []
+    a_prev = None
+    for k, (s, e, v) in enumerate(windows):
+        g = gt_depth[s:e]
+        valid = g > 0
+        a_k, _ = _fit(v[valid], 1.0 / g[valid], "lstsq")
+        if k > 0:
+            ps, pe, pv = windows[k - 1]
+            n = pe - s
+            prev_ov, cur_ov = pv[s - ps :], v[:n]
+            r = float(np.corrcoef(cur_ov.ravel(), prev_ov.ravel())[0, 1])
+            true = a_k / a_prev if a_prev else float("nan")
+            row = {"window": k, "overlap": int(n), "corr": r, "true_scale": true, "gt_scale": a_k}
+            for m in ("lstsq", "symmetric"):
+                fs, _ = _fit(cur_ov.ravel(), prev_ov.ravel(), m)
+                row[f"{m}_scale"] = fs
+                row[f"{m}_log_error"] = float(np.log(abs(fs) / abs(true))) if fs * true > 0 else float("inf")
+            pairs.append(row)
+        a_prev = a_k
+    out: dict = {"pairs": pairs}
+    if pairs:
+        corr = np.array([p["corr"] for p in pairs])
+        out["corr_median"] = float(np.median(corr))
+        out["corr_below_0.5"] = float(np.mean(corr < 0.5))
+        out["true_log_scale_std"] = float(np.std(np.log(np.abs([p["gt_scale"] for p in pairs]))))
+        for m in ("lstsq", "symmetric"):
+            err = np.array([p[f"{m}_log_error"] for p in pairs])
+            fin = np.isfinite(err)
+            out[f"{m}_median_abs_log_error"] = float(np.median(np.abs(err[fin]))) if fin.any() else float("nan")
+            out[f"{m}_sign_flips"] = int((~fin).sum())
+            chain = np.cumsum(np.where(fin, err, 0.0))
+            out[f"{m}_chain_final"] = float(chain[-1])
+            out[f"{m}_chain_max_abs"] = float(np.max(np.abs(chain)))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("store")
+    p.add_argument("--video", default=None, help="video group (default: every one in the store)")
+    p.add_argument("--presets", default="baseline", help="comma-separated presets whose windows to analyse")
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
+    args = p.parse_args(argv)
+    import zarr
+
+    root = zarr.open_group(args.store, mode="r")
+    wanted = set(args.presets.split(","))
+    report = {"command": "python benchmarks/scale_chain.py " + " ".join(sys.argv[1:] if argv is None else argv), "videos": {}}
+    for name in sorted(root.group_keys()):
+        if args.video and name != args.video:
+            continue
+        g = root[name]
+        if "windows" not in g or "decoded" not in g:
+            continue
+        for key in sorted(g["windows"].group_keys()):
+            wg = g["windows"][key]
+            ws = sorted(wg.group_keys())
+            if not ws:
+                continue
+            a0 = dict(wg[ws[0]].attrs)
+            preset = json.loads(a0["config_json"]).get("preset")
+            if preset not in wanted or not all(wg[w].attrs.get("complete") for w in ws):
+                continue
+            dec = next(iter(a0["requires"]))  # decoded/<key>/frames
+            gt = np.asarray(g[dec.rsplit("/", 1)[0] + "/gt/depth"][:])
+            wins = sorted((int(wg[w].attrs["start"]), int(wg[w].attrs["end"]), np.asarray(wg[w]["values"][:])) for w in ws)
+            res = analyse_windows(wins, gt)
+            report["videos"].setdefault(name, {})[f"{preset} ({key})"] = res
+            print(f"{name} {preset} ({len(wins)} windows): overlap correlation median {res['corr_median']:.3f}, "
+                  f"below 0.5 in {100 * res['corr_below_0.5']:.0f} % of pairs; per-window GT scale log-std "
+                  f"{res['true_log_scale_std']:.3f}")
+            for m in ("lstsq", "symmetric"):
+                print(f"    {m:9s}: median |log error| of the overlap's relative scale {res[f'{m}_median_abs_log_error']:.3f}, "
+                      f"sign flips {res[f'{m}_sign_flips']}, chained log error at the end {res[f'{m}_chain_final']:+.2f} "
+                      f"(largest {res[f'{m}_chain_max_abs']:.2f})")
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump(report, fh, indent=1)
+        print(f"saved {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
