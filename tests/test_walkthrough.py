@@ -116,15 +116,21 @@ def test_synthetic_walk_dataset_is_rendered_once_and_reused(tmp_path):
             B.parse_dataset(bad, str(tmp_path))
 
 
-def test_benchmark_walk_seed_is_held_out_of_the_default_models_training():
-    """The seed of the measured walkthrough is outside the synthetic seeds the shipped weights were
-    trained and validated on (their lineage file says which)."""
+@pytest.mark.parametrize("stem", ["depthsync-small", "depthsync-small-walk"])
+def test_benchmark_walk_seed_is_held_out_of_the_shipped_weights_training(stem):
+    """The seed of the measured walkthrough is outside the synthetic seeds (rooms and walkthroughs)
+    each shipped weights file was trained and validated on (its lineage file says which)."""
     root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "plugins", "weights")
-    cfg = json.loads(open(os.path.join(root, "depthsync-small.json")).read())["train_config"]
+    cfg = json.loads(open(os.path.join(root, stem + ".json")).read())["train_config"]
     syn = cfg["synthetic"]
     train = range(syn["seed_offset"], syn["seed_offset"] + syn["max_scenes"])
     val = range(cfg["val_synthetic_seed"], cfg["val_synthetic_seed"] + cfg.get("val_synthetic", 4))
     assert SEED not in train and SEED not in val
+    if syn.get("walkthrough", 0) > 0:  # walkthrough i of the pool: seed walk_seed_offset + seed_offset + i
+        walk_train = range(syn["walk_seed_offset"] + syn["seed_offset"], syn["walk_seed_offset"] + syn["seed_offset"] + syn["max_scenes"])
+        walk_val = range(cfg["val_walk_seed"], cfg["val_walk_seed"] + cfg["val_walkthrough"])
+        assert SEED not in walk_train and SEED not in walk_val
+        assert not set(walk_val) & set(walk_train)
 
 
 def test_cli_refuses_a_bad_walk_spec_in_one_line(tmp_path, capsys):
