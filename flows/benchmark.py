@@ -259,9 +259,12 @@ def walk_rooms(frames: int) -> int:
 
 def synthetic_walk_folder(seed: int, frames: int, rooms: int, root: str) -> str:
     """Render ``render_walkthrough(seed, frames, rooms=rooms)`` at ``WALK_SIZE`` once into a generic
-    folder under ``root`` and return it. A folder counts as rendered only with its completion marker
-    (written last, after an atomic rename of the finished folder), so an interrupted render is redone,
-    never half-used; a rendered one is reused as it is (same seed, same bytes, same cache keys)."""
+    folder under ``root`` and return it. A folder counts as rendered only with its completion marker,
+    which is written into the private temporary folder before that folder is renamed into place in
+    one step, so an interrupted render is redone, never half-used; a rendered one is reused as it is
+    (same seed, same bytes, same cache keys). Two runs rendering the same walk at once (two benchmark
+    processes sharing ``root``) do not disturb each other: whoever renames second finds the first
+    one's complete folder, keeps it and drops its own."""
     import json
     import shutil
 
@@ -276,11 +279,19 @@ def synthetic_walk_folder(seed: int, frames: int, rooms: int, root: str) -> str:
     shutil.rmtree(tmp, ignore_errors=True)
     scene = render_walkthrough(seed, num_frames=frames, height=WALK_SIZE[0], width=WALK_SIZE[1], rooms=rooms)
     scene.write_folder(tmp)
-    shutil.rmtree(path, ignore_errors=True)
-    os.makedirs(root, exist_ok=True)
-    os.replace(tmp, path)
-    with open(marker, "w") as fh:
+    with open(os.path.join(tmp, ".complete"), "w") as fh:
         json.dump({"seed": seed, "frames": frames, "rooms": rooms, "size": list(WALK_SIZE)}, fh)
+    os.makedirs(root, exist_ok=True)
+    for _ in range(2):
+        try:
+            os.rename(tmp, path)  # fails while ``path`` exists
+            return path
+        except OSError:
+            if os.path.exists(marker):  # another run finished the same render first: use it
+                shutil.rmtree(tmp, ignore_errors=True)
+                return path
+            shutil.rmtree(path, ignore_errors=True)  # a folder left by an interrupted render
+    os.replace(tmp, path)
     return path
 
 

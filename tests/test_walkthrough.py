@@ -141,3 +141,31 @@ def test_cli_refuses_a_bad_walk_spec_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "depthsync: error:" in err and "synthetic-walk=SEED:FRAMES" in err
     assert not (tmp_path / "synthetic").exists() and not (tmp_path / "report").exists()
+
+
+def test_two_runs_rendering_one_walk_keep_the_first_complete_folder(tmp_path, monkeypatch):
+    """A second process that finishes the same render later keeps the first one's folder (which the
+    first may be reading) and leaves no temporary folder; a folder without its marker (an interrupted
+    render) is replaced."""
+    from depthsync_flows import benchmark as B
+    from depthsync_tasks.inputs.synthetic import walkthrough as W
+
+    monkeypatch.setattr(B, "WALK_SIZE", (12, 16))
+    root = str(tmp_path / "synthetic")
+    real = W.render_walkthrough
+
+    def slow_render(*a, **kw):  # the other process finishes while this one renders
+        monkeypatch.setattr(W, "render_walkthrough", real)
+        first = B.synthetic_walk_folder(5, 8, 1, root)
+        open(os.path.join(first, "first.txt"), "w").close()
+        return real(*a, **kw)
+
+    monkeypatch.setattr(W, "render_walkthrough", slow_render)
+    path = B.synthetic_walk_folder(5, 8, 1, root)
+    assert os.path.exists(os.path.join(path, "first.txt")) and os.path.exists(os.path.join(path, ".complete"))
+    assert sorted(os.listdir(root)) == [os.path.basename(path)]
+    # an interrupted render (no marker) is redone
+    os.remove(os.path.join(path, ".complete"))
+    again = B.synthetic_walk_folder(5, 8, 1, root)
+    assert again == path and os.path.exists(os.path.join(path, ".complete")) and not os.path.exists(os.path.join(path, "first.txt"))
+    assert len(os.listdir(os.path.join(path, "rgb"))) == 8
