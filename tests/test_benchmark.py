@@ -116,3 +116,15 @@ def test_eval_json_gives_the_reports_figures(bench, capsys):
             assert match[0]["metrics"]["depth.abs_rel"] == cell["abs_rel"]
             assert match[0]["metrics"]["depth.delta1"] == cell["delta1"]
             assert match[0]["metrics"].get("video.mfc.mfc") == cell["mfc"]
+
+
+def test_report_names_the_weights_that_ran():
+    """The report's model line follows a ``weights`` option (version digest and option), not the
+    registered default."""
+    from depthsync_flows.cli.benchmark import _version
+    from depthsync_plugins.builtin.small import small_version
+
+    assert _version("model", "depthsync-small") == small_version()
+    walk = _version("model", "depthsync-small", {"weights": "depthsync-small-walk"})
+    assert walk == f"{small_version('depthsync-small-walk')} (weights=depthsync-small-walk)"
+    assert small_version("depthsync-small-walk") != small_version()

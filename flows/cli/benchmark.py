@@ -35,10 +35,14 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--out", default="benchmarks/report", help="report folder (markdown and PNGs)")
 
 
-def _version(kind: str, name: str) -> str:
+def _version(kind: str, name: str, options: dict | None = None) -> str:
+    """The component's version with these options (a ``weights`` option changes it), and the
+    options themselves when there are any: what the report names as the model that ran."""
     from depthsync_flows import components
 
-    return components.registry().get(kind, name).version
+    version = components.ComponentSpec(kind, name, dict(options or {})).version()
+    extra = ", ".join(f"{k}={v}" for k, v in sorted((options or {}).items()))
+    return f"{version} ({extra})" if extra else version
 
 
 def command(args: argparse.Namespace) -> int:
@@ -83,8 +87,8 @@ def command(args: argparse.Namespace) -> int:
 
     results["command"] = "depthsync " + " ".join(sys.argv[1:] if args.argv is None else args.argv)
     results["meta"] = {
-        "model": f"{settings.model['name']} {_version('model', settings.model['name'])}",
-        "tracker": f"{settings.tracker['name']} {_version('tracker', settings.tracker['name'])}",
+        "model": f"{settings.model['name']} {_version('model', settings.model['name'], settings.model.get('options'))}",
+        "tracker": f"{settings.tracker['name']} {_version('tracker', settings.tracker['name'], settings.tracker.get('options'))}",
         "normals": settings.normals["name"],
         "resolution": "model default" if settings.resolution is None else "x".join(str(v) for v in settings.resolution),
         "window / overlap": f"{size} / {overlap}", "torch threads": torch.get_num_threads(),
