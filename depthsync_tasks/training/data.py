@@ -209,27 +209,40 @@ def synthetic_scene_options(seed: int) -> dict[str, Any]:
 
 
 
-def render_synthetic(seed: int, frames: int, height: int, width: int, cache_dir: str | None = None) -> _Prepared:
-    """Synthetic scene ``seed`` as a prepared sequence (cached as .npz under ``cache_dir``)."""
-    path = Path(cache_dir) / f"scene_{seed:07d}_{frames}x{height}x{width}.npz" if cache_dir else None
+def _cached_prepared(path: Path | None, name: str, render) -> _Prepared:
+    """A synthetic sequence from its ``.npz`` cache at ``path`` or, missing or truncated, from
+    ``render() -> (rgb uint8 [T,H,W,3], disparity [T,H,W])``, then cached (disparity as float16,
+    written under a temporary name and renamed)."""
     if path is not None and path.exists():
         try:
             z = np.load(path)
-            return _Prepared(f"synthetic_{seed}", z["rgb"], z["disp"].astype(np.float32), np.ones(z["disp"].shape, bool), True)
+            return _Prepared(name, z["rgb"], z["disp"].astype(np.float32), np.ones(z["disp"].shape, bool), True)
         except Exception:  # a truncated cache file: render again
             pass
-    from depthsync_tasks.inputs.synthetic import render_scene
-
-    opts = synthetic_scene_options(seed)
-    movers = opts.pop("moving_objects")
-    scene = render_scene(seed, num_frames=frames, height=height, width=width, moving_objects=movers, **opts)
-    disp = (1.0 / np.maximum(scene.depth, 1e-3)).astype(np.float32)
+    rgb, disp = render()
+    disp16 = np.asarray(disp).astype(np.float16)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, rgb=scene.rgb, disp=disp.astype(np.float16))
+        np.savez(tmp, rgb=rgb, disp=disp16)
         os.replace(tmp, path)
-    return _Prepared(f"synthetic_{seed}", scene.rgb, disp.astype(np.float16).astype(np.float32), np.ones(disp.shape, bool), True)
+    return _Prepared(name, rgb, disp16.astype(np.float32), np.ones(disp16.shape, bool), True)
+
+
+
+def render_synthetic(seed: int, frames: int, height: int, width: int, cache_dir: str | None = None) -> _Prepared:
+    """Synthetic scene ``seed`` as a prepared sequence (cached as .npz under ``cache_dir``)."""
+
+    def render():
+        from depthsync_tasks.inputs.synthetic import render_scene
+
+        opts = synthetic_scene_options(seed)
+        movers = opts.pop("moving_objects")
+        scene = render_scene(seed, num_frames=frames, height=height, width=width, moving_objects=movers, **opts)
+        return scene.rgb, (1.0 / np.maximum(scene.depth, 1e-3)).astype(np.float32)
+
+    path = Path(cache_dir) / f"scene_{seed:07d}_{frames}x{height}x{width}.npz" if cache_dir else None
+    return _cached_prepared(path, f"synthetic_{seed}", render)
 
 
 
@@ -242,30 +255,22 @@ def is_walkthrough(seed: int, fraction: float) -> bool:
 def render_synthetic_walk(seed: int, frames: int, rooms: int, height: int, width: int, cache_dir: str | None = None) -> _Prepared:
     """Walkthrough ``seed`` (``render_walkthrough``, varied FOV, noise and blur) as a prepared sequence,
     cached like :func:`render_synthetic`'s scenes."""
-    path = Path(cache_dir) / f"walk_{seed:07d}_{frames}x{height}x{width}_r{rooms}.npz" if cache_dir else None
-    if path is not None and path.exists():
-        try:
-            z = np.load(path)
-            return _Prepared(f"walk_{seed}", z["rgb"], z["disp"].astype(np.float32), np.ones(z["disp"].shape, bool), True)
-        except Exception:  # a truncated cache file: render again
-            pass
-    from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
 
-    r = np.random.default_rng([7933, seed])
-    opts = dict(
-        fov_deg=float(r.uniform(50, 75)),
-        noise=float(r.choice([0.0, 0.0, 0.01, 0.02])),
-        blur=float(r.choice([0.0, 0.0, 0.5, 0.8])),
-        look_around=float(r.uniform(0.4, 0.9)),
-    )
-    scene = render_walkthrough(seed, num_frames=frames, height=height, width=width, rooms=rooms, **opts)
-    disp = (1.0 / np.maximum(scene.depth, 1e-3)).astype(np.float16)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, rgb=scene.rgb, disp=disp)
-        os.replace(tmp, path)
-    return _Prepared(f"walk_{seed}", scene.rgb, disp.astype(np.float32), np.ones(disp.shape, bool), True)
+    def render():
+        from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
+
+        r = np.random.default_rng([7933, seed])
+        opts = dict(
+            fov_deg=float(r.uniform(50, 75)),
+            noise=float(r.choice([0.0, 0.0, 0.01, 0.02])),
+            blur=float(r.choice([0.0, 0.0, 0.5, 0.8])),
+            look_around=float(r.uniform(0.4, 0.9)),
+        )
+        scene = render_walkthrough(seed, num_frames=frames, height=height, width=width, rooms=rooms, **opts)
+        return scene.rgb, (1.0 / np.maximum(scene.depth, 1e-3)).astype(np.float32)
+
+    path = Path(cache_dir) / f"walk_{seed:07d}_{frames}x{height}x{width}_r{rooms}.npz" if cache_dir else None
+    return _cached_prepared(path, f"walk_{seed}", render)
 
 
 
