@@ -10,6 +10,8 @@ a folder input:
   randomness);
 * next window, other seed: the last ``--overlap`` frames of one window and the first of the next
   (what scale guidance fits), each window with its own seed, as in a run;
+* next window, shared noise: the same, but the two windows' initial noise is drawn per frame, so
+  the shared frames start from the same noise in both (the sampler is deterministic given it);
 * next window, 1 step: the same with one sampling step (the model's mean prediction, nearly
   free of the initial noise);
 * 1 step vs 5 steps: one window's two predictions, for reference.
@@ -52,13 +54,20 @@ def main(argv=None) -> int:
     def corr(x: np.ndarray, y: np.ndarray) -> float:
         return float(np.corrcoef(x.ravel(), y.ravel())[0, 1])
 
-    rows: dict[str, list[float]] = {k: [] for k in ("same window, other seed", "next window, other seed", "next window, 1 step", "1 step vs 5 steps")}
+    rows: dict[str, list[float]] = {k: [] for k in ("same window, other seed", "next window, other seed", "next window, shared noise",
+                                                    "next window, 1 step", "1 step vs 5 steps")}
+    s = model.net.cfg.latent_scale
+    latent = (s * s, rgb.shape[2] // s, rgb.shape[3] // s)
     starts = list(range(100, len(rgb) - 2 * L, 100))
     for a in starts:
         p0, p1, n1 = pred(a, 0), pred(a, 1), pred(a + L - o, 1)
         q0, q1 = pred(a, 0, 1), pred(a + L - o, 1, 1)
         rows["same window, other seed"].append(corr(p0[L - o :], p1[L - o :]))
         rows["next window, other seed"].append(corr(p0[L - o :], n1[:o]))
+        frame_noise = torch.randn((2 * L - o, *latent), generator=torch.Generator().manual_seed(a))
+        f0 = euler_sample(model.net, rgb[a : a + L], 5, noise=frame_noise[:L]).numpy()
+        f1 = euler_sample(model.net, rgb[a + L - o : a + 2 * L - o], 5, noise=frame_noise[L - o :]).numpy()
+        rows["next window, shared noise"].append(corr(f0[L - o :], f1[:o]))
         rows["next window, 1 step"].append(corr(q0[L - o :], q1[:o]))
         rows["1 step vs 5 steps"].append(corr(q0[L - o :], p0[L - o :]))
     report = {"command": "python benchmarks/sampler_agreement.py " + " ".join(sys.argv[1:] if argv is None else argv),

@@ -180,3 +180,16 @@ def test_a_bare_name_selects_a_shipped_weights_file(tmp_path, monkeypatch):
     (tmp_path / "depthsync-small-normals.safetensors").write_bytes(b"")
     assert weight_files("depthsync-small-normals", "depthsync-small")[0] == Path("depthsync-small-normals.safetensors")
     assert weight_files("no-such-weights", "depthsync-small")[0] == Path("no-such-weights.safetensors")
+
+
+def test_euler_sample_is_deterministic_given_its_noise(tiny_model):
+    net = tiny_model.net
+    rgb = torch.rand(4, 3, 32, 48, generator=torch.Generator().manual_seed(1))
+    s = net.cfg.latent_scale
+    noise = torch.randn(4, s * s, 32 // s, 48 // s, generator=torch.Generator().manual_seed(2))
+    a = euler_sample(net, rgb, 3, noise=noise)
+    b = euler_sample(net, rgb, 3, generator=torch.Generator().manual_seed(9), noise=noise)  # the noise wins
+    c = euler_sample(net, rgb, 3, noise=torch.randn(noise.shape, generator=torch.Generator().manual_seed(3)))
+    assert torch.equal(a, b) and not torch.allclose(a, c)
+    with pytest.raises(ValueError, match="noise must be"):
+        euler_sample(net, rgb, 3, noise=noise[:3])

@@ -379,11 +379,14 @@ def euler_sample(
     num_steps: int = 5,
     generator: torch.Generator | None = None,
     autocast: bool = False,
+    noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Plain Euler sampling of one clip without guidance (for training-time validation).
 
     rgb ``[T,3,H,W]`` in [0,1] -> model-space values ``[T,H,W]`` (affine-invariant disparity, ~[0,1]).
-    Same update as the windowed sampler's: ``z <- x0 + sigma_next / sigma * (z - x0)``.
+    Same update as the windowed sampler's: ``z <- x0 + sigma_next / sigma * (z - x0)``, which is
+    deterministic given the initial noise: ``noise [T,s*s,H/s,W/s]`` (unit variance) when given,
+    else drawn from ``generator``.
     """
     cfg = net.cfg
     T, _, H, W = rgb.shape
@@ -391,7 +394,10 @@ def euler_sample(
     sigmas = cfg.schedule().sigmas(num_steps).to(torch.float32)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
         feats = net.condition(rgb.unsqueeze(0))
-        z = torch.randn((1, T, s * s, H // s, W // s), generator=generator) * sigmas[0]
+        shape = (1, T, s * s, H // s, W // s)
+        if noise is not None and tuple(noise.shape) != shape[1:]:
+            raise ValueError(f"noise must be {list(shape[1:])} for this clip, got {list(noise.shape)}")
+        z = (noise.unsqueeze(0).float() if noise is not None else torch.randn(shape, generator=generator)) * sigmas[0]
         for i in range(num_steps):
             x0 = net.denoise(z, sigmas[i].view(1), feats)
             z = x0 + (sigmas[i + 1] / sigmas[i]) * (z - x0)
