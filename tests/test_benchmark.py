@@ -118,13 +118,15 @@ def test_eval_json_gives_the_reports_figures(bench, capsys):
             assert match[0]["metrics"].get("video.mfc.mfc") == cell["mfc"]
 
 
-def test_report_names_the_weights_that_ran():
+def test_report_names_the_weights_that_ran(tmp_path):
     """The report's model line follows a ``weights`` option (version digest and option), not the
     registered default."""
     from depthsync_flows.cli.benchmark import _version
     from depthsync_plugins.builtin.small import small_version
 
+    other = tmp_path / "other.safetensors"
+    other.write_bytes(b"other weights")  # the version is the file's digest; its content is not read
     assert _version("model", "depthsync-small") == small_version()
-    walk = _version("model", "depthsync-small", {"weights": "depthsync-small-walk"})
-    assert walk == f"{small_version('depthsync-small-walk')} (weights=depthsync-small-walk)"
-    assert small_version("depthsync-small-walk") != small_version()
+    walk = _version("model", "depthsync-small", {"weights": str(other)})
+    assert walk == f"{small_version(other)} (weights={other})"
+    assert small_version(other) != small_version()

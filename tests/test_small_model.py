@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import socket
-from pathlib import Path
 
 import pytest
 import torch
@@ -168,18 +167,6 @@ def test_preconditioning_forms():
     assert torch.equal(ci, xi) and torch.equal(cn, xn)
     with pytest.raises(ValueError, match="precond"):
         edm_coefficients(s, 0.5, "eps")
-
-
-def test_a_bare_name_selects_a_shipped_weights_file(tmp_path, monkeypatch):
-    from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files
-
-    monkeypatch.chdir(tmp_path)
-    st, js = weight_files("depthsync-small-normals", "depthsync-small")
-    assert st == WEIGHTS_DIR / "depthsync-small-normals.safetensors" and js == WEIGHTS_DIR / "depthsync-small-normals.json"
-    # a file of that name where the user is wins over the shipped one; an unknown name stays a path
-    (tmp_path / "depthsync-small-normals.safetensors").write_bytes(b"")
-    assert weight_files("depthsync-small-normals", "depthsync-small")[0] == Path("depthsync-small-normals.safetensors")
-    assert weight_files("no-such-weights", "depthsync-small")[0] == Path("no-such-weights.safetensors")
 
 
 def test_euler_sample_is_deterministic_given_its_noise(tiny_model):

@@ -116,12 +116,13 @@ def test_synthetic_walk_dataset_is_rendered_once_and_reused(tmp_path):
             B.parse_dataset(bad, str(tmp_path))
 
 
-@pytest.mark.parametrize("stem", ["depthsync-small", "depthsync-small-walk"])
-def test_benchmark_walk_seed_is_held_out_of_the_shipped_weights_training(stem):
+@pytest.mark.parametrize("lineage", ["plugins/weights/depthsync-small.json", "benchmarks/report/long-synthetic/walk-weights/weights.json"])
+def test_benchmark_walk_seed_is_held_out_of_the_measured_weights_training(lineage):
     """The seed of the measured walkthrough is outside the synthetic seeds (rooms and walkthroughs)
-    each shipped weights file was trained and validated on (its lineage file says which)."""
-    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "plugins", "weights")
-    cfg = json.loads(open(os.path.join(root, stem + ".json")).read())["train_config"]
+    that the shipped weights and the walkthrough report's weights were trained and validated on
+    (their lineage files say which)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cfg = json.loads(open(os.path.join(root, lineage)).read())["train_config"]
     syn = cfg["synthetic"]
     train = range(syn["seed_offset"], syn["seed_offset"] + syn["max_scenes"])
     val = range(cfg["val_synthetic_seed"], cfg["val_synthetic_seed"] + cfg.get("val_synthetic", 4))

@@ -16,15 +16,10 @@ WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 
 def weight_files(weights: str | Path | None, default_stem: str) -> tuple[Path, Path]:
     """(``.safetensors``, ``.json``) of ``weights`` (a path with or without suffix), or of the shipped
-    ``default_stem`` when ``weights`` is None. A bare name that is not a file here but is one of the
-    shipped files (``depthsync-small-walk``) names that shipped file."""
+    ``default_stem`` when ``weights`` is None."""
     stem = Path(weights) if weights is not None else WEIGHTS_DIR / default_stem
     if stem.suffix in (".safetensors", ".json"):
         stem = stem.with_suffix("")
-    if weights is not None and len(stem.parts) == 1 and not stem.with_suffix(".safetensors").exists():
-        shipped = WEIGHTS_DIR / stem.name
-        if shipped.with_suffix(".safetensors").exists():
-            stem = shipped
     return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
 
 
