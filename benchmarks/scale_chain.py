@@ -81,29 +81,27 @@ def main(argv=None) -> int:
     p.add_argument("--presets", default="baseline", help="comma-separated presets whose windows to analyse")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
-    import zarr
+    from depthsync_flows.tasks._common import decoded_path
+    from depthsync_storage import DepthStore, layout
 
-    root = zarr.open_group(args.store, mode="r")
+    st = DepthStore.open(args.store, mode="r")
     wanted = set(args.presets.split(","))
     report = {"command": "python benchmarks/scale_chain.py " + " ".join(sys.argv[1:] if argv is None else argv), "videos": {}}
-    for name in sorted(root.group_keys()):
+    for name in st.video_ids():
         if args.video and name != args.video:
             continue
-        g = root[name]
-        if "windows" not in g or "decoded" not in g:
-            continue
-        for key in sorted(g["windows"].group_keys()):
-            wg = g["windows"][key]
-            ws = sorted(wg.group_keys())
-            if not ws:
+        v = st.video(name)
+        for key in v.children("windows"):
+            ws = v.children(f"windows/{key}")
+            recs = [v.record(f"windows/{key}/{w}") for w in ws]
+            if not ws or any(r is None for r in recs):  # no windows or an unfinished run
                 continue
-            a0 = dict(wg[ws[0]].attrs)
-            preset = json.loads(a0["config_json"]).get("preset")
-            if preset not in wanted or not all(wg[w].attrs.get("complete") for w in ws):
+            preset = json.loads(recs[0]["config_json"]).get("preset")
+            if preset not in wanted:
                 continue
-            dec = next(iter(a0["requires"]))  # decoded/<key>/frames
-            gt = np.asarray(g[dec.rsplit("/", 1)[0] + "/gt/depth"][:])
-            wins = sorted((int(wg[w].attrs["start"]), int(wg[w].attrs["end"]), np.asarray(wg[w]["values"][:])) for w in ws)
+            frames_path = next(iter(recs[0]["requires"]))  # decoded/<key>/frames
+            gt = v.read(decoded_path(frames_path.rsplit("/", 1)[0], layout.GT_DEPTH))
+            wins = sorted((int(r["start"]), int(r["end"]), v.read(f"windows/{key}/{w}/values")) for w, r in zip(ws, recs))
             res = analyse_windows(wins, gt)
             report["videos"].setdefault(name, {})[f"{preset} ({key})"] = res
             print(f"{name} {preset} ({len(wins)} windows): overlap correlation median {res['corr_median']:.3f}, "

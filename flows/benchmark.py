@@ -282,16 +282,14 @@ def synthetic_walk_folder(seed: int, frames: int, rooms: int, root: str) -> str:
     with open(os.path.join(tmp, ".complete"), "w") as fh:
         json.dump({"seed": seed, "frames": frames, "rooms": rooms, "size": list(WALK_SIZE)}, fh)
     os.makedirs(root, exist_ok=True)
-    for _ in range(2):
-        try:
-            os.rename(tmp, path)  # fails while ``path`` exists
+    try:
+        os.rename(tmp, path)  # fails while ``path`` exists
+    except OSError:
+        if os.path.exists(marker):  # another run finished the same render first: use it
+            shutil.rmtree(tmp, ignore_errors=True)
             return path
-        except OSError:
-            if os.path.exists(marker):  # another run finished the same render first: use it
-                shutil.rmtree(tmp, ignore_errors=True)
-                return path
-            shutil.rmtree(path, ignore_errors=True)  # a folder left by an interrupted render
-    os.replace(tmp, path)
+        shutil.rmtree(path, ignore_errors=True)  # a folder left by an interrupted render
+        os.rename(tmp, path)
     return path
 
 

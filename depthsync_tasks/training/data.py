@@ -230,15 +230,21 @@ def _cached_prepared(path: Path | None, name: str, render) -> _Prepared:
 
 
 
+def _render_room(seed: int, frames: int, height: int, width: int):
+    """``render_scene`` of synthetic scene ``seed`` with its :func:`synthetic_scene_options`."""
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    opts = synthetic_scene_options(seed)
+    movers = opts.pop("moving_objects")
+    return render_scene(seed, num_frames=frames, height=height, width=width, moving_objects=movers, **opts)
+
+
+
 def render_synthetic(seed: int, frames: int, height: int, width: int, cache_dir: str | None = None) -> _Prepared:
     """Synthetic scene ``seed`` as a prepared sequence (cached as .npz under ``cache_dir``)."""
 
     def render():
-        from depthsync_tasks.inputs.synthetic import render_scene
-
-        opts = synthetic_scene_options(seed)
-        movers = opts.pop("moving_objects")
-        scene = render_scene(seed, num_frames=frames, height=height, width=width, moving_objects=movers, **opts)
+        scene = _render_room(seed, frames, height, width)
         return scene.rgb, (1.0 / np.maximum(scene.depth, 1e-3)).astype(np.float32)
 
     path = Path(cache_dir) / f"scene_{seed:07d}_{frames}x{height}x{width}.npz" if cache_dir else None
@@ -312,13 +318,9 @@ class SyntheticPool:
 # ============================================================================ held-out synthetic validation
 def validation_rooms(seed: int, n: int, frames: int, height: int, width: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """``n`` held-out synthetic rooms (seeds ``seed .. seed + n - 1``) as (name, rgb uint8, depth)."""
-    from depthsync_tasks.inputs.synthetic import render_scene
-
     out = []
     for sd in range(seed, seed + n):
-        opts = synthetic_scene_options(sd)
-        movers = opts.pop("moving_objects")
-        sc = render_scene(sd, num_frames=frames, height=height, width=width, moving_objects=movers, **opts)
+        sc = _render_room(sd, frames, height, width)
         out.append((f"synthetic_{sd}", sc.rgb, sc.depth))
     return out
 

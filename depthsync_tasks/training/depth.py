@@ -380,7 +380,7 @@ class Trainer:
         out: dict[str, float] = {}
         rels: dict[str, list[float]] = {"real": [], "syn": [], "walk": []}
         d1 = []
-        for kind, items in (("real", self.val_real), ("syn", self.val_syn), ("walk", getattr(self, "val_walk", []))):
+        for kind, items in (("real", self.val_real), ("syn", self.val_syn), ("walk", self.val_walk)):
             for name, rgb_u8, depth in items:
                 n = len(rgb_u8)
                 preds = []
