@@ -233,3 +233,23 @@ def test_video_flow_preset_change_recomputes_windows_only(flow_run):
     r = video_flow(flow_run["source"], s.to_dict(), name="room-lite")
     assert set(r["cached"]) == {"decode", "normals", "tracks"}
     assert set(r["computed"]) == {"window", "stitch", "evaluate"}
+
+
+def test_frame_noise_reaches_the_window_task_with_the_window_start(store_copy):
+    """``--set sampler.noise=frame``: another windows key, and each stored window records that its
+    noise was drawn per frame from its first frame (the task passes ``start``)."""
+    d = store_copy
+    base = RunSettings.from_dict(d["settings"])
+    s = RunSettings.from_dict(d["settings"])
+    s.config = s.method().override({"sampler.noise": "frame", "preset": "baseline", "scale.enabled": False,
+                                    "geometry.enabled": False}).to_dict()
+    windows = d["windows"][:2]
+    wset = tasks.windows_key(s, d["frames"], windows, d["tracks_set"], d["normals"])
+    assert wset != tasks.windows_key(base, d["frames"], windows, d["tracks_set"], d["normals"])
+    r0 = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, 0, windows[0], 0, None, d["tracks"][0], d["normals"],
+                          d["frames"])
+    r1 = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, 1, windows[1], SMALL["overlap"], r0["key"],
+                          d["tracks"][1], d["normals"], d["frames"])
+    v = DepthStore.open(d["store"]).video(d["video_id"])
+    info = v.record(r1["path"])["info"]
+    assert info["noise"] == "frame" and info["start"] == windows[1][0] > 0

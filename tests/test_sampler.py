@@ -11,7 +11,7 @@ from test_guidance import AffineDriftModel, drifting_video
 
 from depthsync_tasks.method import guidance
 from depthsync_tasks.method.config import presets
-from depthsync_tasks.method.sampler import WindowResult, denoise_window, resolve_steps, stitch_windows
+from depthsync_tasks.method.sampler import WindowResult, denoise_window, initial_noise, resolve_steps, stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 
 TIMING_KEYS = {"condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post", "total"}
@@ -54,6 +54,40 @@ def test_first_window_is_pure_noise():
     denoise_window(model, drifting_video(8), presets()["baseline"], None, 3, None, None, None, seed=1)
     noise = torch.randn((8, 4, 8, 8), generator=torch.Generator().manual_seed(1))
     assert torch.allclose(model.calls[0][0], noise * 700.0, rtol=1e-6)
+
+
+def test_frame_noise_gives_shared_frames_the_same_noise_in_both_windows():
+    """``sampler.noise = "frame"``: window k+1's overlap starts from the noise window k gave those
+    frames (DepthCrafter's pipeline), and a frame's noise does not depend on the window plan."""
+    cfg = presets()["baseline"].override({"sampler.noise": "frame", "sampler.seed": 3})
+    rgb = drifting_video(12)
+    first_model, second_model = RecordingModel(), RecordingModel()
+    first = denoise_window(first_model, rgb[:8], cfg, None, 0, None, None, None, seed=3, start=0)
+    denoise_window(second_model, rgb[4:], cfg, first, 4, None, None, None, seed=4, start=4)
+    sigma0 = first_model.schedule.sigmas(5)[0].item()
+    noise_first = first_model.calls[0][0] / sigma0  # [8,...] the first window's noise
+    z_second = second_model.calls[0][0]
+    assert torch.allclose(z_second[:4], first.latents[-4:] + noise_first[4:] * sigma0, rtol=1e-6, atol=1e-3)
+    # the same frames through another plan (start 2, 10 frames) get the same noise
+    other = initial_noise(cfg.sampler, 99, 2, (10, 4, 8, 8))
+    assert torch.equal(other[2:8], initial_noise(cfg.sampler, 0, 4, (6, 4, 8, 8)))
+    assert torch.allclose(other[:6], noise_first[2:], atol=1e-6)
+    # the seed moves every frame's noise; window mode ignores start and differs per window seed
+    assert not torch.allclose(initial_noise(cfg.override({"sampler.seed": 4}).sampler, 0, 2, (10, 4, 8, 8)), other)
+    window = presets()["baseline"].sampler
+    assert torch.equal(initial_noise(window, 5, None, (3, 2, 2, 2)),
+                       torch.randn((3, 2, 2, 2), generator=torch.Generator().manual_seed(5)))
+    # unit variance, no correlation between neighbouring frames
+    big = initial_noise(cfg.sampler, 0, 0, (64, 4, 16, 16))
+    assert abs(big.std().item() - 1) < 0.02 and abs(torch.corrcoef(big.reshape(64, -1))[0, 1].item()) < 0.1
+
+
+def test_frame_noise_needs_the_window_start():
+    cfg = presets()["baseline"].override({"sampler.noise": "frame"})
+    with pytest.raises(ValueError, match="sampler.noise='frame' needs the window's first frame index"):
+        denoise_window(RecordingModel(), drifting_video(8), cfg, None, 0, None, None, None, seed=0)
+    with pytest.raises(ValueError, match="sampler.noise"):
+        presets()["baseline"].override({"sampler.noise": "clip"})
 
 
 def test_geometry_runs_before_scale_at_the_guided_steps(monkeypatch):

@@ -21,7 +21,7 @@ from typing import Any
 #: Fields added after stores with cache keys existed, with their defaults: a section's hash leaves
 #: such a field out while it holds that default, so every configuration written before the field
 #: existed keeps its hash (and its cached results), and setting the field changes the hash.
-ADDED_AT_DEFAULT: dict[str, Any] = {"geometry.resolution_factor": 1}
+ADDED_AT_DEFAULT: dict[str, Any] = {"geometry.resolution_factor": 1, "sampler.noise": "window"}
 
 #: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
 PAPER_LATENT_ELEMENTS = 90 * 4 * 56 * 80
@@ -41,6 +41,11 @@ class SamplerConfig:
 
     num_steps: int = 5
     seed: int = 0
+    #: how the initial noise is drawn (``sampler.initial_noise``): "window", one draw per window
+    #: from ``seed + index`` (so the frames two windows share start from unrelated noise); "frame",
+    #: each frame's noise from ``(seed, frame index)``, so a shared frame starts from the same noise
+    #: in both windows, as DepthCrafter's pipeline does (it slices one noise buffer by frame).
+    noise: str = "window"
 
 
 @dataclass
@@ -267,7 +272,8 @@ class ConfigValueError(TypeError, ValueError):
 
 _INF = float("inf")
 _STEP = (-1000, 999)  # step indices: negative from the end
-_CHOICES = {"scale.lr_mode": ("paper", "contraction"), "scale.fit": ("lstsq", "symmetric")}
+_CHOICES = {"scale.lr_mode": ("paper", "contraction"), "scale.fit": ("lstsq", "symmetric"),
+            "sampler.noise": ("window", "frame")}
 
 #: every configuration value's declared range, ``(low, high, low_open, high_open)`` (for lists,
 #: tuples and dicts: of each element / value); strings are free text or one of :data:`_CHOICES`.
@@ -278,6 +284,7 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "window.overlap": (0, 99_999, False, False),
     "sampler.num_steps": (1, 1000, False, False),
     "sampler.seed": (0, 2**63 - 1, False, False),
+    "sampler.noise": None,
     "scale.enabled": None,
     "scale.steps": (*_STEP, False, False),
     "scale.lr": (0, 1e12, True, False),

@@ -9,11 +9,15 @@ One window (:func:`denoise_window`):
 1. check the inputs;
 2. encode the condition (RGB latents and per-frame image embeddings);
 3. sigmas: ``model.schedule.sigmas(num_steps)``, ``num_steps + 1`` values ending at 0;
-4. initial latents: ``z = randn * sigma_0``. DepthCrafter / SVD scale the noise by the scheduler's
-   ``init_noise_sigma = sqrt(sigma_max^2 + 1)`` (SVD-xt: 700.0007) and then, for the overlap,
-   re-scale the same noise to ``sigmas[0]``; we use ``sigma_0`` for the whole window (relative
-   difference 1e-6 at sigma_max = 700). For window ``k > 0`` the first ``o`` frames are
-   ``prev.latents[-o:] + randn * sigma_0`` (DepthCrafter's "noise init from previous window");
+4. initial latents: ``z = noise * sigma_0`` (:func:`initial_noise`: one draw per window, or
+   ``config.sampler.noise = "frame"``: per frame, so that the frames two windows share start from
+   the same noise in both, as in DepthCrafter's pipeline, which slices one noise buffer so that
+   the overlap gets the noise the previous window gave those frames). DepthCrafter / SVD scale
+   the noise by the scheduler's ``init_noise_sigma = sqrt(sigma_max^2 + 1)`` (SVD-xt: 700.0007)
+   and then, for the overlap, re-scale the same noise to ``sigmas[0]``; we use ``sigma_0`` for the
+   whole window (relative difference 1e-6 at sigma_max = 700). For window ``k > 0`` the first
+   ``o`` frames are ``prev.latents[-o:] + noise * sigma_0`` (DepthCrafter's "noise init from
+   previous window");
 5. denoising loop, for each step ``i`` with noise level ``sigma``:
    a. ``x0_hat = model.predict_clean(z, sigma, cond)``;
    b. at a geometry-guided step: backward geometry guidance (``x0_hat`` replaced by the encoding
@@ -49,6 +53,7 @@ DepthCrafter does.
 """
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -113,6 +118,26 @@ def resolve_steps(steps: list[int], num_steps: int, what: str) -> dict[int, int]
     return out
 
 
+def initial_noise(sampler, seed: int, start: int | None, shape: tuple[int, ...]) -> torch.Tensor:
+    """A window's unit-variance initial noise ``shape = (T, C, h, w)`` on the CPU.
+
+    ``sampler.noise == "window"``: one draw from ``seed`` (the window task passes
+    ``sampler.seed + index``). ``"frame"``: frame ``start + j``'s noise is drawn from a generator
+    seeded by ``(sampler.seed, start + j)`` alone, so it does not depend on the window plan.
+    """
+    if sampler.noise == "window":
+        return torch.randn(shape, generator=torch.Generator().manual_seed(int(seed)), dtype=torch.float32)
+    if sampler.noise != "frame":
+        raise ValueError(f"sampler.noise must be 'window' or 'frame', got {sampler.noise!r}")
+    if start is None or int(start) < 0:
+        raise ValueError(f"sampler.noise='frame' needs the window's first frame index (start >= 0), got {start!r}")
+    out = torch.empty(shape, dtype=torch.float32)
+    for j in range(shape[0]):
+        digest = hashlib.sha256(f"depthsync-frame-noise:{int(sampler.seed)}:{int(start) + j}".encode()).digest()
+        out[j] = torch.randn(shape[1:], generator=torch.Generator().manual_seed(int.from_bytes(digest[:8], "little")))
+    return out
+
+
 def _lr(table: dict[str, float], step: int, what: str) -> float:
     if str(step) not in table:
         raise KeyError(f"{what}.lr has no learning rate for step {step} (keys: {sorted(table)})")
@@ -154,6 +179,7 @@ def denoise_window(
     normals: torch.Tensor | None,
     seed: int,
     progress: Callable[[dict[str, Any]], None] | None = None,
+    start: int | None = None,
 ) -> WindowResult:
     """Denoise one window with the configured guidance.
 
@@ -167,9 +193,11 @@ def denoise_window(
             ``geometry.default_intrinsics(H, W)`` (only read by geometry guidance / post).
         tracks: point tracks of this window (``[N,T,2]``) or ``None``.
         normals: ``[T,3,H,W]`` unit normals or ``None`` (normal loss off).
-        seed: seed of this window's initial noise.
+        seed: seed of this window's initial noise (``sampler.noise = "window"``).
         progress: optional callback, one dict per denoising step and guidance iteration (see the
             module docstring).
+        start: the window's first frame in the video (``sampler.noise = "frame"`` draws frame
+            ``start + j``'s noise from ``(sampler.seed, start + j)``).
     Returns:
         :class:`WindowResult` with latents ``[T,C,h,w]`` and values ``[T,H,W]`` on the CPU.
     """
@@ -211,8 +239,7 @@ def denoise_window(
     sigmas = model.schedule.sigmas(num_steps).tolist()  # num_steps + 1 values, sigmas[-1] = 0
 
     # 4. initial latents
-    generator = torch.Generator(device="cpu").manual_seed(int(seed))
-    noise = torch.randn((T, C, h, w), generator=generator, dtype=torch.float32).to(device)  # [T,C,h,w]
+    noise = initial_noise(config.sampler, seed, start, (T, C, h, w)).to(device)  # [T,C,h,w]
     z = noise * sigmas[0]  # [T,C,h,w]
     if o > 0:
         z[:o] = prev.latents[-o:].to(z) + noise[:o] * sigmas[0]  # [o,C,h,w] noise init from prev
@@ -268,6 +295,8 @@ def denoise_window(
     report("done", num_steps, timing=dict(timing))
     info = {
         "seed": int(seed),
+        "noise": config.sampler.noise,
+        "start": None if start is None else int(start),
         "overlap": int(o),
         "sigmas": sigmas,
         "num_frames": int(T),

@@ -110,7 +110,7 @@ def denoise(
     report = progress.window_callback(index, lambda line: log().info("%s", line))
     with validate.attributed(s.spec("model"), video_id, model):
         result = denoise_window(model, rgb, cfg, prev, overlap if prev is not None else 0, K, tracks, normals, seed,
-                                progress=report)
+                                progress=report, start=start)
     validate.window(s.spec("model"), video_id, result, model, rgb.shape)
     timing = {kk: float(vv) for kk, vv in result.timing.items()}
     v.write_group(
