@@ -44,7 +44,7 @@ class SamplerConfig:
     #: how the initial noise is drawn (``sampler.initial_noise``): "window", one draw per window
     #: from ``seed + index`` (so the frames two windows share start from unrelated noise); "frame",
     #: each frame's noise from ``(seed, frame index)``, so a shared frame starts from the same noise
-    #: in both windows, as DepthCrafter's pipeline does (it slices one noise buffer by frame).
+    #: in both windows, as DepthCrafter's pipeline does (it rotates one noise buffer by the overlap).
     noise: str = "window"
 
 

@@ -11,8 +11,8 @@ One window (:func:`denoise_window`):
 3. sigmas: ``model.schedule.sigmas(num_steps)``, ``num_steps + 1`` values ending at 0;
 4. initial latents: ``z = noise * sigma_0`` (:func:`initial_noise`: one draw per window, or
    ``config.sampler.noise = "frame"``: per frame, so that the frames two windows share start from
-   the same noise in both, as in DepthCrafter's pipeline, which slices one noise buffer so that
-   the overlap gets the noise the previous window gave those frames). DepthCrafter / SVD scale
+   the same noise in both, as in DepthCrafter's pipeline, which rotates one noise buffer by the
+   overlap so that the overlap gets the noise the previous window gave those frames). DepthCrafter / SVD scale
    the noise by the scheduler's ``init_noise_sigma = sqrt(sigma_max^2 + 1)`` (SVD-xt: 700.0007)
    and then, for the overlap, re-scale the same noise to ``sigmas[0]``; we use ``sigma_0`` for the
    whole window (relative difference 1e-6 at sigma_max = 700). For window ``k > 0`` the first
