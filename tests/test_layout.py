@@ -140,7 +140,13 @@ def test_cache_keys_are_those_recorded_before_the_layout_change(monkeypatch):
 
     recorded = g["plugin_versions"]
     monkeypatch.setattr(components.ComponentSpec, "version", lambda self: recorded[self.kind])
-    s = RunSettings.from_dict({**g["settings"], "store": "memory://unused"})
+    # those stores were made with per-window noise, the default then: asked for explicitly, it
+    # leaves the hash as it was (config.ADDED_AT_DEFAULT); the new default gives new window keys
+    settings = json.loads(json.dumps(g["settings"]))
+    settings["config"]["sampler"]["noise"] = "window"
+    s = RunSettings.from_dict({**settings, "store": "memory://unused"})
+    default = RunSettings.from_dict({**g["settings"], "store": "memory://unused"})
+    assert default.method().sampler.noise == "frame" and s.method().sampler.noise == "window"
     fr = g["frames_ref"]
     cfg = s.method()
     windows = plan_windows(fr["frames"], cfg.window.size, cfg.window.overlap)
@@ -152,6 +158,8 @@ def test_cache_keys_are_those_recorded_before_the_layout_change(monkeypatch):
     assert [key(tracks_set, i, a, b) for i, (a, b) in enumerate(windows)] == g["tracks_keys"]
     windows_set = tasks.windows_key(s, fr, windows, tracks_set, {"key": g["normals_key"]})
     assert windows_set == g["windows_set"]
+    assert tasks.tracks_key(default, fr, windows) == tracks_set and tasks.normals_key(default, fr) == g["normals_key"]
+    assert tasks.windows_key(default, fr, windows, tracks_set, {"key": g["normals_key"]}) != windows_set
     prev = None
     keys = []
     for i, w in enumerate(windows):

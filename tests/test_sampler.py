@@ -31,7 +31,7 @@ class RecordingModel(AffineDriftModel):
 
 def test_initial_latents_and_euler_steps_follow_depthcrafter():
     model = RecordingModel()
-    cfg = presets()["baseline"]
+    cfg = presets()["baseline"].override({"sampler.noise": "window"})  # one draw from the window's seed
     rgb = drifting_video(8)
     prev = WindowResult(latents=torch.randn(8, 4, 8, 8), values=torch.rand(8, 16, 16))
     r = denoise_window(model, rgb, cfg, prev, 3, None, None, None, seed=5)
@@ -51,7 +51,8 @@ def test_initial_latents_and_euler_steps_follow_depthcrafter():
 
 def test_first_window_is_pure_noise():
     model = RecordingModel()
-    denoise_window(model, drifting_video(8), presets()["baseline"], None, 3, None, None, None, seed=1)
+    cfg = presets()["baseline"].override({"sampler.noise": "window"})
+    denoise_window(model, drifting_video(8), cfg, None, 3, None, None, None, seed=1)
     noise = torch.randn((8, 4, 8, 8), generator=torch.Generator().manual_seed(1))
     assert torch.allclose(model.calls[0][0], noise * 700.0, rtol=1e-6)
 
@@ -74,7 +75,7 @@ def test_frame_noise_gives_shared_frames_the_same_noise_in_both_windows():
     assert torch.allclose(other[:6], noise_first[2:], atol=1e-6)
     # the seed moves every frame's noise; window mode ignores start and differs per window seed
     assert not torch.allclose(initial_noise(cfg.override({"sampler.seed": 4}).sampler, 0, 2, (10, 4, 8, 8)), other)
-    window = presets()["baseline"].sampler
+    window = presets()["baseline"].override({"sampler.noise": "window"}).sampler
     assert torch.equal(initial_noise(window, 5, None, (3, 2, 2, 2)),
                        torch.randn((3, 2, 2, 2), generator=torch.Generator().manual_seed(5)))
     # unit variance, no correlation between neighbouring frames
@@ -82,10 +83,22 @@ def test_frame_noise_gives_shared_frames_the_same_noise_in_both_windows():
     assert abs(big.std().item() - 1) < 0.02 and abs(torch.corrcoef(big.reshape(64, -1))[0, 1].item()) < 0.1
 
 
-def test_frame_noise_needs_the_window_start():
-    cfg = presets()["baseline"].override({"sampler.noise": "frame"})
+def test_frame_noise_is_the_default_and_chains_the_window_start():
+    """Without ``start`` a first window starts at frame 0 and a following one after ``prev``'s frames
+    minus the overlap; a ``prev`` that does not record its start is an error, not a guess."""
+    cfg = presets()["baseline"]
+    assert cfg.sampler.noise == "frame" and presets()["paper"].sampler.noise == "frame"
+    rgb = drifting_video(12)
+    first = denoise_window(RecordingModel(), rgb[:8], cfg, None, 0, None, None, None, seed=0)
+    second = denoise_window(RecordingModel(), rgb[4:], cfg, first, 4, None, None, None, seed=1)
+    assert first.info["start"] == 0 and second.info["start"] == 4
+    explicit = denoise_window(RecordingModel(), rgb[4:], cfg, first, 4, None, None, None, seed=1, start=4)
+    assert torch.equal(explicit.latents, second.latents)
+    first.info.pop("start")
     with pytest.raises(ValueError, match="sampler.noise='frame' needs the window's first frame index"):
-        denoise_window(RecordingModel(), drifting_video(8), cfg, None, 0, None, None, None, seed=0)
+        denoise_window(RecordingModel(), rgb[4:], cfg, first, 4, None, None, None, seed=1)
+    with pytest.raises(ValueError, match="sampler.noise='frame' needs the window's first frame index"):
+        initial_noise(cfg.sampler, 0, None, (2, 1, 2, 2))
     with pytest.raises(ValueError, match="sampler.noise"):
         presets()["baseline"].override({"sampler.noise": "clip"})
 

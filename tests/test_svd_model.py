@@ -12,7 +12,7 @@ from depthsync_plugins.builtin.svd import SVD_SCHEDULER_CONFIG, TOY_SVD_VERSION,
 from diffusers import EulerDiscreteScheduler, UNetSpatioTemporalConditionModel
 
 from depthsync_tasks.method.config import presets
-from depthsync_tasks.method.sampler import denoise_window, stitch_windows
+from depthsync_tasks.method.sampler import denoise_window, initial_noise, stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel
 
@@ -57,7 +57,8 @@ def test_shapes_and_stored_slices(model, rgb):
     assert torch.allclose(x0[0, 0, 0, :4], torch.tensor([-0.363424, -0.507534, -0.316372, -0.598168]), **tol)
     assert torch.allclose(x0[-1, -1, -1, -4:], torch.tensor([-0.131419, -0.277114, 0.150775, 0.397747]), **tol)
     assert torch.allclose(values[0, 0, :4], torch.tensor([0.507784, 0.513578, 0.513083, 0.507677]), **tol)
-    r = denoise_window(model, rgb, presets()["baseline"], None, 0, None, None, None, seed=0)
+    window_noise = presets()["baseline"].override({"sampler.noise": "window"})  # the numbers were stored with it
+    r = denoise_window(model, rgb, window_noise, None, 0, None, None, None, seed=0)
     assert torch.allclose(r.values[0, 0, :4], torch.tensor([0.507845, 0.511010, 0.502967, 0.509758]), **tol)
     assert torch.allclose(r.latents[0, 0, 0, :4], torch.tensor([-0.595542, -0.889648, -0.423697, -0.908701]), **tol)
 
@@ -149,10 +150,12 @@ def test_windowed_baseline_follows_depthcrafter(model, monkeypatch):
     cfg = presets()["baseline"]
     r0 = denoise_window(model, rgb[0:8], cfg, None, 0, None, None, None, seed=0)
     r1 = denoise_window(model, rgb[4:12], cfg, r0, 4, None, None, None, seed=1)
-    noise = torch.randn((8, 4, 8, 8), generator=torch.Generator().manual_seed(1))
-    # overlap initialised from the previous window's denoised latents plus noise at the first sigma
+    noise = initial_noise(cfg.sampler, 1, 4, (8, 4, 8, 8))  # frames 4..11 (sampler.noise = "frame")
+    # overlap initialised from the previous window's denoised latents plus noise at the first sigma,
+    # the noise those frames had in the previous window (DepthCrafter's rotated noise buffer)
     assert torch.allclose(first_z[1][:4], r0.latents[-4:] + noise[:4] * sigma0)
     assert torch.allclose(first_z[1][4:], noise[4:] * sigma0)
+    assert torch.allclose(first_z[0][4:], noise[:4] * sigma0)
     # linear blending of latents 0 -> 1, then one decode (channel mean inside): disparity
     out = stitch_windows(model, [r0, r1], wins)
     w = torch.linspace(0, 1, 4).view(4, 1, 1, 1)

@@ -45,7 +45,8 @@ class SamplerConfig:
     #: from ``seed + index`` (so the frames two windows share start from unrelated noise); "frame",
     #: each frame's noise from ``(seed, frame index)``, so a shared frame starts from the same noise
     #: in both windows, as DepthCrafter's pipeline does (it rotates one noise buffer by the overlap).
-    noise: str = "window"
+    #: The default since the long synthetic benchmark measured it (overlap agreement 0.79 -> 0.98).
+    noise: str = "frame"
 
 
 @dataclass

@@ -167,6 +167,17 @@ def _check_inputs(model, rgb, prev, overlap, K, normals) -> None:
         raise ValueError(f"normals must be [T,3,H,W] = {(T, 3, H, W)}, got {tuple(normals.shape)}")
 
 
+def _chained_start(prev: WindowResult | None, overlap: int) -> int:
+    """The first frame of a window that follows ``prev`` with ``overlap`` shared frames."""
+    if prev is None:
+        return 0
+    info = prev.info or {}
+    if info.get("start") is None or info.get("num_frames") is None:
+        raise ValueError("sampler.noise='frame' needs the window's first frame index (start >= 0): pass start=, "
+                         "or a prev window whose info records its start and num_frames")
+    return int(info["start"]) + int(info["num_frames"]) - int(overlap)
+
+
 @torch.no_grad()
 def denoise_window(
     model: BaseDepthModel,
@@ -197,7 +208,8 @@ def denoise_window(
         progress: optional callback, one dict per denoising step and guidance iteration (see the
             module docstring).
         start: the window's first frame in the video (``sampler.noise = "frame"`` draws frame
-            ``start + j``'s noise from ``(sampler.seed, start + j)``).
+            ``start + j``'s noise from ``(sampler.seed, start + j)``). ``None``: 0 for a first
+            window, else the frame after ``prev``'s last minus the overlap (``prev.info["start"]``).
     Returns:
         :class:`WindowResult` with latents ``[T,C,h,w]`` and values ``[T,H,W]`` on the CPU.
     """
@@ -239,6 +251,8 @@ def denoise_window(
     sigmas = model.schedule.sigmas(num_steps).tolist()  # num_steps + 1 values, sigmas[-1] = 0
 
     # 4. initial latents
+    if config.sampler.noise == "frame" and start is None:
+        start = _chained_start(prev, o)
     noise = initial_noise(config.sampler, seed, start, (T, C, h, w)).to(device)  # [T,C,h,w]
     z = noise * sigmas[0]  # [T,C,h,w]
     if o > 0:
