@@ -31,13 +31,13 @@ def _results(v):
 
 def test_two_resolutions_coexist_and_a_third_run_computes_nothing(scene_folder, tmp_path):
     store = tmp_path / "res.zarr"
-    a = _run(scene_folder, store, (96, 128))
-    b = _run(scene_folder, store, (192, 256))
-    c = _run(scene_folder, store, (96, 128))
+    a = _run(scene_folder, store, (64, 64))
+    b = _run(scene_folder, store, (96, 128))
+    c = _run(scene_folder, store, (64, 64))
     assert "decode" in a["computed"] and "decode" in b["computed"]
     assert c["computed"] == [], c["computed"]
     assert c["stitched"] == a["stitched"] != b["stitched"]
-    assert a["resolution"] == [96, 128] and b["resolution"] == [192, 256]
+    assert a["resolution"] == [64, 64] and b["resolution"] == [96, 128]
 
     v = DepthStore.open(store, mode="r").video(a["video"])
     decodes = v.children(layout.DECODED)
@@ -48,7 +48,7 @@ def test_two_resolutions_coexist_and_a_third_run_computes_nothing(scene_folder, 
         assert rec is not None and rec["cache_key"] == dk
         shapes[dk] = tuple(rec["shape"])  # [T,H,W,3]
         assert v.shape(f"{layout.DECODED}/{dk}/{layout.GT_DEPTH}") == shapes[dk][:3]
-    assert sorted(s[1:3] for s in shapes.values()) == [(96, 128), (192, 256)]
+    assert sorted(s[1:3] for s in shapes.values()) == [(64, 64), (96, 128)]
     # every stored result names the decode it was made from, which is there, and matches its frames
     results = _results(v)
     assert len(results) > 10
