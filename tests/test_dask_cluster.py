@@ -180,11 +180,12 @@ def test_a_worker_killed_mid_video(dask_cluster, scene_folder, tmp_path, cli_env
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.parametrize("sig", [signal.SIGTERM], ids=["SIGTERM"])
 def test_signal_during_a_collection_on_the_cluster(sig, dask_cluster, scene_folder, tmp_path, cli_env):
-    """SIGTERM / SIGINT while the videos run on the cluster's workers: the command stops within
-    seconds with one line and exit 130, leaves no child process, the workers stay up, and a rerun
-    completes the collection (nothing half-written stands in its way)."""
+    """SIGTERM while the videos run on the cluster's workers: the command stops within seconds with
+    one line and exit 130, leaves no child process, the workers stay up, and a rerun completes the
+    collection (nothing half-written stands in its way). SIGINT goes through the same handler
+    (``depthsync_flows.cli._on_signal``); ``test_bad_inputs`` sends both signals to a local run."""
     import psutil
     from depthsync_flows import worker_cache
     from distributed import Client
