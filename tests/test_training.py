@@ -65,6 +65,19 @@ def test_sample_clip_shapes_and_ranges():
     assert rgb.shape[0] == 16
 
 
+@pytest.mark.parametrize("capability,fast", [("AVX2", False), ("DEFAULT", False), ("AVX512", True), ("AMX", True)])
+def test_autocast_defaults_to_bfloat16_only_where_it_is_fast(monkeypatch, capability, fast):
+    # bfloat16 autocast is emulated without AVX-512/AMX and then many times slower than float32
+    from depthsync_plugins.builtin.small import SmallDepthModel
+    from depthsync_tasks.training.normals import NormalTrainConfig
+
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
+    assert tr.TrainConfig().autocast is fast
+    assert NormalTrainConfig().autocast is fast
+    assert SmallDepthModel(precision="auto")._autocast is fast
+    assert SmallDepthModel(precision="fp32")._autocast is False
+
+
 def test_few_steps_reduce_loss(tmp_path):
     cfg = _cfg(tmp_path, steps=20, lr=3e-3, warmup=1, clip_lengths=(2,))
     trainer = tr.Trainer(cfg, real=_fake_sequences(), val_real=[], log=lambda m: None)

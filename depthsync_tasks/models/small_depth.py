@@ -56,6 +56,17 @@ from torch import nn
 from depthsync_tasks.protocols import SigmaSchedule
 
 
+def bf16_is_fast() -> bool:
+    """Whether bfloat16 autocast pays on this CPU: only with AVX-512 or AMX. Elsewhere it is emulated
+    and far slower than float32 (one 24-frame clip, 5 Euler steps, one thread, on an AMD EPYC
+    without AVX-512: 288 s in bfloat16, 7.5 s in float32)."""
+    try:
+        cap = str(torch.backends.cpu.get_cpu_capability()).upper()
+    except Exception:  # older torch
+        return False
+    return cap.startswith("AVX512") or "AMX" in cap
+
+
 @dataclass
 class SmallModelConfig:
     """Architecture and noise schedule of :class:`SmallVideoDepthNet`."""

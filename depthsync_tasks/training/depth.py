@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet, count_parameters, euler_sample
+from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet, bf16_is_fast, count_parameters, euler_sample
 from depthsync_tasks.training.common import (
     _lr_at,
     _step_generators,
@@ -99,7 +99,7 @@ class TrainConfig:
     ssi_weight: float = 0.0
     #: probability of training at exactly sigma_max (the sampler's first step)
     p_sigma_max: float = 0.25
-    autocast: bool = True
+    autocast: bool = field(default_factory=bf16_is_fast)  # bfloat16 only where it is fast
     threads: int = 1
     model: dict[str, Any] = field(default_factory=lambda: SmallModelConfig(precond="x0").to_dict())
     #: warm start: a checkpoint (last.pt) or .safetensors whose network weights initialise this run

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from depthsync_tasks.geometry import normals_from_depth
+from depthsync_tasks.models.small_depth import bf16_is_fast
 from depthsync_tasks.models.small_normals import SmallNormalConfig, SmallNormalNet, normal_metrics, predict_normals
 from depthsync_tasks.training.common import (
     _lr_at,
@@ -171,7 +172,7 @@ class NormalTrainConfig:
     synthetic_size: tuple[int, int] = (120, 160)
     seed_offset: int = 500_000
     threads: int = 1
-    autocast: bool = True
+    autocast: bool = field(default_factory=bf16_is_fast)  # bfloat16 only where it is fast
     model: dict[str, Any] = field(default_factory=lambda: SmallNormalConfig().to_dict())
     augment: dict[str, Any] = field(default_factory=lambda: {**asdict(AugmentConfig()), "min_crop": 0.7, "aspect_jitter": 0.0})
 

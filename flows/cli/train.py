@@ -52,7 +52,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--val-every", type=int, default=None, help="validate every N steps")
     p.add_argument("--ckpt-minutes", type=float, default=None, help="write OUT/last.pt every N minutes")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
-    p.add_argument("--no-autocast", action="store_true", help="train in float32 instead of bfloat16 autocast")
+    p.add_argument("--no-autocast", action="store_true", help="train in float32 (default: bfloat16 autocast where the CPU has AVX-512 or AMX, float32 elsewhere)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="any TrainConfig field, e.g. model={...}")
     p.add_argument("--init-from", default=None, help="warm start from a run's last.pt (its EMA weights) or a .safetensors")
     p.add_argument("--stop-after", type=int, default=None, help="stop after this many steps in this invocation")

@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files, weights_version  # noqa: F401 (WEIGHTS_DIR: re-exported)
 
-from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet, decode_latents, encode_values
+from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet, bf16_is_fast, decode_latents, encode_values
 from depthsync_tasks.protocols import SigmaSchedule
 
 #: code version of the wrapper; the registered version adds a digest of the shipped weights
@@ -42,14 +42,6 @@ def small_version(weights: str | Path | None = None) -> str:
 
 
 SMALL_VERSION = small_version()
-
-
-def _bf16_fast() -> bool:
-    try:
-        cap = torch.backends.cpu.get_cpu_capability()
-    except Exception:  # older torch
-        return False
-    return cap in ("AVX512", "AMX") or "AMX" in str(cap).upper()
 
 
 class SmallDepthModel:
@@ -99,7 +91,7 @@ class SmallDepthModel:
         self.device = torch.device(device)
         self.net.to(self.device).eval().requires_grad_(False)
         self.precision = precision
-        self._autocast = precision == "bf16" or (precision == "auto" and self.device.type == "cpu" and _bf16_fast())
+        self._autocast = precision == "bf16" or (precision == "auto" and self.device.type == "cpu" and bf16_is_fast())
         self.flip_tta = str(flip_tta).lower() in ("1", "true", "yes", "on")
         self.version = small_version(weights) + ("+flip" if self.flip_tta else "")
         self.latent_channels = self.cfg.latent_channels
