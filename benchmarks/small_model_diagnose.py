@@ -15,10 +15,15 @@ Three checks, each printed as a table:
             ground-truth disparity and AbsRel after per-frame alignment. It tells whether feeding
             motion to the model could help on hand-held video.
 
+``drift``   within-window scale drift on held-out validation walkthroughs (synthetic, seeds
+            9_100_000..; never trained on, not the benchmark's): each window of 24, 48 or 90 frames
+            sampled alone (5 steps), AbsRel with one scale and shift for the whole window against one
+            per frame. A model whose scale holds over the window has a small gap; the gap that grows
+            with the window is drift no sync between windows can see.
 ``val``     the training runs' validation (SUN3D fragments + held-out synthetic seeds) of each
             ``--weights`` with three sampling-noise seeds: how much of a validation gain is noise.
 
-    python benchmarks/small_model_diagnose.py [--weights PATH] [--checks clips,motion,val]
+    python benchmarks/small_model_diagnose.py [--weights PATH] [--checks clips,motion,val,drift]
 """
 from __future__ import annotations
 
@@ -41,7 +46,7 @@ def _rank_corr(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def check_clips(net, seqs, clip: int = 24, max_frames: int = 240) -> dict:
-    from depthsync_tasks.models.small_depth import euler_sample
+    from depthsync_tasks.models.small_depth import bf16_is_fast, euler_sample
     from depthsync_tasks.training import aligned_depth_metrics, resize_rgbd
 
     H, W = net.cfg.height, net.cfg.width
@@ -57,7 +62,7 @@ def check_clips(net, seqs, clip: int = 24, max_frames: int = 240) -> dict:
             x = torch.from_numpy(rgb[a : a + clip]).permute(0, 3, 1, 2).float() / 255
             d = dep[a : a + clip]
             for steps, acc in ((5, m5), (1, m1)):
-                p = euler_sample(net, x, steps, generator=torch.Generator().manual_seed(a), autocast=True).numpy()
+                p = euler_sample(net, x, steps, generator=torch.Generator().manual_seed(a), autocast=bf16_is_fast()).numpy()
                 acc.append(aligned_depth_metrics(p, d)["abs_rel"])
             pb.append(aligned_depth_metrics(np.broadcast_to(rows, d.shape).copy(), d)["abs_rel"])
         out[s.name] = {"clips": len(m5), "model_5": float(np.nanmean(m5)), "model_1": float(np.nanmean(m1)), "bottom": float(np.nanmean(pb))}
@@ -124,6 +129,37 @@ def check_motion(seqs, ks=(4, 8), every: int = 3) -> dict:
     return out
 
 
+def check_drift(weights: list[str | None], lengths=(24, 48, 90), walks: int = 2, frames: int = 180) -> dict:
+    from depthsync_plugins.builtin.small import SmallDepthModel
+
+    from depthsync_tasks.models.small_depth import euler_sample
+    from depthsync_tasks.training import aligned_depth_metrics
+    from depthsync_tasks.training.data import validation_walks
+
+    out = {}
+    print(f"{'weights':24s} window  AbsRel one alignment / per frame   gap")
+    for w in weights:
+        model = SmallDepthModel(weights=w, precision="fp32")
+        H, W = model.net.cfg.height, model.net.cfg.width
+        seqs = validation_walks(9_100_000, walks, frames, 2, H, W)
+        rows = {}
+        for L in lengths:
+            win, frm = [], []
+            for _, rgb_u8, depth in seqs:
+                for a in range(0, len(rgb_u8) - L + 1, L):
+                    x = torch.from_numpy(rgb_u8[a : a + L]).permute(0, 3, 1, 2).float() / 255
+                    p = euler_sample(model.net, x, 5, generator=torch.Generator().manual_seed(a)).numpy()
+                    g = depth[a : a + L]
+                    win.append(aligned_depth_metrics(p, g)["abs_rel"])
+                    frm.append(float(np.mean([aligned_depth_metrics(p[i : i + 1], g[i : i + 1])["abs_rel"] for i in range(L)])))
+            r = {"windows": len(win), "one_alignment": float(np.mean(win)), "per_frame": float(np.mean(frm))}
+            r["gap"] = r["one_alignment"] - r["per_frame"]
+            rows[str(L)] = r
+            print(f"{model.version:24s} {L:6d}  {r['one_alignment']:13.4f} / {r['per_frame']:.4f}        {r['gap']:.4f}", flush=True)
+        out[model.version] = {"weights": str(model.weights_path), "windows": rows}
+    return out
+
+
 def check_val(weights: list[str | None], data_root: Path, offsets=(0, 1, 2)) -> dict:
     """The training runs' validation (SUN3D fragments + held-out synthetic seeds, the Trainer's own
     protocol) of each weights file, with the sampler's noise seeds offset by ``7919 * k``: offset 0
@@ -161,7 +197,7 @@ def check_val(weights: list[str | None], data_root: Path, offsets=(0, 1, 2)) -> 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--weights", default=None, action="append",
-                   help="a .safetensors of depthsync-small (default: the shipped one; repeat for --checks val)")
+                   help="a .safetensors of depthsync-small (default: the shipped one; repeat for --checks val,drift)")
     p.add_argument("--data-root", default=None)
     p.add_argument("--checks", default="clips,motion")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
@@ -176,6 +212,8 @@ def main(argv=None) -> int:
     res: dict = {}
     if "val" in checks:
         res["val"] = check_val(args.weights or [None], root)
+    if "drift" in checks:
+        res["drift"] = check_drift(args.weights or [None])
     if "clips" in checks:
         model = SmallDepthModel(weights=(args.weights or [None])[0], precision="fp32")
         res["weights"] = model.version
