@@ -20,16 +20,20 @@ Three checks, each printed as a table:
             sampled alone (5 steps), AbsRel with one scale and shift for the whole window against one
             per frame. A model whose scale holds over the window has a small gap; the gap that grows
             with the window is drift no sync between windows can see.
+``sampling`` the training runs' validation (below) of the shipped weights sampled with 1, 3 or 5 Euler
+            steps, and as the mean of 4 samples (noise seeds ``+ 7919 k``) at 5 and 1 steps:
+            what the number of steps and an ensemble give without training.
 ``val``     the training runs' validation (SUN3D fragments + held-out synthetic seeds) of each
             ``--weights`` with three sampling-noise seeds: how much of a validation gain is noise.
 
-    python benchmarks/small_model_diagnose.py [--weights PATH] [--checks clips,motion,val,drift]
+    python benchmarks/small_model_diagnose.py [--weights PATH] [--checks clips,motion,val,drift,sampling]
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -194,6 +198,35 @@ def check_val(weights: list[str | None], data_root: Path, offsets=(0, 1, 2)) -> 
     return out
 
 
+def check_sampling(weights: str | None, data_root: Path,
+                   variants=((5, 1), (3, 1), (1, 1), (5, 4), (1, 4))) -> dict:
+    import depthsync_tasks.training.depth as D
+    from depthsync_plugins.builtin.small import SmallDepthModel
+
+    cfg = D.TrainConfig(data_root=str(data_root), exclude_real=("sun3d_seq-01",))
+    cfg.synthetic = {**cfg.synthetic, "enabled": False}
+    trainer = D.Trainer(cfg, log=lambda m: None)
+    model = SmallDepthModel(weights=weights, precision="fp32")
+    orig = D.euler_sample
+    out = {}
+    try:
+        for steps, k in variants:
+            def sample(net, rgb, _steps, generator=None, autocast=False, _n=steps, _k=k):
+                seed = int(generator.initial_seed())
+                return sum(orig(net, rgb, _n, generator=torch.Generator().manual_seed(seed + 7919 * j)) for j in range(_k)) / _k
+
+            D.euler_sample = sample
+            t0 = time.perf_counter()
+            m = trainer.validate(model.net)
+            key = f"steps{steps}_x{k}"
+            out[key] = {"steps": steps, "samples": k, "seconds": time.perf_counter() - t0, **m}
+            print(f"{steps:2d} steps x {k} samples: real AbsRel {m['real_abs_rel']:.4f} synthetic {m['syn_abs_rel']:.4f} "
+                  f"score {m['score']:.4f} ({out[key]['seconds']:.0f} s)", flush=True)
+    finally:
+        D.euler_sample = orig
+    return {"weights": model.version, "variants": out}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--weights", default=None, action="append",
@@ -212,6 +245,8 @@ def main(argv=None) -> int:
     res: dict = {}
     if "val" in checks:
         res["val"] = check_val(args.weights or [None], root)
+    if "sampling" in checks:
+        res["sampling"] = check_sampling((args.weights or [None])[0], root)
     if "drift" in checks:
         res["drift"] = check_drift(args.weights or [None])
     if "clips" in checks:
