@@ -19,7 +19,9 @@ Three checks, each printed as a table:
             9_100_000..; never trained on, not the benchmark's): each window of 24, 48 or 90 frames
             sampled alone (5 steps), AbsRel with one scale and shift for the whole window against one
             per frame. A model whose scale holds over the window has a small gap; the gap that grows
-            with the window is drift no sync between windows can see.
+            with the window is drift no sync between windows can see. ``--time-attention-band R``
+            limits the model's temporal attention to frames at most ``R`` apart (0: all frames, as
+            trained) for this check: whether the window's attention span causes the drift.
 ``sampling`` the training runs' validation (below) of the shipped weights sampled with 1, 3 or 5 Euler
             steps, and as the mean of 4 samples (noise seeds ``+ 7919 k``) at 5 and 1 steps:
             what the number of steps and an ensemble give without training.
@@ -133,6 +135,30 @@ def check_motion(seqs, ks=(4, 8), every: int = 3) -> dict:
     return out
 
 
+def band_time_attention(radius: int):
+    """Patch the small model's temporal attention to attend only to frames at most ``radius`` apart."""
+    import torch.nn.functional as F
+
+    import depthsync_tasks.models.small_depth as M
+
+    orig = M.Attention.forward
+
+    def forward(self, x, T):
+        if self.axis != "time":
+            return orig(self, x, T)
+        BT, C, H, W = x.shape
+        tokens = x.view(BT // T, T, C, H * W).permute(0, 3, 1, 2).reshape(-1, T, C)
+        N = tokens.shape[0]
+        q, k, v = self.qkv(self.norm(tokens)).view(N, T, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
+        i = torch.arange(T)
+        h = F.scaled_dot_product_attention(q, k, v, attn_mask=(i[:, None] - i[None, :]).abs() <= radius)
+        h = self.out(h.transpose(1, 2).reshape(N, T, C))
+        return x + h.view(BT // T, H * W, T, C).permute(0, 2, 3, 1).reshape(BT, C, H, W)
+
+    M.Attention.forward = forward
+    return orig
+
+
 def check_drift(weights: list[str | None], lengths=(24, 48, 90), walks: int = 2, frames: int = 180) -> dict:
     from depthsync_plugins.builtin.small import SmallDepthModel
 
@@ -233,6 +259,7 @@ def main(argv=None) -> int:
                    help="a .safetensors of depthsync-small (default: the shipped one; repeat for --checks val,drift)")
     p.add_argument("--data-root", default=None)
     p.add_argument("--checks", default="clips,motion")
+    p.add_argument("--time-attention-band", type=int, default=0, help="drift check: temporal attention only within R frames")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -248,6 +275,9 @@ def main(argv=None) -> int:
     if "sampling" in checks:
         res["sampling"] = check_sampling((args.weights or [None])[0], root)
     if "drift" in checks:
+        if args.time_attention_band > 0:
+            band_time_attention(args.time_attention_band)
+            res["time_attention_band"] = args.time_attention_band
         res["drift"] = check_drift(args.weights or [None])
     if "clips" in checks:
         model = SmallDepthModel(weights=(args.weights or [None])[0], precision="fp32")
