@@ -36,6 +36,7 @@ import argparse
 import json
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -135,28 +136,37 @@ def check_motion(seqs, ks=(4, 8), every: int = 3) -> dict:
     return out
 
 
-def band_time_attention(radius: int):
-    """Patch the small model's temporal attention to attend only to frames at most ``radius`` apart."""
+@contextmanager
+def banded_time_attention(radius: int):
+    """Within the block, the small model's temporal attention sees only frames at most ``radius``
+    apart: its own forward runs, with a band mask handed to the attention call (0: unchanged)."""
     import torch.nn.functional as F
 
     import depthsync_tasks.models.small_depth as M
 
-    orig = M.Attention.forward
+    if radius <= 0:
+        yield
+        return
+    orig_forward, sdpa = M.Attention.forward, F.scaled_dot_product_attention
+
+    def banded(q, k, v, **kw):
+        i = torch.arange(q.shape[-2])
+        return sdpa(q, k, v, attn_mask=(i[:, None] - i[None, :]).abs() <= radius, **kw)
 
     def forward(self, x, T):
         if self.axis != "time":
-            return orig(self, x, T)
-        BT, C, H, W = x.shape
-        tokens = x.view(BT // T, T, C, H * W).permute(0, 3, 1, 2).reshape(-1, T, C)
-        N = tokens.shape[0]
-        q, k, v = self.qkv(self.norm(tokens)).view(N, T, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
-        i = torch.arange(T)
-        h = F.scaled_dot_product_attention(q, k, v, attn_mask=(i[:, None] - i[None, :]).abs() <= radius)
-        h = self.out(h.transpose(1, 2).reshape(N, T, C))
-        return x + h.view(BT // T, H * W, T, C).permute(0, 2, 3, 1).reshape(BT, C, H, W)
+            return orig_forward(self, x, T)
+        F.scaled_dot_product_attention = banded
+        try:
+            return orig_forward(self, x, T)
+        finally:
+            F.scaled_dot_product_attention = sdpa
 
     M.Attention.forward = forward
-    return orig
+    try:
+        yield
+    finally:
+        M.Attention.forward = orig_forward
 
 
 def check_drift(weights: list[str | None], lengths=(24, 48, 90), walks: int = 2, frames: int = 180) -> dict:
@@ -190,66 +200,76 @@ def check_drift(weights: list[str | None], lengths=(24, 48, 90), walks: int = 2,
     return out
 
 
+def _validation_trainer(data_root: Path, autocast: bool | None = None):
+    """A Trainer holding the training runs' validation data (no synthetic training pool)."""
+    import depthsync_tasks.training.depth as D
+
+    cfg = D.TrainConfig(data_root=str(data_root), exclude_real=("sun3d_seq-01",))
+    cfg.synthetic = {**cfg.synthetic, "enabled": False}
+    if autocast is not None:
+        cfg.autocast = autocast
+    return D.Trainer(cfg, log=lambda m: None)
+
+
+@contextmanager
+def _validation_sampler(offset: int = 0, samples: int = 1, steps: int | None = None):
+    """Within the block, the Trainer's validation samples with noise seeds offset by ``7919 * offset``,
+    ``steps`` Euler steps (None: the Trainer's) and the mean of ``samples`` draws (seeds ``+ 7919 j``)."""
+    import depthsync_tasks.training.depth as D
+
+    orig = D.euler_sample
+
+    def sample(net, rgb, n, generator=None, autocast=False):
+        seed = int(generator.initial_seed()) + 7919 * offset
+        draws = [orig(net, rgb, steps or n, generator=torch.Generator().manual_seed(seed + 7919 * j), autocast=autocast)
+                 for j in range(samples)]
+        return draws[0] if samples == 1 else sum(draws) / samples
+
+    D.euler_sample = sample
+    try:
+        yield
+    finally:
+        D.euler_sample = orig
+
+
 def check_val(weights: list[str | None], data_root: Path, offsets=(0, 1, 2)) -> dict:
     """The training runs' validation (SUN3D fragments + held-out synthetic seeds, the Trainer's own
     protocol) of each weights file, with the sampler's noise seeds offset by ``7919 * k``: offset 0
     is the figure a run records; the spread over offsets is the sampling noise of that figure."""
-    import depthsync_tasks.training.depth as D
     from depthsync_plugins.builtin.small import SmallDepthModel
 
-    cfg = D.TrainConfig(data_root=str(data_root), exclude_real=("sun3d_seq-01",))
-    cfg.synthetic = {**cfg.synthetic, "enabled": False}
-    trainer = D.Trainer(cfg, log=lambda m: None)
-    orig = D.euler_sample
+    trainer = _validation_trainer(data_root)
     out = {}
-    try:
-        for w in weights:
-            model = SmallDepthModel(weights=w, precision="fp32")
-            runs = []
-            for k in offsets:
-                def sample(net, rgb, steps, generator=None, autocast=False, _k=k):
-                    g = torch.Generator().manual_seed(int(generator.initial_seed()) + 7919 * _k)
-                    return orig(net, rgb, steps, generator=g, autocast=autocast)
-
-                D.euler_sample = sample
+    for w in weights:
+        model = SmallDepthModel(weights=w, precision="fp32")
+        runs = []
+        for k in offsets:
+            with _validation_sampler(offset=k):
                 m = trainer.validate(model.net)
-                runs.append(m)
-                print(f"{model.version:24s} offset {k}: real AbsRel {m['real_abs_rel']:.4f} synthetic {m['syn_abs_rel']:.4f} "
-                      f"score {m['score']:.4f} delta1 {m['delta1']:.3f}", flush=True)
-            mean = {key: float(np.mean([r[key] for r in runs])) for key in ("real_abs_rel", "syn_abs_rel", "score", "delta1")}
-            print(f"{model.version:24s} mean: " + ", ".join(f"{k} {v:.4f}" for k, v in mean.items()), flush=True)
-            out[model.version] = {"weights": str(model.weights_path), "runs": runs, "mean": mean}
-    finally:
-        D.euler_sample = orig
+            runs.append(m)
+            print(f"{model.version:24s} offset {k}: real AbsRel {m['real_abs_rel']:.4f} synthetic {m['syn_abs_rel']:.4f} "
+                  f"score {m['score']:.4f} delta1 {m['delta1']:.3f}", flush=True)
+        mean = {key: float(np.mean([r[key] for r in runs])) for key in ("real_abs_rel", "syn_abs_rel", "score", "delta1")}
+        print(f"{model.version:24s} mean: " + ", ".join(f"{k} {v:.4f}" for k, v in mean.items()), flush=True)
+        out[model.version] = {"weights": str(model.weights_path), "runs": runs, "mean": mean}
     return out
 
 
 def check_sampling(weights: str | None, data_root: Path,
                    variants=((5, 1), (3, 1), (1, 1), (5, 4), (1, 4))) -> dict:
-    import depthsync_tasks.training.depth as D
     from depthsync_plugins.builtin.small import SmallDepthModel
 
-    cfg = D.TrainConfig(data_root=str(data_root), exclude_real=("sun3d_seq-01",))
-    cfg.synthetic = {**cfg.synthetic, "enabled": False}
-    trainer = D.Trainer(cfg, log=lambda m: None)
+    trainer = _validation_trainer(data_root, autocast=False)  # float32, like the model below
     model = SmallDepthModel(weights=weights, precision="fp32")
-    orig = D.euler_sample
     out = {}
-    try:
-        for steps, k in variants:
-            def sample(net, rgb, _steps, generator=None, autocast=False, _n=steps, _k=k):
-                seed = int(generator.initial_seed())
-                return sum(orig(net, rgb, _n, generator=torch.Generator().manual_seed(seed + 7919 * j)) for j in range(_k)) / _k
-
-            D.euler_sample = sample
-            t0 = time.perf_counter()
+    for steps, k in variants:
+        t0 = time.perf_counter()
+        with _validation_sampler(samples=k, steps=steps):
             m = trainer.validate(model.net)
-            key = f"steps{steps}_x{k}"
-            out[key] = {"steps": steps, "samples": k, "seconds": time.perf_counter() - t0, **m}
-            print(f"{steps:2d} steps x {k} samples: real AbsRel {m['real_abs_rel']:.4f} synthetic {m['syn_abs_rel']:.4f} "
-                  f"score {m['score']:.4f} ({out[key]['seconds']:.0f} s)", flush=True)
-    finally:
-        D.euler_sample = orig
+        key = f"steps{steps}_x{k}"
+        out[key] = {"steps": steps, "samples": k, "seconds": time.perf_counter() - t0, **m}
+        print(f"{steps:2d} steps x {k} samples: real AbsRel {m['real_abs_rel']:.4f} synthetic {m['syn_abs_rel']:.4f} "
+              f"score {m['score']:.4f} ({out[key]['seconds']:.0f} s)", flush=True)
     return {"weights": model.version, "variants": out}
 
 
@@ -276,9 +296,9 @@ def main(argv=None) -> int:
         res["sampling"] = check_sampling((args.weights or [None])[0], root)
     if "drift" in checks:
         if args.time_attention_band > 0:
-            band_time_attention(args.time_attention_band)
             res["time_attention_band"] = args.time_attention_band
-        res["drift"] = check_drift(args.weights or [None])
+        with banded_time_attention(args.time_attention_band):
+            res["drift"] = check_drift(args.weights or [None])
     if "clips" in checks:
         model = SmallDepthModel(weights=(args.weights or [None])[0], precision="fp32")
         res["weights"] = model.version
