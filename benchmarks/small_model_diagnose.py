@@ -22,13 +22,19 @@ Three checks, each printed as a table:
             with the window is drift no sync between windows can see. ``--time-attention-band R``
             limits the model's temporal attention to frames at most ``R`` apart (0: all frames, as
             trained) for this check: whether the window's attention span causes the drift.
+``anchors``  what known cameras would give against that drift, on the same held-out walkthroughs and
+            90-frame windows: point tracks (Lucas-Kanade) triangulated with the true cameras
+            (``depthsync_tasks.geometry.triangulation``), each frame's disparity fitted to the inverse
+            depths of the points it sees, then one alignment for the window; and the same with the
+            cameras that PnP-RANSAC on the model's own depth gives (how geometry guidance gets its
+            poses), with those cameras' error (ATE after a similarity fit, relative to the path length).
 ``sampling`` the training runs' validation (below) of the shipped weights sampled with 1, 3 or 5 Euler
             steps, and as the mean of 4 samples (noise seeds ``+ 7919 k``) at 5 and 1 steps:
             what the number of steps and an ensemble give without training.
 ``val``     the training runs' validation (SUN3D fragments + held-out synthetic seeds) of each
             ``--weights`` with three sampling-noise seeds: how much of a validation gain is noise.
 
-    python benchmarks/small_model_diagnose.py [--weights PATH] [--checks clips,motion,val,drift,sampling]
+    python benchmarks/small_model_diagnose.py [--weights PATH] [--checks clips,motion,val,drift,anchors,sampling]
 """
 from __future__ import annotations
 
@@ -200,6 +206,59 @@ def check_drift(weights: list[str | None], lengths=(24, 48, 90), walks: int = 2,
     return out
 
 
+def check_anchors(weights: str | None, walks: int = 4, frames: int = 180, L: int = 90, smooth: float = 2.0) -> dict:
+    from depthsync_plugins.builtin.small import SmallDepthModel
+
+    from depthsync_tasks.geometry import chain_relative_poses, relative_poses_pnp
+    from depthsync_tasks.geometry.alignment import umeyama
+    from depthsync_tasks.geometry.triangulation import anchor_values, triangulate_tracks
+    from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
+    from depthsync_tasks.models.small_depth import euler_sample
+    from depthsync_tasks.tracking.opencv import LucasKanadeTracker
+    from depthsync_tasks.training import aligned_depth_metrics
+
+    model = SmallDepthModel(weights=weights, precision="fp32")
+    H, W = model.net.cfg.height, model.net.cfg.width
+    keys = ("one_alignment", "per_frame", "anchored_true_cameras", "anchored_pnp_cameras")
+    rows = []
+    print("window                 one alignment  per frame  anchored: true cameras  PnP cameras (ATE / path)")
+    for sd in range(9_100_000, 9_100_000 + walks):
+        sc = render_walkthrough(sd, num_frames=frames, height=H, width=W, rooms=2)
+        K = sc.intrinsics
+        for a in range(0, frames - L + 1, L):
+            rgb = torch.from_numpy(sc.rgb[a : a + L]).permute(0, 3, 1, 2).float() / 255
+            p = euler_sample(model.net, rgb, 5, generator=torch.Generator().manual_seed(a)).numpy()
+            g = sc.depth[a : a + L]
+            tr = LucasKanadeTracker().track(rgb)
+            pts, vis = np.asarray(tr.points), np.asarray(tr.visible)
+            r = {"walk": sd, "start": a, "one_alignment": aligned_depth_metrics(p, g)["abs_rel"],
+                 "per_frame": float(np.mean([aligned_depth_metrics(p[i : i + 1], g[i : i + 1])["abs_rel"] for i in range(L)]))}
+            true_w2c = np.linalg.inv(sc.poses[a : a + L])
+            depth = 1.0 / np.maximum(p, 0.01 * p.max())
+            rel, _ = relative_poses_pnp(depth, tr, K)
+            pnp_w2c = np.linalg.inv(chain_relative_poses(rel))
+            for name, w2c in (("true_cameras", true_w2c), ("pnp_cameras", pnp_w2c)):
+                X, ok = triangulate_tracks(pts, vis, K, w2c)
+                try:
+                    q, info = anchor_values(p, pts, vis, K, w2c, X, ok, smooth_frames=smooth)
+                    r[f"anchored_{name}"] = aligned_depth_metrics(q, g)["abs_rel"]
+                    r[f"{name}_points_per_frame"] = float(np.median(info["points"]))
+                except ValueError:  # no triangulated point: nothing to anchor to
+                    r[f"anchored_{name}"] = r["one_alignment"]
+                    r[f"{name}_points_per_frame"] = 0.0
+            c_true = np.linalg.inv(true_w2c)[:, :3, 3]
+            c_pnp = np.linalg.inv(pnp_w2c)[:, :3, 3]
+            s_, R_, t_ = umeyama(c_pnp, c_true)
+            ate = np.linalg.norm((s_ * (R_ @ c_pnp.T)).T + t_ - c_true, axis=1).mean()
+            r["pnp_ate_over_path"] = float(ate / max(np.linalg.norm(np.diff(c_true, axis=0), axis=1).sum(), 1e-9))
+            rows.append(r)
+            print(f"walk {sd} frames {a:3d}+{L}  {r['one_alignment']:13.4f}  {r['per_frame']:9.4f}  "
+                  f"{r['anchored_true_cameras']:22.4f}  {r['anchored_pnp_cameras']:.4f} ({r['pnp_ate_over_path']:.3f})", flush=True)
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in (*keys, "pnp_ate_over_path")}
+    print("mean                   " + "  ".join(f"{k} {mean[k]:.4f}" for k in mean), flush=True)
+    return {"weights": model.version, "window": L, "smooth_frames": smooth, "windows": rows, "mean": mean}
+
+
 def _validation_trainer(data_root: Path, autocast: bool | None = None):
     """A Trainer holding the training runs' validation data (no synthetic training pool)."""
     import depthsync_tasks.training.depth as D
@@ -299,6 +358,8 @@ def main(argv=None) -> int:
             res["time_attention_band"] = args.time_attention_band
         with banded_time_attention(args.time_attention_band):
             res["drift"] = check_drift(args.weights or [None])
+    if "anchors" in checks:
+        res["anchors"] = check_anchors((args.weights or [None])[0])
     if "clips" in checks:
         model = SmallDepthModel(weights=(args.weights or [None])[0], precision="fp32")
         res["weights"] = model.version

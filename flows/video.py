@@ -125,6 +125,11 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     done.append(("decode", frames["cached"]))
     log.info("progress: decode %s in %s", "cached" if frames["cached"] else "done", _fmt(time.perf_counter() - t))
 
+    why = tasks.anchor_poses_missing(cfg, frames, video_id)
+    if why:  # before any window: known-cameras anchoring on a video without cameras
+        from depthsync_tasks.inputs import InputError
+
+        raise InputError(why)
     windows = plan_windows(frames["frames"], cfg.window.size, cfg.window.overlap)
     overlaps = window_overlaps(windows)
     log.info("plan: %d frames at %dx%d, %s of %d (overlap %d)", frames["frames"], frames["height"],

@@ -23,7 +23,9 @@ def test_paper_preset_has_the_papers_values():
 def test_presets_differ_only_in_switches():
     p = presets()
     assert set(p) == {"baseline", "scale", "geometry", "paper", "lite", "fast", "post-scale", "post-geometry",
-                      "post-both"}
+                      "post-both", "known-cameras"}
+    assert p["known-cameras"].post.anchor and not p["known-cameras"].scale.enabled
+    assert not any(c.post.anchor for n, c in p.items() if n != "known-cameras")
     assert not p["baseline"].scale.enabled and not p["baseline"].geometry.enabled
     assert p["lite"].scale.steps == [-2] and not p["lite"].geometry.enabled
     assert p["post-both"].post.scale and p["post-both"].post.geometry

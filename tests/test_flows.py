@@ -253,3 +253,44 @@ def test_frame_noise_reaches_the_window_task_with_the_window_start(store_copy):
     v = DepthStore.open(d["store"]).video(d["video_id"])
     info = v.record(r1["path"])["info"]
     assert info["noise"] == "frame" and info["start"] == windows[1][0] > 0
+
+
+def test_known_cameras_windows_read_the_input_poses(store_copy):
+    """``known-cameras``: the window task reads the decoded poses and tracks, anchors each window and
+    records the one map the first window fixed; a decode without poses is refused with one line."""
+    d = store_copy
+    s = small_settings(d["store"], preset="known-cameras")
+    # the test scene's 12-frame windows have little baseline: accept rays 0.5 degrees apart
+    s.config = s.method().override({"post.anchor_min_parallax_deg": 0.5, "post.anchor_min_points": 4}).to_dict()
+    windows = d["windows"][:2]
+    wset = tasks.windows_key(s, d["frames"], windows, d["tracks_set"], d["normals"])
+    base = small_settings(d["store"], preset="baseline")
+    assert wset != tasks.windows_key(base, d["frames"], windows, d["tracks_set"], d["normals"])
+    r0 = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, 0, windows[0], 0, None, d["tracks"][0], d["normals"],
+                          d["frames"])
+    r1 = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, 1, windows[1], SMALL["overlap"], r0["key"],
+                          d["tracks"][1], d["normals"], d["frames"])
+    v = DepthStore.open(d["store"]).video(d["video_id"])
+    a0, a1 = (v.record(r["path"])["info"]["post"]["anchor"] for r in (r0, r1))
+    assert a0["anchored"] and a1["anchored"] and a0["triangulated"] > 0, (a0, a1)
+    assert a1["map"] == a0["map"]
+    assert d["frames"]["has_gt_poses"]
+    no_poses = {**d["frames"], "has_gt_poses": False}
+    with pytest.raises(ValueError, match="needs the input's camera poses .* and this input has none"):
+        tasks.denoise.fn(s.to_dict(), d["video_id"], wset + "-other", 0, windows[0], 0, None, d["tracks"][0],
+                         d["normals"], no_poses)
+
+
+def test_known_cameras_flow_refuses_a_video_without_poses(prefect_harness, scene_folder, tmp_path):
+    import shutil
+
+    from depthsync_flows.video import video_flow
+
+    from depthsync_tasks.inputs import InputError
+
+    src = tmp_path / "room"
+    shutil.copytree(scene_folder, src)
+    (src / "poses.txt").unlink()
+    s = small_settings(tmp_path / "store.zarr", preset="known-cameras")
+    with pytest.raises(InputError, match="post.anchor \\(preset 'known-cameras'\\) needs the input's camera poses"):
+        video_flow(str(src), s.to_dict(), name="room-no-poses")

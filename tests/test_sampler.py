@@ -163,7 +163,7 @@ def toy():
     return ToySVDDepthModel(seed=0)
 
 
-@pytest.mark.parametrize("name", list(presets()))
+@pytest.mark.parametrize("name", [n for n, c in presets().items() if not c.post.anchor])  # known-cameras: test_anchoring.py
 def test_every_preset_runs_on_toy_model(toy, name):
     # toy window: n = 8*4*4*4 latent elements, far below the paper's 1.6 M, so the paper's lr
     # would diverge: keep the paper's per-iteration contraction instead (documented in guidance.py)

@@ -21,7 +21,10 @@ from typing import Any
 #: Fields added after stores with cache keys existed, with their defaults: a section's hash leaves
 #: such a field out while it holds that default, so every configuration written before the field
 #: existed keeps its hash (and its cached results), and setting the field changes the hash.
-ADDED_AT_DEFAULT: dict[str, Any] = {"geometry.resolution_factor": 1, "sampler.noise": "window"}
+ADDED_AT_DEFAULT: dict[str, Any] = {
+    "geometry.resolution_factor": 1, "sampler.noise": "window", "post.anchor": False, "post.anchor_min_points": 8,
+    "post.anchor_prior_points": 0.0, "post.anchor_min_parallax_deg": 2.0, "post.anchor_smooth_frames": 2.0,
+}
 
 #: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
 PAPER_LATENT_ELEMENTS = 90 * 4 * 56 * 80
@@ -112,6 +115,22 @@ class PostConfig:
     geometry: bool = False
     #: iterations of the post geometry optimisation (AdamW, the last step's lr)
     geometry_iters: int = 80
+    #: known cameras (the ``known-cameras`` preset): the window's point tracks are triangulated with
+    #: the input's camera poses and each frame's disparity is fitted (scale and shift) to the inverse
+    #: depths of the points it sees (``depthsync_tasks.geometry.triangulation``), then mapped by one
+    #: affine map fixed by the first window, so every window shares the poses' scale. Needs poses
+    #: (the generic folder format's ``poses.txt``; a dataset's ground truth). Not the paper's method.
+    anchor: bool = False
+    #: a frame seeing fewer triangulated points takes its fit by interpolation from its neighbours
+    anchor_min_points: int = 8
+    #: weight (in points) pulling each frame's fit toward the window's single fit
+    anchor_prior_points: float = 0.0
+    #: smallest parallax (degrees) between a track's first and last rays for it to be used
+    anchor_min_parallax_deg: float = 2.0
+    #: each frame's scale and shift are averaged with its neighbours', Gaussian-weighted over this many
+    #: frames (chosen on the validation walkthroughs 9_100_000-3, ``benchmarks/anchor_tune.py``:
+    #: frame-to-frame scale jitter 0.027 against 0.039 for frames fitted alone, AbsRel 0.184 vs 0.186)
+    anchor_smooth_frames: float = 2.0
 
 
 @dataclass
@@ -191,7 +210,7 @@ class Config:
             f"preset={self.preset} window={self.window.size}/{self.window.overlap} "
             f"steps={self.sampler.num_steps} scale={'on ' + str(self.scale.steps) if self.scale.enabled else 'off'} "
             f"geometry={'on ' + str(self.geometry.steps) if self.geometry.enabled else 'off'} "
-            f"post={'+'.join(k for k in ('scale', 'geometry') if getattr(self.post, k)) or 'none'}"
+            f"post={'+'.join(k for k in ('scale', 'geometry', 'anchor') if getattr(self.post, k)) or 'none'}"
         )
 
 
@@ -317,6 +336,11 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "post.scale": None,
     "post.geometry": None,
     "post.geometry_iters": (0, 1_000_000, False, False),
+    "post.anchor": None,
+    "post.anchor_min_points": (2, 1_000_000, False, False),
+    "post.anchor_prior_points": (0, 1e9, False, False),
+    "post.anchor_min_parallax_deg": (0, 90, False, True),
+    "post.anchor_smooth_frames": (0, 1e6, False, False),
 }
 
 
@@ -378,6 +402,8 @@ PRESET_DESCRIPTIONS: dict[str, str] = {
     "post-scale": "baseline, then per-window least-squares scale alignment to the previous window after denoising",
     "post-geometry": "baseline, then geometry optimisation of each window's final depth after denoising",
     "post-both": "baseline, then post scale alignment and post geometry optimisation",
+    "known-cameras": "baseline, then each frame anchored to tracks triangulated with the input's camera poses "
+                     "(needs poses; not the paper's method)",
 }
 
 
@@ -402,6 +428,9 @@ def presets() -> dict[str, Config]:
         "post-both": _preset(
             "post-both",
             **{"scale.enabled": False, "geometry.enabled": False, "post.scale": True, "post.geometry": True},
+        ),
+        "known-cameras": _preset(
+            "known-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True}
         ),
     }
 

@@ -191,6 +191,7 @@ def denoise_window(
     seed: int,
     progress: Callable[[dict[str, Any]], None] | None = None,
     start: int | None = None,
+    poses: Any | None = None,
 ) -> WindowResult:
     """Denoise one window with the configured guidance.
 
@@ -207,6 +208,8 @@ def denoise_window(
         seed: seed of this window's initial noise (``sampler.noise = "window"``).
         progress: optional callback, one dict per denoising step and guidance iteration (see the
             module docstring).
+        poses: ``[T,4,4]`` camera-to-world poses of the window's frames (any world frame, one scale for
+            the video); read only by ``post.anchor``, which needs them and ``tracks``.
         start: the window's first frame in the video (``sampler.noise = "frame"`` draws frame
             ``start + j``'s noise from ``(sampler.seed, start + j)``). ``None``: 0 for a first
             window, else the frame after ``prev``'s last minus the overlap (``prev.info["start"]``).
@@ -214,7 +217,7 @@ def denoise_window(
         :class:`WindowResult` with latents ``[T,C,h,w]`` and values ``[T,H,W]`` on the CPU.
     """
     if is_regression(model):  # no diffusion schedule: one forward pass, then the same post-processing
-        return _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress)
+        return _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress, poses)
     t_start = time.perf_counter()
     timing = {k: 0.0 for k in ("condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post")}
     vae = _TimedVAE(model, timing)
@@ -301,7 +304,7 @@ def denoise_window(
 
     # 6. post-processing
     latents, post_info = _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing,
-                                       report)
+                                       report, poses=poses, prev=prev)
 
     # 7. decode
     values = vae.decode(latents)  # [T,H,W]
@@ -347,9 +350,17 @@ def _reporter(progress, num_steps: int, t_start: float) -> _Reporter:
     return _Reporter(progress, num_steps, t_start)
 
 
-def _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing, report=None):
-    """Step 6: ``post.scale`` / ``post.geometry`` on the decoded window, re-encoded to latents."""
+def _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing, report=None, poses=None, prev=None):
+    """Step 6: ``post.scale`` / ``post.geometry`` / ``post.anchor`` on the decoded window, re-encoded to latents."""
     post_info: dict[str, Any] = {}
+    if config.post.anchor:
+        t0, vae0 = time.perf_counter(), timing["vae"]
+        values = vae.decode(latents)  # [T,H,W]
+        from depthsync_tasks.method.anchoring import anchor_window
+
+        values, post_info["anchor"] = anchor_window(values, model.output_space, tracks, K, poses, config.post, prev)
+        latents = vae.encode(values).to(latents)
+        timing["post"] += time.perf_counter() - t0 - (timing["vae"] - vae0)
     if config.post.scale or config.post.geometry:
         t0, vae0 = time.perf_counter(), timing["vae"]
         from depthsync_tasks.geometry.alignment import fit_scale_shift
@@ -416,7 +427,7 @@ class _ValueLatents:
         return latents[:, 0]
 
 
-def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress=None) -> WindowResult:
+def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress=None, poses=None) -> WindowResult:
     """One window of a regression model: ``predict`` once (the "denoiser" time), then the same
     post-processing and decode as a diffusion model's window, in the identity latent space."""
     t_start = time.perf_counter()
@@ -446,7 +457,7 @@ def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed,
         raise ValueError(f"model {model.name!r}: predict returned {tuple(values.shape)}, expected {(T, H, W)}")
     space = _ValueLatents(model)
     latents, post_info = _post_process(space, model, space.encode(values), config, o, prev_values, rgb, K, tracks,
-                                       normals, timing, report)
+                                       normals, timing, report, poses=poses, prev=prev)
     values = space.decode(latents)
     timing["total"] = time.perf_counter() - t_start
     report("done", 1, timing=dict(timing))

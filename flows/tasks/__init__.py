@@ -27,7 +27,15 @@ from depthsync_flows.tasks.decode import decode_frames, decode_key, decode_reque
 from depthsync_flows.tasks.evaluate import evaluate, evaluate_key, flatten_metrics, video_metrics  # noqa: F401
 from depthsync_flows.tasks.normals import estimate_normals, normals_key  # noqa: F401
 from depthsync_flows.tasks.tracks import track_window, tracks_key  # noqa: F401
-from depthsync_flows.tasks.windows import denoise, stitch, stitch_key, uses_geometry, window_key, windows_key  # noqa: F401
+from depthsync_flows.tasks.windows import (  # noqa: F401
+    anchor_poses_missing,
+    denoise,
+    stitch,
+    stitch_key,
+    uses_geometry,
+    window_key,
+    windows_key,
+)
 
 #: every task and key function imported above
 __all__ = sorted(n for n, v in dict(globals()).items() if not n.startswith("_") and not isinstance(v, type(sys)))

@@ -28,7 +28,16 @@ from depthsync_storage import VideoGroup, layout
 
 # ---------------------------------------------------------------------- windows
 def uses_geometry(cfg) -> bool:
-    return bool(cfg.geometry.enabled or cfg.post.geometry)
+    """Whether the window task reads tracks (and normals): geometry guidance, post geometry, anchoring."""
+    return bool(cfg.geometry.enabled or cfg.post.geometry or cfg.post.anchor)
+
+
+def anchor_poses_missing(cfg, frames_ref: dict[str, Any], video_id: str) -> str | None:
+    """The one-line reason ``post.anchor`` cannot run on this video (it has no camera poses), or None."""
+    if cfg.post.anchor and not frames_ref.get("has_gt_poses"):
+        return (f"video {video_id!r}: post.anchor (preset {cfg.preset!r}) needs the input's camera poses "
+                "(the generic folder format's poses.txt, a dataset's poses), and this input has none")
+    return None
 
 
 def windows_key(
@@ -104,13 +113,19 @@ def denoise(
             tracks = Tracks(v.read(f"{tracks_ref['path']}/points"), v.read(f"{tracks_ref['path']}/visible"))
         if normals_ref is not None and normals_ref.get("available"):
             normals = torch.from_numpy(v.read(normals_ref["path"], slice(start, end)))
+    poses = None
+    if cfg.post.anchor:
+        why = anchor_poses_missing(cfg, frames_ref, video_id)
+        if why:
+            raise ValueError(why)
+        poses = v.read(decoded_path(frames_ref, layout.GT_POSES), slice(start, end))  # [T,4,4] camera-to-world
     seed = int(cfg.sampler.seed) + index
     from depthsync_flows import progress
 
     report = progress.window_callback(index, lambda line: log().info("%s", line))
     with validate.attributed(s.spec("model"), video_id, model):
         result = denoise_window(model, rgb, cfg, prev, overlap if prev is not None else 0, K, tracks, normals, seed,
-                                progress=report, start=start)
+                                progress=report, start=start, poses=poses)
     validate.window(s.spec("model"), video_id, result, model, rgb.shape)
     timing = {kk: float(vv) for kk, vv in result.timing.items()}
     v.write_group(

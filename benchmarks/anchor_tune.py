@@ -1,0 +1,91 @@
+"""Settings of ``post.anchor`` (the ``known-cameras`` preset) on the held-out validation walkthroughs
+(synthetic seeds 9_100_000..9_100_003, 180 frames, two 90-frame windows each; never trained on, not
+the benchmark's seed 910001): for each smoothing width and prior weight, the windows' AbsRel after
+anchoring to the tracks triangulated with the true cameras, the frame-to-frame jitter of the
+per-frame scale to the ground truth (std of its log differences) and its spread (std of its log),
+against the model's own. With ``--cache DIR`` the predictions and tracks are kept there for the next run.
+
+    python benchmarks/anchor_tune.py [--weights PATH] [--cache DIR] [--out FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _windows(weights, cache: Path | None, walks: int = 4, frames: int = 180, L: int = 90):
+    path = cache / "anchor_tune_windows.pkl" if cache is not None else None
+    if path is not None and path.exists():
+        return pickle.loads(path.read_bytes())
+    from depthsync_plugins.builtin.small import SmallDepthModel
+
+    from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
+    from depthsync_tasks.models.small_depth import euler_sample
+    from depthsync_tasks.tracking.opencv import LucasKanadeTracker
+
+    model = SmallDepthModel(weights=weights, precision="fp32")
+    H, W = model.net.cfg.height, model.net.cfg.width
+    items = []
+    for sd in range(9_100_000, 9_100_000 + walks):
+        sc = render_walkthrough(sd, num_frames=frames, height=H, width=W, rooms=2)
+        for a in range(0, frames - L + 1, L):
+            rgb = torch.from_numpy(sc.rgb[a : a + L]).permute(0, 3, 1, 2).float() / 255
+            p = euler_sample(model.net, rgb, 5, generator=torch.Generator().manual_seed(a)).numpy()
+            tr = LucasKanadeTracker().track(rgb)
+            items.append((p, np.asarray(tr.points), np.asarray(tr.visible), sc.intrinsics,
+                          np.linalg.inv(sc.poses[a : a + L]), sc.depth[a : a + L]))
+    if path is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(pickle.dumps(items))
+    return items
+
+
+def _scale_jitter(q: np.ndarray, g: np.ndarray) -> tuple[float, float]:
+    """(std of the frame-to-frame log differences, std) of the per-frame scale of ``q`` to ``1/g``
+    after one alignment of the window."""
+    v = g > 0
+    (a, b), *_ = np.linalg.lstsq(np.stack([q[v], np.ones(v.sum())], 1), 1 / g[v], rcond=None)
+    al = a * q + b
+    ls = np.array([np.median(np.log(np.maximum(al[t][v[t]], 1e-6) * g[t][v[t]])) for t in range(len(q))])
+    return float(np.std(np.diff(ls))), float(np.std(ls))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--weights", default=None)
+    p.add_argument("--cache", default=None)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    from depthsync_tasks.geometry.triangulation import anchor_values, triangulate_tracks
+    from depthsync_tasks.training import aligned_depth_metrics
+
+    items = _windows(args.weights, Path(args.cache) if args.cache else None)
+    model = [(aligned_depth_metrics(it[0], it[5])["abs_rel"], *_scale_jitter(it[0], it[5])) for it in items]
+    rows = [{"variant": "model", **dict(zip(("abs_rel", "scale_jitter", "scale_spread"), np.mean(model, 0).tolist()))}]
+    print(f"model                    AbsRel {rows[0]['abs_rel']:.4f}  scale jitter {rows[0]['scale_jitter']:.4f}  "
+          f"spread {rows[0]['scale_spread']:.4f}")
+    for smooth in (0, 1, 2, 4, 8):
+        for prior in (0, 8):
+            m = []
+            for pred, pts, vis, K, w2c, g in items:
+                X, ok = triangulate_tracks(pts, vis, K, w2c)
+                q, _ = anchor_values(pred, pts, vis, K, w2c, X, ok, smooth_frames=smooth, prior_points=prior)
+                m.append((aligned_depth_metrics(q, g)["abs_rel"], *_scale_jitter(q, g)))
+            r = dict(zip(("abs_rel", "scale_jitter", "scale_spread"), np.mean(m, 0).tolist()))
+            rows.append({"variant": "anchored", "smooth_frames": smooth, "prior_points": prior, **r})
+            print(f"smooth {smooth:2d} prior {prior:2d}       AbsRel {r['abs_rel']:.4f}  scale jitter "
+                  f"{r['scale_jitter']:.4f}  spread {r['scale_spread']:.4f}", flush=True)
+    if args.out:
+        Path(args.out).write_text(json.dumps({"windows": len(items), "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

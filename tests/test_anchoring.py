@@ -1,0 +1,142 @@
+"""``post.anchor`` (the ``known-cameras`` preset) in the window sampler: each frame's disparity fitted to
+the window's tracks triangulated with known cameras, one affine map shared by all windows."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scenes_helpers import tracks_from_world
+
+from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
+from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.sampler import denoise_window, stitch_windows
+from depthsync_tasks.method.windows import plan_windows, window_overlaps
+from depthsync_tasks.protocols import Tracks
+
+torch.set_num_threads(1)
+T, H, W = 40, 32, 48
+
+
+def _walk():
+    sc = render_walkthrough(4, num_frames=T, height=H, width=W, rooms=1)
+    K = sc.intrinsics
+    # exact tracks: frame-0 and frame-20 pixels at their true depth, projected into every frame
+    rng = np.random.default_rng(0)
+    Xw = []
+    for f in (0, 20):
+        uv = np.stack([rng.uniform(0, W - 1, 200), rng.uniform(0, H - 1, 200)], -1)
+        z = sc.depth[f][np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)]
+        Xc = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(K).T * z[:, None]
+        Xw.append(Xc @ sc.poses[f][:3, :3].T + sc.poses[f][:3, 3])
+    Xw = np.concatenate(Xw)
+    tr = tracks_from_world(sc.poses, K, Xw, H, W)
+    # hidden behind something nearer: not visible
+    Xc = np.einsum("tji,ntj->nti", sc.poses[:, :3, :3], Xw[:, None, :] - sc.poses[None, :, :3, 3])
+    px = np.clip(np.round(tr.points).astype(int), 0, [W - 1, H - 1])
+    seen = sc.depth[np.arange(T)[None, :], px[..., 1], px[..., 0]]
+    return sc, Tracks(tr.points, tr.visible & (np.abs(Xc[..., 2] - seen) < 0.03 * seen))
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return _walk()
+
+
+class DriftingOracle:
+    """A regression "model" that returns the true disparity of the frames it is given, with a scale
+    and shift that wander from frame to frame, normalised per window as a real model's output is."""
+
+    name, version, output_space, invariance = "drifting-oracle", "1", "disparity", "affine"
+    resolution_multiple, default_resolution, schedule = 1, (H, W), None
+    latent_channels = latent_scale = 1
+
+    def __init__(self, sc):
+        self.rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
+        t = np.arange(sc.rgb.shape[0])
+        disp = 1.0 / sc.depth
+        self.values = (np.exp(0.5 * np.sin(t / 10.0))[:, None, None] * disp + 0.3 * disp.mean() * (t / len(t))[:, None, None])
+
+    def predict(self, rgb):
+        start = int(np.argmin([float((self.rgb[s] - rgb[0]).abs().max()) for s in range(len(self.rgb))]))
+        v = self.values[start : start + rgb.shape[0]]
+        return torch.from_numpy((v - v.min()) / (v.max() - v.min())).float()
+
+
+def _run(model, sc, tr, cfg, windows, poses=True):
+    rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
+    results, prev = [], None
+    for (s, e), o in zip(windows, window_overlaps(windows)):
+        tracks = Tracks(tr.points[:, s:e], tr.visible[:, s:e])
+        r = denoise_window(model, rgb[s:e], cfg, prev, o, sc.intrinsics, tracks, None, seed=0,
+                           poses=sc.poses[s:e] if poses else None)
+        results.append(r)
+        prev = r
+    return results, stitch_windows(model, results, windows).numpy()
+
+
+def _abs_rel(disp, depth):
+    A = np.stack([disp.ravel(), np.ones(disp.size)], 1)
+    (a, b), *_ = np.linalg.lstsq(A, 1 / depth.ravel(), rcond=None)
+    return float(np.mean(np.abs(1 / np.clip(a * disp + b, 1e-6, None) - depth) / depth))
+
+
+def test_known_cameras_remove_the_drift_across_windows(walk):
+    sc, tr = walk
+    model = DriftingOracle(sc)
+    windows = plan_windows(T, 16, 6)
+    base, base_disp = _run(model, sc, tr, presets()["baseline"], windows)
+    anch, anch_disp = _run(model, sc, tr, presets()["known-cameras"], windows)
+    before, after = _abs_rel(base_disp, sc.depth), _abs_rel(anch_disp, sc.depth)
+    assert before > 0.1, before
+    assert after < 0.02, (before, after)
+    infos = [r.info["post"]["anchor"] for r in anch]
+    assert all(i["anchored"] for i in infos) and infos[0]["triangulated"] > 50
+    # one map for the video: fixed by the first window, read by every later one from its predecessor
+    assert all(i["map"] == infos[0]["map"] for i in infos)
+    # the stored latents are the anchored values (a regression model's latents are its values)
+    np.testing.assert_allclose(anch[1].latents[:, 0].numpy(), anch[1].values.numpy(), rtol=1e-6)
+
+
+def test_known_cameras_need_poses_and_tracks(walk):
+    sc, tr = walk
+    with pytest.raises(ValueError, match="post.anchor .* needs the window's point tracks and the input's camera poses"):
+        _run(DriftingOracle(sc), sc, tr, presets()["known-cameras"], [(0, 16)], poses=False)
+    rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
+    with pytest.raises(ValueError, match=r"poses must be finite \[T,4,4\] camera-to-world matrices with T=16"):
+        denoise_window(DriftingOracle(sc), rgb, presets()["known-cameras"], None, 0, sc.intrinsics,
+                       Tracks(tr.points[:, :16], tr.visible[:, :16]), None, seed=0, poses=sc.poses[:15])
+
+
+def test_a_window_without_baseline_is_left_as_predicted(walk):
+    sc, tr = walk
+    still = sc.poses.copy()
+    still[:, :3, 3] = still[:1, :3, 3]  # the camera only turns: no parallax, nothing triangulates
+    model = DriftingOracle(sc)
+    rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
+    tracks = Tracks(tr.points[:, :16], tr.visible[:, :16])
+    r = denoise_window(model, rgb, presets()["known-cameras"], None, 0, sc.intrinsics, tracks, None, seed=0,
+                       poses=still[:16])
+    info = r.info["post"]["anchor"]
+    assert not info["anchored"] and "no frame sees a triangulated point" in info["why"]
+    np.testing.assert_allclose(r.values.numpy(), model.predict(rgb).numpy(), rtol=1e-6)
+
+
+def test_known_cameras_on_the_toy_diffusion_model(walk):
+    """The diffusion path: decode, anchor, re-encode; the next window reads the first one's map."""
+    from depthsync_plugins.builtin.svd import ToySVDDepthModel
+
+    sc, tr = walk
+    toy = ToySVDDepthModel(seed=0)
+    s = slice(0, 32)
+    small = type(sc)(rgb=sc.rgb[:, :32, :32], depth=sc.depth[:, :32, :32], normals=sc.normals[:, :, :32, :32],
+                     poses=sc.poses, intrinsics=sc.intrinsics, motion_mask=sc.motion_mask[:, :32, :32])
+    inside = (tr.points[..., 0] <= 31) & (tr.points[..., 1] <= 31)
+    tr32 = Tracks(tr.points, tr.visible & inside)
+    windows = plan_windows(T, 16, 6)[:2]
+    cfg = presets()["known-cameras"]
+    res, disp = _run(toy, small, tr32, cfg, windows)
+    base, _ = _run(toy, small, tr32, presets()["baseline"], windows)
+    assert np.isfinite(disp).all() and disp.shape == (windows[-1][1], 32, 32)
+    assert res[0].info["post"]["anchor"]["anchored"] and res[1].info["post"]["anchor"]["map"] == res[0].info["post"]["anchor"]["map"]
+    assert not np.allclose(res[0].values.numpy(), base[0].values.numpy())
+    del s
