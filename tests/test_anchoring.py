@@ -127,7 +127,6 @@ def test_known_cameras_on_the_toy_diffusion_model(walk):
 
     sc, tr = walk
     toy = ToySVDDepthModel(seed=0)
-    s = slice(0, 32)
     small = type(sc)(rgb=sc.rgb[:, :32, :32], depth=sc.depth[:, :32, :32], normals=sc.normals[:, :, :32, :32],
                      poses=sc.poses, intrinsics=sc.intrinsics, motion_mask=sc.motion_mask[:, :32, :32])
     inside = (tr.points[..., 0] <= 31) & (tr.points[..., 1] <= 31)
@@ -139,4 +138,3 @@ def test_known_cameras_on_the_toy_diffusion_model(walk):
     assert np.isfinite(disp).all() and disp.shape == (windows[-1][1], 32, 32)
     assert res[0].info["post"]["anchor"]["anchored"] and res[1].info["post"]["anchor"]["map"] == res[0].info["post"]["anchor"]["map"]
     assert not np.allclose(res[0].values.numpy(), base[0].values.numpy())
-    del s

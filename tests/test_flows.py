@@ -235,6 +235,15 @@ def test_video_flow_preset_change_recomputes_windows_only(flow_run):
     assert set(r["computed"]) == {"window", "stitch", "evaluate"}
 
 
+def _first_two_windows(d, s: RunSettings, wset: str):
+    """Windows 0 and 1 of the decoded store ``d`` under settings ``s`` (task functions, no flow)."""
+    w = d["windows"]
+    r0 = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, 0, w[0], 0, None, d["tracks"][0], d["normals"], d["frames"])
+    r1 = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, 1, w[1], SMALL["overlap"], r0["key"], d["tracks"][1],
+                          d["normals"], d["frames"])
+    return r0, r1
+
+
 def test_frame_noise_reaches_the_window_task_with_the_window_start(store_copy):
     """``--set sampler.noise=frame``: another windows key, and each stored window records that its
     noise was drawn per frame from its first frame (the task passes ``start``)."""
@@ -246,10 +255,7 @@ def test_frame_noise_reaches_the_window_task_with_the_window_start(store_copy):
     windows = d["windows"][:2]
     wset = tasks.windows_key(s, d["frames"], windows, d["tracks_set"], d["normals"])
     assert wset != tasks.windows_key(base, d["frames"], windows, d["tracks_set"], d["normals"])
-    r0 = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, 0, windows[0], 0, None, d["tracks"][0], d["normals"],
-                          d["frames"])
-    r1 = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, 1, windows[1], SMALL["overlap"], r0["key"],
-                          d["tracks"][1], d["normals"], d["frames"])
+    r0, r1 = _first_two_windows(d, s, wset)
     v = DepthStore.open(d["store"]).video(d["video_id"])
     info = v.record(r1["path"])["info"]
     assert info["noise"] == "frame" and info["start"] == windows[1][0] > 0
@@ -266,10 +272,7 @@ def test_known_cameras_windows_read_the_input_poses(store_copy):
     wset = tasks.windows_key(s, d["frames"], windows, d["tracks_set"], d["normals"])
     base = small_settings(d["store"], preset="baseline")
     assert wset != tasks.windows_key(base, d["frames"], windows, d["tracks_set"], d["normals"])
-    r0 = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, 0, windows[0], 0, None, d["tracks"][0], d["normals"],
-                          d["frames"])
-    r1 = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, 1, windows[1], SMALL["overlap"], r0["key"],
-                          d["tracks"][1], d["normals"], d["frames"])
+    r0, r1 = _first_two_windows(d, s, wset)
     v = DepthStore.open(d["store"]).video(d["video_id"])
     a0, a1 = (v.record(r["path"])["info"]["post"]["anchor"] for r in (r0, r1))
     assert a0["anchored"] and a1["anchored"] and a0["triangulated"] > 0, (a0, a1)
