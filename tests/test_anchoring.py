@@ -102,9 +102,23 @@ def test_known_cameras_need_poses_and_tracks(walk):
     with pytest.raises(ValueError, match="post.anchor .* needs the window's point tracks and the input's camera poses"):
         _run(DriftingOracle(sc), sc, tr, presets()["known-cameras"], [(0, 16)], poses=False)
     rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
-    with pytest.raises(ValueError, match=r"poses must be finite \[T,4,4\] camera-to-world matrices with T=16"):
+    with pytest.raises(ValueError, match=r"poses must be \[T,4,4\] camera-to-world matrices with T=16"):
         denoise_window(DriftingOracle(sc), rgb, presets()["known-cameras"], None, 0, sc.intrinsics,
                        Tracks(tr.points[:, :16], tr.visible[:, :16]), None, seed=0, poses=sc.poses[:15])
+
+
+def test_frames_without_a_pose_see_no_track(walk):
+    sc, tr = walk
+    poses = sc.poses.copy()
+    poses[5:9] = np.nan  # a dataset's pose file with missing rows
+    model = DriftingOracle(sc)
+    rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
+    tracks = Tracks(tr.points[:, :16], tr.visible[:, :16])
+    r = denoise_window(model, rgb, presets()["known-cameras"], None, 0, sc.intrinsics, tracks, None, seed=0,
+                       poses=poses[:16])
+    info = r.info["post"]["anchor"]
+    assert info["anchored"] and info["frames_without_pose"] == 4
+    assert torch.isfinite(r.values).all()
 
 
 def test_a_window_without_baseline_is_left_as_predicted(walk):

@@ -5,8 +5,9 @@ affine-invariant disparity to them.
   visible in, given world-to-camera poses, kept only where it is well conditioned (enough views,
   enough parallax, in front of every camera, small reprojection error).
 * :func:`anchor_values` -- fits each frame's predicted disparity (or depth) to the inverse depths
-  (depths) of the triangulated points it sees (one scale and shift per frame, pulled toward the window's single
-  fit where a frame sees few points), so that all frames share the reconstruction's one scale.
+  (depths) of the triangulated points it sees (one scale and shift per frame, robust to outliers,
+  optionally smoothed over neighbouring frames), so that all frames share the reconstruction's one
+  scale.
 
 This is how the drift *inside* a window can be measured against what known cameras give
 (``benchmarks/small_model_diagnose.py --checks anchors``): the points' inverse depths are consistent
@@ -172,7 +173,7 @@ def anchor_values(
         K, w2c: the cameras the tracks were triangulated with.
         X, ok: :func:`triangulate_tracks`' result.
         min_points: a frame seeing fewer points takes its scale and shift by linear interpolation
-            between the nearest anchored frames (the window's single fit where none is).
+            between the nearest anchored frames.
         prior_points: weight (in points) pulling every frame's fit toward the window's single fit.
         space: ``"disparity"`` (targets ``1 / z``) or ``"depth"`` (targets ``z``).
         smooth_frames: each frame's scale and shift become the mean of the fitted frames' around it,
@@ -237,18 +238,15 @@ def anchor_values(
                 break
             keep = inl
         scale[t], shift[t] = a, b
-    anchored = np.isfinite(scale)
+    anchored = np.isfinite(scale)  # at least one frame: one sees min_points (checked above)
     idx = np.arange(T)
-    if anchored.any():
-        if smooth_frames > 0:  # Gaussian-weighted mean of the fitted frames' parameters, by their points
-            w = np.exp(-0.5 * ((idx[:, None] - idx[None, anchored]) / smooth_frames) ** 2) * counts[anchored]
-            w /= w.sum(1, keepdims=True)
-            sm_scale, sm_shift = w @ scale[anchored], w @ shift[anchored]
-            scale[anchored], shift[anchored] = sm_scale[anchored], sm_shift[anchored]
-        scale = np.interp(idx, idx[anchored], scale[anchored])
-        shift = np.interp(idx, idx[anchored], shift[anchored])
-    else:
-        scale[:], shift[:] = g
+    if smooth_frames > 0:  # Gaussian-weighted mean of the fitted frames' parameters, by their points
+        w = np.exp(-0.5 * ((idx[:, None] - idx[None, anchored]) / smooth_frames) ** 2) * counts[anchored]
+        w /= w.sum(1, keepdims=True)
+        sm_scale, sm_shift = w @ scale[anchored], w @ shift[anchored]
+        scale[anchored], shift[anchored] = sm_scale[anchored], sm_shift[anchored]
+    scale = np.interp(idx, idx[anchored], scale[anchored])
+    shift = np.interp(idx, idx[anchored], shift[anchored])
     out = scale[:, None, None] * d + shift[:, None, None]
     return out, {"scale": scale, "shift": shift, "points": counts, "anchored_frames": int(anchored.sum()),
                  "window_fit": g}

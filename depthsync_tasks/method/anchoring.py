@@ -24,16 +24,21 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
     with ``poses`` (camera-to-world ``[T,4,4]``), then mapped into the model's range by one affine map
     that the first anchored window fixes (``values ~ map_scale * anchored + map_shift`` over that window)
     and every later window reads from ``prev.info["post"]["anchor"]`` (so all windows share the poses'
-    scale). A window in which no track can be triangulated (no baseline) is left as predicted."""
+    scale). A window in which too few tracks triangulate (no baseline, no usable poses) is left as
+    predicted, and its record says why."""
     from depthsync_tasks.geometry.triangulation import anchor_values, triangulate_tracks
 
     if tracks is None or poses is None:
         raise ValueError("post.anchor (preset known-cameras) needs the window's point tracks and the input's camera "
                          f"poses; got tracks={'none' if tracks is None else 'given'}, poses={'none' if poses is None else 'given'}")
     T = values.shape[0]
-    c2w = np.asarray(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses, dtype=np.float64)
-    if c2w.shape != (T, 4, 4) or not np.isfinite(c2w).all():
-        raise ValueError(f"poses must be finite [T,4,4] camera-to-world matrices with T={T} (the window), got shape {c2w.shape}")
+    c2w = np.array(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses, dtype=np.float64)
+    if c2w.shape != (T, 4, 4):
+        raise ValueError(f"poses must be [T,4,4] camera-to-world matrices with T={T} (the window), got shape {c2w.shape}")
+    # frames without a usable pose (NaN rows of a dataset's pose file, a singular matrix) see no track
+    known = np.isfinite(c2w).all(axis=(1, 2))
+    known[known] = np.abs(np.linalg.det(c2w[known, :3, :3])) > 1e-9
+    c2w[~known] = np.eye(4)
     w2c = np.linalg.inv(c2w)
     if K is None:
         from depthsync_tasks.geometry import default_intrinsics
@@ -41,16 +46,16 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         K = default_intrinsics(values.shape[1], values.shape[2])
     Kn = np.asarray(K.detach().cpu() if isinstance(K, torch.Tensor) else K, dtype=np.float64)
     pts = np.asarray(tracks.points, dtype=np.float64)
-    vis = np.asarray(tracks.visible, dtype=bool)
+    vis = np.asarray(tracks.visible, dtype=bool) & known[None, :]
     X, ok = triangulate_tracks(pts, vis, Kn, w2c, min_parallax_deg=post.anchor_min_parallax_deg)
-    info: dict[str, Any] = {"triangulated": int(ok.sum()), "tracks": int(len(ok))}
+    info: dict[str, Any] = {"triangulated": int(ok.sum()), "tracks": int(len(ok)), "frames_without_pose": int((~known).sum())}
     raw = values.detach().cpu().double().numpy()
     prev_map = ((prev.info.get("post") or {}).get("anchor") or {}).get("map") if prev is not None else None
     try:
         anchored, ainfo = anchor_values(raw, pts, vis, Kn, w2c, X, ok, min_points=post.anchor_min_points,
                                         prior_points=post.anchor_prior_points, space=output_space,
                                         smooth_frames=post.anchor_smooth_frames)
-    except ValueError as exc:  # no track triangulated (no baseline): nothing to anchor to
+    except ValueError as exc:  # too few points triangulated (no baseline, no poses): nothing to anchor to
         return values, {**info, "anchored": False, "why": str(exc), "map": prev_map}
     if prev_map is None:
         A = np.stack([anchored.ravel(), np.ones(anchored.size)], 1)
