@@ -209,8 +209,8 @@ def check_drift(weights: list[str | None], lengths=(24, 48, 90), walks: int = 2,
 def check_anchors(weights: str | None, walks: int = 4, frames: int = 180, L: int = 90, smooth: float = 2.0) -> dict:
     from depthsync_plugins.builtin.small import SmallDepthModel
 
-    from depthsync_tasks.geometry import chain_relative_poses, relative_poses_pnp
-    from depthsync_tasks.geometry.alignment import umeyama
+    from depthsync_tasks.evaluation.metrics import ate
+    from depthsync_tasks.geometry import chain_relative_poses, invert_pose, relative_poses_pnp
     from depthsync_tasks.geometry.triangulation import anchor_values, triangulate_tracks
     from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
     from depthsync_tasks.models.small_depth import euler_sample
@@ -233,10 +233,11 @@ def check_anchors(weights: str | None, walks: int = 4, frames: int = 180, L: int
             pts, vis = np.asarray(tr.points), np.asarray(tr.visible)
             r = {"walk": sd, "start": a, "one_alignment": aligned_depth_metrics(p, g)["abs_rel"],
                  "per_frame": float(np.mean([aligned_depth_metrics(p[i : i + 1], g[i : i + 1])["abs_rel"] for i in range(L)]))}
-            true_w2c = np.linalg.inv(sc.poses[a : a + L])
+            true_w2c = invert_pose(sc.poses[a : a + L])
             depth = 1.0 / np.maximum(p, 0.01 * p.max())
             rel, _ = relative_poses_pnp(depth, tr, K)
-            pnp_w2c = np.linalg.inv(chain_relative_poses(rel))
+            pnp_c2w = chain_relative_poses(rel)
+            pnp_w2c = invert_pose(pnp_c2w)
             for name, w2c in (("true_cameras", true_w2c), ("pnp_cameras", pnp_w2c)):
                 X, ok = triangulate_tracks(pts, vis, K, w2c)
                 try:
@@ -246,11 +247,9 @@ def check_anchors(weights: str | None, walks: int = 4, frames: int = 180, L: int
                 except ValueError:  # no triangulated point: nothing to anchor to
                     r[f"anchored_{name}"] = r["one_alignment"]
                     r[f"{name}_points_per_frame"] = 0.0
-            c_true = np.linalg.inv(true_w2c)[:, :3, 3]
-            c_pnp = np.linalg.inv(pnp_w2c)[:, :3, 3]
-            s_, R_, t_ = umeyama(c_pnp, c_true)
-            ate = np.linalg.norm((s_ * (R_ @ c_pnp.T)).T + t_ - c_true, axis=1).mean()
-            r["pnp_ate_over_path"] = float(ate / max(np.linalg.norm(np.diff(c_true, axis=0), axis=1).sum(), 1e-9))
+            err = ate(pnp_c2w, sc.poses[a : a + L], statistic="mean")["ate"]
+            path = np.linalg.norm(np.diff(sc.poses[a : a + L, :3, 3], axis=0), axis=1).sum()
+            r["pnp_ate_over_path"] = float(err / max(path, 1e-9))
             rows.append(r)
             print(f"walk {sd} frames {a:3d}+{L}  {r['one_alignment']:13.4f}  {r['per_frame']:9.4f}  "
                   f"{r['anchored_true_cameras']:22.4f}  {r['anchored_pnp_cameras']:.4f} ({r['pnp_ate_over_path']:.3f})", flush=True)

@@ -20,6 +20,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
+
+from depthsync_tasks.geometry.alignment import lstsq_scale_shift
+from depthsync_tasks.geometry.camera import sample_bilinear
 
 __all__ = ["triangulate_tracks", "anchor_values"]
 
@@ -119,34 +123,16 @@ def triangulate_tracks(
     return X, ok
 
 
-def _sample_bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear sample of ``img [H,W]`` at ``xy [n,2]`` (clamped to the image)."""
-    H, W = img.shape
-    x = np.clip(xy[:, 0], 0, W - 1)
-    y = np.clip(xy[:, 1], 0, H - 1)
-    x0 = np.minimum(np.floor(x).astype(int), W - 2) if W > 1 else np.zeros(len(x), int)
-    y0 = np.minimum(np.floor(y).astype(int), H - 2) if H > 1 else np.zeros(len(y), int)
-    fx, fy = x - x0, y - y0
-    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
-    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x1]
-            + (1 - fx) * fy * img[y1, x0] + fx * fy * img[y1, x1])
-
-
-def _fit(p: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """Least squares ``a p + b ~ y``."""
-    (a, b), *_ = np.linalg.lstsq(np.stack([p, np.ones_like(p)], 1), y, rcond=None)
-    return float(a), float(b)
-
-
 def _fit_toward(p: np.ndarray, y: np.ndarray, prior: tuple[float, float], prior_points: float) -> tuple[float, float]:
-    """:func:`_fit` pulled toward ``prior`` by ``prior_points`` pseudo points on it, at the 10th, 50th
-    and 90th percentiles of ``p``."""
-    if prior_points <= 0:
-        return _fit(p, y)
-    q = np.percentile(p, [10, 50, 90])
-    sw = np.sqrt(prior_points / 3.0)
-    A = np.concatenate([np.stack([p, np.ones_like(p)], 1), sw * np.stack([q, np.ones(3)], 1)])
-    rhs = np.concatenate([y, sw * (prior[0] * q + prior[1])])
+    """Least squares ``a p + b ~ y`` (the minimum-norm solution where ``p`` is constant), pulled toward
+    ``prior`` by ``prior_points`` pseudo points on it at the 10th, 50th and 90th percentiles of ``p``."""
+    A = np.stack([p, np.ones_like(p)], 1)
+    rhs = y
+    if prior_points > 0:
+        q = np.percentile(p, [10, 50, 90])
+        sw = np.sqrt(prior_points / 3.0)
+        A = np.concatenate([A, sw * np.stack([q, np.ones(3)], 1)])
+        rhs = np.concatenate([y, sw * (prior[0] * q + prior[1])])
     (a, b), *_ = np.linalg.lstsq(A, rhs, rcond=None)
     return float(a), float(b)
 
@@ -212,7 +198,8 @@ def anchor_values(
             samples.append(None)
             continue
         zf = z[front]
-        samples.append((_sample_bilinear(d[t], pts[sel, t][front]), 1.0 / zf if space == "disparity" else zf))
+        p = sample_bilinear(torch.from_numpy(d[t : t + 1]), torch.from_numpy(pts[sel, t][front])[None])[0].numpy()
+        samples.append((p, 1.0 / zf if space == "disparity" else zf))
     have = [s for s in samples if s is not None]
     if not have:
         raise ValueError("no frame sees a triangulated point: nothing to anchor the disparity to")
@@ -221,7 +208,7 @@ def anchor_values(
                          "too few to anchor the disparity to")
     gp = np.concatenate([s[0] for s in have])
     gy = np.concatenate([s[1] for s in have])
-    g = _fit(gp, gy)
+    g = lstsq_scale_shift(gp, gy)  # ValueError when the disparity is constant over every point
     counts = np.array([0 if s is None else len(s[0]) for s in samples])
     scale, shift = np.full(T, np.nan), np.full(T, np.nan)
     for t, s in enumerate(samples):

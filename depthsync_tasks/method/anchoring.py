@@ -26,6 +26,8 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
     and every later window reads from ``prev.info["post"]["anchor"]`` (so all windows share the poses'
     scale). A window in which too few tracks triangulate (no baseline, no usable poses) is left as
     predicted, and its record says why."""
+    from depthsync_tasks.geometry.alignment import lstsq_scale_shift
+    from depthsync_tasks.geometry.poses import invert_pose
     from depthsync_tasks.geometry.triangulation import anchor_values, triangulate_tracks
 
     if tracks is None or poses is None:
@@ -39,7 +41,7 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
     known = np.isfinite(c2w).all(axis=(1, 2))
     known[known] = np.abs(np.linalg.det(c2w[known, :3, :3])) > 1e-9
     c2w[~known] = np.eye(4)
-    w2c = np.linalg.inv(c2w)
+    w2c = invert_pose(c2w)
     if K is None:
         from depthsync_tasks.geometry import default_intrinsics
 
@@ -55,12 +57,10 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         anchored, ainfo = anchor_values(raw, pts, vis, Kn, w2c, X, ok, min_points=post.anchor_min_points,
                                         prior_points=post.anchor_prior_points, space=output_space,
                                         smooth_frames=post.anchor_smooth_frames)
-    except ValueError as exc:  # too few points triangulated (no baseline, no poses): nothing to anchor to
+    except ValueError as exc:  # too few points triangulated (no baseline, no poses), or no contrast: nothing to anchor to
         return values, {**info, "anchored": False, "why": str(exc), "map": prev_map}
     if prev_map is None:
-        A = np.stack([anchored.ravel(), np.ones(anchored.size)], 1)
-        (ms, mb), *_ = np.linalg.lstsq(A, raw.ravel(), rcond=None)
-        prev_map = [float(ms), float(mb)]
+        prev_map = [float(v) for v in lstsq_scale_shift(anchored, raw)]
     out = prev_map[0] * anchored + prev_map[1]
     info.update({"anchored": True, "map": prev_map, "anchored_frames": ainfo["anchored_frames"],
                  "points_median": float(np.median(ainfo["points"])), "window_fit": list(ainfo["window_fit"])})

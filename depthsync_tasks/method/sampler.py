@@ -353,19 +353,14 @@ def _reporter(progress, num_steps: int, t_start: float) -> _Reporter:
 def _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing, report=None, poses=None, prev=None):
     """Step 6: ``post.scale`` / ``post.geometry`` / ``post.anchor`` on the decoded window, re-encoded to latents."""
     post_info: dict[str, Any] = {}
-    if config.post.anchor:
-        t0, vae0 = time.perf_counter(), timing["vae"]
-        values = vae.decode(latents)  # [T,H,W]
-        from depthsync_tasks.method.anchoring import anchor_window
-
-        values, post_info["anchor"] = anchor_window(values, model.output_space, tracks, K, poses, config.post, prev)
-        latents = vae.encode(values).to(latents)
-        timing["post"] += time.perf_counter() - t0 - (timing["vae"] - vae0)
-    if config.post.scale or config.post.geometry:
+    if config.post.anchor or config.post.scale or config.post.geometry:
         t0, vae0 = time.perf_counter(), timing["vae"]
         from depthsync_tasks.geometry.alignment import fit_scale_shift
+        from depthsync_tasks.method.anchoring import anchor_window
 
-        values = vae.decode(latents)  # [T,H,W]
+        values = vae.decode(latents)  # [T,H,W], decoded once for every post step
+        if config.post.anchor:
+            values, post_info["anchor"] = anchor_window(values, model.output_space, tracks, K, poses, config.post, prev)
         if config.post.scale and o > 0:
             s, t = fit_scale_shift(values[:o], prev_values, method=config.scale.fit)
             values = float(s) * values + float(t)  # [T,H,W] applied to the whole window
