@@ -76,3 +76,38 @@ def test_backward_geometry_guidance_reduces_mfc_through_the_latent(window):
     depth_new = 1.0 / model.decode(x0_new).clamp_min(1e-6)
     assert x0_new.shape == x0.shape
     assert relative_mfc(depth_new, scene) < 0.8 * relative_mfc(1.0 / (disp / disp.max()), scene)
+
+
+def _frame_scale_error(depth, scene):
+    """Median over frames of |log(frame's median depth ratio to the truth)| (no alignment: metric units)."""
+    r = np.log(depth.numpy() / scene.depth)
+    return float(np.median(np.abs(np.median(r.reshape(r.shape[0], -1), axis=1))))
+
+
+def test_known_poses_pull_each_frame_to_the_poses_scale(window):
+    """With the true poses (``poses=``, ``geometry.poses = "input"``) each frame goes to the poses' scale,
+    and the frames agree better than under PnP poses estimated from the misaligned depth itself."""
+    scene, rgb, depth, bad, tracks = window
+    cfg = get_preset("paper").geometry
+    K = torch.as_tensor(scene.intrinsics, dtype=torch.float32)
+    known, kinfo = optimize_depth(bad, rgb, K, tracks, None, cfg, lr=cfg.lr["-1"], iters=cfg.iters, poses=scene.poses)
+    pnp, pinfo = optimize_depth(bad, rgb, K, tracks, None, cfg, lr=cfg.lr["-1"], iters=cfg.iters)
+    assert kinfo["poses_from"] == "input" and pinfo["poses_from"] == "pnp"
+    assert kinfo["poses_found"] == scene.depth.shape[0] - 1
+    before, after, after_pnp = (_frame_scale_error(d, scene) for d in (bad, known, pnp))
+    assert after < 0.25 * before, (before, after)
+    assert after_pnp < 0.25 * before, (before, after_pnp)  # measured: 0.100 -> 0.013 for both
+    assert relative_mfc(known, scene) < 0.6 * relative_mfc(pnp, scene)  # measured: 0.0006 against 0.0015
+
+
+def test_known_poses_missing_frames_drop_their_pairs(window):
+    from depthsync_tasks.method.losses.objective import relative_poses_known
+
+    scene = window[0]
+    poses = scene.poses.copy()
+    poses[3] = np.nan
+    rel, ok = relative_poses_known(poses, 8)
+    assert ok.tolist() == [True, True, False, False, True, True, True]
+    np.testing.assert_allclose(rel[2], np.eye(4))
+    with pytest.raises(ValueError, match=r"poses must be \[T,4,4\] camera-to-world matrices with T=9"):
+        relative_poses_known(poses, 9)

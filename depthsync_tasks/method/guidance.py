@@ -327,13 +327,16 @@ def optimize_values(
     lr: float,
     iters: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    poses: Any = None,
 ) -> tuple[torch.Tensor, dict[str, Any]]:
     """Geometry optimisation of model-space values ``[T,H,W]`` (disparity or depth): returns the
-    optimised values ``[T,H,W]`` in the same space and the optimiser's info (json-able)."""
+    optimised values ``[T,H,W]`` in the same space and the optimiser's info (json-able). ``poses``
+    (camera-to-world ``[T,4,4]``) replace PnP (``losses.optimize_depth``); the values must then be in
+    the poses' units (anchored)."""
     from depthsync_tasks.method.losses import optimize_depth
 
     depth = depth_from_model_values(values, output_space, cfg)
-    depth_opt, info = optimize_depth(depth, rgb, K, tracks, normals, cfg, lr, iters, progress=progress)
+    depth_opt, info = optimize_depth(depth, rgb, K, tracks, normals, cfg, lr, iters, progress=progress, poses=poses)
     out = model_values_from_depth(depth_opt.to(values), output_space, cfg)
     return out, jsonable(info)
 

@@ -136,6 +136,24 @@ def coarse_problem(
     return d, img, Kc, tr, n
 
 
+def relative_poses_known(poses: Any, T: int) -> tuple[np.ndarray, np.ndarray]:
+    """Adjacent relative poses ``rel [T-1,4,4]`` (``T_i_to_(i+1)``) and ``ok [T-1]`` from known
+    camera-to-world ``poses [T,4,4]``, in the form ``relative_poses_pnp`` returns: identity and
+    ``ok = False`` where either frame's pose is not finite or not a rotation."""
+    from depthsync_tasks.geometry import relative_poses_from_c2w
+
+    c2w = np.array(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses, dtype=np.float64)
+    if c2w.shape != (T, 4, 4):
+        raise ValueError(f"poses must be [T,4,4] camera-to-world matrices with T={T} (the window), got shape {c2w.shape}")
+    known = np.isfinite(c2w).all(axis=(1, 2))
+    known[known] = np.abs(np.linalg.det(c2w[known, :3, :3]) - 1.0) < 1e-3
+    c2w[~known] = np.eye(4)
+    rel = relative_poses_from_c2w(c2w)
+    ok = known[:-1] & known[1:]
+    rel[~ok] = np.eye(4)
+    return rel, ok
+
+
 def optimize_depth(
     depth: torch.Tensor,
     rgb: torch.Tensor,
@@ -148,11 +166,15 @@ def optimize_depth(
     *,
     min_depth: float | None = None,
     progress: Callable[[int, int], None] | None = None,
+    poses: Any = None,
 ) -> tuple[torch.Tensor, dict[str, Any]]:
     """Optimise a window's depth under the geometry losses (the backward geometry guidance).
 
     1. Poses: ``geometry.relative_poses_pnp`` on ``tracks`` with the input depth (detached, once
-       per call), composed into all pairs ``|i-j| <= cfg.reprojection_max_gap``.
+       per call), composed into all pairs ``|i-j| <= cfg.reprojection_max_gap``. With ``poses``
+       (known camera-to-world ``[T,4,4]``, the ``known-cameras`` preset's geometry guidance) the
+       adjacent relative poses come from them instead; a pair touching a frame whose pose is not
+       finite is left out. The depth must then be in the poses' units.
     2. AdamW (``cfg.betas``, ``cfg.weight_decay``) on the depth tensor itself, learning rate
        ``lr`` with CosineAnnealingLR(``T_max = iters``, ``eta_min = lr * cfg.eta_min_factor``),
        ``iters`` (default ``cfg.iters``) steps of :func:`geometry_loss`.
@@ -209,7 +231,7 @@ def optimize_depth(
         dc, rc, Kc, tc, nc = coarse_problem(d0, rgb, K, tracks, normals, factor)
         full_cfg = dataclasses.replace(cfg, resolution_factor=1)
         opt_c, info = optimize_depth(dc, rc, Kc, tc, nc, full_cfg, lr, iters, min_depth=0.1 * float(dc.min()),
-                                     progress=progress)
+                                     progress=progress, poses=poses)
         ratio = F.interpolate((opt_c / dc)[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
         out = (d0 * ratio.to(d0)).clamp_min(floor)
         info.update(resolution_factor=factor, coarse_shape=[int(v) for v in dc.shape], min_depth=floor,
@@ -219,9 +241,12 @@ def optimize_depth(
     rel = ok = None
     pairs: dict[tuple[int, int], Any] = {}
     if tracks is not None and T >= 2:
-        rel, ok = relative_poses_pnp(
-            d0, tracks, K, cfg.pnp_reprojection_error, cfg.pnp_iterations, cfg.pnp_min_points
-        )
+        if poses is not None:
+            rel, ok = relative_poses_known(poses, T)
+        else:
+            rel, ok = relative_poses_pnp(
+                d0, tracks, K, cfg.pnp_reprojection_error, cfg.pnp_iterations, cfg.pnp_min_points
+            )
         if ok.any():
             pairs = compose_pair_poses(rel, ok, cfg.reprojection_max_gap)
         else:
@@ -265,6 +290,7 @@ def optimize_depth(
         "initial": initial,
         "final": final,
         "poses_found": int(np.asarray(ok).sum()) if ok is not None else 0,
+        "poses_from": "input" if poses is not None else "pnp",
         "pose_pairs": max(T - 1, 0),
         "pairs": len(pairs),
         "iters": iters,
