@@ -152,3 +152,39 @@ def test_known_cameras_on_the_toy_diffusion_model(walk):
     assert np.isfinite(disp).all() and disp.shape == (windows[-1][1], 32, 32)
     assert res[0].info["post"]["anchor"]["anchored"] and res[1].info["post"]["anchor"]["map"] == res[0].info["post"]["anchor"]["map"]
     assert not np.allclose(res[0].values.numpy(), base[0].values.numpy())
+
+
+def test_post_geometry_runs_on_the_anchored_depth_under_the_input_poses(walk):
+    """known-cameras with post.geometry: the geometry losses get the input's poses and optimise the
+    anchored depth (the poses' units) before the window is mapped into the model's range."""
+    sc, tr = walk
+    model = DriftingOracle(sc)
+    windows = plan_windows(T, 16, 6)
+    cfg = presets()["known-cameras"].override({"post.geometry_iters": 20})
+    assert cfg.post.geometry and cfg.geometry.poses == "input"  # the preset's own setting
+    anchor_only = presets()["known-cameras"].override({"post.geometry": False, "geometry.poses": "pnp"})
+    plain, plain_disp = _run(model, sc, tr, anchor_only, windows)
+    res, disp = _run(model, sc, tr, cfg, windows)
+    infos = [r.info["post"]["anchor"] for r in res]
+    assert all(i["anchored"] and i["geometry"]["poses_from"] == "input" for i in infos)
+    assert all(i["geometry"]["pairs"] > 0 and i["geometry"]["final"]["total"] <= i["geometry"]["initial"]["total"] for i in infos)
+    assert "geometry" not in res[0].info["post"]  # run once, inside the anchoring, not again after it
+    assert all(i["map"] == infos[0]["map"] for i in infos)
+    assert not np.allclose(disp, plain_disp)
+    # exact tracks and poses: the geometry keeps the anchored accuracy (measured 0.012 both ways)
+    assert _abs_rel(disp, sc.depth) < max(0.02, 1.2 * _abs_rel(plain_disp, sc.depth))
+    # the same with PnP poses (geometry.poses = "pnp") also runs on the anchored depth
+    pnp, _ = _run(model, sc, tr, cfg.override({"geometry.poses": "pnp"}), windows[:1])
+    assert pnp[0].info["post"]["anchor"]["geometry"]["poses_from"] == "pnp"
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"geometry.poses": "input"}, r"post.anchor=true and post.geometry=true .* got post.anchor=true, post.geometry=false"),
+    ({"geometry.poses": "input", "post.geometry": True, "geometry.enabled": True},
+     r"in-loop geometry guidance \(geometry.enabled\) .* set geometry.enabled=false or geometry.poses=pnp"),
+])
+def test_input_poses_only_for_the_anchored_post_geometry(walk, overrides, message):
+    sc, tr = walk
+    cfg = presets()["known-cameras"].override({"post.geometry": False, **overrides})
+    with pytest.raises(ValueError, match=message):
+        _run(DriftingOracle(sc), sc, tr, cfg, [(0, 16)])

@@ -25,6 +25,9 @@ def test_presets_differ_only_in_switches():
     assert set(p) == {"baseline", "scale", "geometry", "paper", "lite", "fast", "post-scale", "post-geometry",
                       "post-both", "known-cameras"}
     assert p["known-cameras"].post.anchor and not p["known-cameras"].scale.enabled
+    assert p["known-cameras"].post.geometry and p["known-cameras"].geometry.poses == "input"
+    assert not p["known-cameras"].geometry.enabled
+    assert all(c.geometry.poses == "pnp" for n, c in p.items() if n != "known-cameras")
     assert not any(c.post.anchor for n, c in p.items() if n != "known-cameras")
     assert not p["baseline"].scale.enabled and not p["baseline"].geometry.enabled
     assert p["lite"].scale.steps == [-2] and not p["lite"].geometry.enabled

@@ -277,6 +277,7 @@ def test_known_cameras_windows_read_the_input_poses(store_copy):
     a0, a1 = (v.record(r["path"])["info"]["post"]["anchor"] for r in (r0, r1))
     assert a0["anchored"] and a1["anchored"] and a0["triangulated"] > 0, (a0, a1)
     assert a1["map"] == a0["map"]
+    assert a0["geometry"]["poses_from"] == a1["geometry"]["poses_from"] == "input"  # the post geometry used the poses
     assert d["frames"]["has_gt_poses"]
     no_poses = {**d["frames"], "has_gt_poses": False}
     with pytest.raises(ValueError, match="needs the input's camera poses .* and this input has none"):

@@ -8,7 +8,7 @@ the triangulated points instead.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -19,13 +19,16 @@ __all__ = ["anchor_window"]
 
 
 def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None, K: Any, poses: Any, post: Any,
-                  prev: Any | None) -> tuple[torch.Tensor, dict[str, Any]]:
+                  prev: Any | None, refine: Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, Any]]] | None = None,
+                  ) -> tuple[torch.Tensor, dict[str, Any]]:
     """``post.anchor``: each frame of ``values [T,H,W]`` fitted to the window's tracks triangulated
     with ``poses`` (camera-to-world ``[T,4,4]``), then mapped into the model's range by one affine map
     that the first anchored window fixes (``values ~ map_scale * anchored + map_shift`` over that window)
     and every later window reads from ``prev.info["post"]["anchor"]`` (so all windows share the poses'
-    scale). A window in which too few tracks triangulate (no baseline, no usable poses) is left as
-    predicted, and its record says why."""
+    scale). ``refine(anchored) -> (values, info)``, when given, runs on the anchored values, in the
+    poses' units, before the map (``post.geometry`` with ``post.anchor``: the geometry losses under the
+    input's poses); its info is recorded under ``"geometry"``. A window in which too few tracks
+    triangulate (no baseline, no usable poses) is left as predicted (not refined), and its record says why."""
     from depthsync_tasks.geometry.alignment import lstsq_scale_shift
     from depthsync_tasks.geometry.poses import invert_pose
     from depthsync_tasks.geometry.triangulation import anchor_values, triangulate_tracks
@@ -59,6 +62,9 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
                                         smooth_frames=post.anchor_smooth_frames)
     except ValueError as exc:  # too few points triangulated (no baseline, no poses), or no contrast: nothing to anchor to
         return values, {**info, "anchored": False, "why": str(exc), "map": prev_map}
+    if refine is not None:
+        refined, info["geometry"] = refine(torch.from_numpy(anchored).to(values))
+        anchored = refined.detach().cpu().double().numpy()
     if prev_map is None:
         prev_map = [float(v) for v in lstsq_scale_shift(anchored, raw)]
     out = prev_map[0] * anchored + prev_map[1]

@@ -24,6 +24,7 @@ from typing import Any
 ADDED_AT_DEFAULT: dict[str, Any] = {
     "geometry.resolution_factor": 1, "sampler.noise": "window", "post.anchor": False, "post.anchor_min_points": 8,
     "post.anchor_prior_points": 0.0, "post.anchor_min_parallax_deg": 2.0, "post.anchor_smooth_frames": 2.0,
+    "geometry.poses": "pnp",
 }
 
 #: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
@@ -105,6 +106,11 @@ class GeometryGuidanceConfig:
     #: there, and the per-pixel correction ``d_opt / d`` is upsampled bilinearly onto the
     #: full-resolution depth (``losses.optimize_depth``). 1: the paper (full resolution).
     resolution_factor: int = 1
+    #: where the geometry losses get their camera poses: "pnp", PnP-RANSAC on the tracks and the
+    #: current depth (the paper); "input", the input's camera poses (the ``known-cameras`` preset's
+    #: post geometry, which runs on the anchored depth, in the poses' units: it needs ``post.anchor``
+    #: and ``post.geometry``, and in-loop geometry guidance cannot use it, see :func:`config_conflict`)
+    poses: str = "pnp"
 
 
 @dataclass
@@ -210,7 +216,8 @@ class Config:
             f"preset={self.preset} window={self.window.size}/{self.window.overlap} "
             f"steps={self.sampler.num_steps} scale={'on ' + str(self.scale.steps) if self.scale.enabled else 'off'} "
             f"geometry={'on ' + str(self.geometry.steps) if self.geometry.enabled else 'off'} "
-            f"post={'+'.join(k for k in ('scale', 'geometry', 'anchor') if getattr(self.post, k)) or 'none'}"
+            f"post={'+'.join(k for k in ('anchor', 'scale', 'geometry') if getattr(self.post, k)) or 'none'}"
+            + (" (input poses)" if self.geometry.poses == "input" else "")
         )
 
 
@@ -293,7 +300,7 @@ class ConfigValueError(TypeError, ValueError):
 _INF = float("inf")
 _STEP = (-1000, 999)  # step indices: negative from the end
 _CHOICES = {"scale.lr_mode": ("paper", "contraction"), "scale.fit": ("lstsq", "symmetric"),
-            "sampler.noise": ("window", "frame")}
+            "sampler.noise": ("window", "frame"), "geometry.poses": ("pnp", "input")}
 
 #: every configuration value's declared range, ``(low, high, low_open, high_open)`` (for lists,
 #: tuples and dicts: of each element / value); strings are free text or one of :data:`_CHOICES`.
@@ -305,6 +312,7 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "sampler.num_steps": (1, 1000, False, False),
     "sampler.seed": (0, 2**63 - 1, False, False),
     "sampler.noise": None,
+    "geometry.poses": None,
     "scale.enabled": None,
     "scale.steps": (*_STEP, False, False),
     "scale.lr": (0, 1e12, True, False),
@@ -382,6 +390,27 @@ def check_range(key: str, value: Any) -> Any:
     return value
 
 
+def config_conflict(cfg: "Config") -> str | None:
+    """The one-line reason ``cfg``'s keys contradict each other, or None.
+
+    ``geometry.poses = "input"`` makes the geometry losses use the input's camera poses, which only
+    holds for depth in the poses' units: the anchored depth of ``post.anchor``, optimised by
+    ``post.geometry``. In-loop geometry guidance works on the model's affine-invariant depth, in no
+    camera's units, so it refuses them.
+    """
+    if cfg.geometry.poses != "input":
+        return None
+    if cfg.geometry.enabled:
+        return ("geometry.poses='input' applies only to the post geometry of anchored depth (post.anchor and "
+                "post.geometry, as the known-cameras preset sets them); in-loop geometry guidance "
+                "(geometry.enabled) optimises the model's affine-invariant depth, which is not in the poses' units: "
+                "set geometry.enabled=false or geometry.poses=pnp")
+    if not (cfg.post.anchor and cfg.post.geometry):
+        return ("geometry.poses='input' needs post.anchor=true and post.geometry=true (the post geometry of the "
+                f"anchored depth); got post.anchor={str(cfg.post.anchor).lower()}, post.geometry={str(cfg.post.geometry).lower()}")
+    return None
+
+
 def leaf_keys(cfg: "Config | None" = None) -> list[str]:
     """Every dotted configuration key of :class:`Config`."""
     return sorted(_flatten(Config().to_dict() if cfg is None else cfg.to_dict()))
@@ -403,6 +432,7 @@ PRESET_DESCRIPTIONS: dict[str, str] = {
     "post-geometry": "baseline, then geometry optimisation of each window's final depth after denoising",
     "post-both": "baseline, then post scale alignment and post geometry optimisation",
     "known-cameras": "baseline, then each frame anchored to tracks triangulated with the input's camera poses "
+                     "and the anchored depth optimised by the geometry losses under those poses "
                      "(needs poses; not the paper's method)",
 }
 
@@ -430,7 +460,8 @@ def presets() -> dict[str, Config]:
             **{"scale.enabled": False, "geometry.enabled": False, "post.scale": True, "post.geometry": True},
         ),
         "known-cameras": _preset(
-            "known-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True}
+            "known-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True,
+                                "post.geometry": True, "geometry.poses": "input"}
         ),
     }
 

@@ -61,7 +61,8 @@ from typing import Any, Callable
 import torch
 
 from depthsync_tasks.method import guidance
-from depthsync_tasks.method.config import Config
+from depthsync_tasks.method.config import Config, config_conflict
+from depthsync_tasks.method.post import post_process
 from depthsync_tasks.method.windows import blend_weights, window_overlaps
 from depthsync_tasks.protocols import BaseDepthModel, Tracks, is_regression
 
@@ -209,13 +210,17 @@ def denoise_window(
         progress: optional callback, one dict per denoising step and guidance iteration (see the
             module docstring).
         poses: ``[T,4,4]`` camera-to-world poses of the window's frames (any world frame, one scale for
-            the video); read only by ``post.anchor``, which needs them and ``tracks``.
+            the video); read only by ``post.anchor``, which needs them and ``tracks`` (and by its post
+            geometry under ``geometry.poses = "input"``).
         start: the window's first frame in the video (``sampler.noise = "frame"`` draws frame
             ``start + j``'s noise from ``(sampler.seed, start + j)``). ``None``: 0 for a first
             window, else the frame after ``prev``'s last minus the overlap (``prev.info["start"]``).
     Returns:
         :class:`WindowResult` with latents ``[T,C,h,w]`` and values ``[T,H,W]`` on the CPU.
     """
+    why = config_conflict(config)
+    if why:
+        raise ValueError(why)
     if is_regression(model):  # no diffusion schedule: one forward pass, then the same post-processing
         return _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress, poses)
     t_start = time.perf_counter()
@@ -303,7 +308,7 @@ def denoise_window(
     latents = z  # sigmas[-1] == 0: z == x0_hat of the last step
 
     # 6. post-processing
-    latents, post_info = _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing,
+    latents, post_info = post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing,
                                        report, poses=poses, prev=prev)
 
     # 7. decode
@@ -348,35 +353,6 @@ def _reporter(progress, num_steps: int, t_start: float) -> _Reporter:
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be callable or None, got {type(progress).__name__}")
     return _Reporter(progress, num_steps, t_start)
-
-
-def _post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing, report=None, poses=None, prev=None):
-    """Step 6: ``post.scale`` / ``post.geometry`` / ``post.anchor`` on the decoded window, re-encoded to latents."""
-    post_info: dict[str, Any] = {}
-    if config.post.anchor or config.post.scale or config.post.geometry:
-        t0, vae0 = time.perf_counter(), timing["vae"]
-        from depthsync_tasks.geometry.alignment import fit_scale_shift
-        from depthsync_tasks.method.anchoring import anchor_window
-
-        values = vae.decode(latents)  # [T,H,W], decoded once for every post step
-        if config.post.anchor:
-            values, post_info["anchor"] = anchor_window(values, model.output_space, tracks, K, poses, config.post, prev)
-        if config.post.scale and o > 0:
-            s, t = fit_scale_shift(values[:o], prev_values, method=config.scale.fit)
-            values = float(s) * values + float(t)  # [T,H,W] applied to the whole window
-            post_info["scale"] = {"scale": float(s), "shift": float(t)}
-        if config.post.geometry:
-            lr = _lr(config.geometry.lr, -1, "geometry")
-            with torch.enable_grad():
-                values, ginfo = guidance.optimize_values(
-                    values, model.output_space, rgb, K, tracks, normals, config.geometry, lr, config.post.geometry_iters,
-                    progress=report.iterations("post", 0) if report is not None else None,
-                )
-            post_info["geometry"] = {"lr": lr, **ginfo}
-        if post_info:
-            latents = vae.encode(values).to(latents)  # [T,C,h,w] re-encoded
-        timing["post"] += time.perf_counter() - t0 - (timing["vae"] - vae0)
-    return latents, post_info
 
 
 # ---------------------------------------------------------------------- regression models
@@ -451,7 +427,7 @@ def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed,
     if tuple(values.shape) != (T, H, W):
         raise ValueError(f"model {model.name!r}: predict returned {tuple(values.shape)}, expected {(T, H, W)}")
     space = _ValueLatents(model)
-    latents, post_info = _post_process(space, model, space.encode(values), config, o, prev_values, rgb, K, tracks,
+    latents, post_info = post_process(space, model, space.encode(values), config, o, prev_values, rgb, K, tracks,
                                        normals, timing, report, poses=poses, prev=prev)
     values = space.decode(latents)
     timing["total"] = time.perf_counter() - t_start

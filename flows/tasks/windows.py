@@ -33,7 +33,13 @@ def uses_geometry(cfg) -> bool:
 
 
 def anchor_poses_missing(cfg, frames_ref: dict[str, Any], video_id: str) -> str | None:
-    """The one-line reason ``post.anchor`` cannot run on this video (it has no camera poses), or None."""
+    """The one-line reason ``post.anchor`` cannot run on this video (it has no camera poses, or the
+    configuration contradicts itself: ``config_conflict``), or None."""
+    from depthsync_tasks.method.config import config_conflict
+
+    why = config_conflict(cfg)
+    if why:
+        return why
     if cfg.post.anchor and not frames_ref.get("has_gt_poses"):
         return (f"video {video_id!r}: post.anchor (preset {cfg.preset!r}) needs the input's camera poses "
                 "(the generic folder format's poses.txt, a dataset's poses), and this input has none")
