@@ -274,7 +274,7 @@ def write_report(results: dict[str, Any], out_dir: str, visuals: dict[str, dict[
         if d.get("note"):
             md.append(d["note"])
             md.append("")
-        md.append(f"### Accuracy against video length (the paper's Table 1)")
+        md.append("### Accuracy against video length (the paper's Table 1)")
         md.append("")
         md.append(length_table(results, ds))
         md.append("")

@@ -3,7 +3,6 @@ as VE sigmas (an Euler step equals DDIM's), windows with scale and geometry guid
 and normals in the project's camera-facing convention."""
 import math
 
-import numpy as np
 import pytest
 import torch
 

@@ -25,8 +25,6 @@ Output: ``[0,1]`` affine-invariant depth (ChronoDepth's pipeline calls it depth)
 from __future__ import annotations
 
 import json
-import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 

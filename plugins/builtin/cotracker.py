@@ -17,7 +17,6 @@ invisible outside it), so memory stays bounded; points outside the image are mar
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 from typing import Any
 

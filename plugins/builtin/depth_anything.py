@@ -17,7 +17,6 @@ scale between windows that post-scale is there to fix).
 """
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from typing import Any

@@ -28,7 +28,6 @@ normals in Marigold's convention (x right, y up, z towards the viewer) converted
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
