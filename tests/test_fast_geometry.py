@@ -31,10 +31,12 @@ def test_fast_preset_is_paper_with_a_cheaper_geometry_guidance():
 def test_a_field_at_its_default_leaves_the_hash_of_older_configurations_unchanged():
     cfg = get_preset("paper")
     old = cfg.to_dict()
-    del old["geometry"]["resolution_factor"]  # what a configuration looked like before the field
+    # what a configuration looked like before the fields added since (resolution_factor, then poses)
+    del old["geometry"]["resolution_factor"], old["geometry"]["poses"]
     assert cfg.section_hash("geometry") == stable_hash({"geometry": old["geometry"]})
     assert Config.from_dict(old).window_hash() == cfg.window_hash()
     assert cfg.override({"geometry.resolution_factor": 2}).section_hash("geometry") != cfg.section_hash("geometry")
+    assert cfg.override({"geometry.poses": "input"}).section_hash("geometry") != cfg.section_hash("geometry")
 
 
 def test_coarse_problem_keeps_the_camera_geometry():
