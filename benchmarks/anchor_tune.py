@@ -10,7 +10,7 @@ with ``post.geometry``): the geometry losses on the anchored depth under the tru
 (``geometry.poses=input``) or under PnP poses, with AbsRel, MFC (ground-truth poses, each window aligned
 on its own) and the scale jitter.
 
-    python benchmarks/anchor_tune.py [--weights PATH] [--cache DIR] [--out FILE] [--geometry]
+    python benchmarks/anchor_tune.py [--weights PATH] [--cache DIR] [--out FILE] [--geometry [--set KEY=JSON] [--poses input,pnp]]
 """
 from __future__ import annotations
 
@@ -70,15 +70,16 @@ def _window_mfc(q: np.ndarray, g: np.ndarray, c2w: np.ndarray, K: np.ndarray) ->
     return float(mfc(np.clip(1 / np.maximum(a * q + b, 1e-8), 1e-3, g.max()), c2w, K)["mfc"])
 
 
-def _geometry(items, out: str | None) -> int:
-    """The anchored windows with and without the post geometry (true poses, PnP poses)."""
+def _geometry(items, out: str | None, overrides: dict | None = None, poses: tuple[str, ...] = ("input", "pnp")) -> int:
+    """The anchored windows with and without the post geometry (true poses, PnP poses), the
+    configuration ``known-cameras`` with ``overrides``."""
     from depthsync_tasks.method import guidance
     from depthsync_tasks.method.anchoring import anchor_window
     from depthsync_tasks.method.config import get_preset
     from depthsync_tasks.protocols import Tracks
     from depthsync_tasks.training import aligned_depth_metrics
 
-    cfg = get_preset("known-cameras").override({"post.geometry": True})
+    cfg = get_preset("known-cameras").override({"post.geometry": True, **(overrides or {})})
     lr = float(cfg.geometry.lr["-1"])
     sums: dict[str, list] = {}
     for pred, pts, vis, K, w2c, g, rgb8 in items:
@@ -88,6 +89,7 @@ def _geometry(items, out: str | None) -> int:
         values = torch.from_numpy(np.asarray(pred, dtype=np.float64))
         variants = {"model": None, "anchored": "none", "anchored + geometry, true poses": "input",
                     "anchored + geometry, PnP poses": "pnp"}
+        variants = {k: v for k, v in variants.items() if v in (None, "none", *poses)}
         for name, mode in variants.items():
             if mode is None:
                 q = values.numpy()
@@ -107,7 +109,7 @@ def _geometry(items, out: str | None) -> int:
               f"spread {r['scale_spread']:.4f}", flush=True)
     if out:
         Path(out).write_text(json.dumps({"windows": len(items), "lr": lr, "iters": cfg.post.geometry_iters,
-                                         "rows": rows}, indent=1))
+                                         "overrides": overrides or {}, "rows": rows}, indent=1))
     return 0
 
 
@@ -117,6 +119,9 @@ def main(argv=None) -> int:
     p.add_argument("--cache", default=None)
     p.add_argument("--out", default=None)
     p.add_argument("--geometry", action="store_true", help="measure the post geometry on anchored windows")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                   help="with --geometry: override a configuration value of known-cameras (value as JSON)")
+    p.add_argument("--poses", default="input,pnp", help="with --geometry: which poses to run (input, pnp)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     from depthsync_tasks.geometry.triangulation import anchor_values, triangulate_tracks
@@ -124,7 +129,8 @@ def main(argv=None) -> int:
 
     items = _windows(args.weights, Path(args.cache) if args.cache else None)
     if args.geometry:
-        return _geometry(items, args.out)
+        overrides = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+        return _geometry(items, args.out, overrides, tuple(args.poses.split(",")))
     model = [(aligned_depth_metrics(it[0], it[5])["abs_rel"], *_scale_jitter(it[0], it[5])) for it in items]
     rows = [{"variant": "model", **dict(zip(("abs_rel", "scale_jitter", "scale_spread"), np.mean(model, 0).tolist()))}]
     print(f"model                    AbsRel {rows[0]['abs_rel']:.4f}  scale jitter {rows[0]['scale_jitter']:.4f}  "

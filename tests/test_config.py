@@ -27,6 +27,7 @@ def test_presets_differ_only_in_switches():
     assert p["known-cameras"].post.anchor and not p["known-cameras"].scale.enabled
     assert p["known-cameras"].post.geometry and p["known-cameras"].geometry.poses == "input"
     assert not p["known-cameras"].geometry.enabled
+    assert p["known-cameras"].geometry.resolution_factor == 2 and p["known-cameras"].geometry.lr["-1"] == 0.08
     assert all(c.geometry.poses == "pnp" for n, c in p.items() if n != "known-cameras")
     assert not any(c.post.anchor for n, c in p.items() if n != "known-cameras")
     assert not p["baseline"].scale.enabled and not p["baseline"].geometry.enabled

@@ -432,7 +432,8 @@ PRESET_DESCRIPTIONS: dict[str, str] = {
     "post-geometry": "baseline, then geometry optimisation of each window's final depth after denoising",
     "post-both": "baseline, then post scale alignment and post geometry optimisation",
     "known-cameras": "baseline, then each frame anchored to tracks triangulated with the input's camera poses "
-                     "and the anchored depth optimised by the geometry losses under those poses "
+                     "and the anchored depth optimised by the geometry losses under those poses (half resolution, "
+                     "4x the last-step lr) "
                      "(needs poses; not the paper's method)",
 }
 
@@ -460,8 +461,12 @@ def presets() -> dict[str, Config]:
             **{"scale.enabled": False, "geometry.enabled": False, "post.scale": True, "post.geometry": True},
         ),
         "known-cameras": _preset(
+            # post geometry on a grid 2x coarser per axis at 4x the paper's last-step lr: chosen on the
+            # validation walkthroughs (benchmarks/anchor_tune.py --geometry; the anchored depth is in the
+            # poses' units, metres, not the model's range the paper's lr was set for)
             "known-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True,
-                                "post.geometry": True, "geometry.poses": "input"}
+                                "post.geometry": True, "geometry.poses": "input", "geometry.resolution_factor": 2,
+                                "geometry.lr": {"-2": 0.02, "-1": 0.08}}
         ),
     }
 
