@@ -63,11 +63,9 @@ def _scale_jitter(q: np.ndarray, g: np.ndarray) -> tuple[float, float]:
 
 def _window_mfc(q: np.ndarray, g: np.ndarray, c2w: np.ndarray, K: np.ndarray) -> float:
     """MFC (ground-truth poses) of disparity ``q`` after one alignment of the window to ``1/g``."""
-    from depthsync_tasks.evaluation.metrics import mfc
+    from depthsync_tasks.evaluation.metrics import align_disparity_global, mfc
 
-    v = g > 0
-    (a, b), *_ = np.linalg.lstsq(np.stack([q[v], np.ones(v.sum())], 1), 1 / g[v], rcond=None)
-    return float(mfc(np.clip(1 / np.maximum(a * q + b, 1e-8), 1e-3, g.max()), c2w, K)["mfc"])
+    return float(mfc(align_disparity_global(q, g)[0], c2w, K)["mfc"])
 
 
 def _geometry(items, out: str | None, overrides: dict | None = None, poses: tuple[str, ...] = ("input", "pnp")) -> int:
@@ -81,15 +79,15 @@ def _geometry(items, out: str | None, overrides: dict | None = None, poses: tupl
 
     cfg = get_preset("known-cameras").override({"post.geometry": True, **(overrides or {})})
     lr = float(cfg.geometry.lr["-1"])
+    variants = {"model": None, "anchored": "none", "anchored + geometry, true poses": "input",
+                "anchored + geometry, PnP poses": "pnp"}
+    variants = {k: v for k, v in variants.items() if v in (None, "none", *poses)}
     sums: dict[str, list] = {}
     for pred, pts, vis, K, w2c, g, rgb8 in items:
         c2w = np.linalg.inv(w2c)
         rgb = torch.from_numpy(rgb8).permute(0, 3, 1, 2).double() / 255
         tracks = Tracks(pts, vis)
         values = torch.from_numpy(np.asarray(pred, dtype=np.float64))
-        variants = {"model": None, "anchored": "none", "anchored + geometry, true poses": "input",
-                    "anchored + geometry, PnP poses": "pnp"}
-        variants = {k: v for k, v in variants.items() if v in (None, "none", *poses)}
         for name, mode in variants.items():
             if mode is None:
                 q = values.numpy()
