@@ -19,6 +19,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 import torch.nn.functional as F
+from safetensors.torch import load_file as _load_file
 
 from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet, bf16_is_fast, count_parameters, euler_sample
 from depthsync_tasks.training.common import (
@@ -281,16 +282,15 @@ def load_checkpoint(state: TrainState, path: str | Path) -> dict[str, Any]:
 
 
 def init_weights(state: TrainState, path: str | Path) -> None:
-    """Warm start: network (and EMA) weights from a ``last.pt`` checkpoint (its EMA) or a ``.safetensors``."""
+    """Warm start: network (and EMA) weights from a ``last.pt`` checkpoint (its EMA) or a ``.safetensors``.
+    Only the zero-initialised projections of a pretrained encoder (``encoder.pre_proj.*``) may be missing."""
     path = Path(path)
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        sd = load_file(str(path))
-    else:
-        sd = torch.load(path, map_location="cpu", weights_only=False)["ema"]
-    state.net.load_state_dict(sd)
-    state.ema.load_state_dict(sd)
+    sd = _load_file(str(path)) if path.suffix == ".safetensors" else torch.load(path, map_location="cpu", weights_only=False)["ema"]
+    for net in (state.net, state.ema):
+        missing, unexpected = net.load_state_dict(sd, strict=False)
+        bad = [k for k in missing if not k.startswith("encoder.pre_proj.")]
+        if bad or unexpected:
+            raise ValueError(f"init_from {path}: does not match the model: missing {bad[:5]}, unexpected {unexpected[:5]}")
 
 
 def _walk_text(metrics: dict[str, float]) -> str:
