@@ -28,7 +28,6 @@ PYRAMID_CHANNELS = (24, 40, 112, 320)
 BN_EPS = 1e-3
 #: sha256 of the weights file that the PyPI package (version 0.1.0) ships
 WEIGHTS_SHA256 = "579344248a93e23026e6b78f1f6faf0bc1d282386f6c881cdbaacd49cabf77db"
-WEIGHTS_FILE = "efficientnet-lite0-57934424.pth"
 
 
 class SameConv(nn.Conv2d):
@@ -93,24 +92,25 @@ class EfficientNetLite0(nn.Module):
         """RGB in [0,1] -> the network's input range (TensorFlow's Lite preprocessing: (x - 127) / 128)."""
         return (rgb * 255.0 - 127.0) / 128.0
 
-    def features(self, rgb: torch.Tensor) -> list[torch.Tensor]:
-        """rgb ``[N,3,H,W]`` in [0,1] -> the stage outputs at strides 4, 8, 16, 32 (``PYRAMID_CHANNELS``)."""
+    def _trunk(self, rgb: torch.Tensor, taps: tuple[int, ...]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Stem and blocks: (the last block's output, the outputs of the blocks in ``taps``)."""
         x = F.relu6(self._bn0(self._conv_stem(self.normalise(rgb))))
         out = []
         for i, block in enumerate(self._blocks):
             x = block(x)
-            if i in PYRAMID_BLOCKS:
+            if i in taps:
                 out.append(x)
-        return out
+        return x, out
+
+    def features(self, rgb: torch.Tensor) -> list[torch.Tensor]:
+        """rgb ``[N,3,H,W]`` in [0,1] -> the stage outputs at strides 4, 8, 16, 32 (``PYRAMID_CHANNELS``)."""
+        return self._trunk(rgb, PYRAMID_BLOCKS)[1]
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         """ImageNet logits (needs ``with_head=True``)."""
         if not self.with_head:
             raise RuntimeError("EfficientNetLite0 was built without its head; use features()")
-        x = F.relu6(self._bn0(self._conv_stem(self.normalise(rgb))))
-        for block in self._blocks:
-            x = block(x)
-        x = F.relu6(self._bn1(self._conv_head(x)))
+        x = F.relu6(self._bn1(self._conv_head(self._trunk(rgb, ())[0])))
         return self._fc(x.mean(dim=(2, 3)))
 
 
