@@ -31,12 +31,15 @@ def test_fast_preset_is_paper_with_a_cheaper_geometry_guidance():
 def test_a_field_at_its_default_leaves_the_hash_of_older_configurations_unchanged():
     cfg = get_preset("paper")
     old = cfg.to_dict()
-    # what a configuration looked like before the fields added since (resolution_factor, then poses)
-    del old["geometry"]["resolution_factor"], old["geometry"]["poses"]
+    # what a configuration looked like before the fields added since (resolution_factor, then poses,
+    # then the coarse-to-fine refinement)
+    for k in ("resolution_factor", "poses", "refine_iters", "refine_lr_factor"):
+        del old["geometry"][k]
     assert cfg.section_hash("geometry") == stable_hash({"geometry": old["geometry"]})
     assert Config.from_dict(old).window_hash() == cfg.window_hash()
     assert cfg.override({"geometry.resolution_factor": 2}).section_hash("geometry") != cfg.section_hash("geometry")
     assert cfg.override({"geometry.poses": "input"}).section_hash("geometry") != cfg.section_hash("geometry")
+    assert cfg.override({"geometry.refine_iters": 5}).section_hash("geometry") != cfg.section_hash("geometry")
 
 
 def test_coarse_problem_keeps_the_camera_geometry():
@@ -119,3 +122,29 @@ def test_report_shows_guidance_per_window_and_the_consistency_columns():
     assert "| paper | 150 | 10.0 |" in cost and "| 15.50 |" in cost and "| 2.50 |" in cost
     for table in (length_table(res, "d"), ablation_table(res, "d", 150)):
         assert "frame scale spread" in table and "disparity r" in table and "0.812" in table
+
+
+def test_coarse_to_fine_refines_at_full_resolution_what_the_coarse_grid_cannot(window):
+    import dataclasses
+
+    noisy, rgb, K, tracks, pairs, gt = window
+    coarse_cfg = dataclasses.replace(get_preset("fast").geometry, refine_iters=0)
+    c2f_cfg = dataclasses.replace(coarse_cfg, refine_iters=6, refine_lr_factor=0.25)
+    coarse, cinfo = optimize_depth(noisy, rgb, K, tracks, None, coarse_cfg, lr=0.08, iters=10)
+    seen: list[tuple[int, int]] = []
+    refined, rinfo = optimize_depth(noisy, rgb, K, tracks, None, c2f_cfg, lr=0.08, iters=10,
+                                    progress=lambda i, n: seen.append((i, n)))
+    assert "refine" not in cinfo
+    r = rinfo["refine"]
+    assert r["iters"] == 6 and r["lr"] == pytest.approx(0.02) and r["poses_found"] > 0
+    # the refinement starts from the upsampled coarse optimum and lowers the full-resolution objective
+    assert r["final"]["total"] < r["initial"]["total"]
+    # the coarse part is the same computation as without refinement
+    assert rinfo["final"] == cinfo["final"]
+    # one progress count over both stages
+    assert seen[-1] == (16, 16) and seen[0][1] == 16 and [i for i, _ in seen] == list(range(1, 17))
+    # judged with the true poses: at least as consistent as the coarse result
+    assert float(reprojection_loss(refined, K, pairs)) <= float(reprojection_loss(coarse, K, pairs))
+    assert refined.shape == noisy.shape and float(refined.min()) >= rinfo["min_depth"] - 1e-9
+    with pytest.raises(ValueError, match="refine_iters"):
+        optimize_depth(noisy, rgb, K, tracks, None, dataclasses.replace(coarse_cfg, refine_iters=-1), lr=0.08, iters=1)

@@ -24,7 +24,7 @@ from typing import Any
 ADDED_AT_DEFAULT: dict[str, Any] = {
     "geometry.resolution_factor": 1, "sampler.noise": "window", "post.anchor": False, "post.anchor_min_points": 8,
     "post.anchor_prior_points": 0.0, "post.anchor_min_parallax_deg": 2.0, "post.anchor_smooth_frames": 2.0,
-    "geometry.poses": "pnp",
+    "geometry.poses": "pnp", "geometry.refine_iters": 0, "geometry.refine_lr_factor": 0.25,
 }
 
 #: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
@@ -106,6 +106,12 @@ class GeometryGuidanceConfig:
     #: there, and the per-pixel correction ``d_opt / d`` is upsampled bilinearly onto the
     #: full-resolution depth (``losses.optimize_depth``). 1: the paper (full resolution).
     resolution_factor: int = 1
+    #: coarse-to-fine (only with ``resolution_factor > 1``): after the coarse optimisation, this many
+    #: AdamW iterations on the full-resolution depth, starting from the upsampled coarse result, at
+    #: ``refine_lr_factor`` times the step's lr (same cosine schedule and floor). The coarse grid
+    #: cannot correct what varies within one coarse pixel; these iterations can. 0: coarse only.
+    refine_iters: int = 0
+    refine_lr_factor: float = 0.25
     #: where the geometry losses get their camera poses: "pnp", PnP-RANSAC on the tracks and the
     #: current depth (the paper); "input", the input's camera poses (the ``known-cameras`` preset's
     #: post geometry, which runs on the anchored depth, in the poses' units: it needs ``post.anchor``
@@ -341,6 +347,8 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "geometry.disparity_shift": (-1e6, 1e6, False, False),
     "geometry.min_disparity": (0, 1, True, False),
     "geometry.resolution_factor": (1, 64, False, False),
+    "geometry.refine_iters": (0, 1_000_000, False, False),
+    "geometry.refine_lr_factor": (0, 1e6, True, False),
     "post.scale": None,
     "post.geometry": None,
     "post.geometry_iters": (0, 1_000_000, False, False),

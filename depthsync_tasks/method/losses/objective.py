@@ -185,7 +185,11 @@ def optimize_depth(
     (``f`` times coarser per axis: about ``f^2`` times fewer pixels and pair-pixels per
     iteration), and the result is ``depth * up(d_opt / d_coarse)`` with ``up`` bilinear
     (``align_corners=False``) to the full resolution, clamped to ``min_depth``: the correction is
-    smooth at the coarse pixel's scale, the full-resolution detail of the input is kept.
+    smooth at the coarse pixel's scale, the full-resolution detail of the input is kept. With
+    ``cfg.refine_iters = k > 0`` (coarse-to-fine) that result is then optimised at full resolution
+    for ``k`` more iterations at ``lr * cfg.refine_lr_factor`` (poses from PnP on it), for the
+    error that varies inside one coarse pixel; ``info["refine"]`` holds that stage's figures and
+    ``progress`` counts both stages as one.
 
     Reprojection and tracking terms need poses: they are skipped when ``tracks`` is None or
     no pose is found; the normal term is skipped when ``normals`` is None.
@@ -228,12 +232,32 @@ def optimize_depth(
 
         import torch.nn.functional as F
 
+        refine = int(getattr(cfg, "refine_iters", 0))
+        if refine < 0:
+            raise ValueError(f"geometry.refine_iters must be >= 0, got {refine}")
+        total_iters = iters + refine
+
+        def coarse_progress(i: int, n: int) -> None:
+            if progress is not None:
+                progress(i, total_iters)
+
+        def fine_progress(i: int, n: int) -> None:
+            if progress is not None:
+                progress(iters + i, total_iters)
+
         dc, rc, Kc, tc, nc = coarse_problem(d0, rgb, K, tracks, normals, factor)
         full_cfg = dataclasses.replace(cfg, resolution_factor=1)
         opt_c, info = optimize_depth(dc, rc, Kc, tc, nc, full_cfg, lr, iters, min_depth=0.1 * float(dc.min()),
-                                     progress=progress, poses=poses)
+                                     progress=coarse_progress, poses=poses)
         ratio = F.interpolate((opt_c / dc)[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
         out = (d0 * ratio.to(d0)).clamp_min(floor)
+        if refine > 0:
+            # coarse-to-fine: the full-resolution problem from the upsampled coarse optimum (its poses
+            # from PnP on that depth), for what varies inside one coarse pixel
+            out, fine = optimize_depth(out, rgb, K, tracks, normals, full_cfg, lr * float(cfg.refine_lr_factor),
+                                       refine, min_depth=floor, progress=fine_progress, poses=poses)
+            info["refine"] = {k: fine[k] for k in ("iters", "lr", "initial", "final", "poses_found", "pairs",
+                                                   "seconds") if k in fine}
         info.update(resolution_factor=factor, coarse_shape=[int(v) for v in dc.shape], min_depth=floor,
                     seconds=time.perf_counter() - t0)
         return out, info
