@@ -12,6 +12,11 @@ divided by ``--iters``. The last column is the cost of one window of T frames wi
 schedule (2 guided steps of 80 iterations, setup included). Prints a table; times
 depend on the machine and its load (run it on an otherwise idle core for comparable numbers).
 
+``--presets paper,fast``: instead, one window's whole geometry guidance under each named preset
+(its guided steps, each with that step's lr, iterations, grid and refinement), timed end to end
+``--repeats`` times (median reported), interleaved so that a change of the machine's load hits
+every preset alike; the speed-up is against the first preset named.
+
 ``DEPTHSYNC_NO_C_KERNELS=1`` times the pure-torch fallback of the losses instead of their C loops.
 
 ``--memory``: instead, the paper's window (90 frames at 448x640; 16 rendered frames played back
@@ -83,6 +88,30 @@ def time_one(T: int, H: int, W: int, iters: int, seed: int) -> dict:
     }
 
 
+def time_presets(names: list[str], T: int, H: int, W: int, seed: int, repeats: int) -> list[dict]:
+    from depthsync_tasks.method.config import get_preset
+
+    depth, rgb, K, tracks, normals = make_inputs(T, H, W, seed)
+    cfgs = {n: get_preset(n).geometry for n in names}
+    optimize_depth(depth, rgb, K, tracks, normals, cfgs[names[0]], lr=0.01, iters=2)  # warm-up
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for _ in range(repeats):
+        for n, cfg in cfgs.items():
+            t0 = time.perf_counter()
+            for step in cfg.steps:
+                optimize_depth(depth, rgb, K, tracks, normals, cfg, lr=float(cfg.lr[str(step)]))
+            times[n].append(time.perf_counter() - t0)
+    ref = float(np.median(times[names[0]]))
+    out = []
+    for n in names:
+        med = float(np.median(times[n]))
+        cfg = cfgs[n]
+        out.append({"preset": n, "T": T, "steps": len(cfg.steps), "iters": cfg.iters,
+                    "resolution_factor": cfg.resolution_factor, "refine_iters": cfg.refine_iters,
+                    "window_s": med, "all_s": times[n], "speedup": ref / med})
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, nargs="+", default=[24, 90])
@@ -92,8 +121,20 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--memory", action="store_true", help="peak memory at the paper's size instead")
+    ap.add_argument("--presets", default=None, help="comma-separated presets: time one window's geometry guidance")
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.presets:
+        names = [n.strip() for n in args.presets.split(",") if n.strip()]
+        print(f"one window's geometry guidance at {args.height}x{args.width}, {torch.get_num_threads()} thread(s), "
+              f"median of {args.repeats}")
+        print(f"{'preset':>10} {'T':>4} {'steps':>5} {'iters':>5} {'grid':>4} {'refine':>6} {'s':>8} {'speed-up':>8}")
+        for T in args.frames:
+            for r in time_presets(names, T, args.height, args.width, args.seed, args.repeats):
+                print(f"{r['preset']:>10} {r['T']:>4} {r['steps']:>5} {r['iters']:>5} {r['resolution_factor']:>4} "
+                      f"{r['refine_iters']:>6} {r['window_s']:>8.2f} {r['speedup']:>8.1f}", flush=True)
+        return
     if args.memory:
         memory_check(args.seed)
         return

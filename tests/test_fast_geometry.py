@@ -18,10 +18,11 @@ def test_fast_preset_is_paper_with_a_cheaper_geometry_guidance():
     fast, paper = get_preset("fast"), get_preset("paper")
     assert fast.geometry.resolution_factor == 2 and fast.geometry.iters == 20
     assert fast.geometry.lr == {"-2": 0.04, "-1": 0.08}
-    assert paper.geometry.resolution_factor == 1 and paper.geometry.iters == 80
+    assert fast.geometry.refine_iters == 5 and fast.geometry.refine_lr_factor == 0.5
+    assert paper.geometry.resolution_factor == 1 and paper.geometry.iters == 80 and paper.geometry.refine_iters == 0
     # everything else is the paper's
     f, p = fast.to_dict(), paper.to_dict()
-    for k in ("resolution_factor", "iters", "lr"):
+    for k in ("resolution_factor", "iters", "lr", "refine_iters", "refine_lr_factor"):
         del f["geometry"][k], p["geometry"][k]
     del f["preset"], p["preset"]
     assert f == p

@@ -435,7 +435,8 @@ PRESET_DESCRIPTIONS: dict[str, str] = {
     "geometry": "geometry guidance only (last 2 steps)",
     "paper": "DepthSync as in the paper: geometry then scale guidance in the last 2 of 5 steps",
     "lite": "the paper's Ours-S: scale guidance at the second-to-last step only, no geometry guidance",
-    "fast": "paper with a cheaper geometry guidance: half resolution, 20 iterations at 4x the lr (0.04 / 0.08)",
+    "fast": "paper with a cheaper geometry guidance: 20 iterations at half resolution and 4x the lr (0.04 / 0.08), "
+            "then 5 at full resolution and 2x the lr",
     "post-scale": "baseline, then per-window least-squares scale alignment to the previous window after denoising",
     "post-geometry": "baseline, then geometry optimisation of each window's final depth after denoising",
     "post-both": "baseline, then post scale alignment and post geometry optimisation",
@@ -456,7 +457,11 @@ def presets() -> dict[str, Config]:
         "lite": _preset("lite", **{"geometry.enabled": False, "scale.steps": [-2]}),
         "fast": _preset(
             "fast",
-            **{"geometry.resolution_factor": 2, "geometry.iters": 20, "geometry.lr": {"-2": 0.04, "-1": 0.08}},
+            # coarse-to-fine, chosen on synthetic scenes 9101-9103 with the third-generation weights
+            # (benchmarks/results/fast_geometry_synthetic_gen3_*.json): the coarse grid alone left MFC
+            # up to 6.6 % above paper's; 5 full-resolution iterations at half the lr close it
+            **{"geometry.resolution_factor": 2, "geometry.iters": 20, "geometry.lr": {"-2": 0.04, "-1": 0.08},
+               "geometry.refine_iters": 5, "geometry.refine_lr_factor": 0.5},
         ),
         "post-scale": _preset(
             "post-scale", **{"scale.enabled": False, "geometry.enabled": False, "post.scale": True}
