@@ -149,3 +149,11 @@ def test_coarse_to_fine_refines_at_full_resolution_what_the_coarse_grid_cannot(w
     assert refined.shape == noisy.shape and float(refined.min()) >= rinfo["min_depth"] - 1e-9
     with pytest.raises(ValueError, match="refine_iters"):
         optimize_depth(noisy, rgb, K, tracks, None, dataclasses.replace(coarse_cfg, refine_iters=-1), lr=0.08, iters=1)
+
+
+def test_refinement_without_a_coarse_grid_is_refused_not_ignored():
+    from depthsync_tasks.method.config import config_conflict
+
+    assert config_conflict(get_preset("fast")) is None and config_conflict(get_preset("paper")) is None
+    why = config_conflict(get_preset("paper").override({"geometry.refine_iters": 5}))
+    assert why is not None and "geometry.refine_iters=5" in why and "geometry.resolution_factor > 1 (got 1)" in why

@@ -106,10 +106,11 @@ class GeometryGuidanceConfig:
     #: there, and the per-pixel correction ``d_opt / d`` is upsampled bilinearly onto the
     #: full-resolution depth (``losses.optimize_depth``). 1: the paper (full resolution).
     resolution_factor: int = 1
-    #: coarse-to-fine (only with ``resolution_factor > 1``): after the coarse optimisation, this many
-    #: AdamW iterations on the full-resolution depth, starting from the upsampled coarse result, at
-    #: ``refine_lr_factor`` times the step's lr (same cosine schedule and floor). The coarse grid
-    #: cannot correct what varies within one coarse pixel; these iterations can. 0: coarse only.
+    #: coarse-to-fine (needs ``resolution_factor > 1``, refused otherwise): after the coarse
+    #: optimisation, this many AdamW iterations on the full-resolution depth, starting from the
+    #: upsampled coarse result, at ``refine_lr_factor`` times the step's lr (same cosine schedule and
+    #: floor). The coarse grid cannot correct what varies within one coarse pixel; these iterations
+    #: can. 0: coarse only.
     refine_iters: int = 0
     refine_lr_factor: float = 0.25
     #: where the geometry losses get their camera poses: "pnp", PnP-RANSAC on the tracks and the
@@ -404,8 +405,13 @@ def config_conflict(cfg: "Config") -> str | None:
     ``geometry.poses = "input"`` makes the geometry losses use the input's camera poses, which only
     holds for depth in the poses' units: the anchored depth of ``post.anchor``, optimised by
     ``post.geometry``. In-loop geometry guidance works on the model's affine-invariant depth, in no
-    camera's units, so it refuses them.
+    camera's units, so it refuses them. ``geometry.refine_iters`` refines a coarse-grid result, so it
+    needs ``geometry.resolution_factor > 1``; without it the iterations would silently not run.
     """
+    if cfg.geometry.refine_iters > 0 and cfg.geometry.resolution_factor <= 1:
+        return (f"geometry.refine_iters={cfg.geometry.refine_iters} refines the coarse-grid optimisation and needs "
+                f"geometry.resolution_factor > 1 (got {cfg.geometry.resolution_factor}); for more full-resolution "
+                "iterations set geometry.iters instead")
     if cfg.geometry.poses != "input":
         return None
     if cfg.geometry.enabled:
