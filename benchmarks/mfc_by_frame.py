@@ -50,8 +50,8 @@ def main(argv=None) -> None:
     out = {"means": {na: float(a.mean()), nb: float(b.mean())},
            "ratio_overlap": float(a[overlap].mean() / b[overlap].mean()),
            "ratio_elsewhere": float(a[~overlap].mean() / b[~overlap].mean()),
-           "ratio_by_stride": [float(a[s].mean() / b[s].mean()) for s in
-                               (j // args.stride == k for k in range(int(j.max()) // args.stride + 1)) if s.any()]}
+           "ratio_by_stride": [float(a[j // args.stride == k].mean() / b[j // args.stride == k].mean())
+                               for k in np.unique(j // args.stride)]}
     print(f"MFC {na} {out['means'][na]:.5f}, {nb} {out['means'][nb]:.5f}; {na} / {nb}: overlaps "
           f"{out['ratio_overlap']:.3f}, elsewhere {out['ratio_elsewhere']:.3f}")
     print("by stride:", " ".join(f"{r:.3f}" for r in out["ratio_by_stride"]))
