@@ -32,6 +32,19 @@ from depthsync_storage.base import (  # noqa: F401  (re-exported: depthsync_stor
 
 
 
+def _open_or_create(norm: str) -> zarr.Group:
+    """The Zarr 3 root group at ``norm``, created when absent; a group created by another writer
+    between zarr's existence check and its create is opened (``mode="a"`` raises there)."""
+    try:
+        return zarr.open_group(store=norm, mode="a", zarr_format=3)
+    except Exception:
+        try:
+            return zarr.open_group(store=norm, mode="r+", zarr_format=3)
+        except Exception:
+            pass
+        raise
+
+
 class DepthStore:
     """A store: one group per video under the root group.
 
@@ -64,12 +77,20 @@ class DepthStore:
                 raise StoreError(f"store {os.fspath(url)!r}: parent folder {parent!r} does not exist")
             if os.path.exists(norm) and not os.path.isdir(norm):
                 raise StoreError(f"store {os.fspath(url)!r}: is a file; expected a folder (a Zarr store)")
+        # Two runs may create one store at once: locally they take turns on <store>.locks/claim.lock
+        # (creating the root group and writing its attributes are two writes); elsewhere, a run
+        # that finds the group made by another between zarr's check and its create opens it.
+        ctx = (_lock.FileLock(os.path.join(_lock.lock_dir(norm), "claim.lock"), f"store {norm!r} (creating it)").hold()
+               if is_local(norm) else contextlib.nullcontext())
         try:
-            root = zarr.open_group(store=norm, mode="a", zarr_format=3)
+            with ctx:
+                root = _open_or_create(norm)
+                if "layout_version" not in root.attrs:
+                    root.attrs.update({"depthsync_store": True, "layout_version": layout.LAYOUT_VERSION})
+        except OSError as exc:
+            raise StoreError(f"store {os.fspath(url)!r}: cannot open or create: {_oserror_text(exc)}") from None
         except Exception as exc:
             raise StoreError(f"store {os.fspath(url)!r}: cannot open as a Zarr 3 group ({exc})") from None
-        if "layout_version" not in root.attrs:
-            root.attrs.update({"depthsync_store": True, "layout_version": layout.LAYOUT_VERSION})
         return cls(root, norm)
 
     # ------------------------------------------------------------------ videos

@@ -122,6 +122,51 @@ def test_two_runs_of_one_input_at_once_ten_times(clip, pool, tmp_path):
             np.testing.assert_array_equal(got[name], reference[name], err_msg=f"{what}: stitched {name}")
 
 
+def _open_at(store: str, at: float) -> str:
+    """Open (create) ``store`` in this worker at wall-clock time ``at``; "ok" or the error's text."""
+    while time.time() < at:
+        pass
+    try:
+        DepthStore.open(store)
+        return "ok"
+    except Exception as exc:  # the test reports what went wrong in which trial
+        return f"{type(exc).__name__}: {exc}"
+
+
+def test_two_processes_create_one_new_store_at_once(pool, tmp_path):
+    """Both runs of a new store open it, whichever creates it: without the creation lock, one in
+    about twenty simultaneous opens failed with zarr's "A group exists in store"."""
+    pool.starmap(_open_at, [(str(tmp_path / f"warm{i}.zarr"), 0.0) for i in range(2)])  # imports done
+    for trial in range(30):
+        store = str(tmp_path / f"new{trial}.zarr")
+        got = pool.starmap(_open_at, [(store, time.time() + 0.1)] * 2)
+        assert got == ["ok", "ok"], f"trial {trial}: {got}"
+        root = zarr.open_group(store, mode="r")
+        assert root.attrs["layout_version"] == layout.LAYOUT_VERSION, f"trial {trial}"
+
+
+def test_a_group_created_between_check_and_create_is_opened(tmp_path, monkeypatch):
+    """Stores without a lock (fsspec URLs): zarr's mode "a" raises when another writer created the
+    group after its check; the open falls back to the group that is there."""
+    import depthsync_storage.store as store_mod
+
+    real = zarr.open_group
+    calls = []
+
+    def racing(*args, **kwargs):
+        calls.append(kwargs.get("mode"))
+        if kwargs.get("mode") == "a" and len(calls) == 1:
+            real(*args, **kwargs)  # "the other writer" creates it ...
+            raise zarr.errors.ContainsGroupError("A group exists in store")  # ... as zarr saw it
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(store_mod.zarr, "open_group", racing)
+    monkeypatch.setattr(store_mod, "is_local", lambda url: False)  # take the path without a lock
+    s = DepthStore.open(str(tmp_path / "raced.zarr"))
+    assert calls == ["a", "r+"]
+    assert s.root.attrs["layout_version"] == layout.LAYOUT_VERSION
+
+
 @pytest.fixture(scope="module")
 def other_clip(tmp_path_factory) -> str:
     from depthsync_tasks.inputs.synthetic import render_scene
