@@ -169,7 +169,10 @@ def anchor_values(
     Returns:
         (anchored ``[T,H,W]`` float64: ``a_t * disparity_t + b_t`` in the reconstruction's inverse
         depth (depth) units, info: ``scale [T]``, ``shift [T]``, ``points [T]``, ``anchored_frames``).
-        Raises ``ValueError`` when no frame sees ``min_points`` triangulated points.
+        Raises ``ValueError`` when no frame sees ``min_points`` triangulated points, or when most frames
+        that do fit them only with a scale <= 0 (the points reverse the prediction's depth order: cameras
+        without baseline, poses of other frames). A frame whose own fit has a scale <= 0 is treated as
+        one with too few points (its neighbours' fit, interpolated), never flipped.
     """
     if space not in ("disparity", "depth"):
         raise ValueError(f"space must be 'disparity' or 'depth', got {space!r}")
@@ -211,9 +214,11 @@ def anchor_values(
     g = lstsq_scale_shift(gp, gy)  # ValueError when the disparity is constant over every point
     counts = np.array([0 if s is None else len(s[0]) for s in samples])
     scale, shift = np.full(T, np.nan), np.full(T, np.nan)
+    fitted = 0
     for t, s in enumerate(samples):
         if s is None or len(s[0]) < min_points:
             continue
+        fitted += 1
         p, y = s
         keep = np.ones(len(p), bool)
         for _ in range(2):  # fit, drop the frame's outliers against its fit, fit again
@@ -224,8 +229,15 @@ def anchor_values(
             if inl.sum() < min_points:
                 break
             keep = inl
-        scale[t], shift[t] = a, b
-    anchored = np.isfinite(scale)  # at least one frame: one sees min_points (checked above)
+        if a > 0:  # a frame whose own points reverse the prediction's order takes its neighbours' fit
+            scale[t], shift[t] = a, b
+    anchored = np.isfinite(scale)
+    if 2 * int(anchored.sum()) < fitted:  # most frames' points reverse it: the points, not the frames, are off
+        raise ValueError(f"the triangulated points disagree with the prediction: in {fitted - int(anchored.sum())} of "
+                         f"the {fitted} frames that see {min_points} of them their "
+                         f"{'inverse depths' if space == 'disparity' else 'depths'} fall where the predicted "
+                         f"{'disparity' if space == 'disparity' else 'depth'} rises (fit scale <= 0); the cameras may "
+                         "have too little baseline (a rotating camera) or the poses may not belong to these frames")
     idx = np.arange(T)
     if smooth_frames > 0:  # Gaussian-weighted mean of the fitted frames' parameters, by their points
         w = np.exp(-0.5 * ((idx[:, None] - idx[None, anchored]) / smooth_frames) ** 2) * counts[anchored]
