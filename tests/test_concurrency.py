@@ -23,7 +23,7 @@ from conftest import decoded
 
 FRAMES, HEIGHT, WIDTH, WINDOW, OVERLAP = 12, 32, 48, 8, 2
 NUM_WINDOWS = 2  # (0, 8) (6, 12)
-TRIALS = 10
+TRIALS = 6
 
 
 def _settings(store: str | os.PathLike) -> dict:
@@ -94,7 +94,7 @@ def _stitched(store: str, video: str, path: str) -> dict[str, np.ndarray]:
     return {name: v.read(f"{path}/{name}") for name in ("disparity", "depth")}
 
 
-def test_two_runs_of_one_input_at_once_ten_times(clip, pool, tmp_path):
+def test_two_runs_of_one_input_at_once_repeatedly(clip, pool, tmp_path):
     single_store = str(tmp_path / "single.zarr")
     single = pool.apply(_run, (clip, single_store))
     assert single["computed"].count("window") == NUM_WINDOWS

@@ -1,7 +1,5 @@
 """The toy SVD-family model: DepthCrafter's code path (per-frame embeddings, v-prediction as SVD's
 Euler scheduler, channel-mean decode, disparity output) at toy size with a fixed seed."""
-import time
-
 import pytest
 import torch
 
@@ -63,14 +61,19 @@ def test_shapes_and_stored_slices(model, rgb):
     assert torch.allclose(r.latents[0, 0, 0, :4], torch.tensor([-0.595542, -0.889648, -0.423697, -0.908701]), **tol)
 
 
-def test_fast_on_cpu(model, rgb):
+def test_toy_size_so_every_test_runs_it_on_cpu(model, rgb):
+    """The toy model stays toy: a few million weights at most (today 1.7M; the real DepthCrafter has
+    about 1.5 billion), and one denoise, decode and re-encode of 8 frames keeps every shape. No wall
+    time is asserted (the suite runs on loaded machines); ``benchmarks/throughput.py`` measures speed."""
+    sizes = {name: sum(p.numel() for p in getattr(model, name).parameters()) for name in ("unet", "vae", "image_encoder")}
+    assert sum(sizes.values()) < 3_000_000, sizes
     cond = model.encode_condition(rgb)
     z = torch.randn(8, 4, 8, 8)
-    t0 = time.perf_counter()
     x0 = model.predict_clean(z, 1.0, cond)
-    model.decode(x0)
-    model.encode(model.decode(x0))
-    assert time.perf_counter() - t0 < 1.0
+    assert x0.shape == z.shape and torch.isfinite(x0).all()
+    decoded = model.decode(x0)
+    assert decoded.shape == (8, 64, 64) and torch.isfinite(decoded).all()
+    assert model.encode(decoded).shape == z.shape
 
 
 def test_preconditioning_matches_svd_euler_scheduler(model):
