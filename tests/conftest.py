@@ -56,6 +56,15 @@ def _seeded_global_rngs():
     yield
 
 
+def pytest_collection_modifyitems(session, config, items):
+    """Modules with a ``slow`` test first, each module's tests in their own order. The README's test
+    command runs two xdist workers that take whole modules (``--dist loadfile``) in this order, so the
+    long end-to-end modules start early and the run ends on short ones instead of one worker finishing
+    a long module alone; the order is the same in every worker (xdist requires it)."""
+    slow_modules = {item.nodeid.split("::")[0] for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.nodeid.split("::")[0] not in slow_modules)  # stable: keeps the rest
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

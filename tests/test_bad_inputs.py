@@ -445,6 +445,7 @@ def test_trace_hooks_prints_for_every_command(command, good, monkeypatch, capsys
 
 
 # ---------------------------------------------------------------- SIGTERM / SIGINT during a window
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_signal_during_a_window_stops_within_seconds(sig, scene_folder, tmp_path, cli_env):
     import psutil

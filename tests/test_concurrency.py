@@ -94,6 +94,7 @@ def _stitched(store: str, video: str, path: str) -> dict[str, np.ndarray]:
     return {name: v.read(f"{path}/{name}") for name in ("disparity", "depth")}
 
 
+@pytest.mark.slow
 def test_two_runs_of_one_input_at_once_repeatedly(clip, pool, tmp_path):
     single_store = str(tmp_path / "single.zarr")
     single = pool.apply(_run, (clip, single_store))
@@ -176,6 +177,7 @@ def other_clip(tmp_path_factory) -> str:
     return str(path)
 
 
+@pytest.mark.slow
 def test_two_different_inputs_into_one_store_at_once(clip, other_clip, pool, tmp_path):
     """Different videos hold different locks: both runs compute at the same time, both finish,
     the store is consistent and each result equals its own single run's."""
@@ -251,6 +253,7 @@ def test_a_damaged_result_is_recomputed_alone(clip, pool, tmp_path):
     assert pool.apply(_run, (clip, store))["computed"] == []
 
 
+@pytest.mark.slow
 def test_cli_second_run_stops_or_waits_with_one_line(clip, tmp_path):
     """A ``depthsync run`` of an input another process is writing: with ``DEPTHSYNC_LOCK_TIMEOUT=0``
     it stops at once with one line naming the video, the process and since when; with a timeout it

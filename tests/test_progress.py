@@ -9,6 +9,8 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 import torch
 from conftest import SMALL, run_cli
 from test_guidance import AffineDriftModel, drifting_video
@@ -99,6 +101,7 @@ def _run_args(scene_folder, store):
             "--window", str(SMALL["window"]), "--overlap", str(SMALL["overlap"]), "--preset", "baseline"]
 
 
+@pytest.mark.slow
 def test_run_prints_progress_by_default_nothing_with_quiet(scene_folder, tmp_path, cli_env):
     default = run_cli(_run_args(scene_folder, tmp_path / "a.zarr"), cli_env)
     assert default.returncode == 0, default.stderr[-3000:]
