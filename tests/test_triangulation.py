@@ -99,8 +99,8 @@ def test_frames_without_points_interpolate_between_their_neighbours(room):
 
 def test_points_that_reverse_the_prediction_are_not_anchored_to(room):
     """Points whose inverse depths fall where the predicted disparity rises in most frames (a rotating
-    camera, poses of other frames) are refused; a frame whose own points reverse the order takes its
-    neighbours' fit instead of flipping its depth."""
+    camera, poses of other frames) are refused; a few such frames in a window are kept as fitted (their
+    noisy fits are averaged by the smoothing, not dropped)."""
     c2w, w2c, depth, tr = room
     X, ok = triangulate_tracks(tr.points, tr.visible, K, w2c, min_parallax_deg=1.0)
     true_disp = 1.0 / depth
@@ -109,13 +109,16 @@ def test_points_that_reverse_the_prediction_are_not_anchored_to(room):
         anchor_values(reversed_pred, tr.points, tr.visible, K, w2c, X, ok)
     with pytest.raises(ValueError, match=r"depths fall where the predicted depth rises"):
         anchor_values(true_disp.max() + true_disp.min() - depth, tr.points, tr.visible, K, w2c, X, ok, space="depth")
-    # frames 8-11 reversed, the rest exact up to a scale: those frames are interpolated, not flipped
-    mixed = 2.0 * true_disp
-    mixed[8:12] = reversed_pred[8:12]
-    anchored, info = anchor_values(mixed, tr.points, tr.visible, K, w2c, X, ok)
-    assert info["anchored_frames"] == T - 4 and (info["scale"] > 0).all()
-    np.testing.assert_allclose(info["scale"][8:12], info["scale"][7], rtol=1e-6)
-    assert _abs_rel_one_alignment(anchored[:8], depth[:8]) < 0.002
+    # 14 of 20 frames reversed: refused; 4 of 20: anchored, those 4 with their own (negative) fits
+    for n, refused in ((14, True), (4, False)):
+        mixed = 2.0 * true_disp
+        mixed[:n] = reversed_pred[:n]
+        if refused:
+            with pytest.raises(ValueError, match=r"in 1[34] of the 20 frames"):  # one may fit a part the right way
+                anchor_values(mixed, tr.points, tr.visible, K, w2c, X, ok)
+        else:
+            _, info = anchor_values(mixed, tr.points, tr.visible, K, w2c, X, ok)
+            assert info["anchored_frames"] == T and (info["scale"][:n] < info["scale"][n:].min()).all()
 
 
 def test_errors_name_the_input(room):

@@ -169,10 +169,10 @@ def anchor_values(
     Returns:
         (anchored ``[T,H,W]`` float64: ``a_t * disparity_t + b_t`` in the reconstruction's inverse
         depth (depth) units, info: ``scale [T]``, ``shift [T]``, ``points [T]``, ``anchored_frames``).
-        Raises ``ValueError`` when no frame sees ``min_points`` triangulated points, or when most frames
-        that do fit them only with a scale <= 0 (the points reverse the prediction's depth order: cameras
-        without baseline, poses of other frames). A frame whose own fit has a scale <= 0 is treated as
-        one with too few points (its neighbours' fit, interpolated), never flipped.
+        Raises ``ValueError`` when no frame sees ``min_points`` triangulated points, or when more than
+        half the frames that do fit them only with a scale <= 0 (the points reverse the prediction's depth
+        order: cameras without baseline, poses of other frames). Fewer such frames are kept as fitted: the
+        smoothing averages their noisy fits with their neighbours'.
     """
     if space not in ("disparity", "depth"):
         raise ValueError(f"space must be 'disparity' or 'depth', got {space!r}")
@@ -229,11 +229,14 @@ def anchor_values(
             if inl.sum() < min_points:
                 break
             keep = inl
-        if a > 0:  # a frame whose own points reverse the prediction's order takes its neighbours' fit
-            scale[t], shift[t] = a, b
+        scale[t], shift[t] = a, b
     anchored = np.isfinite(scale)
-    if 2 * int(anchored.sum()) < fitted:  # most frames' points reverse it: the points, not the frames, are off
-        raise ValueError(f"the triangulated points disagree with the prediction: in {fitted - int(anchored.sum())} of "
+    # One frame's fit over few points is noisy and may come out negative: it is kept (the smoothing below
+    # averages it with its neighbours; dropping the negative ones would bias the scales upward). When most
+    # frames' fits reverse the prediction's order, the points, not the frames, are off.
+    reversed_frames = int((scale[anchored] <= 0).sum())
+    if 2 * reversed_frames > fitted:
+        raise ValueError(f"the triangulated points disagree with the prediction: in {reversed_frames} of "
                          f"the {fitted} frames that see {min_points} of them their "
                          f"{'inverse depths' if space == 'disparity' else 'depths'} fall where the predicted "
                          f"{'disparity' if space == 'disparity' else 'depth'} rises (fit scale <= 0); the cameras may "
