@@ -32,11 +32,6 @@ from depthsync_tasks.method.config import Config, stable_hash
 
 #: bump when what a task writes changes, so old results are recomputed
 TASK_VERSIONS = {"decode": "1", "normals": "1", "tracks": "1", "window": "1", "stitch": "1", "evaluate": "2"}
-#: bump when ``post.anchor``'s results change (a part of the window key only of the windows that anchor, so
-#: the other presets' windows keep their keys); "3": a window where most frames' points reverse the
-#: prediction's depth order is left as predicted ("2", never released: such frames also took their neighbours'
-#: fit, which biased the scales upward and cost 11 % AbsRel on a held-out walkthrough)
-ANCHOR_VERSION = "3"
 
 
 @dataclass

@@ -298,27 +298,3 @@ def test_known_cameras_flow_refuses_a_video_without_poses(prefect_harness, scene
     s = small_settings(tmp_path / "store.zarr", preset="known-cameras")
     with pytest.raises(InputError, match="post.anchor \\(preset 'known-cameras'\\) needs the input's camera poses"):
         video_flow(str(src), s.to_dict(), name="room-no-poses")
-
-
-def test_anchoring_windows_carry_the_anchor_version_in_their_key(store_copy, monkeypatch):
-    """A change to what ``post.anchor`` writes (``ANCHOR_VERSION``) gives the anchoring presets' windows
-    new keys, so their stored results are recomputed, and leaves every other preset's keys alone."""
-    from depthsync_flows import settings as settings_mod
-    from depthsync_flows.tasks import windows as windows_mod
-    from depthsync_tasks.method.config import get_preset
-
-    d = store_copy
-
-    def keys():
-        out = {}
-        for name in ("paper", "known-cameras"):
-            s = RunSettings.from_dict(d["settings"])
-            s.config = get_preset(name).to_dict()
-            out[name] = tasks.windows_key(s, d["frames"], d["windows"], d["tracks_set"], d["normals"])
-        return out
-
-    before = keys()
-    monkeypatch.setattr(windows_mod, "ANCHOR_VERSION", settings_mod.ANCHOR_VERSION + "-next")
-    after = keys()
-    assert after["paper"] == before["paper"]
-    assert after["known-cameras"] != before["known-cameras"]

@@ -97,30 +97,6 @@ def test_frames_without_points_interpolate_between_their_neighbours(room):
     assert _abs_rel_one_alignment(anchored, depth) < 0.002
 
 
-def test_points_that_reverse_the_prediction_are_not_anchored_to(room):
-    """Points whose inverse depths fall where the predicted disparity rises in most frames (a rotating
-    camera, poses of other frames) are refused; a few such frames in a window are kept as fitted (their
-    noisy fits are averaged by the smoothing, not dropped)."""
-    c2w, w2c, depth, tr = room
-    X, ok = triangulate_tracks(tr.points, tr.visible, K, w2c, min_parallax_deg=1.0)
-    true_disp = 1.0 / depth
-    reversed_pred = true_disp.max() + true_disp.min() - true_disp  # near where the points are far
-    with pytest.raises(ValueError, match=r"disagree with the prediction: in (19|20) of the 20 frames"):
-        anchor_values(reversed_pred, tr.points, tr.visible, K, w2c, X, ok)
-    with pytest.raises(ValueError, match=r"depths fall where the predicted depth rises"):
-        anchor_values(true_disp.max() + true_disp.min() - depth, tr.points, tr.visible, K, w2c, X, ok, space="depth")
-    # 14 of 20 frames reversed: refused; 4 of 20: anchored, those 4 with their own (negative) fits
-    for n, refused in ((14, True), (4, False)):
-        mixed = 2.0 * true_disp
-        mixed[:n] = reversed_pred[:n]
-        if refused:
-            with pytest.raises(ValueError, match=r"in 1[34] of the 20 frames"):  # one may fit a part the right way
-                anchor_values(mixed, tr.points, tr.visible, K, w2c, X, ok)
-        else:
-            _, info = anchor_values(mixed, tr.points, tr.visible, K, w2c, X, ok)
-            assert info["anchored_frames"] == T and (info["scale"][:n] < info["scale"][n:].min()).all()
-
-
 def test_errors_name_the_input(room):
     c2w, w2c, depth, tr = room
     X, ok = triangulate_tracks(tr.points, tr.visible, K, w2c)

@@ -169,10 +169,7 @@ def anchor_values(
     Returns:
         (anchored ``[T,H,W]`` float64: ``a_t * disparity_t + b_t`` in the reconstruction's inverse
         depth (depth) units, info: ``scale [T]``, ``shift [T]``, ``points [T]``, ``anchored_frames``).
-        Raises ``ValueError`` when no frame sees ``min_points`` triangulated points, or when more than
-        half the frames that do fit them only with a scale <= 0 (the points reverse the prediction's depth
-        order: cameras without baseline, poses of other frames). Fewer such frames are kept as fitted: the
-        smoothing averages their noisy fits with their neighbours'.
+        Raises ``ValueError`` when no frame sees ``min_points`` triangulated points.
     """
     if space not in ("disparity", "depth"):
         raise ValueError(f"space must be 'disparity' or 'depth', got {space!r}")
@@ -214,11 +211,9 @@ def anchor_values(
     g = lstsq_scale_shift(gp, gy)  # ValueError when the disparity is constant over every point
     counts = np.array([0 if s is None else len(s[0]) for s in samples])
     scale, shift = np.full(T, np.nan), np.full(T, np.nan)
-    fitted = 0
     for t, s in enumerate(samples):
         if s is None or len(s[0]) < min_points:
             continue
-        fitted += 1
         p, y = s
         keep = np.ones(len(p), bool)
         for _ in range(2):  # fit, drop the frame's outliers against its fit, fit again
@@ -230,17 +225,7 @@ def anchor_values(
                 break
             keep = inl
         scale[t], shift[t] = a, b
-    anchored = np.isfinite(scale)
-    # One frame's fit over few points is noisy and may come out negative: it is kept (the smoothing below
-    # averages it with its neighbours; dropping the negative ones would bias the scales upward). When most
-    # frames' fits reverse the prediction's order, the points, not the frames, are off.
-    reversed_frames = int((scale[anchored] <= 0).sum())
-    if 2 * reversed_frames > fitted:
-        raise ValueError(f"the triangulated points disagree with the prediction: in {reversed_frames} of "
-                         f"the {fitted} frames that see {min_points} of them their "
-                         f"{'inverse depths' if space == 'disparity' else 'depths'} fall where the predicted "
-                         f"{'disparity' if space == 'disparity' else 'depth'} rises (fit scale <= 0); the cameras may "
-                         "have too little baseline (a rotating camera) or the poses may not belong to these frames")
+    anchored = np.isfinite(scale)  # at least one frame: one sees min_points (checked above)
     idx = np.arange(T)
     if smooth_frames > 0:  # Gaussian-weighted mean of the fitted frames' parameters, by their points
         w = np.exp(-0.5 * ((idx[:, None] - idx[None, anchored]) / smooth_frames) ** 2) * counts[anchored]

@@ -12,7 +12,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
-from depthsync_flows.settings import ANCHOR_VERSION, TASK_VERSIONS, RunSettings, key
+from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
 from depthsync_flows.tasks._common import (
     _cached,
     _miss,
@@ -54,8 +54,7 @@ def windows_key(
     geo = uses_geometry(cfg)
     return key("windows", TASK_VERSIONS["window"], frames_ref["content"], [list(w) for w in windows], settings.spec("model").identity(),
                cfg.window_hash(), cfg.section_hash("post"),
-               tracks_set if geo else None, normals_ref["key"] if geo else None,
-               *((("anchor", ANCHOR_VERSION),) if cfg.post.anchor else ()))
+               tracks_set if geo else None, normals_ref["key"] if geo else None)
 
 
 def window_key(windows_set: str, index: int, window: tuple[int, int], prev_key: str | None) -> str:
