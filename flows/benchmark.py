@@ -293,9 +293,11 @@ def synthetic_walk_folder(seed: int, frames: int, rooms: int, root: str) -> str:
     return path
 
 
-def parse_dataset(text: str, synthetic_root: str | None = None) -> Dataset:
+def parse_dataset(text: str, synthetic_root: str | None = None, render: bool = True) -> Dataset:
     """``NAME=PATH[:MAX_FRAMES]``, or ``synthetic-walk=SEED:FRAMES[:ROOMS]``: a walkthrough rendered
-    (once, see :func:`synthetic_walk_folder`) into ``synthetic_root`` (default ``./synthetic``)."""
+    (once, see :func:`synthetic_walk_folder`) into ``synthetic_root`` (default ``./synthetic``).
+    ``render=False`` checks the text only and leaves a walkthrough's ``path`` empty (the command line
+    checks every argument against it before it spends minutes rendering)."""
     if text.startswith(SYNTHETIC_WALK + "="):
         parts = text.split("=", 1)[1].split(":")
         if not (2 <= len(parts) <= 3 and all(p.strip().isdigit() for p in parts)):
@@ -304,6 +306,8 @@ def parse_dataset(text: str, synthetic_root: str | None = None) -> Dataset:
         rooms = int(parts[2]) if len(parts) == 3 else walk_rooms(frames)
         if frames < 2 or rooms < 1:
             raise ValueError(f"--dataset {text!r}: FRAMES must be >= 2 and ROOMS >= 1")
+        if not render:
+            return Dataset(f"synthetic_walk_{seed}", "", frames)
         root = synthetic_root or os.path.abspath("synthetic")
         return Dataset(f"synthetic_walk_{seed}", synthetic_walk_folder(seed, frames, rooms, root), frames)
     if "=" not in text:

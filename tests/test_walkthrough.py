@@ -144,6 +144,21 @@ def test_cli_refuses_a_bad_walk_spec_in_one_line(tmp_path, capsys):
     assert not (tmp_path / "synthetic").exists() and not (tmp_path / "report").exists()
 
 
+def test_cli_refuses_lengths_that_are_no_prefix_before_rendering(tmp_path, capsys):
+    """A --lengths value the windows cannot answer is refused in one line before the walkthrough is
+    rendered (a 2000-frame render took 15 minutes before the refusal came)."""
+    from depthsync_flows import benchmark as B
+    from depthsync_flows import cli
+
+    rc = cli.main(["benchmark", "--dataset", "synthetic-walk=7:400", "--lengths", "200,400", "--store",
+                   str(tmp_path / "s.zarr"), "--out", str(tmp_path / "report")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "depthsync: error: --lengths: 200 frames is not a prefix of the windows" in err
+    assert not (tmp_path / "synthetic").exists() and not (tmp_path / "report").exists()
+    assert B.parse_dataset("synthetic-walk=7:400", str(tmp_path), render=False).max_frames == 400
+    assert not (tmp_path / "synthetic").exists()
+
+
 def test_two_runs_rendering_one_walk_keep_the_first_complete_folder(tmp_path, monkeypatch):
     """A second process that finishes the same render later keeps the first one's folder (which the
     first may be reading) and leaves no temporary folder; a folder without its marker (an interrupted

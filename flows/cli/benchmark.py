@@ -68,18 +68,16 @@ def command(args: argparse.Namespace) -> int:
     settings = build_settings(args, "benchmark.zarr")
     # synthetic walkthroughs are rendered once into a folder beside the store
     root = os.path.join(os.path.dirname(settings.store), "synthetic") if "://" not in settings.store else None
-    try:
-        datasets = [B.parse_dataset(d, root) for d in args.dataset] if args.dataset else B.default_datasets()
+    size, overlap = int(args.window), int(args.overlap)
+    try:  # every argument is checked before a synthetic walkthrough is rendered (minutes for long ones)
+        specs = [B.parse_dataset(d, root, render=False) for d in args.dataset] if args.dataset else B.default_datasets()
+        for ds in specs:
+            B.prefix_lengths(lengths, min(ds.max_frames, max(lengths + [size])), size, overlap)
+        datasets = [B.parse_dataset(d, root) for d in args.dataset] if args.dataset else specs
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     for ds in datasets:
         check_input(ds.path)
-    size, overlap = int(args.window), int(args.overlap)
-    for ds in datasets:
-        try:
-            B.prefix_lengths(lengths, min(ds.max_frames, max(lengths + [size])), size, overlap)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
     results, visuals = B.benchmark_flow([vars(d) for d in datasets], configs, lengths, settings.to_dict())
     import platform
 
