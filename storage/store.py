@@ -32,6 +32,13 @@ from depthsync_storage.base import (  # noqa: F401  (re-exported: depthsync_stor
 
 
 
+def _store_lock(url: str, filename: str, what: str) -> "_lock.FileLock | None":
+    """The lock file ``<store>.locks/<filename>`` of a local store; None for fsspec URLs (no locks)."""
+    if not is_local(url):
+        return None
+    return _lock.FileLock(os.path.join(_lock.lock_dir(url), filename), what)
+
+
 def _open_or_create(norm: str) -> zarr.Group:
     """The Zarr 3 root group at ``norm``, created when absent; a group created by another writer
     between zarr's existence check and its create is opened (``mode="a"`` raises there)."""
@@ -80,8 +87,8 @@ class DepthStore:
         # Two runs may create one store at once: locally they take turns on <store>.locks/claim.lock
         # (creating the root group and writing its attributes are two writes); elsewhere, a run
         # that finds the group made by another between zarr's check and its create opens it.
-        ctx = (_lock.FileLock(os.path.join(_lock.lock_dir(norm), "claim.lock"), f"store {norm!r} (creating it)").hold()
-               if is_local(norm) else contextlib.nullcontext())
+        creation = _store_lock(norm, "claim.lock", f"store {norm!r} (creating it)")
+        ctx = creation.hold() if creation is not None else contextlib.nullcontext()
         try:
             with ctx:
                 root = _open_or_create(norm)
@@ -178,9 +185,7 @@ class DepthStore:
 
     # ------------------------------------------------------------------ locks
     def _lock(self, filename: str, what: str) -> "_lock.FileLock | None":
-        if not is_local(self.url):
-            return None
-        return _lock.FileLock(os.path.join(_lock.lock_dir(self.url), filename), what)
+        return _store_lock(self.url, filename, what)
 
     def video_lock(self, video_id: str) -> "_lock.FileLock | None":
         """The lock of ``video_id``'s writers (``<store>.locks/<video_id>.lock``); None for fsspec
