@@ -34,7 +34,7 @@ def test_a_field_at_its_default_leaves_the_hash_of_older_configurations_unchange
     old = cfg.to_dict()
     # what a configuration looked like before the fields added since (resolution_factor, then poses,
     # then the coarse-to-fine refinement)
-    for k in ("resolution_factor", "poses", "refine_iters", "refine_lr_factor", "pnp_depth"):
+    for k in ("resolution_factor", "poses", "refine_iters", "refine_lr_factor"):
         del old["geometry"][k]
     assert cfg.section_hash("geometry") == stable_hash({"geometry": old["geometry"]})
     assert Config.from_dict(old).window_hash() == cfg.window_hash()
@@ -157,32 +157,3 @@ def test_refinement_without_a_coarse_grid_is_refused_not_ignored():
     assert config_conflict(get_preset("fast")) is None and config_conflict(get_preset("paper")) is None
     why = config_conflict(get_preset("paper").override({"geometry.refine_iters": 5}))
     assert why is not None and "geometry.refine_iters=5" in why and "geometry.resolution_factor > 1 (got 1)" in why
-
-
-def test_pnp_depth_full_gives_both_stages_the_full_resolution_pnp_poses(window, monkeypatch):
-    import dataclasses
-
-    from depthsync_tasks.method.losses import objective
-
-    noisy, rgb, K, tracks, pairs, gt = window
-    calls: list[tuple[int, ...]] = []
-    real = objective.relative_poses_pnp
-
-    def spy(depth, *a, **k):
-        calls.append(tuple(depth.shape))
-        return real(depth, *a, **k)
-
-    monkeypatch.setattr(objective, "relative_poses_pnp", spy)
-    base = dataclasses.replace(get_preset("fast").geometry, refine_iters=3)
-    _, staged = optimize_depth(noisy, rgb, K, tracks, None, base, lr=0.08, iters=4)
-    T, H, W = noisy.shape
-    assert calls == [(T, H // 2, W // 2), (T, H, W)] and "pnp_depth" not in staged
-    calls.clear()
-    _, full = optimize_depth(noisy, rgb, K, tracks, None, dataclasses.replace(base, pnp_depth="full"), lr=0.08, iters=4)
-    assert calls == [(T, H, W)] and full["pnp_depth"] == "full"
-    assert full["poses_found"] > 0 and full["refine"]["poses_found"] == full["poses_found"]
-    assert full["final"] != staged["final"]
-    with pytest.raises(ValueError, match="pnp_depth"):
-        optimize_depth(noisy, rgb, K, tracks, None, dataclasses.replace(base, pnp_depth="coarse"), lr=0.08, iters=1)
-    cfg = get_preset("fast")
-    assert cfg.override({"geometry.pnp_depth": "full"}).section_hash("geometry") != cfg.section_hash("geometry")

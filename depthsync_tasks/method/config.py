@@ -25,7 +25,6 @@ ADDED_AT_DEFAULT: dict[str, Any] = {
     "geometry.resolution_factor": 1, "sampler.noise": "window", "post.anchor": False, "post.anchor_min_points": 8,
     "post.anchor_prior_points": 0.0, "post.anchor_min_parallax_deg": 2.0, "post.anchor_smooth_frames": 2.0,
     "geometry.poses": "pnp", "geometry.refine_iters": 0, "geometry.refine_lr_factor": 0.25,
-    "geometry.pnp_depth": "stage",
 }
 
 #: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
@@ -114,13 +113,6 @@ class GeometryGuidanceConfig:
     #: can. 0: coarse only.
     refine_iters: int = 0
     refine_lr_factor: float = 0.25
-    #: which depth the PnP poses of a coarse-grid optimisation (``resolution_factor > 1``) come
-    #: from: "stage", each stage's own starting depth (the coarse grid's area-averaged depth and
-    #: tracks, where the RANSAC threshold of ``pnp_reprojection_error`` pixels is ``resolution_factor``
-    #: times wider in full-resolution pixels, then the upsampled coarse result for the refinement);
-    #: "full", one PnP on the full-resolution input depth and tracks, as ``paper`` computes them,
-    #: used by every stage. No effect at ``resolution_factor = 1`` or with known poses.
-    pnp_depth: str = "stage"
     #: where the geometry losses get their camera poses: "pnp", PnP-RANSAC on the tracks and the
     #: current depth (the paper); "input", the input's camera poses (the ``known-cameras`` preset's
     #: post geometry, which runs on the anchored depth, in the poses' units: it needs ``post.anchor``
@@ -315,8 +307,7 @@ class ConfigValueError(TypeError, ValueError):
 _INF = float("inf")
 _STEP = (-1000, 999)  # step indices: negative from the end
 _CHOICES = {"scale.lr_mode": ("paper", "contraction"), "scale.fit": ("lstsq", "symmetric"),
-            "sampler.noise": ("window", "frame"), "geometry.poses": ("pnp", "input"),
-            "geometry.pnp_depth": ("stage", "full")}
+            "sampler.noise": ("window", "frame"), "geometry.poses": ("pnp", "input")}
 
 #: every configuration value's declared range, ``(low, high, low_open, high_open)`` (for lists,
 #: tuples and dicts: of each element / value); strings are free text or one of :data:`_CHOICES`.

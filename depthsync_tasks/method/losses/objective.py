@@ -167,7 +167,6 @@ def optimize_depth(
     min_depth: float | None = None,
     progress: Callable[[int, int], None] | None = None,
     poses: Any = None,
-    relative: tuple[Any, Any] | None = None,
 ) -> tuple[torch.Tensor, dict[str, Any]]:
     """Optimise a window's depth under the geometry losses (the backward geometry guidance).
 
@@ -190,9 +189,7 @@ def optimize_depth(
     ``cfg.refine_iters = k > 0`` (coarse-to-fine) that result is then optimised at full resolution
     for ``k`` more iterations at ``lr * cfg.refine_lr_factor`` (poses from PnP on it), for the
     error that varies inside one coarse pixel; ``info["refine"]`` holds that stage's figures and
-    ``progress`` counts both stages as one. ``cfg.pnp_depth = "full"`` computes the poses once, by
-    PnP on the full-resolution input depth and tracks (as at ``resolution_factor = 1``), and
-    gives them to both stages instead.
+    ``progress`` counts both stages as one.
 
     Reprojection and tracking terms need poses: they are skipped when ``tracks`` is None or
     no pose is found; the normal term is skipped when ``normals`` is None.
@@ -207,10 +204,6 @@ def optimize_depth(
         lr: base learning rate (the paper: 0.01 at the second-to-last step, 0.02 at the last).
         iters: number of steps (default ``cfg.iters``).
         progress: optional ``progress(iter, iters)`` called after every optimiser step.
-        poses: known camera-to-world ``[T,4,4]`` instead of PnP (see step 1).
-        relative: ``(rel [T-1,4,4], ok [T-1])`` adjacent relative poses, in the form
-            ``relative_poses_pnp`` returns, used as they are instead of PnP (``pnp_depth="full"``
-            passes the full-resolution poses to its stages this way).
 
     Returns:
         (optimised depth ``[T,H,W]`` detached, same dtype/device, info json-able dict:
@@ -252,43 +245,27 @@ def optimize_depth(
             if progress is not None:
                 progress(iters + i, total_iters)
 
-        pnp_depth = getattr(cfg, "pnp_depth", "stage")
-        if pnp_depth not in ("stage", "full"):
-            raise ValueError(f"geometry.pnp_depth must be 'stage' or 'full', got {pnp_depth!r}")
-        if relative is None and pnp_depth == "full" and poses is None and tracks is not None and T >= 2:
-            # the paper's poses: one PnP on the full-resolution input depth, shared by both stages
-            relative = relative_poses_pnp(d0, tracks, K, cfg.pnp_reprojection_error, cfg.pnp_iterations,
-                                          cfg.pnp_min_points)
         dc, rc, Kc, tc, nc = coarse_problem(d0, rgb, K, tracks, normals, factor)
         full_cfg = dataclasses.replace(cfg, resolution_factor=1)
         opt_c, info = optimize_depth(dc, rc, Kc, tc, nc, full_cfg, lr, iters, min_depth=0.1 * float(dc.min()),
-                                     progress=coarse_progress, poses=poses, relative=relative)
+                                     progress=coarse_progress, poses=poses)
         ratio = F.interpolate((opt_c / dc)[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
         out = (d0 * ratio.to(d0)).clamp_min(floor)
         if refine > 0:
             # coarse-to-fine: the full-resolution problem from the upsampled coarse optimum (its poses
             # from PnP on that depth), for what varies inside one coarse pixel
             out, fine = optimize_depth(out, rgb, K, tracks, normals, full_cfg, lr * float(cfg.refine_lr_factor),
-                                       refine, min_depth=floor, progress=fine_progress, poses=poses,
-                                       relative=relative)
+                                       refine, min_depth=floor, progress=fine_progress, poses=poses)
             info["refine"] = {k: fine[k] for k in ("iters", "lr", "initial", "final", "poses_found", "pairs",
                                                    "seconds") if k in fine}
         info.update(resolution_factor=factor, coarse_shape=[int(v) for v in dc.shape], min_depth=floor,
                     seconds=time.perf_counter() - t0)
-        if pnp_depth == "full":
-            info["pnp_depth"] = "full"
         return out, info
 
     rel = ok = None
     pairs: dict[tuple[int, int], Any] = {}
     if tracks is not None and T >= 2:
-        if relative is not None:
-            rel = np.asarray(relative[0], dtype=np.float64)
-            ok = np.asarray(relative[1], dtype=bool).reshape(-1)
-            if rel.shape != (T - 1, 4, 4) or ok.shape != (T - 1,):
-                raise ValueError(f"relative poses must be rel [T-1,4,4] and ok [T-1] with T={T} (the window), "
-                                 f"got {rel.shape} and {ok.shape}")
-        elif poses is not None:
+        if poses is not None:
             rel, ok = relative_poses_known(poses, T)
         else:
             rel, ok = relative_poses_pnp(
