@@ -18,7 +18,9 @@ def test_fast_preset_is_paper_with_a_cheaper_geometry_guidance():
     fast, paper = get_preset("fast"), get_preset("paper")
     assert fast.geometry.resolution_factor == 2 and fast.geometry.iters == 20
     assert fast.geometry.lr == {"-2": 0.04, "-1": 0.08}
-    assert fast.geometry.refine_iters == 5 and fast.geometry.refine_lr_factor == 0.5
+    assert fast.geometry.refine_iters == 5 and fast.geometry.refine_lr_factor == 0.25
+    # the refinement runs at the paper's own lr
+    assert {k: v * fast.geometry.refine_lr_factor for k, v in fast.geometry.lr.items()} == paper.geometry.lr
     assert paper.geometry.resolution_factor == 1 and paper.geometry.iters == 80 and paper.geometry.refine_iters == 0
     # everything else is the paper's
     f, p = fast.to_dict(), paper.to_dict()

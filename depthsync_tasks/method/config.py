@@ -442,7 +442,7 @@ PRESET_DESCRIPTIONS: dict[str, str] = {
     "paper": "DepthSync as in the paper: geometry then scale guidance in the last 2 of 5 steps",
     "lite": "the paper's Ours-S: scale guidance at the second-to-last step only, no geometry guidance",
     "fast": "paper with a cheaper geometry guidance: 20 iterations at half resolution and 4x the lr (0.04 / 0.08), "
-            "then 5 at full resolution and 2x the lr",
+            "then 5 at full resolution and the paper's lr",
     "post-scale": "baseline, then per-window least-squares scale alignment to the previous window after denoising",
     "post-geometry": "baseline, then geometry optimisation of each window's final depth after denoising",
     "post-both": "baseline, then post scale alignment and post geometry optimisation",
@@ -463,11 +463,13 @@ def presets() -> dict[str, Config]:
         "lite": _preset("lite", **{"geometry.enabled": False, "scale.steps": [-2]}),
         "fast": _preset(
             "fast",
-            # coarse-to-fine, chosen on synthetic scenes 9101-9103 with the third-generation weights
-            # (benchmarks/results/fast_geometry_synthetic_gen3_*.json): the coarse grid alone left MFC
-            # up to 6.6 % above paper's; 5 full-resolution iterations at half the lr close it
+            # coarse-to-fine, chosen with the third-generation weights on synthetic scenes 9101-9103
+            # (benchmarks/results/fast_geometry_synthetic_gen3_*.json: the coarse grid alone left MFC up
+            # to 6.6 % above paper's; 5 full-resolution iterations close it) and TUM fr1_rpy's first
+            # window (fast_geometry_tum_gen3.json: at half the coarse lr those 5 iterations left MFC
+            # +8.7 % above paper's, at a quarter, paper's own lr, +1.2 %)
             **{"geometry.resolution_factor": 2, "geometry.iters": 20, "geometry.lr": {"-2": 0.04, "-1": 0.08},
-               "geometry.refine_iters": 5, "geometry.refine_lr_factor": 0.5},
+               "geometry.refine_iters": 5, "geometry.refine_lr_factor": 0.25},
         ),
         "post-scale": _preset(
             "post-scale", **{"scale.enabled": False, "geometry.enabled": False, "post.scale": True}
