@@ -466,7 +466,7 @@ def presets() -> dict[str, Config]:
             # coarse-to-fine, chosen with the third-generation weights on synthetic scenes 9101-9103
             # (benchmarks/results/fast_geometry_synthetic_gen3_*.json: the coarse grid alone left MFC up
             # to 6.6 % above paper's; 5 full-resolution iterations close it) and TUM fr1_rpy's first
-            # window (fast_geometry_tum_gen3.json: at half the coarse lr those 5 iterations left MFC
+            # window (fast_geometry_tum_gen3_{1,2}.json: at half the coarse lr those 5 iterations left MFC
             # +8.7 % above paper's, at a quarter, paper's own lr, +1.2 %)
             **{"geometry.resolution_factor": 2, "geometry.iters": 20, "geometry.lr": {"-2": 0.04, "-1": 0.08},
                "geometry.refine_iters": 5, "geometry.refine_lr_factor": 0.25},
