@@ -30,6 +30,10 @@ def test_presets_differ_only_in_switches():
     assert p["known-cameras"].geometry.resolution_factor == 2 and p["known-cameras"].geometry.lr["-1"] == 0.08
     assert all(c.geometry.poses == "pnp" for n, c in p.items() if n != "known-cameras")
     assert not any(c.post.anchor for n, c in p.items() if n != "known-cameras")
+    # the experimental odometry cameras are a key, not a preset, and change the window hash
+    assert all(c.post.anchor_cameras == "input" and c.post.anchor_chain == "cameras" for c in p.values())
+    tracks = p["known-cameras"].override({"post.anchor_cameras": "tracks"})
+    assert tracks.window_hash() != p["known-cameras"].window_hash()
     assert not p["baseline"].scale.enabled and not p["baseline"].geometry.enabled
     assert p["lite"].scale.steps == [-2] and not p["lite"].geometry.enabled
     assert p["post-both"].post.scale and p["post-both"].post.geometry

@@ -4,6 +4,8 @@
                 from depth (differentiable, torch)
 * ``poses``     rigid poses: inversion, relative poses, chaining, PnP-RANSAC on tracks and depth
 * ``alignment`` least-squares and symmetric scale/shift fits, Umeyama similarity, depth <-> disparity
+* ``triangulation`` tracks triangulated with known cameras, per-frame anchoring to them
+* ``odometry``  camera poses from point tracks alone (essential matrix, PnP, bundle adjustment)
 
 Conventions (``docs/CONTRACTS.md``, Conventions): camera axes x right, y down, z forward; pixel centres at integer
 coordinates (OpenCV); intrinsics ``[3,3]``; poses camera-to-world ``[T,4,4]``; ``T_i_to_j`` maps points

@@ -8,6 +8,11 @@ A configuration is a tree of dataclasses. ``Config.override({"scale.max_iters": 
 values by dotted key, ``Config.to_dict()`` is what is stored beside the results, and
 ``Config.section_hash(...)`` gives the hash of the part of the configuration that one task reads
 (so a change to guidance settings does not recompute decoded frames or tracks).
+
+Why this module is long: every key of the method lives here with its default, its declared range
+(``RANGES``), the keys that contradict each other (``config_conflict``), the hashing that keeps old stores'
+cache keys (``ADDED_AT_DEFAULT``) and the presets; splitting them would put a key's definition and its
+checks in different files.
 """
 from __future__ import annotations
 
@@ -24,6 +29,7 @@ from typing import Any
 ADDED_AT_DEFAULT: dict[str, Any] = {
     "geometry.resolution_factor": 1, "sampler.noise": "window", "post.anchor": False, "post.anchor_min_points": 8,
     "post.anchor_prior_points": 0.0, "post.anchor_min_parallax_deg": 2.0, "post.anchor_smooth_frames": 2.0,
+    "post.anchor_cameras": "input", "post.anchor_chain": "cameras",
     "geometry.poses": "pnp", "geometry.refine_iters": 0, "geometry.refine_lr_factor": 0.25,
 }
 
@@ -144,6 +150,17 @@ class PostConfig:
     #: frames (chosen on the validation walkthroughs 9_100_000-3, ``benchmarks/anchor_tune.py``:
     #: frame-to-frame scale jitter 0.027 against 0.039 for frames fitted alone, AbsRel 0.184 vs 0.186)
     anchor_smooth_frames: float = 2.0
+    #: where the anchoring's cameras come from: "input", the input's camera poses (``known-cameras``);
+    #: "tracks" (experimental), visual odometry on the window's tracks alone
+    #: (``depthsync_tasks.geometry.odometry``), each window going on from the cameras the previous window
+    #: gave the overlap, so no poses are needed. With the built-in trackers at 96x128 it did not beat
+    #: ``baseline`` on the validation walkthroughs (README, "Cameras from the tracks"), so no preset uses it
+    anchor_cameras: str = "input"
+    #: with ``anchor_cameras = "tracks"``: how a window takes the previous one's scale: "cameras", its
+    #: odometry goes on from the cameras the previous window gave the overlap frames; "overlap", its
+    #: odometry starts afresh and its scale is fitted, scale only, to the previous window's anchored
+    #: values on the overlap
+    anchor_chain: str = "cameras"
 
 
 @dataclass
@@ -307,7 +324,8 @@ class ConfigValueError(TypeError, ValueError):
 _INF = float("inf")
 _STEP = (-1000, 999)  # step indices: negative from the end
 _CHOICES = {"scale.lr_mode": ("paper", "contraction"), "scale.fit": ("lstsq", "symmetric"),
-            "sampler.noise": ("window", "frame"), "geometry.poses": ("pnp", "input")}
+            "sampler.noise": ("window", "frame"), "geometry.poses": ("pnp", "input"),
+            "post.anchor_cameras": ("input", "tracks"), "post.anchor_chain": ("cameras", "overlap")}
 
 #: every configuration value's declared range, ``(low, high, low_open, high_open)`` (for lists,
 #: tuples and dicts: of each element / value); strings are free text or one of :data:`_CHOICES`.
@@ -358,6 +376,8 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "post.anchor_prior_points": (0, 1e9, False, False),
     "post.anchor_min_parallax_deg": (0, 90, False, True),
     "post.anchor_smooth_frames": (0, 1e6, False, False),
+    "post.anchor_cameras": None,
+    "post.anchor_chain": None,
 }
 
 

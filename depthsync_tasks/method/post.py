@@ -39,10 +39,16 @@ def post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, no
         if config.post.anchor:
             # post.geometry with post.anchor runs on the anchored depth, in the poses' units (and with the
             # poses themselves under geometry.poses="input"), before the window is mapped into the model's range
+            # (under post.anchor_cameras = "tracks" the poses are the odometry's, handed to refine by the anchoring)
             known = poses if config.geometry.poses == "input" else None
-            refine = (lambda v: geometry(v, known)) if config.post.geometry else None
+
+            def refine(v: torch.Tensor, cameras: Any = None) -> tuple[torch.Tensor, dict[str, Any]]:
+                if config.post.anchor_cameras == "tracks":
+                    return geometry(v, cameras if config.geometry.poses == "input" else None)
+                return geometry(v, known)
+
             values, post_info["anchor"] = anchor_window(values, model.output_space, tracks, K, poses, config.post, prev,
-                                                        refine=refine)
+                                                        refine=refine if config.post.geometry else None, overlap=o)
         if config.post.scale and o > 0:
             s, t = fit_scale_shift(values[:o], prev_values, method=config.scale.fit)
             values = float(s) * values + float(t)  # [T,H,W] applied to the whole window

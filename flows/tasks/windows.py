@@ -40,7 +40,7 @@ def anchor_poses_missing(cfg, frames_ref: dict[str, Any], video_id: str) -> str 
     why = config_conflict(cfg)
     if why:
         return why
-    if cfg.post.anchor and not frames_ref.get("has_gt_poses"):
+    if cfg.post.anchor and cfg.post.anchor_cameras == "input" and not frames_ref.get("has_gt_poses"):
         return (f"video {video_id!r}: post.anchor (preset {cfg.preset!r}) needs the input's camera poses "
                 "(the generic folder format's poses.txt, a dataset's poses), and this input has none")
     return None
@@ -124,6 +124,7 @@ def denoise(
         why = anchor_poses_missing(cfg, frames_ref, video_id)
         if why:
             raise ValueError(why)
+    if cfg.post.anchor and cfg.post.anchor_cameras == "input":
         poses = v.read(decoded_path(frames_ref, layout.GT_POSES), slice(start, end))  # [T,4,4] camera-to-world
     seed = int(cfg.sampler.seed) + index
     from depthsync_flows import progress

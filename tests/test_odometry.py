@@ -1,0 +1,187 @@
+"""Visual odometry on point tracks (``depthsync_tasks.geometry.odometry``) and the experimental
+``post.anchor_cameras = "tracks"`` built on it: the anchoring of ``known-cameras`` with cameras from the
+tracks alone (no poses needed)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from test_anchoring import T, DriftingOracle, _abs_rel, _run, _walk
+
+from depthsync_tasks.geometry.alignment import umeyama
+from depthsync_tasks.geometry.odometry import track_odometry
+from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.windows import plan_windows
+from depthsync_tasks.protocols import Tracks
+
+torch.set_num_threads(1)
+
+#: known-cameras with the odometry's cameras (``--preset known-cameras --set post.anchor_cameras=tracks``)
+TRACK_CAMERAS = presets()["known-cameras"].override({"post.anchor_cameras": "tracks"})
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return _walk()
+
+
+def _similarity_error(est, gt):
+    """Largest camera-centre error after the best similarity, relative to the path's extent."""
+    s, R, t = umeyama(est[:, :3, 3], gt[:, :3, 3], with_scale=True)
+    fitted = s * est[:, :3, 3] @ R.T + t
+    extent = np.linalg.norm(gt[:, :3, 3] - gt[:, :3, 3].mean(0), axis=1).max()
+    return float(np.linalg.norm(fitted - gt[:, :3, 3], axis=1).max() / extent), float(s)
+
+
+def test_exact_tracks_give_the_true_cameras_up_to_a_similarity(walk):
+    sc, tr = walk
+    c2w, info = track_odometry(tr.points[:, :16], tr.visible[:, :16], sc.intrinsics)
+    assert info["posed"] == 16 and info["segments"] == 1 and "why" not in info, info
+    assert info["reprojection_median"] < 1e-3
+    err, _ = _similarity_error(c2w, sc.poses[:16])
+    assert err < 1e-3, err
+    # rotations too: the relative rotation of every frame to frame 0 matches the truth's
+    for t in range(16):
+        R_est = c2w[0, :3, :3].T @ c2w[t, :3, :3]
+        R_gt = sc.poses[0, :3, :3].T @ sc.poses[t, :3, :3]
+        assert np.abs(R_est - R_gt).max() < 1e-4
+
+
+def test_known_frames_fix_the_world_frame_and_the_scale(walk):
+    sc, tr = walk
+    known = np.full((16, 4, 4), np.nan)
+    known[:6] = sc.poses[10:16]  # the overlap with the previous window, as that window posed it
+    c2w, info = track_odometry(tr.points[:, 10:26], tr.visible[:, 10:26], sc.intrinsics, known_c2w=known)
+    assert info["start"] == "known" and info["posed"] == 16
+    np.testing.assert_allclose(c2w[:6], sc.poses[10:16])  # kept as given
+    np.testing.assert_allclose(c2w[:, :3, 3], sc.poses[10:26, :3, 3], atol=1e-5)  # no similarity needed
+
+
+def test_a_camera_that_only_turns_gets_no_poses(walk):
+    sc, _ = walk
+    from scenes_helpers import tracks_from_world
+
+    still = sc.poses[:16].copy()
+    still[:, :3, 3] = still[:1, :3, 3]
+    rng = np.random.default_rng(1)
+    Xw = still[0, :3, 3] + rng.normal(size=(300, 3)) * 2.0
+    tr = tracks_from_world(still, sc.intrinsics, Xw, 32, 48)
+    c2w, info = track_odometry(tr.points, tr.visible, sc.intrinsics)
+    assert np.isnan(c2w).all() and info["posed"] == 0
+    assert "parallax" in info["why"]
+
+
+def test_a_frame_few_tracks_carry_splits_the_reconstruction(walk):
+    sc, tr = walk
+    vis = tr.visible[:, :16].copy()
+    seen = np.nonzero(vis[:, 9])[0]
+    vis[seen[40:], 9] = False  # frame 9: 40 of its ~300 tracks survive
+    c2w, info = track_odometry(tr.points[:, :16], vis, sc.intrinsics)
+    assert 0 < info["inliers"][9] < 0.4 * np.median([n for n in info["inliers"] if n > 0])
+    assert info["segment"][9] == -1 and np.isnan(c2w[9]).all()
+    assert info["segments"] == 2 and set(info["segment"][:9]) == {0} and set(info["segment"][10:]) == {1}
+    # without the split the weak frame stays posed in one segment
+    _, info0 = track_odometry(tr.points[:, :16], vis, sc.intrinsics, weak_fraction=0)
+    assert info0["segments"] == 1 and info0["segment"][9] == 0
+    # a frame PnP cannot pose at all (5 tracks) does not stop the frames after it
+    vis[seen[5:], 9] = False
+    c2w, info = track_odometry(tr.points[:, :16], vis, sc.intrinsics)
+    assert info["segment"][9] == -1 and info["posed"] == 15 and info["segments"] == 2
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"points": np.zeros((3, 4))}, r"points must be \[N,T,2\]"),
+    ({"K": np.eye(2)}, r"K \(intrinsics\) must be a finite \[3,3\] matrix"),
+    ({"known_c2w": np.full((5, 4, 4), np.nan)}, r"known_c2w must be \[T,4,4\] with T=16"),
+    ({"known_c2w": np.full((16, 4, 4), np.nan)}, r"known_c2w must give at least two frames' poses"),
+    ({"min_points": 3}, r"min_points must be >= 6"),
+])
+def test_bad_inputs_are_named(walk, bad, message):
+    sc, tr = walk
+    kw = {"points": tr.points[:, :16], "visible": tr.visible[:, :16], "K": sc.intrinsics, **bad}
+    if "points" in bad:
+        kw["visible"] = np.zeros((3,), bool)
+    with pytest.raises(ValueError, match=message):
+        track_odometry(**kw)
+
+
+def test_odometry_cameras_remove_the_drift_without_poses(walk):
+    sc, tr = walk
+    model = DriftingOracle(sc)
+    windows = plan_windows(T, 16, 6)
+    _, base_disp = _run(model, sc, tr, presets()["baseline"], windows)
+    res, disp = _run(model, sc, tr, TRACK_CAMERAS, windows, poses=False)
+    before, after = _abs_rel(base_disp, sc.depth), _abs_rel(disp, sc.depth)
+    assert before > 0.1 and after < 0.03, (before, after)
+    infos = [r.info["post"]["anchor"] for r in res]
+    assert all(i["anchored"] for i in infos)
+    # the first window starts the reconstruction; every later one goes on from the overlap's cameras
+    assert infos[0]["odometry"]["start"] != "known" and all(i["odometry"]["start"] == "known" for i in infos[1:])
+    assert all(i["unit_from"] == "overlap cameras" for i in infos[1:])
+    assert all(i["map"] == infos[0]["map"] for i in infos)
+    # the post geometry ran under the odometry's cameras, in the anchored depth's units
+    assert all(i["geometry"]["poses_from"] == "input" for i in infos)
+
+
+def test_odometry_cameras_restart_where_the_chain_breaks(walk):
+    """A window whose overlap frames have no cameras (the previous window could not pose them) starts a
+    new reconstruction; its scale is fitted to the previous window's anchored overlap."""
+    sc, tr = walk
+    model = DriftingOracle(sc)
+    windows = plan_windows(T, 16, 6)
+    cfg = TRACK_CAMERAS.override({"post.geometry": False, "geometry.poses": "pnp"})
+    res, disp = _run(model, sc, tr, cfg, windows, poses=False)
+    assert res[1].info["post"]["anchor"]["unit_from"] == "overlap cameras"
+    # drop window 0's cameras of the overlap and rerun window 1 from it
+    from depthsync_tasks.method.sampler import denoise_window
+
+    broken = res[0]
+    broken.info["post"]["anchor"]["cameras"] = [None] * 16
+    rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
+    s, e = windows[1]
+    r = denoise_window(model, rgb[s:e], cfg, broken, 6, sc.intrinsics, Tracks(tr.points[:, s:e], tr.visible[:, s:e]),
+                       None, seed=0)
+    info = r.info["post"]["anchor"]
+    assert info["anchored"] and info["odometry"]["start"] != "known" and info["unit_from"] == "overlap values (restart)"
+    # the restarted window lands on the same scale as the chained one (exact tracks: within 2 %)
+    np.testing.assert_allclose(r.values.numpy(), res[1].values.numpy(), rtol=0.02, atol=0.02 * float(res[1].values.abs().max()))
+
+
+def test_odometry_cameras_need_no_poses_in_the_input():
+    from depthsync_flows.tasks.windows import anchor_poses_missing
+
+    no_poses = {"has_gt_poses": False}
+    assert anchor_poses_missing(TRACK_CAMERAS, no_poses, "v") is None
+    assert "needs the input's camera poses" in anchor_poses_missing(presets()["known-cameras"], no_poses, "v")
+
+
+def test_chaining_by_the_overlap_values_instead_of_the_cameras(walk):
+    sc, tr = walk
+    model = DriftingOracle(sc)
+    windows = plan_windows(T, 16, 6)
+    cfg = TRACK_CAMERAS.override({"post.anchor_chain": "overlap"})
+    res, disp = _run(model, sc, tr, cfg, windows, poses=False)
+    infos = [r.info["post"]["anchor"] for r in res]
+    assert all(i["odometry"]["start"] != "known" for i in infos)  # every window reconstructs afresh
+    assert all(i["unit_from"] == "overlap values (restart)" for i in infos[1:])
+    assert _abs_rel(disp, sc.depth) < 0.03
+
+
+class InvertedOracle(DriftingOracle):
+    """Gets the depth order backwards: its disparity falls where the true one rises."""
+
+    def predict(self, rgb):
+        return 1.0 - super().predict(rgb)
+
+
+def test_a_first_window_that_runs_against_the_reconstruction_keeps_its_prediction(walk):
+    sc, tr = walk
+    model = InvertedOracle(sc)
+    rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
+    from depthsync_tasks.method.sampler import denoise_window
+
+    r = denoise_window(model, rgb, TRACK_CAMERAS, None, 0, sc.intrinsics,
+                       Tracks(tr.points[:, :16], tr.visible[:, :16]), None, seed=0)
+    info = r.info["post"]["anchor"]
+    assert not info["anchored"] and "non-positive scale" in info["why"] and info["map"] is None
+    np.testing.assert_allclose(r.values.numpy(), model.predict(rgb).numpy(), rtol=1e-6)
