@@ -3,6 +3,8 @@
 tracks alone (no poses needed)."""
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -185,3 +187,14 @@ def test_a_first_window_that_runs_against_the_reconstruction_keeps_its_predictio
     info = r.info["post"]["anchor"]
     assert not info["anchored"] and "non-positive scale" in info["why"] and info["map"] is None
     np.testing.assert_allclose(r.values.numpy(), model.predict(rgb).numpy(), rtol=1e-6)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"post.anchor_cameras": "tracks"}, r"post.anchor_cameras='tracks' .* needs post.anchor=true"),
+    ({"post.anchor_chain": "overlap"}, r"post.anchor_chain='overlap' .* needs post.anchor_cameras='tracks'"),
+])
+def test_odometry_keys_without_what_they_need_are_refused(overrides, message):
+    from depthsync_tasks.method.config import config_conflict
+
+    why = config_conflict(presets()["baseline"].override(overrides))
+    assert why is not None and re.search(message, why), why

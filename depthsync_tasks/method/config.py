@@ -432,6 +432,12 @@ def config_conflict(cfg: "Config") -> str | None:
         return (f"geometry.refine_iters={cfg.geometry.refine_iters} refines the coarse-grid optimisation and needs "
                 f"geometry.resolution_factor > 1 (got {cfg.geometry.resolution_factor}); for more full-resolution "
                 "iterations set geometry.iters instead")
+    if cfg.post.anchor_cameras == "tracks" and not cfg.post.anchor:
+        return ("post.anchor_cameras='tracks' chooses the anchoring's cameras and needs post.anchor=true "
+                "(as in --preset known-cameras --set post.anchor_cameras=tracks)")
+    if cfg.post.anchor_chain != "cameras" and cfg.post.anchor_cameras != "tracks":
+        return (f"post.anchor_chain={cfg.post.anchor_chain!r} chains the odometry's windows and needs "
+                f"post.anchor_cameras='tracks' (got {cfg.post.anchor_cameras!r})")
     if cfg.geometry.poses != "input":
         return None
     if cfg.geometry.enabled:
