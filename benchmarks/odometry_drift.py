@@ -13,7 +13,9 @@ the depth; ``last/first`` is the change of the z-ratio from the first 30 frames 
 last 30.
 
 Trackers: ``lk`` and ``dis`` (the built-in ones, on the rendered 96x128 frames; ``dis:4`` on a 4-pixel
-grid instead of 8, about four times the points), ``exact`` (the true
+grid instead of 8, about four times the points; ``dis@4`` tracks the same walkthrough rendered at 4x the
+resolution, 384x512, on a grid 4x as wide so with as many points, and maps the tracks back to 96x128 pixels:
+what tracking at a video's source resolution instead of the model's would give), ``exact`` (the true
 correspondences of points seeded on an 8-pixel grid every 10 frames, visible where not occluded) and
 ``exact+N`` (the same with Gaussian noise of N pixels): what the odometry does with perfect and with
 slightly noisy tracks.
@@ -71,6 +73,9 @@ def run(seed: int, frames: int, rooms: int, tracker: str, L: int = 90, O: int = 
     from depthsync_tasks.tracking.opencv import DISFlowTracker, LucasKanadeTracker
 
     sc = render_walkthrough(seed, num_frames=frames, height=96, width=128, rooms=rooms)
+    name, _, up = tracker.partition("@")  # "dis@4": track at 4x the resolution, map back
+    up = int(up) if up else 1
+    hi = render_walkthrough(seed, num_frames=frames, height=96 * up, width=128 * up, rooms=rooms) if up > 1 else sc
     K = sc.intrinsics
     est = np.full((frames, 4, 4), np.nan)
     ratio = np.full(frames, np.nan)
@@ -82,11 +87,12 @@ def run(seed: int, frames: int, rooms: int, tracker: str, L: int = 90, O: int = 
         if tracker.startswith("exact"):
             pts, vis = exact_tracks(sc, a, L, float(tracker.split("+")[1]) if "+" in tracker else 0.0, seed=w)
         else:
-            rgb = torch.from_numpy(sc.rgb[a : a + L]).permute(0, 3, 1, 2).float() / 255
-            name, _, grid = tracker.partition(":")  # "dis:4": DIS tracks on a 4-pixel grid
-            kw = {"grid_spacing": int(grid)} if grid else {}
-            tr = (DISFlowTracker(**kw) if name == "dis" else LucasKanadeTracker(**kw)).track(rgb)
-            pts, vis = np.asarray(tr.points, np.float64), np.asarray(tr.visible)
+            rgb = torch.from_numpy(hi.rgb[a : a + L]).permute(0, 3, 1, 2).float() / 255
+            kind, _, grid = name.partition(":")  # "dis:4": DIS tracks on a 4-pixel grid
+            kw = {"grid_spacing": int(grid or 8) * up, "border": 4 * up}
+            tr = (DISFlowTracker(**kw) if kind == "dis" else LucasKanadeTracker(**kw)).track(rgb)
+            # pixel centres: x_low + 0.5 = (x_high + 0.5) / up
+            pts, vis = (np.asarray(tr.points, np.float64) + 0.5) / up - 0.5, np.asarray(tr.visible)
         known = None
         if w > 0 and np.isfinite(est[a : a + O]).all():
             known = np.full((L, 4, 4), np.nan)

@@ -16,6 +16,7 @@ paper's Fig. 4, and absolute-error maps.
 from __future__ import annotations
 
 import os
+import re
 import threading
 import time
 from dataclasses import dataclass
@@ -246,7 +247,7 @@ def default_datasets(root: str | None = None) -> list[Dataset]:
             Dataset("tum_fr1_rpy", os.path.normpath(os.path.join(root, "tum_fr1_rpy")), 300)]
 
 
-#: the built-in synthetic walkthrough: ``synthetic-walk=SEED:FRAMES[:ROOMS]``
+#: the built-in synthetic walkthrough: ``synthetic-walk=SEED:FRAMES[:ROOMS][@HxW]``
 SYNTHETIC_WALK = "synthetic-walk"
 #: its rendering resolution: the default model's processing resolution, so ground truth is exact there
 WALK_SIZE = (96, 128)
@@ -257,8 +258,9 @@ def walk_rooms(frames: int) -> int:
     return int(min(8, max(2, round(frames / 250))))
 
 
-def synthetic_walk_folder(seed: int, frames: int, rooms: int, root: str) -> str:
-    """Render ``render_walkthrough(seed, frames, rooms=rooms)`` at ``WALK_SIZE`` once into a generic
+def synthetic_walk_folder(seed: int, frames: int, rooms: int, root: str, size: tuple[int, int] = WALK_SIZE) -> str:
+    """Render ``render_walkthrough(seed, frames, rooms=rooms)`` at ``size`` (default ``WALK_SIZE``;
+    a larger one is a source resolution above the processing one, as a camera's) once into a generic
     folder under ``root`` and return it. A folder counts as rendered only with its completion marker,
     which is written into the private temporary folder before that folder is renamed into place in
     one step, so an interrupted render is redone, never half-used; a rendered one is reused as it is
@@ -268,7 +270,8 @@ def synthetic_walk_folder(seed: int, frames: int, rooms: int, root: str) -> str:
     import json
     import shutil
 
-    name = f"walk_s{seed}_f{frames}_r{rooms}_{WALK_SIZE[0]}x{WALK_SIZE[1]}"
+    size = (int(size[0]), int(size[1]))
+    name = f"walk_s{seed}_f{frames}_r{rooms}_{size[0]}x{size[1]}"
     path = os.path.join(root, name)
     marker = os.path.join(path, ".complete")
     if os.path.exists(marker):
@@ -277,10 +280,10 @@ def synthetic_walk_folder(seed: int, frames: int, rooms: int, root: str) -> str:
 
     tmp = f"{path}.tmp{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    scene = render_walkthrough(seed, num_frames=frames, height=WALK_SIZE[0], width=WALK_SIZE[1], rooms=rooms)
+    scene = render_walkthrough(seed, num_frames=frames, height=size[0], width=size[1], rooms=rooms)
     scene.write_folder(tmp)
     with open(os.path.join(tmp, ".complete"), "w") as fh:
-        json.dump({"seed": seed, "frames": frames, "rooms": rooms, "size": list(WALK_SIZE)}, fh)
+        json.dump({"seed": seed, "frames": frames, "rooms": rooms, "size": list(size)}, fh)
     os.makedirs(root, exist_ok=True)
     try:
         os.rename(tmp, path)  # fails while ``path`` exists
@@ -294,22 +297,32 @@ def synthetic_walk_folder(seed: int, frames: int, rooms: int, root: str) -> str:
 
 
 def parse_dataset(text: str, synthetic_root: str | None = None, render: bool = True) -> Dataset:
-    """``NAME=PATH[:MAX_FRAMES]``, or ``synthetic-walk=SEED:FRAMES[:ROOMS]``: a walkthrough rendered
-    (once, see :func:`synthetic_walk_folder`) into ``synthetic_root`` (default ``./synthetic``).
+    """``NAME=PATH[:MAX_FRAMES]``, or ``synthetic-walk=SEED:FRAMES[:ROOMS][@HxW]``: a walkthrough rendered
+    (once, see :func:`synthetic_walk_folder`) at ``HxW`` (default ``WALK_SIZE``) into ``synthetic_root``
+    (default ``./synthetic``); one rendered at another size is named ``synthetic_walk_SEED_HxW``.
     ``render=False`` checks the text only and leaves a walkthrough's ``path`` empty (the command line
     checks every argument against it before it spends minutes rendering)."""
     if text.startswith(SYNTHETIC_WALK + "="):
-        parts = text.split("=", 1)[1].split(":")
+        spec, at, size_text = text.split("=", 1)[1].partition("@")
+        parts = spec.split(":")
         if not (2 <= len(parts) <= 3 and all(p.strip().isdigit() for p in parts)):
-            raise ValueError(f"--dataset {text!r}: expected {SYNTHETIC_WALK}=SEED:FRAMES or {SYNTHETIC_WALK}=SEED:FRAMES:ROOMS")
+            raise ValueError(f"--dataset {text!r}: expected {SYNTHETIC_WALK}=SEED:FRAMES or {SYNTHETIC_WALK}=SEED:FRAMES:ROOMS"
+                             " (optionally @HxW)")
+        size = WALK_SIZE
+        if at:
+            m = re.fullmatch(r"(\d+)[xX](\d+)", size_text.strip())
+            if not m or int(m.group(1)) < 8 or int(m.group(2)) < 8:
+                raise ValueError(f"--dataset {text!r}: expected @HxW after the walkthrough (e.g. @384x512), both >= 8")
+            size = (int(m.group(1)), int(m.group(2)))
         seed, frames = int(parts[0]), int(parts[1])
         rooms = int(parts[2]) if len(parts) == 3 else walk_rooms(frames)
         if frames < 2 or rooms < 1:
             raise ValueError(f"--dataset {text!r}: FRAMES must be >= 2 and ROOMS >= 1")
+        name = f"synthetic_walk_{seed}" if size == WALK_SIZE else f"synthetic_walk_{seed}_{size[0]}x{size[1]}"
         if not render:
-            return Dataset(f"synthetic_walk_{seed}", "", frames)
+            return Dataset(name, "", frames)
         root = synthetic_root or os.path.abspath("synthetic")
-        return Dataset(f"synthetic_walk_{seed}", synthetic_walk_folder(seed, frames, rooms, root), frames)
+        return Dataset(name, synthetic_walk_folder(seed, frames, rooms, root, size), frames)
     if "=" not in text:
         raise ValueError(f"--dataset {text!r}: expected NAME=PATH or NAME=PATH:MAX_FRAMES")
     name, rest = text.split("=", 1)

@@ -45,6 +45,10 @@ class RunSettings:
     normals: dict[str, Any] = field(default_factory=lambda: {"kind": "normals", "name": "none", "options": {}})
     #: ``[H, W]``, ``[None, W]`` (height from the aspect ratio) or None (the model's default)
     resolution: list[int | None] | None = None
+    #: the resolution the tracker sees: None (the processing resolution, the decoded frames),
+    #: ``"native"`` (the input's own) or ``[H, W]`` / ``[None, W]``; the tracks are stored in
+    #: processing-resolution pixels whatever it is
+    track_resolution: str | list[int | None] | None = None
     stride: int = 1
     max_frames: int | None = None
 

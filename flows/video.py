@@ -147,7 +147,7 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     prog = Progress(len(windows))
     for i, w in enumerate(windows):
         t = time.perf_counter()
-        ref = task_calls.track_window(settings, video_id, tracks_set, i, w, frames)
+        ref = task_calls.track_window(settings, video_id, tracks_set, i, w, frames, source)
         tracks_refs.append(ref)
         done.append(("tracks", ref["cached"]))
         log.info("progress: tracks %d/%d %s, %s", i + 1, len(windows), "cached" if ref["cached"] else "done",

@@ -116,6 +116,26 @@ def test_synthetic_walk_dataset_is_rendered_once_and_reused(tmp_path):
             B.parse_dataset(bad, str(tmp_path))
 
 
+def test_synthetic_walk_at_a_source_resolution(tmp_path):
+    """``@HxW``: the same walk rendered larger (a camera's resolution above the processing one), in its
+    own folder and under its own name; bad sizes refused naming the text."""
+    from depthsync_flows import benchmark as B
+
+    from depthsync_tasks.inputs import open_input
+
+    big = B.parse_dataset("synthetic-walk=910002:6:2@24x32", str(tmp_path))
+    small = B.parse_dataset("synthetic-walk=910002:6:2@12x16", str(tmp_path))
+    assert big.name == "synthetic_walk_910002_24x32" and big.path != small.path
+    vb, vs = open_input(big.path), open_input(small.path)
+    assert vb.frames.shape == (6, 24, 32, 3) and vs.frames.shape == (6, 12, 16, 3)
+    np.testing.assert_allclose(vb.gt_poses, vs.gt_poses)  # the same camera path
+    assert np.isclose(vb.intrinsics[0, 0], 2 * vs.intrinsics[0, 0])  # the same field of view
+    assert B.parse_dataset("synthetic-walk=910002:6:2", str(tmp_path), render=False).name == "synthetic_walk_910002"
+    for bad in ("synthetic-walk=1:6@big", "synthetic-walk=1:6@4x4", "synthetic-walk=1:6@24x"):
+        with pytest.raises(ValueError, match="@HxW"):
+            B.parse_dataset(bad, str(tmp_path), render=False)
+
+
 @pytest.mark.parametrize("lineage", ["plugins/weights/depthsync-small.json", "benchmarks/report/long-synthetic/walk-weights/weights.json"])
 def test_benchmark_walk_seed_is_held_out_of_the_measured_weights_training(lineage):
     """The seed of the measured walkthrough is outside the synthetic seeds (rooms and walkthroughs)

@@ -45,6 +45,9 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window", type=str, default=None, help="window size in frames (config window.size)")
     p.add_argument("--overlap", type=str, default=None, help="window overlap in frames (config window.overlap)")
     p.add_argument("--resolution", default=None, help="processing resolution HxW or a width W (default: the model's)")
+    p.add_argument("--track-resolution", default=None,
+                   help="resolution the tracker sees: processing (default: the decoded frames), native (the input's) "
+                        "or HxW / a width W; tracks are stored in processing-resolution pixels")
     p.add_argument("--stride", type=str, default=None, help="use every n-th frame (default 1)")
     p.add_argument("--max-frames", type=str, default=None, help="use at most this many frames")
     p.add_argument("--config", default=None, metavar="FILE", help="configuration overrides, JSON or TOML")
@@ -93,7 +96,20 @@ def parse_int(text: str | None, flag: str, minimum: int = 1) -> int | None:
     return value
 
 
-def parse_resolution(text: str | None) -> list[int | None] | None:
+def parse_track_resolution(text: str | None) -> str | list[int | None] | None:
+    """``--track-resolution``: ``processing`` or absent -> None, ``native``, else as ``--resolution``."""
+    if text is None or text.strip() == "processing":
+        return None
+    if text.strip() == "native":
+        return "native"
+    try:
+        return parse_resolution(text, "--track-resolution")
+    except UsageError:
+        raise UsageError(f"--track-resolution {text!r}: expected processing, native, HxW (e.g. 480x640) "
+                         "or a width (e.g. 640)") from None
+
+
+def parse_resolution(text: str | None, flag: str = "--resolution") -> list[int | None] | None:
     """``"448x640"`` -> ``[448, 640]``; ``"640"`` -> ``[None, 640]`` (height from the aspect ratio)."""
     if text is None:
         return None
@@ -103,7 +119,7 @@ def parse_resolution(text: str | None) -> list[int | None] | None:
     m = re.fullmatch(r"\s*(\d+)\s*", text)
     if m and int(m.group(1)) > 0:
         return [None, int(m.group(1))]
-    raise UsageError(f"--resolution {text!r}: expected HxW (e.g. 448x640) or a width (e.g. 640)")
+    raise UsageError(f"{flag} {text!r}: expected HxW (e.g. 448x640) or a width (e.g. 640)")
 
 
 def load_config_file(path: str) -> dict[str, Any]:
@@ -259,6 +275,7 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
         tracker=tracker,
         normals=normals,
         resolution=resolution,
+        track_resolution=parse_track_resolution(getattr(args, "track_resolution", None)),
         stride=parse_int(args.stride, "--stride") or 1,
         max_frames=parse_int(args.max_frames, "--max-frames"),
     )

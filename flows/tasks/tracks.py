@@ -1,9 +1,19 @@
 """The tracks task: point tracks through one window with the configured tracker.
+
+By default the tracker sees the decoded frames, at processing resolution. With
+``settings.track_resolution`` (``--track-resolution native`` or ``HxW``) it sees the window read
+again from the input at that resolution, and its points are mapped back to processing-resolution
+pixels (pixel centres: ``(x + 0.5) * W / W_track - 0.5``), so that every later task reads the
+tracks as before: at the model's 96x128, tracks found on the source's pixels are several times more
+precise (``benchmarks/odometry_drift.py``, ``dis@4``). The tracker's own pixel options
+(``grid_spacing``, ``fb_threshold``, ...) are then in the tracking resolution's pixels.
 """
 from __future__ import annotations
 
 import time
 from typing import Any
+
+import numpy as np
 
 from prefect import task
 from prefect.cache_policies import NO_CACHE
@@ -16,15 +26,48 @@ from depthsync_storage import layout
 
 # ---------------------------------------------------------------------- tracks
 def tracks_key(settings: RunSettings, frames_ref: dict[str, Any], windows: list[tuple[int, int]]) -> str:
-    return key("tracks", TASK_VERSIONS["tracks"], frames_ref["content"], [list(w) for w in windows], settings.spec("tracker").identity())
+    parts = ["tracks", TASK_VERSIONS["tracks"], frames_ref["content"], [list(w) for w in windows],
+             settings.spec("tracker").identity()]
+    if settings.track_resolution is not None:  # the default's keys are those of before the option
+        parts.append({"track_resolution": settings.track_resolution})
+    return key(*parts)
+
+
+def _track_frames(s: RunSettings, video_id: str, source: str | None, frames_ref: dict[str, Any], start: int,
+                  end: int) -> np.ndarray:
+    """Frames ``start:end`` at the tracking resolution, read from the input as the decode read it."""
+    from depthsync_tasks.inputs import InputError, open_input
+
+    if source is None:
+        raise ValueError(f"{video_id}: track_resolution {s.track_resolution!r} needs the input's path (source)")
+    req = None if s.track_resolution == "native" else tuple(s.track_resolution)
+    if req is not None and req[0] is None:
+        req = int(req[1])
+    vi = open_input(source, resolution=req, stride=s.stride, max_frames=s.max_frames, lazy=True)
+    frames = np.asarray(vi.frames[start:end])
+    if frames.shape[0] != end - start:
+        raise InputError(f"{source}: frames {start}-{end} read {frames.shape[0]} frames at the tracking resolution, "
+                         f"expected {end - start} (the input changed since it was decoded?)")
+    return frames
+
+
+def to_processing_pixels(points: np.ndarray, track_hw: tuple[int, int], hw: tuple[int, int]) -> np.ndarray:
+    """Track points ``[N,T,2]`` (x, y) in pixels of a ``track_hw`` image -> pixels of an ``hw`` one
+    (pixel centres map to pixel centres)."""
+    sx, sy = hw[1] / track_hw[1], hw[0] / track_hw[0]
+    out = np.array(points, np.float32, copy=True)
+    out[..., 0] = (out[..., 0] + 0.5) * sx - 0.5
+    out[..., 1] = (out[..., 1] + 0.5) * sy - 0.5
+    return out
 
 
 @task(name="tracks", cache_policy=NO_CACHE)
 def track_window(
     settings: dict[str, Any], video_id: str, tracks_set: str, index: int, window: tuple[int, int],
-    frames_ref: dict[str, Any],
+    frames_ref: dict[str, Any], source: str | None = None,
 ) -> dict[str, Any]:
-    """Point tracks through window ``index`` of the decode ``frames_ref`` into ``tracks/<key>/w###``."""
+    """Point tracks through window ``index`` of the decode ``frames_ref`` into ``tracks/<key>/w###``
+    (``source``, the input's path, is read only with ``settings.track_resolution``; see the module)."""
     s = RunSettings.from_dict(settings)
     v = open_video(s.store, video_id)
     start, end = int(window[0]), int(window[1])
@@ -37,15 +80,23 @@ def track_window(
     _miss("tracks", k)
     t0 = time.perf_counter()
     tracker = components.load(s.spec("tracker"))
-    rgb = rgb_float(v.read(decoded_path(frames_ref, layout.FRAMES), slice(start, end)))
+    if s.track_resolution is None:
+        rgb = rgb_float(v.read(decoded_path(frames_ref, layout.FRAMES), slice(start, end)))
+    else:
+        rgb = rgb_float(_track_frames(s, video_id, source, frames_ref, start, end))
     points, visible = validate.tracks(s.spec("tracker"), video_id, validate.call(s.spec("tracker"), video_id, tracker.track, rgb), rgb.shape)
+    track_hw = (int(rgb.shape[2]), int(rgb.shape[3]))
+    hw = (int(frames_ref["height"]), int(frames_ref["width"]))
+    if track_hw != hw:
+        points = to_processing_pixels(points, track_hw, hw)
     seconds = time.perf_counter() - t0
     v.write_group(
         path,
         {"points": points, "visible": visible},
         cache_key=k,
         attrs={**provenance("tracks", s, ("tracker",), None), "start": start, "end": end,
-               "num_points": int(points.shape[0]), "seconds": seconds},
+               "num_points": int(points.shape[0]), "seconds": seconds,
+               "track_resolution": list(track_hw)},
         requires=made_from(frames_ref),
     )
     log().info("tracks: window %d frames %d-%d, %d points in %.2fs", index, start, end, points.shape[0], seconds)
