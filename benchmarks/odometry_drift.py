@@ -15,7 +15,8 @@ last 30.
 Trackers: ``lk`` and ``dis`` (the built-in ones, on the rendered 96x128 frames; ``dis:4`` on a 4-pixel
 grid instead of 8, about four times the points; ``dis@4`` tracks the same walkthrough rendered at 4x the
 resolution, 384x512, on a grid 4x as wide so with as many points, and maps the tracks back to 96x128 pixels:
-what tracking at a video's source resolution instead of the model's would give), ``exact`` (the true
+what tracking at a video's source resolution instead of the model's would give; ``dis:4@4`` the same on a
+16-pixel grid, four times the points), ``exact`` (the true
 correspondences of points seeded on an 8-pixel grid every 10 frames, visible where not occluded) and
 ``exact+N`` (the same with Gaussian noise of N pixels): what the odometry does with perfect and with
 slightly noisy tracks.
