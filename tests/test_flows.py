@@ -203,6 +203,23 @@ def test_video_flow_tracker_swap_recomputes_tracks_and_downstream(flow_run):
     assert len(v.children(layout.STITCHED)) == 2 and len(v.children(layout.TRACKS)) == 2
 
 
+def test_video_flow_track_resolution_reaches_the_tracks_task(flow_run):
+    """``track_resolution`` through the flow: the tracks (and what reads them) are recomputed from the
+    input read at that size, decode and normals are kept, the points are in processing pixels."""
+    from depthsync_flows.video import video_flow
+
+    s = RunSettings.from_dict(flow_run["settings"])
+    s.track_resolution = [128, 128]
+    r = video_flow(flow_run["source"], s.to_dict(), name="room-track-128")
+    assert set(r["cached"]) == {"decode", "normals"}
+    assert set(r["computed"]) == {"tracks", "window", "stitch", "evaluate"}
+    v = DepthStore.open(flow_run["store"]).video(r["video"])
+    sets = [c for c in v.children(layout.TRACKS) if v.read_attrs(f"{layout.TRACKS}/{c}/w000").get("track_resolution") == [128, 128]]
+    assert len(sets) == 1
+    pts = v.read(f"{layout.TRACKS}/{sets[0]}/w000/points")
+    assert pts.max() <= 63.5 and pts.min() >= -0.5
+
+
 def test_tasks_on_an_fsspec_store(scene_folder):
     """The same tasks against a ``memory://`` store (any fsspec URL works the same way)."""
     s = small_settings("unused")
