@@ -315,3 +315,18 @@ def test_known_cameras_flow_refuses_a_video_without_poses(prefect_harness, scene
     s = small_settings(tmp_path / "store.zarr", preset="known-cameras")
     with pytest.raises(InputError, match="post.anchor \\(preset 'known-cameras'\\) needs the input's camera poses"):
         video_flow(str(src), s.to_dict(), name="room-no-poses")
+
+
+def test_odometry_windows_carry_the_odometry_version_in_their_key(decoded_store, monkeypatch):
+    """A change to what the odometry returns (``ODOMETRY_VERSION``) gives ``post.anchor_cameras=tracks``
+    windows new keys, and no other configuration's."""
+    import depthsync_tasks.geometry.odometry as odometry
+
+    d = decoded_store
+    known = small_settings(d["store"], preset="known-cameras")
+    odo = small_settings(d["store"], preset="known-cameras")
+    odo.config = odo.method().override({"post.anchor_cameras": "tracks"}).to_dict()
+    before = {name: _keys(s, d)["windows"] for name, s in (("odo", odo), ("known", known))}
+    monkeypatch.setattr(odometry, "ODOMETRY_VERSION", odometry.ODOMETRY_VERSION + "-next")
+    assert _keys(odo, d)["windows"] != before["odo"]
+    assert _keys(known, d)["windows"] == before["known"]

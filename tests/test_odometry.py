@@ -198,3 +198,40 @@ def test_odometry_keys_without_what_they_need_are_refused(overrides, message):
 
     why = config_conflict(presets()["baseline"].override(overrides))
     assert why is not None and re.search(message, why), why
+
+
+def _rotation_errors(c2w, gt):
+    out = []
+    for t in range(len(gt)):
+        R = (c2w[0, :3, :3].T @ c2w[t, :3, :3]).T @ (gt[0, :3, :3].T @ gt[t, :3, :3])
+        out.append(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    return np.array(out)
+
+
+def test_the_start_takes_a_wide_baseline_when_the_window_allows(walk):
+    sc, tr = walk
+    _, info = track_odometry(tr.points, tr.visible, sc.intrinsics)
+    assert info["start"][1] - info["start"][0] >= 24, info["start"]
+    # a window too short for the wide tier still starts, from the short one
+    _, info = track_odometry(tr.points[:, :20], tr.visible[:, :20], sc.intrinsics)
+    assert info["posed"] == 20 and info["start"][1] - info["start"][0] <= 16
+
+
+def test_noisy_tracks_keep_the_rotations_on_a_validation_walk():
+    """The first window of validation walk 9,100,001 (96x128): with 0.2 px of noise on exact tracks, a
+    start 4-16 frames wide posed frame 60 34 degrees off (``benchmarks/odometry_rotation.py`` before the
+    wide tier); the wide start keeps every frame's rotation within a degree."""
+    import importlib.util
+    import os
+
+    from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks", "odometry_drift.py")
+    spec = importlib.util.spec_from_file_location("odometry_drift_bench", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    sc = render_walkthrough(9_100_001, num_frames=510, height=96, width=128, rooms=2)
+    pts, vis = bench.exact_tracks(sc, 0, 90, 0.2, seed=0)
+    c2w, info = track_odometry(pts, vis, sc.intrinsics)
+    assert info["posed"] == 90 and info["start"][1] - info["start"][0] >= 24, info["start"]
+    assert _rotation_errors(c2w, sc.poses[:90]).max() < 1.0

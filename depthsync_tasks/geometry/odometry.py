@@ -26,7 +26,7 @@ import torch
 
 from depthsync_tasks.geometry.triangulation import _check_K, _check_tracks, triangulate_tracks
 
-__all__ = ["track_odometry"]
+__all__ = ["ODOMETRY_VERSION", "track_odometry"]
 
 
 def _w2c(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -91,29 +91,46 @@ def _two_view(pts, vis, K, i, f, min_points, reprojection_error):
     return w2c[1], int(ok.sum()), float(np.median(np.degrees(np.arccos(np.clip(cos, -1, 1)))))
 
 
-def _start(pts, vis, K, min_points, min_parallax_deg, reprojection_error, stride=5, gaps=(4, 8, 12, 16, 24, 32)):
-    """The first two poses: of the frame pairs ``(i, i + g)`` (``i`` every ``stride`` frames), the one whose
-    essential matrix triangulates the most tracks with enough parallax (the tracks count, weighted by the
-    median parallax up to 3 minimum parallaxes). Starting where the window is best connected keeps weak
-    stretches (few tracks, little translation) to the ends of the growth, where they can be split off.
+#: bump when what ``track_odometry`` returns for the same tracks changes (the window keys of
+#: ``post.anchor_cameras = "tracks"`` carry it)
+ODOMETRY_VERSION = "2"
+
+#: the frame gaps of the start pairs, widest tier first: a short-baseline start (4-16 frames) posed
+#: every later frame 10-40 degrees off with 0.1-0.2 px of track noise, a 24-32-frame one to 0.1 degrees
+#: (``benchmarks/odometry_rotation.py``); shorter gaps only when no wide pair starts
+START_GAPS = ((24, 32), (4, 8, 12, 16))
+
+
+def _start(pts, vis, K, min_points, min_parallax_deg, reprojection_error, stride=5, gaps=START_GAPS):
+    """The first two poses: of the frame pairs ``(i, i + g)`` (``i`` every ``stride`` frames, ``g`` from the
+    first tier of ``gaps`` that gives any start), the one whose essential matrix triangulates the most tracks
+    with enough parallax (the tracks count, weighted by the median parallax up to 3 minimum parallaxes).
+    Starting where the window is best connected keeps weak stretches (few tracks, little translation) to the
+    ends of the growth, where they can be split off; starting on a wide baseline keeps the rotations right.
     Returns (median parallax, i, f, the pose of ``f`` with ``i`` at the origin) or None."""
     T = pts.shape[1]
-    best = None
-    for i in range(0, max(T - 1, 1), stride):
-        for g in gaps:
-            f = i + g
-            if f >= T:
-                break
-            got = _two_view(pts, vis, K, i, f, min_points, reprojection_error)
-            if got is None:
-                continue
-            P, n, par = got
-            score = n * min(par, 3 * min_parallax_deg) if par >= min_parallax_deg else 0.0
-            if best is None or (score, par) > (best[0], best[1]):
-                best = (score, par, i, f, P)
-    if best is None:
+    kept = None  # a tier's best pair without enough parallax, for the caller's message
+    for tier in gaps:
+        best = None
+        for i in range(0, max(T - 1, 1), stride):
+            for g in tier:
+                f = i + g
+                if f >= T:
+                    break
+                got = _two_view(pts, vis, K, i, f, min_points, reprojection_error)
+                if got is None:
+                    continue
+                P, n, par = got
+                score = n * min(par, 3 * min_parallax_deg) if par >= min_parallax_deg else 0.0
+                if best is None or (score, par) > (best[0], best[1]):
+                    best = (score, par, i, f, P)
+        if best is not None and best[0] > 0:
+            return best[1], best[2], best[3], best[4]
+        if best is not None and (kept is None or best[1] > kept[1]):
+            kept = best
+    if kept is None:
         return None
-    return best[1], best[2], best[3], best[4]
+    return kept[1], kept[2], kept[3], kept[4]
 
 
 def _bundle_adjust(pts, vis, K, w2c, posed, fixed, X, ok, iters, huber):

@@ -50,11 +50,14 @@ def windows_key(
     settings: RunSettings, frames_ref: dict[str, Any], windows: list[tuple[int, int]], tracks_set: str,
     normals_ref: dict[str, Any],
 ) -> str:
+    from depthsync_tasks.geometry.odometry import ODOMETRY_VERSION
+
     cfg = settings.method()
     geo = uses_geometry(cfg)
     return key("windows", TASK_VERSIONS["window"], frames_ref["content"], [list(w) for w in windows], settings.spec("model").identity(),
                cfg.window_hash(), cfg.section_hash("post"),
-               tracks_set if geo else None, normals_ref["key"] if geo else None)
+               tracks_set if geo else None, normals_ref["key"] if geo else None,
+               *((("odometry", ODOMETRY_VERSION),) if cfg.post.anchor and cfg.post.anchor_cameras == "tracks" else ()))
 
 
 def window_key(windows_set: str, index: int, window: tuple[int, int], prev_key: str | None) -> str:
