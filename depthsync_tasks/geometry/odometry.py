@@ -101,36 +101,38 @@ ODOMETRY_VERSION = "2"
 START_GAPS = ((24, 32), (4, 8, 12, 16))
 
 
-def _start(pts, vis, K, min_points, min_parallax_deg, reprojection_error, stride=5, gaps=START_GAPS):
-    """The first two poses: of the frame pairs ``(i, i + g)`` (``i`` every ``stride`` frames, ``g`` from the
-    first tier of ``gaps`` that gives any start), the one whose essential matrix triangulates the most tracks
-    with enough parallax (the tracks count, weighted by the median parallax up to 3 minimum parallaxes).
-    Starting where the window is best connected keeps weak stretches (few tracks, little translation) to the
-    ends of the growth, where they can be split off; starting on a wide baseline keeps the rotations right.
-    Returns (median parallax, i, f, the pose of ``f`` with ``i`` at the origin) or None."""
+def _best_pair(pts, vis, K, min_points, min_parallax_deg, reprojection_error, stride, gaps):
+    """Of the frame pairs ``(i, i + g)`` (``i`` every ``stride`` frames, ``g`` in ``gaps``), the one whose
+    essential matrix triangulates the most tracks with enough parallax (the tracks count, weighted by the
+    median parallax up to 3 minimum parallaxes): (score, median parallax, i, f, the pose of ``f``) or None."""
     T = pts.shape[1]
-    kept = None  # a tier's best pair without enough parallax, for the caller's message
+    best = None
+    for i in range(0, max(T - 1, 1), stride):
+        for f in (i + g for g in gaps if i + g < T):
+            got = _two_view(pts, vis, K, i, f, min_points, reprojection_error)
+            if got is None:
+                continue
+            P, n, par = got
+            score = n * min(par, 3 * min_parallax_deg) if par >= min_parallax_deg else 0.0
+            if best is None or (score, par) > (best[0], best[1]):
+                best = (score, par, i, f, P)
+    return best
+
+
+def _start(pts, vis, K, min_points, min_parallax_deg, reprojection_error, stride=5, gaps=START_GAPS):
+    """The first two poses: :func:`_best_pair` of the first tier of ``gaps`` that gives a pair with enough
+    parallax. Starting where the window is best connected keeps weak stretches (few tracks, little
+    translation) to the ends of the growth, where they can be split off; starting on a wide baseline keeps
+    the rotations right. Returns (median parallax, i, f, the pose of ``f`` with ``i`` at the origin) or None
+    (a pair without enough parallax is returned when no tier has better, for the caller's message)."""
+    kept = None
     for tier in gaps:
-        best = None
-        for i in range(0, max(T - 1, 1), stride):
-            for g in tier:
-                f = i + g
-                if f >= T:
-                    break
-                got = _two_view(pts, vis, K, i, f, min_points, reprojection_error)
-                if got is None:
-                    continue
-                P, n, par = got
-                score = n * min(par, 3 * min_parallax_deg) if par >= min_parallax_deg else 0.0
-                if best is None or (score, par) > (best[0], best[1]):
-                    best = (score, par, i, f, P)
+        best = _best_pair(pts, vis, K, min_points, min_parallax_deg, reprojection_error, stride, tier)
         if best is not None and best[0] > 0:
-            return best[1], best[2], best[3], best[4]
+            return best[1:]
         if best is not None and (kept is None or best[1] > kept[1]):
             kept = best
-    if kept is None:
-        return None
-    return kept[1], kept[2], kept[3], kept[4]
+    return None if kept is None else kept[1:]
 
 
 def _bundle_adjust(pts, vis, K, w2c, posed, fixed, X, ok, iters, huber):

@@ -103,13 +103,13 @@ def parse_track_resolution(text: str | None) -> str | list[int | None] | None:
     if text.strip() == "native":
         return "native"
     try:
-        return parse_resolution(text, "--track-resolution")
+        return parse_resolution(text)
     except UsageError:
         raise UsageError(f"--track-resolution {text!r}: expected processing, native, HxW (e.g. 480x640) "
                          "or a width (e.g. 640)") from None
 
 
-def parse_resolution(text: str | None, flag: str = "--resolution") -> list[int | None] | None:
+def parse_resolution(text: str | None) -> list[int | None] | None:
     """``"448x640"`` -> ``[448, 640]``; ``"640"`` -> ``[None, 640]`` (height from the aspect ratio)."""
     if text is None:
         return None
@@ -119,7 +119,7 @@ def parse_resolution(text: str | None, flag: str = "--resolution") -> list[int |
     m = re.fullmatch(r"\s*(\d+)\s*", text)
     if m and int(m.group(1)) > 0:
         return [None, int(m.group(1))]
-    raise UsageError(f"{flag} {text!r}: expected HxW (e.g. 448x640) or a width (e.g. 640)")
+    raise UsageError(f"--resolution {text!r}: expected HxW (e.g. 448x640) or a width (e.g. 640)")
 
 
 def load_config_file(path: str) -> dict[str, Any]:

@@ -6,7 +6,8 @@ again from the input at that resolution, and its points are mapped back to proce
 pixels (pixel centres: ``(x + 0.5) * W / W_track - 0.5``), so that every later task reads the
 tracks as before: at the model's 96x128, tracks found on the source's pixels are several times more
 precise (``benchmarks/odometry_drift.py``, ``dis@4``). The tracker's own pixel options
-(``grid_spacing``, ``fb_threshold``, ...) are then in the tracking resolution's pixels.
+(``grid_spacing``, ``fb_threshold``, ...) are then in the tracking resolution's pixels. A video file has
+no seeking here: each window's read decodes the file from its start (a frame folder reads its files).
 """
 from __future__ import annotations
 
@@ -33,8 +34,7 @@ def tracks_key(settings: RunSettings, frames_ref: dict[str, Any], windows: list[
     return key(*parts)
 
 
-def _track_frames(s: RunSettings, video_id: str, source: str | None, frames_ref: dict[str, Any], start: int,
-                  end: int) -> np.ndarray:
+def _track_frames(s: RunSettings, video_id: str, source: str | None, start: int, end: int) -> np.ndarray:
     """Frames ``start:end`` at the tracking resolution, read from the input as the decode read it."""
     from depthsync_tasks.inputs import InputError, open_input
 
@@ -83,7 +83,7 @@ def track_window(
     if s.track_resolution is None:
         rgb = rgb_float(v.read(decoded_path(frames_ref, layout.FRAMES), slice(start, end)))
     else:
-        rgb = rgb_float(_track_frames(s, video_id, source, frames_ref, start, end))
+        rgb = rgb_float(_track_frames(s, video_id, source, start, end))
     points, visible = validate.tracks(s.spec("tracker"), video_id, validate.call(s.spec("tracker"), video_id, tracker.track, rgb), rgb.shape)
     track_hw = (int(rgb.shape[2]), int(rgb.shape[3]))
     hw = (int(frames_ref["height"]), int(frames_ref["width"]))
