@@ -159,10 +159,13 @@ def run_benchmark(
     lengths: list[int],
     settings: dict[str, Any],
     log=None,
+    preset_settings: dict[str, dict[str, Any]] | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """The benchmark's body (inside a flow run). ``configs``: preset name -> its effective
     configuration (``Config.to_dict()``, overrides applied); ``settings``: the run settings of the
-    CLI (store, model, tracker, normals, resolution). Returns ``(results, visuals)``."""
+    CLI (store, model, tracker, normals, resolution); ``preset_settings``: preset name -> the run
+    settings it runs with instead (a preset's own tracker and track resolution,
+    ``PRESET_RUN_SETTINGS``). Returns ``(results, visuals)``."""
     from depthsync_flows import tasks
     from depthsync_flows.settings import RunSettings
     from depthsync_flows.video import run_video
@@ -179,7 +182,8 @@ def run_benchmark(
         video_id = None
         for preset, cfg_dict in configs.items():
             cfg = Config.from_dict(cfg_dict)
-            s = RunSettings.from_dict({**settings, "config": cfg.to_dict(), "max_frames": ds.max_frames})
+            own = (preset_settings or {}).get(preset, {})
+            s = RunSettings.from_dict({**settings, **own, "config": cfg.to_dict(), "max_frames": ds.max_frames})
             log.info("benchmark: %s, preset %s, up to %d frames", ds.name, preset, ds.max_frames)
             t0 = time.perf_counter()
             with PeakRSS() as mem:
@@ -203,6 +207,8 @@ def run_benchmark(
                          "cached": not res["computed"]},
                 "config_hash": cfg.window_hash(),
             }
+            if own:
+                entry["run_settings"] = {k: own[k] for k in sorted(own)}
             if not res["computed"]:
                 # wall time of a cached run says nothing: keep the stored per-window timings only
                 entry["cost"]["note"] = "all windows cached in this run: wall time and memory not measured"
@@ -234,9 +240,10 @@ def run_benchmark(
 
 @flow(name="benchmark", validate_parameters=False)
 def benchmark_flow(datasets: list[dict[str, Any]], configs: dict[str, dict[str, Any]], lengths: list[int],
-                   settings: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+                   settings: dict[str, Any], preset_settings: dict[str, dict[str, Any]] | None = None,
+                   ) -> tuple[dict[str, Any], dict[str, Any]]:
     """Presets x lengths x datasets into the store; returns (results, visuals)."""
-    return run_benchmark([Dataset(**d) for d in datasets], configs, lengths, settings)
+    return run_benchmark([Dataset(**d) for d in datasets], configs, lengths, settings, preset_settings=preset_settings)
 
 
 def default_datasets(root: str | None = None) -> list[Dataset]:

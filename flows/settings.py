@@ -46,7 +46,8 @@ class RunSettings:
     #: ``[H, W]``, ``[None, W]`` (height from the aspect ratio) or None (the model's default)
     resolution: list[int | None] | None = None
     #: the resolution the tracker sees: None (the processing resolution, the decoded frames),
-    #: ``"native"`` (the input's own) or ``[H, W]`` / ``[None, W]``; the tracks are stored in
+    #: ``"native"`` (the input's own), ``"xN"`` (N times the processing resolution) or ``[H, W]`` /
+    #: ``[None, W]``; the tracks are stored in
     #: processing-resolution pixels whatever it is
     track_resolution: str | list[int | None] | None = None
     stride: int = 1

@@ -2,6 +2,8 @@
 the window's tracks triangulated with known cameras, one affine map shared by all windows."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -188,3 +190,77 @@ def test_input_poses_only_for_the_anchored_post_geometry(walk, overrides, messag
     cfg = presets()["known-cameras"].override({"post.geometry": False, **overrides})
     with pytest.raises(ValueError, match=message):
         _run(DriftingOracle(sc), sc, tr, cfg, [(0, 16)])
+
+
+def _turning_camera(turn_deg_per_frame, step, n=16, seed=3):
+    """Cameras that turn about their y axis by ``turn_deg_per_frame`` and move ``step`` along x each frame,
+    and exact tracks of points 2-3 units in front of them: translation parallax / rotation is about
+    ``step / 2.5 / radians(turn_deg_per_frame)``."""
+    from depthsync_tasks.geometry import default_intrinsics
+
+    K = np.asarray(default_intrinsics(H, W), dtype=np.float64)
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    for t in range(n):
+        a = np.radians(turn_deg_per_frame * (t - n / 2))
+        c2w[t, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        c2w[t, 0, 3] = step * t
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(2.0, 3.0, 3000)
+    ang = rng.uniform(-0.8, 0.8, 3000)
+    Xw = np.stack([z * np.sin(ang), rng.uniform(-0.6, 0.6, 3000) * z, z * np.cos(ang)], -1)
+    tr = tracks_from_world(c2w, K, Xw, H, W)
+    # the true disparity at every pixel, from the nearest visible point
+    xy = np.stack(np.meshgrid(np.arange(W), np.arange(H)), -1).reshape(-1, 1, 2)
+    disp = []
+    for t in range(n):
+        v = tr.visible[:, t]
+        inv = 1 / ((Xw[v] - c2w[t, :3, 3]) @ c2w[t, :3, :3])[:, 2]
+        disp.append(inv[np.argmin(((xy - tr.points[v, t][None]) ** 2).sum(-1), 1)].reshape(H, W))
+    return K, c2w, tr, torch.from_numpy(np.stack(disp))
+
+
+def test_parallax_ratio_reads_the_translation_against_the_rotation():
+    from depthsync_tasks.geometry.poses import invert_pose
+    from depthsync_tasks.geometry.triangulation import parallax_ratio, triangulate_tracks
+
+    K, c2w, tr, _ = _turning_camera(1.5, 0.01)
+    w2c = invert_pose(c2w)
+    X, ok = triangulate_tracks(tr.points, tr.visible, K, w2c, min_parallax_deg=1.0)
+    assert ok.sum() > 50
+    ratio, info = parallax_ratio(w2c, X, ok, tr.visible)
+    assert info["path"] == pytest.approx(0.15) and info["rotation_deg"] == pytest.approx(22.5)
+    assert 2.0 < info["median_depth"] < 3.0
+    assert ratio == pytest.approx((0.15 / info["median_depth"]) / np.radians(22.5))
+    # the same points seen from cameras that do not turn: no rotation, an unbounded ratio
+    _, c2, tr2, _ = _turning_camera(0.0, 0.05)
+    X2, ok2 = triangulate_tracks(tr2.points, tr2.visible, K, invert_pose(c2), min_parallax_deg=1.0)
+    assert parallax_ratio(invert_pose(c2), X2, ok2, tr2.visible)[0] == float("inf")
+    # frames without a pose are left out of the path and the rotation; one posed frame says nothing
+    w2 = w2c.copy()
+    w2[8:] = np.nan
+    assert parallax_ratio(w2, X, ok, tr.visible)[1]["path"] == pytest.approx(0.07)
+    w2[1:] = np.nan
+    assert np.isnan(parallax_ratio(w2, X, ok, tr.visible)[0])
+
+
+@pytest.mark.parametrize("preset", ["known-cameras", "tracked-cameras"])
+def test_a_camera_that_mostly_turns_is_left_as_predicted(preset):
+    """Both camera sources: a window whose cameras turn 1.5 degrees a frame and move 0.01 (ratio about 0.15
+    for the input's poses) is anchored with the check off and left as predicted with it at 0.3."""
+    from depthsync_tasks.method.anchoring import anchor_window
+
+    K, c2w, tr, values = _turning_camera(1.5, 0.01)
+    post = presets()[preset].post
+    poses = torch.from_numpy(c2w)
+    off = dataclasses.replace(post, anchor_min_parallax_ratio=0.0)
+    _, info = anchor_window(values, "disparity", tr, K, poses, off, None)
+    assert info["anchored"], info.get("why")
+    assert 0.05 < info["parallax_ratio"] < 0.3
+    on = dataclasses.replace(post, anchor_min_parallax_ratio=0.3)
+    out, info = anchor_window(values, "disparity", tr, K, poses, on, None)
+    assert not info["anchored"] and "the cameras mostly turn" in info["why"] and "0.3" in info["why"]
+    assert torch.equal(out, values)
+    # moving four times faster with the same turn: anchored under the same check
+    K, c2w, tr, values = _turning_camera(1.5, 0.04)
+    _, info = anchor_window(values, "disparity", tr, K, torch.from_numpy(c2w), on, None)
+    assert info["anchored"] and info["parallax_ratio"] > 0.3, info

@@ -38,8 +38,23 @@ def bench(prefect_harness, scene_folder, tmp_path_factory):
                                    "scale.lr_mode": "contraction", "geometry.iters": 10}).to_dict()
                for name, cfg in presets().items()}
     ds = [{"name": "room", "path": str(scene_folder), "max_frames": SMALL["frames"]}]
-    results, visuals = B.benchmark_flow(ds, configs, [20], base.to_dict())
-    return {"results": results, "visuals": visuals, "configs": configs, "ds": ds, "base": base, "store": str(store)}
+    # tracked-cameras runs with its own tracker (the command line gives it PRESET_RUN_SETTINGS' DIS)
+    own = {"tracked-cameras": {"tracker": {"kind": "tracker", "name": "dis", "options": {"grid_spacing": 4}}}}
+    results, visuals = B.benchmark_flow(ds, configs, [20], base.to_dict(), own)
+    return {"results": results, "visuals": visuals, "configs": configs, "ds": ds, "base": base, "store": str(store),
+            "own": own}
+
+
+def test_a_preset_runs_with_its_own_tracker(bench):
+    import glob
+
+    d = bench["results"]["datasets"]["room"]["presets"]
+    assert d["tracked-cameras"]["run_settings"] == bench["own"]["tracked-cameras"]
+    assert "run_settings" not in d["paper"]
+    names = set()
+    for rec in glob.glob(f"{bench['store']}/*/tracks/*/w000/zarr.json"):
+        names.add(json.load(open(rec))["attributes"]["plugins"]["tracker"]["name"])
+    assert names == {"lk", "dis"}
 
 
 def test_every_preset_runs_through_the_video_flow(bench):
@@ -59,7 +74,7 @@ def test_every_preset_runs_through_the_video_flow(bench):
 
 
 def test_rerun_recomputes_nothing(bench):
-    results, _ = B.benchmark_flow(bench["ds"], bench["configs"], [20], bench["base"].to_dict())
+    results, _ = B.benchmark_flow(bench["ds"], bench["configs"], [20], bench["base"].to_dict(), bench["own"])
     for name, entry in results["datasets"]["room"]["presets"].items():
         assert entry["cost"]["cached"] is True, name
         assert entry["lengths"] == bench["results"]["datasets"]["room"]["presets"][name]["lengths"]

@@ -23,17 +23,23 @@ def test_paper_preset_has_the_papers_values():
 def test_presets_differ_only_in_switches():
     p = presets()
     assert set(p) == {"baseline", "scale", "geometry", "paper", "lite", "fast", "post-scale", "post-geometry",
-                      "post-both", "known-cameras"}
+                      "post-both", "known-cameras", "tracked-cameras"}
     assert p["known-cameras"].post.anchor and not p["known-cameras"].scale.enabled
     assert p["known-cameras"].post.geometry and p["known-cameras"].geometry.poses == "input"
     assert not p["known-cameras"].geometry.enabled
     assert p["known-cameras"].geometry.resolution_factor == 2 and p["known-cameras"].geometry.lr["-1"] == 0.08
-    assert all(c.geometry.poses == "pnp" for n, c in p.items() if n != "known-cameras")
-    assert not any(c.post.anchor for n, c in p.items() if n != "known-cameras")
-    # the experimental odometry cameras are a key, not a preset, and change the window hash
-    assert all(c.post.anchor_cameras == "input" and c.post.anchor_chain == "cameras" for c in p.values())
+    anchored = ("known-cameras", "tracked-cameras")
+    assert all(c.geometry.poses == "pnp" for n, c in p.items() if n not in anchored)
+    assert not any(c.post.anchor for n, c in p.items() if n not in anchored)
+    # tracked-cameras is known-cameras with the odometry's cameras; only the anchored presets check the rotation
+    assert all(c.post.anchor_cameras == "input" and c.post.anchor_chain == "cameras" for n, c in p.items()
+               if n != "tracked-cameras")
     tracks = p["known-cameras"].override({"post.anchor_cameras": "tracks"})
     assert tracks.window_hash() != p["known-cameras"].window_hash()
+    same = tracks.override({"post.anchor_min_parallax_ratio": p["tracked-cameras"].post.anchor_min_parallax_ratio})
+    assert same.to_dict() | {"preset": "tracked-cameras"} == p["tracked-cameras"].to_dict()
+    assert all((c.post.anchor_min_parallax_ratio > 0) == (n in anchored) for n, c in p.items())
+    assert "cameras from the tracks" in p["tracked-cameras"].summary()
     assert not p["baseline"].scale.enabled and not p["baseline"].geometry.enabled
     assert p["lite"].scale.steps == [-2] and not p["lite"].geometry.enabled
     assert p["post-both"].post.scale and p["post-both"].post.geometry

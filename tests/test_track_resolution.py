@@ -81,6 +81,19 @@ def test_a_given_tracking_size_and_its_key(sharp_source):
     key_n = _tracks(d, track_resolution="native")[0]
     key_2, _, _, _, attrs = _tracks(d, track_resolution=[SMALL["height"] * 2, SMALL["width"] * 2])
     assert attrs["track_resolution"] == [SMALL["height"] * 2, SMALL["width"] * 2] and key_2 != key_n
+    # "x2": twice the processing resolution, the same frames as the size it names, under its own key
+    key_x2, _, _, _, attrs = _tracks(d, track_resolution="x2")
+    assert attrs["track_resolution"] == [SMALL["height"] * 2, SMALL["width"] * 2] and key_x2 not in (key_2, key_n)
+
+
+def test_track_size():
+    from depthsync_flows.tasks.tracks import track_size
+
+    assert track_size("native", (96, 128)) is None
+    assert track_size("x4", (96, 128)) == (384, 512) and track_size("x1", (30, 40)) == (30, 40)
+    assert track_size([480, 640], (96, 128)) == (480, 640) and track_size([None, 640], (96, 128)) == 640
+    with pytest.raises(ValueError, match="track_resolution 'x0': expected native, xN"):
+        track_size("x0", (96, 128))
 
 
 def test_track_resolution_without_the_source_is_refused(sharp_source):
@@ -95,5 +108,27 @@ def test_parse_track_resolution():
     assert parse_track_resolution(None) is None and parse_track_resolution("processing") is None
     assert parse_track_resolution("native") == "native"
     assert parse_track_resolution("480x640") == [480, 640] and parse_track_resolution("640") == [None, 640]
-    with pytest.raises(UsageError, match="--track-resolution 'big': expected processing, native"):
-        parse_track_resolution("big")
+    assert parse_track_resolution("x4") == "x4" and parse_track_resolution(" X2 ") == "x2"
+    for bad in ("big", "x0", "x17", "4x"):
+        with pytest.raises(UsageError, match=f"--track-resolution '{bad}': expected processing, native, xN"):
+            parse_track_resolution(bad)
+
+
+@pytest.mark.parametrize("argv, expected", [
+    ([], ("lk", {}, None)),
+    (["--preset", "tracked-cameras"], ("dis", {"grid_spacing": 16, "border": 16}, "x4")),
+    (["--preset", "tracked-cameras", "--tracker-option", "grid_spacing=8"], ("dis", {"grid_spacing": 8, "border": 16}, "x4")),
+    (["--preset", "tracked-cameras", "--tracker", "lk"], ("lk", {}, "x4")),
+    (["--preset", "tracked-cameras", "--track-resolution", "processing"], ("dis", {"grid_spacing": 16, "border": 16}, None)),
+    (["--preset", "known-cameras", "--track-resolution", "native"], ("lk", {}, "native")),
+])
+def test_a_preset_brings_its_tracker_unless_the_command_line_names_one(argv, expected):
+    import argparse
+
+    from depthsync_flows.cli.common import add_run_options, run_defaults
+
+    p = argparse.ArgumentParser()
+    add_run_options(p)
+    args = p.parse_args(argv)
+    name, opts, res = run_defaults(args, args.preset or "paper")
+    assert (name, {k: int(v) for k, v in opts.items()}, res) == expected

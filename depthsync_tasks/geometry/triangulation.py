@@ -25,7 +25,7 @@ import torch
 from depthsync_tasks.geometry.alignment import lstsq_scale_shift
 from depthsync_tasks.geometry.camera import sample_bilinear
 
-__all__ = ["triangulate_tracks", "anchor_values"]
+__all__ = ["triangulate_tracks", "anchor_values", "parallax_ratio"]
 
 
 def _check_tracks(points: Any, visible: Any, T: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -135,6 +135,51 @@ def _fit_toward(p: np.ndarray, y: np.ndarray, prior: tuple[float, float], prior_
         rhs = np.concatenate([y, sw * (prior[0] * q + prior[1])])
     (a, b), *_ = np.linalg.lstsq(A, rhs, rcond=None)
     return float(a), float(b)
+
+
+def parallax_ratio(w2c: Any, X: Any, ok: Any, visible: Any) -> tuple[float, dict[str, float]]:
+    """How much a window's cameras move against how much they turn: the path length of the camera
+    centres over the median depth of the triangulated points (the translation's parallax, in radians),
+    divided by the cameras' total rotation (radians, frame to frame). Scale-free, so it reads the same
+    for the input's poses and for an odometry's. A camera that only turns scores 0, one that only moves
+    ``inf``.
+
+    Args:
+        w2c: ``[T,4,4]`` world-to-camera poses; rows with a non-finite entry are frames without a pose
+            (steps are taken between consecutive posed frames).
+        X, ok: :func:`triangulate_tracks`' result (``[N,3]``, ``[N]``).
+        visible: ``[N,T]`` bool, which frames see which track.
+
+    Returns:
+        (the ratio, info: ``path`` (in the poses' units), ``rotation_deg``, ``median_depth``); NaN when
+        fewer than two frames are posed or no triangulated point is in front of a posed camera.
+    """
+    P = np.asarray(w2c, dtype=np.float64)
+    if P.ndim != 3 or P.shape[1:] != (4, 4):
+        raise ValueError(f"w2c must be [T,4,4] world-to-camera poses, got shape {P.shape}")
+    Xw = np.asarray(X, dtype=np.float64)
+    okv = np.asarray(ok, dtype=bool)
+    vis = np.asarray(visible, dtype=bool)
+    if Xw.ndim != 2 or Xw.shape[1] != 3 or okv.shape != (Xw.shape[0],) or vis.shape != (Xw.shape[0], P.shape[0]):
+        raise ValueError(f"X must be [N,3], ok [N] and visible [N,T] with T={P.shape[0]}, got {Xw.shape}, "
+                         f"{okv.shape} and {vis.shape}")
+    posed = np.nonzero(np.isfinite(P).all(axis=(1, 2)))[0]
+    nan = (float("nan"), {"path": float("nan"), "rotation_deg": float("nan"), "median_depth": float("nan")})
+    if len(posed) < 2:
+        return nan
+    R, t = P[posed, :3, :3], P[posed, :3, 3]
+    centres = -np.einsum("tji,tj->ti", R, t)  # c = -R^T t
+    path = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
+    rel = np.einsum("tij,tkj->tik", R[1:], R[:-1])  # R_{t+1} R_t^T
+    rotation = float(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)).sum())
+    z = [(Xw[okv & vis[:, t]] @ P[t, :3, :3].T + P[t, :3, 3])[:, 2] for t in posed]
+    z = np.concatenate(z) if z else np.zeros(0)
+    z = z[z > 0]
+    if z.size == 0:
+        return nan
+    zm = float(np.median(z))
+    ratio = (path / zm) / rotation if rotation > 0 else float("inf")
+    return float(ratio), {"path": path, "rotation_deg": float(np.degrees(rotation)), "median_depth": zm}
 
 
 def anchor_values(

@@ -35,7 +35,7 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
     units when it starts from the overlap's cameras (``"unit"``), else its unit is fitted on the overlap,
     scale only, to the previous window's anchored values there (a restart); the first window's is 1."""
     from depthsync_tasks.geometry.poses import invert_pose
-    from depthsync_tasks.geometry.triangulation import anchor_values, triangulate_tracks
+    from depthsync_tasks.geometry.triangulation import anchor_values, parallax_ratio, triangulate_tracks
 
     T = raw.shape[0]
     c2w, oinfo = _odometry(pts, vis, K, prev, prev_anchor, T, overlap, getattr(post, "anchor_chain", "cameras"))
@@ -50,11 +50,16 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
     scale, shift, counts = np.full(T, np.nan), np.full(T, np.nan), np.zeros(T, dtype=np.int64)
     units: list[float] = []
     segs: list[dict[str, Any]] = []
+    moved, turned = 0.0, 0.0  # the segments' translation parallax and rotation, radians (parallax_ratio)
     for k in range(int(oinfo["segments"])):
         fr = seg == k
         v = vis & fr[None, :]
         X, ok = triangulate_tracks(pts, v, K, w2c, min_parallax_deg=post.anchor_min_parallax_deg)
         info["triangulated"] += int(ok.sum())
+        _, pr = parallax_ratio(np.where(fr[:, None, None], w2c, np.nan), X, ok, v)
+        if np.isfinite(pr["median_depth"]):
+            moved += pr["path"] / pr["median_depth"]
+            turned += np.radians(pr["rotation_deg"])
         try:
             _, a = anchor_values(raw, pts, v, K, w2c, X, ok, min_points=post.anchor_min_points,
                                  prior_points=post.anchor_prior_points, space=space, smooth_frames=post.anchor_smooth_frames)
@@ -86,6 +91,10 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         counts[idx] = a["points"][idx]
         segs.append({"frames": int(fr.sum()), "anchored": True, "unit": unit, "points_median": float(np.median(a["points"][idx]))})
     info["segments"] = segs
+    why = _turning(moved, turned, post, info)
+    if why:
+        info["why"] = why
+        return None
     have = np.isfinite(scale)
     if not have.any():
         info["why"] = "no odometry segment could be anchored: " + "; ".join(s.get("why", "") for s in segs)
@@ -123,6 +132,19 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         cams = c2w.copy()
         cams[:, :3, 3] = cams[:, :3, 3] / (base * units[0])  # depth in reference units = odometry depth / unit
     return anchored, {"anchored_frames": int(have.sum()), "points": counts, "window_fit": [None, None]}, cams
+
+
+def _turning(moved: float, turned: float, post: Any, info: dict[str, Any]) -> str | None:
+    """``post.anchor_min_parallax_ratio``: records the window's ratio of translation parallax (``moved``,
+    radians) to rotation (``turned``, radians) in ``info["parallax_ratio"]``; the reason to leave the
+    window as predicted when it is below the minimum, else None."""
+    ratio = moved / turned if turned > 0 else (float("inf") if moved > 0 else float("nan"))
+    info["parallax_ratio"] = ratio if np.isfinite(ratio) else (None if np.isnan(ratio) else "inf")
+    least = float(getattr(post, "anchor_min_parallax_ratio", 0.0))
+    if least > 0 and np.isfinite(ratio) and ratio < least:
+        return (f"the cameras mostly turn: translation parallax / rotation {ratio:.3f} < "
+                f"post.anchor_min_parallax_ratio {least:g} (the points' depths would carry the rotation's errors)")
+    return None
 
 
 def _odometry(pts: np.ndarray, vis: np.ndarray, K: np.ndarray, prev: Any | None, prev_anchor: dict[str, Any],
@@ -166,7 +188,7 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
     frames this window shares with ``prev``), and ``refine(anchored, cameras)`` gets them."""
     from depthsync_tasks.geometry.alignment import lstsq_scale_shift
     from depthsync_tasks.geometry.poses import invert_pose
-    from depthsync_tasks.geometry.triangulation import anchor_values, triangulate_tracks
+    from depthsync_tasks.geometry.triangulation import anchor_values, parallax_ratio, triangulate_tracks
 
     from_tracks = getattr(post, "anchor_cameras", "input") == "tracks"
     if tracks is None or (poses is None and not from_tracks):
@@ -201,6 +223,11 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         vis = np.asarray(tracks.visible, dtype=bool) & known[None, :]
         X, ok = triangulate_tracks(pts, vis, Kn, w2c, min_parallax_deg=post.anchor_min_parallax_deg)
         info.update({"triangulated": int(ok.sum()), "tracks": int(len(ok)), "frames_without_pose": int((~known).sum())})
+        _, pr = parallax_ratio(np.where(known[:, None, None], w2c, np.nan), X, ok, vis)
+        moved = pr["path"] / pr["median_depth"] if np.isfinite(pr["median_depth"]) else 0.0
+        why = _turning(moved, np.radians(pr["rotation_deg"]) if np.isfinite(pr["rotation_deg"]) else 0.0, post, info)
+        if why:
+            return values, {**info, "anchored": False, "why": why, "map": prev_map}
         try:
             anchored, ainfo = anchor_values(raw, pts, vis, Kn, w2c, X, ok, min_points=post.anchor_min_points,
                                             prior_points=post.anchor_prior_points, space=output_space,

@@ -29,7 +29,7 @@ from typing import Any
 ADDED_AT_DEFAULT: dict[str, Any] = {
     "geometry.resolution_factor": 1, "sampler.noise": "window", "post.anchor": False, "post.anchor_min_points": 8,
     "post.anchor_prior_points": 0.0, "post.anchor_min_parallax_deg": 2.0, "post.anchor_smooth_frames": 2.0,
-    "post.anchor_cameras": "input", "post.anchor_chain": "cameras",
+    "post.anchor_cameras": "input", "post.anchor_chain": "cameras", "post.anchor_min_parallax_ratio": 0.0,
     "geometry.poses": "pnp", "geometry.refine_iters": 0, "geometry.refine_lr_factor": 0.25,
 }
 
@@ -153,14 +153,24 @@ class PostConfig:
     #: where the anchoring's cameras come from: "input", the input's camera poses (``known-cameras``);
     #: "tracks" (experimental), visual odometry on the window's tracks alone
     #: (``depthsync_tasks.geometry.odometry``), each window going on from the cameras the previous window
-    #: gave the overlap, so no poses are needed. With the built-in trackers at 96x128 it did not beat
-    #: ``baseline`` on the validation walkthroughs (README, "Cameras from the tracks"), so no preset uses it
+    #: gave the overlap, so no poses are needed (the ``tracked-cameras`` preset, with DIS tracks at 4x the
+    #: processing resolution; at 96x128 it did not beat ``baseline``: README, "Cameras from the tracks")
     anchor_cameras: str = "input"
     #: with ``anchor_cameras = "tracks"``: how a window takes the previous one's scale: "cameras", its
     #: odometry goes on from the cameras the previous window gave the overlap frames; "overlap", its
     #: odometry starts afresh and its scale is fitted, scale only, to the previous window's anchored
     #: values on the overlap
     anchor_chain: str = "cameras"
+    #: a window whose cameras mostly turn is left as predicted: the cameras' path length over the median
+    #: depth of the points they triangulate (the translation's parallax, radians), divided by their total
+    #: rotation (radians, frame to frame), below this. Under a camera that turns several times faster than
+    #: it moves, the rotation's errors (pose timing, rolling shutter, lens distortion) pass for parallax and
+    #: the points' depths are wrong. Measured per 90-frame window (README, "The rotating camera"): with the
+    #: input's poses TUM fr1_rpy, where the anchoring nearly doubled AbsRel, scores 0.11-0.21, the
+    #: validation walkthroughs 0.23-1.32, SUN3D's fragments 0.33 and 1.41, Replica's keyframes 0.35; with
+    #: the odometry's cameras, whose translation takes up part of those errors, TUM scores 0.12-0.25 and
+    #: the others 0.37-1.28. Hence 0.15 in ``known-cameras``, 0.3 in ``tracked-cameras``. 0: no check
+    anchor_min_parallax_ratio: float = 0.0
 
 
 @dataclass
@@ -241,7 +251,8 @@ class Config:
             f"steps={self.sampler.num_steps} scale={'on ' + str(self.scale.steps) if self.scale.enabled else 'off'} "
             f"geometry={'on ' + str(self.geometry.steps) if self.geometry.enabled else 'off'} "
             f"post={'+'.join(k for k in ('anchor', 'scale', 'geometry') if getattr(self.post, k)) or 'none'}"
-            + (" (input poses)" if self.geometry.poses == "input" else "")
+            + ((" (cameras from the tracks)" if self.post.anchor and self.post.anchor_cameras == "tracks" else " (input poses)")
+               if self.geometry.poses == "input" else "")
         )
 
 
@@ -378,6 +389,7 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "post.anchor_smooth_frames": (0, 1e6, False, False),
     "post.anchor_cameras": None,
     "post.anchor_chain": None,
+    "post.anchor_min_parallax_ratio": (0, 1e6, False, False),
 }
 
 
@@ -475,8 +487,24 @@ PRESET_DESCRIPTIONS: dict[str, str] = {
     "known-cameras": "baseline, then each frame anchored to tracks triangulated with the input's camera poses "
                      "and the anchored depth optimised by the geometry losses under those poses (half resolution, "
                      "4x the last-step lr) "
-                     "(needs poses; not the paper's method)",
+                     "(needs poses; not the paper's method); a window whose camera mostly turns is left as predicted",
+    "tracked-cameras": "known-cameras without poses: the cameras by visual odometry on DIS tracks at 4x the "
+                       "processing resolution (not the paper's method; experimental)",
 }
+
+#: run settings a preset brings with it (its tracker, the resolution the tracker sees), used where the
+#: command line names none: a preset is a method configuration, and these are not part of one
+PRESET_RUN_SETTINGS: dict[str, dict[str, Any]] = {
+    # DIS at 4x the processing resolution on a grid 4 processing pixels wide: chosen on the validation
+    # walkthroughs 9,100,001-3 (benchmarks/odometry_drift.py, README "Tracking at the input's resolution")
+    "tracked-cameras": {"tracker": {"name": "dis", "options": {"grid_spacing": 16, "border": 16}},
+                        "track_resolution": "x4"},
+}
+
+
+def preset_run_settings(name: str) -> dict[str, Any]:
+    """The run settings preset ``name`` brings (``tracker``: name and options, ``track_resolution``), or {}."""
+    return copy.deepcopy(PRESET_RUN_SETTINGS.get(name, {}))
 
 
 def presets() -> dict[str, Config]:
@@ -513,7 +541,16 @@ def presets() -> dict[str, Config]:
             # poses' units, metres, not the model's range the paper's lr was set for)
             "known-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True,
                                 "post.geometry": True, "geometry.poses": "input", "geometry.resolution_factor": 2,
-                                "geometry.lr": {"-2": 0.02, "-1": 0.08}}
+                                "geometry.lr": {"-2": 0.02, "-1": 0.08}, "post.anchor_min_parallax_ratio": 0.15}
+        ),
+        "tracked-cameras": _preset(
+            # known-cameras with the cameras from the window's tracks (the odometry's wide-baseline start,
+            # source-resolution tracks: PRESET_RUN_SETTINGS); validation walkthroughs 9,100,001-2 AbsRel
+            # 0.190 / 0.219 against baseline's 0.293 / 0.305 (README, "Cameras from the tracks")
+            "tracked-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True,
+                                  "post.geometry": True, "geometry.poses": "input", "geometry.resolution_factor": 2,
+                                  "geometry.lr": {"-2": 0.02, "-1": 0.08}, "post.anchor_cameras": "tracks",
+                                  "post.anchor_min_parallax_ratio": 0.3}
         ),
     }
 

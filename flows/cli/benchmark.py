@@ -12,8 +12,10 @@ from depthsync_flows.cli.common import (
     add_run_options,
     build_config,
     build_settings,
+    check_component,
     check_input,
     print_json,
+    run_defaults,
 )
 
 #: the benchmark's defaults: the paper's comparison, its Table 1 lengths, 90-frame windows with overlap 30
@@ -66,6 +68,16 @@ def command(args: argparse.Namespace) -> int:
         configs[p] = build_config(args).to_dict()
     args.preset = presets[0]
     settings = build_settings(args, "benchmark.zarr")
+    # a preset that brings its own tracker or track resolution (tracked-cameras) runs with them, unless the
+    # command line names them
+    preset_settings: dict[str, dict[str, Any]] = {}
+    for p in presets:
+        name, opts, track_resolution = run_defaults(args, p)
+        tracker = check_component("tracker", name, opts, "--tracker", build=True)
+        own = {k: v for k, v in (("tracker", tracker), ("track_resolution", track_resolution))
+               if v != getattr(settings, k)}
+        if own:
+            preset_settings[p] = own
     # synthetic walkthroughs are rendered once into a folder beside the store
     root = os.path.join(os.path.dirname(settings.store), "synthetic") if "://" not in settings.store else None
     size, overlap = int(args.window), int(args.overlap)
@@ -78,7 +90,8 @@ def command(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     for ds in datasets:
         check_input(ds.path)
-    results, visuals = B.benchmark_flow([vars(d) for d in datasets], configs, lengths, settings.to_dict())
+    results, visuals = B.benchmark_flow([vars(d) for d in datasets], configs, lengths, settings.to_dict(),
+                                        preset_settings or None)
     import platform
 
     import torch
@@ -86,7 +99,12 @@ def command(args: argparse.Namespace) -> int:
     results["command"] = "depthsync " + " ".join(sys.argv[1:] if args.argv is None else args.argv)
     results["meta"] = {
         "model": f"{settings.model['name']} {_version('model', settings.model['name'], settings.model.get('options'))}",
-        "tracker": f"{settings.tracker['name']} {_version('tracker', settings.tracker['name'], settings.tracker.get('options'))}",
+        "tracker": f"{settings.tracker['name']} {_version('tracker', settings.tracker['name'], settings.tracker.get('options'))}"
+                   + "".join(f"; {p}: {o['tracker']['name']} {_version('tracker', o['tracker']['name'], o['tracker'].get('options'))}"
+                             for p, o in preset_settings.items() if "tracker" in o),
+        "track resolution": ("processing" if settings.track_resolution is None else str(settings.track_resolution))
+                            + "".join(f"; {p}: {o['track_resolution']}" for p, o in preset_settings.items()
+                                      if "track_resolution" in o),
         "normals": settings.normals["name"],
         "resolution": "model default" if settings.resolution is None else "x".join(str(v) for v in settings.resolution),
         "window / overlap": f"{size} / {overlap}", "torch threads": torch.get_num_threads(),

@@ -38,7 +38,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=None, help="method preset (default paper; see `depthsync presets`)")
     p.add_argument("--model", default=DEFAULT_MODEL, help=f"base model (default {DEFAULT_MODEL})")
     p.add_argument("--model-option", action="append", default=[], metavar="K=V", help="option of the base model")
-    p.add_argument("--tracker", default="lk", help="point tracker (default lk)")
+    p.add_argument("--tracker", default=None, help="point tracker (default: the preset's, else lk)")
     p.add_argument("--tracker-option", action="append", default=[], metavar="K=V")
     p.add_argument("--normals", default="none", help="normal estimator (default none: normal loss off)")
     p.add_argument("--normals-option", action="append", default=[], metavar="K=V")
@@ -46,8 +46,9 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overlap", type=str, default=None, help="window overlap in frames (config window.overlap)")
     p.add_argument("--resolution", default=None, help="processing resolution HxW or a width W (default: the model's)")
     p.add_argument("--track-resolution", default=None,
-                   help="resolution the tracker sees: processing (default: the decoded frames), native (the input's) "
-                        "or HxW / a width W; tracks are stored in processing-resolution pixels")
+                   help="resolution the tracker sees: processing (default: the decoded frames), native (the input's), "
+                        "xN (N times the processing resolution) or HxW / a width W; tracks are stored in "
+                        "processing-resolution pixels (default: the preset's, else processing)")
     p.add_argument("--stride", type=str, default=None, help="use every n-th frame (default 1)")
     p.add_argument("--max-frames", type=str, default=None, help="use at most this many frames")
     p.add_argument("--config", default=None, metavar="FILE", help="configuration overrides, JSON or TOML")
@@ -97,16 +98,20 @@ def parse_int(text: str | None, flag: str, minimum: int = 1) -> int | None:
 
 
 def parse_track_resolution(text: str | None) -> str | list[int | None] | None:
-    """``--track-resolution``: ``processing`` or absent -> None, ``native``, else as ``--resolution``."""
+    """``--track-resolution``: ``processing`` or absent -> None, ``native``, ``xN`` (N times the processing
+    resolution), else as ``--resolution``."""
     if text is None or text.strip() == "processing":
         return None
     if text.strip() == "native":
         return "native"
+    m = re.fullmatch(r"\s*[xX](\d+)\s*", text)
+    if m and 1 <= int(m.group(1)) <= 16:
+        return f"x{int(m.group(1))}"
     try:
         return parse_resolution(text)
     except UsageError:
-        raise UsageError(f"--track-resolution {text!r}: expected processing, native, HxW (e.g. 480x640) "
-                         "or a width (e.g. 640)") from None
+        raise UsageError(f"--track-resolution {text!r}: expected processing, native, xN (N = 1-16 times the "
+                         "processing resolution, e.g. x4), HxW (e.g. 480x640) or a width (e.g. 640)") from None
 
 
 def parse_resolution(text: str | None) -> list[int | None] | None:
@@ -254,8 +259,8 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
     model_opts = parse_pairs(args.model_option, "--model-option")
     model = check_component("model", args.model, model_opts, "--model", build=bool(model_opts))
     _check_guidance_applies(args.model, cfg)
-    tracker = check_component("tracker", args.tracker, parse_pairs(args.tracker_option, "--tracker-option"),
-                              "--tracker", build=True)
+    tracker_name, tracker_opts, track_resolution = run_defaults(args, cfg.preset)
+    tracker = check_component("tracker", tracker_name, tracker_opts, "--tracker", build=True)
     normals = check_component("normals", args.normals, parse_pairs(args.normals_option, "--normals-option"),
                               "--normals", build=True)
     store = args.store or store_default
@@ -275,10 +280,28 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
         tracker=tracker,
         normals=normals,
         resolution=resolution,
-        track_resolution=parse_track_resolution(getattr(args, "track_resolution", None)),
+        track_resolution=track_resolution,
         stride=parse_int(args.stride, "--stride") or 1,
         max_frames=parse_int(args.max_frames, "--max-frames"),
     )
+
+
+def run_defaults(args: argparse.Namespace, preset: str) -> tuple[str, dict[str, Any], Any]:
+    """The tracker (name, options) and the track resolution of a run: the command line's where it names
+    them, else the preset's (``PRESET_RUN_SETTINGS``: ``tracked-cameras`` brings DIS at 4x), else lk at
+    the processing resolution. The preset's tracker options apply only with its tracker, under the
+    command line's ``--tracker-option``."""
+    from depthsync_tasks.method.config import preset_run_settings
+
+    brought = preset_run_settings(preset)
+    opts = parse_pairs(args.tracker_option, "--tracker-option")
+    name = getattr(args, "tracker", None)
+    if name is None and "tracker" in brought:
+        name = brought["tracker"]["name"]
+        opts = {**brought["tracker"].get("options", {}), **opts}
+    text = getattr(args, "track_resolution", None)
+    resolution = parse_track_resolution(text) if text is not None else brought.get("track_resolution")
+    return name or "lk", opts, resolution
 
 
 def check_resolution(request, model: dict[str, Any], window: int, text: str | None):

@@ -11,6 +11,7 @@ no seeking here: each window's read decodes the file from its start (a frame fol
 """
 from __future__ import annotations
 
+import re
 import time
 from typing import Any
 
@@ -34,15 +35,31 @@ def tracks_key(settings: RunSettings, frames_ref: dict[str, Any], windows: list[
     return key(*parts)
 
 
-def _track_frames(s: RunSettings, video_id: str, source: str | None, start: int, end: int) -> np.ndarray:
-    """Frames ``start:end`` at the tracking resolution, read from the input as the decode read it."""
+def track_size(track_resolution: str | list[int | None], hw: tuple[int, int]) -> tuple[int, int] | int | None:
+    """What ``open_input(resolution=...)`` reads for ``track_resolution`` with processing size ``hw``:
+    None for ``"native"``, ``(N*H, N*W)`` for ``"xN"``, a width or ``(H, W)`` for a size."""
+    if track_resolution == "native":
+        return None
+    if isinstance(track_resolution, str):
+        m = re.fullmatch(r"x(\d+)", track_resolution)
+        if not m or int(m.group(1)) < 1:
+            raise ValueError(f"track_resolution {track_resolution!r}: expected native, xN (N times the processing "
+                             "resolution) or [H, W]")
+        f = int(m.group(1))
+        return (int(hw[0]) * f, int(hw[1]) * f)
+    req = tuple(track_resolution)
+    return int(req[1]) if req[0] is None else (int(req[0]), int(req[1]))
+
+
+def _track_frames(s: RunSettings, video_id: str, source: str | None, start: int, end: int,
+                  hw: tuple[int, int]) -> np.ndarray:
+    """Frames ``start:end`` at the tracking resolution, read from the input as the decode read it
+    (``hw``: the processing resolution, which ``"xN"`` multiplies)."""
     from depthsync_tasks.inputs import InputError, open_input
 
     if source is None:
         raise ValueError(f"{video_id}: track_resolution {s.track_resolution!r} needs the input's path (source)")
-    req = None if s.track_resolution == "native" else tuple(s.track_resolution)
-    if req is not None and req[0] is None:
-        req = int(req[1])
+    req = track_size(s.track_resolution, hw)
     vi = open_input(source, resolution=req, stride=s.stride, max_frames=s.max_frames, lazy=True)
     frames = np.asarray(vi.frames[start:end])
     if frames.shape[0] != end - start:
@@ -83,7 +100,8 @@ def track_window(
     if s.track_resolution is None:
         rgb = rgb_float(v.read(decoded_path(frames_ref, layout.FRAMES), slice(start, end)))
     else:
-        rgb = rgb_float(_track_frames(s, video_id, source, start, end))
+        rgb = rgb_float(_track_frames(s, video_id, source, start, end,
+                                      (int(frames_ref["height"]), int(frames_ref["width"]))))
     points, visible = validate.tracks(s.spec("tracker"), video_id, validate.call(s.spec("tracker"), video_id, tracker.track, rgb), rgb.shape)
     track_hw = (int(rgb.shape[2]), int(rgb.shape[3]))
     hw = (int(frames_ref["height"]), int(frames_ref["width"]))
