@@ -181,7 +181,9 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
     scale). ``refine(anchored) -> (values, info)``, when given, runs on the anchored values, in the
     poses' units, before the map (``post.geometry`` with ``post.anchor``: the geometry losses under the
     input's poses); its info is recorded under ``"geometry"``. A window in which too few tracks
-    triangulate (no baseline, no usable poses) is left as predicted (not refined), and its record says why.
+    triangulate (no baseline, no usable poses), or whose cameras turn much more than they move
+    (``post.anchor_min_parallax_ratio``, :func:`~depthsync_tasks.geometry.triangulation.parallax_ratio`), is
+    left as predicted (not refined), and its record says why.
 
     ``post.anchor_cameras = "tracks"`` (experimental): ``poses`` is not read; the cameras come from visual
     odometry on ``tracks`` (:func:`_anchor_from_tracks`), chained from window to window (``overlap``: the
