@@ -50,16 +50,13 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
     scale, shift, counts = np.full(T, np.nan), np.full(T, np.nan), np.zeros(T, dtype=np.int64)
     units: list[float] = []
     segs: list[dict[str, Any]] = []
-    moved, turned = 0.0, 0.0  # the segments' translation parallax and rotation, radians (parallax_ratio)
+    motion: list[dict[str, float]] = []  # each segment's parallax_ratio info
     for k in range(int(oinfo["segments"])):
         fr = seg == k
         v = vis & fr[None, :]
         X, ok = triangulate_tracks(pts, v, K, w2c, min_parallax_deg=post.anchor_min_parallax_deg)
         info["triangulated"] += int(ok.sum())
-        _, pr = parallax_ratio(np.where(fr[:, None, None], w2c, np.nan), X, ok, v)
-        if np.isfinite(pr["median_depth"]):
-            moved += pr["path"] / pr["median_depth"]
-            turned += np.radians(pr["rotation_deg"])
+        motion.append(parallax_ratio(np.where(fr[:, None, None], w2c, np.nan), X, ok, v)[1])
         try:
             _, a = anchor_values(raw, pts, v, K, w2c, X, ok, min_points=post.anchor_min_points,
                                  prior_points=post.anchor_prior_points, space=space, smooth_frames=post.anchor_smooth_frames)
@@ -91,7 +88,7 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         counts[idx] = a["points"][idx]
         segs.append({"frames": int(fr.sum()), "anchored": True, "unit": unit, "points_median": float(np.median(a["points"][idx]))})
     info["segments"] = segs
-    why = _turning(moved, turned, post, info)
+    why = _turning(motion, post, info)
     if why:
         info["why"] = why
         return None
@@ -134,10 +131,14 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
     return anchored, {"anchored_frames": int(have.sum()), "points": counts, "window_fit": [None, None]}, cams
 
 
-def _turning(moved: float, turned: float, post: Any, info: dict[str, Any]) -> str | None:
-    """``post.anchor_min_parallax_ratio``: records the window's ratio of translation parallax (``moved``,
-    radians) to rotation (``turned``, radians) in ``info["parallax_ratio"]``; the reason to leave the
-    window as predicted when it is below the minimum, else None."""
+def _turning(motion: list[dict[str, float]], post: Any, info: dict[str, Any]) -> str | None:
+    """``post.anchor_min_parallax_ratio``: records in ``info["parallax_ratio"]`` the window's ratio of
+    translation parallax to rotation over ``motion``, the :func:`parallax_ratio` infos of its parts (the
+    odometry's segments, each in its own scale; one for the input's poses); the reason to leave the window as
+    predicted when it is below the minimum, else None."""
+    seen = [m for m in motion if np.isfinite(m["median_depth"])]
+    moved = sum(m["path"] / m["median_depth"] for m in seen)
+    turned = sum(np.radians(m["rotation_deg"]) for m in seen)
     ratio = moved / turned if turned > 0 else (float("inf") if moved > 0 else float("nan"))
     info["parallax_ratio"] = ratio if np.isfinite(ratio) else (None if np.isnan(ratio) else "inf")
     least = float(getattr(post, "anchor_min_parallax_ratio", 0.0))
@@ -225,9 +226,7 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         vis = np.asarray(tracks.visible, dtype=bool) & known[None, :]
         X, ok = triangulate_tracks(pts, vis, Kn, w2c, min_parallax_deg=post.anchor_min_parallax_deg)
         info.update({"triangulated": int(ok.sum()), "tracks": int(len(ok)), "frames_without_pose": int((~known).sum())})
-        _, pr = parallax_ratio(np.where(known[:, None, None], w2c, np.nan), X, ok, vis)
-        moved = pr["path"] / pr["median_depth"] if np.isfinite(pr["median_depth"]) else 0.0
-        why = _turning(moved, np.radians(pr["rotation_deg"]) if np.isfinite(pr["rotation_deg"]) else 0.0, post, info)
+        why = _turning([parallax_ratio(np.where(known[:, None, None], w2c, np.nan), X, ok, vis)[1]], post, info)
         if why:
             return values, {**info, "anchored": False, "why": why, "map": prev_map}
         try:

@@ -49,6 +49,8 @@ def _version(kind: str, name: str, options: dict | None = None) -> str:
 
 def command(args: argparse.Namespace) -> int:
     from depthsync_flows import benchmark as B
+
+    from depthsync_tasks.method.config import preset_run_settings
     from depthsync_flows.report import write_report
 
     presets = [p.strip() for p in args.presets.split(",") if p.strip()]
@@ -72,6 +74,8 @@ def command(args: argparse.Namespace) -> int:
     # command line names them
     preset_settings: dict[str, dict[str, Any]] = {}
     for p in presets:
+        if not preset_run_settings(p):
+            continue
         name, opts, track_resolution = run_defaults(args, p)
         tracker = check_component("tracker", name, opts, "--tracker", build=True)
         own = {k: v for k, v in (("tracker", tracker), ("track_resolution", track_resolution))
