@@ -73,22 +73,43 @@ def test_a_camera_that_only_turns_gets_no_poses(walk):
     assert "parallax" in info["why"]
 
 
-def test_a_frame_few_tracks_carry_splits_the_reconstruction(walk):
+def test_a_frame_that_sees_few_points_is_left_unposed(walk):
+    """A frame that sees few of the reconstruction's points is a weak pose and is left unposed; the
+    tracks go on past it, so the frames on either side stay one reconstruction (one scale)."""
     sc, tr = walk
     vis = tr.visible[:, :16].copy()
     seen = np.nonzero(vis[:, 9])[0]
     vis[seen[40:], 9] = False  # frame 9: 40 of its ~300 tracks survive
     c2w, info = track_odometry(tr.points[:, :16], vis, sc.intrinsics)
-    assert 0 < info["inliers"][9] < 0.4 * np.median([n for n in info["inliers"] if n > 0])
+    assert info["support"][9] < 0.4 * np.median(info["support"])
     assert info["segment"][9] == -1 and np.isnan(c2w[9]).all()
-    assert info["segments"] == 2 and set(info["segment"][:9]) == {0} and set(info["segment"][10:]) == {1}
-    # without the split the weak frame stays posed in one segment
+    assert info["segments"] == 1 and set(info["segment"][:9]) == set(info["segment"][10:]) == {0}
+    # without the test the weak frame stays posed
     _, info0 = track_odometry(tr.points[:, :16], vis, sc.intrinsics, weak_fraction=0)
     assert info0["segments"] == 1 and info0["segment"][9] == 0
     # a frame PnP cannot pose at all (5 tracks) does not stop the frames after it
     vis[seen[5:], 9] = False
     c2w, info = track_odometry(tr.points[:, :16], vis, sc.intrinsics)
-    assert info["segment"][9] == -1 and info["posed"] == 15 and info["segments"] == 2
+    assert info["segment"][9] == -1 and info["posed"] == 15 and info["segments"] == 1
+
+
+def test_a_cut_few_points_span_splits_the_reconstruction(walk):
+    """Where few points are seen on both sides of a cut between frames (the tracks break: a fast turn,
+    an occlusion), the scale can jump there: the frames on either side become separate segments."""
+    sc, tr = walk
+    vis = tr.visible[:, :16].copy()
+    both = np.nonzero(vis[:, 8] & vis[:, 9])[0]
+    vis[both[:len(both) // 2], 9:] = False  # half the tracks end at frame 8 ...
+    vis[both[len(both) // 2:-25], :9] = False  # ... and the others start at frame 9, but 25
+    c2w, info = track_odometry(tr.points[:, :16], vis, sc.intrinsics)
+    j = int(np.nonzero(np.asarray(info["segment"]) >= 0)[0].tolist().index(8))
+    assert info["span"][j] < 0.4 * np.median(info["span"]), info["span"]
+    assert info["segments"] == 2 and set(info["segment"][:9]) == {0} and set(info["segment"][9:]) == {1}
+    # the cut is not made between frames whose poses are known (they share the caller's scale)
+    known = np.full((16, 4, 4), np.nan)
+    known[:12] = sc.poses[:12]
+    _, info = track_odometry(tr.points[:, :16], vis, sc.intrinsics, known_c2w=known)
+    assert info["segments"] == 1, info["segment"]
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -146,6 +167,35 @@ def test_odometry_cameras_restart_where_the_chain_breaks(walk):
     info = r.info["post"]["anchor"]
     assert info["anchored"] and info["odometry"]["start"] != "known" and info["unit_from"] == "overlap values (restart)"
     # the restarted window lands on the same scale as the chained one (exact tracks: within 2 %)
+    np.testing.assert_allclose(r.values.numpy(), res[1].values.numpy(), rtol=0.02, atol=0.02 * float(res[1].values.abs().max()))
+
+
+@pytest.mark.parametrize("kept, chained", [(4, True), (2, False)])
+def test_a_partly_posed_overlap_carries_the_chain_from_half_its_frames(walk, kept, chained):
+    """The previous window's last segment may not reach back over the whole overlap (its first frames
+    were split off, or unposed): with cameras for at least half the overlap frames the odometry goes on
+    from those (the chain's scale kept), with fewer it restarts."""
+    sc, tr = walk
+    model = DriftingOracle(sc)
+    windows = plan_windows(T, 16, 6)
+    cfg = TRACK_CAMERAS.override({"post.geometry": False, "geometry.poses": "pnp"})
+    res, _ = _run(model, sc, tr, cfg, windows, poses=False)
+    from depthsync_tasks.method.sampler import denoise_window
+
+    part = res[0]
+    rows = list(part.info["post"]["anchor"]["cameras"])
+    part.info["post"]["anchor"]["cameras"] = [None] * (16 - kept) + rows[16 - kept:]  # the overlap's last `kept`
+    rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
+    s, e = windows[1]
+    r = denoise_window(model, rgb[s:e], cfg, part, 6, sc.intrinsics, Tracks(tr.points[:, s:e], tr.visible[:, s:e]),
+                       None, seed=0)
+    info = r.info["post"]["anchor"]
+    assert info["anchored"]
+    if chained:
+        assert info["odometry"]["start"] == "known" and info["odometry"]["known_frames"] == [2, 3, 4, 5]
+        assert info["unit_from"] == "overlap cameras"
+    else:
+        assert info["odometry"]["start"] != "known" and info["unit_from"] == "overlap values (restart)"
     np.testing.assert_allclose(r.values.numpy(), res[1].values.numpy(), rtol=0.02, atol=0.02 * float(res[1].values.abs().max()))
 
 

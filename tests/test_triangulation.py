@@ -97,6 +97,34 @@ def test_frames_without_points_interpolate_between_their_neighbours(room):
     assert _abs_rel_one_alignment(anchored, depth) < 0.002
 
 
+def test_frames_past_the_last_seen_take_a_fit_pooled_over_the_last_fitted_frames(room):
+    """``edge_frames``: frames that see no point after the last that does keep a fit pooled over the
+    last few fitted frames, not the edge frame's own (which a noisy frame throws off)."""
+    c2w, w2c, depth, tr = room
+    X, ok = triangulate_tracks(tr.points, tr.visible, K, w2c, min_parallax_deg=1.0)
+    vis = tr.visible.copy()
+    vis[:, -4:] = False  # the last 4 frames see no track
+    pred = 1.0 / depth
+    # the last frame that sees points sees 8, and the model is off there (a glitch of one frame)
+    seen = np.nonzero(vis[:, -5] & ok)[0]
+    vis[seen[8:], -5] = False
+    pred[-5] *= 2.5
+    pts = tr.points
+    tail = slice(T - 4, T)
+
+    def tail_error(anchored):
+        return float(np.median(np.abs(anchored[tail] * depth[tail] - 1.0)))
+
+    own, info = anchor_values(pred, pts, vis, K, w2c, X, ok)
+    pooled, info6 = anchor_values(pred, pts, vis, K, w2c, X, ok, edge_frames=6)
+    assert info["ends"] == [] and len(info6["ends"]) == 2
+    assert tail_error(own) > 0.2, tail_error(own)
+    assert tail_error(pooled) < 0.05, tail_error(pooled)
+    # the frames that see points keep their own fits
+    np.testing.assert_allclose(pooled[: T - 4], own[: T - 4])
+    np.testing.assert_allclose(info6["scale"][tail], info6["ends"][1][0])
+
+
 def test_errors_name_the_input(room):
     c2w, w2c, depth, tr = room
     X, ok = triangulate_tracks(tr.points, tr.visible, K, w2c)

@@ -93,7 +93,7 @@ def _two_view(pts, vis, K, i, f, min_points, reprojection_error):
 
 #: bump when what ``track_odometry`` returns for the same tracks changes (the window keys of
 #: ``post.anchor_cameras = "tracks"`` carry it)
-ODOMETRY_VERSION = "2"
+ODOMETRY_VERSION = "3"
 
 #: the frame gaps of the start pairs, widest tier first: a short-baseline start (4-16 frames) posed
 #: every later frame 10-40 degrees off with 0.1-0.2 px of track noise, a 24-32-frame one to 0.1 degrees
@@ -223,10 +223,11 @@ def track_odometry(
         reprojection_error: RANSAC inlier threshold in pixels (PnP, essential matrix); points whose error
             exceeds twice it in any view are dropped.
         ba_iters: L-BFGS iterations of the final bundle adjustment (0: none).
-        weak_fraction: a frame that PnP posed with fewer inliers than this fraction of the posed frames'
-            median is a weak link (few tracks carry the reconstruction through it, and its scale can jump
-            there): it is left unposed, and the frames on either side become separate ``segments``, each
-            with its own scale (0: no splitting).
+        weak_fraction: judged on the finished reconstruction: a frame PnP posed that sees fewer of its
+            points than this fraction of the posed frames' median is a weak pose and is left unposed; and
+            where fewer points than this fraction of the median are seen on both sides of a cut between two
+            posed frames (the tracks break there, and the scale can jump), the frames on either side become
+            separate ``segments``, each with its own scale; never between two known frames (0: neither).
         median_depth: without ``known_c2w``, the reconstruction's scale is set so that the median depth of
             its points, over the frames that see them, is this (with ``known_c2w`` the known poses set it).
 
@@ -234,8 +235,10 @@ def track_odometry(
         (c2w ``[T,4,4]`` float64, NaN for frames that could not be posed; info: ``posed`` frames, ``points``
         triangulated, ``start`` (the two frames of the essential matrix, the first at the origin, or ``"known"``),
         ``reprojection_median`` (pixels, after the adjustment), ``inliers`` (per frame, PnP's; 0 for the
-        start and known frames), ``segment`` (per frame: 0, 1, ... in frame order, -1 unposed; frames of one
-        segment share one scale, two segments' scales are unrelated), and ``why`` when nothing could be posed.)
+        start and known frames), ``support`` (per frame, the points it sees), ``span`` (per cut between
+        consecutive posed frames, the points seen on both sides), ``segment`` (per frame: 0, 1, ... in frame
+        order, -1 unposed; frames of one segment share one scale, two segments' scales are unrelated), and
+        ``why`` when nothing could be posed.)
     """
     pts, vis = _check_tracks(points, visible)
     Kn = _check_K(K)
@@ -314,20 +317,36 @@ def track_odometry(
     err = np.linalg.norm(uv - pts, axis=-1)[obs]
     from depthsync_tasks.geometry.poses import invert_pose
 
+    # weak links, judged on the finished reconstruction (not on PnP's inliers while it grew: the first
+    # frames posed past the known overlap see only the points the overlap triangulated, and split the
+    # chain where its scale holds): a PnP-posed frame that sees few of the points is left unposed, and
+    # the reconstruction is split between two posed frames that few points span (seen on both sides)
+    support = (vis & ok[:, None]).sum(0)
     pnp_posed = posed & (inliers > 0)
     if weak_fraction > 0 and pnp_posed.any():
-        weak = pnp_posed & (inliers < weak_fraction * np.median(inliers[pnp_posed]))
+        weak = pnp_posed & (support < weak_fraction * np.median(support[posed]))
         posed &= ~weak
+    frames = np.nonzero(posed)[0]
+    span = np.zeros(max(len(frames) - 1, 0), dtype=np.int64)  # points seen at or before frames[j] and at or after frames[j+1]
+    if len(frames) > 1:
+        seen = vis[:, frames] & ok[:, None]
+        has = seen.any(1)
+        first = np.where(has, seen.argmax(1), len(frames))
+        last = np.where(has, len(frames) - 1 - seen[:, ::-1].argmax(1), -1)
+        for j in range(len(frames) - 1):
+            span[j] = int(((first <= j) & (last >= j + 1)).sum())
+    cut = (span < weak_fraction * np.median(span)) if (weak_fraction > 0 and len(span)) else np.zeros(len(span), bool)
+    cut &= ~(fixed[frames[:-1]] & fixed[frames[1:]])  # known frames share one scale
     segment = np.full(T, -1, dtype=np.int64)
-    k, prev_t = -1, -2
-    for t in np.nonzero(posed)[0]:
-        if t != prev_t + 1:
+    k = 0
+    for j, t in enumerate(frames):
+        if j > 0 and cut[j - 1]:
             k += 1
         segment[t] = k
-        prev_t = t
+    k = k if len(frames) else -1
     c2w = nan.copy()
     c2w[posed] = invert_pose(w2c[posed])
     info.update({"posed": int(posed.sum()), "points": int(ok.sum()), "inliers": inliers.tolist(),
-                 "segment": segment.tolist(), "segments": int(k + 1),
+                 "segment": segment.tolist(), "segments": int(k + 1), "support": support.tolist(), "span": span.tolist(),
                  "reprojection_median": float(np.median(err)) if err.size else float("nan")})
     return c2w, info

@@ -194,6 +194,7 @@ def anchor_values(
     prior_points: float = 0.0,
     space: str = "disparity",
     smooth_frames: float = 0.0,
+    edge_frames: int = 0,
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """Fit each frame's disparity (depth) to the inverse depths (depths) of the triangulated points
     it sees.
@@ -210,11 +211,16 @@ def anchor_values(
         smooth_frames: each frame's scale and shift become the mean of the fitted frames' around it,
             weighted by their points and a Gaussian of this many frames (standard deviation); 0: each
             frame's own fit.
+        edge_frames: frames before the first fitted frame (after the last) take one fit pooled over the
+            points of the first (last) this many fitted frames, instead of the edge frame's own; 0: the
+            edge frame's (smoothed) fit.
 
     Returns:
         (anchored ``[T,H,W]`` float64: ``a_t * disparity_t + b_t`` in the reconstruction's inverse
-        depth (depth) units, info: ``scale [T]``, ``shift [T]``, ``points [T]``, ``anchored_frames``).
-        Raises ``ValueError`` when no frame sees ``min_points`` triangulated points.
+        depth (depth) units, info: ``scale [T]``, ``shift [T]``, ``points [T]``, ``anchored_frames``,
+        ``window_fit`` (one fit over every frame's points), ``ends`` (with ``edge_frames``, the two
+        pooled ``(scale, shift)`` fits, first then last; else empty)). Raises ``ValueError`` when no frame sees ``min_points``
+        triangulated points.
     """
     if space not in ("disparity", "depth"):
         raise ValueError(f"space must be 'disparity' or 'depth', got {space!r}")
@@ -277,8 +283,18 @@ def anchor_values(
         w /= w.sum(1, keepdims=True)
         sm_scale, sm_shift = w @ scale[anchored], w @ shift[anchored]
         scale[anchored], shift[anchored] = sm_scale[anchored], sm_shift[anchored]
+    ends: list[tuple[float, float]] = []
+    if edge_frames > 0:  # the pooled fits of the first and of the last edge_frames fitted frames
+        fitted = np.nonzero(anchored)[0]
+        for side in (fitted[:edge_frames], fitted[-edge_frames:]):
+            ends.append(_fit_toward(np.concatenate([samples[t][0] for t in side]),
+                                    np.concatenate([samples[t][1] for t in side]), g, prior_points))
     scale = np.interp(idx, idx[anchored], scale[anchored])
     shift = np.interp(idx, idx[anchored], shift[anchored])
+    if ends:
+        f0, f1 = np.nonzero(anchored)[0][[0, -1]]
+        scale[:f0], shift[:f0] = ends[0]
+        scale[f1 + 1:], shift[f1 + 1:] = ends[1]
     out = scale[:, None, None] * d + shift[:, None, None]
     return out, {"scale": scale, "shift": shift, "points": counts, "anchored_frames": int(anchored.sum()),
-                 "window_fit": g}
+                 "window_fit": g, "ends": ends}

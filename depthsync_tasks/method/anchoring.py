@@ -51,6 +51,7 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
     units: list[float] = []
     segs: list[dict[str, Any]] = []
     motion: list[dict[str, float]] = []  # each segment's parallax_ratio info
+    ends: list[tuple[int, int, list]] = []  # each anchored segment's first and last frame, its pooled end fits
     for k in range(int(oinfo["segments"])):
         fr = seg == k
         v = vis & fr[None, :]
@@ -59,7 +60,8 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         motion.append(parallax_ratio(np.where(fr[:, None, None], w2c, np.nan), X, ok, v)[1])
         try:
             _, a = anchor_values(raw, pts, v, K, w2c, X, ok, min_points=post.anchor_min_points,
-                                 prior_points=post.anchor_prior_points, space=space, smooth_frames=post.anchor_smooth_frames)
+                                 prior_points=post.anchor_prior_points, space=space, smooth_frames=post.anchor_smooth_frames,
+                                 edge_frames=getattr(post, "anchor_edge_frames", 0))
         except ValueError as exc:
             segs.append({"frames": int(fr.sum()), "anchored": False, "why": str(exc)})
             units.append(float("nan"))
@@ -85,6 +87,7 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
             unit = 1.0
         units.append(unit)
         scale[idx], shift[idx] = unit * sc_k, unit * sh_k
+        ends.append((int(idx[0]), int(idx[-1]), [(unit * x, unit * y) for x, y in a["ends"]]))
         counts[idx] = a["points"][idx]
         segs.append({"frames": int(fr.sum()), "anchored": True, "unit": unit, "points_median": float(np.median(a["points"][idx]))})
     info["segments"] = segs
@@ -98,7 +101,7 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         return None
     # the first anchored segment's units in the video's reference units
     o = min(int(overlap), T)
-    if oinfo["start"] == "known" and seg[0] == 0 and np.isfinite(units[0]):
+    if oinfo["start"] == "known" and np.all(seg[oinfo["known_frames"]] == 0) and np.isfinite(units[0]):
         base = float(prev_anchor.get("unit", 1.0))
         info["unit_from"] = "overlap cameras"
     elif prev is not None and prev_anchor.get("map") is not None and o > 0:
@@ -119,6 +122,12 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
     idx = np.arange(T)
     scale = base * np.interp(idx, idx[have], scale[have])
     shift = base * np.interp(idx, idx[have], shift[have])
+    if ends and ends[0][2]:
+        # frames before the first anchored segment and past the last (unposed, or seeing too few points) take
+        # the pooled fit of its post.anchor_edge_frames nearest fitted frames, not the edge frame's own fit
+        (f0, _, (head, _)), (_, f1, (_, tail)) = ends[0], ends[-1]
+        scale[:f0], shift[:f0] = base * head[0], base * head[1]
+        scale[f1 + 1:], shift[f1 + 1:] = base * tail[0], base * tail[1]
     anchored = scale[:, None, None] * raw + shift[:, None, None]
     # the last segment's cameras and unit go on to the next window; cameras in the reference units for the post geometry
     last = int(max(k for k in range(len(units)) if np.isfinite(units[k])))
@@ -160,15 +169,19 @@ def _odometry(pts: np.ndarray, vis: np.ndarray, K: np.ndarray, prev: Any | None,
         o = o if prev is not None else 0
     else:
         rows = prev_anchor.get("cameras")
-        if o > 0 and rows is not None and len(rows) >= o and all(r is not None for r in rows[-o:]):
+        have = [t for t in range(o) if rows is not None and len(rows) >= o and rows[len(rows) - o + t] is not None]
+        if o > 0 and 2 * len(have) >= o:
+            # at least half the overlap posed in the previous window's last segment (its scale): they start this one
             known = np.full((T, 4, 4), np.nan)
-            known[:o] = np.asarray(rows[-o:], dtype=np.float64).reshape(o, 4, 4)
+            for t in have:
+                known[t] = np.asarray(rows[len(rows) - o + t], dtype=np.float64).reshape(4, 4)
     c2w, info = track_odometry(pts, vis, K, known_c2w=known, median_depth=ODOMETRY_MEDIAN_DEPTH)
     if info.get("why") and known is not None:
         # the overlap's cameras give too little parallax to go on from: start again in a new scale
         c2w, info = track_odometry(pts, vis, K, median_depth=ODOMETRY_MEDIAN_DEPTH)
         info["chain_broken"] = True
     info["overlap"] = o
+    info["known_frames"] = [] if known is None or info.get("chain_broken") else [int(t) for t in np.nonzero(np.isfinite(known).all(axis=(1, 2)))[0]]
     return c2w, info
 
 
@@ -232,7 +245,8 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         try:
             anchored, ainfo = anchor_values(raw, pts, vis, Kn, w2c, X, ok, min_points=post.anchor_min_points,
                                             prior_points=post.anchor_prior_points, space=output_space,
-                                            smooth_frames=post.anchor_smooth_frames)
+                                            smooth_frames=post.anchor_smooth_frames,
+                                            edge_frames=getattr(post, "anchor_edge_frames", 0))
         except ValueError as exc:  # too few points triangulated (no baseline, no poses), or no contrast: nothing to anchor to
             return values, {**info, "anchored": False, "why": str(exc), "map": prev_map}
     if refine is not None:

@@ -30,7 +30,7 @@ ADDED_AT_DEFAULT: dict[str, Any] = {
     "geometry.resolution_factor": 1, "sampler.noise": "window", "post.anchor": False, "post.anchor_min_points": 8,
     "post.anchor_prior_points": 0.0, "post.anchor_min_parallax_deg": 2.0, "post.anchor_smooth_frames": 2.0,
     "post.anchor_cameras": "input", "post.anchor_chain": "cameras", "post.anchor_min_parallax_ratio": 0.0,
-    "geometry.poses": "pnp", "geometry.refine_iters": 0, "geometry.refine_lr_factor": 0.25,
+    "post.anchor_edge_frames": 0, "geometry.poses": "pnp", "geometry.refine_iters": 0, "geometry.refine_lr_factor": 0.25,
 }
 
 #: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
@@ -171,6 +171,12 @@ class PostConfig:
     #: the odometry's cameras, whose translation takes up part of those errors, TUM scores 0.12-0.25 and
     #: the others 0.37-1.28. Hence 0.15 in ``known-cameras``, 0.3 in ``tracked-cameras``. 0: no check
     anchor_min_parallax_ratio: float = 0.0
+    #: frames before a window's first anchored frame and past its last (unposed by the odometry, or seeing
+    #: too few points) take one fit pooled over the points of the nearest this many anchored frames; 0: the
+    #: edge frame's own (smoothed) fit. Under ``anchor_cameras = "tracks"`` whole stretches go unposed where
+    #: the tracks break, and the edge frame's fit, from a weak model and few points, carried them a factor ~2
+    #: off (README, "Holding the chain"); 24 in ``tracked-cameras``
+    anchor_edge_frames: int = 0
 
 
 @dataclass
@@ -390,6 +396,7 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "post.anchor_cameras": None,
     "post.anchor_chain": None,
     "post.anchor_min_parallax_ratio": (0, 1e6, False, False),
+    "post.anchor_edge_frames": (0, 1_000_000, False, False),
 }
 
 
@@ -550,7 +557,7 @@ def presets() -> dict[str, Config]:
             "tracked-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True,
                                   "post.geometry": True, "geometry.poses": "input", "geometry.resolution_factor": 2,
                                   "geometry.lr": {"-2": 0.02, "-1": 0.08}, "post.anchor_cameras": "tracks",
-                                  "post.anchor_min_parallax_ratio": 0.3}
+                                  "post.anchor_min_parallax_ratio": 0.3, "post.anchor_edge_frames": 24}
         ),
     }
 
