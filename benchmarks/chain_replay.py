@@ -46,6 +46,7 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
     from depthsync_tasks.inputs.readers import open_input
     from depthsync_tasks.method.anchoring import anchor_window
     from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.windows import blend_weights
     from depthsync_tasks.protocols import Tracks
 
     raw_dir = _window_dirs(raw_store, "windows")[0]
@@ -88,10 +89,10 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
         log("    ref*z_gt " + (" ".join(f"{x:.2f}" for x in ref) if ref else "-") + (f"   ({row['why']})" if row["why"] else ""))
     T = wins[-1][1]
     pred = np.zeros((T,) + outs[0].shape[1:])
-    for (s, e), v in zip(wins, outs):
-        o = (wins[wins.index((s, e)) - 1][1] - s) if s > 0 else 0
+    for k, ((s, e), v) in enumerate(zip(wins, outs)):
+        o = wins[k - 1][1] - s if k > 0 else 0
         if o > 0:
-            wts = np.linspace(0.0, 1.0, o)[:, None, None]  # as the stitcher's blend_weights
+            wts = blend_weights(o).double().numpy()[:, None, None]  # the stitcher's, on the values
             pred[s:s + o] = v[:o] * wts + pred[s:s + o] * (1 - wts)
         pred[s + o:e] = v[o:]
     r = evaluate_depth(torch.from_numpy(pred).float(), torch.from_numpy(gt[:T]).float(), windows=wins)

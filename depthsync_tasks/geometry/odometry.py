@@ -333,8 +333,8 @@ def track_odometry(
         has = seen.any(1)
         first = np.where(has, seen.argmax(1), len(frames))
         last = np.where(has, len(frames) - 1 - seen[:, ::-1].argmax(1), -1)
-        for j in range(len(frames) - 1):
-            span[j] = int(((first <= j) & (last >= j + 1)).sum())
+        j = np.arange(len(frames) - 1)
+        span = ((first[:, None] <= j) & (last[:, None] > j)).sum(0)
     cut = (span < weak_fraction * np.median(span)) if (weak_fraction > 0 and len(span)) else np.zeros(len(span), bool)
     cut &= ~(fixed[frames[:-1]] & fixed[frames[1:]])  # known frames share one scale
     segment = np.full(T, -1, dtype=np.int64)

@@ -219,8 +219,8 @@ def anchor_values(
         (anchored ``[T,H,W]`` float64: ``a_t * disparity_t + b_t`` in the reconstruction's inverse
         depth (depth) units, info: ``scale [T]``, ``shift [T]``, ``points [T]``, ``anchored_frames``,
         ``window_fit`` (one fit over every frame's points), ``ends`` (with ``edge_frames``, the two
-        pooled ``(scale, shift)`` fits, first then last; else empty)). Raises ``ValueError`` when no frame sees ``min_points``
-        triangulated points.
+        pooled ``(scale, shift)`` fits, first then last; else empty)). Raises ``ValueError`` when no
+        frame sees ``min_points`` triangulated points.
     """
     if space not in ("disparity", "depth"):
         raise ValueError(f"space must be 'disparity' or 'depth', got {space!r}")

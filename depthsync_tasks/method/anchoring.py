@@ -169,19 +169,20 @@ def _odometry(pts: np.ndarray, vis: np.ndarray, K: np.ndarray, prev: Any | None,
         o = o if prev is not None else 0
     else:
         rows = prev_anchor.get("cameras")
-        have = [t for t in range(o) if rows is not None and len(rows) >= o and rows[len(rows) - o + t] is not None]
+        tail = rows[-o:] if o > 0 and rows is not None and len(rows) >= o else []
+        have = [t for t, r in enumerate(tail) if r is not None]
         if o > 0 and 2 * len(have) >= o:
             # at least half the overlap posed in the previous window's last segment (its scale): they start this one
             known = np.full((T, 4, 4), np.nan)
             for t in have:
-                known[t] = np.asarray(rows[len(rows) - o + t], dtype=np.float64).reshape(4, 4)
+                known[t] = np.asarray(tail[t], dtype=np.float64).reshape(4, 4)
     c2w, info = track_odometry(pts, vis, K, known_c2w=known, median_depth=ODOMETRY_MEDIAN_DEPTH)
     if info.get("why") and known is not None:
         # the overlap's cameras give too little parallax to go on from: start again in a new scale
         c2w, info = track_odometry(pts, vis, K, median_depth=ODOMETRY_MEDIAN_DEPTH)
         info["chain_broken"] = True
     info["overlap"] = o
-    info["known_frames"] = [] if known is None or info.get("chain_broken") else [int(t) for t in np.nonzero(np.isfinite(known).all(axis=(1, 2)))[0]]
+    info["known_frames"] = [] if known is None or info.get("chain_broken") else have
     return c2w, info
 
 
