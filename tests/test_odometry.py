@@ -267,10 +267,20 @@ def test_the_start_takes_a_wide_baseline_when_the_window_allows(walk):
     assert info["posed"] == 20 and info["start"][1] - info["start"][0] <= 16
 
 
-def test_noisy_tracks_keep_the_rotations_on_a_validation_walk():
+def test_noisy_tracks_keep_the_rotations_on_a_validation_walk(validation_walk):
     """The first window of validation walk 9,100,001 (96x128): with 0.2 px of noise on exact tracks, a
     start 4-16 frames wide posed frame 60 34 degrees off (``benchmarks/odometry_rotation.py`` before the
     wide tier); the wide start keeps every frame's rotation within a degree."""
+    sc, exact_tracks = validation_walk
+    pts, vis = exact_tracks(sc, 0, 90, 0.2, seed=0)
+    c2w, info = track_odometry(pts, vis, sc.intrinsics)
+    assert info["posed"] == 90 and info["start"][1] - info["start"][0] >= 24, info["start"]
+    assert _rotation_errors(c2w, sc.poses[:90]).max() < 1.0
+
+
+@pytest.fixture(scope="module")
+def validation_walk():
+    """Validation walk 9,100,001 at 96x128 and the benchmark's exact-track maker (``odometry_drift.py``)."""
     import importlib.util
     import os
 
@@ -280,8 +290,48 @@ def test_noisy_tracks_keep_the_rotations_on_a_validation_walk():
     spec = importlib.util.spec_from_file_location("odometry_drift_bench", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    sc = render_walkthrough(9_100_001, num_frames=510, height=96, width=128, rooms=2)
-    pts, vis = bench.exact_tracks(sc, 0, 90, 0.2, seed=0)
-    c2w, info = track_odometry(pts, vis, sc.intrinsics)
-    assert info["posed"] == 90 and info["start"][1] - info["start"][0] >= 24, info["start"]
-    assert _rotation_errors(c2w, sc.poses[:90]).max() < 1.0
+    return render_walkthrough(9_100_001, num_frames=510, height=96, width=128, rooms=2), bench.exact_tracks
+
+
+def test_the_bundle_adjustment_converges_to_the_truth(walk):
+    """Exact tracks, every free pose and point perturbed: the adjustment brings them back to the truth (the
+    former 100 L-BFGS iterations stopped short, which left noisy reconstructions biased)."""
+    from depthsync_tasks.geometry.odometry import _bundle_adjust
+    from depthsync_tasks.geometry.poses import invert_pose
+    from depthsync_tasks.geometry.triangulation import triangulate_tracks
+
+    sc, tr = walk
+    pts, vis = np.asarray(tr.points[:, :16], np.float64), np.asarray(tr.visible[:, :16])
+    w2c = invert_pose(sc.poses[:16])
+    X, ok = triangulate_tracks(pts, vis, sc.intrinsics, w2c, min_parallax_deg=1.0)
+    assert ok.sum() > 50
+    rng = np.random.default_rng(3)
+    bad = w2c.copy()
+    bad[2:, :3, 3] += rng.normal(scale=0.02, size=(14, 3))
+    Xb = X + rng.normal(scale=0.02, size=X.shape) * ok[:, None]
+    fixed = np.zeros(16, bool)
+    fixed[:2] = True  # two known frames fix the world frame and the scale
+    out, Xo = _bundle_adjust(pts, vis, sc.intrinsics, bad, np.ones(16, bool), fixed, Xb, ok, 50, huber=1.0)
+    np.testing.assert_array_equal(out[:2], bad[:2])
+    c_out, c_gt = invert_pose(out)[:, :3, 3], sc.poses[:16, :3, 3]
+    assert np.abs(c_out - c_gt).max() < 1e-5, np.abs(c_out - c_gt).max()
+    assert np.abs(Xo[ok] - X[ok]).max() < 1e-4
+
+
+def test_noisy_tracks_carry_the_overlaps_scale_past_it(validation_walk):
+    """Windows of validation walk 9,100,001 with their overlap's true cameras and 0.2 px of noise on exact
+    tracks: the frames past the overlap keep the overlap's scale (their path from the last overlap frame
+    came out 4.6, 4.1 and 7.3 % short with the former adjustment; a chain of windows compounds that)."""
+    sc, exact_tracks = validation_walk
+    ratios = []
+    for a in (60, 120, 420):
+        pts, vis = exact_tracks(sc, a, 90, 0.2, seed=a)
+        known = np.full((90, 4, 4), np.nan)
+        known[:30] = sc.poses[a:a + 30]
+        c2w, info = track_odometry(pts, vis, sc.intrinsics, known_c2w=known)
+        assert info["posed"] == 90, info
+        c0 = sc.poses[a + 29, :3, 3]
+        est = np.linalg.norm(c2w[30:, :3, 3] - c0, axis=1)
+        true = np.linalg.norm(sc.poses[a + 30:a + 90, :3, 3] - c0, axis=1)
+        ratios.append(float(np.median(est[true > 0.05] / true[true > 0.05])))
+    assert np.abs(np.log(ratios)).max() < 0.01, ratios

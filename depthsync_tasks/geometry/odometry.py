@@ -5,9 +5,9 @@ depth's scale drift (``benchmarks/small_model_diagnose.py --checks anchors``). T
 the depth at all: an essential matrix between two frames of the window starts a reconstruction in one
 arbitrary scale, every other frame is posed by PnP-RANSAC against the tracks triangulated so far, new
 tracks are triangulated as frames join, and a robust bundle adjustment (Huber on the reprojection error,
-L-BFGS in torch) refines poses and points together. A later window starts from the poses an earlier one
-gave its first frames (the overlap), which fix the world frame and the scale, so a video's windows share
-one scale; what drifts is the odometry's own error, not the depth model's.
+Levenberg-Marquardt with the points eliminated) refines poses and points together. A later window starts
+from the poses an earlier one gave its first frames (the overlap), which fix the world frame and the scale,
+so a video's windows share one scale; what drifts is the odometry's own error, not the depth model's.
 
 * :func:`track_odometry` -- the poses of one window's frames (camera-to-world ``[T,4,4]``, NaN where a
   frame could not be posed) and what happened, from ``points [N,T,2]``, ``visible [N,T]``, ``K``, and
@@ -22,7 +22,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import torch
 
 from depthsync_tasks.geometry.triangulation import _check_K, _check_tracks, triangulate_tracks
 
@@ -93,7 +92,7 @@ def _two_view(pts, vis, K, i, f, min_points, reprojection_error):
 
 #: bump when what ``track_odometry`` returns for the same tracks changes (the window keys of
 #: ``post.anchor_cameras = "tracks"`` carry it)
-ODOMETRY_VERSION = "3"
+ODOMETRY_VERSION = "4"
 
 #: the frame gaps of the start pairs, widest tier first: a short-baseline start (4-16 frames) posed
 #: every later frame 10-40 degrees off with 0.1-0.2 px of track noise, a 24-32-frame one to 0.1 degrees
@@ -135,66 +134,127 @@ def _start(pts, vis, K, min_points, min_parallax_deg, reprojection_error, stride
     return None if kept is None else kept[1:]
 
 
-def _bundle_adjust(pts, vis, K, w2c, posed, fixed, X, ok, iters, huber):
-    """Joint refinement of the posed, not fixed frames' poses and the ok points (Huber on pixel error)."""
+def _skew(v: np.ndarray) -> np.ndarray:
+    """``[...,3]`` -> the cross-product matrices ``[...,3,3]`` (``_skew(a) @ b == a x b``)."""
+    o = np.zeros(v.shape[:-1] + (3, 3))
+    o[..., 0, 1], o[..., 0, 2], o[..., 1, 0] = -v[..., 2], v[..., 1], v[..., 2]
+    o[..., 1, 2], o[..., 2, 0], o[..., 2, 1] = -v[..., 0], -v[..., 1], v[..., 0]
+    return o
+
+
+def _rotation(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotation vectors ``[...,3]`` -> rotation matrices ``[...,3,3]``."""
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    k = _skew(w / np.maximum(th[..., 0], 1e-300))
+    return np.eye(3) + np.sin(th) * k + (1 - np.cos(th)) * (k @ k)
+
+
+def _sum_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Per-group sums: ``out[g] = values[index == g].sum(0)`` for ``g < n`` (``values [O,...]``)."""
+    flat = values.reshape(len(values), -1)
+    out = np.stack([np.bincount(index, weights=flat[:, c], minlength=n) for c in range(flat.shape[1])], -1)
+    return out.reshape((n,) + values.shape[1:])
+
+
+def _bundle_adjust(pts, vis, K, w2c, posed, fixed, X, ok, iters, huber, tol=1e-7):
+    """Joint refinement of the posed, not fixed frames' poses and the ok points: Levenberg-Marquardt on
+    the Huber-weighted pixel error (the weights recomputed every step), the points eliminated by their
+    Schur complement, so each step solves one ``6F x 6F`` system for the ``F`` free frames. Stops after
+    ``iters`` accepted steps or when a step lowers the cost by less than ``tol`` of it.
+
+    Converged, it removes the bias the former 100 L-BFGS iterations left: with the true tracks plus
+    0.2 px of noise and the true cameras on the overlap, the frames past it came out 3.1 % short of the
+    true path on average over 7 windows of a validation walkthrough, now +0.05 % (README, "Holding the
+    chain"), a bias that compounds along a chain of windows."""
     obs_n, obs_t = np.nonzero(vis & ok[:, None] & posed[None, :])
     free = posed & ~fixed
     if len(obs_n) == 0 or not free.any():
         return w2c, X
-    dt = torch.float64
-    Kt = torch.as_tensor(K, dtype=dt)
-    P0 = torch.as_tensor(w2c, dtype=dt)
-    Xt = torch.as_tensor(X, dtype=dt).clone().requires_grad_(True)
-    free_idx = np.nonzero(free)[0]
-    rot = torch.zeros(len(free_idx), 3, dtype=dt, requires_grad=True)  # left-multiplied rotation increments
-    tra = torch.zeros(len(free_idx), 3, dtype=dt, requires_grad=True)
-    slot = -np.ones(pts.shape[1], dtype=np.int64)
-    slot[free_idx] = np.arange(len(free_idx))
-    on, ot = torch.as_tensor(obs_n), torch.as_tensor(obs_t)
-    uv = torch.as_tensor(pts[obs_n, obs_t], dtype=dt)
-    s = torch.as_tensor(slot[obs_t])
+    N, T = vis.shape
+    pids = np.nonzero(ok)[0]
+    P = len(pids)
+    pslot = np.full(N, -1)
+    pslot[pids] = np.arange(P)
+    fidx = np.nonzero(free)[0]
+    F = len(fidx)
+    fslot = np.full(T, -1)
+    fslot[fidx] = np.arange(F)
+    op = pslot[obs_n]
+    fo = np.nonzero(fslot[obs_t] >= 0)[0]  # the observations in free frames
+    of = fslot[obs_t[fo]]
+    uv = pts[obs_n, obs_t]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    R, t, Xp = w2c[:, :3, :3].copy(), w2c[:, :3, 3].copy(), X[pids].copy()
 
-    def rodrigues(w):
-        th = torch.sqrt((w * w).sum(-1, keepdim=True) + 1e-30)
-        k = w / th
-        Kx = torch.zeros(w.shape[0], 3, 3, dtype=dt)
-        Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 0] = -k[:, 2], k[:, 1], k[:, 2]
-        Kx[:, 1, 2], Kx[:, 2, 0], Kx[:, 2, 1] = -k[:, 0], -k[:, 1], k[:, 0]
-        th = th[..., None]
-        return torch.eye(3, dtype=dt) + torch.sin(th) * Kx + (1 - torch.cos(th)) * Kx @ Kx
+    def evaluate(R, t, Xp):
+        Xc = np.einsum("oij,oj->oi", R[obs_t], Xp[op]) + t[obs_t]
+        front = Xc[:, 2] > 1e-6
+        z = np.where(front, Xc[:, 2], 1.0)
+        r = np.stack([fx * Xc[:, 0] / z + cx, fy * Xc[:, 1] / z + cy], -1) - uv
+        r[~front] = 0.0
+        n = np.linalg.norm(r, axis=1)
+        rho = np.where(n <= huber, 0.5 * n * n, huber * (n - 0.5 * huber))
+        rho[~front] = 10.0 * huber * huber  # a point behind a camera costs more than any error in front
+        return float(rho.sum()), r, n, Xc, front
 
-    def poses():
-        R = P0[:, :3, :3].clone()
-        t = P0[:, :3, 3].clone()
-        dR = rodrigues(rot)
-        R[free_idx] = dR @ R[free_idx]
-        t[free_idx] = (dR @ t[free_idx][..., None])[..., 0] + tra
-        return R, t
-
-    opt = torch.optim.LBFGS([rot, tra, Xt], lr=1.0, max_iter=iters, line_search_fn="strong_wolfe")
-
-    def closure():
-        opt.zero_grad()
-        R, t = poses()
-        Xc = (R[ot] @ Xt[on][..., None])[..., 0] + t[ot]
-        z = Xc[:, 2].clamp_min(1e-6)
-        proj = torch.stack([Kt[0, 0] * Xc[:, 0] / z + Kt[0, 2], Kt[1, 1] * Xc[:, 1] / z + Kt[1, 2]], -1)
-        r = (proj - uv).norm(dim=-1)
-        loss = torch.where(r <= huber, 0.5 * r * r, huber * (r - 0.5 * huber)).sum()
-        loss.backward()
-        return loss
-
-    del s
-    opt.step(closure)
-    with torch.no_grad():
-        R, t = poses()
-    out = w2c.copy()
-    out[:, :3, :3] = R.numpy()
-    out[:, :3, 3] = t.numpy()
-    Xn = Xt.detach().numpy()
-    if not (np.isfinite(out).all() and np.isfinite(Xn).all()):
+    cost, r, n, Xc, front = evaluate(R, t, Xp)
+    if not np.isfinite(cost):
         return w2c, X
-    return out, np.where(ok[:, None], Xn, X)
+    lam = 1e-4
+    eye6, eye3 = np.eye(6), np.eye(3)
+    for _ in range(int(iters)):
+        w = np.where(n <= huber, 1.0, huber / np.maximum(n, 1e-300)) * front
+        z = np.where(front, Xc[:, 2], 1.0)
+        Jp = np.zeros((len(z), 2, 3))  # d pixel / d camera-frame point
+        Jp[:, 0, 0], Jp[:, 0, 2] = fx / z, -fx * Xc[:, 0] / z ** 2
+        Jp[:, 1, 1], Jp[:, 1, 2] = fy / z, -fy * Xc[:, 1] / z ** 2
+        JX = Jp @ R[obs_t]
+        Jc = np.concatenate([Jp[fo] @ -_skew(Xc[fo]), Jp[fo]], axis=2)  # left rotation increment, translation
+        wr = w[:, None] * r
+        gX = _sum_by(op, np.einsum("oki,ok->oi", JX, wr), P)
+        V = _sum_by(op, w[:, None, None] * np.einsum("oki,okj->oij", JX, JX), P)
+        gc = _sum_by(of, np.einsum("oki,ok->oi", Jc, wr[fo]), F)
+        U = _sum_by(of, w[fo, None, None] * np.einsum("oki,okj->oij", Jc, Jc), F)
+        Wd = _sum_by(op[fo] * F + of, w[fo, None, None] * np.einsum("oki,okj->oij", Jc, JX[fo]), P * F).reshape(P, F, 6, 3)
+        B = Wd.transpose(1, 2, 0, 3).reshape(F * 6, P * 3)
+        done = False
+        while True:
+            Vi = np.linalg.inv(V + lam * (V * eye3) + 1e-9 * eye3)
+            A = (Wd @ Vi[:, None]).transpose(1, 2, 0, 3).reshape(F * 6, P * 3)
+            S = -(A @ B.T)
+            Ud = U + lam * (U * eye6) + 1e-9 * eye6
+            for f in range(F):
+                S[6 * f:6 * f + 6, 6 * f:6 * f + 6] += Ud[f]
+            try:
+                dc = np.linalg.solve(S, -gc.reshape(-1) + A @ gX.reshape(-1)).reshape(F, 6)
+            except np.linalg.LinAlgError:
+                dc = None
+            if dc is not None and np.isfinite(dc).all():
+                dX = -np.einsum("pij,pj->pi", Vi, gX + np.einsum("pfai,fa->pi", Wd, dc))
+                dR = _rotation(dc[:, :3])
+                Rn, tn = R.copy(), t.copy()
+                Rn[fidx] = dR @ R[fidx]
+                tn[fidx] = np.einsum("fij,fj->fi", dR, t[fidx]) + dc[:, 3:]
+                got = evaluate(Rn, tn, Xp + dX)
+                if got[0] < cost:
+                    done = cost - got[0] < tol * cost
+                    R, t, Xp = Rn, tn, Xp + dX
+                    cost, r, n, Xc, front = got
+                    lam = max(lam / 3, 1e-9)
+                    break
+            lam *= 4
+            if lam > 1e8:  # no step lowers the cost: at a minimum
+                done = True
+                break
+        if done:
+            break
+    out = w2c.copy()
+    out[:, :3, :3], out[:, :3, 3] = R, t
+    Xo = X.copy()
+    Xo[pids] = Xp
+    if not (np.isfinite(out).all() and np.isfinite(Xo).all()):
+        return w2c, X
+    return out, Xo
 
 
 def track_odometry(
@@ -205,7 +265,7 @@ def track_odometry(
     min_points: int = 12,
     min_parallax_deg: float = 1.0,
     reprojection_error: float = 1.0,
-    ba_iters: int = 100,
+    ba_iters: int = 50,
     weak_fraction: float = 0.4,
     median_depth: float = 1.0,
 ) -> tuple[np.ndarray, dict[str, Any]]:
@@ -222,7 +282,8 @@ def track_odometry(
         min_parallax_deg: smallest angle between a track's first and last rays for it to be triangulated.
         reprojection_error: RANSAC inlier threshold in pixels (PnP, essential matrix); points whose error
             exceeds twice it in any view are dropped.
-        ba_iters: L-BFGS iterations of the final bundle adjustment (0: none).
+        ba_iters: most Levenberg-Marquardt steps of the final bundle adjustment (0: none; it converges in
+            about 5).
         weak_fraction: judged on the finished reconstruction: a frame PnP posed that sees fewer of its
             points than this fraction of the posed frames' median is a weak pose and is left unposed; and
             where fewer points than this fraction of the median are seen on both sides of a cut between two
