@@ -33,6 +33,8 @@ import torch
 
 
 def _window_dirs(store: str, group: str) -> list[str]:
+    if os.path.isdir(os.path.join(store, "w000")):  # one run's key folder itself (a store holding several runs)
+        return [os.path.join(store, "")]
     found = sorted(glob.glob(os.path.join(store, "*", group, "*", "")))
     if not found:
         raise SystemExit(f"{store}: no {group}/ of a video in this store (expected STORE/VIDEO/{group}/KEY/)")
@@ -43,6 +45,7 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
     import zarr
 
     from depthsync_tasks.evaluation.metrics import evaluate_depth
+    from depthsync_tasks.geometry.alignment import umeyama
     from depthsync_tasks.inputs.readers import open_input
     from depthsync_tasks.method.anchoring import anchor_window
     from depthsync_tasks.method.config import get_preset
@@ -64,6 +67,7 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
             vi = open_input(source, resolution=(H, W), max_frames=frames)
             gt = np.asarray(vi.gt_depth, np.float64)
             K = np.asarray(vi.intrinsics, np.float64)
+            true_c2w = None if vi.gt_poses is None else np.asarray(vi.gt_poses, np.float64)
         g = zarr.open_group(os.path.join(trk_dir, os.path.basename(w)), mode="r")
         tracks = Tracks(points=torch.from_numpy(np.asarray(g["points"], np.float64)),
                         visible=torch.from_numpy(np.asarray(g["visible"])))
@@ -78,15 +82,24 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
             m = info["map"]
             a = (v.numpy() - m[1]) / m[0]
             ref = [float(np.median(a[t][gt[s + t] > 0] * gt[s + t][gt[s + t] > 0])) for t in range(0, e - s, 8)]
+        cam_scale = None  # the odometry's camera path against the true one (Umeyama), in the chain's units
+        rows_c = info.get("cameras") or []
+        have = [t for t, c in enumerate(rows_c) if c is not None]
+        if true_c2w is not None and len(have) >= 3:
+            est = np.array([np.asarray(rows_c[t], np.float64).reshape(4, 4)[:3, 3] for t in have])
+            sc, _, _ = umeyama(true_c2w[s + np.array(have), :3, 3], est, with_scale=True)
+            cam_scale = float(sc)
         row = {"window": len(wins) - 1, "frames": [s, e], "anchored": bool(info.get("anchored")),
                "unit": info.get("unit"), "unit_from": info.get("unit_from"), "start": od.get("start"),
                "segments": od.get("segments"), "segment_units": [x.get("unit") for x in info.get("segments", [])],
-               "why": info.get("why"), "ref_times_true_depth": ref}
+               "why": info.get("why"), "ref_times_true_depth": ref,
+               "camera_scale": cam_scale}
         rows.append(row)
         seg = "".join("." if q < 0 else str(q) for q in od.get("segment", []))
         log(f"window {row['window']:2d} {s:5d}-{e:5d} {'anchored' if row['anchored'] else 'as predicted'}; unit from "
             f"{row['unit_from']}, start {row['start']}, segments {seg}")
-        log("    ref*z_gt " + (" ".join(f"{x:.2f}" for x in ref) if ref else "-") + (f"   ({row['why']})" if row["why"] else ""))
+        log("    ref*z_gt " + (" ".join(f"{x:.2f}" for x in ref) if ref else "-") + (f"   ({row['why']})" if row["why"] else "")
+            + ("" if cam_scale is None else f"   cameras/truth {cam_scale:.3f}"))
     T = wins[-1][1]
     pred = np.zeros((T,) + outs[0].shape[1:])
     for k, ((s, e), v) in enumerate(zip(wins, outs)):

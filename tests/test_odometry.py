@@ -335,3 +335,84 @@ def test_noisy_tracks_carry_the_overlaps_scale_past_it(validation_walk):
         true = np.linalg.norm(sc.poses[a + 30:a + 90, :3, 3] - c0, axis=1)
         ratios.append(float(np.median(est[true > 0.05] / true[true > 0.05])))
     assert np.abs(np.log(ratios)).max() < 0.01, ratios
+
+
+class WindowScaledOracle(DriftingOracle):
+    """Its windows come out in scales of their own: the window starting at frame ``s`` is ``1 + s / 5`` times
+    the normalised disparity (a real model's per-window scale, left as it comes)."""
+
+    def predict(self, rgb):
+        start = int(np.argmin([float((self.rgb[s] - rgb[0]).abs().max()) for s in range(len(self.rgb))]))
+        return super().predict(rgb) * (1.0 + start / 5.0)
+
+
+def _run_blind(model, sc, tr, cfg, windows, blind):
+    """``_run`` with window ``blind`` given no visible tracks (left as predicted)."""
+    from depthsync_tasks.method.sampler import denoise_window, stitch_windows
+    from depthsync_tasks.method.windows import window_overlaps
+
+    rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
+    results, prev = [], None
+    for k, ((s, e), o) in enumerate(zip(windows, window_overlaps(windows))):
+        vis = tr.visible[:, s:e] & (k != blind)
+        r = denoise_window(model, rgb[s:e], cfg, prev, o, sc.intrinsics, Tracks(tr.points[:, s:e], vis), None, seed=0)
+        results.append(r)
+        prev = r
+    return results, stitch_windows(model, results, windows).numpy()
+
+
+@pytest.mark.parametrize("bridge", [True, False])
+def test_a_window_left_as_predicted_is_bridged_to_the_previous_one(walk, bridge):
+    """A window the anchoring leaves as predicted (here: it sees no track) is fitted, scale and shift, to
+    the previous window's values on the overlap (``post.anchor_bridge``), so the next window's restart goes
+    on in the video's units; without it that window keeps the model's own scale for it, and the restart
+    carries that scale on."""
+    sc, tr = walk
+    model = WindowScaledOracle(sc)
+    windows = plan_windows(T, 16, 6)
+    cfg = TRACK_CAMERAS.override({"post.geometry": False, "geometry.poses": "pnp", "post.anchor_bridge": bridge})
+    res, disp = _run_blind(model, sc, tr, cfg, windows, blind=1)
+    infos = [r.info["post"]["anchor"] for r in res]
+    assert not infos[1]["anchored"] and infos[2]["unit_from"] == "overlap values (restart)"
+    if bridge:
+        a, b = infos[1]["bridge"]
+        assert a > 0
+        o = windows[0][1] - windows[1][0]
+        # one scale and shift over the overlap: the overlap's level (its mean) is the previous window's
+        np.testing.assert_allclose(float(res[1].values[:o].mean()), float(res[0].values[-o:].mean()), rtol=1e-3)
+        assert _abs_rel(disp, sc.depth) < 0.03
+    else:
+        assert "bridge" not in infos[1]
+        np.testing.assert_allclose(res[1].values.numpy(), model.predict(torch.from_numpy(sc.rgb[windows[1][0]:windows[1][1]])
+                                   .permute(0, 3, 1, 2).float() / 255).numpy(), rtol=1e-6)
+        assert _abs_rel(disp, sc.depth) > 0.1
+
+
+@pytest.mark.parametrize("shortest", [0, 8])
+def test_segments_are_linked_by_their_fits_and_short_ones_left_out(walk, shortest):
+    """A window the odometry splits in two (few points span frames 8-9): with ``post.anchor_edge_frames``
+    the second segment's unit comes from the two segments' pooled fits next to the split, applied to the
+    prediction around it; a segment shorter than ``post.anchor_min_segment_frames`` is not anchored (its
+    frames take the pooled fit of the last anchored frames). Either way the second segment lands near the
+    first one's scale (the drifting oracle's own per-frame wander, 15 % over these frames, bounds how near)."""
+    from depthsync_tasks.method.anchoring import anchor_window
+
+    sc, tr = walk
+    vis = tr.visible[:, :16].copy()
+    both = np.nonzero(vis[:, 8] & vis[:, 9])[0]
+    vis[both[:len(both) // 2], 9:] = False
+    vis[both[len(both) // 2:-25], :9] = False
+    rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
+    raw = DriftingOracle(sc).predict(rgb).double()
+    cfg = presets()["tracked-cameras"].override({"post.anchor_min_segment_frames": shortest})
+    out, info = anchor_window(raw, "disparity", Tracks(tr.points[:, :16], vis), sc.intrinsics, None, cfg.post, None)
+    segs = info["segments"]
+    assert info["anchored"] and info["odometry"]["segments"] == 2 and segs[0]["anchored"]
+    if shortest:
+        assert not segs[1]["anchored"] and "post.anchor_min_segment_frames 8" in segs[1]["why"]
+    else:
+        assert segs[1]["anchored"] and segs[1]["unit"] > 0
+    m = info["map"]
+    ref = (out.numpy() - m[1]) / m[0]  # in the reconstruction's inverse-depth units
+    per_frame = np.median(ref * sc.depth[:16], axis=(1, 2))
+    assert np.abs(np.log(per_frame / np.median(per_frame))).max() < 0.3, per_frame

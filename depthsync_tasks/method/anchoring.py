@@ -52,8 +52,15 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
     segs: list[dict[str, Any]] = []
     motion: list[dict[str, float]] = []  # each segment's parallax_ratio info
     ends: list[tuple[int, int, list]] = []  # each anchored segment's first and last frame, its pooled end fits
+    edge = int(getattr(post, "anchor_edge_frames", 0))
+    shortest = int(getattr(post, "anchor_min_segment_frames", 0))
     for k in range(int(oinfo["segments"])):
         fr = seg == k
+        if k > 0 and fr.sum() < shortest:
+            segs.append({"frames": int(fr.sum()), "anchored": False,
+                         "why": f"a segment of {int(fr.sum())} frames (post.anchor_min_segment_frames {shortest})"})
+            units.append(float("nan"))
+            continue
         v = vis & fr[None, :]
         X, ok = triangulate_tracks(pts, v, K, w2c, min_parallax_deg=post.anchor_min_parallax_deg)
         info["triangulated"] += int(ok.sum())
@@ -61,7 +68,7 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         try:
             _, a = anchor_values(raw, pts, v, K, w2c, X, ok, min_points=post.anchor_min_points,
                                  prior_points=post.anchor_prior_points, space=space, smooth_frames=post.anchor_smooth_frames,
-                                 edge_frames=getattr(post, "anchor_edge_frames", 0))
+                                 edge_frames=edge)
         except ValueError as exc:
             segs.append({"frames": int(fr.sum()), "anchored": False, "why": str(exc)})
             units.append(float("nan"))
@@ -73,11 +80,19 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
             continue
         idx = np.nonzero(fr)[0]
         sc_k, sh_k = a["scale"][idx], a["shift"][idx]
-        # unit of this segment in the previous anchored segment's: the fitted scales' ratio across the split
+        # unit of this segment in the previous anchored segment's
         if any(np.isfinite(u) for u in units):
-            last = np.nonzero(np.isfinite(scale))[0][-3:]
-            first = sc_k[:3]
-            ratio = float(np.median(scale[last]) / np.median(first)) if np.all(np.isfinite(first)) else float("nan")
+            if edge and ends and a["ends"]:
+                # the two segments' pooled fits next to the split (one prediction across it), each applied to the
+                # predicted values of the frames around the split: the scale that brings this one's onto the other's
+                (_, f_prev, (_, (s0, t0))), f_next = ends[-1], int(idx[0])
+                r = raw[max(f_prev - edge + 1, 0):min(f_next + edge, T)]
+                mine, theirs = a["ends"][0][0] * r + a["ends"][0][1], s0 * r + t0
+                ratio = float((mine * theirs).sum() / max((mine * mine).sum(), 1e-300))
+            else:  # the fitted scales' ratio across the split
+                last = np.nonzero(np.isfinite(scale))[0][-3:]
+                first = sc_k[:3]
+                ratio = float(np.median(scale[last]) / np.median(first)) if np.all(np.isfinite(first)) else float("nan")
             unit = ratio if np.isfinite(ratio) and ratio > 0 else float("nan")
             if not np.isfinite(unit):
                 segs.append({"frames": int(fr.sum()), "anchored": False, "why": "its scale cannot be linked to the previous segment's"})
@@ -208,6 +223,19 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
     from depthsync_tasks.geometry.triangulation import anchor_values, parallax_ratio, triangulate_tracks
 
     from_tracks = getattr(post, "anchor_cameras", "input") == "tracks"
+
+    def left(record: dict[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
+        """The window left as predicted, with ``post.anchor_bridge`` fitted to the previous window's values
+        on the overlap (scale and shift, least squares), so that the video's units go on through it."""
+        o = min(int(overlap), T)
+        if not getattr(post, "anchor_bridge", False) or prev is None or o <= 0 or prev_map is None:
+            return values, record
+        a, b = lstsq_scale_shift(values[:o].detach().cpu().double(), prev.values[-o:].detach().cpu().double())
+        a, b = float(a), float(b)
+        if not (np.isfinite(a) and a > 0 and np.isfinite(b)):
+            return values, {**record, "bridge": None, "bridge_why": f"the overlap fits with a non-positive scale ({a:.3g})"}
+        return (values * a + b), {**record, "bridge": [a, b]}
+
     if tracks is None or (poses is None and not from_tracks):
         raise ValueError("post.anchor (preset known-cameras) needs the window's point tracks and the input's camera "
                          f"poses; got tracks={'none' if tracks is None else 'given'}, poses={'none' if poses is None else 'given'}")
@@ -226,7 +254,7 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         got = _anchor_from_tracks(raw, pts, np.asarray(tracks.visible, dtype=bool), Kn, post, output_space, prev,
                                   prev_anchor, overlap, info)
         if got is None:
-            return values, {**info, "anchored": False, "map": prev_map}
+            return left({**info, "anchored": False, "map": prev_map})
         anchored, ainfo, cams = got
     else:
         c2w = np.array(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses, dtype=np.float64)
@@ -242,14 +270,14 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         info.update({"triangulated": int(ok.sum()), "tracks": int(len(ok)), "frames_without_pose": int((~known).sum())})
         why = _turning([parallax_ratio(np.where(known[:, None, None], w2c, np.nan), X, ok, vis)[1]], post, info)
         if why:
-            return values, {**info, "anchored": False, "why": why, "map": prev_map}
+            return left({**info, "anchored": False, "why": why, "map": prev_map})
         try:
             anchored, ainfo = anchor_values(raw, pts, vis, Kn, w2c, X, ok, min_points=post.anchor_min_points,
                                             prior_points=post.anchor_prior_points, space=output_space,
                                             smooth_frames=post.anchor_smooth_frames,
                                             edge_frames=getattr(post, "anchor_edge_frames", 0))
         except ValueError as exc:  # too few points triangulated (no baseline, no poses), or no contrast: nothing to anchor to
-            return values, {**info, "anchored": False, "why": str(exc), "map": prev_map}
+            return left({**info, "anchored": False, "why": str(exc), "map": prev_map})
     if refine is not None:
         a = torch.from_numpy(anchored).to(values)
         refined, info["geometry"] = refine(a, cams) if from_tracks else refine(a)

@@ -30,7 +30,7 @@ ADDED_AT_DEFAULT: dict[str, Any] = {
     "geometry.resolution_factor": 1, "sampler.noise": "window", "post.anchor": False, "post.anchor_min_points": 8,
     "post.anchor_prior_points": 0.0, "post.anchor_min_parallax_deg": 2.0, "post.anchor_smooth_frames": 2.0,
     "post.anchor_cameras": "input", "post.anchor_chain": "cameras", "post.anchor_min_parallax_ratio": 0.0,
-    "post.anchor_edge_frames": 0, "geometry.poses": "pnp", "geometry.refine_iters": 0, "geometry.refine_lr_factor": 0.25,
+    "post.anchor_edge_frames": 0, "post.anchor_bridge": False, "post.anchor_min_segment_frames": 0, "geometry.poses": "pnp", "geometry.refine_iters": 0, "geometry.refine_lr_factor": 0.25,
 }
 
 #: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
@@ -177,6 +177,17 @@ class PostConfig:
     #: the tracks break, and the edge frame's fit, from a weak model and few points, carried them a factor ~2
     #: off (README, "Holding the chain"); 24 in ``tracked-cameras``
     anchor_edge_frames: int = 0
+    #: a window left as predicted (its cameras mostly turn, too few points) is fitted, scale and shift, to
+    #: the previous window's values on the overlap, so that the video's units go on through it instead of
+    #: taking the model's own scale for that window, which the next window's restart then carried on (a
+    #: factor 1.5 jump on validation walk 9,100,005; README, "Holding the chain"); True in ``tracked-cameras``
+    anchor_bridge: bool = False
+    #: with ``anchor_cameras = "tracks"``: an odometry segment after a window's first (split off where few
+    #: points span a cut, its scale linked through the prediction) is anchored only if it has this many
+    #: frames; a shorter one, a few frames past a doorway where the tracks broke, is weak, and the next
+    #: window went on from its cameras (a factor 2 on validation walk 9,100,004); its frames take the pooled
+    #: fit of the last anchored ones instead, and the next window restarts. 30 in ``tracked-cameras``; 0: all
+    anchor_min_segment_frames: int = 0
 
 
 @dataclass
@@ -397,6 +408,8 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "post.anchor_chain": None,
     "post.anchor_min_parallax_ratio": (0, 1e6, False, False),
     "post.anchor_edge_frames": (0, 1_000_000, False, False),
+    "post.anchor_bridge": None,
+    "post.anchor_min_segment_frames": (0, 1_000_000, False, False),
 }
 
 
@@ -454,6 +467,9 @@ def config_conflict(cfg: "Config") -> str | None:
     if cfg.post.anchor_cameras == "tracks" and not cfg.post.anchor:
         return ("post.anchor_cameras='tracks' chooses the anchoring's cameras and needs post.anchor=true "
                 "(as in --preset known-cameras --set post.anchor_cameras=tracks)")
+    if cfg.post.anchor_bridge and not cfg.post.anchor:
+        return ("post.anchor_bridge=true fits the windows the anchoring leaves as predicted to the previous one and "
+                "needs post.anchor=true (as in --preset tracked-cameras)")
     if cfg.post.anchor_chain != "cameras" and cfg.post.anchor_cameras != "tracks":
         return (f"post.anchor_chain={cfg.post.anchor_chain!r} chains the odometry's windows and needs "
                 f"post.anchor_cameras='tracks' (got {cfg.post.anchor_cameras!r})")
@@ -557,7 +573,8 @@ def presets() -> dict[str, Config]:
             "tracked-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True,
                                   "post.geometry": True, "geometry.poses": "input", "geometry.resolution_factor": 2,
                                   "geometry.lr": {"-2": 0.02, "-1": 0.08}, "post.anchor_cameras": "tracks",
-                                  "post.anchor_min_parallax_ratio": 0.3, "post.anchor_edge_frames": 24}
+                                  "post.anchor_min_parallax_ratio": 0.3, "post.anchor_edge_frames": 24,
+                                  "post.anchor_bridge": True, "post.anchor_min_segment_frames": 30}
         ),
     }
 
