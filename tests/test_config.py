@@ -37,13 +37,17 @@ def test_presets_differ_only_in_switches():
     tracks = p["known-cameras"].override({"post.anchor_cameras": "tracks"})
     assert tracks.window_hash() != p["known-cameras"].window_hash()
     same = tracks.override({"post.anchor_min_parallax_ratio": p["tracked-cameras"].post.anchor_min_parallax_ratio,
-                            "post.anchor_edge_frames": p["tracked-cameras"].post.anchor_edge_frames,
-                            "post.anchor_bridge": True, "post.anchor_min_segment_frames": 30})
+                            "post.anchor_edge_frames": p["tracked-cameras"].post.anchor_edge_frames})
     assert same.to_dict() | {"preset": "tracked-cameras"} == p["tracked-cameras"].to_dict()
     assert all((c.post.anchor_min_parallax_ratio > 0) == (n in anchored) for n, c in p.items())
     # the pooled fit past a window's anchored frames is tracked-cameras' alone (known-cameras' keys unchanged)
     assert all((c.post.anchor_edge_frames > 0) == (n == "tracked-cameras") for n, c in p.items())
-    assert all(c.post.anchor_bridge == (n == "tracked-cameras") for n, c in p.items())
+    # the converged adjustment and the anchoring changes measured with it are options, in no preset (README,
+    # "Converging the bundle adjustment": the validation walks did not favour them)
+    assert not any(c.post.anchor_bridge or c.post.anchor_min_segment_frames for c in p.values())
+    assert all(c.post.anchor_adjustment == "lbfgs" and c.post.anchor_link == "ratio" for c in p.values())
+    lm = p["tracked-cameras"].override({"post.anchor_adjustment": "lm"})
+    assert lm.window_hash() != p["tracked-cameras"].window_hash()
     assert "cameras from the tracks" in p["tracked-cameras"].summary()
     assert not p["baseline"].scale.enabled and not p["baseline"].geometry.enabled
     assert p["lite"].scale.steps == [-2] and not p["lite"].geometry.enabled

@@ -296,7 +296,7 @@ def validation_walk():
 def test_the_bundle_adjustment_converges_to_the_truth(walk):
     """Exact tracks, every free pose and point perturbed: the adjustment brings them back to the truth (the
     former 100 L-BFGS iterations stopped short, which left noisy reconstructions biased)."""
-    from depthsync_tasks.geometry.odometry import _bundle_adjust
+    from depthsync_tasks.geometry.odometry import _bundle_adjust_lbfgs, _bundle_adjust_lm
     from depthsync_tasks.geometry.poses import invert_pose
     from depthsync_tasks.geometry.triangulation import triangulate_tracks
 
@@ -311,24 +311,27 @@ def test_the_bundle_adjustment_converges_to_the_truth(walk):
     Xb = X + rng.normal(scale=0.02, size=X.shape) * ok[:, None]
     fixed = np.zeros(16, bool)
     fixed[:2] = True  # two known frames fix the world frame and the scale
-    out, Xo = _bundle_adjust(pts, vis, sc.intrinsics, bad, np.ones(16, bool), fixed, Xb, ok, 50, huber=1.0)
+    out, Xo = _bundle_adjust_lm(pts, vis, sc.intrinsics, bad, np.ones(16, bool), fixed, Xb, ok, 50, huber=1.0)
     np.testing.assert_array_equal(out[:2], bad[:2])
     c_out, c_gt = invert_pose(out)[:, :3, 3], sc.poses[:16, :3, 3]
     assert np.abs(c_out - c_gt).max() < 1e-5, np.abs(c_out - c_gt).max()
     assert np.abs(Xo[ok] - X[ok]).max() < 1e-4
+    # the L-BFGS adjustment (tracked-cameras' own) stops short: the perturbation mostly stays
+    out, _ = _bundle_adjust_lbfgs(pts, vis, sc.intrinsics, bad, np.ones(16, bool), fixed, Xb, ok, 100, huber=1.0)
+    assert np.abs(invert_pose(out)[:, :3, 3] - c_gt).max() > 1e-3
 
 
 def test_noisy_tracks_carry_the_overlaps_scale_past_it(validation_walk):
     """Windows of validation walk 9,100,001 with their overlap's true cameras and 0.2 px of noise on exact
-    tracks: the frames past the overlap keep the overlap's scale (their path from the last overlap frame
-    came out 4.6, 4.1 and 7.3 % short with the former adjustment; a chain of windows compounds that)."""
+    tracks: with ``adjustment="lm"`` the frames past the overlap keep the overlap's scale (their path from the
+    last overlap frame came out 4.6, 4.1 and 7.3 % short with L-BFGS; a chain of windows compounds that)."""
     sc, exact_tracks = validation_walk
     ratios = []
     for a in (60, 120, 420):
         pts, vis = exact_tracks(sc, a, 90, 0.2, seed=a)
         known = np.full((90, 4, 4), np.nan)
         known[:30] = sc.poses[a:a + 30]
-        c2w, info = track_odometry(pts, vis, sc.intrinsics, known_c2w=known)
+        c2w, info = track_odometry(pts, vis, sc.intrinsics, known_c2w=known, adjustment="lm")
         assert info["posed"] == 90, info
         c0 = sc.poses[a + 29, :3, 3]
         est = np.linalg.norm(c2w[30:, :3, 3] - c0, axis=1)
@@ -390,7 +393,7 @@ def test_a_window_left_as_predicted_is_bridged_to_the_previous_one(walk, bridge)
 
 @pytest.mark.parametrize("shortest", [0, 8])
 def test_segments_are_linked_by_their_fits_and_short_ones_left_out(walk, shortest):
-    """A window the odometry splits in two (few points span frames 8-9): with ``post.anchor_edge_frames``
+    """A window the odometry splits in two (few points span frames 8-9): with ``post.anchor_link = "fits"``
     the second segment's unit comes from the two segments' pooled fits next to the split, applied to the
     prediction around it; a segment shorter than ``post.anchor_min_segment_frames`` is not anchored (its
     frames take the pooled fit of the last anchored frames). Either way the second segment lands near the
@@ -404,7 +407,8 @@ def test_segments_are_linked_by_their_fits_and_short_ones_left_out(walk, shortes
     vis[both[len(both) // 2:-25], :9] = False
     rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
     raw = DriftingOracle(sc).predict(rgb).double()
-    cfg = presets()["tracked-cameras"].override({"post.anchor_min_segment_frames": shortest})
+    cfg = presets()["tracked-cameras"].override({"post.anchor_min_segment_frames": shortest, "post.anchor_link": "fits",
+                                                 "post.anchor_adjustment": "lm"})
     out, info = anchor_window(raw, "disparity", Tracks(tr.points[:, :16], vis), sc.intrinsics, None, cfg.post, None)
     segs = info["segments"]
     assert info["anchored"] and info["odometry"]["segments"] == 2 and segs[0]["anchored"]

@@ -4,8 +4,8 @@ DepthSync's geometry guidance gets its cameras from PnP on the model's current d
 depth's scale drift (``benchmarks/small_model_diagnose.py --checks anchors``). These cameras do not look at
 the depth at all: an essential matrix between two frames of the window starts a reconstruction in one
 arbitrary scale, every other frame is posed by PnP-RANSAC against the tracks triangulated so far, new
-tracks are triangulated as frames join, and a robust bundle adjustment (Huber on the reprojection error,
-Levenberg-Marquardt with the points eliminated) refines poses and points together. A later window starts
+tracks are triangulated as frames join, and a robust bundle adjustment (Huber on the reprojection error;
+L-BFGS, or converged Levenberg-Marquardt with the points eliminated) refines poses and points together. A later window starts
 from the poses an earlier one gave its first frames (the overlap), which fix the world frame and the scale,
 so a video's windows share one scale; what drifts is the odometry's own error, not the depth model's.
 
@@ -92,7 +92,7 @@ def _two_view(pts, vis, K, i, f, min_points, reprojection_error):
 
 #: bump when what ``track_odometry`` returns for the same tracks changes (the window keys of
 #: ``post.anchor_cameras = "tracks"`` carry it)
-ODOMETRY_VERSION = "4"
+ODOMETRY_VERSION = "3"
 
 #: the frame gaps of the start pairs, widest tier first: a short-baseline start (4-16 frames) posed
 #: every later frame 10-40 degrees off with 0.1-0.2 px of track noise, a 24-32-frame one to 0.1 degrees
@@ -156,13 +156,80 @@ def _sum_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     return out.reshape((n,) + values.shape[1:])
 
 
-def _bundle_adjust(pts, vis, K, w2c, posed, fixed, X, ok, iters, huber, tol=1e-7):
+def _bundle_adjust_lbfgs(pts, vis, K, w2c, posed, fixed, X, ok, iters, huber):
+    """Joint refinement of the posed, not fixed frames' poses and the ok points (Huber on pixel error),
+    ``iters`` L-BFGS iterations in torch: ``adjustment="lbfgs"``, the committed ``tracked-cameras``' one.
+    It stops short of the minimum (a 2 cm perturbation of exact tracks' poses stays 2.4 cm off), which
+    leaves noisy reconstructions biased; kept because the preset's measured figures were made with it."""
+    import torch
+
+    obs_n, obs_t = np.nonzero(vis & ok[:, None] & posed[None, :])
+    free = posed & ~fixed
+    if len(obs_n) == 0 or not free.any():
+        return w2c, X
+    dt = torch.float64
+    Kt = torch.as_tensor(K, dtype=dt)
+    P0 = torch.as_tensor(w2c, dtype=dt)
+    Xt = torch.as_tensor(X, dtype=dt).clone().requires_grad_(True)
+    free_idx = np.nonzero(free)[0]
+    rot = torch.zeros(len(free_idx), 3, dtype=dt, requires_grad=True)  # left-multiplied rotation increments
+    tra = torch.zeros(len(free_idx), 3, dtype=dt, requires_grad=True)
+    slot = -np.ones(pts.shape[1], dtype=np.int64)
+    slot[free_idx] = np.arange(len(free_idx))
+    on, ot = torch.as_tensor(obs_n), torch.as_tensor(obs_t)
+    uv = torch.as_tensor(pts[obs_n, obs_t], dtype=dt)
+    s = torch.as_tensor(slot[obs_t])
+
+    def rodrigues(w):
+        th = torch.sqrt((w * w).sum(-1, keepdim=True) + 1e-30)
+        k = w / th
+        Kx = torch.zeros(w.shape[0], 3, 3, dtype=dt)
+        Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 0] = -k[:, 2], k[:, 1], k[:, 2]
+        Kx[:, 1, 2], Kx[:, 2, 0], Kx[:, 2, 1] = -k[:, 0], -k[:, 1], k[:, 0]
+        th = th[..., None]
+        return torch.eye(3, dtype=dt) + torch.sin(th) * Kx + (1 - torch.cos(th)) * Kx @ Kx
+
+    def poses():
+        R = P0[:, :3, :3].clone()
+        t = P0[:, :3, 3].clone()
+        dR = rodrigues(rot)
+        R[free_idx] = dR @ R[free_idx]
+        t[free_idx] = (dR @ t[free_idx][..., None])[..., 0] + tra
+        return R, t
+
+    opt = torch.optim.LBFGS([rot, tra, Xt], lr=1.0, max_iter=iters, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        R, t = poses()
+        Xc = (R[ot] @ Xt[on][..., None])[..., 0] + t[ot]
+        z = Xc[:, 2].clamp_min(1e-6)
+        proj = torch.stack([Kt[0, 0] * Xc[:, 0] / z + Kt[0, 2], Kt[1, 1] * Xc[:, 1] / z + Kt[1, 2]], -1)
+        r = (proj - uv).norm(dim=-1)
+        loss = torch.where(r <= huber, 0.5 * r * r, huber * (r - 0.5 * huber)).sum()
+        loss.backward()
+        return loss
+
+    del s
+    opt.step(closure)
+    with torch.no_grad():
+        R, t = poses()
+    out = w2c.copy()
+    out[:, :3, :3] = R.numpy()
+    out[:, :3, 3] = t.numpy()
+    Xn = Xt.detach().numpy()
+    if not (np.isfinite(out).all() and np.isfinite(Xn).all()):
+        return w2c, X
+    return out, np.where(ok[:, None], Xn, X)
+
+
+def _bundle_adjust_lm(pts, vis, K, w2c, posed, fixed, X, ok, iters, huber, tol=1e-7):
     """Joint refinement of the posed, not fixed frames' poses and the ok points: Levenberg-Marquardt on
     the Huber-weighted pixel error (the weights recomputed every step), the points eliminated by their
     Schur complement, so each step solves one ``6F x 6F`` system for the ``F`` free frames. Stops after
     ``iters`` accepted steps or when a step lowers the cost by less than ``tol`` of it.
 
-    Converged, it removes the bias the former 100 L-BFGS iterations left: with the true tracks plus
+    ``adjustment="lm"``. Converged, it removes the bias 100 L-BFGS iterations leave: with the true tracks plus
     0.2 px of noise and the true cameras on the overlap, the frames past it came out 3.1 % short of the
     true path on average over 7 windows of a validation walkthrough, now +0.05 % (README, "Holding the
     chain"), a bias that compounds along a chain of windows."""
@@ -265,7 +332,8 @@ def track_odometry(
     min_points: int = 12,
     min_parallax_deg: float = 1.0,
     reprojection_error: float = 1.0,
-    ba_iters: int = 50,
+    ba_iters: int | None = None,
+    adjustment: str = "lbfgs",
     weak_fraction: float = 0.4,
     median_depth: float = 1.0,
 ) -> tuple[np.ndarray, dict[str, Any]]:
@@ -282,8 +350,11 @@ def track_odometry(
         min_parallax_deg: smallest angle between a track's first and last rays for it to be triangulated.
         reprojection_error: RANSAC inlier threshold in pixels (PnP, essential matrix); points whose error
             exceeds twice it in any view are dropped.
-        ba_iters: most Levenberg-Marquardt steps of the final bundle adjustment (0: none; it converges in
-            about 5).
+        ba_iters: iterations of the final bundle adjustment (0: none; None: 100 L-BFGS iterations, or at most
+            50 Levenberg-Marquardt steps, which converge in about 5).
+        adjustment: the bundle adjustment: ``"lbfgs"`` (torch's L-BFGS; the committed ``tracked-cameras``'),
+            ``"lm"`` (Levenberg-Marquardt with the points eliminated; converged: README, "Converging the bundle
+            adjustment").
         weak_fraction: judged on the finished reconstruction: a frame PnP posed that sees fewer of its
             points than this fraction of the posed frames' median is a weak pose and is left unposed; and
             where fewer points than this fraction of the median are seen on both sides of a cut between two
@@ -306,6 +377,8 @@ def track_odometry(
     N, T = vis.shape
     if not (np.isfinite(median_depth) and median_depth > 0):
         raise ValueError(f"median_depth must be a positive number, got {median_depth!r}")
+    if adjustment not in ("lbfgs", "lm"):
+        raise ValueError(f"adjustment must be 'lbfgs' or 'lm', got {adjustment!r}")
     if min_points < 6:
         raise ValueError(f"min_points must be >= 6 (PnP and the essential matrix need more than 5), got {min_points}")
     w2c = np.tile(np.eye(4), (T, 1, 1))
@@ -361,8 +434,11 @@ def track_odometry(
         w2c[t] = P
         posed[t] = True
         X, ok = _triangulate(pts, vis, Kn, w2c, posed, min_parallax_deg, 2 * reprojection_error)
+    if ba_iters is None:
+        ba_iters = 100 if adjustment == "lbfgs" else 50
     if ba_iters > 0:
-        w2c, X = _bundle_adjust(pts, vis, Kn, w2c, posed, fixed, X, ok, ba_iters, huber=reprojection_error)
+        adjust = _bundle_adjust_lbfgs if adjustment == "lbfgs" else _bundle_adjust_lm
+        w2c, X = adjust(pts, vis, Kn, w2c, posed, fixed, X, ok, ba_iters, huber=reprojection_error)
         X, ok = _triangulate(pts, vis, Kn, w2c, posed, min_parallax_deg, 2 * reprojection_error)
     Xc = np.einsum("tij,nj->nti", w2c[:, :3, :3], X) + w2c[None, :, :3, 3]
     obs = vis & ok[:, None] & posed[None, :]

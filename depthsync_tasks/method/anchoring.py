@@ -38,7 +38,8 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
     from depthsync_tasks.geometry.triangulation import anchor_values, parallax_ratio, triangulate_tracks
 
     T = raw.shape[0]
-    c2w, oinfo = _odometry(pts, vis, K, prev, prev_anchor, T, overlap, getattr(post, "anchor_chain", "cameras"))
+    c2w, oinfo = _odometry(pts, vis, K, prev, prev_anchor, T, overlap, getattr(post, "anchor_chain", "cameras"),
+                           getattr(post, "anchor_adjustment", "lbfgs"))
     info["odometry"] = oinfo
     info.update({"tracks": int(pts.shape[0]), "triangulated": 0})
     if oinfo.get("why"):
@@ -82,7 +83,7 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         sc_k, sh_k = a["scale"][idx], a["shift"][idx]
         # unit of this segment in the previous anchored segment's
         if any(np.isfinite(u) for u in units):
-            if edge and ends and a["ends"]:
+            if getattr(post, "anchor_link", "ratio") == "fits" and edge and ends and a["ends"]:
                 # the two segments' pooled fits next to the split (one prediction across it), each applied to the
                 # predicted values of the frames around the split: the scale that brings this one's onto the other's
                 (_, f_prev, (_, (s0, t0))), f_next = ends[-1], int(idx[0])
@@ -173,7 +174,7 @@ def _turning(motion: list[dict[str, float]], post: Any, info: dict[str, Any]) ->
 
 
 def _odometry(pts: np.ndarray, vis: np.ndarray, K: np.ndarray, prev: Any | None, prev_anchor: dict[str, Any],
-              T: int, o: int, chain: str = "cameras") -> tuple[np.ndarray, dict[str, Any]]:
+              T: int, o: int, chain: str = "cameras", adjustment: str = "lbfgs") -> tuple[np.ndarray, dict[str, Any]]:
     """``post.anchor_cameras = "tracks"``: the window's cameras by visual odometry on its tracks, starting
     from the cameras the previous window's anchoring gave the overlap frames (its ``"cameras"``, one
     row of 16 numbers or None per frame) when it gave them all, else from scratch (a new scale)."""
@@ -191,10 +192,10 @@ def _odometry(pts: np.ndarray, vis: np.ndarray, K: np.ndarray, prev: Any | None,
             known = np.full((T, 4, 4), np.nan)
             for t in have:
                 known[t] = np.asarray(tail[t], dtype=np.float64).reshape(4, 4)
-    c2w, info = track_odometry(pts, vis, K, known_c2w=known, median_depth=ODOMETRY_MEDIAN_DEPTH)
+    c2w, info = track_odometry(pts, vis, K, known_c2w=known, median_depth=ODOMETRY_MEDIAN_DEPTH, adjustment=adjustment)
     if info.get("why") and known is not None:
         # the overlap's cameras give too little parallax to go on from: start again in a new scale
-        c2w, info = track_odometry(pts, vis, K, median_depth=ODOMETRY_MEDIAN_DEPTH)
+        c2w, info = track_odometry(pts, vis, K, median_depth=ODOMETRY_MEDIAN_DEPTH, adjustment=adjustment)
         info["chain_broken"] = True
     info["overlap"] = o
     info["known_frames"] = [] if known is None or info.get("chain_broken") else have

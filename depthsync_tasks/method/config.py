@@ -30,7 +30,8 @@ ADDED_AT_DEFAULT: dict[str, Any] = {
     "geometry.resolution_factor": 1, "sampler.noise": "window", "post.anchor": False, "post.anchor_min_points": 8,
     "post.anchor_prior_points": 0.0, "post.anchor_min_parallax_deg": 2.0, "post.anchor_smooth_frames": 2.0,
     "post.anchor_cameras": "input", "post.anchor_chain": "cameras", "post.anchor_min_parallax_ratio": 0.0,
-    "post.anchor_edge_frames": 0, "post.anchor_bridge": False, "post.anchor_min_segment_frames": 0, "geometry.poses": "pnp", "geometry.refine_iters": 0, "geometry.refine_lr_factor": 0.25,
+    "post.anchor_edge_frames": 0, "post.anchor_bridge": False, "post.anchor_min_segment_frames": 0,
+    "post.anchor_adjustment": "lbfgs", "post.anchor_link": "ratio", "geometry.poses": "pnp", "geometry.refine_iters": 0, "geometry.refine_lr_factor": 0.25,
 }
 
 #: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
@@ -180,14 +181,23 @@ class PostConfig:
     #: a window left as predicted (its cameras mostly turn, too few points) is fitted, scale and shift, to
     #: the previous window's values on the overlap, so that the video's units go on through it instead of
     #: taking the model's own scale for that window, which the next window's restart then carried on (a
-    #: factor 1.5 jump on validation walk 9,100,005; README, "Holding the chain"); True in ``tracked-cameras``
+    #: factor 1.5 jump on validation walk 9,100,005; README, "Converging the bundle adjustment")
     anchor_bridge: bool = False
     #: with ``anchor_cameras = "tracks"``: an odometry segment after a window's first (split off where few
     #: points span a cut, its scale linked through the prediction) is anchored only if it has this many
     #: frames; a shorter one, a few frames past a doorway where the tracks broke, is weak, and the next
     #: window went on from its cameras (a factor 2 on validation walk 9,100,004); its frames take the pooled
-    #: fit of the last anchored ones instead, and the next window restarts. 30 in ``tracked-cameras``; 0: all
+    #: fit of the last anchored ones instead, and the next window restarts. 0: all
     anchor_min_segment_frames: int = 0
+    #: with ``anchor_cameras = "tracks"``: the odometry's bundle adjustment, "lbfgs" (100 L-BFGS steps, which
+    #: stop short and leave each link of the chain ~3 % short with 0.2 px of track noise) or "lm" (converged
+    #: Levenberg-Marquardt: README, "Converging the bundle adjustment"; its cameras hold their scale, but the
+    #: depth on the validation walks did not follow, so ``tracked-cameras`` keeps "lbfgs")
+    anchor_adjustment: str = "lbfgs"
+    #: with ``anchor_cameras = "tracks"``: how an odometry segment's units are linked to the previous one's:
+    #: "ratio" of the per-frame fitted scales of three frames on either side of the split, or "fits": the two
+    #: segments' pooled end fits (``anchor_edge_frames``) applied to the prediction around the split
+    anchor_link: str = "ratio"
 
 
 @dataclass
@@ -353,7 +363,8 @@ _INF = float("inf")
 _STEP = (-1000, 999)  # step indices: negative from the end
 _CHOICES = {"scale.lr_mode": ("paper", "contraction"), "scale.fit": ("lstsq", "symmetric"),
             "sampler.noise": ("window", "frame"), "geometry.poses": ("pnp", "input"),
-            "post.anchor_cameras": ("input", "tracks"), "post.anchor_chain": ("cameras", "overlap")}
+            "post.anchor_cameras": ("input", "tracks"), "post.anchor_chain": ("cameras", "overlap"),
+            "post.anchor_adjustment": ("lbfgs", "lm"), "post.anchor_link": ("ratio", "fits")}
 
 #: every configuration value's declared range, ``(low, high, low_open, high_open)`` (for lists,
 #: tuples and dicts: of each element / value); strings are free text or one of :data:`_CHOICES`.
@@ -410,6 +421,8 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "post.anchor_edge_frames": (0, 1_000_000, False, False),
     "post.anchor_bridge": None,
     "post.anchor_min_segment_frames": (0, 1_000_000, False, False),
+    "post.anchor_adjustment": None,
+    "post.anchor_link": None,
 }
 
 
@@ -573,8 +586,7 @@ def presets() -> dict[str, Config]:
             "tracked-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True,
                                   "post.geometry": True, "geometry.poses": "input", "geometry.resolution_factor": 2,
                                   "geometry.lr": {"-2": 0.02, "-1": 0.08}, "post.anchor_cameras": "tracks",
-                                  "post.anchor_min_parallax_ratio": 0.3, "post.anchor_edge_frames": 24,
-                                  "post.anchor_bridge": True, "post.anchor_min_segment_frames": 30}
+                                  "post.anchor_min_parallax_ratio": 0.3, "post.anchor_edge_frames": 24}
         ),
     }
 
