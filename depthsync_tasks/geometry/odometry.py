@@ -231,8 +231,8 @@ def _bundle_adjust_lm(pts, vis, K, w2c, posed, fixed, X, ok, iters, huber, tol=1
 
     ``adjustment="lm"``. Converged, it removes the bias 100 L-BFGS iterations leave: with the true tracks plus
     0.2 px of noise and the true cameras on the overlap, the frames past it came out 3.1 % short of the
-    true path on average over 7 windows of a validation walkthrough, now +0.05 % (README, "Holding the
-    chain"), a bias that compounds along a chain of windows."""
+    true path on average over 7 windows of a validation walkthrough, now +0.05 % (README, "Converging the bundle
+    adjustment"), a bias that compounds along a chain of windows."""
     obs_n, obs_t = np.nonzero(vis & ok[:, None] & posed[None, :])
     free = posed & ~fixed
     if len(obs_n) == 0 or not free.any():
