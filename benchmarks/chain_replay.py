@@ -119,6 +119,18 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
     return out
 
 
+def parse_sets(parser: argparse.ArgumentParser, items: list[str], example: str) -> dict:
+    """``--set KEY=JSON`` items as a dict; a value that is not JSON is the parser's error (``example`` shows one)."""
+    out = {}
+    for kv in items:
+        k, _, v = kv.partition("=")
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            parser.error(f"--set {kv!r}: the value must be JSON (e.g. {example})")
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--raw", required=True, help="a baseline run's store (its windows are the raw predictions)")
@@ -128,13 +140,7 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="override tracked-cameras' config")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    overrides = {}
-    for kv in a.set:
-        k, _, v = kv.partition("=")
-        try:
-            overrides[k] = json.loads(v)
-        except json.JSONDecodeError:
-            p.error(f"--set {kv!r}: the value must be JSON (e.g. post.anchor_edge_frames=0)")
+    overrides = parse_sets(p, a.set, "post.anchor_edge_frames=0")
     for path, what in ((a.raw, "--raw"), (a.tracks, "--tracks"), (a.input, "--input")):
         if not os.path.isdir(path):
             p.error(f"{what} {path!r}: no such folder")

@@ -31,16 +31,12 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="a track_odometry keyword")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    kw = {}
-    for kv in a.set:
-        k, _, v = kv.partition("=")
-        try:
-            kw[k] = json.loads(v)
-        except json.JSONDecodeError:
-            ap.error(f"--set {kv!r}: the value must be JSON (e.g. ba_iters=0)")
-    torch.set_num_threads(1)
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from chain_replay import parse_sets
     from odometry_drift import exact_tracks
+
+    kw = parse_sets(ap, a.set, "ba_iters=0")
+    torch.set_num_threads(1)
 
     from depthsync_tasks.geometry.odometry import track_odometry
     from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
