@@ -225,17 +225,27 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
 
     from_tracks = getattr(post, "anchor_cameras", "input") == "tracks"
 
+    def scored(out: torch.Tensor, record: dict[str, Any], m: Any) -> tuple[torch.Tensor, dict[str, Any]]:
+        """``out`` and its record with ``model_scale``: the prediction against ``out`` about the map's shift
+        (``fusion.model_scale``; 1 for a window left as predicted), what ``stitch.scale_fusion`` reads."""
+        from depthsync_tasks.method.fusion import model_scale
+
+        shift = float(m[1]) if m is not None else 0.0
+        a = 1.0 if out is values else model_scale(out.detach().cpu().numpy(), raw, shift)
+        return out, {**record, "model_scale": a if np.isfinite(a) else None}
+
     def left(record: dict[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
         """The window left as predicted, with ``post.anchor_bridge`` fitted to the previous window's values
         on the overlap (scale and shift, least squares), so that the video's units go on through it."""
         o = min(int(overlap), T)
         if not getattr(post, "anchor_bridge", False) or prev is None or o <= 0 or prev_map is None:
-            return values, record
+            return scored(values, record, prev_map)
         a, b = lstsq_scale_shift(values[:o].detach().cpu().double(), prev.values[-o:].detach().cpu().double())
         a, b = float(a), float(b)
         if not (np.isfinite(a) and a > 0 and np.isfinite(b)):
-            return values, {**record, "bridge": None, "bridge_why": f"the overlap fits with a non-positive scale ({a:.3g})"}
-        return (values * a + b), {**record, "bridge": [a, b]}
+            return scored(values, {**record, "bridge": None, "bridge_why": f"the overlap fits with a non-positive scale ({a:.3g})"},
+                          prev_map)
+        return scored(values * a + b, {**record, "bridge": [a, b]}, prev_map)
 
     if tracks is None or (poses is None and not from_tracks):
         raise ValueError("post.anchor (preset known-cameras) needs the window's point tracks and the input's camera "
@@ -289,9 +299,10 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
             # the anchored window runs against the prediction, so the window keeps its prediction: on validation
             # walkthrough 9,100,001 (its baseline windows re-anchored offline) this gave AbsRel 0.293 against
             # 0.338 for a map by the two value ranges, which cannot flip but carried a wrong reconstruction on
-            return values, {**info, "anchored": False, "map": None,
-                            "why": f"the anchored window maps onto the prediction with a non-positive scale ({prev_map[0]:.3g})"}
+            return scored(values, {**info, "anchored": False, "map": None,
+                                   "why": f"the anchored window maps onto the prediction with a non-positive scale ({prev_map[0]:.3g})"},
+                          None)
     out = prev_map[0] * anchored + prev_map[1]
     info.update({"anchored": True, "map": prev_map, "anchored_frames": ainfo["anchored_frames"],
                  "points_median": float(np.median(ainfo["points"])), "window_fit": list(ainfo["window_fit"])})
-    return torch.from_numpy(out).to(values), info
+    return scored(torch.from_numpy(out).to(values), info, prev_map)

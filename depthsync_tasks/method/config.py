@@ -201,6 +201,20 @@ class PostConfig:
 
 
 @dataclass
+class StitchConfig:
+    """What the stitch does to the windows before it blends them."""
+
+    #: with ``post.anchor_cameras = "tracks"``: the anchored windows' scales fused with the model's own
+    #: scale over the whole video (``depthsync_tasks.method.fusion``): the chain of cameras carries the
+    #: scale from window to window but wanders along it, the model's per-window scale is noisier but does
+    #: not wander; the value is the smoother's stiffness, the ratio of the model's per-window error
+    #: variance to one link's (large: the chain as it is). 0: off. 10 in ``tracked-cameras``, chosen on
+    #: validation walks 9,100,004-5 (README, "Fusing the chain with the model's scale"). Only the stitch
+    #: reads it, so changing it recomputes no window
+    scale_fusion: float = 0.0
+
+
+@dataclass
 class Config:
     """The complete method configuration."""
 
@@ -210,6 +224,7 @@ class Config:
     scale: ScaleGuidanceConfig = field(default_factory=ScaleGuidanceConfig)
     geometry: GeometryGuidanceConfig = field(default_factory=GeometryGuidanceConfig)
     post: PostConfig = field(default_factory=PostConfig)
+    stitch: StitchConfig = field(default_factory=StitchConfig)
 
     # ------------------------------------------------------------------ conversion
     def to_dict(self) -> dict[str, Any]:
@@ -423,6 +438,7 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "post.anchor_min_segment_frames": (0, 1_000_000, False, False),
     "post.anchor_adjustment": None,
     "post.anchor_link": None,
+    "stitch.scale_fusion": (0, 1e12, False, False),
 }
 
 
@@ -483,6 +499,10 @@ def config_conflict(cfg: "Config") -> str | None:
     if cfg.post.anchor_bridge and not cfg.post.anchor:
         return ("post.anchor_bridge=true fits the windows the anchoring leaves as predicted to the previous one and "
                 "needs post.anchor=true (as in --preset tracked-cameras)")
+    if cfg.stitch.scale_fusion > 0 and not (cfg.post.anchor and cfg.post.anchor_cameras == "tracks"):
+        return (f"stitch.scale_fusion={cfg.stitch.scale_fusion:g} fuses the scales of windows anchored to cameras from "
+                "the tracks with the model's and needs post.anchor=true and post.anchor_cameras='tracks' (as in "
+                "--preset tracked-cameras); with the input's poses the chain does not wander")
     if cfg.post.anchor_chain != "cameras" and cfg.post.anchor_cameras != "tracks":
         return (f"post.anchor_chain={cfg.post.anchor_chain!r} chains the odometry's windows and needs "
                 f"post.anchor_cameras='tracks' (got {cfg.post.anchor_cameras!r})")
@@ -586,7 +606,8 @@ def presets() -> dict[str, Config]:
             "tracked-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True,
                                   "post.geometry": True, "geometry.poses": "input", "geometry.resolution_factor": 2,
                                   "geometry.lr": {"-2": 0.02, "-1": 0.08}, "post.anchor_cameras": "tracks",
-                                  "post.anchor_min_parallax_ratio": 0.3, "post.anchor_edge_frames": 24}
+                                  "post.anchor_min_parallax_ratio": 0.3, "post.anchor_edge_frames": 24,
+                                  "stitch.scale_fusion": 10.0}
         ),
     }
 

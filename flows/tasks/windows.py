@@ -57,7 +57,10 @@ def windows_key(
     return key("windows", TASK_VERSIONS["window"], frames_ref["content"], [list(w) for w in windows], settings.spec("model").identity(),
                cfg.window_hash(), cfg.section_hash("post"),
                tracks_set if geo else None, normals_ref["key"] if geo else None,
-               *((("odometry", ODOMETRY_VERSION),) if cfg.post.anchor and cfg.post.anchor_cameras == "tracks" else ()))
+               # "model_scale": since the anchoring records it (what stitch.scale_fusion reads), windows anchored to
+               # the tracks' cameras have new keys, so that no cached window without it is found under them
+               *((("odometry", ODOMETRY_VERSION), "model_scale") if cfg.post.anchor and cfg.post.anchor_cameras == "tracks"
+                 else ()))
 
 
 def window_key(windows_set: str, index: int, window: tuple[int, int], prev_key: str | None) -> str:
@@ -158,9 +161,11 @@ def denoise(
 
 # ---------------------------------------------------------------------- stitch
 def stitch_key(settings: RunSettings, last_window_key: str, windows: list[tuple[int, int]]) -> str:
-    g = settings.method().geometry
+    cfg = settings.method()
+    g = cfg.geometry
     return key("stitch", TASK_VERSIONS["stitch"], last_window_key, [list(w) for w in windows],
-               g.disparity_shift, g.min_disparity)
+               g.disparity_shift, g.min_disparity,
+               *((("scale_fusion", cfg.stitch.scale_fusion),) if cfg.stitch.scale_fusion > 0 else ()))
 
 
 #: frames per read of the stitched disparity when writing depth (the second pass)
@@ -188,6 +193,20 @@ def _stitch_attrs(model, shift: float, min_disp: float) -> tuple[dict[str, Any] 
                   "invariance": "affine in disparity: depth up to the unknown disparity shift (taken as 'shift') and a scale",
                   "conversion": conversion},
     }
+
+
+def _scale_fusion(v: VideoGroup, cfg, windows_set: str, n: int) -> dict[str, Any] | None:
+    """``stitch.scale_fusion``: each window's correction (``depthsync_tasks.method.fusion``) from the
+    first ``n`` windows' anchoring records, or None when it is off."""
+    if not cfg.stitch.scale_fusion > 0:
+        return None
+    from depthsync_tasks.method.fusion import window_corrections
+
+    records = []
+    for i in range(n):
+        rec = v.record(f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}") or {}
+        records.append(((rec.get("info") or {}).get("post") or {}).get("anchor"))
+    return {"stiffness": float(cfg.stitch.scale_fusion), **window_corrections(records, cfg.stitch.scale_fusion)}
 
 
 @task(name="stitch", cache_policy=NO_CACHE)
@@ -225,13 +244,21 @@ def stitch(
     attrs = {**provenance("stitch", s, ("model",), cfg.window_hash()), "windows": [list(w) for w in windows],
              "windows_set": windows_set, "space": model.output_space, "invariance": model.invariance,
              "decode": frames_ref.get("path"), "conversion": conversion}
+    fusion = _scale_fusion(v, cfg, windows_set, len(wins))
+    if fusion is not None:
+        attrs["scale_fusion"] = fusion
     first = "disparity" if conversion is not None else "depth"  # what the decode gives
     v.create_group(path, cache_key=k, attrs=attrs)
     arrays: dict[str, Any] = {}
     vmax: float | None = None  # running maximum of the values (NaN once any piece has one)
 
     def read(i: int) -> torch.Tensor:
-        return _read_latents(v, f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}")
+        lat = _read_latents(v, f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}")
+        if fusion is None or fusion["factors"][i] == 1.0:
+            return lat
+        from depthsync_tasks.method.fusion import rescale_latents
+
+        return rescale_latents(model, lat, fusion["factors"][i], fusion["shift"])
 
     for a, b, piece in iter_stitched(model, read, wins):
         values = piece.numpy()  # [b-a,H,W] float32
