@@ -12,32 +12,46 @@ from depthsync_tasks.method.fusion import fuse_log_scales, model_scale, rescale,
 def test_the_smoother_spans_the_chain_and_the_model():
     y = np.array([0.3, -0.2, 0.5, 0.1, -0.4])
     q = np.ones(5)
-    assert np.allclose(fuse_log_scales(y, q, 0.0), y)  # no stiffness: the model alone
-    stiff = fuse_log_scales(y, q, 1e9)
-    assert np.allclose(stiff, y.mean(), atol=1e-6)  # infinitely stiff: one correction for all, the mean
-    mid = fuse_log_scales(y, q, 2.0)
-    assert np.all(np.abs(np.diff(mid)) < np.abs(np.diff(y)))  # smoother than the model, not constant
-    # the normal equations hold: q (l - y) = stiffness * (second difference of l)
-    lap = np.zeros(5)
-    lap[1:] += mid[1:] - mid[:-1]
-    lap[:-1] += mid[:-1] - mid[1:]
-    assert np.allclose(q * (mid - y) + 2.0 * lap, 0, atol=1e-12)
+    for order in (1, 2):
+        assert np.allclose(fuse_log_scales(y, q, 0.0, order), y)  # no stiffness: the model alone
+        mid = fuse_log_scales(y, q, 2.0, order)
+        # the normal equations hold: q (l - y) + stiffness D^T D l = 0, D the order-th difference
+        D = np.diff(np.eye(5), n=order, axis=0)
+        assert np.allclose(q * (mid - y) + 2.0 * D.T @ D @ mid, 0, atol=1e-9)
+        assert np.all(np.abs(np.diff(mid)) < np.abs(np.diff(y)))  # smoother than the model
+    # infinitely stiff: order 1 one correction for all (the mean), order 2 the least-squares line
+    assert np.allclose(fuse_log_scales(y, q, 1e9, 1), y.mean(), atol=1e-6)
+    t = np.arange(5.0)
+    line = np.polyval(np.polyfit(t, y, 1), t)
+    assert np.allclose(fuse_log_scales(y, q, 1e9, 2), line, atol=1e-5)
+    # a steady drift costs order 2 nothing: it is followed exactly at any stiffness
+    assert np.allclose(fuse_log_scales(0.1 * t, q, 1e6, 2), 0.1 * t, atol=1e-6)
     # a window without a measurement takes its value between its neighbours'
-    gap = fuse_log_scales(np.array([0.0, 9.0, 1.0]), np.array([1.0, 0.0, 1.0]), 1.0)
+    gap = fuse_log_scales(np.array([0.0, 9.0, 1.0]), np.array([1.0, 0.0, 1.0]), 1.0, 1)
     assert 0 < gap[1] < 1 and np.isclose(gap[1], (gap[0] + gap[2]) / 2)
     assert np.all(fuse_log_scales(y, np.zeros(5), 3.0) == 0)
+    # long chains: the banded solve agrees with a dense one
+    rng = np.random.default_rng(2)
+    yl, ql = rng.normal(size=300), (rng.uniform(size=300) > 0.2).astype(float)
+    D = np.diff(np.eye(300), n=2, axis=0)
+    dense = np.linalg.solve(np.diag(ql) + 50 * D.T @ D + 1e-9 * np.eye(300), ql * yl)
+    assert np.allclose(fuse_log_scales(yl, ql, 50.0, 2), dense, atol=1e-8)
     with pytest.raises(ValueError, match="stiffness"):
         fuse_log_scales(y, q, -1.0)
+    with pytest.raises(ValueError, match="order"):
+        fuse_log_scales(y, q, 1.0, 3)
     with pytest.raises(ValueError, match="one length"):
         fuse_log_scales(y, q[:3], 1.0)
 
 
-def test_fusion_takes_the_wander_out_of_a_drifting_chain():
-    """A chain whose scale random-walks (0.06 per window) and a model whose per-window scale is off by
-    0.15 without adding up: the fused windows are nearer one scale than either."""
+@pytest.mark.parametrize("order, stiffness, bias", [(1, 10.0, 0.0), (2, 1000.0, -0.03)])
+def test_fusion_takes_the_wander_out_of_a_drifting_chain(order, stiffness, bias):
+    """A chain whose scale random-walks (0.06 per window; with order 2 also a steady -0.03 per link, as the
+    L-BFGS adjustment's) and a model whose per-window scale is off by 0.15 without adding up: the fused
+    windows are nearer one scale than either."""
     rng = np.random.default_rng(0)
     n, shift = 40, 0.2
-    chain = np.cumsum(rng.normal(0, 0.06, n))  # log of each anchored window's scale against the truth
+    chain = np.cumsum(rng.normal(bias, 0.06, n))  # log of each anchored window's scale against the truth
     model = rng.normal(0, 0.15, n)  # log of the model's own per-window scale against the truth
     truth = rng.uniform(0.2, 1.0, (n, 6, 8))
     records = []
@@ -45,14 +59,14 @@ def test_fusion_takes_the_wander_out_of_a_drifting_chain():
         values = np.exp(chain[w]) * truth[w] + shift  # anchored, about the video's shift
         raw = np.exp(model[w]) * truth[w] + shift
         records.append({"map": [1.0, shift], "model_scale": model_scale(values, raw, shift)})
-    out = window_corrections(records, 10.0)
+    out = window_corrections(records, stiffness, order)
     assert out["shift"] == shift and all(out["used"])
     fused = chain + np.log(out["factors"])
 
     def spread(x):
         return float(np.std(x - x.mean()))
 
-    assert spread(fused) < 0.7 * min(spread(chain), spread(model))  # 0.080 against 0.137 and 0.150
+    assert spread(fused) < 0.7 * min(spread(chain), spread(model))
     # the factors keep the chain's units on average, and rescale does what they say
     assert np.isclose(np.mean(np.log(out["factors"])), 0, atol=1e-12)
     v = np.exp(chain[3]) * truth[3] + shift
@@ -97,7 +111,8 @@ def test_anchoring_records_the_model_scale():
 def test_fusion_needs_cameras_from_the_tracks():
     from depthsync_tasks.method.config import config_conflict, get_preset
 
-    assert get_preset("tracked-cameras").stitch.scale_fusion == 10.0
+    assert get_preset("tracked-cameras").stitch.scale_fusion == 1000.0
+    assert get_preset("tracked-cameras").stitch.scale_fusion_order == 2
     assert config_conflict(get_preset("tracked-cameras")) is None
     assert all(get_preset(p).stitch.scale_fusion == 0 for p in ("paper", "baseline", "fast", "known-cameras"))
     why = config_conflict(get_preset("known-cameras").override({"stitch.scale_fusion": 10}))
@@ -138,8 +153,12 @@ def test_the_stitch_task_applies_the_fusion_and_keys_it(store_copy):
     st_on = tasks.stitch.fn(on, d["video_id"], "f", [list(w) for w in windows], "last", d["frames"])
     assert st_on["key"] != st_off["key"]
     rec = v.record(st_on["path"])
-    want = window_corrections(records, 10.0)
-    assert rec["scale_fusion"]["factors"] == pytest.approx(want["factors"]) and rec["scale_fusion"]["stiffness"] == 10.0
+    want = window_corrections(records, 1000.0, 2)
+    assert rec["scale_fusion"]["factors"] == pytest.approx(want["factors"])
+    assert rec["scale_fusion"]["stiffness"] == 1000.0 and rec["scale_fusion"]["order"] == 2
+    # another stiffness is another stitch of the same windows
+    other = dict(base, config=cfg.override({"stitch.scale_fusion_order": 1}).to_dict())
+    assert tasks.stitch.fn(other, d["video_id"], "f", [list(w) for w in windows], "last", d["frames"])["key"] != st_on["key"]
     assert "scale_fusion" not in v.record(st_off["path"])
     a, b = v.read(f"{st_off['path']}/disparity"), v.read(f"{st_on['path']}/disparity")
     f0 = want["factors"][0]

@@ -206,12 +206,15 @@ class StitchConfig:
 
     #: with ``post.anchor_cameras = "tracks"``: the anchored windows' scales fused with the model's own
     #: scale over the whole video (``depthsync_tasks.method.fusion``): the chain of cameras carries the
-    #: scale from window to window but wanders along it, the model's per-window scale is noisier but does
-    #: not wander; the value is the smoother's stiffness, the ratio of the model's per-window error
-    #: variance to one link's (large: the chain as it is). 0: off. 10 in ``tracked-cameras``, chosen on
-    #: validation walks 9,100,004-5 (README, "Fusing the chain with the model's scale"). Only the stitch
-    #: reads it, so changing it recomputes no window
+    #: scale from window to window but drifts along it, the model's per-window scale is noisier but does
+    #: not drift; the value is the smoother's stiffness (large: the chain as it is). 0: off. 1000 in
+    #: ``tracked-cameras`` (with ``scale_fusion_order`` 2), chosen on validation walks 9,100,004-5 (README,
+    #: "Fusing the chain with the model's scale"). Only the stitch reads it: changing it recomputes no window
     scale_fusion: float = 0.0
+    #: what the stiffness penalises: 1, the correction's change from window to window (a random-walk
+    #: chain); 2, the change of that change, so a chain drifting at a steady rate (the L-BFGS adjustment's
+    #: bias compounds so) is corrected in full and only the rate's wander is smoothed
+    scale_fusion_order: int = 2
 
 
 @dataclass
@@ -439,6 +442,7 @@ RANGES: dict[str, tuple[float, float, bool, bool] | None] = {
     "post.anchor_adjustment": None,
     "post.anchor_link": None,
     "stitch.scale_fusion": (0, 1e12, False, False),
+    "stitch.scale_fusion_order": (1, 2, False, False),
 }
 
 
@@ -607,7 +611,7 @@ def presets() -> dict[str, Config]:
                                   "post.geometry": True, "geometry.poses": "input", "geometry.resolution_factor": 2,
                                   "geometry.lr": {"-2": 0.02, "-1": 0.08}, "post.anchor_cameras": "tracks",
                                   "post.anchor_min_parallax_ratio": 0.3, "post.anchor_edge_frames": 24,
-                                  "stitch.scale_fusion": 10.0}
+                                  "stitch.scale_fusion": 1000.0}
         ),
     }
 

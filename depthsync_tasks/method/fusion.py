@@ -9,11 +9,13 @@ are fused as a smoother over the windows: with ``y_w`` the log of window ``w``'s
 model's prediction of the window compares with the anchored values, :func:`model_scale`) and
 ``l_w`` the log of the correction the window's anchored values get,
 
-    minimise  sum_w q_w (l_w - y_w)^2 + stiffness * sum_w (l_w - l_{w-1})^2,
+    minimise  sum_w q_w (l_w - y_w)^2 + stiffness * sum_w (D l)_w^2,
 
-so a correction changes slowly along the chain (its links are trusted over a few windows) and follows
-the model over many (the model is trusted on average). ``stiffness`` is the ratio of the model's
-per-window error variance to one link's; large leaves the chain as it is. ``q_w`` is 1 where the
+``D`` the first difference (``order`` 1: the correction changes slowly along the chain, for a chain
+that random-walks) or the second (``order`` 2, ``tracked-cameras``: its rate of change changes slowly,
+so a chain that drifts at a steady rate, as a biased link compounds, is corrected in full by the
+model's scale averaged over many windows, and only the rate's wander is smoothed). Large ``stiffness``
+leaves the chain as it is (order 1) or corrects only a steady drift (order 2). ``q_w`` is 1 where the
 model scale is a positive number, else 0.
 
 Pure computation (numpy, torch); the stitch task (``depthsync_flows.tasks.windows.stitch``) applies
@@ -43,47 +45,75 @@ def model_scale(values: Any, raw: Any, shift: float) -> float:
     return float((v * r).sum() / den)
 
 
-def fuse_log_scales(y: Any, weights: Any, stiffness: float) -> np.ndarray:
-    """The minimiser ``l`` of ``sum q_w (l_w - y_w)^2 + stiffness sum (l_w - l_{w-1})^2`` (see the module),
-    by one tridiagonal solve; a window with weight 0 takes its value from its neighbours. With no weight
-    at all, zeros."""
+def _difference_band(n: int, order: int) -> np.ndarray:
+    """``D^T D`` for the ``order``-th difference operator ``D`` on ``n`` points, as a band ``M[i, k] =
+    (D^T D)[i, i - k]``, ``k = 0..order``."""
+    row = np.diff(np.eye(order + 1), n=order, axis=0)[0]  # [1, -1] or [1, -2, 1] (up to sign)
+    band = np.zeros((n, order + 1))
+    for r in range(max(n - order, 0)):  # row r of D touches points r .. r + order
+        for a in range(order + 1):
+            for b in range(a + 1):
+                band[r + a, a - b] += row[a] * row[b]
+    return band
+
+
+def _solve_banded_spd(band: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``A x = rhs`` for a symmetric positive definite ``A`` given by its lower band ``band[i, k] = A[i, i - k]``
+    (banded Cholesky: time and memory linear in the length)."""
+    n, w = band.shape
+    p = w - 1
+    L = np.zeros((n, w))  # L[i, k] = chol[i, i - k]
+    for i in range(n):
+        for k in range(min(p, i), -1, -1):  # column j = i - k, left to right
+            j = i - k
+            s = band[i, k]
+            for m in range(1, p - k + 1):  # sum over columns c = j - m shared by rows i and j
+                if j - m < 0:
+                    break
+                s -= L[i, k + m] * L[j, m]
+            if k == 0:
+                if s <= 0:
+                    raise np.linalg.LinAlgError("the fusion's system is not positive definite")
+                L[i, 0] = np.sqrt(s)
+            else:
+                L[i, k] = s / L[j, 0]
+    z = np.zeros(n)
+    for i in range(n):
+        z[i] = (rhs[i] - sum(L[i, k] * z[i - k] for k in range(1, min(p, i) + 1))) / L[i, 0]
+    x = np.zeros(n)
+    for i in range(n - 1, -1, -1):
+        x[i] = (z[i] - sum(L[i + k, k] * x[i + k] for k in range(1, min(p, n - 1 - i) + 1))) / L[i, 0]
+    return x
+
+
+def fuse_log_scales(y: Any, weights: Any, stiffness: float, order: int = 2) -> np.ndarray:
+    """The minimiser ``l`` of ``sum q_w (l_w - y_w)^2 + stiffness sum (D l)_w^2`` (see the module), ``D`` the
+    first (``order`` 1: a correction that changes little from window to window) or second (``order`` 2:
+    one whose rate of change changes little, so a chain that drifts at a steady rate is corrected in full)
+    difference; one banded solve. A window with weight 0 takes its value from its neighbours. With no
+    weight at all, zeros."""
     y = np.asarray(y, dtype=np.float64)
     q = np.asarray(weights, dtype=np.float64)
     if y.ndim != 1 or q.shape != y.shape:
         raise ValueError(f"y and weights must be 1-D of one length, got shapes {y.shape} and {q.shape}")
     if not np.isfinite(stiffness) or stiffness < 0:
         raise ValueError(f"stiffness must be >= 0 and finite, got {stiffness}")
+    if order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2, got {order}")
     if np.any(q < 0) or not np.all(np.isfinite(q)):
         raise ValueError("weights must be finite and >= 0")
     n = len(y)
     if n == 0 or q.sum() == 0:
         return np.zeros(n)
     y = np.where(q > 0, y, 0.0)
-    lam = float(stiffness)
-    diag = q.copy()
-    diag[1:] += lam
-    diag[:-1] += lam
-    off = np.full(max(n - 1, 0), -lam)
-    rhs = q * y
-    # Thomas algorithm (the matrix is symmetric, diagonally dominant where q > 0, positive definite as
-    # long as one weight is positive and the chain is connected, stiffness > 0; with stiffness 0 every
-    # window stands alone and those without a weight keep 0)
-    c = np.zeros(n)
-    d = np.zeros(n)
-    for i in range(n):
-        den = diag[i] - (off[i - 1] * c[i - 1] if i > 0 else 0.0)
-        if den <= 1e-300:
-            c[i], d[i] = 0.0, 0.0
-            continue
-        c[i] = off[i] / den if i < n - 1 else 0.0
-        d[i] = (rhs[i] - (off[i - 1] * d[i - 1] if i > 0 else 0.0)) / den
-    out = np.zeros(n)
-    for i in range(n - 1, -1, -1):
-        out[i] = d[i] - (c[i] * out[i + 1] if i < n - 1 else 0.0)
-    return out
+    band = float(stiffness) * _difference_band(n, order)
+    # a ridge far below every other term keeps the system definite where the weights leave a direction
+    # free (a window alone with stiffness 0, a slope with one measured window): that direction takes 0
+    band[:, 0] += q + 1e-9
+    return _solve_banded_spd(band, q * y)
 
 
-def window_corrections(records: list[dict[str, Any] | None], stiffness: float) -> dict[str, Any]:
+def window_corrections(records: list[dict[str, Any] | None], stiffness: float, order: int = 2) -> dict[str, Any]:
     """Each window's correction factor from the windows' anchoring records (``info.post.anchor`` of
     each window, in order; their ``model_scale`` and ``map``).
 
@@ -109,7 +139,7 @@ def window_corrections(records: list[dict[str, Any] | None], stiffness: float) -
         return {"factors": [1.0] * n, "shift": shift, "model_scales": scales, "used": used}
     q = np.asarray(used, dtype=np.float64)
     y = np.log(np.where(q > 0, np.asarray(scales, dtype=np.float64), 1.0))
-    lw = fuse_log_scales(y, q, stiffness)
+    lw = fuse_log_scales(y, q, stiffness, order)
     lw = lw - float((q * lw).sum() / q.sum())
     return {"factors": [float(x) for x in np.exp(lw)], "shift": shift, "model_scales": scales, "used": used}
 

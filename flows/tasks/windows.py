@@ -165,7 +165,8 @@ def stitch_key(settings: RunSettings, last_window_key: str, windows: list[tuple[
     g = cfg.geometry
     return key("stitch", TASK_VERSIONS["stitch"], last_window_key, [list(w) for w in windows],
                g.disparity_shift, g.min_disparity,
-               *((("scale_fusion", cfg.stitch.scale_fusion),) if cfg.stitch.scale_fusion > 0 else ()))
+               *((("scale_fusion", cfg.stitch.scale_fusion, cfg.stitch.scale_fusion_order),)
+                 if cfg.stitch.scale_fusion > 0 else ()))
 
 
 #: frames per read of the stitched disparity when writing depth (the second pass)
@@ -206,7 +207,8 @@ def _scale_fusion(v: VideoGroup, cfg, windows_set: str, n: int) -> dict[str, Any
     for i in range(n):
         rec = v.record(f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}") or {}
         records.append(((rec.get("info") or {}).get("post") or {}).get("anchor"))
-    return {"stiffness": float(cfg.stitch.scale_fusion), **window_corrections(records, cfg.stitch.scale_fusion)}
+    return {"stiffness": float(cfg.stitch.scale_fusion), "order": int(cfg.stitch.scale_fusion_order),
+            **window_corrections(records, cfg.stitch.scale_fusion, cfg.stitch.scale_fusion_order)}
 
 
 @task(name="stitch", cache_policy=NO_CACHE)
