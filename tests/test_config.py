@@ -37,12 +37,12 @@ def test_presets_differ_only_in_switches():
     tracks = p["known-cameras"].override({"post.anchor_cameras": "tracks"})
     assert tracks.window_hash() != p["known-cameras"].window_hash()
     same = tracks.override({"post.anchor_min_parallax_ratio": p["tracked-cameras"].post.anchor_min_parallax_ratio,
-                            "post.anchor_edge_frames": p["tracked-cameras"].post.anchor_edge_frames,
-                            "stitch.scale_fusion": p["tracked-cameras"].stitch.scale_fusion})
+                            "post.anchor_edge_frames": p["tracked-cameras"].post.anchor_edge_frames})
     assert same.to_dict() | {"preset": "tracked-cameras"} == p["tracked-cameras"].to_dict()
-    # the fusion of the chain's scales with the model's is tracked-cameras' alone, and only the stitch reads it
-    assert all((c.stitch.scale_fusion > 0) == (n == "tracked-cameras") for n, c in p.items())
-    assert p["tracked-cameras"].override({"stitch.scale_fusion": 0.0}).window_hash() == p["tracked-cameras"].window_hash()
+    # the fusion of the chain's scales with the model's is an option in no preset (README, "Fusing the chain with
+    # the model's scale": it gained on the validation walks, not on the held-out ones), and only the stitch reads it
+    assert not any(c.stitch.scale_fusion for c in p.values())
+    assert p["tracked-cameras"].override({"stitch.scale_fusion": 1000.0}).window_hash() == p["tracked-cameras"].window_hash()
     assert all((c.post.anchor_min_parallax_ratio > 0) == (n in anchored) for n, c in p.items())
     # the pooled fit past a window's anchored frames is tracked-cameras' alone (known-cameras' keys unchanged)
     assert all((c.post.anchor_edge_frames > 0) == (n == "tracked-cameras") for n, c in p.items())

@@ -111,10 +111,8 @@ def test_anchoring_records_the_model_scale():
 def test_fusion_needs_cameras_from_the_tracks():
     from depthsync_tasks.method.config import config_conflict, get_preset
 
-    assert get_preset("tracked-cameras").stitch.scale_fusion == 1000.0
+    assert config_conflict(get_preset("tracked-cameras").override({"stitch.scale_fusion": 1000})) is None
     assert get_preset("tracked-cameras").stitch.scale_fusion_order == 2
-    assert config_conflict(get_preset("tracked-cameras")) is None
-    assert all(get_preset(p).stitch.scale_fusion == 0 for p in ("paper", "baseline", "fast", "known-cameras"))
     why = config_conflict(get_preset("known-cameras").override({"stitch.scale_fusion": 10}))
     assert why and "stitch.scale_fusion=10" in why and "post.anchor_cameras='tracks'" in why
 
@@ -146,7 +144,8 @@ def test_the_stitch_task_applies_the_fusion_and_keys_it(store_copy):
                       {"latents": model.encode(vals).float().numpy(), "values": vals.numpy()}, cache_key=f"w{i}",
                       attrs={"start": a, "end": b, "info": {"post": {"anchor": rec}}})
     cfg = get_preset("tracked-cameras").override({"window.size": d["settings"]["config"]["window"]["size"],
-                                                  "window.overlap": d["settings"]["config"]["window"]["overlap"]})
+                                                  "window.overlap": d["settings"]["config"]["window"]["overlap"],
+                                                  "stitch.scale_fusion": 1000.0})
     off = dict(base, config=cfg.override({"stitch.scale_fusion": 0.0}).to_dict())
     on = dict(base, config=cfg.to_dict())
     st_off = tasks.stitch.fn(off, d["video_id"], "f", [list(w) for w in windows], "last", d["frames"])

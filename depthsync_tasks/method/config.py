@@ -207,9 +207,11 @@ class StitchConfig:
     #: with ``post.anchor_cameras = "tracks"``: the anchored windows' scales fused with the model's own
     #: scale over the whole video (``depthsync_tasks.method.fusion``): the chain of cameras carries the
     #: scale from window to window but drifts along it, the model's per-window scale is noisier but does
-    #: not drift; the value is the smoother's stiffness (large: the chain as it is). 0: off. 1000 in
-    #: ``tracked-cameras`` (with ``scale_fusion_order`` 2), chosen on validation walks 9,100,004-5 (README,
-    #: "Fusing the chain with the model's scale"). Only the stitch reads it: changing it recomputes no window
+    #: not drift; the value is the smoother's stiffness (large: the chain as it is). 0: off, in every
+    #: preset. 1000 (with ``scale_fusion_order`` 2) was chosen on validation walks 9,100,004-5 (AbsRel -11 %
+    #: on both), but on the held-out sequences it left the 1000-frame walk as it was and cost 7-Scenes 7 %
+    #: (README, "Fusing the chain with the model's scale"), so it is an option. Only the stitch reads it:
+    #: changing it recomputes no window
     scale_fusion: float = 0.0
     #: what the stiffness penalises: 1, the correction's change from window to window (a random-walk
     #: chain); 2, the change of that change, so a chain drifting at a steady rate (the L-BFGS adjustment's
@@ -610,8 +612,7 @@ def presets() -> dict[str, Config]:
             "tracked-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True,
                                   "post.geometry": True, "geometry.poses": "input", "geometry.resolution_factor": 2,
                                   "geometry.lr": {"-2": 0.02, "-1": 0.08}, "post.anchor_cameras": "tracks",
-                                  "post.anchor_min_parallax_ratio": 0.3, "post.anchor_edge_frames": 24,
-                                  "stitch.scale_fusion": 1000.0}
+                                  "post.anchor_min_parallax_ratio": 0.3, "post.anchor_edge_frames": 24}
         ),
     }
 

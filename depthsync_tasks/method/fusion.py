@@ -1,5 +1,5 @@
-"""``stitch.scale_fusion`` (in ``tracked-cameras``): the anchored windows' scales weighed against the
-model's own scale, over the whole video, before the windows are blended.
+"""``stitch.scale_fusion`` (an option of ``tracked-cameras``, in no preset): the anchored windows' scales
+weighed against the model's own scale, over the whole video, before the windows are blended.
 
 Cameras from the tracks carry one scale from window to window, but each link of that chain adds a
 small error, so the chain's scale wanders like a random walk (README, "Holding the chain": a factor
@@ -12,7 +12,7 @@ model's prediction of the window compares with the anchored values, :func:`model
     minimise  sum_w q_w (l_w - y_w)^2 + stiffness * sum_w (D l)_w^2,
 
 ``D`` the first difference (``order`` 1: the correction changes slowly along the chain, for a chain
-that random-walks) or the second (``order`` 2, ``tracked-cameras``: its rate of change changes slowly,
+that random-walks) or the second (``order`` 2, the default: its rate of change changes slowly,
 so a chain that drifts at a steady rate, as a biased link compounds, is corrected in full by the
 model's scale averaged over many windows, and only the rate's wander is smoothed). Large ``stiffness``
 leaves the chain as it is (order 1) or corrects only a steady drift (order 2). ``q_w`` is 1 where the
