@@ -240,6 +240,11 @@ TABLE = [
     ("unknown-lr-mode", ["run", "{scene}", "--set", "scale.lr_mode=fast"], 2, ["scale.lr_mode", "paper, contraction"]),
     ("too-few-pnp-points", ["run", "{scene}", "--set", "geometry.pnp_min_points=2"], 2, ["geometry.pnp_min_points", "[4,"]),
     ("config-out-of-range", ["run", "{scene}", "--config", "{d}/cfg_range.toml"], 2, ["cfg_range.toml", "scale.max_iters", "-3"]),
+    # keys that contradict each other (config_conflict): refused before any flow starts too
+    ("fusion-with-input-poses", ["run", "{scene}", "--preset", "known-cameras", "--set", "stitch.scale_fusion=10"], 2,
+     ["stitch.scale_fusion=10", "post.anchor_cameras='tracks'"]),
+    ("refinement-without-coarse-grid", ["run", "{scene}", "--set", "geometry.refine_iters=5"], 2,
+     ["geometry.refine_iters=5", "geometry.resolution_factor > 1"]),
     ("bad-tracker-option", ["run", "{scene}", "--tracker-option", "bogus=1"], 2, ["tracker 'lk' rejected its options", "bogus"]),
     ("bad-normals-option", ["run", "{scene}", "--normals", "depthsync-small-normals", "--normals-option", "bogus=1"], 2,
      ["normal estimator 'depthsync-small-normals' rejected its options", "bogus"]),

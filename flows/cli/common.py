@@ -189,6 +189,11 @@ def build_config(args: argparse.Namespace, extra: dict[str, Any] | None = None):
         raise UsageError(f"scale.lr_mode {cfg.scale.lr_mode!r}: expected paper or contraction")
     if cfg.sampler.num_steps < 1:
         raise UsageError(f"sampler.num_steps {cfg.sampler.num_steps}: expected >= 1")
+    from depthsync_tasks.method.config import config_conflict
+
+    why = config_conflict(cfg)  # keys that contradict each other: refused here, before any flow starts
+    if why:
+        raise UsageError(why)
     return cfg
 
 
