@@ -209,8 +209,8 @@ class StitchConfig:
     #: scale from window to window but drifts along it, the model's per-window scale is noisier but does
     #: not drift; the value is the smoother's stiffness (large: the chain as it is). 0: off, in every
     #: preset. 1000 (with ``scale_fusion_order`` 2) was chosen on validation walks 9,100,004-5 (AbsRel -11 %
-    #: on both), but on the held-out sequences it left the 1000-frame walk as it was and cost 7-Scenes 7 %
-    #: (README, "Fusing the chain with the model's scale"), so it is an option. Only the stitch reads it:
+    #: on both); on the held-out sequences it gained 11 % on the 2000-frame walk, left the 1000-frame walk as it
+    #: was and cost 7-Scenes 7 % (README, "Fusing the chain with the model's scale"), so it is an option. Only the stitch reads it:
     #: changing it recomputes no window
     scale_fusion: float = 0.0
     #: what the stiffness penalises: 1, the correction's change from window to window (a random-walk
