@@ -49,7 +49,6 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
     from depthsync_tasks.inputs.readers import open_input
     from depthsync_tasks.method.anchoring import anchor_window
     from depthsync_tasks.method.config import get_preset
-    from depthsync_tasks.method.windows import blend_weights
     from depthsync_tasks.protocols import Tracks
 
     raw_dir = _window_dirs(raw_store, "windows")[0]
@@ -101,13 +100,7 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
         log("    ref*z_gt " + (" ".join(f"{x:.2f}" for x in ref) if ref else "-") + (f"   ({row['why']})" if row["why"] else "")
             + ("" if cam_scale is None else f"   cameras/truth {cam_scale:.3f}"))
     T = wins[-1][1]
-    pred = np.zeros((T,) + outs[0].shape[1:])
-    for k, ((s, e), v) in enumerate(zip(wins, outs)):
-        o = wins[k - 1][1] - s if k > 0 else 0
-        if o > 0:
-            wts = blend_weights(o).double().numpy()[:, None, None]  # the stitcher's, on the values
-            pred[s:s + o] = v[:o] * wts + pred[s:s + o] * (1 - wts)
-        pred[s + o:e] = v[o:]
+    pred = blend(wins, outs)
     r = evaluate_depth(torch.from_numpy(pred).float(), torch.from_numpy(gt[:T]).float(), windows=wins)
     al = r["scale"] * pred + r["shift"]
     fs = [np.median(al[t][(gt[t] > 0) & (al[t] > 1e-6)] * gt[t][(gt[t] > 0) & (al[t] > 1e-6)]) for t in range(T)]
@@ -117,6 +110,27 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
     log(f"AbsRel {r['abs_rel']:.4f} (per window {r['per_window']['abs_rel']:.4f}), delta1 {r['delta1']:.3f}, "
         f"frame scale spread {spread:.3f}")
     return out
+
+
+def blend(wins: list[tuple[int, int]], outs: list[np.ndarray]) -> np.ndarray:
+    """The windows' values ``[T_k,H,W]`` blended linearly over the overlaps (the stitcher's weights, on values)."""
+    from depthsync_tasks.method.windows import blend_weights
+
+    pred = np.zeros((wins[-1][1],) + outs[0].shape[1:])
+    for k, ((s, e), v) in enumerate(zip(wins, outs)):
+        o = wins[k - 1][1] - s if k > 0 else 0
+        if o > 0:
+            wts = blend_weights(o).double().numpy()[:, None, None]
+            pred[s:s + o] = v[:o] * wts + pred[s:s + o] * (1 - wts)
+        pred[s + o:e] = v[o:]
+    return pred
+
+
+def require_folders(parser: argparse.ArgumentParser, items: list[tuple[str | None, str]]) -> None:
+    """Each ``(path, flag)`` given (not None) is a folder, else the parser's error naming the flag."""
+    for path, what in items:
+        if path is not None and not os.path.isdir(path):
+            parser.error(f"{what} {path!r}: no such folder")
 
 
 def parse_sets(parser: argparse.ArgumentParser, items: list[str], example: str) -> dict:
@@ -141,9 +155,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     overrides = parse_sets(p, a.set, "post.anchor_edge_frames=0")
-    for path, what in ((a.raw, "--raw"), (a.tracks, "--tracks"), (a.input, "--input")):
-        if not os.path.isdir(path):
-            p.error(f"{what} {path!r}: no such folder")
+    require_folders(p, [(a.raw, "--raw"), (a.tracks, "--tracks"), (a.input, "--input")])
     out = replay(a.raw, a.tracks, a.input, a.frames, overrides)
     if a.out:
         with open(a.out, "w") as f:

@@ -26,6 +26,9 @@ import sys
 import numpy as np
 import torch
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from chain_replay import blend, require_folders  # noqa: E402  (a sibling script: the stitcher's blend, on values)
+
 
 def _windows(folder: str) -> list[tuple[int, int, np.ndarray, dict]]:
     import zarr
@@ -38,20 +41,6 @@ def _windows(folder: str) -> list[tuple[int, int, np.ndarray, dict]]:
     if not out:
         raise SystemExit(f"{folder}: no windows (expected the key folder holding w000, w001, ...)")
     return out
-
-
-def blend(wins: list[tuple[int, int]], outs: list[np.ndarray]) -> np.ndarray:
-    """The windows' values blended linearly over the overlaps (the stitch's weights, on values)."""
-    from depthsync_tasks.method.windows import blend_weights
-
-    pred = np.zeros((wins[-1][1],) + outs[0].shape[1:])
-    for k, ((s, e), v) in enumerate(zip(wins, outs)):
-        o = wins[k - 1][1] - s if k > 0 else 0
-        if o > 0:
-            wts = blend_weights(o).double().numpy()[:, None, None]
-            pred[s:s + o] = v[:o] * wts + pred[s:s + o] * (1 - wts)
-        pred[s + o:e] = v[o:]
-    return pred
 
 
 def fuse(windows_dir: str, raw_dir: str | None, source: str, stiffnesses: list[float], order: int = 2, log=print) -> dict:
@@ -109,9 +98,7 @@ def main(argv=None) -> int:
         p.error(f"--stiffness {a.stiffness!r}: expected comma-separated numbers, e.g. 0,3,10")
     if not lams or any(x < 0 for x in lams):
         p.error(f"--stiffness {a.stiffness!r}: expected numbers >= 0")
-    for path, what in ((a.windows, "--windows"), (a.raw, "--raw"), (a.input, "--input")):
-        if path is not None and not os.path.isdir(path):
-            p.error(f"{what} {path!r}: no such folder")
+    require_folders(p, [(a.windows, "--windows"), (a.raw, "--raw"), (a.input, "--input")])
     out = fuse(a.windows, a.raw, a.input, lams, a.order)
     out["command"] = "python benchmarks/scale_fusion.py " + " ".join(sys.argv[1:] if argv is None else argv)
     if a.out:

@@ -222,14 +222,13 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
     from depthsync_tasks.geometry.alignment import lstsq_scale_shift
     from depthsync_tasks.geometry.poses import invert_pose
     from depthsync_tasks.geometry.triangulation import anchor_values, parallax_ratio, triangulate_tracks
+    from depthsync_tasks.method.fusion import model_scale
 
     from_tracks = getattr(post, "anchor_cameras", "input") == "tracks"
 
     def scored(out: torch.Tensor, record: dict[str, Any], m: Any) -> tuple[torch.Tensor, dict[str, Any]]:
         """``out`` and its record with ``model_scale``: the prediction against ``out`` about the map's shift
         (``fusion.model_scale``; 1 for a window left as predicted), what ``stitch.scale_fusion`` reads."""
-        from depthsync_tasks.method.fusion import model_scale
-
         shift = float(m[1]) if m is not None else 0.0
         a = 1.0 if out is values else model_scale(out.detach().cpu().numpy(), raw, shift)
         return out, {**record, "model_scale": a if np.isfinite(a) else None}

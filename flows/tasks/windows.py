@@ -225,6 +225,7 @@ def stitch(
     pass reads the disparity back in chunks and writes depth with the floor from that maximum
     over all frames. The group's record is set last, so a killed stitch leaves none."""
     from depthsync_tasks.geometry.alignment import depth_from_disparity
+    from depthsync_tasks.method.fusion import rescale_latents
     from depthsync_tasks.method.stitching import iter_stitched
 
     s = RunSettings.from_dict(settings)
@@ -256,11 +257,7 @@ def stitch(
 
     def read(i: int) -> torch.Tensor:
         lat = _read_latents(v, f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}")
-        if fusion is None or fusion["factors"][i] == 1.0:
-            return lat
-        from depthsync_tasks.method.fusion import rescale_latents
-
-        return rescale_latents(model, lat, fusion["factors"][i], fusion["shift"])
+        return lat if fusion is None else rescale_latents(model, lat, fusion["factors"][i], fusion["shift"])
 
     for a, b, piece in iter_stitched(model, read, wins):
         values = piece.numpy()  # [b-a,H,W] float32
