@@ -160,3 +160,63 @@ def test_gradients_stay_out_of_the_backbone_and_dtype_moves_reach_it(pair):
         assert next(backbone.parameters()).dtype == torch.float64
     finally:
         net.to(torch.float32)
+
+
+def test_tuned_blocks_start_as_the_frozen_encoder_and_are_trained_and_saved(tmp_path):
+    """``pretrained_tune``: the backbone's last blocks are trained (and saved), its front and batch-norm
+    statistics stay frozen, and weights of the frozen model warm-start it to the same function."""
+    from depthsync_tasks.training.common import export_weights
+    from depthsync_tasks.training.depth import TrainConfig, build_state, init_weights
+
+    torch.manual_seed(0)
+    base = dict(TINY, precond="x0", pretrained="efficientnet-lite0")
+    frozen = SmallVideoDepthNet(SmallModelConfig(**base))
+    for conv in frozen.encoder.pre_proj:  # the pretrained levels in use, so the comparison means something
+        torch.nn.init.normal_(conv.weight, std=0.1)
+    export_weights(frozen, {"note": "test"}, tmp_path / "frozen")
+    cfg = TrainConfig(model=SmallModelConfig(**base, pretrained_tune=3).to_dict(), pretrained_lr_factor=0.2)
+    state = build_state(cfg)
+    init_weights(state, tmp_path / "frozen.safetensors")
+    net = state.net
+    tuned = [k for k in net.state_dict() if k.startswith("encoder.pre_tuned.")]
+    assert {k.split(".")[2] for k in tuned} == {"0", "1", "2"}
+    assert any(k.endswith("running_mean") for k in tuned)
+    # the optimiser holds the trained blocks in their own group at the smaller step, without decay
+    (group,) = [g for g in state.opt.param_groups if g["lr_factor"] != 1.0]
+    assert group["lr_factor"] == 0.2 and group["weight_decay"] == 0.0
+    assert sum(p.numel() for p in group["params"]) == sum(p.numel() for p in net.encoder.pre_tuned.parameters())
+    rgb = torch.rand(1, 2, 3, 32, 48)
+    frozen.eval(), net.eval()
+    with torch.no_grad():
+        assert all(torch.equal(a, b) for a, b in zip(frozen.condition(rgb), net.condition(rgb)))
+    net.train()
+    assert not any(m.training for m in net.encoder.pre_tuned.modules())  # ImageNet batch statistics kept
+    out = net(torch.randn(1, 2, 64, 4, 6), torch.tensor([1.0]), rgb)
+    out.sum().backward()
+    backbone = net.encoder._backbone[0]
+    n = len(backbone._blocks)
+    assert all(p.grad is None for b in list(backbone._blocks)[: n - 3] for p in b.parameters())
+    assert all(p.grad is None for p in backbone._conv_stem.parameters())
+    assert all(p.grad is not None for p in net.encoder.pre_tuned.parameters())
+    # a trained block is the backbone's own: changing the saved tensor changes what the network computes
+    with torch.no_grad():
+        net.encoder.pre_tuned[-1]._project_conv.weight.mul_(1.5)
+    export_weights(net, {"note": "test"}, tmp_path / "tuned")
+    again = SmallVideoDepthNet(SmallModelConfig(**base, pretrained_tune=3))
+    from safetensors.torch import load_file
+
+    again.load_state_dict(load_file(str(tmp_path / "tuned.safetensors")))
+    again.eval(), net.eval()
+    with torch.no_grad():
+        fa, fb, fc = again.condition(rgb), net.condition(rgb), frozen.condition(rgb)
+    assert all(torch.equal(a, b) for a, b in zip(fa, fb))
+    assert not torch.allclose(fa[-1], fc[-1])
+
+
+def test_tuned_blocks_are_checked():
+    with pytest.raises(ValueError, match="pretrained_tune needs a pretrained encoder"):
+        SmallModelConfig(**TINY, pretrained_tune=2)
+    with pytest.raises(ValueError, match="pretrained_tune must be >= 0"):
+        SmallModelConfig(**TINY, pretrained="efficientnet-lite0", pretrained_tune=-1)
+    with pytest.raises(ValueError, match="pretrained_tune 17: 'efficientnet-lite0' has 16 blocks"):
+        SmallVideoDepthNet(SmallModelConfig(**TINY, pretrained="efficientnet-lite0", pretrained_tune=17))

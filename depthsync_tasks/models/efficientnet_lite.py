@@ -92,19 +92,23 @@ class EfficientNetLite0(nn.Module):
         """RGB in [0,1] -> the network's input range (TensorFlow's Lite preprocessing: (x - 127) / 128)."""
         return (rgb * 255.0 - 127.0) / 128.0
 
-    def _trunk(self, rgb: torch.Tensor, taps: tuple[int, ...]) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """Stem and blocks: (the last block's output, the outputs of the blocks in ``taps``)."""
-        x = F.relu6(self._bn0(self._conv_stem(self.normalise(rgb))))
+    def _trunk(self, rgb: torch.Tensor, taps: tuple[int, ...], grad_from: int = 0) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Stem and blocks: (the last block's output, the outputs of the blocks in ``taps``). The stem
+        and the blocks before ``grad_from`` run without gradient (a frozen front)."""
         out = []
+        with torch.set_grad_enabled(torch.is_grad_enabled() and grad_from == 0):
+            x = F.relu6(self._bn0(self._conv_stem(self.normalise(rgb))))
         for i, block in enumerate(self._blocks):
-            x = block(x)
+            with torch.set_grad_enabled(torch.is_grad_enabled() and i >= grad_from):
+                x = block(x)
             if i in taps:
                 out.append(x)
         return x, out
 
-    def features(self, rgb: torch.Tensor) -> list[torch.Tensor]:
-        """rgb ``[N,3,H,W]`` in [0,1] -> the stage outputs at strides 4, 8, 16, 32 (``PYRAMID_CHANNELS``)."""
-        return self._trunk(rgb, PYRAMID_BLOCKS)[1]
+    def features(self, rgb: torch.Tensor, grad_from: int | None = None) -> list[torch.Tensor]:
+        """rgb ``[N,3,H,W]`` in [0,1] -> the stage outputs at strides 4, 8, 16, 32 (``PYRAMID_CHANNELS``);
+        ``grad_from``: the first block that computes with gradient (None: none, the frozen encoder)."""
+        return self._trunk(rgb, PYRAMID_BLOCKS, len(self._blocks) if grad_from is None else grad_from)[1]
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         """ImageNet logits (needs ``with_head=True``)."""

@@ -99,6 +99,16 @@ class SmallModelConfig:
     #: the pretrained encoder sees the frames upsampled by this factor (2: its strides 4..32 land on
     #: this encoder's 1/2..1/16 levels, and objects appear nearer ImageNet's scale)
     pretrained_scale: int = 2
+    #: how many of the pretrained encoder's last blocks are trained with the rest (0: all frozen, the
+    #: third generation); trained blocks are part of this network's state dict (``encoder.pre_tuned.*``)
+    #: and keep their batch-norm statistics frozen
+    pretrained_tune: int = 0
+
+    def __post_init__(self) -> None:
+        if self.pretrained_tune < 0:
+            raise ValueError(f"small model config: pretrained_tune must be >= 0, got {self.pretrained_tune}")
+        if self.pretrained_tune and not self.pretrained:
+            raise ValueError("small model config: pretrained_tune needs a pretrained encoder (pretrained='efficientnet-lite0')")
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -277,6 +287,13 @@ class RGBEncoder(nn.Module):
             if len(channels) != len(ch) - 1:
                 raise ValueError(f"pretrained encoder {cfg.pretrained!r} gives {len(channels)} levels, this encoder has {len(ch) - 1} below full resolution")
             self._backbone = (backbone,)  # a tuple: not a submodule, so not in state_dict / parameters / optimiser
+            n_blocks = len(backbone._blocks)
+            if cfg.pretrained_tune > n_blocks:
+                raise ValueError(f"pretrained_tune {cfg.pretrained_tune}: {cfg.pretrained!r} has {n_blocks} blocks")
+            self._tune_from = n_blocks - cfg.pretrained_tune
+            if cfg.pretrained_tune:
+                # the same modules as the backbone's last blocks: registered, so trained and saved
+                self.pre_tuned = nn.ModuleList(list(backbone._blocks)[self._tune_from :]).requires_grad_(True)
             self.pre_proj = nn.ModuleList([nn.Conv2d(cp, c, 1) for cp, c in zip(channels, ch[1:])])
             for conv in self.pre_proj:
                 nn.init.zeros_(conv.weight)
@@ -299,13 +316,20 @@ class RGBEncoder(nn.Module):
             b._apply(fn)
         return super()._apply(fn, recurse)
 
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if hasattr(self, "pre_tuned"):
+            self.pre_tuned.eval()  # ImageNet batch statistics: clips of a few frames would only add noise
+        return self
+
     def pretrained_features(self, rgb: torch.Tensor) -> list[torch.Tensor]:
-        """The frozen pyramid of ``rgb [N,3,H,W]`` (no gradient), at levels 1..4 of this encoder."""
+        """The pretrained pyramid of ``rgb [N,3,H,W]`` at levels 1..4 of this encoder (gradient only
+        through the ``pretrained_tune`` trained last blocks)."""
         backbone = self._backbone[0]
         H, W = rgb.shape[-2:]
         with torch.no_grad():
             x = rgb if self.pretrained_scale == 1 else F.interpolate(rgb, scale_factor=float(self.pretrained_scale), mode="bilinear", align_corners=False)
-            pyr = backbone.features(x.clamp(0.0, 1.0))
+        pyr = backbone.features(x.clamp(0.0, 1.0), grad_from=self._tune_from)
         out = []
         for lvl, f in enumerate(pyr, start=1):
             size = (H >> lvl, W >> lvl)

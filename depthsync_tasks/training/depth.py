@@ -100,6 +100,8 @@ class TrainConfig:
     ssi_weight: float = 0.0
     #: probability of training at exactly sigma_max (the sampler's first step)
     p_sigma_max: float = 0.25
+    #: the learning rate of the pretrained encoder's trained blocks (``model.pretrained_tune``) relative to ``lr``
+    pretrained_lr_factor: float = 0.1
     autocast: bool = field(default_factory=bf16_is_fast)  # bfloat16 only where it is fast
     threads: int = 1
     model: dict[str, Any] = field(default_factory=lambda: SmallModelConfig(precond="x0").to_dict())
@@ -240,14 +242,16 @@ def build_state(cfg: TrainConfig) -> TrainState:
     ema = SmallVideoDepthNet(mcfg)
     ema.load_state_dict(net.state_dict())
     ema.requires_grad_(False)
-    decay, no_decay = [], []
+    decay, no_decay, tuned = [], [], []
     for n, p in net.named_parameters():
-        (no_decay if p.ndim <= 1 else decay).append(p)
-    opt = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=cfg.lr,
-        betas=(0.9, 0.99),
-    )
+        (tuned if n.startswith("encoder.pre_tuned.") else no_decay if p.ndim <= 1 else decay).append(p)
+    groups = [
+        {"params": decay, "weight_decay": cfg.weight_decay, "lr_factor": 1.0},
+        {"params": no_decay, "weight_decay": 0.0, "lr_factor": 1.0},
+    ]
+    if tuned:  # the pretrained encoder's trained blocks: a smaller step, no decay away from ImageNet's weights
+        groups.append({"params": tuned, "weight_decay": 0.0, "lr_factor": cfg.pretrained_lr_factor})
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.99))
     return TrainState(net, ema, opt)
 
 
@@ -283,12 +287,13 @@ def load_checkpoint(state: TrainState, path: str | Path) -> dict[str, Any]:
 
 def init_weights(state: TrainState, path: str | Path) -> None:
     """Warm start: network (and EMA) weights from a ``last.pt`` checkpoint (its EMA) or a ``.safetensors``.
-    Only the zero-initialised projections of a pretrained encoder (``encoder.pre_proj.*``) may be missing."""
+    Only the zero-initialised projections of a pretrained encoder (``encoder.pre_proj.*``) and its trained
+    blocks (``encoder.pre_tuned.*``, which then start from the pretrained weights) may be missing."""
     path = Path(path)
     sd = _load_file(str(path)) if path.suffix == ".safetensors" else torch.load(path, map_location="cpu", weights_only=False)["ema"]
     for net in (state.net, state.ema):
         missing, unexpected = net.load_state_dict(sd, strict=False)
-        bad = [k for k in missing if not k.startswith("encoder.pre_proj.")]
+        bad = [k for k in missing if not k.startswith(("encoder.pre_proj.", "encoder.pre_tuned."))]
         if bad or unexpected:
             raise ValueError(f"init_from {path}: does not match the model: missing {bad[:5]}, unexpected {unexpected[:5]}")
 
@@ -448,7 +453,7 @@ class Trainer:
             step = st.step
             rgb, values, valid, sigma, noise = self.batch(step)
             for g in st.opt.param_groups:
-                g["lr"] = _lr_at(step, cfg)
+                g["lr"] = _lr_at(step, cfg) * g.get("lr_factor", 1.0)
             st.net.train()
             loss, parts = diffusion_loss(
                 st.net, rgb, values, valid, sigma, noise, cfg.grad_weight, cfg.autocast, cfg.ssi_weight
