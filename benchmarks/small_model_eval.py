@@ -167,6 +167,8 @@ def main(argv=None) -> int:
     p.add_argument("--precision", default="auto")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--flip-tta", action="store_true",
+                   help="average each clean prediction with the mirrored window's (the model option flip_tta)")
     p.add_argument("--resolution", choices=("native", "processing"), default="native",
                    help="native: prediction upsampled bilinearly to the ground truth's 480x640; processing: "
                    "ground truth resized by nearest neighbour to the model's resolution (the benchmark's convention; "
@@ -178,7 +180,7 @@ def main(argv=None) -> int:
 
     from depthsync_plugins.builtin.small import SmallDepthModel
 
-    model = SmallDepthModel(weights=args.weights, precision=args.precision)
+    model = SmallDepthModel(weights=args.weights, precision=args.precision, flip_tta=args.flip_tta)
     hw = model.default_resolution
     report = {
         "model": model.name,
