@@ -100,8 +100,7 @@ class TrainConfig:
     ssi_weight: float = 0.0
     #: probability of training at exactly sigma_max (the sampler's first step)
     p_sigma_max: float = 0.25
-    #: the learning rate of the pretrained encoder's trained blocks (``model.pretrained_tune``) relative to ``lr``
-    pretrained_lr_factor: float = 0.1
+    pretrained_lr_factor: float = 0.1  #: lr of the encoder's trained blocks (model.pretrained_tune) relative to lr
     autocast: bool = field(default_factory=bf16_is_fast)  # bfloat16 only where it is fast
     threads: int = 1
     model: dict[str, Any] = field(default_factory=lambda: SmallModelConfig(precond="x0").to_dict())
@@ -245,10 +244,7 @@ def build_state(cfg: TrainConfig) -> TrainState:
     decay, no_decay, tuned = [], [], []
     for n, p in net.named_parameters():
         (tuned if n.startswith("encoder.pre_tuned.") else no_decay if p.ndim <= 1 else decay).append(p)
-    groups = [
-        {"params": decay, "weight_decay": cfg.weight_decay, "lr_factor": 1.0},
-        {"params": no_decay, "weight_decay": 0.0, "lr_factor": 1.0},
-    ]
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay, "lr_factor": 1.0}, {"params": no_decay, "weight_decay": 0.0, "lr_factor": 1.0}]
     if tuned:  # the pretrained encoder's trained blocks: a smaller step, no decay away from ImageNet's weights
         groups.append({"params": tuned, "weight_decay": 0.0, "lr_factor": cfg.pretrained_lr_factor})
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.99))
@@ -287,8 +283,7 @@ def load_checkpoint(state: TrainState, path: str | Path) -> dict[str, Any]:
 
 def init_weights(state: TrainState, path: str | Path) -> None:
     """Warm start: network (and EMA) weights from a ``last.pt`` checkpoint (its EMA) or a ``.safetensors``.
-    Only the zero-initialised projections of a pretrained encoder (``encoder.pre_proj.*``) and its trained
-    blocks (``encoder.pre_tuned.*``, which then start from the pretrained weights) may be missing."""
+    Only a pretrained encoder's zero-initialised projections and trained blocks (``encoder.pre_proj/pre_tuned.*``) may be missing."""
     path = Path(path)
     sd = _load_file(str(path)) if path.suffix == ".safetensors" else torch.load(path, map_location="cpu", weights_only=False)["ema"]
     for net in (state.net, state.ema):
