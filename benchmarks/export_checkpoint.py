@@ -34,7 +34,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"{ck_path}: not a depthsync train checkpoint (no 'ema' / 'config')")
     net = SmallVideoDepthNet(SmallModelConfig.from_dict(ck["config"]["model"]))
     net.load_state_dict(ck["ema"])
-    last = ck["history"][-1] if ck["history"] else None
+    hist = ck["history"]
+    last = hist[-1] if hist and hist[-1].get("step") == ck["step"] else None  # a validation of these weights, not earlier ones
     export_weights(net, {"step": ck["step"], "validation": last, "train_config": ck["config"]}, a.stem)
     print(f"{ck_path}: step {ck['step']} -> {a.stem}.safetensors")
     return 0
