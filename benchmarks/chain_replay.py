@@ -1,5 +1,5 @@
 """Replays ``tracked-cameras``' anchoring chain offline, window by window, on the windows and tracks a
-benchmark store already holds, and says where the chain's scale goes wrong (README, "Holding the chain").
+benchmark store already holds, and says where the chain's scale goes wrong (docs/measurements.md, "Holding the chain").
 
 The raw windows are a ``baseline`` run's (``--raw``: its store; the model's prediction before any
 anchoring), the tracks a ``tracked-cameras`` run's (``--tracks``: its store, DIS at 4x, already in

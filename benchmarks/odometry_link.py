@@ -1,5 +1,5 @@
 """One link of ``tracked-cameras``' chain, measured alone: does a window's odometry carry the scale of the
-overlap's cameras to the frames past it? (README, "Converging the bundle adjustment".)
+overlap's cameras to the frames past it? (docs/measurements.md, "Converging the bundle adjustment".)
 
 On a validation walkthrough (96x128; never the held-out 910001), windows of 90 frames start every 60; each
 gets the *true* cameras for its first 30 frames (the overlap, as a perfect previous window would give them)

@@ -1,5 +1,5 @@
 """How much the camera moves against how much it turns, per window: the measure behind
-``post.anchor_min_parallax_ratio`` (README, "The rotating camera").
+``post.anchor_min_parallax_ratio`` (docs/measurements.md, "The rotating camera").
 
 For each sequence, every window (90 frames, a new one every 60; a shorter sequence is one window) is
 tracked with DIS at 4x the processing resolution on a 16-pixel grid (what ``tracked-cameras`` runs), the

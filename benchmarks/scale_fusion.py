@@ -1,6 +1,6 @@
 """``stitch.scale_fusion`` offline: a ``tracked-cameras`` run's stored windows fused with the model's own
 per-window scale at several stiffnesses, blended as the stitch blends them, and scored after one global
-alignment (README, "Fusing the chain with the model's scale").
+alignment (docs/measurements.md, "Fusing the chain with the model's scale").
 
     python benchmarks/scale_fusion.py --windows TRACKED_KEY_DIR --input DIR [--raw BASELINE_KEY_DIR]
         [--stiffness 0,3,10,30,100] [--order 1|2] [--out FILE.json]

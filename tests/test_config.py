@@ -39,8 +39,9 @@ def test_presets_differ_only_in_switches():
     same = tracks.override({"post.anchor_min_parallax_ratio": p["tracked-cameras"].post.anchor_min_parallax_ratio,
                             "post.anchor_edge_frames": p["tracked-cameras"].post.anchor_edge_frames})
     assert same.to_dict() | {"preset": "tracked-cameras"} == p["tracked-cameras"].to_dict()
-    # the fusion of the chain's scales with the model's is an option in no preset (README, "Fusing the chain with
-    # the model's scale": it gained on the validation walks, not on the held-out ones), and only the stitch reads it
+    # the fusion of the chain's scales with the model's is an option in no preset (docs/measurements.md, "Fusing the
+    # chain with the model's scale": it gained on the validation walks, not on the held-out ones), and only the stitch
+    # reads it
     assert not any(c.stitch.scale_fusion for c in p.values())
     assert p["tracked-cameras"].override({"stitch.scale_fusion": 1000.0}).window_hash() == p["tracked-cameras"].window_hash()
     assert all((c.post.anchor_min_parallax_ratio > 0) == (n in anchored) for n, c in p.items())

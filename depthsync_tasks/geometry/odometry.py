@@ -231,8 +231,8 @@ def _bundle_adjust_lm(pts, vis, K, w2c, posed, fixed, X, ok, iters, huber, tol=1
 
     ``adjustment="lm"``. Converged, it removes the bias 100 L-BFGS iterations leave: with the true tracks plus
     0.2 px of noise and the true cameras on the overlap, the frames past it came out 3.1 % short of the
-    true path on average over 7 windows of a validation walkthrough, now +0.05 % (README, "Converging the bundle
-    adjustment"), a bias that compounds along a chain of windows."""
+    true path on average over 7 windows of a validation walkthrough, now +0.05 % (docs/measurements.md, "Converging
+    the bundle adjustment"), a bias that compounds along a chain of windows."""
     obs_n, obs_t = np.nonzero(vis & ok[:, None] & posed[None, :])
     free = posed & ~fixed
     if len(obs_n) == 0 or not free.any():
@@ -353,8 +353,8 @@ def track_odometry(
         ba_iters: iterations of the final bundle adjustment (0: none; None: 100 L-BFGS iterations, or at most
             50 Levenberg-Marquardt steps, which converge in about 5).
         adjustment: the bundle adjustment: ``"lbfgs"`` (torch's L-BFGS; the committed ``tracked-cameras``'),
-            ``"lm"`` (Levenberg-Marquardt with the points eliminated; converged: README, "Converging the bundle
-            adjustment").
+            ``"lm"`` (Levenberg-Marquardt with the points eliminated; converged: docs/measurements.md, "Converging the
+            bundle adjustment").
         weak_fraction: judged on the finished reconstruction: a frame PnP posed that sees fewer of its
             points than this fraction of the posed frames' median is a weak pose and is left unposed; and
             where fewer points than this fraction of the median are seen on both sides of a cut between two

@@ -155,7 +155,7 @@ class PostConfig:
     #: "tracks" (experimental), visual odometry on the window's tracks alone
     #: (``depthsync_tasks.geometry.odometry``), each window going on from the cameras the previous window
     #: gave the overlap, so no poses are needed (the ``tracked-cameras`` preset, with DIS tracks at 4x the
-    #: processing resolution; at 96x128 it did not beat ``baseline``: README, "Cameras from the tracks")
+    #: processing resolution; at 96x128 it did not beat ``baseline``: docs/measurements.md, "Cameras from the tracks")
     anchor_cameras: str = "input"
     #: with ``anchor_cameras = "tracks"``: how a window takes the previous one's scale: "cameras", its
     #: odometry goes on from the cameras the previous window gave the overlap frames; "overlap", its
@@ -166,8 +166,8 @@ class PostConfig:
     #: depth of the points they triangulate (the translation's parallax, radians), divided by their total
     #: rotation (radians, frame to frame), below this. Under a camera that turns several times faster than
     #: it moves, the rotation's errors (pose timing, rolling shutter, lens distortion) pass for parallax and
-    #: the points' depths are wrong. Measured per 90-frame window (README, "The rotating camera"): with the
-    #: input's poses TUM fr1_rpy, where the anchoring nearly doubled AbsRel, scores 0.11-0.21, the
+    #: the points' depths are wrong. Measured per 90-frame window (docs/measurements.md, "The rotating camera"): with
+    #: the input's poses TUM fr1_rpy, where the anchoring nearly doubled AbsRel, scores 0.11-0.21, the
     #: validation walkthroughs 0.23-1.32, SUN3D's fragments 0.33 and 1.41, Replica's keyframes 0.35; with
     #: the odometry's cameras, whose translation takes up part of those errors, TUM scores 0.12-0.25 and
     #: the others 0.37-1.28. Hence 0.15 in ``known-cameras``, 0.3 in ``tracked-cameras``. 0: no check
@@ -176,12 +176,12 @@ class PostConfig:
     #: too few points) take one fit pooled over the points of the nearest this many anchored frames; 0: the
     #: edge frame's own (smoothed) fit. Under ``anchor_cameras = "tracks"`` whole stretches go unposed where
     #: the tracks break, and the edge frame's fit, from a weak model and few points, carried them a factor ~2
-    #: off (README, "Holding the chain"); 24 in ``tracked-cameras``
+    #: off (docs/measurements.md, "Holding the chain"); 24 in ``tracked-cameras``
     anchor_edge_frames: int = 0
     #: a window left as predicted (its cameras mostly turn, too few points) is fitted, scale and shift, to
     #: the previous window's values on the overlap, so that the video's units go on through it instead of
     #: taking the model's own scale for that window, which the next window's restart then carried on (a
-    #: factor 1.5 jump on validation walk 9,100,005; README, "Converging the bundle adjustment")
+    #: factor 1.5 jump on validation walk 9,100,005; docs/measurements.md, "Converging the bundle adjustment")
     anchor_bridge: bool = False
     #: with ``anchor_cameras = "tracks"``: an odometry segment after a window's first (split off where few
     #: points span a cut, its scale linked through the prediction) is anchored only if it has this many
@@ -191,8 +191,8 @@ class PostConfig:
     anchor_min_segment_frames: int = 0
     #: with ``anchor_cameras = "tracks"``: the odometry's bundle adjustment, "lbfgs" (100 L-BFGS steps, which
     #: stop short and leave each link of the chain ~3 % short with 0.2 px of track noise) or "lm" (converged
-    #: Levenberg-Marquardt: README, "Converging the bundle adjustment"; its cameras hold their scale, but the
-    #: depth on the validation walks did not follow, so ``tracked-cameras`` keeps "lbfgs")
+    #: Levenberg-Marquardt: docs/measurements.md, "Converging the bundle adjustment"; its cameras hold their scale,
+    #: but the depth on the validation walks did not follow, so ``tracked-cameras`` keeps "lbfgs")
     anchor_adjustment: str = "lbfgs"
     #: with ``anchor_cameras = "tracks"``: how an odometry segment's units are linked to the previous one's:
     #: "ratio" of the per-frame fitted scales of three frames on either side of the split, or "fits": the two
@@ -210,7 +210,8 @@ class StitchConfig:
     #: not drift; the value is the smoother's stiffness (large: the chain as it is). 0: off, in every
     #: preset. 1000 (with ``scale_fusion_order`` 2) was chosen on validation walks 9,100,004-5 (AbsRel -11 %
     #: on both); on the held-out sequences it gained 11 % on the 2000-frame walk, left the 1000-frame walk as it
-    #: was and cost 7-Scenes 7 % (README, "Fusing the chain with the model's scale"), so it is an option. Only the stitch reads it:
+    #: was and cost 7-Scenes 7 % (docs/measurements.md, "Fusing the chain with the model's scale"), so it is an
+    #: option. Only the stitch reads it:
     #: changing it recomputes no window
     scale_fusion: float = 0.0
     #: what the stiffness penalises: 1, the correction's change from window to window (a random-walk
@@ -558,7 +559,7 @@ PRESET_DESCRIPTIONS: dict[str, str] = {
 #: command line names none: a preset is a method configuration, and these are not part of one
 PRESET_RUN_SETTINGS: dict[str, dict[str, Any]] = {
     # DIS at 4x the processing resolution on a grid 4 processing pixels wide: chosen on the validation
-    # walkthroughs 9,100,001-3 (benchmarks/odometry_drift.py, README "Tracking at the input's resolution")
+    # walkthroughs 9,100,001-3 (benchmarks/odometry_drift.py, docs/measurements.md "Tracking at the input's resolution")
     "tracked-cameras": {"tracker": {"name": "dis", "options": {"grid_spacing": 16, "border": 16}},
                         "track_resolution": "x4"},
 }
@@ -608,7 +609,7 @@ def presets() -> dict[str, Config]:
         "tracked-cameras": _preset(
             # known-cameras with the cameras from the window's tracks (the odometry's wide-baseline start,
             # source-resolution tracks: PRESET_RUN_SETTINGS); validation walkthroughs 9,100,001-2 AbsRel
-            # 0.190 / 0.219 against baseline's 0.293 / 0.305 (README, "Cameras from the tracks")
+            # 0.190 / 0.219 against baseline's 0.293 / 0.305 (docs/measurements.md, "Cameras from the tracks")
             "tracked-cameras", **{"scale.enabled": False, "geometry.enabled": False, "post.anchor": True,
                                   "post.geometry": True, "geometry.poses": "input", "geometry.resolution_factor": 2,
                                   "geometry.lr": {"-2": 0.02, "-1": 0.08}, "post.anchor_cameras": "tracks",

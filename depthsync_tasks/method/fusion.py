@@ -2,7 +2,7 @@
 weighed against the model's own scale, over the whole video, before the windows are blended.
 
 Cameras from the tracks carry one scale from window to window, but each link of that chain adds a
-small error, so the chain's scale wanders like a random walk (README, "Holding the chain": a factor
+small error, so the chain's scale wanders like a random walk (docs/measurements.md, "Holding the chain": a factor
 1.8 over 700 frames on the held-out walk). The model's prediction of each window has its own scale
 too, off the truth by a larger error, but one that does not add up from window to window. The two
 are fused as a smoother over the windows: with ``y_w`` the log of window ``w``'s model scale (how the
