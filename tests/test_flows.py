@@ -19,6 +19,37 @@ def test_resolve_resolution_rounds_to_the_model_multiple():
     assert resolve_resolution([3, 3], (480, 640), (64, 64), 16) == (16, 16)
 
 
+def test_default_resolution_keeps_a_wide_inputs_aspect_ratio():
+    """With no request, an input wider than the model's default aspect ratio (by more than the training
+    crops' jitter) keeps its aspect ratio at the default height; 4:3, slightly wider and portrait inputs
+    take the default."""
+    small = ((96, 128), 16)
+    assert resolve_resolution(None, (480, 640), *small) == (96, 128)  # 4:3: the default
+    assert resolve_resolution(None, (180, 320), *small) == (96, 176)  # 16:9: 96 x 170.7, rounded
+    assert resolve_resolution(None, (1080, 1920), *small) == (96, 176)
+    assert resolve_resolution(None, (400, 640), *small) == (96, 160)  # 16:10
+    assert resolve_resolution(None, (480, 700), *small) == (96, 128)  # 1.094 x 4:3: within the factor
+    assert resolve_resolution(None, (640, 360), *small) == (96, 128)  # portrait: the default (measured)
+    assert resolve_resolution(None, None, *small) == (96, 128)  # size unknown
+    assert resolve_resolution([None, 128], (180, 320), *small) == (80, 128)  # a request wins
+    assert resolve_resolution([96, 128], (180, 320), *small) == (96, 128)
+    with pytest.raises(ValueError, match="input's size"):
+        resolve_resolution([None, 128], None, *small)
+
+
+def test_decode_of_a_wide_input_keeps_its_aspect_ratio(tmp_path):
+    """The decode task at the model's default resolution: a 3:1 input decodes at the default height
+    and three times its width, a portrait one at the default."""
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    for name, (h, w), want in (("wide", (32, 96), (64, 192)), ("tall", (96, 32), (64, 64))):
+        render_scene(seed=2, num_frames=3, height=h, width=w).write_folder(tmp_path / name)
+        s = small_settings(tmp_path / "store.zarr", resolution=None)
+        vid = DepthStore.open(s.store).claim_video(name, str(tmp_path / name))
+        ref = tasks.decode_frames.fn(s.to_dict(), str(tmp_path / name), vid)
+        assert (ref["height"], ref["width"]) == want, name
+
+
 def test_rgb_float_layout():
     frames = np.zeros((2, 4, 5, 3), np.uint8)
     frames[..., 1] = 255

@@ -19,7 +19,8 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components
-from depthsync_flows.settings import TASK_VERSIONS, RunSettings, fingerprint, key, resolve_resolution
+from depthsync_flows.settings import (DEFAULT_RESOLUTION_RULE, TASK_VERSIONS, RunSettings, fingerprint, key,
+                                      resolve_resolution)
 from depthsync_flows.tasks._common import _cached, _miss, decoded_path, log, open_video
 from depthsync_storage import VideoGroup, layout
 
@@ -32,7 +33,7 @@ def decode_request_key(settings: RunSettings, source: str, source_fingerprint: s
     default resolution and multiple resolve the request), stride and frame cap
     (``source_fingerprint``: ``fingerprint(source)`` when the caller has it already)."""
     fp = fingerprint(source) if source_fingerprint is None else source_fingerprint
-    return key("decode-request", TASK_VERSIONS["decode"], fp, settings.resolution,
+    return key("decode-request", TASK_VERSIONS["decode"], DEFAULT_RESOLUTION_RULE, fp, settings.resolution,
                settings.spec("model").identity(), settings.stride, settings.max_frames)
 
 
@@ -59,7 +60,8 @@ def decode_frames(settings: dict[str, Any], source: str, video_id: str) -> dict[
     """Decode the input at processing resolution into ``decoded/<key>/`` (see the module).
 
     Processing resolution: the settings' ``[H, W]`` or ``[None, W]`` (keeping the aspect ratio),
-    else the model's ``default_resolution``, rounded to the model's ``resolution_multiple``.
+    else the model's ``default_resolution`` (at its height with the input's aspect ratio for an input
+    wider than it, ``settings.resolve_resolution``), rounded to the model's ``resolution_multiple``.
     Returns the decode's reference (``key``, ``path``, ``content``, ``frames``, ``height``,
     ``width``, ``has_gt``, ...) that every later task reads its inputs through.
     """
@@ -97,9 +99,9 @@ def _resolve(s: RunSettings, source: str) -> tuple[int, int]:
     model = components.load(s.spec("model"))
     model_default, multiple = tuple(model.default_resolution), int(model.resolution_multiple)
     native = None
-    if s.resolution is not None and s.resolution[0] is None:
-        native = tuple(open_input(source, max_frames=1).frames.shape[1:3])
-    return resolve_resolution(s.resolution, native or model_default, model_default, multiple)
+    if s.resolution is None or s.resolution[0] is None:  # the default follows a wide input's aspect ratio
+        native = tuple(int(v) for v in open_input(source, max_frames=1).frames.shape[1:3])
+    return resolve_resolution(s.resolution, native, model_default, multiple)
 
 
 def _decode(v: VideoGroup, s: RunSettings, source: str, dk: str, hw: tuple[int, int]) -> dict[str, Any]:
