@@ -146,6 +146,41 @@ def test_mp4_round_trip(tmp_path, scene):
     assert open_input(path, resolution=32).frames.shape == (8, 24, 32, 3)
 
 
+def _set_display_matrix(path: Path, matrix: list[int]) -> None:
+    """Write ``matrix`` (the 3x3 of an mp4 track header: 16.16 fixed point, the last column 2.30) into the
+    video track's ``tkhd`` box, as a phone does for a video filmed upright."""
+    import struct
+
+    b = bytearray(path.read_bytes())
+    i = b.index(b"tkhd")
+    assert b[i + 4] == 0, "expected a version-0 track header"
+    b[i + 44:i + 80] = struct.pack(">9i", *matrix)
+    path.write_bytes(bytes(b))
+
+
+@pytest.mark.parametrize("matrix, turns", [
+    ([0, 0x10000, 0, -0x10000, 0, 0, 0, 0, 0x40000000], -1),  # shown turned 90 degrees clockwise
+    ([-0x10000, 0, 0, 0, -0x10000, 0, 0, 0, 0x40000000], 2),
+    ([0, -0x10000, 0, 0x10000, 0, 0, 0, 0, 0x40000000], 1),
+])
+def test_video_with_a_display_rotation_reads_upright(tmp_path, scene, matrix, turns):
+    """A video whose container says to show it turned (a phone's portrait video) is read turned, eagerly
+    and lazily, as OpenCV's decoder (which applies the rotation itself) shows it."""
+    path = scene.write_video(tmp_path / "v.mp4", fps=12)
+    stored = open_input(path).frames
+    _set_display_matrix(path, matrix)
+    vi = open_input(path)
+    want = np.rot90(stored, turns, axes=(1, 2))
+    assert vi.frames.shape == want.shape and np.array_equal(vi.frames, want)
+    assert np.array_equal(np.asarray(open_input(path, lazy=True).frames[0:3]), want[:3])
+    cap = cv2.VideoCapture(str(path))
+    ok, shown = cap.read()
+    cap.release()
+    assert ok and np.abs(shown[..., ::-1].astype(int) - vi.frames[0]).mean() < 1
+    if turns == -1:  # the stored top row is shown on the right
+        assert np.array_equal(vi.frames[0][:, -1], stored[0][0])
+
+
 def test_tum_format_round_trip(tmp_path, scene):
     """A TUM folder built from a synthetic scene: depth / 5000, quaternion poses, timestamps."""
     folder = tmp_path / "rgbd_dataset_freiburg1_synthetic"

@@ -76,9 +76,19 @@ def probe_video(path: Path) -> tuple[int | None, int]:
 # ----------------------------------------------------------------------------------------------
 # readers
 # ----------------------------------------------------------------------------------------------
+def upright(frame: np.ndarray, rotation: float | None) -> np.ndarray:
+    """A decoded frame as it is meant to be shown: ``rotation`` is the angle (degrees, counter-clockwise)
+    of the container's display matrix (PyAV's ``VideoFrame.rotation``; a phone's portrait video is stored
+    landscape with -90 or 90), rounded to a quarter turn. The frame comes back turned by it, as FFmpeg's
+    and OpenCV's players show it (OpenCV's decoder, the fallback below, turns it the same way itself)."""
+    k = int(round(float(rotation or 0) / 90.0)) % 4
+    return np.ascontiguousarray(np.rot90(frame, k)) if k else frame
+
+
 def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | None = None) -> Iterator[np.ndarray]:
     """The kept frames of a video (every ``stride``-th, at most ``max_frames``), RGB uint8
-    ``[H,W,3]``, decoded one at a time: PyAV, or OpenCV when PyAV gives no frame at all.
+    ``[H,W,3]`` upright (turned by the container's display rotation, :func:`upright`), decoded one at a
+    time: PyAV, or OpenCV when PyAV gives no frame at all.
 
     ``status`` (filled as decoding goes): ``fps``, ``stated`` (the container's frame count),
     ``decoded`` (frames decoded, kept or not), ``complete`` (decoding ran to the end of the
@@ -104,7 +114,7 @@ def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | N
                     st["decoded"] = k + 1
                     if k % stride == 0:
                         kept += 1
-                        yield frame.to_ndarray(format="rgb24")
+                        yield upright(frame.to_ndarray(format="rgb24"), getattr(frame, "rotation", 0))
                         if max_frames is not None and kept >= max_frames:
                             st["complete"] = False  # stopped on purpose: nothing to compare
                             return
