@@ -31,7 +31,8 @@ from depthsync_flows.components import ComponentSpec
 from depthsync_tasks.method.config import Config, stable_hash
 
 #: bump when what a task writes changes, so old results are recomputed
-TASK_VERSIONS = {"decode": "1", "normals": "1", "tracks": "1", "window": "1", "stitch": "1", "evaluate": "2"}
+#: "decode" 2: videos read upright (their display rotation applied), so no decode made sideways is reused
+TASK_VERSIONS = {"decode": "2", "normals": "1", "tracks": "1", "window": "1", "stitch": "1", "evaluate": "2"}
 
 
 @dataclass

@@ -179,6 +179,10 @@ def test_video_with_a_display_rotation_reads_upright(tmp_path, scene, matrix, tu
     assert ok and np.abs(shown[..., ::-1].astype(int) - vi.frames[0]).mean() < 1
     if turns == -1:  # the stored top row is shown on the right
         assert np.array_equal(vi.frames[0][:, -1], stored[0][0])
+    # the turns enter the content hash (every cache key follows it); a video shown as stored has none
+    assert vi.settings["upright_turns"] == turns % 4
+    assert open_input(path, lazy=True).settings["upright_turns"] == turns % 4
+    assert "upright_turns" not in open_input(scene.write_video(tmp_path / "plain.mp4", fps=12)).settings
 
 
 def test_tum_format_round_trip(tmp_path, scene):

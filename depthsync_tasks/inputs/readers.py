@@ -160,7 +160,8 @@ def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = 
         if not images:
             raise InputError(f"{p}: folder with no frames; expected {_EXPECTED}")
         vi = _open_images(p, images, stride, max_frames)
-    vi.settings = {"resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
+    vi.settings = {**vi.settings,  # a reader's own (a video's upright turns)
+                   "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
                    "stride": int(stride), "max_frames": max_frames}
     if vi.gt_depth is not None and vi.gt_depth.shape != vi.frames.shape[:3]:
         raise InputError(f"{p}: depth frames of size {vi.gt_depth.shape[1:]} do not match colour frames of size "

@@ -92,10 +92,11 @@ def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | N
 
     ``status`` (filled as decoding goes): ``fps``, ``stated`` (the container's frame count),
     ``decoded`` (frames decoded, kept or not), ``complete`` (decoding ran to the end of the
-    stream, not stopped by ``max_frames``) and ``error`` (what ended PyAV early, or None).
+    stream, not stopped by ``max_frames``), ``error`` (what ended PyAV early, or None) and ``turns``
+    (the quarter turns the last frame was given by :func:`upright`).
     """
     st = status if status is not None else {}
-    st.update({"fps": 30.0, "stated": None, "decoded": 0, "complete": False, "error": None})
+    st.update({"fps": 30.0, "stated": None, "decoded": 0, "complete": False, "error": None, "turns": 0})
     kept = 0
     try:
         import av
@@ -114,7 +115,9 @@ def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | N
                     st["decoded"] = k + 1
                     if k % stride == 0:
                         kept += 1
-                        yield upright(frame.to_ndarray(format="rgb24"), getattr(frame, "rotation", 0))
+                        rotation = getattr(frame, "rotation", 0)
+                        st["turns"] = int(round(float(rotation or 0) / 90.0)) % 4
+                        yield upright(frame.to_ndarray(format="rgb24"), rotation)
                         if max_frames is not None and kept >= max_frames:
                             st["complete"] = False  # stopped on purpose: nothing to compare
                             return
@@ -154,14 +157,6 @@ def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | N
         raise InputError(f"{path}: unreadable, corrupt or empty video{why}; expected a video with at least one frame")
 
 
-def _read_video(path: Path, stride: int, max_frames: int | None, strict: bool = False) -> tuple[np.ndarray, float]:
-    status: dict = {}
-    frames = np.stack(list(iter_video(path, stride, max_frames, status)))
-    if status["complete"] and status["error"] is None:
-        truncated(path, status["stated"], status["decoded"], strict)
-    return frames, status["fps"]
-
-
 def _open_video_lazy(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:
     """The video as :class:`~depthsync_tasks.inputs.lazy.VideoFrames`: the frame count from the
     container's packets (demuxed, not decoded), the size and rate from its first frame."""
@@ -175,10 +170,19 @@ def _open_video_lazy(path: Path, stride, max_frames, strict: bool = False) -> Vi
         count = min(count, max_frames)
     frames = VideoFrames(path, stride, max_frames, strict, count, first.shape, stated)
     return VideoInput(frames=frames, intrinsics=None, gt_depth=None, gt_poses=None, kind="video",
-                      source=str(path), fps=status["fps"] / stride, files=[path])
+                      source=str(path), fps=status["fps"] / stride, files=[path], settings=_turned(status))
+
+
+def _turned(status: dict) -> dict:
+    """The reading settings that enter a video's content hash: the quarter turns that made it upright,
+    only when there are any (so the hash of a video shown as stored is what it was before turns were read)."""
+    return {"upright_turns": int(status["turns"])} if status.get("turns") else {}
 
 
 def _open_video(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:
-    frames, fps = _read_video(path, stride, max_frames, strict)
+    status: dict = {}
+    frames = np.stack(list(iter_video(path, stride, max_frames, status)))
+    if status["complete"] and status["error"] is None:
+        truncated(path, status["stated"], status["decoded"], strict)
     return VideoInput(frames=frames, intrinsics=None, gt_depth=None, gt_poses=None, kind="video",
-                      source=str(path), fps=fps / stride, files=[path])
+                      source=str(path), fps=status["fps"] / stride, files=[path], settings=_turned(status))
