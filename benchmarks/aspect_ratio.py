@@ -37,13 +37,12 @@ TALL = ["96x128", "144x80", "128x80"]
 
 
 def _data_root(arg: str | None) -> Path:
-    if arg:
-        return Path(arg)
-    here = Path(__file__).resolve().parent.parent
-    for cand in (here.parent / "shared" / "data", Path.cwd().parent / "shared" / "data"):
-        if cand.exists():
-            return cand
-    raise SystemExit("aspect_ratio: cannot find the shared data folder; pass --data-root")
+    from depthsync_flows.cli.train import _default_data_root  # the training command's search for ../shared/data
+
+    root = Path(arg or _default_data_root())
+    if not root.exists():
+        raise SystemExit(f"aspect_ratio: no shared data folder at {root}; pass --data-root")
+    return root
 
 
 def crop_folder(src: Path, dst: Path, hw: tuple[int, int], max_frames: int) -> None:
