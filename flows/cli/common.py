@@ -44,7 +44,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--normals-option", action="append", default=[], metavar="K=V")
     p.add_argument("--window", type=str, default=None, help="window size in frames (config window.size)")
     p.add_argument("--overlap", type=str, default=None, help="window overlap in frames (config window.overlap)")
-    p.add_argument("--resolution", default=None, help="processing resolution HxW or a width W (default: the model's)")
+    p.add_argument("--resolution", default=None, help="processing resolution HxW or a width W (default: the model's; an input wider than it keeps its aspect ratio at the model's height)")
     p.add_argument("--track-resolution", default=None,
                    help="resolution the tracker sees: processing (default: the decoded frames), native (the input's), "
                         "xN (N times the processing resolution) or HxW / a width W; tracks are stored in "
