@@ -238,15 +238,25 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
            config: dict[str, Any] | None = None, output_resolution: str | tuple[int, int] = "native",
            align_to_gt: bool = False, anchors: str | None = None, ply_every: int = 10) -> list[dict[str, Any]]:
     """Export every requested format of one video (or of each video in the store) into ``out``.
-    Returns one record per video: files written, what the values are, the resolution."""
+    Returns one record per video: files written, what the values are, the resolution. With every video
+    (``video`` None, no ``stitched`` or ``config``), a video without a finished result (one whose run
+    failed or is still going, in a collection's store) is passed over: its record is ``{"video": id,
+    "skipped": why, "files": {}}``; it is an error only when no video has one."""
     formats = list(dict.fromkeys(formats))
     store, ids = _plan(store_url, video, formats, out)
     if isinstance(output_resolution, str) and output_resolution not in ("native", "processing"):
         output_resolution = parse_output_resolution(output_resolution)
-    jobs = []
+    jobs, skipped = [], []
+    every = video is None and stitched is None and config is None
     for vid in ids:  # everything checked before the first file is written
         v = DepthStore.open(store.url).video(vid)
-        path = find_stitched(v, stitched, config)
+        try:
+            path = find_stitched(v, stitched, config)
+        except ExportError as exc:
+            if not every:
+                raise
+            skipped.append({"video": vid, "skipped": str(exc), "files": {}})
+            continue
         if align_to_gt and v.node(_dp(v, path, layout.GT_DEPTH)) is None:
             raise ExportError(f"--align-to-gt: video {vid!r} has no ground-truth depth in the store")
         if output_resolution == "native" or anchors not in (None, "gt"):
@@ -255,10 +265,13 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
                 raise ExportError(f"video {vid!r}: its input {src!r} is gone; the input's resolution needs its frames "
                                   "(use --output-resolution processing)")
         jobs.append((v, path))
+    if not jobs:
+        raise ExportError(f"store {store_url!r}: no video has a finished stitched result ("
+                          + "; ".join(r["skipped"] for r in skipped) + ")")
     anchor_rows = read_anchors(anchors) if anchors not in (None, "gt") else None
     _check_out(out)
     return [_export_one(v, path, formats, out, output_resolution, align_to_gt, anchors, anchor_rows, ply_every)
-            for v, path in jobs]
+            for v, path in jobs] + skipped
 
 
 def _native_hw(v: VideoGroup, stitch_path: str) -> tuple[int, int]:

@@ -219,3 +219,24 @@ def test_export_command_writes_files_and_bad_requests_exit_2_with_one_line(stitc
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and text in err[0] and err[0].startswith("depthsync: error:")
         assert not (tmp_path / "bad").exists() or os.listdir(tmp_path / "bad") == []
+
+
+def test_exporting_every_video_passes_over_one_without_a_finished_result(stitched_store, scene_folder, tmp_path, capsys):
+    """A collection's store where one video's run failed: exporting every video writes the finished ones and
+    names the other (a note on stderr, exit status 0); asked for by name, that video is an error."""
+    from depthsync_flows.cli import main
+
+    store = tmp_path / "store.zarr"
+    shutil.copytree(stitched_store["store"], store)
+    DepthStore.open(store).claim_video("failed", str(scene_folder) + "-gone")
+    recs = E.export(str(store), ["npz"], str(tmp_path / "out"), output_resolution="processing")
+    done = {r["video"]: r for r in recs}
+    assert set(done) == {stitched_store["video"], "failed"}
+    assert "no finished stitched result" in done["failed"]["skipped"] and done["failed"]["files"] == {}
+    assert _files(tmp_path / "out") == [f"{stitched_store['video']}_depth.npz"]
+    with pytest.raises(E.ExportError, match="'failed'.*no finished stitched result"):
+        E.export(str(store), ["npz"], str(tmp_path / "named"), video="failed", output_resolution="processing")
+    assert main(["export", str(store), "--format", "npz", "--out", str(tmp_path / "cli"),
+                 "--output-resolution", "processing"]) == 0
+    cap = capsys.readouterr()
+    assert "depthsync: note: video failed not exported" in cap.err and "relative depth at 64x64" in cap.out

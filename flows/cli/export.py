@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from depthsync_flows.cli.common import UsageError, print_json
+from depthsync_flows.cli.common import UsageError, note, print_json
 
 
 def add_parser(sub: Any) -> None:
@@ -39,6 +39,9 @@ def command(args: argparse.Namespace) -> int:
         print_json(records)
         return 0
     for r in records:
+        if "skipped" in r:
+            note(f"video {r['video']} not exported: {r['skipped']}")
+            continue
         print(f"video {r['video']}: {r['values']} depth at {r['resolution'][0]}x{r['resolution'][1]} ({r['meaning']})")
         for fmt, path in r["files"].items():
             print(f"  {fmt}: {path}")
