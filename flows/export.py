@@ -28,6 +28,9 @@ in-memory least squares up to float rounding, rtol 1e-9); ``--anchors FILE`` rea
 frames; ``--anchors gt`` draws the pixels it drew before it streamed up to
 :data:`ANCHOR_EXACT_PIXELS` valid ones, another uniform draw beyond (``exports.sample_valid``).
 The files are the same whatever the chunk sizes (byte for byte; the mp4: the same frames encoded).
+
+Why this module is long: it is the one place where a stored result becomes files, for five formats,
+with the checks before anything is written, the upsample task and the metric conversions they share.
 Left whole: the ply export's PnP pose chain without ground-truth poses tracks LK points over the
 whole video at the processing resolution (``LucasKanadeTracker.track`` carries its live points from
 frame to frame and cannot resume, so windows tracked apart would give other poses).
@@ -238,22 +241,19 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
            config: dict[str, Any] | None = None, output_resolution: str | tuple[int, int] = "native",
            align_to_gt: bool = False, anchors: str | None = None, ply_every: int = 10) -> list[dict[str, Any]]:
     """Export every requested format of one video (or of each video in the store) into ``out``.
-    Returns one record per video: files written, what the values are, the resolution. With every video
-    (``video`` None, no ``stitched`` or ``config``), a video without a finished result (one whose run
-    failed or is still going, in a collection's store) is passed over: its record is ``{"video": id,
-    "skipped": why, "files": {}}``; it is an error only when no video has one."""
+    Returns one record per video: files written, what the values are, the resolution; with every video
+    asked for, one without a finished result is passed over (``{"video", "skipped": why, "files": {}}``)."""
     formats = list(dict.fromkeys(formats))
     store, ids = _plan(store_url, video, formats, out)
     if isinstance(output_resolution, str) and output_resolution not in ("native", "processing"):
         output_resolution = parse_output_resolution(output_resolution)
     jobs, skipped = [], []
-    every = video is None and stitched is None and config is None
     for vid in ids:  # everything checked before the first file is written
         v = DepthStore.open(store.url).video(vid)
         try:
             path = find_stitched(v, stitched, config)
-        except ExportError as exc:
-            if not every:
+        except ExportError as exc:  # a failed or unfinished run in a collection's store: passed over
+            if video is not None or stitched is not None or config is not None:
                 raise
             skipped.append({"video": vid, "skipped": str(exc), "files": {}})
             continue
@@ -266,8 +266,8 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
                                   "(use --output-resolution processing)")
         jobs.append((v, path))
     if not jobs:
-        raise ExportError(f"store {store_url!r}: no video has a finished stitched result ("
-                          + "; ".join(r["skipped"] for r in skipped) + ")")
+        why = "; ".join(r["skipped"] for r in skipped)
+        raise ExportError(f"store {store_url!r}: no video has a finished stitched result ({why})")
     anchor_rows = read_anchors(anchors) if anchors not in (None, "gt") else None
     _check_out(out)
     return [_export_one(v, path, formats, out, output_resolution, align_to_gt, anchors, anchor_rows, ply_every)
