@@ -64,7 +64,8 @@ def crop_folder(src: Path, dst: Path, hw: tuple[int, int], max_frames: int) -> N
     (tmp / "depth").mkdir(exist_ok=True)
     for t in range(len(fr)):
         cv2.imwrite(str(tmp / "rgb" / f"{t:06d}.png"), cv2.cvtColor(fr[t, y0:y0 + h, x0:x0 + w], cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(tmp / "depth" / f"{t:06d}.png"), np.clip(gt[t, y0:y0 + h, x0:x0 + w] * 1000, 0, 65535).astype(np.uint16))
+        mm = np.clip(gt[t, y0:y0 + h, x0:x0 + w] * 1000, 0, 65535).astype(np.uint16)
+        cv2.imwrite(str(tmp / "depth" / f"{t:06d}.png"), mm)
     (tmp / "intrinsics.txt").write_text(f"{K[0, 0]} {K[1, 1]} {K[0, 2] - x0} {K[1, 2] - y0}\n")
     (tmp / "meta.json").write_text(json.dumps({"depth_scale": 1000.0, "fps": 30.0}))
     os.replace(tmp, dst)
