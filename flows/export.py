@@ -28,12 +28,12 @@ in-memory least squares up to float rounding, rtol 1e-9); ``--anchors FILE`` rea
 frames; ``--anchors gt`` draws the pixels it drew before it streamed up to
 :data:`ANCHOR_EXACT_PIXELS` valid ones, another uniform draw beyond (``exports.sample_valid``).
 The files are the same whatever the chunk sizes (byte for byte; the mp4: the same frames encoded).
-
-Why this module is long: it is the one place where a stored result becomes files, for five formats,
-with the checks before anything is written, the upsample task and the metric conversions they share.
 Left whole: the ply export's PnP pose chain without ground-truth poses tracks LK points over the
 whole video at the processing resolution (``LucasKanadeTracker.track`` carries its live points from
 frame to frame and cannot resume, so windows tracked apart would give other poses).
+
+Why this module is long: it is the one place where a stored result becomes files, for five formats,
+with the checks before anything is written, the upsample task and the metric conversions they share.
 """
 from __future__ import annotations
 
