@@ -18,7 +18,11 @@ resolutions named, with sampler seeds 0 and 1. Metrics: the run's own (one globa
 processing resolution) and, so that every resolution is scored on the same pixels, the stitched
 disparity upsampled bilinearly to the sequence's own size and aligned there the same way.
 
+With ``--above``, instead: the two SUN3D fragments as recorded (4:3) at 96x128 and above the training
+resolution (144x192, 192x256), the same runs and metrics.
+
     python benchmarks/aspect_ratio.py --out benchmarks/results/aspect_ratio.json
+    python benchmarks/aspect_ratio.py --above --out benchmarks/results/aspect_ratio_above.json
 """
 from __future__ import annotations
 
@@ -108,11 +112,16 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default="/tmp/depthsync-aspect", help="where the crops and the store go")
     ap.add_argument("--max-frames", type=int, default=120)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--above", action="store_true", help="4:3 fragments above the training resolution instead")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     data, work = _data_root(a.data_root), Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     sun = data / "train" / "sun3d_mit_76_studyroom"
+    if a.above:
+        jobs = [(f"sun3d{i} 4:3 (validation)", str(sun / f"fragment-{i}-rgbd-frames"), ["96x128", "144x192", "192x256"])
+                for i in (1, 2)]
+        return _measure(jobs, str(work / "store.zarr"), a, argv)
     crops = {
         "sun3d1 16:9 (validation)": (sun / "fragment-1-rgbd-frames", (360, 640), WIDE),
         "sun3d2 16:9 (validation)": (sun / "fragment-2-rgbd-frames", (360, 640), WIDE),
@@ -129,7 +138,10 @@ def main(argv=None) -> int:
         jobs.append((name, str(dst), resolutions))
     for name in ("dttd_lab_scene002", "replica_office0_keyframes"):
         jobs.append((f"{name} 16:9 as recorded", str(data / "train" / name), WIDE))
-    store = str(work / "store.zarr")
+    return _measure(jobs, str(work / "store.zarr"), a, argv)
+
+
+def _measure(jobs: list, store: str, a: argparse.Namespace, argv) -> int:
     rows = []
     for name, source, resolutions in jobs:
         for res in resolutions:
