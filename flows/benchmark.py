@@ -190,6 +190,7 @@ def run_benchmark(
                 res = run_video(ds.path, s.to_dict())
             wall = time.perf_counter() - t0
             video_id = res["video"]
+            d["resolution"] = list(res["resolution"])  # what the processing resolution resolved to
             T = res["frames"]
             size, overlap = cfg.window.size, cfg.window.overlap
             full = [tuple(w) for w in res["internals"]["windows"]]

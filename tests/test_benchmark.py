@@ -57,6 +57,10 @@ def test_a_preset_runs_with_its_own_tracker(bench):
     assert names == {"lk", "dis"}
 
 
+def test_results_record_the_processing_resolution_each_dataset_ran_at(bench):
+    assert bench["results"]["datasets"]["room"]["resolution"] == [SMALL["height"], SMALL["width"]]
+
+
 def test_every_preset_runs_through_the_video_flow(bench):
     d = bench["results"]["datasets"]["room"]
     assert d["lengths"] == [20, 24]

@@ -110,7 +110,9 @@ def command(args: argparse.Namespace) -> int:
                             + "".join(f"; {p}: {o['track_resolution']}" for p, o in preset_settings.items()
                                       if "track_resolution" in o),
         "normals": settings.normals["name"],
-        "resolution": "model default" if settings.resolution is None else "x".join(str(v) for v in settings.resolution),
+        "resolution": ("model default" if settings.resolution is None else "x".join(str(v) for v in settings.resolution))
+                      + "".join(f"; {name}: {'x'.join(str(v) for v in ds['resolution'])}"
+                                for name, ds in results["datasets"].items() if ds.get("resolution")),
         "window / overlap": f"{size} / {overlap}", "torch threads": torch.get_num_threads(),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores", "store": settings.store,
     }
