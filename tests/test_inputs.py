@@ -185,6 +185,24 @@ def test_video_with_a_display_rotation_reads_upright(tmp_path, scene, matrix, tu
     assert "upright_turns" not in open_input(scene.write_video(tmp_path / "plain.mp4", fps=12)).settings
 
 
+def test_a_turned_video_decoded_by_opencv_records_the_same_turns(tmp_path, scene, monkeypatch):
+    """Where PyAV gives nothing, OpenCV decodes (and turns the frames itself): the frames and the turns that
+    enter the content hash are the ones PyAV's path gives."""
+    import av
+
+    path = scene.write_video(tmp_path / "v.mp4", fps=12)
+    _set_display_matrix(path, [0, 0x10000, 0, -0x10000, 0, 0, 0, 0, 0x40000000])
+    by_pyav = open_input(path)
+
+    def no_pyav(*a, **k):
+        raise av.error.InvalidDataError(1094995529, "test: PyAV disabled")
+
+    monkeypatch.setattr(av, "open", no_pyav)
+    by_cv2 = open_input(path)
+    assert by_cv2.settings["upright_turns"] == by_pyav.settings["upright_turns"] == 3
+    assert by_cv2.frames.shape == by_pyav.frames.shape and np.abs(by_cv2.frames.astype(int) - by_pyav.frames).mean() < 1
+
+
 def test_tum_format_round_trip(tmp_path, scene):
     """A TUM folder built from a synthetic scene: depth / 5000, quaternion poses, timestamps."""
     folder = tmp_path / "rgbd_dataset_freiburg1_synthetic"

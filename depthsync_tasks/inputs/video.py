@@ -138,6 +138,8 @@ def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | N
     try:
         if cap.isOpened():
             st["fps"] = float(cap.get(cv2.CAP_PROP_FPS) or st["fps"]) or st["fps"]
+            if cap.get(cv2.CAP_PROP_ORIENTATION_AUTO):  # OpenCV turns the frames itself: record how far
+                st["turns"] = int(round(-float(cap.get(cv2.CAP_PROP_ORIENTATION_META) or 0) / 90.0)) % 4
             k = 0
             while True:
                 ok, frame = cap.read()
