@@ -79,16 +79,14 @@ def native_metrics(store: str, video: str, stitched: str, source: str, max_frame
     """The stitched disparity upsampled bilinearly to the source's size, one global alignment there."""
     from depthsync_storage import DepthStore
 
-    from depthsync_tasks.evaluation.metrics import abs_rel, align_disparity_global, delta1
+    from depthsync_tasks.evaluation.metrics import evaluate_depth
     from depthsync_tasks.inputs import open_input
     from depthsync_tasks.outputs.upsample import upsample_bilinear
 
     disp = DepthStore.open(store, mode="r").video(video).read(f"{stitched}/disparity")
     gt = np.asarray(open_input(source, max_frames=max_frames).gt_depth, np.float32)
-    up = upsample_bilinear(disp, gt.shape[1], gt.shape[2])
-    aligned, params = align_disparity_global(up, gt, None, "disparity", None)
-    valid = np.isfinite(gt) & (gt > 0) & (gt <= params["max_depth"])
-    return {"abs_rel": abs_rel(aligned, gt, valid), "delta1": delta1(aligned, gt, valid)}
+    m = evaluate_depth(upsample_bilinear(disp, gt.shape[1], gt.shape[2]), gt)
+    return {"abs_rel": m["abs_rel"], "delta1": m["delta1"]}
 
 
 def run(source: str, store: str, resolution: str, seed: int, max_frames: int) -> dict:

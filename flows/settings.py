@@ -31,7 +31,8 @@ from depthsync_flows.components import ComponentSpec
 from depthsync_tasks.method.config import Config, stable_hash
 
 #: bump when what a task writes changes, so old results are recomputed
-#: "decode" 2: videos read upright (their display rotation applied), so no decode made sideways is reused
+#: "decode" 2: videos read upright (their display rotation applied), so no decode made sideways is reused, and
+#: a store's earlier decode requests resolve again (a wide input's default keeps its aspect ratio)
 TASK_VERSIONS = {"decode": "2", "normals": "1", "tracks": "1", "window": "1", "stitch": "1", "evaluate": "2"}
 
 
@@ -106,8 +107,6 @@ def fingerprint(path: str, max_entries: int = 100_000) -> str:
 #: default height, so a 16:9 video is processed at 96x176 rather than squeezed into 96x128; narrower inputs
 #: (portrait) take the default (measured: docs/measurements.md, "The input's aspect ratio")
 WIDE_INPUT_FACTOR = 1.1
-#: names the rule above in the decode request's key, so that a store's earlier requests resolve again
-DEFAULT_RESOLUTION_RULE = "wide-keeps-aspect"
 
 
 def resolve_resolution(

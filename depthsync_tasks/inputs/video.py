@@ -76,13 +76,17 @@ def probe_video(path: Path) -> tuple[int | None, int]:
 # ----------------------------------------------------------------------------------------------
 # readers
 # ----------------------------------------------------------------------------------------------
-def upright(frame: np.ndarray, rotation: float | None) -> np.ndarray:
-    """A decoded frame as it is meant to be shown: ``rotation`` is the angle (degrees, counter-clockwise)
-    of the container's display matrix (PyAV's ``VideoFrame.rotation``; a phone's portrait video is stored
-    landscape with -90 or 90), rounded to a quarter turn. The frame comes back turned by it, as FFmpeg's
-    and OpenCV's players show it (OpenCV's decoder, the fallback below, turns it the same way itself)."""
-    k = int(round(float(rotation or 0) / 90.0)) % 4
-    return np.ascontiguousarray(np.rot90(frame, k)) if k else frame
+def quarter_turns(rotation: float | None) -> int:
+    """``rotation``, an angle in degrees counter-clockwise (PyAV's ``VideoFrame.rotation``, the container's
+    display matrix; a phone's portrait video is stored landscape with -90 or 90), as quarter turns 0..3."""
+    return int(round(float(rotation or 0) / 90.0)) % 4
+
+
+def upright(frame: np.ndarray, turns: int) -> np.ndarray:
+    """A decoded frame as it is meant to be shown: turned counter-clockwise by ``turns`` quarter turns
+    (:func:`quarter_turns`), as FFmpeg's and OpenCV's players show it (OpenCV's decoder, the fallback
+    below, turns it the same way itself)."""
+    return np.ascontiguousarray(np.rot90(frame, turns)) if turns else frame
 
 
 def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | None = None) -> Iterator[np.ndarray]:
@@ -115,9 +119,8 @@ def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | N
                     st["decoded"] = k + 1
                     if k % stride == 0:
                         kept += 1
-                        rotation = getattr(frame, "rotation", 0)
-                        st["turns"] = int(round(float(rotation or 0) / 90.0)) % 4
-                        yield upright(frame.to_ndarray(format="rgb24"), rotation)
+                        st["turns"] = quarter_turns(getattr(frame, "rotation", 0))
+                        yield upright(frame.to_ndarray(format="rgb24"), st["turns"])
                         if max_frames is not None and kept >= max_frames:
                             st["complete"] = False  # stopped on purpose: nothing to compare
                             return
@@ -139,7 +142,7 @@ def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | N
         if cap.isOpened():
             st["fps"] = float(cap.get(cv2.CAP_PROP_FPS) or st["fps"]) or st["fps"]
             if cap.get(cv2.CAP_PROP_ORIENTATION_AUTO):  # OpenCV turns the frames itself: record how far
-                st["turns"] = int(round(-float(cap.get(cv2.CAP_PROP_ORIENTATION_META) or 0) / 90.0)) % 4
+                st["turns"] = quarter_turns(-float(cap.get(cv2.CAP_PROP_ORIENTATION_META) or 0))
             k = 0
             while True:
                 ok, frame = cap.read()

@@ -19,8 +19,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components
-from depthsync_flows.settings import (DEFAULT_RESOLUTION_RULE, TASK_VERSIONS, RunSettings, fingerprint, key,
-                                      resolve_resolution)
+from depthsync_flows.settings import TASK_VERSIONS, RunSettings, fingerprint, key, resolve_resolution
 from depthsync_flows.tasks._common import _cached, _miss, decoded_path, log, open_video
 from depthsync_storage import VideoGroup, layout
 
@@ -33,7 +32,7 @@ def decode_request_key(settings: RunSettings, source: str, source_fingerprint: s
     default resolution and multiple resolve the request), stride and frame cap
     (``source_fingerprint``: ``fingerprint(source)`` when the caller has it already)."""
     fp = fingerprint(source) if source_fingerprint is None else source_fingerprint
-    return key("decode-request", TASK_VERSIONS["decode"], DEFAULT_RESOLUTION_RULE, fp, settings.resolution,
+    return key("decode-request", TASK_VERSIONS["decode"], fp, settings.resolution,
                settings.spec("model").identity(), settings.stride, settings.max_frames)
 
 
