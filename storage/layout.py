@@ -38,7 +38,8 @@ array's ``shape``; a group's ``arrays`` name -> shape, each carrying the record'
 results in ``requires``). Writers create the node with ``complete: false``, write all the data,
 and set the record last (one atomic rewrite of ``zarr.json``); readers treat anything without a
 matching record as absent and overwrite it. Writers of one video hold its lock
-(``<store>.locks/<video>.lock``, local stores; see ``depthsync_storage.lock``).
+(``<store>.locks/<video>.lock``: a lock file, on S3 a lease object; see ``depthsync_storage.lock`` and
+``depthsync_storage.lease``).
 """
 from __future__ import annotations
 

@@ -7,7 +7,8 @@ killed run is recovered by the next run at once; the file itself stays (deleting
 while another process waits on it would let two processes hold "the" lock).
 
 The locks live beside the store, not inside it, so that plain Zarr readers of the store never
-see them. fsspec URLs (object stores) get no lock: see the README ("Concurrent runs").
+see them. ``s3://`` stores get lease objects instead (``depthsync_storage.lease``); other fsspec URLs
+get no lock: see the README ("Concurrent runs").
 """
 from __future__ import annotations
 
@@ -69,7 +70,54 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
-class FileLock:
+def parse_holder(text: str | bytes) -> dict[str, Any] | None:
+    """A lock's holder record from its JSON text; None when empty or not a JSON object."""
+    try:
+        info = json.loads(text) if text.strip() else None
+    except ValueError:
+        return None
+    return info if isinstance(info, dict) else None
+
+
+def describe_holder(what: str, holder: dict[str, Any] | None, where: str) -> str:
+    """"video X is in use by process N [on host H] since T (WHERE)" from a holder record."""
+    if not holder:
+        return f"{what} is in use by another process ({where})"
+    host = holder.get("host")
+    here = host == socket.gethostname()
+    return (f"{what} is in use by process {holder.get('pid')}"
+            f"{'' if here or not host else f' on host {host}'} since {holder.get('started')} ({where})")
+
+
+class Holding:
+    """What the lock and the lease share: the wait of ``acquire`` and ``hold()``, its ``with`` form."""
+
+    def _wait(self, attempt: Callable[[], bool], timeout: float | None,
+              on_wait: Callable[[dict[str, Any] | None], None] | None, poll: float) -> None:
+        """Call ``attempt`` until it succeeds, ``on_wait(holder)`` once before the first wait; past
+        ``timeout`` seconds (None: no limit, 0: one try) a ``LockError`` naming the holder."""
+        deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        waited = False
+        while not attempt():
+            holder = self.holder()  # type: ignore[attr-defined]
+            if deadline is not None and time.monotonic() >= deadline:
+                raise LockError(self.describe(holder))  # type: ignore[attr-defined]
+            if not waited:
+                waited = True
+                if on_wait is not None:
+                    on_wait(holder)
+            time.sleep(poll)
+
+    @contextlib.contextmanager
+    def hold(self, timeout: float | None = None, on_wait=None) -> Iterator["Holding"]:
+        self.acquire(timeout, on_wait)  # type: ignore[attr-defined]
+        try:
+            yield self
+        finally:
+            self.release()  # type: ignore[attr-defined]
+
+
+class FileLock(Holding):
     """One exclusive lock file. ``acquire`` waits up to ``timeout`` seconds (None: no limit, 0:
     one try), calling ``on_wait(holder)`` once when it has to wait; ``holder()`` reads who holds it."""
 
@@ -89,20 +137,10 @@ class FileLock:
                 text = f.read()
         except OSError:
             return None
-        try:
-            info = json.loads(text) if text.strip() else None
-        except ValueError:
-            return None
-        return info if isinstance(info, dict) else None
+        return parse_holder(text)
 
     def describe(self, holder: dict[str, Any] | None) -> str:
-        if not holder:
-            return f"{self.what} is in use by another process (lock {self.path})"
-        host = holder.get("host")
-        here = host == socket.gethostname()
-        return (f"{self.what} is in use by process {holder.get('pid')}"
-                f"{'' if here or not host else f' on host {host}'} since {holder.get('started')} "
-                f"(lock {self.path})")
+        return describe_holder(self.what, holder, f"lock {self.path}")
 
     def _try(self, fd: int) -> bool:
         try:
@@ -122,17 +160,7 @@ class FileLock:
         os.makedirs(os.path.dirname(self.path), exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
-            waited = False
-            while not self._try(fd):
-                holder = self.holder()
-                if deadline is not None and time.monotonic() >= deadline:
-                    raise LockError(self.describe(holder))
-                if not waited:
-                    waited = True
-                    if on_wait is not None:
-                        on_wait(holder)
-                time.sleep(poll)
+            self._wait(lambda: self._try(fd), timeout, on_wait, poll)
             info = {"pid": os.getpid(), "host": socket.gethostname(),
                     "started": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
                     "command": " ".join(sys.argv)[:300]}
@@ -157,14 +185,6 @@ class FileLock:
                 fcntl.flock(fd, fcntl.LOCK_UN)
             finally:
                 os.close(fd)
-
-    @contextlib.contextmanager
-    def hold(self, timeout: float | None = None, on_wait=None) -> Iterator["FileLock"]:
-        self.acquire(timeout, on_wait)
-        try:
-            yield self
-        finally:
-            self.release()
 
     def is_locked(self) -> bool:
         """Whether another holder has it now (one non-blocking try, released at once)."""

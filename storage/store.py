@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 import zarr
 
 from depthsync_storage import layout
+from depthsync_storage import lease as _lease
 from depthsync_storage import lock as _lock
 from depthsync_storage.video import COMPRESSORS, VideoGroup, _WritableArray  # noqa: F401  (re-exported)
 from depthsync_storage.base import (  # noqa: F401  (re-exported: depthsync_storage.store.StoreError, ...)
@@ -32,11 +34,34 @@ from depthsync_storage.base import (  # noqa: F401  (re-exported: depthsync_stor
 
 
 
-def _store_lock(url: str, filename: str, what: str) -> "_lock.FileLock | None":
-    """The lock file ``<store>.locks/<filename>`` of a local store; None for fsspec URLs (no locks)."""
-    if not is_local(url):
+def _store_lock(url: str, filename: str, what: str) -> "_lock.FileLock | _lease.ObjectLease | None":
+    """The lock ``<store>.locks/<filename>``: a lock file for a local store, a lease object for an S3
+    store whose service honours conditional writes (``depthsync_storage.lease``), else None (no
+    exclusion: other fsspec URLs, ``DEPTHSYNC_OBJECT_LOCKS=0``, or a service that ignores the
+    conditions, which is said once on stderr)."""
+    if is_local(url):
+        return _lock.FileLock(os.path.join(_lock.lock_dir(url), filename), what)
+    if not _lease.supports(url) or not _lease.leases_enabled():
         return None
-    return _lock.FileLock(os.path.join(_lock.lock_dir(url), filename), what)
+    try:
+        ok = _lease.conditional_writes(url)
+    except FileNotFoundError as exc:
+        raise StoreError(f"store {url!r}: {_oserror_text(exc)}; expected an existing bucket") from None
+    except OSError as exc:
+        raise StoreError(f"store {url!r}: cannot write its lease objects under {_lease.lock_url(url, '')!r} "
+                         f"({_oserror_text(exc)}); {_lease.ENABLE_ENV}=0 runs without them (then do not run "
+                         f"one video twice at once)") from None
+    if not ok:
+        if url not in _UNGUARDED:
+            _UNGUARDED.add(url)
+            print(f"depthsync: warning: store {url!r}: the S3 service ignores conditional writes "
+                  f"(If-None-Match), so runs of one video are not excluded there; do not run one video twice "
+                  f"at once", file=sys.stderr, flush=True)
+        return None
+    return _lease.ObjectLease(_lease.lock_url(url, filename), what)
+
+
+_UNGUARDED: set[str] = set()
 
 
 def _open_or_create(norm: str) -> zarr.Group:
@@ -50,6 +75,18 @@ def _open_or_create(norm: str) -> zarr.Group:
         except Exception:
             pass
         raise
+
+
+def _existing_store(norm: str) -> zarr.Group | None:
+    """The root group at ``norm`` when it is already a finished depthsync store (its attributes
+    written), else None (absent, bare, or unreadable: the caller creates or reports it)."""
+    if is_local(norm) and not os.path.isdir(norm):
+        return None
+    try:
+        root = zarr.open_group(store=norm, mode="r+", zarr_format=3)
+    except Exception:
+        return None
+    return root if "layout_version" in root.attrs else None
 
 
 class DepthStore:
@@ -87,6 +124,9 @@ class DepthStore:
         # Two runs may create one store at once: locally they take turns on <store>.locks/claim.lock
         # (creating the root group and writing its attributes are two writes); elsewhere, a run
         # that finds the group made by another between zarr's check and its create opens it.
+        existing = _existing_store(norm)
+        if existing is not None:  # the common case, every task's open: no lock needed (nor a lease's requests)
+            return cls(existing, norm)
         creation = _store_lock(norm, "claim.lock", f"store {norm!r} (creating it)")
         ctx = creation.hold() if creation is not None else contextlib.nullcontext()
         try:
@@ -184,19 +224,19 @@ class DepthStore:
         raise StoreError(f"store {self.url!r}: cannot find a free video id for {source!r} (tried {base!r})")
 
     # ------------------------------------------------------------------ locks
-    def _lock(self, filename: str, what: str) -> "_lock.FileLock | None":
+    def _lock(self, filename: str, what: str) -> "_lock.FileLock | _lease.ObjectLease | None":
         return _store_lock(self.url, filename, what)
 
-    def video_lock(self, video_id: str) -> "_lock.FileLock | None":
-        """The lock of ``video_id``'s writers (``<store>.locks/<video_id>.lock``); None for fsspec
-        URLs (object stores have no lock: see the README, "Concurrent runs")."""
+    def video_lock(self, video_id: str) -> "_lock.FileLock | _lease.ObjectLease | None":
+        """The lock of ``video_id``'s writers (``<store>.locks/<video_id>.lock``): a lock file, on S3 a
+        lease object; None for other fsspec URLs (no exclusion: see the README, "Concurrent runs")."""
         return self._lock(f"{video_id}.lock", f"video {video_id!r} in store {self.url!r}")
 
     @contextlib.contextmanager
     def lock_video(
         self, video_id: str, timeout: float | None = None, on_wait: Callable[[str], None] | None = None
     ) -> Iterator[None]:
-        """Hold the lock of ``video_id``'s writers for the ``with`` block (a no-op on object stores).
+        """Hold the lock of ``video_id``'s writers for the ``with`` block (a no-op where there is none).
 
         Waits up to ``timeout`` seconds for another holder (None: no limit; 0: one try), calling
         ``on_wait("waiting for process N (since T) ...")`` once when it has to wait; past the

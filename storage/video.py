@@ -169,13 +169,13 @@ class VideoGroup:
 
     def _same_writer(self, path: str, token: str) -> None:
         """The node at ``path`` still carries this writer's token (re-read from the store), or a
-        ``StoreError``: another writer replaced it meanwhile (possible only without the lock)."""
+        ``StoreError``: another writer replaced it meanwhile (possible only without a lock or lease)."""
         fresh = self.node(path)
         found = None if fresh is None else fresh.attrs.get("writer")
         if found != token:
             raise self.error(
                 f"{path!r} was replaced by another writer ({found or 'none'}) while {token} wrote it; two runs of "
-                "one video wrote at once (object stores have no lock: run one process per video)")
+                "one video wrote at once (this store has no lock or lease: run one process per video)")
 
     def _finish(self, node: zarr.Array | zarr.Group, cache_key: str, fields: dict[str, Any]) -> None:
         # the completion record, written last: one atomic rewrite of the node's zarr.json

@@ -156,7 +156,7 @@ def test_a_group_created_between_check_and_create_is_opened(tmp_path, monkeypatc
 
     def racing(*args, **kwargs):
         calls.append(kwargs.get("mode"))
-        if kwargs.get("mode") == "a" and len(calls) == 1:
+        if kwargs.get("mode") == "a" and calls.count("a") == 1:
             real(*args, **kwargs)  # "the other writer" creates it ...
             raise zarr.errors.ContainsGroupError("A group exists in store")  # ... as zarr saw it
         return real(*args, **kwargs)
@@ -164,7 +164,7 @@ def test_a_group_created_between_check_and_create_is_opened(tmp_path, monkeypatc
     monkeypatch.setattr(store_mod.zarr, "open_group", racing)
     monkeypatch.setattr(store_mod, "is_local", lambda url: False)  # take the path without a lock
     s = DepthStore.open(str(tmp_path / "raced.zarr"))
-    assert calls == ["a", "r+"]
+    assert calls == ["r+", "a", "r+"]  # the look for a finished store (absent), the raced create, the fallback
     assert s.root.attrs["layout_version"] == layout.LAYOUT_VERSION
 
 

@@ -1,0 +1,347 @@
+"""Exclusive writers of one video in an S3 store: a lease object per video beside the store.
+
+``s3://bucket/<store>.locks/<video_id>.lock`` (and ``claim.lock``) is the object-store counterpart of
+:class:`depthsync_storage.lock.FileLock`, with the same methods (``acquire``, ``release``, ``hold``,
+``holder``, ``is_locked``). An object store has no ``flock`` and no atomic rename, but S3 has
+conditional writes, and they are enough for a lease:
+
+- **acquire**: ``PutObject`` with ``If-None-Match: *`` creates the lease object only if there is none;
+  it holds the holder's record (pid, host, start time, command, a fresh token, the lease length).
+- **renew**: while held, a thread rewrites the object every quarter of the lease with ``If-Match`` on
+  the ETag it wrote last, so the write fails if anyone else has replaced it.
+- **a dead holder**: nothing renews its lease. A waiter takes the object over (``If-Match`` on the
+  stale ETag, so of two waiters one wins) once it has not changed for a whole lease: by the server's
+  clock (the ``Date`` of a ``HeadObject`` minus the object's ``Last-Modified``) or, failing that, by
+  the waiter's own watch of the ETag; at once when the holder's record names a process of this
+  machine (host name, boot id) that no longer runs (its pid and start time, so a reused pid does not
+  count). A run killed with SIGKILL is therefore taken over at once by a run on the same machine, and
+  one lease later (``DEPTHSYNC_LEASE_SECONDS``, default 60) by a run elsewhere.
+- **release**: ``DeleteObject`` with ``If-Match``, so a holder that lost its lease does not delete the
+  new holder's.
+
+A holder whose renewals fail for a whole lease (a stalled process or a network outage) may have lost it
+to another run: it says so once on stderr (``lost``), and carries on; its writes stay safe because every
+completion record vouches only for its own writer's arrays (``depthsync_storage.layout``).
+
+Some S3-compatible services ignore the conditional headers. :func:`conditional_writes` probes a bucket
+once per process (a second create of one probe object must fail); where it does not, the store runs
+without exclusion, as before, with one warning. ``DEPTHSYNC_OBJECT_LOCKS=0`` turns leases off.
+"""
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import email.utils
+import json
+import os
+import socket
+import sys
+import threading
+import time
+import uuid
+from typing import Any, Callable
+
+from depthsync_storage.lock import Holding, LockError, describe_holder, parse_holder
+
+#: environment variable: the lease length in seconds (a holder renews every quarter of it)
+LEASE_ENV = "DEPTHSYNC_LEASE_SECONDS"
+#: environment variable: ``0``/``off`` runs object stores without leases (as before leases existed)
+ENABLE_ENV = "DEPTHSYNC_OBJECT_LOCKS"
+DEFAULT_LEASE_S = 60.0
+
+_PROBED: dict[str, bool] = {}
+_PROBE_LOCK = threading.Lock()
+
+
+def lease_seconds() -> float:
+    """``DEPTHSYNC_LEASE_SECONDS`` (default 60); a value that is not a positive number raises."""
+    text = os.environ.get(LEASE_ENV, "").strip()
+    if not text:
+        return DEFAULT_LEASE_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not value > 0 or value != value or value == float("inf"):
+        raise ValueError(f"{LEASE_ENV}={text!r}: expected the lease length in seconds (a number > 0)")
+    return value
+
+
+def leases_enabled() -> bool:
+    return os.environ.get(ENABLE_ENV, "").strip().lower() not in ("0", "off", "false", "no")
+
+
+def supports(url: str) -> bool:
+    """Whether ``url`` is a store leases apply to (S3 URLs)."""
+    return url.split("://", 1)[0].lower() in ("s3", "s3a")
+
+
+def lock_url(store_url: str, filename: str) -> str:
+    """``<store>.locks/<filename>`` beside the store (outside its prefix: zarr readers never list it)."""
+    return store_url.rstrip("/") + ".locks/" + filename
+
+
+def _filesystem(url: str):
+    import fsspec.core
+
+    fs, path = fsspec.core.url_to_fs(url)
+    return fs, path
+
+
+def _split(path: str) -> tuple[str, str]:
+    bucket, _, key = path.partition("/")
+    return bucket, key
+
+
+def _code(exc: BaseException) -> str:
+    """The S3 error code behind an s3fs exception ('' when there is none)."""
+    for e in (exc, getattr(exc, "__cause__", None)):
+        response = getattr(e, "response", None)
+        if isinstance(response, dict):
+            err = response.get("Error") or {}
+            return str(err.get("Code") or response.get("ResponseMetadata", {}).get("HTTPStatusCode", ""))
+    if isinstance(exc, FileExistsError):
+        return "PreconditionFailed"
+    if isinstance(exc, FileNotFoundError):
+        return "NoSuchKey"
+    return ""
+
+
+def _conflict(exc: BaseException) -> bool:
+    """A condition that did not hold: 412 (or 409, a concurrent conditional write)."""
+    return _code(exc) in ("PreconditionFailed", "412", "ConditionalRequestConflict", "409")
+
+
+def _missing(exc: BaseException) -> bool:
+    return isinstance(exc, FileNotFoundError) or _code(exc) in ("NoSuchKey", "404", "NotFound")
+
+
+def conditional_writes(store_url: str) -> bool:
+    """Whether the bucket of ``store_url`` honours ``If-None-Match`` (probed once per process)."""
+    fs, path = _filesystem(lock_url(store_url, f".probe-{uuid.uuid4().hex}"))
+    bucket, key = _split(path)
+    with _PROBE_LOCK:
+        if bucket in _PROBED:
+            return _PROBED[bucket]
+        fs.call_s3("put_object", Bucket=bucket, Key=key, Body=b"probe")
+        try:
+            try:
+                fs.call_s3("put_object", Bucket=bucket, Key=key, Body=b"again", IfNoneMatch="*")
+                ok = False  # a second create went through: the service ignores the condition
+            except Exception as exc:
+                if not _conflict(exc):
+                    ok = False  # e.g. 501 NotImplemented
+                else:
+                    ok = True
+        finally:
+            with contextlib.suppress(Exception):
+                fs.call_s3("delete_object", Bucket=bucket, Key=key)
+        _PROBED[bucket] = ok
+        return ok
+
+
+def _boot_id() -> str | None:
+    try:
+        with open("/proc/sys/kernel/random/boot_id", encoding="ascii") as f:
+            return f.read().strip() or None
+    except OSError:
+        return None
+
+
+def _proc_start(pid: int) -> str | None:
+    """A process's start time in clock ticks since boot (``/proc/PID/stat`` field 22), None if unknown."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as f:
+            text = f.read()
+    except OSError:
+        return None
+    fields = text[text.rfind(")") + 2:].split()
+    return fields[19] if len(fields) > 19 else None
+
+
+def dead_here(holder: dict[str, Any] | None) -> bool:
+    """Whether ``holder`` was a process on this machine (same host name and boot) that no longer runs.
+
+    The process's start time is compared too, so a reused pid does not pass for the holder. Any part
+    unknown (another machine, no ``/proc``) gives False: then only the lease's expiry frees it."""
+    if not holder or holder.get("host") != socket.gethostname():
+        return False
+    boot, pid, start = holder.get("boot_id"), holder.get("pid"), holder.get("proc_start")
+    if not boot or boot != _boot_id() or not isinstance(pid, int) or not start:
+        return False
+    return _proc_start(pid) != start
+
+
+def _iso_now() -> str:
+    return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+class ObjectLease(Holding):
+    """One lease object. ``acquire(timeout, on_wait)`` waits up to ``timeout`` seconds (None: no limit,
+    0: one try), calling ``on_wait(holder)`` once when it has to wait."""
+
+    def __init__(self, url: str, what: str, lease_s: float | None = None):
+        self.path = url  # the lease object's URL (for messages, like FileLock.path)
+        self.what = what
+        self.lease_s = float(lease_s) if lease_s is not None else lease_seconds()
+        self._fs, p = _filesystem(url)
+        self._bucket, self._key = _split(p)
+        self._etag: str | None = None
+        self._record: dict[str, Any] | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lost = False
+        self._seen: tuple[str, float] | None = None  # (etag, monotonic time first seen) of another holder
+
+    # ------------------------------------------------------------------ state
+    @property
+    def held(self) -> bool:
+        return self._etag is not None
+
+    @property
+    def lost(self) -> bool:
+        """Whether renewals failed for a whole lease or another holder replaced the object."""
+        return self._lost
+
+    def _s3(self, op: str, **kw: Any) -> dict[str, Any]:
+        return self._fs.call_s3(op, Bucket=self._bucket, Key=self._key, **kw)
+
+    def _head(self) -> tuple[str, float | None] | None:
+        """(ETag, seconds since it was last written by the server's clock) or None if absent."""
+        try:
+            r = self._s3("head_object")
+        except Exception as exc:
+            if _missing(exc):
+                return None
+            raise
+        age = None
+        date = (r.get("ResponseMetadata") or {}).get("HTTPHeaders", {}).get("date")
+        last = r.get("LastModified")
+        if date and isinstance(last, _dt.datetime):
+            with contextlib.suppress(Exception):
+                age = (email.utils.parsedate_to_datetime(date) - last).total_seconds()
+        return r["ETag"], age
+
+    def holder(self) -> dict[str, Any] | None:
+        """The holder's record (pid, host, started, command, lease_s), None when absent or unreadable."""
+        try:
+            data = self._fs.cat_file(f"{self._bucket}/{self._key}")
+        except Exception:
+            return None
+        return parse_holder(data)
+
+    def describe(self, holder: dict[str, Any] | None) -> str:
+        renew = float((holder or {}).get("lease_s") or self.lease_s) / 4
+        return describe_holder(self.what, holder, f"lease {self.path}, renewed every {renew:g} s")
+
+    def _stale(self, etag: str, age: float | None, holder: dict[str, Any] | None) -> bool:
+        if dead_here(holder):
+            return True
+        lease = float((holder or {}).get("lease_s") or self.lease_s)
+        now = time.monotonic()
+        if self._seen is None or self._seen[0] != etag:
+            self._seen = (etag, now)
+        watched = now - self._seen[1]
+        return (age is not None and age > lease) or watched > lease
+
+    # ------------------------------------------------------------------ acquire / release
+    def _body(self) -> bytes:
+        assert self._record is not None
+        return json.dumps({**self._record, "renewed": _iso_now()}).encode()
+
+    def _try(self) -> bool:
+        """One attempt: create the object, or take a stale one over. True when held."""
+        try:
+            r = self._s3("put_object", Body=self._body(), IfNoneMatch="*")
+            self._etag = r["ETag"]
+            return True
+        except Exception as exc:
+            if not _conflict(exc):
+                raise
+        head = self._head()
+        if head is None:
+            return False  # released meanwhile: the next attempt creates it
+        etag, age = head
+        if not self._stale(etag, age, self.holder()):
+            return False
+        try:
+            r = self._s3("put_object", Body=self._body(), IfMatch=etag)
+        except Exception as exc:
+            if _conflict(exc) or _missing(exc):
+                return False  # renewed, released or taken by another waiter
+            raise
+        self._etag = r["ETag"]
+        return True
+
+    def acquire(self, timeout: float | None = None, on_wait: Callable[[dict[str, Any] | None], None] | None = None,
+                poll: float = 0.25) -> "ObjectLease":
+        if self._etag is not None:
+            raise LockError(f"{self.what}: lease {self.path} is already held by this object")
+        self._record = {"pid": os.getpid(), "host": socket.gethostname(), "started": _iso_now(),
+                        "command": " ".join(sys.argv)[:300], "token": uuid.uuid4().hex, "lease_s": self.lease_s,
+                        "boot_id": _boot_id(), "proc_start": _proc_start(os.getpid())}
+        self._lost = False
+        self._seen = None
+        self._wait(self._try, timeout, on_wait, min(poll, self.lease_s / 8))
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._renew_loop, name=f"depthsync-lease-{self._key}", daemon=True)
+        self._thread.start()
+        return self
+
+    def _renew_loop(self) -> None:
+        interval = self.lease_s / 4
+        last_ok = time.monotonic()
+        while not self._stop.wait(interval):
+            etag = self._etag
+            if etag is None:
+                return
+            try:
+                r = self._s3("put_object", Body=self._body(), IfMatch=etag)
+            except Exception as exc:
+                if _conflict(exc) or _missing(exc):
+                    self._mark_lost("another process replaced it")
+                    return
+                if time.monotonic() - last_ok > self.lease_s:
+                    self._mark_lost(f"renewals failed for {self.lease_s:g} s ({exc})")
+                continue
+            if self._etag == etag:
+                self._etag = r["ETag"]
+            last_ok = time.monotonic()
+
+    def _mark_lost(self, why: str) -> None:
+        if not self._lost:
+            self._lost = True
+            print(f"depthsync: warning: {self.what}: lost its lease {self.path}: {why}; another run may now "
+                  f"write this video too (each writes only under its own completion records)",
+                  file=sys.stderr, flush=True)
+
+    def release(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=30)
+            self._thread = None
+        etag, self._etag = self._etag, None
+        if etag is None or self._lost:
+            return
+        try:
+            self._s3("delete_object", IfMatch=etag)
+        except Exception as exc:
+            if _conflict(exc) or _missing(exc):
+                return  # taken over: the object is another holder's now
+            # a service without conditional deletes: delete only if it is still the one this holder wrote
+            head = self._head()
+            if head is not None and head[0] == etag:
+                with contextlib.suppress(Exception):
+                    self._s3("delete_object")
+
+    def is_locked(self) -> bool:
+        """Whether another holder has a live lease now (one look; a stale lease counts as free)."""
+        head = self._head()
+        if head is None:
+            return False
+        _, age = head
+        holder = self.holder()
+        if dead_here(holder):
+            return False
+        lease = float((holder or {}).get("lease_s") or self.lease_s)
+        return age is None or age <= lease
