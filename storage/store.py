@@ -34,15 +34,18 @@ from depthsync_storage.base import (  # noqa: F401  (re-exported: depthsync_stor
 
 
 
-def _store_lock(url: str, filename: str, what: str) -> "_lock.FileLock | _lease.ObjectLease | None":
+def _store_lock(url: str, filename: str, what: str, probe: bool = True) -> "_lock.FileLock | _lease.ObjectLease | None":
     """The lock ``<store>.locks/<filename>``: a lock file for a local store, a lease object for an S3
     store whose service honours conditional writes (``depthsync_storage.lease``), else None (no
     exclusion: other fsspec URLs, ``DEPTHSYNC_OBJECT_LOCKS=0``, or a service that ignores the
-    conditions, which is said once on stderr)."""
+    conditions, which is said once on stderr). ``probe=False`` (a read-only store: it only asks who
+    holds a lease) skips the probe, which writes."""
     if is_local(url):
         return _lock.FileLock(os.path.join(_lock.lock_dir(url), filename), what)
     if not _lease.supports(url) or not _lease.leases_enabled():
         return None
+    if not probe:
+        return _lease.ObjectLease(_lease.lock_url(url, filename), what)
     try:
         ok = _lease.conditional_writes(url)
     except FileNotFoundError as exc:
@@ -225,7 +228,7 @@ class DepthStore:
 
     # ------------------------------------------------------------------ locks
     def _lock(self, filename: str, what: str) -> "_lock.FileLock | _lease.ObjectLease | None":
-        return _store_lock(self.url, filename, what)
+        return _store_lock(self.url, filename, what, probe=not self.read_only)
 
     def video_lock(self, video_id: str) -> "_lock.FileLock | _lease.ObjectLease | None":
         """The lock of ``video_id``'s writers (``<store>.locks/<video_id>.lock``): a lock file, on S3 a

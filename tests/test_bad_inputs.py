@@ -270,6 +270,8 @@ TABLE = [
     ("collection-without-frames", ["collection", "{d}/noframes"], 2, ["noframes", "holds no frames"]),
     ("eval-missing-store", ["eval", "{d}/missing.zarr"], 2, ["missing.zarr", "no such folder"]),
     ("eval-unknown-video", ["eval", "{store}", "--video", "nosuch"], 2, ["no video 'nosuch'"]),
+    ("status-missing-store", ["status", "{d}/missing.zarr"], 2, ["missing.zarr", "no such folder"]),
+    ("status-unknown-video", ["status", "{store}", "--video", "nosuch"], 2, ["no video 'nosuch'"]),
     ("run-without-input", ["run"], 2, ["input"]),
     ("unknown-command", ["frobnicate"], 2, ["frobnicate"]),
     # the misbehaving plugin (registered for these cases)

@@ -65,7 +65,7 @@ def _object(bucket: str, key: str) -> dict | None:
         return None
 
 
-def test_a_live_holder_excludes_and_renews_past_its_lease(s3_env):
+def test_a_live_holder_excludes_and_renews_past_its_lease(s3_env, capsys):
     store = _store(s3_env)
     lk = store.video_lock("clip")
     assert isinstance(lk, _lease.ObjectLease) and lk.path == f"s3://{s3_env}/s.zarr.locks/clip.lock"
@@ -84,6 +84,13 @@ def test_a_live_holder_excludes_and_renews_past_its_lease(s3_env):
         assert len(waits) == 1 and f"waiting for process {p.pid}" in waits[0]
         record = _object(s3_env, "s.zarr.locks/clip.lock")
         assert record["pid"] == p.pid and record["renewed"] != record["started"]
+        # ``depthsync status`` names the holder (its read-only store asks the lease, writing nothing)
+        from depthsync_flows import cli
+
+        capsys.readouterr()
+        assert cli.main(["status", store.url, "--json"]) == 0
+        (row,) = json.loads(capsys.readouterr().out)
+        assert row["state"] == "writing" and row["holder"]["pid"] == p.pid
     finally:
         p.kill()
         p.communicate()

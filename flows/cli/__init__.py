@@ -5,6 +5,7 @@
     depthsync deploy [INPUTS...] [options]     the collection flow as a Prefect deployment (process work pool)
     depthsync demo [options]                   synthetic video -> depth video + metrics
     depthsync eval STORE [--video ID] [--json] the stored metrics as a table
+    depthsync status STORE [--video ID] [--json] where each video stands: writing, finished, partial
     depthsync benchmark [options]              presets x lengths x datasets, cached, with a report
     depthsync plugins [--json]                 registered models, trackers, normal estimators
     depthsync presets [--json]                 the named method presets
@@ -18,6 +19,7 @@ One module per subcommand, each with ``add_parser(subparsers)`` and ``command(ar
     demo           ``depthsync_flows.cli.demo``
     benchmark      ``depthsync_flows.cli.benchmark``
     eval           ``depthsync_flows.cli.eval_cmd``
+    status         ``depthsync_flows.cli.status``
     plugins        ``depthsync_flows.cli.plugins``
     presets        ``depthsync_flows.cli.presets``
     train          ``depthsync_flows.cli.train`` (the trainer's own command line)
@@ -46,7 +48,8 @@ import signal
 import sys
 import threading
 
-from depthsync_flows.cli import benchmark, collection, demo, eval_cmd, export, plugins, presets, run, train, train_normals
+from depthsync_flows.cli import (benchmark, collection, demo, eval_cmd, export, plugins, presets, run, status, train,
+                                 train_normals)
 from depthsync_flows.cli.benchmark import BENCH_LENGTHS, BENCH_PRESETS
 from depthsync_flows.cli.common import (
     EXIT_FAILED_VIDEOS,
@@ -78,7 +81,8 @@ __all__ = [
 ]
 
 #: the subcommand modules, in the order of ``depthsync --help``
-_MODULES = {"run": run, "collection": collection, "demo": demo, "benchmark": benchmark, "eval": eval_cmd, "export": export,
+_MODULES = {"run": run, "collection": collection, "demo": demo, "benchmark": benchmark, "eval": eval_cmd,
+            "status": status, "export": export,
             "plugins": plugins, "presets": presets, "train": train, "train-normals": train_normals}
 
 COMMANDS = {name: module.command for name, module in _MODULES.items()}

@@ -347,6 +347,23 @@ def note(msg: str, level: str = "note") -> None:
 
 
 # ---------------------------------------------------------------------- output
+def add_store_reader(sub: Any, name: str, help: str) -> argparse.ArgumentParser:
+    """The parser of a command that reads a store: ``STORE [--video ID] [--json]`` (``eval``, ``status``)."""
+    p = sub.add_parser(name, help=help)
+    p.add_argument("store", help="the Zarr store runs wrote (a folder or an fsspec URL)")
+    p.add_argument("--video", default=None, help="only this video (default: every video in the store)")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def print_table(table: list[list[str]]) -> None:
+    """Rows of cells in left-aligned columns two spaces apart (the first row the header)."""
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
+    for row in table:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
+
+
 def print_json(obj: Any) -> None:
     from depthsync_storage import json_safe
 

@@ -4,15 +4,11 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from depthsync_flows.cli.common import UsageError, print_json
+from depthsync_flows.cli.common import UsageError, add_store_reader, print_json, print_table
 
 
 def add_parser(sub: Any) -> None:
-    p = sub.add_parser("eval", help="the metrics held in a store")
-    p.add_argument("store", help="the Zarr store a run wrote (a folder or an fsspec URL)")
-    p.add_argument("--video", default=None, help="only this video (default: every video in the store)")
-    p.add_argument("--json", action="store_true", help="print the rows as JSON")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_store_reader(sub, "eval", "the metrics held in a store")
 
 
 LEGEND = ("AbsRel: mean |d - gt| / gt; d1: share of pixels with max(d/gt, gt/d) < 1.25; both after one scale and "
@@ -60,9 +56,7 @@ def command(args: argparse.Namespace) -> int:
         m = r["metrics"]
         table.append([str(r["video"]), str(r["preset"]), str(r["model"]), str(r["tracker"]), str(r["frames"]),
                       str(r["windows"])] + [f"{m[k]:.4f}" if isinstance(m.get(k), float) else "" for k, _ in cols])
-    widths = [max(len(row[i]) for row in table) for i in range(len(header))]
-    for row in table:
-        print("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
+    print_table(table)
     at = sorted({sizes[(r["video"], r["key"])] for r in rows if (r["video"], r["key"]) in sizes})
     print(f"{LEGEND}. Computed at the processing resolution: {', '.join(at) or 'unknown'} (HxW).")
     return 0
