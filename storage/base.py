@@ -88,7 +88,8 @@ def json_safe(obj: Any) -> Any:
 
 
 def _now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    # milliseconds: "the latest finished result" (export, prune) must tell apart two results of one run
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
 
 
 

@@ -309,6 +309,26 @@ class VideoGroup:
         if node is not None:
             node.attrs.update({"complete": False})
 
+    def delete(self, path: str) -> None:
+        """Remove the node at ``path`` and everything under it. Every completion record in it is dropped
+        first, so a delete stopped halfway (a kill, an object store's partial delete) leaves nodes that
+        read as absent, never as complete."""
+        node = self.node(path)
+        if node is None:
+            return
+        stack = [(path, node)]
+        while stack:
+            p, n = stack.pop()
+            if n.attrs.get("complete") is True:
+                n.attrs.update({"complete": False})
+            if isinstance(n, zarr.Group):
+                stack.extend((f"{p}/{name}", child) for name, child in n.members())
+        parent, name = self._parent(path)
+        try:
+            del parent[name]
+        except KeyError:  # gone meanwhile
+            pass
+
     # ------------------------------------------------------------------ reading
     @_store_errors("read array")
     def read(self, path: str, frames: slice | None = None) -> np.ndarray:

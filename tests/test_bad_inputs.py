@@ -272,6 +272,8 @@ TABLE = [
     ("eval-unknown-video", ["eval", "{store}", "--video", "nosuch"], 2, ["no video 'nosuch'"]),
     ("status-missing-store", ["status", "{d}/missing.zarr"], 2, ["missing.zarr", "no such folder"]),
     ("status-unknown-video", ["status", "{store}", "--video", "nosuch"], 2, ["no video 'nosuch'"]),
+    ("prune-unknown-video", ["prune", "{store}", "--video", "nosuch"], 2, ["no video 'nosuch'"]),
+    ("prune-unknown-policy", ["prune", "{store}", "--keep", "all"], 2, ["--keep", "'all'"]),
     ("run-without-input", ["run"], 2, ["input"]),
     ("unknown-command", ["frobnicate"], 2, ["frobnicate"]),
     # the misbehaving plugin (registered for these cases)

@@ -260,3 +260,25 @@ def test_two_runs_of_one_input_at_once_on_s3(s3_env, tmp_path):
             third = pool.apply(_s3_run, (str(clip), store))
             assert third["computed"] == [] and third["stitched"] == ra["stitched"] == rb["stitched"], what
             assert _object(s3_env, f"trial{trial}.zarr.locks/{ra['video']}.lock") is None, what
+
+
+def test_prune_on_s3_removes_a_leftover_under_the_videos_lease(s3_env):
+    import numpy as np
+    from depthsync_flows.prune import prune
+
+    store = _store(s3_env)
+    v = store.video("clip")
+    v.write_group("stitched/done", {"depth": np.ones((2, 4, 4), np.float32)}, cache_key="done")
+    v.create_group("stitched/half", cache_key="half")  # a stopped run's
+    plan = prune(store.url)
+    assert [(r["path"], r["why"]) for r in plan["would_remove"]] == [("stitched/half", "incomplete")]
+    p = _holder(store.url, 60)
+    try:  # a run holds the video: skipped
+        assert list(prune(store.url, apply=True)["skipped"]) == ["clip"]
+    finally:
+        p.kill()
+        p.communicate()
+    out = prune(store.url, apply=True)  # the killed holder's lease is taken over at once (this machine)
+    assert [r["path"] for r in out["removed"]] == ["stitched/half"] and out["skipped"] == {}
+    fresh = DepthStore.open(store.url, mode="r").video("clip")
+    assert fresh.node("stitched/half") is None and fresh.record("stitched/done") is not None

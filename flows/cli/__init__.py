@@ -6,6 +6,7 @@
     depthsync demo [options]                   synthetic video -> depth video + metrics
     depthsync eval STORE [--video ID] [--json] the stored metrics as a table
     depthsync status STORE [--video ID] [--json] where each video stands: writing, finished, partial
+    depthsync prune STORE [--keep K] [--apply]  reclaim space: half-written results, or all but the latest
     depthsync benchmark [options]              presets x lengths x datasets, cached, with a report
     depthsync plugins [--json]                 registered models, trackers, normal estimators
     depthsync presets [--json]                 the named method presets
@@ -20,6 +21,7 @@ One module per subcommand, each with ``add_parser(subparsers)`` and ``command(ar
     benchmark      ``depthsync_flows.cli.benchmark``
     eval           ``depthsync_flows.cli.eval_cmd``
     status         ``depthsync_flows.cli.status``
+    prune          ``depthsync_flows.cli.prune`` (over ``depthsync_flows.prune``)
     plugins        ``depthsync_flows.cli.plugins``
     presets        ``depthsync_flows.cli.presets``
     train          ``depthsync_flows.cli.train`` (the trainer's own command line)
@@ -48,8 +50,8 @@ import signal
 import sys
 import threading
 
-from depthsync_flows.cli import (benchmark, collection, demo, eval_cmd, export, plugins, presets, run, status, train,
-                                 train_normals)
+from depthsync_flows.cli import (benchmark, collection, demo, eval_cmd, export, plugins, presets, prune, run, status,
+                                 train, train_normals)
 from depthsync_flows.cli.benchmark import BENCH_LENGTHS, BENCH_PRESETS
 from depthsync_flows.cli.common import (
     EXIT_FAILED_VIDEOS,
@@ -82,7 +84,7 @@ __all__ = [
 
 #: the subcommand modules, in the order of ``depthsync --help``
 _MODULES = {"run": run, "collection": collection, "demo": demo, "benchmark": benchmark, "eval": eval_cmd,
-            "status": status, "export": export,
+            "status": status, "prune": prune, "export": export,
             "plugins": plugins, "presets": presets, "train": train, "train-normals": train_normals}
 
 COMMANDS = {name: module.command for name, module in _MODULES.items()}

@@ -1,0 +1,175 @@
+"""Reclaiming a store's space: what ``depthsync prune`` removes, and removing it safely.
+
+A store keeps every result of every setting tried (that is what makes a changed setting recompute only
+what depends on it), and the leftovers of runs that were killed or failed. Two policies:
+
+- ``incomplete`` (the default): only nodes without a completion record that the store bears out
+  (``VideoGroup.record``): half-written windows, tracks, stitches, decodes of stopped runs and results
+  invalidated since. A run never reads them (it overwrites them), so removing them loses nothing.
+- ``latest``: also every finished result except the video's latest stitched result (by completion time)
+  and what it is made of: its window set, its decode and that decode's tracks, normals and decode
+  requests, and the metrics and upsampled depth made from it. A rerun of the latest settings then
+  computes nothing (``tests/test_prune.py``); other settings recompute.
+
+Safety: a video is pruned only while this process holds its lock (on S3 its lease), so no run writes it
+meanwhile (a video in use is skipped, and said so); each node's completion record is dropped before its
+data is deleted, so a prune killed halfway leaves nodes that read as absent, never as complete; results are
+removed before what they are made of. Without ``apply`` nothing is written: the plan lists every node with
+its size.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+from depthsync_storage import DepthStore, VideoGroup, VideoInUse, layout
+
+POLICIES = ("incomplete", "latest")
+
+UPSAMPLED = "upsampled"
+
+#: result kinds in the order they are removed: results before what they are made of
+_ORDER = (layout.METRICS, UPSAMPLED, layout.STITCHED, layout.WINDOWS, layout.TRACKS, layout.NORMALS,
+          layout.DECODE_REQUESTS, layout.DECODED)
+
+
+@dataclasses.dataclass
+class Removal:
+    video: str
+    path: str  # relative to the video group
+    why: str  # "incomplete" or "superseded"
+    bytes: int | None = None
+
+
+def _units(v: VideoGroup) -> list[tuple[str, str, dict[str, Any] | None]]:
+    """Every result node of a video as ``(kind, path, record or None)``. Windows and tracks are
+    per-window nodes inside a set; a decode's record is its frames array's."""
+    out = []
+    for kind in _ORDER:
+        for key in v.children(kind):
+            if kind in (layout.WINDOWS, layout.TRACKS):
+                members = v.children(f"{kind}/{key}")
+                if not members:
+                    out.append((kind, f"{kind}/{key}", None))  # an empty set left by a stopped run
+                for m in members:
+                    out.append((kind, f"{kind}/{key}/{m}", v.record(f"{kind}/{key}/{m}")))
+            elif kind == layout.DECODED:
+                out.append((kind, f"{kind}/{key}", v.record(f"{kind}/{key}/{layout.FRAMES}")))
+            else:
+                out.append((kind, f"{kind}/{key}", v.record(f"{kind}/{key}")))
+    return out
+
+
+def _decode_of(rec: dict[str, Any]) -> str | None:
+    """The decode key a record is made from (its ``requires``), None when it names none."""
+    for p in rec.get("requires") or {}:
+        if p.startswith(f"{layout.DECODED}/"):
+            return p.split("/")[1]
+    return None
+
+
+def _kept_by_latest(units: list[tuple[str, str, dict[str, Any] | None]]) -> set[str] | None:
+    """The paths the latest finished stitched result needs (None: the video has none, keep all).
+    Results finished at the same recorded time (stores written before records had milliseconds) are
+    all kept: which of them is the latest is not known."""
+    stitched = [(rec.get("completed_at") or "", path, rec) for kind, path, rec in units
+                if kind == layout.STITCHED and rec is not None]
+    if not stitched:
+        return None
+    last = max(t for t, _, _ in stitched)
+    keep: set[str] = set()
+    for t, spath, srec in stitched:
+        if t != last:
+            continue
+        decode = _decode_of(srec) or str(srec.get("decode") or "").split("/")[-1]
+        wset = srec.get("windows_set")
+        keep |= {spath, f"{layout.DECODED}/{decode}"}
+        for kind, path, rec in units:
+            if rec is None:
+                continue
+            if kind == layout.WINDOWS and path.split("/")[1] == wset:
+                keep.add(path)
+            elif kind in (layout.TRACKS, layout.NORMALS) and _decode_of(rec) == decode:
+                keep.add(path)
+            elif kind == layout.DECODE_REQUESTS and rec.get("decode") == decode:
+                keep.add(path)
+            elif kind in (layout.METRICS, UPSAMPLED) and rec.get("stitched") == spath:
+                keep.add(path)
+    return keep
+
+
+def plan_video(v: VideoGroup, policy: str) -> list[Removal]:
+    """What ``policy`` removes from one video, results first."""
+    if policy not in POLICIES:
+        raise ValueError(f"prune policy {policy!r}: expected one of {', '.join(POLICIES)}")
+    units = _units(v)
+    keep = _kept_by_latest(units) if policy == "latest" else None
+    out: list[Removal] = []
+    sets: dict[str, list[tuple[str, Removal | None]]] = {}  # window / track set -> its members' fate
+    for kind, path, rec in units:
+        r = None
+        if rec is None:
+            r = Removal(v.video_id, path, "incomplete")
+        elif keep is not None and path not in keep:
+            r = Removal(v.video_id, path, "superseded")
+        if kind in (layout.WINDOWS, layout.TRACKS):
+            sets.setdefault("/".join(path.split("/")[:2]), []).append((path, r))
+        elif r is not None:
+            out.append(r)
+    for set_path, members in sets.items():
+        gone = [r for _, r in members if r is not None]
+        if len(gone) == len(members):  # the whole set goes: one node
+            why = "incomplete" if all(r.why == "incomplete" for r in gone) else "superseded"
+            out.append(Removal(v.video_id, set_path, why))
+        else:
+            out.extend(gone)
+    return sorted(out, key=lambda r: _ORDER.index(r.path.split("/")[0]))
+
+
+def _size(store_url: str, video: str, path: str) -> int | None:
+    import fsspec.core
+
+    try:
+        fs, root = fsspec.core.url_to_fs(store_url)
+        return int(fs.du(f"{root.rstrip('/')}/{video}/{path}", total=True))
+    except Exception:  # a size is information, not a reason to stop
+        return None
+
+
+def prune(store_url: str, policy: str = "incomplete", videos: list[str] | None = None, apply: bool = False,
+          log: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
+    """Plan (and with ``apply``, carry out) a prune of ``store_url``; returns ``{"removed"|"would_remove":
+    [Removal...], "skipped": {video: why}, "bytes": total}``."""
+    store = DepthStore.open(store_url, mode="a" if apply else "r")
+    ids = videos or store.video_ids()
+    for vid in ids:
+        store.video(vid)  # an unknown video: the store's one-line error
+    removals: list[Removal] = []
+    skipped: dict[str, str] = {}
+    for vid in ids:
+        try:
+            if apply:
+                with store.lock_video(vid, timeout=0):
+                    removals += _prune_video(store, vid, policy, apply, log)
+            else:
+                if store.video_in_use(vid):
+                    lock = store.video_lock(vid)
+                    skipped[vid] = lock.describe(lock.holder()) if lock is not None else "in use"
+                    continue
+                removals += _prune_video(store, vid, policy, apply, log)
+        except VideoInUse as exc:
+            skipped[vid] = str(exc)
+    total = sum(r.bytes or 0 for r in removals)
+    return {"removed" if apply else "would_remove": [dataclasses.asdict(r) for r in removals], "skipped": skipped,
+            "bytes": total, "policy": policy, "store": store.url}
+
+
+def _prune_video(store: DepthStore, vid: str, policy: str, apply: bool, log: Callable[[str], None]) -> list[Removal]:
+    v = store.video(vid)
+    plan = plan_video(v, policy)
+    for r in plan:
+        r.bytes = _size(store.url, vid, r.path)
+        if apply:
+            v.delete(r.path)
+            log(f"removed {vid}/{r.path} ({r.why})")
+    return plan
