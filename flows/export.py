@@ -1,4 +1,4 @@
-"""Exports of a stored result: mp4, npz, png16, exr, ply, at the processing resolution or the
+"""Exports of a stored result: mp4, npz, png16, exr, ply, cameras, at the processing resolution or the
 input's (joint bilateral upsampling guided by the RGB, cached in the store as its own task), relative or metric.
 
     export(store, formats=["mp4", "npz"], out="exports/", video=None, output_resolution="native")
@@ -28,12 +28,13 @@ in-memory least squares up to float rounding, rtol 1e-9); ``--anchors FILE`` rea
 frames; ``--anchors gt`` draws the pixels it drew before it streamed up to
 :data:`ANCHOR_EXACT_PIXELS` valid ones, another uniform draw beyond (``exports.sample_valid``).
 The files are the same whatever the chunk sizes (byte for byte; the mp4: the same frames encoded).
-Left whole: the ply export's PnP pose chain without ground-truth poses tracks LK points over the
+Left whole: the PnP pose chain of the ply and cameras exports without ground-truth poses tracks LK points over the
 whole video at the processing resolution (``LucasKanadeTracker.track`` carries its live points from
 frame to frame and cannot resume, so windows tracked apart would give other poses).
 
 Why this module is long: it is the one place where a stored result becomes files, for five formats,
-with the checks before anything is written, the upsample task and the metric conversions they share.
+and the camera path, with the checks before anything is written, the upsample task and the metric conversions
+they share.
 """
 from __future__ import annotations
 
@@ -50,7 +51,7 @@ from prefect.cache_policies import NO_CACHE
 from depthsync_flows.settings import key
 from depthsync_storage import DepthStore, StoreError, VideoGroup, dumps, layout
 
-FORMATS = ("mp4", "npz", "png16", "exr", "ply")
+FORMATS = ("mp4", "npz", "png16", "exr", "ply", "cameras")
 UPSAMPLED = "upsampled"
 UPSAMPLE_VERSION = "2"  # 2: joint bilateral upsampling (1 was the colour guided filter)
 #: frames per chunk of every pass of an export (memory flat in the video's length; any size gives the same files)
@@ -424,6 +425,13 @@ def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution
                 stats.refine(d)
     files: dict[str, str] = {}
     base = os.path.join(out, v.video_id)
+    cams: list[tuple[np.ndarray, str]] = []  # the camera path, computed once for ply and cameras
+
+    def camera_path() -> tuple[np.ndarray, str]:
+        if not cams:
+            cams.append(_poses(v, stitch_path, video, metric, T))
+        return cams[0]
+
     for fmt in formats:
         t = time.perf_counter()
         if fmt == "mp4":
@@ -445,9 +453,17 @@ def _export_one(v: VideoGroup, stitch_path: str, formats, out, output_resolution
                                            {**meta, "quantity": "depth"}))
         elif fmt == "exr":
             dst = str(X.write_exr_frames(f"{base}_exr", video.depth(), {**meta, "quantity": "depth"}))
+        elif fmt == "cameras":
+            from depthsync_tasks.outputs.cameras import write_cameras
+
+            poses, pose_src = camera_path()
+            dst = f"{base}_cameras"
+            units = "metres" if metric else "the exported depth's relative units"
+            with X.atomic_folder(dst) as tmp:
+                write_cameras(tmp, poses, K, hw, fps, {**meta, "poses": pose_src, "translation_units": units})
         else:
             voxel = float(stats.median()) * 0.01 if stats.n else 0.0
-            dst = _write_ply(v, stitch_path, base, video, K, metric, meta, ply_every, T, voxel)
+            dst = _write_ply(base, video, K, meta, ply_every, T, voxel, *camera_path())
         files[fmt] = dst
         _log(f"export: {fmt} -> {dst} in {time.perf_counter() - t:.1f}s")
     return {"video": v.video_id, "files": files, "values": meta["values"], "meaning": meaning,
@@ -472,27 +488,31 @@ def _pnp_poses(v: VideoGroup, stitch_path: str, depth_p: np.ndarray) -> np.ndarr
     return np.asarray(chain_relative_poses(rel))
 
 
-def _write_ply(v, stitch_path, base, video: _Video, K, metric, meta, every, T, voxel) -> str:
+def _poses(v: VideoGroup, stitch_path: str, video: _Video, metric: bool, T: int) -> tuple[np.ndarray, str]:
+    """The camera path of an export (camera-to-world [T,4,4]) and where it comes from: the input's
+    ground-truth poses when the depth is metric and the input has them, else a PnP chain on the
+    exported depth, so that the path's scale is the depth's."""
+    have_gt = v.node(_dp(v, stitch_path, layout.GT_POSES)) is not None
+    if have_gt and metric:
+        return v.read(_dp(v, stitch_path, layout.GT_POSES), slice(0, T)), "ground-truth poses"
+    # poses at the depth's own scale: PnP on the processing-resolution depth (whole: see the module docstring)
+    import cv2
+
+    h, w = v.shape(_dp(v, stitch_path, layout.FRAMES))[1:3]
+    depth_p = np.empty((T, h, w), np.float32)
+    for a, d, _, _ in video.chunks():
+        depth_p[a:a + len(d)] = [cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in d]
+    poses = _pnp_poses(v, stitch_path, depth_p)
+    return poses, ("PnP-RANSAC chain on LK tracks and the exported depth"
+                   + (" (ground-truth poses are metric; this depth is relative)" if have_gt else ""))
+
+
+def _write_ply(base, video: _Video, K, meta, every, T, voxel, poses, pose_src) -> str:
     """Per-frame clouds and the fused one (every ``every``-th frame, voxel ``voxel``), frame by frame."""
     from depthsync_tasks.outputs import exports as X
 
     folder = f"{base}_ply"
-    have_gt = v.node(_dp(v, stitch_path, layout.GT_POSES)) is not None
-    if have_gt and metric:
-        poses, pose_src = v.read(_dp(v, stitch_path, layout.GT_POSES), slice(0, T)), "ground-truth poses"
-    else:
-        # poses at the depth's own scale: PnP on the processing-resolution depth (whole: see the module docstring)
-        import cv2
-
-        h, w = v.shape(_dp(v, stitch_path, layout.FRAMES))[1:3]
-        depth_p = np.empty((T, h, w), np.float32)
-        for a, d, _, _ in video.chunks():
-            depth_p[a:a + len(d)] = [cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in d]
-        poses = _pnp_poses(v, stitch_path, depth_p)
-        del depth_p
-        pose_src = ("PnP-RANSAC chain on LK tracks and the exported depth"
-                    + (" (ground-truth poses are metric; this depth is relative)" if have_gt else ""))
-    comments = [f"depthsync {v.video_id}: {meta['values']} depth, units {meta['units']}",
+    comments = [f"depthsync {meta['video']}: {meta['values']} depth, units {meta['units']}",
                 "camera axes x right, y down, z forward"]
     step = max(1, int(every))
     with X.atomic_folder(folder) as tmp:

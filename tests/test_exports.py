@@ -115,6 +115,28 @@ def test_ply_points_reproject_to_the_stored_depth(exported):
     assert np.loadtxt(os.path.join(folder, "poses.txt")).shape == (SMALL["frames"], 16)
 
 
+def test_cameras_hold_the_ply_exports_camera_path_and_the_ground_truths_when_metric(exported, tmp_path):
+    folder = exported["rec"]["files"]["cameras"]
+    doc = json.loads(open(os.path.join(folder, "cameras.json")).read())
+    poses = np.array([f["camera_to_world"] for f in doc["frames"]])
+    # one camera path for both exports, at the depth's relative scale
+    np.testing.assert_allclose(poses.reshape(-1, 16), np.loadtxt(os.path.join(exported["rec"]["files"]["ply"], "poses.txt")),
+                               rtol=1e-6, atol=1e-7)
+    assert doc["poses"].startswith("PnP-RANSAC chain") and doc["translation_units"].endswith("relative units")
+    np.testing.assert_array_equal(doc["intrinsics"], exported["K"])
+    assert (doc["height"], doc["width"]) == exported["depth"].shape[1:]
+    for name in ("trajectory_tum.txt", "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt"):
+        assert os.path.getsize(os.path.join(folder, name)) > 0
+    # metric depth of an input with poses: its ground-truth camera path, in metres
+    rec = E.export(exported["store"], ["cameras"], str(tmp_path), output_resolution="processing", align_to_gt=True)[0]
+    doc = json.loads(open(os.path.join(rec["files"]["cameras"], "cameras.json")).read())
+    v = DepthStore.open(exported["store"], mode="r").video(exported["video"])
+    (dk,) = v.children("decoded")
+    gt = v.read(f"decoded/{dk}/gt/poses")
+    np.testing.assert_allclose([f["camera_to_world"] for f in doc["frames"]], gt, atol=1e-12)
+    assert doc["poses"] == "ground-truth poses" and doc["translation_units"] == "metres"
+
+
 def test_upsampling_is_cached_under_its_own_key(stitched_store, tmp_path):
     rec = E.export(stitched_store["store"], ["npz"], str(tmp_path), output_resolution=(128, 128))[0]
     z = np.load(rec["files"]["npz"])

@@ -93,7 +93,7 @@ def _files(path: str) -> dict[str, bytes]:
             return {n: z.read(n) for n in z.namelist()}
     if p.is_file():
         return {p.name: p.read_bytes()}
-    return {f.name: f.read_bytes() for f in sorted(p.iterdir())}
+    return {str(f.relative_to(p)): f.read_bytes() for f in sorted(p.rglob("*")) if f.is_file()}
 
 
 def _export(store, out, monkeypatch, chunk, **kw):

@@ -134,7 +134,7 @@ def test_eval_table_has_a_legend_and_the_resolution(tum_run, capsys):
 def test_bad_export_request_stops_before_the_run(tmp_path, cli_env, scene_folder):
     out = run_cli(["run", str(scene_folder), "--store", str(tmp_path / "s.zarr"), "--export", "gif"], cli_env)
     assert out.returncode == 2 and out.stderr.strip().splitlines() == [
-        "depthsync: error: --export 'gif': expected one of mp4, npz, png16, exr, ply"]
+        "depthsync: error: --export 'gif': expected one of mp4, npz, png16, exr, ply, cameras"]
     assert not (tmp_path / "s.zarr").exists() or not DepthStore.open(tmp_path / "s.zarr", mode="r").video_ids()
     out = run_cli(["run", str(scene_folder), "--store", str(tmp_path / "s.zarr"), "--align-to-gt"], cli_env)
     assert out.returncode == 2 and "--align-to-gt: only with --export F" in out.stderr

@@ -1,5 +1,5 @@
 """``depthsync export STORE [--video NAME] --format F [--format F ...] --out DIR``: the stitched
-result as files (mp4, npz, png16, exr, ply; ``depthsync_flows.export``)."""
+result as files (mp4, npz, png16, exr, ply, cameras; ``depthsync_flows.export``)."""
 from __future__ import annotations
 
 import argparse
@@ -9,11 +9,11 @@ from depthsync_flows.cli.common import UsageError, note, print_json
 
 
 def add_parser(sub: Any) -> None:
-    p = sub.add_parser("export", help="the stitched depth as files: mp4, npz, png16, exr, ply")
+    p = sub.add_parser("export", help="the stitched depth as files: mp4, npz, png16, exr, ply, cameras")
     p.add_argument("store", help="the Zarr store a run wrote (a folder or an fsspec URL)")
     p.add_argument("--video", default=None, help="the video's name in the store (default: every video)")
     p.add_argument("--format", action="append", default=[], metavar="F", required=True,
-                   help="mp4, npz, png16, exr or ply (repeatable)")
+                   help="mp4, npz, png16, exr, ply or cameras (repeatable)")
     p.add_argument("--out", required=True, help="folder for the files (created when absent)")
     p.add_argument("--stitched", default=None, help="the stitched result's key (default: the latest finished one)")
     p.add_argument("--output-resolution", default="native",

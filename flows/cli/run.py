@@ -17,7 +17,7 @@ def add_parser(sub: Any) -> None:
     add_run_options(p)
     e = p.add_argument_group("exports after the run (as `depthsync export`)")
     e.add_argument("--export", action="append", default=[], metavar="F",
-                   help="write the result as F: mp4, npz, png16, exr or ply (repeatable)")
+                   help="write the result as F: mp4, npz, png16, exr, ply or cameras (repeatable)")
     e.add_argument("--export-dir", default=None, metavar="DIR",
                    help="folder for the exports (default <store without .zarr>-exports next to the store)")
     e.add_argument("--output-resolution", default=None, metavar="native|processing|HxW",
