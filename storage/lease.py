@@ -53,8 +53,12 @@ _PROBED: dict[str, bool] = {}
 _PROBE_LOCK = threading.Lock()
 
 
+#: the shortest lease: ages are read from the service's clock in whole seconds, and a holder renews every quarter
+MIN_LEASE_S = 2.0
+
+
 def lease_seconds() -> float:
-    """``DEPTHSYNC_LEASE_SECONDS`` (default 60); a value that is not a positive number raises."""
+    """``DEPTHSYNC_LEASE_SECONDS`` (default 60); a value that is not a number of at least 2 raises."""
     text = os.environ.get(LEASE_ENV, "").strip()
     if not text:
         return DEFAULT_LEASE_S
@@ -62,8 +66,9 @@ def lease_seconds() -> float:
         value = float(text)
     except ValueError:
         value = -1.0
-    if not value > 0 or value != value or value == float("inf"):
-        raise ValueError(f"{LEASE_ENV}={text!r}: expected the lease length in seconds (a number > 0)")
+    if not value >= MIN_LEASE_S or value == float("inf"):
+        raise ValueError(f"{LEASE_ENV}={text!r}: expected the lease length in seconds (a number >= {MIN_LEASE_S:g}; "
+                         "ages are read from the service's clock in whole seconds)")
     return value
 
 

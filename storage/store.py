@@ -44,6 +44,10 @@ def _store_lock(url: str, filename: str, what: str, probe: bool = True) -> "_loc
         return _lock.FileLock(os.path.join(_lock.lock_dir(url), filename), what)
     if not _lease.supports(url) or not _lease.leases_enabled():
         return None
+    try:
+        _lease.lease_seconds()
+    except ValueError as exc:
+        raise StoreError(f"store {url!r}: {exc}") from None
     if not probe:
         return _lease.ObjectLease(_lease.lock_url(url, filename), what)
     try:

@@ -186,6 +186,14 @@ def test_leases_off_and_bad_settings(s3_env, monkeypatch):
     monkeypatch.setenv(_lease.LEASE_ENV, "soon")
     with pytest.raises(ValueError, match="DEPTHSYNC_LEASE_SECONDS='soon': expected the lease length in seconds"):
         _lease.lease_seconds()
+    monkeypatch.setenv(_lease.LEASE_ENV, "0.5")
+    with pytest.raises(ValueError, match=r"a number >= 2"):
+        _lease.lease_seconds()
+    from depthsync_storage import StoreError
+
+    with pytest.raises(StoreError, match=rf"store 's3://{s3_env}/s.zarr': DEPTHSYNC_LEASE_SECONDS='0.5'"):
+        DepthStore.open(f"s3://{s3_env}/s.zarr").video_lock("clip")
+    monkeypatch.setenv(_lease.LEASE_ENV, "2")
     from depthsync_storage import StoreError
 
     with pytest.raises(StoreError, match="no-such-bucket-here.*expected an existing bucket"):
