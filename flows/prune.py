@@ -140,7 +140,9 @@ def prune(store_url: str, policy: str = "incomplete", videos: list[str] | None =
           log: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
     """Plan (and with ``apply``, carry out) a prune of ``store_url``; returns ``{"removed"|"would_remove":
     [Removal...], "skipped": {video: why}, "bytes": total}``."""
-    store = DepthStore.open(store_url, mode="a" if apply else "r")
+    store = DepthStore.open(store_url, mode="r")  # a store that is not there is an error, not created
+    if apply:
+        store = DepthStore.open(store_url)
     ids = videos or store.video_ids()
     for vid in ids:
         store.video(vid)  # an unknown video: the store's one-line error

@@ -126,6 +126,11 @@ def test_a_delete_stopped_halfway_leaves_nothing_complete(made, store, monkeypat
     assert v.record(f"{path}/depth") is None
 
 
+def test_a_missing_store_is_an_error_and_is_not_created(tmp_path, capsys):
+    assert cli.main(["prune", str(tmp_path / "none.zarr"), "--apply"]) == 2
+    assert "no such folder" in capsys.readouterr().err and not (tmp_path / "none.zarr").exists()
+
+
 def test_bad_policy():
     with pytest.raises(ValueError, match="prune policy 'all': expected one of incomplete, latest"):
         plan_video(None, "all")
