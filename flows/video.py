@@ -79,7 +79,7 @@ def run_video(
     ``plain``: compute with the tasks' plain functions (``task.fn``), no Prefect task runs (the
     same results and store writes; for callers outside a flow run, e.g. worker processes).
 
-    Outside probe mode the run holds the video's lock (``DepthStore.lock_video``, local stores)
+    Outside probe mode the run holds the video's lock (``DepthStore.lock_video``: a lock file, on S3 a lease)
     from here to its last result: a second run of the same video waits for it (logging "waiting
     for process N") and then finds its results in the store; ``DEPTHSYNC_LOCK_TIMEOUT`` bounds
     the wait.

@@ -177,8 +177,8 @@ class DepthStore:
         the id is in ``taken``), a short hash of the source is appended. The same source always
         gets the same id back, which is what makes a rerun find its earlier results.
 
-        One source maps to one group also when two processes claim it at once (local stores: the
-        claim holds ``<store>.locks/claim.lock``; the group is created with its attributes in one
+        One source maps to one group also when two processes claim it at once (the claim holds
+        ``<store>.locks/claim.lock``, a lock file or on S3 a lease; the group is created with its attributes in one
         write, never with ``overwrite``) and after a process died between creating a group and
         writing its attributes (a bare group, no ``source``, is reused, not shadowed).
         """
@@ -215,7 +215,7 @@ class DepthStore:
                     self.root.create_group(c, attributes=json_safe(attrs))
                 except zarr.errors.ContainsArrayError:  # an array of that name: not ours to replace
                     continue
-                except zarr.errors.ContainsGroupError:  # created meanwhile (object stores: no claim lock)
+                except zarr.errors.ContainsGroupError:  # created meanwhile (stores without a claim lock or lease)
                     g = self._group_or_none(c)
                     if g is not None and g.attrs.get("source") not in (None, source):
                         continue
