@@ -197,6 +197,7 @@ class ObjectLease(Holding):
         self._thread: threading.Thread | None = None
         self._lost = False
         self._seen: tuple[str, float] | None = None  # (etag, monotonic time first seen) of another holder
+        self._writes = 0
 
     # ------------------------------------------------------------------ state
     @property
@@ -251,8 +252,11 @@ class ObjectLease(Holding):
 
     # ------------------------------------------------------------------ acquire / release
     def _body(self) -> bytes:
+        """The record with the renewal's time and count (the count makes every write's bytes, and so its
+        ETag, new: a waiter watching an unchanged ETag never mistakes two renewals in one second for none)."""
         assert self._record is not None
-        return json.dumps({**self._record, "renewed": _iso_now()}).encode()
+        self._writes += 1
+        return json.dumps({**self._record, "renewed": _iso_now(), "writes": self._writes}).encode()
 
     def _try(self) -> bool:
         """One attempt: create the object, or take a stale one over. True when held."""
