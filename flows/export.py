@@ -52,7 +52,7 @@ from depthsync_flows.settings import key
 from depthsync_storage import DepthStore, StoreError, VideoGroup, dumps, layout
 
 FORMATS = ("mp4", "npz", "png16", "exr", "ply", "cameras")
-UPSAMPLED = "upsampled"
+UPSAMPLED = layout.UPSAMPLED
 UPSAMPLE_VERSION = "2"  # 2: joint bilateral upsampling (1 was the colour guided filter)
 #: frames per chunk of every pass of an export (memory flat in the video's length; any size gives the same files)
 EXPORT_CHUNK = 16

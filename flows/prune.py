@@ -26,10 +26,8 @@ from depthsync_storage import DepthStore, VideoGroup, VideoInUse, layout
 
 POLICIES = ("incomplete", "latest")
 
-UPSAMPLED = "upsampled"
-
 #: result kinds in the order they are removed: results before what they are made of
-_ORDER = (layout.METRICS, UPSAMPLED, layout.STITCHED, layout.WINDOWS, layout.TRACKS, layout.NORMALS,
+_ORDER = (layout.METRICS, layout.UPSAMPLED, layout.STITCHED, layout.WINDOWS, layout.TRACKS, layout.NORMALS,
           layout.DECODE_REQUESTS, layout.DECODED)
 
 
@@ -60,14 +58,6 @@ def _units(v: VideoGroup) -> list[tuple[str, str, dict[str, Any] | None]]:
     return out
 
 
-def _decode_of(rec: dict[str, Any]) -> str | None:
-    """The decode key a record is made from (its ``requires``), None when it names none."""
-    for p in rec.get("requires") or {}:
-        if p.startswith(f"{layout.DECODED}/"):
-            return p.split("/")[1]
-    return None
-
-
 def _kept_by_latest(units: list[tuple[str, str, dict[str, Any] | None]]) -> set[str] | None:
     """The paths the latest finished stitched result needs (None: the video has none, keep all).
     Results finished at the same recorded time (stores written before records had milliseconds) are
@@ -81,7 +71,7 @@ def _kept_by_latest(units: list[tuple[str, str, dict[str, Any] | None]]) -> set[
     for t, spath, srec in stitched:
         if t != last:
             continue
-        decode = _decode_of(srec) or str(srec.get("decode") or "").split("/")[-1]
+        decode = layout.decode_key(srec) or str(srec.get("decode") or "").split("/")[-1]
         wset = srec.get("windows_set")
         keep |= {spath, f"{layout.DECODED}/{decode}"}
         for kind, path, rec in units:
@@ -89,11 +79,11 @@ def _kept_by_latest(units: list[tuple[str, str, dict[str, Any] | None]]) -> set[
                 continue
             if kind == layout.WINDOWS and path.split("/")[1] == wset:
                 keep.add(path)
-            elif kind in (layout.TRACKS, layout.NORMALS) and _decode_of(rec) == decode:
+            elif kind in (layout.TRACKS, layout.NORMALS) and layout.decode_key(rec) == decode:
                 keep.add(path)
             elif kind == layout.DECODE_REQUESTS and rec.get("decode") == decode:
                 keep.add(path)
-            elif kind in (layout.METRICS, UPSAMPLED) and rec.get("stitched") == spath:
+            elif kind in (layout.METRICS, layout.UPSAMPLED) and rec.get("stitched") == spath:
                 keep.add(path)
     return keep
 
@@ -126,11 +116,8 @@ def plan_video(v: VideoGroup, policy: str) -> list[Removal]:
     return sorted(out, key=lambda r: _ORDER.index(r.path.split("/")[0]))
 
 
-def _size(store_url: str, video: str, path: str) -> int | None:
-    import fsspec.core
-
+def _size(fs: Any, root: str, video: str, path: str) -> int | None:
     try:
-        fs, root = fsspec.core.url_to_fs(store_url)
         return int(fs.du(f"{root.rstrip('/')}/{video}/{path}", total=True))
     except Exception:  # a size is information, not a reason to stop
         return None
@@ -146,19 +133,22 @@ def prune(store_url: str, policy: str = "incomplete", videos: list[str] | None =
     ids = videos or store.video_ids()
     for vid in ids:
         store.video(vid)  # an unknown video: the store's one-line error
+    import fsspec.core
+
+    fs, root = fsspec.core.url_to_fs(store.url)  # for the sizes
     removals: list[Removal] = []
     skipped: dict[str, str] = {}
     for vid in ids:
         try:
             if apply:
                 with store.lock_video(vid, timeout=0):
-                    removals += _prune_video(store, vid, policy, apply, log)
+                    removals += _prune_video(store, vid, policy, apply, log, fs, root)
             else:
-                if store.video_in_use(vid):
-                    lock = store.video_lock(vid)
-                    skipped[vid] = lock.describe(lock.holder()) if lock is not None else "in use"
+                lock = store.video_lock(vid)
+                if lock is not None and lock.is_locked():
+                    skipped[vid] = lock.describe(lock.holder())
                     continue
-                removals += _prune_video(store, vid, policy, apply, log)
+                removals += _prune_video(store, vid, policy, apply, log, fs, root)
         except VideoInUse as exc:
             skipped[vid] = str(exc)
     total = sum(r.bytes or 0 for r in removals)
@@ -166,11 +156,12 @@ def prune(store_url: str, policy: str = "incomplete", videos: list[str] | None =
             "bytes": total, "policy": policy, "store": store.url}
 
 
-def _prune_video(store: DepthStore, vid: str, policy: str, apply: bool, log: Callable[[str], None]) -> list[Removal]:
+def _prune_video(store: DepthStore, vid: str, policy: str, apply: bool, log: Callable[[str], None], fs: Any,
+                 root: str) -> list[Removal]:
     v = store.video(vid)
     plan = plan_video(v, policy)
     for r in plan:
-        r.bytes = _size(store.url, vid, r.path)
+        r.bytes = _size(fs, root, vid, r.path)
         if apply:
             v.delete(r.path)
             log(f"removed {vid}/{r.path} ({r.why})")

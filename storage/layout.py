@@ -60,6 +60,7 @@ TRACKS = "tracks"
 WINDOWS = "windows"
 STITCHED = "stitched"
 METRICS = "metrics"
+UPSAMPLED = "upsampled"
 
 #: dimension names by array name (the last path component)
 DIMS: dict[str, tuple[str, ...]] = {
@@ -116,6 +117,15 @@ def sanitise_name(name: str, max_len: int = 64) -> str:
 def disambiguate(name: str, source: str) -> str:
     """``name`` with a short hash of ``source`` appended: the id of a second input with the same name."""
     return f"{name}-{hashlib.sha1(source.encode()).hexdigest()[:6]}"
+
+
+def decode_key(record: dict) -> str | None:
+    """The key of the decode a result's record is made from (the ``decoded/<key>/frames`` its
+    ``requires`` names), None when it names none (a result from before decodes were keyed)."""
+    for path in record.get("requires") or {}:
+        if path.startswith(f"{DECODED}/"):
+            return path.split("/")[1]
+    return None
 
 
 def chunks_for(array_name: str, shape: tuple[int, ...]) -> tuple[int, ...]:

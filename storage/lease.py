@@ -41,7 +41,7 @@ import time
 import uuid
 from typing import Any, Callable
 
-from depthsync_storage.lock import Holding, LockError, describe_holder, parse_holder
+from depthsync_storage.lock import Holding, LockError, describe_holder, holder_record, now_local, parse_holder
 
 #: environment variable: the lease length in seconds (a holder renews every quarter of it)
 LEASE_ENV = "DEPTHSYNC_LEASE_SECONDS"
@@ -177,10 +177,6 @@ def dead_here(holder: dict[str, Any] | None) -> bool:
     return _proc_start(pid) != start
 
 
-def _iso_now() -> str:
-    return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
-
-
 class ObjectLease(Holding):
     """One lease object. ``acquire(timeout, on_wait)`` waits up to ``timeout`` seconds (None: no limit,
     0: one try), calling ``on_wait(holder)`` once when it has to wait."""
@@ -256,7 +252,7 @@ class ObjectLease(Holding):
         ETag, new: a waiter watching an unchanged ETag never mistakes two renewals in one second for none)."""
         assert self._record is not None
         self._writes += 1
-        return json.dumps({**self._record, "renewed": _iso_now(), "writes": self._writes}).encode()
+        return json.dumps({**self._record, "renewed": now_local(), "writes": self._writes}).encode()
 
     def _try(self) -> bool:
         """One attempt: create the object, or take a stale one over. True when held."""
@@ -286,8 +282,7 @@ class ObjectLease(Holding):
                 poll: float = 0.25) -> "ObjectLease":
         if self._etag is not None:
             raise LockError(f"{self.what}: lease {self.path} is already held by this object")
-        self._record = {"pid": os.getpid(), "host": socket.gethostname(), "started": _iso_now(),
-                        "command": " ".join(sys.argv)[:300], "token": uuid.uuid4().hex, "lease_s": self.lease_s,
+        self._record = {**holder_record(), "token": uuid.uuid4().hex, "lease_s": self.lease_s,
                         "boot_id": _boot_id(), "proc_start": _proc_start(os.getpid())}
         self._lost = False
         self._seen = None

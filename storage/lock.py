@@ -79,6 +79,17 @@ def parse_holder(text: str | bytes) -> dict[str, Any] | None:
     return info if isinstance(info, dict) else None
 
 
+def now_local() -> str:
+    """The local time to the second, with its UTC offset (the holder records' times)."""
+    return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+def holder_record() -> dict[str, Any]:
+    """Who holds a lock: this process's pid, host, start time of the hold and command line."""
+    return {"pid": os.getpid(), "host": socket.gethostname(), "started": now_local(),
+            "command": " ".join(sys.argv)[:300]}
+
+
 def describe_holder(what: str, holder: dict[str, Any] | None, where: str) -> str:
     """"video X is in use by process N [on host H] since T (WHERE)" from a holder record."""
     if not holder:
@@ -161,9 +172,7 @@ class FileLock(Holding):
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             self._wait(lambda: self._try(fd), timeout, on_wait, poll)
-            info = {"pid": os.getpid(), "host": socket.gethostname(),
-                    "started": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
-                    "command": " ".join(sys.argv)[:300]}
+            info = holder_record()
             os.ftruncate(fd, 0)
             os.pwrite(fd, json.dumps(info).encode(), 0)
         except BaseException:

@@ -23,12 +23,14 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--debug", action="store_true", help="show tracebacks")
 
 
-def _size(n: int) -> str:
-    for unit in ("B", "KB", "MB", "GB"):
-        if n < 1024 or unit == "GB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+def _size(n: float) -> str:
+    if n < 1024:
+        return f"{n:.0f} B"
+    for unit in ("KB", "MB"):
         n /= 1024
-    return f"{n} B"  # pragma: no cover
+        if n < 1024:
+            return f"{n:.1f} {unit}"
+    return f"{n / 1024:.1f} GB"
 
 
 def command(args: argparse.Namespace) -> int:
@@ -36,7 +38,7 @@ def command(args: argparse.Namespace) -> int:
     from depthsync_storage import StoreError
 
     try:
-        out = prune(args.store, "incomplete" if args.keep == "incomplete" else "latest", args.video, args.apply,
+        out = prune(args.store, args.keep, args.video, args.apply,
                     log=(lambda line: None) if args.json else (lambda line: print(line, file=sys.stderr)))
     except StoreError as exc:
         raise UsageError(str(exc)) from None

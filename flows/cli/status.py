@@ -30,10 +30,11 @@ def _planned(record: dict[str, Any], frames: dict[str, int]) -> int | None:
     """How many windows the configuration of a window record plans over its decode's frames."""
     from depthsync_tasks.method.windows import plan_windows
 
+    from depthsync_storage import layout
+
     try:
         window = json.loads(record.get("config_json") or "{}").get("window") or {}
-        (decode,) = [p for p in (record.get("requires") or {}) if p.startswith("decoded/")]
-        num = frames[decode.split("/")[1]]
+        num = frames[layout.decode_key(record)]
         return len(plan_windows(num, int(window["size"]), int(window["overlap"])))
     except (ValueError, KeyError, TypeError):
         return None
@@ -58,10 +59,10 @@ def video_status(store: Any, vid: str) -> dict[str, Any]:
                      "planned": _planned(first, decodes) if first else None, "preset": config.get("preset"),
                      "frames_done": max((int(r.get("end", 0)) for r in records), default=0),
                      "last_completed_at": max((str(r.get("completed_at") or "") for r in records), default="")})
-    stitched = [k for k in v.children(layout.STITCHED) if v.record(f"{layout.STITCHED}/{k}") is not None]
+    finished = {k: rec for k in v.children(layout.STITCHED) if (rec := v.record(f"{layout.STITCHED}/{k}")) is not None}
+    stitched = list(finished)
     metrics = [k for k in v.children(layout.METRICS) if v.record(f"{layout.METRICS}/{k}") is not None]
-    last_stitch = max((str(v.record(f"{layout.STITCHED}/{k}").get("completed_at") or "") for k in stitched),
-                      default="")
+    last_stitch = max((str(rec.get("completed_at") or "") for rec in finished.values()), default="")
     holder = None
     lock = store.video_lock(vid)
     if lock is not None and lock.is_locked():
