@@ -70,7 +70,8 @@ def run_windowed(model, rgb: torch.Tensor, window: int, overlap: int, seed: int 
     windows = plan_windows(T, window, overlap)
     t0 = time.perf_counter()
     try:
-        from depthsync_tasks.method.sampler import denoise_window, stitch_windows
+        from depthsync_tasks.method.sampler import denoise_window
+        from depthsync_tasks.method.stitching import stitch_windows
     except ImportError:
         denoise_window = None
     if denoise_window is not None:

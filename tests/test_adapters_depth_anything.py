@@ -11,7 +11,8 @@ from depthsync_plugins.builtin import depth_anything as da
 from depthsync_plugins.builtin.locate import WeightsNotFoundError
 
 from depthsync_tasks.method.config import presets
-from depthsync_tasks.method.sampler import InLoopGuidanceError, denoise_window, stitch_windows
+from depthsync_tasks.method.sampler import InLoopGuidanceError, denoise_window
+from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel, RegressionDepthModel, is_regression
 

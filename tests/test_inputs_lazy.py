@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from depthsync_tasks.inputs import InputError, open_input
-from depthsync_tasks.inputs.lazy import LazyFrames, VideoFrames
+from depthsync_tasks.inputs.lazy import LazyFrames
+from depthsync_tasks.inputs.video import VideoFrames
 from depthsync_tasks.inputs.synthetic import render_scene
 
 torch.set_num_threads(1)

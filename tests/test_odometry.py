@@ -351,7 +351,8 @@ class WindowScaledOracle(DriftingOracle):
 
 def _run_blind(model, sc, tr, cfg, windows, blind):
     """``_run`` with window ``blind`` given no visible tracks (left as predicted)."""
-    from depthsync_tasks.method.sampler import denoise_window, stitch_windows
+    from depthsync_tasks.method.sampler import denoise_window
+    from depthsync_tasks.method.stitching import stitch_windows
     from depthsync_tasks.method.windows import window_overlaps
 
     rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255

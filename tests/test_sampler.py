@@ -11,7 +11,8 @@ from test_guidance import AffineDriftModel, drifting_video
 
 from depthsync_tasks.method import guidance
 from depthsync_tasks.method.config import presets
-from depthsync_tasks.method.sampler import WindowResult, denoise_window, initial_noise, resolve_steps, stitch_windows
+from depthsync_tasks.method.sampler import WindowResult, denoise_window, initial_noise, resolve_steps
+from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 
 TIMING_KEYS = {"condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post", "total"}

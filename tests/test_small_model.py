@@ -102,13 +102,14 @@ def test_missing_weights_clear_error(tmp_path):
 
 def test_runs_in_windowed_sampler(tiny_model):
     sampler = pytest.importorskip("depthsync_tasks.method.sampler")
+    stitching = pytest.importorskip("depthsync_tasks.method.stitching")
     from depthsync_tasks.method.config import get_preset
 
     rgb = torch.rand(6, 3, 32, 48)
     cfg = get_preset("baseline")
     r0 = sampler.denoise_window(tiny_model, rgb[:4], cfg, None, 0, None, None, None, 0)
     r1 = sampler.denoise_window(tiny_model, rgb[2:], cfg, r0, 2, None, None, None, 1)
-    values = sampler.stitch_windows(tiny_model, [r0, r1], [(0, 4), (2, 6)])
+    values = stitching.stitch_windows(tiny_model, [r0, r1], [(0, 4), (2, 6)])
     assert values.shape == (6, 32, 48) and torch.isfinite(values).all()
 
 

@@ -10,7 +10,8 @@ from depthsync_plugins.builtin.svd import SVD_SCHEDULER_CONFIG, TOY_SVD_VERSION,
 from diffusers import EulerDiscreteScheduler, UNetSpatioTemporalConditionModel
 
 from depthsync_tasks.method.config import presets
-from depthsync_tasks.method.sampler import denoise_window, initial_noise, stitch_windows
+from depthsync_tasks.method.sampler import denoise_window, initial_noise
+from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel
 

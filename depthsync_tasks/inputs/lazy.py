@@ -8,7 +8,7 @@ array, ``frames[a:b]`` reads (and resizes) only those frames, ``frames.chunks(n)
 Frame folders read the listed files of a range; a video file is decoded in order (PyAV, OpenCV
 when PyAV cannot open it) and its frame count before decoding is the number of packets the
 container holds (demuxed, not decoded), which the decoder may fall short of on a damaged file:
-:attr:`VideoFrames.decoded` says how many frames a full pass gave.
+:attr:`depthsync_tasks.inputs.video.VideoFrames.decoded` says how many frames a full pass gave.
 """
 from __future__ import annotations
 
@@ -117,53 +117,3 @@ class _Mapped(LazyFrames):
     def chunks(self, size: int) -> Iterator[tuple[int, np.ndarray]]:
         for a, chunk in self._base.chunks(size):  # keeps the base's order (a video decodes once)
             yield a, self._fn(chunk)
-
-
-class VideoFrames(LazyFrames):
-    """A video file's frames (every ``stride``-th, at most ``max_frames``), decoded in order.
-
-    ``count`` before decoding is the container's packet count (after stride and cap); a pass that
-    decodes fewer sets :attr:`decoded` and :attr:`warning` (the truncation message, logged once).
-    Reading a range decodes from the start up to it; :meth:`chunks` decodes the file once.
-    """
-
-    def __init__(self, path: Path, stride: int, max_frames: int | None, strict: bool, count: int,
-                 frame_shape: tuple[int, ...], stated: int | None):
-        super().__init__(count, frame_shape, np.uint8, self._range)
-        self.path, self.stride, self.max_frames, self.strict, self.stated = path, stride, max_frames, strict, stated
-        self.decoded: int | None = None
-        self.warning: str | None = None
-
-    def _range(self, a: int, b: int) -> np.ndarray:
-        out = []
-        for start, chunk in self.chunks(max(1, b - a)):
-            if start + len(chunk) > a:
-                out.append(chunk[max(0, a - start):b - start])
-            if start + len(chunk) >= b:
-                break
-        return np.concatenate(out) if out else np.zeros((0,) + self.frame_shape, np.uint8)
-
-    def chunks(self, size: int) -> Iterator[tuple[int, np.ndarray]]:
-        from depthsync_tasks.inputs.base import InputError
-        from depthsync_tasks.inputs.video import iter_video, truncated
-
-        if size < 1:
-            raise ValueError(f"chunk size must be >= 1, got {size}")
-        buf: list[np.ndarray] = []
-        start = kept = 0
-        status: dict = {}
-        for frame in iter_video(self.path, self.stride, self.max_frames, status):
-            if frame.shape != self.frame_shape:
-                raise InputError(f"{self.path}: frame {kept} has size {frame.shape[:2]}, expected "
-                                 f"{self.frame_shape[:2]} like the first frame")
-            buf.append(frame)
-            kept += 1
-            if len(buf) == size:
-                yield start, np.stack(buf)
-                start, buf = start + len(buf), []
-        if buf:
-            yield start, np.stack(buf)
-        first_pass = self.decoded is None
-        self.decoded = kept
-        if status.get("complete") and status.get("error") is None:
-            self.warning = truncated(self.path, self.stated, status["decoded"], self.strict, log=first_pass)

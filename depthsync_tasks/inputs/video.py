@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from depthsync_tasks.inputs.base import _EXPECTED, InputError, VideoInput
+from depthsync_tasks.inputs.lazy import LazyFrames
 
 _log = logging.getLogger("depthsync.inputs")
 
@@ -162,11 +163,56 @@ def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | N
         raise InputError(f"{path}: unreadable, corrupt or empty video{why}; expected a video with at least one frame")
 
 
-def _open_video_lazy(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:
-    """The video as :class:`~depthsync_tasks.inputs.lazy.VideoFrames`: the frame count from the
-    container's packets (demuxed, not decoded), the size and rate from its first frame."""
-    from depthsync_tasks.inputs.lazy import VideoFrames
+class VideoFrames(LazyFrames):
+    """A video file's frames (every ``stride``-th, at most ``max_frames``), decoded in order.
 
+    ``count`` before decoding is the container's packet count (after stride and cap); a pass that
+    decodes fewer sets :attr:`decoded` and :attr:`warning` (the truncation message, logged once).
+    Reading a range decodes from the start up to it; :meth:`chunks` decodes the file once.
+    """
+
+    def __init__(self, path: Path, stride: int, max_frames: int | None, strict: bool, count: int,
+                 frame_shape: tuple[int, ...], stated: int | None):
+        super().__init__(count, frame_shape, np.uint8, self._range)
+        self.path, self.stride, self.max_frames, self.strict, self.stated = path, stride, max_frames, strict, stated
+        self.decoded: int | None = None
+        self.warning: str | None = None
+
+    def _range(self, a: int, b: int) -> np.ndarray:
+        out = []
+        for start, chunk in self.chunks(max(1, b - a)):
+            if start + len(chunk) > a:
+                out.append(chunk[max(0, a - start):b - start])
+            if start + len(chunk) >= b:
+                break
+        return np.concatenate(out) if out else np.zeros((0,) + self.frame_shape, np.uint8)
+
+    def chunks(self, size: int) -> Iterator[tuple[int, np.ndarray]]:
+        if size < 1:
+            raise ValueError(f"chunk size must be >= 1, got {size}")
+        buf: list[np.ndarray] = []
+        start = kept = 0
+        status: dict = {}
+        for frame in iter_video(self.path, self.stride, self.max_frames, status):
+            if frame.shape != self.frame_shape:
+                raise InputError(f"{self.path}: frame {kept} has size {frame.shape[:2]}, expected "
+                                 f"{self.frame_shape[:2]} like the first frame")
+            buf.append(frame)
+            kept += 1
+            if len(buf) == size:
+                yield start, np.stack(buf)
+                start, buf = start + len(buf), []
+        if buf:
+            yield start, np.stack(buf)
+        first_pass = self.decoded is None
+        self.decoded = kept
+        if status.get("complete") and status.get("error") is None:
+            self.warning = truncated(self.path, self.stated, status["decoded"], self.strict, log=first_pass)
+
+
+def _open_video_lazy(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:
+    """The video as :class:`VideoFrames`: the frame count from the
+    container's packets (demuxed, not decoded), the size and rate from its first frame."""
     stated, packets = probe_video(path)
     status: dict = {}
     first = next(iter_video(path, 1, 1, status))

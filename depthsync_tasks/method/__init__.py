@@ -3,8 +3,10 @@
 * ``config``    the configuration (window, sampler, scale and geometry guidance, post-processing),
                 presets and cache-key hashes
 * ``windows``   the window partition and DepthCrafter's overlap blending weights
-* ``sampler``   the windowed Euler sampler with guidance (:func:`denoise_window`, :func:`stitch_windows`)
-* ``stitching`` the same stitch window by window (:func:`iter_stitched`: memory flat in video length)
+* ``sampler``   one window's Euler sampling with guidance (:func:`denoise_window`)
+* ``latents``   the latent spaces everything decodes through (a regression model's values, a VAE)
+* ``stitching`` both stitches: the whole video at once (:func:`stitch_windows`) and window by
+                window (:func:`iter_stitched`: memory flat in video length)
 * ``guidance``  scale guidance (forward, in latent space) and geometry guidance (backward, on depth)
 * ``losses``    the four geometry-guidance losses and the depth optimisation, with C loops on CPU
 

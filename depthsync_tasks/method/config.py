@@ -304,6 +304,14 @@ class Config:
         )
 
 
+def learning_rate(table: dict[str, float], step: int, what: str) -> float:
+    """The learning rate ``table`` (a guidance term's ``lr``, keyed by step index as text) gives
+    ``step``; ``what`` names the term in the error."""
+    if str(step) not in table:
+        raise KeyError(f"{what}.lr has no learning rate for step {step} (keys: {sorted(table)})")
+    return float(table[str(step)])
+
+
 def stable_hash(obj: Any, n: int = 16) -> str:
     """sha256 of a canonical JSON encoding, truncated to ``n`` hex characters."""
     text = json.dumps(jsonable(obj), sort_keys=True, separators=(",", ":"))

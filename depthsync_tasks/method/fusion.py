@@ -155,10 +155,10 @@ def rescale_latents(model: Any, latents: Any, factor: float, shift: float) -> An
     trip for a latent diffusion model, as the post-processing's own)."""
     import torch
 
-    from depthsync_tasks.method.stitching import _decoder
+    from depthsync_tasks.method.latents import decoder
 
     if factor == 1.0:
         return latents
-    dec = _decoder(model)
+    dec = decoder(model)
     with torch.no_grad():
         return dec.encode(rescale(dec.decode(latents), factor, shift)).to(latents)

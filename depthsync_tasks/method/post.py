@@ -24,9 +24,9 @@ def post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, no
         from depthsync_tasks.method.anchoring import anchor_window
 
         values = vae.decode(latents)  # [T,H,W], decoded once for every post step
-        from depthsync_tasks.method.sampler import _lr
+        from depthsync_tasks.method.config import learning_rate
 
-        lr = _lr(config.geometry.lr, -1, "geometry")
+        lr = learning_rate(config.geometry.lr, -1, "geometry")
 
         def geometry(v: torch.Tensor, known: Any = None) -> tuple[torch.Tensor, dict[str, Any]]:
             with torch.enable_grad():

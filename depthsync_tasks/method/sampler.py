@@ -61,7 +61,8 @@ from typing import Any, Callable
 import torch
 
 from depthsync_tasks.method import guidance
-from depthsync_tasks.method.config import Config, config_conflict
+from depthsync_tasks.method.config import Config, config_conflict, learning_rate
+from depthsync_tasks.method.latents import TimedVAE, ValueLatents
 from depthsync_tasks.method.post import post_process
 from depthsync_tasks.method.windows import blend_weights, window_overlaps
 from depthsync_tasks.protocols import BaseDepthModel, Tracks, is_regression
@@ -82,30 +83,6 @@ class WindowResult:
     values: torch.Tensor
     timing: dict[str, float] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
-
-
-class _TimedVAE:
-    """Passes everything through to the model and adds the time of ``encode`` / ``decode`` calls
-    to ``timing["vae"]``, so guidance can call the VAE without knowing about timing."""
-
-    def __init__(self, model: BaseDepthModel, timing: dict[str, float]):
-        self._model = model
-        self._timing = timing
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._model, name)
-
-    def encode(self, values: torch.Tensor) -> torch.Tensor:
-        t0 = time.perf_counter()
-        out = self._model.encode(values)
-        self._timing["vae"] += time.perf_counter() - t0
-        return out
-
-    def decode(self, latents: torch.Tensor) -> torch.Tensor:
-        t0 = time.perf_counter()
-        out = self._model.decode(latents)
-        self._timing["vae"] += time.perf_counter() - t0
-        return out
 
 
 def resolve_steps(steps: list[int], num_steps: int, what: str) -> dict[int, int]:
@@ -137,12 +114,6 @@ def initial_noise(sampler, seed: int, start: int | None, shape: tuple[int, ...])
         digest = hashlib.sha256(f"depthsync-frame-noise:{int(sampler.seed)}:{int(start) + j}".encode()).digest()
         out[j] = torch.randn(shape[1:], generator=torch.Generator().manual_seed(int.from_bytes(digest[:8], "little")))
     return out
-
-
-def _lr(table: dict[str, float], step: int, what: str) -> float:
-    if str(step) not in table:
-        raise KeyError(f"{what}.lr has no learning rate for step {step} (keys: {sorted(table)})")
-    return float(table[str(step)])
 
 
 def _check_inputs(model, rgb, prev, overlap, K, normals) -> None:
@@ -225,7 +196,7 @@ def denoise_window(
         return _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress, poses)
     t_start = time.perf_counter()
     timing = {k: 0.0 for k in ("condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post")}
-    vae = _TimedVAE(model, timing)
+    vae = TimedVAE(model, timing)
 
     # 1. check inputs
     _check_inputs(model, rgb, prev, overlap, K, normals)
@@ -282,7 +253,7 @@ def denoise_window(
         # 5b. geometry guidance (backward): substitute the encoding of the optimised depth
         if i in geometry_steps:
             t0, vae0 = time.perf_counter(), timing["vae"]
-            lr = _lr(config.geometry.lr, geometry_steps[i], "geometry")
+            lr = learning_rate(config.geometry.lr, geometry_steps[i], "geometry")
             with torch.enable_grad():
                 x0_hat, ginfo = guidance.geometry_guidance(
                     vae, x0_hat, rgb, K, tracks, normals, config.geometry, lr, config.geometry.iters,
@@ -294,7 +265,7 @@ def denoise_window(
         # 5c. scale guidance (forward), only after the first window
         if i in scale_steps and o > 0:
             t0, vae0 = time.perf_counter(), timing["vae"]
-            base_lr = _lr(config.scale.lr, scale_steps[i], "scale")
+            base_lr = learning_rate(config.scale.lr, scale_steps[i], "scale")
             x0_hat, sinfo = guidance.scale_guidance(vae, x0_hat, sigma, prev_values, o, config.scale, base_lr)
             timing["scale_guidance"] += time.perf_counter() - t0 - (timing["vae"] - vae0)
             step_info["scale"] = sinfo
@@ -379,25 +350,6 @@ def check_guidance_applies(model: Any, config: Config) -> None:
         raise InLoopGuidanceError(why)
 
 
-class _ValueLatents:
-    """The latent space of a regression model: the values themselves, ``[T,H,W] <-> [T,1,H,W]``
-    (exact, so post-processing and stitching see no reconstruction error)."""
-
-    def __init__(self, model: Any, timing: dict[str, float] | None = None):
-        self._model = model
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._model, name)
-
-    @staticmethod
-    def encode(values: torch.Tensor) -> torch.Tensor:
-        return values[:, None]
-
-    @staticmethod
-    def decode(latents: torch.Tensor) -> torch.Tensor:
-        return latents[:, 0]
-
-
 def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress=None, poses=None) -> WindowResult:
     """One window of a regression model: ``predict`` once (the "denoiser" time), then the same
     post-processing and decode as a diffusion model's window, in the identity latent space."""
@@ -426,7 +378,7 @@ def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed,
     report("step_done", 1, seconds=time.perf_counter() - t0)
     if tuple(values.shape) != (T, H, W):
         raise ValueError(f"model {model.name!r}: predict returned {tuple(values.shape)}, expected {(T, H, W)}")
-    space = _ValueLatents(model)
+    space = ValueLatents(model)
     latents, post_info = post_process(space, model, space.encode(values), config, o, prev_values, rgb, K, tracks,
                                        normals, timing, report, poses=poses, prev=prev)
     values = space.decode(latents)
@@ -436,36 +388,3 @@ def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed,
             "steps": [], "post": post_info, "kind": "regression"}
     return WindowResult(latents=latents.detach().float().cpu(), values=values.detach().float().cpu(), timing=timing,
                         info=guidance.jsonable(info))
-
-
-@torch.no_grad()
-def stitch_windows(
-    model: BaseDepthModel, results: list[WindowResult], windows: list[tuple[int, int]]
-) -> torch.Tensor:
-    """Blend the windows' latents linearly across each overlap and decode the whole video.
-
-    Holds the whole video; :func:`depthsync_tasks.method.stitching.iter_stitched` gives the same
-    values in pieces, window by window (what the stitch task uses).
-
-    Args:
-        model: the model that produced ``results``.
-        results: one :class:`WindowResult` per window, latents ``[T_k,C,h,w]``.
-        windows: the ``(start, end)`` frame ranges of ``results`` (``windows.plan_windows``).
-    Returns:
-        values ``[T,H,W]`` in model space, ``T = windows[-1][1]``, on the CPU.
-    """
-    if len(results) != len(windows):
-        raise ValueError(f"results and windows must have the same length, got {len(results)} and {len(windows)}")
-    overlaps = window_overlaps(windows)
-    for (s, e), r in zip(windows, results):
-        if r.latents.shape[0] != e - s:
-            raise ValueError(f"window {(s, e)} has {e - s} frames but its result has {r.latents.shape[0]}")
-    latents_all = results[0].latents.clone()  # [T_0,C,h,w]
-    for r, o in zip(results[1:], overlaps[1:]):
-        cur = r.latents.to(latents_all)  # [T_k,C,h,w]
-        if o > 0:
-            wts = blend_weights(o).to(latents_all).view(o, 1, 1, 1)  # [o,1,1,1] current window's weight
-            latents_all[-o:] = cur[:o] * wts + latents_all[-o:] * (1 - wts)
-        latents_all = torch.cat([latents_all, cur[o:]], dim=0)
-    decoder = _ValueLatents(model) if is_regression(model) else model
-    return decoder.decode(latents_all).detach().float().cpu()  # [T,H,W]

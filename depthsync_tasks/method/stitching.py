@@ -1,6 +1,6 @@
 """Stitching that streams: the windows' latents blended and decoded piece by piece.
 
-:func:`iter_stitched` gives the same video as :func:`depthsync_tasks.method.sampler.stitch_windows`
+:func:`iter_stitched` gives the same video as :func:`stitch_windows`
 (DepthCrafter's stitching: latents of consecutive windows blended linearly across each overlap,
 the current window's weight rising from 0 to 1, then decoded) without ever holding the whole
 video: it reads the windows one after the other, keeps only the frames a later window can still
@@ -34,6 +34,7 @@ from typing import Any, Callable, Iterator
 
 import torch
 
+from depthsync_tasks.method.latents import decoder
 from depthsync_tasks.method.windows import blend_weights, window_overlaps
 from depthsync_tasks.protocols import is_regression
 
@@ -50,12 +51,6 @@ def decode_granule(model: Any) -> int:
                                  f"int >= 1, got {n!r}")
             return int(n)
     return 1
-
-
-def _decoder(model: Any) -> Any:
-    from depthsync_tasks.method.sampler import _ValueLatents
-
-    return _ValueLatents(model) if is_regression(model) else model
 
 
 @torch.no_grad()
@@ -86,7 +81,7 @@ def iter_stitched(
     g = decode_granule(model) if granule is None else int(granule)
     if g < 1:
         raise ValueError(f"granule must be >= 1, got {granule}")
-    decoder = _decoder(model)
+    space = decoder(model)
     T = windows[-1][1]
     done = 0  # frames [0, done) are decoded and yielded; tail holds the latents of [done, e_k)
     tail: torch.Tensor | None = None
@@ -108,7 +103,7 @@ def iter_stitched(
         final = windows[k + 1][0] if k + 1 < len(windows) else T
         end = final if final == T else final // g * g
         if end > done:
-            values = decoder.decode(tail[: end - done]).detach().float().cpu()  # [end-done,H,W]
+            values = space.decode(tail[: end - done]).detach().float().cpu()  # [end-done,H,W]
             tail = tail[end - done:].clone()
             yield done, end, values
             done = end
@@ -117,3 +112,35 @@ def iter_stitched(
 def stitch_in_pieces(model: Any, read_window: Callable[[int], Any], windows: list[tuple[int, int]]) -> torch.Tensor:
     """:func:`iter_stitched`'s pieces concatenated: ``[T,H,W]`` (for tests and small videos)."""
     return torch.cat([v for _, _, v in iter_stitched(model, read_window, windows)], dim=0)
+
+
+@torch.no_grad()
+def stitch_windows(
+    model: Any, results: list["WindowResult"], windows: list[tuple[int, int]]
+) -> torch.Tensor:
+    """Blend the windows' latents linearly across each overlap and decode the whole video.
+
+    Holds the whole video; :func:`depthsync_tasks.method.stitching.iter_stitched` gives the same
+    values in pieces, window by window (what the stitch task uses).
+
+    Args:
+        model: the model that produced ``results``.
+        results: one :class:`WindowResult` per window, latents ``[T_k,C,h,w]``.
+        windows: the ``(start, end)`` frame ranges of ``results`` (``windows.plan_windows``).
+    Returns:
+        values ``[T,H,W]`` in model space, ``T = windows[-1][1]``, on the CPU.
+    """
+    if len(results) != len(windows):
+        raise ValueError(f"results and windows must have the same length, got {len(results)} and {len(windows)}")
+    overlaps = window_overlaps(windows)
+    for (s, e), r in zip(windows, results):
+        if r.latents.shape[0] != e - s:
+            raise ValueError(f"window {(s, e)} has {e - s} frames but its result has {r.latents.shape[0]}")
+    latents_all = results[0].latents.clone()  # [T_0,C,h,w]
+    for r, o in zip(results[1:], overlaps[1:]):
+        cur = r.latents.to(latents_all)  # [T_k,C,h,w]
+        if o > 0:
+            wts = blend_weights(o).to(latents_all).view(o, 1, 1, 1)  # [o,1,1,1] current window's weight
+            latents_all[-o:] = cur[:o] * wts + latents_all[-o:] * (1 - wts)
+        latents_all = torch.cat([latents_all, cur[o:]], dim=0)
+    return decoder(model).decode(latents_all).detach().float().cpu()  # [T,H,W]
