@@ -7,7 +7,6 @@ keeps it (a base model loads its weights once, not once per window task).
 from __future__ import annotations
 
 import json
-import os
 import threading
 from dataclasses import dataclass, field
 from typing import Any
@@ -89,41 +88,3 @@ def clear() -> None:
     with _LOCK:
         _INSTANCES.clear()
         _REGISTRY = None
-
-
-#: a rough upper bound of the memory a base model needs per pixel of a window frame (activations,
-#: latents, guidance buffers); a model may state its own as ``memory_bytes_per_pixel``
-DEFAULT_BYTES_PER_PIXEL = 256
-
-
-def resolution_plan(spec: ComponentSpec, request: list[int | None], window: int) -> dict[str, Any]:
-    """What a ``--resolution`` request becomes with this base model, before anything runs:
-    ``{"hw": [H or None, W], "rounded": bool, "multiple": m, "need_bytes": n, "default": [H, W]}``
-    (``default``: the model's default resolution, the one it was trained at), each side rounded
-    to the model's ``resolution_multiple`` as the decode task does, and the estimated memory of
-    one window at that size."""
-    from depthsync_flows.settings import resolve_resolution
-
-    model = load(spec)
-    multiple = int(model.resolution_multiple)
-    h, w = request
-    if h is None:
-        rw = resolve_resolution([w, w], (w, w), tuple(model.default_resolution), multiple)[1]
-        hw, est_h = [None, rw], rw
-    else:
-        hw = list(resolve_resolution([h, w], (h, w), tuple(model.default_resolution), multiple))
-        est_h = hw[0]
-    per_pixel = int(getattr(model, "memory_bytes_per_pixel", DEFAULT_BYTES_PER_PIXEL))
-    need = int(window) * int(est_h) * int(hw[1]) * per_pixel
-    return {"hw": hw, "rounded": hw != list(request), "multiple": multiple, "need_bytes": need,
-            "default": list(model.default_resolution)}
-
-
-def available_memory() -> int:
-    """Bytes of memory available to a run now."""
-    try:
-        import psutil
-
-        return int(psutil.virtual_memory().available)
-    except Exception:  # pragma: no cover - psutil missing
-        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))

@@ -100,38 +100,3 @@ def fingerprint(path: str, max_entries: int = 100_000) -> str:
                 if n >= max_entries:
                     break
     return h.hexdigest()[:16]
-
-
-#: with no ``--resolution``: an input wider than the model's default aspect ratio by more than this
-#: factor (the small model's training crops jitter the aspect by e^0.1) keeps its own aspect ratio at the
-#: default height, so a 16:9 video is processed at 96x176 rather than squeezed into 96x128; narrower inputs
-#: (portrait) take the default (measured: docs/measurements.md, "The input's aspect ratio")
-WIDE_INPUT_FACTOR = 1.1
-
-
-def resolve_resolution(
-    request: list[int | None] | None,
-    native: tuple[int, int] | None,
-    default: tuple[int, int],
-    multiple: int,
-) -> tuple[int, int]:
-    """Processing ``(H, W)``: the request (``[H, W]`` or ``[None, W]`` keeping the input's aspect
-    ratio) or else the model's ``default``, except that an input (``native``, its ``(H, W)``; None when
-    unknown) wider than the default's aspect ratio by more than :data:`WIDE_INPUT_FACTOR` keeps its
-    aspect ratio at the default height; each side rounded to the nearest ``multiple`` (at least one
-    multiple)."""
-
-    def rnd(v: float) -> int:
-        return max(multiple, int(v / multiple + 0.5) * multiple)  # halves round up
-
-    if request is None:
-        h0, w0 = default
-        if native is not None and native[1] * h0 > WIDE_INPUT_FACTOR * w0 * native[0]:
-            return rnd(h0), rnd(h0 * native[1] / native[0])
-        return rnd(h0), rnd(w0)
-    h, w = request
-    if h is None:
-        if native is None:
-            raise ValueError("a [None, W] resolution request needs the input's size")
-        h = native[0] * w / native[1]
-    return rnd(h), rnd(w)

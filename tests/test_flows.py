@@ -7,7 +7,8 @@ import pytest
 import zarr
 from conftest import SMALL, small_settings
 from depthsync_flows import tasks
-from depthsync_flows.settings import RunSettings, resolve_resolution
+from depthsync_flows.resolution import resolve_resolution
+from depthsync_flows.settings import RunSettings
 from depthsync_storage import DepthStore, layout
 
 

@@ -314,10 +314,11 @@ def check_resolution(request, model: dict[str, Any], window: int, text: str | No
     and refused when one window at that size would need more memory than there is."""
     if request is None:
         return None
-    from depthsync_flows import components
+    from depthsync_flows import resolution
+    from depthsync_flows.components import ComponentSpec
 
-    plan = components.resolution_plan(components.ComponentSpec.from_dict(model), request, window)
-    have = components.available_memory()
+    plan = resolution.resolution_plan(ComponentSpec.from_dict(model), request, window)
+    have = resolution.available_memory()
     if plan["need_bytes"] > have:
         raise UsageError(
             f"--resolution {text}: a window of {window} frames at {'x'.join(str(v) for v in plan['hw'] if v)} would need "

@@ -19,7 +19,8 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components
-from depthsync_flows.settings import TASK_VERSIONS, RunSettings, fingerprint, key, resolve_resolution
+from depthsync_flows.resolution import resolve_resolution
+from depthsync_flows.settings import TASK_VERSIONS, RunSettings, fingerprint, key
 from depthsync_flows.tasks._common import _cached, _miss, decoded_path, log, open_video
 from depthsync_storage import VideoGroup, layout
 
@@ -60,7 +61,7 @@ def decode_frames(settings: dict[str, Any], source: str, video_id: str) -> dict[
 
     Processing resolution: the settings' ``[H, W]`` or ``[None, W]`` (keeping the aspect ratio),
     else the model's ``default_resolution`` (at its height with the input's aspect ratio for an input
-    wider than it, ``settings.resolve_resolution``), rounded to the model's ``resolution_multiple``.
+    wider than it, ``resolution.resolve_resolution``), rounded to the model's ``resolution_multiple``.
     Returns the decode's reference (``key``, ``path``, ``content``, ``frames``, ``height``,
     ``width``, ``has_gt``, ...) that every later task reads its inputs through.
     """
