@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     p.add_argument("--presets", default="baseline", help="comma-separated presets whose windows to analyse")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
-    from depthsync_flows.tasks._common import decoded_path
+    from depthsync_flows.tasks.store import decoded_path
     from depthsync_storage import DepthStore, layout
 
     st = DepthStore.open(args.store, mode="r")

@@ -214,7 +214,7 @@ def test_depth_from_disparity_in_pieces_with_the_global_maximum():
 # ---------------------------------------------------------------------- the stitch task
 def _old_stitch(v, s, model, windows_set, windows, frames_ref, path, k):
     """The stitch task's body before streaming (one read, one decode, one write_group)."""
-    from depthsync_flows.tasks._common import made_from, provenance
+    from depthsync_flows.tasks.store import made_from, provenance
     from depthsync_storage import layout
 
     from depthsync_tasks.geometry.alignment import depth_from_disparity

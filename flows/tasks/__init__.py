@@ -6,26 +6,19 @@ switched off here): each task computes its cache key (``depthsync_flows.settings
 store already holds a complete result under that key it logs ``cached: <task> <key>`` and
 returns at once. Every task can be called without Prefect as ``task.fn(...)``.
 
-Modules: ``_common`` (logging, provenance, probe mode), ``decode``, ``normals``, ``tracks``,
-``windows`` (window and stitch), ``evaluate``; every name is re-exported here
-(``from depthsync_flows import tasks; tasks.denoise``).
+Modules: one per task, ``decode``, ``normals``, ``tracks``, ``windows`` (window and stitch),
+``evaluate``; and what they share: ``cache`` (answering from the store, probe mode), ``store``
+(the video's group, decoded paths, provenance) and ``runlog`` (the logger). Every name is
+re-exported here (``from depthsync_flows import tasks; tasks.denoise``).
 """
 import sys
 
-from depthsync_flows.tasks._common import (  # noqa: F401  (re-exported)
-    NORMALS_BATCH,
-    NotCached,
-    decoded_path,
-    log,
-    made_from,
-    open_video,
-    probe,
-    provenance,
-    rgb_float,
-)
+from depthsync_flows.tasks.cache import NotCached, probe  # noqa: F401  (re-exported)
 from depthsync_flows.tasks.decode import decode_frames, decode_key, decode_request_key  # noqa: F401
 from depthsync_flows.tasks.evaluate import evaluate, evaluate_key, flatten_metrics, video_metrics  # noqa: F401
-from depthsync_flows.tasks.normals import estimate_normals, normals_key  # noqa: F401
+from depthsync_flows.tasks.normals import NORMALS_BATCH, estimate_normals, normals_key  # noqa: F401
+from depthsync_flows.tasks.runlog import log  # noqa: F401
+from depthsync_flows.tasks.store import decoded_path, made_from, open_video, provenance, rgb_float  # noqa: F401
 from depthsync_flows.tasks.tracks import track_window, tracks_key  # noqa: F401
 from depthsync_flows.tasks.windows import (  # noqa: F401
     anchor_poses_missing,

@@ -21,7 +21,9 @@ from prefect.cache_policies import NO_CACHE
 from depthsync_flows import components
 from depthsync_flows.resolution import resolve_resolution
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, fingerprint, key
-from depthsync_flows.tasks._common import _cached, _miss, decoded_path, log, open_video
+from depthsync_flows.tasks import cache
+from depthsync_flows.tasks.runlog import log
+from depthsync_flows.tasks.store import decoded_path, open_video
 from depthsync_storage import VideoGroup, layout
 
 #: frames decoded, resized and written at a time (bounded memory whatever the input's length)
@@ -73,16 +75,16 @@ def decode_frames(settings: dict[str, Any], source: str, video_id: str) -> dict[
     if req is not None and req.get("cache_key") == rk:
         ref = _complete_decode(v, str(req.get("decode")))
         if ref is not None:
-            _cached("decode", ref["key"], video_id)
+            cache.hit("decode", ref["key"], video_id)
             return {**ref, "cached": True}
-    _miss("decode", rk)
+    cache.miss("decode", rk)
     t0 = time.perf_counter()
     hw = _resolve(s, source)
     dk = decode_key(fp, hw, s.stride, s.max_frames)
     ref = _complete_decode(v, dk)
     cached = ref is not None
     if cached:  # another request (model, tracker, preset) made this decode already
-        _cached("decode", dk, video_id)
+        cache.hit("decode", dk, video_id)
     else:
         ref = _decode(v, s, source, dk, hw)
         log().info("decode: %s, %d frames at %dx%d (%s) in %.2fs", video_id, ref["frames"], ref["height"],

@@ -10,7 +10,9 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks._common import _cached, _miss, decoded_path, log, made_from, open_video, provenance
+from depthsync_flows.tasks import cache
+from depthsync_flows.tasks.runlog import log
+from depthsync_flows.tasks.store import decoded_path, made_from, open_video, provenance
 from depthsync_storage import VideoGroup, layout
 
 #: frames per read of the streaming evaluation (memory is O(chunk + one window), not O(T))
@@ -36,11 +38,9 @@ def evaluate(
     v = open_video(s.store, video_id)
     k = evaluate_key(stitch_ref, frames_ref)
     path = f"{layout.METRICS}/{k}"
-    rec = v.record(path)
-    if rec is not None and rec.get("cache_key") == k:
-        _cached("evaluate", k)
+    rec = cache.lookup(v, "evaluate", path, k)
+    if rec is not None:
         return {"key": k, "path": path, "metrics": rec.get("metrics", {}), "cached": True}
-    _miss("evaluate", k)
     t0 = time.perf_counter()
     space = stitch_ref["space"]
     pred_path = f"{stitch_ref['path']}/{space}"  # [T,H,W]

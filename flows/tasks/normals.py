@@ -11,18 +11,13 @@ from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks._common import (
-    NORMALS_BATCH,
-    _cached,
-    _miss,
-    decoded_path,
-    log,
-    made_from,
-    open_video,
-    provenance,
-    rgb_float,
-)
+from depthsync_flows.tasks import cache
+from depthsync_flows.tasks.runlog import log
+from depthsync_flows.tasks.store import decoded_path, made_from, open_video, provenance, rgb_float
 from depthsync_storage import layout
+
+#: normal maps are estimated this many frames at a time (bounded memory on long videos)
+NORMALS_BATCH = 32
 
 
 # ---------------------------------------------------------------------- normals
@@ -37,11 +32,9 @@ def estimate_normals(settings: dict[str, Any], video_id: str, frames_ref: dict[s
     v = open_video(s.store, video_id)
     k = normals_key(s, frames_ref)
     path = f"{layout.NORMALS}/{k}"
-    rec = v.record(path)
-    if rec is not None and rec.get("cache_key") == k:
-        _cached("normals", k, s.normals["name"])
+    rec = cache.lookup(v, "normals", path, k, s.normals["name"])
+    if rec is not None:
         return {"key": k, "path": path, "available": bool(rec.get("available")), "cached": True}
-    _miss("normals", k)
     t0 = time.perf_counter()
     est = components.load(s.spec("normals"))
     T, H, W = frames_ref["frames"], frames_ref["height"], frames_ref["width"]

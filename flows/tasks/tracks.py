@@ -22,7 +22,9 @@ from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks._common import _cached, _miss, decoded_path, log, made_from, open_video, provenance, rgb_float
+from depthsync_flows.tasks import cache
+from depthsync_flows.tasks.runlog import log
+from depthsync_flows.tasks.store import decoded_path, made_from, open_video, provenance, rgb_float
 from depthsync_storage import layout
 
 
@@ -90,11 +92,9 @@ def track_window(
     start, end = int(window[0]), int(window[1])
     k = key(tracks_set, index, start, end)
     path = f"{layout.TRACKS}/{tracks_set}/{layout.window_name(index)}"
-    rec = v.record(path)
-    if rec is not None and rec.get("cache_key") == k:
-        _cached("tracks", k, f"window {index}")
+    rec = cache.lookup(v, "tracks", path, k, f"window {index}")
+    if rec is not None:
         return {"key": k, "path": path, "points": rec.get("num_points"), "cached": True}
-    _miss("tracks", k)
     t0 = time.perf_counter()
     tracker = components.load(s.spec("tracker"))
     if s.track_resolution is None:

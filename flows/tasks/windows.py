@@ -13,16 +13,9 @@ from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks._common import (
-    _cached,
-    _miss,
-    decoded_path,
-    log,
-    made_from,
-    open_video,
-    provenance,
-    rgb_float,
-)
+from depthsync_flows.tasks import cache
+from depthsync_flows.tasks.runlog import log
+from depthsync_flows.tasks.store import decoded_path, made_from, open_video, provenance, rgb_float
 from depthsync_storage import VideoGroup, layout
 
 
@@ -35,7 +28,7 @@ def uses_geometry(cfg) -> bool:
 def anchor_poses_missing(cfg, frames_ref: dict[str, Any], video_id: str) -> str | None:
     """The one-line reason ``post.anchor`` cannot run on this video (it has no camera poses, or the
     configuration contradicts itself: ``config_conflict``), or None."""
-    from depthsync_tasks.method.config import config_conflict
+    from depthsync_tasks.method.conflicts import config_conflict
 
     why = config_conflict(cfg)
     if why:
@@ -103,11 +96,9 @@ def denoise(
     start, end = int(window[0]), int(window[1])
     k = window_key(windows_set, index, window, prev_key)
     path = f"{layout.WINDOWS}/{windows_set}/{layout.window_name(index)}"
-    rec = v.record(path)
-    if rec is not None and rec.get("cache_key") == k:
-        _cached("window", k, f"window {index}")
+    rec = cache.lookup(v, "window", path, k, f"window {index}")
+    if rec is not None:
         return {"key": k, "path": path, "timing": rec.get("timing", {}), "cached": True}
-    _miss("window", k)
     prev = None
     if index > 0:
         prev_path = f"{layout.WINDOWS}/{windows_set}/{layout.window_name(index - 1)}"
@@ -233,11 +224,9 @@ def stitch(
     v = open_video(s.store, video_id)
     k = stitch_key(s, last_window_key, windows)
     path = f"{layout.STITCHED}/{k}"
-    rec = v.record(path)
-    if rec is not None and rec.get("cache_key") == k:
-        _cached("stitch", k)
+    rec = cache.lookup(v, "stitch", path, k)
+    if rec is not None:
         return {"key": k, "path": path, "space": rec.get("space"), "cached": True}
-    _miss("stitch", k)
     t0 = time.perf_counter()
     model = components.load(s.spec("model"))
     wins = [(int(a), int(b)) for a, b in windows]

@@ -1,0 +1,19 @@
+"""The logger a task writes to: Prefect's run logger inside a run, the ``depthsync.flows`` logger
+outside one (a task called as ``task.fn(...)``).
+"""
+from __future__ import annotations
+
+import logging
+
+from prefect.exceptions import MissingContextError
+from prefect.logging import get_run_logger
+
+_fallback_log = logging.getLogger("depthsync.flows")
+
+
+def log() -> logging.Logger | logging.LoggerAdapter:
+    """Prefect's run logger inside a run, the ``depthsync.flows`` logger outside (``task.fn()``)."""
+    try:
+        return get_run_logger()
+    except MissingContextError:
+        return _fallback_log
