@@ -5,10 +5,9 @@ Import name ``depthsync_plugins`` (folder ``plugins/``). See ``hookspecs`` for t
 from here: ``from depthsync_plugins import Registration, hookimpl``.
 """
 from depthsync_plugins.hookspecs import Registration, hookimpl, hookspec
+from depthsync_plugins.entries import PluginError, PluginFailure
 from depthsync_plugins.manager import (
     DISABLE_AUTOLOAD_ENV,
-    PluginError,
-    PluginFailure,
     Registry,
     get_plugin_manager,
     get_registry,

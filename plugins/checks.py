@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from depthsync_plugins.manager import KIND_LABEL, KINDS, Entry, PluginError, _one_line, _warn
+from depthsync_plugins.entries import KIND_LABEL, KINDS, Entry, PluginError, log_warning, one_line
 
 
 def _protocol_members(protocol: type) -> list[str]:
@@ -53,7 +53,7 @@ def check_component(entry: Entry, obj: Any, options: dict[str, Any] | None = Non
         _check_model(obj, fail)
     registered = entry.version_for(**(options or {}))
     if obj.version != registered:
-        _warn(f"{where}: the component's .version {obj.version!r} differs from its registration's {registered!r}; "
+        log_warning(f"{where}: the component's .version {obj.version!r} differs from its registration's {registered!r}; "
               "cache keys use the registration's, so bump it there when the output changes")
 
 
@@ -80,7 +80,7 @@ def _check_model(m: Any, fail) -> None:
     try:
         s = torch.as_tensor(m.schedule.sigmas(3), dtype=torch.float64)
     except Exception as exc:
-        fail("schedule.sigmas(3)", f"4 descending noise levels ending in 0 (it raised {_one_line(exc)})", show=False)
+        fail("schedule.sigmas(3)", f"4 descending noise levels ending in 0 (it raised {one_line(exc)})", show=False)
     if s.shape != (4,) or not torch.isfinite(s).all() or float(s[-1]) != 0.0 or not bool((s[:-1] > s[1:]).all()):
         fail("schedule.sigmas(3)", "4 descending finite noise levels ending in 0", [round(float(v), 6) for v in s.flatten()])
     if not isinstance(m.schedule, SigmaSchedule) and not math.isfinite(float(s[0])):  # pragma: no cover
@@ -107,4 +107,4 @@ def _check_model(m: Any, fail) -> None:
         raise
     except Exception as exc:
         fail("encode/encode_condition/predict_clean/decode", "a round trip on 2 frames at "
-             f"{n}x{n} to work (it raised {_one_line(exc)})", show=False)
+             f"{n}x{n} to work (it raised {one_line(exc)})", show=False)

@@ -30,7 +30,17 @@ import pluggy
 
 from depthsync_plugins import hookspecs
 from depthsync_plugins.hookspecs import PROJECT, Registration
-from depthsync_tasks.protocols import BaseDepthModel, NormalEstimator, PointTracker
+from depthsync_plugins.checks import check_component
+from depthsync_plugins.entries import (
+    HOOK_NAMES,
+    KIND_LABEL,
+    KINDS,
+    Entry,
+    PluginError,
+    log,
+    log_warning,
+    one_line,
+)
 
 DISABLE_AUTOLOAD_ENV = "DEPTHSYNC_DISABLE_PLUGIN_AUTOLOAD"
 
@@ -41,71 +51,11 @@ TRACE_ENV = "DEPTHSYNC_TRACE_HOOKS"
 ENTRY_POINT_GROUP = PROJECT
 
 
-log = logging.getLogger("depthsync.plugins")
-
-
-
-class _StderrHandler(logging.Handler):
-    """Plugin warnings as plain lines on the stderr of the moment (not through whatever handlers
-    Prefect or a host application put on the root logger)."""
-
-    def emit(self, record: logging.LogRecord) -> None:
-        try:
-            print(record.getMessage(), file=sys.stderr, flush=True)
-        except Exception:  # pragma: no cover - a closed stderr
-            pass
-
-
-if not any(isinstance(h, _StderrHandler) for h in log.handlers):
-    log.addHandler(_StderrHandler())
-log.propagate = False
-
-KINDS = {
-    "model": ("depthsync_register_models", BaseDepthModel),
-    "tracker": ("depthsync_register_trackers", PointTracker),
-    "normals": ("depthsync_register_normal_estimators", NormalEstimator),
-}
-
-
-KIND_LABEL = {"model": "base model", "tracker": "tracker", "normals": "normal estimator"}
-
-
-HOOK_NAMES = tuple(h for h, _ in KINDS.values())
-
-
 _NAME_RE = re.compile(r"^[a-z0-9][a-z0-9._-]*$")
-
-
-
-class PluginError(RuntimeError):
-    """A plugin is broken or two plugins conflict; the message names them."""
-
-
-
-class PluginFailure(PluginError):
-    """A plugin failed while it ran (it raised, or returned output that breaks its contract).
-
-    The message is the one line the user sees:
-    ``tracker 'X' (package P V) failed on video Y: <message>``. Exit status 3 on the command line.
-    """
-
-    def __init__(self, message: str, kind: str = "", name: str = "", package: str = "", video: str = ""):
-        super().__init__(message)
-        self.kind, self.name, self.package, self.video = kind, name, package, video
-
-    def __reduce__(self):  # picklable across Dask workers
-        return (type(self), (str(self), self.kind, self.name, self.package, self.video))
-
 
 
 def _trace(msg: str) -> None:
     print(f"depthsync: trace: {msg.rstrip()}", file=sys.stderr, flush=True)
-
-
-
-def _warn(msg: str) -> None:
-    log.warning("depthsync: warning: %s", msg)
-
 
 
 @dataclass
@@ -125,16 +75,9 @@ class BrokenPlugin:
                 "plugin": self.entry_point, "description": self.error, "status": "broken"}
 
 
-
-def _one_line(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
-
-
-
 def _suggest(name: str) -> str:
     close = difflib.get_close_matches(name, HOOK_NAMES, n=1, cutoff=0.6)
     return f" (did you mean {close[0]}?)" if close else f"; expected one of {', '.join(HOOK_NAMES)}"
-
 
 
 def _unknown_hooks(pm: pluggy.PluginManager, plugin: Any) -> list[str]:
@@ -145,12 +88,19 @@ def _unknown_hooks(pm: pluggy.PluginManager, plugin: Any) -> list[str]:
     return sorted(out)
 
 
-
 def _broken_list(pm: pluggy.PluginManager) -> list[BrokenPlugin]:
     if not hasattr(pm, "depthsync_broken"):
         pm.depthsync_broken = []  # type: ignore[attr-defined]
     return pm.depthsync_broken  # type: ignore[attr-defined]
 
+
+def _distributions(pm: pluggy.PluginManager) -> list[tuple[Any, Any]]:
+    """``(plugin, distribution)`` of every plugin registered from an entry point. pluggy records
+    these only in its own ``load_setuptools_entrypoints``, which stops at the first plugin that
+    fails to import; depthsync loads them one by one and keeps the record itself."""
+    if not hasattr(pm, "depthsync_distributions"):
+        pm.depthsync_distributions = []  # type: ignore[attr-defined]
+    return pm.depthsync_distributions  # type: ignore[attr-defined]
 
 
 def _dist_label(dist: Any) -> str:
@@ -158,7 +108,6 @@ def _dist_label(dist: Any) -> str:
         return f"{dist.metadata['name']} {dist.version}"
     except Exception:  # pragma: no cover - odd metadata
         return "?"
-
 
 
 def _load_entrypoints(pm: pluggy.PluginManager) -> None:
@@ -177,14 +126,14 @@ def _load_entrypoints(pm: pluggy.PluginManager) -> None:
             except BaseException as exc:  # an import that fails, even with SystemExit, must not stop us
                 if isinstance(exc, KeyboardInterrupt):
                     raise
-                _mark_broken(pm, BrokenPlugin(label, package, f"import failed: {_one_line(exc)}"))
+                _mark_broken(pm, BrokenPlugin(label, package, f"import failed: {one_line(exc)}"))
                 continue
             try:
                 pm.register(plugin, name=ep.name)
             except Exception as exc:
-                _mark_broken(pm, BrokenPlugin(label, package, f"cannot be registered: {_one_line(exc)}"))
+                _mark_broken(pm, BrokenPlugin(label, package, f"cannot be registered: {one_line(exc)}"))
                 continue
-            pm._plugin_distinfo.append((plugin, dist))  # what list_plugin_distinfo() reports
+            _distributions(pm).append((plugin, dist))
             unknown = _unknown_hooks(pm, plugin)
             if unknown:
                 pm.unregister(plugin)
@@ -192,11 +141,9 @@ def _load_entrypoints(pm: pluggy.PluginManager) -> None:
                     f"unknown hook {u}{_suggest(u)}" for u in unknown)))
 
 
-
 def _mark_broken(pm: pluggy.PluginManager, broken: BrokenPlugin) -> None:
     _broken_list(pm).append(broken)
-    _warn(f"{broken.describe()}; skipped")
-
+    log_warning(f"{broken.describe()}; skipped")
 
 
 def get_plugin_manager(load_entrypoints: bool | None = None, extra: Iterable[Any] = ()) -> pluggy.PluginManager:
@@ -235,17 +182,15 @@ def get_plugin_manager(load_entrypoints: bool | None = None, extra: Iterable[Any
     return pm
 
 
-
 def _plugin_label(pm: pluggy.PluginManager, plugin: Any) -> str:
     name = pm.get_name(plugin) if pm.is_registered(plugin) else None
     return name or getattr(plugin, "__name__", None) or repr(plugin)
 
 
-
 def _plugin_package(pm: pluggy.PluginManager, plugin: Any) -> str:
-    for p, dist in pm.list_plugin_distinfo():
+    for p, dist in _distributions(pm):
         if p is plugin:
-            return f"{dist.project_name} {dist.version}"
+            return _dist_label(dist)
     if pm.get_name(plugin) == "depthsync.builtin":
         from importlib.metadata import PackageNotFoundError, version
 
@@ -255,53 +200,6 @@ def _plugin_package(pm: pluggy.PluginManager, plugin: Any) -> str:
             return "depthsync"
     mod = getattr(plugin, "__module__", None) or getattr(plugin, "__name__", "")
     return str(mod).split(".")[0] or "?"
-
-
-
-@dataclass
-class Entry:
-    kind: str
-    registration: Registration
-    plugin_name: str
-    package: str
-
-    @property
-    def name(self) -> str:
-        return self.registration.name
-
-    @property
-    def version(self) -> str:
-        return self.registration.version
-
-    @property
-    def label(self) -> str:
-        """``tracker 'lk' (package depthsync 0.1.0)``: how messages name the component."""
-        return f"{KIND_LABEL[self.kind]} {self.name!r} (package {self.package})"
-
-    def version_for(self, **options: Any) -> str:
-        """The version with these options (``Registration.version_for``, else ``version``)."""
-        fn = self.registration.version_for
-        if fn is None:
-            return self.version
-        try:
-            v = fn(**options)
-        except TypeError as exc:
-            raise PluginError(f"{self.kind} {self.name!r}: bad options {sorted(options)}: {exc}") from None
-        if not isinstance(v, str) or not v:
-            raise PluginError(f"{self.kind} {self.name!r}: version_for returned {v!r}, expected a non-empty string")
-        return v
-
-    def as_dict(self) -> dict[str, str]:
-        return {
-            "kind": self.kind,
-            "name": self.name,
-            "version": self.version,
-            "package": self.package,
-            "plugin": self.plugin_name,
-            "description": self.registration.description,
-            "status": "ok",
-        }
-
 
 
 @dataclass
@@ -342,8 +240,6 @@ class Registry:
         """Build the component and check it satisfies its protocol (see :func:`check_component`)."""
         entry = self.get(kind, name)
         obj = entry.registration.factory(**options)
-        from depthsync_plugins.checks import check_component
-
         check_component(entry, obj, options)
         return obj
 
@@ -383,14 +279,13 @@ class Registry:
                 out.append({**row, "result": "failed", "message": " ".join(str(exc).split())})
             except Exception as exc:
                 out.append({**row, "result": "failed",
-                            "message": f"{e.label}: building it with default options failed: {_one_line(exc)}"})
+                            "message": f"{e.label}: building it with default options failed: {one_line(exc)}"})
             else:
                 out.append({**row, "result": "ok", "message": "; ".join(seen)})
         for b in self.broken:
             out.append({"kind": "plugin", "name": b.entry_point, "version": "?", "package": b.package,
                         "result": "broken", "message": b.describe()})
         return out
-
 
 
 class _collect_warnings:
@@ -406,7 +301,6 @@ class _collect_warnings:
     def __exit__(self, *exc):
         log.removeHandler(self.handler)
         return False
-
 
 
 def get_registry(pm: pluggy.PluginManager | None = None) -> Registry:
@@ -439,11 +333,11 @@ def get_registry(pm: pluggy.PluginManager | None = None) -> Registry:
                     if not callable(item.factory):
                         raise PluginError(f"{kind} {item.name!r}: factory must be callable, got {item.factory!r}")
             except Exception as exc:
-                why = str(exc) if isinstance(exc, PluginError) else f"{hook_name}() raised {_one_line(exc)}"
+                why = str(exc) if isinstance(exc, PluginError) else f"{hook_name}() raised {one_line(exc)}"
                 bad[id(impl.plugin)] = impl.plugin_name
                 b = BrokenPlugin(impl.plugin_name, _plugin_package(pm, impl.plugin), why, (kind,))
                 reg.broken.append(b)
-                _warn(f"{b.describe()}; skipped")
+                log_warning(f"{b.describe()}; skipped")
                 continue
             if os.environ.get(TRACE_ENV):
                 _trace(f"hook: {hook_name}() of plugin {impl.plugin_name!r} -> {', '.join(r.name for r in result) or 'nothing'}")
@@ -462,5 +356,5 @@ def get_registry(pm: pluggy.PluginManager | None = None) -> Registry:
                 reg.entries[kind][item.name] = entry
     for kind in KINDS:
         for name in reg.clashes[kind]:
-            _warn(reg.clash_message(kind, name) + f"; a run that uses {name!r} fails")
+            log_warning(reg.clash_message(kind, name) + f"; a run that uses {name!r} fails")
     return reg

@@ -25,7 +25,7 @@ class VideoInUse(StoreError):
 
 
 
-def _oserror_text(exc: OSError) -> str:
+def oserror_text(exc: OSError) -> str:
     parts = [f"[Errno {exc.errno}] {exc.strerror}" if exc.errno is not None and exc.strerror else str(exc)]
     if exc.filename is not None:
         parts.append(repr(os.fspath(exc.filename)) if not isinstance(exc.filename, int) else str(exc.filename))
@@ -33,7 +33,7 @@ def _oserror_text(exc: OSError) -> str:
 
 
 
-def _store_errors(what: str) -> Callable:
+def store_errors(what: str) -> Callable:
     """Turn an ``OSError`` inside a ``VideoGroup`` method into a ``StoreError`` naming the store,
     the video and the array (``what`` is formatted with the method's ``path`` argument)."""
 
@@ -43,7 +43,7 @@ def _store_errors(what: str) -> Callable:
             try:
                 return fn(self, path, *args, **kwargs)
             except OSError as exc:
-                raise self.error(f"cannot {what} {path!r}: {_oserror_text(exc)}") from exc
+                raise self.error(f"cannot {what} {path!r}: {oserror_text(exc)}") from exc
 
         return inner
 
@@ -87,13 +87,13 @@ def json_safe(obj: Any) -> Any:
 
 
 
-def _now() -> str:
+def utc_now() -> str:
     # milliseconds: "the latest finished result" (export, prune) must tell apart two results of one run
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
 
 
 
-def _writer_token() -> str:
+def writer_token() -> str:
     """Who writes a node: host, pid and a fresh id (a record vouches only for its own writer's arrays)."""
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:12]}"
 

@@ -17,14 +17,14 @@ import zarr
 from depthsync_storage import layout
 from depthsync_storage import lease as _lease
 from depthsync_storage import lock as _lock
-from depthsync_storage.video import COMPRESSORS, VideoGroup, _WritableArray  # noqa: F401  (re-exported)
+from depthsync_storage.video import COMPRESSORS, VideoGroup, WritableArray  # noqa: F401  (re-exported)
 from depthsync_storage.base import (  # noqa: F401  (re-exported: depthsync_storage.store.StoreError, ...)
     StoreError,
     VideoInUse,
-    _now,
-    _oserror_text,
-    _store_errors,
-    _writer_token,
+    utc_now,
+    oserror_text,
+    store_errors,
+    writer_token,
     dumps,
     is_local,
     json_safe,
@@ -53,10 +53,10 @@ def _store_lock(url: str, filename: str, what: str, probe: bool = True) -> "_loc
     try:
         ok = _lease.conditional_writes(url)
     except FileNotFoundError as exc:
-        raise StoreError(f"store {url!r}: {_oserror_text(exc)}; expected an existing bucket") from None
+        raise StoreError(f"store {url!r}: {oserror_text(exc)}; expected an existing bucket") from None
     except OSError as exc:
         raise StoreError(f"store {url!r}: cannot write its lease objects under {_lease.lock_url(url, '')!r} "
-                         f"({_oserror_text(exc)}); {_lease.ENABLE_ENV}=0 runs without them (then do not run "
+                         f"({oserror_text(exc)}); {_lease.ENABLE_ENV}=0 runs without them (then do not run "
                          f"one video twice at once)") from None
     if not ok:
         if url not in _UNGUARDED:
@@ -142,7 +142,7 @@ class DepthStore:
                 if "layout_version" not in root.attrs:
                     root.attrs.update({"depthsync_store": True, "layout_version": layout.LAYOUT_VERSION})
         except OSError as exc:
-            raise StoreError(f"store {os.fspath(url)!r}: cannot open or create: {_oserror_text(exc)}") from None
+            raise StoreError(f"store {os.fspath(url)!r}: cannot open or create: {oserror_text(exc)}") from None
         except Exception as exc:
             raise StoreError(f"store {os.fspath(url)!r}: cannot open as a Zarr 3 group ({exc})") from None
         return cls(root, norm)
@@ -194,7 +194,7 @@ class DepthStore:
             raise StoreError(str(exc)) from None
         except OSError as exc:
             raise StoreError(f"store {self.url!r}: cannot claim a video group for {source!r}: "
-                             f"{_oserror_text(exc)}") from exc
+                             f"{oserror_text(exc)}") from exc
 
     def _claim(self, name: str, source: str, kind: str, base: str, candidates: list[str]) -> str:
         groups = {c: self._group_or_none(c) for c in candidates}
@@ -203,7 +203,7 @@ class DepthStore:
             if g is not None and g.attrs.get("source") == source:
                 return c
         attrs = {"name": name, "source": source, "kind": kind, "layout_version": layout.LAYOUT_VERSION,
-                 "created": _now()}
+                 "created": utc_now()}
         for c in candidates:
             g = groups[c]
             if g is not None and "source" in g.attrs:
@@ -267,7 +267,7 @@ class DepthStore:
             raise VideoInUse(str(exc)) from None
         except OSError as exc:
             raise StoreError(f"store {self.url!r}, video {video_id!r}: cannot lock {lk.path!r}: "
-                             f"{_oserror_text(exc)}") from exc
+                             f"{oserror_text(exc)}") from exc
         try:
             yield
         finally:

@@ -12,13 +12,13 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from depthsync_storage import layout
-from depthsync_storage.base import StoreError, _now, _oserror_text, _store_errors, _writer_token, json_safe
+from depthsync_storage.base import StoreError, utc_now, oserror_text, store_errors, writer_token, json_safe
 
 #: the compressor of every array
 COMPRESSORS = (ZstdCodec(level=3),)
 
 
-class _WritableArray:
+class WritableArray:
     """A pre-sized array handed to a writer that fills it in parts: ``arr[a:b] = data`` with store
     failures (``OSError``) raised as ``StoreError`` naming the store, the video and the array."""
 
@@ -29,13 +29,13 @@ class _WritableArray:
         try:
             self._array[key] = value
         except OSError as exc:
-            raise self._video.error(f"cannot write array {self._path!r}: {_oserror_text(exc)}") from exc
+            raise self._video.error(f"cannot write array {self._path!r}: {oserror_text(exc)}") from exc
 
     def __getitem__(self, key: Any) -> Any:
         try:
             return self._array[key]
         except OSError as exc:
-            raise self._video.error(f"cannot read array {self._path!r}: {_oserror_text(exc)}") from exc
+            raise self._video.error(f"cannot read array {self._path!r}: {oserror_text(exc)}") from exc
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._array, name)
@@ -179,23 +179,23 @@ class VideoGroup:
 
     def _finish(self, node: zarr.Array | zarr.Group, cache_key: str, fields: dict[str, Any]) -> None:
         # the completion record, written last: one atomic rewrite of the node's zarr.json
-        node.attrs.update(json_safe({**fields, "complete": True, "cache_key": cache_key, "completed_at": _now()}))
+        node.attrs.update(json_safe({**fields, "complete": True, "cache_key": cache_key, "completed_at": utc_now()}))
 
-    @_store_errors("write array")
+    @store_errors("write array")
     def write_array(self, path: str, data: np.ndarray, *, cache_key: str, attrs: dict[str, Any] | None = None,
                     requires: Iterable[str] | Mapping[str, str] = ()) -> None:
         """Write one array (replacing whatever was there) and then its completion record
         (``requires`` as in :meth:`finish`)."""
         parent, name = self._parent(path)
         data = np.asarray(data)
-        token = _writer_token()
+        token = writer_token()
         a = dict(attrs or {})
         a.update({"complete": False, "cache_key": cache_key, "writer": token})
         arr = self._create_array(parent, name, data, a)
         self._same_writer(path, token)
         self._finish(arr, cache_key, {"shape": list(data.shape), **self._requires(path, cache_key, requires)})
 
-    @_store_errors("write group")
+    @store_errors("write group")
     def write_group(
         self,
         path: str,
@@ -212,7 +212,7 @@ class VideoGroup:
         With ``arrays={}`` this writes a record only (metrics, an absent normal map).
         """
         parent, name = self._parent(path)
-        token = _writer_token()
+        token = writer_token()
         a = dict(attrs or {})
         a.update({"complete": False, "cache_key": cache_key, "writer": token})
         g = parent.create_group(name, overwrite=True, attributes=json_safe(a))
@@ -226,22 +226,22 @@ class VideoGroup:
         self._same_writer(path, token)
         self._finish(g, cache_key, {"arrays": shapes, "writer": token, **self._requires(path, cache_key, requires)})
 
-    @_store_errors("create group")
+    @store_errors("create group")
     def create_group(self, path: str, *, cache_key: str, attrs: dict[str, Any] | None = None) -> None:
         """Start a group (replacing whatever was there) for a writer that fills its arrays in parts:
         :meth:`create_array` under ``path`` pre-sizes them, :meth:`finish` of ``path`` sets the
         group's record (naming the arrays, each carrying this writer's token) once all are written."""
         parent, name = self._parent(path)
-        token = _writer_token()
+        token = writer_token()
         a = dict(attrs or {})
         a.update({"complete": False, "cache_key": cache_key, "writer": token})
         parent.create_group(name, overwrite=True, attributes=json_safe(a))
         self._tokens[path.strip("/")] = token
 
-    @_store_errors("create array")
+    @store_errors("create array")
     def create_array(
         self, path: str, shape: tuple[int, ...], dtype: Any, *, cache_key: str, attrs: dict[str, Any] | None = None
-    ) -> _WritableArray:
+    ) -> WritableArray:
         """Pre-size an array (replacing whatever was there) for a writer that fills it in parts;
         call :meth:`finish` with the same ``cache_key`` once every part is written."""
         parent, name = self._parent(path)
@@ -252,13 +252,13 @@ class VideoGroup:
         if token is not None:  # a member: the group's record speaks for it (as write_group's arrays)
             meta["writer"] = token
         else:
-            meta.update({"complete": False, "cache_key": cache_key, "writer": _writer_token()})
+            meta.update({"complete": False, "cache_key": cache_key, "writer": writer_token()})
         arr = self._new_array(parent, name, tuple(shape), dtype, meta)
         if token is None:
             self._tokens[path] = meta["writer"]
-        return _WritableArray(self, path, arr)
+        return WritableArray(self, path, arr)
 
-    @_store_errors("finish")
+    @store_errors("finish")
     def finish(
         self, path: str, cache_key: str, attrs: dict[str, Any] | None = None,
         requires: Iterable[str] | Mapping[str, str] = (),
@@ -302,7 +302,7 @@ class VideoGroup:
             need[other] = other_key
         return {"requires": need} if need else {}
 
-    @_store_errors("invalidate")
+    @store_errors("invalidate")
     def invalidate(self, path: str) -> None:
         """Drop the completion record of ``path`` (its data is overwritten by the next writer)."""
         node = self.node(path)
@@ -330,7 +330,7 @@ class VideoGroup:
             pass
 
     # ------------------------------------------------------------------ reading
-    @_store_errors("read array")
+    @store_errors("read array")
     def read(self, path: str, frames: slice | None = None) -> np.ndarray:
         """The array at ``path`` (only ``frames`` along axis 0 when given); ``StoreError`` naming
         it when absent."""

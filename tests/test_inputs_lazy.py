@@ -110,8 +110,8 @@ def test_lazy_reads_only_the_frames_asked_for(tmp_path, scene, monkeypatch):
 
     folder = scene.write_folder(tmp_path / "gen")
     seen = []
-    orig = folders._read_rgb
-    monkeypatch.setattr(folders, "_read_rgb", lambda p: (seen.append(Path(p).name), orig(p))[1])
+    orig = folders.read_rgb
+    monkeypatch.setattr(folders, "read_rgb", lambda p: (seen.append(Path(p).name), orig(p))[1])
     lazy = open_input(folder, lazy=True)
     assert seen == ["000000.png"]  # the first frame gives the size
     seen.clear()

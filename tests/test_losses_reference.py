@@ -21,7 +21,7 @@ torch.set_num_threads(1)
 # ---------------------------------------------------------------------- reference (autograd, per pair)
 def ref_reprojection(depth, K, pair_poses, max_gap=3, mask=None):
     T = depth.shape[0]
-    pairs = L._pair_list(pair_poses, T, max_gap)
+    pairs = L.pair_list(pair_poses, T, max_gap)
     if not pairs:
         return depth.sum() * 0.0
     per_pair = []
@@ -43,7 +43,7 @@ def ref_tracking(depth, tracks, K, rel, ok=None, eps=1e-12):
     okt = torch.ones(T - 1, dtype=torch.bool) if ok is None else torch.as_tensor(np.asarray(ok, dtype=bool))
     xy = torch.as_tensor(np.asarray(tracks.points)).to(depth).transpose(0, 1)
     vis = torch.as_tensor(np.asarray(tracks.visible, dtype=bool)).transpose(0, 1)
-    inside = G._inside(xy, H, W) & torch.isfinite(xy).all(dim=-1)
+    inside = G.inside_image(xy, H, W) & torch.isfinite(xy).all(dim=-1)
     xy_safe = torch.where(inside[..., None], xy, torch.zeros_like(xy))
     z = G.sample_bilinear(depth, xy_safe)
     pts = G.pixels_to_points(xy_safe, z, K)

@@ -12,8 +12,8 @@ coordinates (OpenCV); intrinsics ``[3,3]``; poses camera-to-world ``[T,4,4]``; `
 in camera ``i`` to camera ``j``. The names of ``camera`` and ``poses`` are re-exported here.
 """
 from depthsync_tasks.geometry.camera import (
-    _as_K,
-    _inside,
+    as_intrinsics,
+    inside_image,
     default_intrinsics,
     depth_to_points,
     normals_from_depth,
@@ -37,5 +37,5 @@ __all__ = [
     "default_intrinsics", "scale_intrinsics", "depth_to_points", "pixels_to_points", "transform_points",
     "project_points", "sample_bilinear", "warp_depth", "normals_from_depth", "invert_pose", "relative_pose",
     "chain_relative_poses", "relative_poses_from_c2w", "compose_pair_poses", "relative_poses_pnp",
-    "_as_K", "_inside",
+    "as_intrinsics", "inside_image",
 ]

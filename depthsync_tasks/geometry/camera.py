@@ -37,7 +37,7 @@ __all__ = [
 
 
 # ---------------------------------------------------------------------- input checks
-def _check_tensor(name: str, x: Any, ndim: int, shape_text: str) -> torch.Tensor:
+def check_tensor(name: str, x: Any, ndim: int, shape_text: str) -> torch.Tensor:
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{name} must be a torch.Tensor {shape_text}, got {type(x).__name__}")
     if x.ndim != ndim:
@@ -45,7 +45,7 @@ def _check_tensor(name: str, x: Any, ndim: int, shape_text: str) -> torch.Tensor
     return x
 
 
-def _as_K(K: Any, like: torch.Tensor) -> torch.Tensor:
+def as_intrinsics(K: Any, like: torch.Tensor) -> torch.Tensor:
     Kt = torch.as_tensor(np.asarray(K) if not isinstance(K, torch.Tensor) else K)
     if Kt.shape != (3, 3):
         raise ValueError(f"K (intrinsics) must have shape [3,3], got {tuple(Kt.shape)}")
@@ -102,7 +102,7 @@ def pixels_to_points(xy: torch.Tensor, depth: torch.Tensor, K: Any) -> torch.Ten
         raise ValueError(
             f"xy must be [...,2] matching depth [...]; got xy {tuple(xy.shape)} and depth {tuple(depth.shape)}"
         )
-    Kt = _as_K(K, depth)
+    Kt = as_intrinsics(K, depth)
     fx, fy, cx, cy, skew = Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], Kt[0, 1]
     y_n = (xy[..., 1] - cy) / fy
     x_n = (xy[..., 0] - cx - skew * y_n) / fx
@@ -120,7 +120,7 @@ def _pixel_grid(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
 
 def depth_to_points(depth: torch.Tensor, K: Any) -> torch.Tensor:
     """Back-project z-depth ``[T,H,W]`` with intrinsics ``K [3,3]`` -> camera points ``[T,H,W,3]``."""
-    _check_tensor("depth", depth, 3, "[T,H,W]")
+    check_tensor("depth", depth, 3, "[T,H,W]")
     T, H, W = depth.shape
     grid = _pixel_grid(H, W, depth).expand(T, H, W, 2)
     return pixels_to_points(grid, depth, K)
@@ -155,7 +155,7 @@ def project_points(points: torch.Tensor, K: Any, eps: float = 1e-8) -> tuple[tor
     """
     if points.shape[-1] != 3:
         raise ValueError(f"points must have shape [...,3], got {tuple(points.shape)}")
-    Kt = _as_K(K, points)
+    Kt = as_intrinsics(K, points)
     z = points[..., 2]
     zc = z.clamp_min(eps)
     x_n, y_n = points[..., 0] / zc, points[..., 1] / zc
@@ -170,7 +170,7 @@ def sample_bilinear(image: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     Pixel centres are at integer coordinates; positions outside ``[0, W-1] x [0, H-1]`` take the
     border value (mask them yourself).
     """
-    _check_tensor("image", image, 3, "[B,H,W]")
+    check_tensor("image", image, 3, "[B,H,W]")
     if xy.shape[-1] != 2 or xy.shape[0] != image.shape[0]:
         raise ValueError(f"xy must be [B,...,2] with B={image.shape[0]}, got {tuple(xy.shape)}")
     B, H, W = image.shape
@@ -183,7 +183,7 @@ def sample_bilinear(image: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     return out.reshape(B, *rest)
 
 
-def _inside(xy: torch.Tensor, height: int, width: int) -> torch.Tensor:
+def inside_image(xy: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return (xy[..., 0] >= 0) & (xy[..., 0] <= width - 1) & (xy[..., 1] >= 0) & (xy[..., 1] <= height - 1)
 
 
@@ -214,8 +214,8 @@ def warp_depth(
         (warped ``[B,H,W]`` = ``d_{j->i}``, valid ``[B,H,W]`` bool: ``p_s`` inside the source
         image and both points in front of their cameras).
     """
-    _check_tensor("depth_target", depth_target, 3, "[B,H,W]")
-    _check_tensor("depth_source", depth_source, 3, "[B,H,W]")
+    check_tensor("depth_target", depth_target, 3, "[B,H,W]")
+    check_tensor("depth_source", depth_source, 3, "[B,H,W]")
     if depth_target.shape != depth_source.shape:
         raise ValueError(
             f"depth_source must match depth_target {tuple(depth_target.shape)}, got {tuple(depth_source.shape)}"
@@ -229,7 +229,7 @@ def warp_depth(
     # Written out per component (the same maths as depth_to_points -> transform_points ->
     # project_points -> sample_bilinear -> pixels_to_points -> transform_points(inverse)), which
     # is several times faster on CPU than the stacked [...,3] tensors.
-    Kt = _as_K(K, depth_target)
+    Kt = as_intrinsics(K, depth_target)
     fx, fy, cx, cy, sk = Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], Kt[0, 1]
     grid = _pixel_grid(H, W, depth_target)
     yb = (grid[..., 1] - cy) / fy
@@ -266,9 +266,9 @@ def normals_from_depth(depth: torch.Tensor, K: Any, eps: float = 1e-20) -> torch
     camera (``n . P < 0``). Camera axes x right, y down, z forward: a fronto-parallel wall has
     normal ``(0, 0, -1)``. Exact for planes (differences of points on a plane lie in it).
     """
-    _check_tensor("depth", depth, 3, "[T,H,W]")
+    check_tensor("depth", depth, 3, "[T,H,W]")
     T, H, W = depth.shape
-    Kt = _as_K(K, depth)
+    Kt = as_intrinsics(K, depth)
     fx, fy, cx, cy, sk = Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], Kt[0, 1]
     grid = _pixel_grid(H, W, depth)
     yb = (grid[..., 1] - cy) / fy

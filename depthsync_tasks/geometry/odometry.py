@@ -23,7 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from depthsync_tasks.geometry.triangulation import _check_K, _check_tracks, triangulate_tracks
+from depthsync_tasks.geometry.triangulation import check_intrinsics, check_tracks, triangulate_tracks
 
 __all__ = ["ODOMETRY_VERSION", "track_odometry"]
 
@@ -372,8 +372,8 @@ def track_odometry(
         order, -1 unposed; frames of one segment share one scale, two segments' scales are unrelated), and
         ``why`` when nothing could be posed.)
     """
-    pts, vis = _check_tracks(points, visible)
-    Kn = _check_K(K)
+    pts, vis = check_tracks(points, visible)
+    Kn = check_intrinsics(K)
     N, T = vis.shape
     if not (np.isfinite(median_depth) and median_depth > 0):
         raise ValueError(f"median_depth must be a positive number, got {median_depth!r}")

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import torch
 
-from depthsync_tasks.geometry.camera import _check_tensor, _inside, pixels_to_points, sample_bilinear
+from depthsync_tasks.geometry.camera import check_tensor, inside_image, pixels_to_points, sample_bilinear
 from depthsync_tasks.protocols import Tracks
 
 
@@ -128,7 +128,7 @@ def relative_poses_pnp(
     d = depth.detach().cpu().to(torch.float64) if isinstance(depth, torch.Tensor) else torch.as_tensor(
         np.asarray(depth, dtype=np.float64)
     )
-    _check_tensor("depth", d, 3, "[T,H,W]")
+    check_tensor("depth", d, 3, "[T,H,W]")
     if not isinstance(tracks, Tracks):
         raise ValueError(f"tracks must be a Tracks instance, got {type(tracks).__name__}")
     T, H, W = d.shape
@@ -147,7 +147,7 @@ def relative_poses_pnp(
     ok = np.zeros(max(T - 1, 0), dtype=bool)
     for i in range(T - 1):
         xy_i, xy_j = pts[:, i], pts[:, i + 1]
-        sel = vis[:, i] & vis[:, i + 1] & _inside(xy_i, H, W).numpy()
+        sel = vis[:, i] & vis[:, i + 1] & inside_image(xy_i, H, W).numpy()
         sel &= np.isfinite(xy_j.numpy()).all(axis=1)
         if sel.sum() < min_points:
             continue

@@ -28,7 +28,7 @@ from depthsync_tasks.geometry.camera import sample_bilinear
 __all__ = ["triangulate_tracks", "anchor_values", "parallax_ratio"]
 
 
-def _check_tracks(points: Any, visible: Any, T: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def check_tracks(points: Any, visible: Any, T: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     pts = np.asarray(points, dtype=np.float64)
     vis = np.asarray(visible, dtype=bool)
     if pts.ndim != 3 or pts.shape[2] != 2:
@@ -40,7 +40,7 @@ def _check_tracks(points: Any, visible: Any, T: int | None = None) -> tuple[np.n
     return pts, vis & np.isfinite(pts).all(axis=2)
 
 
-def _check_K(K: Any) -> np.ndarray:
+def check_intrinsics(K: Any) -> np.ndarray:
     Kn = np.asarray(K, dtype=np.float64)
     if Kn.shape != (3, 3) or not np.isfinite(Kn).all() or Kn[0, 0] <= 0 or Kn[1, 1] <= 0:
         raise ValueError(f"K (intrinsics) must be a finite [3,3] matrix with positive focal lengths, got {Kn.tolist()}")
@@ -74,8 +74,8 @@ def triangulate_tracks(
     if P.ndim != 3 or P.shape[1:] != (4, 4) or not np.isfinite(P).all():
         raise ValueError(f"w2c must be finite [T,4,4] world-to-camera poses, got shape {P.shape}")
     T = P.shape[0]
-    pts, vis = _check_tracks(points, visible, T)
-    Kn = _check_K(K)
+    pts, vis = check_tracks(points, visible, T)
+    Kn = check_intrinsics(K)
     if min_views < 2:
         raise ValueError(f"min_views must be >= 2 (a point needs two rays), got {min_views}")
     N = pts.shape[0]
@@ -228,7 +228,7 @@ def anchor_values(
     if d.ndim != 3 or not np.isfinite(d).all():
         raise ValueError(f"disparity must be a finite [T,H,W] array, got shape {d.shape}")
     T = d.shape[0]
-    pts, vis = _check_tracks(points, visible, T)
+    pts, vis = check_tracks(points, visible, T)
     P = np.asarray(w2c, dtype=np.float64)
     if P.shape != (T, 4, 4):
         raise ValueError(f"w2c must be [T,4,4] with T={T}, got shape {P.shape}")
@@ -236,7 +236,7 @@ def anchor_values(
     okv = np.asarray(ok, dtype=bool)
     if Xw.shape != (pts.shape[0], 3) or okv.shape != (pts.shape[0],):
         raise ValueError(f"X must be [N,3] and ok [N] with N={pts.shape[0]} (the tracks), got {Xw.shape} and {okv.shape}")
-    _check_K(K)
+    check_intrinsics(K)
     samples: list[tuple[np.ndarray, np.ndarray] | None] = []
     for t in range(T):
         sel = okv & vis[:, t]

@@ -40,10 +40,10 @@ SEVEN_SCENES_INTRINSICS = (585.0, 585.0, 320.0, 240.0)
 TUM_DEPTH_SCALE = 5000.0
 
 
-_TUM_MAX_POSE_DT = 0.1
+TUM_MAX_POSE_DT = 0.1
 
 
-_EXPECTED = ("a video file (" + ", ".join(VIDEO_SUFFIXES) + ") or a folder of frames "
+EXPECTED_INPUT = ("a video file (" + ", ".join(VIDEO_SUFFIXES) + ") or a folder of frames "
              "(images, TUM RGB-D, 7-Scenes, or the generic rgb/ + depth/ format)")
 
 
@@ -100,25 +100,25 @@ class VideoInput:
 # ----------------------------------------------------------------------------------------------
 # helpers
 # ----------------------------------------------------------------------------------------------
-def _natural_key(p: Path):
+def natural_key(p: Path):
     return [int(s) if s.isdigit() else s.lower() for s in re.split(r"(\d+)", p.name)]
 
 
-def _list_images(folder: Path) -> list[Path]:
+def list_images(folder: Path) -> list[Path]:
     return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
-                   and not p.name.startswith(".")), key=_natural_key)
+                   and not p.name.startswith(".")), key=natural_key)
 
 
-def _select(n: int, stride: int, max_frames: int | None) -> list[int]:
+def select_frames(n: int, stride: int, max_frames: int | None) -> list[int]:
     idx = list(range(0, n, stride))
     return idx[:max_frames] if max_frames is not None else idx
 
 
-def _K(fx, fy, cx, cy) -> np.ndarray:
+def intrinsics_matrix(fx, fy, cx, cy) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
 
 
-def _read_intrinsics(path: Path) -> np.ndarray:
+def read_intrinsics(path: Path) -> np.ndarray:
     try:
         vals = np.array(path.read_text().split(), dtype=np.float64)
     except ValueError:
@@ -126,7 +126,7 @@ def _read_intrinsics(path: Path) -> np.ndarray:
     if not np.isfinite(vals).all():
         raise InputError(f"{path}: non-finite intrinsics; expected finite 'fx fy cx cy' or a 3x3 matrix")
     if vals.size == 4:
-        return _K(*vals)
+        return intrinsics_matrix(*vals)
     if vals.size == 9:
         return vals.reshape(3, 3)
     raise InputError(f"{path}: expected 4 numbers (fx fy cx cy) or 9 (a 3x3 matrix), found {vals.size}")
@@ -191,7 +191,7 @@ def image_header(path: Path) -> dict:
     raise InputError(f"{path}: not a PNG or JPEG image (unknown header); expected a PNG or JPEG colour frame")
 
 
-def _read_rgb(path: Path) -> np.ndarray:
+def read_rgb(path: Path) -> np.ndarray:
     state = _HEADERS.get()
     if state is not None:
         info = image_header(path)
@@ -203,7 +203,7 @@ def _read_rgb(path: Path) -> np.ndarray:
     return img[..., ::-1]
 
 
-def _read_depth_png(path: Path) -> np.ndarray:
+def read_depth_png(path: Path) -> np.ndarray:
     state = _HEADERS.get()
     if state is not None:
         info = image_header(path)
@@ -236,7 +236,7 @@ def _stack_same(frames: list[np.ndarray], files: Sequence[Path], what: str) -> n
     return np.stack(frames)
 
 
-def _read_frames(files: Sequence[Path], reader, what: str):
+def read_frames(files: Sequence[Path], reader, what: str):
     """The frames of ``files`` (one ``reader(path)`` each) stacked, checked to share one size; inside
     ``lazy.lazy_reading()`` a :class:`~depthsync_tasks.inputs.lazy.LazyFrames` that reads a range of
     them when asked (the same check on each read)."""
@@ -257,7 +257,7 @@ def _read_frames(files: Sequence[Path], reader, what: str):
     return LazyFrames(len(files), first.shape, first.dtype, read)
 
 
-def _apply(frames, fn, frame_shape=None, dtype=None):
+def map_frames(frames, fn, frame_shape=None, dtype=None):
     """``fn(frames)`` for an array; for lazy frames, ``fn`` applied on read (``frame_shape`` and
     ``dtype`` of the result when known, else ``LazyFrames.map`` reads the first frame for them)."""
     from depthsync_tasks.inputs.lazy import LazyFrames
@@ -275,15 +275,15 @@ def _target_size(resolution, H: int, W: int) -> tuple[int, int]:
     return int(h), int(w)
 
 
-def _resize(vi: VideoInput, resolution) -> VideoInput:
+def resize_input(vi: VideoInput, resolution) -> VideoInput:
     T, H, W, _ = vi.frames.shape
     h, w = _target_size(resolution, H, W)
     if (h, w) == (H, W):
         return vi
-    vi.frames = _apply(vi.frames, lambda x: np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in x]),
+    vi.frames = map_frames(vi.frames, lambda x: np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in x]),
                        (h, w) + tuple(vi.frames.shape[3:]), vi.frames.dtype)
     if vi.gt_depth is not None:
-        vi.gt_depth = _apply(vi.gt_depth,
+        vi.gt_depth = map_frames(vi.gt_depth,
                              lambda x: np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in x]),
                              (h, w), vi.gt_depth.dtype)
     if vi.intrinsics is not None:
@@ -297,7 +297,7 @@ def _resize(vi: VideoInput, resolution) -> VideoInput:
     return vi
 
 
-def _check_args(path, resolution, stride, max_frames) -> None:
+def check_args(path, resolution, stride, max_frames) -> None:
     if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
         raise InputError(f"{path}: stride must be an integer >= 1, got {stride!r}")
     if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, (int, np.integer))

@@ -11,22 +11,22 @@ from typing import Any
 import numpy as np
 
 from depthsync_tasks.inputs.base import (
-    _K,
-    _TUM_MAX_POSE_DT,
+    intrinsics_matrix,
+    TUM_MAX_POSE_DT,
     ROS_DEFAULT_INTRINSICS,
     SEVEN_SCENES_INTRINSICS,
     TUM_DEPTH_SCALE,
     TUM_INTRINSICS,
     InputError,
     VideoInput,
-    _list_images,
-    _natural_key,
-    _read_depth_png,
-    _read_intrinsics,
-    _read_rgb,
-    _apply,
-    _read_frames,
-    _select,
+    list_images,
+    natural_key,
+    read_depth_png,
+    read_intrinsics,
+    read_rgb,
+    map_frames,
+    read_frames,
+    select_frames,
 )
 
 
@@ -91,7 +91,7 @@ def _tum_poses(gt_path: Path, times: np.ndarray) -> np.ndarray | None:
     gts = gt[:, 0]
     nearest = np.abs(gts[np.clip(np.searchsorted(gts, times), 0, len(gts) - 1)] - times)
     nearest = np.minimum(nearest, np.abs(gts[np.clip(np.searchsorted(gts, times) - 1, 0, len(gts) - 1)] - times))
-    if np.any(nearest > _TUM_MAX_POSE_DT):
+    if np.any(nearest > TUM_MAX_POSE_DT):
         return None
     hi = np.clip(np.searchsorted(gts, times), 1, len(gts) - 1)
     lo = hi - 1
@@ -109,23 +109,23 @@ def _tum_default_intrinsics(folder: Path) -> np.ndarray:
     name = folder.resolve().name.lower()
     for key, full in (("fr1", "freiburg1"), ("fr2", "freiburg2"), ("fr3", "freiburg3")):
         if re.search(rf"(^|[^a-z0-9]){key}([^0-9]|$)", name) or full in name:
-            return _K(*TUM_INTRINSICS[key])
-    return _K(*ROS_DEFAULT_INTRINSICS)
+            return intrinsics_matrix(*TUM_INTRINSICS[key])
+    return intrinsics_matrix(*ROS_DEFAULT_INTRINSICS)
 
 
-def _open_tum(folder: Path, stride, max_frames) -> VideoInput:
+def open_tum(folder: Path, stride, max_frames) -> VideoInput:
     rgb_list = folder / "rgb.txt"
     times, names = _read_tum_list(rgb_list)
     if not names:
         raise InputError(f"{rgb_list}: lists no colour frames; expected lines 'timestamp rgb/file.png'")
     order = np.argsort(times, kind="stable")
     times, names = times[order], [names[k] for k in order]
-    sel = _select(len(names), stride, max_frames)
+    sel = select_frames(len(names), stride, max_frames)
     files = [folder / names[k] for k in sel]
     for p in files:
         if not p.is_file():
             raise InputError(f"{p}: listed in {rgb_list} but missing; expected the colour frame")
-    frames = _read_frames(files, _read_rgb, "colour frame")
+    frames = read_frames(files, read_rgb, "colour frame")
     used = [rgb_list, *files]
     depth = None
     if (folder / "depth.txt").is_file():
@@ -143,7 +143,7 @@ def _open_tum(folder: Path, stride, max_frames) -> VideoInput:
         for p in dfiles:
             if not p.is_file():
                 raise InputError(f"{p}: listed in {folder / 'depth.txt'} but missing; expected the depth frame")
-        depth = _apply(_read_frames(dfiles, _read_depth_png, "depth frame"),
+        depth = map_frames(read_frames(dfiles, read_depth_png, "depth frame"),
                        lambda raw: raw.astype(np.float32) / np.float32(TUM_DEPTH_SCALE))
         used += [folder / "depth.txt", *dfiles]
     poses = None
@@ -151,7 +151,7 @@ def _open_tum(folder: Path, stride, max_frames) -> VideoInput:
         poses = _tum_poses(folder / "groundtruth.txt", times[sel])
         used.append(folder / "groundtruth.txt")
     if (folder / "intrinsics.txt").is_file():
-        K = _read_intrinsics(folder / "intrinsics.txt")
+        K = read_intrinsics(folder / "intrinsics.txt")
         used.append(folder / "intrinsics.txt")
     else:
         K = _tum_default_intrinsics(folder)
@@ -161,15 +161,15 @@ def _open_tum(folder: Path, stride, max_frames) -> VideoInput:
                       fps=fps / stride, timestamps=times[sel], files=used)
 
 
-_SEVEN_RE = re.compile(r"^frame-(\d+)\.color\.(png|jpg|jpeg)$", re.IGNORECASE)
+SEVEN_SCENES_RE = re.compile(r"^frame-(\d+)\.color\.(png|jpg|jpeg)$", re.IGNORECASE)
 
 
-def _open_7scenes(folder: Path, stride, max_frames) -> VideoInput:
-    colour = sorted((p for p in folder.iterdir() if _SEVEN_RE.match(p.name)), key=_natural_key)
-    sel = _select(len(colour), stride, max_frames)
+def open_7scenes(folder: Path, stride, max_frames) -> VideoInput:
+    colour = sorted((p for p in folder.iterdir() if SEVEN_SCENES_RE.match(p.name)), key=natural_key)
+    sel = select_frames(len(colour), stride, max_frames)
     files = [colour[k] for k in sel]
     stems = [p.name.split(".color.")[0] for p in files]
-    frames = _read_frames(files, _read_rgb, "colour frame")
+    frames = read_frames(files, read_rgb, "colour frame")
     used = list(files)
     n_depth = sum(1 for p in folder.iterdir() if p.name.endswith(".depth.png"))
     depth = None
@@ -181,7 +181,7 @@ def _open_7scenes(folder: Path, stride, max_frames) -> VideoInput:
         for p in dfiles:
             if not p.is_file():
                 raise InputError(f"{p}: missing; expected the depth frame of {p.name.split('.')[0]}")
-        depth = _apply(_read_frames(dfiles, _read_depth_png, "depth frame"),
+        depth = map_frames(read_frames(dfiles, read_depth_png, "depth frame"),
                        lambda raw: np.where((raw == 0) | (raw == 65535), 0, raw).astype(np.float32) / 1000.0)
         used += dfiles
     poses = None
@@ -208,18 +208,18 @@ def _open_7scenes(folder: Path, stride, max_frames) -> VideoInput:
         used += pfiles
     for name in ("camera-intrinsics.txt", "intrinsics.txt"):
         if (folder / name).is_file():
-            K = _read_intrinsics(folder / name)
+            K = read_intrinsics(folder / name)
             used.append(folder / name)
             break
     else:
-        K = _K(*SEVEN_SCENES_INTRINSICS)
+        K = intrinsics_matrix(*SEVEN_SCENES_INTRINSICS)
     return VideoInput(frames=frames, intrinsics=K, gt_depth=depth, gt_poses=poses, kind="7scenes",
                       source=str(folder), fps=30.0 / stride, files=used)
 
 
-def _open_generic(folder: Path, stride, max_frames) -> VideoInput:
+def open_generic(folder: Path, stride, max_frames) -> VideoInput:
     cdir = folder / "rgb" if (folder / "rgb").is_dir() else folder / "color"
-    colour = _list_images(cdir)
+    colour = list_images(cdir)
     if not colour:
         raise InputError(f"{cdir}: no frames; expected .png/.jpg colour frames")
     meta: dict[str, Any] = {}
@@ -232,13 +232,13 @@ def _open_generic(folder: Path, stride, max_frames) -> VideoInput:
         if not isinstance(meta, dict):
             raise InputError(f"{folder / 'meta.json'}: expected a JSON object such as {{\"depth_scale\": 1000}}")
         used.append(folder / "meta.json")
-    sel = _select(len(colour), stride, max_frames)
+    sel = select_frames(len(colour), stride, max_frames)
     files = [colour[k] for k in sel]
-    frames = _read_frames(files, _read_rgb, "colour frame")
+    frames = read_frames(files, read_rgb, "colour frame")
     used += files
     depth = None
     if (folder / "depth").is_dir():
-        dall = sorted((p for p in (folder / "depth").iterdir() if p.suffix.lower() == ".png"), key=_natural_key)
+        dall = sorted((p for p in (folder / "depth").iterdir() if p.suffix.lower() == ".png"), key=natural_key)
         if len(dall) != len(colour):
             raise InputError(f"{folder / 'depth'}: {len(dall)} depth frames for {len(colour)} colour frames in "
                              f"{cdir}; expected one 16-bit PNG per colour frame")
@@ -246,7 +246,7 @@ def _open_generic(folder: Path, stride, max_frames) -> VideoInput:
         if not scale > 0:
             raise InputError(f"{folder / 'meta.json'}: depth_scale must be > 0, got {meta.get('depth_scale')!r}")
         dfiles = [dall[k] for k in sel]
-        depth = _apply(_read_frames(dfiles, _read_depth_png, "depth frame"), lambda raw: raw.astype(np.float32) / scale)
+        depth = map_frames(read_frames(dfiles, read_depth_png, "depth frame"), lambda raw: raw.astype(np.float32) / scale)
         used += dfiles
     poses = None
     if (folder / "poses.txt").is_file():
@@ -269,21 +269,21 @@ def _open_generic(folder: Path, stride, max_frames) -> VideoInput:
         used.append(pp)
     K = None
     if (folder / "intrinsics.txt").is_file():
-        K = _read_intrinsics(folder / "intrinsics.txt")
+        K = read_intrinsics(folder / "intrinsics.txt")
         used.append(folder / "intrinsics.txt")
     fps = float(meta.get("fps", 30.0))
     return VideoInput(frames=frames, intrinsics=K, gt_depth=depth, gt_poses=poses, kind="generic",
                       source=str(folder), fps=fps / stride, files=used)
 
 
-def _open_images(folder: Path, images: list[Path], stride, max_frames) -> VideoInput:
-    sel = _select(len(images), stride, max_frames)
+def open_images(folder: Path, images: list[Path], stride, max_frames) -> VideoInput:
+    sel = select_frames(len(images), stride, max_frames)
     files = [images[k] for k in sel]
-    frames = _read_frames(files, _read_rgb, "image")
+    frames = read_frames(files, read_rgb, "image")
     used = list(files)
     K = None
     if (folder / "intrinsics.txt").is_file():
-        K = _read_intrinsics(folder / "intrinsics.txt")
+        K = read_intrinsics(folder / "intrinsics.txt")
         used.append(folder / "intrinsics.txt")
     return VideoInput(frames=frames, intrinsics=K, gt_depth=None, gt_poses=None, kind="images", source=str(folder),
                       fps=30.0 / stride, files=used)

@@ -42,17 +42,17 @@ from __future__ import annotations
 from pathlib import Path
 
 from depthsync_tasks.inputs.base import (
-    _EXPECTED,
+    EXPECTED_INPUT,
     IMAGE_SUFFIXES,
     VIDEO_SUFFIXES,
     InputError,
     VideoInput,
-    _check_args,
-    _list_images,
-    _resize,
+    check_args,
+    list_images,
+    resize_input,
 )
-from depthsync_tasks.inputs.folders import _SEVEN_RE, _open_7scenes, _open_generic, _open_images, _open_tum
-from depthsync_tasks.inputs.video import _open_video
+from depthsync_tasks.inputs.folders import SEVEN_SCENES_RE, open_7scenes, open_generic, open_images, open_tum
+from depthsync_tasks.inputs.video import open_video
 
 __all__ = ["InputError", "VideoInput", "input_kind", "open_input", "VIDEO_SUFFIXES", "IMAGE_SUFFIXES"]
 
@@ -68,12 +68,12 @@ def check_input(path, stride: int = 1, max_frames: int | None = None, strict: bo
     from depthsync_tasks.inputs.video import probe_video, truncated
 
     p = Path(path).expanduser()
-    _check_args(p, None, stride, max_frames)
+    check_args(p, None, stride, max_frames)
     if not p.exists():
-        raise InputError(f"{p}: no such file or folder; expected {_EXPECTED}")
+        raise InputError(f"{p}: no such file or folder; expected {EXPECTED_INPUT}")
     if p.is_file():
         if p.suffix.lower() not in VIDEO_SUFFIXES:
-            raise InputError(f"{p}: not a video file (suffix {p.suffix or 'none'!r}); expected {_EXPECTED}")
+            raise InputError(f"{p}: not a video file (suffix {p.suffix or 'none'!r}); expected {EXPECTED_INPUT}")
         stated, got = probe_video(p)
         if got == 0:
             raise InputError(f"{p}: unreadable, corrupt or empty video (no frames); expected a video with at least one frame")
@@ -101,11 +101,11 @@ def input_kind(path) -> str:
         return ""
     if (p / "rgb.txt").is_file():
         return "tum"
-    if any(_SEVEN_RE.match(q.name) for q in p.iterdir()):
+    if any(SEVEN_SCENES_RE.match(q.name) for q in p.iterdir()):
         return "7scenes"
     if (p / "rgb").is_dir() or (p / "color").is_dir():
         return "generic"
-    return "images" if _list_images(p) else ""
+    return "images" if list_images(p) else ""
 
 
 def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = None, strict: bool = False,
@@ -134,36 +134,36 @@ def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = 
             frames, inconsistent ground truth; the message names the path and what was expected.
     """
     p = Path(path).expanduser()
-    _check_args(p, resolution, stride, max_frames)
+    check_args(p, resolution, stride, max_frames)
     if lazy:
         from depthsync_tasks.inputs.lazy import lazy_reading
 
         with lazy_reading():
             return open_input(p, resolution, stride, max_frames, strict)
     if not p.exists():
-        raise InputError(f"{p}: no such file or folder; expected {_EXPECTED}")
+        raise InputError(f"{p}: no such file or folder; expected {EXPECTED_INPUT}")
     if p.is_file():
         if p.suffix.lower() not in VIDEO_SUFFIXES:
-            raise InputError(f"{p}: not a video file (suffix {p.suffix or 'none'!r}); expected {_EXPECTED}")
+            raise InputError(f"{p}: not a video file (suffix {p.suffix or 'none'!r}); expected {EXPECTED_INPUT}")
         from depthsync_tasks.inputs.lazy import is_lazy
-        from depthsync_tasks.inputs.video import _open_video_lazy
+        from depthsync_tasks.inputs.video import open_video_lazy
 
-        vi = (_open_video_lazy if is_lazy() else _open_video)(p, stride, max_frames, strict)
+        vi = (open_video_lazy if is_lazy() else open_video)(p, stride, max_frames, strict)
     elif (p / "rgb.txt").is_file():
-        vi = _open_tum(p, stride, max_frames)
-    elif any(_SEVEN_RE.match(q.name) for q in p.iterdir()):
-        vi = _open_7scenes(p, stride, max_frames)
+        vi = open_tum(p, stride, max_frames)
+    elif any(SEVEN_SCENES_RE.match(q.name) for q in p.iterdir()):
+        vi = open_7scenes(p, stride, max_frames)
     elif (p / "rgb").is_dir() or (p / "color").is_dir():
-        vi = _open_generic(p, stride, max_frames)
+        vi = open_generic(p, stride, max_frames)
     else:
-        images = _list_images(p)
+        images = list_images(p)
         if not images:
-            raise InputError(f"{p}: folder with no frames; expected {_EXPECTED}")
-        vi = _open_images(p, images, stride, max_frames)
+            raise InputError(f"{p}: folder with no frames; expected {EXPECTED_INPUT}")
+        vi = open_images(p, images, stride, max_frames)
     vi.settings = {**vi.settings,  # a reader's own (a video's upright turns)
                    "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
                    "stride": int(stride), "max_frames": max_frames}
     if vi.gt_depth is not None and vi.gt_depth.shape != vi.frames.shape[:3]:
         raise InputError(f"{p}: depth frames of size {vi.gt_depth.shape[1:]} do not match colour frames of size "
                          f"{vi.frames.shape[1:3]}; expected registered depth at the colour resolution")
-    return _resize(vi, resolution)
+    return resize_input(vi, resolution)

@@ -9,7 +9,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from depthsync_tasks.inputs.base import _EXPECTED, InputError, VideoInput
+from depthsync_tasks.inputs.base import EXPECTED_INPUT, InputError, VideoInput
 from depthsync_tasks.inputs.lazy import LazyFrames
 
 _log = logging.getLogger("depthsync.inputs")
@@ -56,7 +56,7 @@ def probe_video(path: Path) -> tuple[int | None, int]:
     try:
         with av.open(str(path)) as container:
             if not container.streams.video:
-                raise InputError(f"{path}: the file has no video stream; expected {_EXPECTED}")
+                raise InputError(f"{path}: the file has no video stream; expected {EXPECTED_INPUT}")
             stream = container.streams.video[0]
             stated = _stated_frames(stream, container)
             got = 0
@@ -109,7 +109,7 @@ def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | N
         with av.open(str(path)) as container:
             streams = container.streams.video
             if not streams:
-                raise InputError(f"{path}: the file has no video stream; expected {_EXPECTED}")
+                raise InputError(f"{path}: the file has no video stream; expected {EXPECTED_INPUT}")
             stream = streams[0]
             if stream.average_rate:
                 st["fps"] = float(stream.average_rate)
@@ -210,7 +210,7 @@ class VideoFrames(LazyFrames):
             self.warning = truncated(self.path, self.stated, status["decoded"], self.strict, log=first_pass)
 
 
-def _open_video_lazy(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:
+def open_video_lazy(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:
     """The video as :class:`VideoFrames`: the frame count from the
     container's packets (demuxed, not decoded), the size and rate from its first frame."""
     stated, packets = probe_video(path)
@@ -230,7 +230,7 @@ def _turned(status: dict) -> dict:
     return {"upright_turns": int(status["turns"])} if status.get("turns") else {}
 
 
-def _open_video(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:
+def open_video(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:
     status: dict = {}
     frames = np.stack(list(iter_video(path, stride, max_frames, status)))
     if status["complete"] and status["error"] is None:

@@ -261,7 +261,7 @@ class Attention(nn.Module):
         return x + h
 
 
-def _coords(n: int, h: int, w: int, device, dtype) -> torch.Tensor:
+def coord_channels(n: int, h: int, w: int, device, dtype) -> torch.Tensor:
     ys = torch.linspace(-1, 1, h, device=device, dtype=dtype).view(1, 1, h, 1).expand(n, 1, h, w)
     xs = torch.linspace(-1, 1, w, device=device, dtype=dtype).view(1, 1, 1, w).expand(n, 1, h, w)
     return torch.cat([ys, xs], dim=1)
@@ -341,7 +341,7 @@ class RGBEncoder(nn.Module):
         N, _, H, W = rgb.shape
         pre = self.pretrained_features(rgb) if self._backbone else None
         x = (rgb - 0.45) / 0.25
-        x = self.stem(torch.cat([x, _coords(N, H, W, rgb.device, x.dtype)], dim=1))
+        x = self.stem(torch.cat([x, coord_channels(N, H, W, rgb.device, x.dtype)], dim=1))
         feats = []
         for i, blocks in enumerate(self.levels):
             if i > 0:

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from depthsync_tasks.models.small_depth import Attention, ResBlock, _coords
+from depthsync_tasks.models.small_depth import Attention, ResBlock, coord_channels
 
 
 @dataclass
@@ -73,7 +73,7 @@ class SmallNormalNet(nn.Module):
         m = self.cfg.resolution_multiple
         if H % m or W % m:
             raise ValueError(f"SmallNormalNet: height and width must be multiples of {m}, got {H}x{W}")
-        x = self.stem(torch.cat([rgb * 2 - 1, _coords(N, H, W, rgb.device, rgb.dtype)], dim=1))
+        x = self.stem(torch.cat([rgb * 2 - 1, coord_channels(N, H, W, rgb.device, rgb.dtype)], dim=1))
         skips = []
         for i, blocks in enumerate(self.enc):
             if i > 0:

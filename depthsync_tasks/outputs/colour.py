@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from depthsync_tasks.outputs.visualize import _lut, colorize
+from depthsync_tasks.outputs.visualize import colour_lut, colorize
 
 #: the colour map of the mp4 export (matplotlib name); near is warm
 COLOUR_MAP = "turbo"
@@ -122,7 +122,7 @@ def colour_bar(height: int, vmin: float, vmax: float, unit: str, width: int = 16
     import cv2
 
     t = np.linspace(1.0, 0.0, height)  # top warm
-    bar = _lut(COLOUR_MAP)[np.round(t * 255).astype(np.int64)]  # [height,3]
+    bar = colour_lut(COLOUR_MAP)[np.round(t * 255).astype(np.int64)]  # [height,3]
     out = np.zeros((height, width + label_width, 3), np.uint8)
     out[:, :width] = bar[:, None, :]
     scale = max(0.3, min(0.45, height / 400))

@@ -18,7 +18,7 @@ __all__ = ["colorize", "write_video", "VideoWriter", "side_by_side", "to_uint8_r
 
 
 @lru_cache(maxsize=16)
-def _lut(cmap: str) -> np.ndarray:
+def colour_lut(cmap: str) -> np.ndarray:
     """[256,3] uint8 lookup table of a matplotlib colour map."""
     from matplotlib import colormaps
 
@@ -56,7 +56,7 @@ def colorize(values, invert: bool = False, vmin: float | None = None, vmax: floa
     x = np.clip((np.where(valid, v, vmin) - vmin) / span, 0.0, 1.0)
     if invert:
         x = 1.0 - x
-    out = _lut(cmap)[np.round(x * 255).astype(np.int64)]
+    out = colour_lut(cmap)[np.round(x * 255).astype(np.int64)]
     out[~valid] = 0
     return out
 

@@ -16,7 +16,7 @@ from torch import nn
 
 
 # ============================================================================ the loop
-def _lr_at(step: int, cfg: Any) -> float:
+def lr_at(step: int, cfg: Any) -> float:
     """Linear warm-up over ``cfg.warmup`` steps, then cosine from ``cfg.lr`` to ``cfg.lr * cfg.min_lr_frac`` at ``cfg.steps``."""
     if step < cfg.warmup:
         return cfg.lr * (step + 1) / cfg.warmup
@@ -24,7 +24,7 @@ def _lr_at(step: int, cfg: Any) -> float:
     return cfg.lr * (cfg.min_lr_frac + (1 - cfg.min_lr_frac) * 0.5 * (1 + math.cos(math.pi * t)))
 
 
-def _step_generators(seed: int, step: int) -> tuple[np.random.Generator, torch.Generator]:
+def step_generators(seed: int, step: int) -> tuple[np.random.Generator, torch.Generator]:
     rng = np.random.default_rng([seed, step])
     gen = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(step) + 17)
     return rng, gen

@@ -36,7 +36,7 @@ def normalise_disparity(disparity: np.ndarray, valid: np.ndarray, lo_pct: float 
 
 
 @dataclass
-class _Prepared:
+class PreparedSequence:
     """A sequence prepared for sampling: rgb uint8 [T,H,W,3], disparity float32 [T,H,W] with invalid
     pixels in-painted, valid bool [T,H,W]."""
 
@@ -49,7 +49,7 @@ class _Prepared:
 
 
 
-def prepare_sequence(seq: RGBDSequence, weight: float = 1.0) -> _Prepared:
+def prepare_sequence(seq: RGBDSequence, weight: float = 1.0) -> PreparedSequence:
     valid = seq.depth > 0
     disp = np.zeros(seq.depth.shape, np.float32)
     disp[valid] = 1.0 / seq.depth[valid]
@@ -59,7 +59,7 @@ def prepare_sequence(seq: RGBDSequence, weight: float = 1.0) -> _Prepared:
             disp[t] = cv2.inpaint(disp[t], bad, 3, cv2.INPAINT_TELEA)
         elif not valid[t].any():
             disp[t] = 1.0
-    return _Prepared(seq.name, seq.rgb, disp, valid, seq.dense, weight)
+    return PreparedSequence(seq.name, seq.rgb, disp, valid, seq.dense, weight)
 
 
 
@@ -81,7 +81,7 @@ class AugmentConfig:
 
 
 
-def _colour_jitter(rgb: np.ndarray, rng: np.random.Generator, a: AugmentConfig) -> np.ndarray:
+def colour_jitter(rgb: np.ndarray, rng: np.random.Generator, a: AugmentConfig) -> np.ndarray:
     """rgb float32 [T,H,W,3] in [0,1] -> jittered (same parameters for the whole clip)."""
     x = rgb
     x = x ** math.exp(rng.uniform(-a.gamma, a.gamma))
@@ -99,7 +99,7 @@ def _colour_jitter(rgb: np.ndarray, rng: np.random.Generator, a: AugmentConfig) 
 
 
 def sample_clip_from(
-    seq: _Prepared,
+    seq: PreparedSequence,
     rng: np.random.Generator,
     T: int,
     out_hw: tuple[int, int],
@@ -156,7 +156,7 @@ def sample_clip_from(
     if flip:
         rgb, disp, valid = rgb[:, :, ::-1], disp[:, :, ::-1], valid[:, :, ::-1]
     if aug is not None:
-        rgb = _colour_jitter(rgb, rng, aug)
+        rgb = colour_jitter(rgb, rng, aug)
         if rng.random() < aug.blur:
             k = float(rng.uniform(0.4, 1.0))
             rgb = np.stack([cv2.GaussianBlur(f, (0, 0), k) for f in rgb])
@@ -209,14 +209,14 @@ def synthetic_scene_options(seed: int) -> dict[str, Any]:
 
 
 
-def _cached_prepared(path: Path | None, name: str, render) -> _Prepared:
+def _cached_prepared(path: Path | None, name: str, render) -> PreparedSequence:
     """A synthetic sequence from its ``.npz`` cache at ``path`` or, missing or truncated, from
     ``render() -> (rgb uint8 [T,H,W,3], disparity [T,H,W])``, then cached (disparity as float16,
     written under a temporary name and renamed)."""
     if path is not None and path.exists():
         try:
             z = np.load(path)
-            return _Prepared(name, z["rgb"], z["disp"].astype(np.float32), np.ones(z["disp"].shape, bool), True)
+            return PreparedSequence(name, z["rgb"], z["disp"].astype(np.float32), np.ones(z["disp"].shape, bool), True)
         except Exception:  # a truncated cache file: render again
             pass
     rgb, disp = render()
@@ -226,7 +226,7 @@ def _cached_prepared(path: Path | None, name: str, render) -> _Prepared:
         tmp = path.with_suffix(".tmp.npz")
         np.savez(tmp, rgb=rgb, disp=disp16)
         os.replace(tmp, path)
-    return _Prepared(name, rgb, disp16.astype(np.float32), np.ones(disp16.shape, bool), True)
+    return PreparedSequence(name, rgb, disp16.astype(np.float32), np.ones(disp16.shape, bool), True)
 
 
 
@@ -240,7 +240,7 @@ def _render_room(seed: int, frames: int, height: int, width: int):
 
 
 
-def render_synthetic(seed: int, frames: int, height: int, width: int, cache_dir: str | None = None) -> _Prepared:
+def render_synthetic(seed: int, frames: int, height: int, width: int, cache_dir: str | None = None) -> PreparedSequence:
     """Synthetic scene ``seed`` as a prepared sequence (cached as .npz under ``cache_dir``)."""
 
     def render():
@@ -258,7 +258,7 @@ def is_walkthrough(seed: int, fraction: float) -> bool:
 
 
 
-def render_synthetic_walk(seed: int, frames: int, rooms: int, height: int, width: int, cache_dir: str | None = None) -> _Prepared:
+def render_synthetic_walk(seed: int, frames: int, rooms: int, height: int, width: int, cache_dir: str | None = None) -> PreparedSequence:
     """Walkthrough ``seed`` (``render_walkthrough``, varied FOV, noise and blur) as a prepared sequence,
     cached like :func:`render_synthetic`'s scenes."""
 
@@ -287,7 +287,7 @@ class SyntheticPool:
 
     def __init__(self, cfg: SyntheticConfig):
         self.cfg = cfg
-        self.scenes: dict[int, _Prepared] = {}
+        self.scenes: dict[int, PreparedSequence] = {}
 
     def count_at(self, step: int) -> int:
         c = self.cfg
@@ -305,7 +305,7 @@ class SyntheticPool:
                 self.scenes[i] = self.render(i)
         return lo, m
 
-    def render(self, i: int) -> _Prepared:
+    def render(self, i: int) -> PreparedSequence:
         """Scene ``i`` of the pool: a walkthrough or a room, as its seed decides."""
         c = self.cfg
         seed = c.seed_offset + i

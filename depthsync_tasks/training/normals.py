@@ -33,8 +33,8 @@ from depthsync_tasks.geometry import normals_from_depth
 from depthsync_tasks.models.small_depth import bf16_is_fast
 from depthsync_tasks.models.small_normals import SmallNormalConfig, SmallNormalNet, normal_metrics, predict_normals
 from depthsync_tasks.training.common import (
-    _lr_at,
-    _step_generators,
+    lr_at,
+    step_generators,
     atomic_torch_save,
     config_from_dict,
     ema_update_,
@@ -43,7 +43,7 @@ from depthsync_tasks.training.common import (
 )
 from depthsync_tasks.training.data import (
     AugmentConfig,
-    _colour_jitter,
+    colour_jitter,
     synthetic_scene_options,
 )
 from depthsync_tasks.training.readers import (
@@ -129,7 +129,7 @@ def sample_frame(s: NormalSample, t: int, rng: np.random.Generator, out_hw: tupl
     if flip:
         rgb, n, v = rgb[:, ::-1], n[:, ::-1] * np.array([-1.0, 1.0, 1.0], np.float32), v[:, ::-1]
     if aug is not None:
-        rgb = _colour_jitter(rgb[None], rng, aug)[0]
+        rgb = colour_jitter(rgb[None], rng, aug)[0]
         if rng.random() < aug.blur:
             rgb = cv2.GaussianBlur(rgb, (0, 0), float(rng.uniform(0.4, 1.0)))
     return (
@@ -251,7 +251,7 @@ class NormalTrainer:
 
     def batch(self, step: int):
         cfg = self.cfg
-        rng, _ = _step_generators(cfg.seed, step)
+        rng, _ = step_generators(cfg.seed, step)
         rgbs, ns, vs = [], [], []
         for _ in range(cfg.batch):
             if self.real and rng.random() < cfg.real_fraction:
@@ -322,7 +322,7 @@ class NormalTrainer:
             step = self.step
             rgb, gt, valid = self.batch(step)
             for g in self.opt.param_groups:
-                g["lr"] = _lr_at(step, cfg)
+                g["lr"] = lr_at(step, cfg)
             self.net.train()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.autocast):
                 pred = self.net(rgb)
@@ -339,7 +339,7 @@ class NormalTrainer:
             now = time.time()
             if self.step % cfg.log_every == 0 or self.step == end:
                 self.log(f"step {self.step}/{cfg.steps} loss {acc / nacc:.4f} (acos(1 - loss) {math.degrees(math.acos(max(-1.0, 1 - acc / nacc))):.1f} deg) "
-                         f"lr {_lr_at(step, cfg):.2e} {(now - t_log) / nacc:.2f} s/step elapsed {(self.elapsed + now - t_run) / 60:.1f} min")
+                         f"lr {lr_at(step, cfg):.2e} {(now - t_log) / nacc:.2f} s/step elapsed {(self.elapsed + now - t_run) / 60:.1f} min")
                 t_log, acc, nacc = now, 0.0, 0
             if cfg.val_every and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
                 tv = time.time()

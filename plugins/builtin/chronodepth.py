@@ -126,7 +126,7 @@ class ChronoDepthModel(DepthCrafterFamilyModel):
         from diffusers import AutoencoderKLTemporalDecoder
         from transformers import CLIPVisionModelWithProjection
 
-        from depthsync_plugins.builtin.depthcrafter import _variant
+        from depthsync_plugins.builtin.depthcrafter import weights_variant
 
         unet_dir, svd_root = locate(unet_path, svd_path, _bool(local_files_only))
         from diffusers.utils import logging as dlog
@@ -138,11 +138,11 @@ class ChronoDepthModel(DepthCrafterFamilyModel):
             dtype = getattr(torch, {"fp16": "float16", "fp32": "float32", "bf16": "bfloat16"}.get(dtype, dtype))
         dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         dtype = dtype or (torch.float16 if dev.type == "cuda" else torch.float32)
-        unet = DepthCrafterUNet.from_pretrained(unet_dir, torch_dtype=dtype, variant=_variant(unet_dir, dtype))
+        unet = DepthCrafterUNet.from_pretrained(unet_dir, torch_dtype=dtype, variant=weights_variant(unet_dir, dtype))
         vae = AutoencoderKLTemporalDecoder.from_pretrained(svd_root / "vae", torch_dtype=dtype,
-                                                           variant=_variant(svd_root / "vae", dtype))
+                                                           variant=weights_variant(svd_root / "vae", dtype))
         enc = CLIPVisionModelWithProjection.from_pretrained(svd_root / "image_encoder", torch_dtype=dtype,
-                                                            variant=_variant(svd_root / "image_encoder", dtype))
+                                                            variant=weights_variant(svd_root / "image_encoder", dtype))
         fe = json.loads((svd_root / "feature_extractor" / "preprocessor_config.json").read_text())
         sched = json.loads((svd_root / "scheduler" / "scheduler_config.json").read_text())
         if sched.get("prediction_type", "v_prediction") != "v_prediction":

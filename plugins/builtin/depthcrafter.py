@@ -341,7 +341,7 @@ def _find(path: str | os.PathLike | None, repo: str, required: list[str], local_
     return root
 
 
-def _variant(folder: Path, dtype: torch.dtype) -> str | None:
+def weights_variant(folder: Path, dtype: torch.dtype) -> str | None:
     """``"fp16"`` when loading half precision and the folder has fp16 weight files."""
     if dtype == torch.float16 and any(".fp16." in p.name for p in folder.iterdir()):
         return "fp16"
@@ -426,12 +426,12 @@ class DepthCrafterModel(DepthCrafterFamilyModel):
         dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         dtype = dtype or (torch.float16 if dev.type == "cuda" else torch.float32)
         unet_dir, svd_root = locate_weights(unet_path, svd_path, local_files_only)
-        unet = DepthCrafterUNet.from_pretrained(unet_dir, torch_dtype=dtype, variant=_variant(unet_dir, dtype))
+        unet = DepthCrafterUNet.from_pretrained(unet_dir, torch_dtype=dtype, variant=weights_variant(unet_dir, dtype))
         vae = AutoencoderKLTemporalDecoder.from_pretrained(
-            svd_root / "vae", torch_dtype=dtype, variant=_variant(svd_root / "vae", dtype)
+            svd_root / "vae", torch_dtype=dtype, variant=weights_variant(svd_root / "vae", dtype)
         )
         enc = CLIPVisionModelWithProjection.from_pretrained(
-            svd_root / "image_encoder", torch_dtype=dtype, variant=_variant(svd_root / "image_encoder", dtype)
+            svd_root / "image_encoder", torch_dtype=dtype, variant=weights_variant(svd_root / "image_encoder", dtype)
         )
         fe = json.loads((svd_root / "feature_extractor" / "preprocessor_config.json").read_text())
         sched = json.loads((svd_root / "scheduler" / "scheduler_config.json").read_text())

@@ -7,14 +7,14 @@ from typing import Any
 
 import numpy as np
 
-from depthsync_tasks.inputs.synthetic.primitives import _Box, _Cylinder, _Prim, _Sphere
-from depthsync_tasks.inputs.synthetic.textures import TEXTURE_KINDS, _random_material
+from depthsync_tasks.inputs.synthetic.primitives import Box, Cylinder, Primitive, Sphere
+from depthsync_tasks.inputs.synthetic.textures import TEXTURE_KINDS, random_material
 
 
 # ----------------------------------------------------------------------------------------------
 # scene generation
 # ----------------------------------------------------------------------------------------------
-def _rotation_c2w(yaw, pitch, roll):
+def rotation_c2w(yaw, pitch, roll):
     """Camera-to-world rotations [T,3,3]: columns x right, y down, z forward (world z up)."""
     f = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], -1)
     r = np.stack([np.sin(yaw), -np.cos(yaw), np.zeros_like(yaw)], -1)  # f x up, normalised
@@ -25,7 +25,7 @@ def _rotation_c2w(yaw, pitch, roll):
     return np.stack([r2, d2, f], -1)
 
 
-def _smooth_signal(rng, times, amp, omega_range, n=3):
+def smooth_signal(rng, times, amp, omega_range, n=3):
     """Sum of ``n`` sinusoids with total amplitude ``amp``: bounded, smooth, random."""
     w = rng.dirichlet(np.ones(n))
     out = np.zeros_like(times)
@@ -35,7 +35,7 @@ def _smooth_signal(rng, times, amp, omega_range, n=3):
     return out
 
 
-def _camera_path(rng, T, fps, region_lo, region_hi, motion_scale, jitter):
+def camera_path(rng, T, fps, region_lo, region_hi, motion_scale, jitter):
     t = np.arange(T) / fps
     centre = rng.uniform(region_lo, region_hi)
     half = 0.5 * (region_hi - region_lo)
@@ -43,29 +43,29 @@ def _camera_path(rng, T, fps, region_lo, region_hi, motion_scale, jitter):
     for a in range(3):
         room_left = np.minimum(centre[a] - region_lo[a], region_hi[a] - centre[a])
         amp = min(room_left, half[a]) * rng.uniform(0.5, 1.0)
-        pos[:, a] = centre[a] + _smooth_signal(rng, t, amp, (0.15 * motion_scale, 0.6 * motion_scale))
-        pos[:, a] += _smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
-    yaw = rng.uniform(-np.pi, np.pi) + _smooth_signal(rng, t, rng.uniform(0.3, 0.9), (0.1 * motion_scale, 0.5 * motion_scale))
-    pitch = rng.uniform(-0.35, 0.1) + _smooth_signal(rng, t, rng.uniform(0.05, 0.2), (0.1 * motion_scale, 0.5 * motion_scale))
-    roll = rng.uniform(-0.05, 0.05) + _smooth_signal(rng, t, rng.uniform(0.0, 0.06), (0.1, 0.6))
-    yaw = yaw + _smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
-    pitch = pitch + _smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
+        pos[:, a] = centre[a] + smooth_signal(rng, t, amp, (0.15 * motion_scale, 0.6 * motion_scale))
+        pos[:, a] += smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
+    yaw = rng.uniform(-np.pi, np.pi) + smooth_signal(rng, t, rng.uniform(0.3, 0.9), (0.1 * motion_scale, 0.5 * motion_scale))
+    pitch = rng.uniform(-0.35, 0.1) + smooth_signal(rng, t, rng.uniform(0.05, 0.2), (0.1 * motion_scale, 0.5 * motion_scale))
+    roll = rng.uniform(-0.05, 0.05) + smooth_signal(rng, t, rng.uniform(0.0, 0.06), (0.1, 0.6))
+    yaw = yaw + smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
+    pitch = pitch + smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
     poses = np.tile(np.eye(4), (T, 1, 1))
-    poses[:, :3, :3] = _rotation_c2w(yaw, pitch, roll)
+    poses[:, :3, :3] = rotation_c2w(yaw, pitch, roll)
     poses[:, :3, 3] = pos
     return poses
 
 
-class _Builder:
+class SceneBuilder:
     def __init__(self, rng, kinds, room_lo, room_hi, cam_xy):
         self.rng, self.kinds = rng, kinds
         self.room_lo, self.room_hi = room_lo, room_hi
         self.cam_xy = cam_xy  # [T,2] camera positions (subsampled)
-        self.groups: list[list[_Prim]] = []
+        self.groups: list[list[Primitive]] = []
         self.footprints: list[tuple[np.ndarray, float]] = []
 
     def mat(self, scale=1.0):
-        return _random_material(self.rng, self.kinds, scale)
+        return random_material(self.rng, self.kinds, scale)
 
     def free(self, xy, radius, clearance=0.4):
         if np.min(np.linalg.norm(self.cam_xy - xy, axis=1)) < radius + clearance:
@@ -113,18 +113,18 @@ class _Builder:
             kind = rng.integers(3)
             if kind == 0:
                 hs = rng.uniform([0.04, 0.04, 0.02], [0.15, 0.12, 0.12])
-                prims.append(_Box(self._at(xy, yaw, [lx, ly, z + hs[2]]), hs, yaw + rng.uniform(-0.5, 0.5), self.mat(0.3)))
+                prims.append(Box(self._at(xy, yaw, [lx, ly, z + hs[2]]), hs, yaw + rng.uniform(-0.5, 0.5), self.mat(0.3)))
             elif kind == 1:
                 r = rng.uniform(0.03, 0.08)
                 p = self._at(xy, yaw, [lx, ly, 0])
-                prims.append(_Cylinder(p[:2], z, z + rng.uniform(0.06, 0.3), r, self.mat(0.3)))
+                prims.append(Cylinder(p[:2], z, z + rng.uniform(0.06, 0.3), r, self.mat(0.3)))
             else:
                 r = rng.uniform(0.04, 0.12)
-                prims.append(_Sphere(self._at(xy, yaw, [lx, ly, z + r]), r, self.mat(0.3)))
+                prims.append(Sphere(self._at(xy, yaw, [lx, ly, z + r]), r, self.mat(0.3)))
 
     def furniture(self, kind):
         rng = self.rng
-        prims: list[_Prim] = []
+        prims: list[Primitive] = []
         if kind == "table":
             w, dp, h = rng.uniform(0.7, 1.6), rng.uniform(0.5, 1.0), rng.uniform(0.65, 0.8)
             pl = self.place(w, dp, against_wall=rng.uniform() < 0.5)
@@ -132,15 +132,15 @@ class _Builder:
                 return
             xy, yaw = pl
             top = self.mat()
-            prims.append(_Box(self._at(xy, yaw, [0, 0, h - 0.02]), [w / 2, dp / 2, 0.02], yaw, top))
+            prims.append(Box(self._at(xy, yaw, [0, 0, h - 0.02]), [w / 2, dp / 2, 0.02], yaw, top))
             leg = self.mat(0.5)
             for sx in (-1, 1):
                 for sy in (-1, 1):
                     c = self._at(xy, yaw, [sx * (w / 2 - 0.05), sy * (dp / 2 - 0.05), (h - 0.04) / 2])
                     if rng.uniform() < 0.5:
-                        prims.append(_Box(c, [0.025, 0.025, (h - 0.04) / 2], yaw, leg))
+                        prims.append(Box(c, [0.025, 0.025, (h - 0.04) / 2], yaw, leg))
                     else:
-                        prims.append(_Cylinder(c[:2], 0.0, h - 0.04, 0.025, leg))
+                        prims.append(Cylinder(c[:2], 0.0, h - 0.04, 0.025, leg))
             self.add_clutter(prims, xy, yaw, w, dp, h)
         elif kind == "chair":
             w = rng.uniform(0.4, 0.55)
@@ -150,25 +150,25 @@ class _Builder:
                 return
             xy, yaw = pl
             m = self.mat()
-            prims.append(_Box(self._at(xy, yaw, [0, 0, h]), [w / 2, w / 2, 0.025], yaw, m))
+            prims.append(Box(self._at(xy, yaw, [0, 0, h]), [w / 2, w / 2, 0.025], yaw, m))
             bh = rng.uniform(0.35, 0.5)
-            prims.append(_Box(self._at(xy, yaw, [0, -w / 2 + 0.02, h + bh / 2]), [w / 2, 0.02, bh / 2], yaw, m))
+            prims.append(Box(self._at(xy, yaw, [0, -w / 2 + 0.02, h + bh / 2]), [w / 2, 0.02, bh / 2], yaw, m))
             for sx in (-1, 1):
                 for sy in (-1, 1):
                     c = self._at(xy, yaw, [sx * (w / 2 - 0.03), sy * (w / 2 - 0.03), h / 2])
-                    prims.append(_Box(c, [0.018, 0.018, h / 2], yaw, m))
+                    prims.append(Box(c, [0.018, 0.018, h / 2], yaw, m))
         elif kind == "cabinet":
             w, dp, h = rng.uniform(0.5, 1.5), rng.uniform(0.35, 0.6), rng.uniform(0.6, 2.0)
             pl = self.place(w, dp)
             if pl is None:
                 return
             xy, yaw = pl
-            prims.append(_Box(self._at(xy, yaw, [0, 0, h / 2]), [w / 2, dp / 2, h / 2], yaw, self.mat()))
+            prims.append(Box(self._at(xy, yaw, [0, 0, h / 2]), [w / 2, dp / 2, h / 2], yaw, self.mat()))
             n = rng.integers(1, 4)
             front = self.mat(0.5)
             for k in range(n):  # drawer / door fronts protruding slightly
                 zc = h * (k + 0.5) / n
-                prims.append(_Box(self._at(xy, yaw, [0, dp / 2 + 0.01, zc]),
+                prims.append(Box(self._at(xy, yaw, [0, dp / 2 + 0.01, zc]),
                                   [w / 2 - 0.03, 0.01, h / (2 * n) - 0.03], yaw, front))
             if h < 1.2:
                 self.add_clutter(prims, xy, yaw, w, dp, h)
@@ -180,13 +180,13 @@ class _Builder:
             xy, yaw = pl
             m = self.mat()
             for sx in (-1, 1):
-                prims.append(_Box(self._at(xy, yaw, [sx * (w / 2 - 0.015), 0, h / 2]), [0.015, dp / 2, h / 2], yaw, m))
-            prims.append(_Box(self._at(xy, yaw, [0, -dp / 2 + 0.005, h / 2]), [w / 2, 0.005, h / 2], yaw, self.mat()))
+                prims.append(Box(self._at(xy, yaw, [sx * (w / 2 - 0.015), 0, h / 2]), [0.015, dp / 2, h / 2], yaw, m))
+            prims.append(Box(self._at(xy, yaw, [0, -dp / 2 + 0.005, h / 2]), [w / 2, 0.005, h / 2], yaw, self.mat()))
             n = rng.integers(3, 6)
             for k in range(n):
                 z = h * k / (n - 1) if k < n - 1 else h - 0.015
                 z = max(z, 0.015)
-                prims.append(_Box(self._at(xy, yaw, [0, 0, z]), [w / 2 - 0.03, dp / 2, 0.015], yaw, m))
+                prims.append(Box(self._at(xy, yaw, [0, 0, z]), [w / 2 - 0.03, dp / 2, 0.015], yaw, m))
                 if k < n - 1:
                     nb = rng.integers(0, 6)
                     x = -w / 2 + 0.05
@@ -195,7 +195,7 @@ class _Builder:
                         bh = rng.uniform(0.5, 0.9) * (h / (n - 1) - 0.04)
                         if x + bw > w / 2 - 0.05:
                             break
-                        prims.append(_Box(self._at(xy, yaw, [x + bw / 2, 0, z + 0.015 + bh / 2]),
+                        prims.append(Box(self._at(xy, yaw, [x + bw / 2, 0, z + 0.015 + bh / 2]),
                                           [bw / 2, dp / 2 - 0.03, bh / 2], yaw, self.mat(0.3)))
                         x += bw + rng.uniform(0.0, 0.05)
         elif kind == "sofa":
@@ -206,14 +206,14 @@ class _Builder:
             xy, yaw = pl
             m = self.mat()
             sh = rng.uniform(0.35, 0.5)
-            prims.append(_Box(self._at(xy, yaw, [0, 0.05, sh / 2]), [w / 2, dp / 2 - 0.05, sh / 2], yaw, m))
+            prims.append(Box(self._at(xy, yaw, [0, 0.05, sh / 2]), [w / 2, dp / 2 - 0.05, sh / 2], yaw, m))
             bh = rng.uniform(0.7, 0.95)
-            prims.append(_Box(self._at(xy, yaw, [0, -dp / 2 + 0.1, bh / 2]), [w / 2, 0.1, bh / 2], yaw, m))
+            prims.append(Box(self._at(xy, yaw, [0, -dp / 2 + 0.1, bh / 2]), [w / 2, 0.1, bh / 2], yaw, m))
             for sx in (-1, 1):
-                prims.append(_Box(self._at(xy, yaw, [sx * (w / 2 - 0.08), 0.05, sh / 2 + 0.1]),
+                prims.append(Box(self._at(xy, yaw, [sx * (w / 2 - 0.08), 0.05, sh / 2 + 0.1]),
                                   [0.08, dp / 2 - 0.05, sh / 2 + 0.1], yaw, m))
             if rng.uniform() < 0.7:  # cushion
-                prims.append(_Sphere(self._at(xy, yaw, [rng.uniform(-w / 3, w / 3), -dp / 2 + 0.3, sh + 0.1]),
+                prims.append(Sphere(self._at(xy, yaw, [rng.uniform(-w / 3, w / 3), -dp / 2 + 0.3, sh + 0.1]),
                                      0.12, self.mat(0.3)))
         elif kind == "lamp":
             pl = self.place(0.4, 0.4, against_wall=rng.uniform() < 0.6)
@@ -221,26 +221,26 @@ class _Builder:
                 return
             xy, _ = pl
             h = rng.uniform(1.2, 1.8)
-            prims.append(_Cylinder(xy, 0.0, 0.03, 0.15, self.mat(0.5)))
-            prims.append(_Cylinder(xy, 0.03, h, 0.015, self.mat(0.5)))
+            prims.append(Cylinder(xy, 0.0, 0.03, 0.15, self.mat(0.5)))
+            prims.append(Cylinder(xy, 0.03, h, 0.015, self.mat(0.5)))
             if rng.uniform() < 0.5:
-                prims.append(_Sphere([xy[0], xy[1], h + 0.12], 0.15, self.mat()))
+                prims.append(Sphere([xy[0], xy[1], h + 0.12], 0.15, self.mat()))
             else:
-                prims.append(_Cylinder(xy, h, h + 0.25, 0.18, self.mat()))
+                prims.append(Cylinder(xy, h, h + 0.25, 0.18, self.mat()))
         elif kind == "bin":
             r = rng.uniform(0.1, 0.35)
             pl = self.place(2 * r, 2 * r, against_wall=rng.uniform() < 0.5)
             if pl is None:
                 return
             xy, _ = pl
-            prims.append(_Cylinder(xy, 0.0, rng.uniform(0.3, 1.0), r, self.mat(), self.mat()))
+            prims.append(Cylinder(xy, 0.0, rng.uniform(0.3, 1.0), r, self.mat(), self.mat()))
         elif kind == "ball":
             r = rng.uniform(0.1, 0.35)
             pl = self.place(2 * r, 2 * r, against_wall=False)
             if pl is None:
                 return
             xy, _ = pl
-            prims.append(_Sphere([xy[0], xy[1], r], r, self.mat()))
+            prims.append(Sphere([xy[0], xy[1], r], r, self.mat()))
         elif kind == "box":
             hs = rng.uniform([0.1, 0.1, 0.1], [0.45, 0.45, 0.45])
             pl = self.place(2 * hs[0], 2 * hs[1], against_wall=rng.uniform() < 0.4)
@@ -248,10 +248,10 @@ class _Builder:
                 return
             xy, yaw = pl
             yaw = rng.uniform(-np.pi, np.pi) if rng.uniform() < 0.5 else yaw
-            prims.append(_Box([xy[0], xy[1], hs[2]], hs, yaw, self.mat()))
+            prims.append(Box([xy[0], xy[1], hs[2]], hs, yaw, self.mat()))
             if rng.uniform() < 0.5:  # stacked
                 hs2 = hs * rng.uniform(0.4, 0.9, 3)
-                prims.append(_Box([xy[0], xy[1], 2 * hs[2] + hs2[2]], hs2, yaw + rng.uniform(-0.6, 0.6), self.mat()))
+                prims.append(Box([xy[0], xy[1], 2 * hs[2] + hs2[2]], hs2, yaw + rng.uniform(-0.6, 0.6), self.mat()))
         if prims:
             self.groups.append(prims)
 
@@ -274,13 +274,13 @@ class _Builder:
                 y = rng.uniform(lo[1] + w / 2 + 0.05, hi[1] - w / 2 - 0.05)
                 x = lo[0] + th if wall == 2 else hi[0] - th
                 half = [th, w / 2, h / 2]
-            self.groups.append([_Box([x, y, zc], half, 0.0, self.mat(0.7))])
+            self.groups.append([Box([x, y, zc], half, 0.0, self.mat(0.7))])
 
 
-_FURNITURE = ("table", "chair", "cabinet", "shelf", "sofa", "lamp", "bin", "ball", "box")
+FURNITURE = ("table", "chair", "cabinet", "shelf", "sofa", "lamp", "bin", "ball", "box")
 
 
-_DEFAULTS: dict[str, Any] = {
+SCENE_DEFAULTS: dict[str, Any] = {
     "fps": 15.0,
     "fov_deg": None,  # horizontal field of view; None -> random in [55, 80]
     "num_objects": None,  # furniture groups; None -> random in [4, 10)

@@ -6,7 +6,7 @@ in structure-of-arrays form:
   is z-depth);
 * ``surface(p [M,3], frame) -> (normal world [M,3], uv [M,2] metres, face [M] int)``.
 
-``_World`` holds the primitives and lights and traces a frame.
+``World`` holds the primitives and lights and traces a frame.
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from depthsync_tasks.inputs.synthetic.textures import _EPS
+from depthsync_tasks.inputs.synthetic.textures import EPS
 
 
 # ----------------------------------------------------------------------------------------------
@@ -42,7 +42,7 @@ def _slab(o, inv, lo, hi):
     return tn, tf
 
 
-class _Prim:
+class Primitive:
     materials: list
     moving: bool = False
     pid: int = -1
@@ -75,7 +75,7 @@ class _Prim:
         return np.stack([cy * n[:, 0] - sy * n[:, 1], sy * n[:, 0] + cy * n[:, 1], n[:, 2]], -1)
 
 
-class _Box(_Prim):
+class Box(Primitive):
     """A box turned by ``yaw`` about the vertical axis (moving if ``centres`` / ``yaws`` given)."""
 
     def __init__(self, centre, half, yaw, material, centres=None, yaws=None):
@@ -100,7 +100,7 @@ class _Box(_Prim):
             ol = (cy * qx + sy * qy, -sy * qx + cy * qy, qz)
             dl = (cy * d[0] + sy * d[1], -sy * d[0] + cy * d[1], d[2])
             tn, tf = _slab(ol, tuple(_safe_inv(x) for x in dl), -self.half, self.half)
-        return np.where((tf >= tn) & (tn > _EPS), tn, np.inf)
+        return np.where((tf >= tn) & (tn > EPS), tn, np.inf)
 
     def surface(self, p, frame):
         q = self.to_local(p, frame)
@@ -119,7 +119,7 @@ class _Box(_Prim):
         return c - ext, c + ext
 
 
-class _Room(_Prim):
+class Room(Primitive):
     """The inside of an axis-aligned box; faces: 0 floor, 1 ceiling, 2..5 walls."""
 
     def __init__(self, lo, hi, materials):
@@ -145,7 +145,7 @@ class _Room(_Prim):
         return n, uv, face
 
 
-class _Sphere(_Prim):
+class Sphere(Primitive):
     def __init__(self, centre, radius, material, centres=None):
         self.centre = np.asarray(centre, np.float64)
         self.radius = float(radius)
@@ -161,7 +161,7 @@ class _Sphere(_Prim):
         cc = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] - self.radius**2
         disc = b * b - a * cc
         t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
-        return np.where((disc > 0) & (t > _EPS), t, np.inf)
+        return np.where((disc > 0) & (t > EPS), t, np.inf)
 
     def surface(self, p, frame):
         c, _ = self.motion_at(frame)
@@ -176,7 +176,7 @@ class _Sphere(_Prim):
         return c - self.radius, c + self.radius
 
 
-class _Cylinder(_Prim):
+class Cylinder(Primitive):
     """Vertical capped cylinder: axis through ``centre_xy``, from z0 to z1; faces 0 side, 1 caps."""
 
     def __init__(self, centre_xy, z0, z1, radius, material, cap_material=None):
@@ -192,11 +192,11 @@ class _Cylinder(_Prim):
         disc = b * b - a * cc
         ts = (-b - np.sqrt(np.maximum(disc, 0.0))) / np.maximum(a, 1e-12)
         zs = o[2] + ts * d[2]
-        best = np.where((disc > 0) & (ts > _EPS) & (zs >= self.z0) & (zs <= self.z1), ts, np.inf)
+        best = np.where((disc > 0) & (ts > EPS) & (zs >= self.z0) & (zs <= self.z1), ts, np.inf)
         for zc in (self.z0, self.z1):
             tc = (zc - o[2]) * inv[2]
             x, y = qx + tc * d[0], qy + tc * d[1]
-            ok = (tc > _EPS) & (x * x + y * y <= self.radius**2)
+            ok = (tc > EPS) & (x * x + y * y <= self.radius**2)
             best = np.minimum(best, np.where(ok, tc, np.inf))
         return best
 
@@ -223,7 +223,7 @@ class _Cylinder(_Prim):
 # scene description and tracing
 # ----------------------------------------------------------------------------------------------
 @dataclass
-class _Light:
+class Light:
     position: np.ndarray
     colour: np.ndarray
     intensity: float
@@ -238,12 +238,12 @@ def _box_corners(lo, hi):
 
 
 @dataclass
-class _World:
-    room: _Room
+class World:
+    room: Room
     groups: list  # [(lo, hi, [prims])]: static prims under one bounding box
     moving: list  # moving prims
     prims: list  # all prims, index = pid
-    light: _Light
+    light: Light
 
     def trace(self, o, d, frame, include_room=True, camera=None):
         """Closest hit of rays ``o`` (3 scalars or [R] arrays), ``d`` (3 [R] arrays) at ``frame``.

@@ -8,10 +8,10 @@ from typing import Any
 
 import numpy as np
 
-from depthsync_tasks.inputs.synthetic.builder import _DEFAULTS, _FURNITURE, _Builder, _camera_path, _smooth_signal
-from depthsync_tasks.inputs.synthetic.primitives import _Box, _Light, _Prim, _Room, _Sphere, _World
+from depthsync_tasks.inputs.synthetic.builder import SCENE_DEFAULTS, FURNITURE, SceneBuilder, camera_path, smooth_signal
+from depthsync_tasks.inputs.synthetic.primitives import Box, Light, Primitive, Room, Sphere, World
 from depthsync_tasks.inputs.synthetic.scene import SyntheticScene
-from depthsync_tasks.inputs.synthetic.textures import TEXTURE_KINDS, _random_material
+from depthsync_tasks.inputs.synthetic.textures import TEXTURE_KINDS, random_material
 
 
 def render_scene(
@@ -38,10 +38,10 @@ def render_scene(
         :class:`SyntheticScene` (rgb uint8 ``[T,H,W,3]``, depth ``[T,H,W]`` metres, normals
         ``[T,3,H,W]``, poses ``[T,4,4]`` c2w, intrinsics ``[3,3]``, motion_mask ``[T,H,W]``).
     """
-    unknown = set(kw) - set(_DEFAULTS)
+    unknown = set(kw) - set(SCENE_DEFAULTS)
     if unknown:
-        raise TypeError(f"render_scene() got unknown options {sorted(unknown)}; allowed: {sorted(_DEFAULTS)}")
-    opt = {**_DEFAULTS, **kw}
+        raise TypeError(f"render_scene() got unknown options {sorted(unknown)}; allowed: {sorted(SCENE_DEFAULTS)}")
+    opt = {**SCENE_DEFAULTS, **kw}
     if num_frames < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
     if height < 8 or width < 8:
@@ -65,7 +65,7 @@ def render_scene(
     margin = 1.1
     region_lo = np.array([room_lo[0] + margin, room_lo[1] + margin, 1.0])
     region_hi = np.array([room_hi[0] - margin, room_hi[1] - margin, min(1.8, size[2] - 0.5)])
-    poses = _camera_path(rng, T, float(opt["fps"]), region_lo, region_hi, float(opt["motion_scale"]), float(opt["jitter"]))
+    poses = camera_path(rng, T, float(opt["fps"]), region_lo, region_hi, float(opt["motion_scale"]), float(opt["jitter"]))
     fov = math.radians(opt["fov_deg"] if opt["fov_deg"] is not None else rng.uniform(55, 80))
     f = (W / 2) / math.tan(fov / 2)
     K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]], dtype=np.float64)
@@ -73,21 +73,21 @@ def render_scene(
     # 2. materials and furniture
     floor_kinds = [k for k in kinds if k in ("wood", "tiles", "checker", "marble", "noise")] or list(kinds)
     wall_kinds = [k for k in kinds if k in ("plain", "noise", "stripes", "bricks", "tiles", "marble")] or list(kinds)
-    room_mats = [_random_material(rng, floor_kinds, 1.5), _random_material(rng, wall_kinds, 2.0)]
-    room_mats += [_random_material(rng, wall_kinds, 2.0) for _ in range(4)] if rng.uniform() < 0.4 else \
-        [_random_material(rng, wall_kinds, 2.0)] * 4
+    room_mats = [random_material(rng, floor_kinds, 1.5), random_material(rng, wall_kinds, 2.0)]
+    room_mats += [random_material(rng, wall_kinds, 2.0) for _ in range(4)] if rng.uniform() < 0.4 else \
+        [random_material(rng, wall_kinds, 2.0)] * 4
     for m in room_mats[2:]:
         m.detail = max(m.detail, 0.15)
-    room = _Room(room_lo, room_hi, room_mats)
-    builder = _Builder(rng, kinds, room_lo, room_hi, poses[:: max(1, T // 200), :2, 3])
+    room = Room(room_lo, room_hi, room_mats)
+    builder = SceneBuilder(rng, kinds, room_lo, room_hi, poses[:: max(1, T // 200), :2, 3])
     n_obj = int(opt["num_objects"]) if opt["num_objects"] is not None else int(rng.integers(4, 10))
     for _ in range(n_obj):
-        builder.furniture(str(rng.choice(_FURNITURE)))
+        builder.furniture(str(rng.choice(FURNITURE)))
     builder.wall_decor()
 
     # 3. moving objects, in front of the mean view
     times = np.arange(T) / float(opt["fps"])
-    moving: list[_Prim] = []
+    moving: list[Primitive] = []
     fwd = poses[:, :3, 2].mean(0)
     fwd[2] = 0.0
     fwd /= max(np.linalg.norm(fwd), 1e-9)
@@ -97,17 +97,17 @@ def render_scene(
         for _ in range(30):
             anchor = cam_mean + fwd * rng.uniform(1.2, 2.5) + rng.uniform(-0.6, 0.6, 3) * [1, 1, 0]
             anchor[2] = rng.uniform(r + 0.05, 1.6)
-            path = np.stack([anchor[a] + _smooth_signal(rng, times, amp, (0.6 * opt["object_speed"], 1.6 * opt["object_speed"]), n=2)
+            path = np.stack([anchor[a] + smooth_signal(rng, times, amp, (0.6 * opt["object_speed"], 1.6 * opt["object_speed"]), n=2)
                              for a, amp in enumerate([rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.6), rng.uniform(0.0, 0.2)])], -1)
             path = np.clip(path, room_lo + r + 0.02, room_hi - r - 0.02)
             if np.min(np.linalg.norm(path - poses[:, :3, 3], axis=1)) > r * 1.8 + 0.3:
                 break
         if rng.uniform() < 0.5:
-            moving.append(_Sphere(path[0], r, _random_material(rng, kinds, 0.4), centres=path))
+            moving.append(Sphere(path[0], r, random_material(rng, kinds, 0.4), centres=path))
         else:
             yaws = rng.uniform(-np.pi, np.pi) + rng.uniform(-1.0, 1.0) * opt["object_speed"] * times
             hs = rng.uniform(0.6, 1.0, 3) * r
-            moving.append(_Box(path[0], hs, yaws[0], _random_material(rng, kinds, 0.4), centres=path, yaws=yaws))
+            moving.append(Box(path[0], hs, yaws[0], random_material(rng, kinds, 0.4), centres=path, yaws=yaws))
 
     # 4. light
     lpos = np.array([rng.uniform(room_lo[0] + 0.5, room_hi[0] - 0.5), rng.uniform(room_lo[1] + 0.5, room_hi[1] - 0.5),
@@ -117,10 +117,10 @@ def render_scene(
     fill_dir = rng.normal(size=3)
     fill_dir[2] = abs(fill_dir[2]) + 0.5
     fill_dir /= np.linalg.norm(fill_dir)
-    light = _Light(position=lpos, colour=lcol, intensity=rng.uniform(1.0, 2.5), falloff=rng.uniform(2.0, 5.0),
+    light = Light(position=lpos, colour=lcol, intensity=rng.uniform(1.0, 2.5), falloff=rng.uniform(2.0, 5.0),
                    fill_dir=fill_dir, fill=np.full(3, rng.uniform(0.05, 0.3)), ambient=np.full(3, rng.uniform(0.08, 0.3)))
 
-    prims: list[_Prim] = [room]
+    prims: list[Primitive] = [room]
     groups = []
     for g in builder.groups:
         los, his = zip(*(p.aabb() for p in g))
@@ -129,12 +129,12 @@ def render_scene(
     prims.extend(moving)
     for i, p in enumerate(prims):
         p.pid = i
-    world = _World(room=room, groups=groups, moving=moving, prims=prims, light=light)
+    world = World(room=room, groups=groups, moving=moving, prims=prims, light=light)
     moving_ids = np.array([p.pid for p in moving], np.int64)
 
     # 5. render frame by frame
     flicker = 1.0 + float(opt["flicker"]) * rng.uniform(0.5, 1.0) * np.sin(times * rng.uniform(3, 9) + rng.uniform(0, 6))
-    rgb, depth, normals, mmask = _render_frames(world, [light], poses, K, H, W, opt, seed, flicker, moving_ids)
+    rgb, depth, normals, mmask = render_frames(world, [light], poses, K, H, W, opt, seed, flicker, moving_ids)
     nn = np.linalg.norm(normals, axis=1, keepdims=True)
     normals /= np.maximum(nn, 1e-12)
     settings = {"seed": seed, "num_frames": T, "height": H, "width": W, "moving_objects": moving_objects,
@@ -144,7 +144,7 @@ def render_scene(
 
 
 
-def _render_frames(world, lights, poses, K, H, W, opt, seed, flicker, moving_ids):
+def render_frames(world, lights, poses, K, H, W, opt, seed, flicker, moving_ids):
     """Ray-cast and shade every frame: (rgb uint8 [T,H,W,3], depth [T,H,W], normals [T,3,H,W]
     (not yet renormalised), motion mask [T,H,W]). ``lights``: point lights summed (with their
     shadows); fill and ambient light are the first one's."""

@@ -11,7 +11,7 @@ import numpy as np
 TEXTURE_KINDS = ("plain", "checker", "stripes", "noise", "wood", "tiles", "bricks", "marble")
 
 
-_EPS = 1e-4
+EPS = 1e-4
 
 
 # ----------------------------------------------------------------------------------------------
@@ -132,7 +132,7 @@ def _random_colour(rng: np.random.Generator) -> np.ndarray:
     return np.asarray(rgb, dtype=np.float32) ** 2.2  # sRGB-ish -> linear albedo
 
 
-def _random_material(rng: np.random.Generator, kinds, scale: float = 1.0) -> _Material:
+def random_material(rng: np.random.Generator, kinds, scale: float = 1.0) -> _Material:
     kind = str(rng.choice(kinds))
     c0 = _random_colour(rng)
     if rng.uniform() < 0.5:

@@ -24,11 +24,11 @@ from typing import Any
 
 import numpy as np
 
-from depthsync_tasks.inputs.synthetic.builder import _FURNITURE, _Builder, _rotation_c2w, _smooth_signal
-from depthsync_tasks.inputs.synthetic.primitives import _Box, _Light, _Room, _World
-from depthsync_tasks.inputs.synthetic.render import _render_frames
+from depthsync_tasks.inputs.synthetic.builder import FURNITURE, SceneBuilder, rotation_c2w, smooth_signal
+from depthsync_tasks.inputs.synthetic.primitives import Box, Light, Room, World
+from depthsync_tasks.inputs.synthetic.render import render_frames
 from depthsync_tasks.inputs.synthetic.scene import SyntheticScene
-from depthsync_tasks.inputs.synthetic.textures import TEXTURE_KINDS, _random_material
+from depthsync_tasks.inputs.synthetic.textures import TEXTURE_KINDS, random_material
 
 _WALK_DEFAULTS: dict[str, Any] = {
     "fps": 15.0,
@@ -101,24 +101,24 @@ def _room_slabs(lo, hi, doors_here, mats):
     w = _WALL
     cx, cy = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])
     hx, hy, hz = 0.5 * (hi[0] - lo[0]), 0.5 * (hi[1] - lo[1]), hi[2]
-    out = [_Box([cx, cy, -0.5 * w + 0.01], [hx, hy, 0.5 * w], 0.0, floor_m),
-           _Box([cx, cy, hz + 0.5 * w], [hx + w, hy + w, 0.5 * w], 0.0, ceil_m),
-           _Box([cx, lo[1] - 0.5 * w, 0.5 * hz], [hx + w, 0.5 * w, 0.5 * hz], 0.0, wall_ms[0]),
-           _Box([cx, hi[1] + 0.5 * w, 0.5 * hz], [hx + w, 0.5 * w, 0.5 * hz], 0.0, wall_ms[1])]
+    out = [Box([cx, cy, -0.5 * w + 0.01], [hx, hy, 0.5 * w], 0.0, floor_m),
+           Box([cx, cy, hz + 0.5 * w], [hx + w, hy + w, 0.5 * w], 0.0, ceil_m),
+           Box([cx, lo[1] - 0.5 * w, 0.5 * hz], [hx + w, 0.5 * w, 0.5 * hz], 0.0, wall_ms[0]),
+           Box([cx, hi[1] + 0.5 * w, 0.5 * hz], [hx + w, 0.5 * w, 0.5 * hz], 0.0, wall_ms[1])]
     for side, x in ((0, lo[0]), (1, hi[0])):
         xc = x - 0.5 * w if side == 0 else x + 0.5 * w
         m = wall_ms[2 + side]
         door = next((d for d in doors_here if abs(d[0] - x) < 1e-9), None)
         if door is None:
-            out.append(_Box([xc, cy, 0.5 * hz], [0.5 * w, hy, 0.5 * hz], 0.0, m))
+            out.append(Box([xc, cy, 0.5 * hz], [0.5 * w, hy, 0.5 * hz], 0.0, m))
             continue
         _, yc, dw, dh = door
         ya, yb = yc - dw / 2, yc + dw / 2
         if ya > lo[1]:
-            out.append(_Box([xc, 0.5 * (lo[1] + ya), 0.5 * hz], [0.5 * w, 0.5 * (ya - lo[1]), 0.5 * hz], 0.0, m))
+            out.append(Box([xc, 0.5 * (lo[1] + ya), 0.5 * hz], [0.5 * w, 0.5 * (ya - lo[1]), 0.5 * hz], 0.0, m))
         if yb < hi[1]:
-            out.append(_Box([xc, 0.5 * (yb + hi[1]), 0.5 * hz], [0.5 * w, 0.5 * (hi[1] - yb), 0.5 * hz], 0.0, m))
-        out.append(_Box([xc, yc, 0.5 * (dh + hz)], [0.5 * w, 0.5 * dw, 0.5 * (hz - dh)], 0.0, m))
+            out.append(Box([xc, 0.5 * (yb + hi[1]), 0.5 * hz], [0.5 * w, 0.5 * (hi[1] - yb), 0.5 * hz], 0.0, m))
+        out.append(Box([xc, yc, 0.5 * (dh + hz)], [0.5 * w, 0.5 * dw, 0.5 * (hz - dh)], 0.0, m))
     return out
 
 
@@ -142,10 +142,10 @@ def _camera_walk(rng, T, fps, boxes, doors, jitter, look_around):
     q = np.linspace(0.0, arc[-1], T)  # constant walking speed
     xy = np.stack([np.interp(q, arc, dense[:, j]) for j in range(2)], -1)
     t = np.arange(T) / fps
-    z = rng.uniform(1.2, 1.6) + _smooth_signal(rng, t, 0.12, (0.1, 0.4))
+    z = rng.uniform(1.2, 1.6) + smooth_signal(rng, t, 0.12, (0.1, 0.4))
     pos = np.concatenate([xy, z[:, None]], -1)
     for a in range(3):
-        pos[:, a] += _smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
+        pos[:, a] += smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
     # heading: the walking direction, smoothed over about 0.6 m of path
     tang = _gauss_smooth(np.gradient(dense, axis=0), 0.6 / step)
     tang = np.stack([np.interp(q, arc, tang[:, j]) for j in range(2)], -1)
@@ -153,13 +153,13 @@ def _camera_walk(rng, T, fps, boxes, doors, jitter, look_around):
     door_xy = np.array([[d[0], d[1]] for d in doors]) if doors else np.zeros((0, 2))
     near = np.min(np.linalg.norm(xy[:, None] - door_xy[None], axis=-1), axis=1) if len(door_xy) else np.full(T, 9.0)
     weight = np.clip((near - 0.3) / 1.2, 0.2, 1.0)
-    yaw = heading + weight * _smooth_signal(rng, t, look_around, (0.08, 0.3))
-    pitch = rng.uniform(-0.25, -0.05) + _smooth_signal(rng, t, 0.15, (0.08, 0.3))
-    roll = _smooth_signal(rng, t, rng.uniform(0.0, 0.05), (0.1, 0.6))
-    yaw = yaw + _smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
-    pitch = pitch + _smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
+    yaw = heading + weight * smooth_signal(rng, t, look_around, (0.08, 0.3))
+    pitch = rng.uniform(-0.25, -0.05) + smooth_signal(rng, t, 0.15, (0.08, 0.3))
+    roll = smooth_signal(rng, t, rng.uniform(0.0, 0.05), (0.1, 0.6))
+    yaw = yaw + smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
+    pitch = pitch + smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
     poses = np.tile(np.eye(4), (T, 1, 1))
-    poses[:, :3, :3] = _rotation_c2w(yaw, pitch, roll)
+    poses[:, :3, :3] = rotation_c2w(yaw, pitch, roll)
     poses[:, :3, 3] = pos
     room_of = np.searchsorted(np.array([b[1][0] for b in boxes[:-1]]), pos[:, 0])
     return poses, room_of
@@ -232,24 +232,24 @@ def render_walkthrough(
     wall_kinds = [k for k in kinds if k in ("plain", "noise", "stripes", "bricks", "tiles", "marble")] or list(kinds)
     lo_all = np.min([b[0] for b in boxes], 0) - 1.0
     hi_all = np.max([b[1] for b in boxes], 0) + 1.0
-    envelope = _Room(lo_all, hi_all, [_random_material(rng, wall_kinds, 2.0)] * 6)
+    envelope = Room(lo_all, hi_all, [random_material(rng, wall_kinds, 2.0)] * 6)
     groups, lights = [], []
     cam_xy = poses[:: max(1, T // 400), :2, 3]
     for i, (lo, hi) in enumerate(boxes):
-        floor_m = _random_material(rng, floor_kinds, 1.5)
-        ceil_m = _random_material(rng, ["plain", "noise"] if "plain" in kinds else wall_kinds, 2.0)
-        wall_ms = [_random_material(rng, wall_kinds, 2.0) for _ in range(4)] if rng.uniform() < 0.4 else \
-            [_random_material(rng, wall_kinds, 2.0)] * 4
+        floor_m = random_material(rng, floor_kinds, 1.5)
+        ceil_m = random_material(rng, ["plain", "noise"] if "plain" in kinds else wall_kinds, 2.0)
+        wall_ms = [random_material(rng, wall_kinds, 2.0) for _ in range(4)] if rng.uniform() < 0.4 else \
+            [random_material(rng, wall_kinds, 2.0)] * 4
         for m in wall_ms:
             m.detail = max(m.detail, 0.15)
         here = [d for d in doors if abs(d[0] - lo[0]) < 1e-9 or abs(d[0] - hi[0]) < 1e-9]
         for slab in _room_slabs(lo, hi, here, (floor_m, ceil_m, wall_ms)):
             a, b = slab.aabb()
             groups.append((a - 1e-3, b + 1e-3, [slab]))
-        builder = _Builder(rng, kinds, np.array([lo[0], lo[1], 0.01]), np.array(hi), cam_xy)
+        builder = SceneBuilder(rng, kinds, np.array([lo[0], lo[1], 0.01]), np.array(hi), cam_xy)
         n_obj = int(opt["objects_per_room"]) if opt["objects_per_room"] is not None else int(rng.integers(3, 8))
         for _ in range(n_obj):
-            builder.furniture(str(rng.choice(_FURNITURE)))
+            builder.furniture(str(rng.choice(FURNITURE)))
         builder.wall_decor()
         for g in builder.groups:
             los, his = zip(*(p.aabb() for p in g))
@@ -259,7 +259,7 @@ def render_walkthrough(
             if not blocks:  # nothing in or against a doorway
                 groups.append((a, b, g))
         warm = rng.uniform(-1, 1)
-        lights.append(_Light(
+        lights.append(Light(
             position=np.array([rng.uniform(lo[0] + 0.5, hi[0] - 0.5), rng.uniform(lo[1] + 0.5, hi[1] - 0.5),
                                hi[2] - rng.uniform(0.2, 0.5)]),
             colour=np.array([1.0 + 0.15 * warm, 1.0, 1.0 - 0.15 * warm]), intensity=rng.uniform(1.2, 2.5),
@@ -274,9 +274,9 @@ def render_walkthrough(
     prims = [envelope] + [p for _, _, g in groups for p in g]
     for i, p in enumerate(prims):
         p.pid = i
-    world = _World(room=envelope, groups=groups, moving=[], prims=prims, light=lights[0])
+    world = World(room=envelope, groups=groups, moving=[], prims=prims, light=lights[0])
     opt_r = {**opt, "flicker": 0.0}
-    rgb, depth, normals, mmask = _render_frames(world, lights, poses, K, H, W, opt_r, int(seed), np.ones(T),
+    rgb, depth, normals, mmask = render_frames(world, lights, poses, K, H, W, opt_r, int(seed), np.ones(T),
                                                 np.zeros(0, np.int64))
     nn = np.linalg.norm(normals, axis=1, keepdims=True)
     normals /= np.maximum(nn, 1e-12)

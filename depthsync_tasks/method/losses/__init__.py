@@ -33,7 +33,7 @@ says: AdamW on the decoded depth); after every step it is clamped to ``min_depth
 """
 from __future__ import annotations
 
-from depthsync_tasks.method.losses._common import _pair_list  # noqa: F401  (tests build pair lists with it)
+from depthsync_tasks.method.losses._common import pair_list  # noqa: F401  (tests build pair lists with it)
 from depthsync_tasks.method.losses.normal import normal_loss
 from depthsync_tasks.method.losses.objective import geometry_loss, optimize_depth
 from depthsync_tasks.method.losses.reprojection import reprojection_loss

@@ -15,26 +15,26 @@ _CHUNK_ELEMENTS = 1 << 16
 
 
 #: validity threshold of ``geometry.warp_depth`` (its default ``eps``)
-_WARP_EPS = 1e-6
+WARP_EPS = 1e-6
 
 
 #: inside the normalisation of ``geometry.normals_from_depth`` (its default ``eps``)
-_NORMAL_EPS = 1e-20
+NORMAL_EPS = 1e-20
 
 
-def _check_depth(depth: Any) -> torch.Tensor:
+def check_depth(depth: Any) -> torch.Tensor:
     if not isinstance(depth, torch.Tensor) or depth.ndim != 3:
         shape = tuple(depth.shape) if hasattr(depth, "shape") else type(depth).__name__
         raise ValueError(f"depth must be a torch.Tensor [T,H,W], got {shape}")
     return depth
 
 
-def _zero(depth: torch.Tensor) -> torch.Tensor:
+def zero_loss(depth: torch.Tensor) -> torch.Tensor:
     """A zero connected to ``depth``'s graph (so ``backward`` works when a term has no data)."""
     return depth.sum() * 0.0
 
 
-def _pair_list(pair_poses: Any, num_frames: int, max_gap: int) -> list[tuple[int, int, Any]]:
+def pair_list(pair_poses: Any, num_frames: int, max_gap: int) -> list[tuple[int, int, Any]]:
     items = pair_poses.items() if isinstance(pair_poses, dict) else ((i, j, T) for i, j, T in pair_poses)
     out = []
     for entry in items:
@@ -72,17 +72,17 @@ class _FusedLoss(torch.autograd.Function):
         return grad * grad_out, None, None
 
 
-def _apply(plan: Any, depth: torch.Tensor) -> torch.Tensor:
+def apply_plan(plan: Any, depth: torch.Tensor) -> torch.Tensor:
     need_grad = torch.is_grad_enabled() and depth.requires_grad
     return _FusedLoss.apply(depth, plan, need_grad)
 
 
-def _as_float64(x: Any) -> torch.Tensor:
+def as_float64(x: Any) -> torch.Tensor:
     t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
     return t.to(device="cpu", dtype=torch.float64)
 
 
-def _shift_add_(out: torch.Tensor, src: torch.Tensor, dx: int, dy: int) -> None:
+def shift_add_(out: torch.Tensor, src: torch.Tensor, dx: int, dy: int) -> None:
     """``out[..., y + dy, x + dx] += src[..., y, x]`` over ``[T,H,W]`` with the shift clamped into
     the image (a shift of 1 along an axis of size 1 adds in place: replicate border)."""
     H, W = out.shape[-2:]
@@ -91,13 +91,13 @@ def _shift_add_(out: torch.Tensor, src: torch.Tensor, dx: int, dy: int) -> None:
     out[..., sy:, sx:].add_(src[..., : H - sy, : W - sx])
 
 
-def _check_normals(normals_pre: Any, T: int, H: int, W: int) -> None:
+def check_normals(normals_pre: Any, T: int, H: int, W: int) -> None:
     if not isinstance(normals_pre, torch.Tensor) or tuple(normals_pre.shape) != (T, 3, H, W):
         shape = tuple(normals_pre.shape) if hasattr(normals_pre, "shape") else type(normals_pre).__name__
         raise ValueError(f"normals_pre must be a torch.Tensor [T,3,H,W] = {(T, 3, H, W)}, got {shape}")
 
 
-def _check_rgb(rgb: Any, T: int, H: int, W: int) -> None:
+def check_rgb(rgb: Any, T: int, H: int, W: int) -> None:
     if not isinstance(rgb, torch.Tensor) or rgb.ndim != 4 or rgb.shape[0] != T or tuple(rgb.shape[2:]) != (H, W):
         shape = tuple(rgb.shape) if hasattr(rgb, "shape") else type(rgb).__name__
         raise ValueError(f"rgb must be a torch.Tensor [T,C,H,W] with T,H,W = {(T, H, W)}, got {shape}")

@@ -1,4 +1,4 @@
-"""``L_n``: ``1 - cos`` between the estimator's normals and the normals of the depth (``_NormalPlan``,
+"""``L_n``: ``1 - cos`` between the estimator's normals and the normals of the depth (``NormalPlan``,
 C loop on CPU).
 """
 from __future__ import annotations
@@ -8,11 +8,11 @@ from typing import Any
 import torch
 
 from depthsync_tasks.geometry import (
-    _as_K,
+    as_intrinsics,
 )
 from depthsync_tasks.method.losses import _common
 from depthsync_tasks.method.losses import _kernels as _geometry_kernels
-from depthsync_tasks.method.losses._common import _NORMAL_EPS, _apply, _check_depth, _check_normals, _zero
+from depthsync_tasks.method.losses._common import NORMAL_EPS, apply_plan, check_depth, check_normals, zero_loss
 
 
 # ---------------------------------------------------------------------- normals
@@ -40,7 +40,7 @@ def _central_diff_adjoint_(out: torch.Tensor, g: torch.Tensor, dim: int) -> None
     out.narrow(dim, 0, 1).sub_(g.narrow(dim, 0, 1))
 
 
-class _NormalPlan:
+class NormalPlan:
     """Precomputed normal term ``L_n``: unit estimates (zero where not valid), their count, the
     pixel rays ``K^-1 (x, y, 1)``. Value and gradient per chunk of frames; the normals are those of
     ``geometry.normals_from_depth`` (tangents ``f/z``-scaled central differences of the
@@ -57,7 +57,7 @@ class _NormalPlan:
         self.count = int(valid.sum())
         self.valid = valid.to(like.dtype)
         self.unit = torch.where(valid[:, None], n_pre / torch.where(valid, length, torch.ones_like(length))[:, None], 0.0)
-        Kt = _as_K(K, like)
+        Kt = as_intrinsics(K, like)
         fx, fy, cx, cy, sk = Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], Kt[0, 1]
         v, u = torch.meshgrid(torch.arange(H, dtype=like.dtype, device=like.device),
                               torch.arange(W, dtype=like.dtype, device=like.device), indexing="ij")
@@ -75,7 +75,7 @@ class _NormalPlan:
             self.use_c = _geometry_kernels.available(d)
         if self.use_c:
             total, grad = _geometry_kernels.normal(
-                d, self.rays, self.unit, self.valid, float(self.fx), float(self.fy), self.count, _NORMAL_EPS, need_grad
+                d, self.rays, self.unit, self.valid, float(self.fx), float(self.fy), self.count, NORMAL_EPS, need_grad
             )
             return d.new_tensor(total / self.count), grad
         total = d.new_zeros(())
@@ -92,7 +92,7 @@ class _NormalPlan:
             dv = _central_diff(pts, 2).mul_(sv)
             n = torch.linalg.cross(dv, du, dim=1)
             facing = (n * pts).sum(dim=1)
-            inv_l2 = (n * n).sum(dim=1).add_(_NORMAL_EPS).reciprocal_()
+            inv_l2 = (n * n).sum(dim=1).add_(NORMAL_EPS).reciprocal_()
             inv_l = inv_l2.sqrt()
             sl = torch.where(facing > 0, -inv_l, inv_l)  # sign / |n|
             unit = self.unit[f0:f1]
@@ -122,10 +122,10 @@ def normal_loss(depth: torch.Tensor, K: Any, normals_pre: torch.Tensor, mask: to
             pixels whose vector is shorter than 0.5 or not finite are left out.
         mask: optional bool ``[T,H,W]``.
     """
-    _check_depth(depth)
+    check_depth(depth)
     T, H, W = depth.shape
-    _check_normals(normals_pre, T, H, W)
-    plan = _NormalPlan((T, H, W), K, normals_pre, mask, depth)
+    check_normals(normals_pre, T, H, W)
+    plan = NormalPlan((T, H, W), K, normals_pre, mask, depth)
     if plan.count == 0:
-        return _zero(depth)
-    return _apply(plan, depth)
+        return zero_loss(depth)
+    return apply_plan(plan, depth)

@@ -16,11 +16,11 @@ from depthsync_tasks.geometry import (
     relative_poses_pnp,
 )
 from depthsync_tasks.method.config import GeometryGuidanceConfig
-from depthsync_tasks.method.losses._common import _apply, _check_depth, _check_normals, _check_rgb, _pair_list, _zero
-from depthsync_tasks.method.losses.normal import _NormalPlan
-from depthsync_tasks.method.losses.reprojection import _ReprojectionPlan
-from depthsync_tasks.method.losses.smoothness import _SmoothnessPlan
-from depthsync_tasks.method.losses.tracking import _TrackingPlan
+from depthsync_tasks.method.losses._common import apply_plan, check_depth, check_normals, check_rgb, pair_list, zero_loss
+from depthsync_tasks.method.losses.normal import NormalPlan
+from depthsync_tasks.method.losses.reprojection import ReprojectionPlan
+from depthsync_tasks.method.losses.smoothness import SmoothnessPlan
+from depthsync_tasks.method.losses.tracking import TrackingPlan
 from depthsync_tasks.protocols import Tracks
 
 
@@ -41,31 +41,31 @@ class _GeometryObjective:
         }
         self.plans: dict[str, Any] = {}
         if pair_poses is not None and len(pair_poses) > 0 and cfg.w_reprojection != 0:
-            pairs = _pair_list(pair_poses, T, cfg.reprojection_max_gap)
+            pairs = pair_list(pair_poses, T, cfg.reprojection_max_gap)
             self.plans["reprojection"] = (
-                _ReprojectionPlan(shape, K, pairs, None, like.dtype, like.device) if pairs else None
+                ReprojectionPlan(shape, K, pairs, None, like.dtype, like.device) if pairs else None
             )
         if tracks is not None and rel is not None and cfg.w_tracking != 0:
             if ok is None or bool(np.asarray(ok).any()):
-                self.plans["tracking"] = _TrackingPlan(shape, tracks, K, rel, ok, like, 1e-12) if T >= 2 else None
+                self.plans["tracking"] = TrackingPlan(shape, tracks, K, rel, ok, like, 1e-12) if T >= 2 else None
         if normals is not None and cfg.w_normal != 0:
-            _check_normals(normals, T, H, W)
-            plan = _NormalPlan(shape, K, normals, None, like)
+            check_normals(normals, T, H, W)
+            plan = NormalPlan(shape, K, normals, None, like)
             self.plans["normal"] = plan if plan.count > 0 else None
         if rgb is not None and cfg.w_smoothness != 0:
-            _check_rgb(rgb, T, H, W)
-            self.plans["smoothness"] = _SmoothnessPlan(rgb, like) if (W > 1 or H > 1) else None
+            check_rgb(rgb, T, H, W)
+            self.plans["smoothness"] = SmoothnessPlan(rgb, like) if (W > 1 or H > 1) else None
 
     def __call__(self, depth: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         terms: dict[str, torch.Tensor] = {}
         for name, plan in self.plans.items():
             if plan is None:
-                terms[name] = _zero(depth)
+                terms[name] = zero_loss(depth)
             elif name == "tracking":
                 terms[name] = plan(depth)
             else:
-                terms[name] = _apply(plan, depth)
-        total = _zero(depth)
+                terms[name] = apply_plan(plan, depth)
+        total = zero_loss(depth)
         for name, value in terms.items():
             total = total + self.weights[name] * value
         return total, terms
@@ -92,7 +92,7 @@ def geometry_loss(
         (total 0-dim tensor, ``{"reprojection"|"tracking"|"normal"|"smoothness": 0-dim tensor}``
         unweighted terms).
     """
-    _check_depth(depth)
+    check_depth(depth)
     return _GeometryObjective(tuple(depth.shape), depth, rgb, K, cfg, pair_poses, tracks, rel, ok, normals)(depth)
 
 
@@ -211,7 +211,7 @@ def optimize_depth(
         ``iters``, ``lr``, ``min_depth``, ``seconds``).
     """
     t0 = time.perf_counter()
-    _check_depth(depth)
+    check_depth(depth)
     T, H, W = depth.shape
     iters = cfg.iters if iters is None else int(iters)
     if iters < 0:

@@ -1,4 +1,4 @@
-"""``L_d``: the depth reprojection loss between frames up to ``max_gap`` apart (``_ReprojectionPlan``:
+"""``L_d``: the depth reprojection loss between frames up to ``max_gap`` apart (``ReprojectionPlan``:
 pair homographies and pixel rays built once, loss and gradient in one pass, C loop on CPU).
 """
 from __future__ import annotations
@@ -10,18 +10,18 @@ import torch
 from depthsync_tasks.method.losses import _common
 from depthsync_tasks.method.losses import _kernels as _geometry_kernels
 from depthsync_tasks.method.losses._common import (
-    _WARP_EPS,
-    _apply,
-    _as_float64,
-    _check_depth,
-    _pair_list,
-    _shift_add_,
-    _zero,
+    WARP_EPS,
+    apply_plan,
+    as_float64,
+    check_depth,
+    pair_list,
+    shift_add_,
+    zero_loss,
 )
 
 
 # ---------------------------------------------------------------------- reprojection
-class _ReprojectionPlan:
+class ReprojectionPlan:
     """Precomputed reprojection term ``L_d`` for fixed pairs, intrinsics and shape.
 
     For pair ``(i, j)`` with ``T_i_to_j = [R|t]``, target pixel ``p = (x, y, 1)`` and depth
@@ -42,10 +42,10 @@ class _ReprojectionPlan:
         self.T, self.H, self.W, self.P = T, H, W, H * W
         self.dtype, self.device = dtype, device
         self.n = len(pairs)
-        Kd = _as_float64(K)
+        Kd = as_float64(K)
         if Kd.shape != (3, 3):
             raise ValueError(f"K (intrinsics) must have shape [3,3], got {tuple(Kd.shape)}")
-        poses = torch.stack([_as_float64(p[2]) for p in pairs]) if pairs else torch.zeros(0, 4, 4, dtype=torch.float64)
+        poses = torch.stack([as_float64(p[2]) for p in pairs]) if pairs else torch.zeros(0, 4, 4, dtype=torch.float64)
         if poses.shape[1:] != (4, 4):
             raise ValueError(f"pair poses must have shape [4,4], got {tuple(poses.shape[1:])}")
         R, t = poses[:, :3, :3], poses[:, :3, 3]
@@ -77,7 +77,7 @@ class _ReprojectionPlan:
         self.use_c: bool | None = None
 
     def value_and_grad(self, d: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
-        T, H, W, P, eps = self.T, self.H, self.W, self.P, _WARP_EPS
+        T, H, W, P, eps = self.T, self.H, self.W, self.P, WARP_EPS
         d = d.to(dtype=self.dtype).contiguous()
         if self.use_c is None:
             self.use_c = _geometry_kernels.available(d)
@@ -181,9 +181,9 @@ class _ReprojectionPlan:
             grad = g_t.view(T, H, W)
             g_q = g_q.view(4, T, H, W)
             grad += g_q[0]
-            _shift_add_(grad, g_q[1], 1, 0)
-            _shift_add_(grad, g_q[2], 0, 1)
-            _shift_add_(grad, g_q[3], 1, 1)
+            shift_add_(grad, g_q[1], 1, 0)
+            shift_add_(grad, g_q[2], 0, 1)
+            shift_add_(grad, g_q[3], 1, 1)
         return self._finish(d, err, cnt, grad)
 
     def _finish(self, d: torch.Tensor, err: torch.Tensor, cnt: torch.Tensor, grad: torch.Tensor | None
@@ -221,15 +221,15 @@ def reprojection_loss(
         0-dim tensor: mean over pairs of the mean absolute difference over that pair's valid
         pixels (target pixel projects inside frame ``j``, in front of both cameras; see
         ``geometry.warp_depth``). Zero (still attached to ``depth``) when no pair has a valid
-        pixel. Computed in chunks of pairs (:class:`_ReprojectionPlan`), value and gradient in
+        pixel. Computed in chunks of pairs (:class:`ReprojectionPlan`), value and gradient in
         one pass.
     """
-    _check_depth(depth)
+    check_depth(depth)
     T, H, W = depth.shape
-    pairs = _pair_list(pair_poses, T, max_gap)
+    pairs = pair_list(pair_poses, T, max_gap)
     if mask is not None and tuple(mask.shape) != (T, H, W):
         raise ValueError(f"mask must have shape [T,H,W] = {(T, H, W)}, got {tuple(mask.shape)}")
     if not pairs:
-        return _zero(depth)
-    plan = _ReprojectionPlan((T, H, W), K, pairs, mask, depth.dtype, depth.device)
-    return _apply(plan, depth)
+        return zero_loss(depth)
+    plan = ReprojectionPlan((T, H, W), K, pairs, mask, depth.dtype, depth.device)
+    return apply_plan(plan, depth)

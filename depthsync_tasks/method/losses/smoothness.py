@@ -1,15 +1,15 @@
-"""``L_s``: edge-aware smoothness of the depth (``_SmoothnessPlan``: image-gradient weights built once).
+"""``L_s``: edge-aware smoothness of the depth (``SmoothnessPlan``: image-gradient weights built once).
 """
 from __future__ import annotations
 
 import torch
 
 from depthsync_tasks.method.losses import _common
-from depthsync_tasks.method.losses._common import _apply, _check_depth, _check_rgb, _zero
+from depthsync_tasks.method.losses._common import apply_plan, check_depth, check_rgb, zero_loss
 
 
 # ---------------------------------------------------------------------- smoothness
-class _SmoothnessPlan:
+class SmoothnessPlan:
     """Precomputed smoothness term ``L_s``: the image-gradient weights ``exp(-|dI|)``."""
 
     def __init__(self, rgb: torch.Tensor, like: torch.Tensor):
@@ -58,9 +58,9 @@ def smoothness_loss(depth: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
         depth: ``[T,H,W]``.
         rgb: ``[T,3,H,W]`` float in ``[0,1]``.
     """
-    _check_depth(depth)
+    check_depth(depth)
     T, H, W = depth.shape
-    _check_rgb(rgb, T, H, W)
+    check_rgb(rgb, T, H, W)
     if W <= 1 and H <= 1:
-        return _zero(depth)
-    return _apply(_SmoothnessPlan(rgb, depth), depth)
+        return zero_loss(depth)
+    return apply_plan(SmoothnessPlan(rgb, depth), depth)

@@ -1,4 +1,4 @@
-"""``L_t``: the 3D tracking loss on adjacent frames (``_TrackingPlan``: track sample positions built once).
+"""``L_t``: the 3D tracking loss on adjacent frames (``TrackingPlan``: track sample positions built once).
 """
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import numpy as np
 import torch
 
 from depthsync_tasks.geometry import (
-    _as_K,
-    _inside,
+    as_intrinsics,
+    inside_image,
     invert_pose,
 )
-from depthsync_tasks.method.losses._common import _check_depth, _zero
+from depthsync_tasks.method.losses._common import check_depth, zero_loss
 from depthsync_tasks.protocols import Tracks
 
 
@@ -27,7 +27,7 @@ def _tracks_tensor(tracks: Tracks, T: int, like: torch.Tensor) -> tuple[torch.Te
     return xy, vis  # [T,N,2], [T,N]
 
 
-class _TrackingPlan:
+class TrackingPlan:
     """Precomputed tracking term ``L_t``: the tracked pixels' bilinear corners and weights (fixed
     positions, so the sampled depth is linear in ``depth``), their rays ``K^-1 (x, y, 1)``, the
     inverse adjacent poses and the per-pair weights of the visible tracks. Evaluated with autograd
@@ -50,9 +50,9 @@ class _TrackingPlan:
         self.empty = xy.shape[1] == 0
         if self.empty:
             return
-        inside = _inside(xy, H, W) & torch.isfinite(xy).all(dim=-1)
+        inside = inside_image(xy, H, W) & torch.isfinite(xy).all(dim=-1)
         xy = torch.where(inside[..., None], xy, torch.zeros_like(xy))
-        Kt = _as_K(K, like)
+        Kt = as_intrinsics(K, like)
         fx, fy, cx, cy, sk = Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], Kt[0, 1]
         y_n = (xy[..., 1] - cy) / fy
         x_n = (xy[..., 0] - cx - sk * y_n) / fx
@@ -76,7 +76,7 @@ class _TrackingPlan:
 
     def __call__(self, depth: torch.Tensor) -> torch.Tensor:
         if self.empty or not bool(self.has.any()):
-            return _zero(depth)
+            return zero_loss(depth)
         z = (depth.reshape(-1)[self.index] * self.weight).sum(dim=0)  # [T,N]
         pts = self.rays * z[..., None]
         back = pts[1:] @ self.R_back + self.t_back  # points of i+1 in camera i, [T-1,N,3]
@@ -107,8 +107,8 @@ def tracking_loss(
         inside the image in both frames (depth sampled bilinearly at the tracked pixel, as
         ``geometry.sample_bilinear``). Zero (attached) when there are none.
     """
-    _check_depth(depth)
+    check_depth(depth)
     T, H, W = depth.shape
     if T < 2:
-        return _zero(depth)
-    return _TrackingPlan((T, H, W), tracks, K, rel, ok, depth, eps)(depth)
+        return zero_loss(depth)
+    return TrackingPlan((T, H, W), tracks, K, rel, ok, depth, eps)(depth)
