@@ -41,9 +41,9 @@ TALL = ["96x128", "144x80", "128x80"]
 
 
 def _data_root(arg: str | None) -> Path:
-    from depthsync_flows.cli.train import _default_data_root  # the training command's search for ../shared/data
+    from depthsync_flows.cli.train import default_data_root  # the training command's search for ../shared/data
 
-    root = Path(arg or _default_data_root())
+    root = Path(arg or default_data_root())
     if not root.exists():
         raise SystemExit(f"aspect_ratio: no shared data folder at {root}; pass --data-root")
     return root

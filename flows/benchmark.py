@@ -96,7 +96,7 @@ def prefix_lengths(lengths: list[int], num_frames: int, size: int, overlap: int)
     return out
 
 
-def _entry(metrics: dict[str, Any], windows: int) -> dict[str, Any]:
+def cell_entry(metrics: dict[str, Any], windows: int) -> dict[str, Any]:
     """The numbers of one (preset, length) cell from the evaluate task's metrics."""
     depth = metrics.get("depth", {})
     pw = depth.get("per_window") or {}
@@ -228,7 +228,7 @@ def run_benchmark(
                     ev = tasks.evaluate(s.to_dict(), video_id, frames_ref, st, [list(w) for w in wl],
                                         res["internals"]["tracks_refs"][:n])
                     metrics = ev["metrics"]
-                entry["lengths"][str(L)] = _entry(metrics, n)
+                entry["lengths"][str(L)] = cell_entry(metrics, n)
             d["presets"][preset] = entry
         if video_id is not None and stitched_full:
             try:

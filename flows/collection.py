@@ -319,7 +319,7 @@ def format_summary(rows: list[dict[str, Any]]) -> str:
             "" if r.get("windows") is None else str(r["windows"]), str(r.get("status", "")),
             f"{r.get('seconds', 0.0):.1f}", "" if absrel is None else f"{absrel:.4f}",
             "" if d1 is None else f"{d1:.4f}",
-            _error_text(r),
+            error_text(r),
         ])
     widths = [max(len(row[i]) for row in table) for i in range(len(header) - 1)]
     lines = []
@@ -328,7 +328,7 @@ def format_summary(rows: list[dict[str, Any]]) -> str:
     return "\n".join(line.rstrip() for line in lines)
 
 
-def _error_text(r: dict[str, Any]) -> str:
+def error_text(r: dict[str, Any]) -> str:
     """The reason of a failed row, naming the input (once)."""
     err, src = r.get("error") or "", str(r.get("source", ""))
     if not err:
@@ -368,7 +368,7 @@ def collection_flow(sources: list[str], settings: dict[str, Any], parallel: bool
     return run_collection(sources, settings, parallel, batch)
 
 
-def _api_for_workers():
+def api_for_workers():
     """A context in which worker processes started from here report to this process's API.
 
     Without ``PREFECT_API_URL`` Prefect runs a temporary server inside this process's session;
@@ -401,5 +401,5 @@ def run(sources: list[str], settings: dict[str, Any], runner: str = "local", bat
     if runner in ("local", "", None):
         return collection_flow(sources, settings, parallel=False, batch=batch)
     task_runner = make_task_runner(runner)
-    with _api_for_workers():
+    with api_for_workers():
         return collection_flow.with_options(task_runner=task_runner)(sources, settings, parallel=True, batch=batch)

@@ -43,13 +43,13 @@ def collection_deployment(inputs: list[str], settings: dict[str, Any], runner: s
     if runner in ("local", "", None):
         rows = collection.run_collection(sources, settings, parallel=False, batch=batch)
     else:
-        with collection._api_for_workers():
+        with collection.api_for_workers():
             rows = collection.collection_flow.with_options(task_runner=collection.make_task_runner(runner))(
                 sources, settings, parallel=True, batch=batch)
     failed = [r for r in rows if r["status"] != "completed"]
     if failed:
         return Failed(message=f"{len(failed)} of {len(rows)} videos failed: "
-                      + "; ".join(collection._error_text(r) for r in failed), data=rows)
+                      + "; ".join(collection.error_text(r) for r in failed), data=rows)
     return Completed(message=f"{len(rows)} videos completed", data=rows)
 
 

@@ -108,13 +108,13 @@ def test_resolution_factor_must_be_positive(window):
 
 
 def test_report_shows_guidance_per_window_and_the_consistency_columns():
-    from depthsync_flows.benchmark import _entry
+    from depthsync_flows.benchmark import cell_entry
     from depthsync_flows.report import ablation_table, cost_table, length_table
 
     metrics = {"depth": {"abs_rel": 0.2, "delta1": 0.7, "scale": 1.0, "per_window": {"abs_rel": 0.19, "scales": [1.0, 1.1]}},
                "consistency": {"frame_scale_spread": 0.0421, "disparity_corr": 0.8125},
                "video": {"mfc": {"mfc": 0.013}}}
-    cell = _entry(metrics, 2)
+    cell = cell_entry(metrics, 2)
     assert cell["frame_scale_spread"] == 0.0421 and cell["disparity_corr"] == 0.8125
     res = {"datasets": {"d": {"lengths": [150], "presets": {
         p: {"lengths": {"150": cell}, "cost": {"frames": 150, "windows": 2, "wall_s": 10.0,

@@ -23,8 +23,8 @@ from safetensors.torch import load_file as _load_file
 
 from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet, bf16_is_fast, count_parameters, euler_sample
 from depthsync_tasks.training.common import (
-    _lr_at,
-    _step_generators,
+    lr_at,
+    step_generators,
     atomic_torch_save,
     config_from_dict,
     ema_update_,
@@ -35,7 +35,7 @@ from depthsync_tasks.training.data import (
     AugmentConfig,
     SyntheticConfig,
     SyntheticPool,
-    _Prepared,
+    PreparedSequence,
     prepare_sequence,
     sample_clip_from,
     validation_rooms,
@@ -304,7 +304,7 @@ class Trainer:
     def __init__(
         self,
         cfg: TrainConfig,
-        real: list[_Prepared] | None = None,
+        real: list[PreparedSequence] | None = None,
         val_real: list[tuple[str, np.ndarray, np.ndarray]] | None = None,
         log: Callable[[str], None] = print,
     ):
@@ -350,7 +350,7 @@ class Trainer:
     # ------------------------------------------------------------------ batches
     def batch(self, step: int):
         cfg = self.cfg
-        rng, gen = _step_generators(cfg.seed, step)
+        rng, gen = step_generators(cfg.seed, step)
         T = int(rng.choice(cfg.clip_lengths))
         B = max(1, cfg.frames_per_batch // T)
         syn_range = self.pool.advance(step) if self.pool is not None else (0, 0)
@@ -448,7 +448,7 @@ class Trainer:
             step = st.step
             rgb, values, valid, sigma, noise = self.batch(step)
             for g in st.opt.param_groups:
-                g["lr"] = _lr_at(step, cfg) * g.get("lr_factor", 1.0)
+                g["lr"] = lr_at(step, cfg) * g.get("lr_factor", 1.0)
             st.net.train()
             loss, parts = diffusion_loss(
                 st.net, rgb, values, valid, sigma, noise, cfg.grad_weight, cfg.autocast, cfg.ssi_weight
@@ -469,7 +469,7 @@ class Trainer:
                 t_log = now
                 msg = " ".join(f"{k} {v / nacc:.4f}" for k, v in acc.items())
                 self.log(
-                    f"step {st.step}/{cfg.steps} {msg} lr {_lr_at(step, cfg):.2e} "
+                    f"step {st.step}/{cfg.steps} {msg} lr {lr_at(step, cfg):.2e} "
                     f"{dt / nacc:.2f} s/step elapsed {(st.elapsed + now - t_run) / 60:.1f} min"
                 )
                 acc, nacc = {}, 0

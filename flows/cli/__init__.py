@@ -59,7 +59,7 @@ from depthsync_flows.cli.common import (
     EXIT_INTERNAL,
     PROG,
     UsageError,
-    _Parser,
+    Parser,
     add_run_options,
     build_config,
     build_settings,
@@ -92,9 +92,9 @@ COMMANDS["deploy"] = collection.deploy_command  # its parser is added by cli/col
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=PROG, description="Scale- and geometry-consistent video depth (DepthSync) as resumable flows")
+    parser = Parser(prog=PROG, description="Scale- and geometry-consistent video depth (DepthSync) as resumable flows")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for module in _MODULES.values():
         module.add_parser(sub)
     return parser

@@ -41,9 +41,9 @@ def report_collection(rows: list[dict[str, Any]], as_json: bool) -> int:
         print(format_summary(rows))
     failed = [r for r in rows if r["status"] != "completed"]
     if failed:
-        from depthsync_flows.collection import _error_text
+        from depthsync_flows.collection import error_text
 
-        print(f"{PROG}: error: {len(failed)} of {len(rows)} videos failed: " + "; ".join(_error_text(r) for r in failed),
+        print(f"{PROG}: error: {len(failed)} of {len(rows)} videos failed: " + "; ".join(error_text(r) for r in failed),
               file=sys.stderr)
         return EXIT_FAILED_VIDEOS
     return 0

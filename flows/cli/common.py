@@ -24,7 +24,7 @@ class UsageError(Exception):
     """Bad input from the user; the message names it and what was expected."""
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, no usage dump
         raise UsageError(message)
 

@@ -60,7 +60,7 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _default_data_root() -> str:
+def default_data_root() -> str:
     here = Path(__file__).resolve().parents[2]  # the checkout (this file is flows/cli/train.py)
     for cand in (here.parent / "shared" / "data", Path.cwd().parent / "shared" / "data"):
         if cand.exists():
@@ -165,7 +165,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(threads)
     cfg = stored_config(TrainConfig, out, args.resume, args.steps, "depthsync train")
     if cfg is None:
-        cfg = TrainConfig(out_dir=str(out), data_root=args.data_root or _default_data_root())
+        cfg = TrainConfig(out_dir=str(out), data_root=args.data_root or default_data_root())
         for key, attr in (
             ("steps", "steps"),
             ("seed", "seed"),

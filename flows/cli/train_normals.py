@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from depthsync_flows.cli.train import _default_data_root, apply_settings, export_best, run_logged, stored_config
+from depthsync_flows.cli.train import apply_settings, default_data_root, export_best, run_logged, stored_config
 
 
 def add_parser(sub: Any) -> None:
@@ -71,7 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(threads)
     cfg = stored_config(NormalTrainConfig, out, args.resume, args.steps, "depthsync train-normals")
     if cfg is None:
-        cfg = NormalTrainConfig(out_dir=str(out), data_root=args.data_root or _default_data_root())
+        cfg = NormalTrainConfig(out_dir=str(out), data_root=args.data_root or default_data_root())
         for name in ("steps", "seed", "lr", "batch", "real_fraction", "val_every", "ckpt_minutes"):
             v = getattr(args, name)
             if v is not None:

@@ -22,7 +22,7 @@ import sys
 
 def from_store(store: str, presets: list[str], window: int = 90, overlap: int = 30) -> dict:
     """A results dict (``depthsync_flows.benchmark`` layout) from a store's metrics records."""
-    from depthsync_flows.benchmark import _entry
+    from depthsync_flows.benchmark import cell_entry
     from depthsync_storage import DepthStore
 
     from depthsync_tasks.method.windows import plan_windows
@@ -47,7 +47,7 @@ def from_store(store: str, presets: list[str], window: int = 90, overlap: int = 
                 space = r["metrics"]["depth"].get("pred_space", "disparity")
                 L = int(v.shape(f"{r['stitched']}/{space}")[0])  # prefixes share the run's max_frames
                 n = len(plan_windows(L, window, overlap))
-                entry["lengths"][str(L)] = _entry(r["metrics"], n)
+                entry["lengths"][str(L)] = cell_entry(r["metrics"], n)
             ws = win.get(mine[0].get("config_hash"), [])
             timing: dict = {}
             for w in ws:
