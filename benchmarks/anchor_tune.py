@@ -73,7 +73,7 @@ def _geometry(items, out: str | None, overrides: dict | None = None, poses: tupl
     configuration ``known-cameras`` with ``overrides``."""
     from depthsync_tasks.method import guidance
     from depthsync_tasks.method.anchoring import anchor_window
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.protocols import Tracks
     from depthsync_tasks.training import aligned_depth_metrics
 

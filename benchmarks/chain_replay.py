@@ -48,7 +48,7 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
     from depthsync_tasks.geometry.alignment import umeyama
     from depthsync_tasks.inputs.readers import open_input
     from depthsync_tasks.method.anchoring import anchor_window
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.protocols import Tracks
 
     raw_dir = _window_dirs(raw_store, "windows")[0]

@@ -36,7 +36,7 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 
 
 def _configs(presets: list[str], variants: list[str], window: int, overlap: int) -> dict[str, dict]:
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
 
     out = {}
     for p in presets:

@@ -89,7 +89,7 @@ def time_one(T: int, H: int, W: int, iters: int, seed: int) -> dict:
 
 
 def time_presets(names: list[str], T: int, H: int, W: int, seed: int, repeats: int) -> list[dict]:
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
 
     depth, rgb, K, tracks, normals = make_inputs(T, H, W, seed)
     cfgs = {n: get_preset(n).geometry for n in names}

@@ -46,7 +46,7 @@ def window_ratios(path: str, frames: int, size: int = 90, step: int = 60) -> lis
 
     from depthsync_tasks.inputs import open_input
     from depthsync_tasks.method.anchoring import anchor_window
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.protocols import Tracks
     from depthsync_tasks.tracking.opencv import DISFlowTracker
 

@@ -63,7 +63,7 @@ def _resize_rgb(rgb_u8: np.ndarray, hw: tuple[int, int]) -> torch.Tensor:
 
 def run_windowed(model, rgb: torch.Tensor, window: int, overlap: int, seed: int = 0):
     """Baseline windowed sampling -> (values [T,H,W] numpy, windows, seconds, sampler used)."""
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.method.windows import plan_windows
 
     T = rgb.shape[0]

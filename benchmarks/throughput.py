@@ -110,7 +110,7 @@ def settings_for(store: str, preset: str) -> dict:
     from depthsync_flows.settings import RunSettings
     from depthsync_plugins.builtin import DEFAULT_MODEL
 
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
 
     return RunSettings(store=store, config=get_preset(preset).to_dict(),
                        model={"kind": "model", "name": DEFAULT_MODEL, "options": {}}).to_dict()

@@ -137,7 +137,7 @@ def predict(model, frames_u8: np.ndarray, window: int, overlap: int) -> tuple[np
     """Baseline windowed prediction at the model's resolution -> (disparity [T,h,w], seconds)."""
     import cv2
 
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.method.sampler import denoise_window
     from depthsync_tasks.method.stitching import stitch_windows
     from depthsync_tasks.method.windows import plan_windows, window_overlaps

@@ -35,7 +35,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "BaseDepthModel": "protocols", "NormalEstimator": "protocols", "PointTracker": "protocols",
     "SigmaSchedule": "protocols", "Tracks": "protocols",
-    "Config": "method.config", "get_preset": "method.config", "presets": "method.config",
+    "Config": "method.config", "get_preset": "method.presets", "presets": "method.presets",
     "plan_windows": "method.windows", "denoise_window": "method.sampler", "stitch_windows": "method.stitching",
     "WindowResult": "method.sampler", "optimize_depth": "method.losses",
     "depth_from_disparity": "geometry.alignment", "disparity_from_depth": "geometry.alignment",

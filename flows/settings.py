@@ -28,7 +28,8 @@ from typing import Any
 
 from depthsync_flows.components import ComponentSpec
 
-from depthsync_tasks.method.config import Config, stable_hash
+from depthsync_tasks.method.config import Config
+from depthsync_tasks.method.hashing import stable_hash
 
 #: bump when what a task writes changes, so old results are recomputed
 #: "decode" 2: videos read upright (their display rotation applied), so no decode made sideways is reused, and

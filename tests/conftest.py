@@ -183,7 +183,7 @@ def small_settings(store: str | os.PathLike, **changes):
     """RunSettings of the small run (paper preset at the paper's per-iteration contraction)."""
     from depthsync_flows.settings import RunSettings
 
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
 
     preset = changes.pop("preset", "paper")
     cfg = get_preset(preset).override(

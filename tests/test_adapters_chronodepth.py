@@ -11,7 +11,7 @@ from depthsync_plugins.builtin import chronodepth as cd
 from depthsync_plugins.builtin.depthcrafter import DepthCrafterUNet, precondition
 from depthsync_plugins.builtin.locate import WeightsNotFoundError
 
-from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
 
 

@@ -10,7 +10,7 @@ from depthsync_plugins import get_registry
 from depthsync_plugins.builtin import depth_anything as da
 from depthsync_plugins.builtin.locate import WeightsNotFoundError
 
-from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import InLoopGuidanceError, denoise_window
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows

@@ -15,7 +15,7 @@ from depthsync_plugins.builtin import marigold as mg
 from depthsync_plugins.builtin.locate import WeightsNotFoundError
 
 from depthsync_tasks.geometry.camera import normals_from_depth
-from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
 from depthsync_tasks.protocols import BaseDepthModel, NormalEstimator, is_regression
 

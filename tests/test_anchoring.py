@@ -10,7 +10,7 @@ import torch
 from scenes_helpers import tracks_from_world
 
 from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
-from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows, window_overlaps

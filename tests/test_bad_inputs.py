@@ -425,7 +425,7 @@ def test_resolution_rounding_is_announced_once(scene_folder, tmp_path, capsys, m
 
 def test_every_configuration_value_has_a_declared_range():
     assert set(leaf_keys()) <= set(RANGES), set(leaf_keys()) - set(RANGES)
-    from depthsync_tasks.method.config import presets
+    from depthsync_tasks.method.presets import presets
 
     for name, cfg in presets().items():  # every preset lies inside the ranges
         assert Config.from_dict(cfg.to_dict()).to_dict() == cfg.to_dict(), name

@@ -12,7 +12,7 @@ from depthsync_flows import benchmark as B
 from depthsync_flows.report import ablation_table, findings, length_table, scale_spread, write_report
 from depthsync_storage import DepthStore
 
-from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.presets import presets
 
 pytestmark = pytest.mark.slow
 

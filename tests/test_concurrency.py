@@ -29,7 +29,7 @@ TRIALS = 6
 def _settings(store: str | os.PathLike) -> dict:
     from depthsync_flows.settings import RunSettings
 
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
 
     cfg = get_preset("paper").override(
         {"window.size": WINDOW, "window.overlap": OVERLAP, "scale.lr_mode": "contraction", "geometry.iters": 4,

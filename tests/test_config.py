@@ -1,7 +1,8 @@
 """Configuration, overrides and presets."""
 import pytest
 
-from depthsync_tasks.method.config import PAPER_LATENT_ELEMENTS, Config, get_preset, presets
+from depthsync_tasks.method.config import PAPER_LATENT_ELEMENTS, Config
+from depthsync_tasks.method.presets import get_preset, presets
 
 
 def test_paper_preset_has_the_papers_values():

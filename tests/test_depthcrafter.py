@@ -13,7 +13,7 @@ from depthsync_plugins.builtin.depthcrafter import (
 )
 from depthsync_plugins.builtin.svd import ToySVDDepthModel
 
-from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
 from depthsync_tasks.protocols import BaseDepthModel
 

@@ -6,9 +6,11 @@ import torch
 
 from depthsync_tasks import geometry as G
 from depthsync_tasks.inputs.synthetic import render_scene
-from depthsync_tasks.method.config import Config, get_preset, stable_hash
+from depthsync_tasks.method.config import Config
+from depthsync_tasks.method.hashing import stable_hash
 from depthsync_tasks.method.losses import optimize_depth, reprojection_loss
 from depthsync_tasks.method.losses.objective import coarse_problem
+from depthsync_tasks.method.presets import get_preset
 from depthsync_tasks.protocols import Tracks
 
 torch.set_num_threads(1)
@@ -154,7 +156,7 @@ def test_coarse_to_fine_refines_at_full_resolution_what_the_coarse_grid_cannot(w
 
 
 def test_refinement_without_a_coarse_grid_is_refused_not_ignored():
-    from depthsync_tasks.method.config import config_conflict
+    from depthsync_tasks.method.conflicts import config_conflict
 
     assert config_conflict(get_preset("fast")) is None and config_conflict(get_preset("paper")) is None
     why = config_conflict(get_preset("paper").override({"geometry.refine_iters": 5}))

@@ -93,7 +93,7 @@ def test_anchoring_records_the_model_scale():
     from types import SimpleNamespace
 
     from depthsync_tasks.method.anchoring import anchor_window
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.protocols import Tracks
 
     post = get_preset("known-cameras").post
@@ -109,7 +109,8 @@ def test_anchoring_records_the_model_scale():
 
 
 def test_fusion_needs_cameras_from_the_tracks():
-    from depthsync_tasks.method.config import config_conflict, get_preset
+    from depthsync_tasks.method.conflicts import config_conflict
+    from depthsync_tasks.method.presets import get_preset
 
     assert config_conflict(get_preset("tracked-cameras").override({"stitch.scale_fusion": 1000})) is None
     assert get_preset("tracked-cameras").stitch.scale_fusion_order == 2
@@ -124,7 +125,7 @@ def test_the_stitch_task_applies_the_fusion_and_keys_it(store_copy):
     from depthsync_flows.settings import RunSettings
     from depthsync_storage import DepthStore, layout
 
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.method.fusion import window_corrections
 
     d = store_copy

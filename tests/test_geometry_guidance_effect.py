@@ -14,8 +14,8 @@ torch.set_num_threads(1)
 from depthsync_tasks.evaluation import metrics
 from depthsync_tasks.inputs.synthetic import render_scene
 from depthsync_tasks.method import guidance
-from depthsync_tasks.method.config import get_preset
 from depthsync_tasks.method.losses import optimize_depth
+from depthsync_tasks.method.presets import get_preset
 from depthsync_tasks.tracking import LucasKanadeTracker
 
 

@@ -10,7 +10,8 @@ torch.set_num_threads(1)
 
 from depthsync_tasks.geometry.alignment import lstsq_scale_shift
 from depthsync_tasks.method import guidance
-from depthsync_tasks.method.config import PAPER_LATENT_ELEMENTS, GeometryGuidanceConfig, ScaleGuidanceConfig, presets
+from depthsync_tasks.method.config import PAPER_LATENT_ELEMENTS, GeometryGuidanceConfig, ScaleGuidanceConfig
+from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows

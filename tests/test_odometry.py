@@ -12,7 +12,7 @@ from test_anchoring import T, DriftingOracle, _abs_rel, _run, _walk
 
 from depthsync_tasks.geometry.alignment import umeyama
 from depthsync_tasks.geometry.odometry import track_odometry
-from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import Tracks
 
@@ -244,7 +244,7 @@ def test_a_first_window_that_runs_against_the_reconstruction_keeps_its_predictio
     ({"post.anchor_chain": "overlap"}, r"post.anchor_chain='overlap' .* needs post.anchor_cameras='tracks'"),
 ])
 def test_odometry_keys_without_what_they_need_are_refused(overrides, message):
-    from depthsync_tasks.method.config import config_conflict
+    from depthsync_tasks.method.conflicts import config_conflict
 
     why = config_conflict(presets()["baseline"].override(overrides))
     assert why is not None and re.search(message, why), why

@@ -342,7 +342,7 @@ def test_example_model_plugin_runs_through_the_sampler(sample_plugin_path, monke
     monkeypatch.delenv(DISABLE_AUTOLOAD_ENV, raising=False)
     import torch
 
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.method.sampler import denoise_window
 
     reg = get_registry(get_plugin_manager())

@@ -16,7 +16,7 @@ from conftest import SMALL, run_cli
 from test_guidance import AffineDriftModel, drifting_video
 
 from depthsync_flows import progress
-from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
 
 

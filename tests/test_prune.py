@@ -16,7 +16,7 @@ from depthsync_storage import DepthStore, layout
 
 def _settings(store: str, preset: str) -> dict:
     from depthsync_flows.settings import RunSettings
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
 
     cfg = get_preset(preset).override({"window.size": 8, "window.overlap": 2, "scale.lr_mode": "contraction"})
     return RunSettings(store=store, config=cfg.to_dict(), resolution=[32, 48]).to_dict()

@@ -231,7 +231,7 @@ def _s3_run(source: str, store: str, delay: float = 0.0) -> dict:
     torch.set_num_threads(1)
     from depthsync_flows.settings import RunSettings
     from depthsync_flows.video import run_video
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
 
     cfg = get_preset("paper").override({"window.size": 8, "window.overlap": 2, "scale.lr_mode": "contraction",
                                         "geometry.iters": 4, "scale.max_iters": 50})

@@ -10,7 +10,7 @@ torch.set_num_threads(1)
 from test_guidance import AffineDriftModel, drifting_video
 
 from depthsync_tasks.method import guidance
-from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import WindowResult, denoise_window, initial_noise, resolve_steps
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows

@@ -103,7 +103,7 @@ def test_missing_weights_clear_error(tmp_path):
 def test_runs_in_windowed_sampler(tiny_model):
     sampler = pytest.importorskip("depthsync_tasks.method.sampler")
     stitching = pytest.importorskip("depthsync_tasks.method.stitching")
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
 
     rgb = torch.rand(6, 3, 32, 48)
     cfg = get_preset("baseline")

@@ -174,7 +174,7 @@ def test_builtin_estimator_bad_options(tmp_path):
 def test_geometry_guidance_runs_all_four_losses_with_learned_normals(scene):
     from depthsync_plugins.builtin.normals import SmallNormals
 
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.method.losses import optimize_depth
     from depthsync_tasks.tracking import LucasKanadeTracker
 

@@ -15,7 +15,7 @@ def finished(tmp_path_factory) -> tuple[str, dict]:
     from depthsync_flows.settings import RunSettings
     from depthsync_flows.video import run_video
     from depthsync_tasks.inputs.synthetic import render_scene
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
 
     d = tmp_path_factory.mktemp("status")
     render_scene(seed=3, num_frames=12, height=32, width=48).write_folder(d / "clip")

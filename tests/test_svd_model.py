@@ -9,7 +9,7 @@ from depthsync_plugins.builtin.depthcrafter import precondition
 from depthsync_plugins.builtin.svd import SVD_SCHEDULER_CONFIG, TOY_SVD_VERSION, ToySVDDepthModel
 from diffusers import EulerDiscreteScheduler, UNetSpatioTemporalConditionModel
 
-from depthsync_tasks.method.config import presets
+from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window, initial_noise
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows

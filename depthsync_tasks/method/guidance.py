@@ -341,4 +341,4 @@ def optimize_values(
     return out, jsonable(info)
 
 
-from depthsync_tasks.method.config import jsonable  # noqa: E402  (re-exported: sampler uses guidance.jsonable)
+from depthsync_tasks.method.hashing import jsonable  # noqa: E402  (re-exported: sampler uses guidance.jsonable)

@@ -61,7 +61,8 @@ from typing import Any, Callable
 import torch
 
 from depthsync_tasks.method import guidance
-from depthsync_tasks.method.config import Config, config_conflict, learning_rate
+from depthsync_tasks.method.config import Config, learning_rate
+from depthsync_tasks.method.conflicts import config_conflict
 from depthsync_tasks.method.latents import TimedVAE, ValueLatents
 from depthsync_tasks.method.post import post_process
 from depthsync_tasks.method.windows import blend_weights, window_overlaps

@@ -50,7 +50,7 @@ def _version(kind: str, name: str, options: dict | None = None) -> str:
 def command(args: argparse.Namespace) -> int:
     from depthsync_flows import benchmark as B
 
-    from depthsync_tasks.method.config import preset_run_settings
+    from depthsync_tasks.method.presets import preset_run_settings
     from depthsync_flows.report import write_report
 
     presets = [p.strip() for p in args.presets.split(",") if p.strip()]

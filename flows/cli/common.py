@@ -149,7 +149,7 @@ def load_config_file(path: str) -> dict[str, Any]:
 
 def build_config(args: argparse.Namespace, extra: dict[str, Any] | None = None):
     """Preset, then the config file, then ``--window``/``--overlap``, then ``--set``; checked."""
-    from depthsync_tasks.method.config import get_preset
+    from depthsync_tasks.method.presets import get_preset
 
     file_data = load_config_file(args.config) if args.config else {}
     preset = args.preset or file_data.pop("preset", None) or "paper"
@@ -189,7 +189,7 @@ def build_config(args: argparse.Namespace, extra: dict[str, Any] | None = None):
         raise UsageError(f"scale.lr_mode {cfg.scale.lr_mode!r}: expected paper or contraction")
     if cfg.sampler.num_steps < 1:
         raise UsageError(f"sampler.num_steps {cfg.sampler.num_steps}: expected >= 1")
-    from depthsync_tasks.method.config import config_conflict
+    from depthsync_tasks.method.conflicts import config_conflict
 
     why = config_conflict(cfg)  # keys that contradict each other: refused here, before any flow starts
     if why:
@@ -296,7 +296,7 @@ def run_defaults(args: argparse.Namespace, preset: str) -> tuple[str, dict[str, 
     them, else the preset's (``PRESET_RUN_SETTINGS``: ``tracked-cameras`` brings DIS at 4x), else lk at
     the processing resolution. The preset's tracker options apply only with its tracker, under the
     command line's ``--tracker-option``."""
-    from depthsync_tasks.method.config import preset_run_settings
+    from depthsync_tasks.method.presets import preset_run_settings
 
     brought = preset_run_settings(preset)
     opts = parse_pairs(args.tracker_option, "--tracker-option")

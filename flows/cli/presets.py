@@ -14,7 +14,7 @@ def add_parser(sub: Any) -> None:
 
 
 def command(args: argparse.Namespace) -> int:
-    from depthsync_tasks.method.config import PRESET_DESCRIPTIONS, preset_run_settings, presets
+    from depthsync_tasks.method.presets import PRESET_DESCRIPTIONS, preset_run_settings, presets
 
     all_p = presets()
     if args.json:

@@ -89,7 +89,7 @@ def main(argv: list[str]) -> int:
                 raise SystemExit(f"{path}: lengths {d['lengths']} differ from {m['lengths']}")
             for p, e in d["presets"].items():
                 m["presets"].setdefault(f"{p}-{suffix}" if suffix else p, e)
-    from depthsync_tasks.method.config import presets as known
+    from depthsync_tasks.method.presets import presets as known
 
     order = list(known())
     for d in merged["datasets"].values():  # the presets in `depthsync presets` order, variants after
