@@ -8,12 +8,11 @@ training: a training-set figure). Reference prior: every normal facing the camer
 Mean and median angle (degrees) and the fraction within 11.25 / 22.5 / 30 degrees, at 96x128 (the
 depth model's processing resolution).
 
-    python benchmarks/normals_eval.py --frames 300 --out runs/normals_eval.json
+    python -m benchmarks.normals_eval --frames 300 --out runs/normals_eval.json
 """
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -21,8 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from small_model_eval import _data_root  # noqa: E402
+from benchmarks.common import SEVEN_SCENES_K, data_root, write_json
 
 
 def _sequences(root: Path, frames: int, hw: tuple[int, int]):
@@ -32,8 +30,8 @@ def _sequences(root: Path, frames: int, hw: tuple[int, int]):
     for s in read_training_sets(root, size=hw):
         if s.name.startswith("sun3d_fragment"):
             out.append((s.name + " (validation)", s))
-    k7 = np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]])
-    out.append(("7scenes_redkitchen (evaluation only)", read_frames_folder(root / "7scenes_redkitchen", size=hw, max_frames=frames, intrinsics=k7)))
+    out.append(("7scenes_redkitchen (evaluation only)",
+                read_frames_folder(root / "7scenes_redkitchen", size=hw, max_frames=frames, intrinsics=SEVEN_SCENES_K)))
     out.append(("tum_fr1_rpy (used in training)", read_tum(root / "tum_fr1_rpy", size=hw, max_frames=frames)))
     return out
 
@@ -54,7 +52,7 @@ def main(argv=None) -> int:
 
     est = SmallNormals(weights=args.weights)
     hw = (est.net.cfg.height, est.net.cfg.width)
-    root = _data_root(args.data_root)
+    root = data_root(args.data_root, "normals_eval")
     rows: dict[str, dict] = {}
 
     def score(name, rgb_u8, gt, valid):
@@ -77,8 +75,7 @@ def main(argv=None) -> int:
         n, ok = normals_from_gt_depth(seq.depth, seq.intrinsics)
         score(name, seq.rgb, n, ok)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"weights": est.version, "rows": rows}, indent=1))
+        write_json(args.out, {"weights": est.version, "rows": rows})
     return 0
 
 

@@ -34,35 +34,7 @@ import time
 import numpy as np
 import torch
 
-
-def exact_tracks(scene, a: int, L: int, noise: float, seed: int = 0):
-    """True correspondences of grid points seeded every 10 frames, occlusion-tested against the true depth."""
-    H, W = scene.depth.shape[1:]
-    K = scene.intrinsics
-    Xs = []
-    for f in range(0, L, 10):
-        g = np.stack(np.meshgrid(np.arange(4, W, 8), np.arange(4, H, 8)), -1).reshape(-1, 2).astype(float)
-        z = scene.depth[a + f][g[:, 1].astype(int), g[:, 0].astype(int)]
-        Xc = np.c_[g, np.ones(len(g))] @ np.linalg.inv(K).T * z[:, None]
-        P = scene.poses[a + f]
-        Xs.append(Xc @ P[:3, :3].T + P[:3, 3])
-    Xw = np.concatenate(Xs)
-    pts, vis = [], []
-    for t in range(L):
-        P = scene.poses[a + t]
-        Xc = (Xw - P[:3, 3]) @ P[:3, :3]
-        p = Xc @ K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            p = p[:, :2] / p[:, 2:]
-        inside = (Xc[:, 2] > 0) & (p[:, 0] >= 0) & (p[:, 0] <= W - 1) & (p[:, 1] >= 0) & (p[:, 1] <= H - 1)
-        px = np.clip(np.round(np.nan_to_num(p)).astype(int), 0, [W - 1, H - 1])
-        seen = scene.depth[a + t][px[:, 1], px[:, 0]]
-        vis.append(inside & (np.abs(Xc[:, 2] - seen) < 0.03 * seen))
-        pts.append(np.where(inside[:, None], p, 0.0))
-    pts = np.stack(pts, 1)
-    if noise > 0:
-        pts = pts + np.random.default_rng(seed).normal(0.0, noise, pts.shape)
-    return pts, np.stack(vis, 1)
+from depthsync_tasks.tracking.exact import exact_tracks
 
 
 def run(seed: int, frames: int, rooms: int, tracker: str, L: int = 90, O: int = 30) -> dict:

@@ -15,42 +15,18 @@ Beside AbsRel / delta1: the per-frame correlation with the true disparity and th
 (``depthsync_tasks.evaluation.metrics.consistency``); a prior that follows the image rows can score
 well on AbsRel and still correlates poorly frame by frame.
 
-    python benchmarks/small_model_eval.py --frames 300 --out runs/small_eval.json
+    python -m benchmarks.small_model_eval --frames 300 --out runs/small_eval.json
 """
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-
-def _data_root(arg: str | None) -> Path:
-    if arg:
-        return Path(arg)
-    here = Path(__file__).resolve().parent.parent
-    for cand in (here.parent / "shared" / "data", here / "shared" / "data", Path.cwd().parent / "shared" / "data"):
-        if cand.exists():
-            return cand
-    raise SystemExit("small_model_eval: cannot find the shared data folder; pass --data-root")
-
-
-def load_sequence(name: str, root: Path, frames: int):
-    from depthsync_tasks.training import read_frames_folder, read_tum
-
-    if name == "7scenes":
-        seq = read_frames_folder(root / "7scenes_redkitchen", max_frames=frames, intrinsics=np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]]))
-    elif name == "tum":
-        seq = read_tum(root / "tum_fr1_rpy", max_frames=frames)
-    elif name in ("sun3d1", "sun3d2"):  # the training runs' validation fragments (held out of training)
-        seq = read_frames_folder(root / "train" / "sun3d_mit_76_studyroom" / f"fragment-{name[-1]}-rgbd-frames", max_frames=frames)
-    else:
-        raise ValueError(name)
-    return seq
+from benchmarks.common import data_root, load_sequence, write_json
 
 
 def _resize_rgb(rgb_u8: np.ndarray, hw: tuple[int, int]) -> torch.Tensor:
@@ -177,7 +153,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    root = _data_root(args.data_root)
+    root = data_root(args.data_root, "small_model_eval")
 
     from depthsync_plugins.builtin.small import SmallDepthModel
 
@@ -233,8 +209,7 @@ def main(argv=None) -> int:
             flush=True,
         )
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(report, indent=2))
+        write_json(args.out, report, indent=2)
     return 0
 
 

@@ -8,7 +8,7 @@ frames. The same disparity is then upsampled two ways to 480x640:
 * ``bilinear``: ``depthsync_tasks.outputs.upsample.upsample_bilinear``;
 * ``joint_bilateral``: ``upsample_joint_bilateral`` at ``JBU_DEFAULTS`` (what the export uses:
   gated, bilinear on smooth surfaces; its parameters were chosen on training sequences by
-  ``benchmarks/upsample_tune.py``);
+  ``benchmarks/studies/upsample_tune``);
 * ``joint_bilateral_plain``: the same without the gate (``gate_tau=None``), Kopf et al.'s method;
 * ``guided``: ``upsample_guided``, the colour guided filter's coefficients applied to the
   full-resolution RGB (radius 4, eps 1e-3), for comparison.
@@ -32,31 +32,19 @@ valid pixels, and the **edge AbsRel**: AbsRel over the valid pixels within 2 px 
 neighbourhood) of a ground-truth depth edge, an edge being a pair of 4-neighbours whose valid
 GT depths differ by more than 10 %.
 
-    python benchmarks/upsample_eval.py --frames 80 --out benchmarks/results/upsample_eval.json
+    python -m benchmarks.upsample_eval --frames 80 --out benchmarks/results/upsample_eval.json
 """
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-
-def _data_root(arg: str | None) -> Path:
-    if arg:
-        return Path(arg)
-    here = Path(__file__).resolve().parent.parent
-    for cand in (here.parent / "shared" / "data", Path.cwd().parent / "shared" / "data"):
-        if cand.exists():
-            return cand
-    raise SystemExit("upsample_eval: cannot find the shared data folder; pass --data-root")
-
+from benchmarks.common import data_root, write_json
 
 SEQUENCES = {"7scenes_redkitchen": "7scenes_redkitchen", "tum_fr1_rpy": "tum_fr1_rpy"}
 
@@ -84,6 +72,18 @@ def edge_band(gt: np.ndarray, jump: float = 0.10, radius: int = 2) -> np.ndarray
     kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
     band = np.stack([cv2.dilate(f.astype(np.uint8), kernel) > 0 for f in edges])
     return band & valid
+
+
+def oracle_disparity(depth: np.ndarray, h: int, w: int) -> np.ndarray:
+    """GT disparity ``[T,H,W]`` area-averaged to ``h x w`` over valid pixels (holes in-filled by
+    the valid pixels' mean of the same low-resolution cell, or the frame mean)."""
+    valid = depth > 0
+    disp = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0).astype(np.float32)
+    d = F.adaptive_avg_pool2d(torch.from_numpy(disp)[:, None], (h, w))[:, 0]
+    c = F.adaptive_avg_pool2d(torch.from_numpy(valid.astype(np.float32))[:, None], (h, w))[:, 0]
+    out = d / c.clamp_min(1e-6)
+    frame_mean = (d.sum((1, 2)) / c.sum((1, 2)).clamp_min(1e-6))[:, None, None]
+    return torch.where(c > 0, out, frame_mean).numpy()
 
 
 def metrics(pred_disp: np.ndarray, gt: np.ndarray, band: np.ndarray) -> dict:
@@ -170,7 +170,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="benchmarks/results/upsample_eval.json")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    root = _data_root(args.data_root)
+    root = data_root(args.data_root, "upsample_eval")
 
     from depthsync_plugins.builtin.small import SmallDepthModel
 
@@ -185,7 +185,7 @@ def main(argv=None) -> int:
 
     model = SmallDepthModel()
     eps = GUIDED_DEFAULTS["eps"] if args.eps is None else args.eps
-    report = {"command": "python benchmarks/upsample_eval.py " + " ".join(sys.argv[1:] if argv is None else argv),
+    report = {"command": "python -m benchmarks.upsample_eval " + " ".join(sys.argv[1:] if argv is None else argv),
               "model": f"{model.name} {model.version}", "preset": "baseline", "processing": list(model.default_resolution),
               "window": args.window, "overlap": args.overlap, "frames": args.frames,
               "alignment": "global least-squares scale+shift in disparity space per method",
@@ -218,8 +218,6 @@ def main(argv=None) -> int:
                "joint_bilateral_plain": metrics(jbp, gt, band),
                "guided": {**metrics(gui, gt, band), "seconds": round(t_gui, 2)},
                "registration": registration(frames, gt)}
-        from upsample_tune import oracle_disparity
-
         h, w = disp.shape[1:]
         oracle = oracle_disparity(gt, h, w)
         res["oracle"] = {"bilinear": metrics(upsample_bilinear(oracle, H, W), gt, band),
@@ -235,8 +233,7 @@ def main(argv=None) -> int:
                 print(f"{name} {H}x{W} {res['frames']} frames  {label:6s} {method:21s}  AbsRel {m['abs_rel']:.5f}  "
                       f"d1 {m['delta1']:.4f}  edge AbsRel {m['edge_abs_rel']:.5f}  edge d1 {m['edge_delta1']:.4f}", flush=True)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+        write_json(args.out, report, indent=2)
         print(f"saved {args.out}")
     return 0
 

@@ -19,44 +19,29 @@ the one with the largest mean edge gain on the model's predictions. (Redwood is 
 and depth exactly registered; on it any joint bilateral wins by 20-30 %, which would swamp a
 mean over the real sequences: hence the count.)
 
-    python benchmarks/upsample_tune.py --frames 16 --out benchmarks/results/upsample_tune.json
+    python -m benchmarks.studies.upsample_tune.upsample_tune --frames 16
 """
 from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from upsample_eval import _data_root, edge_band, metrics, predict  # noqa: E402
-
-
-def oracle_disparity(depth: np.ndarray, h: int, w: int) -> np.ndarray:
-    """GT disparity ``[T,H,W]`` area-averaged to ``h x w`` over valid pixels (holes in-filled by
-    the valid pixels' mean of the same low-resolution cell, or the frame mean)."""
-    valid = depth > 0
-    disp = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0).astype(np.float32)
-    d = F.adaptive_avg_pool2d(torch.from_numpy(disp)[:, None], (h, w))[:, 0]
-    c = F.adaptive_avg_pool2d(torch.from_numpy(valid.astype(np.float32))[:, None], (h, w))[:, 0]
-    out = d / c.clamp_min(1e-6)
-    frame_mean = (d.sum((1, 2)) / c.sum((1, 2)).clamp_min(1e-6))[:, None, None]
-    return torch.where(c > 0, out, frame_mean).numpy()
+from benchmarks.common import data_root, write_json
+from benchmarks.upsample_eval import edge_band, metrics, oracle_disparity, predict
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=24)
     p.add_argument("--data-root", default=None)
-    p.add_argument("--out", default="benchmarks/results/upsample_tune.json")
+    p.add_argument("--out", default="benchmarks/studies/upsample_tune/upsample_tune.json")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    root = _data_root(args.data_root) / "train"
+    root = data_root(args.data_root, "upsample_tune") / "train"
 
     from depthsync_plugins.builtin.small import SmallDepthModel
 
@@ -124,8 +109,7 @@ def main(argv=None) -> int:
                                           for m, v in summary.items()},
               "chosen": best}
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+        write_json(args.out, report, indent=2)
         print(f"saved {args.out}")
     return 0
 

@@ -269,7 +269,7 @@ def test_the_start_takes_a_wide_baseline_when_the_window_allows(walk):
 
 def test_noisy_tracks_keep_the_rotations_on_a_validation_walk(validation_walk):
     """The first window of validation walk 9,100,001 (96x128): with 0.2 px of noise on exact tracks, a
-    start 4-16 frames wide posed frame 60 34 degrees off (``benchmarks/odometry_rotation.py`` before the
+    start 4-16 frames wide posed frame 60 34 degrees off (``benchmarks/studies/odometry/odometry_rotation.py`` before the
     wide tier); the wide start keeps every frame's rotation within a degree."""
     sc, exact_tracks = validation_walk
     pts, vis = exact_tracks(sc, 0, 90, 0.2, seed=0)
@@ -280,17 +280,11 @@ def test_noisy_tracks_keep_the_rotations_on_a_validation_walk(validation_walk):
 
 @pytest.fixture(scope="module")
 def validation_walk():
-    """Validation walk 9,100,001 at 96x128 and the benchmark's exact-track maker (``odometry_drift.py``)."""
-    import importlib.util
-    import os
-
+    """Validation walk 9,100,001 at 96x128 and the exact-track maker the odometry studies use."""
     from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
+    from depthsync_tasks.tracking.exact import exact_tracks
 
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks", "odometry_drift.py")
-    spec = importlib.util.spec_from_file_location("odometry_drift_bench", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return render_walkthrough(9_100_001, num_frames=510, height=96, width=128, rooms=2), bench.exact_tracks
+    return render_walkthrough(9_100_001, num_frames=510, height=96, width=128, rooms=2), exact_tracks
 
 
 def test_the_bundle_adjustment_converges_to_the_truth(walk):

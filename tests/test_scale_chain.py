@@ -1,14 +1,9 @@
-"""benchmarks/scale_chain.py: the overlap's relative scale against the ground truth's."""
+"""evaluation.scale_chain: the overlap's relative scale against the ground truth's."""
 from __future__ import annotations
-
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 
-_spec = importlib.util.spec_from_file_location("scale_chain", Path(__file__).resolve().parent.parent / "benchmarks" / "scale_chain.py")
-scale_chain = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(scale_chain)
+from depthsync_tasks.evaluation import scale_chain
 
 
 def _windows(gt_disp, affine, size=8, stride=6, noise=0.0, seed=0):

@@ -254,26 +254,23 @@ def test_walkthrough_validation_enters_the_score(tmp_path):
     assert f"walk_{cfg.val_walk_seed}/abs_rel" in m
 
 
-def test_export_checkpoint_writes_the_runs_ema(tmp_path, capsys):
-    """benchmarks/export_checkpoint.py: a run's last.pt -> the EMA as shipped-format weights."""
-    import importlib.util
-
+def test_export_checkpoint_writes_the_runs_ema(tmp_path):
+    """training.checkpoint_export: a run's last.pt -> the EMA as shipped-format weights."""
     from safetensors.torch import load_file
 
-    spec = importlib.util.spec_from_file_location(
-        "export_checkpoint", Path(__file__).resolve().parent.parent / "benchmarks" / "export_checkpoint.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from depthsync_tasks.training.checkpoint_export import export_checkpoint
+
     t = tr.Trainer(_cfg(tmp_path / "run", steps=3), real=_fake_sequences(), val_real=[], log=lambda m: None)
     t.run()
-    assert mod.main([str(tmp_path / "run"), str(tmp_path / "w")]) == 0
+    assert export_checkpoint(tmp_path / "run", tmp_path / "w") == (tmp_path / "run" / "last.pt", 3)
     sd = load_file(str(tmp_path / "w.safetensors"))
     ema = t.state.ema.state_dict()
     assert set(sd) == set(ema) and all(torch.equal(sd[k], ema[k]) for k in sd)
     assert not all(torch.equal(sd[k], t.state.net.state_dict()[k]) for k in sd)  # the EMA, not the raw weights
     meta = json.loads((tmp_path / "w.json").read_text())
     assert meta["step"] == 3 and meta["model"] == t.state.ema.cfg.to_dict()
-    with pytest.raises(SystemExit):
-        mod.main([str(tmp_path / "absent"), str(tmp_path / "x")])
-    assert "expected a training run's folder with last.pt" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="expected a training run's folder with last.pt"):
+        export_checkpoint(tmp_path / "absent", tmp_path / "x")
+    torch.save({"step": 1}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a depthsync train checkpoint"):
+        export_checkpoint(tmp_path / "other.pt", tmp_path / "x")

@@ -1,0 +1,56 @@
+"""What the benchmark tools and studies share: the shared data folder, its evaluation sequences, and
+writing a result as JSON."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: 7-Scenes RedKitchen's camera (its frames carry no intrinsics of their own)
+SEVEN_SCENES_K = np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]])
+
+#: the sequences :func:`load_sequence` knows: name -> what it is
+SEQUENCES = {
+    "7scenes": "7-Scenes RedKitchen (evaluation only, never trained on)",
+    "tum": "TUM fr1_rpy (used in training the shipped weights)",
+    "sun3d1": "SUN3D MIT 76 studyroom fragment 1 (the training runs' validation, held out of training)",
+    "sun3d2": "SUN3D MIT 76 studyroom fragment 2 (the training runs' validation, held out of training)",
+}
+
+
+def data_root(explicit: str | None, tool: str) -> Path:
+    """The shared data folder: ``explicit`` (``--data-root``) or the first of
+    ``depthsync_tasks.training.shared_data.data_root_candidates``; exits with a message naming
+    ``tool`` when there is none."""
+    from depthsync_tasks.training.shared_data import find_data_root
+
+    root = find_data_root(explicit)
+    if root is None or not root.exists():
+        raise SystemExit(f"{tool}: cannot find the shared data folder"
+                         f"{f' {root}' if root else ''}; pass --data-root")
+    return root
+
+
+def load_sequence(name: str, root: Path, frames: int):
+    """The first ``frames`` frames of one of :data:`SEQUENCES` under ``root`` (a training-reader sequence:
+    RGB, depth, intrinsics, poses)."""
+    from depthsync_tasks.training import read_frames_folder, read_tum
+
+    if name == "7scenes":
+        return read_frames_folder(root / "7scenes_redkitchen", max_frames=frames, intrinsics=SEVEN_SCENES_K)
+    if name == "tum":
+        return read_tum(root / "tum_fr1_rpy", max_frames=frames)
+    if name in ("sun3d1", "sun3d2"):
+        return read_frames_folder(root / "train" / "sun3d_mit_76_studyroom" / f"fragment-{name[-1]}-rgbd-frames",
+                                  max_frames=frames)
+    raise ValueError(f"unknown sequence {name!r}; expected one of {', '.join(SEQUENCES)}")
+
+
+def write_json(path: str | Path, doc: Any, indent: int = 1, **dump_options: Any) -> Path:
+    """Write ``doc`` as JSON to ``path`` (its folder created), ending with a newline."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=indent, **dump_options) + "\n")
+    return path
