@@ -48,8 +48,8 @@ def test_presets_differ_only_in_switches():
     assert all((c.post.anchor_min_parallax_ratio > 0) == (n in anchored) for n, c in p.items())
     # the pooled fit past a window's anchored frames is tracked-cameras' alone (known-cameras' keys unchanged)
     assert all((c.post.anchor_edge_frames > 0) == (n == "tracked-cameras") for n, c in p.items())
-    # the converged adjustment and the anchoring changes measured with it are options, in no preset (README,
-    # "Converging the bundle adjustment": the validation walks did not favour them)
+    # the converged adjustment and the anchoring changes measured with it are options, in no preset
+    # (docs/measurements.md, "Converging the bundle adjustment": the validation walks did not favour them)
     assert not any(c.post.anchor_bridge or c.post.anchor_min_segment_frames for c in p.values())
     assert all(c.post.anchor_adjustment == "lbfgs" and c.post.anchor_link == "ratio" for c in p.values())
     lm = p["tracked-cameras"].override({"post.anchor_adjustment": "lm"})

@@ -234,14 +234,14 @@ def _load_sample_module():
 
 
 def test_every_hook_is_documented_with_its_signature():
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "plugins.md").read_text()
     assert HOOK_NAMES, "no hooks found"
     for name in HOOK_NAMES:
         fn = getattr(hookspecs, name)
         assert inspect.getdoc(fn), f"hook {name} has no docstring"
         sig = f"def {name}{inspect.signature(fn)}"
         sig = sig.replace("'", "")
-        assert sig in readme, f"README does not document hook {name} with its exact signature: {sig}"
+        assert sig in readme, f"docs/plugins.md does not document hook {name} with its exact signature: {sig}"
 
 
 def test_every_hook_has_a_test():

@@ -344,7 +344,7 @@ def test_object_stores_have_no_lock():
     store = DepthStore.open("memory://depthsync-lock-test/s.zarr")
     assert store.video_lock("v") is None and not store.video_in_use("v")
     with store.lock_video("v", timeout=0):
-        with store.lock_video("v", timeout=0):  # no exclusion there (see the README)
+        with store.lock_video("v", timeout=0):  # no exclusion there (docs/operations.md, "Other object stores")
             pass
 
 

@@ -14,7 +14,7 @@ from depthsync_tasks.inputs.synthetic import render_scene, render_walkthrough, t
 
 torch.set_num_threads(1)
 
-SEED = 910001  # the benchmark's walkthrough (README, "Measured figures")
+SEED = 910001  # the benchmark's walkthrough (docs/results.md, "Long videos, in short")
 
 
 @pytest.fixture(scope="module")
