@@ -2,7 +2,9 @@
 writing a result as JSON."""
 from __future__ import annotations
 
+import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -54,3 +56,22 @@ def write_json(path: str | Path, doc: Any, indent: int = 1, **dump_options: Any)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(doc, indent=indent, **dump_options) + "\n")
     return path
+
+
+def require_folders(parser: argparse.ArgumentParser, items: list[tuple[str | None, str]]) -> None:
+    """Each ``(path, flag)`` given (not None) is a folder, else the parser's error naming the flag."""
+    for path, what in items:
+        if path is not None and not os.path.isdir(path):
+            parser.error(f"{what} {path!r}: no such folder")
+
+
+def parse_sets(parser: argparse.ArgumentParser, items: list[str], example: str) -> dict:
+    """``--set KEY=JSON`` items as a dict; a value that is not JSON is the parser's error (``example`` shows one)."""
+    out = {}
+    for kv in items:
+        k, _, v = kv.partition("=")
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            parser.error(f"--set {kv!r}: the value must be JSON (e.g. {example})")
+    return out

@@ -1,6 +1,6 @@
 """`depthsync demo` twice on one store: the first run computes everything, the second none.
 
-    python benchmarks/demo_cache.py [--out DIR] [--always-flow] [-- extra demo arguments]
+    python -m benchmarks.demo_cache [--out DIR] [--always-flow] [-- extra demo arguments]
 
 Prints both wall-clock times (each a fresh `depthsync demo` process, so imports and start-up are
 counted) and their ratio, and checks from the second run's JSON that it computed no task. With

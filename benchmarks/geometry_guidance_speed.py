@@ -1,6 +1,6 @@
 """Speed of the geometry guidance (``losses.optimize_depth``) per AdamW iteration.
 
-    python benchmarks/geometry_guidance_speed.py [--frames 24 90] [--height 96] [--width 128] [--iters 10]
+    python -m benchmarks.geometry_guidance_speed [--frames 24 90] [--height 96] [--width 128] [--iters 10]
                                                  [--threads 1] [--seed 0] [--memory]
 
 For each window length T: a synthetic scene (``synthetic.render_scene``), tracks from

@@ -1,7 +1,7 @@
 """Peak memory in video length (issue 11, part 1): a ``baseline`` run of ``depthsync run`` on
 synthetic walkthroughs of growing length, and on a long video file at 480x640.
 
-    python benchmarks/memory.py --out benchmarks/results/memory.json [--lengths 300 1500 3000] [--native 1000]
+    python -m benchmarks.memory --out benchmarks/results/memory.json [--lengths 300 1500 3000] [--native 1000]
 
 One walkthrough of the longest length is rendered once (``render_walkthrough``, seed 930001, at the
 default model's 96x128, 2 + frames // 1000 rooms) into ``--cache`` (generic folder format, with
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
         "cpu_s_per_frame_ratio_longest_vs_shortest": round(hi["cpu_s_per_frame"] / lo["cpu_s_per_frame"], 3),
         "target": "peak RSS at the longest <= 1.1x the shortest; time per frame within 10 %",
     }
-    doc = {"command": "python benchmarks/memory.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    doc = {"command": "python -m benchmarks.memory " + " ".join(argv if argv is not None else sys.argv[1:]),
            "seed": SEED, "rows": rows, "summary": summary}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")

@@ -1,6 +1,6 @@
 """Collection throughput (issue 11, part 6): orchestration overhead, Dask speed-up, S3 vs a folder.
 
-    python benchmarks/throughput.py --out benchmarks/results/throughput.json [--clips 200] [--parts a b c]
+    python -m benchmarks.throughput --out benchmarks/results/throughput.json [--clips 200] [--parts a b c]
 
 (a) ``--clips`` short clips (8 frames, the default model at its default resolution) run locally,
     once with a ``video`` flow run per clip (the default) and once batched (``--batch``: clips per

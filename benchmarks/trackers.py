@@ -1,6 +1,6 @@
 """Accuracy and speed of the built-in point trackers on synthetic scenes with exact correspondences.
 
-    python benchmarks/trackers.py [--seeds 0 1 2] [--frames 48] [--height 192] [--width 256] [--moving 0]
+    python -m benchmarks.trackers [--seeds 0 1 2] [--frames 48] [--height 192] [--width 256] [--moving 0]
 
 For each tracker and scene: median and 90th-percentile end-point error (pixels) over visible points
 between adjacent frames and between frames 10 apart (tracks chained through the 10 frames), against

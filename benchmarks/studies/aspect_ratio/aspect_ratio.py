@@ -21,8 +21,8 @@ disparity upsampled bilinearly to the sequence's own size and aligned there the 
 With ``--above``, instead: the two SUN3D fragments as recorded (4:3) at 96x128 and above the training
 resolution (144x192, 192x256), the same runs and metrics.
 
-    python benchmarks/aspect_ratio.py --out benchmarks/results/aspect_ratio.json
-    python benchmarks/aspect_ratio.py --above --out benchmarks/results/aspect_ratio_above.json
+    python -m benchmarks.studies.aspect_ratio.aspect_ratio --out benchmarks/studies/aspect_ratio/results/aspect_ratio.json
+    python -m benchmarks.studies.aspect_ratio.aspect_ratio --above --out benchmarks/studies/aspect_ratio/results/aspect_ratio_above.json
 """
 from __future__ import annotations
 
@@ -36,17 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import data_root
+
 WIDE = ["96x128", "default"]  # "default": no --resolution (96x176 for 16:9 since the rule)
 TALL = ["96x128", "144x80", "128x80"]
-
-
-def _data_root(arg: str | None) -> Path:
-    from depthsync_flows.cli.train import default_data_root  # the training command's search for ../shared/data
-
-    root = Path(arg or default_data_root())
-    if not root.exists():
-        raise SystemExit(f"aspect_ratio: no shared data folder at {root}; pass --data-root")
-    return root
 
 
 def crop_folder(src: Path, dst: Path, hw: tuple[int, int], max_frames: int) -> None:
@@ -113,7 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--above", action="store_true", help="4:3 fragments above the training resolution instead")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    data, work = _data_root(a.data_root), Path(a.work)
+    data, work = data_root(a.data_root, "aspect_ratio"), Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     sun = data / "train" / "sun3d_mit_76_studyroom"
     if a.above:
@@ -166,7 +159,7 @@ def _measure(jobs: list, store: str, a: argparse.Namespace, argv) -> int:
             print(f"{name:36s} {res:8s} -> {'x'.join(map(str, s['resolution'])):7s} {s['abs_rel']:.4f} / "
                   f"{s['delta1']:.3f} | {s['native_abs_rel']:.4f} / {s['native_delta1']:.3f}")
     if a.out:
-        out = {"command": "python benchmarks/aspect_ratio.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        out = {"command": "python -m benchmarks.studies.aspect_ratio.aspect_ratio " + " ".join(sys.argv[1:] if argv is None else argv),
                "max_frames": a.max_frames, "seeds": a.seeds, "rows": rows, "summary": summary}
         Path(a.out).write_text(json.dumps(out, indent=1))
     return 0

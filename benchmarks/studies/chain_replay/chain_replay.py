@@ -13,7 +13,7 @@ video's reference units times the true depth, median over the frame). Then the w
 over the overlaps and AbsRel / delta1 after one global alignment, AbsRel per window, and the spread of the
 per-frame scale after the global alignment (std of its log).
 
-    python benchmarks/chain_replay.py --raw STORE --tracks STORE --input DIR [--frames N] [--set KEY=JSON ...]
+    python -m benchmarks.studies.chain_replay.chain_replay --raw STORE --tracks STORE --input DIR [--frames N] [--set KEY=JSON ...]
         [--out FILE.json]
 
 Develop on the validation walkthrough 9,100,004 (``synthetic-walk=9100004:1000@384x512``), never on the
@@ -30,6 +30,8 @@ import types
 
 import numpy as np
 import torch
+
+from benchmarks.common import parse_sets, require_folders
 
 
 def _window_dirs(store: str, group: str) -> list[str]:
@@ -124,25 +126,6 @@ def blend(wins: list[tuple[int, int]], outs: list[np.ndarray]) -> np.ndarray:
             pred[s:s + o] = v[:o] * wts + pred[s:s + o] * (1 - wts)
         pred[s + o:e] = v[o:]
     return pred
-
-
-def require_folders(parser: argparse.ArgumentParser, items: list[tuple[str | None, str]]) -> None:
-    """Each ``(path, flag)`` given (not None) is a folder, else the parser's error naming the flag."""
-    for path, what in items:
-        if path is not None and not os.path.isdir(path):
-            parser.error(f"{what} {path!r}: no such folder")
-
-
-def parse_sets(parser: argparse.ArgumentParser, items: list[str], example: str) -> dict:
-    """``--set KEY=JSON`` items as a dict; a value that is not JSON is the parser's error (``example`` shows one)."""
-    out = {}
-    for kv in items:
-        k, _, v = kv.partition("=")
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            parser.error(f"--set {kv!r}: the value must be JSON (e.g. {example})")
-    return out
 
 
 def main(argv=None) -> int:

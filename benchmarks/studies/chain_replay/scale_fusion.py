@@ -2,7 +2,7 @@
 per-window scale at several stiffnesses, blended as the stitch blends them, and scored after one global
 alignment (docs/measurements.md, "Fusing the chain with the model's scale").
 
-    python benchmarks/scale_fusion.py --windows TRACKED_KEY_DIR --input DIR [--raw BASELINE_KEY_DIR]
+    python -m benchmarks.studies.chain_replay.scale_fusion --windows TRACKED_KEY_DIR --input DIR [--raw BASELINE_KEY_DIR]
         [--stiffness 0,3,10,30,100] [--order 1|2] [--out FILE.json]
 
 ``--windows``: the run's key folder (``STORE/VIDEO/windows/KEY/``, the one holding ``w000``...). Each
@@ -26,8 +26,8 @@ import sys
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from chain_replay import blend, require_folders  # noqa: E402  (a sibling script: the stitcher's blend, on values)
+from benchmarks.common import require_folders
+from benchmarks.studies.chain_replay.chain_replay import blend  # the stitcher's blend, on values
 
 
 def _windows(folder: str) -> list[tuple[int, int, np.ndarray, dict]]:
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
         p.error(f"--stiffness {a.stiffness!r}: expected numbers >= 0")
     require_folders(p, [(a.windows, "--windows"), (a.raw, "--raw"), (a.input, "--input")])
     out = fuse(a.windows, a.raw, a.input, lams, a.order)
-    out["command"] = "python benchmarks/scale_fusion.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    out["command"] = "python -m benchmarks.studies.chain_replay.scale_fusion " + " ".join(sys.argv[1:] if argv is None else argv)
     if a.out:
         with open(a.out, "w") as f:
             json.dump(out, f, indent=1)

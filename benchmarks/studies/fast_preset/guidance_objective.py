@@ -1,6 +1,6 @@
 """How far two stitched results' geometry guidance got on its own objective, window by window.
 
-    python benchmarks/guidance_objective.py STORE VIDEO NAME_A=STITCHED_KEY NAME_B=STITCHED_KEY [--out FILE.json]
+    python -m benchmarks.studies.fast_preset.guidance_objective STORE VIDEO NAME_A=STITCHED_KEY NAME_B=STITCHED_KEY [--out FILE.json]
 
 Reads the window records that a benchmark (or ``depthsync run``) stored: ``VIDEO/stitched/KEY`` names its
 window set (attribute ``windows_set``), and every window's record holds, per guided denoising step, the
@@ -92,7 +92,7 @@ def main(argv=None) -> None:
     print(f"{na} ends lower than {nb} in {lower} of {len(rows)} guided steps")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"command": "python benchmarks/guidance_objective.py " + " ".join(argv or sys.argv[1:]),
+            json.dump({"command": "python -m benchmarks.studies.fast_preset.guidance_objective " + " ".join(argv or sys.argv[1:]),
                        "store": args.store, "video": args.video, "results": {na: ka, nb: kb}, "rows": rows,
                        "lower": {"name": na, "count": lower, "of": len(rows)}}, f, indent=1)
 

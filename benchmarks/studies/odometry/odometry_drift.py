@@ -21,8 +21,8 @@ correspondences of points seeded on an 8-pixel grid every 10 frames, visible whe
 ``exact+N`` (the same with Gaussian noise of N pixels): what the odometry does with perfect and with
 slightly noisy tracks.
 
-    python benchmarks/odometry_drift.py [--seeds 9100001 9100002 9100003] [--frames 510] [--rooms 2]
-        [--trackers lk,dis,exact,exact+0.2] [--out benchmarks/results/odometry_drift.json]
+    python -m benchmarks.studies.odometry.odometry_drift [--seeds 9100001 9100002 9100003] [--frames 510] [--rooms 2]
+        [--trackers lk,dis,exact,exact+0.2] [--out benchmarks/studies/odometry/results/odometry_drift.json]
 """
 from __future__ import annotations
 
@@ -125,7 +125,7 @@ def main(argv=None) -> int:
     rows = [run(s, args.frames, args.rooms, t) for s in args.seeds for t in args.trackers.split(",")]
     if args.out:
         with open(args.out, "w") as fh:
-            json.dump({"command": "python benchmarks/odometry_drift.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+            json.dump({"command": "python -m benchmarks.studies.odometry.odometry_drift " + " ".join(argv if argv is not None else sys.argv[1:]),
                        "rows": rows}, fh, indent=1)
     return 0
 

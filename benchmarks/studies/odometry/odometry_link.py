@@ -3,12 +3,12 @@ overlap's cameras to the frames past it? (docs/measurements.md, "Converging the 
 
 On a validation walkthrough (96x128; never the held-out 910001), windows of 90 frames start every 60; each
 gets the *true* cameras for its first 30 frames (the overlap, as a perfect previous window would give them)
-and exact tracks (``odometry_drift.exact_tracks``) with Gaussian pixel noise. Printed per window: the median
+and exact tracks (``depthsync_tasks.tracking.exact.exact_tracks``) with Gaussian pixel noise. Printed per window: the median
 ratio of the estimated to the true distance of the frames past the overlap from the last overlap frame
 (1.0: the scale carried over), then the mean of its log over the windows: the bias per link, which a chain
 of windows compounds.
 
-    python benchmarks/odometry_link.py [--seed 9100001] [--noise 0.2] [--set KEY=JSON ...] [--out FILE.json]
+    python -m benchmarks.studies.odometry.odometry_link [--seed 9100001] [--noise 0.2] [--set KEY=JSON ...] [--out FILE.json]
 
 ``--set`` passes keyword arguments to ``track_odometry`` (``ba_iters=0``: no bundle adjustment).
 """
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 
@@ -31,9 +30,8 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="a track_odometry keyword")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from chain_replay import parse_sets
-    from odometry_drift import exact_tracks
+    from benchmarks.common import parse_sets
+    from depthsync_tasks.tracking.exact import exact_tracks
 
     kw = parse_sets(ap, a.set, "ba_iters=0")
     torch.set_num_threads(1)
@@ -64,7 +62,7 @@ def main(argv=None) -> int:
         rows.append({"start": start, "posed": int(info.get("posed", 0)), "path_ratio": ratio, "seconds": seconds})
         print(f"window at {start:3d}: {rows[-1]['posed']} posed, path ratio {ratio:.4f}, {seconds:.1f} s", flush=True)
     logs = np.log([r["path_ratio"] for r in rows if np.isfinite(r["path_ratio"])])
-    out = {"command": "python benchmarks/odometry_link.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    out = {"command": "python -m benchmarks.studies.odometry.odometry_link " + " ".join(argv if argv is not None else sys.argv[1:]),
            "seed": a.seed, "noise": a.noise, "odometry": kw, "windows": rows, "mean_log_ratio": float(logs.mean())}
     print(f"mean log path ratio {out['mean_log_ratio']:+.4f}")
     if a.out:

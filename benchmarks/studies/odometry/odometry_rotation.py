@@ -4,17 +4,16 @@ its distorted reconstruction even with tracks at the source resolution).
 
 For validation walkthroughs (seeds 9,100,001.., 510 frames, 2 rooms, never trained on), the window starting
 at ``--start`` (90 frames) is posed by ``track_odometry`` from the true correspondences of grid points
-(``odometry_drift.exact_tracks``) with Gaussian noise of 0, 0.1, 0.2 and 0.4 pixels; printed: the start pair
+(``depthsync_tasks.tracking.exact.exact_tracks``) with Gaussian noise of 0, 0.1, 0.2 and 0.4 pixels; printed: the start pair
 the odometry chose, the points it kept, and the error of each frame's rotation relative to the window's first
 frame (degrees) against the true cameras, at frames 30, 60 and 89.
 
-    python benchmarks/odometry_rotation.py [--seeds 9100001 9100002 9100003] [--start 0] [--out FILE.json]
+    python -m benchmarks.studies.odometry.odometry_rotation [--seeds 9100001 9100002 9100003] [--start 0] [--out FILE.json]
 """
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
 import numpy as np
@@ -35,8 +34,7 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.1, 0.2, 0.4])
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from odometry_drift import exact_tracks
+    from depthsync_tasks.tracking.exact import exact_tracks
 
     from depthsync_tasks.geometry.odometry import track_odometry
     from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
@@ -59,7 +57,7 @@ def main(argv=None) -> int:
                   flush=True)
     if a.out:
         with open(a.out, "w") as fh:
-            json.dump({"command": "python benchmarks/odometry_rotation.py " + " ".join(argv or sys.argv[1:]),
+            json.dump({"command": "python -m benchmarks.studies.odometry.odometry_rotation " + " ".join(argv or sys.argv[1:]),
                        "rows": rows}, fh, indent=1)
     return 0
 

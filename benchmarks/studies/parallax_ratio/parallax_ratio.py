@@ -12,7 +12,7 @@ The sequences: TUM fr1_rpy (trained on; the rotating camera on which the anchori
 fragments (validation), Replica office0's keyframes (trained on), and the validation walkthroughs
 9,100,001-2 (510 frames, 2 rooms, rendered at 384x512 into ``--walks``, once). 7-Scenes is not read.
 
-    python benchmarks/parallax_ratio.py [--walks DIR] [--out FILE.json]
+    python -m benchmarks.studies.parallax_ratio.parallax_ratio [--walks DIR] [--out FILE.json]
 """
 from __future__ import annotations
 
@@ -24,17 +24,17 @@ import os
 import numpy as np
 import torch
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-DATA = os.path.normpath(os.path.join(HERE, "..", "..", "shared", "data"))
+from benchmarks.common import data_root
 
 
 def sequences(walks: str) -> list[tuple[str, str, int]]:
     from depthsync_flows.benchmark import parse_dataset
 
-    seqs = [("tum_fr1_rpy", os.path.join(DATA, "tum_fr1_rpy"), 300)]
+    data = str(data_root(None, "parallax_ratio"))
+    seqs = [("tum_fr1_rpy", os.path.join(data, "tum_fr1_rpy"), 300)]
     for frag in ("fragment-1-rgbd-frames", "fragment-2-rgbd-frames"):
-        seqs.append((f"sun3d_{frag[:10]}", os.path.join(DATA, "train", "sun3d_mit_76_studyroom", frag), 50))
-    seqs.append(("replica_office0_keyframes", os.path.join(DATA, "train", "replica_office0_keyframes"), 81))
+        seqs.append((f"sun3d_{frag[:10]}", os.path.join(data, "train", "sun3d_mit_76_studyroom", frag), 50))
+    seqs.append(("replica_office0_keyframes", os.path.join(data, "train", "replica_office0_keyframes"), 81))
     for seed in (9_100_001, 9_100_002):
         ds = parse_dataset(f"synthetic-walk={seed}:510:2@384x512", walks)
         seqs.append((f"walk_{seed}", ds.path, 510))
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     torch.set_num_threads(int(os.environ.get("DEPTHSYNC_THREADS", "1")))
-    results = {"command": "python benchmarks/parallax_ratio.py" + (f" --out {a.out}" if a.out else ""),
+    results = {"command": "python -m benchmarks.studies.parallax_ratio.parallax_ratio" + (f" --out {a.out}" if a.out else ""),
                "sequences": {}}
     for name, path, frames in sequences(a.walks):
         rows = window_ratios(path, frames)

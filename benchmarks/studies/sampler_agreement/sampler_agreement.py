@@ -16,7 +16,7 @@ a folder input:
   free of the initial noise);
 * 1 step vs 5 steps: one window's two predictions, for reference.
 
-    python benchmarks/sampler_agreement.py FOLDER [--weights NAME] [--frames 1200] [--window 24] [--overlap 8]
+    python -m benchmarks.studies.sampler_agreement.sampler_agreement FOLDER [--weights NAME] [--frames 1200] [--window 24] [--overlap 8]
 """
 from __future__ import annotations
 
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
         rows["next window, shared noise"].append(corr(f0[L - o :], f1[:o]))
         rows["next window, 1 step"].append(corr(q0[L - o :], q1[:o]))
         rows["1 step vs 5 steps"].append(corr(q0[L - o :], p0[L - o :]))
-    report = {"command": "python benchmarks/sampler_agreement.py " + " ".join(sys.argv[1:] if argv is None else argv),
+    report = {"command": "python -m benchmarks.studies.sampler_agreement.sampler_agreement " + " ".join(sys.argv[1:] if argv is None else argv),
               "model": f"{model.name} {model.version}", "windows_at": starts, "window": L, "overlap": o,
               "median": {k: float(np.median(v)) for k, v in rows.items()}, "min": {k: float(np.min(v)) for k, v in rows.items()}}
     for k, v in rows.items():

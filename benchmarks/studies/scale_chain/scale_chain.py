@@ -17,7 +17,7 @@ Chained over the video, the fitted scales multiply: ``chain`` is the log of the 
 fitted over the true relative scales up to each window (0 everywhere for a perfect fit), whose
 spread is the drift that chained alignment adds.
 
-    python benchmarks/scale_chain.py STORE [--video NAME] [--presets baseline] [--out FILE.json]
+    python -m benchmarks.studies.scale_chain.scale_chain STORE [--video NAME] [--presets baseline] [--out FILE.json]
 """
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
 
     st = DepthStore.open(args.store, mode="r")
     wanted = set(args.presets.split(","))
-    report = {"command": "python benchmarks/scale_chain.py " + " ".join(sys.argv[1:] if argv is None else argv), "videos": {}}
+    report = {"command": "python -m benchmarks.studies.scale_chain.scale_chain " + " ".join(sys.argv[1:] if argv is None else argv), "videos": {}}
     for name in st.video_ids():
         if args.video and name != args.video:
             continue

@@ -34,7 +34,7 @@ Three checks, each printed as a table:
 ``val``     the training runs' validation (SUN3D fragments + held-out synthetic seeds) of each
             ``--weights`` with three sampling-noise seeds: how much of a validation gain is noise.
 
-    python benchmarks/small_model_diagnose.py [--weights PATH] [--checks clips,motion,val,drift,anchors,sampling]
+    python -m benchmarks.studies.small_model_diagnose.small_model_diagnose [--weights PATH] [--checks clips,motion,val,drift,anchors,sampling]
 """
 from __future__ import annotations
 
@@ -48,8 +48,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from small_model_eval import _data_root  # noqa: E402
+from benchmarks.common import data_root
 
 
 def _rank_corr(a: np.ndarray, b: np.ndarray) -> float:
@@ -345,7 +344,7 @@ def main(argv=None) -> int:
 
     from depthsync_tasks.training import read_training_sets
 
-    root = _data_root(args.data_root)
+    root = data_root(args.data_root, "small_model_diagnose")
     checks = set(args.checks.split(","))
     res: dict = {}
     if "val" in checks:

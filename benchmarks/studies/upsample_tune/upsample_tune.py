@@ -10,7 +10,7 @@ key frames, SUN3D seq-01 and SUN3D fragment-1 (real). For each, two low-resoluti
 Methods: bilinear, the colour guided filter (``upsample_guided`` at its defaults), plain joint
 bilateral upsampling over a grid of (sigma_spatial, sigma_range), and the gated joint bilateral
 (``gate_tau``: bilinear on smooth surfaces, joint bilateral at the values' discontinuities) over a
-grid of (gate_tau, sigma_range). Metrics as in ``benchmarks/upsample_eval.py`` (one global
+grid of (gate_tau, sigma_range). Metrics as in ``benchmarks.upsample_eval`` (one global
 scale+shift in disparity, AbsRel over all valid pixels and within 2 px of GT depth edges). Changes
 are relative to bilinear on the same input, in %. The chosen defaults (``JBU_DEFAULTS``): among
 the settings that do not degrade the oracle (AbsRel no worse than bilinear on at least 3 of the 4
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=24)
     p.add_argument("--data-root", default=None)
-    p.add_argument("--out", default="benchmarks/studies/upsample_tune/upsample_tune.json")
+    p.add_argument("--out", default="benchmarks/studies/upsample_tune/results/upsample_tune.json")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     root = data_root(args.data_root, "upsample_tune") / "train"
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
               f"  oracle AbsRel per seq: {' '.join(f'{x:+.2f}' for x in rel(m, 'oracle', 'abs_rel'))}")
     print("chosen:", best, "mean % change vs bilinear (edge, all) on model predictions:", summary[best]["model"],
           "on the oracle:", summary[best]["oracle"])
-    report = {"command": "python benchmarks/upsample_tune.py " + " ".join(sys.argv[1:] if argv is None else argv),
+    report = {"command": "python -m benchmarks.studies.upsample_tune.upsample_tune " + " ".join(sys.argv[1:] if argv is None else argv),
               "frames": args.frames, "sequences": list(seqs), "results": table,
               "rule": "oracle AbsRel no worse than bilinear on >= n-1 sequences, mean oracle edge lower, model mean "
                       "AbsRel and edge no worse; then the largest mean edge gain on the model (changes in %)",

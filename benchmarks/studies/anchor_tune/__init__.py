@@ -1,0 +1,1 @@
+"""Which smoothing width and prior weight of post.anchor (known-cameras), and what the post geometry adds."""

@@ -1,0 +1,1 @@
+"""The fast preset against paper: guidance time, metrics, and where their consistency differs."""

@@ -1,0 +1,1 @@
+"""How much two predictions of the same frames agree: the precondition of scale guidance."""

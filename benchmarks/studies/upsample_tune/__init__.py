@@ -1,0 +1,1 @@
+"""The joint bilateral upsampler's parameters, chosen on training sequences only."""
