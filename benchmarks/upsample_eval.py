@@ -87,7 +87,8 @@ def oracle_disparity(depth: np.ndarray, h: int, w: int) -> np.ndarray:
 
 
 def metrics(pred_disp: np.ndarray, gt: np.ndarray, band: np.ndarray) -> dict:
-    from depthsync_tasks.evaluation.metrics import abs_rel, align_disparity_global, delta1
+    from depthsync_tasks.evaluation.alignment import align_disparity_global
+    from depthsync_tasks.evaluation.metrics import abs_rel, delta1
 
     aligned, params = align_disparity_global(pred_disp, gt, None, "disparity", None)
     valid = np.isfinite(gt) & (gt > 0) & (gt <= params["max_depth"])

@@ -131,7 +131,7 @@ def _visuals(store_url: str, video_id: str, stitched: dict[str, str], frames_ref
     """Image column over time and one frame's error maps, from the stored results."""
     from depthsync_storage import DepthStore, layout
 
-    from depthsync_tasks.evaluation import metrics as M
+    from depthsync_tasks.evaluation import alignment as M
     from depthsync_flows import tasks
 
     v = DepthStore.open(store_url).video(video_id)

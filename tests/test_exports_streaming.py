@@ -191,7 +191,7 @@ def test_streamed_export_has_the_values_of_the_in_memory_export(tmp_path, monkey
 
 
 def test_align_to_gt_is_the_global_fit_and_anchors_gt_draw_the_in_memory_pixels(tmp_path, monkeypatch):
-    from depthsync_tasks.evaluation.metrics import align_disparity_global
+    from depthsync_tasks.evaluation.alignment import align_disparity_global
 
     T = 13
     d = make_store(tmp_path, T)

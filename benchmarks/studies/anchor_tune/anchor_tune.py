@@ -63,7 +63,8 @@ def _scale_jitter(q: np.ndarray, g: np.ndarray) -> tuple[float, float]:
 
 def _window_mfc(q: np.ndarray, g: np.ndarray, c2w: np.ndarray, K: np.ndarray) -> float:
     """MFC (ground-truth poses) of disparity ``q`` after one alignment of the window to ``1/g``."""
-    from depthsync_tasks.evaluation.metrics import align_disparity_global, mfc
+    from depthsync_tasks.evaluation.alignment import align_disparity_global
+    from depthsync_tasks.evaluation.metrics import mfc
 
     return float(mfc(align_disparity_global(q, g)[0], c2w, K)["mfc"])
 

@@ -32,7 +32,8 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     import zarr
 
-    from depthsync_tasks.evaluation.metrics import align_disparity_global, mfc
+    from depthsync_tasks.evaluation.alignment import align_disparity_global
+    from depthsync_tasks.evaluation.metrics import mfc
 
     v = zarr.open_group(args.store, mode="r")[args.video]
     dec = v["decoded"][args.decoded]

@@ -208,7 +208,7 @@ def check_drift(weights: list[str | None], lengths=(24, 48, 90), walks: int = 2,
 def check_anchors(weights: str | None, walks: int = 4, frames: int = 180, L: int = 90, smooth: float = 2.0) -> dict:
     from depthsync_plugins.builtin.small import SmallDepthModel
 
-    from depthsync_tasks.evaluation.metrics import ate
+    from depthsync_tasks.evaluation.poses import ate
     from depthsync_tasks.geometry import chain_relative_poses, invert_pose, relative_poses_pnp
     from depthsync_tasks.geometry.triangulation import anchor_values, triangulate_tracks
     from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
