@@ -5,7 +5,8 @@ presets; the ``depthsync`` subcommands the documents name are the parser's; the 
 docs/operations.md is made of the names in ``depthsync_storage.layout``; every entry of the contracts
 in docs/architecture.md imports and has the parameters it documents; the environment variables the
 documents name are read by the code; the README's test command is the one ``.ci/run`` runs; and every
-relative link and ``#anchor`` in README.md and docs/*.md resolves by GitHub's rules.
+relative link and ``#anchor`` in README.md and docs/*.md resolves by GitHub's rules, and the files and
+benchmark scripts they name exist.
 """
 from __future__ import annotations
 
@@ -304,6 +305,37 @@ def test_documented_environment_variables_are_read():
     assert named, "no DEPTHSYNC_ variables found in the documents"
     unread = sorted(v for v in named if f'"{v}"' not in source)
     assert not unread, f"documented variables no package module reads: {unread}"
+
+
+# ---------------------------------------------------------------------------- files and scripts
+_TOP = ("benchmarks", "tests", "depthsync_tasks", "flows", "plugins", "storage", "docs", ".ci")
+
+
+def _repo_paths(text: str) -> list[str]:
+    """The repository paths a document names in code spans (patterns and placeholders left out)."""
+    pattern = r"`((?:" + "|".join(re.escape(t) for t in _TOP) + r")/[^`\s]*)`"
+    found = re.findall(pattern, text)
+    return [p for p in found if not re.search(r"[*{<]|\.\.\.|…", p)]
+
+
+@pytest.mark.parametrize("doc", DOCUMENTS, ids=lambda p: p.name)
+def test_named_files_exist(doc):
+    missing = sorted({p for p in _repo_paths(_text(doc)) if not (ROOT / p).exists()})
+    assert not missing, f"{doc.name} names files that are not in the repository: {missing}"
+
+
+@pytest.mark.parametrize("doc", DOCUMENTS, ids=lambda p: p.name)
+def test_benchmark_commands_name_scripts_that_exist(doc):
+    text = _text(doc)
+    missing = []
+    for module in re.findall(r"python\s+-m\s+(benchmarks(?:\.\w+)+)", text):
+        path = ROOT / module.replace(".", "/")
+        if not (path.with_suffix(".py").exists() or (path / "__main__.py").exists()):
+            missing.append(module)
+    for script in re.findall(r"python\s+(benchmarks/[\w/]+\.py)", text):
+        if not (ROOT / script).exists():
+            missing.append(script)
+    assert not missing, f"{doc.name} runs benchmark scripts that do not exist: {sorted(set(missing))}"
 
 
 # ---------------------------------------------------------------------------- links
