@@ -10,6 +10,8 @@ from scenes_helpers import box_tracks, camera_path, render_box
 
 from depthsync_tasks import geometry as G
 from depthsync_tasks.evaluation import metrics as M
+from depthsync_tasks.evaluation.alignment import align_disparity_global
+from depthsync_tasks.evaluation.poses import ate, rpe
 from depthsync_tasks.evaluation.streaming import consistency_streaming, evaluate_streaming
 
 torch.set_num_threads(1)
@@ -29,7 +31,7 @@ def reference(pred, gt, space, windows, poses_gt=None, K=None, tracks=None, pnp=
     except ValueError as exc:
         result["consistency"] = err(exc)
     if poses_gt is not None and pred.shape[0] >= 3:
-        aligned = np.asarray(M.align_disparity_global(pred, gt, None, space, None)[0], np.float32)
+        aligned = np.asarray(align_disparity_global(pred, gt, None, space, None)[0], np.float32)
         out = {}
         try:
             out["mfc"] = M.mfc(aligned, poses_gt, K)
@@ -50,7 +52,7 @@ def reference(pred, gt, space, windows, poses_gt=None, K=None, tracks=None, pnp=
             poses = np.asarray(G.chain_relative_poses(rel))
             out["poses"] = {"source": "PnP-RANSAC on tracks and the globally aligned predicted depth, chained",
                             "pairs_found": int(have.sum()), "pairs": int(T - 1)}
-            for name, fn in (("ate", M.ate), ("rpe", M.rpe)):
+            for name, fn in (("ate", ate), ("rpe", rpe)):
                 try:
                     out[name] = fn(poses, poses_gt)
                 except ValueError as exc:
@@ -162,7 +164,7 @@ def test_streaming_without_poses_or_tracks_and_short_videos():
 def test_mfc_over_larger_gaps_carries_frames_across_chunks():
     """max_gap 3 with chunks of 1 and 2 frames: the pairs reach back over several chunks."""
     pred, gt, poses, K, _ = video(tracks=False)
-    aligned = np.asarray(M.align_disparity_global(pred, gt)[0], np.float32)
+    aligned = np.asarray(align_disparity_global(pred, gt)[0], np.float32)
     ref = M.mfc(aligned, poses, K, max_gap=3)
     assert ref["pairs"] == 19 + 18 + 17
     rp, rg = readers(pred, gt)

@@ -7,17 +7,9 @@ import torch
 from scenes_helpers import _rot, camera_path, render_box, scene_tracks
 
 from depthsync_tasks import geometry as G
-from depthsync_tasks.evaluation.metrics import (
-    Statistic,
-    abs_rel,
-    align_disparity_global,
-    ate,
-    delta1,
-    evaluate_depth,
-    mfc,
-    poses_from_depth,
-    rpe,
-)
+from depthsync_tasks.evaluation.alignment import align_disparity_global
+from depthsync_tasks.evaluation.metrics import abs_rel, delta1, evaluate_depth, mfc
+from depthsync_tasks.evaluation.poses import Statistic, ate, poses_from_depth, rpe
 
 torch.set_num_threads(1)
 

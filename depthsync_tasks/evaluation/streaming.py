@@ -4,31 +4,49 @@
 ``[T,H,W]`` arrays. :func:`evaluate_streaming` gives the same result (up to float rounding) from
 ``read_pred(a, b)`` / ``read_gt(a, b)`` (frames ``[a:b]``), holding one chunk or one window at a time:
 
-1. **scan** (chunks): the valid pixels (``metrics._valid_mask``), the largest valid GT and the
+1. **scan** (chunks): the valid pixels (``alignment.valid_mask``), the largest valid GT and the
    centred moments of (disparity, 1/GT), merged chunk to chunk: the global least-squares scale and
-   shift of ``metrics.align_disparity_global`` (``lstsq_scale_shift``'s closed form and checks, the
+   shift of ``alignment.align_disparity_global`` (``lstsq_scale_shift``'s closed form and checks, the
    same error messages), and what ``metrics.consistency``'s constant-prediction fallback needs.
-2. **aligned pass** (chunks): each chunk's aligned depth, formed as ``align_disparity_global`` forms
-   it; sums of AbsRel / delta1, ``metrics.frame_scales`` and the per-frame disparity correlation,
-   and MFC pairs (``geometry.warp_depth`` under GT poses; the last frame is carried to the next chunk).
-3. **windows**: each window read once: the per-window alignment (``align_disparity_global`` on the
-   window, as ``evaluate_depth`` does) and PnP-RANSAC on the globally aligned window depth
-   (``geometry.relative_poses_pnp``), chained into poses for ATE / RPE.
+2. **aligned pass** (chunks): each chunk's aligned depth (``alignment.aligned_depth``); AbsRel /
+   delta1 as sums (``metrics.ErrorSums``), ``metrics.frame_scales`` and ``metrics.frame_correlation``
+   per frame, and MFC pairs (``metrics.mfc_pair_sums`` under GT poses; the last frames are carried
+   to the next chunk).
+3. **windows**: each window read once: the per-window alignment (``metrics.fit_window`` into a
+   ``metrics.WindowTally``, as ``evaluate_depth`` does) and PnP-RANSAC on the globally aligned window
+   depth (``geometry.relative_poses_pnp``), chained into poses for ATE / RPE (``evaluation.poses``).
 
-Sums are float64. Readers may return any array-like (numpy, torch, zarr slices).
+The results are assembled by the same functions as the in-memory ones (``metrics.depth_summary``,
+``consistency_summary``, ``mfc_summary``), so only the order of float64 additions differs.
+Readers may return any array-like (numpy, torch, zarr slices).
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
-from depthsync_tasks.evaluation import metrics as M
-from depthsync_tasks.geometry import chain_relative_poses, relative_pose, relative_poses_pnp, warp_depth
+from depthsync_tasks.evaluation.alignment import aligned_depth, as_float64, constant_depth, to_disparity, valid_mask
+from depthsync_tasks.evaluation.metrics import (
+    ErrorSums,
+    WindowTally,
+    check_windows,
+    consistency_summary,
+    depth_summary,
+    fit_window,
+    frame_correlation,
+    frame_scales,
+    mfc_pair_sums,
+    mfc_poses,
+    mfc_summary,
+)
+from depthsync_tasks.evaluation.poses import ate, rpe
+from depthsync_tasks.geometry import chain_relative_poses, relative_pose, relative_poses_pnp
 from depthsync_tasks.protocols import Tracks
 
-__all__ = ["evaluate_streaming", "consistency_streaming", "GlobalScan", "scan_global"]
+__all__ = ["GlobalScan", "consistency_streaming", "evaluate_streaming", "scan_global"]
 
 #: ``read(a, b)`` -> frames ``[a:b]`` as ``[b-a,H,W]``
 Reader = Callable[[int, int], Any]
@@ -42,9 +60,9 @@ def _chunks(T: int, chunk: int) -> Iterator[tuple[int, int]]:
 
 
 def _read_pair(read_pred: Reader, read_gt: Reader, a: int, b: int, T: int) -> tuple[np.ndarray, np.ndarray]:
-    """Frames ``[a:b]`` of prediction and GT as float64 ``[b-a,H,W]``, ``metrics._check_pair``'s errors."""
-    p = M._np(read_pred(a, b), "pred", 3, "[T,H,W]")
-    g = M._np(read_gt(a, b), "gt_depth", 3, "[T,H,W]")
+    """Frames ``[a:b]`` of prediction and GT as float64 ``[b-a,H,W]``, ``alignment.check_pair``'s errors."""
+    p = as_float64(read_pred(a, b), "pred", 3, "[T,H,W]")
+    g = as_float64(read_gt(a, b), "gt_depth", 3, "[T,H,W]")
     for name, x in (("pred", p), ("gt_depth", g)):
         if x.shape[0] != b - a:
             raise ValueError(f"{name}: frames [{a}:{b}] of {T} read as {x.shape[0]} frames, expected {b - a}")
@@ -99,7 +117,7 @@ class GlobalScan:
         self.valid_pixels, self.level_sum, self.moments = 0, 0.0, _Moments()
         self.max_depth = self.scale = self.shift = self.dmin = self.dmax = None
         self.error: ValueError | None = None  # what align_disparity_global would raise
-        self.space_error: ValueError | None = None  # _to_disparity's (raised after the count check)
+        self.space_error: ValueError | None = None  # to_disparity's (raised after the count check)
 
     @property
     def level(self) -> float:
@@ -112,11 +130,7 @@ class GlobalScan:
     def align(self, p: np.ndarray, valid: np.ndarray, pred_space: str) -> np.ndarray:
         """Aligned depth ``[t,H,W]`` float64 of prediction frames ``p``, formed as
         ``align_disparity_global`` forms it from its scale, shift and ``max_depth``."""
-        md = self.max_depth
-        aligned = self.scale * M._to_disparity(p, valid, pred_space) + self.shift
-        aligned = np.where(np.isfinite(aligned), aligned, 1.0 / md)
-        depth = 1.0 / np.maximum(aligned, 1.0 / md)
-        return np.clip(depth, M.MIN_DEPTH, md)
+        return aligned_depth(to_disparity(p, valid, pred_space), self.scale, self.shift, self.max_depth)
 
 
 def scan_global(read_pred: Reader, read_gt: Reader, T: int, pred_space: str = "disparity",
@@ -125,7 +139,7 @@ def scan_global(read_pred: Reader, read_gt: Reader, T: int, pred_space: str = "d
     st = GlobalScan()
     for a, b in _chunks(T, chunk):
         p, g = _read_pair(read_pred, read_gt, a, b, T)
-        valid = M._valid_mask(g, p, None, None)
+        valid = valid_mask(g, p, None, None)
         k = int(valid.sum())
         st.valid_pixels += k
         if k:
@@ -136,7 +150,7 @@ def scan_global(read_pred: Reader, read_gt: Reader, T: int, pred_space: str = "d
         if st.space_error is not None:
             continue
         try:
-            disp = M._to_disparity(p, valid, pred_space)
+            disp = to_disparity(p, valid, pred_space)
         except ValueError as exc:  # raised after the count check, as align_disparity_global does
             st.space_error = exc
             continue
@@ -177,37 +191,11 @@ def _fit(st: GlobalScan) -> tuple[float, float]:
 
 
 # ---------------------------------------------------------------------- accumulators of pass 2
-class _Depth:
-    """AbsRel and delta1 of the globally aligned depth (``metrics.abs_rel`` / ``metrics.delta1``) as sums."""
-
-    def __init__(self) -> None:
-        self.rel, self.good, self.count = 0.0, 0.0, 0
+class _Depth(ErrorSums):
+    """AbsRel and delta1 of the globally aligned depth, chunk by chunk."""
 
     def add(self, a: int, p: np.ndarray, g: np.ndarray, valid: np.ndarray, aligned: np.ndarray) -> None:
-        pv, gv = aligned[valid], g[valid]
-        self.rel += float((np.abs(pv - gv) / gv).sum())
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.maximum(pv / gv, gv / np.where(pv > 0, pv, np.nan))
-        self.good += float((np.nan_to_num(ratio, nan=np.inf) < 1.25).sum())
-        self.count += int(valid.sum())
-
-
-def _frame_corr(disp: np.ndarray, g: np.ndarray, valid: np.ndarray) -> tuple[float, bool] | None:
-    """``consistency``'s per-frame Pearson r of one frame: ``None`` where left out (fewer than 2
-    pixels, constant truth), ``(0.0, True)`` for a constant predicted frame, else ``(r, False)``."""
-    v = valid & np.isfinite(disp)
-    if v.sum() < 2:
-        return None
-    x = disp[v]
-    y = 1.0 / g[v]
-    y = y - y.mean()
-    if not np.sqrt(np.mean(y * y)) > 1e-9 * max(float(np.abs(1.0 / g[v]).mean()), 1e-300):
-        return None
-    x = x - x.mean()
-    sx = np.sqrt(np.mean(x * x))
-    if not sx > 1e-9 * max(float(np.abs(disp[v]).mean()), 1e-300):
-        return 0.0, True
-    return float(np.mean(x * y) / (sx * np.sqrt(np.mean(y * y)))), False
+        super().add(aligned[valid], g[valid])
 
 
 class _Consistency:
@@ -220,33 +208,16 @@ class _Consistency:
         self.flat = 0
 
     def add(self, a: int, p: np.ndarray, g: np.ndarray, valid: np.ndarray, aligned: np.ndarray) -> None:
-        self.scales.append(M.frame_scales(aligned, g, valid))
-        disp = M._to_disparity(p, valid, self.pred_space) * self.sign
+        self.scales.append(frame_scales(aligned, g, valid))
+        disp = to_disparity(p, valid, self.pred_space) * self.sign
         for i in range(p.shape[0]):
-            r = _frame_corr(disp[i], g[i], valid[i])
+            r = frame_correlation(disp[i], g[i], valid[i])
             if r is not None:
                 self.rs.append(r[0])
                 self.flat += int(r[1])
 
     def result(self) -> dict[str, Any]:
-        scales = np.concatenate(self.scales) if self.scales else np.zeros(0)
-        ok = np.isfinite(scales) & (scales > 0)
-        rs = self.rs
-        return {
-            "frame_scale_spread": float(np.std(np.log(scales[ok]))) if ok.sum() >= 2 else None,
-            "frame_scale_frames": int(ok.sum()),
-            "frame_scales": [float(x) if np.isfinite(x) else None for x in scales],
-            "disparity_corr": float(np.mean(rs)) if rs else None,
-            "disparity_corr_min": float(np.min(rs)) if rs else None,
-            "disparity_corr_frames": len(rs),
-            "disparity_corr_flat_frames": self.flat,
-            "definitions": {
-                "frame_scale_spread": "std over frames of log s_i, s_i = sum(a g) / sum(a^2) per frame, a = disparity "
-                "after one global scale+shift alignment, g = 1/GT (0: every frame on the one global scale)",
-                "disparity_corr": "mean over frames of Pearson r(predicted disparity x sign(global scale), 1/GT) on "
-                "valid pixels; a constant predicted frame counts 0, frames with constant GT are left out",
-            },
-        }
+        return consistency_summary(np.concatenate(self.scales) if self.scales else np.zeros(0), self.rs, self.flat)
 
 
 class _MFC:
@@ -260,13 +231,7 @@ class _MFC:
         self.carry: torch.Tensor | None = None  # the last max_gap frames read
         self.error: ValueError | None = None
         try:
-            self.P = torch.as_tensor(M._np(poses, "gt_poses", 3, "[T,4,4]"))
-            if tuple(self.P.shape) != (T, 4, 4):
-                raise ValueError(f"gt_poses must have shape [T,4,4] = {(T, 4, 4)}, got {tuple(self.P.shape)}")
-            if T < 2:
-                raise ValueError(f"mfc needs at least 2 frames, got {T}")
-            if self.max_gap < 1:
-                raise ValueError(f"max_gap must be >= 1, got {max_gap}")
+            self.P = mfc_poses(poses, T, self.max_gap)
         except ValueError as exc:
             self.error = exc
 
@@ -275,39 +240,29 @@ class _MFC:
         hands ``mfc`` the aligned depth as float32)."""
         if self.error is not None:
             return
-        d = torch.as_tensor(M._np(aligned.astype(np.float32), "depth_pred_aligned", 3, "[T,H,W]"))
+        d = torch.as_tensor(as_float64(aligned.astype(np.float32), "depth_pred_aligned", 3, "[T,H,W]"))
         if not bool((d > 0).all()):
             self.error = ValueError("depth_pred_aligned must be positive everywhere (align and clip it first)")
             return
         buf = d if self.carry is None else torch.cat([self.carry, d])
         off = a - (0 if self.carry is None else self.carry.shape[0])  # frame index of buf[0]
         b = a + d.shape[0]
-        for g in range(1, min(self.max_gap, self.T - 1) + 1):
-            if max(a, g) >= b:
+        for gap in range(1, min(self.max_gap, self.T - 1) + 1):
+            if max(a, gap) >= b:
                 continue
-            jj = torch.arange(max(a, g), b)
-            ii = jj - g
-            warped, valid = warp_depth(buf[jj - off], buf[ii - off], relative_pose(self.P[jj], self.P[ii]), self.K)
-            dj = buf[jj - off]
-            diff = (dj - warped).abs()[valid]
-            self.rel += float((diff / dj[valid]).sum())
-            self.abs += float(diff.sum())
-            self.count += int(valid.sum())
+            jj = torch.arange(max(a, gap), b)
+            ii = jj - gap
+            r, s, n = mfc_pair_sums(buf[jj - off], buf[ii - off], relative_pose(self.P[jj], self.P[ii]), self.K)
+            self.rel += r
+            self.abs += s
+            self.count += n
             self.pairs += int(jj.numel())
         self.carry = buf[-self.max_gap:].clone()
 
     def result(self) -> dict[str, Any]:
         if self.error is not None:
             raise self.error
-        if self.count == 0:
-            raise ValueError("mfc: no pixel of any frame pair projects into its neighbour (check poses and K)")
-        return {
-            "mfc": self.rel / self.count, "mfc_abs": self.abs / self.count,
-            "units": {"mfc": "relative (|d_j - d_i->j| / d_j)", "mfc_abs": "depth units"},
-            "definition": "aligned d_i warped into frame j=i+g with GT poses, compared with d_j; "
-            "mean over valid pixels",
-            "max_gap": self.max_gap, "pairs": self.pairs, "valid_pixels": self.count,
-        }
+        return mfc_summary(self.rel, self.abs, self.count, self.max_gap, self.pairs)
 
 
 def _aligned_pass(read_pred: Reader, read_gt: Reader, T: int, chunk: int, st: GlobalScan, align: Callable,
@@ -315,7 +270,7 @@ def _aligned_pass(read_pred: Reader, read_gt: Reader, T: int, chunk: int, st: Gl
     """Pass 2: every chunk's frames, validity (``max_depth`` applied) and aligned depth to ``parts``."""
     for a, b in _chunks(T, chunk):
         p, g = _read_pair(read_pred, read_gt, a, b, T)
-        valid = M._valid_mask(g, p, None, st.max_depth)
+        valid = valid_mask(g, p, None, st.max_depth)
         aligned = align(p, valid)
         for part in parts:
             part.add(a, p, g, valid, aligned)
@@ -331,28 +286,20 @@ def consistency_streaming(read_pred: Reader, read_gt: Reader, T: int, *, pred_sp
     fallback for a constant prediction (aligned to the constant ``1 / mean(1 / GT)``)."""
     st = scan_global(read_pred, read_gt, T, pred_space, chunk)
     sign = 1.0
-    align = lambda p, valid: st.align(p, valid, pred_space)  # noqa: E731
+    align = lambda p, valid: st.align(p, valid, pred_space)
     if st.error is not None:
         if st.valid_pixels >= 2 and st.space_error is not None:
             raise st.space_error
         if st.valid_pixels < 2 or st.disp_range > 0:
             raise st.error
         md = st.max_depth
-        level = float(np.clip(1.0 / max(st.level, 1.0 / md), M.MIN_DEPTH, md))
-        align = lambda p, valid: np.full(p.shape, level)  # noqa: E731
+        level = constant_depth(st.level, md)
+        align = lambda p, valid: np.full(p.shape, level)
     elif st.scale < 0:
         sign = -1.0
     cons = _Consistency(pred_space, sign)
     _aligned_pass(read_pred, read_gt, T, chunk, st, align, [cons])
     return cons.result()
-
-
-def _check_windows(windows: Sequence[tuple[int, int]], T: int) -> list[tuple[int, int]]:
-    out = [(int(w[0]), int(w[1])) for w in windows]
-    for s, e in out:
-        if not 0 <= s < e <= T:
-            raise ValueError(f"windows: ({s}, {e}) is not a half-open range inside 0..{T}")
-    return out
 
 
 def evaluate_streaming(
@@ -391,22 +338,16 @@ def evaluate_streaming(
     st = scan_global(read_pred, read_gt, T, pred_space, chunk)
     if st.error is not None:
         raise st.error
-    wins = _check_windows(windows, T) if windows is not None else None  # after the fit, as evaluate_depth
+    wins = check_windows(windows, T) if windows is not None else None  # after the fit, as evaluate_depth
     video = poses_gt is not None and T >= 3
     if video and K is None:
         raise ValueError("K (intrinsics [3,3]) is needed with poses_gt")
-    align = lambda p, valid: st.align(p, valid, pred_space)  # noqa: E731
+    align = lambda p, valid: st.align(p, valid, pred_space)
     depth, cons = _Depth(), _Consistency(pred_space, 1.0 if st.scale >= 0 else -1.0)
     mfc = _MFC(poses_gt, K, T, mfc_max_gap) if video else None
     _aligned_pass(read_pred, read_gt, T, chunk, st, align, [depth, cons] + ([mfc] if mfc else []))
-    result: dict[str, Any] = {"depth": {
-        "alignment": "global_disparity_lstsq",
-        "alignment_description": "one least-squares scale and shift per video over all frames, in disparity "
-        "space (prediction to 1/GT); depth = 1/aligned disparity clipped to [1e-3, max_depth]",
-        "pred_space": pred_space, "abs_rel": depth.rel / depth.count, "delta1": depth.good / depth.count,
-        "scale": st.scale, "shift": st.shift, "max_depth": st.max_depth, "valid_pixels": st.valid_pixels,
-        "units": dict(M.DEPTH_UNITS),
-    }}
+    params = {"scale": st.scale, "shift": st.shift, "max_depth": st.max_depth, "valid_pixels": st.valid_pixels}
+    result: dict[str, Any] = {"depth": depth_summary(pred_space, depth.abs_rel, depth.delta1, params)}
     poses = _windows_pass(read_pred, read_gt, T, st, pred_space, wins, result["depth"],
                           read_tracks if video else None, K, pnp)
     try:  # consistency a flat prediction cannot win (MFC can be won by one), beside MFC
@@ -423,7 +364,7 @@ def evaluate_streaming(
             est, found = poses
             out["poses"] = {"source": "PnP-RANSAC on tracks and the globally aligned predicted depth, chained",
                             "pairs_found": found, "pairs": int(T - 1)}
-            for name, fn in (("ate", M.ate), ("rpe", M.rpe)):
+            for name, fn in (("ate", ate), ("rpe", rpe)):
                 try:
                     out[name] = fn(est, poses_gt)
                 except ValueError as exc:  # e.g. no pose found: the trajectory is a point
@@ -438,19 +379,13 @@ def _windows_pass(read_pred: Reader, read_gt: Reader, T: int, st: GlobalScan, pr
     """Pass 3: ``evaluate_depth``'s per-window alignment into ``depth["per_window"]`` and, with
     ``read_tracks``, the chained PnP poses ``([T,4,4], pairs found)``, one read of each window."""
     md = st.max_depth
-    tally = M.WindowTally()
+    tally = WindowTally()
     rel = np.tile(np.eye(4), (max(T - 1, 0), 1, 1))
     have = np.zeros(max(T - 1, 0), bool)
     for i, (s, e) in enumerate(wins or []):
         p, g = _read_pair(read_pred, read_gt, s, e, T)
-        vw = M._valid_mask(g, p, None, md)
-        fitted = None
-        if vw.sum() >= 2:
-            try:
-                fitted = M.align_disparity_global(p, g, vw, pred_space, md)
-            except ValueError:
-                pass
-        tally.add(fitted, g, vw)
+        vw = valid_mask(g, p, None, md)
+        tally.add(fit_window(p, g, vw, pred_space, md), g, vw)
         if read_tracks is not None and e - s >= 2:
             aligned = st.align(p, vw, pred_space).astype(np.float32)
             r_, ok = relative_poses_pnp(aligned, read_tracks(i), K, *pnp)
