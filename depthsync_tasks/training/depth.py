@@ -21,6 +21,8 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file as _load_file
 
+from depthsync_tasks.evaluation.alignment import MIN_DEPTH
+from depthsync_tasks.evaluation.metrics import delta_hits, relative_errors
 from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet, bf16_is_fast, count_parameters, euler_sample
 from depthsync_tasks.training.common import (
     lr_at,
@@ -204,8 +206,10 @@ def diffusion_loss(
 
 # ============================================================================ metrics for validation
 def aligned_depth_metrics(pred_disp: np.ndarray, gt_depth: np.ndarray, max_depth: float | None = None) -> dict[str, float]:
-    """One least-squares scale + shift of predicted disparity ``[T,H,W]`` to ``1/gt`` over all valid
-    pixels of the clip, then depth = 1 / aligned disparity clipped to [1e-3, max depth]; AbsRel, delta1."""
+    """One least-squares scale + shift of predicted disparity ``[T,H,W]`` to ``1/gt`` over the pixels
+    with gt > 0 of the clip, then depth = 1 / aligned disparity clipped to [1e-3, max depth]; AbsRel
+    and delta1 by the evaluation's per-pixel terms (``evaluation.metrics``). The fit is validation's
+    own quick one (``np.linalg.lstsq``, no validity mask beyond gt > 0), not ``evaluation.alignment``'s."""
     valid = gt_depth > 0
     if valid.sum() < 16:
         return {"abs_rel": float("nan"), "delta1": float("nan")}
@@ -215,11 +219,9 @@ def aligned_depth_metrics(pred_disp: np.ndarray, gt_depth: np.ndarray, max_depth
     (a, b), *_ = np.linalg.lstsq(A, g, rcond=None)
     md = float(gt_depth[valid].max()) if max_depth is None else max_depth
     aligned = a * p + b
-    depth = np.clip(1.0 / np.maximum(aligned, 1e-8), 1e-3, md)
+    depth = np.clip(1.0 / np.maximum(aligned, 1e-8), MIN_DEPTH, md)
     gd = gt_depth[valid].astype(np.float64)
-    abs_rel = float(np.mean(np.abs(depth - gd) / gd))
-    ratio = np.maximum(depth / gd, gd / depth)
-    return {"abs_rel": abs_rel, "delta1": float(np.mean(ratio < 1.25))}
+    return {"abs_rel": float(np.mean(relative_errors(depth, gd))), "delta1": float(np.mean(delta_hits(depth, gd)))}
 
 
 @dataclass
