@@ -26,9 +26,20 @@ from depthsync_tasks.method.config_values import STEP_INDEX, Range, check_value,
 from depthsync_tasks.method.hashing import jsonable, stable_hash
 
 __all__ = [
-    "Config", "WindowConfig", "SamplerConfig", "ScaleGuidanceConfig", "GeometryGuidanceConfig", "PostConfig",
-    "StitchConfig", "setting", "RANGES", "CHOICES", "ADDED_AT_DEFAULT", "PAPER_LATENT_ELEMENTS", "leaf_keys",
+    "ADDED_AT_DEFAULT",
+    "CHOICES",
+    "PAPER_LATENT_ELEMENTS",
+    "RANGES",
+    "Config",
+    "GeometryGuidanceConfig",
+    "PostConfig",
+    "SamplerConfig",
+    "ScaleGuidanceConfig",
+    "StitchConfig",
+    "WindowConfig",
+    "leaf_keys",
     "learning_rate",
+    "setting",
 ]
 
 #: Number of latent elements in the paper's window: 90 frames x 4 channels x 56 x 80 (640x448 / 8).
@@ -237,10 +248,10 @@ class Config:
         return jsonable(dataclasses.asdict(self))
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "Config":
+    def from_dict(cls, data: dict[str, Any]) -> Config:
         return cls().override(_flatten(data))
 
-    def override(self, values: dict[str, Any]) -> "Config":
+    def override(self, values: dict[str, Any]) -> Config:
         """Return a copy with values changed by dotted key, e.g. ``{"window.size": 60}``.
 
         Raises ``KeyError`` naming the key when it does not exist, ``TypeError`` when the value
@@ -316,7 +327,7 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     for k, v in d.items():
         key = f"{prefix}{k}"
         # dict-valued leaves (learning rates per step) stay whole
-        if isinstance(v, dict) and key not in ("scale.lr", "geometry.lr") and not k == "lr":
+        if isinstance(v, dict) and key not in ("scale.lr", "geometry.lr") and k != "lr":
             out.update(_flatten(v, key + "."))
         else:
             out[key] = v

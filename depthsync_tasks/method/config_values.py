@@ -8,9 +8,10 @@ to the type of the field's current value; :func:`check_value` holds it against t
 from __future__ import annotations
 
 import json
+import math
 from typing import Any, NamedTuple
 
-__all__ = ["ConfigValueError", "Range", "STEP_INDEX", "coerce", "check_value"]
+__all__ = ["STEP_INDEX", "ConfigValueError", "Range", "check_value", "coerce"]
 
 
 class ConfigValueError(TypeError, ValueError):
@@ -35,7 +36,7 @@ class Range(NamedTuple):
         return f"in {'(' if self.low_open else '['}{lo_s}, {hi_s}{')' if self.high_open else ']'}"
 
     def holds(self, v: Any) -> bool:
-        if not isinstance(v, (int, float)) or v != v:  # NaN
+        if not isinstance(v, (int, float)) or (isinstance(v, float) and math.isnan(v)):
             return False
         if isinstance(v, float) and v == float("inf") == self.high:
             return False
