@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 torch.set_num_threads(1)
 
-from depthsync_tasks.evaluation import metrics
+from depthsync_tasks.evaluation import alignment, metrics
 from depthsync_tasks.inputs.synthetic import render_scene
 from depthsync_tasks.method import guidance
 from depthsync_tasks.method.losses import optimize_depth
@@ -31,7 +31,7 @@ def window():
 
 def relative_mfc(depth, scene):
     """MFC after the evaluation protocol's global alignment (so a uniform scale change is free)."""
-    aligned, _ = metrics.align_disparity_global(depth.numpy(), scene.depth, None, "depth", None)
+    aligned, _ = alignment.align_disparity_global(depth.numpy(), scene.depth, None, "depth", None)
     return metrics.mfc(np.asarray(aligned, np.float32), scene.poses, scene.intrinsics)["mfc"]
 
 
