@@ -175,7 +175,7 @@ class PostConfig:
     #: smallest parallax (degrees) between a track's first and last rays for it to be used
     anchor_min_parallax_deg: float = setting(2.0, Range(0, 90, high_open=True), hash_omits=2.0)
     #: each frame's scale and shift are averaged with its neighbours', Gaussian-weighted over this many
-    #: frames; 2 chosen on the validation walks (``benchmarks/anchor_tune.py``, docs/measurements.md)
+    #: frames; 2 chosen on the validation walks (``benchmarks/studies/anchor_tune/``, docs/measurements.md)
     anchor_smooth_frames: float = setting(2.0, Range(0, 1e6), hash_omits=2.0)
     #: where the anchoring's cameras come from: "input", the input's camera poses (``known-cameras``);
     #: "tracks" (experimental), visual odometry on the window's tracks alone

@@ -42,7 +42,7 @@ PRESET_RUN_SETTINGS: dict[str, dict[str, Any]] = {
 
 _NO_GUIDANCE = {"scale.enabled": False, "geometry.enabled": False}
 #: the anchored depth is in the poses' units (metres), not the model's range the paper's lr was set
-#: for: post geometry at half resolution and 4x the last-step lr (``benchmarks/anchor_tune.py --geometry``)
+#: for: post geometry at half resolution and 4x the last-step lr (``benchmarks/studies/anchor_tune/``, ``--geometry``)
 _ANCHORED = {**_NO_GUIDANCE, "post.anchor": True, "post.geometry": True, "geometry.poses": "input",
              "geometry.resolution_factor": 2, "geometry.lr": {"-2": 0.02, "-1": 0.08}}
 
