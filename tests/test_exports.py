@@ -13,6 +13,8 @@ import pytest
 from conftest import SMALL, small_settings
 from depthsync_flows import export as E
 from depthsync_flows import tasks
+from depthsync_flows.export_request import FORMATS, ExportError
+from depthsync_flows.tasks import upsampling
 from depthsync_storage import DepthStore
 
 
@@ -39,7 +41,7 @@ def stitched_store(decoded_store, tmp_path_factory):
 @pytest.fixture(scope="module")
 def exported(stitched_store, tmp_path_factory):
     out = tmp_path_factory.mktemp("out")
-    rec = E.export(stitched_store["store"], list(E.FORMATS), str(out), output_resolution="processing")
+    rec = E.export(stitched_store["store"], list(FORMATS), str(out), output_resolution="processing")
     return {"out": out, "rec": rec[0], **stitched_store}
 
 
@@ -145,7 +147,7 @@ def test_upsampling_is_cached_under_its_own_key(stitched_store, tmp_path):
     (key,) = v.children("upsampled")
     first = v.record(f"upsampled/{key}")
     assert first is not None and first["resolution"] == [128, 128]
-    again = E.upsample.fn(stitched_store["store"], stitched_store["video"], rec["stitched"], (128, 128))
+    again = upsampling.upsample.fn(stitched_store["store"], stitched_store["video"], rec["stitched"], (128, 128))
     assert again["cached"] and v.record(f"upsampled/{key}")["completed_at"] == first["completed_at"]
 
 
@@ -203,7 +205,7 @@ def test_bad_requests_end_in_one_error_and_write_nothing(stitched_store, decoded
     blocker.write_text("x")
     cases.append((dict(store_url=store, formats=["npz"], out=str(blocker / "sub")), "cannot be written"))
     for kwargs, text in cases:
-        with pytest.raises(E.ExportError, match=text) as exc:
+        with pytest.raises(ExportError, match=text) as exc:
             E.export(output_resolution="processing", **kwargs)
         assert "\n" not in str(exc.value)
         assert _files(out) == []
@@ -256,7 +258,7 @@ def test_exporting_every_video_passes_over_one_without_a_finished_result(stitche
     assert set(done) == {stitched_store["video"], "failed"}
     assert "no finished stitched result" in done["failed"]["skipped"] and done["failed"]["files"] == {}
     assert _files(tmp_path / "out") == [f"{stitched_store['video']}_depth.npz"]
-    with pytest.raises(E.ExportError, match="'failed'.*no finished stitched result"):
+    with pytest.raises(ExportError, match="'failed'.*no finished stitched result"):
         E.export(str(store), ["npz"], str(tmp_path / "named"), video="failed", output_resolution="processing")
     assert main(["export", str(store), "--format", "npz", "--out", str(tmp_path / "cli"),
                  "--output-resolution", "processing"]) == 0

@@ -20,6 +20,9 @@ import numpy as np
 import pytest
 
 from depthsync_flows import export as E
+from depthsync_flows import export_values as EV
+from depthsync_flows.export_request import FORMATS
+from depthsync_flows.tasks import upsampling
 from depthsync_storage import DepthStore
 from depthsync_tasks.outputs import exports as X
 
@@ -105,8 +108,8 @@ def _export(store, out, monkeypatch, chunk, **kw):
     encoded = []
     real = visualize.VideoWriter.write
     monkeypatch.setattr(visualize.VideoWriter, "write", lambda self, f: (encoded.append(np.array(f)), real(self, f)))
-    monkeypatch.setattr(E, "EXPORT_CHUNK", chunk)
-    rec = E.export(store, list(E.FORMATS), str(out), **kw)[0]
+    monkeypatch.setattr(EV, "EXPORT_CHUNK", chunk)
+    rec = E.export(store, list(FORMATS), str(out), **kw)[0]
     files = {fmt: _files(path) for fmt, path in rec["files"].items()}
     files["mp4"] = {"frames": np.concatenate(encoded).tobytes(), **_files(rec["files"]["mp4"] + ".json")}
     return rec, files
@@ -130,8 +133,8 @@ def test_every_format_is_the_same_whatever_the_chunk_size(case, tmp_path, monkey
     whole_rec, whole = _export(d["store"], tmp_path / "whole", monkeypatch, T, **kw)
     for chunk in (1, 3):
         rec, got = _export(d["store"], tmp_path / f"c{chunk}", monkeypatch, chunk, **kw)
-        assert rec["values"] == whole_rec["values"] and set(got) == set(E.FORMATS)
-        for fmt in E.FORMATS:
+        assert rec["values"] == whole_rec["values"] and set(got) == set(FORMATS)
+        for fmt in FORMATS:
             assert list(got[fmt]) == list(whole[fmt]), (fmt, chunk)
             for name in whole[fmt]:
                 assert got[fmt][name] == whole[fmt][name], (fmt, name, chunk)
@@ -159,8 +162,8 @@ def test_streamed_export_has_the_values_of_the_in_memory_export(tmp_path, monkey
 
     T = 23
     d = make_store(tmp_path, T)
-    monkeypatch.setattr(E, "EXPORT_CHUNK", 4)
-    rec = E.export(d["store"], list(E.FORMATS), str(tmp_path / "out"), output_resolution="processing",
+    monkeypatch.setattr(EV, "EXPORT_CHUNK", 4)
+    rec = E.export(d["store"], list(FORMATS), str(tmp_path / "out"), output_resolution="processing",
                    ply_every=5)[0]
     depth = np.asarray(depth_from_disparity(d["disp"], shift=0.0, min_disparity=0.01), np.float32)  # all frames
     z = np.load(rec["files"]["npz"])
@@ -204,9 +207,9 @@ def test_align_to_gt_is_the_global_fit_and_anchors_gt_draw_the_in_memory_pixels(
     # --anchors gt: the pixels np.argwhere + default_rng(0).permutation drew from the whole video
     gt, disp = d["gt"], d["disp"]
     idx = np.argwhere(np.isfinite(gt) & (gt > 0))
-    idx = idx[np.random.default_rng(0).permutation(len(idx))[:E.GT_ANCHORS]]
+    idx = idx[np.random.default_rng(0).permutation(len(idx))[:EV.GT_ANCHORS]]
     read_gt, read_disp = (lambda a, b: gt[a:b]), (lambda a, b: disp[a:b])
-    x, z = X.sample_valid(read_gt, read_disp, T, E.GT_ANCHORS, E.ANCHOR_EXACT_PIXELS, 3)
+    x, z = X.sample_valid(read_gt, read_disp, T, EV.GT_ANCHORS, EV.ANCHOR_EXACT_PIXELS, 3)
     np.testing.assert_array_equal(x, disp[tuple(idx.T)])
     np.testing.assert_array_equal(z, gt[tuple(idx.T)])
     # beyond the exact limit: another draw of distinct valid pixels, the same for any chunk size
@@ -228,17 +231,17 @@ def test_upsample_task_equals_one_call_of_the_filter(chunk, tmp_path, monkeypatc
 
     T, hw = 10, (40, 56)
     d = make_store(tmp_path, T, hw=(20, 28), native=hw)
-    monkeypatch.setattr(E, "UPSAMPLE_CHUNK", chunk)
-    ref = E.upsample.fn(d["store"], VIDEO, f"stitched/{SK}", hw)
+    monkeypatch.setattr(upsampling, "UPSAMPLE_CHUNK", chunk)
+    ref = upsampling.upsample.fn(d["store"], VIDEO, f"stitched/{SK}", hw)
     v = DepthStore.open(d["store"]).video(VIDEO)
     got = v.read(f"{ref['path']}/disparity")
     p = {k: val for k, val in JBU_DEFAULTS.items() if k != "chunk"}
     want = upsample_joint_bilateral(d["disp"], open_input(d["src"], resolution=hw).frames[:T], **p)
     np.testing.assert_array_equal(got, want)
-    assert ref["key"] == E.upsample_key(f"stitched/{SK}", "c0", hw, p) and not ref["cached"]
+    assert ref["key"] == upsampling.upsample_key(f"stitched/{SK}", "c0", hw, p) and not ref["cached"]
     rec = v.record(ref["path"])
     assert rec["arrays"] == {"disparity": [T, *hw]} and rec["params"] == p and rec["resolution"] == list(hw)
-    assert E.upsample.fn(d["store"], VIDEO, f"stitched/{SK}", hw)["cached"]
+    assert upsampling.upsample.fn(d["store"], VIDEO, f"stitched/{SK}", hw)["cached"]
 
 
 def test_a_killed_upsample_leaves_nothing_that_looks_complete(tmp_path, monkeypatch):
@@ -255,14 +258,14 @@ def test_a_killed_upsample_leaves_nothing_that_looks_complete(tmp_path, monkeypa
         return real(*a, **k)
 
     monkeypatch.setattr(U, "upsample_joint_bilateral", dying)
-    monkeypatch.setattr(E, "UPSAMPLE_CHUNK", 4)
+    monkeypatch.setattr(upsampling, "UPSAMPLE_CHUNK", 4)
     with pytest.raises(KeyboardInterrupt):
-        E.upsample.fn(d["store"], VIDEO, f"stitched/{SK}", (40, 56))
+        upsampling.upsample.fn(d["store"], VIDEO, f"stitched/{SK}", (40, 56))
     v = DepthStore.open(d["store"]).video(VIDEO)
     (k,) = v.children("upsampled")
     assert v.record(f"upsampled/{k}") is None and not v.is_complete(f"upsampled/{k}", k)
     monkeypatch.setattr(U, "upsample_joint_bilateral", real)
-    assert not E.upsample.fn(d["store"], VIDEO, f"stitched/{SK}", (40, 56))["cached"]  # computed again
+    assert not upsampling.upsample.fn(d["store"], VIDEO, f"stitched/{SK}", (40, 56))["cached"]  # computed again
 
 
 # ---------------------------------------------------------------------- the parts, against numpy

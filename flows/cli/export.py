@@ -27,13 +27,14 @@ def add_parser(sub: Any) -> None:
 
 
 def command(args: argparse.Namespace) -> int:
-    from depthsync_flows import export as E
+    from depthsync_flows.export import export
+    from depthsync_flows.export_request import ExportError, parse_output_resolution
 
     try:
-        res = E.parse_output_resolution(args.output_resolution)
-        records = E.export(args.store, args.format, args.out, args.video, stitched=args.stitched,
-                           output_resolution=res, align_to_gt=args.align_to_gt, anchors=args.anchors)
-    except E.ExportError as exc:
+        res = parse_output_resolution(args.output_resolution)
+        records = export(args.store, args.format, args.out, args.video, stitched=args.stitched,
+                         output_resolution=res, align_to_gt=args.align_to_gt, anchors=args.anchors)
+    except ExportError as exc:
         raise UsageError(str(exc)) from None
     if args.json:
         print_json(records)

@@ -95,7 +95,7 @@ def metrics_line(m: dict[str, Any]) -> str:
 def check_export_request(args: argparse.Namespace, store: str) -> dict[str, Any] | None:
     """The run's export options checked before anything runs (one line, exit 2, when wrong);
     None when the run exports nothing."""
-    from depthsync_flows import export as E
+    from depthsync_flows import export_request as R
 
     wants = bool(args.export) or args.output_resolution is not None
     if not wants:
@@ -108,18 +108,19 @@ def check_export_request(args: argparse.Namespace, store: str) -> dict[str, Any]
         raise UsageError("--export and --output-resolution: only with --runner local (use `depthsync export` after "
                          "a collection)")
     try:
-        bad = [f for f in args.export if f not in E.FORMATS]
+        bad = [f for f in args.export if f not in R.FORMATS]
         if bad:
-            raise E.ExportError(f"--export {', '.join(repr(b) for b in bad)}: expected one of {', '.join(E.FORMATS)}")
-        res = E.parse_output_resolution(args.output_resolution)
+            raise R.ExportError(f"--export {', '.join(repr(b) for b in bad)}: expected one of {', '.join(R.FORMATS)}")
+        res = R.parse_output_resolution(args.output_resolution)
         if args.anchors not in (None, "gt"):
             if not os.path.isfile(args.anchors):
-                raise E.ExportError(f"--anchors {args.anchors!r}: no such file; expected lines 'frame x y depth_m' or gt")
-            E.read_anchors(args.anchors)
+                raise R.ExportError(f"--anchors {args.anchors!r}: no such file; expected lines "
+                                    "'frame x y depth_m' or gt")
+            R.read_anchors(args.anchors)
         out = os.path.abspath(args.export_dir or default_export_dir(store))
         if args.export:
-            E.check_out(out)
-    except E.ExportError as exc:
+            R.check_out(out)
+    except R.ExportError as exc:
         raise UsageError(str(exc)) from None
     return {"formats": list(args.export), "out": out, "resolution": res}
 
@@ -128,6 +129,7 @@ def run_exports(result: dict[str, Any], request: dict[str, Any], args: argparse.
     """The run's exports (``depthsync_flows.export``), or, without --export, the upsampled depth
     computed into the store; recorded in ``result``."""
     from depthsync_flows import export as E
+    from depthsync_flows.export_request import ExportError
 
     try:
         if request["formats"]:
@@ -138,7 +140,7 @@ def run_exports(result: dict[str, Any], request: dict[str, Any], args: argparse.
         else:
             result["upsampled"] = E.upsample_to(result["store"], result["video"], result["stitched"],
                                                 request["resolution"])
-    except E.ExportError as exc:
+    except ExportError as exc:
         raise UsageError(f"{exc} (the run's results are in the store; `depthsync export` retries the export)") from None
 
 

@@ -7,9 +7,10 @@ store already holds a complete result under that key it logs ``cached: <task> <k
 returns at once. Every task can be called without Prefect as ``task.fn(...)``.
 
 Modules: one per task, ``decode``, ``normals``, ``tracks``, ``windows`` (window and stitch),
-``evaluate``; and what they share: ``cache`` (answering from the store, probe mode), ``store``
-(the video's group, decoded paths, provenance) and ``runlog`` (the logger). Every name is
-re-exported here (``from depthsync_flows import tasks; tasks.denoise``).
+``evaluate``, ``upsampling`` (the exports' upsample task); and what they share: ``cache``
+(answering from the store, probe mode), ``store`` (the video's group, decoded paths, provenance)
+and ``runlog`` (the logger). Every name is re-exported here (``from depthsync_flows import tasks;
+tasks.denoise``).
 """
 import sys
 
@@ -20,6 +21,7 @@ from depthsync_flows.tasks.normals import NORMALS_BATCH, estimate_normals, norma
 from depthsync_flows.tasks.runlog import log  # noqa: F401
 from depthsync_flows.tasks.store import decoded_path, made_from, open_video, provenance, rgb_float  # noqa: F401
 from depthsync_flows.tasks.tracks import track_window, tracks_key  # noqa: F401
+from depthsync_flows.tasks.upsampling import upsample, upsample_key  # noqa: F401
 from depthsync_flows.tasks.windows import (  # noqa: F401
     anchor_poses_missing,
     denoise,
