@@ -286,7 +286,7 @@ def consistency_streaming(read_pred: Reader, read_gt: Reader, T: int, *, pred_sp
     fallback for a constant prediction (aligned to the constant ``1 / mean(1 / GT)``)."""
     st = scan_global(read_pred, read_gt, T, pred_space, chunk)
     sign = 1.0
-    align = lambda p, valid: st.align(p, valid, pred_space)
+    align = lambda p, valid: st.align(p, valid, pred_space)  # noqa: E731
     if st.error is not None:
         if st.valid_pixels >= 2 and st.space_error is not None:
             raise st.space_error
@@ -294,7 +294,7 @@ def consistency_streaming(read_pred: Reader, read_gt: Reader, T: int, *, pred_sp
             raise st.error
         md = st.max_depth
         level = constant_depth(st.level, md)
-        align = lambda p, valid: np.full(p.shape, level)
+        align = lambda p, valid: np.full(p.shape, level)  # noqa: E731
     elif st.scale < 0:
         sign = -1.0
     cons = _Consistency(pred_space, sign)
@@ -342,7 +342,7 @@ def evaluate_streaming(
     video = poses_gt is not None and T >= 3
     if video and K is None:
         raise ValueError("K (intrinsics [3,3]) is needed with poses_gt")
-    align = lambda p, valid: st.align(p, valid, pred_space)
+    align = lambda p, valid: st.align(p, valid, pred_space)  # noqa: E731
     depth, cons = _Depth(), _Consistency(pred_space, 1.0 if st.scale >= 0 else -1.0)
     mfc = _MFC(poses_gt, K, T, mfc_max_gap) if video else None
     _aligned_pass(read_pred, read_gt, T, chunk, st, align, [depth, cons] + ([mfc] if mfc else []))

@@ -304,13 +304,16 @@ class Config:
         return self.section_hash("window", "sampler", "scale", "geometry", "post")
 
     def summary(self) -> str:
+        cameras = ""
+        if self.geometry.poses == "input":
+            from_tracks = self.post.anchor and self.post.anchor_cameras == "tracks"
+            cameras = " (cameras from the tracks)" if from_tracks else " (input poses)"
         return (
             f"preset={self.preset} window={self.window.size}/{self.window.overlap} "
             f"steps={self.sampler.num_steps} scale={'on ' + str(self.scale.steps) if self.scale.enabled else 'off'} "
             f"geometry={'on ' + str(self.geometry.steps) if self.geometry.enabled else 'off'} "
             f"post={'+'.join(k for k in ('anchor', 'scale', 'geometry') if getattr(self.post, k)) or 'none'}"
-            + ((" (cameras from the tracks)" if self.post.anchor and self.post.anchor_cameras == "tracks" else " (input poses)")
-               if self.geometry.poses == "input" else "")
+            f"{cameras}"
         )
 
 

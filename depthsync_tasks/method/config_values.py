@@ -98,7 +98,10 @@ def check_value(key: str, value: Any, within: Range | None = None, choices: tupl
         return value
     if within is None or isinstance(value, bool):
         return value
-    items = list(value.values()) if isinstance(value, dict) else list(value) if isinstance(value, (list, tuple)) else [value]
+    if isinstance(value, dict):
+        items = list(value.values())
+    else:
+        items = list(value) if isinstance(value, (list, tuple)) else [value]
     for v in items:
         if not within.holds(v):
             what = "values" if isinstance(value, (dict, list, tuple)) else "a value"
@@ -110,5 +113,6 @@ def check_value(key: str, value: Any, within: Range | None = None, choices: tupl
             except ValueError:
                 step = None
             if step is None or not STEP_INDEX.holds(step):
-                raise ConfigValueError(f"configuration key {key!r} expects step indices as keys (e.g. \"-1\"), got {k!r}")
+                raise ConfigValueError(
+                    f"configuration key {key!r} expects step indices as keys (e.g. \"-1\"), got {k!r}")
     return value

@@ -43,5 +43,6 @@ def config_conflict(cfg: Config) -> str | None:
                 "set geometry.enabled=false or geometry.poses=pnp")
     if not (cfg.post.anchor and cfg.post.geometry):
         return ("geometry.poses='input' needs post.anchor=true and post.geometry=true (the post geometry of the "
-                f"anchored depth); got post.anchor={str(cfg.post.anchor).lower()}, post.geometry={str(cfg.post.geometry).lower()}")
+                f"anchored depth); got post.anchor={str(cfg.post.anchor).lower()}, "
+                f"post.geometry={str(cfg.post.geometry).lower()}")
     return None

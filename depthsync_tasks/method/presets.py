@@ -35,7 +35,8 @@ PRESET_DESCRIPTIONS: dict[str, str] = {
 #: run settings a preset brings with it (its tracker, the resolution the tracker sees), used where the
 #: command line names none: a preset is a method configuration, and these are not part of one
 PRESET_RUN_SETTINGS: dict[str, dict[str, Any]] = {
-    # DIS at 4x the processing resolution on a grid 4 processing pixels wide (docs/measurements.md, "Tracking at the input's resolution")
+    # DIS at 4x the processing resolution on a grid 4 processing pixels wide
+    # (docs/measurements.md, "Tracking at the input's resolution")
     "tracked-cameras": {"tracker": {"name": "dis", "options": {"grid_spacing": 16, "border": 16}},
                         "track_resolution": "x4"},
 }
