@@ -219,7 +219,8 @@ def run_benchmark(
                 wl = plan_windows(L, size, overlap)
                 n = len(wl)
                 if [tuple(w) for w in wl] != full[:n]:
-                    raise RuntimeError(f"windows of {L} frames are not a prefix of the {T}-frame run: {wl} vs {full[:n]}")
+                    raise RuntimeError(f"windows of {L} frames are not a prefix of the {T}-frame run: "
+                                       f"{wl} vs {full[:n]}")
                 if L == T:
                     metrics = res["internals"]["metrics_raw"]
                 else:
@@ -314,8 +315,8 @@ def parse_dataset(text: str, synthetic_root: str | None = None, render: bool = T
         spec, at, size_text = text.split("=", 1)[1].partition("@")
         parts = spec.split(":")
         if not (2 <= len(parts) <= 3 and all(p.strip().isdigit() for p in parts)):
-            raise ValueError(f"--dataset {text!r}: expected {SYNTHETIC_WALK}=SEED:FRAMES or {SYNTHETIC_WALK}=SEED:FRAMES:ROOMS"
-                             " (optionally @HxW)")
+            raise ValueError(f"--dataset {text!r}: expected {SYNTHETIC_WALK}=SEED:FRAMES or "
+                             f"{SYNTHETIC_WALK}=SEED:FRAMES:ROOMS (optionally @HxW)")
         size = WALK_SIZE
         if at:
             m = re.fullmatch(r"(\d+)[xX](\d+)", size_text.strip())

@@ -74,11 +74,13 @@ def expand_inputs(args: list[str]) -> list[str]:
                     children.append(os.path.abspath(p))
             if not children:
                 raise CollectionInputError(
-                    f"input folder {arg!r} holds no frames, no videos ({', '.join(VIDEO_EXTENSIONS)}) and no sequence folders"
+                    f"input folder {arg!r} holds no frames, no videos ({', '.join(VIDEO_EXTENSIONS)}) "
+                    "and no sequence folders"
                 )
             out.extend(children)
         else:
-            raise CollectionInputError(f"input {arg!r} does not exist; expected a video file, a folder or a glob pattern")
+            raise CollectionInputError(f"input {arg!r} does not exist; "
+                                       "expected a video file, a folder or a glob pattern")
     seen: set[str] = set()
     return [p for p in out if not (p in seen or seen.add(p))]
 
@@ -172,7 +174,8 @@ def _retry_on_transient(task, task_run, state) -> bool:
     return is_transient(exc if isinstance(exc, BaseException) else None)
 
 
-def _video_with_worker_info(source: str, settings: dict[str, Any], video_id: str, plain: bool = False) -> dict[str, Any]:
+def _video_with_worker_info(source: str, settings: dict[str, Any], video_id: str,
+                            plain: bool = False) -> dict[str, Any]:
     """The ``video`` flow on one input (``plain``: its body with the tasks' plain functions, no
     flow or task runs); the row says which process ran it and how many base models it loaded for
     it (0 when the process had already loaded it for an earlier video)."""
@@ -244,7 +247,8 @@ def process_batch(items: list[tuple[str, str]], settings: dict[str, Any]) -> lis
     return _batch_rows(items, settings)
 
 
-def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool, batch: int = 0) -> list[dict[str, Any]]:
+def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool,
+                   batch: int = 0) -> list[dict[str, Any]]:
     """The rows of every input: one ``video`` flow run each (``batch=0``), or ``batch`` videos
     per ``process-batch`` task run (on Dask workers when ``parallel``)."""
     log = tasks.log()
@@ -277,7 +281,8 @@ def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool,
                 el = time.perf_counter() - t0
                 log.info("collection: %d/%d done, elapsed %.1fs", len(rows), len(sources), el)
     elif parallel:
-        futures = [(src, vid, time.perf_counter(), process_video.submit(src, settings, vid)) for src, vid in zip(sources, ids)]
+        futures = [(src, vid, time.perf_counter(), process_video.submit(src, settings, vid))
+                   for src, vid in zip(sources, ids)]
         for src, vid, started, fut in futures:
             try:
                 result = fut.result()

@@ -326,8 +326,9 @@ def findings(results: dict[str, Any], dataset: str, length: int) -> list[str]:
     if get(b, "abs_rel") is not None and get(pp, "abs_rel") is not None:
         rel = (get(b, "abs_rel") - get(pp, "abs_rel")) / get(b, "abs_rel")
         out.append(
-            f"{dataset}, {length} frames: `paper` AbsRel {get(pp, 'abs_rel'):.3f} vs `baseline` {get(b, 'abs_rel'):.3f} "
-            f"({rel * 100:+.1f}% improvement; the paper's claim is ≥ 10%): {'holds' if rel >= 0.10 else 'does not hold'}."
+            f"{dataset}, {length} frames: `paper` AbsRel {get(pp, 'abs_rel'):.3f} "
+            f"vs `baseline` {get(b, 'abs_rel'):.3f} ({rel * 100:+.1f}% improvement; the paper's claim is ≥ 10%): "
+            f"{'holds' if rel >= 0.10 else 'does not hold'}."
         )
     for k, name, lower in (("delta1", "δ1", False), ("mfc", "MFC", True)):
         if get(b, k) is not None and get(pp, k) is not None:
@@ -335,8 +336,9 @@ def findings(results: dict[str, Any], dataset: str, length: int) -> list[str]:
             out.append(f"{dataset}, {length} frames: `paper` {name} {get(pp, k):.4f} vs `baseline` {get(b, k):.4f}: "
                        f"{'improves' if better else 'does not improve'}.")
     if get(pb, "abs_rel") is not None and get(pp, "abs_rel") is not None:
+        better = get(pp, "abs_rel") < get(pb, "abs_rel")
         out.append(f"{dataset}, {length} frames: `paper` AbsRel {get(pp, 'abs_rel'):.3f} vs `post-both` "
-                   f"{get(pb, 'abs_rel'):.3f}: {'paper is better' if get(pp, 'abs_rel') < get(pb, 'abs_rel') else 'paper is not better'}.")
+                   f"{get(pb, 'abs_rel'):.3f}: {'paper is better' if better else 'paper is not better'}.")
     if get(b, "mfc") is not None and get(pp, "mfc") is not None and get(b, "mfc") > 0:
         r = get(pp, "mfc") / get(b, "mfc")
         out.append(f"{dataset}, {length} frames: `paper` MFC is {r:.2f}x `baseline`'s (target ≤ 0.5x, halved): "

@@ -158,7 +158,8 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     prog = Progress(len(windows))
     timings = []
     window_keys = []
-    bar_ctx = contextlib.nullcontext() if probing else progress.window_bar(len(windows), cfg.sampler.num_steps, video_id)
+    bar_ctx = (contextlib.nullcontext() if probing
+               else progress.window_bar(len(windows), cfg.sampler.num_steps, video_id))
     with bar_ctx as bar:
         for i, (w, o) in enumerate(zip(windows, overlaps)):
             if bar is not None:

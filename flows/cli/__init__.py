@@ -77,9 +77,9 @@ from depthsync_flows.cli.run import metrics_line, run_one
 
 __all__ = [
     "BENCH_LENGTHS", "BENCH_PRESETS", "COMMANDS", "DEMO_DEFAULTS", "EXIT_FAILED_VIDEOS", "EXIT_INPUT", "EXIT_INTERNAL",
-    "EXIT_INTERRUPTED", "EXIT_PLUGIN", "PROG", "UsageError", "add_run_options", "build_config", "build_parser", "build_settings", "check_component",
-    "check_input", "load_config_file", "main", "metrics_line", "parse_int", "parse_pairs", "parse_resolution",
-    "parse_value", "print_json", "render_demo_input", "run_one", "write_depth_video",
+    "EXIT_INTERRUPTED", "EXIT_PLUGIN", "PROG", "UsageError", "add_run_options", "build_config", "build_parser",
+    "build_settings", "check_component", "check_input", "load_config_file", "main", "metrics_line", "parse_int",
+    "parse_pairs", "parse_resolution", "parse_value", "print_json", "render_demo_input", "run_one", "write_depth_video",
 ]
 
 #: the subcommand modules, in the order of ``depthsync --help``
@@ -109,7 +109,8 @@ def _setup_threads() -> None:
     try:
         n = int(os.environ.get("DEPTHSYNC_THREADS", "1"))
     except ValueError:
-        raise UsageError(f"DEPTHSYNC_THREADS={os.environ['DEPTHSYNC_THREADS']!r}: expected a positive integer") from None
+        raise UsageError(f"DEPTHSYNC_THREADS={os.environ['DEPTHSYNC_THREADS']!r}: "
+                         "expected a positive integer") from None
     torch.set_num_threads(max(1, n))
 
 

@@ -100,17 +100,22 @@ def command(args: argparse.Namespace) -> int:
 
     import torch
 
+    def named(kind: str, spec: dict) -> str:
+        """``name version`` of a component spec."""
+        return f"{spec['name']} {_version(kind, spec['name'], spec.get('options'))}"
+
     results["command"] = "depthsync " + " ".join(sys.argv[1:] if args.argv is None else args.argv)
     results["meta"] = {
-        "model": f"{settings.model['name']} {_version('model', settings.model['name'], settings.model.get('options'))}",
-        "tracker": f"{settings.tracker['name']} {_version('tracker', settings.tracker['name'], settings.tracker.get('options'))}"
-                   + "".join(f"; {p}: {o['tracker']['name']} {_version('tracker', o['tracker']['name'], o['tracker'].get('options'))}"
-                             for p, o in preset_settings.items() if "tracker" in o),
+        "model": named("model", settings.model),
+        "tracker": named("tracker", settings.tracker)
+                   + "".join(f"; {p}: {named('tracker', o['tracker'])}" for p, o in preset_settings.items()
+                             if "tracker" in o),
         "track resolution": ("processing" if settings.track_resolution is None else str(settings.track_resolution))
                             + "".join(f"; {p}: {o['track_resolution']}" for p, o in preset_settings.items()
                                       if "track_resolution" in o),
         "normals": settings.normals["name"],
-        "resolution": ("model default" if settings.resolution is None else "x".join(str(v) for v in settings.resolution))
+        "resolution": ("model default" if settings.resolution is None
+                       else "x".join(str(v) for v in settings.resolution))
                       + "".join(f"; {name}: {'x'.join(str(v) for v in ds['resolution'])}"
                                 for name, ds in results["datasets"].items() if ds.get("resolution")),
         "window / overlap": f"{size} / {overlap}", "torch threads": torch.get_num_threads(),

@@ -19,7 +19,8 @@ from depthsync_flows.cli.common import (
 
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("collection", help="many videos: files, folders of them, glob patterns")
-    p.add_argument("inputs", nargs="+", help="video files, folders of them or of frames (TUM, 7-Scenes, generic), glob patterns")
+    p.add_argument("inputs", nargs="+",
+                   help="video files, folders of them or of frames (TUM, 7-Scenes, generic), glob patterns")
     p.add_argument("--batch", type=int, default=0, metavar="N",
                    help="N videos per Prefect task run, no flow/task runs per video (for many short clips)")
     add_run_options(p)

@@ -44,7 +44,9 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--normals-option", action="append", default=[], metavar="K=V")
     p.add_argument("--window", type=str, default=None, help="window size in frames (config window.size)")
     p.add_argument("--overlap", type=str, default=None, help="window overlap in frames (config window.overlap)")
-    p.add_argument("--resolution", default=None, help="processing resolution HxW or a width W (default: the model's; an input wider than it keeps its aspect ratio at the model's height)")
+    p.add_argument("--resolution", default=None,
+                   help="processing resolution HxW or a width W (default: the model's; an input wider than it keeps "
+                        "its aspect ratio at the model's height)")
     p.add_argument("--track-resolution", default=None,
                    help="resolution the tracker sees: processing (default: the decoded frames), native (the input's), "
                         "xN (N times the processing resolution) or HxW / a width W; tracks are stored in "
@@ -61,7 +63,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--strict", action="store_true",
                    help="a video that holds fewer frames than its container states is an error, not a warning "
                         "(collection: every input is checked before any runs; the first bad one stops the command)")
-    p.add_argument("--quiet", action="store_true", help="for scripts: no progress or log lines, only errors and the result")
+    p.add_argument("--quiet", action="store_true",
+                   help="for scripts: no progress or log lines, only errors and the result")
     p.add_argument("--verbose", action="store_true",
                    help="also Prefect's own lines (server start, flow and task run states)")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -321,8 +324,8 @@ def check_resolution(request, model: dict[str, Any], window: int, text: str | No
     have = resolution.available_memory()
     if plan["need_bytes"] > have:
         raise UsageError(
-            f"--resolution {text}: a window of {window} frames at {'x'.join(str(v) for v in plan['hw'] if v)} would need "
-            f"about {plan['need_bytes'] / 2**30:.1f} GiB of memory with base model {model['name']!r}, "
+            f"--resolution {text}: a window of {window} frames at {'x'.join(str(v) for v in plan['hw'] if v)} "
+            f"would need about {plan['need_bytes'] / 2**30:.1f} GiB of memory with base model {model['name']!r}, "
             f"and {have / 2**30:.1f} GiB is available; expected a smaller --resolution or --window")
     if plan["rounded"]:
         got = "x".join(str(v) for v in plan["hw"]) if plan["hw"][0] else f"width {plan['hw'][1]}"

@@ -14,8 +14,8 @@ def add_parser(sub: Any) -> None:
 LEGEND = ("AbsRel: mean |d - gt| / gt; d1: share of pixels with max(d/gt, gt/d) < 1.25; both after one scale and "
           "shift fitted over the whole video in disparity, /w: fitted per window instead; MFC: multi-frame "
           "consistency, mean |d_j - d_(i->j)| / d_j of each frame's aligned depth warped into the next frames with the "
-          "ground-truth poses (lower is better); ATE: absolute trajectory error of the poses estimated from the depth, RPE-t "
-          "/ RPE-r: relative pose error, translation and rotation (degrees); windows: windows of the run")
+          "ground-truth poses (lower is better); ATE: absolute trajectory error of the poses estimated from the depth, "
+          "RPE-t / RPE-r: relative pose error, translation and rotation (degrees); windows: windows of the run")
 
 
 def command(args: argparse.Namespace) -> int:

@@ -21,7 +21,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--align-to-gt", action="store_true",
                    help="evaluation only: metric depth aligned to the input's ground truth")
     p.add_argument("--anchors", default=None, metavar="FILE|gt",
-                   help="metric depth from sparse anchors: a file of 'frame x y depth_m' lines, or gt for the input's depth/")
+                   help="metric depth from sparse anchors: a file of 'frame x y depth_m' lines, or gt for the "
+                        "input's depth/")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
 

@@ -21,8 +21,8 @@ def add_parser(sub: Any) -> None:
     e.add_argument("--export-dir", default=None, metavar="DIR",
                    help="folder for the exports (default <store without .zarr>-exports next to the store)")
     e.add_argument("--output-resolution", default=None, metavar="native|processing|HxW",
-                   help="resolution of the exports (default native: the input's, by joint bilateral upsampling); without "
-                        "--export, the upsampled depth is only computed into the store")
+                   help="resolution of the exports (default native: the input's, by joint bilateral upsampling); "
+                        "without --export, the upsampled depth is only computed into the store")
     e.add_argument("--align-to-gt", action="store_true",
                    help="evaluation only: exports hold metric depth aligned to the input's ground truth")
     e.add_argument("--anchors", default=None, metavar="FILE|gt",
@@ -81,7 +81,8 @@ def video_report(result: dict[str, Any]) -> str:
     up = result.get("upsampled")
     if up:
         lines.append(f"  upsampled depth: {result['store']} :: {result['video']}/{up['path']} at "
-                     f"{up['resolution'][0]}x{up['resolution'][1]} (relative disparity; `depthsync export` writes files)")
+                     f"{up['resolution'][0]}x{up['resolution'][1]} "
+                     "(relative disparity; `depthsync export` writes files)")
     return "\n".join(lines)
 
 

@@ -102,7 +102,8 @@ def track_window(
     else:
         rgb = rgb_float(_track_frames(s, video_id, source, start, end,
                                       (int(frames_ref["height"]), int(frames_ref["width"]))))
-    points, visible = validate.tracks(s.spec("tracker"), video_id, validate.call(s.spec("tracker"), video_id, tracker.track, rgb), rgb.shape)
+    found = validate.call(s.spec("tracker"), video_id, tracker.track, rgb)
+    points, visible = validate.tracks(s.spec("tracker"), video_id, found, rgb.shape)
     track_hw = (int(rgb.shape[2]), int(rgb.shape[3]))
     hw = (int(frames_ref["height"]), int(frames_ref["width"]))
     if track_hw != hw:
