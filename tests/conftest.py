@@ -56,11 +56,46 @@ def _seeded_global_rngs():
     yield
 
 
+#: The quick tier (``python -m pytest -q -p no:cacheprovider -m quick``): modules of pure-function tests,
+#: no Prefect server, no subprocess, no Dask, no S3, no store built through the flow tasks, chosen so that the
+#: tier runs in under two minutes on the 2-core development machine. Pure modules that take long are left to
+#: the full suite: test_odometry (~100 s: 510-frame walks and bundle adjustments), test_training and
+#: test_decode_keys (~20 s each), test_sampler (~10 s); so are the modules on a store (test_prune, test_status,
+#: test_exports, test_exports_streaming, test_stitching, test_fusion). A new module joins by being added here.
+QUICK_MODULES = frozenset({
+    "test_adapters_chronodepth", "test_adapters_cotracker", "test_adapters_depth_anything", "test_adapters_marigold",
+    "test_alignment", "test_anchoring", "test_benchmarks", "test_cameras", "test_config", "test_depthcrafter",
+    "test_evaluation_streaming", "test_fast_geometry", "test_geometry",
+    "test_geometry_guidance_effect", "test_guidance", "test_inputs", "test_inputs_lazy", "test_layout", "test_losses",
+    "test_losses_reference", "test_metrics", "test_pretrained_encoder", "test_scale_chain", "test_small_model",
+    "test_small_normals", "test_svd_model", "test_synthetic", "test_track_resolution", "test_tracking",
+    "test_triangulation", "test_upsample", "test_walkthrough", "test_windows",
+})
+#: fixtures that start servers, clusters or subprocesses, or build a store through the flow tasks: a test of
+#: the quick tier that asks for one is an error at collection, so the tier stays what its name says
+HEAVY_FIXTURES = frozenset({"prefect_server", "prefect_harness", "cli_env", "flow_run", "dask_cluster",
+                            "s3_endpoint", "decoded_store", "store_copy", "sample_plugin_path"})
+
+
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` selects on the markers added here
 def pytest_collection_modifyitems(session, config, items):
-    """Modules with a ``slow`` test first, each module's tests in their own order. The README's test
-    command runs two xdist workers that take whole modules (``--dist loadfile``) in this order, so the
-    long end-to-end modules start early and the run ends on short ones instead of one worker finishing
-    a long module alone; the order is the same in every worker (xdist requires it)."""
+    """Mark the quick tier's tests ``quick`` (:data:`QUICK_MODULES`), refusing a quick test that uses a
+    heavy fixture or is marked ``slow``. Then modules with a ``slow`` test first, each module's tests in
+    their own order. The README's test command runs two xdist workers that take whole modules
+    (``--dist loadfile``) in this order, so the long end-to-end modules start early and the run ends on
+    short ones instead of one worker finishing a long module alone; the order is the same in every
+    worker (xdist requires it)."""
+    unknown = sorted(m for m in QUICK_MODULES if not (Path(__file__).parent / f"{m}.py").exists())
+    if unknown:
+        raise pytest.UsageError(f"tests/conftest.py QUICK_MODULES names modules that are not there: {unknown}")
+    for item in items:
+        if item.path.stem not in QUICK_MODULES:
+            continue
+        heavy = sorted(HEAVY_FIXTURES.intersection(getattr(item, "fixturenames", ())))
+        if heavy or item.get_closest_marker("slow"):
+            raise pytest.UsageError(f"{item.nodeid} is in the quick tier but uses {heavy or 'the slow marker'}; "
+                                    "take its module out of QUICK_MODULES in tests/conftest.py")
+        item.add_marker(pytest.mark.quick)
     slow_modules = {item.nodeid.split("::")[0] for item in items if item.get_closest_marker("slow")}
     items.sort(key=lambda item: item.nodeid.split("::")[0] not in slow_modules)  # stable: keeps the rest
 
