@@ -1,6 +1,9 @@
 """The layout of the code: imports between the sub-packages of ``depthsync_tasks`` go one way, no
-module grows past 500 lines without a reason at its top, the README's layout table names every
-sub-package, and the layout change left every cache key as it was."""
+module of the project takes part in an import cycle (function-local imports counted), no module
+imports another module's private name, the README's layout table names every sub-package, and the
+layout change left every cache key as it was.
+
+Module sizes are a report (``python -m tests.test_layout``), not a rule."""
 from __future__ import annotations
 
 import ast
@@ -26,9 +29,6 @@ ALLOWED = {
     "models": {"protocols"},
     "training": {"protocols", "geometry", "method", "evaluation", "outputs", "inputs", "tracking", "models"},
 }
-MAX_LINES = 500
-#: flows/, plugins/ and storage/ are held to the same size rule
-SIZE_CHECKED = [TASKS, ROOT / "flows", ROOT / "plugins", ROOT / "storage"]
 
 
 def _part(path: Path) -> str:
@@ -92,14 +92,113 @@ def test_the_pipeline_never_imports_training():
     assert not users, f"pipeline modules importing the training tools: {users}"
 
 
-def test_no_module_past_500_lines_without_a_reason():
-    long = []
-    for folder in SIZE_CHECKED:
-        for path in folder.rglob("*.py"):
-            n = len(path.read_text().splitlines())
-            if n > MAX_LINES and "Why this module is long:" not in path.read_text()[:3000]:
-                long.append(f"{path.relative_to(ROOT)} ({n} lines)")
-    assert not long, f"modules over {MAX_LINES} lines without 'Why this module is long:' at the top: {long}"
+#: import name -> folder, for every package of the project
+PACKAGES = {"depthsync_tasks": TASKS, "depthsync_plugins": ROOT / "plugins", "depthsync_storage": ROOT / "storage",
+            "depthsync_flows": ROOT / "flows", "benchmarks": ROOT / "benchmarks"}
+
+
+def _module_name(path: Path) -> str:
+    for name, folder in PACKAGES.items():
+        if path.is_relative_to(folder):
+            parts = [name, *path.relative_to(folder).with_suffix("").parts]
+            return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+    raise ValueError(path)
+
+
+def _modules() -> dict[str, Path]:
+    return {_module_name(p): p for folder in PACKAGES.values() for p in folder.rglob("*.py")}
+
+
+def _project_imports(mods: dict[str, Path]) -> list[tuple[str, int, str, str | None]]:
+    """Every import of a project module by a project module, anywhere in its body:
+    ``(importer, line, imported module, imported name or None)``."""
+    def owner(name: str) -> str | None:
+        parts = name.split(".")
+        while parts and ".".join(parts) not in mods:
+            parts.pop()
+        return ".".join(parts) or None
+
+    out = []
+    for mod, path in mods.items():
+        package = mod.split(".") if path.name == "__init__.py" else mod.split(".")[:-1]
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                out += [(mod, node.lineno, o, None) for a in node.names if (o := owner(a.name))]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    base = ".".join(package[: len(package) - node.level + 1] + ([base] if base else []))
+                for a in node.names:
+                    if f"{base}.{a.name}" in mods:
+                        out.append((mod, node.lineno, f"{base}.{a.name}", None))
+                    elif o := owner(base):
+                        out.append((mod, node.lineno, o, a.name))
+    return out
+
+
+def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(edges.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while comp[-1:] != [v]:
+                comp.append(stack.pop())
+            if len(comp) > 1:
+                found.append(sorted(comp))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def _is_package_of(a: str, b: str) -> bool:
+    """``a`` is a package that contains ``b`` (a package's ``__init__`` re-exports are no cycle
+    of their own: importing ``pkg.mod`` runs ``pkg/__init__`` first, whatever imports what)."""
+    return b.startswith(a + ".")
+
+
+def test_no_module_takes_part_in_an_import_cycle():
+    mods = _modules()
+    edges: dict[str, set[str]] = {}
+    for mod, _, target, _ in _project_imports(mods):
+        if target != mod and not _is_package_of(mod, target) and not _is_package_of(target, mod):
+            edges.setdefault(mod, set()).add(target)
+    cycles = _cycles(edges)
+    assert not cycles, "import cycles (function-local imports counted):\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_no_module_imports_a_private_name_of_another():
+    bad = [f"{mods[m].relative_to(ROOT)}:{line}: {name} from {target}"
+           for mods in [_modules()] for m, line, target, name in _project_imports(mods)
+           if name and name.startswith("_") and not name.startswith("__") and target != m]
+    assert not bad, "private names imported across modules (make them public in their owner):\n" + "\n".join(bad)
+
+
+def test_the_experiments_are_not_imported_by_the_package():
+    users = [f"{m}:{line}" for mods in [_modules()] for m, line, target, _ in _project_imports(mods)
+             if target.split(".")[0] == "benchmarks" and m.split(".")[0] != "benchmarks"]
+    assert not users, f"package modules importing benchmarks/: {users}"
+
+
+def module_sizes() -> list[tuple[int, str]]:
+    """Lines per module of the package folders, longest first: a report, not a rule."""
+    folders = [TASKS, ROOT / "flows", ROOT / "plugins", ROOT / "storage"]
+    return sorted(((len(p.read_text().splitlines()), str(p.relative_to(ROOT))) for f in folders for p in f.rglob("*.py")),
+                  reverse=True)
 
 
 def test_readme_layout_table_names_every_subpackage():
@@ -169,3 +268,8 @@ def test_cache_keys_are_those_recorded_before_the_layout_change(monkeypatch):
     stitch = tasks.stitch_key(s, prev, windows)
     assert f"stitched/{stitch}" == g["stitched"]
     assert tasks.evaluate_key({"key": stitch}, fr) == g["evaluate_key"]
+
+
+if __name__ == "__main__":
+    for n, path in module_sizes()[:30]:
+        print(f"{n:6d}  {path}")
