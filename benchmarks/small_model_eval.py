@@ -45,34 +45,10 @@ def run_windowed(model, rgb: torch.Tensor, window: int, overlap: int, seed: int 
     T = rgb.shape[0]
     windows = plan_windows(T, window, overlap)
     t0 = time.perf_counter()
-    try:
-        from depthsync_tasks.method.sampler import denoise_window
-        from depthsync_tasks.method.stitching import stitch_windows
-    except ImportError:
-        denoise_window = None
-    if denoise_window is not None:
-        cfg = get_preset("baseline")
-        results, prev = [], None
-        for k, (s, e) in enumerate(windows):
-            o = (windows[k - 1][1] - s) if k > 0 else 0
-            r = denoise_window(model, rgb[s:e], cfg, prev, o, None, None, None, seed + k)
-            results.append(r)
-            prev = r
-        values = stitch_windows(model, results, windows)
-        used = "depthsync_tasks.method.sampler.denoise_window + stitch_windows"
-    else:  # own 5-step Euler loop per window, no stitching beyond overwrite
-        out = torch.zeros(T, *rgb.shape[2:])
-        for s, e in windows:
-            cond = model.encode_condition(rgb[s:e])
-            sig = model.schedule.sigmas(5).tolist()
-            g = torch.Generator().manual_seed(seed)
-            z = torch.randn((e - s, model.latent_channels, rgb.shape[2] // model.latent_scale, rgb.shape[3] // model.latent_scale), generator=g) * sig[0]
-            for i in range(5):
-                x0 = model.predict_clean(z, sig[i], cond)
-                z = z + (sig[i + 1] - sig[i]) * (z - x0) / sig[i]
-            out[s:e] = model.decode(z)
-        values = out
-        used = "own Euler loop"
+    from depthsync_tasks.method.video import run_windows
+
+    values = run_windows(model, rgb, get_preset("baseline"), windows=windows, seed=seed).values
+    used = "depthsync_tasks.method.video.run_windows"
     seconds = time.perf_counter() - t0
     return values.numpy(), windows, seconds, used
 

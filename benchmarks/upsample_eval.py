@@ -139,22 +139,15 @@ def predict(model, frames_u8: np.ndarray, window: int, overlap: int) -> tuple[np
     import cv2
 
     from depthsync_tasks.method.presets import get_preset
-    from depthsync_tasks.method.sampler import denoise_window
-    from depthsync_tasks.method.stitching import stitch_windows
-    from depthsync_tasks.method.windows import plan_windows, window_overlaps
+    from depthsync_tasks.method.video import run_windows
+    from depthsync_tasks.method.windows import plan_windows
 
     h, w = model.default_resolution
     small = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames_u8])
     rgb = torch.from_numpy(small).permute(0, 3, 1, 2).float() / 255.0
     windows = plan_windows(rgb.shape[0], window, overlap)
-    overlaps = window_overlaps(windows)
-    cfg = get_preset("baseline")
     t0 = time.perf_counter()
-    results, prev = [], None
-    for k, ((s, e), o) in enumerate(zip(windows, overlaps)):
-        prev = denoise_window(model, rgb[s:e], cfg, prev, o if prev is not None else 0, None, None, None, k)
-        results.append(prev)
-    values = stitch_windows(model, results, windows).numpy()
+    values = run_windows(model, rgb, get_preset("baseline"), windows=windows, seed=0).values.numpy()
     return values, time.perf_counter() - t0
 
 

@@ -37,7 +37,7 @@ _LAZY = {
     "SigmaSchedule": "protocols", "Tracks": "protocols",
     "Config": "method.config", "get_preset": "method.presets", "presets": "method.presets",
     "plan_windows": "method.windows", "denoise_window": "method.sampler", "stitch_windows": "method.stitching",
-    "WindowResult": "method.sampler", "optimize_depth": "method.losses",
+    "WindowResult": "method.windows", "WindowInputs": "method.windows", "optimize_depth": "method.losses", "run_windows": "method.video",
     "depth_from_disparity": "geometry.alignment", "disparity_from_depth": "geometry.alignment",
     "default_intrinsics": "geometry.camera",
     "evaluate_depth": "evaluation.metrics", "mfc": "evaluation.metrics", "ate": "evaluation.poses",

@@ -13,6 +13,7 @@ from depthsync_plugins.builtin.locate import WeightsNotFoundError
 
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
+from depthsync_tasks.method.windows import WindowInputs
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +56,8 @@ def test_conditioning_differs_from_depthcrafter_where_chronodepth_does(model):
 def test_windows_with_chronodepths_defaults_run_with_guidance(model):
     rgb = torch.rand(15, 3, 64, 64, generator=torch.Generator().manual_seed(2))
     cfg = presets()["scale"].override({"scale.lr_mode": "contraction"})
-    r0 = denoise_window(model, rgb[:10], cfg, None, 0, None, None, None, seed=0)
-    r1 = denoise_window(model, rgb[5:], cfg, r0, cd.OVERLAP, None, None, None, seed=1)
+    r0 = denoise_window(model, WindowInputs(rgb[:10], seed=0), cfg)
+    r1 = denoise_window(model, WindowInputs(rgb[5:], overlap=cd.OVERLAP, seed=1), cfg, r0)
     assert r1.values.shape == (10, 64, 64) and torch.isfinite(r1.values).all()
     assert [s["scale"]["iters"] > 0 for s in r1.info["steps"]] == [True, True]
 

@@ -12,6 +12,7 @@ from depthsync_plugins.builtin.locate import WeightsNotFoundError
 
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import InLoopGuidanceError, denoise_window
+from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel, RegressionDepthModel, is_regression
@@ -56,9 +57,9 @@ def test_windows_post_scale_and_stitching(model):
     out = {}
     for preset in ("baseline", "post-scale"):
         cfg = presets()[preset]
-        r0 = denoise_window(model, rgb[0:6], cfg, None, 0, None, None, None, seed=0)
+        r0 = denoise_window(model, WindowInputs(rgb[0:6], seed=0), cfg)
         # a second window on brighter frames: the network's disparity moves, post-scale pulls it back
-        r1 = denoise_window(model, (rgb[4:10] * 0.5 + 0.5), cfg, r0, 2, None, None, None, seed=1)
+        r1 = denoise_window(model, WindowInputs(rgb[4:10] * 0.5 + 0.5, overlap=2, seed=1), cfg, r0)
         assert r1.latents.shape == (6, 1, 48, 64) and torch.equal(r1.latents[:, 0], r1.values)
         out[preset] = float((r1.values[:2] - r0.values[-2:]).abs().mean())
         video = stitch_windows(model, [r0, r1], wins)
@@ -71,7 +72,7 @@ def test_windows_post_scale_and_stitching(model):
 def test_in_loop_guidance_is_refused_in_one_line(model, preset):
     rgb = torch.rand(4, 3, 48, 64)
     with pytest.raises(InLoopGuidanceError) as err:
-        denoise_window(model, rgb, presets()[preset], None, 0, None, None, None, seed=0)
+        denoise_window(model, WindowInputs(rgb, seed=0), presets()[preset])
     msg = str(err.value)
     assert "\n" not in msg and "without a diffusion schedule" in msg and "post-both" in msg
 

@@ -17,6 +17,7 @@ from depthsync_plugins.builtin.locate import WeightsNotFoundError
 from depthsync_tasks.geometry.camera import normals_from_depth
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
+from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.protocols import BaseDepthModel, NormalEstimator, is_regression
 
 
@@ -73,8 +74,8 @@ def test_euler_on_ve_sigmas_is_ddim(dirs, kind):
 
 def _overlap_residual(model, cfg):
     rgb = torch.rand(10, 3, 32, 32, generator=torch.Generator().manual_seed(2))
-    r0 = denoise_window(model, rgb[:6], cfg, None, 0, None, None, None, seed=0)
-    r1 = denoise_window(model, rgb[4:], cfg, r0, 2, None, None, None, seed=1)
+    r0 = denoise_window(model, WindowInputs(rgb[:6], seed=0), cfg)
+    r1 = denoise_window(model, WindowInputs(rgb[4:], overlap=2, seed=1), cfg, r0)
     return float(((r1.values[:2] - r0.values[-2:]) ** 2).mean()), r1
 
 
@@ -101,7 +102,7 @@ def test_geometry_guidance_in_the_loop_lowers_the_reprojection_loss(model):
     tracks = LucasKanadeTracker().track(rgb)
     K = torch.as_tensor(scene.intrinsics, dtype=torch.float32)
     cfg = presets()["geometry"].override({"sampler.num_steps": 4, "geometry.iters": 30})
-    r = denoise_window(model, rgb, cfg, None, 0, K, tracks, None, seed=0)
+    r = denoise_window(model, WindowInputs(rgb, intrinsics=K, tracks=tracks, seed=0), cfg)
     g = [s["geometry"] for s in r.info["steps"] if "geometry" in s]
     assert len(g) == 2
     assert all(x["final"]["reprojection"] < x["initial"]["reprojection"] for x in g), g

@@ -12,8 +12,9 @@ from scenes_helpers import tracks_from_world
 from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
-from depthsync_tasks.method.stitching import stitch_windows
-from depthsync_tasks.method.windows import plan_windows, window_overlaps
+from depthsync_tasks.method.video import run_windows
+from depthsync_tasks.method.windows import WindowInputs
+from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import Tracks
 
 torch.set_num_threads(1)
@@ -67,14 +68,10 @@ class DriftingOracle:
 
 def _run(model, sc, tr, cfg, windows, poses=True):
     rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
-    results, prev = [], None
-    for (s, e), o in zip(windows, window_overlaps(windows)):
-        tracks = Tracks(tr.points[:, s:e], tr.visible[:, s:e])
-        r = denoise_window(model, rgb[s:e], cfg, prev, o, sc.intrinsics, tracks, None, seed=0,
-                           poses=sc.poses[s:e] if poses else None)
-        results.append(r)
-        prev = r
-    return results, stitch_windows(model, results, windows).numpy()
+    out = run_windows(model, rgb, cfg, intrinsics=sc.intrinsics, windows=windows,
+                      tracks=lambda s, e: Tracks(tr.points[:, s:e], tr.visible[:, s:e]),
+                      poses=sc.poses if poses else None)
+    return out.results, out.values.numpy()
 
 
 def _abs_rel(disp, depth):
@@ -106,8 +103,7 @@ def test_known_cameras_need_poses_and_tracks(walk):
         _run(DriftingOracle(sc), sc, tr, presets()["known-cameras"], [(0, 16)], poses=False)
     rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
     with pytest.raises(ValueError, match=r"poses must be \[T,4,4\] camera-to-world matrices with T=16"):
-        denoise_window(DriftingOracle(sc), rgb, presets()["known-cameras"], None, 0, sc.intrinsics,
-                       Tracks(tr.points[:, :16], tr.visible[:, :16]), None, seed=0, poses=sc.poses[:15])
+        denoise_window(DriftingOracle(sc), WindowInputs(rgb, intrinsics=sc.intrinsics, tracks=Tracks(tr.points[:, :16], tr.visible[:, :16]), poses=sc.poses[:15], seed=0), presets()["known-cameras"])
 
 
 def test_frames_without_a_pose_see_no_track(walk):
@@ -117,8 +113,7 @@ def test_frames_without_a_pose_see_no_track(walk):
     model = DriftingOracle(sc)
     rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
     tracks = Tracks(tr.points[:, :16], tr.visible[:, :16])
-    r = denoise_window(model, rgb, presets()["known-cameras"], None, 0, sc.intrinsics, tracks, None, seed=0,
-                       poses=poses[:16])
+    r = denoise_window(model, WindowInputs(rgb, intrinsics=sc.intrinsics, tracks=tracks, poses=poses[:16], seed=0), presets()["known-cameras"])
     info = r.info["post"]["anchor"]
     assert info["anchored"] and info["frames_without_pose"] == 4
     assert torch.isfinite(r.values).all()
@@ -131,8 +126,7 @@ def test_a_window_without_baseline_is_left_as_predicted(walk):
     model = DriftingOracle(sc)
     rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
     tracks = Tracks(tr.points[:, :16], tr.visible[:, :16])
-    r = denoise_window(model, rgb, presets()["known-cameras"], None, 0, sc.intrinsics, tracks, None, seed=0,
-                       poses=still[:16])
+    r = denoise_window(model, WindowInputs(rgb, intrinsics=sc.intrinsics, tracks=tracks, poses=still[:16], seed=0), presets()["known-cameras"])
     info = r.info["post"]["anchor"]
     assert not info["anchored"] and "no frame sees a triangulated point" in info["why"]
     np.testing.assert_allclose(r.values.numpy(), model.predict(rgb).numpy(), rtol=1e-6)

@@ -15,6 +15,7 @@ from depthsync_plugins.builtin.svd import ToySVDDepthModel
 
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
+from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.protocols import BaseDepthModel
 
 
@@ -64,8 +65,8 @@ def test_toy_model_in_hub_layout_loads_and_runs_one_window(tmp_path):
     assert model.schedule.sigma_min == 0.002 and model.schedule.sigma_max == 700.0
     rgb = torch.rand(8, 3, 64, 64, generator=torch.Generator().manual_seed(0))
     cfg = presets()["baseline"]
-    ours = denoise_window(model, rgb, cfg, None, 0, None, None, None, seed=0)
-    ref = denoise_window(toy, rgb, cfg, None, 0, None, None, None, seed=0)
+    ours = denoise_window(model, WindowInputs(rgb, seed=0), cfg)
+    ref = denoise_window(toy, WindowInputs(rgb, seed=0), cfg)
     assert ours.values.shape == (8, 64, 64)
     # same weights, same chunking (the temporal decoder mixes the frames of a chunk): same result
     assert torch.allclose(ours.latents, ref.latents, atol=1e-5) and torch.allclose(ours.values, ref.values, atol=1e-5)

@@ -13,6 +13,7 @@ from depthsync_tasks.method import guidance
 from depthsync_tasks.method.config import PAPER_LATENT_ELEMENTS, GeometryGuidanceConfig, ScaleGuidanceConfig
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
+from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel, SigmaSchedule
@@ -166,7 +167,7 @@ def run_two_windows(cfg):
     wins = plan_windows(12, 8, 4)
     results, prev = [], None
     for k, (s, e) in enumerate(wins):
-        r = denoise_window(model, rgb[s:e], cfg, prev, 4 if k else 0, None, None, None, seed=k)
+        r = denoise_window(model, WindowInputs(rgb[s:e], overlap=4 if k else 0, seed=k), cfg, prev)
         results.append(r)
         prev = r
     return model, wins, results

@@ -12,6 +12,7 @@ from test_anchoring import T, DriftingOracle, _abs_rel, _run, _walk
 
 from depthsync_tasks.geometry.alignment import umeyama
 from depthsync_tasks.geometry.odometry import track_odometry
+from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import Tracks
@@ -162,8 +163,7 @@ def test_odometry_cameras_restart_where_the_chain_breaks(walk):
     broken.info["post"]["anchor"]["cameras"] = [None] * 16
     rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
     s, e = windows[1]
-    r = denoise_window(model, rgb[s:e], cfg, broken, 6, sc.intrinsics, Tracks(tr.points[:, s:e], tr.visible[:, s:e]),
-                       None, seed=0)
+    r = denoise_window(model, WindowInputs(rgb[s:e], overlap=6, intrinsics=sc.intrinsics, tracks=Tracks(tr.points[:, s:e], tr.visible[:, s:e]), seed=0), cfg, broken)
     info = r.info["post"]["anchor"]
     assert info["anchored"] and info["odometry"]["start"] != "known" and info["unit_from"] == "overlap values (restart)"
     # the restarted window lands on the same scale as the chained one (exact tracks: within 2 %)
@@ -187,8 +187,7 @@ def test_a_partly_posed_overlap_carries_the_chain_from_half_its_frames(walk, kep
     part.info["post"]["anchor"]["cameras"] = [None] * (16 - kept) + rows[16 - kept:]  # the overlap's last `kept`
     rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
     s, e = windows[1]
-    r = denoise_window(model, rgb[s:e], cfg, part, 6, sc.intrinsics, Tracks(tr.points[:, s:e], tr.visible[:, s:e]),
-                       None, seed=0)
+    r = denoise_window(model, WindowInputs(rgb[s:e], overlap=6, intrinsics=sc.intrinsics, tracks=Tracks(tr.points[:, s:e], tr.visible[:, s:e]), seed=0), cfg, part)
     info = r.info["post"]["anchor"]
     assert info["anchored"]
     if chained:
@@ -232,8 +231,7 @@ def test_a_first_window_that_runs_against_the_reconstruction_keeps_its_predictio
     rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
     from depthsync_tasks.method.sampler import denoise_window
 
-    r = denoise_window(model, rgb, TRACK_CAMERAS, None, 0, sc.intrinsics,
-                       Tracks(tr.points[:, :16], tr.visible[:, :16]), None, seed=0)
+    r = denoise_window(model, WindowInputs(rgb, intrinsics=sc.intrinsics, tracks=Tracks(tr.points[:, :16], tr.visible[:, :16]), seed=0), TRACK_CAMERAS)
     info = r.info["post"]["anchor"]
     assert not info["anchored"] and "non-positive scale" in info["why"] and info["map"] is None
     np.testing.assert_allclose(r.values.numpy(), model.predict(rgb).numpy(), rtol=1e-6)
@@ -345,18 +343,12 @@ class WindowScaledOracle(DriftingOracle):
 
 def _run_blind(model, sc, tr, cfg, windows, blind):
     """``_run`` with window ``blind`` given no visible tracks (left as predicted)."""
-    from depthsync_tasks.method.sampler import denoise_window
-    from depthsync_tasks.method.stitching import stitch_windows
-    from depthsync_tasks.method.windows import window_overlaps
+    from depthsync_tasks.method.video import run_windows
 
     rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
-    results, prev = [], None
-    for k, ((s, e), o) in enumerate(zip(windows, window_overlaps(windows))):
-        vis = tr.visible[:, s:e] & (k != blind)
-        r = denoise_window(model, rgb[s:e], cfg, prev, o, sc.intrinsics, Tracks(tr.points[:, s:e], vis), None, seed=0)
-        results.append(r)
-        prev = r
-    return results, stitch_windows(model, results, windows).numpy()
+    tracks = [Tracks(tr.points[:, s:e], tr.visible[:, s:e] & (k != blind)) for k, (s, e) in enumerate(windows)]
+    out = run_windows(model, rgb, cfg, intrinsics=sc.intrinsics, tracks=tracks, windows=windows)
+    return out.results, out.values.numpy()
 
 
 @pytest.mark.parametrize("bridge", [True, False])

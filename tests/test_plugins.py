@@ -344,6 +344,7 @@ def test_example_model_plugin_runs_through_the_sampler(sample_plugin_path, monke
 
     from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.method.sampler import denoise_window
+    from depthsync_tasks.method.windows import WindowInputs
 
     reg = get_registry(get_plugin_manager())
     entry = reg.get("model", "example-prior")
@@ -351,8 +352,8 @@ def test_example_model_plugin_runs_through_the_sampler(sample_plugin_path, monke
     model = reg.create("model", "example-prior", spread=0.2)
     cfg = get_preset("scale").override({"window.size": 4, "window.overlap": 2, "scale.lr_mode": "contraction"})
     rgb = torch.rand(4, 3, 16, 24)
-    first = denoise_window(model, rgb, cfg, None, 0, None, None, None, 0)
-    second = denoise_window(model, rgb, cfg, first, 2, None, None, None, 1)
+    first = denoise_window(model, WindowInputs(rgb, seed=0), cfg)
+    second = denoise_window(model, WindowInputs(rgb, overlap=2, seed=1), cfg, first)
     assert second.values.shape == (4, 16, 24) and torch.isfinite(second.values).all()
     with pytest.raises(ValueError, match="spread must be > 0"):
         reg.create("model", "example-prior", spread=0)

@@ -18,16 +18,17 @@ from test_guidance import AffineDriftModel, drifting_video
 from depthsync_flows import progress
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
+from depthsync_tasks.method.windows import WindowInputs
 
 
 def test_sampler_calls_progress_per_step_and_guidance_iteration():
     cfg = presets()["paper"].override({"scale.lr_mode": "contraction", "geometry.iters": 3})
     model = AffineDriftModel()
     rgb = drifting_video(12)
-    first = denoise_window(model, rgb[:8], cfg, None, 0, None, None, None, seed=0)
+    first = denoise_window(model, WindowInputs(rgb[:8], seed=0), cfg)
     events = []
-    second = denoise_window(model, rgb[4:], cfg, first, 4, None, None, None, seed=1, progress=events.append)
-    plain = denoise_window(model, rgb[4:], cfg, first, 4, None, None, None, seed=1)
+    second = denoise_window(model, WindowInputs(rgb[4:], overlap=4, seed=1), cfg, first, progress=events.append)
+    plain = denoise_window(model, WindowInputs(rgb[4:], overlap=4, seed=1), cfg, first)
     assert torch.equal(second.latents, plain.latents)  # the callback observes, it changes nothing
     stages = [(e["stage"], e["step"]) for e in events]
     assert [s for st, s in stages if st == "step_done"] == [1, 2, 3, 4, 5]

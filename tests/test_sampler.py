@@ -12,6 +12,7 @@ from test_guidance import AffineDriftModel, drifting_video
 from depthsync_tasks.method import guidance
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import WindowResult, denoise_window, initial_noise, resolve_steps
+from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 
@@ -35,7 +36,7 @@ def test_initial_latents_and_euler_steps_follow_depthcrafter():
     cfg = presets()["baseline"].override({"sampler.noise": "window"})  # one draw from the window's seed
     rgb = drifting_video(8)
     prev = WindowResult(latents=torch.randn(8, 4, 8, 8), values=torch.rand(8, 16, 16))
-    r = denoise_window(model, rgb, cfg, prev, 3, None, None, None, seed=5)
+    r = denoise_window(model, WindowInputs(rgb, overlap=3, seed=5), cfg, prev)
     sigmas = model.schedule.sigmas(5).tolist()
     noise = torch.randn((8, 4, 8, 8), generator=torch.Generator().manual_seed(5))
     z0 = model.calls[0][0]
@@ -53,7 +54,7 @@ def test_initial_latents_and_euler_steps_follow_depthcrafter():
 def test_first_window_is_pure_noise():
     model = RecordingModel()
     cfg = presets()["baseline"].override({"sampler.noise": "window"})
-    denoise_window(model, drifting_video(8), cfg, None, 3, None, None, None, seed=1)
+    denoise_window(model, WindowInputs(drifting_video(8), overlap=3, seed=1), cfg)
     noise = torch.randn((8, 4, 8, 8), generator=torch.Generator().manual_seed(1))
     assert torch.allclose(model.calls[0][0], noise * 700.0, rtol=1e-6)
 
@@ -64,8 +65,8 @@ def test_frame_noise_gives_shared_frames_the_same_noise_in_both_windows():
     cfg = presets()["baseline"].override({"sampler.noise": "frame", "sampler.seed": 3})
     rgb = drifting_video(12)
     first_model, second_model = RecordingModel(), RecordingModel()
-    first = denoise_window(first_model, rgb[:8], cfg, None, 0, None, None, None, seed=3, start=0)
-    denoise_window(second_model, rgb[4:], cfg, first, 4, None, None, None, seed=4, start=4)
+    first = denoise_window(first_model, WindowInputs(rgb[:8], seed=3, start=0), cfg)
+    denoise_window(second_model, WindowInputs(rgb[4:], overlap=4, seed=4, start=4), cfg, first)
     sigma0 = first_model.schedule.sigmas(5)[0].item()
     noise_first = first_model.calls[0][0] / sigma0  # [8,...] the first window's noise
     z_second = second_model.calls[0][0]
@@ -90,14 +91,14 @@ def test_frame_noise_is_the_default_and_chains_the_window_start():
     cfg = presets()["baseline"]
     assert cfg.sampler.noise == "frame" and presets()["paper"].sampler.noise == "frame"
     rgb = drifting_video(12)
-    first = denoise_window(RecordingModel(), rgb[:8], cfg, None, 0, None, None, None, seed=0)
-    second = denoise_window(RecordingModel(), rgb[4:], cfg, first, 4, None, None, None, seed=1)
+    first = denoise_window(RecordingModel(), WindowInputs(rgb[:8], seed=0), cfg)
+    second = denoise_window(RecordingModel(), WindowInputs(rgb[4:], overlap=4, seed=1), cfg, first)
     assert first.info["start"] == 0 and second.info["start"] == 4
-    explicit = denoise_window(RecordingModel(), rgb[4:], cfg, first, 4, None, None, None, seed=1, start=4)
+    explicit = denoise_window(RecordingModel(), WindowInputs(rgb[4:], overlap=4, seed=1, start=4), cfg, first)
     assert torch.equal(explicit.latents, second.latents)
     first.info.pop("start")
     with pytest.raises(ValueError, match="sampler.noise='frame' needs the window's first frame index"):
-        denoise_window(RecordingModel(), rgb[4:], cfg, first, 4, None, None, None, seed=1)
+        denoise_window(RecordingModel(), WindowInputs(rgb[4:], overlap=4, seed=1), cfg, first)
     with pytest.raises(ValueError, match="sampler.noise='frame' needs the window's first frame index"):
         initial_noise(cfg.sampler, 0, None, (2, 1, 2, 2))
     with pytest.raises(ValueError, match="sampler.noise"):
@@ -112,10 +113,10 @@ def test_geometry_runs_before_scale_at_the_guided_steps(monkeypatch):
     cfg = presets()["paper"].override({"scale.lr_mode": "contraction", "geometry.iters": 2})
     model = AffineDriftModel()
     rgb = drifting_video(12)
-    first = denoise_window(model, rgb[:8], cfg, None, 0, None, None, None, seed=0)
+    first = denoise_window(model, WindowInputs(rgb[:8], seed=0), cfg)
     assert order == ["geometry", "geometry"]  # no scale guidance without a previous window
     order.clear()
-    second = denoise_window(model, rgb[4:], cfg, first, 4, None, None, None, seed=1)
+    second = denoise_window(model, WindowInputs(rgb[4:], overlap=4, seed=1), cfg, first)
     assert order == ["geometry", "scale", "geometry", "scale"]
     steps = second.info["steps"]
     assert [s["step"] for s in steps] == [3, 4]
@@ -135,23 +136,23 @@ def test_missing_lr_key_is_named():
     cfg = presets()["scale"].override({"scale.steps": [-3], "scale.lr_mode": "contraction"})
     model = AffineDriftModel()
     rgb = drifting_video(12)
-    first = denoise_window(model, rgb[:8], cfg, None, 0, None, None, None, seed=0)
+    first = denoise_window(model, WindowInputs(rgb[:8], seed=0), cfg)
     with pytest.raises(KeyError, match="scale.lr has no learning rate for step -3"):
-        denoise_window(model, rgb[4:], cfg, first, 4, None, None, None, seed=1)
+        denoise_window(model, WindowInputs(rgb[4:], overlap=4, seed=1), cfg, first)
 
 
 def test_input_errors():
     model = AffineDriftModel()
     cfg = presets()["baseline"]
     with pytest.raises(ValueError, match=r"rgb must be a tensor \[T,3,H,W\]"):
-        denoise_window(model, torch.rand(8, 16, 16), cfg, None, 0, None, None, None, seed=0)
+        denoise_window(model, WindowInputs(torch.rand(8, 16, 16), seed=0), cfg)
     with pytest.raises(ValueError, match="multiples of 2"):
-        denoise_window(model, torch.rand(8, 3, 15, 16), cfg, None, 0, None, None, None, seed=0)
+        denoise_window(model, WindowInputs(torch.rand(8, 3, 15, 16), seed=0), cfg)
     with pytest.raises(TypeError, match="BaseDepthModel"):
-        denoise_window(object(), torch.rand(8, 3, 16, 16), cfg, None, 0, None, None, None, seed=0)
+        denoise_window(object(), WindowInputs(torch.rand(8, 3, 16, 16), seed=0), cfg)
     prev = WindowResult(latents=torch.zeros(2, 4, 8, 8), values=torch.zeros(2, 16, 16))
     with pytest.raises(ValueError, match="prev must hold at least overlap=3"):
-        denoise_window(model, torch.rand(8, 3, 16, 16), cfg, prev, 3, None, None, None, seed=0)
+        denoise_window(model, WindowInputs(torch.rand(8, 3, 16, 16), overlap=3, seed=0), cfg, prev)
     with pytest.raises(ValueError, match="results and windows"):
         stitch_windows(model, [prev], [(0, 2), (1, 3)])
 
@@ -173,7 +174,7 @@ def test_every_preset_runs_on_toy_model(toy, name):
     wins = plan_windows(12, 8, 4)
     results, prev = [], None
     for k, (s, e) in enumerate(wins):
-        r = denoise_window(toy, rgb[s:e], cfg, prev, 4 if k else 0, None, None, None, seed=k)
+        r = denoise_window(toy, WindowInputs(rgb[s:e], overlap=4 if k else 0, seed=k), cfg, prev)
         assert r.latents.shape == (e - s, 4, 4, 4) and r.values.shape == (e - s, 32, 32)
         assert set(r.timing) == TIMING_KEYS and r.timing["total"] >= r.timing["denoiser"] > 0
         json.dumps(r.info)
@@ -192,6 +193,6 @@ def test_every_preset_runs_on_toy_model(toy, name):
 def test_paper_lr_on_toy_window_raises_divergence(toy):
     rgb = drifting_video(12, 32, 32)
     cfg = presets()["scale"]
-    first = denoise_window(toy, rgb[:8], cfg, None, 0, None, None, None, seed=0)
+    first = denoise_window(toy, WindowInputs(rgb[:8], seed=0), cfg)
     with pytest.raises(guidance.ScaleGuidanceDivergenceError, match="contraction"):
-        denoise_window(toy, rgb[4:], cfg, first, 4, None, None, None, seed=1)
+        denoise_window(toy, WindowInputs(rgb[4:], overlap=4, seed=1), cfg, first)

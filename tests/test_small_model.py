@@ -107,8 +107,8 @@ def test_runs_in_windowed_sampler(tiny_model):
 
     rgb = torch.rand(6, 3, 32, 48)
     cfg = get_preset("baseline")
-    r0 = sampler.denoise_window(tiny_model, rgb[:4], cfg, None, 0, None, None, None, 0)
-    r1 = sampler.denoise_window(tiny_model, rgb[2:], cfg, r0, 2, None, None, None, 1)
+    r0 = sampler.denoise_window(tiny_model, sampler.WindowInputs(rgb[:4], seed=0), cfg)
+    r1 = sampler.denoise_window(tiny_model, sampler.WindowInputs(rgb[2:], overlap=2, seed=1), cfg, r0)
     values = stitching.stitch_windows(tiny_model, [r0, r1], [(0, 4), (2, 6)])
     assert values.shape == (6, 32, 48) and torch.isfinite(values).all()
 

@@ -11,6 +11,7 @@ from diffusers import EulerDiscreteScheduler, UNetSpatioTemporalConditionModel
 
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window, initial_noise
+from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel
@@ -57,7 +58,7 @@ def test_shapes_and_stored_slices(model, rgb):
     assert torch.allclose(x0[-1, -1, -1, -4:], torch.tensor([-0.131419, -0.277114, 0.150775, 0.397747]), **tol)
     assert torch.allclose(values[0, 0, :4], torch.tensor([0.507784, 0.513578, 0.513083, 0.507677]), **tol)
     window_noise = presets()["baseline"].override({"sampler.noise": "window"})  # the numbers were stored with it
-    r = denoise_window(model, rgb, window_noise, None, 0, None, None, None, seed=0)
+    r = denoise_window(model, WindowInputs(rgb, seed=0), window_noise)
     assert torch.allclose(r.values[0, 0, :4], torch.tensor([0.507845, 0.511010, 0.502967, 0.509758]), **tol)
     assert torch.allclose(r.latents[0, 0, 0, :4], torch.tensor([-0.595542, -0.889648, -0.423697, -0.908701]), **tol)
 
@@ -152,8 +153,8 @@ def test_windowed_baseline_follows_depthcrafter(model, monkeypatch):
 
     monkeypatch.setattr(model, "predict_clean", recording)
     cfg = presets()["baseline"]
-    r0 = denoise_window(model, rgb[0:8], cfg, None, 0, None, None, None, seed=0)
-    r1 = denoise_window(model, rgb[4:12], cfg, r0, 4, None, None, None, seed=1)
+    r0 = denoise_window(model, WindowInputs(rgb[0:8], seed=0), cfg)
+    r1 = denoise_window(model, WindowInputs(rgb[4:12], overlap=4, seed=1), cfg, r0)
     noise = initial_noise(cfg.sampler, 1, 4, (8, 4, 8, 8))  # frames 4..11 (sampler.noise = "frame")
     # overlap initialised from the previous window's denoised latents plus noise at the first sigma,
     # the noise those frames had in the previous window (DepthCrafter's rotated noise buffer)

@@ -13,10 +13,18 @@ from depthsync_tasks.method import guidance
 __all__ = ["post_process"]
 
 
-def post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing, report=None, poses=None, prev=None):
+def post_process(vae, model, latents, config, window, prev, prev_values, timing, report=None):
     """Step 6 of :func:`~depthsync_tasks.method.sampler.denoise_window`: ``post.anchor`` /
     ``post.scale`` / ``post.geometry`` on the decoded window (decoded once for all), re-encoded to
-    latents; returns ``(latents [T,C,h,w], info)``."""
+    latents; returns ``(latents [T,C,h,w], info)``.
+
+    ``window`` is the window's :class:`~depthsync_tasks.method.windows.WindowInputs` as the sampler
+    prepared them (on the device, intrinsics filled in when post geometry needs them); ``prev`` the
+    previous window's result and ``prev_values`` ``[o,H,W]`` its last ``o`` values (None for a
+    first window); ``timing`` the window's timing, added to.
+    """
+    rgb, K, tracks, normals, poses = window.rgb, window.intrinsics, window.tracks, window.normals, window.poses
+    o = window.overlap if prev is not None else 0
     post_info: dict[str, Any] = {}
     if config.post.anchor or config.post.scale or config.post.geometry:
         t0, vae0 = time.perf_counter(), timing["vae"]

@@ -55,35 +55,19 @@ from __future__ import annotations
 
 import hashlib
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import torch
 
+from depthsync_tasks.geometry import default_intrinsics
 from depthsync_tasks.method import guidance
 from depthsync_tasks.method.config import Config, learning_rate
 from depthsync_tasks.method.conflicts import config_conflict
 from depthsync_tasks.method.latents import TimedVAE, ValueLatents
 from depthsync_tasks.method.post import post_process
-from depthsync_tasks.method.windows import blend_weights, window_overlaps
-from depthsync_tasks.protocols import BaseDepthModel, Tracks, is_regression
-
-
-@dataclass
-class WindowResult:
-    """The result of one window.
-
-    latents: ``[T,C,h,w]`` final (denoised, post-processed) latents, float32 on the CPU.
-    values: ``[T,H,W]`` ``model.decode(latents)``, model space (``model.output_space``).
-    timing: seconds per part (see the module docstring).
-    info: json-able record: per guided step the sigma, the fitted scale/shift, iterations, losses
-        and contraction factor of scale guidance and the optimiser's info of geometry guidance.
-    """
-
-    latents: torch.Tensor
-    values: torch.Tensor
-    timing: dict[str, float] = field(default_factory=dict)
-    info: dict[str, Any] = field(default_factory=dict)
+from depthsync_tasks.method.windows import WindowInputs, WindowResult
+from depthsync_tasks.protocols import BaseDepthModel, is_regression
 
 
 def resolve_steps(steps: list[int], num_steps: int, what: str) -> dict[int, int]:
@@ -140,6 +124,35 @@ def _check_inputs(model, rgb, prev, overlap, K, normals) -> None:
         raise ValueError(f"normals must be [T,3,H,W] = {(T, 3, H, W)}, got {tuple(normals.shape)}")
 
 
+@dataclass
+class _Prepared:
+    """A window's inputs checked and on the model's device: what both loops (diffusion and
+    regression) and the post-processing read."""
+
+    window: WindowInputs  # rgb float32, intrinsics [3,3] tensor or None, normals float32, on the device
+    overlap: int  # 0 for a first window
+    prev_values: torch.Tensor | None  # [o,H,W], the previous window's last o values
+
+
+def _prepare(model: BaseDepthModel, window: WindowInputs, prev: WindowResult | None, need_intrinsics: bool) -> _Prepared:
+    if not isinstance(window, WindowInputs):
+        raise TypeError(f"window must be a depthsync_tasks.method.windows.WindowInputs, got {type(window).__name__}")
+    rgb, K, normals = window.rgb, window.intrinsics, window.normals
+    _check_inputs(model, rgb, prev, window.overlap, K, normals)
+    device = getattr(model, "device", None) or rgb.device
+    rgb = rgb.to(device=device, dtype=torch.float32)  # [T,3,H,W]
+    T, _, H, W = rgb.shape
+    o = window.overlap if prev is not None else 0
+    if need_intrinsics and K is None:
+        K = default_intrinsics(H, W)
+    if K is not None:
+        K = torch.as_tensor(K, dtype=torch.float32, device=device)  # [3,3]
+    if normals is not None:
+        normals = normals.to(device=device, dtype=torch.float32)  # [T,3,H,W]
+    prev_values = prev.values[-o:].to(device=device, dtype=torch.float32) if o > 0 else None  # [o,H,W]
+    return _Prepared(replace(window, rgb=rgb, intrinsics=K, normals=normals), o, prev_values)
+
+
 def _chained_start(prev: WindowResult | None, overlap: int) -> int:
     """The first frame of a window that follows ``prev`` with ``overlap`` shared frames."""
     if prev is None:
@@ -154,39 +167,22 @@ def _chained_start(prev: WindowResult | None, overlap: int) -> int:
 @torch.no_grad()
 def denoise_window(
     model: BaseDepthModel,
-    rgb: torch.Tensor,
+    window: WindowInputs,
     config: Config,
-    prev: WindowResult | None,
-    overlap: int,
-    K: torch.Tensor | None,
-    tracks: Tracks | None,
-    normals: torch.Tensor | None,
-    seed: int,
+    prev: WindowResult | None = None,
     progress: Callable[[dict[str, Any]], None] | None = None,
-    start: int | None = None,
-    poses: Any | None = None,
 ) -> WindowResult:
-    """Denoise one window with the configured guidance.
+    """Denoise one window with the configured guidance: the one per-window function of the project
+    (the window task, :func:`depthsync_tasks.method.video.run_windows`, the Python API, the
+    benchmarks and the tests all call it).
 
     Args:
         model: a :class:`~depthsync_tasks.protocols.BaseDepthModel`.
-        rgb: ``[T,3,H,W]`` float in ``[0,1]`` at processing resolution.
+        window: the window's frames and what guidance reads of them (:class:`WindowInputs`).
         config: method configuration (``sampler``, ``scale``, ``geometry``, ``post`` are read).
         prev: the previous window's result, or ``None`` for the first window.
-        overlap: ``o``, frames shared with ``prev`` (its last ``o`` = this window's first ``o``).
-        K: intrinsics ``[3,3]`` at processing resolution, or ``None`` for
-            ``geometry.default_intrinsics(H, W)`` (only read by geometry guidance / post).
-        tracks: point tracks of this window (``[N,T,2]``) or ``None``.
-        normals: ``[T,3,H,W]`` unit normals or ``None`` (normal loss off).
-        seed: seed of this window's initial noise (``sampler.noise = "window"``).
         progress: optional callback, one dict per denoising step and guidance iteration (see the
             module docstring).
-        poses: ``[T,4,4]`` camera-to-world poses of the window's frames (any world frame, one scale for
-            the video); read only by ``post.anchor``, which needs them and ``tracks`` (and by its post
-            geometry under ``geometry.poses = "input"``).
-        start: the window's first frame in the video (``sampler.noise = "frame"`` draws frame
-            ``start + j``'s noise from ``(sampler.seed, start + j)``). ``None``: 0 for a first
-            window, else the frame after ``prev``'s last minus the overlap (``prev.info["start"]``).
     Returns:
         :class:`WindowResult` with latents ``[T,C,h,w]`` and values ``[T,H,W]`` on the CPU.
     """
@@ -194,33 +190,23 @@ def denoise_window(
     if why:
         raise ValueError(why)
     if is_regression(model):  # no diffusion schedule: one forward pass, then the same post-processing
-        return _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress, poses)
+        return _regress_window(model, window, config, prev, progress)
     t_start = time.perf_counter()
     timing = {k: 0.0 for k in ("condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post")}
     vae = TimedVAE(model, timing)
 
     # 1. check inputs
-    _check_inputs(model, rgb, prev, overlap, K, normals)
-    device = getattr(model, "device", None) or rgb.device
-    rgb = rgb.to(device=device, dtype=torch.float32)  # [T,3,H,W]
-    T, _, H, W = rgb.shape
-    h, w = H // model.latent_scale, W // model.latent_scale
-    C = model.latent_channels
-    o = overlap if prev is not None else 0
     num_steps = config.sampler.num_steps
     report = _reporter(progress, num_steps, t_start)
     scale_steps = resolve_steps(config.scale.steps, num_steps, "scale") if config.scale.enabled else {}
     geometry_steps = resolve_steps(config.geometry.steps, num_steps, "geometry") if config.geometry.enabled else {}
-    need_geometry = bool(geometry_steps) or config.post.geometry
-    if need_geometry and K is None:
-        from depthsync_tasks.geometry import default_intrinsics
-
-        K = default_intrinsics(H, W)
-    if K is not None:
-        K = torch.as_tensor(K, dtype=torch.float32, device=device)  # [3,3]
-    if normals is not None:
-        normals = normals.to(device=device, dtype=torch.float32)  # [T,3,H,W]
-    prev_values = prev.values[-o:].to(device=device, dtype=torch.float32) if o > 0 else None  # [o,H,W]
+    ready = _prepare(model, window, prev, bool(geometry_steps) or config.post.geometry)
+    rgb, K, tracks, normals = ready.window.rgb, ready.window.intrinsics, ready.window.tracks, ready.window.normals
+    o, prev_values, seed, start = ready.overlap, ready.prev_values, window.seed, window.start
+    device = rgb.device
+    T, _, H, W = rgb.shape
+    h, w = H // model.latent_scale, W // model.latent_scale
+    C = model.latent_channels
 
     # 2. encode the condition
     t0 = time.perf_counter()
@@ -280,8 +266,7 @@ def denoise_window(
     latents = z  # sigmas[-1] == 0: z == x0_hat of the last step
 
     # 6. post-processing
-    latents, post_info = post_process(vae, model, latents, config, o, prev_values, rgb, K, tracks, normals, timing,
-                                       report, poses=poses, prev=prev)
+    latents, post_info = post_process(vae, model, latents, config, ready.window, prev, prev_values, timing, report)
 
     # 7. decode
     values = vae.decode(latents)  # [T,H,W]
@@ -351,27 +336,16 @@ def check_guidance_applies(model: Any, config: Config) -> None:
         raise InLoopGuidanceError(why)
 
 
-def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed, progress=None, poses=None) -> WindowResult:
+def _regress_window(model, window: WindowInputs, config: Config, prev: WindowResult | None, progress=None) -> WindowResult:
     """One window of a regression model: ``predict`` once (the "denoiser" time), then the same
     post-processing and decode as a diffusion model's window, in the identity latent space."""
     t_start = time.perf_counter()
     report = _reporter(progress, 1, t_start)
     timing = {k: 0.0 for k in ("condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post")}
-    _check_inputs(model, rgb, prev, overlap, K, normals)
     check_guidance_applies(model, config)
-    device = getattr(model, "device", None) or rgb.device
-    rgb = rgb.to(device=device, dtype=torch.float32)  # [T,3,H,W]
+    ready = _prepare(model, window, prev, config.post.geometry)
+    rgb, o, seed = ready.window.rgb, ready.overlap, window.seed
     T, _, H, W = rgb.shape
-    o = overlap if prev is not None else 0
-    if config.post.geometry and K is None:
-        from depthsync_tasks.geometry import default_intrinsics
-
-        K = default_intrinsics(H, W)
-    if K is not None:
-        K = torch.as_tensor(K, dtype=torch.float32, device=device)
-    if normals is not None:
-        normals = normals.to(device=device, dtype=torch.float32)
-    prev_values = prev.values[-o:].to(device=device, dtype=torch.float32) if o > 0 else None  # [o,H,W]
     t0 = time.perf_counter()
     values = model.predict(rgb).float()  # [T,H,W]
     timing["denoiser"] += time.perf_counter() - t0
@@ -380,8 +354,8 @@ def _regress_window(model, rgb, config, prev, overlap, K, tracks, normals, seed,
     if tuple(values.shape) != (T, H, W):
         raise ValueError(f"model {model.name!r}: predict returned {tuple(values.shape)}, expected {(T, H, W)}")
     space = ValueLatents(model)
-    latents, post_info = post_process(space, model, space.encode(values), config, o, prev_values, rgb, K, tracks,
-                                       normals, timing, report, poses=poses, prev=prev)
+    latents, post_info = post_process(space, model, space.encode(values), config, ready.window, prev,
+                                      ready.prev_values, timing, report)
     values = space.decode(latents)
     timing["total"] = time.perf_counter() - t_start
     report("done", 1, timing=dict(timing))

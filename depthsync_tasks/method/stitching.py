@@ -35,7 +35,7 @@ from typing import Any, Callable, Iterator
 import torch
 
 from depthsync_tasks.method.latents import decoder
-from depthsync_tasks.method.windows import blend_weights, window_overlaps
+from depthsync_tasks.method.windows import WindowResult, blend_weights, window_overlaps
 from depthsync_tasks.protocols import is_regression
 
 
@@ -116,7 +116,7 @@ def stitch_in_pieces(model: Any, read_window: Callable[[int], Any], windows: lis
 
 @torch.no_grad()
 def stitch_windows(
-    model: Any, results: list["WindowResult"], windows: list[tuple[int, int]]
+    model: Any, results: list[WindowResult], windows: list[tuple[int, int]]
 ) -> torch.Tensor:
     """Blend the windows' latents linearly across each overlap and decode the whole video.
 

@@ -12,7 +12,12 @@ frame is the previous window's and the last one the current window's.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field, replace
+from typing import Any
+
 import torch
+
+from depthsync_tasks.protocols import Tracks
 
 
 def plan_windows(num_frames: int, size: int, overlap: int) -> list[tuple[int, int]]:
@@ -79,3 +84,64 @@ def blend_weights(overlap: int, device: torch.device | str | None = None) -> tor
     if isinstance(overlap, bool) or not isinstance(overlap, int) or overlap < 0:
         raise ValueError(f"overlap must be an int >= 0, got {overlap!r}")
     return torch.linspace(0.0, 1.0, overlap, device=device)
+
+
+@dataclass
+class WindowInputs:
+    """What one window is denoised from, besides the model, the configuration and the previous
+    window's result (:func:`depthsync_tasks.method.sampler.denoise_window`).
+
+    Attributes:
+        rgb: ``[T,3,H,W]`` float in ``[0,1]`` at processing resolution.
+        overlap: ``o``, frames shared with the previous window (its last ``o`` are this window's
+            first ``o``); ignored for a first window.
+        intrinsics: ``[3,3]`` at processing resolution, or None for
+            ``geometry.default_intrinsics(H, W)`` (read only by geometry guidance and post-processing).
+        tracks: the window's point tracks (``[N,T,2]`` with visibility), or None.
+        normals: ``[T,3,H,W]`` unit normals, or None (normal loss off).
+        poses: ``[T,4,4]`` camera-to-world poses of the window's frames (one scale for the video), read
+            only by ``post.anchor`` (and its geometry under ``geometry.poses = "input"``).
+        seed: the seed of the window's initial noise under ``sampler.noise = "window"`` (the flows
+            pass ``sampler.seed + index``).
+        start: the window's first frame in the video (``sampler.noise = "frame"`` draws frame
+            ``start + j``'s noise from ``(sampler.seed, start + j)``); None: 0 for a first window, else
+            the frame after the previous window's last minus the overlap.
+    """
+
+    rgb: torch.Tensor
+    overlap: int = 0
+    intrinsics: Any = None
+    tracks: Tracks | None = None
+    normals: torch.Tensor | None = None
+    poses: Any = None
+    seed: int = 0
+    start: int | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.rgb.shape[0])
+
+    def frames(self, a: int, b: int) -> "WindowInputs":
+        """The inputs of frames ``[a, b)`` of this window (tracks, normals and poses cut alike)."""
+        tracks = None if self.tracks is None else Tracks(self.tracks.points[:, a:b], self.tracks.visible[:, a:b])
+        return replace(self, rgb=self.rgb[a:b], tracks=tracks,
+                       normals=None if self.normals is None else self.normals[a:b],
+                       poses=None if self.poses is None else self.poses[a:b],
+                       start=None if self.start is None else self.start + a)
+
+
+@dataclass
+class WindowResult:
+    """The result of one window.
+
+    latents: ``[T,C,h,w]`` final (denoised, post-processed) latents, float32 on the CPU.
+    values: ``[T,H,W]`` ``model.decode(latents)``, model space (``model.output_space``).
+    timing: seconds per part (see :mod:`depthsync_tasks.method.sampler`).
+    info: json-able record: per guided step the sigma, the fitted scale/shift, iterations, losses
+        and contraction factor of scale guidance and the optimiser's info of geometry guidance.
+    """
+
+    latents: torch.Tensor
+    values: torch.Tensor
+    timing: dict[str, float] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)

@@ -89,6 +89,7 @@ def denoise(
     """Denoise window ``index`` (after window ``index-1``) of the decode ``frames_ref`` into
     ``windows/<key>/w###``."""
     from depthsync_tasks.method.sampler import denoise_window
+    from depthsync_tasks.method.windows import WindowInputs
 
     s = RunSettings.from_dict(settings)
     cfg = s.method()
@@ -128,8 +129,9 @@ def denoise(
 
     report = progress.window_callback(index, lambda line: log().info("%s", line))
     with validate.attributed(s.spec("model"), video_id, model):
-        result = denoise_window(model, rgb, cfg, prev, overlap if prev is not None else 0, K, tracks, normals, seed,
-                                progress=report, start=start, poses=poses)
+        inputs = WindowInputs(rgb, overlap=overlap if prev is not None else 0, intrinsics=K, tracks=tracks,
+                              normals=normals, poses=poses, seed=seed, start=start)
+        result = denoise_window(model, inputs, cfg, prev, progress=report)
     validate.window(s.spec("model"), video_id, result, model, rgb.shape)
     timing = {kk: float(vv) for kk, vv in result.timing.items()}
     v.write_group(
