@@ -34,11 +34,10 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.1, 0.2, 0.4])
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    from depthsync_tasks.tracking.exact import exact_tracks
-
     from depthsync_tasks.geometry.odometry import track_odometry
     from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
     from depthsync_tasks.method.anchoring import ODOMETRY_MEDIAN_DEPTH
+    from depthsync_tasks.tracking.exact import exact_tracks
 
     rows = []
     for seed in a.seeds:

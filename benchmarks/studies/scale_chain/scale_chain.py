@@ -25,7 +25,6 @@ import argparse
 import json
 import sys
 
-
 from depthsync_tasks.evaluation.scale_chain import analyse_windows
 
 
