@@ -47,13 +47,13 @@ def windows_key(
 
     cfg = settings.method()
     geo = uses_geometry(cfg)
-    return key("windows", TASK_VERSIONS["window"], frames_ref["content"], [list(w) for w in windows], settings.spec("model").identity(),
-               cfg.window_hash(), cfg.section_hash("post"),
+    return key("windows", TASK_VERSIONS["window"], frames_ref["content"], [list(w) for w in windows],
+               settings.spec("model").identity(), cfg.window_hash(), cfg.section_hash("post"),
                tracks_set if geo else None, normals_ref["key"] if geo else None,
                # "model_scale": since the anchoring records it (what stitch.scale_fusion reads), windows anchored to
                # the tracks' cameras have new keys, so that no cached window without it is found under them
-               *((("odometry", ODOMETRY_VERSION), "model_scale") if cfg.post.anchor and cfg.post.anchor_cameras == "tracks"
-                 else ()))
+               *((("odometry", ODOMETRY_VERSION), "model_scale")
+                 if cfg.post.anchor and cfg.post.anchor_cameras == "tracks" else ()))
 
 
 def window_key(windows_set: str, index: int, window: tuple[int, int], prev_key: str | None) -> str:
@@ -104,7 +104,8 @@ def denoise(
     if index > 0:
         prev_path = f"{layout.WINDOWS}/{windows_set}/{layout.window_name(index - 1)}"
         if not v.is_complete(prev_path, prev_key):
-            raise RuntimeError(f"window {index} needs window {index - 1} ({prev_path}, key {prev_key}), which is not complete")
+            raise RuntimeError(f"window {index} needs window {index - 1} ({prev_path}, key {prev_key}), "
+                               "which is not complete")
         prev = _read_window(v, prev_path)
     model = components.load(s.spec("model"))
     rgb = rgb_float(v.read(decoded_path(frames_ref, layout.FRAMES), slice(start, end)))  # [T,3,H,W]
@@ -136,7 +137,8 @@ def denoise(
     timing = {kk: float(vv) for kk, vv in result.timing.items()}
     v.write_group(
         path,
-        {"latents": result.latents.detach().float().cpu().numpy(), "values": result.values.detach().float().cpu().numpy()},
+        {"latents": result.latents.detach().float().cpu().numpy(),
+         "values": result.values.detach().float().cpu().numpy()},
         cache_key=k,
         attrs={**provenance("window", s, ("model", "tracker", "normals") if uses_geometry(cfg) else ("model",),
                             cfg.window_hash()),
@@ -184,7 +186,8 @@ def _stitch_attrs(model, shift: float, min_disp: float) -> tuple[dict[str, Any] 
         "disparity": {"units": "relative disparity (model space)", "space": "disparity",
                       "invariance": model.invariance},
         "depth": {"units": "relative depth (1 / disparity units)", "space": "depth",
-                  "invariance": "affine in disparity: depth up to the unknown disparity shift (taken as 'shift') and a scale",
+                  "invariance": "affine in disparity: depth up to the unknown disparity shift (taken as 'shift') "
+                                "and a scale",
                   "conversion": conversion},
     }
 
