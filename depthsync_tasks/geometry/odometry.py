@@ -1,13 +1,14 @@
 """Camera poses from point tracks alone (monocular visual odometry), for anchoring without known cameras.
 
 DepthSync's geometry guidance gets its cameras from PnP on the model's current depth, so they carry the
-depth's scale drift (``benchmarks/small_model_diagnose.py --checks anchors``). These cameras do not look at
+depth's scale drift (``benchmarks/studies/small_model_diagnose/``). These cameras do not look at
 the depth at all: an essential matrix between two frames of the window starts a reconstruction in one
 arbitrary scale, every other frame is posed by PnP-RANSAC against the tracks triangulated so far, new
 tracks are triangulated as frames join, and a robust bundle adjustment (Huber on the reprojection error;
-L-BFGS, or converged Levenberg-Marquardt with the points eliminated) refines poses and points together. A later window starts
-from the poses an earlier one gave its first frames (the overlap), which fix the world frame and the scale,
-so a video's windows share one scale; what drifts is the odometry's own error, not the depth model's.
+L-BFGS, or converged Levenberg-Marquardt with the points eliminated) refines poses and points together. A
+later window starts from the poses an earlier one gave its first frames (the overlap), which fix the world
+frame and the scale, so a video's windows share one scale; what drifts is the odometry's own error, not the
+depth model's.
 
 * :func:`track_odometry` -- the poses of one window's frames (camera-to-world ``[T,4,4]``, NaN where a
   frame could not be posed) and what happened, from ``points [N,T,2]``, ``visible [N,T]``, ``K``, and
@@ -68,7 +69,8 @@ def _two_view(pts, vis, K, i, f, min_points, reprojection_error):
     if np.median(np.linalg.norm(a - b, axis=1)) < 1.0:  # too little motion to try
         return None
     try:
-        E, mask = cv2.findEssentialMat(a, b, K, method=cv2.USAC_ACCURATE, prob=0.999, threshold=float(reprojection_error))
+        E, mask = cv2.findEssentialMat(a, b, K, method=cv2.USAC_ACCURATE, prob=0.999,
+                                       threshold=float(reprojection_error))
     except cv2.error:
         return None
     if E is None or E.shape != (3, 3):
@@ -96,7 +98,7 @@ ODOMETRY_VERSION = "3"
 
 #: the frame gaps of the start pairs, widest tier first: a short-baseline start (4-16 frames) posed
 #: every later frame 10-40 degrees off with 0.1-0.2 px of track noise, a 24-32-frame one to 0.1 degrees
-#: (``benchmarks/odometry_rotation.py``); shorter gaps only when no wide pair starts
+#: (``benchmarks/studies/odometry/``); shorter gaps only when no wide pair starts
 START_GAPS = ((24, 32), (4, 8, 12, 16))
 
 
@@ -282,7 +284,8 @@ def _bundle_adjust_lm(pts, vis, K, w2c, posed, fixed, X, ok, iters, huber, tol=1
         V = _sum_by(op, w[:, None, None] * np.einsum("oki,okj->oij", JX, JX), P)
         gc = _sum_by(of, np.einsum("oki,ok->oi", Jc, wr[fo]), F)
         U = _sum_by(of, w[fo, None, None] * np.einsum("oki,okj->oij", Jc, Jc), F)
-        Wd = _sum_by(op[fo] * F + of, w[fo, None, None] * np.einsum("oki,okj->oij", Jc, JX[fo]), P * F).reshape(P, F, 6, 3)
+        Wd = _sum_by(op[fo] * F + of, w[fo, None, None] * np.einsum("oki,okj->oij", Jc, JX[fo]),
+                     P * F).reshape(P, F, 6, 3)
         B = Wd.transpose(1, 2, 0, 3).reshape(F * 6, P * 3)
         done = False
         while True:
@@ -402,7 +405,8 @@ def track_odometry(
         best = _start(pts, vis, Kn, min_points, min_parallax_deg, reprojection_error)
         if best is None or best[0] < min_parallax_deg:
             why = ("no frame pair with enough parallax for an essential matrix (a camera that only turns, or too "
-                   f"few tracks): best median parallax {0.0 if best is None else best[0]:.2f} deg, needed {min_parallax_deg}")
+                   f"few tracks): best median parallax {0.0 if best is None else best[0]:.2f} deg, "
+                   f"needed {min_parallax_deg}")
             return nan, {**info, "posed": 0, "points": 0, "why": why}
         _, i0, f, Pf = best
         w2c[f] = Pf
@@ -450,7 +454,8 @@ def track_odometry(
         Xc = Xc * k
         info["scaled_by"] = k
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([Kn[0, 0] * Xc[..., 0] / Xc[..., 2] + Kn[0, 2], Kn[1, 1] * Xc[..., 1] / Xc[..., 2] + Kn[1, 2]], -1)
+        uv = np.stack([Kn[0, 0] * Xc[..., 0] / Xc[..., 2] + Kn[0, 2],
+                       Kn[1, 1] * Xc[..., 1] / Xc[..., 2] + Kn[1, 2]], -1)
     err = np.linalg.norm(uv - pts, axis=-1)[obs]
     from depthsync_tasks.geometry.poses import invert_pose
 
@@ -464,7 +469,8 @@ def track_odometry(
         weak = pnp_posed & (support < weak_fraction * np.median(support[posed]))
         posed &= ~weak
     frames = np.nonzero(posed)[0]
-    span = np.zeros(max(len(frames) - 1, 0), dtype=np.int64)  # points seen at or before frames[j] and at or after frames[j+1]
+    # points seen at or before frames[j] and at or after frames[j+1]
+    span = np.zeros(max(len(frames) - 1, 0), dtype=np.int64)
     if len(frames) > 1:
         seen = vis[:, frames] & ok[:, None]
         has = seen.any(1)
@@ -484,6 +490,7 @@ def track_odometry(
     c2w = nan.copy()
     c2w[posed] = invert_pose(w2c[posed])
     info.update({"posed": int(posed.sum()), "points": int(ok.sum()), "inliers": inliers.tolist(),
-                 "segment": segment.tolist(), "segments": int(k + 1), "support": support.tolist(), "span": span.tolist(),
+                 "segment": segment.tolist(), "segments": int(k + 1), "support": support.tolist(),
+                 "span": span.tolist(),
                  "reprojection_median": float(np.median(err)) if err.size else float("nan")})
     return c2w, info

@@ -10,7 +10,7 @@ affine-invariant disparity to them.
   scale.
 
 This is how the drift *inside* a window can be measured against what known cameras give
-(``benchmarks/small_model_diagnose.py --checks anchors``): the points' inverse depths are consistent
+(``benchmarks/studies/small_model_diagnose/``): the points' inverse depths are consistent
 across frames up to one global scale, whatever the depth model predicts. Conventions as in
 :mod:`depthsync_tasks.geometry`: pixels (x, y) with centres at integers, ``K [3,3]``, poses here
 **world-to-camera** ``[T,4,4]``.
@@ -235,7 +235,8 @@ def anchor_values(
     Xw = np.asarray(X, dtype=np.float64)
     okv = np.asarray(ok, dtype=bool)
     if Xw.shape != (pts.shape[0], 3) or okv.shape != (pts.shape[0],):
-        raise ValueError(f"X must be [N,3] and ok [N] with N={pts.shape[0]} (the tracks), got {Xw.shape} and {okv.shape}")
+        raise ValueError(f"X must be [N,3] and ok [N] with N={pts.shape[0]} (the tracks), "
+                         f"got {Xw.shape} and {okv.shape}")
     check_intrinsics(K)
     samples: list[tuple[np.ndarray, np.ndarray] | None] = []
     for t in range(T):

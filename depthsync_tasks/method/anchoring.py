@@ -2,7 +2,7 @@
 triangulated with known camera poses (``depthsync_tasks.geometry.triangulation``).
 
 Not the paper's method: DepthSync gets its cameras from PnP on the current depth, and so inherits the
-depth's drift (``benchmarks/small_model_diagnose.py --checks anchors`` measures both). With cameras
+depth's drift (``benchmarks/studies/small_model_diagnose/`` measures both). With cameras
 from outside (a matchmove solve, a dataset's poses) every frame's scale and shift can be read off
 the triangulated points instead.
 """
@@ -68,8 +68,8 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         motion.append(parallax_ratio(np.where(fr[:, None, None], w2c, np.nan), X, ok, v)[1])
         try:
             _, a = anchor_values(raw, pts, v, K, w2c, X, ok, min_points=post.anchor_min_points,
-                                 prior_points=post.anchor_prior_points, space=space, smooth_frames=post.anchor_smooth_frames,
-                                 edge_frames=edge)
+                                 prior_points=post.anchor_prior_points, space=space,
+                                 smooth_frames=post.anchor_smooth_frames, edge_frames=edge)
         except ValueError as exc:
             segs.append({"frames": int(fr.sum()), "anchored": False, "why": str(exc)})
             units.append(float("nan"))
@@ -96,7 +96,8 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
                 ratio = float(np.median(scale[last]) / np.median(first)) if np.all(np.isfinite(first)) else float("nan")
             unit = ratio if np.isfinite(ratio) and ratio > 0 else float("nan")
             if not np.isfinite(unit):
-                segs.append({"frames": int(fr.sum()), "anchored": False, "why": "its scale cannot be linked to the previous segment's"})
+                segs.append({"frames": int(fr.sum()), "anchored": False,
+                             "why": "its scale cannot be linked to the previous segment's"})
                 units.append(float("nan"))
                 continue
         else:
@@ -105,7 +106,8 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         scale[idx], shift[idx] = unit * sc_k, unit * sh_k
         ends.append((int(idx[0]), int(idx[-1]), [(unit * x, unit * y) for x, y in a["ends"]]))
         counts[idx] = a["points"][idx]
-        segs.append({"frames": int(fr.sum()), "anchored": True, "unit": unit, "points_median": float(np.median(a["points"][idx]))})
+        segs.append({"frames": int(fr.sum()), "anchored": True, "unit": unit,
+                     "points_median": float(np.median(a["points"][idx]))})
     info["segments"] = segs
     why = _turning(motion, post, info)
     if why:
@@ -122,7 +124,8 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         info["unit_from"] = "overlap cameras"
     elif prev is not None and prev_anchor.get("map") is not None and o > 0:
         m = prev_anchor["map"]
-        prev_ref = (prev.values[-o:].detach().cpu().double().numpy() - m[1]) / m[0]  # the previous window in reference units
+        # the previous window in reference units
+        prev_ref = (prev.values[-o:].detach().cpu().double().numpy() - m[1]) / m[0]
         idx = np.arange(T)
         s_i = np.interp(idx, idx[have], scale[have])[:o]
         t_i = np.interp(idx, idx[have], shift[have])[:o]
@@ -130,7 +133,8 @@ def _anchor_from_tracks(raw: np.ndarray, pts: np.ndarray, vis: np.ndarray, K: np
         base = float((mine * prev_ref).sum() / max((mine * mine).sum(), 1e-300))
         info["unit_from"] = "overlap values (restart)"
         if not np.isfinite(base) or base <= 0:
-            info["why"] = f"the restarted odometry's scale fits the previous window's with a non-positive factor ({base:.3g})"
+            info["why"] = ("the restarted odometry's scale fits the previous window's with a non-positive factor "
+                           f"({base:.3g})")
             return None
     else:
         base = 1.0
@@ -242,13 +246,15 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         a, b = lstsq_scale_shift(values[:o].detach().cpu().double(), prev.values[-o:].detach().cpu().double())
         a, b = float(a), float(b)
         if not (np.isfinite(a) and a > 0 and np.isfinite(b)):
-            return scored(values, {**record, "bridge": None, "bridge_why": f"the overlap fits with a non-positive scale ({a:.3g})"},
+            return scored(values, {**record, "bridge": None,
+                                   "bridge_why": f"the overlap fits with a non-positive scale ({a:.3g})"},
                           prev_map)
         return scored(values * a + b, {**record, "bridge": [a, b]}, prev_map)
 
     if tracks is None or (poses is None and not from_tracks):
         raise ValueError("post.anchor (preset known-cameras) needs the window's point tracks and the input's camera "
-                         f"poses; got tracks={'none' if tracks is None else 'given'}, poses={'none' if poses is None else 'given'}")
+                         f"poses; got tracks={'none' if tracks is None else 'given'}, "
+                         f"poses={'none' if poses is None else 'given'}")
     T = values.shape[0]
     if K is None:
         from depthsync_tasks.geometry import default_intrinsics
@@ -269,7 +275,8 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
     else:
         c2w = np.array(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses, dtype=np.float64)
         if c2w.shape != (T, 4, 4):
-            raise ValueError(f"poses must be [T,4,4] camera-to-world matrices with T={T} (the window), got shape {c2w.shape}")
+            raise ValueError(f"poses must be [T,4,4] camera-to-world matrices with T={T} (the window), "
+                             f"got shape {c2w.shape}")
         # frames without a usable pose (NaN rows of a dataset's pose file, a singular matrix) see no track
         known = np.isfinite(c2w).all(axis=(1, 2))
         known[known] = np.abs(np.linalg.det(c2w[known, :3, :3])) > 1e-9
@@ -286,7 +293,8 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
                                             prior_points=post.anchor_prior_points, space=output_space,
                                             smooth_frames=post.anchor_smooth_frames,
                                             edge_frames=getattr(post, "anchor_edge_frames", 0))
-        except ValueError as exc:  # too few points triangulated (no baseline, no poses), or no contrast: nothing to anchor to
+        except ValueError as exc:
+            # too few points triangulated (no baseline, no poses), or no contrast: nothing to anchor to
             return left({**info, "anchored": False, "why": str(exc), "map": prev_map})
     if refine is not None:
         a = torch.from_numpy(anchored).to(values)
@@ -299,7 +307,8 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
             # walkthrough 9,100,001 (its baseline windows re-anchored offline) this gave AbsRel 0.293 against
             # 0.338 for a map by the two value ranges, which cannot flip but carried a wrong reconstruction on
             return scored(values, {**info, "anchored": False, "map": None,
-                                   "why": f"the anchored window maps onto the prediction with a non-positive scale ({prev_map[0]:.3g})"},
+                                   "why": "the anchored window maps onto the prediction with a non-positive scale "
+                                          f"({prev_map[0]:.3g})"},
                           None)
     out = prev_map[0] * anchored + prev_map[1]
     info.update({"anchored": True, "map": prev_map, "anchored_frames": ainfo["anchored_frames"],

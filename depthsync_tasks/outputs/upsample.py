@@ -38,7 +38,7 @@ GUIDED_DEFAULTS = {"radius": 4, "eps": 1e-3, "chunk": 8}
 #: the defaults of :func:`upsample_joint_bilateral`: spatial sigma in low-resolution pixels, range
 #: sigma in RGB units of [0,1], the low-resolution window radius, the edge gate's threshold
 #: (:func:`edge_gate`; ``None``: no gate, plain joint bilateral everywhere); chosen on training
-#: sequences (``benchmarks/upsample_tune.py``), never on the evaluation sequences
+#: sequences (``benchmarks/studies/upsample_tune/``), never on the evaluation sequences
 JBU_DEFAULTS = {"sigma_spatial": 0.5, "sigma_range": 0.04, "radius": 2, "gate_tau": 0.06, "chunk": 4}
 #: the gate's slope: alpha = sigmoid(GATE_SLOPE * (range / tau - 1)), 0.007 at range 0, 0.993 at 2 tau
 GATE_SLOPE = 5.0
@@ -76,28 +76,30 @@ def guided_filter(guide: torch.Tensor, src: torch.Tensor, r: int, eps: float) ->
     return ((ma * guide.float()).sum(1, keepdim=True) + mb).to(src.dtype)
 
 
-def guided_coefficients(guide: torch.Tensor, src: torch.Tensor, r: int, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+def guided_coefficients(guide: torch.Tensor, src: torch.Tensor, r: int,
+                        eps: float) -> tuple[torch.Tensor, torch.Tensor]:
     """The window-averaged linear coefficients of the colour guided filter: ``(mean(a) [B,3,H,W],
     mean(b) [B,1,H,W])`` of ``guide [B,3,H,W]`` and ``src [B,1,H,W]``. ``r`` window radius in
-    pixels, ``eps`` regularisation (in guide variance units: a window whose colour varies less than ``sqrt(eps)`` is smoothed like a box
-    filter, one with strong colour edges follows them). Computed in float32."""
+    pixels, ``eps`` regularisation (in guide variance units: a window whose colour varies less than
+    ``sqrt(eps)`` is smoothed like a box filter, one with strong colour edges follows them). Computed in
+    float32."""
     if guide.ndim != 4 or guide.shape[1] != 3:
         raise ValueError(f"guide must be [B,3,H,W], got shape {tuple(guide.shape)}")
     if src.ndim != 4 or src.shape[1] != 1 or src.shape[0] != guide.shape[0] or src.shape[2:] != guide.shape[2:]:
         raise ValueError(f"src must be [B,1,H,W] matching the guide {tuple(guide.shape)}, got {tuple(src.shape)}")
     if not eps > 0:
         raise ValueError(f"eps must be > 0, got {eps}")
-    I, p = guide.float(), src.float()
-    mI = box_mean(I, r)  # [B,3,H,W]
+    g, p = guide.float(), src.float()
+    mg = box_mean(g, r)  # [B,3,H,W]
     mp = box_mean(p, r)  # [B,1,H,W]
-    cov_Ip = box_mean(I * p, r) - mI * mp  # [B,3,H,W]
+    cov_gp = box_mean(g * p, r) - mg * mp  # [B,3,H,W]
     # the 3x3 colour covariance per pixel (6 distinct entries)
     pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
-    prods = torch.cat([I[:, i:i + 1] * I[:, j:j + 1] for i, j in pairs], dim=1)
+    prods = torch.cat([g[:, i:i + 1] * g[:, j:j + 1] for i, j in pairs], dim=1)
     m_prod = box_mean(prods, r)
     var = {}
     for k, (i, j) in enumerate(pairs):
-        var[i, j] = m_prod[:, k] - mI[:, i] * mI[:, j] + (eps if i == j else 0.0)  # [B,H,W]
+        var[i, j] = m_prod[:, k] - mg[:, i] * mg[:, j] + (eps if i == j else 0.0)  # [B,H,W]
     # (Sigma + eps U)^-1 cov by the symmetric 3x3 inverse (cofactors), per pixel
     s00, s01, s02, s11, s12, s22 = var[0, 0], var[0, 1], var[0, 2], var[1, 1], var[1, 2], var[2, 2]
     c00 = s11 * s22 - s12 * s12
@@ -107,10 +109,10 @@ def guided_coefficients(guide: torch.Tensor, src: torch.Tensor, r: int, eps: flo
     c12 = s01 * s02 - s00 * s12
     c22 = s00 * s11 - s01 * s01
     det = s00 * c00 + s01 * c01 + s02 * c02
-    v0, v1, v2 = cov_Ip[:, 0], cov_Ip[:, 1], cov_Ip[:, 2]
+    v0, v1, v2 = cov_gp[:, 0], cov_gp[:, 1], cov_gp[:, 2]
     a = torch.stack([c00 * v0 + c01 * v1 + c02 * v2, c01 * v0 + c11 * v1 + c12 * v2,
                      c02 * v0 + c12 * v1 + c22 * v2], dim=1) / det[:, None]  # [B,3,H,W]
-    b = mp - (a * mI).sum(1, keepdim=True)  # [B,1,H,W]
+    b = mp - (a * mg).sum(1, keepdim=True)  # [B,1,H,W]
     return box_mean(a, r), box_mean(b, r)
 
 
