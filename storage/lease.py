@@ -13,9 +13,10 @@ conditional writes, and they are enough for a lease:
   stale ETag, so of two waiters one wins) once it has not changed for a whole lease: by the server's
   clock (the ``Date`` of a ``HeadObject`` minus the object's ``Last-Modified``) or, failing that, by
   the waiter's own watch of the ETag; at once when the holder's record names a process of this
-  machine (host name, boot id) that no longer runs (its pid and start time, so a reused pid does not
-  count). A run killed with SIGKILL is therefore taken over at once by a run on the same machine, and
-  one lease later (``DEPTHSYNC_LEASE_SECONDS``, default 60) by a run elsewhere.
+  machine (host name, boot id and PID namespace: containers on one host share the first two) that no
+  longer runs (its pid and start time, so a reused pid does not count). A run killed with SIGKILL is
+  therefore taken over at once by a run in the same container, and one lease later
+  (``DEPTHSYNC_LEASE_SECONDS``, default 60) by a run elsewhere.
 - **release**: ``DeleteObject`` with ``If-Match``, so a holder that lost its lease does not delete the
   new holder's.
 
@@ -164,15 +165,29 @@ def _proc_start(pid: int) -> str | None:
     return fields[19] if len(fields) > 19 else None
 
 
-def dead_here(holder: dict[str, Any] | None) -> bool:
-    """Whether ``holder`` was a process on this machine (same host name and boot) that no longer runs.
+def _pid_namespace() -> str | None:
+    """This process's PID namespace (``pid:[4026531836]``), None where ``/proc`` does not say."""
+    try:
+        return os.readlink("/proc/self/ns/pid") or None
+    except OSError:
+        return None
 
-    The process's start time is compared too, so a reused pid does not pass for the holder. Any part
-    unknown (another machine, no ``/proc``) gives False: then only the lease's expiry frees it."""
+
+def dead_here(holder: dict[str, Any] | None) -> bool:
+    """Whether ``holder`` is certainly a process of this machine that no longer runs.
+
+    Certain only when the record names this host, this boot and this PID namespace (two containers on
+    one host share the host name and the boot id, and a pid means nothing across namespaces), and its
+    pid is gone or runs a process started at another time (a reused pid). Any part unknown or different
+    (another machine or container, no ``/proc``, a record from before namespaces were recorded) gives
+    False: then only the lease's expiry frees it."""
     if not holder or holder.get("host") != socket.gethostname():
         return False
     boot, pid, start = holder.get("boot_id"), holder.get("pid"), holder.get("proc_start")
     if not boot or boot != _boot_id() or not isinstance(pid, int) or not start:
+        return False
+    ns = holder.get("pid_ns")
+    if not ns or ns != _pid_namespace():
         return False
     return _proc_start(pid) != start
 
@@ -283,7 +298,7 @@ class ObjectLease(Holding):
         if self._etag is not None:
             raise LockError(f"{self.what}: lease {self.path} is already held by this object")
         self._record = {**holder_record(), "token": uuid.uuid4().hex, "lease_s": self.lease_s,
-                        "boot_id": _boot_id(), "proc_start": _proc_start(os.getpid())}
+                        "boot_id": _boot_id(), "pid_ns": _pid_namespace(), "proc_start": _proc_start(os.getpid())}
         self._lost = False
         self._seen = None
         self._wait(self._try, timeout, on_wait, min(poll, self.lease_s / 8))

@@ -290,3 +290,26 @@ def test_prune_on_s3_removes_a_leftover_under_the_videos_lease(s3_env):
     assert [r["path"] for r in out["removed"]] == ["stitched/half"] and out["skipped"] == {}
     fresh = DepthStore.open(store.url, mode="r").video("clip")
     assert fresh.node("stitched/half") is None and fresh.record("stitched/done") is not None
+
+
+def test_a_live_holder_in_another_pid_namespace_is_not_taken_over(s3_env, monkeypatch):
+    """Two containers on one host share its host name and boot id: a holder record naming this host and
+    boot but another PID namespace (pid 1 there: here pid 1 runs, started at another time) is alive for
+    all this process can tell, so the waiter waits for its lease instead of taking it over at once."""
+    import s3fs
+
+    monkeypatch.setenv(_lease.LEASE_ENV, "600")
+    store = _store(s3_env)
+    foreign = {"pid": 1, "host": _lease.socket.gethostname(), "started": "2026-12-24T00:00:00+00:00",
+               "lease_s": 600, "boot_id": _lease._boot_id(), "proc_start": "1",
+               "pid_ns": "pid:[1]", "token": "other-container"}
+    assert _lease._proc_start(1) not in (None, "1")  # pid 1 here is a different process than the record's
+    fs = s3fs.S3FileSystem(skip_instance_cache=True)
+    fs.pipe_file(f"{s3_env}/s.zarr.locks/clip.lock", json.dumps(foreign).encode())
+    assert not _lease.dead_here(foreign)
+    assert not _lease.dead_here({k: v for k, v in foreign.items() if k != "pid_ns"})  # a record without one
+    assert store.video_in_use("clip")
+    with pytest.raises(VideoInUse, match="in use by process 1 since"):
+        with store.lock_video("clip", timeout=1):
+            pass
+    assert _object(s3_env, "s.zarr.locks/clip.lock")["token"] == "other-container"
