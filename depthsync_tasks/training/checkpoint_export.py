@@ -14,22 +14,22 @@ def export_checkpoint(run: str | Path, stem: str | Path) -> tuple[Path, int]:
     these weights when the run's last one was at that step (else None) and the training configuration.
     Returns the checkpoint read and its step. Raises ``FileNotFoundError`` when there is no checkpoint
     and ``ValueError`` when the file is not a ``depthsync train`` checkpoint."""
-    import torch
-
     from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet
-    from depthsync_tasks.training.common import export_weights
+    from depthsync_tasks.training.common import export_weights, load_checkpoint_file
 
     ck_path = Path(run)
     if ck_path.is_dir():
         ck_path = ck_path / "last.pt"
     if not ck_path.is_file():
-        raise FileNotFoundError(f"{run}: expected a training run's folder with last.pt (or the file itself), found none")
-    ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+        raise FileNotFoundError(f"{run}: expected a training run's folder with last.pt (or the file itself), "
+                                "found none")
+    ck = load_checkpoint_file(ck_path)
     if not isinstance(ck, dict) or "ema" not in ck or "config" not in ck:
         raise ValueError(f"{ck_path}: not a depthsync train checkpoint (no 'ema' / 'config')")
     net = SmallVideoDepthNet(SmallModelConfig.from_dict(ck["config"]["model"]))
     net.load_state_dict(ck["ema"])
     hist = ck["history"]
-    last = hist[-1] if hist and hist[-1].get("step") == ck["step"] else None  # a validation of these weights, not earlier ones
+    # a validation of these weights, not earlier ones
+    last = hist[-1] if hist and hist[-1].get("step") == ck["step"] else None
     export_weights(net, {"step": ck["step"], "validation": last, "train_config": ck["config"]}, stem)
     return ck_path, int(ck["step"])

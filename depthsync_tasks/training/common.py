@@ -17,7 +17,8 @@ from torch import nn
 
 # ============================================================================ the loop
 def lr_at(step: int, cfg: Any) -> float:
-    """Linear warm-up over ``cfg.warmup`` steps, then cosine from ``cfg.lr`` to ``cfg.lr * cfg.min_lr_frac`` at ``cfg.steps``."""
+    """Linear warm-up over ``cfg.warmup`` steps, then cosine from ``cfg.lr`` to ``cfg.lr * cfg.min_lr_frac``
+    at ``cfg.steps``."""
     if step < cfg.warmup:
         return cfg.lr * (step + 1) / cfg.warmup
     t = min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))
@@ -37,6 +38,45 @@ def atomic_torch_save(obj: Any, path: str | Path) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
+
+
+def plain_data(obj: Any) -> Any:
+    """``obj`` as plain JSON data (dicts, lists, str, float, int, bool, None): what a checkpoint stores
+    beside its tensors, so that it loads without pickle. numpy scalars become Python numbers; anything
+    JSON cannot hold raises ``TypeError`` at save time, not at resume time."""
+
+    def default(x: Any) -> Any:
+        if isinstance(x, np.generic):
+            return x.item()
+        raise TypeError(f"a checkpoint stores plain data only, not {type(x).__name__}")
+
+    return json.loads(json.dumps(obj, default=default))
+
+
+def load_checkpoint_file(path: str | Path) -> dict[str, Any]:
+    """A checkpoint written by :func:`atomic_torch_save`, read with ``torch.load(weights_only=True)``:
+    tensors and plain data only, so a file cannot run code when it is read. A file that needs full
+    pickle (an older checkpoint, or a crafted one) is refused with a one-line ``ValueError`` saying what
+    to do; nothing in it is executed."""
+    import pickle
+    import warnings
+
+    path = Path(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ck = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:
+        needs_pickle = "Weights only load failed" in str(exc)
+        why = "needs Python pickle to load, which can run code" if needs_pickle else "is not a readable checkpoint"
+        raise ValueError(
+            f"{path}: refused: the file {why}; only checkpoints of tensors and plain data are read. "
+            "Start a new run without --resume/--init-from (or move the file away); "
+            "a checkpoint you trust from an older version can be exported by that version to .safetensors"
+        ) from None
+    if not isinstance(ck, dict):
+        raise ValueError(f"{path}: refused: not a depthsync training checkpoint (a {type(ck).__name__}, not a dict)")
+    return ck
 
 
 def ema_update_(ema: nn.Module, net: nn.Module, step: int, max_decay: float) -> None:

@@ -23,12 +23,20 @@ from safetensors.torch import load_file as _load_file
 
 from depthsync_tasks.evaluation.alignment import MIN_DEPTH
 from depthsync_tasks.evaluation.metrics import delta_hits, relative_errors
-from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet, bf16_is_fast, count_parameters, euler_sample
+from depthsync_tasks.models.small_depth import (
+    SmallModelConfig,
+    SmallVideoDepthNet,
+    bf16_is_fast,
+    count_parameters,
+    euler_sample,
+)
 from depthsync_tasks.training.common import (
     lr_at,
     step_generators,
     atomic_torch_save,
     config_from_dict,
+    load_checkpoint_file,
+    plain_data,
     ema_update_,
     export_weights,
     sampling_probabilities,
@@ -205,7 +213,8 @@ def diffusion_loss(
 
 
 # ============================================================================ metrics for validation
-def aligned_depth_metrics(pred_disp: np.ndarray, gt_depth: np.ndarray, max_depth: float | None = None) -> dict[str, float]:
+def aligned_depth_metrics(pred_disp: np.ndarray, gt_depth: np.ndarray,
+                          max_depth: float | None = None) -> dict[str, float]:
     """One least-squares scale + shift of predicted disparity ``[T,H,W]`` to ``1/gt`` over the pixels
     with gt > 0 of the clip, then depth = 1 / aligned disparity clipped to [1e-3, max depth]; AbsRel
     and delta1 by the evaluation's per-pixel terms (``evaluation.metrics``). The fit is validation's
@@ -246,7 +255,8 @@ def build_state(cfg: TrainConfig) -> TrainState:
     decay, no_decay, tuned = [], [], []
     for n, p in net.named_parameters():
         (tuned if n.startswith("encoder.pre_tuned.") else no_decay if p.ndim <= 1 else decay).append(p)
-    groups = [{"params": decay, "weight_decay": cfg.weight_decay, "lr_factor": 1.0}, {"params": no_decay, "weight_decay": 0.0, "lr_factor": 1.0}]
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay, "lr_factor": 1.0},
+              {"params": no_decay, "weight_decay": 0.0, "lr_factor": 1.0}]
     if tuned:  # the pretrained encoder's trained blocks: a smaller step, no decay away from ImageNet's weights
         groups.append({"params": tuned, "weight_decay": 0.0, "lr_factor": cfg.pretrained_lr_factor})
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.99))
@@ -262,8 +272,8 @@ def save_checkpoint(state: TrainState, cfg: TrainConfig, path: str | Path) -> No
             "step": state.step,
             "best": state.best,
             "best_step": state.best_step,
-            "history": state.history,
-            "elapsed": state.elapsed,
+            "history": plain_data(state.history),
+            "elapsed": float(state.elapsed),
             "config": cfg.to_dict(),
         },
         path,
@@ -271,7 +281,7 @@ def save_checkpoint(state: TrainState, cfg: TrainConfig, path: str | Path) -> No
 
 
 def load_checkpoint(state: TrainState, path: str | Path) -> dict[str, Any]:
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = load_checkpoint_file(path)
     state.net.load_state_dict(ck["net"])
     state.ema.load_state_dict(ck["ema"])
     state.opt.load_state_dict(ck["opt"])
@@ -285,14 +295,22 @@ def load_checkpoint(state: TrainState, path: str | Path) -> dict[str, Any]:
 
 def init_weights(state: TrainState, path: str | Path) -> None:
     """Warm start: network (and EMA) weights from a ``last.pt`` checkpoint (its EMA) or a ``.safetensors``.
-    Only a pretrained encoder's zero-initialised projections and trained blocks (``encoder.pre_proj/pre_tuned.*``) may be missing."""
+    Only a pretrained encoder's zero-initialised projections and trained blocks
+    (``encoder.pre_proj/pre_tuned.*``) may be missing."""
     path = Path(path)
-    sd = _load_file(str(path)) if path.suffix == ".safetensors" else torch.load(path, map_location="cpu", weights_only=False)["ema"]
+    if path.suffix == ".safetensors":
+        sd = _load_file(str(path))
+    else:
+        ck = load_checkpoint_file(path)
+        if "ema" not in ck:
+            raise ValueError(f"init_from {path}: not a depthsync train checkpoint (no 'ema')")
+        sd = ck["ema"]
     for net in (state.net, state.ema):
         missing, unexpected = net.load_state_dict(sd, strict=False)
         bad = [k for k in missing if not k.startswith(("encoder.pre_proj.", "encoder.pre_tuned."))]
         if bad or unexpected:
-            raise ValueError(f"init_from {path}: does not match the model: missing {bad[:5]}, unexpected {unexpected[:5]}")
+            raise ValueError(f"init_from {path}: does not match the model: missing {bad[:5]}, "
+                             f"unexpected {unexpected[:5]}")
 
 
 def _walk_text(metrics: dict[str, float]) -> str:
@@ -326,8 +344,10 @@ class Trainer:
         self.real = real
         self._real_p = sampling_probabilities(real)
         self.val_real = val_real
-        self.val_syn = validation_rooms(cfg.val_synthetic_seed, cfg.val_synthetic, cfg.val_window, cfg.height, cfg.width)
-        self.val_walk = validation_walks(cfg.val_walk_seed, cfg.val_walkthrough, cfg.val_walk_frames, cfg.val_walk_rooms, cfg.height, cfg.width)
+        self.val_syn = validation_rooms(cfg.val_synthetic_seed, cfg.val_synthetic, cfg.val_window, cfg.height,
+                                        cfg.width)
+        self.val_walk = validation_walks(cfg.val_walk_seed, cfg.val_walkthrough, cfg.val_walk_frames,
+                                         cfg.val_walk_rooms, cfg.height, cfg.width)
         self.state = build_state(cfg)
 
     def _load_real(self):
@@ -392,7 +412,8 @@ class Trainer:
                     g = torch.Generator().manual_seed(1234 + a)
                     preds.append(euler_sample(net, rgb, 5, generator=g, autocast=cfg.autocast).numpy())
                 if kind == "walk":  # each chunk aligned on its own: the model's competence per window
-                    ms = [aligned_depth_metrics(q, depth[i * cfg.val_window : i * cfg.val_window + len(q)]) for i, q in enumerate(preds)]
+                    ms = [aligned_depth_metrics(q, depth[i * cfg.val_window : i * cfg.val_window + len(q)])
+                          for i, q in enumerate(preds)]
                     m = {k: float(np.nanmean([x[k] for x in ms])) for k in ("abs_rel", "delta1")}
                 else:
                     m = aligned_depth_metrics(np.concatenate(preds), depth)
@@ -405,7 +426,8 @@ class Trainer:
             out["walk_abs_rel"] = float(np.mean(rels["walk"]))
         # selection score: each kind of held-out data present (real sequences, synthetic rooms,
         # walkthroughs) counts as much as each other
-        parts = [x for x in (out["real_abs_rel"], out["syn_abs_rel"], out.get("walk_abs_rel", float("nan"))) if not math.isnan(x)]
+        parts = [x for x in (out["real_abs_rel"], out["syn_abs_rel"], out.get("walk_abs_rel", float("nan")))
+                 if not math.isnan(x)]
         out["score"] = float(np.mean(parts)) if parts else float("nan")
         out["delta1"] = float(np.mean(d1)) if d1 else float("nan")
         return out
@@ -437,8 +459,8 @@ class Trainer:
             (out / "history.json").write_text(json.dumps(st.history, indent=1))
             self.log(
                 f"val step 0 (initial weights): real AbsRel {metrics['real_abs_rel']:.4f} synthetic AbsRel "
-                f"{metrics['syn_abs_rel']:.4f}{_walk_text(metrics)} delta1 {metrics['delta1']:.3f} score {metrics['score']:.4f} "
-                f"[{time.time() - tv:.0f} s]"
+                f"{metrics['syn_abs_rel']:.4f}{_walk_text(metrics)} delta1 {metrics['delta1']:.3f} "
+                f"score {metrics['score']:.4f} [{time.time() - tv:.0f} s]"
             )
         last_ck = time.time()
         t_run = time.time()
@@ -491,7 +513,8 @@ class Trainer:
                 (out / "history.json").write_text(json.dumps(st.history, indent=1))
                 self.log(
                     f"val step {st.step}: real AbsRel {metrics['real_abs_rel']:.4f} synthetic AbsRel "
-                    f"{metrics['syn_abs_rel']:.4f}{_walk_text(metrics)} delta1 {metrics['delta1']:.3f} score {metrics['score']:.4f}"
+                    f"{metrics['syn_abs_rel']:.4f}{_walk_text(metrics)} delta1 {metrics['delta1']:.3f} "
+                    f"score {metrics['score']:.4f}"
                     f"{' (best, saved)' if improved else ''} [{time.time() - tv:.0f} s]"
                 )
             if time.time() - last_ck > cfg.ckpt_minutes * 60 or st.step == end:

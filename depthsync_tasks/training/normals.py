@@ -36,6 +36,8 @@ from depthsync_tasks.training.common import (
     lr_at,
     step_generators,
     atomic_torch_save,
+    load_checkpoint_file,
+    plain_data,
     config_from_dict,
     ema_update_,
     export_weights,
@@ -174,7 +176,9 @@ class NormalTrainConfig:
     threads: int = 1
     autocast: bool = field(default_factory=bf16_is_fast)  # bfloat16 only where it is fast
     model: dict[str, Any] = field(default_factory=lambda: SmallNormalConfig().to_dict())
-    augment: dict[str, Any] = field(default_factory=lambda: {**asdict(AugmentConfig()), "min_crop": 0.7, "aspect_jitter": 0.0})
+    augment: dict[str, Any] = field(
+        default_factory=lambda: {**asdict(AugmentConfig()), "min_crop": 0.7, "aspect_jitter": 0.0}
+    )
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(asdict(self)))
@@ -287,14 +291,14 @@ class NormalTrainer:
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: str | Path) -> None:
         atomic_torch_save(
-            {"net": self.net.state_dict(), "ema": self.ema.state_dict(), "opt": self.opt.state_dict(), "step": self.step,
-             "best": self.best, "best_step": self.best_step, "history": self.history, "elapsed": self.elapsed,
-             "config": self.cfg.to_dict()},
+            {"net": self.net.state_dict(), "ema": self.ema.state_dict(), "opt": self.opt.state_dict(),
+             "step": self.step, "best": self.best, "best_step": self.best_step, "history": plain_data(self.history),
+             "elapsed": float(self.elapsed), "config": self.cfg.to_dict()},
             path,
         )
 
     def load(self, path: str | Path) -> None:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
+        ck = load_checkpoint_file(path)
         self.net.load_state_dict(ck["net"])
         self.ema.load_state_dict(ck["ema"])
         self.opt.load_state_dict(ck["opt"])
@@ -338,8 +342,10 @@ class NormalTrainer:
             nacc += 1
             now = time.time()
             if self.step % cfg.log_every == 0 or self.step == end:
-                self.log(f"step {self.step}/{cfg.steps} loss {acc / nacc:.4f} (acos(1 - loss) {math.degrees(math.acos(max(-1.0, 1 - acc / nacc))):.1f} deg) "
-                         f"lr {lr_at(step, cfg):.2e} {(now - t_log) / nacc:.2f} s/step elapsed {(self.elapsed + now - t_run) / 60:.1f} min")
+                self.log(f"step {self.step}/{cfg.steps} loss {acc / nacc:.4f} "
+                         f"(acos(1 - loss) {math.degrees(math.acos(max(-1.0, 1 - acc / nacc))):.1f} deg) "
+                         f"lr {lr_at(step, cfg):.2e} {(now - t_log) / nacc:.2f} s/step "
+                         f"elapsed {(self.elapsed + now - t_run) / 60:.1f} min")
                 t_log, acc, nacc = now, 0.0, 0
             if cfg.val_every and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
                 tv = time.time()
@@ -348,9 +354,11 @@ class NormalTrainer:
                 improved = m["score"] < self.best
                 if improved:
                     self.best, self.best_step = m["score"], self.step
-                    export_weights(self.ema, {"step": self.step, "validation": m, "train_config": cfg.to_dict()}, out / "best")
+                    export_weights(self.ema, {"step": self.step, "validation": m, "train_config": cfg.to_dict()},
+                                   out / "best")
                 (out / "history.json").write_text(json.dumps(self.history, indent=1))
-                self.log(f"val step {self.step}: real {m['real_mean_deg']:.2f} deg, synthetic {m['syn_mean_deg']:.2f} deg, "
+                self.log(f"val step {self.step}: real {m['real_mean_deg']:.2f} deg, "
+                         f"synthetic {m['syn_mean_deg']:.2f} deg, "
                          f"score {m['score']:.2f}{' (best, saved)' if improved else ''} [{time.time() - tv:.0f} s]")
             if time.time() - last_ck > cfg.ckpt_minutes * 60 or self.step == end:
                 self.elapsed += time.time() - t_run

@@ -71,7 +71,7 @@ def default_data_root() -> str:
 def stored_config(cls: Any, out: Path, resume: bool, steps: int | None, prog: str) -> Any | None:
     """With ``--resume`` and ``out/last.pt`` present: the configuration stored there (``steps``, when
     given, extends the run); otherwise None, saying so when ``--resume`` found nothing to resume."""
-    import torch
+    from depthsync_tasks.training.common import load_checkpoint_file
 
     ck = out / "last.pt"
     if not resume:
@@ -79,7 +79,10 @@ def stored_config(cls: Any, out: Path, resume: bool, steps: int | None, prog: st
     if not ck.exists():
         print(f"{prog}: --resume given but {ck} does not exist: starting a new run")
         return None
-    cfg = cls.from_dict(torch.load(ck, map_location="cpu", weights_only=False)["config"])
+    stored = load_checkpoint_file(ck).get("config")
+    if not isinstance(stored, dict):
+        raise ValueError(f"{ck}: refused: not a depthsync training checkpoint (no stored configuration)")
+    cfg = cls.from_dict(stored)
     if steps is not None:  # allow extending a run
         cfg.steps = steps
     return cfg
@@ -163,7 +166,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     threads = args.threads or 1
     torch.set_num_threads(threads)
-    cfg = stored_config(TrainConfig, out, args.resume, args.steps, "depthsync train")
+    try:
+        cfg = stored_config(TrainConfig, out, args.resume, args.steps, "depthsync train")
+    except ValueError as exc:  # a checkpoint that is not plain data: refused, nothing of it ran
+        print(f"depthsync train: {exc}", file=sys.stderr)
+        return 2
     if cfg is None:
         cfg = TrainConfig(out_dir=str(out), data_root=args.data_root or default_data_root())
         for key, attr in (

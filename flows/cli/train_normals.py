@@ -69,7 +69,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     threads = args.threads or 1
     torch.set_num_threads(threads)
-    cfg = stored_config(NormalTrainConfig, out, args.resume, args.steps, "depthsync train-normals")
+    try:
+        cfg = stored_config(NormalTrainConfig, out, args.resume, args.steps, "depthsync train-normals")
+    except ValueError as exc:  # a checkpoint that is not plain data: refused, nothing of it ran
+        print(f"depthsync train-normals: {exc}", file=sys.stderr)
+        return 2
     if cfg is None:
         cfg = NormalTrainConfig(out_dir=str(out), data_root=args.data_root or default_data_root())
         for name in ("steps", "seed", "lr", "batch", "real_fraction", "val_every", "ckpt_minutes"):
