@@ -169,7 +169,8 @@ def image_header(path: Path) -> dict:
     if head.startswith(_PNG_SIG) and len(head) >= 29 and head[12:16] == b"IHDR":
         w, h, depth, colour = struct.unpack(">IIBB", head[16:26])
         if tail != _PNG_END:
-            raise InputError(f"{path}: truncated or corrupt PNG (no IEND trailer after {size} bytes); expected a complete image")
+            raise InputError(f"{path}: truncated or corrupt PNG (no IEND trailer after {size} bytes); "
+                             "expected a complete image")
         channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}.get(colour, 0)
         return {"format": "png", "height": h, "width": w, "bit_depth": depth, "channels": channels}
     if head.startswith(b"\xff\xd8"):
@@ -280,8 +281,9 @@ def resize_input(vi: VideoInput, resolution) -> VideoInput:
     h, w = _target_size(resolution, H, W)
     if (h, w) == (H, W):
         return vi
-    vi.frames = map_frames(vi.frames, lambda x: np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in x]),
-                       (h, w) + tuple(vi.frames.shape[3:]), vi.frames.dtype)
+    vi.frames = map_frames(vi.frames,
+                           lambda x: np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in x]),
+                           (h, w) + tuple(vi.frames.shape[3:]), vi.frames.dtype)
     if vi.gt_depth is not None:
         vi.gt_depth = map_frames(vi.gt_depth,
                              lambda x: np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in x]),
@@ -310,4 +312,5 @@ def check_args(path, resolution, stride, max_frames) -> None:
         elif isinstance(resolution, (tuple, list)) and len(resolution) == 2:
             ok = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 8 for v in resolution)
         if not ok:
-            raise InputError(f"{path}: resolution must be None, a width >= 8 or (height, width) >= 8, got {resolution!r}")
+            raise InputError(f"{path}: resolution must be None, a width >= 8 or (height, width) >= 8, "
+                             f"got {resolution!r}")

@@ -82,7 +82,8 @@ def _tum_poses(gt_path: Path, times: np.ndarray) -> np.ndarray | None:
         if len(vals) != 8:
             raise InputError(f"{gt_path}:{n}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(vals)}")
         if not all(np.isfinite(vals)):
-            raise InputError(f"{gt_path}:{n}: non-finite number in {line!r}; expected finite 'timestamp tx ty tz qx qy qz qw'")
+            raise InputError(f"{gt_path}:{n}: non-finite number in {line!r}; "
+                             "expected finite 'timestamp tx ty tz qx qy qz qw'")
         rows.append(vals)
     if not rows:
         raise InputError(f"{gt_path}: no poses; expected lines 'timestamp tx ty tz qx qy qz qw'")
@@ -228,7 +229,8 @@ def open_generic(folder: Path, stride, max_frames) -> VideoInput:
         try:
             meta = json.loads((folder / "meta.json").read_text())
         except json.JSONDecodeError as exc:
-            raise InputError(f"{folder / 'meta.json'}: invalid JSON ({exc}); expected e.g. {{\"depth_scale\": 1000}}") from None
+            raise InputError(f"{folder / 'meta.json'}: invalid JSON ({exc}); "
+                             "expected e.g. {\"depth_scale\": 1000}") from None
         if not isinstance(meta, dict):
             raise InputError(f"{folder / 'meta.json'}: expected a JSON object such as {{\"depth_scale\": 1000}}")
         used.append(folder / "meta.json")
@@ -246,7 +248,8 @@ def open_generic(folder: Path, stride, max_frames) -> VideoInput:
         if not scale > 0:
             raise InputError(f"{folder / 'meta.json'}: depth_scale must be > 0, got {meta.get('depth_scale')!r}")
         dfiles = [dall[k] for k in sel]
-        depth = map_frames(read_frames(dfiles, read_depth_png, "depth frame"), lambda raw: raw.astype(np.float32) / scale)
+        depth = map_frames(read_frames(dfiles, read_depth_png, "depth frame"),
+                           lambda raw: raw.astype(np.float32) / scale)
         used += dfiles
     poses = None
     if (folder / "poses.txt").is_file():
@@ -258,7 +261,8 @@ def open_generic(folder: Path, stride, max_frames) -> VideoInput:
             try:
                 rows.append(np.array(ln.split(), dtype=np.float64))
             except ValueError:
-                raise InputError(f"{pp}:{n}: could not parse; expected one row-major 4x4 matrix (16 numbers) per line") from None
+                raise InputError(f"{pp}:{n}: could not parse; expected one row-major 4x4 matrix (16 numbers) "
+                                 "per line") from None
             if not np.isfinite(rows[-1]).all():
                 raise InputError(f"{pp}:{n}: non-finite number (nan or inf); expected a finite row-major 4x4 "
                                  "camera-to-world matrix (16 numbers) per line")

@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import logging
-from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np

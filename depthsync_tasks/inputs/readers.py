@@ -76,7 +76,8 @@ def check_input(path, stride: int = 1, max_frames: int | None = None, strict: bo
             raise InputError(f"{p}: not a video file (suffix {p.suffix or 'none'!r}); expected {EXPECTED_INPUT}")
         stated, got = probe_video(p)
         if got == 0:
-            raise InputError(f"{p}: unreadable, corrupt or empty video (no frames); expected a video with at least one frame")
+            raise InputError(f"{p}: unreadable, corrupt or empty video (no frames); "
+                             "expected a video with at least one frame")
         if max_frames is not None and (got + stride - 1) // stride >= max_frames:
             return []
         msg = truncated(p, stated, got, strict, log=False)  # the decode that reads it says so, once

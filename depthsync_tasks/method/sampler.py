@@ -134,7 +134,8 @@ class _Prepared:
     prev_values: torch.Tensor | None  # [o,H,W], the previous window's last o values
 
 
-def _prepare(model: BaseDepthModel, window: WindowInputs, prev: WindowResult | None, need_intrinsics: bool) -> _Prepared:
+def _prepare(model: BaseDepthModel, window: WindowInputs, prev: WindowResult | None,
+             need_intrinsics: bool) -> _Prepared:
     if not isinstance(window, WindowInputs):
         raise TypeError(f"window must be a depthsync_tasks.method.windows.WindowInputs, got {type(window).__name__}")
     rgb, K, normals = window.rgb, window.intrinsics, window.normals
@@ -284,7 +285,8 @@ def denoise_window(
         "post": post_info,
     }
     return WindowResult(
-        latents=latents.detach().float().cpu(), values=values.detach().float().cpu(), timing=timing, info=guidance.jsonable(info)
+        latents=latents.detach().float().cpu(), values=values.detach().float().cpu(), timing=timing,
+        info=guidance.jsonable(info)
     )
 
 
@@ -336,7 +338,8 @@ def check_guidance_applies(model: Any, config: Config) -> None:
         raise InLoopGuidanceError(why)
 
 
-def _regress_window(model, window: WindowInputs, config: Config, prev: WindowResult | None, progress=None) -> WindowResult:
+def _regress_window(model, window: WindowInputs, config: Config, prev: WindowResult | None,
+                    progress=None) -> WindowResult:
     """One window of a regression model: ``predict`` once (the "denoiser" time), then the same
     post-processing and decode as a diffusion model's window, in the identity latent space."""
     t_start = time.perf_counter()
@@ -359,7 +362,7 @@ def _regress_window(model, window: WindowInputs, config: Config, prev: WindowRes
     values = space.decode(latents)
     timing["total"] = time.perf_counter() - t_start
     report("done", 1, timing=dict(timing))
-    info = {"seed": int(seed), "overlap": int(o), "sigmas": [], "num_frames": int(T), "output_space": model.output_space,
-            "steps": [], "post": post_info, "kind": "regression"}
+    info = {"seed": int(seed), "overlap": int(o), "sigmas": [], "num_frames": int(T),
+            "output_space": model.output_space, "steps": [], "post": post_info, "kind": "regression"}
     return WindowResult(latents=latents.detach().float().cpu(), values=values.detach().float().cpu(), timing=timing,
                         info=guidance.jsonable(info))

@@ -21,7 +21,8 @@ import torch.nn.functional as F
 from torch import nn
 
 #: (expand ratio, kernel, stride, output channels, repeats) per stage, EfficientNet-B0's table
-STAGES = ((1, 3, 1, 16, 1), (6, 3, 2, 24, 2), (6, 5, 2, 40, 2), (6, 3, 2, 80, 3), (6, 5, 1, 112, 3), (6, 5, 2, 192, 4), (6, 3, 1, 320, 1))
+STAGES = ((1, 3, 1, 16, 1), (6, 3, 2, 24, 2), (6, 5, 2, 40, 2), (6, 3, 2, 80, 3), (6, 5, 1, 112, 3),
+          (6, 5, 2, 192, 4), (6, 3, 1, 320, 1))
 #: index of the last block of the stages whose outputs form the pyramid (strides 4, 8, 16, 32)
 PYRAMID_BLOCKS = (2, 4, 10, 15)
 PYRAMID_CHANNELS = (24, 40, 112, 320)
@@ -92,7 +93,8 @@ class EfficientNetLite0(nn.Module):
         """RGB in [0,1] -> the network's input range (TensorFlow's Lite preprocessing: (x - 127) / 128)."""
         return (rgb * 255.0 - 127.0) / 128.0
 
-    def _trunk(self, rgb: torch.Tensor, taps: tuple[int, ...], grad_from: int = 0) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    def _trunk(self, rgb: torch.Tensor, taps: tuple[int, ...],
+               grad_from: int = 0) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """Stem and blocks: (the last block's output, the outputs of the blocks in ``taps``). The stem
         and the blocks before ``grad_from`` run without gradient (a frozen front)."""
         out = []
@@ -126,7 +128,8 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def load_efficientnet_lite0(path: str | Path, with_head: bool = False, expect_sha256: str | None = None) -> EfficientNetLite0:
+def load_efficientnet_lite0(path: str | Path, with_head: bool = False,
+                            expect_sha256: str | None = None) -> EfficientNetLite0:
     """Build the network and load the converted ImageNet weights from ``path`` (every trunk key must match)."""
     path = Path(path)
     if not path.is_file():
@@ -134,7 +137,8 @@ def load_efficientnet_lite0(path: str | Path, with_head: bool = False, expect_sh
     if expect_sha256 is not None:
         got = file_sha256(path)
         if got != expect_sha256:
-            raise ValueError(f"EfficientNet-Lite0 weights at {path}: sha256 {got[:12]}..., expected {expect_sha256[:12]}...")
+            raise ValueError(f"EfficientNet-Lite0 weights at {path}: sha256 {got[:12]}..., "
+                             f"expected {expect_sha256[:12]}...")
     state = torch.load(path, map_location="cpu", weights_only=True)
     net = EfficientNetLite0(with_head=with_head)
     if not with_head:

@@ -45,7 +45,8 @@ def pretrained_pyramid(name: str) -> tuple[nn.Module, tuple[int, ...]]:
     if name not in PRETRAINED_ENCODERS:
         raise ValueError(f"pretrained encoder must be one of {list(PRETRAINED_ENCODERS)}, got {name!r}")
     if name not in _CACHE:
-        net = efficientnet_lite.load_efficientnet_lite0(efficientnet_lite0_path(), expect_sha256=efficientnet_lite.WEIGHTS_SHA256)
+        net = efficientnet_lite.load_efficientnet_lite0(efficientnet_lite0_path(),
+                                                        expect_sha256=efficientnet_lite.WEIGHTS_SHA256)
         _CACHE[name] = net.state_dict()
     net = efficientnet_lite.EfficientNetLite0()
     net.load_state_dict(_CACHE[name])

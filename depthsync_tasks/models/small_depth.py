@@ -108,7 +108,8 @@ class SmallModelConfig:
         if self.pretrained_tune < 0:
             raise ValueError(f"small model config: pretrained_tune must be >= 0, got {self.pretrained_tune}")
         if self.pretrained_tune and not self.pretrained:
-            raise ValueError("small model config: pretrained_tune needs a pretrained encoder (pretrained='efficientnet-lite0')")
+            raise ValueError("small model config: pretrained_tune needs a pretrained encoder "
+                             "(pretrained='efficientnet-lite0')")
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -285,7 +286,8 @@ class RGBEncoder(nn.Module):
 
             backbone, channels = pretrained_pyramid(cfg.pretrained)
             if len(channels) != len(ch) - 1:
-                raise ValueError(f"pretrained encoder {cfg.pretrained!r} gives {len(channels)} levels, this encoder has {len(ch) - 1} below full resolution")
+                raise ValueError(f"pretrained encoder {cfg.pretrained!r} gives {len(channels)} levels, "
+                                 f"this encoder has {len(ch) - 1} below full resolution")
             self._backbone = (backbone,)  # a tuple: not a submodule, so not in state_dict / parameters / optimiser
             n_blocks = len(backbone._blocks)
             if cfg.pretrained_tune > n_blocks:
@@ -328,12 +330,14 @@ class RGBEncoder(nn.Module):
         backbone = self._backbone[0]
         H, W = rgb.shape[-2:]
         with torch.no_grad():
-            x = rgb if self.pretrained_scale == 1 else F.interpolate(rgb, scale_factor=float(self.pretrained_scale), mode="bilinear", align_corners=False)
+            x = rgb if self.pretrained_scale == 1 else F.interpolate(rgb, scale_factor=float(self.pretrained_scale),
+                                                                     mode="bilinear", align_corners=False)
         pyr = backbone.features(x.clamp(0.0, 1.0), grad_from=self._tune_from)
         out = []
         for lvl, f in enumerate(pyr, start=1):
             size = (H >> lvl, W >> lvl)
-            out.append(f if tuple(f.shape[-2:]) == size else F.interpolate(f, size=size, mode="bilinear", align_corners=False))
+            out.append(f if tuple(f.shape[-2:]) == size
+                       else F.interpolate(f, size=size, mode="bilinear", align_corners=False))
         return out
 
     def forward(self, rgb: torch.Tensor, T: int) -> list[torch.Tensor]:

@@ -103,7 +103,8 @@ def angular_errors_deg(pred: torch.Tensor | np.ndarray, gt: torch.Tensor | np.nd
     p = torch.as_tensor(np.asarray(pred) if not isinstance(pred, torch.Tensor) else pred).float()
     g = torch.as_tensor(np.asarray(gt) if not isinstance(gt, torch.Tensor) else gt).float()
     if p.shape != g.shape or p.ndim != 4 or p.shape[1] != 3:
-        raise ValueError(f"angular_errors_deg: pred and gt must both be [T,3,H,W], got {tuple(p.shape)} and {tuple(g.shape)}")
+        raise ValueError("angular_errors_deg: pred and gt must both be [T,3,H,W], "
+                         f"got {tuple(p.shape)} and {tuple(g.shape)}")
     cos = (p * g).sum(1).clamp(-1.0, 1.0)
     ang = torch.rad2deg(torch.acos(cos))
     if valid is not None:
@@ -148,7 +149,8 @@ def predict_normals(net: SmallNormalNet, rgb: torch.Tensor, chunk: int = 16, aut
         for a in range(0, T, max(1, int(chunk))):
             x = rgb[a : a + chunk].to(dev, torch.float32)
             if (H, W) != (h, w):
-                x = F.interpolate(x, size=(h, w), mode="area" if H > h else "bilinear", **({} if H > h else {"align_corners": False}))
+                x = F.interpolate(x, size=(h, w), mode="area" if H > h else "bilinear",
+                                  **({} if H > h else {"align_corners": False}))
             with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=autocast):
                 n = net(x).float()
             if (H, W) != (h, w):

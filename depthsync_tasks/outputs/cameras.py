@@ -81,11 +81,13 @@ def write_cameras(folder: str | Path, poses: np.ndarray, K: np.ndarray, hw: tupl
     times = np.arange(len(P)) / float(fps or 30.0)
     doc = {**meta, "axes": "OpenCV camera axes: x right, y down, z forward; poses are camera-to-world",
            "width": W, "height": H, "fps": fps, "intrinsics": K.tolist(),
-           "frames": [{"frame": i, "time": float(t), "camera_to_world": p.tolist()} for i, (t, p) in enumerate(zip(times, P))]}
+           "frames": [{"frame": i, "time": float(t), "camera_to_world": p.tolist()}
+                      for i, (t, p) in enumerate(zip(times, P))]}
     (folder / "cameras.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
     q_c2w = quaternion_from_rotation(P[:, :3, :3])
     with open(folder / "trajectory_tum.txt", "w") as f:
-        f.write(f"# depthsync camera path ({meta.get('poses', 'poses')}); timestamp tx ty tz qx qy qz qw, camera-to-world\n")
+        f.write(f"# depthsync camera path ({meta.get('poses', 'poses')}); "
+                "timestamp tx ty tz qx qy qz qw, camera-to-world\n")
         for t, p, q in zip(times, P, q_c2w):
             f.write(f"{t:.6f} {p[0, 3]:.9g} {p[1, 3]:.9g} {p[2, 3]:.9g} {q[1]:.9g} {q[2]:.9g} {q[3]:.9g} {q[0]:.9g}\n")
     colmap = folder / "colmap"

@@ -127,7 +127,8 @@ def colour_bar(height: int, vmin: float, vmax: float, unit: str, width: int = 16
     out[:, :width] = bar[:, None, :]
     scale = max(0.3, min(0.45, height / 400))
     for text, y in ((f"{vmin:.3g}", int(14 * scale / 0.4)), (f"{vmax:.3g}", height - 4), (unit, height // 2)):
-        cv2.putText(out, text, (width + 3, max(10, y)), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(out, text, (width + 3, max(10, y)), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1,
+                    cv2.LINE_AA)
     return out
 
 

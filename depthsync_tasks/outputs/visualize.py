@@ -25,7 +25,8 @@ def colour_lut(cmap: str) -> np.ndarray:
     try:
         cm = colormaps[cmap]
     except KeyError:
-        raise ValueError(f"unknown colour map {cmap!r}; expected a matplotlib colour map name such as 'turbo'") from None
+        raise ValueError(f"unknown colour map {cmap!r}; "
+                         "expected a matplotlib colour map name such as 'turbo'") from None
     table = cm(np.linspace(0.0, 1.0, 256))[:, :3]
     return np.round(table * 255).astype(np.uint8)
 

@@ -22,7 +22,8 @@ from depthsync_tasks.training.readers import RGBDSequence
 
 
 # ============================================================================ targets and augmentation
-def normalise_disparity(disparity: np.ndarray, valid: np.ndarray, lo_pct: float = 1.0, hi_pct: float = 99.0) -> np.ndarray:
+def normalise_disparity(disparity: np.ndarray, valid: np.ndarray, lo_pct: float = 1.0,
+                        hi_pct: float = 99.0) -> np.ndarray:
     """Per-clip affine normalisation: disparity ``[T,H,W]`` -> ``(d - p_lo) / (p_hi - p_lo)`` clipped
     to [0,1], percentiles over the clip's valid pixels (0.5 everywhere if degenerate)."""
     vals = disparity[valid]
@@ -258,7 +259,8 @@ def is_walkthrough(seed: int, fraction: float) -> bool:
 
 
 
-def render_synthetic_walk(seed: int, frames: int, rooms: int, height: int, width: int, cache_dir: str | None = None) -> PreparedSequence:
+def render_synthetic_walk(seed: int, frames: int, rooms: int, height: int, width: int,
+                          cache_dir: str | None = None) -> PreparedSequence:
     """Walkthrough ``seed`` (``render_walkthrough``, varied FOV, noise and blur) as a prepared sequence,
     cached like :func:`render_synthetic`'s scenes."""
 
@@ -310,13 +312,15 @@ class SyntheticPool:
         c = self.cfg
         seed = c.seed_offset + i
         if is_walkthrough(seed, c.walkthrough):
-            return render_synthetic_walk(c.walk_seed_offset + seed, c.walk_frames, c.walk_rooms, c.height, c.width, c.cache_dir)
+            return render_synthetic_walk(c.walk_seed_offset + seed, c.walk_frames, c.walk_rooms, c.height, c.width,
+                                         c.cache_dir)
         return render_synthetic(seed, c.frames, c.height, c.width, c.cache_dir)
 
 
 
 # ============================================================================ held-out synthetic validation
-def validation_rooms(seed: int, n: int, frames: int, height: int, width: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+def validation_rooms(seed: int, n: int, frames: int, height: int,
+                     width: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """``n`` held-out synthetic rooms (seeds ``seed .. seed + n - 1``) as (name, rgb uint8, depth)."""
     out = []
     for sd in range(seed, seed + n):
@@ -325,7 +329,8 @@ def validation_rooms(seed: int, n: int, frames: int, height: int, width: int) ->
     return out
 
 
-def validation_walks(seed: int, n: int, frames: int, rooms: int, height: int, width: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+def validation_walks(seed: int, n: int, frames: int, rooms: int, height: int,
+                     width: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """``n`` held-out walkthroughs (seeds ``seed ..``) as (name, rgb uint8, depth)."""
     from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
 

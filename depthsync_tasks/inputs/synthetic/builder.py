@@ -45,8 +45,10 @@ def camera_path(rng, T, fps, region_lo, region_hi, motion_scale, jitter):
         amp = min(room_left, half[a]) * rng.uniform(0.5, 1.0)
         pos[:, a] = centre[a] + smooth_signal(rng, t, amp, (0.15 * motion_scale, 0.6 * motion_scale))
         pos[:, a] += smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
-    yaw = rng.uniform(-np.pi, np.pi) + smooth_signal(rng, t, rng.uniform(0.3, 0.9), (0.1 * motion_scale, 0.5 * motion_scale))
-    pitch = rng.uniform(-0.35, 0.1) + smooth_signal(rng, t, rng.uniform(0.05, 0.2), (0.1 * motion_scale, 0.5 * motion_scale))
+    yaw = rng.uniform(-np.pi, np.pi) + smooth_signal(rng, t, rng.uniform(0.3, 0.9),
+                                                     (0.1 * motion_scale, 0.5 * motion_scale))
+    pitch = rng.uniform(-0.35, 0.1) + smooth_signal(rng, t, rng.uniform(0.05, 0.2),
+                                                    (0.1 * motion_scale, 0.5 * motion_scale))
     roll = rng.uniform(-0.05, 0.05) + smooth_signal(rng, t, rng.uniform(0.0, 0.06), (0.1, 0.6))
     yaw = yaw + smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
     pitch = pitch + smooth_signal(rng, t, 0.003 * jitter, (8.0, 20.0), n=2)
@@ -113,7 +115,8 @@ class SceneBuilder:
             kind = rng.integers(3)
             if kind == 0:
                 hs = rng.uniform([0.04, 0.04, 0.02], [0.15, 0.12, 0.12])
-                prims.append(Box(self._at(xy, yaw, [lx, ly, z + hs[2]]), hs, yaw + rng.uniform(-0.5, 0.5), self.mat(0.3)))
+                prims.append(Box(self._at(xy, yaw, [lx, ly, z + hs[2]]), hs, yaw + rng.uniform(-0.5, 0.5),
+                                 self.mat(0.3)))
             elif kind == 1:
                 r = rng.uniform(0.03, 0.08)
                 p = self._at(xy, yaw, [lx, ly, 0])

@@ -65,7 +65,8 @@ def render_scene(
     margin = 1.1
     region_lo = np.array([room_lo[0] + margin, room_lo[1] + margin, 1.0])
     region_hi = np.array([room_hi[0] - margin, room_hi[1] - margin, min(1.8, size[2] - 0.5)])
-    poses = camera_path(rng, T, float(opt["fps"]), region_lo, region_hi, float(opt["motion_scale"]), float(opt["jitter"]))
+    poses = camera_path(rng, T, float(opt["fps"]), region_lo, region_hi, float(opt["motion_scale"]),
+                        float(opt["jitter"]))
     fov = math.radians(opt["fov_deg"] if opt["fov_deg"] is not None else rng.uniform(55, 80))
     f = (W / 2) / math.tan(fov / 2)
     K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]], dtype=np.float64)
@@ -97,8 +98,10 @@ def render_scene(
         for _ in range(30):
             anchor = cam_mean + fwd * rng.uniform(1.2, 2.5) + rng.uniform(-0.6, 0.6, 3) * [1, 1, 0]
             anchor[2] = rng.uniform(r + 0.05, 1.6)
-            path = np.stack([anchor[a] + smooth_signal(rng, times, amp, (0.6 * opt["object_speed"], 1.6 * opt["object_speed"]), n=2)
-                             for a, amp in enumerate([rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.6), rng.uniform(0.0, 0.2)])], -1)
+            path = np.stack([anchor[a] + smooth_signal(rng, times, amp,
+                                                       (0.6 * opt["object_speed"], 1.6 * opt["object_speed"]), n=2)
+                             for a, amp in enumerate([rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.6),
+                                                      rng.uniform(0.0, 0.2)])], -1)
             path = np.clip(path, room_lo + r + 0.02, room_hi - r - 0.02)
             if np.min(np.linalg.norm(path - poses[:, :3, 3], axis=1)) > r * 1.8 + 0.3:
                 break
@@ -118,7 +121,8 @@ def render_scene(
     fill_dir[2] = abs(fill_dir[2]) + 0.5
     fill_dir /= np.linalg.norm(fill_dir)
     light = Light(position=lpos, colour=lcol, intensity=rng.uniform(1.0, 2.5), falloff=rng.uniform(2.0, 5.0),
-                   fill_dir=fill_dir, fill=np.full(3, rng.uniform(0.05, 0.3)), ambient=np.full(3, rng.uniform(0.08, 0.3)))
+                  fill_dir=fill_dir, fill=np.full(3, rng.uniform(0.05, 0.3)),
+                  ambient=np.full(3, rng.uniform(0.08, 0.3)))
 
     prims: list[Primitive] = [room]
     groups = []
@@ -133,7 +137,8 @@ def render_scene(
     moving_ids = np.array([p.pid for p in moving], np.int64)
 
     # 5. render frame by frame
-    flicker = 1.0 + float(opt["flicker"]) * rng.uniform(0.5, 1.0) * np.sin(times * rng.uniform(3, 9) + rng.uniform(0, 6))
+    flicker = 1.0 + (float(opt["flicker"]) * rng.uniform(0.5, 1.0)
+                     * np.sin(times * rng.uniform(3, 9) + rng.uniform(0, 6)))
     rgb, depth, normals, mmask = render_frames(world, [light], poses, K, H, W, opt, seed, flicker, moving_ids)
     nn = np.linalg.norm(normals, axis=1, keepdims=True)
     normals /= np.maximum(nn, 1e-12)

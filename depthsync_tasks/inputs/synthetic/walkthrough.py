@@ -83,7 +83,8 @@ def _layout(rng, rooms):
         a = max(-wmax / 2, y0[i - 1] + need - widths[i])
         b = min(wmax / 2 - widths[i], y0[i - 1] + widths[i - 1] - need)
         y0[i] = rng.uniform(a, b) if b > a else a
-    boxes = [(np.array([xs[i], y0[i], 0.0]), np.array([xs[i + 1], y0[i] + widths[i], heights[i]])) for i in range(rooms)]
+    boxes = [(np.array([xs[i], y0[i], 0.0]), np.array([xs[i + 1], y0[i] + widths[i], heights[i]]))
+             for i in range(rooms)]
     doors = []
     for i in range(rooms - 1):
         lo = max(boxes[i][0][1], boxes[i + 1][0][1]) + door_w[i] / 2 + 0.35
@@ -199,7 +200,8 @@ def render_walkthrough(
     """
     unknown = set(kw) - set(_WALK_DEFAULTS)
     if unknown:
-        raise TypeError(f"render_walkthrough() got unknown options {sorted(unknown)}; allowed: {sorted(_WALK_DEFAULTS)}")
+        raise TypeError(f"render_walkthrough() got unknown options {sorted(unknown)}; "
+                        f"allowed: {sorted(_WALK_DEFAULTS)}")
     opt = {**_WALK_DEFAULTS, **kw}
     if num_frames < 2:
         raise ValueError(f"num_frames must be >= 2, got {num_frames}")
@@ -219,7 +221,8 @@ def render_walkthrough(
     T, H, W, R = int(num_frames), int(height), int(width), int(rooms)
     boxes, doors = _layout(rng, R)
     for _ in range(20):
-        poses, room_of = _camera_walk(rng, T, float(opt["fps"]), boxes, doors, float(opt["jitter"]), float(opt["look_around"]))
+        poses, room_of = _camera_walk(rng, T, float(opt["fps"]), boxes, doors, float(opt["jitter"]),
+                                      float(opt["look_around"]))
         if _inside_ok(poses[:, :3, 3], boxes, doors).all():
             break
     else:  # pragma: no cover - the smoothed path stays inside by construction; this guards it

@@ -238,7 +238,9 @@ def _cache_dir() -> Path:
 
 def _build(cc: str) -> Path:
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=60).stdout
-    key = hashlib.sha256("\0".join([_SOURCE, version, " ".join(_FLAGS), sys.platform, _cpu_id()]).encode()).hexdigest()[:16]
+    key = hashlib.sha256(
+        "\0".join([_SOURCE, version, " ".join(_FLAGS), sys.platform, _cpu_id()]).encode()
+    ).hexdigest()[:16]
     target = _cache_dir() / f"geometry_kernels_{key}.so"
     if target.exists():
         return target
@@ -247,7 +249,8 @@ def _build(cc: str) -> Path:
         src = Path(tmp) / "kernels.c"
         src.write_text(_SOURCE)
         out = Path(tmp) / "kernels.so"
-        proc = subprocess.run([cc, *_FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True, text=True, timeout=300)
+        proc = subprocess.run([cc, *_FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True, text=True,
+                              timeout=300)
         if proc.returncode != 0:
             raise RuntimeError(f"{cc} failed: {proc.stderr.strip()[:2000]}")
         os.replace(out, target)  # atomic: concurrent builders all end with a complete file

@@ -56,7 +56,8 @@ class NormalPlan:
             valid = valid & mask.to(device=like.device).bool()
         self.count = int(valid.sum())
         self.valid = valid.to(like.dtype)
-        self.unit = torch.where(valid[:, None], n_pre / torch.where(valid, length, torch.ones_like(length))[:, None], 0.0)
+        self.unit = torch.where(valid[:, None], n_pre / torch.where(valid, length, torch.ones_like(length))[:, None],
+                                0.0)
         Kt = as_intrinsics(K, like)
         fx, fy, cx, cy, sk = Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], Kt[0, 1]
         v, u = torch.meshgrid(torch.arange(H, dtype=like.dtype, device=like.device),
@@ -112,7 +113,8 @@ class NormalPlan:
         return total / self.count, grad
 
 
-def normal_loss(depth: torch.Tensor, K: Any, normals_pre: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+def normal_loss(depth: torch.Tensor, K: Any, normals_pre: torch.Tensor,
+                mask: torch.Tensor | None = None) -> torch.Tensor:
     """Surface-normal loss ``L_n = mean(1 - cos(n_pre, n(depth)))``.
 
     Args:

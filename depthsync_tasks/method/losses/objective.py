@@ -16,7 +16,14 @@ from depthsync_tasks.geometry import (
     relative_poses_pnp,
 )
 from depthsync_tasks.method.config import GeometryGuidanceConfig
-from depthsync_tasks.method.losses._common import apply_plan, check_depth, check_normals, check_rgb, pair_list, zero_loss
+from depthsync_tasks.method.losses._common import (
+    apply_plan,
+    check_depth,
+    check_normals,
+    check_rgb,
+    pair_list,
+    zero_loss,
+)
 from depthsync_tasks.method.losses.normal import NormalPlan
 from depthsync_tasks.method.losses.reprojection import ReprojectionPlan
 from depthsync_tasks.method.losses.smoothness import SmoothnessPlan
@@ -117,7 +124,8 @@ def coarse_problem(
     sx, sy = w / W, h / H
     d = F.interpolate(depth.detach()[:, None], size=(h, w), mode="area")[:, 0]
     img = F.interpolate(rgb.to(depth.dtype), size=(h, w), mode="area")
-    Kc = torch.as_tensor(np.asarray(K.detach().cpu() if isinstance(K, torch.Tensor) else K), dtype=torch.float64).clone()
+    Kc = torch.as_tensor(np.asarray(K.detach().cpu() if isinstance(K, torch.Tensor) else K),
+                         dtype=torch.float64).clone()
     Kc[0, 0] *= sx
     Kc[0, 1] *= sx
     Kc[0, 2] = (Kc[0, 2] + 0.5) * sx - 0.5
@@ -144,7 +152,8 @@ def relative_poses_known(poses: Any, T: int) -> tuple[np.ndarray, np.ndarray]:
 
     c2w = np.array(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses, dtype=np.float64)
     if c2w.shape != (T, 4, 4):
-        raise ValueError(f"poses must be [T,4,4] camera-to-world matrices with T={T} (the window), got shape {c2w.shape}")
+        raise ValueError(f"poses must be [T,4,4] camera-to-world matrices with T={T} (the window), "
+                         f"got shape {c2w.shape}")
     known = np.isfinite(c2w).all(axis=(1, 2))
     known[known] = np.abs(np.linalg.det(c2w[known, :3, :3]) - 1.0) < 1e-3
     c2w[~known] = np.eye(4)
