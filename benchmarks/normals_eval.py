@@ -62,9 +62,15 @@ def main(argv=None) -> int:
         ms = 1000 * (time.perf_counter() - t0) / len(rgb)
         facing = camera_facing(pred)
         g, v = torch.from_numpy(np.asarray(gt, np.float32)), torch.from_numpy(valid)
-        rows[name] = {"frames": len(rgb), "learned": normal_metrics(pred, g, v), "facing_prior": normal_metrics(facing, g, v), "ms_per_frame": ms}
+        rows[name] = {
+            "frames": len(rgb),
+            "learned": normal_metrics(pred, g, v),
+            "facing_prior": normal_metrics(facing, g, v),
+            "ms_per_frame": ms,
+        }
         r = rows[name]
-        print(f"{name:40s} {len(rgb):4d} frames  learned mean {r['learned']['mean_deg']:5.1f} median {r['learned']['median_deg']:5.1f} "
+        print(f"{name:40s} {len(rgb):4d} frames  learned mean {r['learned']['mean_deg']:5.1f} "
+              f"median {r['learned']['median_deg']:5.1f} "
               f"<22.5 {r['learned']['within_22.5']:.3f} | facing prior mean {r['facing_prior']['mean_deg']:5.1f} "
               f"<22.5 {r['facing_prior']['within_22.5']:.3f} | {ms:.1f} ms/frame", flush=True)
 

@@ -5,9 +5,9 @@ window, latents blended linearly, no guidance) through ``depthsync_tasks.method.
 ``--frames`` frames of 7-Scenes RedKitchen (evaluation only) and TUM fr1_rpy (used in training of
 the shipped weights: its figures are training-set figures) and, with ``--datasets sun3d1,sun3d2``, the
 SUN3D fragments that the training runs validate on (held out of training). Prediction at the model's
-resolution, upsampled bilinearly to the ground truth's 480x640, then the protocol of docs/CONTRACTS.md (Evaluation protocol):
-one least-squares scale and shift per video in disparity space (prediction to 1/GT), depth
-clipped to [1e-3, max depth], AbsRel and delta1 (and the per-window alignment variant).
+resolution, upsampled bilinearly to the ground truth's 480x640, then the protocol of docs/CONTRACTS.md
+(Evaluation protocol): one least-squares scale and shift per video in disparity space (prediction to
+1/GT), depth clipped to [1e-3, max depth], AbsRel and delta1 (and the per-window alignment variant).
 
 Reference priors through the same alignment: ``constant`` (the same disparity everywhere, i.e. the
 mean-disparity depth) and ``bottom`` (disparity growing linearly toward the bottom of the image).
@@ -84,7 +84,8 @@ def _corr(pred_disp: np.ndarray, gt: np.ndarray, corr_hw: tuple[int, int] = (96,
     from depthsync_tasks.evaluation.metrics import consistency
 
     if pred_disp.shape[1:] != tuple(corr_hw):
-        pred_disp = np.stack([cv2.resize(p.astype(np.float32), (corr_hw[1], corr_hw[0]), interpolation=cv2.INTER_AREA) for p in pred_disp])
+        pred_disp = np.stack([cv2.resize(p.astype(np.float32), (corr_hw[1], corr_hw[0]), interpolation=cv2.INTER_AREA)
+                              for p in pred_disp])
         gt = _nearest(gt, corr_hw)
     c = consistency(pred_disp, gt, pred_space="disparity")
     return {"disparity_corr": c["disparity_corr"], "frame_scale_spread": c["frame_scale_spread"]}
@@ -96,7 +97,12 @@ def evaluate(pred_disp: np.ndarray, gt: np.ndarray, windows=None) -> dict:
     corr = _corr(pred_disp, gt)
     try:
         r = evaluate_depth(pred_disp, gt, pred_space="disparity", windows=windows)
-        return {"abs_rel": r["abs_rel"], "delta1": r["delta1"], **corr, **({"per_window": {k: r["per_window"][k] for k in ("abs_rel", "delta1")}} if windows else {})}
+        return {
+            "abs_rel": r["abs_rel"],
+            "delta1": r["delta1"],
+            **corr,
+            **({"per_window": {k: r["per_window"][k] for k in ("abs_rel", "delta1")}} if windows else {}),
+        }
     except ValueError:
         # a constant prediction: the scale is undetermined; the least-squares fit is the shift alone
         valid = gt > 0
@@ -146,7 +152,8 @@ def main(argv=None) -> int:
         "precision": "bf16 autocast" if model._autocast else "fp32",
         "threads": args.threads,
         "evaluation_resolution": args.resolution,
-        "protocol": "global least-squares scale+shift per video in disparity space (pred to 1/GT), depth clipped to [1e-3, max depth]",
+        "protocol": "global least-squares scale+shift per video in disparity space (pred to 1/GT), "
+        "depth clipped to [1e-3, max depth]",
         "results": {},
     }
     for name in args.datasets.split(","):
@@ -176,9 +183,11 @@ def main(argv=None) -> int:
         report["results"][name] = res
         m = res["model"]
         print(
-            f"{name}: {len(gt)} frames, AbsRel {m['abs_rel']:.4f} delta1 {m['delta1']:.3f} corr {m['disparity_corr']:.3f} "
+            f"{name}: {len(gt)} frames, AbsRel {m['abs_rel']:.4f} delta1 {m['delta1']:.3f} "
+            f"corr {m['disparity_corr']:.3f} "
             f"(per-window alignment AbsRel {m['per_window']['abs_rel']:.4f}); "
-            f"priors AbsRel / delta1 / corr: constant {res['prior_constant']['abs_rel']:.4f} / {res['prior_constant']['delta1']:.3f} / "
+            f"priors AbsRel / delta1 / corr: constant {res['prior_constant']['abs_rel']:.4f} / "
+            f"{res['prior_constant']['delta1']:.3f} / "
             f"{res['prior_constant']['disparity_corr']:.3f}, bottom {res['prior_bottom']['abs_rel']:.4f} / "
             f"{res['prior_bottom']['delta1']:.3f} / {res['prior_bottom']['disparity_corr']:.3f}; "
             f"{res['fps']:.2f} frames/s ({used})",

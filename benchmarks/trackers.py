@@ -59,7 +59,8 @@ def main(argv=None) -> None:
             rows[tr.name].append(evaluate(tr, scene))
     print(f"{len(args.seeds)} synthetic scenes, {args.frames} frames at {args.height}x{args.width}, "
           f"{args.moving} moving objects; EPE in pixels (median / p90), mean over scenes")
-    hdr = f"{'tracker':<8}{'EPE adj med':>12}{'adj p90':>9}{'EPE 10 med':>12}{'10 p90':>9}{'kept 10':>9}{'live/frame':>11}{'tracks':>8}{'ms/frame':>10}"
+    hdr = (f"{'tracker':<8}{'EPE adj med':>12}{'adj p90':>9}{'EPE 10 med':>12}{'10 p90':>9}{'kept 10':>9}"
+           f"{'live/frame':>11}{'tracks':>8}{'ms/frame':>10}")
     print(hdr)
     print("-" * len(hdr))
     for tr in trackers:

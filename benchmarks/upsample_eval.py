@@ -157,9 +157,11 @@ def main(argv=None) -> int:
     p.add_argument("--data-root", default=None)
     p.add_argument("--window", type=int, default=90)
     p.add_argument("--overlap", type=int, default=25)
-    p.add_argument("--radius", type=int, default=None, help="guided filter radius in processing pixels (default: the export's)")
+    p.add_argument("--radius", type=int, default=None,
+                   help="guided filter radius in processing pixels (default: the export's)")
     p.add_argument("--eps", type=float, default=None, help="guided filter eps (default: the export's)")
-    p.add_argument("--synthetic", type=int, default=2, help="held-out synthetic rooms at 480x640 (default 2; 0 for none)")
+    p.add_argument("--synthetic", type=int, default=2,
+                   help="held-out synthetic rooms at 480x640 (default 2; 0 for none)")
     p.add_argument("--synthetic-frames", type=int, default=24, help="frames of each synthetic room (default 24)")
     p.add_argument("--out", default="benchmarks/results/upsample_eval.json")
     args = p.parse_args(argv)
@@ -180,7 +182,8 @@ def main(argv=None) -> int:
     model = SmallDepthModel()
     eps = GUIDED_DEFAULTS["eps"] if args.eps is None else args.eps
     report = {"command": "python -m benchmarks.upsample_eval " + " ".join(sys.argv[1:] if argv is None else argv),
-              "model": f"{model.name} {model.version}", "preset": "baseline", "processing": list(model.default_resolution),
+              "model": f"{model.name} {model.version}", "preset": "baseline",
+              "processing": list(model.default_resolution),
               "window": args.window, "overlap": args.overlap, "frames": args.frames,
               "alignment": "global least-squares scale+shift in disparity space per method",
               "edge": "valid GT pixels within 2 px of a 4-neighbour GT depth jump > 10 %", "results": {}}
@@ -216,16 +219,19 @@ def main(argv=None) -> int:
         oracle = oracle_disparity(gt, h, w)
         res["oracle"] = {"bilinear": metrics(upsample_bilinear(oracle, H, W), gt, band),
                          "joint_bilateral": metrics(upsample_joint_bilateral(oracle, frames), gt, band),
-                         "joint_bilateral_plain": metrics(upsample_joint_bilateral(oracle, frames, gate_tau=None), gt, band),
+                         "joint_bilateral_plain": metrics(upsample_joint_bilateral(oracle, frames, gate_tau=None),
+                                                          gt, band),
                          "guided": metrics(upsample_guided(oracle, frames, radius=radius, eps=eps), gt, band)}
         report["results"][name] = res
         print(f"{name}: GT depth edges meet the image edges best at shift {res['registration']['best_shift']} px "
-              f"(gradient {res['registration']['gradient_at_best']} there, {res['registration']['gradient_at_zero']} at no shift)")
+              f"(gradient {res['registration']['gradient_at_best']} there, "
+              f"{res['registration']['gradient_at_zero']} at no shift)")
         for label, rows in (("model", res), ("oracle", res["oracle"])):
             for method in ("bilinear", "joint_bilateral", "joint_bilateral_plain", "guided"):
                 m = rows[method]
                 print(f"{name} {H}x{W} {res['frames']} frames  {label:6s} {method:21s}  AbsRel {m['abs_rel']:.5f}  "
-                      f"d1 {m['delta1']:.4f}  edge AbsRel {m['edge_abs_rel']:.5f}  edge d1 {m['edge_delta1']:.4f}", flush=True)
+                      f"d1 {m['delta1']:.4f}  edge AbsRel {m['edge_abs_rel']:.5f}  edge d1 {m['edge_delta1']:.4f}",
+                      flush=True)
     if args.out:
         write_json(args.out, report, indent=2)
         print(f"saved {args.out}")

@@ -96,7 +96,9 @@ def main(argv: list[str]) -> int:
         rank = lambda p: (order.index(p.split("-")[0]) if p in order or p.split("-")[0] in order else len(order), p)  # noqa: E731
         rank2 = lambda p: (order.index(p), "") if p in order else rank(p)  # noqa: E731
         d["presets"] = {p: d["presets"][p] for p in sorted(d["presets"], key=rank2)}
-    merged["command"] = " ;  ".join(merged["commands"]) + " ;  python benchmarks/report/long-synthetic/merge.py " + " ".join(argv)
+    merged["command"] = (
+        " ;  ".join(merged["commands"]) + " ;  python benchmarks/report/long-synthetic/merge.py " + " ".join(argv)
+    )
     merged["meta"] = dict(merged["meta"], store="one per run (see the commands)")
     merged["findings"] = findings_for(merged)
     print(write_report(merged, out, {}))

@@ -10,7 +10,8 @@ with ``post.geometry``): the geometry losses on the anchored depth under the tru
 (``geometry.poses=input``) or under PnP poses, with AbsRel, MFC (ground-truth poses, each window aligned
 on its own) and the scale jitter.
 
-    python -m benchmarks.studies.anchor_tune.anchor_tune [--weights PATH] [--cache DIR] [--out FILE] [--geometry [--set KEY=JSON] [--poses input,pnp]]
+    python -m benchmarks.studies.anchor_tune.anchor_tune [--weights PATH] [--cache DIR] [--out FILE]
+        [--geometry [--set KEY=JSON] [--poses input,pnp]]
 """
 from __future__ import annotations
 

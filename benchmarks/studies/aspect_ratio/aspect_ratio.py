@@ -21,8 +21,10 @@ disparity upsampled bilinearly to the sequence's own size and aligned there the 
 With ``--above``, instead: the two SUN3D fragments as recorded (4:3) at 96x128 and above the training
 resolution (144x192, 192x256), the same runs and metrics.
 
-    python -m benchmarks.studies.aspect_ratio.aspect_ratio --out benchmarks/studies/aspect_ratio/results/aspect_ratio.json
-    python -m benchmarks.studies.aspect_ratio.aspect_ratio --above --out benchmarks/studies/aspect_ratio/results/aspect_ratio_above.json
+    python -m benchmarks.studies.aspect_ratio.aspect_ratio \\
+        --out benchmarks/studies/aspect_ratio/results/aspect_ratio.json
+    python -m benchmarks.studies.aspect_ratio.aspect_ratio --above \\
+        --out benchmarks/studies/aspect_ratio/results/aspect_ratio_above.json
 """
 from __future__ import annotations
 
@@ -159,7 +161,8 @@ def _measure(jobs: list, store: str, a: argparse.Namespace, argv) -> int:
             print(f"{name:36s} {res:8s} -> {'x'.join(map(str, s['resolution'])):7s} {s['abs_rel']:.4f} / "
                   f"{s['delta1']:.3f} | {s['native_abs_rel']:.4f} / {s['native_delta1']:.3f}")
     if a.out:
-        out = {"command": "python -m benchmarks.studies.aspect_ratio.aspect_ratio " + " ".join(sys.argv[1:] if argv is None else argv),
+        out = {"command": "python -m benchmarks.studies.aspect_ratio.aspect_ratio "
+                          + " ".join(sys.argv[1:] if argv is None else argv),
                "max_frames": a.max_frames, "seeds": a.seeds, "rows": rows, "summary": summary}
         Path(a.out).write_text(json.dumps(out, indent=1))
     return 0

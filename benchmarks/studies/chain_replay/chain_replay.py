@@ -13,8 +13,8 @@ video's reference units times the true depth, median over the frame). Then the w
 over the overlaps and AbsRel / delta1 after one global alignment, AbsRel per window, and the spread of the
 per-frame scale after the global alignment (std of its log).
 
-    python -m benchmarks.studies.chain_replay.chain_replay --raw STORE --tracks STORE --input DIR [--frames N] [--set KEY=JSON ...]
-        [--out FILE.json]
+    python -m benchmarks.studies.chain_replay.chain_replay --raw STORE --tracks STORE --input DIR [--frames N]
+        [--set KEY=JSON ...] [--out FILE.json]
 
 Develop on the validation walkthrough 9,100,004 (``synthetic-walk=9100004:1000@384x512``), never on the
 held-out 910,001 or 7-Scenes.
@@ -99,7 +99,8 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
         seg = "".join("." if q < 0 else str(q) for q in od.get("segment", []))
         log(f"window {row['window']:2d} {s:5d}-{e:5d} {'anchored' if row['anchored'] else 'as predicted'}; unit from "
             f"{row['unit_from']}, start {row['start']}, segments {seg}")
-        log("    ref*z_gt " + (" ".join(f"{x:.2f}" for x in ref) if ref else "-") + (f"   ({row['why']})" if row["why"] else "")
+        log("    ref*z_gt " + (" ".join(f"{x:.2f}" for x in ref) if ref else "-")
+            + (f"   ({row['why']})" if row["why"] else "")
             + ("" if cam_scale is None else f"   cameras/truth {cam_scale:.3f}"))
     T = wins[-1][1]
     pred = blend(wins, outs)
@@ -107,8 +108,9 @@ def replay(raw_store: str, tracks_store: str, source: str, frames: int | None, o
     al = r["scale"] * pred + r["shift"]
     fs = [np.median(al[t][(gt[t] > 0) & (al[t] > 1e-6)] * gt[t][(gt[t] > 0) & (al[t] > 1e-6)]) for t in range(T)]
     spread = float(np.std(np.log(np.maximum(fs, 1e-6))))
-    out = {"frames": T, "abs_rel": r["abs_rel"], "delta1": r["delta1"], "abs_rel_per_window": r["per_window"]["abs_rel"],
-           "frame_scale_spread": spread, "overrides": overrides, "windows": rows}
+    out = {"frames": T, "abs_rel": r["abs_rel"], "delta1": r["delta1"],
+           "abs_rel_per_window": r["per_window"]["abs_rel"], "frame_scale_spread": spread,
+           "overrides": overrides, "windows": rows}
     log(f"AbsRel {r['abs_rel']:.4f} (per window {r['per_window']['abs_rel']:.4f}), delta1 {r['delta1']:.3f}, "
         f"frame scale spread {spread:.3f}")
     return out

@@ -2,8 +2,8 @@
 per-window scale at several stiffnesses, blended as the stitch blends them, and scored after one global
 alignment (docs/measurements.md, "Fusing the chain with the model's scale").
 
-    python -m benchmarks.studies.chain_replay.scale_fusion --windows TRACKED_KEY_DIR --input DIR [--raw BASELINE_KEY_DIR]
-        [--stiffness 0,3,10,30,100] [--order 1|2] [--out FILE.json]
+    python -m benchmarks.studies.chain_replay.scale_fusion --windows TRACKED_KEY_DIR --input DIR
+        [--raw BASELINE_KEY_DIR] [--stiffness 0,3,10,30,100] [--order 1|2] [--out FILE.json]
 
 ``--windows``: the run's key folder (``STORE/VIDEO/windows/KEY/``, the one holding ``w000``...). Each
 window's model scale is read from its record (``info.post.anchor.model_scale``); for windows made
@@ -43,7 +43,8 @@ def _windows(folder: str) -> list[tuple[int, int, np.ndarray, dict]]:
     return out
 
 
-def fuse(windows_dir: str, raw_dir: str | None, source: str, stiffnesses: list[float], order: int = 2, log=print) -> dict:
+def fuse(windows_dir: str, raw_dir: str | None, source: str, stiffnesses: list[float], order: int = 2,
+         log=print) -> dict:
     from depthsync_tasks.evaluation.metrics import evaluate_depth
     from depthsync_tasks.inputs.readers import open_input
     from depthsync_tasks.method.fusion import model_scale, rescale, window_corrections
@@ -77,7 +78,8 @@ def fuse(windows_dir: str, raw_dir: str | None, source: str, stiffnesses: list[f
         row = {"stiffness": lam, "order": order, "abs_rel": r["abs_rel"], "delta1": r["delta1"],
                "abs_rel_per_window": r["per_window"]["abs_rel"], "factors": f["factors"]}
         rows.append(row)
-        log(f"stiffness {lam:g}, order {order}: AbsRel {row['abs_rel']:.4f} (per window {row['abs_rel_per_window']:.4f}), "
+        log(f"stiffness {lam:g}, order {order}: AbsRel {row['abs_rel']:.4f} "
+            f"(per window {row['abs_rel_per_window']:.4f}), "
             f"delta1 {row['delta1']:.3f}; factors " + " ".join(f"{x:.2f}" for x in row["factors"]))
     return {"windows": windows_dir, "raw": raw_dir, "input": source, "frames": wins[-1][1],
             "model_scales": [r["model_scale"] for r in records], "rows": rows}
@@ -89,7 +91,8 @@ def main(argv=None) -> int:
     p.add_argument("--raw", default=None, help="a baseline run's key folder of the same windows (for old records)")
     p.add_argument("--input", required=True, help="the video's folder (ground truth)")
     p.add_argument("--stiffness", default="0,3,10,30,100", help="comma-separated stiffnesses (0: off)")
-    p.add_argument("--order", type=int, choices=(1, 2), default=2, help="the smoother's difference order (1: random walk)")
+    p.add_argument("--order", type=int, choices=(1, 2), default=2,
+                   help="the smoother's difference order (1: random walk)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     try:
@@ -100,7 +103,8 @@ def main(argv=None) -> int:
         p.error(f"--stiffness {a.stiffness!r}: expected numbers >= 0")
     require_folders(p, [(a.windows, "--windows"), (a.raw, "--raw"), (a.input, "--input")])
     out = fuse(a.windows, a.raw, a.input, lams, a.order)
-    out["command"] = "python -m benchmarks.studies.chain_replay.scale_fusion " + " ".join(sys.argv[1:] if argv is None else argv)
+    out["command"] = ("python -m benchmarks.studies.chain_replay.scale_fusion "
+                      + " ".join(sys.argv[1:] if argv is None else argv))
     if a.out:
         with open(a.out, "w") as f:
             json.dump(out, f, indent=1)

@@ -2,7 +2,8 @@
 
     python -m benchmarks.studies.fast_preset.fast_geometry --synthetic 9101 9102 --frames 150            # selection
     python -m benchmarks.studies.fast_preset.fast_geometry --dataset 7scenes=../shared/data/7scenes_redkitchen:600 \\
-        --lengths 600 --store /tmp/fast_geometry.zarr --out benchmarks/studies/fast_preset/results/fast_geometry_7scenes.json
+        --lengths 600 --store /tmp/fast_geometry.zarr \\
+        --out benchmarks/studies/fast_preset/results/fast_geometry_7scenes.json
 
 Every preset runs through the ``benchmark`` flow (``depthsync_flows.benchmark.run_benchmark``: the
 ``video`` flow, every task cached in ``--store``), windows 90 / overlap 30 as ``depthsync
@@ -155,7 +156,8 @@ def main(argv=None) -> int:
                            normals=comp("normals", "none"))
     t0 = time.perf_counter()
     results, visuals = B.benchmark_flow([vars(d) for d in datasets], configs, lengths, settings.to_dict())
-    results["command"] = "python -m benchmarks.studies.fast_preset.fast_geometry " + " ".join(sys.argv[1:] if argv is None else argv)
+    results["command"] = ("python -m benchmarks.studies.fast_preset.fast_geometry "
+                          + " ".join(sys.argv[1:] if argv is None else argv))
     summary = summarise(results)
     if args.report:
         from depthsync_flows.report import write_report

@@ -1,6 +1,7 @@
 """How far two stitched results' geometry guidance got on its own objective, window by window.
 
-    python -m benchmarks.studies.fast_preset.guidance_objective STORE VIDEO NAME_A=STITCHED_KEY NAME_B=STITCHED_KEY [--out FILE.json]
+    python -m benchmarks.studies.fast_preset.guidance_objective STORE VIDEO NAME_A=STITCHED_KEY NAME_B=STITCHED_KEY
+        [--out FILE.json]
 
 Reads the window records that a benchmark (or ``depthsync run``) stored: ``VIDEO/stitched/KEY`` names its
 window set (attribute ``windows_set``), and every window's record holds, per guided denoising step, the
@@ -87,12 +88,14 @@ def main(argv=None) -> None:
             ea, eb = ra["end"]["total"], rb["end"]["total"]
             lower += ea < eb
             terms = ", ".join(f"{t} {ra['end'][t]:.3f}/{rb['end'][t]:.3f}" for t in ra["end"] if t != "total")
-            print(f"{w:>7} {ra['step']:>4} {'' if start is None else f'{start:.2f}':>9} {ea:>12.2f} {eb:>12.2f}  {terms}")
+            print(f"{w:>7} {ra['step']:>4} {'' if start is None else f'{start:.2f}':>9} "
+                  f"{ea:>12.2f} {eb:>12.2f}  {terms}")
             rows.append({"window": w, "step": ra["step"], "start": start, na: ra["end"], nb: rb["end"]})
     print(f"{na} ends lower than {nb} in {lower} of {len(rows)} guided steps")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"command": "python -m benchmarks.studies.fast_preset.guidance_objective " + " ".join(argv or sys.argv[1:]),
+            json.dump({"command": "python -m benchmarks.studies.fast_preset.guidance_objective "
+                                  + " ".join(argv or sys.argv[1:]),
                        "store": args.store, "video": args.video, "results": {na: ka, nb: kb}, "rows": rows,
                        "lower": {"name": na, "count": lower, "of": len(rows)}}, f, indent=1)
 

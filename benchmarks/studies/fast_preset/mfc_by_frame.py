@@ -1,7 +1,7 @@
 """Where two stitched results' MFC differ: per adjacent frame pair, by position in the window stride.
 
-    python -m benchmarks.studies.fast_preset.mfc_by_frame STORE VIDEO DECODED_KEY NAME_A=STITCHED_KEY NAME_B=STITCHED_KEY \\
-        [--stride 60] [--overlap 30] [--out FILE.json]
+    python -m benchmarks.studies.fast_preset.mfc_by_frame STORE VIDEO DECODED_KEY \\
+        NAME_A=STITCHED_KEY NAME_B=STITCHED_KEY [--stride 60] [--overlap 30] [--out FILE.json]
 
 Reads ``VIDEO/stitched/KEY/disparity`` and the decoded input's ground truth (``VIDEO/decoded/DECODED_KEY/gt``:
 depth and camera-to-world poses; ``intrinsics``) from a store a benchmark wrote (the keys are the folder

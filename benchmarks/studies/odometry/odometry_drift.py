@@ -37,7 +37,7 @@ import torch
 from depthsync_tasks.tracking.exact import exact_tracks
 
 
-def run(seed: int, frames: int, rooms: int, tracker: str, L: int = 90, O: int = 30) -> dict:
+def run(seed: int, frames: int, rooms: int, tracker: str, L: int = 90, overlap: int = 30) -> dict:
     from depthsync_tasks.geometry.odometry import track_odometry
     from depthsync_tasks.geometry.poses import invert_pose
     from depthsync_tasks.geometry.triangulation import triangulate_tracks
@@ -56,7 +56,7 @@ def run(seed: int, frames: int, rooms: int, tracker: str, L: int = 90, O: int = 
     n_chain = -1
     windows = []
     t0 = time.perf_counter()
-    for w, a in enumerate(range(0, frames - L + 1, L - O)):
+    for w, a in enumerate(range(0, frames - L + 1, L - overlap)):
         if tracker.startswith("exact"):
             pts, vis = exact_tracks(sc, a, L, float(tracker.split("+")[1]) if "+" in tracker else 0.0, seed=w)
         else:
@@ -67,13 +67,13 @@ def run(seed: int, frames: int, rooms: int, tracker: str, L: int = 90, O: int = 
             # pixel centres: x_low + 0.5 = (x_high + 0.5) / up
             pts, vis = (np.asarray(tr.points, np.float64) + 0.5) / up - 0.5, np.asarray(tr.visible)
         known = None
-        if w > 0 and np.isfinite(est[a : a + O]).all():
+        if w > 0 and np.isfinite(est[a : a + overlap]).all():
             known = np.full((L, 4, 4), np.nan)
-            known[:O] = est[a : a + O]
+            known[:overlap] = est[a : a + overlap]
         c2w, info = track_odometry(pts, vis, K, known_c2w=known, median_depth=ODOMETRY_MEDIAN_DEPTH)
         if info.get("start") != "known":
             n_chain += 1
-        new = O if w > 0 else 0
+        new = overlap if w > 0 else 0
         chain[a + new : a + L] = n_chain
         est[a + new : a + L] = c2w[new:]
         posed = np.isfinite(c2w).all(axis=(1, 2))
@@ -108,7 +108,8 @@ def run(seed: int, frames: int, rooms: int, tracker: str, L: int = 90, O: int = 
            "windows": windows, "seconds": time.perf_counter() - t0}
     print(f"seed {seed} {tracker:10s} log-spread {res['log_spread']:.3f}  last/first {res['first_to_last']:.2f} "
           f"(chain of {res['longest_chain_frames']} frames)  "
-          f"restarts {res['restarts']}  z-ratio every 30: {' '.join('-' if v is None else f'{v:.2f}' for v in res['z_ratio_every_30'])}",
+          f"restarts {res['restarts']}  "
+          f"z-ratio every 30: {' '.join('-' if v is None else f'{v:.2f}' for v in res['z_ratio_every_30'])}",
           flush=True)
     return res
 
@@ -125,7 +126,8 @@ def main(argv=None) -> int:
     rows = [run(s, args.frames, args.rooms, t) for s in args.seeds for t in args.trackers.split(",")]
     if args.out:
         with open(args.out, "w") as fh:
-            json.dump({"command": "python -m benchmarks.studies.odometry.odometry_drift " + " ".join(argv if argv is not None else sys.argv[1:]),
+            json.dump({"command": "python -m benchmarks.studies.odometry.odometry_drift "
+                                  + " ".join(argv if argv is not None else sys.argv[1:]),
                        "rows": rows}, fh, indent=1)
     return 0
 

@@ -3,12 +3,13 @@ overlap's cameras to the frames past it? (docs/measurements.md, "Converging the 
 
 On a validation walkthrough (96x128; never the held-out 910001), windows of 90 frames start every 60; each
 gets the *true* cameras for its first 30 frames (the overlap, as a perfect previous window would give them)
-and exact tracks (``depthsync_tasks.tracking.exact.exact_tracks``) with Gaussian pixel noise. Printed per window: the median
-ratio of the estimated to the true distance of the frames past the overlap from the last overlap frame
-(1.0: the scale carried over), then the mean of its log over the windows: the bias per link, which a chain
+and exact tracks (``depthsync_tasks.tracking.exact.exact_tracks``) with Gaussian pixel noise. Printed per window:
+the median ratio of the estimated to the true distance of the frames past the overlap from the last overlap
+frame (1.0: the scale carried over), then the mean of its log over the windows: the bias per link, which a chain
 of windows compounds.
 
-    python -m benchmarks.studies.odometry.odometry_link [--seed 9100001] [--noise 0.2] [--set KEY=JSON ...] [--out FILE.json]
+    python -m benchmarks.studies.odometry.odometry_link [--seed 9100001] [--noise 0.2] [--set KEY=JSON ...]
+        [--out FILE.json]
 
 ``--set`` passes keyword arguments to ``track_odometry`` (``ba_iters=0``: no bundle adjustment).
 """
@@ -62,7 +63,8 @@ def main(argv=None) -> int:
         rows.append({"start": start, "posed": int(info.get("posed", 0)), "path_ratio": ratio, "seconds": seconds})
         print(f"window at {start:3d}: {rows[-1]['posed']} posed, path ratio {ratio:.4f}, {seconds:.1f} s", flush=True)
     logs = np.log([r["path_ratio"] for r in rows if np.isfinite(r["path_ratio"])])
-    out = {"command": "python -m benchmarks.studies.odometry.odometry_link " + " ".join(argv if argv is not None else sys.argv[1:]),
+    out = {"command": "python -m benchmarks.studies.odometry.odometry_link "
+                      + " ".join(argv if argv is not None else sys.argv[1:]),
            "seed": a.seed, "noise": a.noise, "odometry": kw, "windows": rows, "mean_log_ratio": float(logs.mean())}
     print(f"mean log path ratio {out['mean_log_ratio']:+.4f}")
     if a.out:

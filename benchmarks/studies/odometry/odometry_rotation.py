@@ -4,11 +4,12 @@ its distorted reconstruction even with tracks at the source resolution).
 
 For validation walkthroughs (seeds 9,100,001.., 510 frames, 2 rooms, never trained on), the window starting
 at ``--start`` (90 frames) is posed by ``track_odometry`` from the true correspondences of grid points
-(``depthsync_tasks.tracking.exact.exact_tracks``) with Gaussian noise of 0, 0.1, 0.2 and 0.4 pixels; printed: the start pair
-the odometry chose, the points it kept, and the error of each frame's rotation relative to the window's first
-frame (degrees) against the true cameras, at frames 30, 60 and 89.
+(``depthsync_tasks.tracking.exact.exact_tracks``) with Gaussian noise of 0, 0.1, 0.2 and 0.4 pixels; printed: the
+start pair the odometry chose, the points it kept, and the error of each frame's rotation relative to the window's
+first frame (degrees) against the true cameras, at frames 30, 60 and 89.
 
-    python -m benchmarks.studies.odometry.odometry_rotation [--seeds 9100001 9100002 9100003] [--start 0] [--out FILE.json]
+    python -m benchmarks.studies.odometry.odometry_rotation [--seeds 9100001 9100002 9100003] [--start 0]
+        [--out FILE.json]
 """
 from __future__ import annotations
 
@@ -56,7 +57,8 @@ def main(argv=None) -> int:
                   flush=True)
     if a.out:
         with open(a.out, "w") as fh:
-            json.dump({"command": "python -m benchmarks.studies.odometry.odometry_rotation " + " ".join(argv or sys.argv[1:]),
+            json.dump({"command": "python -m benchmarks.studies.odometry.odometry_rotation "
+                                  + " ".join(argv or sys.argv[1:]),
                        "rows": rows}, fh, indent=1)
     return 0
 

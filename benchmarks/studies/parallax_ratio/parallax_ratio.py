@@ -84,7 +84,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     torch.set_num_threads(int(os.environ.get("DEPTHSYNC_THREADS", "1")))
-    results = {"command": "python -m benchmarks.studies.parallax_ratio.parallax_ratio" + (f" --out {a.out}" if a.out else ""),
+    results = {"command": "python -m benchmarks.studies.parallax_ratio.parallax_ratio"
+                          + (f" --out {a.out}" if a.out else ""),
                "sequences": {}}
     for name, path, frames in sequences(a.walks):
         rows = window_ratios(path, frames)

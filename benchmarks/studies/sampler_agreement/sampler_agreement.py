@@ -16,7 +16,8 @@ a folder input:
   free of the initial noise);
 * 1 step vs 5 steps: one window's two predictions, for reference.
 
-    python -m benchmarks.studies.sampler_agreement.sampler_agreement FOLDER [--weights NAME] [--frames 1200] [--window 24] [--overlap 8]
+    python -m benchmarks.studies.sampler_agreement.sampler_agreement FOLDER [--weights NAME] [--frames 1200]
+        [--window 24] [--overlap 8]
 """
 from __future__ import annotations
 
@@ -31,7 +32,8 @@ import torch
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("folder", help="an input folder (e.g. a benchmark's rendered synthetic walk)")
-    p.add_argument("--weights", default=None, help="depthsync-small weights (path or shipped name; default the shipped ones)")
+    p.add_argument("--weights", default=None,
+                   help="depthsync-small weights (path or shipped name; default the shipped ones)")
     p.add_argument("--frames", type=int, default=1200)
     p.add_argument("--window", type=int, default=24)
     p.add_argument("--overlap", type=int, default=8)
@@ -54,8 +56,9 @@ def main(argv=None) -> int:
     def corr(x: np.ndarray, y: np.ndarray) -> float:
         return float(np.corrcoef(x.ravel(), y.ravel())[0, 1])
 
-    rows: dict[str, list[float]] = {k: [] for k in ("same window, other seed", "next window, other seed", "next window, shared noise",
-                                                    "next window, 1 step", "1 step vs 5 steps")}
+    rows: dict[str, list[float]] = {k: [] for k in ("same window, other seed", "next window, other seed",
+                                                    "next window, shared noise", "next window, 1 step",
+                                                    "1 step vs 5 steps")}
     s = model.net.cfg.latent_scale
     latent = (s * s, rgb.shape[2] // s, rgb.shape[3] // s)
     starts = list(range(100, len(rgb) - 2 * L, 100))
@@ -70,9 +73,11 @@ def main(argv=None) -> int:
         rows["next window, shared noise"].append(corr(f0[L - o :], f1[:o]))
         rows["next window, 1 step"].append(corr(q0[L - o :], q1[:o]))
         rows["1 step vs 5 steps"].append(corr(q0[L - o :], p0[L - o :]))
-    report = {"command": "python -m benchmarks.studies.sampler_agreement.sampler_agreement " + " ".join(sys.argv[1:] if argv is None else argv),
+    report = {"command": "python -m benchmarks.studies.sampler_agreement.sampler_agreement "
+                         + " ".join(sys.argv[1:] if argv is None else argv),
               "model": f"{model.name} {model.version}", "windows_at": starts, "window": L, "overlap": o,
-              "median": {k: float(np.median(v)) for k, v in rows.items()}, "min": {k: float(np.min(v)) for k, v in rows.items()}}
+              "median": {k: float(np.median(v)) for k, v in rows.items()},
+              "min": {k: float(np.min(v)) for k, v in rows.items()}}
     for k, v in rows.items():
         print(f"{k:26s} correlation median {np.median(v):.3f}  min {np.min(v):.3f}  ({len(v)} windows)")
     if args.out:

@@ -40,7 +40,9 @@ def main(argv=None) -> int:
 
     st = DepthStore.open(args.store, mode="r")
     wanted = set(args.presets.split(","))
-    report = {"command": "python -m benchmarks.studies.scale_chain.scale_chain " + " ".join(sys.argv[1:] if argv is None else argv), "videos": {}}
+    report = {"command": "python -m benchmarks.studies.scale_chain.scale_chain "
+                         + " ".join(sys.argv[1:] if argv is None else argv),
+              "videos": {}}
     for name in st.video_ids():
         if args.video and name != args.video:
             continue
@@ -55,15 +57,18 @@ def main(argv=None) -> int:
                 continue
             frames_path = next(iter(recs[0]["requires"]))  # decoded/<key>/frames
             gt = v.read(decoded_path(frames_path.rsplit("/", 1)[0], layout.GT_DEPTH))
-            wins = sorted((int(r["start"]), int(r["end"]), v.read(f"windows/{key}/{w}/values")) for w, r in zip(ws, recs))
+            wins = sorted((int(r["start"]), int(r["end"]), v.read(f"windows/{key}/{w}/values"))
+                          for w, r in zip(ws, recs))
             res = analyse_windows(wins, gt)
             report["videos"].setdefault(name, {})[f"{preset} ({key})"] = res
             print(f"{name} {preset} ({len(wins)} windows): overlap correlation median {res['corr_median']:.3f}, "
                   f"below 0.5 in {100 * res['corr_below_0.5']:.0f} % of pairs; per-window GT scale log-std "
                   f"{res['true_log_scale_std']:.3f}")
             for m in ("lstsq", "symmetric"):
-                print(f"    {m:9s}: median |log error| of the overlap's relative scale {res[f'{m}_median_abs_log_error']:.3f}, "
-                      f"sign flips {res[f'{m}_sign_flips']}, chained log error at the end {res[f'{m}_chain_final']:+.2f} "
+                print(f"    {m:9s}: median |log error| of the overlap's relative scale "
+                      f"{res[f'{m}_median_abs_log_error']:.3f}, "
+                      f"sign flips {res[f'{m}_sign_flips']}, "
+                      f"chained log error at the end {res[f'{m}_chain_final']:+.2f} "
                       f"(largest {res[f'{m}_chain_max_abs']:.2f})")
     if args.out:
         with open(args.out, "w") as fh:

@@ -34,7 +34,8 @@ Three checks, each printed as a table:
 ``val``     the training runs' validation (SUN3D fragments + held-out synthetic seeds) of each
             ``--weights`` with three sampling-noise seeds: how much of a validation gain is noise.
 
-    python -m benchmarks.studies.small_model_diagnose.small_model_diagnose [--weights PATH] [--checks clips,motion,val,drift,anchors,sampling]
+    python -m benchmarks.studies.small_model_diagnose.small_model_diagnose [--weights PATH]
+        [--checks clips,motion,val,drift,anchors,sampling]
 """
 from __future__ import annotations
 
@@ -74,12 +75,15 @@ def check_clips(net, seqs, clip: int = 24, max_frames: int = 240) -> dict:
             x = torch.from_numpy(rgb[a : a + clip]).permute(0, 3, 1, 2).float() / 255
             d = dep[a : a + clip]
             for steps, acc in ((5, m5), (1, m1)):
-                p = euler_sample(net, x, steps, generator=torch.Generator().manual_seed(a), autocast=bf16_is_fast()).numpy()
+                p = euler_sample(net, x, steps, generator=torch.Generator().manual_seed(a),
+                                 autocast=bf16_is_fast()).numpy()
                 acc.append(aligned_depth_metrics(p, d)["abs_rel"])
             pb.append(aligned_depth_metrics(np.broadcast_to(rows, d.shape).copy(), d)["abs_rel"])
-        out[s.name] = {"clips": len(m5), "model_5": float(np.nanmean(m5)), "model_1": float(np.nanmean(m1)), "bottom": float(np.nanmean(pb))}
+        out[s.name] = {"clips": len(m5), "model_5": float(np.nanmean(m5)), "model_1": float(np.nanmean(m1)),
+                       "bottom": float(np.nanmean(pb))}
         r = out[s.name]
-        print(f"{s.name:32s} {r['clips']:5d}  {r['model_5']:14.3f}  {r['model_1']:13.3f}  {r['bottom']:12.3f}", flush=True)
+        print(f"{s.name:32s} {r['clips']:5d}  {r['model_5']:14.3f}  {r['model_1']:13.3f}  {r['bottom']:12.3f}",
+              flush=True)
     return out
 
 
@@ -135,9 +139,11 @@ def check_motion(seqs, ks=(4, 8), every: int = 3) -> dict:
                 pred = np.clip(rho / max(float(np.median(rho)), 1e-6), 0, 5)
                 am.append(aligned_depth_metrics(pred[None], d[None])["abs_rel"])
                 ab.append(aligned_depth_metrics(rows[None], d[None])["abs_rel"])
-            r = {"corr_motion": float(np.nanmean(cm)), "corr_bottom": float(np.nanmean(cb)), "absrel_motion": float(np.nanmean(am)), "absrel_bottom": float(np.nanmean(ab))}
+            r = {"corr_motion": float(np.nanmean(cm)), "corr_bottom": float(np.nanmean(cb)),
+                 "absrel_motion": float(np.nanmean(am)), "absrel_bottom": float(np.nanmean(ab))}
             out[f"{s.name}/k{k}"] = r
-            print(f"{s.name:32s} {k:2d}  {r['corr_motion']:6.3f} / {r['corr_bottom']:6.3f}          {r['absrel_motion']:6.3f} / {r['absrel_bottom']:6.3f}", flush=True)
+            print(f"{s.name:32s} {k:2d}  {r['corr_motion']:6.3f} / {r['corr_bottom']:6.3f}          "
+                  f"{r['absrel_motion']:6.3f} / {r['absrel_bottom']:6.3f}", flush=True)
     return out
 
 
@@ -196,11 +202,13 @@ def check_drift(weights: list[str | None], lengths=(24, 48, 90), walks: int = 2,
                     p = euler_sample(model.net, x, 5, generator=torch.Generator().manual_seed(a)).numpy()
                     g = depth[a : a + L]
                     win.append(aligned_depth_metrics(p, g)["abs_rel"])
-                    frm.append(float(np.mean([aligned_depth_metrics(p[i : i + 1], g[i : i + 1])["abs_rel"] for i in range(L)])))
+                    frm.append(float(np.mean([aligned_depth_metrics(p[i : i + 1], g[i : i + 1])["abs_rel"]
+                                              for i in range(L)])))
             r = {"windows": len(win), "one_alignment": float(np.mean(win)), "per_frame": float(np.mean(frm))}
             r["gap"] = r["one_alignment"] - r["per_frame"]
             rows[str(L)] = r
-            print(f"{model.version:24s} {L:6d}  {r['one_alignment']:13.4f} / {r['per_frame']:.4f}        {r['gap']:.4f}", flush=True)
+            print(f"{model.version:24s} {L:6d}  {r['one_alignment']:13.4f} / {r['per_frame']:.4f}        "
+                  f"{r['gap']:.4f}", flush=True)
         out[model.version] = {"weights": str(model.weights_path), "windows": rows}
     return out
 
@@ -231,7 +239,8 @@ def check_anchors(weights: str | None, walks: int = 4, frames: int = 180, L: int
             tr = LucasKanadeTracker().track(rgb)
             pts, vis = np.asarray(tr.points), np.asarray(tr.visible)
             r = {"walk": sd, "start": a, "one_alignment": aligned_depth_metrics(p, g)["abs_rel"],
-                 "per_frame": float(np.mean([aligned_depth_metrics(p[i : i + 1], g[i : i + 1])["abs_rel"] for i in range(L)]))}
+                 "per_frame": float(np.mean([aligned_depth_metrics(p[i : i + 1], g[i : i + 1])["abs_rel"]
+                                             for i in range(L)]))}
             true_w2c = invert_pose(sc.poses[a : a + L])
             depth = 1.0 / np.maximum(p, 0.01 * p.max())
             rel, _ = relative_poses_pnp(depth, tr, K)
@@ -251,7 +260,8 @@ def check_anchors(weights: str | None, walks: int = 4, frames: int = 180, L: int
             r["pnp_ate_over_path"] = float(err / max(path, 1e-9))
             rows.append(r)
             print(f"walk {sd} frames {a:3d}+{L}  {r['one_alignment']:13.4f}  {r['per_frame']:9.4f}  "
-                  f"{r['anchored_true_cameras']:22.4f}  {r['anchored_pnp_cameras']:.4f} ({r['pnp_ate_over_path']:.3f})", flush=True)
+                  f"{r['anchored_true_cameras']:22.4f}  {r['anchored_pnp_cameras']:.4f} ({r['pnp_ate_over_path']:.3f})",
+                  flush=True)
     mean = {k: float(np.mean([r[k] for r in rows])) for k in (*keys, "pnp_ate_over_path")}
     print("mean                   " + "  ".join(f"{k} {mean[k]:.4f}" for k in mean), flush=True)
     return {"weights": model.version, "window": L, "smooth_frames": smooth, "windows": rows, "mean": mean}
@@ -304,9 +314,11 @@ def check_val(weights: list[str | None], data_root: Path, offsets=(0, 1, 2)) -> 
             with _validation_sampler(offset=k):
                 m = trainer.validate(model.net)
             runs.append(m)
-            print(f"{model.version:24s} offset {k}: real AbsRel {m['real_abs_rel']:.4f} synthetic {m['syn_abs_rel']:.4f} "
+            print(f"{model.version:24s} offset {k}: real AbsRel {m['real_abs_rel']:.4f} "
+                  f"synthetic {m['syn_abs_rel']:.4f} "
                   f"score {m['score']:.4f} delta1 {m['delta1']:.3f}", flush=True)
-        mean = {key: float(np.mean([r[key] for r in runs])) for key in ("real_abs_rel", "syn_abs_rel", "score", "delta1")}
+        mean = {key: float(np.mean([r[key] for r in runs]))
+                for key in ("real_abs_rel", "syn_abs_rel", "score", "delta1")}
         print(f"{model.version:24s} mean: " + ", ".join(f"{k} {v:.4f}" for k, v in mean.items()), flush=True)
         out[model.version] = {"weights": str(model.weights_path), "runs": runs, "mean": mean}
     return out
@@ -336,7 +348,8 @@ def main(argv=None) -> int:
                    help="a .safetensors of depthsync-small (default: the shipped one; repeat for --checks val,drift)")
     p.add_argument("--data-root", default=None)
     p.add_argument("--checks", default="clips,motion")
-    p.add_argument("--time-attention-band", type=int, default=0, help="drift check: temporal attention only within R frames")
+    p.add_argument("--time-attention-band", type=int, default=0,
+                   help="drift check: temporal attention only within R frames")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
     torch.set_num_threads(1)

@@ -94,12 +94,14 @@ def main(argv=None) -> int:
     best = min(ok or jbu, key=lambda m: score(m, "model")[0])
     summary = {m: {"model": score(m, "model"), "oracle": score(m, "oracle")} for m in table[next(iter(table))]}
     for m in jbu:
-        print(f"{m:24s} {'ok' if m in ok else '  '} model (edge, all) %: {summary[m]['model'][0]:+.3f} {summary[m]['model'][1]:+.3f}"
+        print(f"{m:24s} {'ok' if m in ok else '  '} model (edge, all) %: "
+              f"{summary[m]['model'][0]:+.3f} {summary[m]['model'][1]:+.3f}"
               f"  oracle: {summary[m]['oracle'][0]:+.2f} {summary[m]['oracle'][1]:+.2f}"
               f"  oracle AbsRel per seq: {' '.join(f'{x:+.2f}' for x in rel(m, 'oracle', 'abs_rel'))}")
     print("chosen:", best, "mean % change vs bilinear (edge, all) on model predictions:", summary[best]["model"],
           "on the oracle:", summary[best]["oracle"])
-    report = {"command": "python -m benchmarks.studies.upsample_tune.upsample_tune " + " ".join(sys.argv[1:] if argv is None else argv),
+    report = {"command": "python -m benchmarks.studies.upsample_tune.upsample_tune "
+                         + " ".join(sys.argv[1:] if argv is None else argv),
               "frames": args.frames, "sequences": list(seqs), "results": table,
               "rule": "oracle AbsRel no worse than bilinear on >= n-1 sequences, mean oracle edge lower, model mean "
                       "AbsRel and edge no worse; then the largest mean edge gain on the model (changes in %)",
