@@ -53,8 +53,8 @@ def check_component(entry: Entry, obj: Any, options: dict[str, Any] | None = Non
         _check_model(obj, fail)
     registered = entry.version_for(**(options or {}))
     if obj.version != registered:
-        log_warning(f"{where}: the component's .version {obj.version!r} differs from its registration's {registered!r}; "
-              "cache keys use the registration's, so bump it there when the output changes")
+        log_warning(f"{where}: the component's .version {obj.version!r} differs from its registration's "
+                    f"{registered!r}; cache keys use the registration's, so bump it there when the output changes")
 
 
 
@@ -82,7 +82,8 @@ def _check_model(m: Any, fail) -> None:
     except Exception as exc:
         fail("schedule.sigmas(3)", f"4 descending noise levels ending in 0 (it raised {one_line(exc)})", show=False)
     if s.shape != (4,) or not torch.isfinite(s).all() or float(s[-1]) != 0.0 or not bool((s[:-1] > s[1:]).all()):
-        fail("schedule.sigmas(3)", "4 descending finite noise levels ending in 0", [round(float(v), 6) for v in s.flatten()])
+        fail("schedule.sigmas(3)", "4 descending finite noise levels ending in 0",
+             [round(float(v), 6) for v in s.flatten()])
     if not isinstance(m.schedule, SigmaSchedule) and not math.isfinite(float(s[0])):  # pragma: no cover
         fail("schedule", "finite sigmas", m.schedule)
     # one tiny round trip: 2 frames at one resolution multiple

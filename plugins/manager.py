@@ -327,9 +327,11 @@ def get_registry(pm: pluggy.PluginManager | None = None) -> Registry:
                     if not isinstance(item, Registration):
                         raise PluginError(f"{hook_name}() must return a list of Registration, got {item!r}")
                     if not isinstance(item.name, str) or not _NAME_RE.match(item.name):
-                        raise PluginError(f"{kind} name {item.name!r} must be lower case letters, digits, '.', '-', '_'")
+                        raise PluginError(f"{kind} name {item.name!r} must be lower case letters, digits, "
+                                          "'.', '-', '_'")
                     if not isinstance(item.version, str) or not item.version:
-                        raise PluginError(f"{kind} {item.name!r}: version must be a non-empty string, got {item.version!r}")
+                        raise PluginError(f"{kind} {item.name!r}: version must be a non-empty string, "
+                                          f"got {item.version!r}")
                     if not callable(item.factory):
                         raise PluginError(f"{kind} {item.name!r}: factory must be callable, got {item.factory!r}")
             except Exception as exc:
@@ -340,7 +342,8 @@ def get_registry(pm: pluggy.PluginManager | None = None) -> Registry:
                 log_warning(f"{b.describe()}; skipped")
                 continue
             if os.environ.get(TRACE_ENV):
-                _trace(f"hook: {hook_name}() of plugin {impl.plugin_name!r} -> {', '.join(r.name for r in result) or 'nothing'}")
+                _trace(f"hook: {hook_name}() of plugin {impl.plugin_name!r} -> "
+                       f"{', '.join(r.name for r in result) or 'nothing'}")
             collected.append((kind, impl, result))
     for kind, impl, result in collected:
         if id(impl.plugin) in bad:  # broken in another hook: skip all of it

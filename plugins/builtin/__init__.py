@@ -25,6 +25,16 @@ def _small(**options: Any):
     return SmallDepthModel(**options)
 
 
+#: the oracle's version (``oracle.ORACLE_VERSION``, checked equal in tests/test_oracle.py)
+ORACLE_VERSION = "1"
+
+
+def _oracle(**options: Any):
+    from depthsync_plugins.builtin.oracle import OracleDepthModel
+
+    return OracleDepthModel(**options)
+
+
 def _depthcrafter(**options: Any):
     from depthsync_plugins.builtin.depthcrafter import DepthCrafterModel
 
@@ -160,20 +170,31 @@ def depthsync_register_models() -> list[Registration]:
             SMALL_VERSION,
             _small,
             version_for=_small_version_for,
-            description="the project's own small video depth diffusion model (pixel-unshuffle disparity latents, RGB-conditioned "
-            "EDM denoiser with temporal layers, 5 Euler steps), trained with `depthsync train`, weights shipped in the package",
+            description="the project's own small video depth diffusion model (pixel-unshuffle disparity latents, "
+            "RGB-conditioned EDM denoiser with temporal layers, 5 Euler steps), trained with `depthsync train`, "
+            "weights shipped in the package",
         ),
         Registration(
             "toy-svd",
             TOY_SVD_VERSION,
             _toy_svd,
-            "SVD-family video depth model (diffusers UNet + temporal VAE, DepthCrafter conditioning) at toy size, seeded random weights: for tests",
+            "SVD-family video depth model (diffusers UNet + temporal VAE, DepthCrafter conditioning) at toy size, "
+            "seeded random weights: for tests",
+        ),
+        Registration(
+            "oracle",
+            ORACLE_VERSION,
+            _oracle,
+            "an instrument for testing the method, not a depth estimator: reads the input's ground truth "
+            "(--model-option source=PATH, the input's path); exact posterior-mean denoiser of the window's affine "
+            "map of a belief (the ground truth with seeded errors, one `error` dial); docs/oracle.md",
         ),
         Registration(
             "depthcrafter",
             DEPTHCRAFTER_VERSION,
             _depthcrafter,
-            "DepthCrafter (tencent/DepthCrafter UNet + SVD-xt VAE and image encoder) from local folders or the hub cache",
+            "DepthCrafter (tencent/DepthCrafter UNet + SVD-xt VAE and image encoder) "
+            "from local folders or the hub cache",
             version_for=_depthcrafter_version_for,
         ),
         Registration(
@@ -198,7 +219,8 @@ def depthsync_register_models() -> list[Registration]:
             DEPTH_ANYTHING_VERSION,
             _depth_anything,
             version_for=_depth_anything_version_for,
-            description=f"Depth Anything V2 (depth-anything/Depth-Anything-V2-Small-hf; DepthAnythingForDepthEstimation), "
+            description=f"Depth Anything V2 (depth-anything/Depth-Anything-V2-Small-hf; "
+            f"DepthAnythingForDepthEstimation), "
             f"per-frame regression without a diffusion schedule: baseline and post-* presets only; "
             f"library: {_lib('transformers')}",
         ),
@@ -210,14 +232,17 @@ def depthsync_register_trackers() -> list[Registration]:
     from depthsync_tasks.tracking import DIS_VERSION, LK_VERSION
 
     return [
-        Registration("lk", LK_VERSION, _lk, "OpenCV pyramidal Lucas-Kanade on good features, forward-backward check, re-seeding"),
-        Registration("dis", DIS_VERSION, _dis, "OpenCV DIS dense optical flow chained along a grid, forward-backward check"),
+        Registration("lk", LK_VERSION, _lk,
+                     "OpenCV pyramidal Lucas-Kanade on good features, forward-backward check, re-seeding"),
+        Registration("dis", DIS_VERSION, _dis,
+                     "OpenCV DIS dense optical flow chained along a grid, forward-backward check"),
         Registration(
             "cotracker3",
             COTRACKER_VERSION,
             _cotracker3,
             version_for=_cotracker3_version_for,
-            description="CoTracker3 (the paper's tracker) via torch.hub.load(repo, 'cotracker3_offline', source='local') "
+            description="CoTracker3 (the paper's tracker) via "
+            "torch.hub.load(repo, 'cotracker3_offline', source='local') "
             f"from a local clone and checkpoint, grid queries, chunked; library: torch.hub, {_lib('torch')}",
         ),
     ]
@@ -234,15 +259,16 @@ def depthsync_register_normal_estimators() -> list[Registration]:
             small_normals_version(),
             _small_normals,
             version_for=_small_normals_version_for,
-            description="the project's own small per-frame normal estimator (U-Net on RGB + pixel coordinates), trained with "
-            "`depthsync train-normals` on synthetic scenes and real training depth, weights shipped in the package",
+            description="the project's own small per-frame normal estimator (U-Net on RGB + pixel coordinates), "
+            "trained with `depthsync train-normals` on synthetic scenes and real training depth, "
+            "weights shipped in the package",
         ),
         Registration(
             "marigold-normals",
             MARIGOLD_NORMALS_VERSION,
             _marigold_normals,
             version_for=_marigold_normals_version_for,
-            description="Marigold normals (prs-eth/marigold-normals-v1-1; MarigoldNormalsPipeline), converted to camera "
-            f"axes x right, y down, z forward, facing the camera; library: {_lib('diffusers')}",
+            description="Marigold normals (prs-eth/marigold-normals-v1-1; MarigoldNormalsPipeline), "
+            f"converted to camera axes x right, y down, z forward, facing the camera; library: {_lib('diffusers')}",
         ),
     ]

@@ -61,12 +61,14 @@ def locate(unet_path: Any = None, svd_path: Any = None, local_files_only: bool =
         unet = find_weights("ChronoDepth", Path(unet_path) / "unet", UNET_REPO, ["config.json"], "unet_path=DIR",
                             local_files_only, tried)
     else:
-        unet = find_weights("ChronoDepth", unet_path, UNET_REPO, ["config.json"], "unet_path=DIR", local_files_only, tried)
+        unet = find_weights("ChronoDepth", unet_path, UNET_REPO, ["config.json"], "unet_path=DIR",
+                            local_files_only, tried)
     svd = find_weights("ChronoDepth", svd_path, SVD_REPO, SVD_REQUIRED, "svd_path=DIR", local_files_only, tried)
     if unet is None or svd is None:
         raise not_found("ChronoDepth", tried,
-                        f"get them with `huggingface-cli download {UNET_REPO}` and `huggingface-cli download {SVD_REPO}` "
-                        "(into the hub cache) or pass --model-option unet_path=DIR (the UNet's config.json and weights) "
+                        f"get them with `huggingface-cli download {UNET_REPO}` and "
+                        f"`huggingface-cli download {SVD_REPO}` (into the hub cache) or pass "
+                        "--model-option unet_path=DIR (the UNet's config.json and weights) "
                         "and --model-option svd_path=DIR (vae/, image_encoder/, feature_extractor/, scheduler/)")
     return unet, svd
 
@@ -146,7 +148,8 @@ class ChronoDepthModel(DepthCrafterFamilyModel):
         fe = json.loads((svd_root / "feature_extractor" / "preprocessor_config.json").read_text())
         sched = json.loads((svd_root / "scheduler" / "scheduler_config.json").read_text())
         if sched.get("prediction_type", "v_prediction") != "v_prediction":
-            raise ValueError(f"scheduler at {svd_root / 'scheduler'} must use v_prediction, got {sched.get('prediction_type')!r}")
+            raise ValueError(f"scheduler at {svd_root / 'scheduler'} must use v_prediction, "
+                             f"got {sched.get('prediction_type')!r}")
         schedule = SigmaSchedule(float(sched.get("sigma_min", 0.002)), float(sched.get("sigma_max", 700.0)), 7.0)
         out = cls(unet, vae, enc, fe["image_mean"], fe["image_std"], schedule, default_resolution=default_resolution,
                   device=dev, dtype=dtype, cpu_offload=_bool(cpu_offload), decode_chunk_size=int(decode_chunk_size),

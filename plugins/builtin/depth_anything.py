@@ -78,7 +78,8 @@ class DepthAnythingModel:
         self.dtype = dtype or (torch.float16 if self.device.type == "cuda" else torch.float32)
         self.net = model.eval().requires_grad_(False).to(self.device, self.dtype)
         size = processor.get("size", {"height": 518, "width": 518})
-        self.size = (int(size.get("height", size.get("shortest_edge", 518))), int(size.get("width", size.get("shortest_edge", 518))))
+        self.size = (int(size.get("height", size.get("shortest_edge", 518))),
+                     int(size.get("width", size.get("shortest_edge", 518))))
         self.keep_aspect_ratio = bool(processor.get("keep_aspect_ratio", True))
         self.multiple = int(processor.get("ensure_multiple_of", 14))
         self.mean = torch.tensor(processor.get("image_mean", [0.485, 0.456, 0.406])).view(1, 3, 1, 1)
@@ -118,8 +119,9 @@ class DepthAnythingModel:
         return torch.cat(out).to(rgb.device)
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike | None = None, repo: str = REPO, local_files_only: bool | str = True,
-                        device=None, dtype=None, chunk: int | str = 8) -> "DepthAnythingModel":
+    def from_pretrained(cls, path: str | os.PathLike | None = None, repo: str = REPO,
+                        local_files_only: bool | str = True, device=None, dtype=None,
+                        chunk: int | str = 8) -> "DepthAnythingModel":
         """Load from ``path`` (a folder in the hub layout) or the hub cache of ``repo``.
 
         Raises:
@@ -157,8 +159,8 @@ def toy_depth_anything(seed: int = 0, metric: bool = False):
                             reshape_hidden_states=False, apply_layernorm=True)
     config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=32, neck_hidden_sizes=[8, 16, 32, 32],
                                  fusion_hidden_size=16, head_hidden_size=8, patch_size=14,
-                                 depth_estimation_type="metric" if metric else "relative", max_depth=20 if metric else 1,
-                                 initializer_range=0.1)
+                                 depth_estimation_type="metric" if metric else "relative",
+                                 max_depth=20 if metric else 1, initializer_range=0.1)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         model = DepthAnythingForDepthEstimation(config).eval()

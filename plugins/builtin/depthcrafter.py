@@ -280,7 +280,8 @@ class DepthCrafterFamilyModel:
             if self.guidance_scale != 1.0:  # DepthCrafter's CFG: no RGB latents, zero embeddings
                 unc = torch.cat([zd * c_in, torch.zeros_like(zd)], dim=1)[None]
                 v_unc = unet(
-                    unc.to(self.dtype), t, torch.zeros_like(cond.embeddings[None]), cond.added_time_ids, return_dict=False
+                    unc.to(self.dtype), t, torch.zeros_like(cond.embeddings[None]), cond.added_time_ids,
+                    return_dict=False
                 )[0]
                 v = v_unc + self.guidance_scale * (v - v_unc)
         x0 = c_skip * zd + c_out * v[0].float()  # [T,C,h,w]
@@ -358,7 +359,8 @@ def locate_weights(unet_path: str | os.PathLike | None = None, svd_path: str | o
         tried.append(str(unet_path))
     else:
         unet_root, unet_sub = _find(unet_path, UNET_REPO, ["unet"], local_files_only, tried), "unet"
-    svd_root = _find(svd_path, SVD_REPO, ["vae", "image_encoder", "feature_extractor", "scheduler"], local_files_only, tried)
+    svd_root = _find(svd_path, SVD_REPO, ["vae", "image_encoder", "feature_extractor", "scheduler"], local_files_only,
+                     tried)
     if unet_root is None or svd_root is None:
         raise WeightsNotFoundError(
             "DepthCrafter weights not found. Tried:\n  - "
@@ -436,7 +438,8 @@ class DepthCrafterModel(DepthCrafterFamilyModel):
         fe = json.loads((svd_root / "feature_extractor" / "preprocessor_config.json").read_text())
         sched = json.loads((svd_root / "scheduler" / "scheduler_config.json").read_text())
         if sched.get("prediction_type", "v_prediction") != "v_prediction":
-            raise ValueError(f"scheduler at {svd_root / 'scheduler'} must use v_prediction, got {sched.get('prediction_type')!r}")
+            raise ValueError(f"scheduler at {svd_root / 'scheduler'} must use v_prediction, "
+                             f"got {sched.get('prediction_type')!r}")
         schedule = SigmaSchedule(float(sched.get("sigma_min", 0.002)), float(sched.get("sigma_max", 700.0)), 7.0)
         return cls(
             unet,

@@ -105,7 +105,8 @@ class DDIMSigmaSchedule(SigmaSchedule):
     def _scheduler(self):
         from diffusers import DDIMScheduler
 
-        return DDIMScheduler.from_config({k: (list(v) if isinstance(v, tuple) else v) for k, v in self.scheduler_config})
+        return DDIMScheduler.from_config({k: (list(v) if isinstance(v, tuple) else v)
+                                          for k, v in self.scheduler_config})
 
     def timesteps(self, num_steps: int) -> torch.Tensor:
         sched = self._scheduler()
@@ -323,9 +324,9 @@ class MarigoldNormals:
 
 
 # ---------------------------------------------------------------------- toy models (tests)
-TOY_SCHEDULER = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
-                 "clip_sample": False, "set_alpha_to_one": False, "steps_offset": 1, "timestep_spacing": "trailing",
-                 "rescale_betas_zero_snr": False}
+TOY_SCHEDULER = {"num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012,
+                 "beta_schedule": "scaled_linear", "clip_sample": False, "set_alpha_to_one": False, "steps_offset": 1,
+                 "timestep_spacing": "trailing", "rescale_betas_zero_snr": False}
 
 
 def _toy_tokenizer(folder: Path):
@@ -352,7 +353,8 @@ def save_toy(root: str | Path, kind: str = "depth", seed: int = 0, prediction_ty
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         unet = UNet2DConditionModel(sample_size=8, in_channels=8, out_channels=4, layers_per_block=1,
-                                    block_out_channels=(32, 64), down_block_types=("CrossAttnDownBlock2D", "DownBlock2D"),
+                                    block_out_channels=(32, 64),
+                                    down_block_types=("CrossAttnDownBlock2D", "DownBlock2D"),
                                     up_block_types=("UpBlock2D", "CrossAttnUpBlock2D"), cross_attention_dim=32,
                                     attention_head_dim=8, norm_num_groups=8)
         vae = AutoencoderKL(in_channels=3, out_channels=3, block_out_channels=(16, 16, 16, 16), latent_channels=4,

@@ -65,7 +65,8 @@ class SmallNormals:
         if not st.exists() or not js.exists():
             raise FileNotFoundError(
                 f"depthsync-small-normals: weights not found ({st} and {js}); train them with "
-                "`depthsync train-normals` and export with `depthsync train-normals --out RUN --export`, or pass weights=PATH"
+                "`depthsync train-normals` and export with `depthsync train-normals --out RUN --export`, "
+                "or pass weights=PATH"
             )
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"depthsync-small-normals: precision must be 'fp32' or 'bf16', got {precision!r}")
@@ -79,7 +80,8 @@ class SmallNormals:
         self.net = SmallNormalNet(SmallNormalConfig.from_dict(self.meta["model"]))
         missing, unexpected = self.net.load_state_dict(load_file(str(st), device="cpu"), strict=False)
         if missing or unexpected:
-            raise ValueError(f"depthsync-small-normals: {st} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
+            raise ValueError(f"depthsync-small-normals: {st} does not match its config: missing {missing[:5]}, "
+                             f"unexpected {unexpected[:5]}")
         self.net.eval().requires_grad_(False)
         self.chunk = chunk
         self.autocast = precision == "bf16"

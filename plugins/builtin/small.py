@@ -22,7 +22,13 @@ from typing import Any
 import torch
 from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files, weights_version  # noqa: F401 (WEIGHTS_DIR: re-exported)
 
-from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet, bf16_is_fast, decode_latents, encode_values
+from depthsync_tasks.models.small_depth import (
+    SmallModelConfig,
+    SmallVideoDepthNet,
+    bf16_is_fast,
+    decode_latents,
+    encode_values,
+)
 from depthsync_tasks.protocols import SigmaSchedule
 
 #: code version of the wrapper; the registered version adds a digest of the shipped weights
@@ -86,7 +92,8 @@ class SmallDepthModel:
         state = load_file(str(st_path), device="cpu")
         missing, unexpected = self.net.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise ValueError(f"depthsync-small: {st_path} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
+            raise ValueError(f"depthsync-small: {st_path} does not match its config: missing {missing[:5]}, "
+                             f"unexpected {unexpected[:5]}")
         self.device = torch.device(device)
         self.net.to(self.device).eval().requires_grad_(False)
         self.precision = precision
@@ -121,10 +128,12 @@ class SmallDepthModel:
     def predict_clean(self, z: torch.Tensor, sigma: float, cond: Any) -> torch.Tensor:
         """Noisy latents ``z [T,C,h,w]`` at ``sigma`` -> x0_hat ``[T,C,h,w]`` float32 (EDM preconditioning inside)."""
         T, C, h, w = z.shape
-        if C != self.latent_channels or T != cond["T"] or h * self.latent_scale != cond["H"] or w * self.latent_scale != cond["W"]:
+        if (C != self.latent_channels or T != cond["T"] or h * self.latent_scale != cond["H"]
+                or w * self.latent_scale != cond["W"]):
             raise ValueError(
                 f"depthsync-small: z must be [T,{self.latent_channels},H/{self.latent_scale},W/{self.latent_scale}] "
-                f"= [{cond['T']},{self.latent_channels},{cond['H'] // self.latent_scale},{cond['W'] // self.latent_scale}], got {tuple(z.shape)}"
+                f"= [{cond['T']},{self.latent_channels},{cond['H'] // self.latent_scale},"
+                f"{cond['W'] // self.latent_scale}], got {tuple(z.shape)}"
             )
         s = torch.as_tensor(float(sigma), dtype=torch.float32, device=self.device).view(1)
         if float(sigma) <= 0:
