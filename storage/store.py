@@ -11,7 +11,6 @@ import os
 import sys
 from typing import Any, Callable, Iterable, Iterator
 
-import numpy as np
 import zarr
 
 from depthsync_storage import layout
