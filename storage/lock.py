@@ -18,6 +18,7 @@ import errno
 import json
 import os
 import socket
+import stat
 import sys
 import time
 from typing import Any, Callable, Iterator
@@ -37,8 +38,39 @@ class LockError(Exception):
 
 
 def lock_dir(store_url: str) -> str:
-    """The folder of a local store's lock files: ``<store>.locks`` beside the store folder."""
-    return os.path.normpath(store_url) + ".locks"
+    """The folder of a local store's lock files: ``<store>.locks`` beside the store folder, keyed by
+    the store's real path, so that a store reached through a symbolic link takes the same locks."""
+    return os.path.realpath(os.path.normpath(store_url)) + ".locks"
+
+
+#: how lock files are opened: never through a symbolic link (a planted link would have the holder
+#: truncate and overwrite the file it points to)
+_OPEN_FLAGS = os.O_RDWR | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+
+
+def _open_lock_file(path: str, create: bool) -> int:
+    """A descriptor of the lock file ``path``, opened for writing (``flock`` on it then needs write
+    access, which only the owner has: lock files are created 0600), refusing a symbolic link, a
+    file that is not a regular one or one with other hard links, with an ``OSError`` that says so
+    (one line). An older lock file of this user open to others is narrowed to 0600."""
+    try:
+        fd = os.open(path, _OPEN_FLAGS | (os.O_CREAT if create else 0), 0o600)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP or os.path.islink(path):
+            raise OSError(errno.ELOOP, "the lock file is a symbolic link: refused (lock files are never "
+                          "followed); remove it", path) from None
+        raise
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+            raise OSError(errno.EPERM, "the lock file is not a plain file of its own (a special file or a hard "
+                          "link): refused; remove it", path)
+        if st.st_uid == os.getuid() and stat.S_IMODE(st.st_mode) & 0o077:
+            os.fchmod(fd, 0o600)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
 
 
 def timeout_from_env(default: float | None = None) -> float | None:
@@ -144,10 +176,15 @@ class FileLock(Holding):
     def holder(self) -> dict[str, Any] | None:
         """The holder's record (pid, host, started, command) as last written, None when unreadable/empty."""
         try:
-            with open(self.path, encoding="utf-8") as f:
-                text = f.read()
+            fd = os.open(self.path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0)
+                         | getattr(os, "O_CLOEXEC", 0))
         except OSError:
             return None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            return None
+        with os.fdopen(fd, encoding="utf-8", errors="replace") as f:
+            text = f.read(65536)
         return parse_holder(text)
 
     def describe(self, holder: dict[str, Any] | None) -> str:
@@ -168,8 +205,10 @@ class FileLock(Holding):
             raise LockError(f"{self.what}: lock {self.path} is already held by this object")
         if fcntl is None:  # pragma: no cover
             return self
-        os.makedirs(os.path.dirname(self.path), exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        folder = os.path.dirname(self.path)
+        if not os.path.isdir(folder):
+            os.makedirs(folder, mode=0o700, exist_ok=True)  # this process creates it: private
+        fd = _open_lock_file(self.path, create=True)
         try:
             self._wait(lambda: self._try(fd), timeout, on_wait, poll)
             info = holder_record()
@@ -197,9 +236,14 @@ class FileLock(Holding):
 
     def is_locked(self) -> bool:
         """Whether another holder has it now (one non-blocking try, released at once)."""
-        if fcntl is None or not os.path.exists(self.path):
+        if fcntl is None or not os.path.lexists(self.path):
             return False
-        fd = os.open(self.path, os.O_RDWR)
+        try:
+            fd = _open_lock_file(self.path, create=False)
+        except OSError as exc:
+            if exc.errno in (errno.ELOOP, errno.EPERM):  # not a lock file (a planted link): nobody holds it
+                return False
+            raise
         try:
             if self._try(fd):
                 fcntl.flock(fd, fcntl.LOCK_UN)
