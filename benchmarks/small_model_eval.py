@@ -5,8 +5,8 @@ window, latents blended linearly, no guidance) through ``depthsync_tasks.method.
 ``--frames`` frames of 7-Scenes RedKitchen (evaluation only) and TUM fr1_rpy (used in training of
 the shipped weights: its figures are training-set figures) and, with ``--datasets sun3d1,sun3d2``, the
 SUN3D fragments that the training runs validate on (held out of training). Prediction at the model's
-resolution, upsampled bilinearly to the ground truth's 480x640, then the protocol of docs/CONTRACTS.md
-(Evaluation protocol): one least-squares scale and shift per video in disparity space (prediction to
+resolution, upsampled bilinearly to the ground truth's 480x640, then the protocol of docs/usage.md
+(Evaluation): one least-squares scale and shift per video in disparity space (prediction to
 1/GT), depth clipped to [1e-3, max depth], AbsRel and delta1 (and the per-window alignment variant).
 
 Reference priors through the same alignment: ``constant`` (the same disparity everywhere, i.e. the

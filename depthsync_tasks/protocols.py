@@ -1,6 +1,6 @@
 """Typed protocols for the three kinds of pluggable components.
 
-Conventions (shared by the whole package, see ``docs/CONTRACTS.md``, Conventions):
+Conventions (shared by the whole package, see ``docs/architecture.md#conventions``):
 
 * RGB ``[T,3,H,W]`` float32 in ``[0,1]``.
 * depth and disparity ``[T,H,W]`` float32; every prediction states whether it is

@@ -361,5 +361,5 @@ def test_link_resolves(doc, target):
 def test_readme_maps_every_document():
     readme = section(_text(ROOT / "README.md"), "## Documents")
     mapped = {Path(t).name for t in links(readme)}
-    here = {p.name for p in DOCS.glob("*.md")} - {"CONTRACTS.md"}
+    here = {p.name for p in DOCS.glob("*.md")}
     assert here - mapped == set(), f"documents in docs/ the README's map does not list: {sorted(here - mapped)}"

@@ -1,5 +1,5 @@
-"""How a prediction is put into the ground truth's units before it is scored (``docs/CONTRACTS.md``,
-Evaluation protocol; DepthCrafter's benchmark protocol).
+"""How a prediction is put into the ground truth's units before it is scored
+(``docs/usage.md#evaluation``; DepthCrafter's benchmark protocol).
 
 * which pixels count (:func:`valid_mask`: ground truth finite and > 0, prediction finite, at most
   ``max_depth``, inside an optional mask);

@@ -1,4 +1,4 @@
-"""Depth metrics (``docs/CONTRACTS.md``, Evaluation protocol): every result says which alignment it
+"""Depth metrics (``docs/usage.md#evaluation``): every result says which alignment it
 used (``evaluation.alignment``) and what its units are. Poses and their ATE / RPE are in
 ``evaluation.poses``; the same metrics from frame readers, chunk by chunk, in ``evaluation.streaming``,
 which is built on the per-pixel terms and summaries below.

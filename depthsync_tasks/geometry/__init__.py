@@ -7,7 +7,7 @@
 * ``triangulation`` tracks triangulated with known cameras, per-frame anchoring to them
 * ``odometry``  camera poses from point tracks alone (essential matrix, PnP, bundle adjustment)
 
-Conventions (``docs/CONTRACTS.md``, Conventions): camera axes x right, y down, z forward; pixel centres at integer
+Conventions (``docs/architecture.md#conventions``): camera axes x right, y down, z forward; pixel centres at integer
 coordinates (OpenCV); intrinsics ``[3,3]``; poses camera-to-world ``[T,4,4]``; ``T_i_to_j`` maps points
 in camera ``i`` to camera ``j``. The names of ``camera`` and ``poses`` are re-exported here.
 """

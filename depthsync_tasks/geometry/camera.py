@@ -1,7 +1,7 @@
 """Camera geometry: intrinsics, back-projection, rigid transforms of points, projection, depth
 warping, normals from depth (rigid poses and PnP are in ``poses``).
 
-Conventions (``docs/CONTRACTS.md``, Conventions):
+Conventions (``docs/architecture.md#conventions``):
 
 * camera axes x right, y down, z forward; ``depth`` is z-depth (not distance along the ray);
 * pixel coordinates ``(x, y)`` put the centre of pixel ``[row v, column u]`` at ``(u, v)``

@@ -6,7 +6,7 @@ cabinets, shelves, sofas, lamps, bins, pictures and small clutter made of analyt
 objects, and renders it along a smooth hand-held-like camera path by vectorised ray casting.
 Everything is decided by ``seed``: the same seed gives the same bytes.
 
-Ground truth, per frame (conventions of ``docs/CONTRACTS.md``, Conventions):
+Ground truth, per frame (conventions of ``docs/architecture.md#conventions``):
 
 * ``rgb`` uint8 ``[T,H,W,3]`` (storage boundary), ``rgb_float()`` torch ``[T,3,H,W]`` in ``[0,1]``.
 * ``depth`` float32 ``[T,H,W]``: exact z-depth in metres (distance along the optical axis), always > 0.
