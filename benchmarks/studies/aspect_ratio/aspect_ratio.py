@@ -1,6 +1,6 @@
 """The processing resolution of inputs that are not 4:3: squeezed into the model's 96x128, or their own
 aspect ratio kept (the default since December 24, 2026 for inputs wider than 4:3,
-``depthsync_flows.settings.resolve_resolution``).
+``depthsync_flows.resolution.resolve_resolution``).
 
 The small model was trained on crops of its own 4:3 aspect ratio (jittered by e^+-0.1), so a 16:9 video
 squeezed into 96x128 shows it every object a third narrower than it ever saw one. This measures what
