@@ -126,10 +126,14 @@ def read_intrinsics(path: Path) -> np.ndarray:
     if not np.isfinite(vals).all():
         raise InputError(f"{path}: non-finite intrinsics; expected finite 'fx fy cx cy' or a 3x3 matrix")
     if vals.size == 4:
-        return intrinsics_matrix(*vals)
-    if vals.size == 9:
-        return vals.reshape(3, 3)
-    raise InputError(f"{path}: expected 4 numbers (fx fy cx cy) or 9 (a 3x3 matrix), found {vals.size}")
+        K = intrinsics_matrix(*vals)
+    elif vals.size == 9:
+        K = vals.reshape(3, 3)
+    else:
+        raise InputError(f"{path}: expected 4 numbers (fx fy cx cy) or 9 (a 3x3 matrix), found {vals.size}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):  # a zero or negative focal length projects nothing sensible
+        raise InputError(f"{path}: focal lengths fx={K[0, 0]:g} fy={K[1, 1]:g}; expected both > 0 (in pixels)")
+    return K
 
 
 # ----------------------------------------------------------------------------------------------

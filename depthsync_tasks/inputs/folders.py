@@ -4,6 +4,7 @@ folder format and plain folders of images; formats described in ``depthsync_task
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,11 @@ def _read_tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
             names.append(parts[1])
         except (ValueError, IndexError):
             raise InputError(f"{path}:{n}: expected 'timestamp filename', got {line!r}") from None
+        name = Path(parts[1])
+        if name.is_absolute() or ".." in name.parts:  # would be read outside the input folder
+            how = "absolute" if name.is_absolute() else "outside the folder (it has '..')"
+            raise InputError(f"{path}:{n}: file name {parts[1]!r} is {how}; "
+                             "expected a path relative to the folder, without '..'")
     return np.asarray(ts, np.float64), names
 
 
@@ -84,6 +90,9 @@ def _tum_poses(gt_path: Path, times: np.ndarray) -> np.ndarray | None:
         if not all(np.isfinite(vals)):
             raise InputError(f"{gt_path}:{n}: non-finite number in {line!r}; "
                              "expected finite 'timestamp tx ty tz qx qy qz qw'")
+        if not np.linalg.norm(vals[4:8]) > 1e-12:  # normalising it gives NaN rotations
+            raise InputError(f"{gt_path}:{n}: zero quaternion (qx qy qz qw = 0 0 0 0); "
+                             "expected a rotation quaternion (unit length, or any non-zero length)")
         rows.append(vals)
     if not rows:
         raise InputError(f"{gt_path}: no poses; expected lines 'timestamp tx ty tz qx qy qz qw'")
@@ -275,9 +284,26 @@ def open_generic(folder: Path, stride, max_frames) -> VideoInput:
     if (folder / "intrinsics.txt").is_file():
         K = read_intrinsics(folder / "intrinsics.txt")
         used.append(folder / "intrinsics.txt")
-    fps = float(meta.get("fps", 30.0))
+    fps = meta.get("fps", 30.0)
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (math.isfinite(fps) and fps > 0):
+        raise InputError(f"{folder / 'meta.json'}: fps must be a number > 0 (frames per second), got {fps!r}")
+    fps = float(fps)
+    times = None
+    if (folder / "timestamps.txt").is_file():  # optional: the frames' own times, one per colour frame
+        tp = folder / "timestamps.txt"
+        rows = [(n, ln.split()[0]) for n, ln in enumerate(tp.read_text().splitlines(), 1)
+                if ln.strip() and not ln.lstrip().startswith("#")]
+        try:
+            t_all = np.array([float(x) for _, x in rows], np.float64)
+        except ValueError:
+            raise InputError(f"{tp}: could not parse; expected one time in seconds per line") from None
+        if len(t_all) != len(colour) or not np.isfinite(t_all).all() or (np.diff(t_all) <= 0).any():
+            raise InputError(f"{tp}: {len(t_all)} times for {len(colour)} colour frames; expected one finite, "
+                             "increasing time in seconds per colour frame")
+        times = t_all[sel]
+        used.append(tp)
     return VideoInput(frames=frames, intrinsics=K, gt_depth=depth, gt_poses=poses, kind="generic",
-                      source=str(folder), fps=fps / stride, files=used)
+                      source=str(folder), fps=fps / stride, timestamps=times, files=used)
 
 
 def open_images(folder: Path, images: list[Path], stride, max_frames) -> VideoInput:
