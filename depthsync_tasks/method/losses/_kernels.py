@@ -12,13 +12,20 @@ implementations, which stay the fallback and are tested against the autograd ref
 tensors, and only when a C compiler is found (``$CC``, ``cc``, ``gcc`` or ``clang``); the shared
 library is cached under ``$DEPTHSYNC_KERNEL_CACHE`` (default ``~/.cache/depthsync/kernels``),
 keyed by the source's and the compiler's hash. ``DEPTHSYNC_NO_C_KERNELS=1`` disables them.
+
+Loading a shared library runs its code, so a cached one is loaded only when the folder and the file
+are this user's and no one else can write them, the file is no symbolic link, and its sha256 is the
+one the build recorded beside it (``<name>.so.sha256``); otherwise the kernels are compiled again
+(in a private temporary folder when the cache folder is open to others), with one warning.
 """
 from __future__ import annotations
 
 import ctypes
+import errno
 import hashlib
 import os
 import shutil
+import stat
 import subprocess
 import sys
 import tempfile
@@ -236,25 +243,97 @@ def _cache_dir() -> Path:
     return Path(root) if root else Path.home() / ".cache" / "depthsync" / "kernels"
 
 
-def _build(cc: str) -> Path:
+def _library_name(cc: str) -> str:
+    """The cached library's file name: the hash of the source, the compiler, the flags and the CPU."""
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=60).stdout
     key = hashlib.sha256(
         "\0".join([_SOURCE, version, " ".join(_FLAGS), sys.platform, _cpu_id()]).encode()
     ).hexdigest()[:16]
-    target = _cache_dir() / f"geometry_kernels_{key}.so"
-    if target.exists():
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-        src = Path(tmp) / "kernels.c"
-        src.write_text(_SOURCE)
-        out = Path(tmp) / "kernels.so"
-        proc = subprocess.run([cc, *_FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True, text=True,
-                              timeout=300)
-        if proc.returncode != 0:
-            raise RuntimeError(f"{cc} failed: {proc.stderr.strip()[:2000]}")
-        os.replace(out, target)  # atomic: concurrent builders all end with a complete file
-    return target
+    return f"geometry_kernels_{key}.so"
+
+
+def _not_private(st: os.stat_result) -> str | None:
+    """Why a file or folder with this ``stat`` is not this user's alone (None when it is)."""
+    if st.st_uid != os.getuid():
+        return f"owned by uid {st.st_uid}, not this user"
+    if st.st_mode & 0o022:
+        return f"writable by group or others (mode {stat.S_IMODE(st.st_mode):o})"
+    return None
+
+
+def _read_private(path: Path) -> bytes:
+    """The content of ``path``, a regular file of this user that no one else can write; else an
+    ``OSError`` saying why (a symbolic link is never followed)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise OSError(errno.ELOOP, "a symbolic link") from None
+        raise
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        why = "not a regular file" if not stat.S_ISREG(st.st_mode) else _not_private(st)
+        if why:
+            raise OSError(errno.EPERM, why)
+        return f.read()
+
+
+def _untrusted(target: Path) -> str | None:
+    """Why the cached library ``target`` must not be loaded (None: it may): it and its sidecar
+    ``<name>.sha256`` (written by the build) are this user's private regular files, and the sha256
+    of the library is the one recorded."""
+    side = target.with_name(target.name + ".sha256")
+    try:
+        data = _read_private(target)
+        recorded = _read_private(side).decode("ascii", "replace").strip()
+    except FileNotFoundError:
+        return f"no {side.name} beside it records its hash (an older build, or not one of ours)"
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    if hashlib.sha256(data).hexdigest() != recorded:
+        return "its sha256 is not the one its build recorded"
+    return None
+
+
+def _compile(cc: str, folder: Path) -> Path:
+    """Compile the kernels into ``folder`` (private to this process); returns the library's path."""
+    (folder / "kernels.c").write_text(_SOURCE)
+    proc = subprocess.run([cc, *_FLAGS, "kernels.c", "-o", "kernels.so", "-lm"], capture_output=True, text=True,
+                          timeout=300, cwd=folder)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{cc} failed: {proc.stderr.strip()[:2000]}")
+    return folder / "kernels.so"
+
+
+def _open_kernels(cc: str) -> ctypes.CDLL:
+    """The kernels' library: the cached one when it can be trusted (see :func:`_untrusted`; the
+    cache folder too must be this user's alone), else freshly compiled in a private temporary
+    folder and loaded from there, saying why in one warning; into a private cache folder the new
+    build is then published (library, then its sha256 sidecar, each renamed into place)."""
+    folder = _cache_dir()
+    target = folder / _library_name(cc)
+    if not folder.exists():
+        folder.mkdir(parents=True, mode=0o700, exist_ok=True)  # created here: private
+    folder_problem = _not_private(os.stat(folder))
+    if folder_problem is None and (target.exists() or target.is_symlink()):
+        why = _untrusted(target)
+        if why is None:
+            return ctypes.CDLL(str(target))
+        warnings.warn(f"depthsync: {target} not loaded ({why}); compiled the geometry kernels again",
+                      RuntimeWarning, stacklevel=4)
+    elif folder_problem is not None:
+        warnings.warn(f"depthsync: kernel cache {folder} is {folder_problem}: nothing in it is loaded; the geometry "
+                      "kernels are compiled for this process in a private temporary folder", RuntimeWarning,
+                      stacklevel=4)
+    with tempfile.TemporaryDirectory(dir=folder if folder_problem is None else None) as tmp:  # mode 0700
+        built = _compile(cc, Path(tmp))
+        lib = ctypes.CDLL(str(built))  # what this process compiled, loaded before anyone else can see it
+        if folder_problem is None:
+            side = Path(tmp) / "kernels.so.sha256"
+            side.write_text(hashlib.sha256(built.read_bytes()).hexdigest() + "\n")
+            os.replace(built, target)  # atomic: concurrent builders all end with complete files
+            os.replace(side, target.with_name(target.name + ".sha256"))
+    return lib
 
 
 def _load() -> ctypes.CDLL | None:
@@ -268,7 +347,7 @@ def _load() -> ctypes.CDLL | None:
             cc = _compiler()
             if cc is None:
                 raise RuntimeError("no C compiler found ($CC, cc, gcc, clang)")
-            lib = ctypes.CDLL(str(_build(cc)))
+            lib = _open_kernels(cc)
             p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
             for name, real in (("reproj_f32", ctypes.c_float), ("reproj_f64", ctypes.c_double)):
                 fn = getattr(lib, name)
