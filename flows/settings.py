@@ -22,6 +22,7 @@ changing the preset recomputes windows and after, never decode, normals or track
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -75,12 +76,22 @@ def key(*parts: Any) -> str:
     return stable_hash(list(parts))
 
 
-def fingerprint(path: str, max_entries: int = 100_000) -> str:
+#: the most files an input folder's fingerprint stats (about a second of ``stat`` calls); past it the
+#: fingerprint cannot vouch for every file, so it is made unique to the call (decoded again, said once)
+FINGERPRINT_MAX_FILES = 2_000_000
+_fingerprint_warned: set[str] = set()
+
+
+def fingerprint(path: str, max_entries: int | None = None) -> str:
     """A cheap identity of an input on disk: resolved path, and size + mtime of every file in it.
 
     It decides whether decoding can be skipped; everything downstream is keyed on the decoded
-    content's hash, so touching a file re-decodes it but recomputes nothing else.
+    content's hash, so touching a file re-decodes it but recomputes nothing else. A folder of more
+    than ``max_entries`` files (default :data:`FINGERPRINT_MAX_FILES`) gets a fingerprint that
+    matches nothing, so that an edit to a file it did not see can never reuse a stale decode; a
+    warning on the ``depthsync.inputs`` logger says so, once per folder.
     """
+    limit = FINGERPRINT_MAX_FILES if max_entries is None else max_entries
     p = os.path.realpath(path)
     h = hashlib.sha256(p.encode())
     if os.path.isfile(p):
@@ -98,6 +109,11 @@ def fingerprint(path: str, max_entries: int = 100_000) -> str:
                     continue
                 h.update(f"{os.path.relpath(fp, p)}:{st.st_size}:{st.st_mtime_ns};".encode())
                 n += 1
-                if n >= max_entries:
-                    break
+                if n > limit:
+                    if p not in _fingerprint_warned:
+                        _fingerprint_warned.add(p)
+                        logging.getLogger("depthsync.inputs").warning(
+                            "%s: more than %d files, too many for the input fingerprint to follow; its decode is "
+                            "never reused (each run decodes it again; what follows the decode stays cached)", p, limit)
+                    return os.urandom(8).hex()
     return h.hexdigest()[:16]
