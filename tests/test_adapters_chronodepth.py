@@ -4,8 +4,6 @@ SVD-xt beside it) load through its loader and run a window; what differs from De
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from depthsync_plugins import get_registry
 from depthsync_plugins.builtin import chronodepth as cd
 from depthsync_plugins.builtin.depthcrafter import DepthCrafterUNet, precondition
@@ -14,6 +12,8 @@ from depthsync_plugins.builtin.locate import WeightsNotFoundError
 from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
 from depthsync_tasks.method.windows import WindowInputs
+
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")

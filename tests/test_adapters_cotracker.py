@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from depthsync_plugins import get_registry
 from depthsync_plugins.builtin import cotracker as ct
 from depthsync_plugins.builtin.locate import WeightsNotFoundError
 
 from depthsync_tasks.protocols import PointTracker
+
+torch.set_num_threads(1)
 
 HUBCONF = textwrap.dedent('''
     import torch
@@ -42,7 +42,8 @@ HUBCONF = textwrap.dedent('''
             B, T, C, H, W = video.shape
             assert C == 3 and video.dtype == torch.float32 and video.max() > 1.5 and video.max() <= 255
             Predictor.calls.append(T)
-            ys, xs = torch.meshgrid(torch.linspace(0, H - 1, grid_size), torch.linspace(0, W - 1, grid_size), indexing="ij")
+            ys, xs = torch.meshgrid(torch.linspace(0, H - 1, grid_size), torch.linspace(0, W - 1, grid_size),
+                                    indexing="ij")
             q = torch.stack([xs.flatten(), ys.flatten()], -1)  # [N,2] (x, y)
             t = torch.arange(T, dtype=torch.float32).view(T, 1, 1)
             tracks = (q[None] + t * self.model.velocity.view(1, 1, 2))[None].expand(B, -1, -1, -1)
@@ -91,7 +92,8 @@ def test_tracks_through_the_local_hub_with_chunks(hub):
 def test_missing_code_or_checkpoint_one_line(tmp_path, hub):
     repo, ckpt = hub
     for kwargs, what in (({}, "repo not given"), ({"repo": str(tmp_path)}, "no hubconf.py"),
-                         ({"repo": str(repo), "checkpoint": str(tmp_path / "x.pth")}, "x.pth (checkpoint; no such file)")):
+                         ({"repo": str(repo), "checkpoint": str(tmp_path / "x.pth")},
+                          "x.pth (checkpoint; no such file)")):
         with pytest.raises(WeightsNotFoundError) as err:
             ct.CoTracker3(**kwargs)
         msg = str(err.value)

@@ -4,8 +4,6 @@ stitching, and in-loop guidance is refused with one line."""
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from depthsync_plugins import get_registry
 from depthsync_plugins.builtin import depth_anything as da
 from depthsync_plugins.builtin.locate import WeightsNotFoundError
@@ -16,6 +14,8 @@ from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel, RegressionDepthModel, is_regression
+
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,8 @@ def test_predict_is_the_transformers_model_on_normalised_resized_frames(model):
     out = model.predict(rgb)
     assert out.shape == (3, 48, 64) and torch.isfinite(out).all() and out.std() > 0
     x = torch.nn.functional.interpolate(rgb, size=(42, 56), mode="bicubic", align_corners=False).clamp(0, 1)
-    x = (x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    x = ((x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
+         / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
     with torch.no_grad():
         ref = model.net(pixel_values=x).predicted_depth
     ref = torch.nn.functional.interpolate(ref[:, None], size=(48, 64), mode="bilinear", align_corners=False)[:, 0]

@@ -6,8 +6,6 @@ import math
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from diffusers import DDIMScheduler
 
 from depthsync_plugins import get_registry
@@ -19,6 +17,8 @@ from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
 from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.protocols import BaseDepthModel, NormalEstimator, is_regression
+
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,8 @@ def test_euler_on_ve_sigmas_is_ddim(dirs, kind):
         at = float(a[t])
         zt = z * math.sqrt(at)
         with torch.no_grad():
-            out = m.unet(torch.cat([cond.rgb_latents, zt], 1), t, encoder_hidden_states=cond.text.expand(2, -1, -1)).sample
+            out = m.unet(torch.cat([cond.rgb_latents, zt], 1), t,
+                         encoder_hidden_states=cond.text.expand(2, -1, -1)).sample
         step = sched.step(out, t, zt)
         assert torch.allclose(step.pred_original_sample, x0, atol=1e-4)
         z = z + (s_next - s) * (z - x0) / s  # the sampler's Euler step

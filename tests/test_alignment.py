@@ -118,8 +118,10 @@ def test_depth_from_disparity_hand_computed():
     disp = np.array([[[1.0, 0.5, 0.25, 0.0]]])
     np.testing.assert_allclose(depth_from_disparity(disp), [[[1.0, 2.0, 4.0, 100.0]]])
     # shift added before inversion; floor = min_disparity * max(disparity) = 0.1
-    np.testing.assert_allclose(depth_from_disparity(disp, shift=0.5, min_disparity=0.1), [[[1 / 1.5, 1.0, 1 / 0.75, 2.0]]])
-    np.testing.assert_allclose(depth_from_disparity(disp, shift=-0.2, min_disparity=0.1), [[[1.25, 1 / 0.3, 10.0, 10.0]]])
+    np.testing.assert_allclose(depth_from_disparity(disp, shift=0.5, min_disparity=0.1),
+                               [[[1 / 1.5, 1.0, 1 / 0.75, 2.0]]])
+    np.testing.assert_allclose(depth_from_disparity(disp, shift=-0.2, min_disparity=0.1),
+                               [[[1.25, 1 / 0.3, 10.0, 10.0]]])
 
 
 def test_depth_disparity_round_trip_torch_and_numpy():

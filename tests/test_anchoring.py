@@ -58,7 +58,8 @@ class DriftingOracle:
         self.rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
         t = np.arange(sc.rgb.shape[0])
         disp = 1.0 / sc.depth
-        self.values = (np.exp(0.5 * np.sin(t / 10.0))[:, None, None] * disp + 0.3 * disp.mean() * (t / len(t))[:, None, None])
+        self.values = (np.exp(0.5 * np.sin(t / 10.0))[:, None, None] * disp
+                       + 0.3 * disp.mean() * (t / len(t))[:, None, None])
 
     def predict(self, rgb):
         start = int(np.argmin([float((self.rgb[s] - rgb[0]).abs().max()) for s in range(len(self.rgb))]))
@@ -103,7 +104,10 @@ def test_known_cameras_need_poses_and_tracks(walk):
         _run(DriftingOracle(sc), sc, tr, presets()["known-cameras"], [(0, 16)], poses=False)
     rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
     with pytest.raises(ValueError, match=r"poses must be \[T,4,4\] camera-to-world matrices with T=16"):
-        denoise_window(DriftingOracle(sc), WindowInputs(rgb, intrinsics=sc.intrinsics, tracks=Tracks(tr.points[:, :16], tr.visible[:, :16]), poses=sc.poses[:15], seed=0), presets()["known-cameras"])
+        denoise_window(DriftingOracle(sc),
+                       WindowInputs(rgb, intrinsics=sc.intrinsics,
+                                    tracks=Tracks(tr.points[:, :16], tr.visible[:, :16]), poses=sc.poses[:15], seed=0),
+                       presets()["known-cameras"])
 
 
 def test_frames_without_a_pose_see_no_track(walk):
@@ -113,7 +117,8 @@ def test_frames_without_a_pose_see_no_track(walk):
     model = DriftingOracle(sc)
     rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
     tracks = Tracks(tr.points[:, :16], tr.visible[:, :16])
-    r = denoise_window(model, WindowInputs(rgb, intrinsics=sc.intrinsics, tracks=tracks, poses=poses[:16], seed=0), presets()["known-cameras"])
+    r = denoise_window(model, WindowInputs(rgb, intrinsics=sc.intrinsics, tracks=tracks, poses=poses[:16], seed=0),
+                       presets()["known-cameras"])
     info = r.info["post"]["anchor"]
     assert info["anchored"] and info["frames_without_pose"] == 4
     assert torch.isfinite(r.values).all()
@@ -126,7 +131,8 @@ def test_a_window_without_baseline_is_left_as_predicted(walk):
     model = DriftingOracle(sc)
     rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
     tracks = Tracks(tr.points[:, :16], tr.visible[:, :16])
-    r = denoise_window(model, WindowInputs(rgb, intrinsics=sc.intrinsics, tracks=tracks, poses=still[:16], seed=0), presets()["known-cameras"])
+    r = denoise_window(model, WindowInputs(rgb, intrinsics=sc.intrinsics, tracks=tracks, poses=still[:16], seed=0),
+                       presets()["known-cameras"])
     info = r.info["post"]["anchor"]
     assert not info["anchored"] and "no frame sees a triangulated point" in info["why"]
     np.testing.assert_allclose(r.values.numpy(), model.predict(rgb).numpy(), rtol=1e-6)
@@ -147,7 +153,8 @@ def test_known_cameras_on_the_toy_diffusion_model(walk):
     res, disp = _run(toy, small, tr32, cfg, windows)
     base, _ = _run(toy, small, tr32, presets()["baseline"], windows)
     assert np.isfinite(disp).all() and disp.shape == (windows[-1][1], 32, 32)
-    assert res[0].info["post"]["anchor"]["anchored"] and res[1].info["post"]["anchor"]["map"] == res[0].info["post"]["anchor"]["map"]
+    assert (res[0].info["post"]["anchor"]["anchored"]
+            and res[1].info["post"]["anchor"]["map"] == res[0].info["post"]["anchor"]["map"])
     assert not np.allclose(res[0].values.numpy(), base[0].values.numpy())
 
 
@@ -164,7 +171,8 @@ def test_post_geometry_runs_on_the_anchored_depth_under_the_input_poses(walk):
     res, disp = _run(model, sc, tr, cfg, windows)
     infos = [r.info["post"]["anchor"] for r in res]
     assert all(i["anchored"] and i["geometry"]["poses_from"] == "input" for i in infos)
-    assert all(i["geometry"]["pairs"] > 0 and i["geometry"]["final"]["total"] <= i["geometry"]["initial"]["total"] for i in infos)
+    assert all(i["geometry"]["pairs"] > 0 and i["geometry"]["final"]["total"] <= i["geometry"]["initial"]["total"]
+               for i in infos)
     assert "geometry" not in res[0].info["post"]  # run once, inside the anchoring, not again after it
     assert all(i["map"] == infos[0]["map"] for i in infos)
     assert not np.allclose(disp, plain_disp)
@@ -176,7 +184,8 @@ def test_post_geometry_runs_on_the_anchored_depth_under_the_input_poses(walk):
 
 
 @pytest.mark.parametrize("overrides, message", [
-    ({"geometry.poses": "input"}, r"post.anchor=true and post.geometry=true .* got post.anchor=true, post.geometry=false"),
+    ({"geometry.poses": "input"},
+     r"post.anchor=true and post.geometry=true .* got post.anchor=true, post.geometry=false"),
     ({"geometry.poses": "input", "post.geometry": True, "geometry.enabled": True},
      r"in-loop geometry guidance \(geometry.enabled\) .* set geometry.enabled=false or geometry.poses=pnp"),
 ])

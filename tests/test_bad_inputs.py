@@ -37,7 +37,8 @@ def _write_video(path: Path, n: int = 40) -> None:
     s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
     rng = np.random.default_rng(0)
     for _ in range(n):
-        for p in s.encode(av.VideoFrame.from_ndarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8), format="rgb24")):
+        for p in s.encode(av.VideoFrame.from_ndarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+                                                     format="rgb24")):
             c.mux(p)
     for p in s.encode():
         c.mux(p)
@@ -226,8 +227,10 @@ TABLE = [
      ["--resolution 10000x10000", "would need about", "GiB of memory", "is available"]),
     ("zero-stride", ["run", "{scene}", "--stride", "0"], 2, ["--stride '0'", "expected an integer >= 1"]),
     ("bad-max-frames", ["run", "{scene}", "--max-frames", "many"], 2, ["--max-frames 'many'", "expected an integer"]),
-    ("overlap-not-below-window", ["run", "{scene}", "--window", "8", "--overlap", "8"], 2, ["--overlap 8", "window size 8"]),
-    ("unknown-config-key", ["run", "{scene}", "--set", "window.sise=3"], 2, ["window.sise", "unknown configuration key"]),
+    ("overlap-not-below-window", ["run", "{scene}", "--window", "8", "--overlap", "8"], 2,
+     ["--overlap 8", "window size 8"]),
+    ("unknown-config-key", ["run", "{scene}", "--set", "window.sise=3"], 2,
+     ["window.sise", "unknown configuration key"]),
     ("wrong-type", ["run", "{scene}", "--set", "window.size=big"], 2, ["window.size", "expects int"]),
     ("set-without-value", ["run", "{scene}", "--set", "nonsense"], 2, ["--set 'nonsense'", "KEY=VALUE"]),
     ("negative-max-iters", ["run", "{scene}", "--set", "scale.max_iters=-3"], 2,
@@ -238,20 +241,24 @@ TABLE = [
     ("nan-early-stop", ["run", "{scene}", "--set", "scale.early_stop=nan"], 2, ["scale.early_stop", ">= 0", "nan"]),
     ("negative-lr", ["run", "{scene}", "--set", 'scale.lr={{"-1": -5}}'], 2, ["scale.lr", "values in (0"]),
     ("unknown-lr-mode", ["run", "{scene}", "--set", "scale.lr_mode=fast"], 2, ["scale.lr_mode", "paper, contraction"]),
-    ("too-few-pnp-points", ["run", "{scene}", "--set", "geometry.pnp_min_points=2"], 2, ["geometry.pnp_min_points", "[4,"]),
-    ("config-out-of-range", ["run", "{scene}", "--config", "{d}/cfg_range.toml"], 2, ["cfg_range.toml", "scale.max_iters", "-3"]),
+    ("too-few-pnp-points", ["run", "{scene}", "--set", "geometry.pnp_min_points=2"], 2,
+     ["geometry.pnp_min_points", "[4,"]),
+    ("config-out-of-range", ["run", "{scene}", "--config", "{d}/cfg_range.toml"], 2,
+     ["cfg_range.toml", "scale.max_iters", "-3"]),
     # keys that contradict each other (config_conflict): refused before any flow starts too
     ("fusion-with-input-poses", ["run", "{scene}", "--preset", "known-cameras", "--set", "stitch.scale_fusion=10"], 2,
      ["stitch.scale_fusion=10", "post.anchor_cameras='tracks'"]),
     ("refinement-without-coarse-grid", ["run", "{scene}", "--set", "geometry.refine_iters=5"], 2,
      ["geometry.refine_iters=5", "geometry.resolution_factor > 1"]),
-    ("bad-tracker-option", ["run", "{scene}", "--tracker-option", "bogus=1"], 2, ["tracker 'lk' rejected its options", "bogus"]),
+    ("bad-tracker-option", ["run", "{scene}", "--tracker-option", "bogus=1"], 2,
+     ["tracker 'lk' rejected its options", "bogus"]),
     ("bad-normals-option", ["run", "{scene}", "--normals", "depthsync-small-normals", "--normals-option", "bogus=1"], 2,
      ["normal estimator 'depthsync-small-normals' rejected its options", "bogus"]),
     ("missing-weights-file", ["run", "{scene}", "--model-option", "weights=/nonexistent"], 2,
      ["--model-option", "weights", "/nonexistent", "not found"]),
     ("config-not-json", ["run", "{scene}", "--config", "{d}/cfg.json"], 2, ["cfg.json", "not valid JSON"]),
-    ("config-unknown-key", ["run", "{scene}", "--config", "{d}/cfg_badkey.toml"], 2, ["cfg_badkey.toml", "window.sise"]),
+    ("config-unknown-key", ["run", "{scene}", "--config", "{d}/cfg_badkey.toml"], 2,
+     ["cfg_badkey.toml", "window.sise"]),
     ("config-missing", ["run", "{scene}", "--config", "{d}/none.json"], 2, ["none.json", "no such file"]),
     ("store-is-a-file", ["run", "{scene}", "--store", "{d}/a_file"], 2, ["a_file", "is a file"]),
     ("unknown-runner", ["run", "{scene}", "--runner", "spark"], 2, ["--runner 'spark'", "expected local, dask"]),
@@ -260,7 +267,8 @@ TABLE = [
     ("nan-intrinsics", ["run", "{d}/nanintrinsics"], 2, ["intrinsics.txt", "non-finite intrinsics"]),
     ("nan-in-tum-groundtruth", ["run", "{d}/tumnan"], 2, ["groundtruth.txt:4:", "non-finite"]),
     ("inf-in-7scenes-pose", ["run", "{d}/sevennan"], 2, ["frame-000001.pose.txt:2:", "non-finite"]),
-    ("mixed-image-sizes", ["run", "{d}/mixedsizes"], 2, ["mixedsizes/rgb/", "colour frame of shape (32, 48)", "expected (64, 64)"]),
+    ("mixed-image-sizes", ["run", "{d}/mixedsizes"], 2,
+     ["mixedsizes/rgb/", "colour frame of shape (32, 48)", "expected (64, 64)"]),
     ("text-file-named-png", ["run", "{d}/textpng"], 2, ["textpng/rgb/", "not a PNG or JPEG image"]),
     ("8-bit-depth-png", ["run", "{d}/depth8bit"], 2, ["depth8bit/depth/", "single-channel 16-bit PNG"]),
     ("corrupt-tum-depth-png", ["run", "{d}/tumcorrupt"], 2, ["tumcorrupt/depth/2.png", "truncated or corrupt PNG"]),
@@ -435,7 +443,8 @@ def test_plugins_check_and_broken_listing(misbehaving, capsys):
     assert cli.main(["plugins", "--check", "--json"]) == 3  # a clash and a protocol violation among them
     rows = json.loads(capsys.readouterr().out)
     by = {(r["kind"], r["name"], r["result"]) for r in rows}
-    assert ("tracker", "dis", "ok") in by and ("tracker", "lk", "clash") in by and ("model", "no-schedule", "failed") in by
+    assert (("tracker", "dis", "ok") in by and ("tracker", "lk", "clash") in by
+            and ("model", "no-schedule", "failed") in by)
     assert cli.main(["plugins", "--json"]) == 0
     listed = json.loads(capsys.readouterr().out)
     assert sum(1 for e in listed if e["name"] == "lk" and e["status"].startswith("clash")) == 2

@@ -41,7 +41,8 @@ def test_every_study_has_a_readme_with_its_commands_and_figures(study):
         assert part in text, f"{readme.relative_to(ROOT)} lacks {part}"
     for script in study.glob("*.py"):
         if script.stem != "__init__":
-            assert f"python -m {_module(script)}" in text, f"{readme.relative_to(ROOT)} does not show how to run {script.name}"
+            assert f"python -m {_module(script)}" in text, (
+                f"{readme.relative_to(ROOT)} does not show how to run {script.name}")
     for rel in re.findall(r"`(results/[^`*{ ]+)`", text):
         assert (study / rel).exists(), f"{readme.relative_to(ROOT)} names {rel}, which is not there"
     for link in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", text):

@@ -48,7 +48,8 @@ def test_colmap_and_tum_files_read_back_into_the_poses(tmp_path):
     assert doc["frames"][3]["time"] == pytest.approx(3 / 25)
     cam = (tmp_path / "colmap" / "cameras.txt").read_text().splitlines()[-1].split()
     assert cam[:4] == ["1", "PINHOLE", "64", "48"] and [float(x) for x in cam[4:]] == [50, 52, 31.5, 23.5]
-    lines = [ln for ln in (tmp_path / "colmap" / "images.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+    lines = [ln for ln in (tmp_path / "colmap" / "images.txt").read_text().splitlines()
+             if ln and not ln.startswith("#")]
     assert len(lines) == 12
     for i, ln in enumerate(lines):
         f = ln.split()

@@ -44,7 +44,8 @@ def test_presets_differ_only_in_switches():
     # chain with the model's scale": it gained on the validation walks, not on the held-out ones), and only the stitch
     # reads it
     assert not any(c.stitch.scale_fusion for c in p.values())
-    assert p["tracked-cameras"].override({"stitch.scale_fusion": 1000.0}).window_hash() == p["tracked-cameras"].window_hash()
+    assert (p["tracked-cameras"].override({"stitch.scale_fusion": 1000.0}).window_hash()
+            == p["tracked-cameras"].window_hash())
     assert all((c.post.anchor_min_parallax_ratio > 0) == (n in anchored) for n, c in p.items())
     # the pooled fit past a window's anchored frames is tracked-cameras' alone (known-cameras' keys unchanged)
     assert all((c.post.anchor_edge_frames > 0) == (n == "tracked-cameras") for n, c in p.items())

@@ -3,8 +3,6 @@ DepthCrafter / SVD-xt folder layout loads through ``from_pretrained`` and runs o
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from depthsync_plugins.builtin.depthcrafter import (
     DEPTHCRAFTER_VERSION,
     DepthCrafterModel,
@@ -17,6 +15,8 @@ from depthsync_tasks.method.presets import presets
 from depthsync_tasks.method.sampler import denoise_window
 from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.protocols import BaseDepthModel
+
+torch.set_num_threads(1)
 
 
 @pytest.fixture()

@@ -35,7 +35,8 @@ def stitched_store(decoded_store, tmp_path_factory):
     v = DepthStore.open(dst).video(d["video_id"])
     return {"store": str(dst), "video": d["video_id"], "path": st["path"], "depth": v.read(f"{st['path']}/depth"),
             "disparity": v.read(f"{st['path']}/disparity"), "K": v.read(f"{d['frames']['path']}/intrinsics"),
-            "frames": v.read(f"{d['frames']['path']}/frames"), "gt": v.read(f"{d['frames']['path']}/gt/depth"), "config": s.config}
+            "frames": v.read(f"{d['frames']['path']}/frames"), "gt": v.read(f"{d['frames']['path']}/gt/depth"),
+            "config": s.config}
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +65,8 @@ def test_png16_value_over_scale_gives_the_depth(exported):
     img = cv2.imread(os.path.join(folder, "000005.png"), cv2.IMREAD_UNCHANGED)
     assert img.dtype == np.uint16 and img.shape == exported["depth"].shape[1:]
     np.testing.assert_allclose(img / side["scale"], exported["depth"][5], atol=0.51 / side["scale"])
-    assert side["values"] == "relative" and len([f for f in os.listdir(folder) if f.endswith(".png")]) == SMALL["frames"]
+    assert (side["values"] == "relative"
+            and len([f for f in os.listdir(folder) if f.endswith(".png")]) == SMALL["frames"])
 
 
 def test_exr_holds_float32_depth(exported):
@@ -122,7 +124,8 @@ def test_cameras_hold_the_ply_exports_camera_path_and_the_ground_truths_when_met
     doc = json.loads(open(os.path.join(folder, "cameras.json")).read())
     poses = np.array([f["camera_to_world"] for f in doc["frames"]])
     # one camera path for both exports, at the depth's relative scale
-    np.testing.assert_allclose(poses.reshape(-1, 16), np.loadtxt(os.path.join(exported["rec"]["files"]["ply"], "poses.txt")),
+    np.testing.assert_allclose(poses.reshape(-1, 16),
+                               np.loadtxt(os.path.join(exported["rec"]["files"]["ply"], "poses.txt")),
                                rtol=1e-6, atol=1e-7)
     assert doc["poses"].startswith("PnP-RANSAC chain") and doc["translation_units"].endswith("relative units")
     np.testing.assert_array_equal(doc["intrinsics"], exported["K"])
@@ -142,7 +145,8 @@ def test_cameras_hold_the_ply_exports_camera_path_and_the_ground_truths_when_met
 def test_upsampling_is_cached_under_its_own_key(stitched_store, tmp_path):
     rec = E.export(stitched_store["store"], ["npz"], str(tmp_path), output_resolution=(128, 128))[0]
     z = np.load(rec["files"]["npz"])
-    assert z["depth"].shape == (SMALL["frames"], 128, 128) and z["intrinsics"][0, 0] == pytest.approx(2 * stitched_store["K"][0, 0])
+    assert (z["depth"].shape == (SMALL["frames"], 128, 128)
+            and z["intrinsics"][0, 0] == pytest.approx(2 * stitched_store["K"][0, 0]))
     v = DepthStore.open(stitched_store["store"]).video(stitched_store["video"])
     (key,) = v.children("upsampled")
     first = v.record(f"upsampled/{key}")
@@ -238,14 +242,16 @@ def test_export_command_writes_files_and_bad_requests_exit_2_with_one_line(stitc
                  "--output-resolution", "processing"]) == 0
     assert "relative depth at 64x64" in capsys.readouterr().out
     assert os.path.isfile(out / f"{stitched_store['video']}_depth.npz")
-    for argv, text in ((["--format", "gif"], "format 'gif'"), (["--format", "npz", "--video", "nosuch"], "no video 'nosuch'")):
+    for argv, text in ((["--format", "gif"], "format 'gif'"),
+                       (["--format", "npz", "--video", "nosuch"], "no video 'nosuch'")):
         assert main(["export", stitched_store["store"], *argv, "--out", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and text in err[0] and err[0].startswith("depthsync: error:")
         assert not (tmp_path / "bad").exists() or os.listdir(tmp_path / "bad") == []
 
 
-def test_exporting_every_video_passes_over_one_without_a_finished_result(stitched_store, scene_folder, tmp_path, capsys):
+def test_exporting_every_video_passes_over_one_without_a_finished_result(
+        stitched_store, scene_folder, tmp_path, capsys):
     """A collection's store where one video's run failed: exporting every video writes the finished ones and
     names the other (a note on stderr, exit status 0); asked for by name, that video is an error."""
     from depthsync_flows.cli import main

@@ -62,7 +62,8 @@ def test_coarse_problem_keeps_the_camera_geometry():
     X = torch.tensor([0.3, -0.2, 2.5], dtype=torch.float64)
     full = K.double() @ X
     coarse = Kc @ X
-    np.testing.assert_allclose((coarse[:2] / coarse[2]).numpy(), ((full[:2] / full[2] + 0.5) / f - 0.5).numpy(), rtol=1e-12)
+    np.testing.assert_allclose((coarse[:2] / coarse[2]).numpy(), ((full[:2] / full[2] + 0.5) / f - 0.5).numpy(),
+                               rtol=1e-12)
     np.testing.assert_allclose(tr.points, (pts + 0.5) / f - 0.5, rtol=1e-6)
 
 
@@ -113,7 +114,8 @@ def test_report_shows_guidance_per_window_and_the_consistency_columns():
     from depthsync_flows.benchmark import cell_entry
     from depthsync_flows.report import ablation_table, cost_table, length_table
 
-    metrics = {"depth": {"abs_rel": 0.2, "delta1": 0.7, "scale": 1.0, "per_window": {"abs_rel": 0.19, "scales": [1.0, 1.1]}},
+    metrics = {"depth": {"abs_rel": 0.2, "delta1": 0.7, "scale": 1.0,
+                         "per_window": {"abs_rel": 0.19, "scales": [1.0, 1.1]}},
                "consistency": {"frame_scale_spread": 0.0421, "disparity_corr": 0.8125},
                "video": {"mfc": {"mfc": 0.013}}}
     cell = cell_entry(metrics, 2)

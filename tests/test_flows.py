@@ -88,7 +88,8 @@ def test_changing_the_preset_changes_windows_keys_only(decoded_store):
     for preset in ("baseline", "lite", "post-scale"):
         s = small_settings(d["store"], preset=preset)
         other = _keys(s, d)
-        assert {k: other[k] for k in ("decode", "normals", "tracks")} == {k: base[k] for k in ("decode", "normals", "tracks")}
+        assert ({k: other[k] for k in ("decode", "normals", "tracks")}
+                == {k: base[k] for k in ("decode", "normals", "tracks")})
         assert other["windows"] != base["windows"], preset
 
 
@@ -246,7 +247,8 @@ def test_video_flow_track_resolution_reaches_the_tracks_task(flow_run):
     assert set(r["cached"]) == {"decode", "normals"}
     assert set(r["computed"]) == {"tracks", "window", "stitch", "evaluate"}
     v = DepthStore.open(flow_run["store"]).video(r["video"])
-    sets = [c for c in v.children(layout.TRACKS) if v.read_attrs(f"{layout.TRACKS}/{c}/w000").get("track_resolution") == [128, 128]]
+    sets = [c for c in v.children(layout.TRACKS)
+            if v.read_attrs(f"{layout.TRACKS}/{c}/w000").get("track_resolution") == [128, 128]]
     assert len(sets) == 1
     pts = v.read(f"{layout.TRACKS}/{sets[0]}/w000/points")
     assert pts.max() <= 63.5 and pts.min() >= -0.5

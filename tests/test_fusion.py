@@ -158,7 +158,8 @@ def test_the_stitch_task_applies_the_fusion_and_keys_it(store_copy):
     assert rec["scale_fusion"]["stiffness"] == 1000.0 and rec["scale_fusion"]["order"] == 2
     # another stiffness is another stitch of the same windows
     other = dict(base, config=cfg.override({"stitch.scale_fusion_order": 1}).to_dict())
-    assert tasks.stitch.fn(other, d["video_id"], "f", [list(w) for w in windows], "last", d["frames"])["key"] != st_on["key"]
+    assert (tasks.stitch.fn(other, d["video_id"], "f", [list(w) for w in windows], "last", d["frames"])["key"]
+            != st_on["key"])
     assert "scale_fusion" not in v.record(st_off["path"])
     a, b = v.read(f"{st_off['path']}/disparity"), v.read(f"{st_on['path']}/disparity")
     f0 = want["factors"][0]

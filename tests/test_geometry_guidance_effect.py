@@ -9,14 +9,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-torch.set_num_threads(1)
-
 from depthsync_tasks.evaluation import alignment, metrics
 from depthsync_tasks.inputs.synthetic import render_scene
 from depthsync_tasks.method import guidance
 from depthsync_tasks.method.losses import optimize_depth
 from depthsync_tasks.method.presets import get_preset
 from depthsync_tasks.tracking import LucasKanadeTracker
+
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,6 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-torch.set_num_threads(1)
-
 from depthsync_tasks.geometry.alignment import lstsq_scale_shift
 from depthsync_tasks.method import guidance
 from depthsync_tasks.method.config import PAPER_LATENT_ELEMENTS, GeometryGuidanceConfig, ScaleGuidanceConfig
@@ -17,6 +15,8 @@ from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel, SigmaSchedule
+
+torch.set_num_threads(1)
 
 
 class AffineDriftModel:

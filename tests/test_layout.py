@@ -44,7 +44,8 @@ def _imports(path: Path) -> list[tuple[int, str]]:
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names = [node.module] if node.module != "depthsync_tasks" else [f"depthsync_tasks.{a.name}" for a in node.names]
+            names = ([node.module] if node.module != "depthsync_tasks"
+                     else [f"depthsync_tasks.{a.name}" for a in node.names])
         elif isinstance(node, ast.ImportFrom) and node.level:
             raise AssertionError(f"{path}:{node.lineno}: relative import; depthsync_tasks uses absolute imports")
         for n in names:
@@ -197,7 +198,8 @@ def test_the_experiments_are_not_imported_by_the_package():
 def module_sizes() -> list[tuple[int, str]]:
     """Lines per module of the package folders, longest first: a report, not a rule."""
     folders = [TASKS, ROOT / "flows", ROOT / "plugins", ROOT / "storage"]
-    return sorted(((len(p.read_text().splitlines()), str(p.relative_to(ROOT))) for f in folders for p in f.rglob("*.py")),
+    return sorted(((len(p.read_text().splitlines()), str(p.relative_to(ROOT)))
+                   for f in folders for p in f.rglob("*.py")),
                   reverse=True)
 
 

@@ -66,7 +66,8 @@ def test_normal_loss_hand_computed_on_tilted_plane():
     v, u = torch.meshgrid(torch.arange(10, dtype=torch.float64), torch.arange(12, dtype=torch.float64), indexing="ij")
     a = 0.5
     depth = (2.0 / (1 - a * (u - K[0, 2]) / K[0, 0]))[None]
-    true_n = (torch.tensor([a, 0.0, -1.0], dtype=torch.float64) / np.sqrt(1 + a * a)).view(1, 3, 1, 1).expand(1, 3, 10, 12)
+    true_n = ((torch.tensor([a, 0.0, -1.0], dtype=torch.float64) / np.sqrt(1 + a * a))
+              .view(1, 3, 1, 1).expand(1, 3, 10, 12))
     assert float(normal_loss(depth, K, true_n)) == pytest.approx(0.0, abs=1e-12)
     facing = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).view(1, 3, 1, 1).expand(1, 3, 10, 12)
     assert float(normal_loss(depth, K, facing)) == pytest.approx(1 - 1 / np.sqrt(1 + a * a), rel=1e-9)
@@ -93,7 +94,8 @@ def test_reprojection_loss_vanishes_for_true_depth_and_poses_and_grows_with_pert
         losses.append(float(reprojection_loss(d + smooth_noise(d.shape, 0, amp), s["K"], s["pairs"])))
     assert base < 0.1 * losses[0] and losses[0] < losses[1] < losses[2]
     # wrong poses also show: translate every pair by 5 cm
-    bad = {k: v @ np.array([[1, 0, 0, 0.05], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]) for k, v in s["pairs"].items()}
+    bad = {k: v @ np.array([[1, 0, 0, 0.05], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+           for k, v in s["pairs"].items()}
     assert float(reprojection_loss(d, s["K"], bad)) > 10 * base
 
 
@@ -121,7 +123,8 @@ def test_tracking_loss_vanishes_for_true_depth_and_poses_and_grows_with_perturba
     d = s["depth"]
     base = float(tracking_loss(d, s["tracks"], s["K"], s["rel"]))
     assert base < 1e-3
-    losses = [float(tracking_loss(d * (1 + amp * torch.arange(4.0).double()[:, None, None]), s["tracks"], s["K"], s["rel"]))
+    losses = [float(tracking_loss(d * (1 + amp * torch.arange(4.0).double()[:, None, None]), s["tracks"], s["K"],
+                                  s["rel"]))
               for amp in (0.01, 0.05, 0.2)]
     assert base < 0.1 * losses[0] and losses[0] < losses[1] < losses[2]
 

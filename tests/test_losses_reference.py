@@ -127,7 +127,8 @@ def test_reprojection_matches_reference(backend, seed):
     turn = np.eye(4)
     turn[:3, :3] = cv2.Rodrigues(np.array([[0.0], [0.6], [0.1]]))[0]
     pairs[(0, 1)] = turn @ pairs[(0, 1)]
-    assert_same(lambda x: L.reprojection_loss(x, s["K"], pairs), lambda x: ref_reprojection(x, s["K"], pairs), s["noisy"])
+    assert_same(lambda x: L.reprojection_loss(x, s["K"], pairs), lambda x: ref_reprojection(x, s["K"], pairs),
+                s["noisy"])
 
 
 def test_reprojection_matches_reference_with_mask_skew_and_max_gap(backend):
@@ -144,7 +145,8 @@ def test_reprojection_pairs_without_valid_pixels_are_left_out(backend):
     away = np.eye(4)
     away[2, 3] = -100.0  # every point behind camera j
     pairs = {(0, 1): s["pairs"][(0, 1)], (1, 0): away, (1, 2): s["pairs"][(1, 2)]}
-    assert_same(lambda x: L.reprojection_loss(x, s["K"], pairs), lambda x: ref_reprojection(x, s["K"], pairs), s["noisy"])
+    assert_same(lambda x: L.reprojection_loss(x, s["K"], pairs), lambda x: ref_reprojection(x, s["K"], pairs),
+                s["noisy"])
     none = {(1, 0): away}
     x = s["noisy"].clone().requires_grad_(True)
     v = L.reprojection_loss(x, s["K"], none)
@@ -189,7 +191,8 @@ def test_degenerate_sizes_match_reference(backend, hw):
     K = G.default_intrinsics(H, W)
     n_pre = torch.nn.functional.normalize(torch.randn(3, 3, H, W, dtype=torch.float64, generator=g), dim=1)
     # (one pixel high or wide: one tangent is zero, so is the normal and its gradient)
-    assert_same(lambda x: L.normal_loss(x, K, n_pre), lambda x: ref_normal(x, K, n_pre), depth, nonzero_grad=min(hw) > 1)
+    assert_same(lambda x: L.normal_loss(x, K, n_pre), lambda x: ref_normal(x, K, n_pre), depth,
+                nonzero_grad=min(hw) > 1)
     pose = np.eye(4)
     pose[0, 3] = 0.01
     pairs = {(0, 1): pose, (1, 0): np.linalg.inv(pose), (1, 2): np.eye(4)}

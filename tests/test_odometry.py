@@ -163,11 +163,14 @@ def test_odometry_cameras_restart_where_the_chain_breaks(walk):
     broken.info["post"]["anchor"]["cameras"] = [None] * 16
     rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
     s, e = windows[1]
-    r = denoise_window(model, WindowInputs(rgb[s:e], overlap=6, intrinsics=sc.intrinsics, tracks=Tracks(tr.points[:, s:e], tr.visible[:, s:e]), seed=0), cfg, broken)
+    r = denoise_window(model, WindowInputs(rgb[s:e], overlap=6, intrinsics=sc.intrinsics,
+                                           tracks=Tracks(tr.points[:, s:e], tr.visible[:, s:e]), seed=0),
+                       cfg, broken)
     info = r.info["post"]["anchor"]
     assert info["anchored"] and info["odometry"]["start"] != "known" and info["unit_from"] == "overlap values (restart)"
     # the restarted window lands on the same scale as the chained one (exact tracks: within 2 %)
-    np.testing.assert_allclose(r.values.numpy(), res[1].values.numpy(), rtol=0.02, atol=0.02 * float(res[1].values.abs().max()))
+    np.testing.assert_allclose(r.values.numpy(), res[1].values.numpy(), rtol=0.02,
+                               atol=0.02 * float(res[1].values.abs().max()))
 
 
 @pytest.mark.parametrize("kept, chained", [(4, True), (2, False)])
@@ -187,7 +190,9 @@ def test_a_partly_posed_overlap_carries_the_chain_from_half_its_frames(walk, kep
     part.info["post"]["anchor"]["cameras"] = [None] * (16 - kept) + rows[16 - kept:]  # the overlap's last `kept`
     rgb = torch.from_numpy(sc.rgb).permute(0, 3, 1, 2).float() / 255
     s, e = windows[1]
-    r = denoise_window(model, WindowInputs(rgb[s:e], overlap=6, intrinsics=sc.intrinsics, tracks=Tracks(tr.points[:, s:e], tr.visible[:, s:e]), seed=0), cfg, part)
+    r = denoise_window(model, WindowInputs(rgb[s:e], overlap=6, intrinsics=sc.intrinsics,
+                                           tracks=Tracks(tr.points[:, s:e], tr.visible[:, s:e]), seed=0),
+                       cfg, part)
     info = r.info["post"]["anchor"]
     assert info["anchored"]
     if chained:
@@ -195,7 +200,8 @@ def test_a_partly_posed_overlap_carries_the_chain_from_half_its_frames(walk, kep
         assert info["unit_from"] == "overlap cameras"
     else:
         assert info["odometry"]["start"] != "known" and info["unit_from"] == "overlap values (restart)"
-    np.testing.assert_allclose(r.values.numpy(), res[1].values.numpy(), rtol=0.02, atol=0.02 * float(res[1].values.abs().max()))
+    np.testing.assert_allclose(r.values.numpy(), res[1].values.numpy(), rtol=0.02,
+                               atol=0.02 * float(res[1].values.abs().max()))
 
 
 def test_odometry_cameras_need_no_poses_in_the_input():
@@ -231,7 +237,9 @@ def test_a_first_window_that_runs_against_the_reconstruction_keeps_its_predictio
     rgb = torch.from_numpy(sc.rgb[:16]).permute(0, 3, 1, 2).float() / 255
     from depthsync_tasks.method.sampler import denoise_window
 
-    r = denoise_window(model, WindowInputs(rgb, intrinsics=sc.intrinsics, tracks=Tracks(tr.points[:, :16], tr.visible[:, :16]), seed=0), TRACK_CAMERAS)
+    r = denoise_window(model, WindowInputs(rgb, intrinsics=sc.intrinsics,
+                                           tracks=Tracks(tr.points[:, :16], tr.visible[:, :16]), seed=0),
+                       TRACK_CAMERAS)
     info = r.info["post"]["anchor"]
     assert not info["anchored"] and "non-positive scale" in info["why"] and info["map"] is None
     np.testing.assert_allclose(r.values.numpy(), model.predict(rgb).numpy(), rtol=1e-6)
@@ -267,8 +275,9 @@ def test_the_start_takes_a_wide_baseline_when_the_window_allows(walk):
 
 def test_noisy_tracks_keep_the_rotations_on_a_validation_walk(validation_walk):
     """The first window of validation walk 9,100,001 (96x128): with 0.2 px of noise on exact tracks, a
-    start 4-16 frames wide posed frame 60 34 degrees off (``benchmarks/studies/odometry/odometry_rotation.py`` before the
-    wide tier); the wide start keeps every frame's rotation within a degree."""
+    start 4-16 frames wide posed frame 60 34 degrees off
+    (``benchmarks/studies/odometry/odometry_rotation.py`` before the wide tier); the wide start keeps every
+    frame's rotation within a degree."""
     sc, exact_tracks = validation_walk
     pts, vis = exact_tracks(sc, 0, 90, 0.2, seed=0)
     c2w, info = track_odometry(pts, vis, sc.intrinsics)
@@ -373,8 +382,9 @@ def test_a_window_left_as_predicted_is_bridged_to_the_previous_one(walk, bridge)
         assert _abs_rel(disp, sc.depth) < 0.03
     else:
         assert "bridge" not in infos[1]
-        np.testing.assert_allclose(res[1].values.numpy(), model.predict(torch.from_numpy(sc.rgb[windows[1][0]:windows[1][1]])
-                                   .permute(0, 3, 1, 2).float() / 255).numpy(), rtol=1e-6)
+        np.testing.assert_allclose(res[1].values.numpy(),
+                                   model.predict(torch.from_numpy(sc.rgb[windows[1][0]:windows[1][1]])
+                                                 .permute(0, 3, 1, 2).float() / 255).numpy(), rtol=1e-6)
         assert _abs_rel(disp, sc.depth) > 0.1
 
 

@@ -275,7 +275,8 @@ def test_version_for_options_follows_the_weights_file(tmp_path):
     changed = spec.version()
     assert changed != SMALL_VERSION and changed.startswith("1+")
     assert ComponentSpec("model", "depthsync-small", {"weights": str(tmp_path / "none")}).version() == "1+noweights"
-    assert ComponentSpec("normals", "depthsync-small-normals", {"weights": str(copy)}).version().split("+")[1] == changed.split("+")[1]
+    assert (ComponentSpec("normals", "depthsync-small-normals", {"weights": str(copy)}).version().split("+")[1]
+            == changed.split("+")[1])
     assert ComponentSpec("tracker", "lk", {"max_points": 10}).version() == get_registry().get("tracker", "lk").version
 
 
@@ -317,9 +318,11 @@ def test_broken_entry_point_is_skipped_with_one_warning(fake_site, capsys):
     _fake_distribution(fake_site, "depthsync-flowplug", "0.3.0", "flowplug", "dsfake_flowplug",
                        "import no_such_module_anywhere\n")
     _fake_distribution(fake_site, "depthsync-typo", "1.0", "typo", "dsfake_typo",
-                       "from depthsync_plugins import hookimpl\n\n@hookimpl\ndef depthsync_register_tracker():\n    return []\n")
+                       "from depthsync_plugins import hookimpl\n\n@hookimpl\n"
+                       "def depthsync_register_tracker():\n    return []\n")
     _fake_distribution(fake_site, "depthsync-good", "2.0", "good", "dsfake_good",
-                       "from depthsync_plugins import Registration, hookimpl\nfrom depthsync_tasks.tracking import LucasKanadeTracker\n\n"
+                       "from depthsync_plugins import Registration, hookimpl\n"
+                       "from depthsync_tasks.tracking import LucasKanadeTracker\n\n"
                        "@hookimpl\ndef depthsync_register_trackers():\n"
                        "    return [Registration('good-lk', '2.0', LucasKanadeTracker)]\n")
     reg = get_registry(get_plugin_manager())
@@ -329,8 +332,10 @@ def test_broken_entry_point_is_skipped_with_one_warning(fake_site, capsys):
     assert broken["flowplug = dsfake_flowplug"].package == "depthsync-flowplug 0.3.0"
     assert "no_such_module_anywhere" in broken["flowplug = dsfake_flowplug"].error
     assert "did you mean depthsync_register_trackers?" in broken["typo = dsfake_typo"].error
-    warnings = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("depthsync: warning: ") and "broken" in ln]
-    assert len(warnings) == 2 and any("flowplug = dsfake_flowplug" in w and "depthsync-flowplug 0.3.0" in w for w in warnings)
+    warnings = [ln for ln in capsys.readouterr().err.splitlines()
+                if ln.startswith("depthsync: warning: ") and "broken" in ln]
+    assert len(warnings) == 2 and any("flowplug = dsfake_flowplug" in w and "depthsync-flowplug 0.3.0" in w
+                                      for w in warnings)
     # asking for a component that is not there names the broken plugin
     with pytest.raises(KeyError, match="unknown tracker 'farneback'.*flowplug.*depthsync-flowplug 0.3.0"):
         reg.get("tracker", "farneback")
@@ -383,12 +388,15 @@ def _example_model():
     ({"invariance": "none"}, "invariance: expected 'affine', 'scale' or 'metric'"),
     ({"latent_scale": 3}, "resolution_multiple: expected a multiple of latent_scale 3"),
     ({"latent_scale": 2, "encode": lambda self, v: torch.nn.functional.avg_pool2d(v[:, None], 4)},
-     "encode: expected latents [T,C,h,w] = (2, 1, 4, 4) for values (2, 8, 8) (latent_channels, latent_scale), got (2, 1, 2, 2)"),
-    ({"predict_clean": lambda self, z, sigma, cond: z[:1]}, "predict_clean: expected clean latents of the input's shape"),
+     "encode: expected latents [T,C,h,w] = (2, 1, 4, 4) for values (2, 8, 8) (latent_channels, latent_scale), "
+     "got (2, 1, 2, 2)"),
+    ({"predict_clean": lambda self, z, sigma, cond: z[:1]},
+     "predict_clean: expected clean latents of the input's shape"),
     ({"decode": lambda self, lat: lat}, "decode: expected model-space values [T,H,W] = (2, 8, 8)"),
     ({"decode": lambda self, lat: lat[:, 0].repeat_interleave(4, 1).repeat_interleave(4, 2) / 0.0},
      "decode: expected finite values"),
-    ({"encode_condition": lambda self, rgb: 1 / 0}, "a round trip on 2 frames at 8x8 to work (it raised ZeroDivisionError"),
+    ({"encode_condition": lambda self, rgb: 1 / 0},
+     "a round trip on 2 frames at 8x8 to work (it raised ZeroDivisionError"),
     ({"latent_channels": 4}, "encode: expected latents [T,C,h,w] = (2, 4, 2, 2)"),
     ({"default_resolution": (64,)}, "default_resolution: expected (height, width)"),
     ({"version": 3}, "version: expected a non-empty string"),
@@ -407,7 +415,8 @@ def test_model_protocol_checked_when_built(pm, change, message):
 def test_model_missing_a_method_is_named(pm):
     base = _example_model()
 
-    NoDecode = type("NoDecode", (), {k: v for k, v in vars(base).items() if k not in ("decode", "__dict__", "__weakref__")})
+    NoDecode = type("NoDecode", (),
+                    {k: v for k, v in vars(base).items() if k not in ("decode", "__dict__", "__weakref__")})
 
     reg = _model_plugin(pm, NoDecode)
     with pytest.raises(PluginError, match="m-proto.*proto-plugin.*missing decode"):

@@ -8,11 +8,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-torch.set_num_threads(1)
-
 from depthsync_tasks.models import efficientnet_lite, pretrained
 from depthsync_tasks.models.efficientnet_lite import EfficientNetLite0, SameConv, load_efficientnet_lite0
 from depthsync_tasks.models.small_depth import SmallModelConfig, SmallVideoDepthNet
+
+torch.set_num_threads(1)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 TINY = dict(
@@ -44,7 +44,8 @@ def test_pyramid_shapes_and_loading_checks(tmp_path):
     torch.save(net.state_dict(), path)
     trunk = load_efficientnet_lite0(path)
     feats = trunk.features(torch.rand(2, 3, 64, 96))
-    assert [tuple(f.shape[1:]) for f in feats] == [(c, 64 // s, 96 // s) for c, s in zip(efficientnet_lite.PYRAMID_CHANNELS, (4, 8, 16, 32))]
+    assert [tuple(f.shape[1:]) for f in feats] == [
+        (c, 64 // s, 96 // s) for c, s in zip(efficientnet_lite.PYRAMID_CHANNELS, (4, 8, 16, 32))]
     with pytest.raises(RuntimeError, match="without its head"):
         trunk(torch.rand(1, 3, 32, 32))
     with pytest.raises(ValueError, match="sha256"):

@@ -104,7 +104,8 @@ def test_a_video_in_use_is_skipped(made, store, capsys):
     with s.lock_video(made["latest"]["video"]):
         assert cli.main(["prune", store, "--apply"]) == 0
         captured = capsys.readouterr()
-    assert f"skipped video {made['latest']['video']!r}: video " in captured.err and "is in use by process" in captured.err
+    assert (f"skipped video {made['latest']['video']!r}: video " in captured.err
+            and "is in use by process" in captured.err)
     assert "removed 0 nodes" in captured.out
     assert len(prune(store)["would_remove"]) == 2  # still there
 

@@ -36,7 +36,8 @@ def write_tum(folder, scene):
         cv2.imwrite(str(folder / "depth" / f"{ts:.6f}.png"), np.round(scene.depth[t] * 5000).astype(np.uint16))
         rgb_lines.append(f"{ts:.6f} rgb/{ts:.6f}.png")
         depth_lines.append(f"{ts:.6f} depth/{ts:.6f}.png")
-        gt_lines.append(f"{ts:.6f} " + " ".join(f"{v:.9f}" for v in (*scene.poses[t, :3, 3], *_quat_xyzw(scene.poses[t, :3, :3]))))
+        gt_lines.append(f"{ts:.6f} " + " ".join(f"{v:.9f}" for v in (*scene.poses[t, :3, 3],
+                                                                      *_quat_xyzw(scene.poses[t, :3, :3]))))
     (folder / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
     (folder / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     (folder / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
@@ -101,7 +102,8 @@ def test_mp4_has_every_frame_at_the_native_height(tum_run):
         rate = float(stream.average_rate)
     assert len(frames) == FRAMES and abs(rate - 30.0) < 0.5
     assert frames[0].shape[0] == H and frames[0].shape[1] > 2 * W
-    rgb = tum_run["v"].read(f"{decoded(tum_run['v'])}/frames")  # the left panel is the input's RGB (at the native size here)
+    # the left panel is the input's RGB (at the native size here)
+    rgb = tum_run["v"].read(f"{decoded(tum_run['v'])}/frames")
     left = cv2.resize(frames[3][:H, :W], (rgb.shape[2], rgb.shape[1]), interpolation=cv2.INTER_AREA).astype(int)
     assert np.abs(left - rgb[3].astype(int)).mean() < 12
 

@@ -5,8 +5,6 @@ import json
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from test_guidance import AffineDriftModel, drifting_video
 
 from depthsync_tasks.method import guidance
@@ -15,6 +13,8 @@ from depthsync_tasks.method.sampler import WindowResult, denoise_window, initial
 from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
+
+torch.set_num_threads(1)
 
 TIMING_KEYS = {"condition", "denoiser", "vae", "scale_guidance", "geometry_guidance", "post", "total"}
 
@@ -165,7 +165,8 @@ def toy():
     return ToySVDDepthModel(seed=0)
 
 
-@pytest.mark.parametrize("name", [n for n, c in presets().items() if not c.post.anchor])  # known-cameras: test_anchoring.py
+# known-cameras: test_anchoring.py
+@pytest.mark.parametrize("name", [n for n, c in presets().items() if not c.post.anchor])
 def test_every_preset_runs_on_toy_model(toy, name):
     # toy window: n = 8*4*4*4 latent elements, far below the paper's 1.6 M, so the paper's lr
     # would diverge: keep the paper's per-iteration contraction instead (documented in guidance.py)

@@ -6,8 +6,6 @@ import socket
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from depthsync_tasks.models.small_depth import (
     SmallModelConfig,
     SmallVideoDepthNet,
@@ -17,6 +15,8 @@ from depthsync_tasks.models.small_depth import (
 )
 from depthsync_tasks.protocols import BaseDepthModel
 from depthsync_tasks.training.common import export_weights
+
+torch.set_num_threads(1)
 
 TINY = SmallModelConfig(
     height=32, width=48, enc_channels=(8, 8, 16, 16, 16), enc_blocks=(1, 1, 1, 1, 1),

@@ -193,7 +193,8 @@ def test_normals_task_stores_learned_normals_and_caches_them(tmp_path, scene_fol
     from depthsync_flows import tasks
     from depthsync_storage import DepthStore
 
-    s = small_settings(tmp_path / "store.zarr", normals={"kind": "normals", "name": "depthsync-small-normals", "options": {}})
+    s = small_settings(tmp_path / "store.zarr",
+                       normals={"kind": "normals", "name": "depthsync-small-normals", "options": {}})
     settings = s.to_dict()
     vid = DepthStore.open(s.store).claim_video("room", str(scene_folder))
     frames = tasks.decode_frames.fn(settings, str(scene_folder), vid)

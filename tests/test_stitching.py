@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from depthsync_tasks.method.sampler import WindowResult
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.stitching import decode_granule, iter_stitched, stitch_in_pieces
+
+torch.set_num_threads(1)
 
 #: unequal overlaps (2, 4, 1, 0: the last two touch), a window overlapping the one two before it,
 #: a short last window, and a single window

@@ -3,8 +3,6 @@ Euler scheduler, channel-mean decode, disparity output) at toy size with a fixed
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from depthsync_plugins.builtin.depthcrafter import precondition
 from depthsync_plugins.builtin.svd import SVD_SCHEDULER_CONFIG, TOY_SVD_VERSION, ToySVDDepthModel
 from diffusers import EulerDiscreteScheduler, UNetSpatioTemporalConditionModel
@@ -15,6 +13,8 @@ from depthsync_tasks.method.windows import WindowInputs
 from depthsync_tasks.method.stitching import stitch_windows
 from depthsync_tasks.method.windows import plan_windows
 from depthsync_tasks.protocols import BaseDepthModel
+
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +67,8 @@ def test_toy_size_so_every_test_runs_it_on_cpu(model, rgb):
     """The toy model stays toy: a few million weights at most (today 1.7M; the real DepthCrafter has
     about 1.5 billion), and one denoise, decode and re-encode of 8 frames keeps every shape. No wall
     time is asserted (the suite runs on loaded machines); ``benchmarks/throughput.py`` measures speed."""
-    sizes = {name: sum(p.numel() for p in getattr(model, name).parameters()) for name in ("unet", "vae", "image_encoder")}
+    sizes = {name: sum(p.numel() for p in getattr(model, name).parameters())
+             for name in ("unet", "vae", "image_encoder")}
     assert sum(sizes.values()) < 3_000_000, sizes
     cond = model.encode_condition(rgb)
     z = torch.randn(8, 4, 8, 8)
@@ -94,7 +95,8 @@ def test_preconditioning_matches_svd_euler_scheduler(model):
         out = sched.step(v, t, z)
         x0 = c_skip * z + c_out * v
         assert torch.allclose(out.pred_original_sample, x0, rtol=1e-4, atol=1e-5)
-        assert torch.allclose(out.prev_sample, z + (float(ours[i + 1]) - sigma) * (z - x0) / sigma, rtol=1e-4, atol=1e-4)
+        assert torch.allclose(out.prev_sample, z + (float(ours[i + 1]) - sigma) * (z - x0) / sigma,
+                              rtol=1e-4, atol=1e-4)
         z = out.prev_sample
 
 
@@ -134,7 +136,8 @@ def test_decode_chunking_passes_num_frames(monkeypatch):
     m = ToySVDDepthModel(seed=0, decode_chunk_size=3)
     seen = []
     orig = m.vae.decode
-    monkeypatch.setattr(m.vae, "decode", lambda z, num_frames: (seen.append((len(z), num_frames)), orig(z, num_frames=num_frames))[1])
+    monkeypatch.setattr(m.vae, "decode",
+                        lambda z, num_frames: (seen.append((len(z), num_frames)), orig(z, num_frames=num_frames))[1])
     assert m.decode(torch.zeros(7, 4, 8, 8)).shape == (7, 64, 64)
     assert seen == [(3, 3), (3, 3), (1, 1)]
 

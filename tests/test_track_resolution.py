@@ -117,9 +117,11 @@ def test_parse_track_resolution():
 @pytest.mark.parametrize("argv, expected", [
     ([], ("lk", {}, None)),
     (["--preset", "tracked-cameras"], ("dis", {"grid_spacing": 16, "border": 16}, "x4")),
-    (["--preset", "tracked-cameras", "--tracker-option", "grid_spacing=8"], ("dis", {"grid_spacing": 8, "border": 16}, "x4")),
+    (["--preset", "tracked-cameras", "--tracker-option", "grid_spacing=8"],
+     ("dis", {"grid_spacing": 8, "border": 16}, "x4")),
     (["--preset", "tracked-cameras", "--tracker", "lk"], ("lk", {}, "x4")),
-    (["--preset", "tracked-cameras", "--track-resolution", "processing"], ("dis", {"grid_spacing": 16, "border": 16}, None)),
+    (["--preset", "tracked-cameras", "--track-resolution", "processing"],
+     ("dis", {"grid_spacing": 16, "border": 16}, None)),
     (["--preset", "known-cameras", "--track-resolution", "native"], ("lk", {}, "native")),
 ])
 def test_a_preset_brings_its_tracker_unless_the_command_line_names_one(argv, expected):

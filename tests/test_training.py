@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from depthsync_tasks import training as tr
 from depthsync_tasks.models.small_depth import SmallModelConfig
+
+torch.set_num_threads(1)
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 TINY_MODEL = SmallModelConfig(
@@ -210,7 +210,8 @@ def test_generic_training_sets_units_and_aspect():
 def test_val_initial_sets_the_score_to_beat(tmp_path):
     seqs = _fake_sequences()
     rng = np.random.default_rng(3)
-    val = [("fakeval", (rng.random((4, 32, 48, 3)) * 255).astype(np.uint8), np.full((4, 32, 48), 2.0, np.float32) + rng.random((4, 32, 48)).astype(np.float32))]
+    val = [("fakeval", (rng.random((4, 32, 48, 3)) * 255).astype(np.uint8),
+            np.full((4, 32, 48), 2.0, np.float32) + rng.random((4, 32, 48)).astype(np.float32))]
     cfg = _cfg(tmp_path, steps=2, val_every=2, val_initial=True, val_window=4, exclude_real=("fake1",))
     trainer = tr.Trainer(cfg, real=seqs, val_real=val, log=lambda m: None)
     st = trainer.run()

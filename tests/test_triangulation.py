@@ -32,7 +32,8 @@ def test_exact_tracks_triangulate_to_the_scene_points_and_depths(room):
     vis0 = ok & tr.visible[:, 0]
     z = (X[vis0] @ w2c[0, :3, :3].T + w2c[0, :3, 3])[:, 2]
     xy = tr.points[vis0, 0]
-    z_true = G.sample_bilinear(__import__("torch").from_numpy(depth[:1]), __import__("torch").from_numpy(xy.astype(np.float64))[None])[0].numpy()
+    z_true = G.sample_bilinear(__import__("torch").from_numpy(depth[:1]),
+                               __import__("torch").from_numpy(xy.astype(np.float64))[None])[0].numpy()
     assert np.median(np.abs(z - z_true) / z_true) < 0.01
     # world frame and scale follow the cameras: scaling the translations scales the points
     w2c2 = w2c.copy()

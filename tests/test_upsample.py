@@ -159,7 +159,8 @@ def test_gated_joint_bilateral_blends_the_plain_result_with_bilinear_by_the_gate
     plain = upsample_joint_bilateral(low, rgb, gate_tau=None)
     bil = upsample_bilinear(low, h * f, w * f)
     alpha = edge_gate(torch.from_numpy(low), tau)[:, None]
-    alpha = torch.nn.functional.interpolate(alpha, size=(h * f, w * f), mode="bilinear", align_corners=False)[:, 0].numpy()
+    alpha = torch.nn.functional.interpolate(alpha, size=(h * f, w * f), mode="bilinear",
+                                            align_corners=False)[:, 0].numpy()
     got = upsample_joint_bilateral(low, rgb, gate_tau=tau)
     np.testing.assert_allclose(got, alpha * plain + (1 - alpha) * bil, rtol=1e-5, atol=1e-6)
     # on the flat part (away from its border) the result is the flat value, the texture is not printed

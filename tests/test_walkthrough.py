@@ -109,7 +109,8 @@ def test_synthetic_walk_dataset_is_rendered_once_and_reused(tmp_path):
     os.remove(os.path.join(ds.path, ".complete"))
     os.remove(os.path.join(ds.path, "rgb", "000005.png"))
     B.parse_dataset("synthetic-walk=910002:12:2", str(tmp_path))
-    assert os.path.exists(os.path.join(ds.path, "rgb", "000005.png")) and os.path.exists(os.path.join(ds.path, ".complete"))
+    assert (os.path.exists(os.path.join(ds.path, "rgb", "000005.png"))
+            and os.path.exists(os.path.join(ds.path, ".complete")))
     assert B.walk_rooms(1000) == 4 and B.walk_rooms(100) == 2 and B.walk_rooms(10**5) == 8
     for bad in ("synthetic-walk=12", "synthetic-walk=a:12", "synthetic-walk=1:2:3:4", "synthetic-walk=1:1"):
         with pytest.raises(ValueError, match="synthetic-walk"):
@@ -136,7 +137,8 @@ def test_synthetic_walk_at_a_source_resolution(tmp_path):
             B.parse_dataset(bad, str(tmp_path), render=False)
 
 
-@pytest.mark.parametrize("lineage", ["plugins/weights/depthsync-small.json", "benchmarks/report/long-synthetic/walk-weights/weights.json"])
+@pytest.mark.parametrize("lineage", ["plugins/weights/depthsync-small.json",
+                                     "benchmarks/report/long-synthetic/walk-weights/weights.json"])
 def test_benchmark_walk_seed_is_held_out_of_the_measured_weights_training(lineage):
     """The seed of the measured walkthrough is outside the synthetic seeds (rooms and walkthroughs)
     that the shipped weights and the walkthrough report's weights were trained and validated on
@@ -148,7 +150,8 @@ def test_benchmark_walk_seed_is_held_out_of_the_measured_weights_training(lineag
     val = range(cfg["val_synthetic_seed"], cfg["val_synthetic_seed"] + cfg.get("val_synthetic", 4))
     assert SEED not in train and SEED not in val
     if syn.get("walkthrough", 0) > 0:  # walkthrough i of the pool: seed walk_seed_offset + seed_offset + i
-        walk_train = range(syn["walk_seed_offset"] + syn["seed_offset"], syn["walk_seed_offset"] + syn["seed_offset"] + syn["max_scenes"])
+        walk_train = range(syn["walk_seed_offset"] + syn["seed_offset"],
+                           syn["walk_seed_offset"] + syn["seed_offset"] + syn["max_scenes"])
         walk_val = range(cfg["val_walk_seed"], cfg["val_walk_seed"] + cfg["val_walkthrough"])
         assert SEED not in walk_train and SEED not in walk_val
         assert not set(walk_val) & set(walk_train)
@@ -203,5 +206,6 @@ def test_two_runs_rendering_one_walk_keep_the_first_complete_folder(tmp_path, mo
     # an interrupted render (no marker) is redone
     os.remove(os.path.join(path, ".complete"))
     again = B.synthetic_walk_folder(5, 8, 1, root)
-    assert again == path and os.path.exists(os.path.join(path, ".complete")) and not os.path.exists(os.path.join(path, "first.txt"))
+    assert (again == path and os.path.exists(os.path.join(path, ".complete"))
+            and not os.path.exists(os.path.join(path, "first.txt")))
     assert len(os.listdir(os.path.join(path, "rgb"))) == 8

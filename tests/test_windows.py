@@ -2,9 +2,9 @@
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from depthsync_tasks.method.windows import blend_weights, plan_windows, window_overlaps
+
+torch.set_num_threads(1)
 
 
 def depthcrafter_loop(T, size, overlap):
@@ -41,8 +41,9 @@ def test_plan_windows_cover_video_and_share_overlap(T, size, overlap):
 
 @pytest.mark.parametrize(
     "args,msg",
-    [((10, 5, 5), "overlap must be smaller"), ((10, 5, 7), "overlap must be smaller"), ((10, 5, -1), "overlap must be >= 0"),
-     ((0, 5, 1), "num_frames"), ((10, 0, 0), "size"), ((10.0, 5, 1), "num_frames must be an int")],
+    [((10, 5, 5), "overlap must be smaller"), ((10, 5, 7), "overlap must be smaller"),
+     ((10, 5, -1), "overlap must be >= 0"), ((0, 5, 1), "num_frames"), ((10, 0, 0), "size"),
+     ((10.0, 5, 1), "num_frames must be an int")],
 )
 def test_plan_windows_errors(args, msg):
     with pytest.raises(ValueError, match=msg):

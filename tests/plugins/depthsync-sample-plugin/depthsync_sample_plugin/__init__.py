@@ -48,4 +48,5 @@ def depthsync_register_trackers():
 
 @hookimpl
 def depthsync_register_normal_estimators():
-    return [Registration("sample-fronto", FrontoParallelNormals.version, FrontoParallelNormals, "sample: fronto-parallel")]
+    return [Registration("sample-fronto", FrontoParallelNormals.version, FrontoParallelNormals,
+                         "sample: fronto-parallel")]
