@@ -1,4 +1,4 @@
-"""Typed protocols for the three kinds of pluggable components.
+"""Typed protocols for the four kinds of pluggable components.
 
 Conventions (shared by the whole package, see ``docs/architecture.md#conventions``):
 
@@ -202,10 +202,48 @@ class NormalEstimator(Protocol):
 
 
 @dataclass
+class Cameras:
+    """Per-frame cameras of a video, what a :class:`CameraEstimator` returns.
+
+    poses: ``[T,4,4]`` float64 camera-to-world (camera axes x right, y down, z forward); the rows of
+        frames that are not registered are anything finite or NaN: they are not read.
+    intrinsics: ``[3,3]`` float64 pinhole matrix at the frames' (processing) resolution, the one camera
+        of the video (the input's when it was given one and the estimator kept it).
+    registered: ``[T]`` bool, the frames the estimator could place; only their poses are used.
+    info: JSON-able facts of the estimation (e.g. ``{"why": ...}`` when few frames were registered,
+        a reprojection error, the model's folder).
+    """
+
+    poses: np.ndarray
+    intrinsics: np.ndarray
+    registered: np.ndarray
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@runtime_checkable
+class CameraEstimator(Protocol):
+    """Estimates the cameras of a whole video.
+
+    ``estimate(frames, intrinsics=None, workdir=None)``: the decoded frames ``[T,H,W,3]`` uint8 at the
+    processing resolution, the input's intrinsics ``[3,3]`` at that resolution when it has them (else
+    None: the estimator calibrates), and ``workdir``, a folder that outlives the run for the
+    estimator's own files (a feature database, a reconstruction), the same folder for the same inputs
+    and options -> :class:`Cameras`. Frames it cannot place are ``registered = False``; failing to
+    place enough of them is a result (say why in ``info["why"]``), not an exception.
+    """
+
+    name: str
+    version: str
+
+    def estimate(self, frames: np.ndarray, intrinsics: np.ndarray | None = None,
+                 workdir: str | None = None) -> Cameras: ...
+
+
+@dataclass
 class ComponentInfo:
     """What the plugin manager knows of one registered component."""
 
-    kind: Literal["model", "tracker", "normals"]
+    kind: Literal["model", "tracker", "normals", "cameras"]
     name: str
     version: str
     package: str

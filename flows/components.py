@@ -18,7 +18,8 @@ _LOCK = threading.Lock()
 _INSTANCES: dict[tuple[str, str, str], Any] = {}
 _REGISTRY: Registry | None = None
 
-KIND_LABEL = {"model": "base model", "tracker": "tracker", "normals": "normal estimator"}
+KIND_LABEL = {"model": "base model", "tracker": "tracker", "normals": "normal estimator",
+              "cameras": "camera estimator"}
 
 
 def registry() -> Registry:

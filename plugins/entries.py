@@ -12,16 +12,18 @@ from dataclasses import dataclass
 from typing import Any
 
 from depthsync_plugins.hookspecs import Registration
-from depthsync_tasks.protocols import BaseDepthModel, NormalEstimator, PointTracker
+from depthsync_tasks.protocols import BaseDepthModel, CameraEstimator, NormalEstimator, PointTracker
 
 #: kind -> (the hook that registers it, the protocol a built component must satisfy)
 KINDS = {
     "model": ("depthsync_register_models", BaseDepthModel),
     "tracker": ("depthsync_register_trackers", PointTracker),
     "normals": ("depthsync_register_normal_estimators", NormalEstimator),
+    "cameras": ("depthsync_register_camera_estimators", CameraEstimator),
 }
 
-KIND_LABEL = {"model": "base model", "tracker": "tracker", "normals": "normal estimator"}
+KIND_LABEL = {"model": "base model", "tracker": "tracker", "normals": "normal estimator",
+              "cameras": "camera estimator"}
 
 HOOK_NAMES = tuple(h for h, _ in KINDS.values())
 

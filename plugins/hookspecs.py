@@ -38,8 +38,8 @@ class Registration:
             so bump it whenever its output changes.
         factory: ``factory(**options) -> component``. For models the component satisfies
             ``depthsync_tasks.protocols.BaseDepthModel``; for trackers ``PointTracker``; for normal
-            estimators ``NormalEstimator``. Options come from the command line
-            (``--model-option key=value``), each value parsed as JSON when it parses (``3`` -> int,
+            estimators ``NormalEstimator``; for camera estimators ``CameraEstimator``. Options come from the
+            command line (``--model-option key=value``), each value parsed as JSON when it parses (``3`` -> int,
             ``0.5`` -> float, ``true`` -> bool, ``[1,2]`` -> list), else the string; validate
             them in the factory and raise ``TypeError``/``ValueError`` (a missing file:
             ``FileNotFoundError``) with a message naming the option: the user sees it as one line.
@@ -87,4 +87,15 @@ def depthsync_register_normal_estimators() -> list[Registration]:
     Each ``Registration.factory(**options)`` must return an object satisfying
     ``depthsync_tasks.protocols.NormalEstimator``: ``estimate(rgb [T,3,H,W]) -> [T,3,H,W]`` unit
     normals in camera axes (x right, y down, z forward), or ``None`` to disable the normal loss.
+    """
+
+
+@hookspec
+def depthsync_register_camera_estimators() -> list[Registration]:
+    """Return camera estimators to register.
+
+    Each ``Registration.factory(**options)`` must return an object satisfying
+    ``depthsync_tasks.protocols.CameraEstimator``: ``estimate(frames [T,H,W,3] uint8, intrinsics [3,3] or
+    None, workdir) -> Cameras`` with camera-to-world ``poses [T,4,4]``, ``intrinsics [3,3]``,
+    ``registered [T]`` bool and an ``info`` dict.
     """

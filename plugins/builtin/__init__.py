@@ -254,3 +254,45 @@ def depthsync_register_normal_estimators() -> list[Registration]:
             f"converted to camera axes x right, y down, z forward, facing the camera; library: {_lib('diffusers')}",
         ),
     ]
+
+
+# ---------------------------------------------------------------------- camera estimators (issue 42)
+def _input_cameras(**options: Any):
+    from depthsync_plugins.builtin.cameras import InputCameras
+
+    return InputCameras(**options)
+
+
+def _file_cameras(**options: Any):
+    from depthsync_plugins.builtin.cameras import FileCameras
+
+    return FileCameras(**options)
+
+
+def _file_cameras_version_for(**options: Any) -> str:
+    from depthsync_plugins.builtin.cameras import file_version
+
+    return file_version(**options)
+
+
+def _colmap(**options: Any):
+    from depthsync_plugins.builtin.colmap import ColmapCameras
+
+    return ColmapCameras(**options)
+
+
+@hookimpl
+def depthsync_register_camera_estimators() -> list[Registration]:
+    from depthsync_plugins.builtin.cameras import FILE_CAMERAS_VERSION, INPUT_CAMERAS_VERSION
+    from depthsync_plugins.builtin.colmap import COLMAP_VERSION, pycolmap_version
+
+    return [
+        Registration("input", INPUT_CAMERAS_VERSION, _input_cameras,
+                     "the input's own camera poses (a dataset's, the generic folder format's poses.txt)"),
+        Registration("file", FILE_CAMERAS_VERSION, _file_cameras, version_for=_file_cameras_version_for,
+                     description="cameras from a file: path= a COLMAP model folder (text or binary), a TUM "
+                     "trajectory or a poses.txt"),
+        Registration("colmap", COLMAP_VERSION, _colmap,
+                     "structure from motion with pycolmap: SIFT, sequential matching, global (or incremental) "
+                     f"mapper, one SIMPLE_RADIAL camera self-calibrated; library: pycolmap {pycolmap_version()}"),
+    ]
