@@ -12,17 +12,16 @@ import json
 import os
 import subprocess
 import sys
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)
-
 from depthsync_tasks import training as tr
 from depthsync_tasks.models.small_depth import SmallModelConfig
+
+torch.set_num_threads(1)
 
 TINY_MODEL = SmallModelConfig(
     height=32, width=48, enc_channels=(8, 8, 16, 16, 16), enc_blocks=(1, 1, 1, 1, 1),
@@ -143,7 +142,8 @@ def test_depthsync_train_resume_payload_exits_2_with_one_line(tmp_path):
     """The installed command, end to end: exit status 2, one line, no traceback, no marker."""
     marker = tmp_path / "marker"
     ck = _plant(tmp_path / "run" / "last.pt", marker)
-    r = subprocess.run([sys.executable, "-m", "depthsync_flows.cli", "train", "--out", str(tmp_path / "run"), "--resume"],
+    r = subprocess.run([sys.executable, "-m", "depthsync_flows.cli", "train", "--out", str(tmp_path / "run"),
+                        "--resume"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2, r
     assert not marker.exists()
