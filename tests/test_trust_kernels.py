@@ -22,6 +22,7 @@ pytestmark = pytest.mark.skipif(_kernels._compiler() is None, reason="no C compi
 
 _CHILD = r"""
 import json, warnings
+import torch
 from depthsync_tasks.method.losses import _kernels
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
