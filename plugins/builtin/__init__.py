@@ -25,6 +25,16 @@ def _small(**options: Any):
     return SmallDepthModel(**options)
 
 
+#: the oracle's version (``oracle.ORACLE_VERSION``, checked equal in tests/test_oracle.py)
+ORACLE_VERSION = "1"
+
+
+def _oracle(**options: Any):
+    from depthsync_plugins.builtin.oracle import OracleDepthModel
+
+    return OracleDepthModel(**options)
+
+
 def _depthcrafter(**options: Any):
     from depthsync_plugins.builtin.depthcrafter import DepthCrafterModel
 
@@ -170,6 +180,14 @@ def depthsync_register_models() -> list[Registration]:
             _toy_svd,
             "SVD-family video depth model (diffusers UNet + temporal VAE, DepthCrafter conditioning) at toy size, "
             "seeded random weights: for tests",
+        ),
+        Registration(
+            "oracle",
+            ORACLE_VERSION,
+            _oracle,
+            "an instrument for testing the method, not a depth estimator: reads the input's ground truth "
+            "(--model-option source=PATH, the input's path); exact posterior-mean denoiser of the window's affine "
+            "map of a belief (the ground truth with seeded errors, one `error` dial); docs/oracle.md",
         ),
         Registration(
             "depthcrafter",
