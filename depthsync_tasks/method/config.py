@@ -101,6 +101,14 @@ class ScaleGuidanceConfig:
     decay: float = setting(0.98, Range(0, 1, low_open=True))
     decay_every: int = setting(100, _count(1, 10_000_000))
     early_stop: float = setting(5e-4, Range(0, _INF, high_open=True))
+    #: what ends the iterations early: "absolute", the loss below ``early_stop`` (the paper's 5e-4, a
+    #: figure in the SVD VAE's latent units); "relative", the loss below ``early_stop_ratio`` times the
+    #: step's first loss (the same in every latent space: with a fixed target each iteration shrinks the
+    #: loss by a fixed factor, so it is a number of iterations); "auto", "absolute" where the model's
+    #: latent is the paper's (``guidance.paper_latent``), else "relative" (docs/oracle.md, "Early stop")
+    early_stop_mode: str = setting("absolute", choices=("absolute", "relative", "auto"), hash_omits="absolute")
+    #: the "relative" early stop: the loss's fraction of the step's first loss (1e-4: the residual at 1 %)
+    early_stop_ratio: float = setting(1e-4, Range(0, 1), hash_omits=1e-4)
     #: "paper": use lr as written with the mean-over-elements MSE (the paper's normalisation);
     #: "contraction": rescale lr by n / PAPER_LATENT_ELEMENTS so that each iteration shrinks the
     #: residual by the same factor as in the paper's 90x4x56x80 window.

@@ -40,6 +40,9 @@ For the scale loss ``L = mean((x0 - target)^2)`` over the ``n`` latent elements 
 is evaluated before each update; the loop ends when ``L_k < early_stop``) is therefore a scalar
 recurrence too: :func:`scale_guidance_closed_form` gives exactly what
 :func:`scale_guidance_iterative` (autograd, step by step) gives, including the iteration count.
+The threshold is ``scale.early_stop`` itself (``scale.early_stop_mode = "absolute"``, the paper's, in
+its SVD latent units) or ``scale.early_stop_ratio * L_0`` ("relative", the same in every latent space:
+it stops at the first ``k`` with ``P_k^2 < ratio``); :func:`early_stop_threshold` gives it.
 
 Divergence: ``|1 - 2 s c / n| >= 1`` (i.e. ``s c / n >= 1``) makes the residual grow or
 oscillate without decay. Both functions raise :class:`ScaleGuidanceDivergenceError` naming the
@@ -261,11 +264,40 @@ def scale_guidance(
     target = scale_target(model, x0_hat, prev_values, overlap, cfg.fit)
     lr = effective_lr(cfg, base_lr, x0_hat.numel())
     run = scale_guidance_closed_form if cfg.closed_form else scale_guidance_iterative
-    x0_new, info = run(
-        x0_hat, target.latents.to(x0_hat), sigma, lr, cfg.max_iters, cfg.decay, cfg.decay_every, cfg.early_stop
-    )
+    target_latents = target.latents.to(x0_hat)
+    mode, threshold = early_stop_threshold(cfg, model, x0_hat, target_latents)
+    x0_new, info = run(x0_hat, target_latents, sigma, lr, cfg.max_iters, cfg.decay, cfg.decay_every, threshold)
     info.update(scale=target.scale, shift=target.shift, base_lr=float(base_lr), lr_mode=cfg.lr_mode)
+    if cfg.early_stop_mode != "absolute":
+        info.update(early_stop_mode=mode, early_stop_threshold=float(threshold))
     return x0_new, info
+
+
+def paper_latent(model: Any) -> bool:
+    """Whether ``model``'s latent space is the paper's (the SD / SVD VAE's: 4 channels at 1/8 of the
+    resolution, in which the paper's absolute early stop 5e-4 was set): the model's own
+    ``paper_latent`` attribute where it states one, else ``latent_channels == 4 and latent_scale == 8``."""
+    stated = getattr(model, "paper_latent", None)
+    if stated is not None:
+        return bool(stated)
+    return int(getattr(model, "latent_channels", 0)) == 4 and int(getattr(model, "latent_scale", 0)) == 8
+
+
+def early_stop_threshold(
+    cfg: ScaleGuidanceConfig, model: Any, x0: torch.Tensor, target: torch.Tensor
+) -> tuple[str, float]:
+    """The mode in force and the absolute loss below which the iterations stop (``cfg.early_stop_mode``):
+    ``early_stop`` ("absolute"), or ``early_stop_ratio`` times the first loss ``mean((x0 - target)^2)``
+    ("relative"); "auto" is "absolute" for a model in the paper's latent space (:func:`paper_latent`)."""
+    mode = cfg.early_stop_mode
+    if mode == "auto":
+        mode = "absolute" if paper_latent(model) else "relative"
+    if mode == "absolute":
+        return mode, float(cfg.early_stop)
+    if mode == "relative":
+        loss0 = torch.mean((x0.detach().to(torch.float64) - target.detach().to(torch.float64)) ** 2).item()
+        return mode, float(cfg.early_stop_ratio) * loss0
+    raise ValueError(f"scale.early_stop_mode must be 'absolute', 'relative' or 'auto', got {cfg.early_stop_mode!r}")
 
 
 # ---------------------------------------------------------------------- geometry guidance
