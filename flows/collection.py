@@ -11,6 +11,11 @@ run or task runs per video: Prefect's per-run cost would dominate collections of
 A video that fails with a transient I/O error is retried (:func:`is_transient`), bad input never;
 each row says ``attempts`` and, under ``worker``, which process ran it and how many base models it
 loaded for it (``depthsync_flows.worker_cache``).
+
+A video whose every result is already in the store is answered from it before any of this
+(:func:`answer_finished`, what ``depthsync run`` does for one finished video): its row is the
+run's, with ``answered_from_store``, and it costs no flow or task run whatever ``batch`` says.
+Only the videos with work left reach Prefect; a rerun of a finished collection starts none.
 """
 from __future__ import annotations
 
@@ -247,11 +252,9 @@ def process_batch(items: list[tuple[str, str]], settings: dict[str, Any]) -> lis
     return _batch_rows(items, settings)
 
 
-def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool,
-                   batch: int = 0) -> list[dict[str, Any]]:
-    """The rows of every input: one ``video`` flow run each (``batch=0``), or ``batch`` videos
-    per ``process-batch`` task run (on Dask workers when ``parallel``)."""
-    log = tasks.log()
+def claim_ids(sources: list[str], settings: dict[str, Any]) -> list[str]:
+    """The video id of every input, claimed in the store in order (two inputs of one name get
+    distinct ids), with retries after transient failures; no flow run."""
     s = RunSettings.from_dict(settings)
 
     def claim() -> list[str]:
@@ -262,6 +265,74 @@ def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool,
         return ids
 
     ids, _ = with_io_retries(claim, f"store {s.store}")
+    return ids
+
+
+def answer_finished(sources: list[str], ids: list[str], settings: dict[str, Any]) -> dict[int, dict[str, Any]]:
+    """The rows of the inputs whose every result is already in the store, by their index in
+    ``sources``: read with the tasks' plain functions in probe mode (``tasks.probe``), no flow
+    run, no task run, no Prefect API. Each row is what a run of the video reports (frames,
+    windows, metrics, ``computed`` empty, every task under ``cached``) with
+    ``answered_from_store`` set and ``seconds`` the time it took to read. An input with anything
+    missing, or that cannot be read at all, is left out: the collection runs it (and reports its
+    failure) as before."""
+    from depthsync_flows import worker_cache
+    from depthsync_flows.video import run_video
+
+    rows: dict[int, dict[str, Any]] = {}
+    for i, (src, vid) in enumerate(zip(sources, ids)):
+        started = time.perf_counter()
+        try:
+            with tasks.probe():
+                result = run_video(src, settings, vid, probe_only=True)
+        except Exception:  # tasks.NotCached (work left), or an input the run will report on
+            continue
+        with worker_cache.running(vid) as info:  # this process answered it, loading no model
+            pass
+        rows[i] = _row(src, vid, {**result, "worker": info, "attempts": 1, "answered_from_store": True},
+                       time.perf_counter() - started, "")
+    return rows
+
+
+def resume_line(rows: list[dict[str, Any]]) -> str:
+    """"answered from the store: N of M videos, S s each (no flow run); K run" ('' when none was)."""
+    answered = [r for r in rows if r.get("answered_from_store")]
+    if not answered:
+        return ""
+    each = sum(r.get("seconds") or 0.0 for r in answered) / len(answered)
+    return (f"answered from the store: {len(answered)} of {len(rows)} videos, {each:.3f}s each (no flow run); "
+            f"{len(rows) - len(answered)} run")
+
+
+def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool, batch: int = 0,
+                   ids: list[str] | None = None, answer: bool = True) -> list[dict[str, Any]]:
+    """The rows of every input: one ``video`` flow run each (``batch=0``), or ``batch`` videos
+    per ``process-batch`` task run (on Dask workers when ``parallel``).
+
+    ``answer``: first answer every finished video from the store (:func:`answer_finished`) and
+    run only the others. ``ids``: the inputs' video ids when the caller has claimed them."""
+    log = tasks.log()
+    if ids is None:
+        ids = claim_ids(sources, settings)
+    answered = answer_finished(sources, ids, settings) if answer else {}
+    todo = [i for i in range(len(sources)) if i not in answered]
+    ran = _run_videos([sources[i] for i in todo], [ids[i] for i in todo], settings, parallel, batch, log)
+    ran_at = dict(zip(todo, ran))
+    rows = [answered[i] if i in answered else ran_at[i] for i in range(len(sources))]
+    log.info("collection summary:\n%s", format_summary(rows))
+    from depthsync_flows import worker_cache
+
+    for name, n in worker_cache.loads_per_worker(rows).items():
+        log.info("worker %s: %d videos, %d model loads", name, n["videos"], n["model_loads"])
+    return rows
+
+
+def _run_videos(sources: list[str], ids: list[str], settings: dict[str, Any], parallel: bool, batch: int,
+                log) -> list[dict[str, Any]]:
+    """The rows of the inputs run through the tasks, in order (see :func:`run_collection`)."""
+    s = RunSettings.from_dict(settings)
+    if not sources:
+        return []
     log.info("collection: %d videos -> %s (%s)", len(sources), s.store, "parallel on Dask" if parallel else "in turn")
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
@@ -303,16 +374,13 @@ def run_collection(sources: list[str], settings: dict[str, Any], parallel: bool,
             left = len(sources) - i - 1
             el = time.perf_counter() - t0
             log.info("collection: %d/%d done, elapsed %.1fs, ETA %.1fs", i + 1, len(sources), el, el / (i + 1) * left)
-    log.info("collection summary:\n%s", format_summary(rows))
-    from depthsync_flows import worker_cache
-
-    for name, n in worker_cache.loads_per_worker(rows).items():
-        log.info("worker %s: %d videos, %d model loads", name, n["videos"], n["model_loads"])
     return rows
 
 
 def format_summary(rows: list[dict[str, Any]]) -> str:
-    """The summary table: video, frames, windows, status, seconds, AbsRel / delta1, error."""
+    """The summary table: video, frames, windows, status, seconds, AbsRel / delta1, error; then,
+    when some videos were answered from the store, how many and the cost of each
+    (:func:`resume_line`)."""
     header = ["video", "frames", "windows", "status", "seconds", "AbsRel", "d1", "error"]
     table = [header]
     for r in rows:
@@ -330,7 +398,8 @@ def format_summary(rows: list[dict[str, Any]]) -> str:
     lines = []
     for row in table:
         lines.append("  ".join(c.ljust(w) for c, w in zip(row[:-1], widths)) + ("  " + row[-1] if row[-1] else ""))
-    return "\n".join(line.rstrip() for line in lines)
+    resumed = resume_line(rows)
+    return "\n".join([line.rstrip() for line in lines] + ([resumed] if resumed else []))
 
 
 def error_text(r: dict[str, Any]) -> str:
@@ -368,9 +437,10 @@ def make_task_runner(runner: str):
 
 @flow(name="collection", validate_parameters=False)
 def collection_flow(sources: list[str], settings: dict[str, Any], parallel: bool = False,
-                    batch: int = 0) -> list[dict[str, Any]]:
-    """Every input of the collection through the ``video`` flow; a summary row per video."""
-    return run_collection(sources, settings, parallel, batch)
+                    batch: int = 0, ids: list[str] | None = None, answer: bool = True) -> list[dict[str, Any]]:
+    """Every input of the collection through the ``video`` flow; a summary row per video (``ids``,
+    ``answer``: see :func:`run_collection`)."""
+    return run_collection(sources, settings, parallel, batch, ids=ids, answer=answer)
 
 
 def api_for_workers():
@@ -402,9 +472,32 @@ def run(sources: list[str], settings: dict[str, Any], runner: str = "local", bat
 
     ``dask://HOST:PORT``: the cluster's workers must see the store and have ``PREFECT_API_URL``
     set to the same Prefect API as this process.
+
+    Every video whose results are all in the store is answered from it first
+    (:func:`answer_finished`), before any flow or task run and whatever ``batch`` says; the flow
+    runs only the videos with work left, and when none has any, Prefect is not started at all
+    (no flow run, no temporary server, no Dask cluster).
     """
-    if runner in ("local", "", None):
-        return collection_flow(sources, settings, parallel=False, batch=batch)
-    task_runner = make_task_runner(runner)
-    with api_for_workers():
-        return collection_flow.with_options(task_runner=task_runner)(sources, settings, parallel=True, batch=batch)
+    log = tasks.log()
+    t0 = time.perf_counter()
+    ids = claim_ids(sources, settings)
+    t_claim = time.perf_counter() - t0
+    answered = answer_finished(sources, ids, settings)
+    todo = [i for i in range(len(sources)) if i not in answered]
+    if answered:
+        each = sum(r["seconds"] for r in answered.values()) / len(answered)
+        log.info("collection: %d of %d videos answered from the store (%.4fs each; ids claimed in %.2fs, the store "
+                 "read in %.2fs), %d with work left", len(answered), len(sources), each, t_claim,
+                 time.perf_counter() - t0 - t_claim, len(todo))
+    ran: list[dict[str, Any]] = []
+    if todo:
+        args = ([sources[i] for i in todo], settings)
+        kw = {"batch": batch, "ids": [ids[i] for i in todo], "answer": False}
+        if runner in ("local", "", None):
+            ran = collection_flow(*args, parallel=False, **kw)
+        else:
+            task_runner = make_task_runner(runner)
+            with api_for_workers():
+                ran = collection_flow.with_options(task_runner=task_runner)(*args, parallel=True, **kw)
+    ran_at = dict(zip(todo, ran))
+    return [answered[i] if i in answered else ran_at[i] for i in range(len(sources))]

@@ -14,6 +14,7 @@ from depthsync_flows.cli.common import (
     build_settings,
     check_input,
     print_json,
+    stderr_log,
 )
 
 
@@ -34,10 +35,15 @@ def add_parser(sub: Any) -> None:
 
 
 def report_collection(rows: list[dict[str, Any]], as_json: bool) -> int:
-    from depthsync_flows.collection import format_summary
+    """The rows as JSON or the summary table (whose last line, when videos were answered from
+    the store, says how many and what each cost; with ``--json`` that line goes to stderr); the
+    exit status."""
+    from depthsync_flows.collection import format_summary, resume_line
 
     if as_json:
         print_json(rows)
+        if resume_line(rows):
+            stderr_log(resume_line(rows))
     else:
         print(format_summary(rows))
     failed = [r for r in rows if r["status"] != "completed"]
