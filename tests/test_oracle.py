@@ -347,3 +347,46 @@ def test_geometry_guidance_test_fails_when_flipped(short_window, monkeypatch):
     _flip_geometry(monkeypatch)
     geo = _geometry_run(short_window, "geometry")
     assert not geo < 0.5 * base, (base, geo)
+
+
+# ---------------------------------------------------------------------- the early stop (docs/oracle.md, lead 1)
+class _Latent:
+    def __init__(self, channels, scale, stated=None):
+        self.latent_channels, self.latent_scale = channels, scale
+        if stated is not None:
+            self.paper_latent = stated
+
+
+def test_relative_early_stop_does_not_depend_on_the_latents_units():
+    """The relative stop ends after the same number of iterations however the latent is scaled; the
+    paper's absolute stop does not."""
+    from depthsync_tasks.method import guidance
+    from depthsync_tasks.method.config import ScaleGuidanceConfig
+
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.randn(4, 16, 6, 8, generator=g)
+    target = x0 + 0.05 * torch.randn(4, 16, 6, 8, generator=g)
+    model = _Latent(16, 4)
+
+    def iters(cfg, unit):
+        _, thr = guidance.early_stop_threshold(cfg, model, x0 * unit, target * unit)
+        lr = 0.2 * x0.numel() / guidance.forward_guidance_factor(0.5)  # each iteration: residual x 0.6
+        _, info = guidance.scale_guidance_closed_form(x0 * unit, target * unit, 0.5, lr, 1000, 1.0, 100, thr)
+        return info["iters"]
+
+    rel = ScaleGuidanceConfig(early_stop_mode="relative", early_stop_ratio=1e-4)
+    assert iters(rel, 1.0) == iters(rel, 10.0) == iters(rel, 0.1) == 10  # 0.6^(2k) < 1e-4 from k = 10
+    absolute = ScaleGuidanceConfig()
+    assert iters(absolute, 0.1) < iters(absolute, 1.0) < iters(absolute, 10.0)
+
+
+def test_auto_early_stop_keeps_the_paper_figure_in_the_papers_latent():
+    from depthsync_tasks.method import guidance
+    from depthsync_tasks.method.config import ScaleGuidanceConfig
+
+    x0, target = torch.zeros(2, 4, 2, 2), torch.ones(2, 4, 2, 2)
+    auto = ScaleGuidanceConfig(early_stop_mode="auto")
+    assert guidance.early_stop_threshold(auto, _Latent(4, 8), x0, target) == ("absolute", 5e-4)
+    assert guidance.early_stop_threshold(auto, _Latent(64, 8), x0, target) == ("relative", pytest.approx(1e-4))
+    assert guidance.early_stop_threshold(auto, _Latent(4, 8, stated=False), x0, target)[0] == "relative"
+    assert guidance.paper_latent(_Latent(64, 8, stated=True))
