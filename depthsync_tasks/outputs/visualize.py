@@ -3,7 +3,8 @@
 * ``colorize(values [T,H,W]) -> uint8 [T,H,W,3]``: a perceptual colour map (turbo by default, or
   any matplotlib colour map by name), applied through a 256-entry lookup table in numpy.
 * ``write_video(frames uint8 [T,H,W,3], path, fps)``: mp4 through PyAV (H.264, or MPEG-4 part 2 when
-  libx264 is not available); odd sizes are padded by one pixel (edge replicated) to even.
+  libx264 is not available), fast start (the ``moov`` index before the frames); odd sizes are padded
+  by one pixel (edge replicated) to even.
   ``VideoWriter(path, fps)`` writes the same file from frames given in parts (``write(frames)``).
 * ``side_by_side(*videos)``: frames of several ``[T,H,W,3]`` uint8 videos next to each other.
 """
@@ -134,7 +135,9 @@ class VideoWriter:
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         rate = Fraction(self.fps).limit_denominator(1001)
-        self._container = av.open(str(self.path), mode="w")
+        # fast start: the index (moov atom) before the frames, so that a browser plays while it downloads
+        mp4 = self.path.suffix.lower() in (".mp4", ".m4v", ".mov")
+        self._container = av.open(str(self.path), mode="w", options={"movflags": "+faststart"} if mp4 else {})
         if "libx264" in av.codecs_available:
             stream = self._container.add_stream("libx264", rate=rate)
             stream.options = {"crf": str(self.crf), "preset": "fast"}
