@@ -9,6 +9,9 @@ so results of different settings sit side by side)::
             intrinsics            float64 [3,3]     (row, col)              pixels, at processing resolution
             gt/depth              float32 [T,H,W]   metres (z-depth), when the input has it
             gt/poses              float64 [T,4,4]   camera-to-world, when the input has it
+            timestamps            float64 [T]       seconds, the input's own times (TUM rgb.txt, a video's
+                                                    presentation times, the generic format's timestamps.txt),
+                                                    when it has them (decodes made before hold none)
         decode_requests/<key>     a record: which decode a run's request (resolution request, model,
                                   stride, cap) resolved to
         normals/<key>             float32 [T,3,H,W] unit, camera axes x right, y down, z forward
@@ -55,6 +58,7 @@ FRAMES = "frames"
 INTRINSICS = "intrinsics"
 GT_DEPTH = "gt/depth"
 GT_POSES = "gt/poses"
+TIMESTAMPS = "timestamps"
 NORMALS = "normals"
 TRACKS = "tracks"
 WINDOWS = "windows"
@@ -74,6 +78,7 @@ DIMS: dict[str, tuple[str, ...]] = {
     "visible": ("track", "frame"),
     "latents": ("frame", "latent_channel", "latent_y", "latent_x"),
     "values": ("frame", "y", "x"),
+    "timestamps": ("frame",),
 }
 
 #: units by array name
@@ -85,6 +90,7 @@ UNITS: dict[str, str] = {
     "points": "pixels (x, y)",
     "visible": "boolean",
     "latents": "model latent units",
+    "timestamps": "seconds (the input's clock)",
 }
 
 #: arrays whose axis 0 is not the frame axis, and which axis is the frame axis

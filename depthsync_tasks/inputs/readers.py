@@ -2,7 +2,8 @@
 
 ``open_input(path, resolution=None, stride=1, max_frames=None)`` recognises, in this order:
 
-1. **Video files** ``.mp4 .mov .avi .mkv .webm .m4v``: decoded with PyAV, falling back to OpenCV.
+1. **Video files** ``.mp4 .mov .avi .mkv .webm .m4v``: decoded with PyAV, falling back to OpenCV;
+   the frames' presentation times are read from the container (``timestamps``).
 2. **TUM RGB-D folders** (also the Bonn RGB-D Dynamic format): ``rgb.txt`` (``timestamp filename``),
    optional ``depth.txt`` and ``groundtruth.txt`` (``timestamp tx ty tz qx qy qz qw``, camera-to-world).
    Each colour frame takes the depth frame nearest in time and the pose interpolated between the two
@@ -26,6 +27,8 @@
          poses.txt         optional: one camera-to-world 4x4 matrix per line, row-major, 16 numbers,
                            one line per colour frame
          intrinsics.txt    optional: "fx fy cx cy" (or a 3x3 matrix) at the colour frames' resolution
+         timestamps.txt    optional: each colour frame's time in seconds, one per line (increasing),
+                           kept in the store and in the exports' time axes
 
    Camera axes: x right, y down, z forward; pixel centres at integer coordinates (OpenCV).
 5. **Folders of images**: ``.png .jpg .jpeg`` at the top level, in natural name order, with an optional

@@ -74,6 +74,31 @@ def probe_video(path: Path) -> tuple[int | None, int]:
     return stated, got
 
 
+def presentation_times(path: Path, stride: int = 1, max_frames: int | None = None) -> np.ndarray | None:
+    """The kept frames' presentation times in seconds (float64, the container's clock: packet pts x
+    time base, in presentation order), demuxed without decoding; None when the container gives no
+    time for a packet or PyAV cannot read it."""
+    import av
+
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.video:
+                return None
+            stream = container.streams.video[0]
+            tb = stream.time_base
+            pts = []
+            for packet in container.demux(stream):
+                if packet.size:
+                    if packet.pts is None or tb is None:
+                        return None
+                    pts.append(packet.pts)
+    except Exception:  # noqa: BLE001 - no times is an answer (the frames still decode)
+        return None
+    t = np.sort(np.asarray(pts, np.float64)) * float(tb)
+    t = t[::stride]
+    return t[:max_frames] if max_frames is not None else t
+
+
 # ----------------------------------------------------------------------------------------------
 # readers
 # ----------------------------------------------------------------------------------------------
@@ -221,7 +246,8 @@ def open_video_lazy(path: Path, stride, max_frames, strict: bool = False) -> Vid
         count = min(count, max_frames)
     frames = VideoFrames(path, stride, max_frames, strict, count, first.shape, stated)
     return VideoInput(frames=frames, intrinsics=None, gt_depth=None, gt_poses=None, kind="video",
-                      source=str(path), fps=status["fps"] / stride, files=[path], settings=_turned(status))
+                      source=str(path), fps=status["fps"] / stride, files=[path], settings=_turned(status),
+                      timestamps=presentation_times(path, stride, max_frames))
 
 
 def _turned(status: dict) -> dict:
@@ -236,4 +262,5 @@ def open_video(path: Path, stride, max_frames, strict: bool = False) -> VideoInp
     if status["complete"] and status["error"] is None:
         truncated(path, status["stated"], status["decoded"], strict)
     return VideoInput(frames=frames, intrinsics=None, gt_depth=None, gt_poses=None, kind="video",
-                      source=str(path), fps=status["fps"] / stride, files=[path], settings=_turned(status))
+                      source=str(path), fps=status["fps"] / stride, files=[path], settings=_turned(status),
+                      timestamps=presentation_times(path, stride, max_frames))

@@ -128,7 +128,8 @@ def _decode(v: VideoGroup, s: RunSettings, source: str, dk: str, hw: tuple[int, 
     gt = None
     if has_gt:
         gt = v.create_array(decoded_path(base, layout.GT_DEPTH), (T, H, W), np.float32, cache_key=dk,
-                            attrs={"units": "metres", "space": "depth", "invariance": "metric"})
+                            attrs={"units": "metres", "space": "depth", "invariance": "metric",
+                                   "invalid": "0 (no measurement; every valid depth is > 0)"})
     n = 0
     for a, chunk in vi.frames.chunks(DECODE_CHUNK):
         if a + len(chunk) > T:  # a video holding more frames than its packets said (grow)
@@ -147,12 +148,28 @@ def _decode(v: VideoGroup, s: RunSettings, source: str, dk: str, hw: tuple[int, 
     if vi.gt_poses is not None:
         v.write_array(decoded_path(base, layout.GT_POSES), np.asarray(vi.gt_poses, np.float64)[:T], cache_key=dk)
         requires.append(decoded_path(base, layout.GT_POSES))
+    times = input_times(vi, T)
+    if times is not None:  # the input's own clock, for every export with a time axis
+        v.write_array(decoded_path(base, layout.TIMESTAMPS), times, cache_key=dk,
+                      attrs={"units": "seconds", "from": f"the {vi.kind} input's own timestamps"})
+        requires.append(decoded_path(base, layout.TIMESTAMPS))
     # what every later key is made of: the decoded content, not the file's fingerprint
     content = key(input_hash, T, H, W, s.stride, s.max_frames)
     ref = {"key": dk, "path": base, "content": content, "input_hash": input_hash, "frames": T, "height": H,
            "width": W, "has_gt": has_gt, "has_gt_poses": vi.gt_poses is not None, "kind": vi.kind,
-           "fps": float(vi.fps or 0.0)}
+           "fps": float(vi.fps or 0.0), "has_timestamps": times is not None}
     attrs = {"source": source, "input_kind": vi.kind, "input_hash": input_hash, "stride": s.stride,
              "max_frames": s.max_frames, "resolution_request": s.resolution, "ref": ref}
     v.finish(decoded_path(base, layout.FRAMES), dk, attrs=attrs, requires=requires)
     return ref
+
+
+def input_times(vi: Any, T: int) -> np.ndarray | None:
+    """The input's timestamps of its ``T`` decoded frames (float64 seconds, increasing), or None when
+    it has none or they do not fit (fewer than ``T``, not finite, not increasing)."""
+    if vi.timestamps is None:
+        return None
+    t = np.asarray(vi.timestamps, np.float64).reshape(-1)[:T]
+    if len(t) != T or not np.isfinite(t).all() or (T > 1 and not (np.diff(t) > 0).all()):
+        return None
+    return t
