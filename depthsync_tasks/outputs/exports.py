@@ -20,14 +20,16 @@ export never leaves a half-written file under a final name.
   the video in chunks (a histogram of the float32 bit patterns, then one inside the bins that hold
   the ranks asked for), as it gives the median of the fused cloud's voxel size.
 * :func:`write_npz`: ``depth`` float32 ``[T,H,W]``, ``disparity``, ``intrinsics`` ``[3,3]``,
-  ``fps`` and ``meta`` (a JSON string: relative or metric, units, the conversion), the members of
-  ``np.savez_compressed``; :func:`write_npz_frames` / :class:`NpzWriter` write ``[T,...]`` members
-  from their chunks (an ``.npy`` header, then the chunks' bytes in C order, deflated as they come).
+  ``fps``, ``timestamps`` (the export's) and ``meta`` (a JSON string: relative or metric, units, the
+  conversion), the members of ``np.savez_compressed``; :func:`write_npz_frames` / :class:`NpzWriter`
+  write ``[T,...]`` members from their chunks (an ``.npy`` header, then the chunks' bytes in C order,
+  deflated as they come).
 * :func:`write_png16`: a folder of 16-bit PNGs, ``value / scale`` = the stored quantity, the scale
   in ``depth.json`` beside them (0 = invalid).
-* :func:`write_exr`: a folder of float32 single-channel (``Z``) OpenEXR files, via the ``OpenEXR``
-  package (OpenCV's registry wheels are built without an EXR codec; imageio needs a FreeImage
-  binary downloaded at run time).
+* :func:`write_exr`: a folder of float32 OpenEXR files, via the ``OpenEXR`` package, the depth in
+  two channels holding the same values (:data:`EXR_CHANNELS`): ``Y`` (the luminance channel, which
+  OpenCV's EXR codec and FreeImage read as a single-channel float image; a file with only ``Z``
+  reads as zeros there) and ``Z`` (the depth channel compositing tools, Nuke and Blender, look for).
 * :func:`write_ply` / :func:`frame_points` / :func:`fused_points`: binary little-endian PLY with
   ``x y z`` float32 and ``red green blue`` uint8; camera axes x right, y down, z forward.
   :class:`FusedCloud` builds the fused cloud frame by frame (voxel sums in the points' order, so
@@ -59,8 +61,8 @@ from depthsync_tasks.outputs.files import atomic_file, atomic_folder
 
 __all__ = ["COLOUR_MAP", "COLOUR_RANGE", "robust_range", "OrderStats", "colour_bar", "depth_colour_video",
            "depth_colour_frames", "colour_info", "write_npz", "write_npz_frames", "NpzWriter", "write_png16",
-           "write_png16_frames",
-           "png16_scale", "png16_scale_for_max", "write_exr", "write_exr_frames", "read_exr", "write_ply",
+           "write_png16_frames", "png16_scale", "png16_scale_for_max", "EXR_CHANNELS", "write_exr", "write_exr_frames",
+           "read_exr", "write_ply",
            "frame_points", "fused_points", "FusedCloud", "voxel_subsample", "VoxelGrid", "fit_anchors",
            "atomic_file", "atomic_folder", "frame_chunks", "relative_depth", "metric_depth", "sample_valid"]
 
@@ -147,10 +149,11 @@ def write_npz(path: str | os.PathLike[str], depth: np.ndarray, disparity: np.nda
 
 def write_npz_frames(path: str | os.PathLike[str], shape: tuple[int, ...], depth: Iterable[np.ndarray],
                      disparity: Iterable[np.ndarray] | None, intrinsics: np.ndarray, fps: float,
-                     meta: dict[str, Any]) -> Path:
+                     meta: dict[str, Any], times: np.ndarray | None = None) -> Path:
     """:func:`write_npz` from ``depth`` and ``disparity`` given as chunks of frames (``[t,H,W]``
     each, in order, ``shape`` = ``[T,H,W]`` of all of them): the members of ``np.savez_compressed``
-    (``depth``, ``intrinsics``, ``fps``, ``meta``, ``disparity``), written as the chunks come."""
+    (``depth``, ``intrinsics``, ``fps``, ``meta``, ``disparity``, and ``timestamps`` float64 ``[T]``
+    seconds when ``times`` is given), written as the chunks come."""
     path = Path(path)
     with NpzWriter(path) as z:
         z.add_frames("depth", shape, np.float32, depth)
@@ -159,6 +162,8 @@ def write_npz_frames(path: str | os.PathLike[str], shape: tuple[int, ...], depth
         z.add("meta", np.array(json.dumps(meta, sort_keys=True)))
         if disparity is not None:
             z.add_frames("disparity", shape, np.float32, disparity)
+        if times is not None:
+            z.add("timestamps", np.asarray(times, np.float64))
     return path
 
 
@@ -264,9 +269,14 @@ def write_png16_frames(folder: str | os.PathLike[str], chunks: Iterable[np.ndarr
 
 
 # ---------------------------------------------------------------------- exr
+#: the channels of an exr export, each holding the depth: ``Y`` for image readers (OpenCV, imageio/FreeImage),
+#: ``Z`` for compositing tools
+EXR_CHANNELS = ("Y", "Z")
+
+
 def write_exr(folder: str | os.PathLike[str], values: np.ndarray, meta: dict[str, Any]) -> Path:
-    """``folder/000000.exr ...``: float32 channel ``Z`` per frame (OpenEXR, ZIP compression) and
-    ``folder/depth.json`` with ``meta``."""
+    """``folder/000000.exr ...``: float32 channels ``Y`` and ``Z`` (:data:`EXR_CHANNELS`, the same
+    depth) per frame (OpenEXR, ZIP compression) and ``folder/depth.json`` with ``meta``."""
     return write_exr_frames(folder, [np.asarray(values, np.float32)], meta)
 
 
@@ -280,10 +290,13 @@ def write_exr_frames(folder: str | os.PathLike[str], chunks: Iterable[np.ndarray
         for chunk in chunks:
             for f in np.asarray(chunk, np.float32):
                 header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-                with OpenEXR.File(header, {"Z": np.ascontiguousarray(f)}) as exr:
+                f = np.ascontiguousarray(f)
+                with OpenEXR.File(header, {c: f for c in EXR_CHANNELS}) as exr:
                     exr.write(str(tmp / f"{i:06d}.exr"))
                 i += 1
-        side = {"channel": "Z", "dtype": "float32", "frames": i, **meta}
+        side = {"channels": {"Y": "depth (read by OpenCV, imageio/FreeImage)",
+                             "Z": "the same depth (compositing tools: Nuke, Blender)"},
+                "dtype": "float32", "frames": i, **meta}
         (tmp / "depth.json").write_text(json.dumps(side, indent=2, sort_keys=True) + "\n")
     return folder
 
