@@ -136,19 +136,14 @@ def open_result(store: str | os.PathLike[str], video: str, preset: str | None = 
         v = DepthStore.open(url, mode="r").video(layout.sanitise_name(str(video)))
     except StoreError as exc:
         raise RunError(str(exc)) from None
-    found = []
-    for k in v.children(layout.STITCHED):
-        rec = v.record(f"{layout.STITCHED}/{k}")
-        if rec is None:
-            continue
-        made_with = json.loads(rec.get("config_json") or "{}").get("preset")
-        if preset is None or made_with == preset:
-            found.append((str(rec.get("completed_at", "")), k))
-    if not found:
+    from depthsync_flows.export_request import ExportError, find_stitched
+
+    try:  # the finding `depthsync export --video NAME --preset P` does
+        path = find_stitched(v, preset=preset)
+    except ExportError:
         which = f" of preset {preset!r}" if preset is not None else ""
         raise RunError(f"video {video!r} in store {url!r} has no finished result{which}; run it first "
-                       "(api.run or depthsync run)")
-    path = f"{layout.STITCHED}/{max(found)[1]}"
+                       "(api.run or depthsync run)") from None
     return _read(url, v.video_id, path, {})
 
 

@@ -5,10 +5,11 @@ raises :class:`ExportError` with one line naming what was wrong.
 
 The stitched result exported (:func:`find_stitched`) is the one ``stitched`` names (a path or key),
 else the latest completed one whose configuration equals ``config`` (when given), else the latest
-completed one.
+completed one (of ``preset`` when given: ``depthsync export --preset P`` and ``api.open_result``).
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import tempfile
@@ -86,11 +87,22 @@ def open_for_export(store_url: str, video: str | None, formats: list[str]) -> tu
     return store, [video] if video is not None else ids
 
 
-def find_stitched(v: VideoGroup, stitched: str | None = None, config: dict[str, Any] | None = None) -> str:
+def preset_of(record: dict[str, Any]) -> str | None:
+    """The preset a stitched result's record was made with."""
+    return json.loads(record.get("config_json") or "{}").get("preset")
+
+
+def find_stitched(v: VideoGroup, stitched: str | None = None, config: dict[str, Any] | None = None,
+                  preset: str | None = None) -> str:
     """The path of the stitched result to export (see the module docstring)."""
     keys = v.children(layout.STITCHED)
     done = [(v.record(f"{layout.STITCHED}/{k}"), k) for k in keys]
     done = [(rec, k) for rec, k in done if rec is not None]
+    if preset is not None and not stitched:
+        done = [(rec, k) for rec, k in done if preset_of(rec) == preset]
+        if not done:
+            raise ExportError(f"video {v.video_id!r} in store {v.store_url!r} has no finished result of preset "
+                              f"{preset!r}; run it first (depthsync run --preset {preset})")
     if stitched:
         k = stitched.rstrip("/").rsplit("/", 1)[-1]
         if any(kk == k for _, kk in done):
