@@ -40,8 +40,10 @@ def camera_path(video: ExportVideo, metric: bool) -> tuple[np.ndarray, str]:
     v, stitch_path, T = video.v, video.stitch_path, video.T
     gt_poses = stitch_decoded_path(v, stitch_path, layout.GT_POSES)
     have_gt = v.node(gt_poses) is not None
-    if have_gt and metric:
-        return v.read(gt_poses, slice(0, T)), "ground-truth poses"
+    if have_gt and metric:  # rotations a little off orthonormal made rotations (export.check_gt_poses said so)
+        from depthsync_tasks.outputs.cameras import check_poses
+
+        return check_poses(v.read(gt_poses, slice(0, T))), "ground-truth poses"
     # poses at the depth's own scale: PnP on the processing-resolution depth (whole: see the module docstring)
     import cv2
 
