@@ -45,8 +45,10 @@ from depthsync_storage import DepthStore, VideoGroup, layout
 
 def export(store_url: str, formats: list[str], out: str, video: str | None = None, *, stitched: str | None = None,
            config: dict[str, Any] | None = None, output_resolution: str | tuple[int, int] = "native",
-           align_to_gt: bool = False, anchors: str | None = None, ply_every: int = 10) -> list[dict[str, Any]]:
-    """Export every requested format of one video (or of each video in the store) into ``out``.
+           align_to_gt: bool = False, anchors: str | None = None, ply_every: int = 10,
+           preset: str | None = None) -> list[dict[str, Any]]:
+    """Export every requested format of one video (or of each video in the store) into ``out``
+    (the latest finished result, of ``preset`` when given, unless ``stitched`` names one).
     Returns one record per video: files written, what the values are, the resolution; with every video
     asked for, one without a finished result is passed over (``{"video", "skipped": why, "files": {}}``)."""
     formats = list(dict.fromkeys(formats))
@@ -57,7 +59,7 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
     for vid in ids:  # everything checked before the first file is written
         v = DepthStore.open(store.url).video(vid)
         try:
-            path = find_stitched(v, stitched, config)
+            path = find_stitched(v, stitched, config, preset)
         except ExportError as exc:  # a failed or unfinished run in a collection's store: passed over
             if video is not None or stitched is not None or config is not None:
                 raise
@@ -70,6 +72,8 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
             if "://" not in str(src) and not os.path.exists(str(src)):
                 raise ExportError(f"video {vid!r}: its input {src!r} is gone; the input's resolution needs its frames "
                                   "(use --output-resolution processing)")
+        if {"cameras", "ply"} & set(formats) and (align_to_gt or anchors is not None):
+            check_gt_poses(v, path)
         jobs.append((v, path))
     if not jobs:
         why = "; ".join(r["skipped"] for r in skipped)
@@ -78,6 +82,68 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
     check_out(out)
     return [export_video(v, path, formats, out, output_resolution, align_to_gt, anchors, anchor_rows, ply_every)
             for v, path in jobs] + skipped
+
+
+def frame_times(v: VideoGroup, stitch_path: str, T: int, fps: float) -> tuple[np.ndarray, float, str]:
+    """The exported frames' times in seconds, the one rate where a file needs one, and where the
+    times come from: the input's own (the decode's ``timestamps``) and their mean rate, else (a
+    store decoded before they were kept, an input without times) frame index / the stored fps."""
+    path = stitch_decoded_path(v, stitch_path, layout.TIMESTAMPS)
+    if v.node(path) is not None:
+        t = np.asarray(v.read(path), np.float64)[:T]
+        if len(t) == T:
+            if T > 1 and t[-1] > t[0]:
+                fps = (T - 1) / float(t[-1] - t[0])
+            return t, fps, "the input's own timestamps (seconds); fps is their mean rate"
+    return np.arange(T) / fps, fps, "frame index / fps (the store holds no timestamps of the input)"
+
+
+def check_gt_poses(v: VideoGroup, path: str) -> None:
+    """The ground-truth poses a metric ply or cameras export uses, checked before any work: rotations a
+    little off orthonormal (pose files written with few digits) are re-orthonormalised when the camera
+    path is read (said here once, with the largest deviation); a pose that is no rotation is an
+    :class:`ExportError` naming the input's file and the frame."""
+    from depthsync_flows.tasks.runlog import log
+    from depthsync_tasks.outputs.cameras import nearest_rotations
+
+    gt = stitch_decoded_path(v, path, layout.GT_POSES)
+    if v.node(gt) is None:
+        return
+    T = v.shape(f"{path}/disparity")[0] if v.node(f"{path}/disparity") is not None else None
+    P = np.asarray(v.read(gt, slice(0, T)), np.float64)
+    try:
+        _, dev = nearest_rotations(P)
+    except ValueError as exc:
+        R = P[:, :3, :3]
+        err = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
+        k = int(np.flatnonzero((err > 1e-2) | (np.linalg.det(R) <= 0))[0])
+        raise ExportError(f"video {v.video_id!r}: the ground-truth pose of frame {k} ({pose_file(v, path, k)}) "
+                          f"{str(exc).split(' is ', 1)[1]}") from None
+    if dev > 1e-9:
+        log().warning("%s", f"export: video {v.video_id}: ground-truth rotations up to {dev:.2g} off orthonormal "
+                            "(|R R^T - I|), re-orthonormalised (nearest rotation)")
+
+
+def pose_file(v: VideoGroup, path: str, k: int) -> str:
+    """The input's file that holds frame ``k``'s ground-truth pose (a 7-Scenes frame's own file; the
+    TUM or generic folder's pose list)."""
+    from pathlib import Path
+
+    fattrs = v.read_attrs(stitch_decoded_path(v, path, layout.FRAMES))
+    src, kind = Path(str(input_source(v, path))), fattrs.get("input_kind")
+    if kind == "7scenes" and src.is_dir():
+        from depthsync_tasks.inputs.base import natural_key
+        from depthsync_tasks.inputs.folders import SEVEN_SCENES_RE
+
+        colour = sorted((p for p in src.iterdir() if SEVEN_SCENES_RE.match(p.name)), key=natural_key)
+        i = k * int(fattrs.get("stride") or 1)
+        if i < len(colour):
+            return str(src / f"{colour[i].name.split('.color.')[0]}.pose.txt")
+    if kind == "tum":
+        return str(src / "groundtruth.txt")
+    if kind == "generic":
+        return f"{src / 'poses.txt'} (pose {k * int(fattrs.get('stride') or 1) + 1})"
+    return str(src)
 
 
 def upsample_to(store_url: str, video: str, stitched: str | None,
@@ -113,6 +179,7 @@ def export_video(v: VideoGroup, stitch_path: str, formats: list[str], out: str,
     K_p = v.read(stitch_decoded_path(v, stitch_path, layout.INTRINSICS))
     fattrs = v.read_attrs(fpath)
     fps = float((fattrs.get("ref") or {}).get("fps") or 0.0) or 30.0
+    times, fps, time_source = frame_times(v, stitch_path, T, fps)
     src = fattrs.get("source") or v.attrs.get("source")
     hw = output_hw(v, stitch_path, output_resolution, (h, w))
     if hw == (h, w):
@@ -128,13 +195,14 @@ def export_video(v: VideoGroup, stitch_path: str, formats: list[str], out: str,
         resampling = f"joint bilateral upsampling ({ref['path']}) from {h}x{w}"
     K = scale_intrinsics(K_p, (h, w), hw)
     values = depth_values(video, align_to_gt, anchors, anchor_rows)
-    video.convert = values.convert
+    video.convert, video.far = values.convert, values.far
     metric = values.metric
     meta = {"values": "metric" if metric else "relative", "meaning": values.meaning,
             "units": "metres" if metric else "relative depth (1 / disparity units)", "conversion": values.conversion,
             "video": v.video_id, "store": v.store_url, "stitched": stitch_path, "resolution": list(hw),
-            "resampling": resampling, "fps": fps, "depth": "z-depth along the camera's forward axis",
+            "resampling": resampling, "fps": fps, "timestamps": time_source,
+            "depth": "z-depth along the camera's forward axis",
             "preset": json.loads(srec.get("config_json", "{}")).get("preset")}
-    files = write_files(video, formats, Output(out, K, hw, fps, meta, metric, values.unit, ply_every))
+    files = write_files(video, formats, Output(out, K, hw, fps, meta, metric, values.unit, ply_every, times))
     return {"video": v.video_id, "files": files, "values": meta["values"], "meaning": values.meaning,
             "resolution": list(hw), "stitched": stitch_path, "seconds": round(time.perf_counter() - t0, 2)}

@@ -38,6 +38,7 @@ class ExportVideo:
     def __init__(self, v: VideoGroup, stitch_path: str, disp_path: str, T: int, rgb, src: Any):
         self.v, self.stitch_path, self.disp_path, self.T, self.rgb, self.src = v, stitch_path, disp_path, T, rgb, src
         self.convert: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+        self.far: float | None = None  # the conversion's clamp (DepthValues.far), set with convert
 
     def disparity(self, a: int, b: int) -> np.ndarray:
         return np.asarray(self.v.read(self.disp_path, slice(a, b)), np.float32)
@@ -92,6 +93,24 @@ class DepthValues:
     unit: str
     meaning: str
     conversion: dict[str, Any]
+    #: the depth the conversion clamps to (relative: ``1 / (min_disparity * max(disparity))``, where the
+    #: disparity is near zero or below the floor; metric: ``max_depth``), None when unknown
+    far: float | None = None
+
+
+def clamped(depth: np.ndarray, far: float | None) -> np.ndarray:
+    """The pixels of ``depth`` at the conversion's clamp ``far`` (within float32 rounding): no
+    measurement of their own, 30-100x the median depth away; clouds leave them out and the mp4's
+    colour range ignores them."""
+    if far is None or not np.isfinite(far) or far <= 0:
+        return np.zeros(np.shape(depth), bool)
+    return np.asarray(depth) >= np.float32(far) * np.float32(1 - 1e-6)
+
+
+def without_clamped(depth: np.ndarray, far: float | None) -> np.ndarray:
+    """``depth`` with the clamped pixels (:func:`clamped`) set to NaN (invalid)."""
+    m = clamped(depth, far)
+    return np.where(m, np.float32(np.nan), depth).astype(np.float32) if m.any() else depth
 
 
 def depth_values(video: ExportVideo, align_to_gt: bool, anchors: str | None,
@@ -139,13 +158,17 @@ def depth_values(video: ExportVideo, align_to_gt: bool, anchors: str | None,
         meaning = f"metric (scale and shift fitted robustly to {r['inliers']} of {r['anchors']} anchors from {what})"
     if fit is not None:
         return DepthValues(X.metric_depth(fit), True, "m", meaning,
-                           {"formula": "depth = 1 / clip(scale * disparity + shift, 1/max_depth)", **fit})
+                           {"formula": "depth = 1 / clip(scale * disparity + shift, 1/max_depth)", **fit},
+                           float(fit["max_depth"]))
     dmax = None  # the maximum over all frames, NaN once any chunk has one (as disparity.max())
     for a, b in frame_ranges(T, EXPORT_CHUNK):
         m = float(np.max(video.disparity(a, b)))
         dmax = m if dmax is None or m != m or m > dmax else dmax
+    convert = X.relative_depth(float("nan") if dmax is None else dmax, shift, min_disp)
+    # the clamp's depth, as the conversion computes it (a disparity far below any floor gives 1 / floor)
+    far = float(convert(np.full((1, 1, 1), -np.finfo(np.float32).max, np.float32))[0].max())
     return DepthValues(
-        X.relative_depth(float("nan") if dmax is None else dmax, shift, min_disp), False, "rel.",
+        convert, False, "rel.",
         "relative (affine-invariant: depth up to an unknown scale, from disparity up to scale and shift)",
         {"formula": "depth = 1 / max(disparity + shift, min_disparity * max(disparity))", "shift": shift,
-         "min_disparity": min_disp})
+         "min_disparity": min_disp, "clamp_depth": far}, far)

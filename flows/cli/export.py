@@ -16,6 +16,8 @@ def add_parser(sub: Any) -> None:
                    help="mp4, npz, png16, exr, ply or cameras (repeatable)")
     p.add_argument("--out", required=True, help="folder for the files (created when absent)")
     p.add_argument("--stitched", default=None, help="the stitched result's key (default: the latest finished one)")
+    p.add_argument("--preset", default=None, metavar="P",
+                   help="the latest finished result of preset P (as depthsync presets names them)")
     p.add_argument("--output-resolution", default="native",
                    help="native (the input's, joint bilateral upsampling; default), processing, or HxW")
     p.add_argument("--align-to-gt", action="store_true",
@@ -34,7 +36,8 @@ def command(args: argparse.Namespace) -> int:
     try:
         res = parse_output_resolution(args.output_resolution)
         records = export(args.store, args.format, args.out, args.video, stitched=args.stitched,
-                         output_resolution=res, align_to_gt=args.align_to_gt, anchors=args.anchors)
+                         output_resolution=res, align_to_gt=args.align_to_gt, anchors=args.anchors,
+                         preset=args.preset)
     except ExportError as exc:
         raise UsageError(str(exc)) from None
     if args.json:
