@@ -47,7 +47,8 @@ def test_colmap_and_tum_files_read_back_into_the_poses(tmp_path):
     np.testing.assert_allclose([f["camera_to_world"] for f in doc["frames"]], P, atol=1e-12)
     assert doc["frames"][3]["time"] == pytest.approx(3 / 25)
     cam = (tmp_path / "colmap" / "cameras.txt").read_text().splitlines()[-1].split()
-    assert cam[:4] == ["1", "PINHOLE", "64", "48"] and [float(x) for x in cam[4:]] == [50, 52, 31.5, 23.5]
+    # COLMAP's principal point: OpenCV's (pixel centres at integers) + 0.5
+    assert cam[:4] == ["1", "PINHOLE", "64", "48"] and [float(x) for x in cam[4:]] == [50, 52, 32.0, 24.0]
     lines = [ln for ln in (tmp_path / "colmap" / "images.txt").read_text().splitlines()
              if ln and not ln.startswith("#")]
     assert len(lines) == 12
@@ -77,3 +78,25 @@ def test_bad_poses_are_refused_with_what_is_wrong():
     P[4, :3, :3] *= 2.0
     with pytest.raises(ValueError, match="frame 4 is not a rotation"):
         check_poses(P)
+    P = _poses(6)
+    P[2, :3, :3] = P[2, :3, :3] @ np.diag([1.0, 1.0, -1.0])  # a reflection: orthonormal, det -1
+    with pytest.raises(ValueError, match="frame 2 is not a rotation"):
+        check_poses(P)
+
+
+def test_rotations_a_little_off_orthonormal_become_the_nearest_rotation():
+    from depthsync_tasks.outputs.cameras import nearest_rotations
+
+    P = _poses(8)
+    noisy = P.copy()
+    noisy[:, :3, :3] += np.random.default_rng(3).uniform(-1.4e-4, 1.4e-4, (8, 3, 3))  # 7-Scenes' files
+    fixed, dev = nearest_rotations(noisy)
+    R = noisy[:, :3, :3]
+    assert dev == pytest.approx(np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max())
+    assert 1e-4 < dev < 1e-3
+    Rf = fixed[:, :3, :3]
+    np.testing.assert_allclose(Rf @ np.swapaxes(Rf, 1, 2), np.broadcast_to(np.eye(3), Rf.shape), atol=1e-12)
+    assert (np.linalg.det(Rf) > 0).all()
+    np.testing.assert_allclose(Rf, P[:, :3, :3], atol=4e-4)  # the rotation the file meant, to its digits
+    np.testing.assert_array_equal(fixed[:, :3, 3], noisy[:, :3, 3])
+    np.testing.assert_array_equal(check_poses(P), P)  # true rotations pass unchanged

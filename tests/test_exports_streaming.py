@@ -48,13 +48,16 @@ def _scene(T: int, H: int, W: int, seed: int = 0):
     return disp, gt, rgb, poses
 
 
-def make_store(root: Path, T: int, hw=(24, 32), native=None, seed: int = 0) -> dict:
-    """A store holding one decode (frames, intrinsics, gt/depth, gt/poses) and one stitched
-    result (disparity, depth) of a ``T``-frame video at the processing size ``hw``; with
-    ``native`` ``(H, W)`` the input is a folder of PNG frames at that size (else the source is
-    a path that does not exist: processing-resolution exports never read it)."""
+def make_store(root: Path, T: int, hw=(24, 32), native=None, seed: int = 0, times=None, edit=None) -> dict:
+    """A store holding one decode (frames, intrinsics, gt/depth, gt/poses, and ``times`` as its
+    ``timestamps`` when given) and one stitched result (disparity, depth) of a ``T``-frame video at
+    the processing size ``hw``; with ``native`` ``(H, W)`` the input is a folder of PNG frames at that
+    size (else the source is a path that does not exist: processing-resolution exports never read
+    it). ``edit(disp, poses)`` changes the scene's arrays in place before they are stored."""
     h, w = hw
     disp, gt, rgb, poses = _scene(T, h, w, seed)
+    if edit is not None:
+        edit(disp, poses)
     src = str(root / "input")
     if native is not None:
         from depthsync_tasks.inputs import open_input
@@ -72,6 +75,8 @@ def make_store(root: Path, T: int, hw=(24, 32), native=None, seed: int = 0) -> d
     v.write_array(f"{dec}/intrinsics", K, cache_key=DK)
     v.write_array(f"{dec}/gt/depth", gt, cache_key=DK)
     v.write_array(f"{dec}/gt/poses", poses, cache_key=DK)
+    if times is not None:
+        v.write_array(f"{dec}/timestamps", np.asarray(times, np.float64), cache_key=DK)
     v.write_array(f"{dec}/frames", rgb, cache_key=DK, attrs={"source": src, "stride": 1, "max_frames": None,
                                                             "ref": {"fps": 24.0, "content": f"c{seed}"}})
     from depthsync_tasks.geometry.alignment import depth_from_disparity
@@ -172,7 +177,8 @@ def test_streamed_export_has_the_values_of_the_in_memory_export(tmp_path, monkey
     with zipfile.ZipFile(rec["files"]["npz"]) as zf:
         names = zf.namelist()
         assert all(i.compress_type == zipfile.ZIP_DEFLATED for i in zf.infolist())
-    assert names == ["depth.npy", "intrinsics.npy", "fps.npy", "meta.npy", "disparity.npy"]  # np.savez's order
+    # np.savez's order, then the frames' times
+    assert names == ["depth.npy", "intrinsics.npy", "fps.npy", "meta.npy", "disparity.npy", "timestamps.npy"]
     side = json.load(open(rec["files"]["mp4"] + ".json"))
     assert (side["vmin"], side["vmax"]) == X.robust_range(depth)  # np.percentile over all values
     png = json.load(open(os.path.join(rec["files"]["png16"], "depth.json")))
