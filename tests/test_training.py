@@ -275,3 +275,21 @@ def test_export_checkpoint_writes_the_runs_ema(tmp_path):
     torch.save({"step": 1}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a depthsync train checkpoint"):
         export_checkpoint(tmp_path / "other.pt", tmp_path / "x")
+
+
+def test_export_weights_command(tmp_path, capsys):
+    """``depthsync export-weights RUN STEM``: the same export from the command line; a missing run or a
+    file that is not a checkpoint is one line, exit 2."""
+    from safetensors.torch import load_file
+
+    from depthsync_flows.cli import main
+
+    t = tr.Trainer(_cfg(tmp_path / "run", steps=2), real=_fake_sequences(), val_real=[], log=lambda m: None)
+    t.run()
+    assert main(["export-weights", str(tmp_path / "run"), str(tmp_path / "w")]) == 0
+    assert capsys.readouterr().out.strip() == f"{tmp_path / 'run' / 'last.pt'}: step 2 -> {tmp_path / 'w'}.safetensors"
+    ema = t.state.ema.state_dict()
+    assert all(torch.equal(v, ema[k]) for k, v in load_file(str(tmp_path / "w.safetensors")).items())
+    assert main(["export-weights", str(tmp_path / "absent"), str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("depthsync: error:") and "last.pt" in err[0]

@@ -12,6 +12,7 @@
     depthsync presets [--json]                 the named method presets
     depthsync train ...                        training (``depthsync_flows.cli.train``)
     depthsync train-normals ...                normal estimator training (``depthsync_flows.cli.train_normals``)
+    depthsync export-weights RUN STEM          a training run's EMA weights in the shipped format
 
 One module per subcommand, each with ``add_parser(subparsers)`` and ``command(args) -> int``:
 
@@ -26,6 +27,7 @@ One module per subcommand, each with ``add_parser(subparsers)`` and ``command(ar
     presets        ``depthsync_flows.cli.presets``
     train          ``depthsync_flows.cli.train`` (the trainer's own command line)
     train-normals  ``depthsync_flows.cli.train_normals`` (the normal estimator trainer's command line)
+    export-weights ``depthsync_flows.cli.export_weights``
 
 ``depthsync_flows.cli.common`` is the layer they share: the run options, value parsing, the
 configuration and run settings built from the options, the exit codes and :class:`UsageError`.
@@ -50,8 +52,8 @@ import signal
 import sys
 import threading
 
-from depthsync_flows.cli import (benchmark, collection, demo, eval_cmd, export, plugins, presets, prune, run, status,
-                                 train, train_normals)
+from depthsync_flows.cli import (benchmark, collection, demo, eval_cmd, export, export_weights, plugins, presets,
+                                 prune, run, status, train, train_normals)
 from depthsync_flows.cli.benchmark import BENCH_LENGTHS, BENCH_PRESETS
 from depthsync_flows.cli.common import (
     EXIT_FAILED_VIDEOS,
@@ -85,7 +87,8 @@ __all__ = [
 #: the subcommand modules, in the order of ``depthsync --help``
 _MODULES = {"run": run, "collection": collection, "demo": demo, "benchmark": benchmark, "eval": eval_cmd,
             "status": status, "prune": prune, "export": export,
-            "plugins": plugins, "presets": presets, "train": train, "train-normals": train_normals}
+            "plugins": plugins, "presets": presets, "train": train, "train-normals": train_normals,
+            "export-weights": export_weights}
 
 COMMANDS = {name: module.command for name, module in _MODULES.items()}
 COMMANDS["deploy"] = collection.deploy_command  # its parser is added by cli/collection.py

@@ -40,8 +40,10 @@ def command(args: argparse.Namespace) -> int:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="depthsync train", description="train the small base model (depthsync-small)")
     p.add_argument("--out", default="train_runs/small", help="run directory (checkpoints, best weights, log)")
-    p.add_argument("--data-root", default=None, help="the shared data folder (default: ../shared/data next to the checkout)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt with the configuration stored there")
+    p.add_argument("--data-root", default=None,
+                   help="the shared data folder (default: ../shared/data next to the checkout)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/last.pt with the configuration stored there")
     p.add_argument("--steps", type=int, default=None, help="total optimiser steps (default 6000)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
@@ -52,9 +54,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--val-every", type=int, default=None, help="validate every N steps")
     p.add_argument("--ckpt-minutes", type=float, default=None, help="write OUT/last.pt every N minutes")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
-    p.add_argument("--no-autocast", action="store_true", help="train in float32 (default: bfloat16 autocast where the CPU has AVX-512 or AMX, float32 elsewhere)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="any TrainConfig field, e.g. model={...}")
-    p.add_argument("--init-from", default=None, help="warm start from a run's last.pt (its EMA weights) or a .safetensors")
+    p.add_argument("--no-autocast", action="store_true",
+                   help="train in float32 (default: bfloat16 autocast where the CPU has AVX-512 or AMX, float32 "
+                        "elsewhere)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                   help="any TrainConfig field, e.g. model={...}")
+    p.add_argument("--init-from", default=None,
+                   help="warm start from a run's last.pt (its EMA weights) or a .safetensors")
     p.add_argument("--stop-after", type=int, default=None, help="stop after this many steps in this invocation")
     p.add_argument("--export", action="store_true", help="copy OUT/best.* to the package weights and exit")
     return p

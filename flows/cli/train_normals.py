@@ -36,10 +36,13 @@ def command(args: argparse.Namespace) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="depthsync train-normals", description="train the small normal estimator (depthsync-small-normals)")
+    p = argparse.ArgumentParser(prog="depthsync train-normals",
+                                description="train the small normal estimator (depthsync-small-normals)")
     p.add_argument("--out", default="train_runs/normals", help="run directory (checkpoints, best weights, log)")
-    p.add_argument("--data-root", default=None, help="the shared data folder (default: ../shared/data next to the checkout)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt with the configuration stored there")
+    p.add_argument("--data-root", default=None,
+                   help="the shared data folder (default: ../shared/data next to the checkout)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/last.pt with the configuration stored there")
     p.add_argument("--steps", type=int, default=None, help="total optimiser steps (default 2000)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
