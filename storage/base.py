@@ -24,6 +24,11 @@ class VideoInUse(StoreError):
     """Another process holds the video's lock (the message: "video X is in use by process N since T")."""
 
 
+class LeaseLost(StoreError):
+    """This process's lease on the video is gone or may be (not renewed for half a lease, or another
+    holder's now): it stops writing, and sets no completion record."""
+
+
 
 def oserror_text(exc: OSError) -> str:
     parts = [f"[Errno {exc.errno}] {exc.strerror}" if exc.errno is not None and exc.strerror else str(exc)]

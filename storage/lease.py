@@ -20,9 +20,14 @@ conditional writes, and they are enough for a lease:
 - **release**: ``DeleteObject`` with ``If-Match``, so a holder that lost its lease does not delete the
   new holder's.
 
-A holder whose renewals fail for a whole lease (a stalled process or a network outage) may have lost it
-to another run: it says so once on stderr (``lost``), and carries on; its writes stay safe because every
-completion record vouches only for its own writer's arrays (``depthsync_storage.layout``).
+A holder stops writing before it can have lost the lease: renewals have a client timeout, and once it
+has not renewed for half a lease (a stalled process, a hung connection, a network outage) it says so once
+on stderr (``lost``) and its writers raise :class:`~depthsync_storage.base.LeaseLost` at their next write
+(``check``). Publication is fenced: every acquisition gets a fencing token larger than the one it
+replaced (``fence``, kept in the lease object), every completion record written under the lease carries
+it, and before a record is set the holder asks the service whether the lease object is still the one it
+wrote last (``confirm``: ``If-Match`` on its ETag), refusing otherwise. :func:`register` makes a lease the
+one its process's writers of that video check (``DepthStore.lock_video`` does).
 
 Some S3-compatible services ignore the conditional headers. :func:`conditional_writes` probes a bucket
 once per process (a second create of one probe object must fail); where it does not, the store runs
@@ -42,6 +47,7 @@ import time
 import uuid
 from typing import Any, Callable
 
+from depthsync_storage.base import LeaseLost
 from depthsync_storage.lock import Holding, LockError, describe_holder, holder_record, now_local, parse_holder
 
 #: environment variable: the lease length in seconds (a holder renews every quarter of it)
@@ -56,6 +62,27 @@ _PROBE_LOCK = threading.Lock()
 
 #: the shortest lease: ages are read from the service's clock in whole seconds, and a holder renews every quarter
 MIN_LEASE_S = 2.0
+
+#: the leases this process holds now, by (store URL, video id): its writers of that video ask theirs
+_HELD: dict[tuple[str, str], "ObjectLease"] = {}
+_HELD_LOCK = threading.Lock()
+
+
+def register(store_url: str, video_id: str, lease: "ObjectLease") -> None:
+    """Make ``lease`` the one this process's writers of ``video_id`` in ``store_url`` check (see :func:`held`)."""
+    with _HELD_LOCK:
+        _HELD[(store_url, video_id)] = lease
+
+
+def unregister(store_url: str, video_id: str, lease: "ObjectLease") -> None:
+    with _HELD_LOCK:
+        if _HELD.get((store_url, video_id)) is lease:
+            del _HELD[(store_url, video_id)]
+
+
+def held(store_url: str, video_id: str) -> "ObjectLease | None":
+    """The lease this process holds on ``video_id`` in ``store_url`` (None: none, e.g. a local store)."""
+    return _HELD.get((store_url, video_id))
 
 
 def lease_seconds() -> float:
@@ -209,6 +236,11 @@ class ObjectLease(Holding):
         self._lost = False
         self._seen: tuple[str, float] | None = None  # (etag, monotonic time first seen) of another holder
         self._writes = 0
+        #: the fencing token of this holding (larger than its predecessor's; carried by the records written under it)
+        self.fence = 0
+        self._last_ok = 0.0  # monotonic time of the last write of the object that went through
+        self._renewing = threading.Lock()  # one renewal (or confirmation) at a time, so ETags follow each other
+        self._timed_fs: Any = None
 
     # ------------------------------------------------------------------ state
     @property
@@ -221,7 +253,27 @@ class ObjectLease(Holding):
         return self._lost
 
     def _s3(self, op: str, **kw: Any) -> dict[str, Any]:
-        return self._fs.call_s3(op, Bucket=self._bucket, Key=self._key, **kw)
+        fs = kw.pop("fs", None) or self._fs
+        return fs.call_s3(op, Bucket=self._bucket, Key=self._key, **kw)
+
+    def _client_timeout(self) -> float:
+        """How long a renewal may take: a quarter of the lease, at least a second."""
+        return max(1.0, self.lease_s / 4)
+
+    def _renewal_fs(self) -> Any:
+        """A client of the same service whose requests time out (:meth:`_client_timeout`, no retries), so a
+        renewal that hangs fails instead of holding the renewals back; the shared client where it cannot be
+        made."""
+        if self._timed_fs is None:
+            t = self._client_timeout()
+            try:
+                opts = dict(getattr(self._fs, "storage_options", {}) or {})
+                config = {**dict(opts.pop("config_kwargs", None) or {}), "connect_timeout": t, "read_timeout": t,
+                          "retries": {"max_attempts": 1}}
+                self._timed_fs = type(self._fs)(skip_instance_cache=True, config_kwargs=config, **opts)
+            except Exception:
+                self._timed_fs = self._fs
+        return self._timed_fs
 
     def _head(self) -> tuple[str, float | None] | None:
         """(ETag, seconds since it was last written by the server's clock) or None if absent."""
@@ -269,11 +321,21 @@ class ObjectLease(Holding):
         self._writes += 1
         return json.dumps({**self._record, "renewed": now_local(), "writes": self._writes}).encode()
 
+    def _fence_after(self, previous: Any) -> int:
+        """The fencing token of a new holding: larger than ``previous`` (the replaced holder's) and than any
+        earlier holding's (milliseconds of the clock, so a lease created after a release counts up too)."""
+        base = previous if isinstance(previous, int) and not isinstance(previous, bool) else 0
+        return max(base + 1, int(time.time() * 1000))
+
     def _try(self) -> bool:
         """One attempt: create the object, or take a stale one over. True when held."""
+        assert self._record is not None
+        self._record["fence"] = self._fence_after(None)
         try:
             r = self._s3("put_object", Body=self._body(), IfNoneMatch="*")
             self._etag = r["ETag"]
+            self.fence = self._record["fence"]
+            self._last_ok = time.monotonic()
             return True
         except Exception as exc:
             if not _conflict(exc):
@@ -282,8 +344,10 @@ class ObjectLease(Holding):
         if head is None:
             return False  # released meanwhile: the next attempt creates it
         etag, age = head
-        if not self._stale(etag, age, self.holder()):
+        previous = self.holder()
+        if not self._stale(etag, age, previous):
             return False
+        self._record["fence"] = self._fence_after((previous or {}).get("fence"))
         try:
             r = self._s3("put_object", Body=self._body(), IfMatch=etag)
         except Exception as exc:
@@ -291,6 +355,8 @@ class ObjectLease(Holding):
                 return False  # renewed, released or taken by another waiter
             raise
         self._etag = r["ETag"]
+        self.fence = self._record["fence"]
+        self._last_ok = time.monotonic()
         return True
 
     def acquire(self, timeout: float | None = None, on_wait: Callable[[dict[str, Any] | None], None] | None = None,
@@ -307,31 +373,85 @@ class ObjectLease(Holding):
         self._thread.start()
         return self
 
+    def _renew_once(self) -> None:
+        """One renewal: ``If-Match`` on the ETag written last, through the client with a timeout; raises what
+        the service (or the timeout) raised. Called with ``_renewing`` held."""
+        etag = self._etag
+        if etag is None:
+            return
+        r = self._s3("put_object", Body=self._body(), IfMatch=etag, fs=self._renewal_fs())
+        if self._etag == etag:
+            self._etag = r["ETag"]
+        self._last_ok = time.monotonic()
+
     def _renew_loop(self) -> None:
         interval = self.lease_s / 4
-        last_ok = time.monotonic()
         while not self._stop.wait(interval):
-            etag = self._etag
-            if etag is None:
+            if self._etag is None or self._lost:
                 return
             try:
-                r = self._s3("put_object", Body=self._body(), IfMatch=etag)
+                with self._renewing:
+                    self._renew_once()
             except Exception as exc:
                 if _conflict(exc) or _missing(exc):
                     self._mark_lost("another process replaced it")
                     return
-                if time.monotonic() - last_ok > self.lease_s:
-                    self._mark_lost(f"renewals failed for {self.lease_s:g} s ({exc})")
-                continue
-            if self._etag == etag:
-                self._etag = r["ETag"]
-            last_ok = time.monotonic()
+                if time.monotonic() - self._last_ok > self.lease_s / 2:
+                    self._mark_lost(f"not renewed for {self.lease_s / 2:g} s ({exc})")
+                    return
+
+    def _lost_error(self, why: str, doing: str) -> LeaseLost:
+        return LeaseLost(f"{self.what}: lost its lease {self.path} ({why}); stopped before {doing}, which another "
+                         "run may be writing now")
+
+    def check(self, doing: str = "writing") -> None:
+        """Raise :class:`LeaseLost` unless this holding still stands for the next write: not lost, and renewed
+        within half a lease (past that, one renewal now, unless one is hanging). A waiter takes a lease over
+        only once it has not been renewed for a whole lease, so a write checked here is a holder's."""
+        if self._lost:
+            raise self._lost_error("it was lost earlier", doing)
+        margin = self.lease_s / 2
+        if time.monotonic() - self._last_ok > margin:
+            if self._renewing.acquire(timeout=self._client_timeout() + 0.5):
+                try:
+                    self._renew_once()
+                except Exception as exc:
+                    if _conflict(exc) or _missing(exc):
+                        self._mark_lost("another process replaced it")
+                finally:
+                    self._renewing.release()
+            if self._lost or time.monotonic() - self._last_ok > margin:
+                self._mark_lost(f"not renewed for {margin:g} s")
+                raise self._lost_error(f"not renewed for {margin:g} s", doing)
+
+    def confirm(self, doing: str = "setting a completion record") -> None:
+        """:meth:`check`, then ask the service whether the lease object is still the one this holder wrote last
+        (``If-Match`` on its ETag: this holding's record, token and fence); else :class:`LeaseLost`. Called
+        before a completion record is set: the record is then written by the current holder, within half a
+        lease of the confirmation, before any waiter may take the lease over."""
+        self.check(doing)
+        if not self._renewing.acquire(timeout=self._client_timeout() + 0.5):
+            raise self._lost_error("a renewal is hanging", doing)
+        try:
+            etag = self._etag
+            try:  # the ETag this holder wrote last is still the object's: its record, its token
+                found = None if etag is None else self._s3("head_object", IfMatch=etag,
+                                                           fs=self._renewal_fs())["ETag"]
+            except Exception as exc:
+                if not (_conflict(exc) or _missing(exc)):
+                    raise self._lost_error(f"cannot read it back: {exc}", doing) from exc
+                found = None
+        finally:
+            self._renewing.release()
+        if found is None or found != etag:
+            self._mark_lost("another process holds it now")
+            raise self._lost_error("another process holds it now", doing)
 
     def _mark_lost(self, why: str) -> None:
         if not self._lost:
             self._lost = True
             print(f"depthsync: warning: {self.what}: lost its lease {self.path}: {why}; another run may now "
-                  f"write this video too (each writes only under its own completion records)",
+                  f"write this video: this one stops writing it and sets no completion record",
                   file=sys.stderr, flush=True)
 
     def release(self) -> None:

@@ -267,9 +267,13 @@ class DepthStore:
         except OSError as exc:
             raise StoreError(f"store {self.url!r}, video {video_id!r}: cannot lock {lk.path!r}: "
                              f"{oserror_text(exc)}") from exc
+        if isinstance(lk, _lease.ObjectLease):  # this process's writers of the video check it (fencing)
+            _lease.register(self.url, video_id, lk)
         try:
             yield
         finally:
+            if isinstance(lk, _lease.ObjectLease):
+                _lease.unregister(self.url, video_id, lk)
             lk.release()
 
     def video_in_use(self, video_id: str) -> bool:

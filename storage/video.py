@@ -12,6 +12,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from depthsync_storage import layout
+from depthsync_storage import lease as _lease
 from depthsync_storage.base import StoreError, utc_now, oserror_text, store_errors, writer_token, json_safe
 
 #: the compressor of every array
@@ -26,6 +27,7 @@ class WritableArray:
         self._video, self._path, self._array = video, path, array
 
     def __setitem__(self, key: Any, value: Any) -> None:
+        self._video.check_lease(f"writing {self._path!r}")
         try:
             self._array[key] = value
         except OSError as exc:
@@ -135,6 +137,13 @@ class VideoGroup:
         return sorted(name for name, _ in node.members())
 
     # ------------------------------------------------------------------ writing
+    def check_lease(self, doing: str) -> None:
+        """Raise :class:`~depthsync_storage.base.LeaseLost` when this process writes the video under a lease
+        (S3) that it has lost or may have lost (``ObjectLease.check``); a no-op without one."""
+        lk = _lease.held(self.store_url, self.video_id)
+        if lk is not None:
+            lk.check(f"{doing} in video {self.video_id!r}")
+
     def _parent(self, path: str) -> tuple[zarr.Group, str]:
         parts = path.strip("/").split("/")
         g = self.group
@@ -178,7 +187,12 @@ class VideoGroup:
                 "one video wrote at once (this store has no lock or lease: run one process per video)")
 
     def _finish(self, node: zarr.Array | zarr.Group, cache_key: str, fields: dict[str, Any]) -> None:
-        # the completion record, written last: one atomic rewrite of the node's zarr.json
+        # the completion record, written last: one atomic rewrite of the node's zarr.json; under a lease
+        # only while it is still this holder's (confirmed with the service), carrying its fencing token
+        lk = _lease.held(self.store_url, self.video_id)
+        if lk is not None:
+            lk.confirm(f"setting the completion record of {node.path!r}")
+            fields = {**fields, "fence": lk.fence}
         node.attrs.update(json_safe({**fields, "complete": True, "cache_key": cache_key, "completed_at": utc_now()}))
 
     @store_errors("write array")
@@ -186,6 +200,7 @@ class VideoGroup:
                     requires: Iterable[str] | Mapping[str, str] = ()) -> None:
         """Write one array (replacing whatever was there) and then its completion record
         (``requires`` as in :meth:`finish`)."""
+        self.check_lease(f"writing {path!r}")
         parent, name = self._parent(path)
         data = np.asarray(data)
         token = writer_token()
@@ -211,6 +226,7 @@ class VideoGroup:
 
         With ``arrays={}`` this writes a record only (metrics, an absent normal map).
         """
+        self.check_lease(f"writing {path!r}")
         parent, name = self._parent(path)
         token = writer_token()
         a = dict(attrs or {})
@@ -231,6 +247,7 @@ class VideoGroup:
         """Start a group (replacing whatever was there) for a writer that fills its arrays in parts:
         :meth:`create_array` under ``path`` pre-sizes them, :meth:`finish` of ``path`` sets the
         group's record (naming the arrays, each carrying this writer's token) once all are written."""
+        self.check_lease(f"creating {path!r}")
         parent, name = self._parent(path)
         token = writer_token()
         a = dict(attrs or {})
@@ -244,6 +261,7 @@ class VideoGroup:
     ) -> WritableArray:
         """Pre-size an array (replacing whatever was there) for a writer that fills it in parts;
         call :meth:`finish` with the same ``cache_key`` once every part is written."""
+        self.check_lease(f"creating {path!r}")
         parent, name = self._parent(path)
         group_path = path.strip("/").rpartition("/")[0]
         # an array of a group started by create_group carries the group's token (its record checks it)
@@ -271,6 +289,7 @@ class VideoGroup:
         while they are.
         """
         path = path.strip("/")
+        self.check_lease(f"finishing {path!r}")
         node = self.node(path)
         if node is None:
             raise self.error(f"nothing at {path!r} to finish")
@@ -305,6 +324,7 @@ class VideoGroup:
     @store_errors("invalidate")
     def invalidate(self, path: str) -> None:
         """Drop the completion record of ``path`` (its data is overwritten by the next writer)."""
+        self.check_lease(f"invalidating {path!r}")
         node = self.node(path)
         if node is not None:
             node.attrs.update({"complete": False})
@@ -313,6 +333,7 @@ class VideoGroup:
         """Remove the node at ``path`` and everything under it. Every completion record in it is dropped
         first, so a delete stopped halfway (a kill, an object store's partial delete) leaves nodes that
         read as absent, never as complete."""
+        self.check_lease(f"deleting {path!r}")
         node = self.node(path)
         if node is None:
             return

@@ -313,3 +313,61 @@ def test_a_live_holder_in_another_pid_namespace_is_not_taken_over(s3_env, monkey
         with store.lock_video("clip", timeout=1):
             pass
     assert _object(s3_env, "s.zarr.locks/clip.lock")["token"] == "other-container"
+
+
+_TAKE_OVER = """
+import sys
+import numpy as np
+from depthsync_storage import DepthStore
+store = DepthStore.open(sys.argv[1])
+with store.lock_video("clip", timeout=60):
+    v = store.video("clip")
+    v.write_array("stitched/b/depth", np.full((3, 4, 4), 7, np.float32), cache_key="b")
+    print("wrote", flush=True)
+"""
+
+
+def test_a_holder_whose_renewals_hang_cannot_publish_after_a_take_over(s3_env, monkeypatch):
+    """Holder A's renewals hang (a stalled connection); B takes the lease over once it has not been renewed
+    for a lease and writes its result; A then neither writes into B's result nor sets a completion record
+    over its own half-written one: its writes and its finish raise LeaseLost, and only B's data reads as
+    complete."""
+    import threading
+
+    import numpy as np
+    from depthsync_storage import StoreError as LeaseLost  # depthsync_storage.base.LeaseLost is one
+
+    store = _store(s3_env)
+    stall, done = threading.Event(), threading.Event()
+    real = _lease.ObjectLease._s3
+
+    def hanging(self, op, **kw):
+        if stall.is_set() and op == "put_object" and "IfMatch" in kw and self._etag is not None:
+            done.wait(60)  # A's renewal never answers
+            raise TimeoutError("renewal timed out")
+        return real(self, op, **kw)
+
+    monkeypatch.setattr(_lease.ObjectLease, "_s3", hanging)
+    try:
+        with store.lock_video("clip", timeout=0):
+            v = store.video("clip")
+            arr = v.create_array("stitched/a/depth", (3, 4, 4), np.float32, cache_key="a")
+            arr[0:2] = np.full((2, 4, 4), 1, np.float32)
+            stall.set()
+            b = subprocess.run([sys.executable, "-c", _TAKE_OVER, store.url], capture_output=True, text=True,
+                               timeout=120)
+            assert b.returncode == 0 and "wrote" in b.stdout, b.stderr[-3000:]
+            with pytest.raises(LeaseLost, match="lost its lease"):
+                arr[2:3] = np.full((1, 4, 4), 1, np.float32)
+            with pytest.raises(LeaseLost, match="lost its lease"):
+                v.finish("stitched/a/depth", "a")
+            with pytest.raises(LeaseLost):
+                v.write_array("stitched/b/depth", np.zeros((3, 4, 4), np.float32), cache_key="b")
+            done.set()
+    finally:
+        done.set()
+    fresh = DepthStore.open(store.url, mode="r").video("clip")
+    assert fresh.record("stitched/a/depth") is None  # A's half-written result never reads as complete
+    rec = fresh.record("stitched/b/depth")
+    assert rec is not None and rec["fence"] > 0  # B's record, with B's fencing token
+    assert (fresh.read("stitched/b/depth") == 7).all()
