@@ -5,6 +5,9 @@ module and ``depthsync_storage.store`` touch ``zarr``.
 """
 from __future__ import annotations
 
+import itertools
+import math
+import zlib
 from typing import Any, Iterable, Mapping
 
 import numpy as np
@@ -13,18 +16,86 @@ from zarr.codecs import ZstdCodec
 
 from depthsync_storage import layout
 from depthsync_storage import lease as _lease
-from depthsync_storage.base import StoreError, utc_now, oserror_text, store_errors, writer_token, json_safe
+from depthsync_storage.base import (
+    StoreError,
+    json_safe,
+    oserror_text,
+    store_errors,
+    utc_now,
+    writer_token,
+)
 
 #: the compressor of every array
 COMPRESSORS = (ZstdCodec(level=3),)
+
+#: how many of a node's verification problems a message lists
+_PROBLEMS_SHOWN = 3
+
+
+def _grid(shape: tuple[int, ...], chunks: tuple[int, ...]) -> tuple[int, ...]:
+    """The number of chunks along each axis."""
+    return tuple(math.ceil(int(n) / int(c)) if int(n) else 0 for n, c in zip(shape, chunks))
+
+
+def _chunk_region(index: tuple[int, ...], shape: tuple[int, ...], chunks: tuple[int, ...]) -> tuple[slice, ...]:
+    return tuple(slice(i * c, min((i + 1) * c, n)) for i, c, n in zip(index, chunks, shape))
+
+
+def _crc(data: np.ndarray) -> str:
+    """The CRC-32 of an array's values (C order, native bytes) as 8 hex digits."""
+    flat = np.ascontiguousarray(data).reshape(-1).view(np.uint8)
+    return f"{zlib.crc32(flat) & 0xFFFFFFFF:08x}"
+
+
+def _dtype_name(dtype: Any) -> str:
+    return np.dtype(dtype).name
+
+
+def _region(key: Any, shape: tuple[int, ...]) -> tuple[list[tuple[int, int]], list[int]] | None:
+    """The box ``arr[key]`` writes, as ``[(start, stop)]`` per axis and the axes an integer indexes; None
+    for any other key (steps, arrays, masks: the chunks it touches are read back at finish)."""
+    key = key if isinstance(key, tuple) else (key,)
+    if sum(k is Ellipsis for k in key) > 1:
+        return None
+    if any(k is Ellipsis for k in key):
+        i = next(j for j, k in enumerate(key) if k is Ellipsis)
+        key = key[:i] + (slice(None),) * (len(shape) - len(key) + 1) + key[i + 1:]
+    if len(key) > len(shape):
+        return None
+    key = key + (slice(None),) * (len(shape) - len(key))
+    bounds, int_axes = [], []
+    for axis, (k, n) in enumerate(zip(key, shape)):
+        if isinstance(k, (int, np.integer)) and not isinstance(k, (bool, np.bool_)):
+            k = int(k) + (int(n) if int(k) < 0 else 0)
+            if not 0 <= k < n:
+                return None
+            bounds.append((k, k + 1))
+            int_axes.append(axis)
+        elif isinstance(k, slice):
+            a, b, step = k.indices(int(n))
+            if step != 1:
+                return None
+            bounds.append((a, max(a, b)))
+        else:
+            return None
+    return bounds, int_axes
+
+
+def _sums_of(data: np.ndarray, chunks: tuple[int, ...]) -> dict[int, str]:
+    """The checksum of every chunk of ``data`` (an array as it is written, whole), by flat chunk index."""
+    grid = _grid(data.shape, chunks)
+    return {i: _crc(data[_chunk_region(idx, data.shape, chunks)])
+            for i, idx in enumerate(itertools.product(*(range(g) for g in grid)))}
 
 
 class WritableArray:
     """A pre-sized array handed to a writer that fills it in parts: ``arr[a:b] = data`` with store
     failures (``OSError``) raised as ``StoreError`` naming the store, the video and the array."""
 
-    def __init__(self, video: "VideoGroup", path: str, array: zarr.Array):
+    def __init__(self, video: "VideoGroup", path: str, array: zarr.Array, sums: dict[int, str] | None = None):
         self._video, self._path, self._array = video, path, array
+        #: flat chunk index -> checksum of the chunks this writer wrote whole (the record's, at finish)
+        self._sums = sums if sums is not None else {}
 
     def __setitem__(self, key: Any, value: Any) -> None:
         self._video.check_lease(f"writing {self._path!r}")
@@ -32,6 +103,34 @@ class WritableArray:
             self._array[key] = value
         except OSError as exc:
             raise self._video.error(f"cannot write array {self._path!r}: {oserror_text(exc)}") from exc
+        self._track(key, value)
+
+    def _track(self, key: Any, value: Any) -> None:
+        """Checksum the chunks ``arr[key] = value`` wrote whole, from ``value`` as the array's dtype casts it;
+        a chunk written in part is dropped (finish reads it back)."""
+        shape, chunks = tuple(self._array.shape), tuple(self._array.chunks)
+        box = _region(key, shape)
+        if box is None:
+            self._sums.clear()
+            return
+        bounds, int_axes = box
+        size = [b - a for a, b in bounds]
+        try:
+            kept = [n for axis, n in enumerate(size) if axis not in int_axes]
+            data = np.broadcast_to(np.asarray(value, dtype=self._array.dtype), kept).reshape(size)
+        except (ValueError, TypeError):
+            self._sums.clear()
+            return
+        grid = _grid(shape, chunks)
+        spans = [range(a // c, math.ceil(b / c)) for (a, b), c in zip(bounds, chunks)]
+        for idx in itertools.product(*spans):
+            region = _chunk_region(idx, shape, chunks)
+            flat = int(np.ravel_multi_index(idx, grid))
+            if all(r.start >= a and r.stop <= b for r, (a, b) in zip(region, bounds)):
+                inner = tuple(slice(r.start - a, r.stop - a) for r, (a, _) in zip(region, bounds))
+                self._sums[flat] = _crc(data[inner])
+            else:
+                self._sums.pop(flat, None)
 
     def __getitem__(self, key: Any) -> Any:
         try:
@@ -50,9 +149,14 @@ class VideoGroup:
     A completion record holds ``complete: true``, the ``cache_key``, the ``writer`` (host, pid, a
     fresh id) and what the data is: an array's ``shape``; a group's ``arrays`` (name -> shape;
     every array also carries the same ``writer``); optionally ``requires`` (path -> cache key of
-    other results that belong to this one). :meth:`record` checks all of it against the store's
-    metadata (no chunk is read) and answers None when anything is missing or different, so a
-    record never stands for data that is not there.
+    other results that belong to this one); ``checksums``: for each array (``"."``: the node
+    itself) its shape, dtype, number of chunks and a CRC-32 per chunk of the values written, computed
+    from the data as it was written (chunks written in part: read back at finish); under a lease,
+    ``fence``: the lease's fencing token. :meth:`record` checks all of it against the store's
+    metadata (no chunk is read) and answers None when anything is missing or different;
+    :meth:`verify` reads the chunks back against the checksums (the tasks' cache check and
+    ``depthsync status --verify`` call it), so a record never stands for data that is not there.
+    A record without ``checksums`` (written before them) is trusted as before.
     """
 
     def __init__(self, group: zarr.Group, store_url: str, video_id: str):
@@ -60,6 +164,7 @@ class VideoGroup:
         self.store_url = store_url
         self.video_id = video_id
         self._tokens: dict[str, str] = {}  # path -> writer token of the arrays this object pre-sized
+        self._sums: dict[str, dict[int, str]] = {}  # path -> checksums of the chunks written so far (create_array)
 
     def error(self, what: str) -> StoreError:
         """A ``StoreError`` whose one line names the store and the video, then ``what``."""
@@ -119,6 +224,12 @@ class VideoGroup:
                     return False
                 if writer is not None and child.attrs.get("writer") != writer:
                     return False  # replaced by another writer since this record was set
+        sums = rec.get("checksums")
+        if isinstance(sums, dict):  # shape, dtype and chunk count of each array, from its metadata
+            for name, entry in sums.items():
+                where = path if name == "." else f"{path}/{name}"
+                if self._metadata_problem(where, node if name == "." else self.node(where), entry):
+                    return False
         for other, other_key in (rec.get("requires") or {}).items():
             if not self.is_complete(other, other_key):
                 return False
@@ -128,6 +239,73 @@ class VideoGroup:
         """Whether ``path`` holds complete data written under ``cache_key``."""
         rec = self.record(path)
         return rec is not None and rec.get("cache_key") == cache_key
+
+    # ------------------------------------------------------------------ verification
+    def _checksums(self, arr: zarr.Array, known: dict[int, str] | None = None) -> dict[str, Any]:
+        """What a record says of ``arr`` for a reader to verify: shape, dtype, the number of chunks and the
+        checksum of each chunk's values (``known``: by flat chunk index, from the data as it was written;
+        any other chunk is read back from the store)."""
+        shape, chunks = tuple(arr.shape), tuple(arr.chunks)
+        known = known or {}
+        sums = [known[i] if i in known else _crc(np.asarray(arr[_chunk_region(idx, shape, chunks)]))
+                for i, idx in enumerate(itertools.product(*(range(g) for g in _grid(shape, chunks))))]
+        return {"shape": [int(n) for n in shape], "dtype": _dtype_name(arr.dtype), "chunks": len(sums),
+                "crc32": sums}
+
+    @staticmethod
+    def _metadata_problem(where: str, arr: Any, entry: Any) -> str | None:
+        """What the store's metadata contradicts in a record's checksum ``entry`` for ``where`` (None: nothing)."""
+        if not isinstance(arr, zarr.Array):
+            return f"{where}: no array"
+        if not isinstance(entry, dict):
+            return f"{where}: the record's checksums are unreadable"
+        if [int(n) for n in entry.get("shape", [])] != [int(n) for n in arr.shape]:
+            return f"{where}: shape {list(arr.shape)}, the record says {entry.get('shape')}"
+        if entry.get("dtype") != _dtype_name(arr.dtype):
+            return f"{where}: dtype {_dtype_name(arr.dtype)}, the record says {entry.get('dtype')}"
+        grid = _grid(tuple(arr.shape), tuple(arr.chunks))
+        if entry.get("chunks") != math.prod(grid) or len(entry.get("crc32") or []) != math.prod(grid):
+            return f"{where}: {math.prod(grid)} chunks, the record says {entry.get('chunks')}"
+        return None
+
+    def _array_problems(self, where: str, arr: Any, entry: Any) -> list[str]:
+        problem = self._metadata_problem(where, arr, entry)
+        if problem is not None:
+            return [problem]
+        shape, chunks = tuple(arr.shape), tuple(arr.chunks)
+        out = []
+        for i, idx in enumerate(itertools.product(*(range(g) for g in _grid(shape, chunks)))):
+            at = f"{where}: chunk {i} ({'/'.join(map(str, idx)) or '0'})"
+            try:
+                found = _crc(np.asarray(arr[_chunk_region(idx, shape, chunks)]))
+            except Exception as exc:  # a damaged chunk: zstd or zarr cannot decode it
+                out.append(f"{at} is unreadable ({type(exc).__name__}: {' '.join(str(exc).split())[:200]})")
+                continue
+            if found != entry["crc32"][i]:
+                out.append(f"{at} does not match its checksum (missing, damaged or rewritten)")
+        return out
+
+    def verify(self, path: str) -> list[str] | None:
+        """Check the data of ``path`` against its record's checksums, reading every chunk once: ``[]`` when
+        it bears them out, the problems found when not (one line each: the array and the chunk; also when
+        there is no complete record), None for a record written before records carried checksums (trusted,
+        as before)."""
+        path = path.strip("/")
+        rec = self.record(path)
+        if rec is None:
+            return [f"{path}: no complete record"]
+        sums = rec.get("checksums")
+        if not isinstance(sums, dict):
+            return None
+        node = self.node(path)
+        problems: list[str] = []
+        for name, entry in sums.items():
+            where = path if name == "." else f"{path}/{name}"
+            try:
+                problems.extend(self._array_problems(where, node if name == "." else self.node(where), entry))
+            except OSError as exc:
+                problems.append(f"{where}: cannot read: {oserror_text(exc)}")
+        return problems
 
     def children(self, path: str) -> list[str]:
         """Names of the members of the group at ``path`` (empty when absent)."""
@@ -187,13 +365,35 @@ class VideoGroup:
                 "one video wrote at once (this store has no lock or lease: run one process per video)")
 
     def _finish(self, node: zarr.Array | zarr.Group, cache_key: str, fields: dict[str, Any]) -> None:
-        # the completion record, written last: one atomic rewrite of the node's zarr.json; under a lease
-        # only while it is still this holder's (confirmed with the service), carrying its fencing token
+        """Set the completion record of ``node``, written last: one atomic rewrite of its zarr.json.
+
+        Under a lease only while it is still this holder's (confirmed with the service), carrying its
+        fencing token. The record is set on the node as the store holds it now, not on this writer's
+        handle (whose metadata would overwrite another writer's), and only while that node still carries
+        this writer's token (the handle's) and the shapes, dtypes and chunk counts its checksums were
+        computed on."""
+        path = node.path[len(self.group.path):].strip("/") if self.group.path else node.path.strip("/")
+        token = node.attrs.get("writer")
         lk = _lease.held(self.store_url, self.video_id)
         if lk is not None:
-            lk.confirm(f"setting the completion record of {node.path!r}")
+            lk.confirm(f"setting the completion record of {path!r}")
             fields = {**fields, "fence": lk.fence}
-        node.attrs.update(json_safe({**fields, "complete": True, "cache_key": cache_key, "completed_at": utc_now()}))
+        fresh = self.node(path)
+        if fresh is None or isinstance(fresh, zarr.Array) != isinstance(node, zarr.Array):
+            raise self.error(f"{path!r} was removed or replaced by another writer while this one wrote it")
+        if token is not None:
+            self._same_writer(path, token)
+        for name, entry in (fields.get("checksums") or {}).items():
+            where = path if name == "." else f"{path}/{name}"
+            arr = fresh if name == "." else self.node(where)
+            problem = self._metadata_problem(where, arr, entry)
+            if problem is None and token is not None and name != "." and arr.attrs.get("writer") != token:
+                problem = f"{where}: written by {arr.attrs.get('writer') or 'none'}, not by {token}"
+            if problem is not None:
+                raise self.error(f"{path!r} was replaced by another writer while this one wrote it ({problem}); two "
+                                 "runs of one video wrote at once (this store has no lock or lease: run one process "
+                                 "per video)")
+        fresh.attrs.update(json_safe({**fields, "complete": True, "cache_key": cache_key, "completed_at": utc_now()}))
 
     @store_errors("write array")
     def write_array(self, path: str, data: np.ndarray, *, cache_key: str, attrs: dict[str, Any] | None = None,
@@ -208,7 +408,9 @@ class VideoGroup:
         a.update({"complete": False, "cache_key": cache_key, "writer": token})
         arr = self._create_array(parent, name, data, a)
         self._same_writer(path, token)
-        self._finish(arr, cache_key, {"shape": list(data.shape), **self._requires(path, cache_key, requires)})
+        sums = {".": self._checksums(arr, _sums_of(np.ascontiguousarray(data), tuple(arr.chunks)))}
+        self._finish(arr, cache_key, {"shape": list(data.shape), "checksums": sums,
+                                      **self._requires(path, cache_key, requires)})
 
     @store_errors("write group")
     def write_group(
@@ -232,15 +434,17 @@ class VideoGroup:
         a = dict(attrs or {})
         a.update({"complete": False, "cache_key": cache_key, "writer": token})
         g = parent.create_group(name, overwrite=True, attributes=json_safe(a))
-        shapes = {}
+        shapes, sums = {}, {}
         for arr_name, data in arrays.items():
-            data = np.asarray(data)
+            data = np.ascontiguousarray(data)
             extra = dict((array_attrs or {}).get(arr_name, {}))
             extra["writer"] = token
-            self._create_array(g, arr_name, data, extra)
+            arr = self._create_array(g, arr_name, data, extra)
             shapes[arr_name] = list(data.shape)
+            sums[arr_name] = self._checksums(arr, _sums_of(data, tuple(arr.chunks)))
         self._same_writer(path, token)
-        self._finish(g, cache_key, {"arrays": shapes, "writer": token, **self._requires(path, cache_key, requires)})
+        self._finish(g, cache_key, {"arrays": shapes, "checksums": sums, "writer": token,
+                                    **self._requires(path, cache_key, requires)})
 
     @store_errors("create group")
     def create_group(self, path: str, *, cache_key: str, attrs: dict[str, Any] | None = None) -> None:
@@ -274,7 +478,9 @@ class VideoGroup:
         arr = self._new_array(parent, name, tuple(shape), dtype, meta)
         if token is None:
             self._tokens[path] = meta["writer"]
-        return WritableArray(self, path, arr)
+        sums: dict[int, str] = {}
+        self._sums[path.strip("/")] = sums
+        return WritableArray(self, path, arr, sums)
 
     @store_errors("finish")
     def finish(
@@ -299,9 +505,11 @@ class VideoGroup:
         fields: dict[str, Any] = dict(json_safe(attrs or {}))
         if isinstance(node, zarr.Array):
             fields["shape"] = list(node.shape)
+            fields["checksums"] = {".": self._checksums(node, self._sums.pop(path, None))}
         else:
             members = [(n, m) for n, m in node.members() if isinstance(m, zarr.Array)]
             fields["arrays"] = {n: list(m.shape) for n, m in members}
+            fields["checksums"] = {n: self._checksums(m, self._sums.pop(f"{path}/{n}", None)) for n, m in members}
             if token is not None:  # a group started by create_group: every array must be this writer's
                 for n, m in members:
                     if m.attrs.get("writer") != token:

@@ -1,4 +1,4 @@
-"""``depthsync status STORE [--video ID] [--json]``: where every video of a store stands.
+"""``depthsync status STORE [--video ID] [--json] [--verify]``: where every video of a store stands.
 
 For each video: whether a run is writing it now (the holder of its lock or lease: process, host,
 since when), its decodes, each set of windows with how many of its windows are complete out of how
@@ -11,7 +11,9 @@ many its configuration plans, the finished stitched results and metrics, and one
 - ``claimed``: the video has a group and nothing computed yet.
 
 It only reads: completion records, as the runs read them (``depthsync_storage.layout``), so a half-written
-window never counts as complete.
+window never counts as complete. ``--verify`` also reads every complete result's chunks back against the
+checksums in its record (``VideoGroup.verify``) and lists each one that fails (exit 1) or that was written
+before records carried checksums ("unverifiable (written before checksums)", trusted as before).
 """
 from __future__ import annotations
 
@@ -23,7 +25,33 @@ from depthsync_flows.cli.common import UsageError, add_store_reader, print_json,
 
 
 def add_parser(sub: Any) -> None:
-    add_store_reader(sub, "status", "where every video of a store stands: writing, finished, partial")
+    p = add_store_reader(sub, "status", "where every video of a store stands: writing, finished, partial")
+    p.add_argument("--verify", action="store_true",
+                   help="also read every complete result back against the checksums its record carries and list "
+                        "the ones that fail (exit 1 when any does)")
+
+
+def verify_video(store: Any, vid: str) -> list[dict[str, Any]]:
+    """Every complete record of video ``vid`` checked against its data (``VideoGroup.verify``): one entry
+    per record, ``{"path", "state": "ok" | "failed" | "unverifiable", "problems"}``; ``unverifiable``: a
+    record written before records carried checksums."""
+    import zarr
+
+    v = store.video(vid)
+    out: list[dict[str, Any]] = []
+    stack = [name for name, _ in sorted(v.group.members(), key=lambda m: m[0])]
+    while stack:
+        path = stack.pop(0)
+        node = v.node(path)
+        if node is None:
+            continue
+        if node.attrs.get("complete") is True:  # a record: it speaks for everything under it
+            problems = v.verify(path)
+            state = "unverifiable" if problems is None else ("failed" if problems else "ok")
+            out.append({"path": path, "state": state, "problems": problems or []})
+        elif isinstance(node, zarr.Group):
+            stack[:0] = [f"{path}/{name}" for name, _ in sorted(node.members(), key=lambda m: m[0])]
+    return out
 
 
 def _planned(record: dict[str, Any], frames: dict[str, int]) -> int | None:
@@ -104,11 +132,15 @@ def command(args: argparse.Namespace) -> int:
         store = DepthStore.open(args.store, mode="r")
         ids = [args.video] if args.video else store.video_ids()
         rows = [video_status(store, vid) for vid in ids]
+        if getattr(args, "verify", False):
+            for row in rows:
+                row["verify"] = verify_video(store, row["video"])
     except StoreError as exc:
         raise UsageError(str(exc)) from None
+    failed = sum(r["state"] == "failed" for row in rows for r in row.get("verify", []))
     if args.json:
         print_json(rows)
-        return 0
+        return 1 if failed else 0
     if not rows:
         print(f"no videos in {args.store}")
         return 0
@@ -121,4 +153,22 @@ def command(args: argparse.Namespace) -> int:
     counts = {s: sum(r["state"] == s for r in rows) for s in ("finished", "writing", "partial", "claimed")}
     print(", ".join(f"{n} {s}" for s, n in counts.items() if n) + f" of {len(rows)} videos. frames: of the "
           "decodes; windows: complete/planned in the window set written last; results: finished stitched results.")
-    return 0
+    if getattr(args, "verify", False):
+        _print_verification(rows)
+    return 1 if failed else 0
+
+
+def _print_verification(rows: list[dict[str, Any]]) -> None:
+    """One line per failed or unverifiable record, then the counts."""
+    total = {"ok": 0, "failed": 0, "unverifiable": 0}
+    for row in rows:
+        for r in row["verify"]:
+            total[r["state"]] += 1
+            if r["state"] == "failed":
+                more = f" (and {len(r['problems']) - 1} more)" if len(r["problems"]) > 1 else ""
+                print(f"FAILED {row['video']}: {r['path']}: {r['problems'][0]}{more}")
+            elif r["state"] == "unverifiable":
+                print(f"{row['video']}: unverifiable (written before checksums): {r['path']}")
+    print(f"verified: {total['ok']} records ok, {total['failed']} failed, {total['unverifiable']} unverifiable "
+          "(written before checksums)" + ("; a run of the same settings recomputes the failed ones" if total["failed"]
+                                           else ""))

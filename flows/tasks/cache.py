@@ -1,9 +1,12 @@
 """Is a task's result in the store already? The completion record is the cache: a result is
 answered from the store when the record at its path was written under the task's cache key.
 
-:func:`lookup` is the check every task starts with (a hit logs ``cached: <task> <key>``); the
-probe mode (:func:`probe`) makes the tasks answer only from the store, a miss raising
-:class:`NotCached` instead of computing.
+:func:`lookup` is the check every task starts with (a hit logs ``cached: <task> <key>``); it reads
+the node's chunks back against the checksums its record carries, and a record whose data fails them
+(a chunk deleted, damaged or rewritten) is a miss, said in one line (``recomputing: <task> <key>: the
+record at '<path>' fails verification: ...``), so the task computes the node again. The probe mode
+(:func:`probe`) makes the tasks answer only from the store, a miss raising :class:`NotCached` instead
+of computing.
 """
 from __future__ import annotations
 
@@ -56,11 +59,17 @@ def miss(name: str, cache_key: str) -> None:
 
 
 def lookup(v: VideoGroup, name: str, path: str, cache_key: str, what: str = "") -> dict[str, Any] | None:
-    """The completion record of ``path`` when it was written under ``cache_key`` (a :func:`hit`
-    of task ``name``), else None (a :func:`miss`: the task computes; in probe mode it raises)."""
+    """The completion record of ``path`` when it was written under ``cache_key`` and its data bears out
+    its checksums (a :func:`hit` of task ``name``), else None (a :func:`miss`: the task computes; in
+    probe mode it raises)."""
     rec = v.record(path)
     if rec is not None and rec.get("cache_key") == cache_key:
-        hit(name, cache_key, what)
-        return rec
+        problems = v.verify(path)  # None: a record from before checksums, trusted as before
+        if not problems:
+            hit(name, cache_key, what)
+            return rec
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        log().warning("recomputing: %s %s: the record at %r fails verification: %s%s", name, cache_key, path,
+                      problems[0], more)
     miss(name, cache_key)
     return None
