@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import zlib
 from typing import Any, Iterable, Mapping
 
@@ -18,6 +19,7 @@ from depthsync_storage import layout
 from depthsync_storage import lease as _lease
 from depthsync_storage.base import (
     StoreError,
+    is_local,
     json_safe,
     oserror_text,
     store_errors,
@@ -79,6 +81,33 @@ def _region(key: Any, shape: tuple[int, ...]) -> tuple[list[tuple[int, int]], li
         else:
             return None
     return bounds, int_axes
+
+
+def _fsync(path: str) -> None:
+    """Flush a file or a folder to the disk; a filesystem that cannot (``EINVAL``, a folder on some
+    systems) is passed over."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(folder: str, skip: str) -> None:
+    """Flush every file under ``folder`` but ``skip`` (a node's own ``zarr.json``, its record), then its
+    sub-folders, deepest first (their entries name the files)."""
+    for here, _, files in os.walk(folder, topdown=False):
+        for name in files:
+            path = os.path.join(here, name)
+            if path != skip:
+                _fsync(path)
+        if here != folder:
+            _fsync(here)
 
 
 def _sums_of(data: np.ndarray, chunks: tuple[int, ...]) -> dict[int, str]:
@@ -393,7 +422,19 @@ class VideoGroup:
                 raise self.error(f"{path!r} was replaced by another writer while this one wrote it ({problem}); two "
                                  "runs of one video wrote at once (this store has no lock or lease: run one process "
                                  "per video)")
+        # durability on a local folder: the data reaches the disk before the record, the record before the
+        # folders that name it (a power loss leaves no record without its data); fsspec stores: the service's
+        folder = os.path.join(self.store_url, self.video_id, *path.split("/")) if is_local(self.store_url) else None
+        record_file = os.path.join(folder, "zarr.json") if folder is not None else ""
+        if folder is not None:
+            _fsync_tree(folder, skip=record_file)
         fresh.attrs.update(json_safe({**fields, "complete": True, "cache_key": cache_key, "completed_at": utc_now()}))
+        if folder is not None:
+            _fsync(record_file)
+            root, here = os.path.normpath(self.store_url), folder
+            while len(here) >= len(root):
+                _fsync(here)
+                here = os.path.dirname(here)
 
     @store_errors("write array")
     def write_array(self, path: str, data: np.ndarray, *, cache_key: str, attrs: dict[str, Any] | None = None,

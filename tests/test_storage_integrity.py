@@ -151,3 +151,41 @@ def test_stale_metadata_of_one_writer_never_completes_another_writers_data(tmp_p
         got = fresh.read(path)
         assert (got == DATA).all() or (got == DATA * 2).all(), got[:, 0, 0]
 
+
+@pytest.mark.parametrize("how", ["group", "parts"])
+def test_on_a_folder_the_data_is_fsynced_then_the_record_then_its_folder(tmp_path, monkeypatch, how):
+    """Finding 7: a power loss must not leave a record without its data. Every file of the node is fsynced
+    while its record still says incomplete, then the record's zarr.json, then the node's folder and the
+    folders above it."""
+    store, v = _video(tmp_path)
+    node_dir = os.path.join(store.url, "clip", "stitched", "k")
+    record_file = os.path.join(node_dir, "zarr.json")
+    real = os.fsync
+    calls: list[tuple[str, bool]] = []
+
+    def fsync(fd):
+        path = os.readlink(f"/proc/self/fd/{fd}")
+        with open(record_file, encoding="utf-8") as f:
+            complete = json.load(f).get("attributes", {}).get("complete") is True
+        calls.append((path, complete))
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    if how == "group":
+        v.write_group("stitched/k", {"depth": DATA}, cache_key="k")
+    else:
+        v.create_group("stitched/k", cache_key="k")
+        arr = v.create_array("stitched/k/depth", DATA.shape, np.float32, cache_key="k")
+        arr[0:2] = DATA[0:2]
+        arr[2:4] = DATA[2:4]
+        v.finish("stitched/k", "k")
+    data_files = _chunk_files(store, "stitched/k/depth") + [os.path.join(node_dir, "depth", "zarr.json")]
+    synced = [p for p, _ in calls]
+    for f in data_files:
+        assert f in synced, (f, calls)
+        assert not calls[synced.index(f)][1], f"{f} was fsynced after the record was set"
+    last_data = max(synced.index(f) for f in data_files)
+    rec = max(i for i, (p, done) in enumerate(calls) if p == record_file and done)
+    assert last_data < rec
+    after = synced[rec + 1:]
+    assert node_dir in after and os.path.dirname(node_dir) in after, after
