@@ -8,10 +8,12 @@ task                  key made of
 decode                the input's fingerprint (path, sizes, mtimes), resolution request, stride,
                       max frames; it records the input's content hash (``VideoInput.content_hash``)
 normals               content hash, processing size, normal estimator name + version + options
+cameras               content hash, size, camera estimator name + version + options, and whether the
+                      input's intrinsics were handed to it (only with ``--cameras`` other than ``input``)
 tracks (window k)     content hash, size, window plan, tracker name + version + options, k
 window k              content hash, size, model name + version + options, the configuration the
                       sampler reads (``Config.window_hash`` and ``post``), the tracks and normals
-                      keys when geometry is used, and window k-1's key
+                      keys when geometry is used, the cameras key when estimated, and window k-1's key
 stitch                the last window's key and the disparity -> depth conversion
 evaluate              the stitch key and the metrics' version
 ====================  ==========================================================================
@@ -35,7 +37,8 @@ from depthsync_tasks.method.hashing import stable_hash
 #: bump when what a task writes changes, so old results are recomputed
 #: "decode" 2: videos read upright (their display rotation applied), so no decode made sideways is reused, and
 #: a store's earlier decode requests resolve again (a wide input's default keeps its aspect ratio)
-TASK_VERSIONS = {"decode": "2", "normals": "1", "tracks": "1", "window": "1", "stitch": "1", "evaluate": "2"}
+TASK_VERSIONS = {"decode": "2", "normals": "1", "tracks": "1", "window": "1", "stitch": "1", "evaluate": "2",
+                 "cameras": "1"}
 
 
 @dataclass
@@ -47,6 +50,9 @@ class RunSettings:
     model: dict[str, Any] = field(default_factory=lambda: {"kind": "model", "name": "toy-svd", "options": {}})
     tracker: dict[str, Any] = field(default_factory=lambda: {"kind": "tracker", "name": "lk", "options": {}})
     normals: dict[str, Any] = field(default_factory=lambda: {"kind": "normals", "name": "none", "options": {}})
+    #: the camera estimator of the configurations that use cameras (``post.anchor``); None: the input's poses
+    #: (``input``, read from the decode with no camera task, the keys of before camera estimators)
+    cameras: dict[str, Any] | None = None
     #: ``[H, W]``, ``[None, W]`` (height from the aspect ratio) or None (the model's default)
     resolution: list[int | None] | None = None
     #: the resolution the tracker sees: None (the processing resolution, the decoded frames),
@@ -61,7 +67,13 @@ class RunSettings:
         return Config.from_dict(self.config)
 
     def spec(self, kind: str) -> ComponentSpec:
-        return ComponentSpec.from_dict({"model": self.model, "tracker": self.tracker, "normals": self.normals}[kind])
+        cameras = self.cameras or {"kind": "cameras", "name": "input", "options": {}}
+        return ComponentSpec.from_dict({"model": self.model, "tracker": self.tracker, "normals": self.normals,
+                                        "cameras": cameras}[kind])
+
+    def estimated_cameras(self) -> bool:
+        """Whether the cameras come from a camera task (an estimator other than ``input``)."""
+        return self.cameras is not None and self.cameras.get("name") != "input"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

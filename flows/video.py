@@ -1,4 +1,4 @@
-"""The ``video`` flow: decode -> normals -> tracks -> windows in order -> stitch -> evaluate."""
+"""The ``video`` flow: decode -> (cameras) -> normals -> tracks -> windows in order -> stitch -> evaluate."""
 from __future__ import annotations
 
 import contextlib
@@ -125,11 +125,21 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     done.append(("decode", frames["cached"]))
     log.info("progress: decode %s in %s", "cached" if frames["cached"] else "done", _fmt(time.perf_counter() - t))
 
-    why = tasks.anchor_poses_missing(cfg, frames, video_id)
+    why = tasks.anchor_poses_missing(cfg, frames, video_id, estimated=tasks.uses_cameras(s))
     if why:  # before any window: known-cameras anchoring on a video without cameras
         from depthsync_tasks.inputs import InputError
 
         raise InputError(why)
+    cameras = None
+    if tasks.uses_cameras(s):  # the camera precompute: once per decode and estimator, whatever the preset
+        if not probing:
+            progress.set_phase("cameras")
+        t = time.perf_counter()
+        cameras = task_calls.estimate_cameras(settings, video_id, frames)
+        done.append(("cameras", cameras["cached"]))
+        log.info("progress: cameras %s in %s", "cached" if cameras["cached"] else "done",
+                 _fmt(time.perf_counter() - t))
+        (log.warning if cameras.get("why") else log.info)("%s", tasks.cameras_summary(cameras))
     windows = plan_windows(frames["frames"], cfg.window.size, cfg.window.overlap)
     overlaps = window_overlaps(windows)
     log.info("plan: %d frames at %dx%d, %s of %d (overlap %d)", frames["frames"], frames["height"],
@@ -153,7 +163,7 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
         log.info("progress: tracks %d/%d %s, %s", i + 1, len(windows), "cached" if ref["cached"] else "done",
                  prog.step(time.perf_counter() - t, ref["cached"]))
 
-    windows_set = tasks.windows_key(s, frames, windows, tracks_set, normals)
+    windows_set = tasks.windows_key(s, frames, windows, tracks_set, normals, cameras)
     prev_key = None
     prog = Progress(len(windows))
     timings = []
@@ -166,7 +176,7 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
                 bar.start_window(i, w)
             t = time.perf_counter()
             ref = task_calls.denoise(settings, video_id, windows_set, i, w, o, prev_key, tracks_refs[i], normals,
-                                     frames)
+                                     frames, **({"cameras_ref": cameras} if cameras is not None else {}))
             if bar is not None:
                 bar.end_window(i, ref["timing"], ref["cached"])
             prev_key = _after_window(log, prog, i, w, ref, windows, window_keys, timings, done, t)
@@ -187,6 +197,8 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     cached = [name for name, c in done if c]
     log.info("video %s: finished in %s; %d tasks computed, %d cached%s", video_id, _fmt(seconds), len(computed),
              len(cached), " (recomputed nothing)" if not computed else "")
+    if cameras is not None and cameras.get("why"):  # the run's last line says the cameras failed it
+        log.warning("%s", tasks.cameras_summary(cameras))
     return {
         "video": video_id,
         "source": source,
@@ -202,6 +214,8 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
         "cached": cached,
         "timings": timings,
         "error": "",
+        **({"cameras": {k: cameras[k] for k in ("estimator", "registered", "frames", "intrinsics_source", "why",
+                                                "key")}} if cameras is not None else {}),
         # references for callers that build on the run (the benchmark stitches prefixes of it)
         "internals": {
             "frames_ref": frames, "windows": [list(w) for w in windows], "windows_set": windows_set,

@@ -224,6 +224,27 @@ def test_hook_depthsync_register_normal_estimators(pm):
     assert n.shape == (2, 3, 4, 5) and torch.allclose(n.norm(dim=1), torch.ones(2, 4, 5))
 
 
+def test_hook_depthsync_register_camera_estimators(pm):
+    """The fourth kind (tests/test_cameras_estimators.py runs a separate package's estimator through a run)."""
+    import numpy as np
+
+    from depthsync_plugins.builtin.cameras import InputCameras
+
+    class P:
+        @hookimpl
+        def depthsync_register_camera_estimators(self):
+            return [Registration("c-test", "5", InputCameras), Registration("c-bad", "1", lambda: object())]
+
+    pm.register(P(), name="cameras-plugin")
+    reg = get_registry(pm)
+    assert reg.get("cameras", "c-test").version == "5" and "input" in reg.names("cameras")
+    est = reg.create("cameras", "c-test")
+    cams = est.estimate(np.zeros((2, 4, 6, 3), np.uint8), poses=np.tile(np.eye(4), (2, 1, 1)))
+    assert cams.registered.all() and cams.intrinsics.shape == (3, 3) and cams.info["intrinsics"] == "default"
+    with pytest.raises(PluginError, match="CameraEstimator: missing estimate, name, version"):
+        reg.create("cameras", "c-bad")
+
+
 def _load_sample_module():
     spec = importlib.util.spec_from_file_location(
         "depthsync_sample_plugin_src", SAMPLE / "depthsync_sample_plugin" / "__init__.py"

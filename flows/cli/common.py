@@ -42,6 +42,11 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tracker-option", action="append", default=[], metavar="K=V")
     p.add_argument("--normals", default="none", help="normal estimator (default none: normal loss off)")
     p.add_argument("--normals-option", action="append", default=[], metavar="K=V")
+    p.add_argument("--cameras", default=None,
+                   help="camera estimator of the presets that anchor to cameras (known-cameras): input (the input's "
+                        "poses, the default), colmap, file (--cameras-option path=PATH), or a plugin's")
+    p.add_argument("--cameras-option", action="append", default=[], metavar="K=V", help="option of the camera "
+                   "estimator")
     p.add_argument("--window", type=str, default=None, help="window size in frames (config window.size)")
     p.add_argument("--overlap", type=str, default=None, help="window overlap in frames (config window.overlap)")
     p.add_argument("--resolution", default=None,
@@ -216,6 +221,8 @@ def check_component(kind: str, name: str, options: dict[str, Any], flag: str, bu
             components.load(spec)
         except PluginError as exc:
             raise UsageError(f"{flag} {name!r}: {exc}") from None
+        except ImportError as exc:  # an optional library the component needs (e.g. pycolmap): one line asking for it
+            raise UsageError(f"{flag} {name!r}: {' '.join(str(exc).split())}") from None
         except (TypeError, ValueError, KeyError, OSError) as exc:  # OSError: a file the options name is missing
             raise UsageError(
                 f"{flag}-option {json.dumps(options)}: {components.KIND_LABEL[kind]} {name!r} rejected its options "
@@ -271,6 +278,11 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
     tracker = check_component("tracker", tracker_name, tracker_opts, "--tracker", build=True)
     normals = check_component("normals", args.normals, parse_pairs(args.normals_option, "--normals-option"),
                               "--normals", build=True)
+    cameras = None
+    cameras_opts = parse_pairs(getattr(args, "cameras_option", []) or [], "--cameras-option")
+    if getattr(args, "cameras", None) is not None or cameras_opts:
+        # no --cameras: None, the input's poses as before estimators (no camera task, the same keys)
+        cameras = check_component("cameras", args.cameras or "input", cameras_opts, "--cameras", build=True)
     store = args.store or store_default
     try:
         DepthStore.open(store)
@@ -287,6 +299,7 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
         model=model,
         tracker=tracker,
         normals=normals,
+        cameras=cameras,
         resolution=resolution,
         track_resolution=track_resolution,
         stride=parse_int(args.stride, "--stride") or 1,

@@ -1,5 +1,5 @@
-"""``depthsync plugins [--json] [--check]``: the registered base models, trackers and normal
-estimators, each with its status (``ok``, a name clash, or a broken plugin); ``--check`` builds
+"""``depthsync plugins [--json] [--check]``: the registered base models, trackers, normal
+estimators and camera estimators, each with its status (``ok``, a name clash, or a broken plugin); ``--check`` builds
 every component with its default options, checks its protocol and reports (exit 3 if any fails)."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from depthsync_flows.cli.common import print_json
 
 
 def add_parser(sub: Any) -> None:
-    p = sub.add_parser("plugins", help="registered base models, trackers and normal estimators")
+    p = sub.add_parser("plugins", help="registered base models, trackers, normal and camera estimators")
     p.add_argument("--json", action="store_true")
     p.add_argument("--check", action="store_true", help="build every component with default options and check it")
     p.add_argument("--debug", action="store_true")

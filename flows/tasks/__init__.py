@@ -6,7 +6,7 @@ switched off here): each task computes its cache key (``depthsync_flows.settings
 store already holds a complete result under that key it logs ``cached: <task> <key>`` and
 returns at once. Every task can be called without Prefect as ``task.fn(...)``.
 
-Modules: one per task, ``decode``, ``normals``, ``tracks``, ``windows`` (window and stitch),
+Modules: one per task, ``decode``, ``cameras``, ``normals``, ``tracks``, ``windows`` (window and stitch),
 ``evaluate``, ``upsampling`` (the exports' upsample task); and what they share: ``cache``
 (answering from the store, probe mode), ``store`` (the video's group, decoded paths, provenance)
 and ``runlog`` (the logger). Every name is re-exported here (``from depthsync_flows import tasks;
@@ -15,6 +15,7 @@ tasks.denoise``).
 import sys
 
 from depthsync_flows.tasks.cache import NotCached, probe  # noqa: F401  (re-exported)
+from depthsync_flows.tasks.cameras import cameras_key, cameras_summary, estimate_cameras  # noqa: F401
 from depthsync_flows.tasks.decode import decode_frames, decode_key, decode_request_key  # noqa: F401
 from depthsync_flows.tasks.evaluate import evaluate, evaluate_key, flatten_metrics, video_metrics  # noqa: F401
 from depthsync_flows.tasks.normals import NORMALS_BATCH, estimate_normals, normals_key  # noqa: F401
@@ -27,6 +28,7 @@ from depthsync_flows.tasks.windows import (  # noqa: F401
     denoise,
     stitch,
     stitch_key,
+    uses_cameras,
     uses_geometry,
     window_key,
     windows_key,

@@ -25,23 +25,32 @@ def uses_geometry(cfg) -> bool:
     return bool(cfg.geometry.enabled or cfg.post.geometry or cfg.post.anchor)
 
 
-def anchor_poses_missing(cfg, frames_ref: dict[str, Any], video_id: str) -> str | None:
-    """The one-line reason ``post.anchor`` cannot run on this video (it has no camera poses, or the
-    configuration contradicts itself: ``config_conflict``), or None."""
+def anchor_poses_missing(cfg, frames_ref: dict[str, Any], video_id: str, estimated: bool = False) -> str | None:
+    """The one-line reason ``post.anchor`` cannot run on this video (it has no camera poses and no camera
+    estimator gives them (``estimated``), or the configuration contradicts itself: ``config_conflict``), or
+    None."""
     from depthsync_tasks.method.conflicts import config_conflict
 
     why = config_conflict(cfg)
     if why:
         return why
-    if cfg.post.anchor and cfg.post.anchor_cameras == "input" and not frames_ref.get("has_gt_poses"):
+    if cfg.post.anchor and cfg.post.anchor_cameras == "input" and not estimated and not frames_ref.get("has_gt_poses"):
         return (f"video {video_id!r}: post.anchor (preset {cfg.preset!r}) needs the input's camera poses "
-                "(the generic folder format's poses.txt, a dataset's poses), and this input has none")
+                "(the generic folder format's poses.txt, a dataset's poses), and this input has none; estimate "
+                "them with --cameras colmap, or read a reconstruction with --cameras file --cameras-option path=PATH")
     return None
+
+
+def uses_cameras(settings: RunSettings) -> bool:
+    """Whether the run has a camera task: its configuration anchors to cameras (``post.anchor`` with
+    ``post.anchor_cameras = "input"``) and its estimator is not ``input`` (the decode's poses)."""
+    cfg = settings.method()
+    return bool(cfg.post.anchor and cfg.post.anchor_cameras == "input" and settings.estimated_cameras())
 
 
 def windows_key(
     settings: RunSettings, frames_ref: dict[str, Any], windows: list[tuple[int, int]], tracks_set: str,
-    normals_ref: dict[str, Any],
+    normals_ref: dict[str, Any], cameras_ref: dict[str, Any] | None = None,
 ) -> str:
     from depthsync_tasks.geometry.odometry import ODOMETRY_VERSION
 
@@ -53,7 +62,9 @@ def windows_key(
                # "model_scale": since the anchoring records it (what stitch.scale_fusion reads), windows anchored to
                # the tracks' cameras have new keys, so that no cached window without it is found under them
                *((("odometry", ODOMETRY_VERSION), "model_scale")
-                 if cfg.post.anchor and cfg.post.anchor_cameras == "tracks" else ()))
+                 if cfg.post.anchor and cfg.post.anchor_cameras == "tracks" else ()),
+               # estimated cameras (--cameras other than input): their key; the input's poses add nothing
+               *((("cameras", cameras_ref["key"]),) if cameras_ref is not None and uses_cameras(settings) else ()))
 
 
 def window_key(windows_set: str, index: int, window: tuple[int, int], prev_key: str | None) -> str:
@@ -85,9 +96,11 @@ def denoise(
     tracks_ref: dict[str, Any] | None,
     normals_ref: dict[str, Any] | None,
     frames_ref: dict[str, Any],
+    cameras_ref: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Denoise window ``index`` (after window ``index-1``) of the decode ``frames_ref`` into
-    ``windows/<key>/w###``."""
+    ``windows/<key>/w###`` (``cameras_ref``: the cameras task's answer when the run estimates its cameras:
+    the anchoring's poses and intrinsics come from it)."""
     from depthsync_tasks.method.sampler import denoise_window
     from depthsync_tasks.method.windows import WindowInputs
 
@@ -119,11 +132,23 @@ def denoise(
         if normals_ref is not None and normals_ref.get("available"):
             normals = torch.from_numpy(v.read(normals_ref["path"], slice(start, end)))
     poses = None
+    estimated = cameras_ref is not None and uses_cameras(s)
+    unplaced = False  # an estimated camera for none of the window's frames
     if cfg.post.anchor:
-        why = anchor_poses_missing(cfg, frames_ref, video_id)
+        why = anchor_poses_missing(cfg, frames_ref, video_id, estimated=estimated)
         if why:
             raise ValueError(why)
-    if cfg.post.anchor and cfg.post.anchor_cameras == "input":
+    if estimated:  # [T,4,4] camera-to-world, NaN where the estimator registered no frame; its K without the input's
+        from depthsync_flows.tasks.cameras import read_window_cameras
+
+        poses, K_est = read_window_cameras(v, cameras_ref, start, end)
+        K = torch.from_numpy(K_est)
+        if not np.isfinite(poses).all(axis=(1, 2)).any():
+            # the estimator placed none of the window's frames: the window is the model's prediction with no
+            # post step, as under baseline (not the anchoring's "left as predicted", which re-encodes it)
+            cfg = cfg.override({"post.anchor": False, "post.geometry": False, "geometry.poses": "pnp"})
+            poses, unplaced = None, True
+    elif cfg.post.anchor and cfg.post.anchor_cameras == "input":
         poses = v.read(decoded_path(frames_ref, layout.GT_POSES), slice(start, end))  # [T,4,4] camera-to-world
     seed = int(cfg.sampler.seed) + index
     from depthsync_flows import progress
@@ -134,14 +159,16 @@ def denoise(
                               normals=normals, poses=poses, seed=seed, start=start)
         result = denoise_window(model, inputs, cfg, prev, progress=report)
     validate.window(s.spec("model"), video_id, result, model, rgb.shape)
+    if unplaced:
+        result.info["cameras"] = "no frame of the window registered: left as predicted, not anchored"
     timing = {kk: float(vv) for kk, vv in result.timing.items()}
     v.write_group(
         path,
         {"latents": result.latents.detach().float().cpu().numpy(),
          "values": result.values.detach().float().cpu().numpy()},
         cache_key=k,
-        attrs={**provenance("window", s, ("model", "tracker", "normals") if uses_geometry(cfg) else ("model",),
-                            cfg.window_hash()),
+        attrs={**provenance("window", s, (("model", "tracker", "normals") if uses_geometry(cfg) else ("model",))
+                            + (("cameras",) if estimated else ()), cfg.window_hash()),
                "start": start, "end": end, "overlap": overlap, "prev_key": prev_key, "seed": seed,
                "timing": timing, "info": result.info, "space": model.output_space, "invariance": model.invariance},
         array_attrs={"values": {"units": f"model space ({model.output_space}, normalised)", "space": model.output_space,

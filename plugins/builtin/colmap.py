@@ -213,8 +213,8 @@ class ColmapCameras:
         n = int(registered.sum())
         info["registered"] = n
         if n < self.min_registered:
-            why = failure or (f"COLMAP registered {n} of {T} frames (fewer than min_registered {self.min_registered}: "
-                              "too little texture, or a camera that only turns?)")
+            why = failure or (f"fewer than min_registered {self.min_registered}: too little texture, or a camera "
+                              "that only turns?")
             info["why"] = why
             registered[:] = False
             poses[:] = np.nan
