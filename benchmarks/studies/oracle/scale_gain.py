@@ -8,7 +8,11 @@ only (no geometry guidance: on these CPUs it costs minutes per window). The erro
 oracle's defaults, not calibrated to DepthCrafter (issue 38, part 2).
 
     python -m benchmarks.studies.oracle.scale_gain [--source PATH | --seed 9100005] [--lengths 150,270,450]
-        [--errors 0,0.1,0.3,1,2] [--out benchmarks/studies/oracle/results/scale_gain_7scenes.json]
+        [--errors 0,0.1,0.3,1,2] [--oracle JSON] [--set KEY=VALUE ...]
+        [--out benchmarks/studies/oracle/results/scale_gain_7scenes.json]
+
+``--oracle`` gives the oracle's other options (e.g. ``'{"field": 0, "noise": 0}'``: the scale walk alone);
+``--set`` changes the method's configuration in every variant (e.g. ``scale.fit=symmetric``).
 """
 from __future__ import annotations
 
@@ -33,6 +37,8 @@ def main(argv=None) -> int:
     p.add_argument("--width", type=int, default=128)
     p.add_argument("--window", type=int, default=90)
     p.add_argument("--overlap", type=int, default=30)
+    p.add_argument("--oracle", default="{}", help="the oracle's other options, as JSON")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="configuration for every variant")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -42,6 +48,14 @@ def main(argv=None) -> int:
     from depthsync_tasks.method.video import run_windows
 
     lengths = [int(v) for v in args.lengths.split(",")]
+    oracle_options = json.loads(args.oracle)
+    common = {}
+    for pair in args.set:
+        k, _, v = pair.partition("=")
+        try:
+            common[k] = json.loads(v)
+        except json.JSONDecodeError:
+            common[k] = v
     if args.source:
         from depthsync_tasks.inputs import open_input
 
@@ -54,12 +68,12 @@ def main(argv=None) -> int:
         rgb_u8, depth, K = sc.rgb, sc.depth, sc.intrinsics
     rows = []
     for error in [float(e) for e in args.errors.split(",")]:
-        model = OracleDepthModel(frames=rgb_u8, gt_depth=depth, error=error)
+        model = OracleDepthModel(frames=rgb_u8, gt_depth=depth, error=error, **oracle_options)
         for n in lengths:
             rgb = torch.from_numpy(rgb_u8[:n]).permute(0, 3, 1, 2).float().div(255.0)
             for label, preset, changes in VARIANTS:
                 cfg = get_preset(preset).override({"window.size": args.window, "window.overlap": args.overlap,
-                                                   **changes})
+                                                   **common, **changes})
                 out = run_windows(model, rgb, cfg, intrinsics=K)
                 d = out.values.numpy()
                 ev = metrics.evaluate_depth(d, depth[:n], windows=out.windows)
@@ -74,6 +88,7 @@ def main(argv=None) -> int:
         with open(args.out, "w") as f:
             json.dump({"input": args.source or f"synthetic-walk seed {args.seed}",
                        "model": "oracle (an instrument for testing the method, not a depth estimator)",
+                       "oracle_options": oracle_options, "set": common,
                        "command": "python -m benchmarks.studies.oracle.scale_gain " + " ".join(argv or sys.argv[1:]),
                        "rows": rows}, f, indent=1)
     return 0
