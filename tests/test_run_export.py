@@ -118,7 +118,11 @@ def test_ply_points_reproject_to_the_exported_depth(tum_run):
     x, y, d = (np.asarray(vtx[k], np.float64) for k in ("x", "y", "z"))
     u = np.round(x / d * K[0, 0] + K[0, 2]).astype(int)
     r = np.round(y / d * K[1, 1] + K[1, 2]).astype(int)
-    assert len(d) == H * W
+    # every pixel but those at the depth clamp (near-zero disparity), which clouds leave out
+    far = json.loads(str(z["meta"]))["conversion"]["clamp_depth"]
+    kept = z["depth"][4] < np.float32(far) * np.float32(1 - 1e-6)
+    assert len(d) == int(kept.sum()) and kept.mean() > 0.5
+    assert kept[r, u].all()
     np.testing.assert_allclose(d, z["depth"][4][r, u], rtol=1e-5)
     assert PlyData.read(str(folder / "fused.ply"))["vertex"].count > 0
     assert len([f for f in os.listdir(folder) if f.endswith(".ply") and f != "fused.ply"]) == FRAMES
