@@ -39,7 +39,7 @@ def exported(tmp_path_factory):
 
 
 # ---------------------------------------------------------------------- exr
-def test_exr_depth_is_in_y_for_opencv_and_imageio_and_in_z_for_compositing(exported):
+def test_exr_holds_the_depth_in_y_for_image_readers_and_in_z_for_compositing(exported):
     import OpenEXR
 
     path = os.path.join(exported["rec"]["files"]["exr"], "000004.exr")
@@ -50,7 +50,13 @@ def test_exr_depth_is_in_y_for_opencv_and_imageio_and_in_z_for_compositing(expor
         for c in ("Y", "Z"):
             assert ch[c].pixels.dtype == np.float32
             np.testing.assert_array_equal(ch[c].pixels, want)
-    # OpenCV as a user calls it (the EXR codec is off unless the variable is set before the first read)
+
+
+def test_exr_reads_as_the_depth_in_opencv_and_imageio(exported):
+    """OpenCV as a user calls it (its EXR codec is off unless the variable is set before the first
+    read), and imageio through its opencv plugin; a file with the depth only in Z reads as zeros."""
+    path = os.path.join(exported["rec"]["files"]["exr"], "000004.exr")
+    want = np.load(exported["rec"]["files"]["npz"])["depth"][4]
     code = ("import sys, cv2, numpy as np\n"
             "if 'OpenEXR:                     NO' in cv2.getBuildInformation(): sys.exit(3)\n"
             "a = cv2.imread(sys.argv[1], cv2.IMREAD_UNCHANGED | cv2.IMREAD_ANYDEPTH)\n"
