@@ -53,6 +53,9 @@ class RunSettings:
     #: the camera estimator of the configurations that use cameras (``post.anchor``); None: the input's poses
     #: (``input``, read from the decode with no camera task, the keys of before camera estimators)
     cameras: dict[str, Any] | None = None
+    #: with ``cameras`` None, the estimator for an input without poses (the command line's ``colmap`` when
+    #: pycolmap is installed); None: such a run is refused, as before camera estimators
+    default_cameras: str | None = None
     #: ``[H, W]``, ``[None, W]`` (height from the aspect ratio) or None (the model's default)
     resolution: list[int | None] | None = None
     #: the resolution the tracker sees: None (the processing resolution, the decoded frames),

@@ -125,6 +125,12 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     done.append(("decode", frames["cached"]))
     log.info("progress: decode %s in %s", "cached" if frames["cached"] else "done", _fmt(time.perf_counter() - t))
 
+    auto = tasks.default_cameras(s, frames)
+    if auto is not None:  # known-cameras on a video without poses: its cameras by structure from motion
+        s.cameras = auto
+        settings = s.to_dict()
+        log.info("cameras: the input has no camera poses: its cameras come from %s (choose with --cameras)",
+                 auto["name"])
     why = tasks.anchor_poses_missing(cfg, frames, video_id, estimated=tasks.uses_cameras(s))
     if why:  # before any window: known-cameras anchoring on a video without cameras
         from depthsync_tasks.inputs import InputError

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import logging
 import os
 import shutil
 import signal
@@ -443,7 +444,7 @@ def test_colmap_registers_synthetic_frames(tmp_path):
 
 
 @pytest.mark.skipif(not HAVE_PYCOLMAP, reason="pycolmap is not installed (pip install 'depthsync[colmap]')")
-def test_sfm_that_fails_ends_in_one_line_and_baseline_depth(tmp_path, capfd):
+def test_sfm_that_fails_ends_in_one_line_and_baseline_depth(tmp_path):
     """A textureless video: COLMAP registers nothing; the run says so and keeps every window as predicted."""
     from depthsync_flows.video import run_video
     from depthsync_storage import DepthStore
@@ -454,16 +455,23 @@ def test_sfm_that_fails_ends_in_one_line_and_baseline_depth(tmp_path, capfd):
         cv2.imwrite(str(clip / f"{t:04d}.png"), np.full((SMALL["height"], SMALL["width"], 3), 128, np.uint8))
     store = tmp_path / "store.zarr"
     cams = {"kind": "cameras", "name": "colmap", "options": {"threads": 2}}
-    r = run_video(str(clip), small_settings(store, preset="known-cameras", cameras=cams).to_dict(), plain=True)
+    seen: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = seen.append
+    logger = logging.getLogger("depthsync.flows")  # the run's logger outside a flow run
+    logger.addHandler(handler)
+    try:
+        r = run_video(str(clip), small_settings(store, preset="known-cameras", cameras=cams).to_dict(), plain=True)
+    finally:
+        logger.removeHandler(handler)
     assert r["status"] == "completed" and r["cameras"]["registered"] == 0 and r["cameras"]["why"]
     assert r["cameras"]["intrinsics_source"].startswith("default")
-    err = capfd.readouterr().err.splitlines()
-    warned = [ln for ln in err if "WARNING" in ln]
-    assert warned and "Traceback" not in "\n".join(err)
+    warned = [rec.getMessage() for rec in seen if rec.levelno == logging.WARNING]
     # the run's last line: why, and what the windows got
-    assert warned[-1].endswith("cameras: colmap registered 0 of 24 frames (fewer than min_registered 3: too little "
-                               "texture, or a camera that only turns?); the windows without cameras are left as "
-                               "predicted (baseline's depth)"), warned
+    assert seen[-1].levelno == logging.WARNING, [rec.getMessage() for rec in seen]
+    assert warned[-1] == ("cameras: colmap registered 0 of 24 frames (fewer than min_registered 3: too little "
+                          "texture, or a camera that only turns?); the windows without cameras are left as "
+                          "predicted (baseline's depth)"), warned
     v = DepthStore.open(store).video(r["video"])
     for i in range(r["windows"]):
         info = v.record(f"windows/{r['internals']['windows_set']}/w{i:03d}")["info"]
@@ -471,3 +479,34 @@ def test_sfm_that_fails_ends_in_one_line_and_baseline_depth(tmp_path, capfd):
     base = run_video(str(clip), small_settings(store, preset="baseline").to_dict(), plain=True)
     got, ref = v.read(f"{r['stitched']}/depth"), v.read(f"{base['stitched']}/depth")
     np.testing.assert_array_equal(got, ref)
+
+
+def test_known_cameras_without_poses_takes_the_default_estimator(sample_cameras, scene_folder, tmp_path,
+                                                                  monkeypatch):
+    """A run that names no estimator on an input without poses gets ``settings.default_cameras`` (what the
+    command line sets to colmap when pycolmap is installed); with none it is refused as before."""
+    import argparse
+
+    from depthsync_flows.cli.common import Parser, add_run_options, build_settings
+    from depthsync_flows.video import run_video
+
+    from depthsync_tasks.inputs import InputError
+
+    monkeypatch.delenv("DEPTHSYNC_DISABLE_PLUGIN_AUTOLOAD", raising=False)
+    scene = _no_cameras_scene(scene_folder, tmp_path / "clip")
+    store = tmp_path / "store.zarr"
+    with pytest.raises(InputError, match="needs the input's camera poses .* --cameras colmap"):
+        run_video(str(scene), small_settings(store, preset="known-cameras").to_dict(), plain=True)
+    r = run_video(str(scene), small_settings(store, preset="known-cameras", default_cameras="sample-slide").to_dict(),
+                  plain=True)
+    assert r["cameras"]["estimator"] == "sample-slide" and "cameras" in r["computed"]
+    # the input's poses win over the default, with the keys of before
+    with_poses = small_settings(store, preset="known-cameras", default_cameras="sample-slide")
+    assert "cameras" not in run_video(str(scene_folder), with_poses.to_dict(), plain=True)
+    p = Parser()
+    add_run_options(p)
+    args = p.parse_args(["--preset", "known-cameras", "--store", str(tmp_path / "cli.zarr")])
+    assert isinstance(args, argparse.Namespace)
+    assert build_settings(args, "unused").default_cameras == ("colmap" if HAVE_PYCOLMAP else None)
+    args = p.parse_args(["--preset", "known-cameras", "--cameras", "input", "--store", str(tmp_path / "cli.zarr")])
+    assert build_settings(args, "unused").default_cameras is None

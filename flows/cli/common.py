@@ -283,6 +283,12 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
     if getattr(args, "cameras", None) is not None or cameras_opts:
         # no --cameras: None, the input's poses as before estimators (no camera task, the same keys)
         cameras = check_component("cameras", args.cameras or "input", cameras_opts, "--cameras", build=True)
+    import importlib.util
+
+    from depthsync_flows.tasks.cameras import DEFAULT_ESTIMATOR
+
+    # known-cameras on a video without poses, as a new user types it: colmap's cameras when pycolmap is there
+    default_cameras = DEFAULT_ESTIMATOR if cameras is None and importlib.util.find_spec("pycolmap") else None
     store = args.store or store_default
     try:
         DepthStore.open(store)
@@ -300,6 +306,7 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
         tracker=tracker,
         normals=normals,
         cameras=cameras,
+        default_cameras=default_cameras,
         resolution=resolution,
         track_resolution=track_resolution,
         stride=parse_int(args.stride, "--stride") or 1,

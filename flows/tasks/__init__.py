@@ -15,7 +15,7 @@ tasks.denoise``).
 import sys
 
 from depthsync_flows.tasks.cache import NotCached, probe  # noqa: F401  (re-exported)
-from depthsync_flows.tasks.cameras import cameras_key, cameras_summary, estimate_cameras  # noqa: F401
+from depthsync_flows.tasks.cameras import cameras_key, cameras_summary, default_cameras, estimate_cameras  # noqa: F401
 from depthsync_flows.tasks.decode import decode_frames, decode_key, decode_request_key  # noqa: F401
 from depthsync_flows.tasks.evaluate import evaluate, evaluate_key, flatten_metrics, video_metrics  # noqa: F401
 from depthsync_flows.tasks.normals import NORMALS_BATCH, estimate_normals, normals_key  # noqa: F401

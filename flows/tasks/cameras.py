@@ -34,6 +34,24 @@ from depthsync_storage import VideoGroup, json_safe, layout
 CAMERAS = "cameras"
 
 
+#: the estimator the command line gives a run that anchors to cameras on an input without poses and names
+#: none (``--cameras``), when pycolmap is installed
+DEFAULT_ESTIMATOR = "colmap"
+
+
+def default_cameras(settings: RunSettings, frames_ref: dict[str, Any]) -> dict[str, Any] | None:
+    """The camera estimator a run gets when it names none (``settings.cameras`` None), anchors to cameras
+    (``post.anchor`` on ``post.anchor_cameras = "input"``) and its input has no poses:
+    ``settings.default_cameras`` (the command line's ``colmap``); None when that is None (the run is then
+    refused, its line saying how to get cameras)."""
+    cfg = settings.method()
+    if settings.cameras is not None or not settings.default_cameras or frames_ref.get("has_gt_poses"):
+        return None
+    if not (cfg.post.anchor and cfg.post.anchor_cameras == "input"):
+        return None
+    return {"kind": "cameras", "name": settings.default_cameras, "options": {}}
+
+
 def input_intrinsics(v: VideoGroup, frames_ref: dict[str, Any]) -> bool:
     """Whether the decode's intrinsics are the input's own (not the default camera)."""
     return v.read_attrs(decoded_path(frames_ref, layout.INTRINSICS)).get("intrinsics_source") == "input"
