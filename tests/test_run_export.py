@@ -154,3 +154,22 @@ def test_every_positional_argument_has_help():
     missing = [f"{name} {a.dest}" for name, p in sub.choices.items() for a in p._actions
                if not a.option_strings and not a.help]
     assert missing == []
+
+
+def test_a_failing_export_keeps_the_runs_summary(tum_run, monkeypatch, capsys, tmp_path):
+    """An export that fails after a run that worked: the run's summary is printed (stdout), then the
+    export's one line (stderr), exit 2; the store's results stay for `depthsync export` to retry."""
+    from depthsync_flows import export as E
+
+    def broken(*args, **kwargs):
+        raise E.ExportError("the disk is full")
+
+    monkeypatch.setattr(E, "export", broken)
+    folder = os.path.join(os.path.dirname(tum_run["store"]), "rgbd_dataset_synthetic")
+    code = cli.main(["run", folder, "--max-frames", str(FRAMES), "--store", tum_run["store"], "--resolution", "64x64",
+                     "--preset", "baseline", "--export", "npz", "--export-dir", str(tmp_path / "out"), "--quiet"])
+    out, err = capsys.readouterr()
+    assert code == 2
+    assert out.startswith("video rgbd_dataset_synthetic: 10 frames") and "stitched depth:" in out
+    assert err.strip().splitlines()[-1] == ("depthsync: error: the disk is full (the run's results are in the store; "
+                                            "`depthsync export` retries the export)")

@@ -163,13 +163,19 @@ def command(args: argparse.Namespace) -> int:
 
         progress.set_phase("starting Prefect (a temporary local server unless PREFECT_API_URL is set)")
         result = run_one(source, settings.to_dict(), input_name(source), args.always_flow)
+        failed: BaseException | None = None
         if request is not None:
             progress.set_phase("exports")
-            run_exports(result, request, args)
+            try:
+                run_exports(result, request, args)
+            except Exception as exc:  # the run worked: its summary is printed before the export's error
+                failed = exc
     if args.json:
         print_json(result)
     else:
         print(video_report(result))
+    if failed is not None:
+        raise failed
     return 0
 
 
