@@ -8,6 +8,12 @@
     wall; task compute is the time spent inside the tasks' functions (``task.fn``, timed here).
 (b) 1 vs 2 Dask workers (a local cluster of worker processes) on 8 clips of 60 frames, side by side.
 (c) the same 8 clips, store on moto's loopback S3 endpoint vs a local folder (local runner).
+(d) resuming a finished collection (issue 41): ``depthsync collection`` over the ``--clips`` short
+    clips of (a) with ``--batch``, once on an empty store and again on the finished one, each a
+    fresh process; then the rerun's per-video cost in this process (``collection.run``: claiming
+    the ids and reading every result from the store), and the server's flow runs before and after
+    the reruns (a rerun of a finished collection starts none). Write (d) to a file of its own:
+    ``--parts d --out benchmarks/results/collection_resume.json``.
 
 A real ``prefect server`` on 127.0.0.1 is started for the run and stopped at the end. The load
 average (1 minute) is recorded before and after each figure: the machine is shared.
@@ -203,13 +209,107 @@ def part_c(work: Path, preset: str) -> dict:
     return out
 
 
+def _flow_run_count(url: str) -> int:
+    req = urllib.request.Request(f"{url}/flow_runs/count", data=b"{}", headers={"Content-Type": "application/json"},
+                                 method="POST")
+    with urllib.request.urlopen(req, timeout=30) as r:
+        return int(json.loads(r.read()))
+
+
+def part_d(work: Path, clips: int, batch: int, preset: str, url: str) -> dict:
+    from depthsync_flows import collection
+
+    folder = work / "resume"
+    make_clips(folder, clips, 8, 96, 128)
+    store = str(work / "d.zarr")
+    shutil.rmtree(store, ignore_errors=True)
+    cmd = [str(BIN / "depthsync"), "collection", str(folder), "--store", store, "--preset", preset,
+           "--batch", str(batch), "--json"]
+    out: dict = {"clips": clips, "frames": 8, "preset": preset, "batch": batch,
+                 "command": " ".join(["depthsync"] + cmd[1:]).replace(str(work), "WORK")}
+    # the settings the command line builds, for the measurements in this process
+    from depthsync_flows.cli import build_parser
+    from depthsync_flows.cli.common import build_settings
+
+    settings = build_settings(build_parser().parse_args(cmd[1:]), "depthsync.zarr").to_dict()
+
+    def cli(name: str, argv: list[str] = cmd) -> list[dict]:
+        load0, runs0 = _load(), _flow_run_count(url)
+        t0 = time.perf_counter()
+        r = subprocess.run(argv, capture_output=True, text=True, stdin=subprocess.DEVNULL)
+        wall = time.perf_counter() - t0
+        if r.returncode != 0:
+            raise RuntimeError(f"{name}: exit {r.returncode}\n{r.stderr[-3000:]}")
+        rows = json.loads(r.stdout)
+        answered = [row for row in rows if row.get("answered_from_store")]
+        out[name] = {"wall_s": round(wall, 1), "completed": sum(row["status"] == "completed" for row in rows),
+                     "answered_from_store": len(answered), "computed_tasks": sum(len(row["computed"]) for row in rows),
+                     "flow_runs_started": _flow_run_count(url) - runs0, "load_before": load0, "load_after": _load()}
+        if answered:
+            out[name]["answered_row_s_mean"] = round(sum(row["seconds"] for row in answered) / len(answered), 4)
+        print(name, out[name], flush=True)
+        (work / "d-so-far.json").write_text(json.dumps(out, indent=2) + "\n")  # kept should a later step fail
+        return rows
+
+    first = cli("first run (empty store)")
+    again = cli("rerun (finished store)")
+    cli("rerun without --batch", [a for a in cmd if a not in ("--batch", str(batch))])
+    # the rerun's rows against the first run's, leaving out what says how each was obtained
+    how = ("seconds", "worker", "attempts", "answered_from_store", "computed", "cached", "timings", "internals")
+    out["rerun_rows_equal_first_run"] = sum({k: v for k, v in a.items() if k not in how}
+                                            == {k: v for k, v in b.items() if k not in how}
+                                            for a, b in zip(first, again))
+    # the per-video cost of a finished video in this process (no process start-up)
+    runs0 = _flow_run_count(url)
+    t0 = time.perf_counter()
+    rows = collection.run(collection.expand_inputs([str(folder)]), settings, runner="local", batch=batch)
+    wall = time.perf_counter() - t0
+    out["rerun in-process (collection.run)"] = {
+        "wall_s": round(wall, 2), "per_video_s": round(wall / len(rows), 4),
+        "answered_from_store": sum(bool(r.get("answered_from_store")) for r in rows),
+        "flow_runs_started": _flow_run_count(url) - runs0}
+    print("rerun in-process", out["rerun in-process (collection.run)"], flush=True)
+    out["rerun_process_start_s"] = round(out["rerun (finished store)"]["wall_s"] - wall, 1)  # the rest of its wall
+    # where a finished video's cost goes: claiming its id, then reading its results, once as the
+    # tasks do (every hit's chunks read back against their checksums) and once with the checksum
+    # pass left out (a diagnostic of what that pass costs, not a mode of the tool)
+    from depthsync_storage import VideoGroup
+
+    sources = collection.expand_inputs([str(folder)])
+    t0 = time.perf_counter()
+    ids = collection.claim_ids(sources, settings)
+    t_claim = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    collection.answer_finished(sources, ids, settings)
+    t_read = time.perf_counter() - t0
+    verify = VideoGroup.verify
+    VideoGroup.verify = lambda self, path: []
+    try:
+        t0 = time.perf_counter()
+        n = len(collection.answer_finished(sources, ids, settings))
+        t_unverified = time.perf_counter() - t0
+    finally:
+        VideoGroup.verify = verify
+    out["per finished video"] = {"claim_s": round(t_claim / len(sources), 4),
+                                 "read_s": round(t_read / len(sources), 4),
+                                 "read_without_checksum_pass_s": round(t_unverified / max(n, 1), 4),
+                                 "load": _load()}
+    print("per finished video", out["per finished video"], flush=True)
+    first_s, again_s = out["first run (empty store)"]["wall_s"], out["rerun (finished store)"]["wall_s"]
+    out["rerun_over_first_pct"] = round(100 * again_s / first_s, 2)
+    out["targets"] = {"rerun <= 5 % of the first run": out["rerun_over_first_pct"] <= 5.0,
+                      "rerun < 30 s": again_s < 30.0}
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="benchmarks/results/throughput.json")
     ap.add_argument("--clips", type=int, default=200)
     ap.add_argument("--batch", type=int, default=25)
     ap.add_argument("--preset", default="baseline")
-    ap.add_argument("--parts", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c"])
+    ap.add_argument("--parts", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c", "d"],
+                    help="(d) is not in the default: write it to a file of its own (see above)")
     ap.add_argument("--work", default=None, help="scratch folder (default: a temporary one, removed)")
     args = ap.parse_args()
     os.environ.setdefault("DEPTHSYNC_THREADS", "1")
@@ -232,6 +332,8 @@ def main() -> int:
             report["b_dask_speedup"] = part_b(work, args.preset)
         if "c" in args.parts:
             report["c_s3_vs_local"] = part_c(work, args.preset)
+        if "d" in args.parts:
+            report["d_collection_resume"] = part_d(work, args.clips, args.batch, args.preset, url)
     finally:
         from prefect.events.worker import EventsWorker
         from prefect.logging.handlers import APILogWorker
