@@ -432,7 +432,10 @@ def make_task_runner(runner: str):
                                               "dashboard_address": None})
     if runner.startswith("dask://"):
         return DaskTaskRunner(address="tcp://" + runner[len("dask://"):])
-    raise ValueError(f"runner {runner!r}: expected 'local', 'dask' or 'dask://HOST:PORT'")
+    raise ValueError(_RUNNER_EXPECTED.format(runner=runner))
+
+
+_RUNNER_EXPECTED = "runner {runner!r}: expected 'local', 'dask' or 'dask://HOST:PORT'"
 
 
 @flow(name="collection", validate_parameters=False)
@@ -478,6 +481,8 @@ def run(sources: list[str], settings: dict[str, Any], runner: str = "local", bat
     runs only the videos with work left, and when none has any, Prefect is not started at all
     (no flow run, no temporary server, no Dask cluster).
     """
+    if runner not in ("local", "", None, "dask") and not str(runner).startswith("dask://"):
+        raise ValueError(_RUNNER_EXPECTED.format(runner=runner))  # also when no video is left to run
     log = tasks.log()
     t0 = time.perf_counter()
     ids = claim_ids(sources, settings)

@@ -140,3 +140,10 @@ def test_the_command_line_reruns_a_finished_collection_without_a_prefect_api(fin
     table = run_cli(args, env, timeout=200)
     assert table.returncode == 0, table.stderr[-3000:]
     assert table.stdout.splitlines()[-1].startswith("answered from the store: 2 of 2 videos, ")
+
+
+def test_an_unknown_runner_is_refused_before_the_store_is_read(tmp_path):
+    """Also a collection with nothing left to run names a bad ``--runner`` (no store is opened)."""
+    with pytest.raises(ValueError, match="runner 'spark': expected 'local', 'dask'"):
+        collection.run([str(tmp_path / "clip")], {"store": str(tmp_path / "never.zarr")}, runner="spark")
+    assert not (tmp_path / "never.zarr").exists()
