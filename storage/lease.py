@@ -268,6 +268,7 @@ class ObjectLease(Holding):
             t = self._client_timeout()
             try:
                 opts = dict(getattr(self._fs, "storage_options", {}) or {})
+                opts.pop("skip_instance_cache", None)
                 config = {**dict(opts.pop("config_kwargs", None) or {}), "connect_timeout": t, "read_timeout": t,
                           "retries": {"max_attempts": 1}}
                 self._timed_fs = type(self._fs)(skip_instance_cache=True, config_kwargs=config, **opts)
