@@ -189,3 +189,37 @@ def test_on_a_folder_the_data_is_fsynced_then_the_record_then_its_folder(tmp_pat
     assert last_data < rec
     after = synced[rec + 1:]
     assert node_dir in after and os.path.dirname(node_dir) in after, after
+
+
+def test_a_damaged_decode_is_decoded_again(tmp_path, scene_folder):
+    """The decode task checks its arrays' checksums as the other tasks' cache check does: a deleted
+    frame chunk is decoded again (one line), not answered as cached with a frame of zeros."""
+    from conftest import small_settings
+
+    from depthsync_flows import tasks
+
+    s = small_settings(tmp_path / "d.zarr")
+    store = DepthStore.open(s.store)
+    vid = store.claim_video("room", str(scene_folder))
+    first = tasks.decode_frames.fn(s.to_dict(), str(scene_folder), vid)
+    v = store.video(vid)
+    frames_path = f"{first['path']}/frames"
+    want = v.read(frames_path)
+    assert tasks.decode_frames.fn(s.to_dict(), str(scene_folder), vid)["cached"]
+    root = os.path.join(store.url, vid, frames_path, "c")
+    chunk = sorted(os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs)[3]
+    os.remove(chunk)
+    assert v.verify(frames_path)
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logger = logging.getLogger("depthsync.flows")
+    logger.addHandler(handler)
+    try:
+        again = tasks.decode_frames.fn(s.to_dict(), str(scene_folder), vid)
+    finally:
+        logger.removeHandler(handler)
+    assert not again["cached"] and again["key"] == first["key"]
+    assert any("recomputing: decode" in r.getMessage() and "fails verification" in r.getMessage() for r in records)
+    np.testing.assert_array_equal(v.read(frames_path), want)
+    assert v.verify(frames_path) == []

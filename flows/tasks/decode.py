@@ -54,6 +54,13 @@ def _complete_decode(v: VideoGroup, dkey: str) -> dict[str, Any] | None:
     rec = v.record(decoded_path(path, layout.FRAMES))
     if rec is None or rec.get("cache_key") != dkey or "ref" not in rec:
         return None
+    for name in (layout.FRAMES, layout.INTRINSICS, layout.GT_DEPTH, layout.GT_POSES, layout.TIMESTAMPS):
+        # every decoded array's data against its record's checksums, as cache.lookup checks the other tasks'
+        problems = v.verify(f"{path}/{name}") if v.record(f"{path}/{name}") is not None else None
+        if problems:
+            log().warning("recomputing: decode %s: the record at %r fails verification: %s", dkey,
+                          f"{path}/{name}", problems[0])
+            return None
     return {**rec["ref"], "key": dkey, "path": path}
 
 
