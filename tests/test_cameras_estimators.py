@@ -510,3 +510,16 @@ def test_known_cameras_without_poses_takes_the_default_estimator(sample_cameras,
     assert build_settings(args, "unused").default_cameras == ("colmap" if HAVE_PYCOLMAP else None)
     args = p.parse_args(["--preset", "known-cameras", "--cameras", "input", "--store", str(tmp_path / "cli.zarr")])
     assert build_settings(args, "unused").default_cameras is None
+
+
+def test_the_run_summary_says_where_the_cameras_came_from(tmp_path):
+    """The report `depthsync run` prints names the estimator and the frames it registered."""
+    from depthsync_flows.cli.run import video_report
+
+    result = {"video": "clip", "frames": 48, "resolution": [96, 128], "windows": 1, "seconds": 1.0,
+              "store": str(tmp_path / "none.zarr"), "stitched": "stitched/k", "computed": ["stitch"], "cached": [],
+              "metrics": {}, "cameras": {"estimator": "colmap", "registered": 45, "frames": 48,
+                                         "intrinsics_source": "colmap (self-calibrated)", "why": "", "key": "k"}}
+    lines = video_report(result).splitlines()
+    assert "  cameras: colmap registered 45 of 48 frames; intrinsics from colmap (self-calibrated)" in lines
+    assert not any("cameras:" in line for line in video_report({**result, "cameras": None}).splitlines())

@@ -71,6 +71,10 @@ def video_report(result: dict[str, Any]) -> str:
         + (" (recomputed nothing)" if not result["computed"] else ""),
         f"  stitched depth: {result['store']} :: {result['video']}/{result['stitched']}",
     ]
+    if result.get("cameras"):
+        from depthsync_flows.tasks.cameras import cameras_summary
+
+        lines.append("  " + cameras_summary(result["cameras"]))
     m = result.get("metrics") or {}
     if m:
         lines.append("  " + metrics_line(m))
