@@ -22,7 +22,12 @@ so results of different settings sit side by side)::
         windows/<key>/w000/values float32 [T,H,W]   model space (disparity or depth), timing in attrs
         stitched/<key>/disparity  float32 [T,H,W]   (or ``depth`` when the model predicts depth)
         stitched/<key>/depth      float32 [T,H,W]   converted explicitly, conversion in attrs
+        upsampled/<key>/disparity float32 [T,H,W]   at the output resolution (guided upsampling)
         metrics/<key>             group, the metrics in attrs
+
+A run with a camera estimator other than ``input`` also writes ``cameras/<key>`` (its group name is the flows'
+``depthsync_flows.tasks.cameras.CAMERAS``); the estimator's own files lie outside the store, in
+``<store>.cameras/<video>/<key>/``.
 
 Every result computed from a decode records it (``requires``: ``decoded/<key>/frames`` -> key), so
 it is answered from the store only while that decode is there. Stores written before decodes were
@@ -40,9 +45,15 @@ Completion records: a node is complete when its attributes hold ``complete: true
 array's ``shape``; a group's ``arrays`` name -> shape, each carrying the record's ``writer``; the
 results in ``requires``). Writers create the node with ``complete: false``, write all the data,
 and set the record last (one atomic rewrite of ``zarr.json``); readers treat anything without a
-matching record as absent and overwrite it. Writers of one video hold its lock
-(``<store>.locks/<video>.lock``: a lock file, on S3 a lease object; see ``depthsync_storage.lock`` and
-``depthsync_storage.lease``).
+matching record as absent and overwrite it. The record also carries ``checksums``: for each array
+its shape, dtype, number of chunks and a CRC-32 per chunk of the values written; the tasks' cache
+checks read a cached node back against them and recompute one that fails (records from before
+checksums are trusted). On a local folder the node's files are fsynced before the record, the record
+before the folders above it.
+
+Writers of one video hold its lock (``<store>.locks/<video>.lock``: a private lock file, never
+followed through a link; on S3 a lease object whose fencing token every record written under it
+carries as ``fence``; see ``depthsync_storage.lock`` and ``depthsync_storage.lease``).
 """
 from __future__ import annotations
 
