@@ -24,9 +24,9 @@ SEQUENCES = {
 
 def data_root(explicit: str | None, tool: str) -> Path:
     """The shared data folder: ``explicit`` (``--data-root``) or the first of
-    ``depthsync_tasks.training.shared_data.data_root_candidates``; exits with a message naming
+    ``depthsync_tasks.inputs.shared_data.data_root_candidates``; exits with a message naming
     ``tool`` when there is none."""
-    from depthsync_tasks.training.shared_data import find_data_root
+    from depthsync_tasks.inputs.shared_data import find_data_root
 
     root = find_data_root(explicit)
     if root is None or not root.exists():

@@ -251,7 +251,9 @@ def benchmark_flow(datasets: list[dict[str, Any]], configs: dict[str, dict[str, 
 def default_datasets(root: str | None = None) -> list[Dataset]:
     """The real sequences beside the checkout: 7-Scenes RedKitchen (600 frames) and TUM fr1_rpy
     (300 frames)."""
-    root = root or os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "data")
+    from depthsync_tasks.inputs.shared_data import data_root_candidates, find_data_root
+
+    root = root or str(find_data_root() or data_root_candidates()[0])
     return [Dataset("7scenes_redkitchen", os.path.normpath(os.path.join(root, "7scenes_redkitchen")), 600),
             Dataset("tum_fr1_rpy", os.path.normpath(os.path.join(root, "tum_fr1_rpy")), 300)]
 

@@ -67,11 +67,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def default_data_root() -> str:
-    here = Path(__file__).resolve().parents[2]  # the checkout (this file is flows/cli/train.py)
-    for cand in (here.parent / "shared" / "data", Path.cwd().parent / "shared" / "data"):
-        if cand.exists():
-            return str(cand)
-    return str(here.parent / "shared" / "data")
+    """The shared data folder (``depthsync_tasks.inputs.shared_data``), or where it is looked for first."""
+    from depthsync_tasks.inputs.shared_data import data_root_candidates, find_data_root
+
+    return str(find_data_root() or data_root_candidates()[0])
 
 
 def stored_config(cls: Any, out: Path, resume: bool, steps: int | None, prog: str) -> Any | None:
