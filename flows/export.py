@@ -36,7 +36,7 @@ from depthsync_flows.export_request import (
     parse_output_resolution,
     read_anchors,
 )
-from depthsync_flows.export_values import ExportVideo, depth_values
+from depthsync_flows.export_values import ExportVideo, check_export_size, depth_values
 from depthsync_flows.export_write import Output, write_files
 from depthsync_flows.tasks.store import stitch_decoded_path
 from depthsync_flows.tasks.upsampling import upsample
@@ -80,8 +80,23 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
         raise ExportError(f"store {store_url!r}: no video has a finished stitched result ({why})")
     anchor_rows = read_anchors(anchors) if anchors not in (None, "gt") else None
     check_out(out)
-    return [export_video(v, path, formats, out, output_resolution, align_to_gt, anchors, anchor_rows, ply_every)
-            for v, path in jobs] + skipped
+    done = []
+    for v, path in jobs:
+        with writing(v):  # the upsample writes the store; prune must not remove what is read meanwhile
+            done.append(export_video(v, path, formats, out, output_resolution, align_to_gt, anchors, anchor_rows,
+                                     ply_every))
+    return done + skipped
+
+
+def writing(v: VideoGroup):
+    """The video's lock (``DepthStore.lock_video``), held as a run holds it: an export or upsample waits
+    for a run or prune of the video (``DEPTHSYNC_LOCK_TIMEOUT`` bounds the wait; 0: the one-line
+    "video X is in use by process N since T" at once), and a prune skips a video being exported."""
+    from depthsync_flows.tasks.runlog import log
+    from depthsync_storage.lock import timeout_from_env
+
+    return DepthStore.open(v.store_url).lock_video(v.video_id, timeout=timeout_from_env(),
+                                                   on_wait=lambda line: log().info("%s", line))
 
 
 def frame_times(v: VideoGroup, stitch_path: str, T: int, fps: float) -> tuple[np.ndarray, float, str]:
@@ -153,6 +168,12 @@ def upsample_to(store_url: str, video: str, stitched: str | None,
     plus ``resolution``; at the processing resolution nothing is computed."""
     store, _ = open_for_export(store_url, video, ["npz"])
     v = DepthStore.open(store.url).video(video)
+    with writing(v):
+        return _upsample_locked(v, stitched, output_resolution)
+
+
+def _upsample_locked(v: VideoGroup, stitched: str | None, output_resolution: str | tuple[int, int]) -> dict[str, Any]:
+    video = v.video_id
     path = find_stitched(v, stitched)
     if v.node(f"{path}/disparity") is None:
         raise ExportError(f"video {video!r}: the stitched result holds no disparity to upsample")
@@ -182,6 +203,7 @@ def export_video(v: VideoGroup, stitch_path: str, formats: list[str], out: str,
     times, fps, time_source = frame_times(v, stitch_path, T, fps)
     src = fattrs.get("source") or v.attrs.get("source")
     hw = output_hw(v, stitch_path, output_resolution, (h, w))
+    check_export_size(v.video_id, T, hw, (h, w), formats, out)  # before anything is allocated
     if hw == (h, w):
         rgb = LazyFrames(T, (h, w, 3), np.uint8, lambda a, b: v.read(fpath, slice(a, b)))
         video, resampling = ExportVideo(v, stitch_path, disp_p_path, T, rgb, src), "none (processing resolution)"

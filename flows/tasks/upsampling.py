@@ -35,7 +35,8 @@ def upsample(store_url: str, video_id: str, stitch_path: str, hw: tuple[int, int
              params: dict[str, Any] | None = None) -> dict[str, Any]:
     """The stitched disparity upsampled to ``hw`` by joint bilateral upsampling with the input's
     RGB read at that size (``depthsync_tasks.outputs.upsample.upsample_joint_bilateral``; ``params``
-    override ``JBU_DEFAULTS``), into ``upsampled/<key>``; cached under its key."""
+    override ``JBU_DEFAULTS``), into ``upsampled/<key>``; cached under its key. The caller holds the
+    video's lock (``depthsync_flows.export.writing``), so no run or prune of the video overlaps it."""
     from depthsync_tasks.inputs import open_input
     from depthsync_tasks.outputs import exports as X
     from depthsync_tasks.outputs.upsample import JBU_DEFAULTS, upsample_joint_bilateral
