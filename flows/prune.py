@@ -16,13 +16,25 @@ meanwhile (a video in use is skipped, and said so); each node's completion recor
 data is deleted, so a prune killed halfway leaves nodes that read as absent, never as complete; results are
 removed before what they are made of. Without ``apply`` nothing is written: the plan lists every node with
 its size.
+
+Leftovers of a killed writer in a local store (:func:`leftovers`): Zarr's temporary files
+(``<name>.<32 hex>.partial``, renamed into place once written) and folders inside a group that hold
+no ``zarr.json`` (a node whose metadata was never written). Zarr warns about each when it walks the
+group, and no reader uses them; every policy removes them first (``why`` = ``"leftover"``). The next
+writer of a node removes those inside it (it replaces the node's folder).
 """
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import re
+import shutil
+import warnings
 from typing import Any, Callable
 
 from depthsync_storage import DepthStore, VideoGroup, VideoInUse, layout
+from depthsync_storage.redact import redact_url
 
 POLICIES = ("incomplete", "latest")
 
@@ -116,6 +128,64 @@ def plan_video(v: VideoGroup, policy: str) -> list[Removal]:
     return sorted(out, key=lambda r: _ORDER.index(r.path.split("/")[0]))
 
 
+#: a temporary file of Zarr's local store (``zarr.storage.LocalStore``'s atomic writes), left by a kill
+_PARTIAL = re.compile(r".*\.[0-9a-f]{32}\.partial")
+
+
+def _node_type(folder: str) -> str | None:
+    try:
+        with open(os.path.join(folder, "zarr.json"), "rb") as f:
+            return json.load(f).get("node_type")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def leftovers(store_url: str, video_id: str) -> list[tuple[str, int]]:
+    """A killed writer's leftovers in ``video_id``'s folder of a local store, as ``(path relative to
+    the video group, bytes)``: Zarr's ``*.partial`` temporaries anywhere, and folders inside a group
+    without a ``zarr.json`` (whole; the chunk folders of an array are not nodes and are kept). Other
+    stores: none (an object store has no temporaries or folders)."""
+    if "://" in store_url:
+        return []
+    base = os.path.join(store_url, video_id)
+    if _node_type(base) != "group":
+        return []
+    found: list[tuple[str, int]] = []
+    in_array: set[str] = set()  # folders inside an array: chunk folders
+    for folder, dirs, files in os.walk(base):
+        arrayish = folder in in_array or _node_type(folder) == "array"
+        for name in files:
+            if _PARTIAL.fullmatch(name):
+                p = os.path.join(folder, name)
+                found.append((os.path.relpath(p, base), os.path.getsize(p)))
+        for name in list(dirs):
+            d = os.path.join(folder, name)
+            if arrayish:
+                in_array.add(d)
+            elif _node_type(d) is None and not os.path.islink(d):
+                dirs.remove(name)  # removed whole
+                size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(d) for f in fs)
+                found.append((os.path.relpath(d, base), size))
+    return found
+
+
+def remove_leftovers(store_url: str, video_id: str) -> list[tuple[str, int]]:
+    """Remove :func:`leftovers` (the caller holds the video's lock: no writer has a temporary in
+    flight); returns what was removed."""
+    gone = leftovers(store_url, video_id)
+    base = os.path.join(store_url, video_id)
+    for rel, _ in gone:
+        p = os.path.join(base, rel)
+        if os.path.isdir(p) and not os.path.islink(p):
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            try:
+                os.unlink(p)
+            except FileNotFoundError:
+                pass
+    return gone
+
+
 def _size(fs: Any, root: str, video: str, path: str) -> int | None:
     try:
         return int(fs.du(f"{root.rstrip('/')}/{video}/{path}", total=True))
@@ -153,16 +223,22 @@ def prune(store_url: str, policy: str = "incomplete", videos: list[str] | None =
             skipped[vid] = str(exc)
     total = sum(r.bytes or 0 for r in removals)
     return {"removed" if apply else "would_remove": [dataclasses.asdict(r) for r in removals], "skipped": skipped,
-            "bytes": total, "policy": policy, "store": store.url}
+            "bytes": total, "policy": policy, "store": redact_url(store.url)}
 
 
 def _prune_video(store: DepthStore, vid: str, policy: str, apply: bool, log: Callable[[str], None], fs: Any,
                  root: str) -> list[Removal]:
+    found = remove_leftovers(store.url, vid) if apply else leftovers(store.url, vid)
+    left = [Removal(vid, rel, "leftover", size) for rel, size in found]
+    for r in left if apply else ():
+        log(f"removed {vid}/{r.path} ({r.why})")
     v = store.video(vid)
-    plan = plan_video(v, policy)
+    with warnings.catch_warnings():  # a dry run walks past the leftovers it lists
+        warnings.filterwarnings("ignore", message=".*is not recognized as a component of a Zarr hierarchy")
+        plan = plan_video(v, policy)
     for r in plan:
         r.bytes = _size(fs, root, vid, r.path)
         if apply:
             v.delete(r.path)
             log(f"removed {vid}/{r.path} ({r.why})")
-    return plan
+    return left + plan

@@ -71,3 +71,77 @@ def test_export_waits_for_the_lock_then_writes(stitched, tmp_path, monkeypatch):
         released["at"] = time.monotonic()
     t.join(120)
     assert result["at"] >= released["at"] and np.load(result["rec"][0]["files"]["npz"])["depth"].shape[1:] == (80, 80)
+
+
+# ---------------------------------------------------------------------- a SIGKILL's leftovers
+def _plant_leftovers(store: str, vid: str, tracks_set: str) -> list[str]:
+    """What a writer killed mid-write leaves in a local store: Zarr's ``*.partial`` temporaries (of a
+    group's metadata, of a chunk) and folders without metadata (a node never created, one left empty)."""
+    import os
+
+    base = os.path.join(store, vid)
+    chunk_dir = next(r for r, _, fs in os.walk(os.path.join(base, layout.TRACKS, tracks_set, "w000", "points"))
+                     if "zarr.json" not in fs and fs)
+    planted = [os.path.join(base, layout.TRACKS, tracks_set, "zarr.0123456789abcdef0123456789abcdef.partial"),
+               os.path.join(chunk_dir, "0.fedcba9876543210fedcba9876543210.partial"),
+               os.path.join(base, layout.TRACKS, tracks_set, "w017", "zarr.00112233445566778899aabbccddeeff.partial")]
+    for p in planted:
+        os.makedirs(os.path.dirname(p), exist_ok=True)
+        with open(p, "wb") as f:
+            f.write(b"\0" * 100)
+    os.makedirs(os.path.join(base, layout.NORMALS, "bare-folder"))
+    return planted + [os.path.join(base, layout.TRACKS, tracks_set, "w017"), os.path.join(base, layout.NORMALS,
+                                                                                          "bare-folder")]
+
+
+def _walk(store: str) -> None:
+    import zarr
+
+    list(zarr.open_group(store, mode="r").members(max_depth=None))
+
+
+def test_prune_removes_a_kills_leftovers_and_nothing_else(store_copy):
+    import os
+    import warnings
+
+    from depthsync_flows.prune import prune
+    from zarr.errors import ZarrUserWarning
+
+    d = store_copy
+    v = DepthStore.open(d["store"]).video(d["video_id"])
+    points = {i: v.read(f"{t['path']}/points") for i, t in enumerate(d["tracks"])}
+    planted = _plant_leftovers(d["store"], d["video_id"], d["tracks_set"])
+    with pytest.warns(ZarrUserWarning, match="not recognized as a component"):
+        _walk(d["store"])
+    plan = prune(d["store"])
+    base = os.path.join(d["store"], d["video_id"])
+    # the two temporaries in nodes, the folder without metadata (whole, with its temporary), the empty one
+    expected = {os.path.relpath(p, base) for p in (planted[0], planted[1], planted[3], planted[4])}
+    assert {r["path"] for r in plan["would_remove"] if r["why"] == "leftover"} == expected
+    assert all(os.path.exists(p) for p in planted)  # a dry run removes nothing
+    lines: list[str] = []
+    out = prune(d["store"], apply=True, log=lines.append)
+    assert {r["path"] for r in out["removed"] if r["why"] == "leftover"} == expected and any("(leftover)" in ln for ln in lines)
+    assert not any(os.path.exists(p) for p in planted)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ZarrUserWarning)
+        _walk(d["store"])
+    v = DepthStore.open(d["store"]).video(d["video_id"])
+    for i, t in enumerate(d["tracks"]):  # the chunk folders and the finished nodes are kept
+        assert v.record(t["path"]) is not None
+        np.testing.assert_array_equal(v.read(f"{t['path']}/points"), points[i])
+
+
+def test_the_next_writer_of_a_node_removes_the_leftovers_inside_it(store_copy):
+    import os
+
+    d = store_copy
+    v = DepthStore.open(d["store"]).video(d["video_id"])
+    path = d["tracks"][1]["path"]
+    v.invalidate(path)  # a run killed while it rewrote window 1
+    node = os.path.join(d["store"], d["video_id"], path)
+    left = [os.path.join(node, "zarr.0123456789abcdef0123456789abcdef.partial"), os.path.join(node, "stale")]
+    open(left[0], "wb").close()
+    os.makedirs(left[1])
+    ref = tasks.track_window.fn(d["settings"], d["video_id"], d["tracks_set"], 1, d["windows"][1], d["frames"])
+    assert not ref["cached"] and not any(os.path.exists(p) for p in left)
