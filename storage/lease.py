@@ -30,8 +30,10 @@ wrote last (``confirm``: ``If-Match`` on its ETag), refusing otherwise. :func:`r
 one its process's writers of that video check (``DepthStore.lock_video`` does).
 
 Some S3-compatible services ignore the conditional headers. :func:`conditional_writes` probes a bucket
-once per process (a second create of one probe object must fail); where it does not, the store runs
-without exclusion, as before, with one warning. ``DEPTHSYNC_OBJECT_LOCKS=0`` turns leases off.
+once per process (on one probe object: a second create must fail, and so must a put and a delete with
+``If-Match`` on another ETag, while those on its own ETag go through); where one does not, the store runs
+without exclusion, as before, with one warning. A transient error (no answer, a 5xx, throttling) is
+tried again and never remembered as a "no". ``DEPTHSYNC_OBJECT_LOCKS=0`` turns leases off.
 """
 from __future__ import annotations
 
@@ -149,23 +151,109 @@ def _missing(exc: BaseException) -> bool:
     return isinstance(exc, FileNotFoundError) or _code(exc) in ("NoSuchKey", "404", "NotFound")
 
 
+#: the waits between tries of one probe request that met a transient error (no answer, 5xx, throttling)
+_PROBE_DELAYS = (0.2, 0.5, 1.0, 2.0)
+_TRANSIENT = ("SlowDown", "RequestTimeout", "ServiceUnavailable", "InternalError", "Throttling",
+              "ThrottlingException", "TooManyRequests", "429", "500", "502", "503", "504")
+#: an ETag no object has (the probe's "If-Match on the wrong object" must fail)
+_NO_ETAG = '"00000000000000000000000000000000"'
+
+
+def _transient(exc: BaseException) -> bool:
+    """An error that says nothing about the service's conditions: no answer at all (a reset, a
+    timeout), a 5xx other than 501, throttling. Asking again may get a definite answer."""
+    if isinstance(exc, (PermissionError, FileNotFoundError, FileExistsError)) or _conflict(exc):
+        return False
+    code = _code(exc)
+    if code in _TRANSIENT:
+        return True
+    if code:
+        return False
+    # no answer from the service: a reset, a timeout, a refused connection (botocore's own classes too)
+    return isinstance(exc, OSError) or type(exc).__module__.split(".")[0] in ("botocore", "aiohttp", "urllib3")
+
+
+class _NoAnswer(OSError):
+    """A probe request that met only transient errors: nothing is known about the conditions."""
+
+
+def _probe_call(fs: Any, op: str, **kw: Any) -> dict[str, Any]:
+    """``fs.call_s3(op, **kw)``, tried again after a transient error; when they persist, :class:`_NoAnswer`."""
+    for delay in (*_PROBE_DELAYS, None):
+        try:
+            return fs.call_s3(op, **kw)
+        except Exception as exc:
+            if not _transient(exc):
+                raise
+            if delay is None:
+                raise _NoAnswer(f"the conditional-write probe got no definite answer "
+                                f"({_code(exc) or type(exc).__name__}: {' '.join(str(exc).split())}) "
+                                f"after {len(_PROBE_DELAYS) + 1} tries") from exc
+            time.sleep(delay)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _says_no(exc: BaseException) -> bool:
+    """The service answered, and refused the request for a reason other than permission (e.g. 501
+    NotImplemented, 400 InvalidArgument for a header it does not take): a definite answer."""
+    return not isinstance(exc, (_NoAnswer, PermissionError)) and bool(_code(exc))
+
+
+def _refused(fs: Any, op: str, **kw: Any) -> bool:
+    """Whether a request whose condition does not hold is refused (412/409). False when it went
+    through or the service does not take the condition; no answer or no permission is raised."""
+    try:
+        _probe_call(fs, op, **kw)
+    except Exception as exc:
+        if _conflict(exc):
+            return True
+        if _says_no(exc):
+            return False
+        raise
+    return False
+
+
+def _granted(fs: Any, op: str, **kw: Any) -> dict[str, Any] | None:
+    """The answer to a request whose condition holds; None when the service refused it anyway."""
+    try:
+        return _probe_call(fs, op, **kw)
+    except Exception as exc:
+        if _conflict(exc) or _says_no(exc):
+            return None
+        raise
+
+
+def _honours_conditions(fs: Any, bucket: str, key: str) -> bool:
+    """The probe on one fresh object: every condition the leases use must hold as S3 holds it."""
+    obj = {"Bucket": bucket, "Key": key}
+    etag = _probe_call(fs, "put_object", **obj, Body=b"probe")["ETag"]
+    # acquire: a second create must fail
+    if not _refused(fs, "put_object", **obj, Body=b"again", IfNoneMatch="*"):
+        return False
+    # renew, take over, confirm: a write on another ETag must fail, one on the current ETag must not
+    if not _refused(fs, "put_object", **obj, Body=b"again", IfMatch=_NO_ETAG):
+        return False
+    renewed = _granted(fs, "put_object", **obj, Body=b"renewed", IfMatch=etag)
+    if renewed is None:
+        return False
+    # release: a delete on another ETag must fail, one on the current ETag must not
+    if not _refused(fs, "delete_object", **obj, IfMatch=_NO_ETAG):
+        return False
+    return _granted(fs, "delete_object", **obj, IfMatch=renewed["ETag"]) is not None
+
+
 def conditional_writes(store_url: str) -> bool:
-    """Whether the bucket of ``store_url`` honours ``If-None-Match`` (probed once per process)."""
+    """Whether the bucket of ``store_url`` honours the conditions the leases use: ``If-None-Match`` on
+    put, ``If-Match`` on put and on delete. Only a definite answer is kept for the rest of the process;
+    a transient error is tried again (:data:`_PROBE_DELAYS`) and, if it persists, raised as OSError
+    (the next store open probes afresh), so one bad moment does not run a process without leases."""
     fs, path = _filesystem(lock_url(store_url, f".probe-{uuid.uuid4().hex}"))
     bucket, key = _split(path)
     with _PROBE_LOCK:
         if bucket in _PROBED:
             return _PROBED[bucket]
-        fs.call_s3("put_object", Bucket=bucket, Key=key, Body=b"probe")
         try:
-            try:
-                fs.call_s3("put_object", Bucket=bucket, Key=key, Body=b"again", IfNoneMatch="*")
-                ok = False  # a second create went through: the service ignores the condition
-            except Exception as exc:
-                if not _conflict(exc):
-                    ok = False  # e.g. 501 NotImplemented
-                else:
-                    ok = True
+            ok = _honours_conditions(fs, bucket, key)
         finally:
             with contextlib.suppress(Exception):
                 fs.call_s3("delete_object", Bucket=bucket, Key=key)
