@@ -219,7 +219,7 @@ def _run_argv(argv: list[str], name: str | None, flow: bool) -> dict[str, Any]:
 
     args = build_parser().parse_args(argv)
     settings = build_settings(args, "depthsync.zarr")
-    check_input(args.input, strict=False)
+    check_input(args.input, strict=False, settings=settings)
     source = args.input
     video_name = name or input_name(source)
     found = answer_from_store(source, settings.to_dict())

@@ -29,6 +29,46 @@ GT_ANCHORS = 20000
 ANCHOR_EXACT_PIXELS = 1 << 23
 
 
+#: bytes of memory per output pixel of one frame of a chunk: the disparity read, the depth and the
+#: disparity converted, the clamp mask and the RGB, float32 each, with headroom for a format's buffer
+EXPORT_BYTES_PER_PIXEL = 32
+#: bytes on disk per output pixel of one frame, uncompressed, for the formats that hold every pixel
+#: (mp4, ply and cameras are far smaller or sampled and are not counted)
+EXPORT_DISK_BYTES_PER_PIXEL = {"npz": 4, "exr": 4, "png16": 2}
+
+
+def check_export_size(video_id: str, T: int, hw: tuple[int, int], processing: tuple[int, int],
+                      formats: list[str], out: str) -> None:
+    """Refuse, before any allocation, an export whose chunk of :data:`EXPORT_CHUNK` frames at the
+    output ``hw`` (and the processing size it is upsampled from) would not fit in the memory
+    available, or whose files would not fit on the disk under ``out``: the shapes come from the
+    store, so a small crafted store can state a huge video. One line naming the video and the sizes."""
+    import os
+    import shutil
+
+    from depthsync_flows.resolution import available_memory
+
+    H, W = (int(v) for v in hw)
+    h, w = (int(v) for v in processing)
+    chunk = min(int(T), EXPORT_CHUNK)
+    need = chunk * (H * W + h * w) * EXPORT_BYTES_PER_PIXEL
+    have = available_memory()
+    if need > have:
+        raise ExportError(f"video {video_id!r}: {T} frames of {H}x{W} would need about {need / 2**30:.1f} GiB "
+                          f"of memory per chunk of {chunk} frames, and {have / 2**30:.1f} GiB is available; "
+                          "expected a smaller --output-resolution (or a store that is not damaged)")
+    disk = int(T) * H * W * sum(EXPORT_DISK_BYTES_PER_PIXEL.get(f, 0) for f in formats)
+    if disk:
+        where = os.path.abspath(out)
+        while not os.path.exists(where) and os.path.dirname(where) != where:
+            where = os.path.dirname(where)
+        free = shutil.disk_usage(where).free
+        if disk > free:
+            raise ExportError(f"video {video_id!r}: {T} frames of {H}x{W} as {', '.join(formats)} would take up to "
+                              f"{disk / 2**30:.1f} GiB on disk, and {free / 2**30:.1f} GiB is free under {where}; "
+                              "expected fewer frames, formats or a smaller --output-resolution")
+
+
 class ExportVideo:
     """The video being exported, read :data:`EXPORT_CHUNK` frames at a time: the disparity at the
     output resolution (``disp_path``: stored or upsampled), the depth and disparity the files hold

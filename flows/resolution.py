@@ -49,14 +49,25 @@ def resolve_resolution(
 DEFAULT_BYTES_PER_PIXEL = 256
 
 
-def resolution_plan(spec: ComponentSpec, request: list[int | None], window: int) -> dict[str, Any]:
-    """What a ``--resolution`` request becomes with this base model, before anything runs:
+def resolution_plan(spec: ComponentSpec, request: list[int | None] | None, window: int,
+                    native: tuple[int, int] | None = None) -> dict[str, Any]:
+    """What a ``--resolution`` request (None: none) becomes with this base model, before anything runs:
     ``{"hw": [H or None, W], "rounded": bool, "multiple": m, "need_bytes": n, "default": [H, W]}``
     (``default``: the model's default resolution, the one it was trained at), each side rounded
     to the model's ``resolution_multiple`` as the decode task does, and the estimated memory of
-    one window at that size."""
+    one window at that size. With the input's ``native`` ``(H, W)`` the size is the decode task's
+    exactly (:func:`resolve_resolution`: no request keeps a wide input's aspect ratio, a width
+    takes the input's); without it a width alone is estimated as a square frame."""
     model = load(spec)
     multiple = int(model.resolution_multiple)
+    default = tuple(model.default_resolution)
+    per_pixel = int(getattr(model, "memory_bytes_per_pixel", DEFAULT_BYTES_PER_PIXEL))
+    if native is not None:
+        got = list(resolve_resolution(request, tuple(int(v) for v in native), default, multiple))
+        return {"hw": got, "rounded": request is not None and got != list(request), "multiple": multiple,
+                "need_bytes": int(window) * got[0] * got[1] * per_pixel, "default": list(default)}
+    if request is None:
+        request = list(default)
     h, w = request
     if h is None:
         rw = resolve_resolution([w, w], (w, w), tuple(model.default_resolution), multiple)[1]
@@ -64,7 +75,6 @@ def resolution_plan(spec: ComponentSpec, request: list[int | None], window: int)
     else:
         hw = list(resolve_resolution([h, w], (h, w), tuple(model.default_resolution), multiple))
         est_h = hw[0]
-    per_pixel = int(getattr(model, "memory_bytes_per_pixel", DEFAULT_BYTES_PER_PIXEL))
     need = int(window) * int(est_h) * int(hw[1]) * per_pixel
     return {"hw": hw, "rounded": hw != list(request), "multiple": multiple, "need_bytes": need,
             "default": list(model.default_resolution)}

@@ -158,6 +158,19 @@ def headers_only():
         _HEADERS.reset(token)
 
 
+#: the most pixels a frame may have (128 Mpx, e.g. 16384x8192; 8K video is 33 Mpx): a PNG or JPEG
+#: header stating more is refused by the header check, before anything decodes it
+MAX_FRAME_PIXELS = 1 << 27
+
+
+def _bounded(path: Path, info: dict) -> dict:
+    h, w = int(info["height"]), int(info["width"])
+    if h < 1 or w < 1 or h * w > MAX_FRAME_PIXELS:
+        raise InputError(f"{path}: its header states a {w}x{h} frame ({h * w / 1e6:.0f} Mpx); expected at least "
+                         f"1x1 and at most {MAX_FRAME_PIXELS / 2**20:.0f} Mpx (MAX_FRAME_PIXELS)")
+    return info
+
+
 def image_header(path: Path) -> dict:
     """``{"format", "height", "width", "bit_depth", "channels"}`` from a PNG or JPEG header;
     :class:`InputError` for anything else or a PNG cut short (no IEND trailer)."""
@@ -176,7 +189,7 @@ def image_header(path: Path) -> dict:
             raise InputError(f"{path}: truncated or corrupt PNG (no IEND trailer after {size} bytes); "
                              "expected a complete image")
         channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}.get(colour, 0)
-        return {"format": "png", "height": h, "width": w, "bit_depth": depth, "channels": channels}
+        return _bounded(path, {"format": "png", "height": h, "width": w, "bit_depth": depth, "channels": channels})
     if head.startswith(b"\xff\xd8"):
         i = 2
         while i + 9 < len(head):
@@ -190,7 +203,8 @@ def image_header(path: Path) -> dict:
             seg = struct.unpack(">H", head[i + 2:i + 4])[0]
             if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
                 depth, h, w, channels = struct.unpack(">BHHB", head[i + 4:i + 10])
-                return {"format": "jpeg", "height": h, "width": w, "bit_depth": depth, "channels": channels}
+                return _bounded(path, {"format": "jpeg", "height": h, "width": w, "bit_depth": depth,
+                                       "channels": channels})
             i += 2 + seg
         raise InputError(f"{path}: corrupt JPEG (no frame header); expected a PNG or JPEG image")
     raise InputError(f"{path}: not a PNG or JPEG image (unknown header); expected a PNG or JPEG colour frame")
@@ -241,13 +255,55 @@ def _stack_same(frames: list[np.ndarray], files: Sequence[Path], what: str) -> n
     return np.stack(frames)
 
 
+#: set inside :func:`resize_on_read`: the target resolution and, per kind of frame (``what``), the
+#: native ``(H, W)`` of the frames read
+_RESIZE: contextvars.ContextVar[dict | None] = contextvars.ContextVar("depthsync_resize_on_read", default=None)
+
+
+@contextlib.contextmanager
+def resize_on_read(resolution):
+    """Within this context :func:`read_frames` resizes every frame to ``resolution`` as it is read
+    (colour ``INTER_AREA``, depth nearest neighbour, as :func:`resize_input`), so that only one
+    native-size frame is held at a time. Yields ``{"native": {what: (H, W)}}``: the frames' own size,
+    which :func:`resize_input` then scales the intrinsics from."""
+    state: dict = {"resolution": resolution, "native": {}}
+    token = _RESIZE.set(state if resolution is not None else None)
+    try:
+        yield state
+    finally:
+        _RESIZE.reset(token)
+
+
+def _sized_reader(reader, what: str, files: Sequence[Path]):
+    """``reader`` resizing each frame as it is read (inside :func:`resize_on_read`), after checking
+    that its native size is the first frame's; ``reader`` itself outside."""
+    state = _RESIZE.get()
+    if state is None or _HEADERS.get() is not None:
+        return reader
+
+    def read(p: Path) -> np.ndarray:
+        f = reader(p)
+        native = state["native"].setdefault(what, tuple(f.shape[:2]))
+        if tuple(f.shape[:2]) != native:
+            raise InputError(f"{p}: {what} of shape {f.shape[:2]}, expected {native} like {files[0].name}")
+        h, w = _target_size(state["resolution"], *native)
+        if (h, w) == native:
+            return f
+        interp = cv2.INTER_NEAREST if f.ndim == 2 else cv2.INTER_AREA  # depth: nearest, as resize_input
+        return cv2.resize(f, (w, h), interpolation=interp)
+
+    return read
+
+
 def read_frames(files: Sequence[Path], reader, what: str):
     """The frames of ``files`` (one ``reader(path)`` each) stacked, checked to share one size; inside
     ``lazy.lazy_reading()`` a :class:`~depthsync_tasks.inputs.lazy.LazyFrames` that reads a range of
-    them when asked (the same check on each read)."""
+    them when asked (the same check on each read); inside :func:`resize_on_read` each frame resized
+    as it is read."""
     from depthsync_tasks.inputs.lazy import LazyFrames, is_lazy
 
     files = list(files)
+    reader = _sized_reader(reader, what, files)
     if not is_lazy() or _HEADERS.get() is not None:
         return _stack_same([reader(p) for p in files], files, what)
     first = reader(files[0])
@@ -280,9 +336,15 @@ def _target_size(resolution, H: int, W: int) -> tuple[int, int]:
     return int(h), int(w)
 
 
-def resize_input(vi: VideoInput, resolution) -> VideoInput:
+def resize_input(vi: VideoInput, resolution, native: tuple[int, int] | None = None) -> VideoInput:
+    """``vi`` at ``resolution`` with its intrinsics scaled; ``native``: the frames' own ``(H, W)``
+    when the reader already resized them as it read (:func:`resize_on_read`): only the intrinsics
+    are scaled then."""
     T, H, W, _ = vi.frames.shape
     h, w = _target_size(resolution, H, W)
+    if native is not None and tuple(native) != (H, W):
+        (H, W), (h, w) = tuple(native), (H, W)
+        return _scale_intrinsics(vi, H, W, h, w)
     if (h, w) == (H, W):
         return vi
     vi.frames = map_frames(vi.frames,
@@ -292,6 +354,10 @@ def resize_input(vi: VideoInput, resolution) -> VideoInput:
         vi.gt_depth = map_frames(vi.gt_depth,
                              lambda x: np.stack([cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in x]),
                              (h, w), vi.gt_depth.dtype)
+    return _scale_intrinsics(vi, H, W, h, w)
+
+
+def _scale_intrinsics(vi: VideoInput, H: int, W: int, h: int, w: int) -> VideoInput:
     if vi.intrinsics is not None:
         sx, sy = w / W, h / H
         K = vi.intrinsics.copy()

@@ -53,6 +53,7 @@ from depthsync_tasks.inputs.base import (
     check_args,
     list_images,
     resize_input,
+    resize_on_read,
 )
 from depthsync_tasks.inputs.folders import SEVEN_SCENES_RE, open_7scenes, open_generic, open_images, open_tum
 from depthsync_tasks.inputs.video import open_video
@@ -146,6 +147,24 @@ def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = 
             return open_input(p, resolution, stride, max_frames, strict)
     if not p.exists():
         raise InputError(f"{p}: no such file or folder; expected {EXPECTED_INPUT}")
+    with resize_on_read(resolution) as sized:  # a folder's frames are resized one by one as they are read
+        vi = _read(p, stride, max_frames, strict)
+    vi.settings = {**vi.settings,  # a reader's own (a video's upright turns)
+                   "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
+                   "stride": int(stride), "max_frames": max_frames}
+    native = sized["native"]
+    colour = next((native[w] for w in ("colour frame", "image") if w in native), None)
+    if vi.gt_depth is not None and (vi.gt_depth.shape != vi.frames.shape[:3]
+                                    or native.get("depth frame", colour) != colour):
+        raise InputError(f"{p}: depth frames of size {native.get('depth frame') or vi.gt_depth.shape[1:]} do not "
+                         f"match colour frames of size {colour or vi.frames.shape[1:3]}; expected registered "
+                         "depth at the colour resolution")
+    return resize_input(vi, resolution, colour)
+
+
+def _read(p: Path, stride: int, max_frames: int | None, strict: bool) -> VideoInput:
+    """The reader :func:`open_input` picks for ``p``, at the input's own resolution (or, inside
+    ``base.resize_on_read``, a folder's frames resized as they are read)."""
     if p.is_file():
         if p.suffix.lower() not in VIDEO_SUFFIXES:
             raise InputError(f"{p}: not a video file (suffix {p.suffix or 'none'!r}); expected {EXPECTED_INPUT}")
@@ -164,10 +183,4 @@ def open_input(path, resolution=None, stride: int = 1, max_frames: int | None = 
         if not images:
             raise InputError(f"{p}: folder with no frames; expected {EXPECTED_INPUT}")
         vi = open_images(p, images, stride, max_frames)
-    vi.settings = {**vi.settings,  # a reader's own (a video's upright turns)
-                   "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
-                   "stride": int(stride), "max_frames": max_frames}
-    if vi.gt_depth is not None and vi.gt_depth.shape != vi.frames.shape[:3]:
-        raise InputError(f"{p}: depth frames of size {vi.gt_depth.shape[1:]} do not match colour frames of size "
-                         f"{vi.frames.shape[1:3]}; expected registered depth at the colour resolution")
-    return resize_input(vi, resolution)
+    return vi

@@ -93,7 +93,7 @@ def command(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     for ds in datasets:
-        check_input(ds.path)
+        check_input(ds.path, settings=settings)
     results, visuals = B.benchmark_flow([vars(d) for d in datasets], configs, lengths, settings.to_dict(),
                                         preset_settings or None)
     import platform

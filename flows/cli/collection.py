@@ -68,7 +68,7 @@ def command(args: argparse.Namespace) -> int:
         raise UsageError(f"--batch {args.batch}: expected 0 (a flow run per video) or a positive number")
     if args.strict:  # every input checked up front (headers, sizes, stated frame counts); the first bad one stops
         for source in sources:
-            check_input(source, strict=True)
+            check_input(source, strict=True, settings=settings)
     rows = collection.run(sources, settings.to_dict(), runner=args.runner, batch=args.batch)
     return report_collection(rows, args.json)
 

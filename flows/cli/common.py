@@ -236,19 +236,27 @@ def check_component(kind: str, name: str, options: dict[str, Any], flag: str, bu
     return spec.to_dict()
 
 
-def check_input(path: str, strict: bool = False) -> None:
-    """The input exists, the reader opens it (one frame read) and every frame passes the cheap
-    check of headers and sizes (``depthsync_tasks.inputs.check_input``)."""
+def check_input(path: str, strict: bool = False, settings=None) -> None:
+    """The input exists, every frame passes the cheap check of headers and sizes
+    (``depthsync_tasks.inputs.check_input``, which bounds a frame's pixels) and the reader opens it
+    (one frame read); with the run's ``settings``, one window at the size the input will be
+    processed at (its own aspect ratio, with or without ``--resolution``) must fit in memory
+    (:func:`check_memory`)."""
     from depthsync_tasks.inputs import InputError, open_input
     from depthsync_tasks.inputs import check_input as check_frames
 
     if not os.path.exists(path):
         raise UsageError(f"input {path!r} does not exist; expected a video file or a folder of frames")
     try:
-        open_input(path, max_frames=1)
         check_frames(path, strict=strict)
+        first = open_input(path, max_frames=1)
+        if settings is not None:
+            check_memory(path, tuple(first.frames.shape[1:3]), settings.resolution, settings.model,
+                         settings.method().window.size)
     except InputError as exc:
         raise UsageError(str(exc)) from None
+    except UsageError:
+        raise
     except Exception as exc:
         raise UsageError(f"input {path!r} cannot be read ({' '.join(str(exc).split())}); expected a video file or "
                          "a folder of frames") from None
@@ -332,6 +340,24 @@ def run_defaults(args: argparse.Namespace, preset: str) -> tuple[str, dict[str, 
     return name or "lk", opts, resolution
 
 
+def check_memory(path: str, native: tuple[int, int], request, model: dict[str, Any], window: int) -> None:
+    """Refuse an input whose window at the processing size (the decode task's rule from the input's
+    ``native`` ``(H, W)`` and the ``--resolution`` request or none) would need more memory than is
+    available: one line naming the input and both sizes."""
+    from depthsync_flows import resolution
+    from depthsync_flows.components import ComponentSpec
+
+    plan = resolution.resolution_plan(ComponentSpec.from_dict(model), request, window, native)
+    have = resolution.available_memory()
+    if plan["need_bytes"] > have:
+        H, W = plan["hw"]
+        raise UsageError(
+            f"input {path!r} ({native[0]}x{native[1]}) would be processed at {H}x{W}: a window of {window} "
+            f"frames would need about {plan['need_bytes'] / 2**30:.1f} GiB of memory with base model "
+            f"{model['name']!r}, and {have / 2**30:.1f} GiB is available; expected a --resolution HxW "
+            "closer to the model's default or a smaller --window")
+
+
 def check_resolution(request, model: dict[str, Any], window: int, text: str | None):
     """A ``--resolution`` request: its rounding to the model's multiple announced (once, here),
     and refused when one window at that size would need more memory than there is."""
@@ -342,7 +368,8 @@ def check_resolution(request, model: dict[str, Any], window: int, text: str | No
 
     plan = resolution.resolution_plan(ComponentSpec.from_dict(model), request, window)
     have = resolution.available_memory()
-    if plan["need_bytes"] > have:
+    # a width alone takes the input's aspect ratio: its memory is checked with the input (check_memory)
+    if plan["hw"][0] is not None and plan["need_bytes"] > have:
         raise UsageError(
             f"--resolution {text}: a window of {window} frames at {'x'.join(str(v) for v in plan['hw'] if v)} "
             f"would need about {plan['need_bytes'] / 2**30:.1f} GiB of memory with base model {model['name']!r}, "

@@ -155,7 +155,7 @@ def command(args: argparse.Namespace) -> int:
     with progress.heartbeat():
         progress.set_phase("checking the input and loading the model")
         settings = build_settings(args, "depthsync.zarr")
-        check_input(args.input, strict=args.strict)
+        check_input(args.input, strict=args.strict, settings=settings)
         request = check_export_request(args, settings.store)
         source = os.path.abspath(args.input)
         if args.runner != "local":
