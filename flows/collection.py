@@ -28,6 +28,7 @@ from depthsync_flows import tasks
 from depthsync_flows.settings import RunSettings
 from depthsync_flows.video import input_kind, input_name, video_flow
 from depthsync_storage import DepthStore
+from depthsync_storage.redact import redact_url
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
@@ -333,7 +334,8 @@ def _run_videos(sources: list[str], ids: list[str], settings: dict[str, Any], pa
     s = RunSettings.from_dict(settings)
     if not sources:
         return []
-    log.info("collection: %d videos -> %s (%s)", len(sources), s.store, "parallel on Dask" if parallel else "in turn")
+    log.info("collection: %d videos -> %s (%s)", len(sources), redact_url(s.store),
+             "parallel on Dask" if parallel else "in turn")
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     if batch and batch > 0:

@@ -41,6 +41,7 @@ from depthsync_flows.export_write import Output, write_files
 from depthsync_flows.tasks.store import stitch_decoded_path
 from depthsync_flows.tasks.upsampling import upsample
 from depthsync_storage import DepthStore, VideoGroup, layout
+from depthsync_storage.redact import redact_url
 
 
 def export(store_url: str, formats: list[str], out: str, video: str | None = None, *, stitched: str | None = None,
@@ -221,7 +222,7 @@ def export_video(v: VideoGroup, stitch_path: str, formats: list[str], out: str,
     metric = values.metric
     meta = {"values": "metric" if metric else "relative", "meaning": values.meaning,
             "units": "metres" if metric else "relative depth (1 / disparity units)", "conversion": values.conversion,
-            "video": v.video_id, "store": v.store_url, "stitched": stitch_path, "resolution": list(hw),
+            "video": v.video_id, "store": redact_url(v.store_url), "stitched": stitch_path, "resolution": list(hw),
             "resampling": resampling, "fps": fps, "timestamps": time_source,
             "depth": "z-depth along the camera's forward axis",
             "preset": json.loads(srec.get("config_json", "{}")).get("preset")}

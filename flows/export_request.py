@@ -24,7 +24,13 @@ FORMATS = ("mp4", "npz", "png16", "exr", "ply", "cameras")
 
 
 class ExportError(ValueError):
-    """A bad export request; the message is one line naming what was wrong."""
+    """A bad export request; the message is one line naming what was wrong (credentials in a store
+    URL masked)."""
+
+    def __init__(self, *args):
+        from depthsync_storage.redact import redact_text
+
+        super().__init__(*(redact_text(a) for a in args))
 
 
 def check_formats(formats: list[str]) -> None:

@@ -10,6 +10,7 @@ from typing import Any
 from depthsync_flows import tasks
 from depthsync_flows.settings import RunSettings
 from depthsync_storage import DepthStore
+from depthsync_storage.redact import redact_url
 from prefect import flow
 
 
@@ -111,8 +112,8 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     from depthsync_tasks.method.windows import plan_windows, window_overlaps
 
     cfg = s.method()
-    log.info("video %s: %s -> %s [%s; model %s, tracker %s, normals %s]", video_id, source, s.store, cfg.summary(),
-             s.model["name"], s.tracker["name"], s.normals["name"])
+    log.info("video %s: %s -> %s [%s; model %s, tracker %s, normals %s]", video_id, source, redact_url(s.store),
+             cfg.summary(), s.model["name"], s.tracker["name"], s.normals["name"])
     done: list[tuple[str, bool]] = []
 
     from depthsync_flows import progress

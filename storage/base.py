@@ -16,7 +16,13 @@ import numpy as np
 
 
 class StoreError(ValueError):
-    """The store cannot be opened or does not hold what was asked for; the message names both."""
+    """The store cannot be opened or does not hold what was asked for; the message names both
+    (credentials in a store URL masked: ``redact.redact_text``)."""
+
+    def __init__(self, *args):
+        from depthsync_storage.redact import redact_text
+
+        super().__init__(*(redact_text(a) for a in args))
 
 
 

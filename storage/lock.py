@@ -23,6 +23,8 @@ import sys
 import time
 from typing import Any, Callable, Iterator
 
+from depthsync_storage.redact import redact_text
+
 try:  # POSIX
     import fcntl
 except ImportError:  # pragma: no cover - Windows: no locks (documented)
@@ -119,7 +121,7 @@ def now_local() -> str:
 def holder_record() -> dict[str, Any]:
     """Who holds a lock: this process's pid, host, start time of the hold and command line."""
     return {"pid": os.getpid(), "host": socket.gethostname(), "started": now_local(),
-            "command": " ".join(sys.argv)[:300]}
+            "command": redact_text(" ".join(sys.argv))[:300]}
 
 
 def describe_holder(what: str, holder: dict[str, Any] | None, where: str) -> str:

@@ -16,6 +16,7 @@ import zarr
 from depthsync_storage import layout
 from depthsync_storage import lease as _lease
 from depthsync_storage import lock as _lock
+from depthsync_storage.redact import redact_url
 from depthsync_storage.video import COMPRESSORS, VideoGroup, WritableArray  # noqa: F401  (re-exported)
 from depthsync_storage.base import (  # noqa: F401  (re-exported: depthsync_storage.store.StoreError, ...)
     StoreError,
@@ -60,7 +61,7 @@ def _store_lock(url: str, filename: str, what: str, probe: bool = True) -> "_loc
     if not ok:
         if url not in _UNGUARDED:
             _UNGUARDED.add(url)
-            print(f"depthsync: warning: store {url!r}: the S3 service ignores conditional writes "
+            print(f"depthsync: warning: store {redact_url(url)!r}: the S3 service ignores conditional writes "
                   f"(If-None-Match), so runs of one video are not excluded there; do not run one video twice "
                   f"at once", file=sys.stderr, flush=True)
         return None
@@ -184,7 +185,7 @@ class DepthStore:
         base = layout.sanitise_name(name)
         taken = set(taken)
         candidates = [c for c in (base, layout.disambiguate(base, source)) if c not in taken]
-        claim = self._lock("claim.lock", f"store {self.url!r} (claiming a video id)")
+        claim = self._lock("claim.lock", f"store {redact_url(self.url)!r} (claiming a video id)")
         try:
             ctx = claim.hold() if claim is not None and not self.read_only else contextlib.nullcontext()
             with ctx:
@@ -236,7 +237,7 @@ class DepthStore:
     def video_lock(self, video_id: str) -> "_lock.FileLock | _lease.ObjectLease | None":
         """The lock of ``video_id``'s writers (``<store>.locks/<video_id>.lock``): a lock file, on S3 a
         lease object; None for other fsspec URLs (no exclusion: see the README, "Concurrent runs")."""
-        return self._lock(f"{video_id}.lock", f"video {video_id!r} in store {self.url!r}")
+        return self._lock(f"{video_id}.lock", f"video {video_id!r} in store {redact_url(self.url)!r}")
 
     @contextlib.contextmanager
     def lock_video(

@@ -76,6 +76,7 @@ from depthsync_flows.cli.common import (
 )
 from depthsync_flows.cli.demo import DEMO_DEFAULTS, render_demo_input, write_depth_video
 from depthsync_flows.cli.run import metrics_line, run_one
+from depthsync_storage.redact import redact_text
 
 __all__ = [
     "BENCH_LENGTHS", "BENCH_PRESETS", "COMMANDS", "DEMO_DEFAULTS", "EXIT_FAILED_VIDEOS", "EXIT_INPUT", "EXIT_INTERNAL",
@@ -290,7 +291,7 @@ def _main(argv: list[str], debug: bool) -> int:
             components.registry()
         return COMMANDS[args.command](args)
     except UsageError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        print(f"{PROG}: error: {redact_text(str(exc))}", file=sys.stderr)
         return EXIT_INPUT
     except KeyboardInterrupt as exc:
         _drain_prefect()

@@ -17,6 +17,7 @@ from depthsync_flows.cli.common import (
     print_json,
     run_defaults,
 )
+from depthsync_storage.redact import redact_url
 
 #: the benchmark's defaults: the paper's comparison, its Table 1 lengths, 90-frame windows with overlap 30
 BENCH_PRESETS = ["baseline", "lite", "scale", "geometry", "paper", "post-both"]
@@ -119,7 +120,7 @@ def command(args: argparse.Namespace) -> int:
                       + "".join(f"; {name}: {'x'.join(str(v) for v in ds['resolution'])}"
                                 for name, ds in results["datasets"].items() if ds.get("resolution")),
         "window / overlap": f"{size} / {overlap}", "torch threads": torch.get_num_threads(),
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores", "store": settings.store,
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores", "store": redact_url(settings.store),
     }
     results["findings"] = B.findings_for(results)
     path = write_report(results, args.out, visuals)

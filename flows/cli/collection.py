@@ -16,6 +16,7 @@ from depthsync_flows.cli.common import (
     print_json,
     stderr_log,
 )
+from depthsync_storage.redact import redact_text
 
 
 def add_parser(sub: Any) -> None:
@@ -45,7 +46,7 @@ def report_collection(rows: list[dict[str, Any]], as_json: bool) -> int:
         if resume_line(rows):
             stderr_log(resume_line(rows))
     else:
-        print(format_summary(rows))
+        print(redact_text(format_summary(rows)))
     failed = [r for r in rows if r["status"] != "completed"]
     if failed:
         from depthsync_flows.collection import error_text

@@ -14,6 +14,8 @@ import sys
 import time
 from typing import Any
 
+from depthsync_storage.redact import redact_text
+
 PROG = "depthsync"
 EXIT_INPUT = 2
 EXIT_INTERNAL = 1
@@ -21,7 +23,13 @@ EXIT_FAILED_VIDEOS = 3
 
 
 class UsageError(Exception):
-    """Bad input from the user; the message names it and what was expected."""
+    """Bad input from the user; the message names it and what was expected (credentials in a store
+    URL masked)."""
+
+    def __init__(self, *args):
+        from depthsync_storage.redact import redact_text
+
+        super().__init__(*(redact_text(a) for a in args))
 
 
 class Parser(argparse.ArgumentParser):
@@ -394,7 +402,7 @@ QUIET = {"on": False}
 def note(msg: str, level: str = "note") -> None:
     """One line on stderr, ``depthsync: note: ...`` (or ``warning``); nothing under --quiet."""
     if not QUIET["on"]:
-        print(f"{PROG}: {level}: {msg}", file=sys.stderr)
+        print(f"{PROG}: {level}: {redact_text(msg)}", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------- output
@@ -418,7 +426,7 @@ def print_table(table: list[list[str]]) -> None:
 def print_json(obj: Any) -> None:
     from depthsync_storage import json_safe
 
-    print(json.dumps(json_safe(obj), indent=2, sort_keys=True))
+    print(redact_text(json.dumps(json_safe(obj), indent=2, sort_keys=True)))
 
 
 def stderr_log(msg: str) -> None:
@@ -426,4 +434,4 @@ def stderr_log(msg: str) -> None:
         return
     now = time.time()
     stamp = time.strftime("%H:%M:%S", time.localtime(now)) + f".{int(now % 1 * 1000):03d}"
-    print(f"{stamp} | INFO    | depthsync - {msg}", file=sys.stderr, flush=True)
+    print(f"{stamp} | INFO    | depthsync - {redact_text(msg)}", file=sys.stderr, flush=True)

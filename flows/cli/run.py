@@ -8,6 +8,7 @@ from typing import Any
 
 from depthsync_flows.cli.collection import report_collection
 from depthsync_flows.cli.common import UsageError, add_run_options, build_settings, check_input, print_json, stderr_log
+from depthsync_storage.redact import redact_text
 
 
 def add_parser(sub: Any) -> None:
@@ -177,7 +178,7 @@ def command(args: argparse.Namespace) -> int:
     if args.json:
         print_json(result)
     else:
-        print(video_report(result))
+        print(redact_text(video_report(result)))
     if failed is not None:
         raise failed
     return 0

@@ -11,6 +11,7 @@ import torch
 
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings
 from depthsync_storage import DepthStore, VideoGroup, dumps, layout
+from depthsync_storage.redact import redact_options
 from depthsync_tasks import __version__ as TASKS_VERSION
 
 
@@ -29,7 +30,8 @@ def provenance(task_name: str, settings: RunSettings, uses: tuple[str, ...], con
     plugins = {}
     for kind in uses:
         spec = settings.spec(kind)
-        plugins[kind] = {**spec.identity(), "package": spec.package()}
+        ident = spec.identity()  # recorded beside the result: credentials in its options masked
+        plugins[kind] = {**ident, "options": redact_options(ident.get("options") or {}), "package": spec.package()}
     out: dict[str, Any] = {"task": task_name, "task_version": TASK_VERSIONS[task_name], "plugins": plugins,
                            "depthsync_version": TASKS_VERSION}
     if config_hash is not None:
