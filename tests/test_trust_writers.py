@@ -145,3 +145,81 @@ def test_the_next_writer_of_a_node_removes_the_leftovers_inside_it(store_copy):
     os.makedirs(left[1])
     ref = tasks.track_window.fn(d["settings"], d["video_id"], d["tracks_set"], 1, d["windows"][1], d["frames"])
     assert not ref["cached"] and not any(os.path.exists(p) for p in left)
+
+
+# ---------------------------------------------------------------------- track reads of a video file
+def _moving_texture_video(path, n: int, hw: tuple[int, int]) -> None:
+    """An mp4 of ``n`` frames: a smooth random texture sliding one pixel a frame (trackable)."""
+    import av
+    import cv2
+
+    h, w = hw
+    rng = np.random.default_rng(5)
+    big = cv2.GaussianBlur(rng.integers(0, 255, (h + 8, w + n + 8, 3), dtype=np.uint8), (0, 0), 2.0)
+    c = av.open(str(path), "w")
+    s = c.add_stream("mpeg4", rate=30)
+    s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+    for i in range(n):
+        for p in s.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(big[4:4 + h, i:i + w]), format="rgb24")):
+            c.mux(p)
+    for p in s.encode():
+        c.mux(p)
+    c.close()
+
+
+class _CountingContainer:
+    """An ``av`` input container whose ``decode`` counts the frames it gives."""
+
+    def __init__(self, container, counter: list[int]):
+        self._c, self._n = container, counter
+
+    def __enter__(self):
+        self._c.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self._c.__exit__(*exc)
+
+    def __getattr__(self, name):
+        return getattr(self._c, name)
+
+    def decode(self, *args, **kwargs):
+        for frame in self._c.decode(*args, **kwargs):
+            self._n[0] += 1
+            yield frame
+
+
+def test_native_tracks_of_a_video_decode_it_about_once(tmp_path, monkeypatch):
+    """The tracks task at the input's resolution reads each window from the video file: 20 windows
+    decode the file about once in all (they decoded it from frame 0 for every window: ~10x), and
+    the frames are those of one full decode."""
+    import av
+    from depthsync_flows.tasks.tracks import track_size  # noqa: F401 - the module under test
+    from depthsync_tasks.inputs import open_input
+    from depthsync_tasks.method.windows import plan_windows
+
+    n, native = 12 + 19 * (SMALL["window"] - SMALL["overlap"]), (128, 128)
+    src = tmp_path / "clip.mp4"
+    _moving_texture_video(src, n, native)
+    store = tmp_path / "store.zarr"
+    s = small_settings(store, resolution=[64, 64], tracker={"kind": "tracker", "name": "dis", "options": {}},
+                       track_resolution="native")
+    vid = DepthStore.open(store).claim_video("clip", str(src))
+    frames = tasks.decode_frames.fn(s.to_dict(), str(src), vid)
+    windows = plan_windows(frames["frames"], SMALL["window"], SMALL["overlap"])
+    assert frames["frames"] == n and len(windows) == 20
+    tset = tasks.tracks_key(s, frames, windows)
+    decoded, real_open = [0], av.open
+    monkeypatch.setattr(av, "open", lambda *a, **k: _CountingContainer(real_open(*a, **k), decoded))
+    for i, w in enumerate(windows):
+        ref = tasks.track_window.fn(s.to_dict(), vid, tset, i, w, frames, str(src))
+        assert not ref["cached"] and ref["points"] > 0
+    ratio = decoded[0] / n
+    print(f"native tracks of {len(windows)} windows: {decoded[0]} frames decoded for a {n}-frame video ({ratio:.2f}x)")
+    assert ratio <= 1.5, ratio
+    monkeypatch.setattr(av, "open", real_open)
+    full = open_input(src).frames
+    lazy = open_input(src, lazy=True).frames
+    # in order, inside the last range, on from it, back, to the end, ahead
+    for a, b in [(0, 12), (8, 20), (16, 28), (20, 24), (22, 36), (3, 9), (150, n), (40, 52), (60, 61)]:
+        np.testing.assert_array_equal(lazy[a:b], full[a:b])

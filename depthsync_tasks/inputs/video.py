@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import os
+import threading
 from pathlib import Path
 from typing import Iterator
 
@@ -193,7 +195,9 @@ class VideoFrames(LazyFrames):
 
     ``count`` before decoding is the container's packet count (after stride and cap); a pass that
     decodes fewer sets :attr:`decoded` and :attr:`warning` (the truncation message, logged once).
-    Reading a range decodes from the start up to it; :meth:`chunks` decodes the file once.
+    :meth:`chunks` decodes the file once. Reading a range goes on from where the last read of this
+    file stopped (:class:`_Cursor`): ranges read in order (the tracks task's windows, each
+    overlapping the one before) decode the file once in all; a range before that decodes from the start.
     """
 
     def __init__(self, path: Path, stride: int, max_frames: int | None, strict: bool, count: int,
@@ -204,6 +208,17 @@ class VideoFrames(LazyFrames):
         self.warning: str | None = None
 
     def _range(self, a: int, b: int) -> np.ndarray:
+        if a == 0 and b >= self.count:  # the whole video: a full pass (it sets decoded and warning)
+            return self._range_from_start(a, b)
+        with _CURSOR_LOCK:
+            cursor = _cursor_for(self)
+            try:
+                return cursor.read(a, b)
+            except BaseException:  # a failed read leaves nothing to go on from
+                _forget(cursor)
+                raise
+
+    def _range_from_start(self, a: int, b: int) -> np.ndarray:
         out = []
         for start, chunk in self.chunks(max(1, b - a)):
             if start + len(chunk) > a:
@@ -233,6 +248,61 @@ class VideoFrames(LazyFrames):
         self.decoded = kept
         if status.get("complete") and status.get("error") is None:
             self.warning = truncated(self.path, self.stated, status["decoded"], self.strict, log=first_pass)
+
+
+class _Cursor:
+    """A decoder of one video file left where the last range read stopped, with that range's frames
+    (``tail``), so that the next range, which starts inside it or right after it, decodes only its new
+    frames. One per process (:func:`_cursor_for`): the last file read; dropped at the end of the file."""
+
+    def __init__(self, frames: VideoFrames, ident: tuple):
+        self.ident, self.frames = ident, frames
+        self.gen = iter_video(frames.path, frames.stride, frames.max_frames)
+        self.next = 0  # index of the frame the decoder gives next
+        self.tail: list[np.ndarray] = []  # frames next - len(tail) .. next - 1
+
+    def read(self, a: int, b: int) -> np.ndarray:
+        if a < self.next - len(self.tail):  # before what is kept: decode from the start again
+            self.__init__(self.frames, self.ident)
+        start = self.next - len(self.tail)
+        shape = self.frames.frame_shape
+        if b <= self.next:  # all among the kept frames (a >= start here)
+            return np.stack(self.tail[a - start:b - start]) if b > a else np.zeros((0,) + shape, np.uint8)
+        got = self.tail[max(0, a - start):]  # frames a .. next - 1 of those kept
+        while self.next < b:
+            frame = next(self.gen, None)
+            if frame is None:
+                break
+            if frame.shape != shape:
+                raise InputError(f"{self.frames.path}: frame {self.next} has size {frame.shape[:2]}, expected "
+                                 f"{shape[:2]} like the first frame")
+            if self.next >= a:
+                got.append(frame)
+            self.next += 1
+        self.tail = got  # frames max(a, ...) .. next - 1: the next range (overlapping this one) starts in it
+        if self.next < b or b >= self.frames.count:  # the end of the file: nothing to go on from
+            _forget(self)
+        return np.stack(got) if got else np.zeros((0,) + shape, np.uint8)
+
+
+_CURSOR_LOCK = threading.Lock()
+_CURSOR: list[_Cursor] = []
+
+
+def _cursor_for(frames: VideoFrames) -> _Cursor:
+    """The process's cursor on ``frames``' file (same file, size, modification time, stride and cap),
+    else a new one in its place."""
+    st = os.stat(frames.path)
+    ident = (os.path.realpath(frames.path), st.st_size, st.st_mtime_ns, frames.stride, frames.max_frames,
+             frames.frame_shape)
+    if not _CURSOR or _CURSOR[0].ident != ident:
+        _CURSOR[:] = [_Cursor(frames, ident)]
+    return _CURSOR[0]
+
+
+def _forget(cursor: _Cursor) -> None:
+    if _CURSOR and _CURSOR[0] is cursor:
+        _CURSOR.clear()
 
 
 def open_video_lazy(path: Path, stride, max_frames, strict: bool = False) -> VideoInput:

@@ -6,8 +6,9 @@ again from the input at that resolution, and its points are mapped back to proce
 pixels (pixel centres: ``(x + 0.5) * W / W_track - 0.5``), so that every later task reads the
 tracks as before: at the model's 96x128, tracks found on the source's pixels are several times more
 precise (``benchmarks/studies/odometry/``, ``dis@4``). The tracker's own pixel options
-(``grid_spacing``, ``fb_threshold``, ...) are then in the tracking resolution's pixels. A video file has
-no seeking here: each window's read decodes the file from its start (a frame folder reads its files).
+(``grid_spacing``, ``fb_threshold``, ...) are then in the tracking resolution's pixels. A video file's
+windows, read in order, decode it once in all: each read goes on from where the window before stopped,
+keeping that window's frames for the overlap (``inputs.video.VideoFrames``; a frame folder reads its files).
 """
 from __future__ import annotations
 
