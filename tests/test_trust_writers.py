@@ -121,7 +121,8 @@ def test_prune_removes_a_kills_leftovers_and_nothing_else(store_copy):
     assert all(os.path.exists(p) for p in planted)  # a dry run removes nothing
     lines: list[str] = []
     out = prune(d["store"], apply=True, log=lines.append)
-    assert {r["path"] for r in out["removed"] if r["why"] == "leftover"} == expected and any("(leftover)" in ln for ln in lines)
+    assert {r["path"] for r in out["removed"] if r["why"] == "leftover"} == expected
+    assert any("(leftover)" in ln for ln in lines)
     assert not any(os.path.exists(p) for p in planted)
     with warnings.catch_warnings():
         warnings.simplefilter("error", ZarrUserWarning)
@@ -194,7 +195,6 @@ def test_native_tracks_of_a_video_decode_it_about_once(tmp_path, monkeypatch):
     decode the file about once in all (they decoded it from frame 0 for every window: ~10x), and
     the frames are those of one full decode."""
     import av
-    from depthsync_flows.tasks.tracks import track_size  # noqa: F401 - the module under test
     from depthsync_tasks.inputs import open_input
     from depthsync_tasks.method.windows import plan_windows
 
