@@ -10,10 +10,22 @@ a result in the store that later tasks trip over: :func:`tracks`, :func:`normals
 :func:`window` check shape, dtype, finiteness and value range (pixel coordinates inside the frame
 for visible points, unit normals facing the camera); the error names the plugin, its package and
 what was expected.
+
+A hung plugin must not hold its video for ever while its lease renews: with
+``DEPTHSYNC_PLUGIN_TIMEOUT`` set to a number of seconds, each call (for the base model, each window's
+sampling) runs in a watched thread, and when it has not returned after that long the task ends with
+the one line ``... failed on video Y: no answer after N s ...`` (exit status 3). Python cannot stop a
+thread, so the hung call is abandoned: it keeps running in its daemon thread, holding what it holds,
+until the process exits. Unset or ``0``: no limit (the calls run in the task's own thread, as before).
 """
 from __future__ import annotations
 
 import contextlib
+import contextvars
+import math
+import os
+import sys
+import threading
 from typing import Any, Callable
 
 import numpy as np
@@ -53,11 +65,77 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-def call(spec: ComponentSpec, video_id: str, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
-    """``fn(*args, **kwargs)``, a method of the plugin's component; what it raises becomes a
-    :class:`PluginFailure` naming the plugin, its package and the video."""
+#: environment variable: the longest one plugin call may take, in seconds (unset or 0: no limit)
+TIMEOUT_ENV = "DEPTHSYNC_PLUGIN_TIMEOUT"
+
+
+def plugin_timeout() -> float | None:
+    """The plugin-call limit in seconds from :data:`TIMEOUT_ENV`; None for no limit; ValueError for a
+    value that is not a number >= 0."""
+    raw = os.environ.get(TIMEOUT_ENV, "").strip()
+    if raw.lower() in ("", "0", "off", "none"):
+        return None
     try:
+        limit = float(raw)
+    except ValueError:
+        limit = math.nan
+    if not (math.isfinite(limit) and limit >= 0):
+        raise ValueError(f"{TIMEOUT_ENV}={raw!r}: expected the longest a plugin call may take, in seconds "
+                         f"(a number; 0 or unset: no limit)")
+    return limit or None
+
+
+def _thread_state() -> Callable[[], contextlib.AbstractContextManager]:
+    """What the task's thread has set that a new thread does not inherit: torch's grad and inference
+    modes and its current CUDA device. Returns a context manager factory that sets them there."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        return contextlib.nullcontext
+    grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
+    device = torch.cuda.current_device() if torch.cuda.is_initialized() else None
+
+    @contextlib.contextmanager
+    def entered():
+        if device is not None:
+            torch.cuda.set_device(device)
+        with torch.inference_mode(inference), torch.set_grad_enabled(grad):
+            yield
+
+    return entered
+
+
+def watched(spec: ComponentSpec, video_id: str, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """``fn(*args, **kwargs)`` within :func:`plugin_timeout`: without a limit, in this thread; with
+    one, in a daemon thread this one waits for, and a :class:`PluginFailure` when it has not returned
+    in time (the call is abandoned, still running). What ``fn`` raises is raised here unchanged."""
+    limit = plugin_timeout()
+    if limit is None:
         return fn(*args, **kwargs)
+    context, state, box = contextvars.copy_context(), _thread_state(), {}
+
+    def work() -> None:
+        try:
+            with state():
+                box["value"] = context.run(fn, *args, **kwargs)
+        except BaseException as exc:  # handed to the waiting thread
+            box["error"] = exc
+
+    worker = threading.Thread(target=work, name=f"depthsync-plugin-{spec.name}-{video_id}", daemon=True)
+    worker.start()
+    worker.join(limit)
+    if worker.is_alive():
+        raise failure(spec, video_id, f"no answer after {limit:g} s ({TIMEOUT_ENV}); the call is abandoned "
+                                      f"and this video's task ends")
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
+
+
+def call(spec: ComponentSpec, video_id: str, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """``fn(*args, **kwargs)``, a method of the plugin's component, within :func:`plugin_timeout`;
+    what it raises becomes a :class:`PluginFailure` naming the plugin, its package and the video."""
+    try:
+        return watched(spec, video_id, fn, *args, **kwargs)
     except PluginFailure:
         raise
     except Exception as exc:
@@ -188,4 +266,5 @@ def is_plugin_error(exc: BaseException) -> bool:
     return isinstance(exc, PluginError)
 
 
-__all__ = ["attributed", "call", "failure", "is_plugin_error", "normals", "tracks", "window"]
+__all__ = ["TIMEOUT_ENV", "attributed", "call", "failure", "is_plugin_error", "normals", "plugin_timeout", "tracks",
+           "watched", "window"]

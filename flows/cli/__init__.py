@@ -193,6 +193,7 @@ def _setup_output(quiet: bool, verbose: bool) -> None:
     common.QUIET["on"] = quiet
     progress.configure("off" if quiet else "bar")
     for h in _console_handlers():  # (main() may run again in one process: each call sets its own)
+        _to_this_stderr(h)
         if quiet:
             h.__dict__.setdefault("_depthsync_level", h.level)
             h.setLevel(logging.ERROR)
@@ -207,6 +208,19 @@ def _setup_output(quiet: bool, verbose: bool) -> None:
         if not getattr(h, "_depthsync_bar_aware", False):  # a log line clears the bar and redraws it after
             h._depthsync_bar_aware = True
             h.emit = _bar_aware(h.emit)
+
+
+def _to_this_stderr(h: logging.Handler) -> None:
+    """Prefect's console handlers keep the stderr of the first command of a process; one that has
+    been closed since (a caller that captured it) would print a ``--- Logging error ---`` traceback
+    for every line. They write to this command's stderr."""
+    if not type(h).__module__.startswith("prefect") or not isinstance(h, logging.StreamHandler):
+        return
+    if h.stream is not sys.stderr:
+        h.stream = sys.stderr  # (setStream would flush the old one, which may be closed)
+    console = getattr(h, "console", None)  # Prefect's rich console handler prints through its own file
+    if console is not None and getattr(console, "file", sys.stderr) is not sys.stderr:
+        console.file = sys.stderr
 
 
 def _reset_output() -> None:
@@ -285,6 +299,12 @@ def _main(argv: list[str], debug: bool) -> int:
             _setup_output(bool(getattr(args, "quiet", False)), bool(getattr(args, "verbose", False)))
             if not debug:
                 _quiet_tracebacks()
+            from depthsync_flows import validate
+
+            try:  # a bad DEPTHSYNC_PLUGIN_TIMEOUT is said before any flow starts
+                validate.plugin_timeout()
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
         if os.environ.get("DEPTHSYNC_TRACE_HOOKS"):  # every command shows what the plugin hooks gave
             from depthsync_flows import components
 

@@ -157,7 +157,8 @@ def denoise(
     with validate.attributed(s.spec("model"), video_id, model):
         inputs = WindowInputs(rgb, overlap=overlap if prev is not None else 0, intrinsics=K, tracks=tracks,
                               normals=normals, poses=poses, seed=seed, start=start)
-        result = denoise_window(model, inputs, cfg, prev, progress=report)
+        result = validate.watched(s.spec("model"), video_id, denoise_window, model, inputs, cfg, prev,
+                                  progress=report)
     validate.window(s.spec("model"), video_id, result, model, rgb.shape)
     if unplaced:
         result.info["cameras"] = "no frame of the window registered: left as predicted, not anchored"
