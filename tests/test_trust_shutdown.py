@@ -1,0 +1,85 @@
+"""A run that worked shows no traceback: not from Prefect's temporary server or its clients shutting
+down, and not from a logging handler left on a stream that has been closed since."""
+from __future__ import annotations
+
+import io
+import logging
+import os
+import subprocess
+import sys
+
+import prefect  # noqa: F401  (Prefect configures logging on import: at collection, not inside a case)
+import pytest
+from conftest import BIN
+from depthsync_flows import cli
+
+#: what a shutdown that is not clean prints on stderr (each with a traceback)
+SHUTDOWN_NOISE = ("Traceback", "--- Logging error ---", "Exception during reset", "Error flushing")
+SMALL_RUN = ["--model", "toy-svd", "--resolution", "64x64", "--window", "12", "--overlap", "4",
+             "--set", "scale.lr_mode=contraction"]
+
+
+def _prefect_console_handlers() -> list[logging.StreamHandler]:
+    from prefect.logging.configuration import ensure_logging_setup
+
+    ensure_logging_setup()
+    loggers = [logging.getLogger()] + [lg for name, lg in logging.Logger.manager.loggerDict.items()
+                                       if isinstance(lg, logging.Logger) and name.startswith("prefect")]
+    return [h for lg in loggers for h in lg.handlers
+            if isinstance(h, logging.StreamHandler) and type(h).__module__.startswith("prefect")]
+
+
+def test_a_command_logs_to_its_own_stderr_not_a_closed_one(monkeypatch, tmp_path):
+    """Prefect's console handlers keep the stream they were set up with; once that stream is closed
+    (a caller that captured an earlier command's stderr), every line printed a Logging error
+    traceback. Each command points them at its own stderr."""
+    handlers = _prefect_console_handlers()
+    assert handlers, "Prefect has no console handler to test"
+    earlier = io.StringIO()
+    saved = [(h, h.stream, getattr(getattr(h, "console", None), "file", None)) for h in handlers]
+    try:
+        for h in handlers:  # as an earlier command left them: on its stderr, closed since
+            h.stream = earlier
+            if getattr(h, "console", None) is not None:
+                h.console.file = earlier
+        earlier.close()
+        now = io.StringIO()
+        monkeypatch.setattr(sys, "stderr", now)
+        assert cli.main(["run", str(tmp_path / "missing.mp4")]) == 2
+        logging.getLogger("prefect.flow_runs").error("a line after the command",
+                                                    extra={"flow_run_name": "f", "flow_run_id": "0"})
+        text = now.getvalue()
+    finally:
+        for h, stream, file in saved:
+            h.stream = stream
+            if file is not None:
+                h.console.file = file
+    assert "--- Logging error ---" not in text and "Traceback" not in text, text
+    assert "a line after the command" in text
+
+
+def _depthsync(*args: str, env: dict[str, str]) -> subprocess.Popen:
+    return subprocess.Popen([str(BIN / "depthsync"), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+
+
+def _clean(p: subprocess.Popen, what: str) -> str:
+    out, err = p.communicate(timeout=600)
+    assert p.returncode == 0, f"{what}: exit {p.returncode}\n{err[-3000:]}"
+    noise = [s for s in SHUTDOWN_NOISE if s in err]
+    assert not noise, f"{what}: {noise} on stderr after a successful run\n{err[-4000:]}"
+    return err
+
+
+@pytest.mark.slow
+def test_successful_runs_end_without_tracebacks(tmp_path, scene_folder):
+    """Through Prefect's temporary server (no ``PREFECT_API_URL``), as a user runs it: a first run, a
+    rerun on its finished store, and two runs of one input at once (one waits for the other)."""
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    store = str(tmp_path / "s.zarr")
+    _clean(_depthsync("run", str(scene_folder), *SMALL_RUN, "--store", store, env=env), "first run")
+    _clean(_depthsync("run", str(scene_folder), *SMALL_RUN, "--store", store, env=env), "rerun")
+    other = str(tmp_path / "o.zarr")
+    both = [_depthsync("run", str(scene_folder), *SMALL_RUN, "--store", other, env=env) for _ in range(2)]
+    for i, p in enumerate(both):
+        _clean(p, f"overlapping run {i + 1}")
