@@ -26,6 +26,9 @@ def s3_env(s3_endpoint, monkeypatch):
     """This process and its subprocesses talk to the loopback endpoint; a fresh bucket."""
     import s3fs
 
+    # a client cached by an earlier test (made without this endpoint's credentials) must not answer for it
+    s3fs.S3FileSystem.clear_instance_cache()
+
     for k, v in s3_endpoint.items():
         monkeypatch.setenv(k, v)
     bucket = f"depthsync-{uuid.uuid4().hex[:8]}"

@@ -14,6 +14,7 @@ from depthsync_storage import lease as _lease
 def bucket(s3_endpoint, monkeypatch):
     import s3fs
 
+    s3fs.S3FileSystem.clear_instance_cache()  # no client cached by an earlier test answers for this endpoint
     for k, v in s3_endpoint.items():
         monkeypatch.setenv(k, v)
     monkeypatch.setenv(_lease.LEASE_ENV, "2")

@@ -45,9 +45,14 @@ def test_a_scheme_dropped_by_a_client_message_is_masked_too():
 
 @pytest.mark.parametrize("url", URLS[:3])
 def test_the_cli_error_line_names_the_store_without_its_secret(url, capsys):
+    import s3fs
+
     from depthsync_flows import cli
 
-    rc = cli.main(["status", url])
+    try:
+        rc = cli.main(["status", url])
+    finally:  # the clients made here, without any endpoint, must not be reused by later S3 tests
+        s3fs.S3FileSystem.clear_instance_cache()
     err = capsys.readouterr().err
     assert rc == 2 and "depthsync: error: " in err
     assert SECRET not in err, err
