@@ -241,6 +241,24 @@ def scene_folder(tmp_path_factory) -> Path:
     return path
 
 
+def finished_baseline(decoded_store: dict, dst: Path) -> tuple:
+    """A copy of ``decoded_store`` at ``dst`` with a finished baseline run (its windows, stitched), made with
+    the tasks' plain functions; ``(settings, stitch reference)``."""
+    from depthsync_flows import tasks
+
+    shutil.copytree(decoded_store["store"], dst)
+    s = small_settings(dst, preset="baseline")
+    d = decoded_store
+    wset = tasks.windows_key(s, d["frames"], d["windows"], d["tracks_set"], d["normals"])
+    prev = None
+    for i, w in enumerate(d["windows"]):
+        o = SMALL["overlap"] if i else 0
+        prev = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, i, w, o, prev and prev["key"], d["tracks"][i],
+                                d["normals"], d["frames"])
+    st = tasks.stitch.fn(s.to_dict(), d["video_id"], wset, [list(w) for w in d["windows"]], prev["key"], d["frames"])
+    return s, st
+
+
 @pytest.fixture(scope="session")
 def decoded_store(tmp_path_factory, scene_folder):
     """A store holding the scene's decoded frames, normals and per-window tracks (computed once)."""

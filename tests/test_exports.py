@@ -10,9 +10,8 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import SMALL, small_settings
+from conftest import SMALL, finished_baseline
 from depthsync_flows import export as E
-from depthsync_flows import tasks
 from depthsync_flows.export_request import FORMATS, ExportError
 from depthsync_flows.tasks import upsampling
 from depthsync_storage import DepthStore
@@ -22,16 +21,8 @@ from depthsync_storage import DepthStore
 def stitched_store(decoded_store, tmp_path_factory):
     """A copy of the decoded store with a finished baseline run (3 windows, stitched)."""
     dst = tmp_path_factory.mktemp("exports") / "store.zarr"
-    shutil.copytree(decoded_store["store"], dst)
-    s = small_settings(dst, preset="baseline")
+    s, st = finished_baseline(decoded_store, dst)
     d = decoded_store
-    wset = tasks.windows_key(s, d["frames"], d["windows"], d["tracks_set"], d["normals"])
-    prev = None
-    for i, w in enumerate(d["windows"]):
-        o = SMALL["overlap"] if i else 0
-        prev = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, i, w, o, prev and prev["key"], d["tracks"][i],
-                                d["normals"], d["frames"])
-    st = tasks.stitch.fn(s.to_dict(), d["video_id"], wset, [list(w) for w in d["windows"]], prev["key"], d["frames"])
     v = DepthStore.open(dst).video(d["video_id"])
     return {"store": str(dst), "video": d["video_id"], "path": st["path"], "depth": v.read(f"{st['path']}/depth"),
             "disparity": v.read(f"{st['path']}/disparity"), "K": v.read(f"{d['frames']['path']}/intrinsics"),

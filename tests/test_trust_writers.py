@@ -4,13 +4,12 @@ reads a video file's window once (seeking), not from frame 0 for every window; a
 (zarr's ``*.partial`` temporaries, bare folders) are removed by prune and by the next writer."""
 from __future__ import annotations
 
-import shutil
 import threading
 import time
 
 import numpy as np
 import pytest
-from conftest import SMALL, small_settings
+from conftest import SMALL, finished_baseline, small_settings
 from depthsync_flows import export as E
 from depthsync_flows import tasks
 from depthsync_storage import DepthStore, VideoInUse, layout
@@ -20,16 +19,8 @@ from depthsync_storage import DepthStore, VideoInUse, layout
 def stitched(decoded_store, tmp_path_factory):
     """A copy of the decoded store with a finished baseline run (3 windows, stitched)."""
     dst = tmp_path_factory.mktemp("writers") / "store.zarr"
-    shutil.copytree(decoded_store["store"], dst)
-    s = small_settings(dst, preset="baseline")
+    s, st = finished_baseline(decoded_store, dst)
     d = decoded_store
-    wset = tasks.windows_key(s, d["frames"], d["windows"], d["tracks_set"], d["normals"])
-    prev = None
-    for i, w in enumerate(d["windows"]):
-        o = SMALL["overlap"] if i else 0
-        prev = tasks.denoise.fn(s.to_dict(), d["video_id"], wset, i, w, o, prev and prev["key"], d["tracks"][i],
-                                d["normals"], d["frames"])
-    st = tasks.stitch.fn(s.to_dict(), d["video_id"], wset, [list(w) for w in d["windows"]], prev["key"], d["frames"])
     return {"store": str(dst), "video": d["video_id"], "path": st["path"]}
 
 
