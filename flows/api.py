@@ -46,7 +46,9 @@ class Result:
     processing resolution; ``metrics`` the evaluation's flat figures (``depth.abs_rel``,
     ``depth.delta1``, ``video.mfc.mfc``, ...) when the input carries ground-truth depth, else empty.
     ``store`` and ``path`` say where the result lives (None after a run without a store);
-    ``summary`` is what ``depthsync run --json`` prints.
+    ``summary`` is what ``depthsync run --json`` prints. ``metric_depth`` ``[T,H,W]``: a
+    ``known-cameras`` result's depth in its cameras' units (no alignment: the anchoring's map inverted,
+    ``metric_units``), metric when ``units`` says metres; None for the other presets.
     """
 
     video: str
@@ -59,6 +61,8 @@ class Result:
     store: str | None = None
     path: str | None = None
     summary: dict[str, Any] = field(default_factory=dict)
+    metric_depth: np.ndarray | None = None
+    units: str | None = None
 
     @property
     def frames(self) -> int:
@@ -249,7 +253,21 @@ def _read(store_url: str, video_id: str, stitched: str, summary: dict[str, Any])
             mrec = v.record(f"{layout.METRICS}/{k}")
             if mrec is not None and mrec.get("stitched") == stitched:
                 metrics = dict(mrec.get("summary") or {})
+    metric_depth, units = None, None
+    from depthsync_flows.metric_units import pose_metric
+
+    pm = pose_metric(v, stitched)
+    if pm is not None and "disparity" in names:
+        from depthsync_tasks.evaluation.metric_depth import converted_depth, far_depth
+
+        disp = np.asarray(v.read(f"{stitched}/disparity"), np.float64)
+        x = pm["scale"] * disp + pm["shift"]
+        far = far_depth(float(np.nanmax(x)), "disparity", float((rec.get("conversion") or {}).get("min_disparity",
+                                                                                                   0.01)))
+        metric_depth, units = converted_depth(disp, pm["scale"], pm["shift"], "disparity", far), pm["said"]
     return Result(
+        metric_depth=metric_depth,
+        units=units,
         video=video_id,
         preset=str(config.get("preset", "")),
         depth=np.asarray(v.read(f"{stitched}/depth"), dtype=np.float32),

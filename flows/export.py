@@ -68,18 +68,24 @@ def export(store_url: str, formats: list[str], out: str, video: str | None = Non
             continue
         if align_to_gt and v.node(stitch_decoded_path(v, path, layout.GT_DEPTH)) is None:
             raise ExportError(f"--align-to-gt: video {vid!r} has no ground-truth depth in the store")
-        if output_resolution == "native" or anchors not in (None, "gt"):
+        if output_resolution == "native" or anchors not in (None, "gt", "poses"):
             src = input_source(v, path)
             if "://" not in str(src) and not os.path.exists(str(src)):
                 raise ExportError(f"video {vid!r}: its input {src!r} is gone; the input's resolution needs its frames "
                                   "(use --output-resolution processing)")
+        if anchors == "poses":
+            from depthsync_flows.metric_units import pose_metric
+
+            if pose_metric(v, path) is None:
+                raise ExportError(f"--anchors poses: video {vid!r}'s result {path} is not anchored to cameras; "
+                                  "expected a result of preset known-cameras (export --preset known-cameras)")
         if {"cameras", "ply"} & set(formats) and (align_to_gt or anchors is not None):
             check_gt_poses(v, path)
         jobs.append((v, path))
     if not jobs:
         why = "; ".join(r["skipped"] for r in skipped)
         raise ExportError(f"store {store_url!r}: no video has a finished stitched result ({why})")
-    anchor_rows = read_anchors(anchors) if anchors not in (None, "gt") else None
+    anchor_rows = read_anchors(anchors) if anchors not in (None, "gt", "poses") else None
     check_out(out)
     done = []
     for v, path in jobs:

@@ -6,9 +6,10 @@ Relative: ``depth = 1 / max(disparity + shift, min_disparity * max(disparity))``
 over all frames (a pass before the writing). Metric, from a scale and shift in disparity space:
 ``--align-to-gt`` is the evaluate task's streamed global fit (``evaluation.streaming.scan_global``
 in chunks of ``EVAL_CHUNK``: the in-memory least squares up to float rounding, rtol 1e-9);
-``--anchors FILE`` reads the anchors' frames; ``--anchors gt`` draws the pixels it drew before it
-streamed up to :data:`ANCHOR_EXACT_PIXELS` valid ones, another uniform draw beyond
-(``exports.sample_valid``). The values are the same whatever the chunk size.
+``--anchors poses`` inverts the ``known-cameras`` anchoring's map (``metric_units``: depth in the
+cameras' units, metric when they are in metres, no fit); ``--anchors FILE`` reads the anchors'
+frames; ``--anchors gt`` draws the pixels it drew before it streamed up to :data:`ANCHOR_EXACT_PIXELS`
+valid ones, another uniform draw beyond (``exports.sample_valid``). The values are the same whatever the chunk size.
 """
 from __future__ import annotations
 
@@ -153,6 +154,42 @@ def without_clamped(depth: np.ndarray, far: float | None) -> np.ndarray:
     return np.where(m, np.float32(np.nan), depth).astype(np.float32) if m.any() else depth
 
 
+def pose_values(video: ExportVideo, srec: dict[str, Any], min_disp: float) -> DepthValues:
+    """``--anchors poses``: the stitched disparity in its cameras' units (``metric_units``: the inverse of
+    the ``known-cameras`` anchoring's map), metric when the cameras are in metres; the far clamp is the
+    relative conversion's (``1 / (min_disparity * max disparity)``, the maximum over all frames)."""
+    from depthsync_flows.metric_units import pose_metric
+    from depthsync_tasks.evaluation.metric_depth import far_depth
+    from depthsync_tasks.outputs import exports as X
+
+    v, stitch_path = video.v, video.stitch_path
+    pm = pose_metric(v, stitch_path)
+    if pm is None:
+        raise ExportError(f"--anchors poses: video {v.video_id!r}'s result {stitch_path} is not anchored to cameras "
+                          "(no window of it was); expected a result of preset known-cameras")
+    if srec.get("space", "disparity") != "disparity":
+        raise ExportError(f"--anchors poses: video {v.video_id!r}'s model predicts {srec.get('space')!r}; "
+                          "expected a disparity model")
+    top = -np.inf
+    for a, b in frame_ranges(video.T, EXPORT_CHUNK):
+        x = pm["scale"] * np.asarray(v.read(f"{stitch_path}/disparity", slice(a, b)), np.float64) + pm["shift"]
+        x = x[np.isfinite(x)]
+        top = max(top, float(x.max())) if x.size else top
+    try:
+        far = far_depth(top, "disparity", min_disp)
+    except ValueError as exc:
+        raise ExportError(f"--anchors poses: video {v.video_id!r}: {exc}") from None
+    fit = {"scale": pm["scale"], "shift": pm["shift"], "max_depth": far}
+    kept = f"{pm['anchored_windows']} of {pm['windows']} windows anchored"
+    if pm["from_frame"]:
+        kept += f"; frames before {pm['from_frame']} are the model's relative range (no window before was anchored)"
+    what = "metric" if pm["metric"] else "in the cameras' units"
+    meaning = f"{what} ({pm['said']}; anchored to the {pm['cameras']} cameras' tracks, no ground truth; {kept})"
+    return DepthValues(X.metric_depth(fit), bool(pm["metric"]), pm["unit"] or "cam.", meaning,
+                       {"formula": "depth = 1 / clip(scale * disparity + shift, 1/max_depth)", **fit,
+                        "units": pm["said"], "cameras": pm["cameras"]}, far)
+
+
 def depth_values(video: ExportVideo, align_to_gt: bool, anchors: str | None,
                  anchor_rows: np.ndarray | None) -> DepthValues:
     """The conversion of ``video``'s disparity to the exported depth: metric with ``align_to_gt``
@@ -182,6 +219,8 @@ def depth_values(video: ExportVideo, align_to_gt: bool, anchors: str | None,
             raise st.error
         fit = {"scale": st.scale, "shift": st.shift, "max_depth": st.max_depth}
         meaning = "metric (aligned to the ground truth: evaluation only, not available for a new video)"
+    elif anchors == "poses":  # the depth in its cameras' units (known-cameras): no fit, the anchoring's map
+        return pose_values(video, srec, min_disp)
     elif anchors is not None:
         if anchors == "gt":
             x, z = X.sample_valid(lambda a, b: v.read(gt_path, slice(a, b)), read_disp, T, GT_ANCHORS,

@@ -22,9 +22,10 @@ def add_parser(sub: Any) -> None:
                    help="native (the input's, joint bilateral upsampling; default), processing, or HxW")
     p.add_argument("--align-to-gt", action="store_true",
                    help="evaluation only: metric depth aligned to the input's ground truth")
-    p.add_argument("--anchors", default=None, metavar="FILE|gt",
-                   help="metric depth from sparse anchors: a file of 'frame x y depth_m' lines, or gt for the "
-                        "input's depth/")
+    p.add_argument("--anchors", default=None, metavar="FILE|gt|poses",
+                   help="metric depth from sparse anchors: a file of 'frame x y depth_m' lines, gt for the "
+                        "input's depth/, or poses for a known-cameras result's depth in its cameras' units "
+                        "(metric when they are in metres; no fit)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
 

@@ -26,9 +26,9 @@ def add_parser(sub: Any) -> None:
                         "without --export, the upsampled depth is only computed into the store")
     e.add_argument("--align-to-gt", action="store_true",
                    help="evaluation only: exports hold metric depth aligned to the input's ground truth")
-    e.add_argument("--anchors", default=None, metavar="FILE|gt",
-                   help="exports hold metric depth fitted to sparse anchors: 'frame x y depth_m' lines, or gt for "
-                        "the input's depth/")
+    e.add_argument("--anchors", default=None, metavar="FILE|gt|poses",
+                   help="exports hold metric depth fitted to sparse anchors: 'frame x y depth_m' lines, gt for "
+                        "the input's depth/, or poses for known-cameras' depth in its cameras' units (no fit)")
 
 
 def default_export_dir(store: str) -> str:
@@ -79,6 +79,9 @@ def video_report(result: dict[str, Any]) -> str:
     m = result.get("metrics") or {}
     if m:
         lines.append("  " + metrics_line(m))
+    line = units_line(result["store"], result["video"], result["stitched"], m)
+    if line:
+        lines.append("  " + line)
     for r in result.get("exports") or []:
         h, w = r["resolution"]
         lines.append(f"  exports: {r['values']} depth at {h}x{w} ({r['meaning']}):")
@@ -89,6 +92,27 @@ def video_report(result: dict[str, Any]) -> str:
                      f"{up['resolution'][0]}x{up['resolution'][1]} "
                      "(relative disparity; `depthsync export` writes files)")
     return "\n".join(lines)
+
+
+def units_line(store: str, video: str, stitched: str, m: dict[str, Any]) -> str | None:
+    """A ``known-cameras`` result's line about its depth in the cameras' units (``metric_units``): the
+    units, its errors unaligned and scale-only beside the affine fit's when there is ground truth, and
+    how to export it; None for a result not anchored to cameras."""
+    from depthsync_flows.metric_units import pose_metric
+    from depthsync_storage import DepthStore
+
+    try:
+        pm = pose_metric(DepthStore.open(store, mode="r").video(video), stitched)
+    except Exception:  # the line is a note; a store that cannot say gets none
+        return None
+    if pm is None:
+        return None
+    what = "metric depth" if pm["metric"] else "depth in the cameras' units"
+    line = f"{what}: {pm['said']}, {pm['anchored_windows']} of {pm['windows']} windows anchored"
+    if isinstance(m.get("metric.unaligned.abs_rel"), float):
+        line += (f"; AbsRel {m['metric.unaligned.abs_rel']:.4f} unaligned, "
+                 f"{m['metric.scale_only.abs_rel']:.4f} scale-only (affine {m.get('depth.abs_rel', float('nan')):.4f})")
+    return line + "; export it with --anchors poses"
 
 
 def metrics_line(m: dict[str, Any]) -> str:
@@ -118,7 +142,7 @@ def check_export_request(args: argparse.Namespace, store: str) -> dict[str, Any]
         if bad:
             raise R.ExportError(f"--export {', '.join(repr(b) for b in bad)}: expected one of {', '.join(R.FORMATS)}")
         res = R.parse_output_resolution(args.output_resolution)
-        if args.anchors not in (None, "gt"):
+        if args.anchors not in (None, "gt", "poses"):
             if not os.path.isfile(args.anchors):
                 raise R.ExportError(f"--anchors {args.anchors!r}: no such file; expected lines "
                                     "'frame x y depth_m' or gt")
@@ -158,6 +182,9 @@ def command(args: argparse.Namespace) -> int:
         settings = build_settings(args, "depthsync.zarr")
         check_input(args.input, strict=args.strict, settings=settings)
         request = check_export_request(args, settings.store)
+        if args.anchors == "poses" and not settings.method().post.anchor:
+            raise UsageError(f"--anchors poses: preset {settings.method().preset!r} does not anchor its depth to "
+                             "cameras; expected --preset known-cameras (or --set post.anchor=true)")
         source = os.path.abspath(args.input)
         if args.runner != "local":
             from depthsync_flows import collection

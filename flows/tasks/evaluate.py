@@ -50,6 +50,9 @@ def evaluate(
     g = cfg.geometry
     result = streamed_metrics(v, frames_ref, pred_path, T, space, wins, tracks_refs or [], g.pnp_reprojection_error,
                               g.pnp_iterations, g.pnp_min_points)
+    metric = metric_in_units(v, stitch_ref["path"], pred_path, frames_ref, T, space, g.min_disparity, result)
+    if metric is not None:
+        result["metric"] = metric
     flat = flatten_metrics(result)
     v.write_group(
         path, {}, cache_key=k,
@@ -63,6 +66,29 @@ def evaluate(
                ", ".join(f"{a}={b:.4g}" for a, b in flat.items() if isinstance(b, float) and a.count(".") == 1),
                time.perf_counter() - t0)
     return {"key": k, "path": path, "metrics": result, "cached": False}
+
+
+def metric_in_units(v: VideoGroup, stitch_path: str, pred_path: str, frames_ref: dict[str, Any], T: int, space: str,
+                    min_disparity: float, result: dict[str, Any]) -> dict[str, Any] | None:
+    """The errors of a result in its cameras' units (``known-cameras``: ``metric_units``) against the
+    ground truth, unaligned and scale-only, beside the affine figures of ``result["depth"]``; None
+    when the result claims no units."""
+    from depthsync_flows.metric_units import pose_metric
+    from depthsync_tasks.evaluation.metric_depth import metric_errors
+
+    pm = pose_metric(v, stitch_path)
+    if pm is None:
+        return None
+    gt_path = decoded_path(frames_ref, layout.GT_DEPTH)
+    try:
+        errs = metric_errors(lambda a, b: v.read(pred_path, slice(a, b)), lambda a, b: v.read(gt_path, slice(a, b)),
+                             T, pm["scale"], pm["shift"], space=space, min_disparity=min_disparity, chunk=EVAL_CHUNK)
+    except ValueError as exc:
+        return {"error": " ".join(str(exc).split()), "units": pm["said"]}
+    depth = result.get("depth") or {}
+    return {**errs, "affine": {"abs_rel": depth.get("abs_rel"), "delta1": depth.get("delta1")},
+            "units": pm["said"], "unit": pm["unit"], "is_metric": bool(pm["metric"]), "cameras": pm["cameras"],
+            "from_frame": pm["from_frame"], "anchored_windows": pm["anchored_windows"], "windows": pm["windows"]}
 
 
 def streamed_metrics(

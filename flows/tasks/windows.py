@@ -272,6 +272,10 @@ def stitch(
     fusion = _scale_fusion(v, cfg, windows_set, len(wins))
     if fusion is not None:
         attrs["scale_fusion"] = fusion
+    if cfg.post.anchor:  # the depth in the cameras' units: the anchoring's map, inverted (metric_units)
+        from depthsync_flows.metric_units import pose_metric_record
+
+        attrs["metric"] = pose_metric_record(v, windows_set, wins, frames_ref.get("path"), model.output_space)
     first = "disparity" if conversion is not None else "depth"  # what the decode gives
     v.create_group(path, cache_key=k, attrs=attrs)
     arrays: dict[str, Any] = {}
