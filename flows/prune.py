@@ -91,6 +91,8 @@ def _kept_by_latest(units: list[tuple[str, str, dict[str, Any] | None]]) -> set[
                 continue
             if kind == layout.WINDOWS and path.split("/")[1] == wset:
                 keep.add(path)
+            elif kind == layout.TRACKS and path.split("/")[1] == srec.get("tracks_set"):
+                keep.add(path)  # incremental tracks name no decode (tasks.incremental): their set, as the stitch says
             elif kind in (layout.TRACKS, layout.NORMALS) and layout.decode_key(rec) == decode:
                 keep.add(path)
             elif kind == layout.DECODE_REQUESTS and rec.get("decode") == decode:

@@ -160,11 +160,13 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
     log.info("progress: normals %s in %s", "cached" if normals["cached"] else "done", _fmt(time.perf_counter() - t))
 
     tracks_set = tasks.tracks_key(s, frames, windows)
+    reuse = tasks.incremental.run_reuse(s, video_id, frames, cameras is not None)  # keys that follow a growing input
     tracks_refs = []
     prog = Progress(len(windows))
     for i, w in enumerate(windows):
         t = time.perf_counter()
-        ref = task_calls.track_window(settings, video_id, tracks_set, i, w, frames, source)
+        ref = task_calls.track_window(settings, video_id, tracks_set, i, w, frames, source,
+                                      **({"content": reuse.span(w)} if reuse.span(w) else {}))
         tracks_refs.append(ref)
         done.append(("tracks", ref["cached"]))
         log.info("progress: tracks %d/%d %s, %s", i + 1, len(windows), "cached" if ref["cached"] else "done",
@@ -182,16 +184,22 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
             if bar is not None:
                 bar.start_window(i, w)
             t = time.perf_counter()
+            reuse.before(windows_set, i, w, prev_key)
             ref = task_calls.denoise(settings, video_id, windows_set, i, w, o, prev_key, tracks_refs[i], normals,
-                                     frames, **({"cameras_ref": cameras} if cameras is not None else {}))
+                                     frames, **({"cameras_ref": cameras} if cameras is not None else {}),
+                                     **({"content": reuse.window(w)} if reuse.window(w) else {}))
+            reuse.after(ref["cached"])
             if bar is not None:
                 bar.end_window(i, ref["timing"], ref["cached"])
             prev_key = _after_window(log, prog, i, w, ref, windows, window_keys, timings, done, t)
     if not probing:
         progress.set_phase("stitch and evaluate")
 
-    stitched = task_calls.stitch(settings, video_id, windows_set, [list(w) for w in windows], prev_key, frames)
+    stitched = task_calls.stitch(settings, video_id, windows_set, [list(w) for w in windows], prev_key, frames,
+                                 window_keys=window_keys, tracks_set=tracks_set)
     done.append(("stitch", stitched["cached"]))
+    log.info("%s%s", reuse.line(), f"; stitch: {stitched['reused_frames']} frames reused"
+             if stitched.get("reused_frames") else "")
     metrics: dict[str, Any] = {}
     metrics_raw: dict[str, Any] = {}
     if frames["has_gt"]:
@@ -213,6 +221,7 @@ def _run_claimed(source: str, settings: dict[str, Any], s: RunSettings, video_id
         "frames": frames["frames"],
         "resolution": [frames["height"], frames["width"]],
         "windows": len(windows),
+        "windows_reused": reuse.summary(),
         "status": "completed",
         "seconds": round(seconds, 3),
         "stitched": stitched["path"],

@@ -49,12 +49,17 @@ def test_two_resolutions_coexist_and_a_third_run_computes_nothing(scene_folder, 
         shapes[dk] = tuple(rec["shape"])  # [T,H,W,3]
         assert v.shape(f"{layout.DECODED}/{dk}/{layout.GT_DEPTH}") == shapes[dk][:3]
     assert sorted(s[1:3] for s in shapes.values()) == [(64, 64), (96, 128)]
-    # every stored result names the decode it was made from, which is there, and matches its frames
+    # every stored result names the decode it was made from, which is there, and matches its frames; windows and
+    # tracks keyed on the frames' digests (issue 41: tasks.incremental, "content" in their record) name it without
+    # requiring it, since their keys stay valid for every later decode of the same frames (a grown input)
     results = _results(v)
     assert len(results) > 10
     for path, rec in results:
         assert rec is not None, path
         need = [p for p in (rec.get("requires") or {}) if p.startswith(f"{layout.DECODED}/")]
+        if rec.get("content"):
+            assert path.startswith((layout.WINDOWS, layout.TRACKS)) and not need, (path, rec.get("requires"))
+            need = [f"{rec['decode']}/{layout.FRAMES}"]
         assert len(need) == 1, (path, rec.get("requires"))
         dk = need[0].split("/")[1]
         T, H, W = shapes[dk][:3]
@@ -91,8 +96,12 @@ def test_a_result_is_answered_only_while_its_decode_is_there(scene_folder, tmp_p
     tracks = [p for p, _ in _results(v) if p.startswith(layout.TRACKS)]
     assert tracks and all(v.record(p) is not None for p in tracks)
     frames_meta = Path(store, first["video"], layout.DECODED, dk, layout.FRAMES, "zarr.json")
-    frames_meta.unlink()  # the decode is gone: nothing made from it counts as complete
-    assert all(v.record(p) is None for p, _ in _results(v))
+    frames_meta.unlink()  # the decode is gone: nothing made from it counts as complete, but for the windows and
+    # tracks keyed on the frames' digests (issue 41), which require no decode: their keys name the frames themselves
+    results = _results(v)
+    assert all(rec is None for p, rec in results if not p.startswith((layout.WINDOWS, layout.TRACKS)))
+    assert all(rec is not None and rec.get("content") for p, rec in results
+               if p.startswith((layout.WINDOWS, layout.TRACKS)))
     again = _run(scene_folder, store, (64, 64))
     # decoding again gives the same content and so the same keys: only the decode is computed
     assert again["computed"] == ["decode"], again["computed"]

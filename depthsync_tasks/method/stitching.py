@@ -59,6 +59,7 @@ def iter_stitched(
     read_window: Callable[[int], Any],
     windows: list[tuple[int, int]],
     granule: int | None = None,
+    skip: int = 0,
 ) -> Iterator[tuple[int, int, torch.Tensor]]:
     """Blend the windows' latents across each overlap and decode the video in pieces.
 
@@ -72,6 +73,8 @@ def iter_stitched(
             contiguous.
         granule: cut pieces at multiples of this many frames (default :func:`decode_granule`);
             another value keeps the rule only for frame-wise decoders.
+        skip: frames ``[0, skip)`` are neither decoded nor yielded (a caller that has them already, from
+            an earlier stitch of the same first windows); ``skip`` must end a piece.
     Yields:
         ``(start, end, values)``: values ``[end-start,H,W]`` float32 on the CPU, model space;
         consecutive, from 0 to ``windows[-1][1]``; concatenated they equal ``stitch_windows``.
@@ -102,7 +105,12 @@ def iter_stitched(
         # frames before the next window's start are final; decode whole granules of them
         final = windows[k + 1][0] if k + 1 < len(windows) else T
         end = final if final == T else final // g * g
-        if end > done:
+        if end > done and end <= skip:  # blended as before (later frames need it), not decoded
+            tail = tail[end - done:].clone()
+            done = end
+        elif end > done:
+            if done < skip:
+                raise ValueError(f"skip {skip} does not end a piece (pieces end at {done} and {end})")
             values = space.decode(tail[: end - done]).detach().float().cpu()  # [end-done,H,W]
             tail = tail[end - done:].clone()
             yield done, end, values

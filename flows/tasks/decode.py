@@ -21,7 +21,7 @@ from prefect.cache_policies import NO_CACHE
 from depthsync_flows import components
 from depthsync_flows.resolution import resolve_resolution
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, fingerprint, key
-from depthsync_flows.tasks import cache
+from depthsync_flows.tasks import cache, incremental
 from depthsync_flows.tasks.runlog import log
 from depthsync_flows.tasks.store import decoded_path, open_video
 from depthsync_storage import VideoGroup, layout
@@ -138,10 +138,12 @@ def _decode(v: VideoGroup, s: RunSettings, source: str, dk: str, hw: tuple[int, 
                             attrs={"units": "metres", "space": "depth", "invariance": "metric",
                                    "invalid": "0 (no measurement; every valid depth is > 0)"})
     n = 0
+    digest_parts = []  # one digest per decoded frame: what the incremental keys are made of (tasks.incremental)
     for a, chunk in vi.frames.chunks(DECODE_CHUNK):
         if a + len(chunk) > T:  # a video holding more frames than its packets said (grow)
             frames.resize((a + len(chunk), H, W, 3))
         frames[a:a + len(chunk)] = chunk
+        digest_parts.append(incremental.digests(np.asarray(chunk, np.uint8)))
         if gt is not None:
             gt[a:a + len(chunk)] = np.asarray(vi.gt_depth[a:a + len(chunk)], np.float32)
         n = a + len(chunk)
@@ -155,6 +157,16 @@ def _decode(v: VideoGroup, s: RunSettings, source: str, dk: str, hw: tuple[int, 
     if vi.gt_poses is not None:
         v.write_array(decoded_path(base, layout.GT_POSES), np.asarray(vi.gt_poses, np.float64)[:T], cache_key=dk)
         requires.append(decoded_path(base, layout.GT_POSES))
+    frame_digests = np.concatenate(digest_parts)[:T] if digest_parts else np.zeros((0, incremental.DIGEST_BYTES),
+                                                                                   np.uint8)
+    v.write_array(decoded_path(base, incremental.FRAME_DIGESTS), frame_digests, cache_key=dk,
+                  attrs={"what": "sha256 (first 16 bytes) of each decoded frame's pixels"})
+    requires.append(decoded_path(base, incremental.FRAME_DIGESTS))
+    if vi.gt_poses is not None:
+        v.write_array(decoded_path(base, incremental.POSE_DIGESTS),
+                      incremental.digests(np.asarray(vi.gt_poses, np.float64)[:T]), cache_key=dk,
+                      attrs={"what": "sha256 (first 16 bytes) of each frame's camera pose (float64)"})
+        requires.append(decoded_path(base, incremental.POSE_DIGESTS))
     times = input_times(vi, T)
     if times is not None:  # the input's own clock, for every export with a time axis
         v.write_array(decoded_path(base, layout.TIMESTAMPS), times, cache_key=dk,
@@ -164,7 +176,8 @@ def _decode(v: VideoGroup, s: RunSettings, source: str, dk: str, hw: tuple[int, 
     content = key(input_hash, T, H, W, s.stride, s.max_frames)
     ref = {"key": dk, "path": base, "content": content, "input_hash": input_hash, "frames": T, "height": H,
            "width": W, "has_gt": has_gt, "has_gt_poses": vi.gt_poses is not None, "kind": vi.kind,
-           "fps": float(vi.fps or 0.0), "has_timestamps": times is not None}
+           "fps": float(vi.fps or 0.0), "has_timestamps": times is not None,
+           "static": incremental.static_key(H, W, K)}
     attrs = {"source": source, "input_kind": vi.kind, "input_hash": input_hash, "stride": s.stride,
              "max_frames": s.max_frames, "resolution_request": s.resolution, "ref": ref}
     v.finish(decoded_path(base, layout.FRAMES), dk, attrs=attrs, requires=requires)

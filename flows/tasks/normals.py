@@ -11,7 +11,7 @@ from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks import cache
+from depthsync_flows.tasks import cache, incremental
 from depthsync_flows.tasks.runlog import log
 from depthsync_flows.tasks.store import decoded_path, made_from, open_video, provenance, rgb_float
 from depthsync_storage import layout
@@ -41,7 +41,17 @@ def estimate_normals(settings: dict[str, Any], video_id: str, frames_ref: dict[s
     attrs = provenance("normals", s, ("normals",), None)
     frames_path = decoded_path(frames_ref, layout.FRAMES)
     arr = None
-    for start in range(0, T, NORMALS_BATCH):
+    reuse, first = None, 0
+    if incremental.is_incremental(frames_ref):  # a decode with frame digests: an earlier one's first frames
+        ident = key(s.spec("normals").identity())
+        attrs["incremental"] = {"identity": ident, "static": frames_ref["static"], "decode": frames_ref["path"]}
+        reuse = incremental.normals_reuse(v, frames_ref, ident, NORMALS_BATCH)
+    if reuse is not None:
+        first = min(reuse[1], T)
+        attrs["reused"] = {"from": reuse[0], "frames": first}
+        arr = v.create_array(path, (T, 3, H, W), np.float32, cache_key=k, attrs={**attrs, "available": True})
+        incremental.copy_frames(v, reuse[0], arr, first, NORMALS_BATCH)
+    for start in range(first, T, NORMALS_BATCH):
         end = min(T, start + NORMALS_BATCH)
         n = validate.call(s.spec("normals"), video_id, est.estimate, rgb_float(v.read(frames_path, slice(start, end))))
         if n is None:
@@ -55,5 +65,6 @@ def estimate_normals(settings: dict[str, Any], video_id: str, frames_ref: dict[s
             arr = v.create_array(path, (T, 3, H, W), np.float32, cache_key=k, attrs={**attrs, "available": True})
         arr[start:end] = n
     v.finish(path, k, requires=made_from(frames_ref))
-    log().info("normals: %s in %.2fs", s.normals["name"], time.perf_counter() - t0)
+    log().info("normals: %s in %.2fs%s", s.normals["name"], time.perf_counter() - t0,
+               f" ({first} frames from {reuse[0]})" if reuse is not None else "")
     return {"key": k, "path": path, "available": True, "cached": False}

@@ -23,7 +23,7 @@ from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks import cache
+from depthsync_flows.tasks import cache, incremental
 from depthsync_flows.tasks.runlog import log
 from depthsync_flows.tasks.store import decoded_path, made_from, open_video, provenance, rgb_float
 from depthsync_storage import layout
@@ -31,11 +31,20 @@ from depthsync_storage import layout
 
 # ---------------------------------------------------------------------- tracks
 def tracks_key(settings: RunSettings, frames_ref: dict[str, Any], windows: list[tuple[int, int]]) -> str:
+    if incremental_tracks(settings, frames_ref):  # each window's key then names the frames it covers
+        return key("tracks", TASK_VERSIONS["tracks"], "incremental", incremental.SCHEME, frames_ref["static"],
+                   settings.spec("tracker").identity())
     parts = ["tracks", TASK_VERSIONS["tracks"], frames_ref["content"], [list(w) for w in windows],
              settings.spec("tracker").identity()]
     if settings.track_resolution is not None:  # the default's keys are those of before the option
         parts.append({"track_resolution": settings.track_resolution})
     return key(*parts)
+
+
+def incremental_tracks(settings: RunSettings, frames_ref: dict[str, Any]) -> bool:
+    """Whether the tracks are keyed window by window on the frames they cover (``tasks.incremental``):
+    a decode with frame digests, tracked on the decoded frames (not at another resolution)."""
+    return incremental.tracks_incremental(settings, frames_ref)
 
 
 def track_size(track_resolution: str | list[int | None], hw: tuple[int, int]) -> tuple[int, int] | int | None:
@@ -84,14 +93,17 @@ def to_processing_pixels(points: np.ndarray, track_hw: tuple[int, int], hw: tupl
 @task(name="tracks", cache_policy=NO_CACHE)
 def track_window(
     settings: dict[str, Any], video_id: str, tracks_set: str, index: int, window: tuple[int, int],
-    frames_ref: dict[str, Any], source: str | None = None,
+    frames_ref: dict[str, Any], source: str | None = None, content: str | None = None,
 ) -> dict[str, Any]:
     """Point tracks through window ``index`` of the decode ``frames_ref`` into ``tracks/<key>/w###``
-    (``source``, the input's path, is read only with ``settings.track_resolution``; see the module)."""
+    (``source``, the input's path, is read only with ``settings.track_resolution``; see the module;
+    ``content``: the key of the window's frames, ``incremental.FrameKeys.span``, with incremental keys)."""
     s = RunSettings.from_dict(settings)
     v = open_video(s.store, video_id)
     start, end = int(window[0]), int(window[1])
-    k = key(tracks_set, index, start, end)
+    if content is None and incremental_tracks(s, frames_ref):  # a caller that did not say: the same key
+        content = incremental.FrameKeys.read(v, frames_ref).span(start, end)
+    k = key(tracks_set, index, start, end) if content is None else key(tracks_set, index, start, end, content)
     path = f"{layout.TRACKS}/{tracks_set}/{layout.window_name(index)}"
     rec = cache.lookup(v, "tracks", path, k, f"window {index}")
     if rec is not None:
@@ -116,8 +128,10 @@ def track_window(
         cache_key=k,
         attrs={**provenance("tracks", s, ("tracker",), None), "start": start, "end": end,
                "num_points": int(points.shape[0]), "seconds": seconds,
-               "track_resolution": list(track_hw)},
-        requires=made_from(frames_ref),
+               "track_resolution": list(track_hw),
+               **({"content": content, "decode": frames_ref.get("path")} if content is not None else {})},
+        # incremental keys name the frames themselves: the result stays valid past the decode it was read from
+        requires=made_from(frames_ref) if content is None else {},
     )
     log().info("tracks: window %d frames %d-%d, %d points in %.2fs", index, start, end, points.shape[0], seconds)
     return {"key": k, "path": path, "points": int(points.shape[0]), "cached": False}

@@ -13,7 +13,7 @@ from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
-from depthsync_flows.tasks import cache
+from depthsync_flows.tasks import cache, incremental
 from depthsync_flows.tasks.runlog import log
 from depthsync_flows.tasks.store import decoded_path, made_from, open_video, provenance, rgb_float
 from depthsync_storage import VideoGroup, layout
@@ -56,7 +56,14 @@ def windows_key(
 
     cfg = settings.method()
     geo = uses_geometry(cfg)
-    return key("windows", TASK_VERSIONS["window"], frames_ref["content"], [list(w) for w in windows],
+    content: Any = frames_ref["content"]
+    plan: Any = [list(w) for w in windows]
+    if incremental.is_incremental(frames_ref) and (not geo or incremental.tracks_incremental(settings, frames_ref)):
+        # each window's key names the frames up to its end (window_key's content): neither the whole input, nor
+        # the plan, nor the normals' key (which names every frame; their estimator does instead)
+        content, plan = ("incremental", incremental.SCHEME, frames_ref["static"]), None
+        normals_ref = {"key": ("normals", settings.spec("normals").identity())}
+    return key("windows", TASK_VERSIONS["window"], content, plan,
                settings.spec("model").identity(), cfg.window_hash(), cfg.section_hash("post"),
                tracks_set if geo else None, normals_ref["key"] if geo else None,
                # "model_scale": since the anchoring records it (what stitch.scale_fusion reads), windows anchored to
@@ -67,8 +74,12 @@ def windows_key(
                *((("cameras", cameras_ref["key"]),) if cameras_ref is not None and uses_cameras(settings) else ()))
 
 
-def window_key(windows_set: str, index: int, window: tuple[int, int], prev_key: str | None) -> str:
-    """Window ``index``'s key: the run's windows key, the window and the previous window's key."""
+def window_key(windows_set: str, index: int, window: tuple[int, int], prev_key: str | None,
+               content: str | None = None) -> str:
+    """Window ``index``'s key: the run's windows key, the window and the previous window's key (and with
+    incremental keys ``content``, the key of the frames up to the window's end: ``incremental.FrameKeys``)."""
+    if content is not None:
+        return key(windows_set, index, int(window[0]), int(window[1]), prev_key, content)
     return key(windows_set, index, int(window[0]), int(window[1]), prev_key)
 
 
@@ -97,10 +108,11 @@ def denoise(
     normals_ref: dict[str, Any] | None,
     frames_ref: dict[str, Any],
     cameras_ref: dict[str, Any] | None = None,
+    content: str | None = None,
 ) -> dict[str, Any]:
     """Denoise window ``index`` (after window ``index-1``) of the decode ``frames_ref`` into
     ``windows/<key>/w###`` (``cameras_ref``: the cameras task's answer when the run estimates its cameras:
-    the anchoring's poses and intrinsics come from it)."""
+    the anchoring's poses and intrinsics come from it; ``content``: see :func:`window_key`)."""
     from depthsync_tasks.method.sampler import denoise_window
     from depthsync_tasks.method.windows import WindowInputs
 
@@ -108,7 +120,9 @@ def denoise(
     cfg = s.method()
     v = open_video(s.store, video_id)
     start, end = int(window[0]), int(window[1])
-    k = window_key(windows_set, index, window, prev_key)
+    if content is None and incremental.is_incremental(frames_ref):  # a caller that did not say: the same key
+        content = incremental.window_content(v, frames_ref, cfg, end, cameras_ref is not None and uses_cameras(s))
+    k = window_key(windows_set, index, window, prev_key, content)
     path = f"{layout.WINDOWS}/{windows_set}/{layout.window_name(index)}"
     rec = cache.lookup(v, "window", path, k, f"window {index}")
     if rec is not None:
@@ -171,10 +185,12 @@ def denoise(
         attrs={**provenance("window", s, (("model", "tracker", "normals") if uses_geometry(cfg) else ("model",))
                             + (("cameras",) if estimated else ()), cfg.window_hash()),
                "start": start, "end": end, "overlap": overlap, "prev_key": prev_key, "seed": seed,
-               "timing": timing, "info": result.info, "space": model.output_space, "invariance": model.invariance},
+               "timing": timing, "info": result.info, "space": model.output_space, "invariance": model.invariance,
+               **({"content": content, "decode": frames_ref.get("path")} if content is not None else {})},
         array_attrs={"values": {"units": f"model space ({model.output_space}, normalised)", "space": model.output_space,
                                 "invariance": model.invariance}},
-        requires=made_from(frames_ref),
+        # incremental keys name the frames themselves: the window stays valid past the decode it was read from
+        requires=made_from(frames_ref) if content is None else {},
     )
     log().info("window %d frames %d-%d: %s", index, start, end,
                ", ".join(f"{name} {timing.get(name, 0.0):.2f}s" for name in
@@ -238,10 +254,15 @@ def _scale_fusion(v: VideoGroup, cfg, windows_set: str, n: int) -> dict[str, Any
 @task(name="stitch", cache_policy=NO_CACHE)
 def stitch(
     settings: dict[str, Any], video_id: str, windows_set: str, windows: list[tuple[int, int]], last_window_key: str,
-    frames_ref: dict[str, Any],
+    frames_ref: dict[str, Any], window_keys: list[str] | None = None, tracks_set: str | None = None,
 ) -> dict[str, Any]:
     """Blend the windows into the video's values and convert them explicitly to depth (the
     record names the decode ``frames_ref`` the windows were made from: ``decode``).
+
+    With every window's key (``window_keys``, recorded) and incremental keys, the frames an earlier
+    stitch of the same first windows has final are copied from it and only the rest is decoded
+    (``incremental.stitch_reuse``; the record's ``reused`` says from where); the depth is then
+    converted again for every frame (its floor follows the maximum over all frames).
 
     Streams (memory flat in the video's length): the windows are read one after the other and
     their blend decoded in pieces (``stitching.iter_stitched``, the same values as one decode of
@@ -277,6 +298,18 @@ def stitch(
 
         attrs["metric"] = pose_metric_record(v, windows_set, wins, frames_ref.get("path"), model.output_space)
     first = "disparity" if conversion is not None else "depth"  # what the decode gives
+    reuse = None
+    if window_keys is not None:
+        attrs["window_keys"] = [str(x) for x in window_keys]
+        if tracks_set is not None:
+            attrs["tracks_set"] = tracks_set
+        if fusion is None and incremental.is_incremental(frames_ref):
+            from depthsync_tasks.method.stitching import decode_granule
+
+            reuse = incremental.stitch_reuse(v, windows_set, attrs["window_keys"], wins, decode_granule(model))
+        if reuse is not None:
+            attrs["reused"] = {"from": reuse[0], "frames": reuse[1], "first_changed_window": reuse[2]}
+    skip = reuse[1] if reuse is not None else 0
     v.create_group(path, cache_key=k, attrs=attrs)
     arrays: dict[str, Any] = {}
     vmax: float | None = None  # running maximum of the values (NaN once any piece has one)
@@ -285,12 +318,14 @@ def stitch(
         lat = _read_latents(v, f"{layout.WINDOWS}/{windows_set}/{layout.window_name(i)}")
         return lat if fusion is None else rescale_latents(model, lat, fusion["factors"][i], fusion["shift"])
 
-    for a, b, piece in iter_stitched(model, read, wins):
+    for a, b, piece in iter_stitched(model, read, wins, skip=skip):
         values = piece.numpy()  # [b-a,H,W] float32
         if not arrays:
             for name in array_attrs:
                 arrays[name] = v.create_array(f"{path}/{name}", (T, *values.shape[1:]), np.float32, cache_key=k,
                                               attrs=array_attrs[name])
+            if reuse is not None:  # the frames before the first changed window, as the earlier stitch has them
+                vmax = incremental.copy_frames(v, f"{reuse[0]}/{first}", arrays[first], skip)
         arrays[first][a:b] = values
         m = float(values.max())
         vmax = m if vmax is None or m != m or m > vmax else vmax
@@ -301,5 +336,6 @@ def stitch(
             arrays["depth"][a:b] = np.asarray(depth_from_disparity(disp, shift=shift, min_disparity=min_disp,
                                                                    max_disparity=vmax), np.float32)
     v.finish(path, k, requires=made_from(frames_ref))
-    log().info("stitch: %d windows, %d frames in %.2fs", len(windows), T, time.perf_counter() - t0)
-    return {"key": k, "path": path, "space": model.output_space, "cached": False}
+    log().info("stitch: %d windows, %d frames in %.2fs%s", len(windows), T, time.perf_counter() - t0,
+               f" ({skip} frames from {reuse[0]})" if reuse is not None else "")
+    return {"key": k, "path": path, "space": model.output_space, "cached": False, "reused_frames": skip}
