@@ -144,6 +144,46 @@ def test_belief_options_are_checked():
         BeliefErrors(noise=-1)
     with pytest.raises(ValueError, match="shared"):
         BeliefErrors(shared=2)
+    with pytest.raises(ValueError, match="walk_memory"):
+        BeliefErrors(walk_memory=-1)
+
+
+def test_stationary_walk_is_bounded_and_a_property_of_the_frame():
+    """``walk_memory > 0``: an AR(1) log-scale, stationary standard deviation
+    ``scale_walk / sqrt(1 - rho^2)`` however far into the video; with ``shared=1`` a frame's scale error is
+    the same in two windows up to the window's constant (which the normalisation removes)."""
+    from depthsync_tasks.models.oracle import stationary_walk
+
+    e = BeliefErrors(scale_walk=0.02, walk_memory=10.0, shared=1.0)
+    s = stationary_walk(e, list(range(4000)), 0)
+    expected = 0.02 / np.sqrt(1 - np.exp(-2 / 10.0))
+    assert abs(s[:2000].std() / expected - 1) < 0.2 and abs(s[2000:].std() / expected - 1) < 0.2
+    lag = np.corrcoef(s[:-10], s[10:])[0, 1]
+    assert abs(lag - np.exp(-1)) < 0.1  # correlation exp(-k / memory) at lag k
+    d = _disparity(T=30)
+    opts = dict(normalise=False, field=0.0, noise=0.0, scale_walk=0.05, walk_memory=10.0, shared=1.0)
+    a = np.log(belief(d, list(range(100, 130)), 100, BeliefErrors(**opts)) / d).mean(axis=(1, 2))
+    b = np.log(belief(d[10:], list(range(110, 130)), 110, BeliefErrors(**opts)) / d[10:]).mean(axis=(1, 2))
+    assert np.ptp(a) > 0.05 and np.ptp(a[10:] - b) < 1e-5
+    c = np.log(belief(d[10:], list(range(110, 130)), 110, BeliefErrors(**{**opts, "shared": 0.5})) / d[10:])
+    assert np.ptp(a[10:] - c.mean(axis=(1, 2))) > 0.01  # shared < 1: the two windows disagree beyond a constant
+
+
+def test_setting_fixes_the_magnitudes(clip):
+    from depthsync_plugins.builtin.oracle import OracleDepthModel
+    from depthsync_tasks.models.oracle import SETTINGS
+
+    m = OracleDepthModel(frames=clip.rgb, gt_depth=clip.depth, setting="depthcrafter", error=0.5)
+    cal = SETTINGS["depthcrafter"]
+    assert m.errors.error == 0.5 and m.errors.field == cal["field"] and m.errors.shared == cal["shared"]
+    assert m.errors.walk_memory == cal["walk_memory"] and m.prior.scale_sd == cal["prior_scale"]
+    plain = OracleDepthModel(frames=clip.rgb, gt_depth=clip.depth)
+    assert (plain.errors.field, plain.errors.shared, plain.errors.walk_memory, plain.prior.scale_sd) == \
+        (0.05, 0.5, 0.0, 0.1)  # the defaults, as before settings existed
+    with pytest.raises(ValueError, match="setting=depthcrafter fixes"):
+        OracleDepthModel(frames=clip.rgb, gt_depth=clip.depth, setting="depthcrafter", field=0.1)
+    with pytest.raises(ValueError, match="expected one of depthcrafter"):
+        OracleDepthModel(frames=clip.rgb, gt_depth=clip.depth, setting="marigold")
 
 
 # ---------------------------------------------------------------------- the plugin

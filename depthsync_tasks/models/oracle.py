@@ -38,7 +38,8 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["AffinePrior", "BeliefErrors", "affine_posterior", "belief", "disparity_from_gt", "posterior_mean_map"]
+__all__ = ["AffinePrior", "BeliefErrors", "affine_posterior", "belief", "disparity_from_gt", "posterior_mean_map",
+           "SETTINGS", "stationary_walk"]
 
 
 # ---------------------------------------------------------------------- the posterior
@@ -113,6 +114,11 @@ class BeliefErrors:
             keeps the ground truth's disparity units (1/m), for checking what normalisation costs.
         scale_walk: standard deviation of the per-frame increment of the log-scale random walk
             inside the window (the walk is centred on the window: its mean log-scale is 0).
+        walk_memory: 0 (the default): the walk starts afresh at each window's first frame from the
+            increments of the window's frames. ``> 0`` (frames): a stationary walk, an AR(1) process
+            in the frame index ``s_f = rho s_(f-1) + scale_walk eps_f``, ``rho = exp(-1/walk_memory)``,
+            running through the whole video (a frame's scale error is a property of the frame and of
+            its recent past, bounded; the sum is truncated where ``rho^k < 1e-4``).
         field: standard deviation of the low-frequency log-disparity field (a ``field_cells`` grid,
             cubic upsampling); its window part is shared by the window's frames, its frame part not.
         noise: standard deviation of the per-pixel multiplicative log-noise.
@@ -131,11 +137,12 @@ class BeliefErrors:
     blur: float = 0.0
     shared: float = 0.5
     error: float = 1.0
+    walk_memory: float = 0.0
     field_cells: tuple[int, int] = (3, 4)
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("scale_walk", "field", "noise", "blur", "error"):
+        for name in ("scale_walk", "field", "noise", "blur", "error", "walk_memory"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v < float("inf")):
                 raise ValueError(f"oracle: {name} must be a number >= 0, got {v!r}")
@@ -150,6 +157,14 @@ class BeliefErrors:
         return replace(self, scale_walk=self.scale_walk * e, field=self.field * e, noise=self.noise * e,
                        blur=self.blur * e, error=1.0)
 
+
+#: frozen sets of the error magnitudes (plugin option ``setting=NAME``; ``error`` scales them as it scales the
+#: defaults). ``depthcrafter``: calibrated on ``baseline`` on validation data to DepthCrafter's figures in the
+#: paper (docs/oracle.md, "Calibration to DepthCrafter"; benchmarks/studies/oracle/calibrate.py).
+SETTINGS: dict[str, dict[str, float]] = {
+    "depthcrafter": {"scale_walk": 0.02, "walk_memory": 30.0, "field": 0.15, "noise": 0.02, "blur": 0.0,
+                     "shared": 0.9, "prior_scale": 0.03, "prior_shift": 0.03},
+}
 
 _TAGS = {"walk": 1, "field": 2, "noise": 3}
 
@@ -167,6 +182,24 @@ def _mixed(errors: BeliefErrors, tag: str, frame: int, window: int, shape: tuple
     w = float(errors.shared)
     return np.sqrt(w) * _normal(errors.seed, tag, frame, None, shape) + \
         np.sqrt(1.0 - w) * _normal(errors.seed, tag, frame, window, shape)
+
+
+def stationary_walk(errors: BeliefErrors, frames: list[int], window: int) -> np.ndarray:
+    """The log-scale of each frame under ``walk_memory > 0`` (``[T]``, before centring): the AR(1)
+    process ``s_f = sum_k rho^(f-k) scale_walk eps_k`` over ``k <= f``, truncated at ``rho^k < 1e-4``,
+    with ``eps_k`` mixed from frame-seeded and (frame, window)-seeded draws with weight ``shared``
+    (:func:`_mixed`); the increments before a window's first frame are drawn like the others, so the
+    process is stationary from frame 0 on."""
+    rho = float(np.exp(-1.0 / errors.walk_memory))
+    K = int(np.ceil(np.log(1e-4) / np.log(rho))) if rho > 0 else 1
+    lo, hi = min(frames) - K + 1, max(frames)
+    eps = np.array([_mixed(errors, "walk", f, window, (1,))[0] for f in range(lo, hi + 1)])
+    weights = rho ** np.arange(K)
+    out = []
+    for f in frames:
+        i = f - lo
+        out.append(float(np.dot(weights, eps[i - K + 1:i + 1][::-1])))
+    return np.asarray(out) * errors.scale_walk
 
 
 def disparity_from_gt(depth: np.ndarray) -> np.ndarray:
@@ -218,7 +251,10 @@ def belief(disparity: np.ndarray, frames: list[int], window: int, errors: Belief
     logd = np.log(np.maximum(d, 1e-12))
     if e.blur > 0:  # soft edges: blur the disparity itself
         logd = np.log(np.maximum(np.stack([cv2.GaussianBlur(np.exp(x), (0, 0), e.blur) for x in logd]), 1e-12))
-    if e.scale_walk > 0 and T > 1:  # per-frame log-scale random walk, centred on the window
+    if e.scale_walk > 0 and e.walk_memory > 0:  # stationary per-frame log-scale walk through the video
+        walk = stationary_walk(e, list(frames), window)
+        logd = logd + (walk - walk.mean())[:, None, None]
+    elif e.scale_walk > 0 and T > 1:  # per-frame log-scale random walk, centred on the window
         steps = np.array([_mixed(e, "walk", f, window, (1,))[0] for f in frames[1:]]) * e.scale_walk
         walk = np.concatenate([[0.0], np.cumsum(steps)])
         logd = logd + (walk - walk.mean())[:, None, None]

@@ -23,10 +23,12 @@ textureless frames (e.g. the protocol check's uniform grey frames) carries nothi
 its belief is flat. The window's identity (it seeds the window-level errors) is its first frame's
 index in the input.
 
-Options (``--model-option key=value``): ``source``; the error magnitudes ``error`` (one dial for
-the four below), ``scale_walk``, ``field``, ``noise``, ``blur``, ``shared``, ``normalise``,
-``seed`` (:class:`~depthsync_tasks.models.oracle.BeliefErrors`); the prior ``prior_scale`` and
-``prior_shift`` (standard deviations of ``a`` and ``c`` in latent units, means 1 and 0);
+Options (``--model-option key=value``): ``source``; ``setting`` (a frozen set of the magnitudes below,
+``depthcrafter``: calibrated to DepthCrafter, docs/oracle.md; ``error`` still scales it); the error
+magnitudes ``error`` (one dial for the four below), ``scale_walk``, ``walk_memory``, ``field``, ``noise``,
+``blur``, ``shared``, ``normalise``, ``seed`` (:class:`~depthsync_tasks.models.oracle.BeliefErrors`); the
+prior ``prior_scale`` and ``prior_shift`` (standard deviations of ``a`` and ``c`` in latent units, means 1
+and 0; part of a setting);
 ``latent_scale`` (8, depthsync-small's; 1, the disparity itself); ``match_tolerance``.
 """
 from __future__ import annotations
@@ -38,7 +40,8 @@ import cv2
 import numpy as np
 import torch
 
-from depthsync_tasks.models.oracle import AffinePrior, BeliefErrors, belief, disparity_from_gt, posterior_mean_map
+from depthsync_tasks.models.oracle import SETTINGS, AffinePrior, BeliefErrors, belief, disparity_from_gt, \
+    posterior_mean_map
 from depthsync_tasks.models.small_depth import decode_latents, encode_values
 from depthsync_tasks.protocols import SigmaSchedule
 
@@ -84,15 +87,17 @@ class OracleDepthModel:
         frames: np.ndarray | None = None,
         gt_depth: np.ndarray | None = None,
         error: float = 1.0,
-        scale_walk: float = 0.02,
-        field: float = 0.05,
-        noise: float = 0.02,
-        blur: float = 0.0,
-        shared: float = 0.5,
+        setting: str | None = None,
+        scale_walk: float | None = None,
+        field: float | None = None,
+        noise: float | None = None,
+        blur: float | None = None,
+        shared: float | None = None,
+        walk_memory: float | None = None,
         normalise: bool = True,
         seed: int = 0,
-        prior_scale: float = 0.1,
-        prior_shift: float = 0.1,
+        prior_scale: float | None = None,
+        prior_shift: float | None = None,
         latent_scale: int = 8,
         match_tolerance: float = 2.0,
     ):
@@ -116,10 +121,23 @@ class OracleDepthModel:
             raise ValueError(f"oracle: option seed must be an int, got {seed!r}")
         if latent_scale not in (1, 2, 4, 8):
             raise ValueError(f"oracle: option latent_scale must be 1, 2, 4 or 8, got {latent_scale!r}")
+        if setting is not None and setting not in SETTINGS:
+            raise ValueError(f"oracle: option setting {setting!r}: expected one of {', '.join(sorted(SETTINGS))}")
+        magnitudes = {"scale_walk": scale_walk, "field": field, "noise": noise, "blur": blur, "shared": shared,
+                      "walk_memory": walk_memory, "prior_scale": prior_scale, "prior_shift": prior_shift}
+        given = {k: v for k, v in magnitudes.items() if v is not None}
+        if setting is not None and given:
+            raise ValueError(f"oracle: option setting={setting} fixes the error magnitudes; pass error= to scale "
+                             f"them, not {', '.join(sorted(given))}")
+        base = SETTINGS[setting] if setting is not None else {}
+        defaults = {"prior_scale": 0.1, "prior_shift": 0.1}  # the prior's standard deviations (latent units)
+        scale_walk, field, noise, blur, shared, walk_memory, prior_scale, prior_shift = (
+            given.get(k, base.get(k, defaults.get(k, getattr(BeliefErrors, k, None)))) for k in magnitudes)
+        self.setting = setting
         self.errors = BeliefErrors(
             normalise=normalise, scale_walk=_number("scale_walk", scale_walk), field=_number("field", field),
             noise=_number("noise", noise), blur=_number("blur", blur), shared=_number("shared", shared),
-            error=_number("error", error), seed=seed)
+            error=_number("error", error), walk_memory=_number("walk_memory", walk_memory), seed=seed)
         if self.errors.shared > 1:
             raise ValueError(f"oracle: option shared must be in [0, 1], got {shared!r}")
         self.prior = AffinePrior(scale_sd=_number("prior_scale", prior_scale, 1e-9),
