@@ -46,8 +46,8 @@ def test_a_command_logs_to_its_own_stderr_not_a_closed_one(monkeypatch, tmp_path
         now = io.StringIO()
         monkeypatch.setattr(sys, "stderr", now)
         assert cli.main(["run", str(tmp_path / "missing.mp4")]) == 2
-        logging.getLogger("prefect.flow_runs").error("a line after the command",
-                                                    extra={"flow_run_name": "f", "flow_run_id": "0"})
+        logging.getLogger("prefect.flow_runs").error("a line after the command", extra={
+            "flow_run_name": "f", "flow_run_id": "0", "send_to_api": False})  # (no run: not for the API)
         text = now.getvalue()
     finally:
         for h, stream, file in saved:
@@ -56,6 +56,33 @@ def test_a_command_logs_to_its_own_stderr_not_a_closed_one(monkeypatch, tmp_path
                 h.console.file = file
     assert "--- Logging error ---" not in text and "Traceback" not in text, text
     assert "a line after the command" in text
+
+
+#: imported by every Python process of a command (``PYTHONPATH``); in Prefect's temporary server only
+#: (its environment has ``PREFECT__SERVER_EPHEMERAL=1``) it prints, as it starts and as it exits, what the
+#: server printed on shutdown in the runs that showed finding 14 (and, after its shutdown, as uvicorn
+#: re-raises the SIGTERM it was stopped with). That server's output is the same in any
+#: run, so a command that lets it reach the user's stderr fails every time, not one run in several.
+NOISY_SERVER = """
+import os
+if os.environ.get("PREFECT__SERVER_EPHEMERAL") == "1":
+    import signal
+    import sys
+
+    def _say(when):
+        sys.stderr.write("Traceback (most recent call last):\\n  File \\"pool/base.py\\", line 986, in _finalize\\n"
+                         f"sqlalchemy.pool.impl.AsyncAdaptedQueuePool Exception during reset ({when})\\n"
+                         f"prefect.server.services.task_run_recorder - Error flushing 1 events ({when})\\n")
+        sys.stderr.flush()
+
+    def _on_term(signum, frame):  # uvicorn restores this handler after its shutdown and raises SIGTERM again
+        _say("server exit")
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    _say("server start")
+    signal.signal(signal.SIGTERM, _on_term)
+"""
 
 
 def _depthsync(*args: str, env: dict[str, str]) -> subprocess.Popen:
@@ -72,17 +99,28 @@ def _clean(p: subprocess.Popen, what: str) -> str:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="issue 40 finding 14, open: Prefect's temporary server sometimes prints "
-                   "a sqlalchemy traceback on stderr while it shuts down after a run that worked (seen once in a "
-                   "fresh-clone suite run, not in two others)")
 def test_successful_runs_end_without_tracebacks(tmp_path, scene_folder):
     """Through Prefect's temporary server (no ``PREFECT_API_URL``), as a user runs it: a first run, a
-    rerun on its finished store, and two runs of one input at once (one waits for the other)."""
+    collection rerun on its finished store (``--always-flow``: through the server), and two runs of one
+    input at once (one waits for the other), each with a server that prints tracebacks as it starts and
+    stops (:data:`NOISY_SERVER`). None reaches the command's stderr; the server's log file has them."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(NOISY_SERVER)
+    log = tmp_path / "server.log"
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env.update(PYTHONPATH=os.pathsep.join(p for p in (str(site), env.get("PYTHONPATH")) if p),
+               DEPTHSYNC_SERVER_LOG=str(log), PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="180")  # (busy box)
     store = str(tmp_path / "s.zarr")
     _clean(_depthsync("run", str(scene_folder), *SMALL_RUN, "--store", store, env=env), "first run")
-    _clean(_depthsync("run", str(scene_folder), *SMALL_RUN, "--store", store, env=env), "rerun")
+    _clean(_depthsync("collection", str(scene_folder), *SMALL_RUN, "--store", store, "--always-flow", env=env),
+           "collection rerun on its finished store")
     other = str(tmp_path / "o.zarr")
     both = [_depthsync("run", str(scene_folder), *SMALL_RUN, "--store", other, env=env) for _ in range(2)]
     for i, p in enumerate(both):
         _clean(p, f"overlapping run {i + 1}")
+    text = log.read_text()
+    # a server per command that reached Prefect: the first run, the collection, each overlapping run that ran
+    # a flow (the one that waited answers from the store without one)
+    assert text.count("Exception during reset (server start)") >= 3, text[-3000:]
+    assert "Error flushing 1 events (server exit)" in text, text[-3000:]  # (a server stopped with SIGTERM)

@@ -268,6 +268,7 @@ def _drain_prefect(timeout: float = 3.0) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    console = argv is None  # the command itself (not a caller in a process that goes on): ends in order
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     _setup_environment()
@@ -280,6 +281,10 @@ def main(argv: list[str] | None = None) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         _reset_output()
+        if console:  # clients drained, then Prefect's temporary server stopped, then a quiet teardown
+            from depthsync_flows.cli import shutdown
+
+            shutdown.shutdown()
 
 
 def _main(argv: list[str], debug: bool) -> int:
@@ -299,6 +304,9 @@ def _main(argv: list[str], debug: bool) -> int:
             _setup_output(bool(getattr(args, "quiet", False)), bool(getattr(args, "verbose", False)))
             if not debug:
                 _quiet_tracebacks()
+            from depthsync_flows.cli import shutdown
+
+            shutdown.install_server_log_on_use()  # Prefect's temporary server writes to its log file
             from depthsync_flows import validate
 
             try:  # a bad DEPTHSYNC_PLUGIN_TIMEOUT is said before any flow starts
