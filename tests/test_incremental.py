@@ -178,3 +178,32 @@ def test_piece_ends_are_those_of_the_streamed_stitch():
         full = torch.cat([x for _, _, x in iter_stitched(Frames(), lambda i: read[i], windows, granule=g)])
         assert rest[0][0] == skip
         torch.testing.assert_close(torch.cat([x for _, _, x in rest]), full[skip:], rtol=0, atol=0)
+
+
+def test_normals_of_a_grown_input_copy_whole_batches(tmp_path):
+    """The normals of a grown input copy the first NORMALS_BATCH-multiple frames the earlier decode shares
+    and estimate the rest, the same values as estimating all."""
+    from depthsync_flows import tasks
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    n = tasks.NORMALS_BATCH + 8
+    full = render_scene(seed=4, num_frames=n, height=64, width=64).write_folder(tmp_path / "full")
+    folder = tmp_path / "capture"
+
+    def normals(store: Path, source: Path):
+        s = small_settings(store, normals={"kind": "normals", "name": "depthsync-small-normals", "options": {}})
+        vid = DepthStore.open(store).claim_video("capture", str(folder))
+        fr = tasks.decode_frames.fn(s.to_dict(), str(source), vid)
+        ref = tasks.estimate_normals.fn(s.to_dict(), vid, fr)
+        v = DepthStore.open(store, mode="r").video(vid)
+        return v.read(ref["path"]), v.read_attrs(ref["path"])
+
+    _grow_to(full, folder, n - 4)
+    first, _ = normals(tmp_path / "g.zarr", folder)
+    _grow_to(full, folder, n)
+    grown, attrs = normals(tmp_path / "g.zarr", folder)
+    assert attrs["reused"]["frames"] == tasks.NORMALS_BATCH
+    one, attrs_one = normals(tmp_path / "one.zarr", full)
+    assert "reused" not in attrs_one
+    np.testing.assert_array_equal(grown, one)
+    np.testing.assert_array_equal(first[: tasks.NORMALS_BATCH], one[: tasks.NORMALS_BATCH])
