@@ -67,7 +67,14 @@ class RunSettings:
     max_frames: int | None = None
 
     def method(self) -> Config:
-        return Config.from_dict(self.config)
+        """The method configuration; with estimated cameras (``estimated_cameras``) and the anchoring on
+        them, with the gates of estimated cameras for the ones it leaves off (``presets.with_camera_gates``)."""
+        cfg = Config.from_dict(self.config)
+        if self.estimated_cameras() and cfg.post.anchor and cfg.post.anchor_cameras == "input":
+            from depthsync_tasks.method.presets import with_camera_gates
+
+            return with_camera_gates(cfg)
+        return cfg
 
     def spec(self, kind: str) -> ComponentSpec:
         cameras = self.cameras or {"kind": "cameras", "name": "input", "options": {}}

@@ -285,6 +285,16 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         vis = np.asarray(tracks.visible, dtype=bool) & known[None, :]
         X, ok = triangulate_tracks(pts, vis, Kn, w2c, min_parallax_deg=post.anchor_min_parallax_deg)
         info.update({"triangulated": int(ok.sum()), "tracks": int(len(ok)), "frames_without_pose": int((~known).sum())})
+        gates = (getattr(post, "anchor_min_registered", 0.0), getattr(post, "anchor_max_reprojection", 0.0))
+        if gates[0] > 0 or gates[1] > 0:  # estimated cameras' gates (depthsync_tasks.geometry.camera_quality)
+            from depthsync_tasks.geometry.camera_quality import camera_gate, track_reprojection
+
+            rep = (track_reprojection(pts, vis, Kn, w2c, known, min_parallax_deg=post.anchor_min_parallax_deg)
+                   if gates[1] > 0 else None)
+            info["reprojection_px"] = None if rep is None else rep["median_px"]
+            why = camera_gate(known, post, rep)
+            if why:
+                return left({**info, "anchored": False, "why": why, "map": prev_map})
         why = _turning([parallax_ratio(np.where(known[:, None, None], w2c, np.nan), X, ok, vis)[1]], post, info)
         if why:
             return left({**info, "anchored": False, "why": why, "map": prev_map})

@@ -220,6 +220,14 @@ class PostConfig:
     #: "ratio" of the per-frame fitted scales of three frames on either side of the split, or "fits": the two
     #: segments' pooled end fits (``anchor_edge_frames``) applied to the prediction around the split
     anchor_link: str = setting("ratio", choices=("ratio", "fits"), hash_omits="ratio")
+    #: a window in which fewer than this fraction of the frames have a camera (an estimator that could not
+    #: register them) is left as predicted; 0: no check. Set for estimated cameras (``--cameras`` other than
+    #: ``input``: ``presets.ESTIMATED_CAMERA_GATES``; docs/measurements.md, "Estimated cameras")
+    anchor_min_registered: float = setting(0.0, Range(0, 1), hash_omits=0.0)
+    #: a window whose tracks, triangulated with its cameras, reproject with a median error (pixels of the
+    #: processing resolution) above this is left as predicted: the cameras do not explain the tracks;
+    #: 0: no check. Set for estimated cameras, as ``anchor_min_registered``
+    anchor_max_reprojection: float = setting(0.0, Range(0, 1e6), hash_omits=0.0)
 
 
 @dataclass

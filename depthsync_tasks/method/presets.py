@@ -11,7 +11,8 @@ from typing import Any
 
 from depthsync_tasks.method.config import Config
 
-__all__ = ["PRESET_DESCRIPTIONS", "PRESET_RUN_SETTINGS", "get_preset", "preset_run_settings", "presets"]
+__all__ = ["ESTIMATED_CAMERA_GATES", "PRESET_DESCRIPTIONS", "PRESET_RUN_SETTINGS", "get_preset", "preset_run_settings",
+           "presets", "with_camera_gates"]
 
 PRESET_DESCRIPTIONS: dict[str, str] = {
     "baseline": "DepthCrafter's procedure: overlap initialised from the previous window, linear blending, no guidance",
@@ -40,6 +41,18 @@ PRESET_RUN_SETTINGS: dict[str, dict[str, Any]] = {
     "tracked-cameras": {"tracker": {"name": "dis", "options": {"grid_spacing": 16, "border": 16}},
                         "track_resolution": "x4"},
 }
+
+#: what a configuration that anchors to cameras gets when its cameras are estimated (``--cameras`` other than
+#: ``input``), for each key it leaves at 0 (off): a window with too few registered frames, or whose tracks the
+#: cameras do not explain, is left as predicted (docs/measurements.md, "Estimated cameras")
+ESTIMATED_CAMERA_GATES: dict[str, float] = {"post.anchor_min_registered": 0.5, "post.anchor_max_reprojection": 1.0}
+
+
+def with_camera_gates(cfg: Config) -> Config:
+    """``cfg`` with :data:`ESTIMATED_CAMERA_GATES` for the gates it leaves off."""
+    post = cfg.post
+    return cfg.override({k: v for k, v in ESTIMATED_CAMERA_GATES.items() if getattr(post, k.split(".", 1)[1]) == 0})
+
 
 _NO_GUIDANCE = {"scale.enabled": False, "geometry.enabled": False}
 #: the anchored depth is in the poses' units (metres), not the model's range the paper's lr was set
