@@ -299,9 +299,16 @@ def _colmap(**options: Any):
     return ColmapCameras(**options)
 
 
+def _track_cameras(**options: Any):
+    from depthsync_plugins.builtin.cameras_tracks import TrackCameras
+
+    return TrackCameras(**options)
+
+
 @hookimpl
 def depthsync_register_camera_estimators() -> list[Registration]:
     from depthsync_plugins.builtin.cameras import FILE_CAMERAS_VERSION, INPUT_CAMERAS_VERSION
+    from depthsync_plugins.builtin.cameras_tracks import TRACK_CAMERAS_VERSION
     from depthsync_plugins.builtin.colmap import COLMAP_VERSION, pycolmap_version
 
     return [
@@ -313,4 +320,7 @@ def depthsync_register_camera_estimators() -> list[Registration]:
         Registration("colmap", COLMAP_VERSION, _colmap,
                      "structure from motion with pycolmap: SIFT, sequential matching, global (or incremental) "
                      f"mapper, one SIMPLE_RADIAL camera self-calibrated; library: pycolmap {pycolmap_version()}"),
+        Registration("tracks", TRACK_CAMERAS_VERSION, _track_cameras,
+                     "the project's visual odometry on DIS tracks, chunk after chunk over the video (kept for "
+                     "comparison with colmap)"),
     ]
