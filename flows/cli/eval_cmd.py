@@ -15,7 +15,9 @@ LEGEND = ("AbsRel: mean |d - gt| / gt; d1: share of pixels with max(d/gt, gt/d) 
           "shift fitted over the whole video in disparity, /w: fitted per window instead; MFC: multi-frame "
           "consistency, mean |d_j - d_(i->j)| / d_j of each frame's aligned depth warped into the next frames with the "
           "ground-truth poses (lower is better); ATE: absolute trajectory error of the poses estimated from the depth, "
-          "RPE-t / RPE-r: relative pose error, translation and rotation (degrees); windows: windows of the run")
+          "RPE-t / RPE-r: relative pose error, translation and rotation (degrees); cam-reg, cam-ATE, cam-RPE-t: the "
+          "frames an estimator (--cameras) registered and its cameras' ATE and per-frame RPE against the ground "
+          "truth, in metres after a similarity fit; windows: windows of the run")
 
 
 def command(args: argparse.Namespace) -> int:
@@ -49,13 +51,15 @@ def command(args: argparse.Namespace) -> int:
         return 0
     cols = [("depth.abs_rel", "AbsRel"), ("depth.delta1", "d1"), ("depth.per_window.abs_rel", "AbsRel/w"),
             ("depth.per_window.delta1", "d1/w"), ("video.mfc.mfc", "MFC"), ("video.ate.ate", "ATE"),
-            ("video.rpe.rpe_trans", "RPE-t"), ("video.rpe.rpe_rot_deg", "RPE-r")]
+            ("video.rpe.rpe_trans", "RPE-t"), ("video.rpe.rpe_rot_deg", "RPE-r"),
+            ("cameras.registered", "cam-reg"), ("cameras.ate", "cam-ATE"), ("cameras.rpe_trans", "cam-RPE-t")]
     header = ["video", "preset", "model", "tracker", "frames", "windows"] + [c[1] for c in cols]
     table = [header]
     for r in rows:
         m = r["metrics"]
         table.append([str(r["video"]), str(r["preset"]), str(r["model"]), str(r["tracker"]), str(r["frames"]),
-                      str(r["windows"])] + [f"{m[k]:.4f}" if isinstance(m.get(k), float) else "" for k, _ in cols])
+                      str(r["windows"])] + [(f"{m[k]:.0f}" if k == "cameras.registered" else f"{m[k]:.4f}")
+                                            if isinstance(m.get(k), float) else "" for k, _ in cols])
     print_table(table)
     at = sorted({sizes[(r["video"], r["key"])] for r in rows if (r["video"], r["key"]) in sizes})
     print(f"{LEGEND}. Computed at the processing resolution: {', '.join(at) or 'unknown'} (HxW).")

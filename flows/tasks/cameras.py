@@ -176,3 +176,28 @@ def cameras_summary(ref: dict[str, Any]) -> str:
     if ref.get("why"):
         return line + f" ({ref['why']}); the windows without cameras are left as predicted (baseline's depth)"
     return line + f"; intrinsics from {ref.get('intrinsics_source')}"
+
+
+def evaluated_cameras(s: RunSettings, v: VideoGroup, frames_ref: dict[str, Any]) -> dict[str, Any] | None:
+    """``{"key", "path"}`` of the estimated cameras the run's windows were anchored to, for the evaluation to
+    compare with the input's ground-truth poses; None without such cameras, or without ground-truth poses."""
+    cfg = s.method()  # the windows' uses_cameras
+    if not (frames_ref.get("has_gt_poses") and cfg.post.anchor and cfg.post.anchor_cameras == "input"
+            and s.estimated_cameras()):
+        return None
+    k = cameras_key(s, frames_ref, input_intrinsics(v, frames_ref))
+    path = f"{CAMERAS}/{k}"
+    return {"key": k, "path": path} if v.is_complete(path, k) else None
+
+
+def camera_metrics(v: VideoGroup, frames_ref: dict[str, Any], ref: dict[str, Any], T: int) -> dict[str, Any]:
+    """The estimated cameras of ``ref`` (:func:`evaluated_cameras`) of frames ``0:T`` against the ground-truth
+    poses (``evaluation.camera_accuracy``: registered frames, ATE, RPE), with the estimator's name."""
+    from depthsync_tasks.evaluation.camera_accuracy import camera_accuracy
+
+    poses = np.asarray(v.read(f"{ref['path']}/poses", slice(0, T)), np.float64)
+    reg = np.asarray(v.read(f"{ref['path']}/registered", slice(0, T)), bool)
+    gt = np.asarray(v.read(decoded_path(frames_ref, layout.GT_POSES), slice(0, T)), np.float64)
+    rec = v.record(ref["path"]) or {}
+    return {**camera_accuracy(poses, reg, gt),
+            "estimator": ((rec.get("plugins") or {}).get("cameras") or {}).get("name"), "key": ref["key"]}

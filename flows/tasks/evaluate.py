@@ -20,8 +20,10 @@ EVAL_CHUNK = 64
 
 
 # ---------------------------------------------------------------------- evaluate
-def evaluate_key(stitch_ref: dict[str, Any], frames_ref: dict[str, Any]) -> str:
-    return key("evaluate", TASK_VERSIONS["evaluate"], stitch_ref["key"], frames_ref["content"])
+def evaluate_key(stitch_ref: dict[str, Any], frames_ref: dict[str, Any], cameras_key: str | None = None) -> str:
+    # cameras_key: estimated cameras compared with the ground truth (metrics "cameras"); none, the keys of before
+    return key("evaluate", TASK_VERSIONS["evaluate"], stitch_ref["key"], frames_ref["content"],
+               *((("cameras", cameras_key),) if cameras_key else ()))
 
 
 @task(name="evaluate", cache_policy=NO_CACHE)
@@ -36,7 +38,10 @@ def evaluate(
     s = RunSettings.from_dict(settings)
     cfg = s.method()
     v = open_video(s.store, video_id)
-    k = evaluate_key(stitch_ref, frames_ref)
+    from depthsync_flows.tasks.cameras import camera_metrics, evaluated_cameras
+
+    cams = evaluated_cameras(s, v, frames_ref)
+    k = evaluate_key(stitch_ref, frames_ref, cams["key"] if cams else None)
     path = f"{layout.METRICS}/{k}"
     rec = cache.lookup(v, "evaluate", path, k)
     if rec is not None:
@@ -53,6 +58,8 @@ def evaluate(
     metric = metric_in_units(v, stitch_ref["path"], pred_path, frames_ref, T, space, g.min_disparity, result)
     if metric is not None:
         result["metric"] = metric
+    if cams is not None:  # the estimated cameras' ATE / RPE against the ground-truth poses
+        result["cameras"] = camera_metrics(v, frames_ref, cams, T)
     flat = flatten_metrics(result)
     v.write_group(
         path, {}, cache_key=k,

@@ -1,0 +1,262 @@
+"""Estimated cameras (issue 42 parts 2 and 3): the gates that leave a window as predicted when its cameras
+are poor (few registered frames, tracks the cameras do not explain), the ``tracks`` estimator (the odometry
+over the whole video), and the cameras' ATE / RPE against ground truth."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from scenes_helpers import tracks_from_world
+
+H, W = 48, 64
+
+
+def _moving_camera(n=16, step=0.05, seed=3):
+    """Cameras moving ``step`` along x and turning slowly, exact tracks of points 2-3 units in front of them,
+    and the true disparity at every pixel (from the nearest visible point)."""
+    from depthsync_tasks.geometry import default_intrinsics
+
+    K = np.asarray(default_intrinsics(H, W), dtype=np.float64)
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    for t in range(n):
+        a = np.radians(0.3 * (t - n / 2))
+        c2w[t, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        c2w[t, 0, 3] = step * t
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(2.0, 3.0, 3000)
+    ang = rng.uniform(-0.8, 0.8, 3000)
+    Xw = np.stack([z * np.sin(ang), rng.uniform(-0.6, 0.6, 3000) * z, z * np.cos(ang)], -1)
+    tr = tracks_from_world(c2w, K, Xw, H, W)
+    xy = np.stack(np.meshgrid(np.arange(W), np.arange(H)), -1).reshape(-1, 1, 2)
+    disp = []
+    for t in range(n):
+        v = tr.visible[:, t]
+        inv = 1 / ((Xw[v] - c2w[t, :3, 3]) @ c2w[t, :3, :3])[:, 2]
+        disp.append(inv[np.argmin(((xy - tr.points[v, t][None]) ** 2).sum(-1), 1)].reshape(H, W))
+    return K, c2w, tr, torch.from_numpy(np.stack(disp))
+
+
+def _jittered(c2w, sigma, seed=0):
+    """``c2w`` with each camera's position moved by Gaussian noise of ``sigma`` (the cameras' own error)."""
+    out = c2w.copy()
+    out[:, :3, 3] += np.random.default_rng(seed).normal(0, sigma, (len(c2w), 3))
+    return out
+
+
+# ---------------------------------------------------------------- the reprojection of the tracks
+def test_the_tracks_reproject_exactly_under_true_cameras_and_not_under_wrong_ones():
+    from depthsync_tasks.geometry.camera_quality import track_reprojection
+    from depthsync_tasks.geometry.poses import invert_pose
+
+    K, c2w, tr, _ = _moving_camera()
+    posed = np.ones(len(c2w), bool)
+    true = track_reprojection(tr.points, tr.visible, K, invert_pose(c2w), posed)
+    assert true["tracks"] > 500 and true["median_px"] < 1e-6
+    # 2 cm of position error against 5 cm steps: the tracks no longer meet in one point
+    wrong = track_reprojection(tr.points, tr.visible, K, invert_pose(_jittered(c2w, 0.02)), posed)
+    assert wrong["median_px"] > 0.3, wrong
+    # the unposed frames' rows are not read, whatever they hold
+    half = posed.copy()
+    half[::2] = False
+    P = invert_pose(c2w)
+    P[~half] = np.nan
+    assert track_reprojection(tr.points, tr.visible, K, P, half)["median_px"] < 1e-6
+    with pytest.raises(ValueError, match=r"w2c must be \[T,4,4\] and posed \[T\] bool"):
+        track_reprojection(tr.points, tr.visible, K, P, half[:-1])
+
+
+def test_the_gate_says_why_in_one_line():
+    from types import SimpleNamespace
+
+    from depthsync_tasks.geometry.camera_quality import camera_gate
+
+    post = SimpleNamespace(anchor_min_registered=0.5, anchor_max_reprojection=1.0)
+    few = np.array([True] * 3 + [False] * 5)
+    assert camera_gate(few, post, None) == ("3 of the window's 8 frames have a camera (post.anchor_min_registered "
+                                            "0.5): too few registered to anchor to")
+    assert camera_gate(np.ones(8, bool), post, {"median_px": 0.4, "tracks": 100}) is None
+    why = camera_gate(np.ones(8, bool), post, {"median_px": 2.5, "tracks": 100})
+    assert why.startswith("the tracks reproject under the cameras with a median error of 2.5 px") and "\n" not in why
+    # each check off at 0
+    off = SimpleNamespace(anchor_min_registered=0.0, anchor_max_reprojection=0.0)
+    assert camera_gate(few, off, {"median_px": 99.0, "tracks": 100}) is None
+
+
+# ---------------------------------------------------------------- the gates in the anchoring
+def test_the_anchoring_leaves_a_window_with_poor_cameras_as_predicted():
+    from depthsync_tasks.method.anchoring import anchor_window
+    from depthsync_tasks.method.presets import presets, with_camera_gates
+
+    K, c2w, tr, values = _moving_camera()
+    gated = with_camera_gates(presets()["known-cameras"]).post
+    plain = presets()["known-cameras"].post
+    # true cameras: anchored under the gates, the same result as without them
+    out, info = anchor_window(values, "disparity", tr, K, torch.from_numpy(c2w), gated, None)
+    ref, ref_info = anchor_window(values, "disparity", tr, K, torch.from_numpy(c2w), plain, None)
+    assert info["anchored"] and info["reprojection_px"] < 1e-6
+    assert torch.equal(out, ref) and "reprojection_px" not in ref_info
+    # cameras that do not explain the tracks (3 cm of error: 0.75 px at 48x64, against the gate at 0.5 px)
+    bad = torch.from_numpy(_jittered(c2w, 0.03))
+    strict = dataclasses.replace(gated, anchor_max_reprojection=0.5)
+    out, info = anchor_window(values, "disparity", tr, K, bad, strict, None)
+    assert not info["anchored"] and "the cameras do not explain the tracks" in info["why"], info
+    assert 0.5 < info["reprojection_px"] < 1.0
+    assert torch.equal(out, values)
+    _, info = anchor_window(values, "disparity", tr, K, bad, plain, None)  # without the gate they are used
+    assert info["anchored"]
+    # most frames unregistered (NaN rows): too few to anchor to
+    sparse = c2w.copy()
+    sparse[3:13] = np.nan
+    out, info = anchor_window(values, "disparity", tr, K, torch.from_numpy(sparse), gated, None)
+    assert not info["anchored"] and "6 of the window's 16 frames have a camera" in info["why"]
+    assert torch.equal(out, values)
+    _, info = anchor_window(values, "disparity", tr, K, torch.from_numpy(sparse),
+                            dataclasses.replace(gated, anchor_min_registered=0.25), None)
+    assert info["anchored"], info.get("why")
+
+
+def test_estimated_cameras_get_the_gates_and_the_presets_keep_their_keys():
+    from depthsync_tasks.method.presets import ESTIMATED_CAMERA_GATES, get_preset, presets, with_camera_gates
+
+    for name, cfg in presets().items():
+        # no preset sets the gates: the keys of every preset are those of before (tests/test_layout.py)
+        assert cfg.post.anchor_min_registered == 0 and cfg.post.anchor_max_reprojection == 0, name
+        assert cfg.window_hash() == cfg.override({"post.anchor_min_registered": 0.0}).window_hash()
+    g = with_camera_gates(get_preset("known-cameras"))
+    assert g.post.anchor_min_registered == ESTIMATED_CAMERA_GATES["post.anchor_min_registered"]
+    assert g.post.anchor_max_reprojection == ESTIMATED_CAMERA_GATES["post.anchor_max_reprojection"]
+    assert g.window_hash() != get_preset("known-cameras").window_hash()
+    # a gate the user set is kept
+    mine = with_camera_gates(get_preset("known-cameras").override({"post.anchor_max_reprojection": 3.0}))
+    assert mine.post.anchor_max_reprojection == 3.0 and mine.post.anchor_min_registered == 0.5
+
+
+# ---------------------------------------------------------------- the cameras against the truth
+def test_camera_accuracy_is_free_of_the_similarity_and_reads_registered_frames_only():
+    from scipy.spatial.transform import Rotation
+
+    from depthsync_tasks.evaluation.camera_accuracy import camera_accuracy
+
+    _, c2w, _, _ = _moving_camera(n=20)
+    exact = camera_accuracy(c2w, np.ones(20, bool), c2w)
+    assert exact["ate"] < 1e-9 and exact["rpe_trans"] < 1e-9 and exact["registered"] == 20
+    assert exact["gt_step"] == pytest.approx(0.05) and exact["gt_path"] == pytest.approx(0.95)
+    # the same cameras in another world frame and scale (an SfM's): the same figures
+    S = np.eye(4)
+    S[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    S[:3, 3] = [1.0, 2.0, -3.0]
+    other = np.einsum("ij,tjk->tik", S, c2w)
+    other[:, :3, 3] *= 0.1
+    moved = camera_accuracy(other, np.ones(20, bool), c2w)
+    assert moved["ate"] < 1e-9 and moved["rpe_trans"] < 1e-9 and moved["scale"] == pytest.approx(10.0)
+    # unregistered frames (NaN rows) are not compared
+    reg = np.ones(20, bool)
+    reg[5:9] = False
+    other[~reg] = np.nan
+    part = camera_accuracy(other, reg, c2w)
+    assert part["compared"] == 16 and part["ate"] < 1e-9
+    # noisy cameras: an ATE of the noise's order
+    noisy = camera_accuracy(_jittered(c2w, 0.01), np.ones(20, bool), c2w)
+    assert 0.003 < noisy["ate"] < 0.03
+    few = camera_accuracy(c2w, np.arange(20) < 2, c2w)
+    assert few["ate"] is None and few["why"].startswith("2 registered frames")
+
+
+# ---------------------------------------------------------------- the tracks estimator
+def _room(T=40):
+    from test_cameras_estimators import _textured_room
+
+    return _textured_room(T=T, H=96, W=128)
+
+
+def test_the_tracks_estimator_poses_a_walking_camera():
+    from depthsync_tasks.evaluation.camera_accuracy import camera_accuracy
+
+    from depthsync_plugins.builtin.cameras_tracks import TrackCameras
+
+    frames, truth, K = _room()
+    cams = TrackCameras(window=16, overlap=6).estimate(frames, K)
+    assert cams.registered.sum() >= 30, cams.info
+    assert len(cams.info["chunks"]) > 3 and cams.info["intrinsics"] == "input"
+    np.testing.assert_array_equal(cams.intrinsics, K)
+    acc = camera_accuracy(cams.poses, cams.registered, truth)
+    # chained over the chunks in one scale: the error is a small part of the path
+    assert acc["ate"] < 0.05 * acc["gt_path"], acc
+    assert np.isnan(cams.poses[~cams.registered]).all()
+
+
+def test_the_tracks_estimator_on_a_camera_that_only_turns_registers_nothing():
+    import cv2
+
+    from depthsync_plugins.builtin.cameras_tracks import TrackCameras
+
+    frames, _, K = _room(T=2)
+    # the first frame seen by a camera that turns about its centre (0.5 degrees a frame, the image warped by
+    # the rotation's homography K R K^-1): no translation parallax, no essential matrix
+    turning = []
+    for t in range(24):
+        R = cv2.Rodrigues(np.array([0.0, np.radians(0.5 * t), 0.0]))[0]
+        turning.append(cv2.warpPerspective(frames[0], K @ R @ np.linalg.inv(K), (128, 96),
+                                           borderMode=cv2.BORDER_REFLECT))
+    turning = np.stack(turning)
+    cams = TrackCameras(window=12, overlap=4).estimate(turning, K)
+    assert cams.registered.sum() == 0 and cams.info["why"]
+    with pytest.raises(ValueError, match="tracks: overlap \\(30\\) must be smaller than window \\(20\\)"):
+        TrackCameras(window=20)
+    with pytest.raises(ValueError, match="tracks: tracker must be 'dis' or 'lk'"):
+        TrackCameras(tracker="sift")
+
+
+def test_the_tracks_estimator_is_a_builtin_plugin():
+    from depthsync_flows import components
+    from depthsync_flows.components import ComponentSpec
+
+    est = components.load(ComponentSpec.from_dict({"kind": "cameras", "name": "tracks", "options": {"window": 40}}))
+    assert est.name == "tracks" and est.window == 40 and est.overlap == 30
+
+
+# ---------------------------------------------------------------- through the flow
+def test_eval_reports_the_estimated_cameras_against_the_truth(scene_folder, tmp_path, capsys):
+    """``--cameras file`` of the input's own poses: the gates are on (each window's record has the tracks'
+    reprojection error) and pass, the evaluation compares the cameras with the ground truth (ATE 0), and
+    ``depthsync eval`` shows them; ``--cameras tracks`` runs the odometry as an estimator."""
+    from depthsync_flows.cli import main
+    from depthsync_flows.video import run_video
+    from depthsync_storage import DepthStore
+
+    from conftest import SMALL, small_settings
+
+    store = tmp_path / "store.zarr"
+    cams = {"kind": "cameras", "name": "file", "options": {"path": str(scene_folder / "poses.txt")}}
+    r = run_video(str(scene_folder), small_settings(store, preset="known-cameras", cameras=cams).to_dict(), plain=True)
+    m = r["metrics"]
+    assert m["cameras.registered"] == SMALL["frames"] and m["cameras.ate"] < 1e-6 and m["cameras.rpe_trans"] < 1e-6
+    # the input's own poses: no camera figures, the keys of before
+    plain = run_video(str(scene_folder), small_settings(store, preset="known-cameras").to_dict(), plain=True)
+    assert not any(k.startswith("cameras.") for k in plain["metrics"])
+    v = DepthStore.open(store).video(r["video"])
+    for i in range(r["windows"]):
+        a = v.record(f"windows/{r['internals']['windows_set']}/w{i:03d}")["info"]["post"]["anchor"]
+        b = v.record(f"windows/{plain['internals']['windows_set']}/w{i:03d}")["info"]["post"]["anchor"]
+        # the gates pass the true cameras: each window anchored or not as under the input's poses (one whose
+        # few tracks reproject badly, from too little texture, may be refused by the gate before the count)
+        assert "reprojection_px" in a and "reprojection_px" not in b
+        assert a["anchored"] == b["anchored"], (a, b)
+        assert not a["anchored"] or a["reprojection_px"] < 1.0
+    np.testing.assert_array_equal(v.read(f"{r['stitched']}/depth"), v.read(f"{plain['stitched']}/depth"))
+    assert main(["eval", str(store)]) == 0
+    out = capsys.readouterr().out
+    assert "cam-ATE" in out and "cam-reg" in out
+    header = next(line for line in out.splitlines() if "cam-ATE" in line).split()
+    rows = [line.split() for line in out.splitlines() if "known-cameras" in line]
+    assert len(rows) == 2
+    with_cams = [row for row in rows if len(row) == len(header)]
+    assert len(with_cams) == 1 and with_cams[0][header.index("cam-reg")] == str(SMALL["frames"])
+    tracks = {"kind": "cameras", "name": "tracks", "options": {"window": 12, "overlap": 4}}
+    t = run_video(str(scene_folder), small_settings(store, preset="known-cameras", cameras=tracks).to_dict(),
+                  plain=True)
+    assert t["status"] == "completed" and t["cameras"]["estimator"] == "tracks"
+    assert t["metrics"]["cameras.registered"] == t["cameras"]["registered"]
