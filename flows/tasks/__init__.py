@@ -34,5 +34,9 @@ from depthsync_flows.tasks.windows import (  # noqa: F401
     windows_key,
 )
 
+from depthsync_flows import prefect_params  # noqa: E402
+
+prefect_params.install()  # the parameters Prefect records for the flows these tasks run in: credentials masked
+
 #: every task and key function imported above
 __all__ = sorted(n for n, v in dict(globals()).items() if not n.startswith("_") and not isinstance(v, type(sys)))
