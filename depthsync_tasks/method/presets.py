@@ -28,9 +28,11 @@ PRESET_DESCRIPTIONS: dict[str, str] = {
     "known-cameras": "baseline, then each frame anchored to tracks triangulated with the input's camera poses "
                      "and the anchored depth optimised by the geometry losses under those poses (half resolution, "
                      "4x the last-step lr) "
-                     "(needs poses; not the paper's method); a window whose camera mostly turns is left as predicted",
+                     "(needs poses, or --cameras: colmap on a video without them; not the paper's method); a window "
+                     "whose camera mostly turns, or whose estimated cameras are poor, is left as predicted",
     "tracked-cameras": "known-cameras without poses: the cameras by visual odometry on DIS tracks at 4x the "
-                       "processing resolution (not the paper's method; experimental)",
+                       "processing resolution, chained window to window inside the anchoring (not the paper's "
+                       "method; experimental; the same odometry as an estimator: --cameras tracks)",
 }
 
 #: run settings a preset brings with it (its tracker, the resolution the tracker sees), used where the

@@ -1,0 +1,268 @@
+"""The camera estimators (``--cameras``) measured: their cameras against the ground-truth poses, their cost,
+and ``known-cameras`` on them beside ``baseline`` and ``known-cameras`` on the true poses.
+
+For each sequence (``--sequence NAME=PATH[:FRAMES]`` or ``NAME=synthetic-walk=SEED:FRAMES``) and each
+estimator setting (``--settings``; see :data:`SETTINGS`):
+
+1. the estimator alone, in a process of its own, on the frames at the processing resolution (what the
+   run's camera task gives it) with the input's intrinsics unless the setting calibrates its own: seconds
+   and peak resident memory per 100 frames, registered frames, ATE / RPE against the ground truth
+   (``depthsync_tasks.evaluation.camera_accuracy``); its cameras are written as a ``poses.txt`` (NaN rows
+   where not registered);
+2. ``depthsync run --preset known-cameras --cameras file --cameras-option path=THAT`` (so the estimator's
+   result is the one measured in 1, with the gates of estimated cameras, ``presets.ESTIMATED_CAMERA_GATES``),
+   and ``baseline`` and ``known-cameras`` on the input's poses: AbsRel, delta1, drift (global minus
+   per-window AbsRel), and how many windows were anchored, with why the others were not.
+
+Every item is written to ``OUT/results.json`` as soon as it is done, and a rerun skips what is there
+(``--redo`` to do it again), so a killed run goes on. Run it under ``nice`` on a shared machine::
+
+    OMP_NUM_THREADS=1 nice -n 10 python -m benchmarks.cameras_eval --out benchmarks/report/cameras \\
+        --sequence tum_fr1_rpy=../shared/data/tum_fr1_rpy:300 --sequence walk_9100004=synthetic-walk=9100004:300
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: estimator settings: name -> (estimator, options, whether it is handed the input's intrinsics)
+SETTINGS: dict[str, tuple[str, dict[str, Any], bool]] = {
+    "input": ("input", {}, True),
+    "tracks": ("tracks", {}, True),
+    "colmap-global": ("colmap", {"mapper": "global"}, True),
+    "colmap-incremental": ("colmap", {"mapper": "incremental"}, True),
+    # the new user's case: no intrinsics, one SIMPLE_RADIAL camera self-calibrated by the global mapper
+    "colmap-global-selfcal": ("colmap", {"mapper": "global"}, False),
+}
+RESOLUTION = (96, 128)
+
+
+def _sequence(text: str, synthetic_root: str) -> tuple[str, str, int]:
+    name, _, rest = text.partition("=")
+    if not name or not rest:
+        raise SystemExit(f"--sequence {text!r}: expected NAME=PATH[:FRAMES] or NAME=synthetic-walk=SEED:FRAMES")
+    if rest.startswith("synthetic-walk="):
+        from depthsync_flows.benchmark import parse_dataset
+
+        ds = parse_dataset(rest, synthetic_root=synthetic_root)
+        return name, ds.path, int(ds.max_frames)
+    path, _, frames = rest.rpartition(":") if rest.rpartition(":")[2].isdigit() else (rest, "", "")
+    if not os.path.exists(path):
+        raise SystemExit(f"--sequence {text!r}: no such path {path!r}")
+    return name, os.path.abspath(path), int(frames) if frames else 10 ** 9
+
+
+def _frames(path: str, frames: int):
+    from depthsync_tasks.inputs import open_input
+
+    vi = open_input(path, resolution=RESOLUTION, max_frames=frames)
+    return np.asarray(vi.frames), np.asarray(vi.intrinsics, np.float64), np.asarray(vi.gt_poses, np.float64)
+
+
+def estimate_one(path: str, frames: int, setting: str, out_json: str, workdir: str) -> None:
+    """Stage 1 for one sequence and setting (run in a process of its own: its peak memory is its own)."""
+    from depthsync_flows import components
+    from depthsync_flows.components import ComponentSpec
+    from depthsync_tasks.evaluation.camera_accuracy import camera_accuracy
+
+    import resource
+
+    def cpu() -> float:  # the process's CPU seconds, its threads' included: less at the mercy of a shared machine
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        return ru.ru_utime + ru.ru_stime
+
+    rgb, K, gt = _frames(path, frames)
+    name, options, with_k = SETTINGS[setting]
+    cpu0 = cpu()
+    t0 = time.perf_counter()
+    if name == "input":
+        poses, reg, info = gt, np.isfinite(gt).all(axis=(1, 2)), {}
+    else:
+        est = components.load(ComponentSpec.from_dict({"kind": "cameras", "name": name, "options": options}))
+        os.makedirs(workdir, exist_ok=True)
+        found = est.estimate(rgb, K if with_k else None, workdir=workdir)
+        poses, reg, info = np.asarray(found.poses, np.float64), np.asarray(found.registered, bool), dict(found.info)
+        K = np.asarray(found.intrinsics, np.float64)
+    seconds = time.perf_counter() - t0
+    poses = np.where(reg[:, None, None], poses, np.nan)
+    txt = out_json[:-len(".json")] + ".poses.txt"
+    np.savetxt(txt, poses.reshape(len(poses), 16), fmt="%.9g")
+    acc = camera_accuracy(poses, reg, gt)
+    res = {"setting": setting, "estimator": name, "options": options, "input_intrinsics": with_k,
+           "frames": int(len(rgb)), "size": list(rgb.shape[1:3]), "seconds": seconds,
+           "seconds_per_100": 100 * seconds / max(len(rgb), 1),
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "accuracy": acc,
+           "cpu_s": cpu() - cpu0, "cpu_s_per_100": 100 * (cpu() - cpu0) / max(len(rgb), 1),
+           "K": K.tolist(), "poses_txt": txt, "why": info.get("why"),
+           "info": {k: v for k, v in info.items() if k in ("seconds", "points", "reprojection_error_px",
+                                                           "camera_params", "models", "chunks")}}
+    Path(out_json).write_text(json.dumps(res, indent=1, default=float))
+
+
+def _run_depth(path: str, frames: int, store: str, args: list[str], log: str) -> dict[str, Any]:
+    env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1"}
+    cmd = [sys.executable, "-m", "depthsync_flows.cli", "run", path, "--store", store, "--max-frames", str(frames),
+           "--json", *args]
+    t0 = time.perf_counter()
+    with open(log, "w") as fh:
+        p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=fh, text=True, env=env)
+    if p.returncode != 0:
+        return {"error": f"exit {p.returncode}: see {log}", "command": " ".join(cmd[3:])}
+    d = json.loads(p.stdout)
+    d = d[0] if isinstance(d, list) else d
+    m = d.get("metrics") or {}
+    out = {"abs_rel": m.get("depth.abs_rel"), "delta1": m.get("depth.delta1"),
+           "abs_rel_per_window": m.get("depth.per_window.abs_rel"), "seconds": time.perf_counter() - t0,
+           "command": "depthsync " + " ".join(cmd[3:])}
+    if out["abs_rel"] is not None and out["abs_rel_per_window"] is not None:
+        out["drift"] = out["abs_rel"] - out["abs_rel_per_window"]
+    out["windows"] = _windows(store, d)
+    if d.get("cameras"):
+        out["cameras"] = {k: d["cameras"].get(k) for k in ("estimator", "registered", "frames", "why")}
+    return out
+
+
+def _windows(store: str, run: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per window: anchored or not, why not, the gates' figures."""
+    from depthsync_storage import DepthStore
+
+    internals = run.get("internals") or {}
+    v = DepthStore.open(store, mode="r").video(run["video"])
+    out = []
+    for i in range(len(internals.get("window_keys") or [])):
+        rec = v.record(f"windows/{internals['windows_set']}/w{i:03d}") or {}
+        a = ((rec.get("info") or {}).get("post") or {}).get("anchor") or {}
+        out.append({k: a.get(k) for k in ("anchored", "why", "reprojection_px", "parallax_ratio",
+                                          "frames_without_pose", "triangulated")})
+    return out
+
+
+def _f(x: Any, spec: str = ".4f") -> str:
+    return "—" if x is None else format(x, spec)
+
+
+def table(results: dict[str, Any]) -> str:
+    """The report's table (markdown) from ``results.json``: one row per sequence and camera setting."""
+    head = ("| sequence | cameras | registered | ATE (cm) / path (m) | RPE per frame (cm) / GT step (cm) | CPU s / 100 "
+            "frames | peak memory (MB) | AbsRel | δ1 | drift | windows anchored |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for name, seq in results.items():
+        base = seq["depth"].get("baseline") or {}
+        lines.append(f"| {name} | `baseline` | — | — | — | — | — | {_f(base.get('abs_rel'))} | "
+                     f"{_f(base.get('delta1'))} | {_f(base.get('drift'))} | — |")
+        for s, cam in seq["cameras"].items():
+            acc = cam.get("accuracy") or {}
+            d = next((seq["depth"][k] for k in (s,) if k in seq["depth"]), {})
+            wins = d.get("windows") or []
+            anchored = f"{sum(bool(w.get('anchored')) for w in wins)} / {len(wins)}" if wins else "—"
+            ate = "—" if acc.get("ate") is None else f"{100 * acc['ate']:.2f} / {acc['gt_path']:.2f}"
+            rpe = "—" if acc.get("rpe_trans") is None else f"{100 * acc['rpe_trans']:.2f} / {100 * acc['gt_step']:.2f}"
+            cpu = cam.get("cpu_s_per_100")
+            reg = f"{acc.get('registered', '—')} / {acc.get('frames', '—')}"
+            lines.append(f"| {name} | `{s}` | {reg} | {ate} | {rpe} | {_f(cpu, '.1f')} | "
+                         f"{_f(cam.get('peak_rss_mb'), '.0f')} | {_f(d.get('abs_rel'))} | {_f(d.get('delta1'))} | "
+                         f"{_f(d.get('drift'))} | {anchored} |")
+        for k, d in seq["depth"].items():
+            if "+" in k or k.startswith("preset:"):
+                lines.append(f"| {name} | `{k}` | — | — | — | — | — | {_f(d.get('abs_rel'))} | {_f(d.get('delta1'))} | "
+                             f"{_f(d.get('drift'))} | — |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, help="folder of results.json, the poses files and the logs")
+    p.add_argument("--sequence", action="append", default=[], help="NAME=PATH[:FRAMES] or NAME=synthetic-walk=SEED:N")
+    p.add_argument("--settings", default=",".join(SETTINGS), help=f"of {', '.join(SETTINGS)}")
+    p.add_argument("--depth", default="baseline,input,tracks,colmap-global,colmap-incremental",
+                   help="the depth runs: baseline, preset:NAME, and the settings whose cameras known-cameras runs "
+                        "on ('input': on the input's poses; SETTING+pnp: its post geometry on PnP cameras instead)")
+    p.add_argument("--synthetic-root", default="synthetic", help="where walks are rendered (once)")
+    p.add_argument("--work", default=None, help="the estimators' folders and the stores (default OUT/work)")
+    p.add_argument("--redo", action="store_true")
+    p.add_argument("--one", nargs=5, metavar=("PATH", "FRAMES", "SETTING", "JSON", "WORKDIR"), help=argparse.SUPPRESS)
+    p.add_argument("--table", action="store_true", help="print the table of OUT/results.json and stop")
+    a = p.parse_args(argv)
+    if a.table:
+        print(table(json.loads((Path(a.out) / "results.json").read_text())))
+        return 0
+    if a.one:
+        estimate_one(a.one[0], int(a.one[1]), a.one[2], a.one[3], a.one[4])
+        return 0
+    settings = [s for s in a.settings.split(",") if s]
+    for s in settings:
+        if s not in SETTINGS:
+            raise SystemExit(f"--settings: unknown {s!r}; expected some of {', '.join(SETTINGS)}")
+    out = Path(a.out)
+    work = Path(a.work or out / "work")
+    out.mkdir(parents=True, exist_ok=True)
+    work.mkdir(parents=True, exist_ok=True)
+    res_path = out / "results.json"
+    results: dict[str, Any] = json.loads(res_path.read_text()) if res_path.is_file() else {}
+
+    def save() -> None:
+        tmp = res_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(results, indent=1, default=float))
+        os.replace(tmp, res_path)
+
+    for text in a.sequence:
+        name, path, frames = _sequence(text, a.synthetic_root)
+        seq = results.setdefault(name, {"path": path, "frames": frames, "cameras": {}, "depth": {}})
+        for s in settings:
+            if s in seq["cameras"] and not a.redo:
+                continue
+            j = str(work / f"{name}.{s}.json")
+            if os.path.isfile(j) and not a.redo:  # an estimate a killed run finished after it was killed
+                seq["cameras"][s] = json.loads(Path(j).read_text())
+                save()
+                continue
+            t0 = time.time()
+            proc = subprocess.Popen([sys.executable, "-m", "benchmarks.cameras_eval", "--out", a.out, "--one", path,
+                                     str(frames), s, j, str(work / f"{name}.{s}.colmap")])
+            _, status, ru = os.wait4(proc.pid, 0)
+            if status != 0 or not os.path.isfile(j):
+                seq["cameras"][s] = {"error": f"exit status {status}"}
+            else:
+                seq["cameras"][s] = {**json.loads(Path(j).read_text()), "child_peak_rss_mb": ru.ru_maxrss / 1024,
+                                     "wall_s": time.time() - t0, "child_cpu_s": ru.ru_utime + ru.ru_stime,
+                                     "load_avg": os.getloadavg()[0]}
+            save()
+            print(name, s, json.dumps(seq["cameras"][s].get("accuracy")), flush=True)
+        for d in [x for x in a.depth.split(",") if x]:
+            if d in seq["depth"] and not a.redo:
+                continue
+            store = str(work / f"{name}.zarr")
+            log = str(work / f"{name}.depth.{d}.log")
+            setting, _, variant = d.partition("+")
+            if d == "baseline" or d.startswith("preset:"):
+                args = ["--preset", d.split(":", 1)[-1]]
+            elif setting == "input":
+                args = ["--preset", "known-cameras"]
+            else:
+                cam = seq["cameras"].get(setting) or {}
+                if not cam.get("poses_txt"):
+                    seq["depth"][d] = {"error": f"no cameras for {setting}"}
+                    save()
+                    continue
+                args = ["--preset", "known-cameras", "--cameras", "file", "--cameras-option",
+                        f"path={cam['poses_txt']}", "--cameras-option", "format=poses"]
+            if variant == "pnp":  # the post geometry's cameras by PnP on the anchored depth, not the estimator's
+                args += ["--set", "geometry.poses=pnp"]
+            elif variant:
+                raise SystemExit(f"--depth {d!r}: the only variant is +pnp")
+            seq["depth"][d] = _run_depth(path, frames, store, args, log)
+            save()
+            print(name, d, {k: seq["depth"][d].get(k) for k in ("abs_rel", "delta1", "drift", "error")}, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
