@@ -70,7 +70,10 @@ def load(spec: ComponentSpec | dict[str, Any]) -> Any:
     with _LOCK:
         obj = _INSTANCES.get(key)
         if obj is None:
-            obj = registry().create(spec.kind, spec.name, **spec.options)
+            from depthsync_flows import validate  # (validate imports this module)
+
+            reg = registry()
+            obj = validate.constructed(spec, lambda: reg.create(spec.kind, spec.name, **spec.options))
             if spec.kind == "model" and hasattr(obj, "eval"):
                 obj.eval()
             _INSTANCES[key] = obj

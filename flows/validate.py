@@ -17,6 +17,8 @@ sampling) runs in a watched thread, and when it has not returned after that long
 the one line ``... failed on video Y: no answer after N s ...`` (exit status 3). Python cannot stop a
 thread, so the hung call is abandoned: it keeps running in its daemon thread, holding what it holds,
 until the process exits. Unset or ``0``: no limit (the calls run in the task's own thread, as before).
+The same limit holds for building a plugin's component (:func:`constructed`, from
+``components.load``): a constructor that hangs ends in one line too.
 """
 from __future__ import annotations
 
@@ -126,6 +128,35 @@ def watched(spec: ComponentSpec, video_id: str, fn: Callable[..., Any], *args: A
     if worker.is_alive():
         raise failure(spec, video_id, f"no answer after {limit:g} s ({TIMEOUT_ENV}); the call is abandoned "
                                       f"and this video's task ends")
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
+
+
+def constructed(spec: ComponentSpec, build: Callable[[], Any]) -> Any:
+    """``build()``, the plugin's constructor (its factory called with its options), within
+    :func:`plugin_timeout`, as :func:`watched` runs a call: a constructor that hangs (weights read from
+    a stalled mount, a download that never ends) ends in one :class:`PluginFailure` line instead of
+    holding the command, or its video and lease, for ever."""
+    limit = plugin_timeout()
+    if limit is None:
+        return build()
+    state, box = _thread_state(), {}
+    context = contextvars.copy_context()
+
+    def work() -> None:
+        try:
+            with state():
+                box["value"] = context.run(build)
+        except BaseException as exc:  # handed to the waiting thread
+            box["error"] = exc
+
+    worker = threading.Thread(target=work, name=f"depthsync-build-{spec.name}", daemon=True)
+    worker.start()
+    worker.join(limit)
+    if worker.is_alive():
+        raise PluginFailure(f"{_label(spec)} was not built: its constructor gave no answer after {limit:g} s "
+                            f"({TIMEOUT_ENV}); the call is abandoned", spec.kind, spec.name, _package(spec))
     if "error" in box:
         raise box["error"]
     return box["value"]
@@ -266,5 +297,5 @@ def is_plugin_error(exc: BaseException) -> bool:
     return isinstance(exc, PluginError)
 
 
-__all__ = ["TIMEOUT_ENV", "attributed", "call", "failure", "is_plugin_error", "normals", "plugin_timeout", "tracks",
-           "watched", "window"]
+__all__ = ["TIMEOUT_ENV", "attributed", "call", "constructed", "failure", "is_plugin_error", "normals",
+           "plugin_timeout", "tracks", "watched", "window"]

@@ -106,3 +106,60 @@ def test_a_hung_tracker_ends_the_run_with_exit_3(monkeypatch, capsys, tmp_path, 
     assert last.startswith("depthsync: error: tracker 'hangs' (package ")
     assert "failed on video room: no answer after 3 s" in last
     assert took < 120, took
+
+
+class _BuildHangs:
+    """A tracker whose constructor never returns (weights on a stalled mount)."""
+
+    name, version = "build-hangs", "1"
+
+    def __init__(self):
+        _RELEASE.wait(120)
+
+    def track(self, rgb):  # pragma: no cover - never built
+        raise AssertionError("built")
+
+
+class _HangingConstructorPlugin:
+    @hookimpl
+    def depthsync_register_trackers(self):
+        return [Registration("build-hangs", "1", _BuildHangs)]
+
+
+@pytest.fixture
+def hanging_constructor(monkeypatch):
+    monkeypatch.setenv(DISABLE_AUTOLOAD_ENV, "1")
+    components.clear()
+    monkeypatch.setattr(components, "_REGISTRY", get_registry(get_plugin_manager(extra=[_HangingConstructorPlugin()])))
+    yield ComponentSpec("tracker", "build-hangs", {})
+    components.clear()
+
+
+def test_a_hung_constructor_ends_in_one_line_after_the_limit(monkeypatch, hanging_constructor):
+    """``components.load`` (what every task and the command line's checks build plugins with) gives up on
+    a constructor after the limit; nothing half-built is kept for the next caller."""
+    monkeypatch.setenv(validate.TIMEOUT_ENV, "0.5")
+    t0 = time.perf_counter()
+    with pytest.raises(PluginFailure) as err:
+        components.load(hanging_constructor)
+    took = time.perf_counter() - t0
+    assert 0.5 <= took < 3, took
+    line = str(err.value)
+    assert "\n" not in line and line.startswith("tracker 'build-hangs' (package ")
+    assert "was not built: its constructor gave no answer after 0.5 s (DEPTHSYNC_PLUGIN_TIMEOUT)" in line
+    assert not components.built("tracker")
+
+
+def test_a_hung_constructor_stops_the_command_before_any_flow(monkeypatch, capsys, tmp_path, scene_folder,
+                                                              hanging_constructor):
+    monkeypatch.setenv(validate.TIMEOUT_ENV, "1")
+    t0 = time.perf_counter()
+    rc = cli.main(["run", str(scene_folder), "--model", "toy-svd", "--resolution", "64x64", "--tracker",
+                   "build-hangs", "--store", str(tmp_path / "s.zarr")])
+    took = time.perf_counter() - t0
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert rc == 2, err
+    assert len(err) == 1 and err[0].startswith("depthsync: error: --tracker 'build-hangs': tracker 'build-hangs' "), err
+    assert "its constructor gave no answer after 1 s" in err[0]
+    assert took < 30, took
+    assert not (tmp_path / "s.zarr").exists() or not any((tmp_path / "s.zarr").iterdir())
