@@ -159,3 +159,39 @@ def test_an_export_whose_files_exceed_the_disk_is_refused(tmp_path, monkeypatch)
     monkeypatch.setattr(resolution, "available_memory", lambda: 1 << 60)
     with pytest.raises(ExportError, match="on disk"):
         check_export_size("clip", 10**9, (480, 640), (96, 128), ["npz"], str(tmp_path / "a" / "b"))
+
+
+# (a) in a collection without --strict -----------------------------------------------------------------
+def test_a_collection_without_strict_bounds_every_input_and_runs_the_others(tmp_path, memory, monkeypatch, capsys):
+    """Each input gets the bound; one that would not fit is a failed row naming it, the others go to the
+    flow, and the command ends as a collection with failures does: the summary, one error line, exit 3."""
+    import json
+
+    from depthsync_flows import collection
+
+    strip, ok, wide = _strip(tmp_path, 8, 40000), _strip(tmp_path, 48, 64), _strip(tmp_path, 16, 30000)
+    ran: list[list[str]] = []
+
+    def run(sources, settings, runner="local", batch=0):  # the flow's part, as collection.run answers it
+        ran.append(list(sources))
+        return [{**collection._row(s, s.rsplit("/", 1)[-1], None, 0.0, ""), "status": "completed", "error": None}
+                for s in sources]
+
+    monkeypatch.setattr(collection, "run", run)
+    rc = cli.main(["collection", str(strip), str(ok), str(wide), "--model", "depthsync-small", "--json",
+                   "--store", str(tmp_path / "s.zarr")])
+    out, err = capsys.readouterr()
+    assert rc == 3, err
+    assert ran == [[str(ok)]]
+    rows = json.loads(out)
+    assert [r["source"] for r in rows] == [str(strip), str(ok), str(wide)]  # the inputs' order
+    assert [r["status"] for r in rows] == ["failed", "completed", "failed"]
+    assert "8x40000" in rows[0]["error"] and "96x480000" in rows[0]["error"] and "GiB" in rows[0]["error"]
+    assert "16x30000" in rows[2]["error"]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("depthsync: error: 2 of 3 videos failed: ") and str(strip) in last and str(wide) in last
+    assert "Traceback" not in err
+
+    ran.clear()  # nothing that fits: no flow at all
+    assert cli.main(["collection", str(strip), "--model", "depthsync-small", "--store", str(tmp_path / "s.zarr")]) == 3
+    assert ran == []

@@ -69,7 +69,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, metavar="FILE", help="configuration overrides, JSON or TOML")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one configuration value")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--runner", default="local", help="local (default), dask (local cluster) or dask://HOST:PORT")
+    p.add_argument("--runner", default="local", help="local (default), dask (local cluster), dask://HOST:PORT or "
+                   "dask+tls://HOST:PORT (a TLS scheduler; certificates from Dask's configuration)")
     p.add_argument("--always-flow", action="store_true",
                    help="start the Prefect flow even when the store already holds every result of the run "
                         "(by default such a run is answered from the store, without starting Prefect)")
@@ -270,6 +271,30 @@ def check_input(path: str, strict: bool = False, settings=None) -> None:
                          "a folder of frames") from None
 
 
+def memory_refusal(path: str, settings) -> str | None:
+    """Finding 8's allocation bound for one input of a collection run without ``--strict``: the reason
+    (the line :func:`check_memory` gives) when one window at the size the input would be processed at
+    needs more memory than there is, or when a frame's header states more pixels than a frame may have
+    (checked first, so no frame is read that would not fit), else None. An input that cannot be opened
+    is left to the flow, which reports it as before."""
+    from depthsync_tasks.inputs import InputError, open_input
+    from depthsync_tasks.inputs import check_input as check_frames
+
+    try:
+        check_frames(path, strict=False)
+        first = open_input(path, max_frames=1)
+    except InputError as exc:
+        return " ".join(str(exc).split())
+    except Exception:
+        return None
+    try:
+        check_memory(path, tuple(first.frames.shape[1:3]), settings.resolution, settings.model,
+                     settings.method().window.size)
+    except UsageError as exc:
+        return str(exc)
+    return None
+
+
 def _check_guidance_applies(name: str, cfg) -> None:
     """In-loop guidance asked of a regression base model (its factory says ``kind = "regression"``)
     is refused before any flow starts, with the sampler's one-line reason."""
@@ -310,8 +335,10 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
         DepthStore.open(store)
     except StoreError as exc:
         raise UsageError(str(exc)) from None
-    if args.runner not in ("local", "dask") and not re.fullmatch(r"dask://[^:/\s]+:\d+", args.runner):
-        raise UsageError(f"--runner {args.runner!r}: expected local, dask or dask://HOST:PORT")
+    if args.runner not in ("local", "dask") and not re.fullmatch(r"dask(\+tls)?://[^:/\s]+:\d+", args.runner):
+        raise UsageError(f"--runner {args.runner!r}: expected local, dask, dask://HOST:PORT or dask+tls://HOST:PORT")
+    if args.runner.startswith("dask+tls://"):
+        check_dask_tls(args.runner)
     from depthsync_storage import normalise_url
 
     resolution = check_resolution(parse_resolution(args.resolution), model, cfg.window.size, args.resolution)
@@ -328,6 +355,33 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
         stride=parse_int(args.stride, "--stride") or 1,
         max_frames=parse_int(args.max_frames, "--max-frames"),
     )
+
+
+#: the Dask settings a ``dask+tls://`` runner's client needs, and the environment variables that set them
+DASK_TLS = {"distributed.comm.tls.ca-file": "DASK_DISTRIBUTED__COMM__TLS__CA_FILE",
+            "distributed.comm.tls.client.cert": "DASK_DISTRIBUTED__COMM__TLS__CLIENT__CERT",
+            "distributed.comm.tls.client.key": "DASK_DISTRIBUTED__COMM__TLS__CLIENT__KEY"}
+
+
+def check_dask_tls(runner: str) -> None:
+    """``--runner dask+tls://HOST:PORT``: the client's certificates come from Dask's own configuration
+    (:data:`DASK_TLS`, e.g. its environment variables); each must name a readable file."""
+    import dask.config
+
+    seen = dask.config.collect()  # the configuration files and the environment as they are now
+
+    def value(key: str):
+        return dask.config.get(key, None) or dask.config.get(key, None, config=seen)
+
+    missing = [env for key, env in DASK_TLS.items() if not value(key)]
+    if missing:
+        raise UsageError(f"--runner {runner}: a TLS scheduler needs Dask's TLS settings for this client; "
+                         f"expected {', '.join(missing)} (or distributed.comm.tls.* in a Dask configuration file)")
+    for key, env in DASK_TLS.items():
+        path = str(value(key))
+        if not os.access(path, os.R_OK):
+            raise UsageError(f"--runner {runner}: {env} (distributed.comm.tls) {path!r}: no such readable file; "
+                             "expected a PEM file")
 
 
 def run_defaults(args: argparse.Namespace, preset: str) -> tuple[str, dict[str, Any], Any]:
