@@ -92,3 +92,22 @@ def test_far_clamp_and_conversion():
     np.testing.assert_allclose(d, [50.0, 50.0, 1.0])
     with pytest.raises(ValueError, match="no valid pixel"):
         metric_errors(lambda s, e: np.ones((e - s, 2, 2)), lambda s, e: np.zeros((e - s, 2, 2)), 3, 1.0, 0.0)
+
+
+def test_a_frame_mask_counts_only_those_frames():
+    gt = _video(T=8, seed=4)
+    values = (0.5 / np.where(gt > 0, gt, 2.0)).astype(np.float32)
+    values[4:] *= 2.0  # the second half's depth is half the truth
+    read_v, read_g = (lambda s, e: values[s:e]), (lambda s, e: gt[s:e])
+    first = np.arange(8) < 4
+    good = metric_errors(read_v, read_g, 8, 2.0, 0.0, chunk=3, frames=first)
+    bad = metric_errors(read_v, read_g, 8, 2.0, 0.0, chunk=3, frames=~first)
+    assert good["unaligned"]["abs_rel"] < 1e-5 and bad["unaligned"]["abs_rel"] == pytest.approx(0.5, rel=1e-4)
+    assert good["valid_pixels"] + bad["valid_pixels"] == int((gt > 0).sum())
+    with pytest.raises(ValueError, match="bool mask of the 8 frames"):
+        metric_errors(read_v, read_g, 8, 2.0, 0.0, frames=np.ones(3, bool))
+
+
+def test_the_anchored_frames_are_the_anchored_windows_merged():
+    m = pose_map(_records(1.0, 0.0, [True, True, False, True]), [(0, 10), (7, 17), (14, 24), (21, 31)])
+    assert m["anchored_frames"] == [[0, 17], [21, 31]]

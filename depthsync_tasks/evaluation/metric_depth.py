@@ -44,22 +44,30 @@ def _chunks(T: int, chunk: int):
 
 def metric_errors(read_values: Reader, read_gt: Reader, T: int, scale: float, shift: float, *,
                   space: str = "disparity", min_disparity: float = 0.01, chunk: int = 64,
-                  max_ratios: int = 1 << 22) -> dict[str, Any]:
+                  max_ratios: int = 1 << 22, frames: np.ndarray | None = None) -> dict[str, Any]:
     """AbsRel, delta1 and RMSE of the stitched ``values`` (read ``read_values(a, b)`` -> ``[b-a,H,W]``)
     converted with ``scale`` and ``shift`` (``method.metric_units.pose_map``) against the ground-truth
     depth (``read_gt``, 0 or non-finite = invalid), unaligned and after one median scale per video.
 
+    ``frames`` (bool ``[T]``): only these frames' pixels count (the far clamp is still the whole video's).
+
     Returns ``{"unaligned": {...}, "scale_only": {..., "scale"}, "max_depth", "valid_pixels"}``."""
     if space not in ("disparity", "depth"):
         raise ValueError(f"metric_errors: space must be 'disparity' or 'depth', got {space!r}")
+    keep = np.ones(T, bool) if frames is None else np.asarray(frames, bool)
+    if keep.shape != (T,):
+        raise ValueError(f"metric_errors: frames must be a bool mask of the {T} frames, got shape {keep.shape}")
+
+    def valid_of(a: int, b: int, g: np.ndarray) -> np.ndarray:
+        return np.isfinite(g) & (g > 0) & keep[a:b, None, None]
+
     top, n = -np.inf, 0
     for a, b in _chunks(T, chunk):
         x = scale * np.asarray(read_values(a, b), np.float64) + shift
         finite = x[np.isfinite(x)]
         if finite.size:
             top = max(top, float(finite.max()))
-        g = np.asarray(read_gt(a, b))
-        n += int((np.isfinite(g) & (g > 0)).sum())
+        n += int(valid_of(a, b, np.asarray(read_gt(a, b))).sum())
     if n == 0:
         raise ValueError("metric_errors: the ground truth has no valid pixel (every depth is 0 or not finite)")
     far = far_depth(top, space, min_disparity)
@@ -67,7 +75,7 @@ def metric_errors(read_values: Reader, read_gt: Reader, T: int, scale: float, sh
     plain, sq, ratios, seen = ErrorSums(), 0.0, [], 0
     for a, b in _chunks(T, chunk):
         g = np.asarray(read_gt(a, b), np.float32)
-        valid = np.isfinite(g) & (g > 0)
+        valid = valid_of(a, b, g)
         p = converted_depth(read_values(a, b), scale, shift, space, far)[valid]
         gv = g[valid]
         plain.add(p, gv)
@@ -79,7 +87,7 @@ def metric_errors(read_values: Reader, read_gt: Reader, T: int, scale: float, sh
     scaled, sq_s = ErrorSums(), 0.0
     for a, b in _chunks(T, chunk):
         g = np.asarray(read_gt(a, b), np.float32)
-        valid = np.isfinite(g) & (g > 0)
+        valid = valid_of(a, b, g)
         p = s * converted_depth(read_values(a, b), scale, shift, space, far)[valid]
         scaled.add(p, g[valid])
         sq_s += float(((p.astype(np.float64) - g[valid]) ** 2).sum())

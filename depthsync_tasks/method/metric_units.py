@@ -52,9 +52,10 @@ def pose_map(records: Sequence[dict[str, Any] | None], windows: Sequence[Sequenc
 
     Returns ``{"scale", "shift"}`` with ``anchored = scale * values + shift`` (``1/a``, ``-b/a`` of the
     anchoring's map), ``"anchored_windows"``, ``"windows"``, ``"left_as_predicted"`` (the indices of the
-    windows not anchored) and ``"from_frame"`` (the first frame of the first anchored window: frames before
-    it are the model's own range). A window whose recorded map is not the video's (a store damaged or
-    made by another version) is an error naming it."""
+    windows not anchored), ``"anchored_frames"`` (``[start, end)`` spans of the anchored windows' frames,
+    merged: the frames whose units rest on their own cameras) and ``"from_frame"`` (the first frame of the first
+    anchored window: frames before it are the model's own range). A window whose recorded map is not the
+    video's (a store damaged or made by another version) is an error naming it."""
     if len(records) != len(windows):
         raise ValueError(f"pose_map: {len(records)} anchoring records for {len(windows)} windows; expected one each")
     first = next((i for i, r in enumerate(records) if r and r.get("anchored") and r.get("map") is not None), None)
@@ -74,6 +75,14 @@ def pose_map(records: Sequence[dict[str, Any] | None], windows: Sequence[Sequenc
             raise ValueError(f"pose_map: window {i}'s anchoring map {list(m)} differs from window {first}'s "
                              f"{[a, b]}; expected every window to share the first anchored window's map")
     left = [i for i, r in enumerate(records) if not (r and r.get("anchored"))]
+    spans: list[list[int]] = []  # the frames of the anchored windows, merged
+    for i, (s, e) in enumerate(windows):
+        if i not in left:
+            if spans and int(s) <= spans[-1][1]:
+                spans[-1][1] = max(spans[-1][1], int(e))
+            else:
+                spans.append([int(s), int(e)])
     return {"scale": 1.0 / a, "shift": -b / a, "anchored_windows": len(records) - len(left),
             "windows": len(records), "left_as_predicted": left, "from_frame": int(windows[first][0]),
+            "anchored_frames": spans,
             "formula": "value in the cameras' units = scale * stitched value + shift"}

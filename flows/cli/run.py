@@ -112,6 +112,9 @@ def units_line(store: str, video: str, stitched: str, m: dict[str, Any]) -> str 
     if isinstance(m.get("metric.unaligned.abs_rel"), float):
         line += (f"; AbsRel {m['metric.unaligned.abs_rel']:.4f} unaligned, "
                  f"{m['metric.scale_only.abs_rel']:.4f} scale-only (affine {m.get('depth.abs_rel', float('nan')):.4f})")
+        if isinstance(m.get("metric.anchored_frames.unaligned.abs_rel"), float) and pm["left_as_predicted"]:
+            line += (f"; {m['metric.anchored_frames.unaligned.abs_rel']:.4f} unaligned over the "
+                     f"{int(m['metric.anchored_frames.frames'])} frames of anchored windows")
     return line + "; export it with --anchors poses"
 
 

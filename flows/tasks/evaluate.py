@@ -93,9 +93,25 @@ def metric_in_units(v: VideoGroup, stitch_path: str, pred_path: str, frames_ref:
     except ValueError as exc:
         return {"error": " ".join(str(exc).split()), "units": pm["said"]}
     depth = result.get("depth") or {}
+    spans = pm.get("anchored_frames")
+    if spans is not None:  # the frames whose units rest on their own window's cameras, and the others
+        own = np.zeros(T, bool)
+        for s, e in spans:
+            own[int(s):min(int(e), T)] = True
+        for name, mask in (("anchored_frames", own), ("other_frames", ~own)):
+            if mask.any():
+                try:
+                    errs[name] = {**metric_errors(lambda a, b: v.read(pred_path, slice(a, b)),
+                                                  lambda a, b: v.read(gt_path, slice(a, b)), T, pm["scale"],
+                                                  pm["shift"], space=space, min_disparity=min_disparity,
+                                                  chunk=EVAL_CHUNK, frames=mask),
+                                  "frames": int(mask.sum())}
+                except ValueError as exc:  # no valid ground truth in those frames
+                    errs[name] = {"error": " ".join(str(exc).split()), "frames": int(mask.sum())}
     return {**errs, "affine": {"abs_rel": depth.get("abs_rel"), "delta1": depth.get("delta1")},
             "units": pm["said"], "unit": pm["unit"], "is_metric": bool(pm["metric"]), "cameras": pm["cameras"],
-            "from_frame": pm["from_frame"], "anchored_windows": pm["anchored_windows"], "windows": pm["windows"]}
+            "from_frame": pm["from_frame"], "anchored_windows": pm["anchored_windows"], "windows": pm["windows"],
+            "anchored_spans": spans}
 
 
 def streamed_metrics(
