@@ -396,3 +396,12 @@ def s3_endpoint():
         yield env
     finally:
         server.stop()
+
+
+def pytest_unconfigure(config):
+    """The interpreter's teardown after the suite logs what it collects (an aiohttp session of s3fs left
+    unclosed) through Prefect's console handler, whose stream, pytest's capture, is closed by then: a
+    ``--- Logging error ---`` traceback. The command line's own teardown applies (issue 40, finding 14)."""
+    from depthsync_flows.cli import shutdown
+
+    shutdown.quiet_teardown()

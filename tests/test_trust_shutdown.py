@@ -124,3 +124,39 @@ def test_successful_runs_end_without_tracebacks(tmp_path, scene_folder):
     # a flow (the one that waited answers from the store without one)
     assert text.count("Exception during reset (server start)") >= 3, text[-3000:]
     assert "Error flushing 1 events (server exit)" in text, text[-3000:]  # (a server stopped with SIGTERM)
+
+
+#: a process whose Prefect console handlers write to a stream closed since (pytest's capture at the end of
+#: a suite), that leaves an aiohttp session unclosed (as s3fs's clients are) for the interpreter's teardown
+_UNCLOSED = """
+import asyncio, io, logging, sys
+import aiohttp
+from prefect.logging.configuration import ensure_logging_setup
+ensure_logging_setup()
+closed = io.StringIO()
+for h in logging.getLogger().handlers:
+    if isinstance(h, logging.StreamHandler):
+        h.stream = closed
+closed.close()
+KEEP = []
+async def make():
+    KEEP.append(aiohttp.ClientSession())
+loop = asyncio.new_event_loop()
+loop.run_until_complete(make())
+KEEP.append(loop)
+if sys.argv[1] == "quiet":
+    from depthsync_flows.cli import shutdown
+    shutdown.quiet_teardown()
+"""
+
+
+@pytest.mark.parametrize("teardown", ["as before", "quiet"])
+def test_the_teardown_prints_no_logging_error(teardown):
+    """What ``tests/conftest.py`` (``pytest_unconfigure``) and the command line do at the end:
+    :func:`shutdown.quiet_teardown`. Without it the case shows the suite's ``--- Logging error ---``."""
+    p = subprocess.run([sys.executable, "-c", _UNCLOSED, teardown], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    if teardown == "quiet":
+        assert "--- Logging error ---" not in p.stderr and "Traceback" not in p.stderr, p.stderr[-3000:]
+    else:  # the case reproduces what the suite printed
+        assert "--- Logging error ---" in p.stderr and "Unclosed client session" in p.stderr, p.stderr[-3000:]
