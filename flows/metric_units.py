@@ -43,10 +43,10 @@ def pose_metric_record(v: VideoGroup, windows_set: str, windows: list[tuple[int,
 
 def pose_metric(v: VideoGroup, stitch_path: str) -> dict[str, Any] | None:
     """The stitched result's ``metric`` record (see :func:`pose_metric_record`): as the stitch wrote it,
-    else made from its windows' records (a result stitched before the record existed); None when the
-    result is not anchored to cameras."""
+    else made from its windows' records (a result stitched before the record, or its ``anchored_frames``,
+    existed); None when the result is not anchored to cameras."""
     attrs = v.read_attrs(stitch_path) or {}
-    if "metric" in attrs:
+    if "metric" in attrs and (attrs["metric"] is None or "anchored_frames" in attrs["metric"]):
         return attrs["metric"]
     wins = [tuple(int(x) for x in w) for w in attrs.get("windows") or []]
     if not wins or not attrs.get("windows_set"):
