@@ -15,7 +15,7 @@ Inputs: a held-out synthetic walk (seed 9,400,001, 1000 frames, never used for a
 RedKitchen (600 frames, evaluation only). Each job writes one JSON file under ``--out`` (resume: a job whose
 file exists is skipped; two workers can share a queue, a job is claimed by creating ``NAME.lock``).
 
-    python -m benchmarks.studies.oracle.competence [--plan all|table|gain] \\
+    python -m benchmarks.studies.oracle.competence [--plan all|table|gain|property] \\
         [--out benchmarks/studies/oracle/results/competence]
     python -m benchmarks.studies.oracle.competence --list      # the jobs and whether each is done
 """
@@ -64,24 +64,35 @@ def plan(name: str) -> list[tuple[str, str, float, int]]:
     w, s = "walk", "7scenes"
     cheap = ["baseline", "post-scale", "scale", "scale-auto", "lite", "lite-auto"]
     t1 = [(w, v, 1.0, 1000) for v in cheap] + [(s, v, 1.0, 600) for v in cheap]
-    t2 = [(w, "paper-auto", 1.0, 450), (w, "paper", 1.0, 450), (s, "paper-auto", 1.0, 450), (s, "paper", 1.0, 450),
-          (w, "fast-auto", 1.0, 1000), (s, "fast-auto", 1.0, 600), (w, "fast", 1.0, 450), (s, "fast", 1.0, 450)]
+    t2 = [(w, "paper-auto", 1.0, 450), (s, "paper-auto", 1.0, 450), (w, "fast-auto", 1.0, 1000),
+          (s, "fast-auto", 1.0, 600), (w, "paper", 1.0, 450), (s, "paper", 1.0, 450)]
+    t3 = [(w, "geometry", 1.0, 450), (w, "post-both", 1.0, 450), (w, "fast", 1.0, 450), (s, "geometry", 1.0, 450),
+          (s, "post-both", 1.0, 450), (s, "fast", 1.0, 450)]
+    t4 = [(w, "post-geometry", 1.0, 450), (s, "post-geometry", 1.0, 450), (w, "paper-auto", 1.0, 1000)]
     g1 = [(w, v, e, 1000) for e in GAIN_ERRORS for v in ("baseline", "scale-auto", "post-scale")]
-    g2 = [(w, "paper-auto", e, 450) for e in GAIN_ERRORS]
-    t3 = [(w, "geometry", 1.0, 450), (s, "geometry", 1.0, 450), (w, "post-both", 1.0, 450), (s, "post-both", 1.0, 450),
-          (w, "paper-auto", 1.0, 1000), (w, "post-geometry", 1.0, 450), (s, "post-geometry", 1.0, 450)]
-    g3 = [(w, "paper", e, 450) for e in GAIN_ERRORS]
+    g2 = [(w, "fast-auto", e, 1000) for e in GAIN_ERRORS]
+    g3 = [(w, "paper-auto", e, 450) for e in (0.25, 2.0, 4.0)]
+    g4 = [(w, "paper-auto", e, 450) for e in (0.0, 0.5, 3.0)] + [(w, "paper", e, 450) for e in GAIN_ERRORS]
     if name == "table":
-        return t1 + t2 + t3
+        return t1 + t2 + t3 + t4
     if name == "gain":
-        return g1 + g2 + g3
+        return g1 + g2 + g3 + g4
     if name == "all":
-        return t1 + t2 + g1 + g2 + t3 + g3
+        return t1 + g1 + t2 + g2 + t3 + g3 + t4 + g4
     raise SystemExit(f"competence: --plan {name!r}: expected table, gain or all")
 
 
-def job_name(inp: str, variant: str, error: float, length: int) -> str:
-    return f"{inp}_{variant}_e{error:g}_n{length}"
+#: the property study: the frozen setting with one or two of its choices undone (label -> oracle options)
+PROPERTY = {"shared0.5": {"shared": 0.5}, "shared0.5-walk-as-was": {"shared": 0.5, "walk_memory": 0.0},
+            "walk-as-was": {"walk_memory": 0.0}}
+
+
+def property_plan() -> list[tuple[str, str, float, int, str]]:
+    return [("walk", v, 1.0, 1000, k) for k in PROPERTY for v in ("baseline", "scale-auto")]
+
+
+def job_name(inp: str, variant: str, error: float, length: int, changed: str | None = None) -> str:
+    return f"{inp}_{variant}_e{error:g}_n{length}" + (f"_{changed}" if changed else "")
 
 
 def load_input(inp: str, data_root: Path | None) -> dict:
@@ -118,7 +129,8 @@ def evaluate(d: np.ndarray, data: dict, wins: list[tuple[int, int]]) -> dict:
             "disparity_corr": cons["disparity_corr"], "windows": len(wins)}
 
 
-def run_job(inp: str, variant: str, error: float, length: int, data: dict, tracks_cache: dict) -> dict:
+def run_job(inp: str, variant: str, error: float, length: int, data: dict, tracks_cache: dict,
+            changed: str | None = None) -> dict:
     from depthsync_plugins.builtin.oracle import OracleDepthModel
     from depthsync_tasks.method.presets import get_preset
     from depthsync_tasks.method.stitching import stitch_windows
@@ -126,7 +138,13 @@ def run_job(inp: str, variant: str, error: float, length: int, data: dict, track
     from depthsync_tasks.tracking import LucasKanadeTracker
 
     n = min(length, data["rgb"].shape[0])
-    model = OracleDepthModel(frames=data["rgb"][:n], gt_depth=data["depth"][:n], setting="depthcrafter", error=error)
+    if changed is None:
+        oracle = {"setting": "depthcrafter", "error": error}
+    else:  # the frozen setting written out, with the property study's change
+        from depthsync_tasks.models.oracle import SETTINGS
+
+        oracle = {**SETTINGS["depthcrafter"], **PROPERTY[changed], "error": error}
+    model = OracleDepthModel(frames=data["rgb"][:n], gt_depth=data["depth"][:n], **oracle)
     rgb = torch.from_numpy(data["rgb"][:n]).permute(0, 3, 1, 2).float().div(255.0)
     preset, changes = VARIANTS[variant]
     cfg = get_preset(preset).override({"window.size": 90, "window.overlap": 30, **changes})
@@ -149,7 +167,7 @@ def run_job(inp: str, variant: str, error: float, length: int, data: dict, track
         res[str(wins[-1][1])] = evaluate(d, data, wins)
     iters = [int(s["scale"]["iters"]) for r in out.results for s in r.info["steps"] if "scale" in s]
     return {"input": data["label"], "variant": variant, "preset": preset, "changes": changes, "error": error,
-            "run_frames": n, "oracle": {"setting": "depthcrafter", "error": error},
+            "run_frames": n, "oracle": oracle, "changed": changed,
             "model": "oracle (an instrument for testing the method, not a depth estimator)",
             "seconds": seconds, "scale_iters": iters, "lengths": res, "host": socket.gethostname()}
 
@@ -176,7 +194,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = plan(args.plan)
+    jobs = property_plan() if args.plan == "property" else [(*j, None) for j in plan(args.plan)]
     if args.list:
         for j in jobs:
             name = job_name(*j)
@@ -189,8 +207,8 @@ def main(argv=None) -> int:
     root = data_root(args.data_root, "competence")
     inputs: dict[str, dict] = {}
     tracks: dict[str, dict] = {}
-    for inp, variant, error, length in jobs:
-        name = job_name(inp, variant, error, length)
+    for inp, variant, error, length, changed in jobs:
+        name = job_name(inp, variant, error, length, changed)
         path, lock = out / f"{name}.json", out / f"{name}.lock"
         if path.exists():
             continue
@@ -205,7 +223,7 @@ def main(argv=None) -> int:
         try:
             if inp not in inputs:
                 inputs[inp], tracks[inp] = load_input(inp, root), {}
-            row = run_job(inp, variant, error, length, inputs[inp], tracks[inp])
+            row = run_job(inp, variant, error, length, inputs[inp], tracks[inp], changed)
             row["command"] = "python -m benchmarks.studies.oracle.competence " + " ".join(
                 argv if argv is not None else sys.argv[1:])
             tmp = path.with_suffix(".tmp")
