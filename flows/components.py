@@ -70,14 +70,37 @@ def load(spec: ComponentSpec | dict[str, Any]) -> Any:
     with _LOCK:
         obj = _INSTANCES.get(key)
         if obj is None:
-            from depthsync_flows import validate  # (validate imports this module)
-
             reg = registry()
-            obj = validate.constructed(spec, lambda: reg.create(spec.kind, spec.name, **spec.options))
+            obj = _constructed(spec, lambda: reg.create(spec.kind, spec.name, **spec.options))
             if spec.kind == "model" and hasattr(obj, "eval"):
                 obj.eval()
             _INSTANCES[key] = obj
         return obj
+
+
+def _constructed(spec: ComponentSpec, build: Any) -> Any:
+    """``build()``, the plugin's constructor (its factory called with its options), within
+    ``DEPTHSYNC_PLUGIN_TIMEOUT`` as its calls are (``depthsync_flows.watch``): a constructor that hangs
+    (weights read from a stalled mount, a download that never ends) ends in one ``PluginFailure`` line
+    instead of holding the command, or its video and lease, for ever."""
+    from depthsync_flows import watch
+    from depthsync_plugins import PluginFailure
+
+    limit = watch.plugin_timeout()
+    if limit is None:
+        return build()
+    finished, box = watch.within(limit, build, f"depthsync-build-{spec.name}")
+    if not finished:
+        try:
+            package = spec.package()
+        except Exception:  # pragma: no cover - the spec was checked before
+            package = "?"
+        raise PluginFailure(f"{KIND_LABEL[spec.kind]} {spec.name!r} (package {package}) was not built: its "
+                            f"constructor gave no answer after {limit:g} s ({watch.TIMEOUT_ENV}); the call is "
+                            "abandoned", spec.kind, spec.name, package)
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
 
 
 def built(kind: str) -> set[tuple[str, str, str]]:

@@ -17,22 +17,21 @@ sampling) runs in a watched thread, and when it has not returned after that long
 the one line ``... failed on video Y: no answer after N s ...`` (exit status 3). Python cannot stop a
 thread, so the hung call is abandoned: it keeps running in its daemon thread, holding what it holds,
 until the process exits. Unset or ``0``: no limit (the calls run in the task's own thread, as before).
-The same limit holds for building a plugin's component (:func:`constructed`, from
-``components.load``): a constructor that hangs ends in one line too.
+The same limit holds for building a plugin's component (``components.load``): a constructor that
+hangs ends in one line too. The limit itself is ``depthsync_flows.watch``'s.
 """
 from __future__ import annotations
 
 import contextlib
 import contextvars
-import math
-import os
-import sys
 import threading
 from typing import Any, Callable
 
 import numpy as np
 
 from depthsync_flows.components import KIND_LABEL, ComponentSpec
+from depthsync_flows.watch import TIMEOUT_ENV, plugin_timeout  # noqa: F401  (re-exported)
+from depthsync_flows.watch import thread_state as _thread_state
 from depthsync_plugins import PluginError, PluginFailure
 
 #: how far a unit normal's length may be from 1, and a visible point outside the frame (pixels)
@@ -67,45 +66,6 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-#: environment variable: the longest one plugin call may take, in seconds (unset or 0: no limit)
-TIMEOUT_ENV = "DEPTHSYNC_PLUGIN_TIMEOUT"
-
-
-def plugin_timeout() -> float | None:
-    """The plugin-call limit in seconds from :data:`TIMEOUT_ENV`; None for no limit; ValueError for a
-    value that is not a number >= 0."""
-    raw = os.environ.get(TIMEOUT_ENV, "").strip()
-    if raw.lower() in ("", "0", "off", "none"):
-        return None
-    try:
-        limit = float(raw)
-    except ValueError:
-        limit = math.nan
-    if not (math.isfinite(limit) and limit >= 0):
-        raise ValueError(f"{TIMEOUT_ENV}={raw!r}: expected the longest a plugin call may take, in seconds "
-                         f"(a number; 0 or unset: no limit)")
-    return limit or None
-
-
-def _thread_state() -> Callable[[], contextlib.AbstractContextManager]:
-    """What the task's thread has set that a new thread does not inherit: torch's grad and inference
-    modes and its current CUDA device. Returns a context manager factory that sets them there."""
-    torch = sys.modules.get("torch")
-    if torch is None:
-        return contextlib.nullcontext
-    grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
-    device = torch.cuda.current_device() if torch.cuda.is_initialized() else None
-
-    @contextlib.contextmanager
-    def entered():
-        if device is not None:
-            torch.cuda.set_device(device)
-        with torch.inference_mode(inference), torch.set_grad_enabled(grad):
-            yield
-
-    return entered
-
-
 def watched(spec: ComponentSpec, video_id: str, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
     """``fn(*args, **kwargs)`` within :func:`plugin_timeout`: without a limit, in this thread; with
     one, in a daemon thread this one waits for, and a :class:`PluginFailure` when it has not returned
@@ -128,35 +88,6 @@ def watched(spec: ComponentSpec, video_id: str, fn: Callable[..., Any], *args: A
     if worker.is_alive():
         raise failure(spec, video_id, f"no answer after {limit:g} s ({TIMEOUT_ENV}); the call is abandoned "
                                       f"and this video's task ends")
-    if "error" in box:
-        raise box["error"]
-    return box["value"]
-
-
-def constructed(spec: ComponentSpec, build: Callable[[], Any]) -> Any:
-    """``build()``, the plugin's constructor (its factory called with its options), within
-    :func:`plugin_timeout`, as :func:`watched` runs a call: a constructor that hangs (weights read from
-    a stalled mount, a download that never ends) ends in one :class:`PluginFailure` line instead of
-    holding the command, or its video and lease, for ever."""
-    limit = plugin_timeout()
-    if limit is None:
-        return build()
-    state, box = _thread_state(), {}
-    context = contextvars.copy_context()
-
-    def work() -> None:
-        try:
-            with state():
-                box["value"] = context.run(build)
-        except BaseException as exc:  # handed to the waiting thread
-            box["error"] = exc
-
-    worker = threading.Thread(target=work, name=f"depthsync-build-{spec.name}", daemon=True)
-    worker.start()
-    worker.join(limit)
-    if worker.is_alive():
-        raise PluginFailure(f"{_label(spec)} was not built: its constructor gave no answer after {limit:g} s "
-                            f"({TIMEOUT_ENV}); the call is abandoned", spec.kind, spec.name, _package(spec))
     if "error" in box:
         raise box["error"]
     return box["value"]
@@ -297,5 +228,5 @@ def is_plugin_error(exc: BaseException) -> bool:
     return isinstance(exc, PluginError)
 
 
-__all__ = ["TIMEOUT_ENV", "attributed", "call", "constructed", "failure", "is_plugin_error", "normals",
+__all__ = ["TIMEOUT_ENV", "attributed", "call", "failure", "is_plugin_error", "normals",
            "plugin_timeout", "tracks", "watched", "window"]
