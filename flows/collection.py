@@ -434,10 +434,12 @@ def make_task_runner(runner: str):
                                               "dashboard_address": None})
     if runner.startswith("dask://"):
         return DaskTaskRunner(address="tcp://" + runner[len("dask://"):])
+    if runner.startswith("dask+tls://"):  # certificates from Dask's configuration (distributed.comm.tls.*)
+        return DaskTaskRunner(address="tls://" + runner[len("dask+tls://"):])
     raise ValueError(_RUNNER_EXPECTED.format(runner=runner))
 
 
-_RUNNER_EXPECTED = "runner {runner!r}: expected 'local', 'dask' or 'dask://HOST:PORT'"
+_RUNNER_EXPECTED = "runner {runner!r}: expected 'local', 'dask', 'dask://HOST:PORT' or 'dask+tls://HOST:PORT'"
 
 
 @flow(name="collection", validate_parameters=False)
@@ -483,7 +485,7 @@ def run(sources: list[str], settings: dict[str, Any], runner: str = "local", bat
     runs only the videos with work left, and when none has any, Prefect is not started at all
     (no flow run, no temporary server, no Dask cluster).
     """
-    if runner not in ("local", "", None, "dask") and not str(runner).startswith("dask://"):
+    if runner not in ("local", "", None, "dask") and not str(runner).startswith(("dask://", "dask+tls://")):
         raise ValueError(_RUNNER_EXPECTED.format(runner=runner))  # also when no video is left to run
     log = tasks.log()
     t0 = time.perf_counter()

@@ -76,7 +76,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                         "(by default such a run is answered from the store, without starting Prefect)")
     p.add_argument("--strict", action="store_true",
                    help="a video that holds fewer frames than its container states is an error, not a warning "
-                        "(collection: every input is checked before any runs; the first bad one stops the command)")
+                        "(collection: every input is checked before any runs; the first bad one stops the command; "
+                        "without it, each input still gets the memory bound and one that would not fit fails alone)")
     p.add_argument("--quiet", action="store_true",
                    help="for scripts: no progress or log lines, only errors and the result")
     p.add_argument("--verbose", action="store_true",
