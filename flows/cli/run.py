@@ -16,6 +16,13 @@ def add_parser(sub: Any) -> None:
     p.add_argument("input", help="a video file (mp4, mov, avi, mkv) or a folder: TUM RGB-D, 7-Scenes, the generic "
                                  "rgb/ depth/ layout or plain images")
     add_run_options(p)
+    f = p.add_argument_group("a folder still being written (docs/usage.md#inputs-that-grow)")
+    f.add_argument("--follow", action="store_true",
+                   help="process each window as soon as its frames are in the folder, until it stops growing")
+    f.add_argument("--follow-idle", type=float, default=10.0, metavar="S",
+                   help="with --follow: end after S seconds without a new frame (default 10)")
+    f.add_argument("--follow-marker", default=None, metavar="FILE",
+                   help="with --follow: end once FILE exists (a path inside the folder unless absolute)")
     e = p.add_argument_group("exports after the run (as `depthsync export`)")
     e.add_argument("--export", action="append", default=[], metavar="F",
                    help="write the result as F: mp4, npz, png16, exr, ply or cameras (repeatable)")
@@ -72,6 +79,10 @@ def video_report(result: dict[str, Any]) -> str:
         + (" (recomputed nothing)" if not result["computed"] else ""),
         f"  stitched depth: {result['store']} :: {result['video']}/{result['stitched']}",
     ]
+    if result.get("windows_reused"):  # a grown input: which windows of before were kept (tasks.incremental)
+        from depthsync_flows.tasks.incremental import summary_line
+
+        lines.insert(2, "  " + summary_line(result["windows_reused"]))
     if result.get("cameras"):
         from depthsync_flows.tasks.cameras import cameras_summary
 
@@ -183,7 +194,14 @@ def command(args: argparse.Namespace) -> int:
     with progress.heartbeat():
         progress.set_phase("checking the input and loading the model")
         settings = build_settings(args, "depthsync.zarr")
-        check_input(args.input, strict=args.strict, settings=settings)
+        if args.follow:  # a folder that may hold no frame yet
+            from depthsync_flows.follow import check_folder
+
+            if not args.follow_idle > 0:
+                raise UsageError(f"--follow-idle {args.follow_idle!r}: expected a number of seconds > 0")
+            check_folder(os.path.abspath(args.input))
+        else:
+            check_input(args.input, strict=args.strict, settings=settings)
         request = check_export_request(args, settings.store)
         if args.anchors == "poses" and not settings.method().post.anchor:
             raise UsageError(f"--anchors poses: preset {settings.method().preset!r} does not anchor its depth to "
@@ -196,8 +214,13 @@ def command(args: argparse.Namespace) -> int:
             return report_collection(rows, args.json)
         from depthsync_flows.video import input_name
 
-        progress.set_phase("starting Prefect (a temporary local server unless PREFECT_API_URL is set)")
-        result = run_one(source, settings.to_dict(), input_name(source), args.always_flow)
+        if args.follow:  # no Prefect: each run's tasks are called in this process (tasks.fn)
+            from depthsync_flows.follow import run_following
+
+            result = run_following(source, settings.to_dict(), args.follow_idle, args.follow_marker)
+        else:
+            progress.set_phase("starting Prefect (a temporary local server unless PREFECT_API_URL is set)")
+            result = run_one(source, settings.to_dict(), input_name(source), args.always_flow)
         failed: BaseException | None = None
         if request is not None:
             progress.set_phase("exports")

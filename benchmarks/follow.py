@@ -1,0 +1,205 @@
+"""Latency of ``depthsync run --follow``: a simulated capture writes a synthetic scene's frames into a
+folder at a set rate while ``flows.follow.follow`` processes it, for each preset and rate.
+
+    python -m benchmarks.follow [--presets baseline,lite,fast] [--fps 5,10,30] [--frames 150]
+                                [--window 30 --overlap 10] [--model depthsync-small] [--out FILE.json]
+
+Per run: the delay of every window (when its record was complete minus when its last frame was
+written), the lag at the end (the final result minus the last frame written; the capture then writes a
+marker file, ``--follow-marker``, so no idle wait is counted), and the real-time
+factor (seconds of processing, the runs' own time, over seconds of capture; below 1 the preset keeps
+up with the rate: the delay does not grow). Results are appended to ``--out`` as each (preset, rate)
+finishes, and a rerun skips those already there (resumable). Run it under
+``nice -n 10`` with ``OMP_NUM_THREADS=1`` on a shared machine, and say which machine gave the figures.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+
+class Capture(threading.Thread):
+    """Writes ``full``'s colour (and depth) frames into ``folder`` at ``fps`` (each file renamed into place)."""
+
+    def __init__(self, full: Path, folder: Path, fps: float):
+        super().__init__(daemon=True)
+        self.full, self.folder, self.interval = full, folder, 1.0 / fps
+        self.written: list[float] = []  # wall-clock time each frame became readable
+        for sub in ("rgb", "depth"):
+            (folder / sub).mkdir(parents=True, exist_ok=True)
+        for name in ("intrinsics.txt", "meta.json"):
+            shutil.copy2(full / name, folder / name)
+
+    def run(self) -> None:
+        t0 = time.time()
+        for i, f in enumerate(sorted((self.full / "rgb").iterdir())):
+            wait = t0 + i * self.interval - time.time()
+            if wait > 0:
+                time.sleep(wait)
+            for sub in ("rgb", "depth"):
+                tmp = self.folder / sub / f".{f.name}.part"
+                shutil.copyfile(self.full / sub / f.name, tmp)
+                os.replace(tmp, self.folder / sub / f.name)
+            self.written.append(time.time())
+        (self.folder / "DONE").write_text("")  # the capture's end: following ends at once (no idle wait)
+
+
+def _stamp(iso: str) -> float:
+    return dt.datetime.fromisoformat(iso).timestamp()
+
+
+def one(full: Path, work: Path, preset: str, fps: float, model: str, window: int, overlap: int,
+        idle: float) -> dict:
+    from depthsync_flows import follow as F
+    from depthsync_flows.settings import RunSettings
+    from depthsync_storage import DepthStore, layout
+    from depthsync_tasks.method.presets import get_preset
+
+    folder, store = work / f"{preset}-{fps:g}" / "capture", work / f"{preset}-{fps:g}" / "store.zarr"
+    shutil.rmtree(folder.parent, ignore_errors=True)
+    cfg = get_preset(preset).override({"window.size": window, "window.overlap": overlap})
+    s = RunSettings(store=str(store), config=cfg.to_dict(), model={"kind": "model", "name": model, "options": {}})
+    cap = Capture(full, folder, fps)
+    cap.start()
+    got = F.follow(str(folder), s.to_dict(), idle=idle, marker="DONE")
+    cap.join()
+    r = got.result
+    v = DepthStore.open(str(store), mode="r").video(r["video"])
+    wset = r["internals"]["windows_set"]
+    delays, compute = [], []
+    for i, (a, b) in enumerate(r["internals"]["windows"]):
+        rec = v.record(f"{layout.WINDOWS}/{wset}/{layout.window_name(i)}")
+        delays.append(round(_stamp(rec["completed_at"]) - cap.written[b - 1], 2))
+        compute.append(float(rec["timing"]["total"]))
+    per_window = sum(compute) / len(compute)
+    done = _stamp(v.record(r["stitched"])["completed_at"])
+    capture_s = cap.written[-1] - cap.written[0]
+    busy = sum(st.seconds for st in got.steps)
+    return {"preset": preset, "fps": fps, "frames": r["frames"], "windows": r["windows"], "model": model,
+            "window": window, "overlap": overlap, "runs": len(got.steps),
+            "window_delays_s": delays, "mean_delay_s": round(sum(delays) / len(delays), 2),
+            "max_delay_s": max(delays), "end_lag_s": round(done - cap.written[-1], 2),
+            "busy_s": round(busy, 2), "capture_s": round(capture_s, 2), "window_compute_s": round(per_window, 2),
+            # the capture rate the windows alone could follow: a window's new frames per its denoising time
+            "sustainable_fps": round((window - overlap) / per_window, 2),
+            "real_time_factor": round(busy / capture_s, 2) if capture_s > 0 else None,
+            "keeps_up": bool(capture_s > 0 and busy <= capture_s)}
+
+
+def grow(full: Path, work: Path, preset: str, model: str, window: int, overlap: int, first: int) -> dict:
+    """A rerun after the input grew from ``first`` frames to all of ``full``'s, against a one-shot run of all."""
+    from depthsync_flows.settings import RunSettings
+    from depthsync_flows.video import run_video
+    from depthsync_tasks.method.presets import get_preset
+
+    base = work / f"grow-{preset}"
+    shutil.rmtree(base, ignore_errors=True)
+    cfg = get_preset(preset).override({"window.size": window, "window.overlap": overlap})
+
+    def settings(store: Path) -> dict:
+        return RunSettings(store=str(store), config=cfg.to_dict(),
+                           model={"kind": "model", "name": model, "options": {}}).to_dict()
+
+    cap = Capture(full, base / "capture", 1e6)
+    cap.run()
+    t0 = time.perf_counter()
+    a = run_video(str(base / "capture"), {**settings(base / "grow.zarr"), "max_frames": first}, plain=True)
+    t1 = time.perf_counter()
+    b = run_video(str(base / "capture"), settings(base / "grow.zarr"), plain=True)
+    t2 = time.perf_counter()
+    c = run_video(str(base / "capture"), settings(base / "one.zarr"), plain=True)
+    t3 = time.perf_counter()
+    return {"mode": "grow", "preset": preset, "model": model, "window": window, "overlap": overlap,
+            "frames_before": a["frames"], "frames": b["frames"], "first_run_s": round(t1 - t0, 2),
+            "rerun_s": round(t2 - t1, 2), "one_shot_s": round(t3 - t2, 2), "windows": b["windows"],
+            "rerun_windows_reused": b["windows_reused"], "same_stitch": b["stitched"] == c["stitched"]}
+
+
+def fill_compute(row: dict, work: Path) -> None:
+    """``window_compute_s`` and ``sustainable_fps`` of a row written before they were measured, from its store
+    in ``work`` when it is there."""
+    from depthsync_storage import DepthStore, layout
+
+    store = work / f"{row['preset']}-{row['fps']:g}" / "store.zarr"
+    if "window_compute_s" in row or not store.exists():
+        return
+    st = DepthStore.open(str(store), mode="r")
+    totals = []
+    for vid in st.video_ids():
+        v = st.video(vid)
+        for wset in v.children(layout.WINDOWS):
+            for name in v.children(f"{layout.WINDOWS}/{wset}"):
+                rec = v.record(f"{layout.WINDOWS}/{wset}/{name}")
+                if rec is not None:
+                    totals.append(float(rec["timing"]["total"]))
+    if totals:
+        row["window_compute_s"] = round(sum(totals) / len(totals), 2)
+        row["sustainable_fps"] = round((row["window"] - row["overlap"]) / row["window_compute_s"], 2)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--presets", default="baseline,lite,fast")
+    ap.add_argument("--fps", default="5,10,30")
+    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--window", type=int, default=30)
+    ap.add_argument("--overlap", type=int, default=10)
+    ap.add_argument("--model", default="depthsync-small")
+    ap.add_argument("--idle", type=float, default=60.0, help="--follow-idle of each run (seconds; the capture ends "
+                    "with a marker file, which ends following at once)")
+    ap.add_argument("--out", default="benchmarks/results/follow.json")
+    ap.add_argument("--work", default=None, help="scratch folder (default: a temporary one)")
+    ap.add_argument("--grow", type=int, default=None, metavar="N",
+                    help="instead: each preset run on the first N frames, then rerun on all (--frames), against a "
+                         "one-shot run of all")
+    a = ap.parse_args()
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    work = Path(a.work or tempfile.mkdtemp(prefix="depthsync-follow-"))
+    full = work / "full"
+    if not (full / "meta.json").exists():
+        render_scene(seed=7, num_frames=a.frames, height=96, width=128).write_folder(full)
+        (full / "poses.txt").unlink()
+    out = Path(a.out)
+    rows = json.loads(out.read_text()) if out.exists() else []
+    if a.grow is not None:
+        for preset in a.presets.split(","):
+            row = grow(full, work, preset, a.model, a.window, a.overlap, a.grow)
+            print(json.dumps(row), flush=True)
+        return 0
+    for preset in a.presets.split(","):
+        for fps in (float(x) for x in a.fps.split(",")):
+            if any(r["preset"] == preset and r["fps"] == fps and r["frames"] == a.frames and r["model"] == a.model
+                   and r["window"] == a.window for r in rows):
+                continue
+            row = one(full, work, preset, fps, a.model, a.window, a.overlap, a.idle)
+            rows.append(row)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(rows, indent=1))
+            print(json.dumps(row), flush=True)
+    for r in rows:
+        fill_compute(r, work)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=1))
+    print(f"command: python -m benchmarks.follow --presets {a.presets} --fps {a.fps} --frames {a.frames} "
+          f"--window {a.window} --overlap {a.overlap} --model {a.model}")
+    print("| preset | capture fps | windows | runs | window denoising (s) | sustainable fps | mean delay (s) | "
+          "max delay (s) | lag at end (s) | real-time factor | keeps up |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['preset']} | {r['fps']:g} | {r['windows']} | {r['runs']} | {r.get('window_compute_s', '')} | "
+              f"{r.get('sustainable_fps', '')} | {r['mean_delay_s']} | {r['max_delay_s']} | {r['end_lag_s']} | "
+              f"{r['real_time_factor']} | {'yes' if r['keeps_up'] else 'no'} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""``depthsync run --follow`` (issue 41, part 2): a folder that a writer fills frame by frame is processed
+as it grows, every window once, and following ends by itself with the one-shot result; SIGTERM while
+following leaves a store that a plain rerun resumes."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import BIN, complete_windows, run_cli, small_settings
+from depthsync_flows import follow as F
+from depthsync_flows.video import run_video
+from depthsync_storage import DepthStore
+
+WINDOW, OVERLAP, FRAMES = 8, 2, 30  # windows (0,8)(6,14)(12,20)(18,26)(24,30)
+
+
+@pytest.fixture(scope="module")
+def full_scene(tmp_path_factory) -> Path:
+    from depthsync_tasks.inputs.synthetic import render_scene
+
+    path = tmp_path_factory.mktemp("follow") / "full"
+    render_scene(seed=5, num_frames=FRAMES, height=64, width=64).write_folder(path)
+    (path / "poses.txt").unlink()  # a capture that writes colour and depth
+    return path
+
+
+class Writer(threading.Thread):
+    """Copies ``full``'s frames into ``folder`` one by one, each file written under a temporary name and
+    renamed (colour first, then depth: the reader sees them out of step in between)."""
+
+    def __init__(self, full: Path, folder: Path, interval: float):
+        super().__init__(daemon=True)
+        self.full, self.folder, self.interval = full, folder, interval
+        self.written: list[float] = []
+        for sub in ("rgb", "depth"):
+            (folder / sub).mkdir(parents=True, exist_ok=True)
+        for name in ("intrinsics.txt", "meta.json"):
+            shutil.copy2(full / name, folder / name)
+
+    def run(self) -> None:
+        for f in sorted((self.full / "rgb").iterdir()):
+            for sub in ("rgb", "depth"):
+                tmp = self.folder / sub / f".{f.name}.part"
+                shutil.copyfile(self.full / sub / f.name, tmp)
+                os.replace(tmp, self.folder / sub / f.name)
+                time.sleep(self.interval / 4)
+            self.written.append(time.monotonic())
+            time.sleep(self.interval / 2)
+
+
+def _settings(store: Path) -> dict:
+    s = small_settings(store, preset="baseline")
+    s.config = s.method().override({"window.size": WINDOW, "window.overlap": OVERLAP}).to_dict()
+    return s.to_dict()
+
+
+def _stitched(store, result) -> dict[str, np.ndarray]:
+    v = DepthStore.open(store, mode="r").video(result["video"])
+    return {n: v.read(f"{result['stitched']}/{n}") for n in ("disparity", "depth")}
+
+
+def test_whole_windows_end_plans_only_whole_windows():
+    from depthsync_tasks.method.windows import plan_windows
+
+    for n in range(1, 60):
+        end = F.whole_windows_end(n, WINDOW, OVERLAP)
+        assert end <= n and (end == 0) == (n < WINDOW)
+        if end:
+            assert all(b - a == WINDOW for a, b in plan_windows(end, WINDOW, OVERLAP))
+            assert F.whole_windows_end(end + WINDOW - OVERLAP - 1, WINDOW, OVERLAP) == end
+
+
+def test_follow_ends_by_itself_with_the_one_shot_result(full_scene, tmp_path):
+    folder, store = tmp_path / "capture", tmp_path / "follow.zarr"
+    writer = Writer(full_scene, folder, interval=0.2)
+    steps = []
+    writer.start()
+    got = F.follow(str(folder), _settings(store), idle=3.0, on_step=lambda st, r: steps.append(st))
+    writer.join(timeout=60)
+    assert "no new frame for 3s" in got.ended_by
+    assert got.result["frames"] == FRAMES and got.steps[-1].last
+    assert len(got.steps) >= 2  # at least one run while the writer was writing
+    assert all(st.frames in (8, 14, 20, 26) for st in got.steps[:-1])  # whole windows only
+    assert sum(st.computed_windows for st in got.steps) == 5  # every window once
+    one = run_video(str(full_scene), _settings(tmp_path / "one.zarr"), plain=True)
+    a, b = _stitched(store, got.result), _stitched(tmp_path / "one.zarr", one)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_follow_ends_on_the_marker(full_scene, tmp_path):
+    folder = tmp_path / "capture"
+    shutil.copytree(full_scene, folder)
+    (folder / "DONE").write_text("")
+    got = F.follow(str(folder), _settings(tmp_path / "m.zarr"), idle=600, marker="DONE")
+    assert got.ended_by.startswith("the marker") and got.result["frames"] == FRAMES
+    assert [st.last for st in got.steps] == [True]
+
+
+ARGS = ["--model", "toy-svd", "--preset", "baseline", "--window", str(WINDOW), "--overlap", str(OVERLAP),
+        "--resolution", "64x64", "--json"]
+
+
+@pytest.mark.slow
+def test_sigterm_while_following_leaves_a_store_that_resumes(full_scene, tmp_path, cli_env):
+    folder, store = tmp_path / "capture", str(tmp_path / "term.zarr")
+    writer = Writer(full_scene, folder, interval=0.05)
+    writer.start()
+    cmd = [str(BIN / "depthsync"), "run", str(folder), "--store", store, "--follow", "--follow-idle", "60", *ARGS]
+    proc = subprocess.Popen(cmd, env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+    finished: list[int] = []
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and proc.poll() is None:
+            finished = complete_windows(lambda: DepthStore.open(store, mode="r"))
+            if len(finished) >= 2:
+                proc.send_signal(signal.SIGTERM)
+                break
+            time.sleep(0.05)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    writer.join(timeout=60)
+    assert len(finished) >= 2, err[-3000:]
+    assert proc.returncode == 130, err[-3000:]
+    assert "Traceback" not in err
+    kept = complete_windows(lambda: DepthStore.open(store, mode="r"))
+    assert len(kept) >= len(finished)
+    resumed = run_cli(["run", str(folder), "--store", store, *ARGS], cli_env)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    r = json.loads(resumed.stdout)
+    assert r["cached"].count("window") == len(kept) and r["computed"].count("window") == 5 - len(kept)
+    one_store = str(tmp_path / "one.zarr")
+    one = run_cli(["run", str(full_scene), "--store", one_store, *ARGS], cli_env)
+    assert one.returncode == 0, one.stderr[-3000:]
+    o = json.loads(one.stdout)
+    a, b = _stitched(store, r), _stitched(one_store, o)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
