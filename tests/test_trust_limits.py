@@ -170,6 +170,8 @@ def test_a_collection_without_strict_bounds_every_input_and_runs_the_others(tmp_
     from depthsync_flows import collection
 
     strip, ok, wide = _strip(tmp_path, 8, 40000), _strip(tmp_path, 48, 64), _strip(tmp_path, 16, 30000)
+    broken = tmp_path / "broken.mp4"  # bad in another way: left to the flow, which reports it as before
+    broken.write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"\x13" * 4000)
     ran: list[list[str]] = []
 
     def run(sources, settings, runner="local", batch=0):  # the flow's part, as collection.run answers it
@@ -178,20 +180,39 @@ def test_a_collection_without_strict_bounds_every_input_and_runs_the_others(tmp_
                 for s in sources]
 
     monkeypatch.setattr(collection, "run", run)
-    rc = cli.main(["collection", str(strip), str(ok), str(wide), "--model", "depthsync-small", "--json",
+    rc = cli.main(["collection", str(strip), str(ok), str(wide), str(broken), "--model", "depthsync-small", "--json",
                    "--store", str(tmp_path / "s.zarr")])
     out, err = capsys.readouterr()
     assert rc == 3, err
-    assert ran == [[str(ok)]]
+    assert ran == [[str(ok), str(broken)]]
     rows = json.loads(out)
-    assert [r["source"] for r in rows] == [str(strip), str(ok), str(wide)]  # the inputs' order
-    assert [r["status"] for r in rows] == ["failed", "completed", "failed"]
+    assert [r["source"] for r in rows] == [str(strip), str(ok), str(wide), str(broken)]  # the inputs' order
+    assert [r["status"] for r in rows] == ["failed", "completed", "failed", "completed"]  # (the stand-in flow)
     assert "8x40000" in rows[0]["error"] and "96x480000" in rows[0]["error"] and "GiB" in rows[0]["error"]
     assert "16x30000" in rows[2]["error"]
     last = err.strip().splitlines()[-1]
-    assert last.startswith("depthsync: error: 2 of 3 videos failed: ") and str(strip) in last and str(wide) in last
+    assert last.startswith("depthsync: error: 2 of 4 videos failed: ") and str(strip) in last and str(wide) in last
     assert "Traceback" not in err
 
     ran.clear()  # nothing that fits: no flow at all
     assert cli.main(["collection", str(strip), "--model", "depthsync-small", "--store", str(tmp_path / "s.zarr")]) == 3
     assert ran == []
+
+
+def test_the_collection_bound_reads_no_frame_whose_header_is_too_large(tmp_path, memory):
+    """``memory_refusal`` runs the header check before it reads a frame: a 60000x60000 header is refused by
+    its header (this PNG holds no pixels, so a read would fail, not allocate); another bad input is left
+    to the flow (None)."""
+    from depthsync_flows.settings import RunSettings
+
+    huge = tmp_path / "huge"
+    huge.mkdir()
+    _png_header(huge / "0000.png", 60000, 60000)
+    settings = RunSettings(store=str(tmp_path / "s.zarr"), model={"kind": "model", "name": "depthsync-small",
+                                                                   "options": {}})
+    why = C.memory_refusal(str(huge), settings)
+    assert why is not None and "60000x60000" in why and "MAX_FRAME_PIXELS" in why and "\n" not in why
+    broken = tmp_path / "broken.mp4"
+    broken.write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"\x13" * 4000)
+    assert C.memory_refusal(str(broken), settings) is None
+    assert C.memory_refusal(str(_strip(tmp_path, 48, 64)), settings) is None

@@ -163,10 +163,14 @@ def headers_only():
 MAX_FRAME_PIXELS = 1 << 27
 
 
+class FrameTooLarge(InputError):
+    """A frame whose header states more pixels than :data:`MAX_FRAME_PIXELS` (or none)."""
+
+
 def _bounded(path: Path, info: dict) -> dict:
     h, w = int(info["height"]), int(info["width"])
     if h < 1 or w < 1 or h * w > MAX_FRAME_PIXELS:
-        raise InputError(f"{path}: its header states a {w}x{h} frame ({h * w / 1e6:.0f} Mpx); expected at least "
+        raise FrameTooLarge(f"{path}: its header states a {w}x{h} frame ({h * w / 1e6:.0f} Mpx); expected at least "
                          f"1x1 and at most {MAX_FRAME_PIXELS / 2**20:.0f} Mpx (MAX_FRAME_PIXELS)")
     return info
 

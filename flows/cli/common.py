@@ -276,15 +276,16 @@ def memory_refusal(path: str, settings) -> str | None:
     """Finding 8's allocation bound for one input of a collection run without ``--strict``: the reason
     (the line :func:`check_memory` gives) when one window at the size the input would be processed at
     needs more memory than there is, or when a frame's header states more pixels than a frame may have
-    (checked first, so no frame is read that would not fit), else None. An input that cannot be opened
-    is left to the flow, which reports it as before."""
-    from depthsync_tasks.inputs import InputError, open_input
+    (checked first, so no frame is read that would not fit), else None. An input that is bad in another
+    way, or cannot be opened, is left to the flow, which reports it as before."""
+    from depthsync_tasks.inputs import open_input
     from depthsync_tasks.inputs import check_input as check_frames
+    from depthsync_tasks.inputs.base import FrameTooLarge
 
     try:
         check_frames(path, strict=False)
         first = open_input(path, max_frames=1)
-    except InputError as exc:
+    except FrameTooLarge as exc:
         return " ".join(str(exc).split())
     except Exception:
         return None
