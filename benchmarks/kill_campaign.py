@@ -320,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     faulthandler.register(signal.SIGUSR1)  # (kill -USR1 PID: where the campaign is)
     from depthsync_flows.cli import shutdown
 
-    shutdown.quiet_teardown()  # s3fs clients this process drops print "Unclosed client session" otherwise
+    shutdown.quiet_unclosed()  # s3fs clients this process drops print "Unclosed client session" otherwise
     parts = [p.strip() for p in a.parts.split(",") if p.strip()]
     bad = [p for p in parts if p not in ("kill", "lease")]
     if bad or not parts or a.trials < 1 or a.kills < 1:

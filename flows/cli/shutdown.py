@@ -201,7 +201,15 @@ def quiet_teardown() -> None:
     handler whose stream was closed meanwhile) prints no ``--- Logging error ---`` traceback, and
     asyncio's "Unclosed client session" lines stay off the console."""
     logging.raiseExceptions = False
-    logging.getLogger("asyncio").addFilter(_NoUnclosed())
+    quiet_unclosed()
+
+
+def quiet_unclosed() -> None:
+    """asyncio's "Unclosed client session" / "Unclosed connector" lines (an s3fs client dropped without
+    closing its aiohttp session: nothing is lost) stay off the console."""
+    asyncio_logger = logging.getLogger("asyncio")
+    if not any(isinstance(f, _NoUnclosed) for f in asyncio_logger.filters):
+        asyncio_logger.addFilter(_NoUnclosed())
 
 
 class _NoUnclosed(logging.Filter):
