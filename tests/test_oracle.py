@@ -252,6 +252,19 @@ def test_depthsync_run_with_the_oracle(tmp_path, cli_env, scene_folder, preset):
     assert out["windows"] == 3 and out["metrics"]["depth.abs_rel"] < 0.2, out["metrics"]
 
 
+@pytest.mark.slow
+def test_depthsync_run_with_the_frozen_setting(tmp_path, cli_env, scene_folder):
+    args = ["run", str(scene_folder), "--model", "oracle", "--model-option", f"source={scene_folder}",
+            "--model-option", "setting=depthcrafter", "--preset", "baseline", "--store", str(tmp_path / "s.zarr"),
+            "--resolution", "64x64", "--window", "12", "--overlap", "4", "--json"]
+    r = run_cli(args, cli_env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(r.stdout)["metrics"]["depth.abs_rel"] < 0.3
+    bad = run_cli([a.replace("setting=depthcrafter", "setting=marigold") for a in args], cli_env)
+    assert bad.returncode == 2 and "expected one of depthcrafter" in bad.stderr, bad.stderr[-2000:]
+    assert "Traceback" not in bad.stderr
+
+
 # ---------------------------------------------------------------------- the method, with a competent oracle
 def _window_scale_spread(out, depth) -> float:
     """Std over windows of the log of each window's least-squares scale (scale and shift of its final

@@ -36,6 +36,10 @@ HELD_OUT_WALK = 9_400_001
 LENGTHS = (150, 270, 450, 1000)
 H, W = 96, 128
 
+#: the ``fast`` preset's geometry guidance (presets.py), for the cheaper stand-ins of the geometry presets
+FAST_GEOMETRY = {"geometry.resolution_factor": 2, "geometry.iters": 20, "geometry.lr": {"-2": 0.04, "-1": 0.08},
+                 "geometry.refine_iters": 5, "geometry.refine_lr_factor": 0.25}
+
 #: label -> (preset, configuration changes)
 VARIANTS = {
     "baseline": ("baseline", {}),
@@ -51,6 +55,10 @@ VARIANTS = {
     "post-scale": ("post-scale", {}),
     "post-geometry": ("post-geometry", {}),
     "post-both": ("post-both", {}),
+    # fast's geometry in the other geometry presets: 6x cheaper on this CPU, so that the campaign fits
+    "geometry-fast": ("geometry", FAST_GEOMETRY),
+    "post-geometry-fast": ("post-geometry", {**FAST_GEOMETRY, "post.geometry_iters": 20}),
+    "post-both-fast": ("post-both", {**FAST_GEOMETRY, "post.geometry_iters": 20}),
 }
 
 
@@ -70,16 +78,23 @@ def plan(name: str) -> list[tuple[str, str, float, int]]:
           (s, "post-both", 1.0, 450), (s, "fast", 1.0, 450)]
     t4 = [(w, "post-geometry", 1.0, 450), (s, "post-geometry", 1.0, 450), (w, "paper-auto", 1.0, 1000)]
     g1 = [(w, v, e, 1000) for e in GAIN_ERRORS for v in ("baseline", "scale-auto", "post-scale")]
-    g2 = [(w, "fast-auto", e, 1000) for e in GAIN_ERRORS]
+    g2 = [(w, "fast-auto", e, 450) for e in GAIN_ERRORS]
     g3 = [(w, "paper-auto", e, 450) for e in (0.25, 2.0, 4.0)]
-    g4 = [(w, "paper-auto", e, 450) for e in (0.0, 0.5, 3.0)] + [(w, "paper", e, 450) for e in GAIN_ERRORS]
+    g4 = [(w, "paper-auto", e, 450) for e in (0.0, 0.5, 3.0)] + [(w, "fast-auto", e, 1000) for e in GAIN_ERRORS]
+    g4 += [(w, "paper", e, 450) for e in GAIN_ERRORS]
+    cut = [(s, "fast-auto", 1.0, 600), (w, "geometry-fast", 1.0, 450), (w, "post-both-fast", 1.0, 450)]
+    cut += [(w, "fast-auto", e, 450) for e in (2.0, 0.5, 4.0, 0.25, 3.0, 0.0)]
+    cut += [(w, "post-geometry-fast", 1.0, 450), (s, "geometry-fast", 1.0, 450), (s, "post-both-fast", 1.0, 450),
+            (w, "fast", 1.0, 450), (s, "fast", 1.0, 450)]
+    if name == "cut":  # what fits the shared CPU's time (docs/oracle.md says what was cut)
+        return cut
     if name == "table":
         return t1 + t2 + t3 + t4
     if name == "gain":
         return g1 + g2 + g3 + g4
     if name == "all":
         return t1 + g1 + t2 + g2 + t3 + g3 + t4 + g4
-    raise SystemExit(f"competence: --plan {name!r}: expected table, gain or all")
+    raise SystemExit(f"competence: --plan {name!r}: expected table, gain, all or cut")
 
 
 #: the property study: the frozen setting with one or two of its choices undone (label -> oracle options)

@@ -23,7 +23,8 @@ SHIPPED = [
      "benchmarks/report/long-synthetic/third-generation/README.md"),
 ]
 ORDER = ["baseline", "scale", "scale-auto", "lite", "lite-auto", "geometry", "paper", "paper-auto", "fast",
-         "fast-auto", "post-scale", "post-geometry", "post-both"]
+         "fast-auto", "post-scale", "post-geometry", "post-both", "geometry-fast", "post-geometry-fast",
+         "post-both-fast"]
 COLS = [("abs_rel", "AbsRel↓", 4), ("delta1", "δ1↑", 3), ("per_window_abs_rel", "per-window↓", 4),
         ("drift", "drift↓", 4), ("window_scale_spread", "window scale spread↓", 3), ("mfc", "MFC↓", 4),
         ("frame_scale_spread", "frame scale spread↓", 3), ("disparity_corr", "disparity r↑", 3)]
