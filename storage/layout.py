@@ -12,6 +12,9 @@ so results of different settings sit side by side)::
             timestamps            float64 [T]       seconds, the input's own times (TUM rgb.txt, a video's
                                                     presentation times, the generic format's timestamps.txt),
                                                     when it has them (decodes made before hold none)
+            frame_digests         uint8 [T,16]      sha256 prefix of each decoded frame (pose_digests: of each
+                                                    pose), what incremental keys are made of (decodes made
+                                                    before hold none)
         decode_requests/<key>     a record: which decode a run's request (resolution request, model,
                                   stride, cap) resolved to
         normals/<key>             float32 [T,3,H,W] unit, camera axes x right, y down, z forward
@@ -90,6 +93,8 @@ DIMS: dict[str, tuple[str, ...]] = {
     "latents": ("frame", "latent_channel", "latent_y", "latent_x"),
     "values": ("frame", "y", "x"),
     "timestamps": ("frame",),
+    "frame_digests": ("frame", "digest_byte"),  # the decode's per-frame sha256 prefixes (flows tasks.incremental)
+    "pose_digests": ("frame", "digest_byte"),
 }
 
 #: units by array name

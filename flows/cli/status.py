@@ -62,7 +62,8 @@ def _planned(record: dict[str, Any], frames: dict[str, int]) -> int | None:
 
     try:
         window = json.loads(record.get("config_json") or "{}").get("window") or {}
-        num = frames[layout.decode_key(record)]
+        # incremental windows (tasks.incremental) name their decode without requiring it
+        num = frames[layout.decode_key(record) or str(record.get("decode") or "").rsplit("/", 1)[-1]]
         return len(plan_windows(num, int(window["size"]), int(window["overlap"])))
     except (ValueError, KeyError, TypeError):
         return None
@@ -84,7 +85,9 @@ def video_status(store: Any, vid: str) -> dict[str, Any]:
         first = records[0] if records else {}
         config = json.loads(first.get("config_json") or "{}") if first else {}
         sets.append({"key": key, "complete": len(records), "started": len(names),
-                     "planned": _planned(first, decodes) if first else None, "preset": config.get("preset"),
+                     # the window ending last was made from the largest decode (an input that grew)
+                     "planned": _planned(max(records, key=lambda r: int(r.get("end", 0))), decodes) if first else None,
+                     "preset": config.get("preset"),
                      "frames_done": max((int(r.get("end", 0)) for r in records), default=0),
                      "last_completed_at": max((str(r.get("completed_at") or "") for r in records), default="")})
     finished = {k: rec for k in v.children(layout.STITCHED) if (rec := v.record(f"{layout.STITCHED}/{k}")) is not None}

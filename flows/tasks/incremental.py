@@ -264,6 +264,10 @@ class RunReuse:
         self.with_poses = with_poses
         self.why_not = why_not if self.keys is not None else (
             why_not or "its decode holds no frame digests (made before incremental keys): keys of the whole input")
+        # an earlier decode of this video without digests: its windows were keyed on the whole input
+        self.legacy = self.keys is not None and any(
+            v.record(f"{layout.DECODED}/{k}/{layout.FRAMES}") is not None
+            and v.node(f"{layout.DECODED}/{k}/{FRAME_DIGESTS}") is None for k in v.children(layout.DECODED))
         self.reused = 0
         self.reasons: dict[str, int] = {}
         self._pending: str | None = None
@@ -278,7 +282,11 @@ class RunReuse:
     def before(self, windows_set: str, index: int, w: tuple[int, int], prev_key: str | None) -> None:
         path = f"{layout.WINDOWS}/{windows_set}/{layout.window_name(index)}"
         rec = self.v.record(path) if self.v is not None else None
+        if index == 0 and self.legacy:  # the old decode's reason holds only for a set this run starts
+            self.legacy = not self.v.children(f"{layout.WINDOWS}/{windows_set}")
         self._pending = reuse_reason(rec, w, self.window(w), prev_key, self._prev_computed)
+        if rec is None and self.legacy:
+            self._pending = "earlier results keyed on the whole input (made before incremental keys)"
 
     def after(self, cached: bool) -> None:
         if cached:
