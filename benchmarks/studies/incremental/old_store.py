@@ -1,6 +1,6 @@
 """A store made by the code before incremental keys, rerun by today's: found again, then grown.
 
-    git archive 4c3ef2c~1 | tar -x -C /tmp/old-depthsync          # the code before incremental keys
+    mkdir -p /tmp/old-depthsync && git archive 4c3ef2c~1 | tar -x -C /tmp/old-depthsync  # the code before
     python -m benchmarks.studies.incremental.old_store /tmp/old-depthsync /tmp/work
 
 Renders a 24-frame synthetic folder, keeps its first 16 frames, runs `baseline` (windows 8/2, 64x64) with
