@@ -147,3 +147,16 @@ def test_sigterm_while_following_leaves_a_store_that_resumes(full_scene, tmp_pat
     a, b = _stitched(store, r), _stitched(one_store, o)
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--follow-idle", "0"], "--follow-idle 0.0: expected a number of seconds > 0"),
+    ([], "--follow reads a folder that is being written"),
+])
+def test_bad_follow_input_is_one_line(full_scene, tmp_path, capsys, argv, says):
+    from depthsync_flows import cli
+
+    target = str(full_scene) if argv else str(next((full_scene / "rgb").iterdir()))  # a folder, or a file
+    assert cli.main(["run", target, "--store", str(tmp_path / "s.zarr"), "--follow", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("depthsync: error:") and says in err[0], err
