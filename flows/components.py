@@ -80,13 +80,14 @@ def load(spec: ComponentSpec | dict[str, Any]) -> Any:
 
 def _constructed(spec: ComponentSpec, build: Any) -> Any:
     """``build()``, the plugin's constructor (its factory called with its options), within
-    ``DEPTHSYNC_PLUGIN_TIMEOUT`` as its calls are (``depthsync_flows.watch``): a constructor that hangs
+    ``DEPTHSYNC_PLUGIN_BUILD_TIMEOUT`` (``depthsync_flows.watch``), as its calls are within
+    ``DEPTHSYNC_PLUGIN_TIMEOUT``: a constructor that hangs
     (weights read from a stalled mount, a download that never ends) ends in one ``PluginFailure`` line
     instead of holding the command, or its video and lease, for ever."""
     from depthsync_flows import watch
     from depthsync_plugins import PluginFailure
 
-    limit = watch.plugin_timeout()
+    limit = watch.build_timeout()
     if limit is None:
         return build()
     finished, box = watch.within(limit, build, f"depthsync-build-{spec.name}")
@@ -96,7 +97,7 @@ def _constructed(spec: ComponentSpec, build: Any) -> Any:
         except Exception:  # pragma: no cover - the spec was checked before
             package = "?"
         raise PluginFailure(f"{KIND_LABEL[spec.kind]} {spec.name!r} (package {package}) was not built: its "
-                            f"constructor gave no answer after {limit:g} s ({watch.TIMEOUT_ENV}); the call is "
+                            f"constructor gave no answer after {limit:g} s ({watch.BUILD_TIMEOUT_ENV}); the call is "
                             "abandoned", spec.kind, spec.name, package)
     if "error" in box:
         raise box["error"]

@@ -1,6 +1,7 @@
-"""The limit on a plugin's calls and constructors, ``DEPTHSYNC_PLUGIN_TIMEOUT``, and running one thing in a
-watched thread under it. Below both ``depthsync_flows.components`` (which builds plugins through
-:func:`within`) and ``depthsync_flows.validate`` (which runs their calls), so neither imports the other."""
+"""The limits on a plugin's calls (``DEPTHSYNC_PLUGIN_TIMEOUT``) and constructors
+(``DEPTHSYNC_PLUGIN_BUILD_TIMEOUT``), and running one thing in a watched thread under one. Below both
+``depthsync_flows.components`` (which builds plugins through :func:`within`) and
+``depthsync_flows.validate`` (which runs their calls), so neither imports the other."""
 from __future__ import annotations
 
 import contextlib
@@ -15,10 +16,14 @@ from typing import Any, Callable
 TIMEOUT_ENV = "DEPTHSYNC_PLUGIN_TIMEOUT"
 
 
-def plugin_timeout() -> float | None:
-    """The plugin-call limit in seconds from :data:`TIMEOUT_ENV`; None for no limit; ValueError for a
-    value that is not a number >= 0."""
-    raw = os.environ.get(TIMEOUT_ENV, "").strip()
+#: environment variable: the longest building one plugin's component (its constructor) may take, in seconds
+#: (unset or 0: no limit). Apart from the calls' limit: loading a base model's weights can take minutes
+#: where none of its windows may.
+BUILD_TIMEOUT_ENV = "DEPTHSYNC_PLUGIN_BUILD_TIMEOUT"
+
+
+def _seconds(env: str, what: str) -> float | None:
+    raw = os.environ.get(env, "").strip()
     if raw.lower() in ("", "0", "off", "none"):
         return None
     try:
@@ -26,9 +31,20 @@ def plugin_timeout() -> float | None:
     except ValueError:
         limit = math.nan
     if not (math.isfinite(limit) and limit >= 0):
-        raise ValueError(f"{TIMEOUT_ENV}={raw!r}: expected the longest a plugin call may take, in seconds "
+        raise ValueError(f"{env}={raw!r}: expected the longest {what} may take, in seconds "
                          f"(a number; 0 or unset: no limit)")
     return limit or None
+
+
+def plugin_timeout() -> float | None:
+    """The plugin-call limit in seconds from :data:`TIMEOUT_ENV`; None for no limit; ValueError for a
+    value that is not a number >= 0."""
+    return _seconds(TIMEOUT_ENV, "a plugin call")
+
+
+def build_timeout() -> float | None:
+    """The limit on building a plugin's component, from :data:`BUILD_TIMEOUT_ENV`, as :func:`plugin_timeout`."""
+    return _seconds(BUILD_TIMEOUT_ENV, "building a plugin")
 
 
 def thread_state() -> Callable[[], contextlib.AbstractContextManager]:

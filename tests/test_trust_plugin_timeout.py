@@ -138,7 +138,10 @@ def hanging_constructor(monkeypatch):
 def test_a_hung_constructor_ends_in_one_line_after_the_limit(monkeypatch, hanging_constructor):
     """``components.load`` (what every task and the command line's checks build plugins with) gives up on
     a constructor after the limit; nothing half-built is kept for the next caller."""
-    monkeypatch.setenv(validate.TIMEOUT_ENV, "0.5")
+    from depthsync_flows import watch
+
+    monkeypatch.setenv(watch.BUILD_TIMEOUT_ENV, "0.5")
+    monkeypatch.setenv(validate.TIMEOUT_ENV, "0")  # (the calls' limit is another)
     t0 = time.perf_counter()
     with pytest.raises(PluginFailure) as err:
         components.load(hanging_constructor)
@@ -146,13 +149,13 @@ def test_a_hung_constructor_ends_in_one_line_after_the_limit(monkeypatch, hangin
     assert 0.5 <= took < 3, took
     line = str(err.value)
     assert "\n" not in line and line.startswith("tracker 'build-hangs' (package ")
-    assert "was not built: its constructor gave no answer after 0.5 s (DEPTHSYNC_PLUGIN_TIMEOUT)" in line
+    assert "was not built: its constructor gave no answer after 0.5 s (DEPTHSYNC_PLUGIN_BUILD_TIMEOUT)" in line
     assert not components.built("tracker")
 
 
 def test_a_hung_constructor_stops_the_command_before_any_flow(monkeypatch, capsys, tmp_path, scene_folder,
                                                               hanging_constructor):
-    monkeypatch.setenv(validate.TIMEOUT_ENV, "1")
+    monkeypatch.setenv("DEPTHSYNC_PLUGIN_BUILD_TIMEOUT", "1")
     t0 = time.perf_counter()
     rc = cli.main(["run", str(scene_folder), "--model", "toy-svd", "--resolution", "64x64", "--tracker",
                    "build-hangs", "--store", str(tmp_path / "s.zarr")])
@@ -163,3 +166,27 @@ def test_a_hung_constructor_stops_the_command_before_any_flow(monkeypatch, capsy
     assert "its constructor gave no answer after 1 s" in err[0]
     assert took < 30, took
     assert not (tmp_path / "s.zarr").exists() or not any((tmp_path / "s.zarr").iterdir())
+
+
+@pytest.mark.parametrize("value", ["soon", "-1"])
+def test_a_bad_build_limit_is_one_line_exit_2(monkeypatch, capsys, tmp_path, value):
+    monkeypatch.setenv("DEPTHSYNC_PLUGIN_BUILD_TIMEOUT", value)
+    assert cli.main(["run", str(tmp_path / "missing.mp4")]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert err == [f"depthsync: error: DEPTHSYNC_PLUGIN_BUILD_TIMEOUT={value!r}: expected the longest building a "
+                   f"plugin may take, in seconds (a number; 0 or unset: no limit)"]
+
+
+def test_the_calls_limit_leaves_constructors_alone(monkeypatch):
+    """A base model that takes longer to load than any window may take is not cut short by the calls' limit."""
+    from depthsync_flows import watch
+
+    monkeypatch.setenv(validate.TIMEOUT_ENV, "0.2")
+    monkeypatch.delenv(watch.BUILD_TIMEOUT_ENV, raising=False)
+    assert watch.build_timeout() is None
+
+    def slow_build():
+        time.sleep(0.5)
+        return "built"
+
+    assert components._constructed(ComponentSpec("tracker", "lk", {}), slow_build) == "built"

@@ -309,8 +309,11 @@ def _main(argv: list[str], debug: bool) -> int:
             shutdown.install_server_log_on_use()  # Prefect's temporary server writes to its log file
             from depthsync_flows import validate
 
-            try:  # a bad DEPTHSYNC_PLUGIN_TIMEOUT is said before any flow starts
+            try:  # a bad DEPTHSYNC_PLUGIN_TIMEOUT (or _BUILD_TIMEOUT) is said before any flow starts
                 validate.plugin_timeout()
+                from depthsync_flows import watch
+
+                watch.build_timeout()
             except ValueError as exc:
                 raise UsageError(str(exc)) from None
         if os.environ.get("DEPTHSYNC_TRACE_HOOKS"):  # every command shows what the plugin hooks gave
