@@ -17,8 +17,9 @@ sampling) runs in a watched thread, and when it has not returned after that long
 the one line ``... failed on video Y: no answer after N s ...`` (exit status 3). Python cannot stop a
 thread, so the hung call is abandoned: it keeps running in its daemon thread, holding what it holds,
 until the process exits. Unset or ``0``: no limit (the calls run in the task's own thread, as before).
-The same limit holds for building a plugin's component (``components.load``): a constructor that
-hangs ends in one line too. The limit itself is ``depthsync_flows.watch``'s.
+Building a plugin's component (``components.load``) has a limit of its own,
+``DEPTHSYNC_PLUGIN_BUILD_TIMEOUT``: a constructor that hangs ends in one line too. Both limits are
+``depthsync_flows.watch``'s.
 """
 from __future__ import annotations
 
