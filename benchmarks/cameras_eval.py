@@ -108,7 +108,9 @@ def estimate_one(path: str, frames: int, setting: str, out_json: str, workdir: s
 
 
 def _run_depth(path: str, frames: int, store: str, args: list[str], log: str) -> dict[str, Any]:
-    env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1"}
+    # a loaded machine starts Prefect's temporary server slowly: its default 20 s wait fails there
+    env = {"PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "600", **os.environ,
+           "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1"}
     cmd = [sys.executable, "-m", "depthsync_flows.cli", "run", path, "--store", store, "--max-frames", str(frames),
            "--json", *args]
     t0 = time.perf_counter()
@@ -237,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
             save()
             print(name, s, json.dumps(seq["cameras"][s].get("accuracy")), flush=True)
         for d in [x for x in a.depth.split(",") if x]:
-            if d in seq["depth"] and not a.redo:
+            if d in seq["depth"] and not seq["depth"][d].get("error") and not a.redo:
                 continue
             store = str(work / f"{name}.zarr")
             log = str(work / f"{name}.depth.{d}.log")
@@ -256,8 +258,10 @@ def main(argv: list[str] | None = None) -> int:
                         f"path={cam['poses_txt']}", "--cameras-option", "format=poses"]
             if variant == "pnp":  # the post geometry's cameras by PnP on the anchored depth, not the estimator's
                 args += ["--set", "geometry.poses=pnp"]
+            elif variant.startswith("parallax"):  # another rotation check: +parallax0.3
+                args += ["--set", f"post.anchor_min_parallax_ratio={float(variant[len('parallax'):])}"]
             elif variant:
-                raise SystemExit(f"--depth {d!r}: the only variant is +pnp")
+                raise SystemExit(f"--depth {d!r}: the variants are +pnp and +parallaxRATIO")
             seq["depth"][d] = _run_depth(path, frames, store, args, log)
             save()
             print(name, d, {k: seq["depth"][d].get(k) for k in ("abs_rel", "delta1", "drift", "error")}, flush=True)
