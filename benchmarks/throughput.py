@@ -255,7 +255,8 @@ def part_d(work: Path, clips: int, batch: int, preset: str, url: str) -> dict:
     again = cli("rerun (finished store)")
     cli("rerun without --batch", [a for a in cmd if a not in ("--batch", str(batch))])
     # the rerun's rows against the first run's, leaving out what says how each was obtained
-    how = ("seconds", "worker", "attempts", "answered_from_store", "computed", "cached", "timings", "internals")
+    how = ("seconds", "worker", "attempts", "answered_from_store", "computed", "cached", "timings", "internals",
+           "windows_reused")
     out["rerun_rows_equal_first_run"] = sum({k: v for k, v in a.items() if k not in how}
                                             == {k: v for k, v in b.items() if k not in how}
                                             for a, b in zip(first, again))

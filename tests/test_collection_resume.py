@@ -16,7 +16,8 @@ from depthsync_storage import json_safe
 ARGS = ["--window", "8", "--overlap", "2", "--resolution", "32x32", "--max-frames", "16", "--preset", "lite",
         "--set", "scale.lr_mode=contraction"]
 #: what says how a row was obtained rather than what the video's result is
-HOW = ("seconds", "worker", "attempts", "answered_from_store", "computed", "cached", "timings", "internals")
+HOW = ("seconds", "worker", "attempts", "answered_from_store", "computed", "cached", "timings", "internals",
+       "windows_reused")
 
 
 def _free_port() -> int:
