@@ -86,6 +86,7 @@ def plan(name: str) -> list[tuple[str, str, float, int]]:
     cut += [(w, "fast-auto", e, 450) for e in (2.0, 0.5, 4.0, 0.25, 3.0, 0.0)]
     cut += [(w, "post-geometry-fast", 1.0, 450), (s, "geometry-fast", 1.0, 450), (s, "post-both-fast", 1.0, 450),
             (w, "fast", 1.0, 450), (s, "fast", 1.0, 450)]
+    cut += [(w, "fast-auto", 3.0, 1000), (s, "post-geometry-fast", 1.0, 450), (w, "fast-auto", 2.0, 1000)]
     if name == "cut":  # what fits the shared CPU's time (docs/oracle.md says what was cut)
         return cut
     if name == "table":
