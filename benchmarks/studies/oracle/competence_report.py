@@ -98,10 +98,10 @@ def figure(g: list[dict], path: Path) -> None:
             for L, ls in ((450, "-"), (1000, "--")):
                 pts = sorted((r["base_per_window"], r[key], r["error"]) for r in g
                              if r["variant"] == v and r["length"] == L and r[key] is not None)
-                if len(pts) < 2:
+                if not pts:
                     continue
                 ax.plot([p[0] for p in pts], [p[1] for p in pts], ls, color=col, marker=mk, label=f"{v}, {L} frames")
-                if v == "paper-auto" or (v == "fast-auto" and L == 1000):
+                if v in ("paper-auto", "fast-auto") or (v == "scale-auto" and L == 1000):
                     for x, y, e in pts:
                         ax.annotate(f"{e:g}", (x, y), textcoords="offset points", xytext=(3, 4), fontsize=7,
                                     color=col)
@@ -122,8 +122,8 @@ def figure(g: list[dict], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.suptitle("DepthSync's gain against the base model's competence: the oracle (an instrument, not a depth "
-                 "estimator) along its error dial (numbers), held-out walk 9,400,001, windows 90/30, 96x128; "
-                 "stars: the shipped depthsync-small", fontsize=9)
+                 "estimator) along its error dial (numbers)\nheld-out walk 9,400,001, windows 90/30, 96x128; "
+                 "stars: the shipped depthsync-small (its own benchmark reports)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
