@@ -28,6 +28,8 @@ from typing import Any, Callable
 
 #: seconds between two looks at the folder
 POLL = 0.2
+#: seconds before each further look when the folder reads as inconsistent (a writer between two files)
+LOOK_AGAIN = (0.013, 0.029, 0.047)
 
 
 @dataclass
@@ -56,12 +58,18 @@ def available(source: str, stride: int = 1, max_frames: int | None = None) -> in
     from depthsync_tasks.inputs import InputError, open_input
     from depthsync_tasks.inputs.readers import check_input
 
-    try:
-        n = open_input(source, stride=stride, max_frames=max_frames, lazy=True).num_frames
-        check_input(source, stride=stride, max_frames=n)  # every frame's header complete
-    except (InputError, OSError, ValueError):
-        return 0
-    return int(n)
+    # a writer between a colour frame and its depth reads as inconsistent for a moment: look again a few times
+    # at short, uneven gaps, so that a look every POLL seconds cannot lock onto the writer's own period
+    for gap in LOOK_AGAIN + (None,):
+        try:
+            n = open_input(source, stride=stride, max_frames=max_frames, lazy=True).num_frames
+            check_input(source, stride=stride, max_frames=n)  # every frame's header complete
+            return int(n)
+        except (InputError, OSError, ValueError):
+            if gap is None:
+                return 0
+            time.sleep(gap)
+    return 0
 
 
 def whole_windows_end(n: int, size: int, overlap: int) -> int:
