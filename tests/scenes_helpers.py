@@ -79,3 +79,32 @@ def scene_tracks(scene, n, seed=0):
     uv = np.stack([rng.uniform(2, W - 3, n), rng.uniform(2, H - 3, n)], -1)
     _, Xw, _ = scene.cast(0, uv)
     return tracks_from_world(scene.poses, scene.intrinsics, Xw, H, W)
+
+
+def turning_camera(turn_deg_per_frame, step, H, W, n=16, seed=3):
+    """Cameras that turn about their y axis by ``turn_deg_per_frame`` and move ``step`` along x each frame,
+    and exact tracks of points 2-3 units in front of them: translation parallax / rotation is about
+    ``step / 2.5 / radians(turn_deg_per_frame)``."""
+    import torch
+
+    from depthsync_tasks.geometry import default_intrinsics
+
+    K = np.asarray(default_intrinsics(H, W), dtype=np.float64)
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    for t in range(n):
+        a = np.radians(turn_deg_per_frame * (t - n / 2))
+        c2w[t, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        c2w[t, 0, 3] = step * t
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(2.0, 3.0, 3000)
+    ang = rng.uniform(-0.8, 0.8, 3000)
+    Xw = np.stack([z * np.sin(ang), rng.uniform(-0.6, 0.6, 3000) * z, z * np.cos(ang)], -1)
+    tr = tracks_from_world(c2w, K, Xw, H, W)
+    # the true disparity at every pixel, from the nearest visible point
+    xy = np.stack(np.meshgrid(np.arange(W), np.arange(H)), -1).reshape(-1, 1, 2)
+    disp = []
+    for t in range(n):
+        v = tr.visible[:, t]
+        inv = 1 / ((Xw[v] - c2w[t, :3, 3]) @ c2w[t, :3, :3])[:, 2]
+        disp.append(inv[np.argmin(((xy - tr.points[v, t][None]) ** 2).sum(-1), 1)].reshape(H, W))
+    return K, c2w, tr, torch.from_numpy(np.stack(disp))

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from scenes_helpers import tracks_from_world
+from scenes_helpers import tracks_from_world, turning_camera
 
 from depthsync_tasks.inputs.synthetic.walkthrough import render_walkthrough
 from depthsync_tasks.method.presets import presets
@@ -197,30 +197,8 @@ def test_input_poses_only_for_the_anchored_post_geometry(walk, overrides, messag
 
 
 def _turning_camera(turn_deg_per_frame, step, n=16, seed=3):
-    """Cameras that turn about their y axis by ``turn_deg_per_frame`` and move ``step`` along x each frame,
-    and exact tracks of points 2-3 units in front of them: translation parallax / rotation is about
-    ``step / 2.5 / radians(turn_deg_per_frame)``."""
-    from depthsync_tasks.geometry import default_intrinsics
-
-    K = np.asarray(default_intrinsics(H, W), dtype=np.float64)
-    c2w = np.tile(np.eye(4), (n, 1, 1))
-    for t in range(n):
-        a = np.radians(turn_deg_per_frame * (t - n / 2))
-        c2w[t, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
-        c2w[t, 0, 3] = step * t
-    rng = np.random.default_rng(seed)
-    z = rng.uniform(2.0, 3.0, 3000)
-    ang = rng.uniform(-0.8, 0.8, 3000)
-    Xw = np.stack([z * np.sin(ang), rng.uniform(-0.6, 0.6, 3000) * z, z * np.cos(ang)], -1)
-    tr = tracks_from_world(c2w, K, Xw, H, W)
-    # the true disparity at every pixel, from the nearest visible point
-    xy = np.stack(np.meshgrid(np.arange(W), np.arange(H)), -1).reshape(-1, 1, 2)
-    disp = []
-    for t in range(n):
-        v = tr.visible[:, t]
-        inv = 1 / ((Xw[v] - c2w[t, :3, 3]) @ c2w[t, :3, :3])[:, 2]
-        disp.append(inv[np.argmin(((xy - tr.points[v, t][None]) ** 2).sum(-1), 1)].reshape(H, W))
-    return K, c2w, tr, torch.from_numpy(np.stack(disp))
+    """``scenes_helpers.turning_camera`` at this module's frame size."""
+    return turning_camera(turn_deg_per_frame, step, H, W, n=n, seed=seed)
 
 
 def test_parallax_ratio_reads_the_translation_against_the_rotation():

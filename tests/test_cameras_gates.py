@@ -9,34 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from scenes_helpers import tracks_from_world
+from scenes_helpers import turning_camera
 
 H, W = 48, 64
 
 
 def _moving_camera(n=16, step=0.05, seed=3):
-    """Cameras moving ``step`` along x and turning slowly, exact tracks of points 2-3 units in front of them,
-    and the true disparity at every pixel (from the nearest visible point)."""
-    from depthsync_tasks.geometry import default_intrinsics
-
-    K = np.asarray(default_intrinsics(H, W), dtype=np.float64)
-    c2w = np.tile(np.eye(4), (n, 1, 1))
-    for t in range(n):
-        a = np.radians(0.3 * (t - n / 2))
-        c2w[t, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
-        c2w[t, 0, 3] = step * t
-    rng = np.random.default_rng(seed)
-    z = rng.uniform(2.0, 3.0, 3000)
-    ang = rng.uniform(-0.8, 0.8, 3000)
-    Xw = np.stack([z * np.sin(ang), rng.uniform(-0.6, 0.6, 3000) * z, z * np.cos(ang)], -1)
-    tr = tracks_from_world(c2w, K, Xw, H, W)
-    xy = np.stack(np.meshgrid(np.arange(W), np.arange(H)), -1).reshape(-1, 1, 2)
-    disp = []
-    for t in range(n):
-        v = tr.visible[:, t]
-        inv = 1 / ((Xw[v] - c2w[t, :3, 3]) @ c2w[t, :3, :3])[:, 2]
-        disp.append(inv[np.argmin(((xy - tr.points[v, t][None]) ** 2).sum(-1), 1)].reshape(H, W))
-    return K, c2w, tr, torch.from_numpy(np.stack(disp))
+    """Cameras moving ``step`` along x and turning slowly (0.3 degrees a frame), exact tracks of points 2-3
+    units in front of them, and the true disparity at every pixel (``scenes_helpers.turning_camera``)."""
+    return turning_camera(0.3, step, H, W, n=n, seed=seed)
 
 
 def _jittered(c2w, sigma, seed=0):
