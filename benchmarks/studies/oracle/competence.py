@@ -15,7 +15,7 @@ Inputs: a held-out synthetic walk (seed 9,400,001, 1000 frames, never used for a
 RedKitchen (600 frames, evaluation only). Each job writes one JSON file under ``--out`` (resume: a job whose
 file exists is skipped; two workers can share a queue, a job is claimed by creating ``NAME.lock``).
 
-    python -m benchmarks.studies.oracle.competence [--plan all|table|gain|property] \\
+    python -m benchmarks.studies.oracle.competence [--plan all|table|gain|property|cut|uncut] \\
         [--out benchmarks/studies/oracle/results/competence]
     python -m benchmarks.studies.oracle.competence --list      # the jobs and whether each is done
 """
@@ -89,13 +89,17 @@ def plan(name: str) -> list[tuple[str, str, float, int]]:
     cut += [(w, "fast-auto", 3.0, 1000), (s, "post-geometry-fast", 1.0, 450), (w, "fast-auto", 2.0, 1000)]
     if name == "cut":  # what fits the shared CPU's time (docs/oracle.md says what was cut)
         return cut
+    if name == "uncut":  # what "cut" stood in for, run later on an idle machine, most needed first
+        return [(w, "paper-auto", 1.0, 1000), (s, "paper-auto", 1.0, 600), (w, "paper", 1.0, 1000),
+                (s, "paper", 1.0, 600), (w, "geometry", 1.0, 450), (w, "post-both", 1.0, 450),
+                (w, "post-geometry", 1.0, 450)]
     if name == "table":
         return t1 + t2 + t3 + t4
     if name == "gain":
         return g1 + g2 + g3 + g4
     if name == "all":
         return t1 + g1 + t2 + g2 + t3 + g3 + t4 + g4
-    raise SystemExit(f"competence: --plan {name!r}: expected table, gain, all or cut")
+    raise SystemExit(f"competence: --plan {name!r}: expected table, gain, all, cut or uncut")
 
 
 #: the property study: the frozen setting with one or two of its choices undone (label -> oracle options)
@@ -166,6 +170,8 @@ def run_job(inp: str, variant: str, error: float, length: int, data: dict, track
     cfg = get_preset(preset).override({"window.size": 90, "window.overlap": 30, **changes})
 
     def tracks(s: int, e: int):
+        # called once per window as it starts: its time in the log lets a long run be timed as it goes
+        print(f"  {variant} {inp} n{n}: window {s}-{e} at {time.perf_counter() - t0:.0f} s", flush=True)
         if (s, e) not in tracks_cache:
             tracks_cache[(s, e)] = LucasKanadeTracker().track(rgb[s:e])
         return tracks_cache[(s, e)]
