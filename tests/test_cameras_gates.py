@@ -99,13 +99,94 @@ def test_the_anchoring_leaves_a_window_with_poor_cameras_as_predicted():
     assert info["anchored"], info.get("why")
 
 
+# ---------------------------------------------------------------- the relative motion against PnP on the depth
+def _drifting(c2w, deg_per_frame):
+    """``c2w`` with camera ``t`` turned by a further ``deg_per_frame * t`` about its x axis: a relative rotation
+    that is wrong by ``deg_per_frame`` a frame, the positions untouched."""
+    out = c2w.copy()
+    for t in range(len(c2w)):
+        a = np.radians(deg_per_frame * t)
+        out[t, :3, :3] = out[t, :3, :3] @ np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    return out
+
+
+def _creeping_camera():
+    """The issue's case: a camera that moves 5 mm a frame at 2-3 units (1.2 degrees of parallax over 10 frames)
+    while it turns 0.3 degrees a frame."""
+    return turning_camera(0.3, 0.005, H, W, n=24, seed=3)
+
+
+def test_the_relative_motion_reads_a_wrong_rotation_against_the_parallax():
+    from depthsync_tasks.geometry.alignment import depth_from_disparity
+    from depthsync_tasks.geometry.camera_quality import relative_motion_check, track_reprojection
+    from depthsync_tasks.geometry.poses import invert_pose
+
+    K, c2w, tr, values = _creeping_camera()
+    depth = depth_from_disparity(values.numpy().astype(np.float64))
+    posed = np.ones(len(c2w), bool)
+    true = relative_motion_check(depth, tr.points, tr.visible, K, invert_pose(c2w), posed)
+    assert true["pairs"] == 14 and true["gap"] == 10
+    assert true["rotation_deg"] < 0.1 and 1.0 < true["parallax_deg"] < 1.5 and true["ratio"] < 0.1, true
+    # 0.1 degrees a frame of rotation error: 1 degree over the 10 frames, against 1.2 of parallax ...
+    bad = invert_pose(_drifting(c2w, 0.1))
+    wrong = relative_motion_check(depth, tr.points, tr.visible, K, bad, posed)
+    assert 0.9 < wrong["rotation_deg"] < 1.1 and 0.7 < wrong["ratio"] < 1.0, wrong
+    # ... which the tracks' reprojection does not see (0.6 px: the points move to fit the wrong cameras)
+    assert track_reprojection(tr.points, tr.visible, K, bad, posed, min_parallax_deg=0.5)["median_px"] < 1.0
+    # the depth's units do not matter; unposed frames are skipped (each frame pairs with the first posed one
+    # 10 or more frames on)
+    assert relative_motion_check(7.0 * depth, tr.points, tr.visible, K, bad, posed)["ratio"] == pytest.approx(
+        wrong["ratio"], rel=1e-3)
+    few = posed.copy()
+    few[5:15] = False
+    part = relative_motion_check(depth, tr.points, tr.visible, K, bad, few)
+    assert part["pairs"] == 5 and part["ratio"] > 0.7  # frames 0-4, each with frame 15
+    none = relative_motion_check(depth, tr.points, tr.visible, K, bad, np.arange(24) < 5)
+    assert none["pairs"] == 0 and np.isnan(none["ratio"])
+    with pytest.raises(ValueError, match=r"depth must be \[T,H,W\], w2c \[T,4,4\] and posed \[T\] bool"):
+        relative_motion_check(depth[:-1], tr.points, tr.visible, K, bad, posed)
+
+
+def test_the_anchoring_leaves_a_window_whose_relative_rotation_is_wrong_as_predicted():
+    """The motion gate (``post.anchor_max_motion_error``, on for estimated cameras): cameras whose rotation
+    drifts by 0.1 degrees a frame explain the tracks (under the 1-pixel gate) and pass the rotation check, and
+    are used without the gate; with it the window is left as predicted, and the true cameras are kept."""
+    from depthsync_tasks.method.anchoring import anchor_window
+    from depthsync_tasks.method.presets import ESTIMATED_CAMERA_GATES, presets, with_camera_gates
+
+    K, c2w, tr, values = _creeping_camera()
+    gated = with_camera_gates(presets()["known-cameras"]).post
+    assert gated.anchor_max_motion_error == ESTIMATED_CAMERA_GATES["post.anchor_max_motion_error"] > 0
+    out, info = anchor_window(values, "disparity", tr, K, torch.from_numpy(c2w), gated, None)
+    assert info["anchored"], info.get("why")
+    assert info["motion"]["ratio"] < 0.1 and info["motion"]["pairs"] == 14
+    bad = torch.from_numpy(_drifting(c2w, 0.1))
+    out, info = anchor_window(values, "disparity", tr, K, bad, gated, None)
+    assert not info["anchored"] and torch.equal(out, values)
+    assert info["why"].startswith("the cameras' rotation over 10+ frames differs from PnP's on the predicted depth by")
+    assert "post.anchor_max_motion_error 0.65" in info["why"] and "\n" not in info["why"]
+    assert info["reprojection_px"] < 1.0 and info["motion"]["ratio"] > 0.65
+    # the gate off: the same cameras pass every other check and are anchored to
+    _, info = anchor_window(values, "disparity", tr, K, bad, dataclasses.replace(gated, anchor_max_motion_error=0.0),
+                            None)
+    assert info["anchored"] and "motion" not in info, info.get("why")
+    # nothing to read the motion from (the posed frames all fewer than 10 apart): left as predicted
+    sparse = c2w.copy()
+    sparse[6:] = np.nan
+    out, info = anchor_window(values, "disparity", tr, K, torch.from_numpy(sparse),
+                              dataclasses.replace(gated, anchor_min_registered=0.25), None)
+    assert not info["anchored"] and "the cameras' relative motion cannot be checked" in info["why"]
+
+
 def test_estimated_cameras_get_the_gates_and_the_presets_keep_their_keys():
     from depthsync_tasks.method.presets import ESTIMATED_CAMERA_GATES, get_preset, presets, with_camera_gates
 
     for name, cfg in presets().items():
         # no preset sets the gates: the keys of every preset are those of before (tests/test_layout.py)
         assert cfg.post.anchor_min_registered == 0 and cfg.post.anchor_max_reprojection == 0, name
+        assert cfg.post.anchor_max_motion_error == 0, name
         assert cfg.window_hash() == cfg.override({"post.anchor_min_registered": 0.0}).window_hash()
+        assert cfg.window_hash() == cfg.override({"post.anchor_max_motion_error": 0.0}).window_hash()
     g = with_camera_gates(get_preset("known-cameras"))
     assert g.post.anchor_min_registered == ESTIMATED_CAMERA_GATES["post.anchor_min_registered"]
     assert g.post.anchor_max_reprojection == ESTIMATED_CAMERA_GATES["post.anchor_max_reprojection"]

@@ -1,9 +1,14 @@
 """How well a window's cameras explain its point tracks: the checks the anchoring makes before it trusts
-estimated cameras (``post.anchor_min_registered``, ``post.anchor_max_reprojection``).
+estimated cameras (``post.anchor_min_registered``, ``post.anchor_max_reprojection``,
+``post.anchor_max_motion_error``).
 
 * :func:`track_reprojection` -- the median reprojection error (pixels) of the window's tracks, each
   triangulated with the cameras with no error threshold, so a camera that disagrees with the tracks shows
   as a large error instead of as tracks silently dropped.
+* :func:`relative_motion_check` -- an independent, scale-free reading of the window's relative motion: the
+  rotation between frames ``gap`` apart by PnP on the model's own predicted depth with the window's tracks,
+  against the cameras' rotation between them, over the translation's parallax between them (the error that
+  the triangulation would carry, against the motion it measures depth by).
 * :func:`camera_gate` -- the one-line reason a window's cameras are too poor to anchor to, or None.
 
 Conventions as in :mod:`depthsync_tasks.geometry` (world-to-camera ``[T,4,4]``, pixels x right, y down).
@@ -16,7 +21,10 @@ import numpy as np
 
 from depthsync_tasks.geometry.triangulation import check_intrinsics, check_tracks, triangulate_tracks
 
-__all__ = ["camera_gate", "track_reprojection"]
+__all__ = ["MOTION_GAP", "camera_gate", "relative_motion_check", "track_reprojection"]
+
+#: frames between the two of each pair :func:`relative_motion_check` reads (a window of 90 gives 80 pairs)
+MOTION_GAP = 10
 
 
 def track_reprojection(points: Any, visible: Any, K: Any, w2c: Any, posed: Any, min_views: int = 3,
@@ -57,10 +65,121 @@ def track_reprojection(points: Any, visible: Any, K: Any, w2c: Any, posed: Any, 
     return {"median_px": float(np.median(per_track)), "tracks": int(ok.sum())}
 
 
-def camera_gate(posed: Any, post: Any, reprojection: dict[str, float] | None) -> str | None:
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``img [H,W]`` at the pixels ``xy [n,2]`` (inside the image), bilinearly."""
+    H, W = img.shape
+    x = np.clip(xy[:, 0], 0, W - 1)
+    y = np.clip(xy[:, 1], 0, H - 1)
+    x0 = np.minimum(np.floor(x).astype(int), W - 2) if W > 1 else np.zeros(len(x), int)
+    y0 = np.minimum(np.floor(y).astype(int), H - 2) if H > 1 else np.zeros(len(y), int)
+    fx, fy = x - x0, y - y0
+    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x1] + (1 - fx) * fy * img[y1, x0]
+            + fx * fy * img[y1, x1])
+
+
+def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: Any, posed: Any,
+                          gap: int = MOTION_GAP, min_points: int = 12, reprojection_error: float = 2.0,
+                          iterations: int = 200, seed: int = 0) -> dict[str, Any]:
+    """The cameras' relative motion against an independent, scale-free reading of it.
+
+    For each posed frame ``i`` and the first posed frame ``j >= i + gap`` (``gap`` shortened to ``T - 1`` in a
+    shorter window; ``j = i + gap`` where every frame is posed), the tracks visible in both, back-projected
+    with ``depth[i]`` (the model's own prediction, any units: its scale does not reach the rotation) and ``K``,
+    give PnP-RANSAC (OpenCV, ``reprojection_error`` pixels, ``iterations``) the rotation ``R_pnp`` and
+    translation ``t_pnp`` from camera ``i`` to camera ``j``.
+    Against the cameras' own ``R_ij = R_j R_i^T``:
+
+    * ``rotation_deg``: the median over the pairs of the angle of ``R_ij R_pnp^T``;
+    * ``parallax_deg``: the median over the pairs of ``|t_pnp|`` over the median depth of the PnP points (the
+      translation's parallax between the two views, in the depth's own units: free of scale);
+    * ``ratio``: ``rotation_deg / parallax_deg``. A rotation error turns every ray by about its angle, so a
+      ratio near 1 means the rotation's error is as large as the parallax the triangulation reads depth from:
+      the triangulated points, and a depth anchored to them, are wrong by their own size;
+    * ``direction_deg``: the median angle between the cameras' translation and PnP's (recorded, not gated:
+      PnP's direction is poor where the parallax is small).
+
+    Returns:
+        ``{"pairs", "gap", "rotation_deg", "parallax_deg", "ratio", "direction_deg"}``, the figures NaN where
+        no pair could be read (fewer than ``min_points`` tracks, or PnP found no pose).
+    """
+    import cv2
+
+    P = np.asarray(w2c, dtype=np.float64)
+    ok_pose = np.asarray(posed, dtype=bool)
+    d = np.asarray(depth, dtype=np.float64)
+    if P.ndim != 3 or P.shape[1:] != (4, 4) or ok_pose.shape != (P.shape[0],) or d.ndim != 3 \
+            or d.shape[0] != P.shape[0]:
+        raise ValueError(f"depth must be [T,H,W], w2c [T,4,4] and posed [T] bool with one T, got shapes {d.shape}, "
+                         f"{P.shape} and {ok_pose.shape}")
+    pts, vis = check_tracks(points, visible, P.shape[0])
+    Kn = check_intrinsics(K)
+    T, H, W = d.shape
+    g = int(min(gap, T - 1))
+    nan = float("nan")
+    out: dict[str, Any] = {"pairs": 0, "gap": g, "rotation_deg": nan, "parallax_deg": nan, "ratio": nan,
+                           "direction_deg": nan}
+    if g < 1:
+        return out
+    cv2.setRNGSeed(int(seed))
+    rot, par, dirs = [], [], []
+    usable = np.nonzero(ok_pose & np.isfinite(P).all(axis=(1, 2)))[0]
+    for i in usable:
+        later = usable[usable >= i + g]
+        if not later.size:
+            break
+        j = int(later[0])
+        sel = vis[:, i] & vis[:, j] & np.isfinite(pts[:, i]).all(1) & np.isfinite(pts[:, j]).all(1)
+        xy, uv = pts[sel, i], pts[sel, j]
+        inside = (xy[:, 0] >= 0) & (xy[:, 0] <= W - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= H - 1)
+        xy, uv = xy[inside], uv[inside]
+        if len(xy) < min_points:
+            continue
+        z = _bilinear(d[i], xy)
+        good = np.isfinite(z) & (z > 0)
+        if good.sum() < min_points:
+            continue
+        xy, uv, z = xy[good], uv[good], z[good]
+        X = np.stack([(xy[:, 0] - Kn[0, 2]) / Kn[0, 0] * z, (xy[:, 1] - Kn[1, 2]) / Kn[1, 1] * z, z], 1)
+        try:
+            found, rvec, tvec, inl = cv2.solvePnPRansac(X.reshape(-1, 1, 3), uv.reshape(-1, 1, 2), Kn, None,
+                                                        iterationsCount=int(iterations),
+                                                        reprojectionError=float(reprojection_error),
+                                                        flags=cv2.SOLVEPNP_ITERATIVE)
+        except cv2.error:
+            continue
+        if not found or inl is None or len(inl) < min_points:
+            continue
+        Rp = cv2.Rodrigues(rvec)[0]
+        tp = np.asarray(tvec, dtype=np.float64).reshape(3)
+        if not (np.isfinite(Rp).all() and np.isfinite(tp).all()):
+            continue
+        Rij = P[j, :3, :3] @ P[i, :3, :3].T
+        tij = P[j, :3, 3] - Rij @ P[i, :3, 3]
+        rot.append(_angle_deg(Rij @ Rp.T))
+        par.append(float(np.degrees(np.linalg.norm(tp) / np.median(z[inl.ravel()]))))
+        c = float(tij @ tp) / max(float(np.linalg.norm(tij) * np.linalg.norm(tp)), 1e-300)
+        dirs.append(float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))))
+    if not rot:
+        return out
+    r, p = float(np.median(rot)), float(np.median(par))
+    out.update({"pairs": len(rot), "rotation_deg": r, "parallax_deg": p,
+                "ratio": r / p if p > 0 else float("inf"), "direction_deg": float(np.median(dirs))})
+    return out
+
+
+def camera_gate(posed: Any, post: Any, reprojection: dict[str, float] | None,
+                motion: dict[str, Any] | None = None) -> str | None:
     """Why the window's cameras are too poor to anchor to, or None: fewer of its frames posed than
-    ``post.anchor_min_registered`` (a fraction), or the tracks' median reprojection error
-    (:func:`track_reprojection`) above ``post.anchor_max_reprojection`` pixels (0: each check off)."""
+    ``post.anchor_min_registered`` (a fraction), the tracks' median reprojection error
+    (:func:`track_reprojection`) above ``post.anchor_max_reprojection`` pixels, or the cameras' relative
+    rotation disagreeing with PnP on the predicted depth by more than ``post.anchor_max_motion_error`` times the
+    translation's parallax (:func:`relative_motion_check`; a window where the motion could not be read at all
+    is left as predicted too: nothing vouches for its cameras) (0: each check off)."""
     have = np.asarray(posed, dtype=bool)
     least = float(getattr(post, "anchor_min_registered", 0.0))
     if least > 0 and have.size and have.mean() < least:
@@ -71,4 +190,14 @@ def camera_gate(posed: Any, post: Any, reprojection: dict[str, float] | None) ->
             and reprojection["median_px"] > most:
         return (f"the tracks reproject under the cameras with a median error of {reprojection['median_px']:.3g} px "
                 f"(post.anchor_max_reprojection {most:g}): the cameras do not explain the tracks")
+    worst = float(getattr(post, "anchor_max_motion_error", 0.0))
+    if worst > 0 and motion is not None:
+        if not motion["pairs"]:
+            return (f"no pair of posed frames {motion['gap']} or more apart gives a pose by PnP on the predicted depth "
+                    f"(post.anchor_max_motion_error {worst:g}): the cameras' relative motion cannot be checked")
+        if not motion["ratio"] <= worst:
+            return (f"the cameras' rotation over {motion['gap']}+ frames differs from PnP's on the predicted depth by "
+                    f"{motion['rotation_deg']:.3g} deg against a translation parallax of {motion['parallax_deg']:.3g} "
+                    f"deg: {motion['ratio']:.3g} > post.anchor_max_motion_error {worst:g} (the relative motion is "
+                    f"wrong for its size)")
     return None

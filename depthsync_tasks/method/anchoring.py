@@ -285,14 +285,22 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         vis = np.asarray(tracks.visible, dtype=bool) & known[None, :]
         X, ok = triangulate_tracks(pts, vis, Kn, w2c, min_parallax_deg=post.anchor_min_parallax_deg)
         info.update({"triangulated": int(ok.sum()), "tracks": int(len(ok)), "frames_without_pose": int((~known).sum())})
-        gates = (getattr(post, "anchor_min_registered", 0.0), getattr(post, "anchor_max_reprojection", 0.0))
-        if gates[0] > 0 or gates[1] > 0:  # estimated cameras' gates (depthsync_tasks.geometry.camera_quality)
-            from depthsync_tasks.geometry.camera_quality import camera_gate, track_reprojection
+        gates = (getattr(post, "anchor_min_registered", 0.0), getattr(post, "anchor_max_reprojection", 0.0),
+                 getattr(post, "anchor_max_motion_error", 0.0))
+        if any(g > 0 for g in gates):  # estimated cameras' gates (depthsync_tasks.geometry.camera_quality)
+            from depthsync_tasks.geometry.camera_quality import camera_gate, relative_motion_check, track_reprojection
 
             rep = (track_reprojection(pts, vis, Kn, w2c, known, min_parallax_deg=post.anchor_min_parallax_deg)
                    if gates[1] > 0 else None)
             info["reprojection_px"] = None if rep is None else rep["median_px"]
-            why = camera_gate(known, post, rep)
+            motion = None
+            if gates[2] > 0:  # PnP on the prediction as depth (disparity inverted with no shift, as geometry's)
+                from depthsync_tasks.geometry.alignment import depth_from_disparity
+
+                depth = depth_from_disparity(raw) if output_space == "disparity" else raw
+                motion = relative_motion_check(depth, pts, vis, Kn, w2c, known)
+                info["motion"] = {k: (v if np.isfinite(v) else None) for k, v in motion.items()}
+            why = camera_gate(known, post, rep, motion)
             if why:
                 return left({**info, "anchored": False, "why": why, "map": prev_map})
         why = _turning([parallax_ratio(np.where(known[:, None, None], w2c, np.nan), X, ok, vis)[1]], post, info)

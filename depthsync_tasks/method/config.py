@@ -228,6 +228,10 @@ class PostConfig:
     #: processing resolution) above this is left as predicted: the cameras do not explain the tracks;
     #: 0: no check. Set for estimated cameras, as ``anchor_min_registered``
     anchor_max_reprojection: float = setting(0.0, Range(0, 1e6), hash_omits=0.0)
+    #: a window whose cameras' rotation between frames 10 apart differs from PnP's on the model's predicted depth
+    #: (``geometry.camera_quality.relative_motion_check``) by more than this times the translation's parallax is
+    #: left as predicted: the relative motion is wrong for its size; 0: no check. Set for estimated cameras
+    anchor_max_motion_error: float = setting(0.0, Range(0, 1e6), hash_omits=0.0)
 
 
 @dataclass

@@ -45,9 +45,12 @@ PRESET_RUN_SETTINGS: dict[str, dict[str, Any]] = {
 }
 
 #: what a configuration that anchors to cameras gets when its cameras are estimated (``--cameras`` other than
-#: ``input``), for each key it leaves at 0 (off): a window with too few registered frames, or whose tracks the
-#: cameras do not explain, is left as predicted (docs/measurements.md, "Estimated cameras")
-ESTIMATED_CAMERA_GATES: dict[str, float] = {"post.anchor_min_registered": 0.5, "post.anchor_max_reprojection": 1.0}
+#: ``input``), for each key it leaves at 0 (off): a window with too few registered frames, whose tracks the
+#: cameras do not explain, or whose relative motion disagrees with PnP on the predicted depth for its size, is
+#: left as predicted (docs/measurements.md, "Estimated cameras"; 0.65 set on the validation walk and TUM's first
+#: 90 frames, "The relative-motion gate")
+ESTIMATED_CAMERA_GATES: dict[str, float] = {"post.anchor_min_registered": 0.5, "post.anchor_max_reprojection": 1.0,
+                                            "post.anchor_max_motion_error": 0.65}
 
 
 def with_camera_gates(cfg: Config) -> Config:
