@@ -142,40 +142,162 @@ def _windows(store: str, run: dict[str, Any]) -> list[dict[str, Any]]:
     for i in range(len(internals.get("window_keys") or [])):
         rec = v.record(f"windows/{internals['windows_set']}/w{i:03d}") or {}
         a = ((rec.get("info") or {}).get("post") or {}).get("anchor") or {}
-        out.append({k: a.get(k) for k in ("anchored", "why", "reprojection_px", "parallax_ratio",
+        out.append({k: a.get(k) for k in ("anchored", "why", "reprojection_px", "motion", "parallax_ratio",
                                           "frames_without_pose", "triangulated")})
     return out
+
+
+def gate_study(name: str, seq: dict[str, Any], store: str) -> dict[str, Any]:
+    """The relative-motion gate's figures per window, from what the depth runs left in ``store``: for each
+    estimator setting with cameras (and the input's poses), :func:`relative_motion_check` of its cameras on the
+    ``baseline`` run's windows (the prediction the anchoring starts from) with the run's tracks; and each
+    window's AbsRel after its own fit (``evaluation.metrics.fit_window``) for ``baseline`` and for every
+    ``known-cameras`` run in the store, labelled by its cameras and whether it ran with the motion gate (its
+    records hold ``motion``), so a window's ratio reads beside what anchoring it did."""
+    import zarr
+
+    from depthsync_tasks.evaluation.metrics import fit_window, valid_mask
+    from depthsync_tasks.geometry.alignment import depth_from_disparity
+    from depthsync_tasks.geometry.camera_quality import relative_motion_check
+    from depthsync_tasks.geometry.poses import invert_pose
+    from depthsync_tasks.inputs import open_input
+
+    vi = open_input(seq["path"], resolution=RESOLUTION, max_frames=seq["frames"])
+    gt, K = np.asarray(vi.gt_depth, np.float64), np.asarray(vi.intrinsics, np.float64)
+    md = float(gt[gt > 0].max())
+    root = zarr.open_group(store, mode="r")
+    video = root[next(iter(root.group_keys()))]
+    tracks = video["tracks"][next(iter(video["tracks"].group_keys()))]
+    sets: dict[str, Any] = {}
+    for key in video["windows"].group_keys():
+        wins = video["windows"][key]
+        first = dict(wins["w000"].attrs)
+        cfg = json.loads(first["config_json"])
+        if cfg.get("preset") not in ("baseline", "known-cameras"):
+            continue
+        path = (((first.get("plugins") or {}).get("cameras") or {}).get("options") or {}).get("path", "")
+        setting = Path(path).name[len(name) + 1:-len(".poses.txt")] if path else "input"
+        label = "baseline" if cfg["preset"] == "baseline" else setting
+        recs = [dict(wins[w].attrs) for w in sorted(wins.group_keys())]
+        anchors = [((r.get("info") or {}).get("post") or {}).get("anchor") or {} for r in recs]
+        if cfg["preset"] != "baseline":
+            extra = {k: v for k, v in cfg.get("post", {}).items() if k == "anchor_min_parallax_ratio" and v != 0.15}
+            label += "".join(f"+parallax{v:g}" for v in extra.values())
+            label += "+pnp" if (cfg.get("geometry") or {}).get("poses") == "pnp" else ""
+            label += " (motion gate)" if any("motion" in a for a in anchors) else ("" if setting == "input" else
+                                                                                   " (before the motion gate)")
+        each = []
+        for w, r in zip(sorted(wins.group_keys()), recs):
+            s, e = int(r["start"]), int(r["end"])
+            p = np.asarray(wins[w]["values"][:], np.float64)
+            valid = valid_mask(gt[s:e], p, None, md)
+            fitted = fit_window(p, gt[s:e], valid, "disparity", md)
+            each.append(None if fitted is None else
+                        float((np.abs(fitted[0][valid] - gt[s:e][valid]) / gt[s:e][valid]).mean()))
+        sets[label] = {"windows": [[int(r["start"]), int(r["end"])] for r in recs], "abs_rel_each": each,
+                       "anchored": [a.get("anchored") for a in anchors]}
+        if label == "baseline":
+            base = (recs, wins)
+    motion: dict[str, Any] = {}
+    for setting, cam in [("input", {"poses_txt": None}), *seq["cameras"].items()]:
+        txt = cam.get("poses_txt")
+        c2w = np.asarray(vi.gt_poses, np.float64) if setting == "input" else (
+            np.loadtxt(txt).reshape(-1, 4, 4) if txt and os.path.isfile(txt) else None)
+        if c2w is None:
+            continue
+        rows = []
+        for w, r in zip(sorted(base[1].group_keys()), base[0]):
+            s, e = int(r["start"]), int(r["end"])
+            cams = c2w[s:e]
+            posed = np.isfinite(cams).all(axis=(1, 2))
+            w2c = invert_pose(np.where(posed[:, None, None], cams, np.eye(4)))
+            vis = np.asarray(tracks[w]["visible"][:], bool) & posed[None, :]
+            m = relative_motion_check(depth_from_disparity(np.asarray(base[1][w]["values"][:], np.float64)),
+                                      tracks[w]["points"][:], vis, K, w2c, posed)
+            rows.append({k: (v if not isinstance(v, float) or np.isfinite(v) else None) for k, v in m.items()})
+        motion[setting] = rows
+    return {"abs_rel_each": sets, "motion": motion}
+
+
+def gate_table(results: dict[str, Any]) -> str:
+    """Per sequence and window: the motion ratio of each setting's cameras, and each run's per-window AbsRel."""
+    lines = []
+    for name, seq in results.items():
+        st = seq.get("gate_study")
+        if not st:
+            continue
+        wins = st["abs_rel_each"]["baseline"]["windows"]
+        lines += [f"**{name}**", "", "| run or cameras | " + " | ".join(f"w{i} {a}-{b}" for i, (a, b) in
+                                                                       enumerate(wins)) + " |",
+                  "|---|" + "---|" * len(wins)]
+        for label, row in st["abs_rel_each"].items():
+            cells = [("—" if v is None else f"{v:.3f}") + ("" if an is None else (" a" if an else " l"))
+                     for v, an in zip(row["abs_rel_each"], row["anchored"])]
+            lines.append(f"| AbsRel, {label} | " + " | ".join(cells) + " |")
+        for setting, rows in st["motion"].items():
+            cells = ["—" if r["ratio"] is None else f"{r['ratio']:.2f} ({r['rotation_deg']:.2f}° / "
+                     f"{r['parallax_deg']:.2f}°)" for r in rows]
+            lines.append(f"| motion ratio, `{setting}` | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 def _f(x: Any, spec: str = ".4f") -> str:
     return "—" if x is None else format(x, spec)
 
 
+#: the gate that left a window as predicted, from the start of its reason (``why``)
+GATE_REASONS = (("registered", "frames have a camera"), ("reprojection", "the tracks reproject"),
+                ("motion", "post.anchor_max_motion_error"), ("rotation", "the cameras mostly turn"))
+
+
+def left_by(wins: list[dict[str, Any]]) -> str:
+    """How many windows each gate left as predicted: ``registered / reprojection / motion / rotation``, and
+    ``+N other`` for windows left for another reason (too few points)."""
+    counts = dict.fromkeys([g for g, _ in GATE_REASONS], 0)
+    other = 0
+    for w in wins:
+        if w.get("anchored"):
+            continue
+        gate = next((g for g, text in GATE_REASONS if text in (w.get("why") or "")), None)
+        if gate:
+            counts[gate] += 1
+        else:
+            other += 1
+    return " / ".join(str(v) for v in counts.values()) + (f" +{other} other" if other else "")
+
+
 def table(results: dict[str, Any]) -> str:
     """The report's table (markdown) from ``results.json``: one row per sequence and camera setting."""
     head = ("| sequence | cameras | registered | ATE (cm) / path (m) | RPE per frame (cm) / GT step (cm) | CPU s / 100 "
-            "frames | peak memory (MB) | AbsRel | δ1 | drift | windows anchored |")
+            "frames | peak memory (MB) | AbsRel | δ1 | drift | windows anchored | left by reg / rep / motion / "
+            "rotation |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
+
+    def anchored(d: dict[str, Any]) -> tuple[str, str]:
+        wins = d.get("windows") or []
+        if not wins:
+            return "—", "—"
+        return f"{sum(bool(w.get('anchored')) for w in wins)} / {len(wins)}", left_by(wins)
+
     for name, seq in results.items():
         base = seq["depth"].get("baseline") or {}
         lines.append(f"| {name} | `baseline` | — | — | — | — | — | {_f(base.get('abs_rel'))} | "
-                     f"{_f(base.get('delta1'))} | {_f(base.get('drift'))} | — |")
+                     f"{_f(base.get('delta1'))} | {_f(base.get('drift'))} | — | — |")
         for s, cam in seq["cameras"].items():
             acc = cam.get("accuracy") or {}
-            d = next((seq["depth"][k] for k in (s,) if k in seq["depth"]), {})
-            wins = d.get("windows") or []
-            anchored = f"{sum(bool(w.get('anchored')) for w in wins)} / {len(wins)}" if wins else "—"
+            d = seq["depth"].get(s) or {}
             ate = "—" if acc.get("ate") is None else f"{100 * acc['ate']:.2f} / {acc['gt_path']:.2f}"
             rpe = "—" if acc.get("rpe_trans") is None else f"{100 * acc['rpe_trans']:.2f} / {100 * acc['gt_step']:.2f}"
             cpu = cam.get("cpu_s_per_100")
             reg = f"{acc.get('registered', '—')} / {acc.get('frames', '—')}"
             lines.append(f"| {name} | `{s}` | {reg} | {ate} | {rpe} | {_f(cpu, '.1f')} | "
                          f"{_f(cam.get('peak_rss_mb'), '.0f')} | {_f(d.get('abs_rel'))} | {_f(d.get('delta1'))} | "
-                         f"{_f(d.get('drift'))} | {anchored} |")
+                         f"{_f(d.get('drift'))} | {' | '.join(anchored(d))} |")
         for k, d in seq["depth"].items():
             if "+" in k or k.startswith("preset:"):
                 lines.append(f"| {name} | `{k}` | — | — | — | — | — | {_f(d.get('abs_rel'))} | {_f(d.get('delta1'))} | "
-                             f"{_f(d.get('drift'))} | — |")
+                             f"{_f(d.get('drift'))} | {' | '.join(anchored(d))} |")
     return "\n".join(lines)
 
 
@@ -192,7 +314,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--redo", action="store_true")
     p.add_argument("--one", nargs=5, metavar=("PATH", "FRAMES", "SETTING", "JSON", "WORKDIR"), help=argparse.SUPPRESS)
     p.add_argument("--table", action="store_true", help="print the table of OUT/results.json and stop")
+    p.add_argument("--merge", metavar="JSON", help="add the sequences' entries of another results.json (a run "
+                   "with another --out, in parallel) to OUT/results.json and stop")
+    p.add_argument("--gate-study", action="store_true", help="add each --sequence's per-window motion ratios and "
+                   "AbsRel (from the stores under --work) to OUT/results.json, print their table and stop")
     a = p.parse_args(argv)
+    if a.gate_study:
+        res_file = Path(a.out) / "results.json"
+        results = json.loads(res_file.read_text())
+        work = Path(a.work or Path(a.out) / "work")
+        for text in a.sequence:
+            name = text.partition("=")[0]
+            results[name]["gate_study"] = gate_study(name, results[name], str(work / f"{name}.zarr"))
+        res_file.write_text(json.dumps(results, indent=1, default=float))
+        print(gate_table(results))
+        return 0
+    if a.merge:
+        mine, theirs = Path(a.out) / "results.json", json.loads(Path(a.merge).read_text())
+        results = json.loads(mine.read_text()) if mine.is_file() else {}
+        for name, seq in theirs.items():
+            into = results.setdefault(name, {k: v for k, v in seq.items() if k not in ("cameras", "depth")})
+            for part in ("cameras", "depth"):
+                into.setdefault(part, {}).update(seq.get(part) or {})
+        mine.write_text(json.dumps(results, indent=1, default=float))
+        return 0
     if a.table:
         print(table(json.loads((Path(a.out) / "results.json").read_text())))
         return 0
@@ -260,8 +405,10 @@ def main(argv: list[str] | None = None) -> int:
                 args += ["--set", "geometry.poses=pnp"]
             elif variant.startswith("parallax"):  # another rotation check: +parallax0.3
                 args += ["--set", f"post.anchor_min_parallax_ratio={float(variant[len('parallax'):])}"]
+            elif variant.startswith("motion"):  # another relative-motion gate: +motion1e6 is the gate off
+                args += ["--set", f"post.anchor_max_motion_error={float(variant[len('motion'):])}"]
             elif variant:
-                raise SystemExit(f"--depth {d!r}: the variants are +pnp and +parallaxRATIO")
+                raise SystemExit(f"--depth {d!r}: the variants are +pnp, +parallaxRATIO and +motionRATIO")
             seq["depth"][d] = _run_depth(path, frames, store, args, log)
             save()
             print(name, d, {k: seq["depth"][d].get(k) for k in ("abs_rel", "delta1", "drift", "error")}, flush=True)
