@@ -165,14 +165,29 @@ def check_folder(source: str) -> None:
                          "or a pipe is not followed: run it once it is written)")
 
 
-def run_following(source: str, settings: dict[str, Any], idle: float, marker: str | None) -> dict[str, Any]:
+def run_following(source: str, settings: dict[str, Any], idle: float, marker: str | None,
+                  live: Any = None) -> dict[str, Any]:
     """The command line's ``run --follow``: one log line per run, the last run's result with ``follow``
-    (the runs, how following ended)."""
+    (the runs, how following ended); ``live`` (a ``follow_export.LiveExport``) appends each run's final
+    frames to its files."""
     from depthsync_flows.cli.common import stderr_log
 
     stderr_log(f"follow: {source}: a run each time a window's frames are there; ends after {idle:g}s without a new "
                f"frame{f' or when {marker} exists' if marker else ''} (Ctrl-C or SIGTERM stop it; a rerun goes on)")
-    got = follow(source, settings, idle=idle, marker=marker, on_step=lambda step, _: stderr_log(step_line(step)))
+
+    if live is not None:
+        live.say = stderr_log
+
+    def on_step(step: Step, r: dict[str, Any]) -> None:
+        stderr_log(step_line(step))
+        if live is not None:
+            live.step(step, r)
+
+    try:
+        got = follow(source, settings, idle=idle, marker=marker, on_step=on_step)
+    finally:
+        if live is not None:
+            live.close()
     stderr_log(f"follow: ended by {got.ended_by}, {len(got.steps)} runs")
     return {**got.result, "follow": {"ended_by": got.ended_by, "runs": [
         {"frames": st.frames, "seconds": round(st.seconds, 3), "computed_windows": st.computed_windows,

@@ -216,8 +216,10 @@ def command(args: argparse.Namespace) -> int:
 
         if args.follow:  # no Prefect: each run's tasks are called in this process (tasks.fn)
             from depthsync_flows.follow import run_following
+            from depthsync_flows.follow_export import live_for
 
-            result = run_following(source, settings.to_dict(), args.follow_idle, args.follow_marker)
+            live = live_for(request, args.align_to_gt, args.anchors)  # files appended as frames are final
+            result = run_following(source, settings.to_dict(), args.follow_idle, args.follow_marker, live)
         else:
             progress.set_phase("starting Prefect (a temporary local server unless PREFECT_API_URL is set)")
             result = run_one(source, settings.to_dict(), input_name(source), args.always_flow)
@@ -226,6 +228,8 @@ def command(args: argparse.Namespace) -> int:
             progress.set_phase("exports")
             try:
                 run_exports(result, request, args)
+                if args.follow and live is not None:  # the finished exports are there: the live files go
+                    live.remove(result["video"])
             except Exception as exc:  # the run worked: its summary is printed before the export's error
                 failed = exc
     if args.json:
