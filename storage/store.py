@@ -16,6 +16,7 @@ import zarr
 from depthsync_storage import layout
 from depthsync_storage import lease as _lease
 from depthsync_storage import lock as _lock
+from depthsync_storage import snapshot as _snapshot
 from depthsync_storage.redact import redact_url
 from depthsync_storage.video import COMPRESSORS, VideoGroup, WritableArray  # noqa: F401  (re-exported)
 from depthsync_storage.base import (  # noqa: F401  (re-exported: depthsync_storage.store.StoreError, ...)
@@ -131,7 +132,7 @@ class DepthStore:
         # Two runs may create one store at once: locally they take turns on <store>.locks/claim.lock
         # (creating the root group and writing its attributes are two writes); elsewhere, a run
         # that finds the group made by another between zarr's check and its create opens it.
-        existing = _existing_store(norm)
+        existing = _snapshot.remembered(("store", norm), lambda: _existing_store(norm))  # read snapshots: once
         if existing is not None:  # the common case, every task's open: no lock needed (nor a lease's requests)
             return cls(existing, norm)
         creation = _store_lock(norm, "claim.lock", f"store {norm!r} (creating it)")
@@ -161,7 +162,7 @@ class DepthStore:
 
     def video(self, video_id: str) -> "VideoGroup":
         try:
-            node = self.root[video_id]
+            node = _snapshot.remembered(("video", self.url, video_id), lambda: self.root[video_id])
         except KeyError:
             raise StoreError(
                 f"store {self.url!r} has no video {video_id!r}; it has {', '.join(self.video_ids()) or 'none'}"

@@ -17,6 +17,7 @@ from zarr.codecs import ZstdCodec
 
 from depthsync_storage import layout
 from depthsync_storage import lease as _lease
+from depthsync_storage import snapshot as _snapshot
 from depthsync_storage.base import (
     StoreError,
     is_local,
@@ -47,6 +48,28 @@ def _crc(data: np.ndarray) -> str:
     """The CRC-32 of an array's values (C order, native bytes) as 8 hex digits."""
     flat = np.ascontiguousarray(data).reshape(-1).view(np.uint8)
     return f"{zlib.crc32(flat) & 0xFFFFFFFF:08x}"
+
+
+#: the most bytes the checksum pass reads from the store in one call (whole rows of chunks along the first axis)
+SLAB_BYTES = 64 << 20
+
+
+def _slab_rows(shape: tuple[int, ...], chunks: tuple[int, ...], dtype: Any) -> int:
+    """How many rows of chunks (along axis 0) one read of the checksum pass takes: at least one."""
+    row = int(chunks[0]) * math.prod(int(n) for n in shape[1:]) * np.dtype(dtype).itemsize
+    return max(1, SLAB_BYTES // max(row, 1))
+
+
+def _read_slab(arr: Any, first: int, shape: tuple[int, ...], chunks: tuple[int, ...]) -> tuple[int, Any]:
+    """``(first, values)`` of the rows of chunks from ``first`` on, read in one call (zarr fetches the chunks
+    together), or ``(first, None)`` when that read fails (a damaged chunk: the pass then reads each chunk of
+    the slab alone and names the one that fails)."""
+    rows = _slab_rows(shape, chunks, arr.dtype)
+    stop = min((first + rows) * int(chunks[0]), int(shape[0]))
+    try:
+        return first, np.asarray(arr[first * int(chunks[0]):stop])
+    except Exception:
+        return first, None
 
 
 def _dtype_name(dtype: Any) -> str:
@@ -206,6 +229,10 @@ class VideoGroup:
     # ------------------------------------------------------------------ records
     def node(self, path: str) -> zarr.Array | zarr.Group | None:
         """The array or group at ``path`` (relative to the video), or None when absent/unreadable."""
+        return _snapshot.remembered(("node", self.store_url, self.video_id, path), lambda: self._fresh_node(path))
+
+    def _fresh_node(self, path: str) -> zarr.Array | zarr.Group | None:
+        """:meth:`node` read from the store, also within a read snapshot."""
         try:
             return self.group[path]
         except Exception:  # absent, or metadata half-written by a killed writer
@@ -214,6 +241,10 @@ class VideoGroup:
     def record(self, path: str) -> dict[str, Any] | None:
         """The attributes of ``path`` when it carries a completion record that the store's
         metadata bears out (see the class), else None."""
+        return _snapshot.remembered(("record", self.store_url, self.video_id, path), lambda: self._record(path),
+                                    copied=True)
+
+    def _record(self, path: str) -> dict[str, Any] | None:
         node = self.node(path)
         if node is None:
             return None
@@ -302,11 +333,21 @@ class VideoGroup:
         if problem is not None:
             return [problem]
         shape, chunks = tuple(arr.shape), tuple(arr.chunks)
+        grid = _grid(shape, chunks)
         out = []
-        for i, idx in enumerate(itertools.product(*(range(g) for g in _grid(shape, chunks)))):
+        slab: tuple[int, np.ndarray | None] = (-1, None)  # (first row of chunks, its values) read in one call
+        for i, idx in enumerate(itertools.product(*(range(g) for g in grid))):
             at = f"{where}: chunk {i} ({'/'.join(map(str, idx)) or '0'})"
+            region = _chunk_region(idx, shape, chunks)
+            if shape and (slab[0] < 0 or not slab[0] <= idx[0] < slab[0] + _slab_rows(shape, chunks, arr.dtype)):
+                slab = _read_slab(arr, idx[0], shape, chunks)
             try:
-                found = _crc(np.asarray(arr[_chunk_region(idx, shape, chunks)]))
+                if slab[1] is not None:  # the chunk's values out of its slab: one read of the store per slab
+                    off = slab[0] * chunks[0]
+                    values = slab[1][(slice(region[0].start - off, region[0].stop - off), *region[1:])]
+                else:  # no slab (a 0-d array, or a slab that did not read whole): the chunk alone
+                    values = np.asarray(arr[region])
+                found = _crc(values)
             except Exception as exc:  # a damaged chunk: zstd or zarr cannot decode it
                 out.append(f"{at} is unreadable ({type(exc).__name__}: {' '.join(str(exc).split())[:200]})")
                 continue
@@ -320,6 +361,10 @@ class VideoGroup:
         there is no complete record), None for a record written before records carried checksums (trusted,
         as before)."""
         path = path.strip("/")
+        return _snapshot.remembered(("verify", self.store_url, self.video_id, path), lambda: self._verify(path),
+                                    copied=True)
+
+    def _verify(self, path: str) -> list[str] | None:
         rec = self.record(path)
         if rec is None:
             return [f"{path}: no complete record"]
@@ -347,6 +392,7 @@ class VideoGroup:
     def check_lease(self, doing: str) -> None:
         """Raise :class:`~depthsync_storage.base.LeaseLost` when this process writes the video under a lease
         (S3) that it has lost or may have lost (``ObjectLease.check``); a no-op without one."""
+        _snapshot.forget()  # every write checks its lease first: what a read snapshot remembers may change
         lk = _lease.held(self.store_url, self.video_id)
         if lk is not None:
             lk.check(f"{doing} in video {self.video_id!r}")
@@ -386,7 +432,7 @@ class VideoGroup:
     def _same_writer(self, path: str, token: str) -> None:
         """The node at ``path`` still carries this writer's token (re-read from the store), or a
         ``StoreError``: another writer replaced it meanwhile (possible only without a lock or lease)."""
-        fresh = self.node(path)
+        fresh = self._fresh_node(path)
         found = None if fresh is None else fresh.attrs.get("writer")
         if found != token:
             raise self.error(
@@ -407,14 +453,14 @@ class VideoGroup:
         if lk is not None:
             lk.confirm(f"setting the completion record of {path!r}")
             fields = {**fields, "fence": lk.fence}
-        fresh = self.node(path)
+        fresh = self._fresh_node(path)
         if fresh is None or isinstance(fresh, zarr.Array) != isinstance(node, zarr.Array):
             raise self.error(f"{path!r} was removed or replaced by another writer while this one wrote it")
         if token is not None:
             self._same_writer(path, token)
         for name, entry in (fields.get("checksums") or {}).items():
             where = path if name == "." else f"{path}/{name}"
-            arr = fresh if name == "." else self.node(where)
+            arr = fresh if name == "." else self._fresh_node(where)
             problem = self._metadata_problem(where, arr, entry)
             if problem is None and token is not None and name != "." and arr.attrs.get("writer") != token:
                 problem = f"{where}: written by {arr.attrs.get('writer') or 'none'}, not by {token}"

@@ -6,7 +6,8 @@ the node's chunks back against the checksums its record carries, and a record wh
 (a chunk deleted, damaged or rewritten) is a miss, said in one line (``recomputing: <task> <key>: the
 record at '<path>' fails verification: ...``), so the task computes the node again. The probe mode
 (:func:`probe`) makes the tasks answer only from the store, a miss raising :class:`NotCached` instead
-of computing.
+of computing; it reads in a read snapshot (``depthsync_storage.snapshot``), so a node that several
+tasks' lookups ask for is read from the store, and its checksums checked, once.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from typing import Any
 
 from depthsync_flows.tasks.runlog import log
 from depthsync_storage import VideoGroup
+from depthsync_storage.snapshot import read_snapshot
 
 #: set by :func:`probe`: the cache hits seen so far (the tasks then compute nothing)
 _PROBE: contextvars.ContextVar[list[str] | None] = contextvars.ContextVar("depthsync_probe", default=None)
@@ -36,7 +38,8 @@ def probe():
     lines: list[str] = []
     token = _PROBE.set(lines)
     try:
-        yield lines
+        with read_snapshot():  # nothing is written: each node, record and checksum pass is read once
+            yield lines
     finally:
         _PROBE.reset(token)
 
