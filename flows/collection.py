@@ -22,7 +22,7 @@ from __future__ import annotations
 import glob
 import os
 import time
-from typing import Any
+from typing import Any, Callable
 
 from depthsync_flows import tasks
 from depthsync_flows.settings import RunSettings
@@ -269,6 +269,10 @@ def claim_ids(sources: list[str], settings: dict[str, Any]) -> list[str]:
     return ids
 
 
+#: threads that answer finished videos from the store at once (``DEPTHSYNC_ANSWER_THREADS``)
+ANSWER_THREADS = int(os.environ.get("DEPTHSYNC_ANSWER_THREADS", "") or 2)
+
+
 def answer_finished(sources: list[str], ids: list[str], settings: dict[str, Any]) -> dict[int, dict[str, Any]]:
     """The rows of the inputs whose every result is already in the store, by their index in
     ``sources``: read with the tasks' plain functions in probe mode (``tasks.probe``), no flow
@@ -277,22 +281,30 @@ def answer_finished(sources: list[str], ids: list[str], settings: dict[str, Any]
     ``answered_from_store`` set and ``seconds`` the time it took to read. An input with anything
     missing, or that cannot be read at all, is left out: the collection runs it (and reports its
     failure) as before."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from depthsync_flows import worker_cache
     from depthsync_flows.video import run_video
 
-    rows: dict[int, dict[str, Any]] = {}
-    for i, (src, vid) in enumerate(zip(sources, ids)):
+    def answer(src: str, vid: str) -> dict[str, Any] | None:
         started = time.perf_counter()
         try:
-            with tasks.probe():
+            with tasks.probe():  # in this thread's own context: its own probe and read snapshot
                 result = run_video(src, settings, vid, probe_only=True)
         except Exception:  # tasks.NotCached (work left), or an input the run will report on
-            continue
+            return None
         with worker_cache.running(vid) as info:  # this process answered it, loading no model
             pass
-        rows[i] = _row(src, vid, {**result, "worker": info, "attempts": 1, "answered_from_store": True},
-                       time.perf_counter() - started, "")
-    return rows
+        return _row(src, vid, {**result, "worker": info, "attempts": 1, "answered_from_store": True},
+                    time.perf_counter() - started, "")
+
+    threads = max(1, min(ANSWER_THREADS, len(sources)))
+    if threads == 1:
+        found = [answer(src, vid) for src, vid in zip(sources, ids)]
+    else:  # the reads wait on the store and the checksums on zlib, both outside the GIL
+        with ThreadPoolExecutor(threads, thread_name_prefix="depthsync-answer") as pool:
+            found = list(pool.map(answer, sources, ids))
+    return {i: row for i, row in enumerate(found) if row is not None}
 
 
 def resume_line(rows: list[dict[str, Any]]) -> str:
@@ -473,9 +485,14 @@ def api_for_workers():
     return temporary_settings(updates={PREFECT_API_URL: server.api_url})
 
 
-def run(sources: list[str], settings: dict[str, Any], runner: str = "local", batch: int = 0) -> list[dict[str, Any]]:
+def run(sources: list[str], settings: dict[str, Any], runner: str = "local", batch: int = 0,
+        refuse: Callable[[str], str | None] | None = None) -> list[dict[str, Any]]:
     """Run the collection flow with the task runner named by ``runner`` (``batch``: see
     :func:`run_collection`).
+
+    ``refuse``: asked of every input with work left (not of a finished one, which runs nothing), before
+    any flow: the reason it must not run (e.g. the command line's memory bound), which makes it a failed
+    row, or None.
 
     ``dask://HOST:PORT``: the cluster's workers must see the store and have ``PREFECT_API_URL``
     set to the same Prefect API as this process.
@@ -493,6 +510,12 @@ def run(sources: list[str], settings: dict[str, Any], runner: str = "local", bat
     t_claim = time.perf_counter() - t0
     answered = answer_finished(sources, ids, settings)
     todo = [i for i in range(len(sources)) if i not in answered]
+    refused: dict[int, dict[str, Any]] = {}
+    for i in todo if refuse is not None else ():
+        why = refuse(sources[i])
+        if why is not None:
+            refused[i] = _row(sources[i], ids[i], None, 0.0, why)
+    todo = [i for i in todo if i not in refused]
     if answered:
         each = sum(r["seconds"] for r in answered.values()) / len(answered)
         log.info("collection: %d of %d videos answered from the store (%.4fs each; ids claimed in %.2fs, the store "
@@ -508,5 +531,5 @@ def run(sources: list[str], settings: dict[str, Any], runner: str = "local", bat
             task_runner = make_task_runner(runner)
             with api_for_workers():
                 ran = collection_flow.with_options(task_runner=task_runner)(*args, parallel=True, **kw)
-    ran_at = dict(zip(todo, ran))
-    return [answered[i] if i in answered else ran_at[i] for i in range(len(sources))]
+    done = {**answered, **refused, **dict(zip(todo, ran))}
+    return [done[i] for i in range(len(sources))]

@@ -111,7 +111,10 @@ def test_only_the_videos_with_work_left_reach_the_flow(finished, monkeypatch, pr
 
     monkeypatch.setattr(collection, "collection_flow", spy)
     inputs = [str(videos / n) for n in ("alpha", "broken.mp4", "gamma", "beta")]
-    rows = collection.run(inputs, _settings(finished["store"]), runner="local", batch=2)
+    asked: list[str] = []  # the command line's memory bound is asked only of the videos with work left
+    rows = collection.run(inputs, _settings(finished["store"]), runner="local", batch=2,
+                          refuse=lambda source: asked.append(source))
+    assert asked == [inputs[1], inputs[2]]
     assert [c[0] for c in calls] == [[inputs[1], inputs[2]]]
     assert calls[0][1]["ids"] == ["broken", "gamma"] and calls[0][1]["answer"] is False
     assert calls[0][1]["batch"] == 2

@@ -174,12 +174,12 @@ def test_a_collection_without_strict_bounds_every_input_and_runs_the_others(tmp_
     broken.write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"\x13" * 4000)
     ran: list[list[str]] = []
 
-    def run(sources, settings, runner="local", batch=0):  # the flow's part, as collection.run answers it
+    def flow(sources, settings, parallel=False, batch=0, ids=None, answer=True):  # the flow's part, stood in
         ran.append(list(sources))
-        return [{**collection._row(s, s.rsplit("/", 1)[-1], None, 0.0, ""), "status": "completed", "error": None}
-                for s in sources]
+        return [{**collection._row(s, v, None, 0.0, ""), "status": "completed", "error": None}
+                for s, v in zip(sources, ids)]
 
-    monkeypatch.setattr(collection, "run", run)
+    monkeypatch.setattr(collection, "collection_flow", flow)
     rc = cli.main(["collection", str(strip), str(ok), str(wide), str(broken), "--model", "depthsync-small", "--json",
                    "--store", str(tmp_path / "s.zarr")])
     out, err = capsys.readouterr()

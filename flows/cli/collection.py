@@ -68,20 +68,18 @@ def command(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     if args.batch < 0:
         raise UsageError(f"--batch {args.batch}: expected 0 (a flow run per video) or a positive number")
-    refused: dict[int, dict[str, Any]] = {}
+    refuse = None
     if args.strict:  # every input checked up front (headers, sizes, stated frame counts); the first bad one stops
         for source in sources:
             check_input(source, strict=True, settings=settings)
-    else:  # every input still gets the memory bound: one too large for it is a failed row, the others run
-        from depthsync_flows.video import input_name
+    else:  # every input with work left still gets the memory bound: one too large for it is a failed row
+        window = settings.method().window.size
 
-        for i, source in enumerate(sources):
-            why = memory_refusal(source, settings)
-            if why is not None:
-                refused[i] = collection._row(source, input_name(source), None, 0.0, why)
-    kept = [s for i, s in enumerate(sources) if i not in refused]
-    rows = iter(collection.run(kept, settings.to_dict(), runner=args.runner, batch=args.batch) if kept else [])
-    return report_collection([refused[i] if i in refused else next(rows) for i in range(len(sources))], args.json)
+        def refuse(source: str) -> str | None:
+            return memory_refusal(source, settings, window)
+
+    rows = collection.run(sources, settings.to_dict(), runner=args.runner, batch=args.batch, refuse=refuse)
+    return report_collection(rows, args.json)
 
 
 def deploy_command(args: argparse.Namespace) -> int:

@@ -272,12 +272,13 @@ def check_input(path: str, strict: bool = False, settings=None) -> None:
                          "a folder of frames") from None
 
 
-def memory_refusal(path: str, settings) -> str | None:
+def memory_refusal(path: str, settings, window: int | None = None) -> str | None:
     """Finding 8's allocation bound for one input of a collection run without ``--strict``: the reason
     (the line :func:`check_memory` gives) when one window at the size the input would be processed at
     needs more memory than there is, or when a frame's header states more pixels than a frame may have
     (checked first, so no frame is read that would not fit), else None. An input that is bad in another
-    way, or cannot be opened, is left to the flow, which reports it as before."""
+    way, or cannot be opened, is left to the flow, which reports it as before. ``window``: the window size
+    (default: the settings' method's)."""
     from depthsync_tasks.inputs import open_input
     from depthsync_tasks.inputs import check_input as check_frames
     from depthsync_tasks.inputs.base import FrameTooLarge
@@ -291,7 +292,7 @@ def memory_refusal(path: str, settings) -> str | None:
         return None
     try:
         check_memory(path, tuple(first.frames.shape[1:3]), settings.resolution, settings.model,
-                     settings.method().window.size)
+                     settings.method().window.size if window is None else window)
     except UsageError as exc:
         return str(exc)
     return None
