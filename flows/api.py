@@ -254,16 +254,14 @@ def _read(store_url: str, video_id: str, stitched: str, summary: dict[str, Any])
             if mrec is not None and mrec.get("stitched") == stitched:
                 metrics = dict(mrec.get("summary") or {})
     metric_depth, units = None, None
-    from depthsync_flows.metric_units import pose_metric
+    from depthsync_flows.metric_units import pose_far, pose_metric
 
     pm = pose_metric(v, stitched)
     if pm is not None and "disparity" in names:
-        from depthsync_tasks.evaluation.metric_depth import converted_depth, far_depth
+        from depthsync_tasks.evaluation.metric_depth import converted_depth
 
         disp = np.asarray(v.read(f"{stitched}/disparity"), np.float64)
-        x = pm["scale"] * disp + pm["shift"]
-        far = far_depth(float(np.nanmax(x)), "disparity", float((rec.get("conversion") or {}).get("min_disparity",
-                                                                                                   0.01)))
+        far = pose_far(v, stitched, pm, float((rec.get("conversion") or {}).get("min_disparity", 0.01)))
         metric_depth, units = converted_depth(disp, pm["scale"], pm["shift"], "disparity", far), pm["said"]
     return Result(
         metric_depth=metric_depth,

@@ -158,8 +158,7 @@ def pose_values(video: ExportVideo, srec: dict[str, Any], min_disp: float) -> De
     """``--anchors poses``: the stitched disparity in its cameras' units (``metric_units``: the inverse of
     the ``known-cameras`` anchoring's map), metric when the cameras are in metres; the far clamp is the
     relative conversion's (``1 / (min_disparity * max disparity)``, the maximum over all frames)."""
-    from depthsync_flows.metric_units import pose_metric
-    from depthsync_tasks.evaluation.metric_depth import far_depth
+    from depthsync_flows.metric_units import pose_far, pose_metric
     from depthsync_tasks.outputs import exports as X
 
     v, stitch_path = video.v, video.stitch_path
@@ -170,13 +169,8 @@ def pose_values(video: ExportVideo, srec: dict[str, Any], min_disp: float) -> De
     if srec.get("space", "disparity") != "disparity":
         raise ExportError(f"--anchors poses: video {v.video_id!r}'s model predicts {srec.get('space')!r}; "
                           "expected a disparity model")
-    top = -np.inf
-    for a, b in frame_ranges(video.T, EXPORT_CHUNK):
-        x = pm["scale"] * np.asarray(v.read(f"{stitch_path}/disparity", slice(a, b)), np.float64) + pm["shift"]
-        x = x[np.isfinite(x)]
-        top = max(top, float(x.max())) if x.size else top
     try:
-        far = far_depth(top, "disparity", min_disp)
+        far = pose_far(v, stitch_path, pm, min_disp, EXPORT_CHUNK)
     except ValueError as exc:
         raise ExportError(f"--anchors poses: video {v.video_id!r}: {exc}") from None
     fit = {"scale": pm["scale"], "shift": pm["shift"], "max_depth": far}

@@ -52,3 +52,20 @@ def pose_metric(v: VideoGroup, stitch_path: str) -> dict[str, Any] | None:
     if not wins or not attrs.get("windows_set"):
         return None
     return pose_metric_record(v, attrs["windows_set"], wins, attrs.get("decode"), attrs.get("space", "disparity"))
+
+
+def pose_far(v: VideoGroup, stitch_path: str, pm: dict[str, Any], min_disparity: float, chunk: int = 16) -> float:
+    """The far clamp of the stitched result's depth in its cameras' units (``pm``: :func:`pose_metric`): the
+    relative conversion's (``1 / (min_disparity * max disparity)``), the maximum over every frame of the
+    mapped disparity, read ``chunk`` frames at a time. ``ValueError`` when no frame has a finite value."""
+    import numpy as np
+
+    from depthsync_tasks.evaluation.metric_depth import far_depth
+
+    path = f"{stitch_path}/disparity"
+    top = -np.inf
+    for a in range(0, int(v.shape(path)[0]), chunk):
+        x = pm["scale"] * np.asarray(v.read(path, slice(a, a + chunk)), np.float64) + pm["shift"]
+        x = x[np.isfinite(x)]
+        top = max(top, float(x.max())) if x.size else top
+    return far_depth(top, "disparity", min_disparity)
