@@ -4,8 +4,9 @@ After each run of the follow loop (``flows.follow``) the stitched frames that no
 (those before the next window's overlap: ``Step.final_frames``) are appended to live files in one
 folder per video, ``<export dir>/<video>.following/``:
 
-- ``<video>_depth.mp4``: a fragmented mp4 (``empty_moov``, a fragment per second of video), which
-  players open and play while it is written; the colour-mapped depth beside the RGB and its colour bar;
+- ``<video>_depth.mp4``: a fragmented mp4 (``empty_moov``, a fragment per frame, flushed as written),
+  which players open and play while it is written (every frame but the last one encoded): the
+  colour-mapped depth beside the RGB and its colour bar;
 - ``<video>_png16/NNNNNN.png``: one 16-bit PNG per frame, ``depth.json`` beside them;
 - ``<video>_depth_npz/AAAAAA-BBBBBB.npz``: each run's new frames (``depth``, ``disparity``, ``frames``).
 
@@ -249,9 +250,9 @@ class LiveExport:
 
 
 class FragmentedMp4:
-    """An mp4 that players read while it is written: ``empty_moov`` (the index first, empty) and a
-    fragment at every keyframe, one keyframe a second; x264 without look-ahead (``zerolatency``), so that
-    each frame is in the file once the next fragment starts."""
+    """An mp4 that players read while it is written: ``empty_moov`` (the index first, empty), a fragment
+    per frame written through to the file (``flush_packets``), a keyframe a second, and x264 without
+    look-ahead (``zerolatency``): each frame is readable in the file once the next one is encoded."""
 
     def __init__(self, path: Path, fps: float):
         self.path, self.fps = Path(path), fps
@@ -264,8 +265,8 @@ class FragmentedMp4:
         import av
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._container = av.open(str(self.path), mode="w",
-                                  options={"movflags": "frag_keyframe+empty_moov+default_base_moof"})
+        self._container = av.open(str(self.path), mode="w", options={
+            "movflags": "frag_every_frame+empty_moov+default_base_moof", "flush_packets": "1"})
         gop = max(1, round(self.fps))
         if "libx264" in av.codecs_available:
             stream = self._container.add_stream("libx264", rate=Fraction(self.fps).limit_denominator(1001))

@@ -25,6 +25,17 @@ FORMATS = ["mp4", "npz", "png16"]
 EXPORT = [a for f in FORMATS for a in ("--export", f)]
 
 
+def mp4_frames(path: Path) -> int:
+    """The frames an mp4 being written decodes to now (0 while it cannot be read)."""
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            return sum(1 for _ in c.decode(video=0))
+    except (av.FFmpegError, OSError):
+        return 0
+
+
 class Watcher(threading.Thread):
     """Notes, while the follow runs, how many frames the live folder said it held (``follow.json``) and how
     many png16 frames were there."""
@@ -32,6 +43,7 @@ class Watcher(threading.Thread):
     def __init__(self, folder: Path):
         super().__init__(daemon=True)
         self.folder, self.seen, self.stop = folder, [], threading.Event()
+        self.mp4 = 0  # the most frames a player could read from the live mp4 while it was written
 
     def run(self) -> None:
         while not self.stop.is_set():
@@ -40,6 +52,8 @@ class Watcher(threading.Thread):
                 pngs = len(list((self.folder / f"{st['video']}_png16").glob("*.png")))
                 if not self.seen or self.seen[-1] != (st["frames"], pngs):
                     self.seen.append((st["frames"], pngs))
+                if st["frames"]:
+                    self.mp4 = max(self.mp4, mp4_frames(self.folder / f"{st['video']}_depth.mp4"))
             except (OSError, ValueError, KeyError):
                 pass
             time.sleep(0.02)
@@ -105,6 +119,7 @@ def test_follow_export_grows_then_equals_the_one_shot_export(full_scene, one_sho
     assert grown and grown[0] >= WINDOW - OVERLAP and grown == sorted(grown), watch.seen
     assert len(set(grown)) >= 2, watch.seen
     assert all(p >= n for n, p in watch.seen)  # png16 frames written before follow.json says so
+    assert watch.mp4 >= WINDOW - OVERLAP - 1  # the live mp4 played while it was written (its last frame pending)
     assert not live_folder(str(out), r["video"]).exists()  # the finished exports replace the live folder
     ref, ref_video = one_shot
     assert_same_exports(out, r["video"], ref, ref_video)
