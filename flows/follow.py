@@ -8,16 +8,21 @@ exist, and the stored stitched result always holds every frame before the next w
 in its final value (the disparity; the depth's floor follows the maximum over all frames, so the
 depth of earlier frames may still change until the end).
 
-Following ends when the folder has not grown for ``idle`` seconds, or when the ``marker`` file
-exists; a last run on all the frames then computes the last (shorter) window and the stitch, which
-equal those of a one-shot run of the whole folder. SIGINT or SIGTERM stop it at once (the command
-line's exit status 130); every finished window is in the store and a rerun, with ``--follow`` or
-without, goes on from there.
+Following ends when the folder has not grown for ``idle`` seconds (a video file: neither its frames
+nor its size), or when the ``marker`` file exists; a last run on all the frames then computes the last
+(shorter) window and the stitch, which equal those of a one-shot run of the whole folder. SIGINT or
+SIGTERM stop it at once (the command line's exit status 130); every finished window is in the store
+and a rerun, with ``--follow`` or without, goes on from there.
 
 A frame counts once the input reads (the reader's own checks: depth frames and pose lines as many
 as the colour frames) and every frame's header is complete (a PNG to its IEND trailer): a writer
-that is half way through a frame is waited for. Folders only (the frame folder kinds of
-``depthsync_tasks.inputs``); a growing video file is not followed.
+that is half way through a frame is waited for. The frame folder kinds of ``depthsync_tasks.inputs``,
+and a video file that is read while it grows: a fragmented mp4 (``moof`` fragments, or ``mvex`` in
+its ``moov``) or an mkv, whose frames count once the container holds :data:`VIDEO_MARGIN` packets
+after them (a frame may need later packets: reordered B-frames); the decoded frames of the file so far
+are those of the finished file, so the keys and results are as for a folder. A plain mp4 or mov (its
+``moov`` index is written at the end), an avi (its index too) and a named pipe (each run reads the
+input from its first frame again) are refused in one line.
 """
 from __future__ import annotations
 
@@ -52,11 +57,21 @@ class FollowResult:
     ended_by: str = ""
 
 
-def available(source: str, stride: int = 1, max_frames: int | None = None) -> int:
+#: packets of a growing video file not counted yet: the frames before them decode as in the finished file
+VIDEO_MARGIN = 8
+#: video files that can be followed (an mp4 or mov only when fragmented: :func:`not_followable`)
+FOLLOWED_VIDEOS = (".mp4", ".m4v", ".mov", ".mkv")
+
+
+def available(source: str, stride: int = 1, max_frames: int | None = None, final: bool = False) -> int:
     """How many frames of the folder can be read now (0 while it reads as no input or an inconsistent one:
-    a writer between a colour frame and its depth or pose)."""
+    a writer between a colour frame and its depth or pose); of a video file, the frames before its last
+    :data:`VIDEO_MARGIN` packets (all of them when ``final``)."""
     from depthsync_tasks.inputs import InputError, open_input
     from depthsync_tasks.inputs.readers import check_input
+
+    if os.path.isfile(source):
+        return video_available(source, stride, max_frames, final)
 
     # a writer between a colour frame and its depth reads as inconsistent for a moment: look again a few times
     # at short, uneven gaps, so that a look every POLL seconds cannot lock onto the writer's own period
@@ -70,6 +85,87 @@ def available(source: str, stride: int = 1, max_frames: int | None = None) -> in
                 return 0
             time.sleep(gap)
     return 0
+
+
+def video_available(source: str, stride: int, max_frames: int | None, final: bool) -> int:
+    """:func:`available` of a growing video file: its packets demuxed now (none while it cannot be opened yet),
+    less :data:`VIDEO_MARGIN` unless ``final``, every ``stride``-th, at most ``max_frames``; an
+    :class:`InputError` once the file shows it cannot be followed (:func:`not_followable`)."""
+    from pathlib import Path
+
+    from depthsync_tasks.inputs import InputError
+    from depthsync_tasks.inputs.video import probe_video
+
+    why = not_followable(source)
+    if why:
+        raise InputError(f"{source}: {why}; {FOLLOWED}")
+    try:
+        _, packets = probe_video(Path(source))
+    except InputError:
+        return 0
+    n = packets if final else max(0, packets - VIDEO_MARGIN)
+    n = (n + stride - 1) // stride
+    return n if max_frames is None else min(n, int(max_frames))
+
+
+FOLLOWED = ("expected a folder being written, or a fragmented mp4 (ffmpeg -movflags frag_keyframe+empty_moov), "
+            "mkv file being written")
+
+
+def not_followable(path: str) -> str | None:
+    """Why the video file ``path`` cannot be read while it grows, or None (also while it is too short to say)."""
+    suffix = os.path.splitext(path)[1].lower()
+    if suffix == ".avi":
+        return "an avi cannot be followed: its index is written at its end"
+    if suffix not in FOLLOWED_VIDEOS:
+        return "not a video file that can be read while it grows"
+    if suffix == ".mkv":
+        return None
+    if mp4_fragmented(path) is False:
+        return ("a plain mp4 cannot be followed: its index (moov) describes every frame and is written once "
+                "they are all there (run it without --follow once it is written)")
+    return None
+
+
+def mp4_fragmented(path: str) -> bool | None:
+    """Whether an mp4/mov file is fragmented (a ``moof`` box, or ``mvex`` in its ``moov``): False for a plain one
+    (a ``moov`` without ``mvex``, or the frames' ``mdat`` before any ``moov``), None while it holds too little
+    to say."""
+    try:
+        total = os.path.getsize(path)
+        with open(path, "rb") as f:
+            pos = 0
+            while pos + 8 <= total:
+                f.seek(pos)
+                head = f.read(16)
+                size, kind = int.from_bytes(head[:4], "big"), head[4:8]
+                body = 8
+                if size == 1 and len(head) >= 16:
+                    size, body = int.from_bytes(head[8:16], "big"), 16
+                elif size == 0:
+                    size = total - pos
+                if kind == b"moof":
+                    return True
+                if kind == b"moov":
+                    child, end = pos + body, min(total, pos + size)
+                    while child + 8 <= end:
+                        f.seek(child)
+                        h = f.read(8)
+                        csize = int.from_bytes(h[:4], "big")
+                        if h[4:8] == b"mvex":
+                            return True
+                        if csize < 8:
+                            break
+                        child += csize
+                    return False if pos + size <= total else None
+                if kind == b"mdat":
+                    return False
+                if size < 8:
+                    return None
+                pos += size
+    except OSError:
+        return None
+    return None
 
 
 def whole_windows_end(n: int, size: int, overlap: int) -> int:
@@ -100,10 +196,11 @@ def follow(source: str, settings: dict[str, Any], idle: float = 10.0, marker: st
     cap = s.max_frames
     marker_path = None
     if marker:
-        marker_path = marker if os.path.isabs(marker) else os.path.join(source, marker)
+        here = source if os.path.isdir(source) else os.path.dirname(source)  # a video file: its folder
+        marker_path = marker if os.path.isabs(marker) else os.path.join(here, marker)
     out = FollowResult(result={})
     done_to = 0  # frames run on so far
-    seen, last_growth = -1, time.monotonic()
+    seen, last_growth = None, time.monotonic()
 
     def run(frames: int | None, last: bool) -> bool:
         from depthsync_tasks.inputs import InputError
@@ -127,8 +224,9 @@ def follow(source: str, settings: dict[str, Any], idle: float = 10.0, marker: st
     while True:
         n = available(source, s.stride, cap)
         now = time.monotonic()
-        if n != seen:
-            seen, last_growth = n, now
+        mark = (n, size_of(source))  # a video file that grows counts before its next frame does (the margin)
+        if mark != seen:
+            seen, last_growth = mark, now
         target = whole_windows_end(n, size, overlap)
         if cap is not None and n >= cap:
             out.ended_by = f"the frame cap ({cap} frames)"
@@ -146,23 +244,42 @@ def follow(source: str, settings: dict[str, Any], idle: float = 10.0, marker: st
             out.ended_by = f"no new frame for {idle:g}s"
             break
         time.sleep(poll)
-    n = available(source, s.stride, cap)
+    n = available(source, s.stride, cap, final=True)
     if n == 0:
         from depthsync_tasks.inputs import InputError
 
         raise InputError(f"{source}: no readable frames when following ended ({out.ended_by}); expected a folder "
-                         "of frames (see docs/usage.md#inputs)")
+                         "of frames or a video (see docs/usage.md#inputs)")
     run(cap, last=True)  # the run's own frame cap (none: every frame), as a one-shot run asks: the same decode
     return out
 
 
+def size_of(source: str) -> int | None:
+    """A video file's size now (None for a folder, or a file not there yet)."""
+    try:
+        return os.path.getsize(source) if os.path.isfile(source) else None
+    except OSError:
+        return None
+
+
 def check_folder(source: str) -> None:
-    """``--follow``'s input: a folder (it may hold no frame yet), else an :class:`InputError`."""
+    """``--follow``'s input: a folder (it may hold no frame yet) or a video file that can be read while it
+    grows (:func:`not_followable`; it may hold no frame yet), else an :class:`InputError`."""
+    import stat
+
     from depthsync_tasks.inputs import InputError
 
-    if not os.path.isdir(source):
-        raise InputError(f"{source}: --follow reads a folder that is being written; expected a folder (a video file "
-                         "or a pipe is not followed: run it once it is written)")
+    if os.path.isdir(source):
+        return
+    if os.path.exists(source) and stat.S_ISFIFO(os.stat(source).st_mode):
+        raise InputError(f"{source}: a named pipe is not followed (each run reads the input from its first frame "
+                         f"again); write it to a file and follow that (cat {source} > capture.mkv); {FOLLOWED}")
+    if not os.path.isfile(source) or os.path.splitext(source)[1].lower() not in FOLLOWED_VIDEOS + (".avi",):
+        raise InputError(f"{source}: --follow reads a folder that is being written or a video file that grows; "
+                         f"{FOLLOWED}")
+    why = not_followable(source)
+    if why:
+        raise InputError(f"{source}: {why}; {FOLLOWED}")
 
 
 def run_following(source: str, settings: dict[str, Any], idle: float, marker: str | None,

@@ -21,7 +21,8 @@ export code (``flows.export``, exactly what ``depthsync export`` writes for the 
 the final names, each renamed into place) and the ``.following`` folder is then removed. A killed
 follow leaves only the ``.following`` folder (no file under an export's final name); a rerun with
 ``--follow --export`` goes on appending to it (the mp4 is written again from the first frame: an mp4
-cannot be reopened for appending), and one whose settings or resolution differ starts it again.
+cannot be reopened for appending), and one whose settings, resolution or first frames (their digests)
+differ starts it again.
 
 ``--align-to-gt`` and ``--anchors`` (metric values fitted on all frames) and ``exr``, ``ply`` and
 ``cameras`` have no live files: they are written once, at the end.
@@ -97,7 +98,7 @@ class LiveExport:
                 self._mp4_write(folder, video, v, stitched, rgb_path, s, depth)
         if "npz" in self.formats:
             self._npz(folder / f"{video}_depth_npz", v, stitched, a, n, convert)
-        st["frames"], st["stitched"] = n, stitched
+        st["frames"], st["stitched"], st["frames_key"] = n, stitched, frames_key(v, stitched, n)
         self._save()
         self.say(f"export: following: frames 0-{n - 1} in {folder}")
 
@@ -113,7 +114,8 @@ class LiveExport:
             old = json.loads((folder / STATE).read_text())
         except (OSError, ValueError):
             pass
-        if old is not None and all(old.get(k) == val for k, val in want.items()) and int(old.get("frames", 0)) > 0:
+        if old is not None and all(old.get(k) == val for k, val in want.items()) and int(old.get("frames", 0)) > 0 \
+                and old.get("frames_key") == frames_key(v, result["stitched"], int(old["frames"])):
             self.state = old
             self._trim(folder)
             self.say(f"export: following: going on from frame {old['frames']} in {folder}")
@@ -247,6 +249,19 @@ class LiveExport:
         folder = live_folder(self.out, video)
         if folder.exists():
             shutil.rmtree(folder)
+
+
+def frames_key(v: Any, stitched: str, n: int) -> str | None:
+    """The key of the first ``n`` decoded frames the stitched result was made from (their digests, see
+    ``tasks.incremental``), so that a resumed follow keeps live frames only of the same input frames; None
+    for a decode without digests."""
+    from depthsync_flows.tasks import incremental
+    from depthsync_flows.tasks.store import stitch_decoded_path
+
+    d = incremental.read_digests(v, stitch_decoded_path(v, stitched, "").rstrip("/"))
+    if d is None or len(d) < n:
+        return None
+    return incremental.chain(np.asarray(d)[:n])[-1]
 
 
 class FragmentedMp4:

@@ -149,9 +149,89 @@ def test_sigterm_while_following_leaves_a_store_that_resumes(full_scene, tmp_pat
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
+class VideoWriter(threading.Thread):
+    """Writes ``full``'s colour frames into a fragmented mp4 at ``path``, one frame every ``interval`` seconds
+    (``follow_export.FragmentedMp4``: each frame reaches the file as it is encoded)."""
+
+    def __init__(self, full: Path, path: Path, interval: float):
+        super().__init__(daemon=True)
+        self.full, self.path, self.interval = full, path, interval
+
+    def run(self) -> None:
+        import cv2
+        from depthsync_flows.follow_export import FragmentedMp4
+
+        out = FragmentedMp4(self.path, 10.0) if self.path.suffix == ".mp4" else Mkv(self.path)
+        try:
+            for f in sorted((self.full / "rgb").iterdir()):
+                out.write(cv2.imread(str(f))[None, ..., ::-1])
+                time.sleep(self.interval)
+        finally:
+            out.close()
+
+
+class Mkv:
+    """An mkv written as a live encoder writes it: x264 without look-ahead, a cluster every 100 ms of video
+    (the muxer's default keeps up to 5 s in memory), each written through."""
+
+    def __init__(self, path: Path):
+        from fractions import Fraction
+
+        import av
+
+        self.c = av.open(str(path), mode="w", options={"flush_packets": "1", "cluster_time_limit": "100"})
+        self.s = self.c.add_stream("libx264", rate=Fraction(10))
+        self.s.options, self.s.pix_fmt = {"tune": "zerolatency"}, "yuv420p"
+        self.s.width = self.s.height = 64
+
+    def write(self, frames: np.ndarray) -> None:
+        import av
+
+        for f in frames:
+            for p in self.s.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
+                self.c.mux(p)
+
+    def close(self) -> None:
+        for p in self.s.encode():
+            self.c.mux(p)
+        self.c.close()
+
+
+@pytest.mark.parametrize("suffix", [".mp4", ".mkv"])
+def test_follow_a_growing_video_file_ends_with_the_one_shot_result(full_scene, tmp_path, suffix):
+    path, store = tmp_path / f"capture{suffix}", tmp_path / "v.zarr"
+    writer = VideoWriter(full_scene, path, interval=0.15)
+    steps = []
+    writer.start()
+    got = F.follow(str(path), _settings(store), idle=3.0, on_step=lambda st, r: steps.append(st))
+    writer.join(timeout=60)
+    assert got.result["frames"] == FRAMES and got.steps[-1].last and "no new frame" in got.ended_by
+    assert len(got.steps) >= 2 and all(st.frames in (8, 14, 20, 26) for st in got.steps[:-1])
+    assert sum(st.computed_windows for st in got.steps) == 5  # every window once: the early frames decode the same
+    one = run_video(str(path), _settings(tmp_path / "one.zarr"), plain=True)
+    a, b = _stitched(store, got.result), _stitched(tmp_path / "one.zarr", one)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_what_cannot_be_followed_is_refused_in_one_line(full_scene, tmp_path, capsys):
+    from depthsync_flows import cli
+    from depthsync_tasks.outputs.visualize import write_video
+
+    plain = tmp_path / "plain.mp4"
+    write_video(np.zeros((3, 32, 32, 3), np.uint8), plain, fps=10)  # moov, no mvex: a plain mp4
+    pipe = tmp_path / "pipe"
+    os.mkfifo(pipe)
+    for target, says in ((plain, "a plain mp4 cannot be followed"), (pipe, "a named pipe is not followed")):
+        assert cli.main(["run", str(target), "--store", str(tmp_path / "s.zarr"), "--follow"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("depthsync: error:") and says in err[0], err
+    assert F.mp4_fragmented(str(plain)) is False
+
+
 @pytest.mark.parametrize("argv, says", [
     (["--follow-idle", "0"], "--follow-idle 0.0: expected a number of seconds > 0"),
-    ([], "--follow reads a folder that is being written"),
+    ([], "--follow reads a folder that is being written or a video file that grows"),
 ])
 def test_bad_follow_input_is_one_line(full_scene, tmp_path, capsys, argv, says):
     from depthsync_flows import cli
