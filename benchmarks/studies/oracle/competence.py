@@ -92,7 +92,7 @@ def plan(name: str) -> list[tuple[str, str, float, int]]:
     if name == "uncut":  # what "cut" stood in for, run later on an idle machine, most needed first
         return [(w, "paper-auto", 1.0, 1000), (s, "paper-auto", 1.0, 600), (w, "paper", 1.0, 1000),
                 (s, "paper", 1.0, 600), (w, "geometry", 1.0, 450), (w, "post-both", 1.0, 450),
-                (w, "post-geometry", 1.0, 450)]
+                (w, "post-geometry", 1.0, 450), (w, "fast", 1.0, 1000)]
     if name == "table":
         return t1 + t2 + t3 + t4
     if name == "gain":
