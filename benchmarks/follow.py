@@ -3,14 +3,16 @@ folder at a set rate while ``flows.follow.follow`` processes it, for each preset
 
     python -m benchmarks.follow [--presets baseline,lite,fast] [--fps 5,10,30] [--frames 150]
                                 [--window 30 --overlap 10] [--model depthsync-small] [--out FILE.json]
+    python -m benchmarks.follow --decode 130 --frames 150     # where a grown folder's decode spends its time
 
 Per run: the delay of every window (when its record was complete minus when its last frame was
 written), the lag at the end (the final result minus the last frame written; the capture then writes a
 marker file, ``--follow-marker``, so no idle wait is counted), and the real-time
 factor (seconds of processing, the runs' own time, over seconds of capture; below 1 the preset keeps
-up with the rate: the delay does not grow). Results are appended to ``--out`` as each (preset, rate)
-finishes, and a rerun skips those already there (resumable). Run it under
-``nice -n 10`` with ``OMP_NUM_THREADS=1`` on a shared machine, and say which machine gave the figures.
+up with the rate: the delay does not grow), and the seconds of each run's decode (``decode_s``).
+Results are appended to ``--out`` as each (preset, rate) finishes, and a rerun skips those already there
+(resumable). Run it under ``nice -n 10`` with ``OMP_NUM_THREADS=1`` on a shared machine, and say which
+machine gave the figures.
 """
 from __future__ import annotations
 
@@ -69,7 +71,8 @@ def one(full: Path, work: Path, preset: str, fps: float, model: str, window: int
     s = RunSettings(store=str(store), config=cfg.to_dict(), model={"kind": "model", "name": model, "options": {}})
     cap = Capture(full, folder, fps)
     cap.start()
-    got = F.follow(str(folder), s.to_dict(), idle=idle, marker="DONE")
+    with timed_decodes() as decode_s:
+        got = F.follow(str(folder), s.to_dict(), idle=idle, marker="DONE")
     cap.join()
     r = got.result
     v = DepthStore.open(str(store), mode="r").video(r["video"])
@@ -87,11 +90,92 @@ def one(full: Path, work: Path, preset: str, fps: float, model: str, window: int
             "window": window, "overlap": overlap, "runs": len(got.steps),
             "window_delays_s": delays, "mean_delay_s": round(sum(delays) / len(delays), 2),
             "max_delay_s": max(delays), "end_lag_s": round(done - cap.written[-1], 2),
-            "busy_s": round(busy, 2), "capture_s": round(capture_s, 2), "window_compute_s": round(per_window, 2),
+            "run_frames": [st.frames for st in got.steps], "decode_s": [round(x, 2) for x in decode_s],
+            "busy_s": round(busy, 2), "capture_s": round(capture_s, 2),
+            "window_compute_s": round(per_window, 2),
             # the capture rate the windows alone could follow: a window's new frames per its denoising time
             "sustainable_fps": round((window - overlap) / per_window, 2),
             "real_time_factor": round(busy / capture_s, 2) if capture_s > 0 else None,
             "keeps_up": bool(capture_s > 0 and busy <= capture_s)}
+
+
+class timed_decodes:
+    """``with timed_decodes() as seconds:``: the seconds of every decode task the runs inside call (the follow
+    loop's runs call the tasks' plain functions: ``tasks.decode_frames.fn``)."""
+
+    def __enter__(self) -> list[float]:
+        from depthsync_flows import tasks
+
+        self.task, self.seconds = tasks.decode_frames, []
+        outer = self
+
+        class Timed:
+            def fn(self, *a, **k):
+                t = time.perf_counter()
+                try:
+                    return outer.task.fn(*a, **k)
+                finally:
+                    outer.seconds.append(time.perf_counter() - t)
+
+        tasks.decode_frames = Timed()
+        return self.seconds
+
+    def __exit__(self, *exc) -> None:
+        from depthsync_flows import tasks
+
+        tasks.decode_frames = self.task
+
+
+def decode_cost(full: Path, work: Path, first: int) -> dict:
+    """Where the decode of a grown folder spends its time: the decode of the first ``first`` frames, then of all
+    of ``full``'s into the same store (a new decode: its key is the folder's fingerprint and frame cap), with the
+    seconds spent reading the frames and flushing the store's files and folders to the disk (``fsync``)."""
+    import collections
+
+    import depthsync_storage.video as SV
+    from depthsync_flows.settings import RunSettings
+    from depthsync_flows.tasks.decode import decode_frames
+    from depthsync_storage import DepthStore
+    from depthsync_tasks.inputs import open_input
+
+    store = work / "decode.zarr"
+    shutil.rmtree(store, ignore_errors=True)
+    from depthsync_tasks.inputs import open_input as _open
+
+    hw = [int(x) for x in _open(str(full), max_frames=1).frames.shape[1:3]]  # the folder's own size: no resize
+    s = RunSettings(store=str(store), resolution=hw).to_dict()
+    vid = DepthStore.open(str(store)).claim_video("full", str(full), kind="generic")
+    acc, flush = collections.defaultdict(lambda: [0, 0.0]), SV._fsync
+
+    def counted(path: str) -> None:
+        t = time.perf_counter()
+        flush(path)
+        k = "folders" if os.path.isdir(path) else "files"
+        acc[k][0] += 1
+        acc[k][1] += time.perf_counter() - t
+
+    SV._fsync = counted
+    try:
+        rows = []
+        for cap in (first, None):
+            acc.clear()
+            t0 = time.perf_counter()
+            ref = decode_frames.fn({**s, "max_frames": cap}, str(full), vid)
+            total = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            vi = open_input(str(full), resolution=(ref["height"], ref["width"]), max_frames=cap, lazy=True)
+            for _ in vi.frames.chunks(32):
+                pass
+            if vi.gt_depth is not None:
+                for _ in vi.gt_depth.chunks(32):
+                    pass
+            read = time.perf_counter() - t1
+            rows.append({"frames": ref["frames"], "decode_s": round(total, 2), "read_s": round(read, 2),
+                         **{f"fsync_{k}": n for k, (n, _) in acc.items()},
+                         **{f"fsync_{k}_s": round(x, 2) for k, (_, x) in acc.items()}})
+    finally:
+        SV._fsync = flush
+    return {"mode": "decode", "runs": rows}
 
 
 def grow(full: Path, work: Path, preset: str, model: str, window: int, overlap: int, first: int) -> dict:
@@ -160,6 +244,8 @@ def main() -> int:
     ap.add_argument("--grow", type=int, default=None, metavar="N",
                     help="instead: each preset run on the first N frames, then rerun on all (--frames), against a "
                          "one-shot run of all")
+    ap.add_argument("--decode", type=int, default=None, metavar="N",
+                    help="instead: the decode of the first N frames, then of all (--frames), and where its time goes")
     a = ap.parse_args()
     from depthsync_tasks.inputs.synthetic import render_scene
 
@@ -170,6 +256,9 @@ def main() -> int:
         (full / "poses.txt").unlink()
     out = Path(a.out)
     rows = json.loads(out.read_text()) if out.exists() else []
+    if a.decode is not None:
+        print(json.dumps(decode_cost(full, work, a.decode)), flush=True)
+        return 0
     if a.grow is not None:
         for preset in a.presets.split(","):
             row = grow(full, work, preset, a.model, a.window, a.overlap, a.grow)
