@@ -1,4 +1,5 @@
-"""``depthsync run --follow FOLDER``: a folder that is still being written, processed as it grows.
+"""``depthsync run --follow INPUT``: a folder (or a video file) that is still being written, processed as it
+grows.
 
 Each time the folder holds the frames of one more whole window, the video is run on its first
 frames up to that window's end (``max_frames``): with the incremental keys (``tasks.incremental``)
@@ -186,7 +187,7 @@ def final_frames(frames: int, size: int, overlap: int, last: bool) -> int:
 
 def follow(source: str, settings: dict[str, Any], idle: float = 10.0, marker: str | None = None,
            on_step: Callable[[Step, dict[str, Any]], None] | None = None, poll: float = POLL) -> FollowResult:
-    """Follow the folder ``source`` (see the module); ``on_step`` is called after every run."""
+    """Follow the folder or video file ``source`` (see the module); ``on_step`` is called after every run."""
     from depthsync_flows.settings import RunSettings
     from depthsync_flows.video import run_video
 
