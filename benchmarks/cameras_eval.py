@@ -236,7 +236,7 @@ def gate_table(results: dict[str, Any]) -> str:
             lines.append(f"| AbsRel, {label} | " + " | ".join(cells) + " |")
         for setting, rows in st["motion"].items():
             cells = ["—" if r["ratio"] is None else f"{r['ratio']:.2f} ({r['rotation_deg']:.2f}° / "
-                     f"{r['parallax_deg']:.2f}°)" for r in rows]
+                     f"{r['parallax_deg']:.2f}°; steps ×{r.get('size_spread') or float('nan'):.1f})" for r in rows]
             lines.append(f"| motion ratio, `{setting}` | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -308,7 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--settings", default=",".join(SETTINGS), help=f"of {', '.join(SETTINGS)}")
     p.add_argument("--depth", default="baseline,input,tracks,colmap-global,colmap-incremental",
                    help="the depth runs: baseline, preset:NAME, and the settings whose cameras known-cameras runs "
-                        "on ('input': on the input's poses; SETTING+pnp: its post geometry on PnP cameras instead)")
+                        "on ('input': on the input's poses; input+file: the same poses as a file, so the gates of "
+                        "estimated cameras apply; SETTING+pnp: its post geometry on PnP cameras instead)")
     p.add_argument("--synthetic-root", default="synthetic", help="where walks are rendered (once)")
     p.add_argument("--work", default=None, help="the estimators' folders and the stores (default OUT/work)")
     p.add_argument("--redo", action="store_true")
@@ -391,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
             setting, _, variant = d.partition("+")
             if d == "baseline" or d.startswith("preset:"):
                 args = ["--preset", d.split(":", 1)[-1]]
-            elif setting == "input":
+            elif setting == "input" and variant != "file":
                 args = ["--preset", "known-cameras"]
             else:
                 cam = seq["cameras"].get(setting) or {}
@@ -401,14 +402,16 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 args = ["--preset", "known-cameras", "--cameras", "file", "--cameras-option",
                         f"path={cam['poses_txt']}", "--cameras-option", "format=poses"]
-            if variant == "pnp":  # the post geometry's cameras by PnP on the anchored depth, not the estimator's
+            if variant == "file":  # input+file: the input's poses handed as an estimator's, so the gates apply
+                pass
+            elif variant == "pnp":  # the post geometry's cameras by PnP on the anchored depth, not the estimator's
                 args += ["--set", "geometry.poses=pnp"]
             elif variant.startswith("parallax"):  # another rotation check: +parallax0.3
                 args += ["--set", f"post.anchor_min_parallax_ratio={float(variant[len('parallax'):])}"]
             elif variant.startswith("motion"):  # another relative-motion gate: +motion1e6 is the gate off
                 args += ["--set", f"post.anchor_max_motion_error={float(variant[len('motion'):])}"]
             elif variant:
-                raise SystemExit(f"--depth {d!r}: the variants are +pnp, +parallaxRATIO and +motionRATIO")
+                raise SystemExit(f"--depth {d!r}: the variants are +pnp, +parallaxRATIO, +motionRATIO and input+file")
             seq["depth"][d] = _run_depth(path, frames, store, args, log)
             save()
             print(name, d, {k: seq["depth"][d].get(k) for k in ("abs_rel", "delta1", "drift", "error")}, flush=True)

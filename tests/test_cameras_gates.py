@@ -127,6 +127,11 @@ def test_the_relative_motion_reads_a_wrong_rotation_against_the_parallax():
     true = relative_motion_check(depth, tr.points, tr.visible, K, invert_pose(c2w), posed)
     assert true["pairs"] == 14 and true["gap"] == 10
     assert true["rotation_deg"] < 0.1 and 1.0 < true["parallax_deg"] < 1.5 and true["ratio"] < 0.1, true
+    assert true["direction_deg"] < 1.0 and true["size_spread"] < 1.1, true
+    # steps that jump in scale half-way (an odometry's chunks badly linked): the spread of the steps shows it
+    jump = c2w.copy()
+    jump[12:, :3, 3] = jump[11, :3, 3] + 3.0 * (jump[12:, :3, 3] - jump[11, :3, 3])
+    assert relative_motion_check(depth, tr.points, tr.visible, K, invert_pose(jump), posed)["size_spread"] > 1.5
     # 0.1 degrees a frame of rotation error: 1 degree over the 10 frames, against 1.2 of parallax ...
     bad = invert_pose(_drifting(c2w, 0.1))
     wrong = relative_motion_check(depth, tr.points, tr.visible, K, bad, posed)

@@ -101,10 +101,14 @@ def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: An
       ratio near 1 means the rotation's error is as large as the parallax the triangulation reads depth from:
       the triangulated points, and a depth anchored to them, are wrong by their own size;
     * ``direction_deg``: the median angle between the cameras' translation and PnP's (recorded, not gated:
-      PnP's direction is poor where the parallax is small).
+      PnP's direction is poor where the parallax is small);
+    * ``size_spread``: over the pairs, the 90th over the 10th percentile of ``|t_ij| / |t_pnp|``, the cameras'
+      step against PnP's: 1 where the cameras' steps keep one scale (recorded, not gated: PnP's step on the
+      predicted depth spreads 2-7x under the true cameras of the validation walk).
 
     Returns:
-        ``{"pairs", "gap", "rotation_deg", "parallax_deg", "ratio", "direction_deg"}``, the figures NaN where
+        ``{"pairs", "gap", "rotation_deg", "parallax_deg", "ratio", "direction_deg", "size_spread"}``, the
+        figures NaN where
         no pair could be read (fewer than ``min_points`` tracks, or PnP found no pose).
     """
     import cv2
@@ -122,11 +126,11 @@ def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: An
     g = int(min(gap, T - 1))
     nan = float("nan")
     out: dict[str, Any] = {"pairs": 0, "gap": g, "rotation_deg": nan, "parallax_deg": nan, "ratio": nan,
-                           "direction_deg": nan}
+                           "direction_deg": nan, "size_spread": nan}
     if g < 1:
         return out
     cv2.setRNGSeed(int(seed))
-    rot, par, dirs = [], [], []
+    rot, par, dirs, sizes = [], [], [], []
     usable = np.nonzero(ok_pose & np.isfinite(P).all(axis=(1, 2)))[0]
     for i in usable:
         later = usable[usable >= i + g]
@@ -164,11 +168,13 @@ def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: An
         par.append(float(np.degrees(np.linalg.norm(tp) / np.median(z[inl.ravel()]))))
         c = float(tij @ tp) / max(float(np.linalg.norm(tij) * np.linalg.norm(tp)), 1e-300)
         dirs.append(float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))))
+        sizes.append(float(np.log(max(float(np.linalg.norm(tij)), 1e-300) / max(float(np.linalg.norm(tp)), 1e-300))))
     if not rot:
         return out
     r, p = float(np.median(rot)), float(np.median(par))
     out.update({"pairs": len(rot), "rotation_deg": r, "parallax_deg": p,
-                "ratio": r / p if p > 0 else float("inf"), "direction_deg": float(np.median(dirs))})
+                "ratio": r / p if p > 0 else float("inf"), "direction_deg": float(np.median(dirs)),
+                "size_spread": float(np.exp(np.subtract(*np.percentile(sizes, [90, 10]))))})
     return out
 
 
