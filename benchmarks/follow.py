@@ -129,7 +129,8 @@ class timed_decodes:
 def decode_cost(full: Path, work: Path, first: int) -> dict:
     """Where the decode of a grown folder spends its time: the decode of the first ``first`` frames, then of all
     of ``full``'s into the same store (a new decode: its key is the folder's fingerprint and frame cap), with the
-    seconds spent reading the frames and flushing the store's files and folders to the disk (``fsync``)."""
+    seconds spent reading the frames and flushing the store's files and folders to the disk (``fsync``); then the
+    same two decodes into another store with the flushes left out (``no_fsync``: a lower bound, not durable)."""
     import collections
 
     import depthsync_storage.video as SV
@@ -138,13 +139,7 @@ def decode_cost(full: Path, work: Path, first: int) -> dict:
     from depthsync_storage import DepthStore
     from depthsync_tasks.inputs import open_input
 
-    store = work / "decode.zarr"
-    shutil.rmtree(store, ignore_errors=True)
-    from depthsync_tasks.inputs import open_input as _open
-
-    hw = [int(x) for x in _open(str(full), max_frames=1).frames.shape[1:3]]  # the folder's own size: no resize
-    s = RunSettings(store=str(store), resolution=hw).to_dict()
-    vid = DepthStore.open(str(store)).claim_video("full", str(full), kind="generic")
+    hw = [int(x) for x in open_input(str(full), max_frames=1).frames.shape[1:3]]  # the folder's own size
     acc, flush = collections.defaultdict(lambda: [0, 0.0]), SV._fsync
 
     def counted(path: str) -> None:
@@ -154,28 +149,40 @@ def decode_cost(full: Path, work: Path, first: int) -> dict:
         acc[k][0] += 1
         acc[k][1] += time.perf_counter() - t
 
-    SV._fsync = counted
-    try:
-        rows = []
-        for cap in (first, None):
-            acc.clear()
-            t0 = time.perf_counter()
-            ref = decode_frames.fn({**s, "max_frames": cap}, str(full), vid)
-            total = time.perf_counter() - t0
-            t1 = time.perf_counter()
-            vi = open_input(str(full), resolution=(ref["height"], ref["width"]), max_frames=cap, lazy=True)
-            for _ in vi.frames.chunks(32):
-                pass
-            if vi.gt_depth is not None:
-                for _ in vi.gt_depth.chunks(32):
-                    pass
-            read = time.perf_counter() - t1
-            rows.append({"frames": ref["frames"], "decode_s": round(total, 2), "read_s": round(read, 2),
-                         **{f"fsync_{k}": n for k, (n, _) in acc.items()},
-                         **{f"fsync_{k}_s": round(x, 2) for k, (_, x) in acc.items()}})
-    finally:
-        SV._fsync = flush
+    rows = []
+    for durable in (True, False):
+        store = work / ("decode.zarr" if durable else "decode-no-fsync.zarr")
+        shutil.rmtree(store, ignore_errors=True)
+        s = RunSettings(store=str(store), resolution=hw).to_dict()
+        vid = DepthStore.open(str(store)).claim_video("full", str(full), kind="generic")
+        SV._fsync = counted if durable else (lambda path: None)
+        try:
+            rows += _decodes(decode_frames, s, full, vid, first, acc, open_input, durable)
+        finally:
+            SV._fsync = flush
     return {"mode": "decode", "runs": rows}
+
+
+def _decodes(decode_frames, s: dict, full: Path, vid: str, first: int, acc, open_input, durable: bool) -> list[dict]:
+    """The two decodes of :func:`decode_cost` into one store."""
+    rows = []
+    for cap in (first, None):
+        acc.clear()
+        t0 = time.perf_counter()
+        ref = decode_frames.fn({**s, "max_frames": cap}, str(full), vid)
+        total = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        vi = open_input(str(full), resolution=(ref["height"], ref["width"]), max_frames=cap, lazy=True)
+        for _ in vi.frames.chunks(32):
+            pass
+        if vi.gt_depth is not None:
+            for _ in vi.gt_depth.chunks(32):
+                pass
+        read = time.perf_counter() - t1
+        rows.append({"frames": ref["frames"], "no_fsync": not durable, "decode_s": round(total, 2),
+                     "read_s": round(read, 2), **{f"fsync_{k}": n for k, (n, _) in acc.items()},
+                     **{f"fsync_{k}_s": round(x, 2) for k, (_, x) in acc.items()}})
+    return rows
 
 
 def grow(full: Path, work: Path, preset: str, model: str, window: int, overlap: int, first: int) -> dict:
