@@ -227,6 +227,15 @@ def test_what_cannot_be_followed_is_refused_in_one_line(full_scene, tmp_path, ca
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("depthsync: error:") and says in err[0], err
     assert F.mp4_fragmented(str(plain)) is False
+    from depthsync_flows.follow_export import FragmentedMp4
+
+    frag = FragmentedMp4(tmp_path / "frag.mp4", 10.0)
+    frag.write(np.zeros((2, 32, 32, 3), np.uint8))  # still being written: mvex in its moov
+    assert F.mp4_fragmented(str(frag.path)) is True and F.not_followable(str(frag.path)) is None
+    frag.close()
+    (tmp_path / "empty.mp4").write_bytes(b"")  # nothing yet: followed once it says
+    assert F.mp4_fragmented(str(tmp_path / "empty.mp4")) is None
+    assert "avi" in F.not_followable(str(tmp_path / "x.avi"))
 
 
 @pytest.mark.parametrize("argv, says", [
