@@ -271,6 +271,15 @@ def part_d(work: Path, clips: int, batch: int, preset: str, url: str) -> dict:
         "flow_runs_started": _flow_run_count(url) - runs0}
     print("rerun in-process", out["rerun in-process (collection.run)"], flush=True)
     out["rerun_process_start_s"] = round(out["rerun (finished store)"]["wall_s"] - wall, 1)  # the rest of its wall
+    # of which the interpreter and the imports the command needs before it reads the store (Prefect, torch, zarr,
+    # the plugins): the median of three fresh processes
+    imports = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import depthsync_flows.cli, depthsync_flows.collection, "
+                        "depthsync_flows.video"], check=True, stdin=subprocess.DEVNULL)
+        imports.append(time.perf_counter() - t0)
+    out["process_imports_s"] = round(sorted(imports)[1], 2)
     # where a finished video's cost goes: claiming its id, then reading its results, once as the
     # tasks do (every hit's chunks read back against their checksums) and once with the checksum
     # pass left out (a diagnostic of what that pass costs, not a mode of the tool)
