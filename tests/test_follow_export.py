@@ -173,3 +173,17 @@ def test_sigterm_leaves_no_complete_export_and_a_rerun_finishes_it(full_scene, o
     assert not live.exists()
     ref, ref_video = one_shot
     assert_same_exports(out, "capture", ref, ref_video)
+
+
+def test_formats_without_live_files_are_written_at_the_end(full_scene, tmp_path, capsys):  # noqa: F811
+    import shutil
+
+    folder, out = tmp_path / "capture", tmp_path / "exports"
+    shutil.copytree(full_scene, folder)
+    (folder / "DONE").write_text("")  # following ends at once: one run on all the frames
+    rc = _cli_run(["run", str(folder), "--store", str(tmp_path / "m.zarr"), "--follow", "--follow-marker", "DONE",
+                   *ARGS, "--export", "exr", "--export", "png16", "--export-dir", str(out)])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err[-3000:]
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["capture_exr", "capture_png16"]
+    assert len(list((out / "capture_exr").glob("*.exr"))) == FRAMES
