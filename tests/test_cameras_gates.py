@@ -181,6 +181,10 @@ def test_the_anchoring_leaves_a_window_whose_relative_rotation_is_wrong_as_predi
     out, info = anchor_window(values, "disparity", tr, K, torch.from_numpy(sparse),
                               dataclasses.replace(gated, anchor_min_registered=0.25), None)
     assert not info["anchored"] and "the cameras' relative motion cannot be checked" in info["why"]
+    # a prediction with no positive disparity has no depth to read the motion from: left as predicted, no error
+    flat = torch.zeros_like(values)
+    out, info = anchor_window(flat, "disparity", tr, K, torch.from_numpy(c2w), gated, None)
+    assert not info["anchored"] and "cannot be checked" in info["why"] and torch.equal(out, flat)
 
 
 def test_estimated_cameras_get_the_gates_and_the_presets_keep_their_keys():

@@ -297,7 +297,8 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
             if gates[2] > 0:  # PnP on the prediction as depth (disparity inverted with no shift, as geometry's)
                 from depthsync_tasks.geometry.alignment import depth_from_disparity
 
-                depth = depth_from_disparity(raw) if output_space == "disparity" else raw
+                depth = raw if output_space != "disparity" else (
+                    depth_from_disparity(raw) if np.nanmax(raw) > 0 else np.full_like(raw, np.nan))  # none: unread
                 motion = relative_motion_check(depth, pts, vis, Kn, w2c, known)
                 info["motion"] = {k: (v if np.isfinite(v) else None) for k, v in motion.items()}
             why = camera_gate(known, post, rep, motion)
