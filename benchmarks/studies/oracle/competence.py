@@ -92,7 +92,8 @@ def plan(name: str) -> list[tuple[str, str, float, int]]:
     if name == "uncut":  # what "cut" stood in for, run later on an idle machine, most needed first
         return [(w, "paper-auto", 1.0, 1000), (s, "paper-auto", 1.0, 600), (w, "paper", 1.0, 1000),
                 (s, "paper", 1.0, 600), (w, "geometry", 1.0, 450), (w, "post-both", 1.0, 450),
-                (w, "post-geometry", 1.0, 450), (w, "fast", 1.0, 1000)]
+                (w, "post-geometry", 1.0, 450), (w, "fast", 1.0, 1000)] + [
+                (w, v, e, 1000) for v in ("fast", "paper") for e in (3.0, 2.0, 0.5, 4.0, 0.25, 0.0)]  # the gain curve
     if name == "table":
         return t1 + t2 + t3 + t4
     if name == "gain":
@@ -242,6 +243,9 @@ def main(argv=None) -> int:
             continue  # another worker has it
         os.write(fd, str(os.getpid()).encode())
         os.close(fd)
+        if path.exists():  # finished by another worker between the check above and the claim
+            lock.unlink(missing_ok=True)
+            continue
         try:
             if inp not in inputs:
                 inputs[inp], tracks[inp] = load_input(inp, root), {}
