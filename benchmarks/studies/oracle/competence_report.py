@@ -90,7 +90,7 @@ def figure(g: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    styles = {"paper-auto": ("C0", "o"), "paper": ("C3", "v"), "fast-auto": ("C1", "s"),
+    styles = {"paper-auto": ("C0", "o"), "paper": ("C3", "v"), "fast-auto": ("C1", "s"), "fast": ("C4", "D"),
               "scale-auto": ("C2", "^"), "post-scale": ("C7", "x")}
     for ax, key, label in zip(axes, ("gain_abs_rel", "gain_drift", "gain_delta1"),
                               ("AbsRel gain over baseline (%)", "drift reduction (%)", "δ1 gain (points)")):
@@ -101,7 +101,7 @@ def figure(g: list[dict], path: Path) -> None:
                 if not pts:
                     continue
                 ax.plot([p[0] for p in pts], [p[1] for p in pts], ls, color=col, marker=mk, label=f"{v}, {L} frames")
-                if v in ("paper-auto", "fast-auto") or (v == "scale-auto" and L == 1000):
+                if v in ("paper-auto", "fast-auto", "fast") or (v == "scale-auto" and L == 1000):
                     for x, y, e in pts:
                         ax.annotate(f"{e:g}", (x, y), textcoords="offset points", xytext=(3, 4), fontsize=7,
                                     color=col)
@@ -150,8 +150,8 @@ def main(argv=None) -> int:
         secs = {v: c[(v, 450)]["seconds"] / c[(v, 450)]["run_frames"] * 450 for v in ORDER if (v, 450) in c}
         md += ["Run time for 450 frames on this shared 2-core CPU (s, scaled from the run's length): " +
                ", ".join(f"`{v}` {s:.0f}" for v, s in secs.items()), ""]
-    g = [r for L in (450, 1000) for r in gains(rows, L, ["scale-auto", "post-scale", "fast-auto", "paper-auto",
-                                                         "paper"])]
+    g = [r for L in (450, 1000) for r in gains(rows, L, ["scale-auto", "post-scale", "fast-auto", "fast",
+                                                         "paper-auto", "paper"])]
     md += ["## Gain over baseline against the error dial (held-out walk)", "",
            "| frames | error | baseline per-window | baseline AbsRel | variant | AbsRel | AbsRel gain "
            "| drift reduction | δ1 gain (points) |", "|---|---|---|---|---|---|---|---|---|"]
