@@ -204,6 +204,19 @@ def decoded(v) -> str:
     return f"decoded/{keys[0]}"
 
 
+def parse_python(path):
+    """``ast.parse`` of a source file, once more after a ``SystemError``: CPython 3.11's AST constructor
+    (gh-106905) reports an error raised while it builds the tree (an exception another thread or a signal
+    delivered meanwhile) as "AST constructor recursion depth mismatch", which says nothing of the file."""
+    import ast
+
+    text = Path(path).read_text()
+    try:
+        return ast.parse(text)
+    except SystemError:
+        return ast.parse(text)
+
+
 def run_cli(args, env, timeout=300, **kw) -> subprocess.CompletedProcess:
     """Run the installed ``depthsync`` console script."""
     return subprocess.run([str(BIN / "depthsync"), *args], env=env, capture_output=True, text=True,

@@ -12,6 +12,7 @@ import re
 from pathlib import Path
 
 import pytest
+from conftest import parse_python
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ROOT / "depthsync_tasks"
@@ -39,7 +40,7 @@ def _part(path: Path) -> str:
 def _imports(path: Path) -> list[tuple[int, str]]:
     """Every ``depthsync_tasks.<part>`` a module imports, module level or inside functions."""
     out = []
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in ast.walk(parse_python(path)):
         names: list[str] = []
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
@@ -122,7 +123,7 @@ def _project_imports(mods: dict[str, Path]) -> list[tuple[str, int, str, str | N
     out = []
     for mod, path in mods.items():
         package = mod.split(".") if path.name == "__init__.py" else mod.split(".")[:-1]
-        for node in ast.walk(ast.parse(path.read_text())):
+        for node in ast.walk(parse_python(path)):
             if isinstance(node, ast.Import):
                 out += [(mod, node.lineno, o, None) for a in node.names if (o := owner(a.name))]
             elif isinstance(node, ast.ImportFrom):

@@ -12,7 +12,7 @@ import sys
 import pytest
 
 import torch
-from conftest import SMALL, run_cli
+from conftest import SMALL, parse_python, run_cli
 from test_guidance import AffineDriftModel, drifting_video
 
 from depthsync_flows import progress
@@ -50,7 +50,7 @@ def test_sampler_imports_neither_tqdm_nor_prefect():
 
     import depthsync_tasks.method.sampler as sampler
 
-    tree = ast.parse(open(sampler.__file__).read())
+    tree = parse_python(sampler.__file__)
     names = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     names |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     assert not names & {"tqdm", "prefect", "rich", "logging"}, names
