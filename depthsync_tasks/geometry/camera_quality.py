@@ -18,7 +18,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 
+from depthsync_tasks.geometry.camera import pixels_to_points, sample_bilinear
 from depthsync_tasks.geometry.triangulation import check_intrinsics, check_tracks, triangulate_tracks
 
 __all__ = ["MOTION_GAP", "camera_gate", "relative_motion_check", "track_reprojection"]
@@ -67,19 +69,6 @@ def track_reprojection(points: Any, visible: Any, K: Any, w2c: Any, posed: Any, 
 
 def _angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
-def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """``img [H,W]`` at the pixels ``xy [n,2]`` (inside the image), bilinearly."""
-    H, W = img.shape
-    x = np.clip(xy[:, 0], 0, W - 1)
-    y = np.clip(xy[:, 1], 0, H - 1)
-    x0 = np.minimum(np.floor(x).astype(int), W - 2) if W > 1 else np.zeros(len(x), int)
-    y0 = np.minimum(np.floor(y).astype(int), H - 2) if H > 1 else np.zeros(len(y), int)
-    fx, fy = x - x0, y - y0
-    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
-    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x1] + (1 - fx) * fy * img[y1, x0]
-            + fx * fy * img[y1, x1])
 
 
 def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: Any, posed: Any,
@@ -143,12 +132,12 @@ def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: An
         xy, uv = xy[inside], uv[inside]
         if len(xy) < min_points:
             continue
-        z = _bilinear(d[i], xy)
-        good = np.isfinite(z) & (z > 0)
+        z = sample_bilinear(torch.from_numpy(d[i:i + 1]), torch.from_numpy(xy)[None])[0]
+        good = (torch.isfinite(z) & (z > 0)).numpy()
         if good.sum() < min_points:
             continue
-        xy, uv, z = xy[good], uv[good], z[good]
-        X = np.stack([(xy[:, 0] - Kn[0, 2]) / Kn[0, 0] * z, (xy[:, 1] - Kn[1, 2]) / Kn[1, 1] * z, z], 1)
+        xy, uv = xy[good], uv[good]
+        X = pixels_to_points(torch.from_numpy(xy), z[torch.from_numpy(good)], Kn).numpy()
         try:
             found, rvec, tvec, inl = cv2.solvePnPRansac(X.reshape(-1, 1, 3), uv.reshape(-1, 1, 2), Kn, None,
                                                         iterationsCount=int(iterations),
