@@ -219,7 +219,9 @@ class LiveExport:
         st = self.state
         vmin, vmax = (float(x) for x in st["mp4_range"])
         if self._mp4 is None:
-            self._mp4 = FragmentedMp4(folder / f"{video}_depth.mp4", float(st["fps"]))
+            from depthsync_tasks.outputs.visualize import VideoWriter
+
+            self._mp4 = VideoWriter(folder / f"{video}_depth.mp4", float(st["fps"]), live=True)
             st["mp4_frames"] = 0
             convert = self._convert(st)
             for s in range(0, start, 16):  # a resumed follow: the frames of before, again
@@ -241,7 +243,8 @@ class LiveExport:
         """Close the live mp4 (its last fragment written); the folder is kept."""
         if self._mp4 is not None:
             mp4, self._mp4 = self._mp4, None
-            mp4.close()
+            if mp4.frames:  # opened at its first frame
+                mp4.close()
 
     def remove(self, video: str) -> None:
         """The finished exports are written: the live folder of ``video`` goes."""
@@ -262,61 +265,6 @@ def frames_key(v: Any, stitched: str, n: int) -> str | None:
     if d is None or len(d) < n:
         return None
     return incremental.chain(np.asarray(d)[:n])[-1]
-
-
-class FragmentedMp4:
-    """An mp4 that players read while it is written: ``empty_moov`` (the index first, empty), a fragment
-    per frame written through to the file (``flush_packets``), a keyframe a second, and x264 without
-    look-ahead (``zerolatency``): each frame is readable in the file once the next one is encoded."""
-
-    def __init__(self, path: Path, fps: float):
-        self.path, self.fps = Path(path), fps
-        self._container = self._stream = None
-        self._size: tuple[int, int] | None = None
-
-    def _open(self, H: int, W: int) -> None:
-        from fractions import Fraction
-
-        import av
-
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._container = av.open(str(self.path), mode="w", options={
-            "movflags": "frag_every_frame+empty_moov+default_base_moof", "flush_packets": "1"})
-        gop = max(1, round(self.fps))
-        if "libx264" in av.codecs_available:
-            stream = self._container.add_stream("libx264", rate=Fraction(self.fps).limit_denominator(1001))
-            stream.options = {"crf": "18", "preset": "fast", "tune": "zerolatency", "g": str(gop)}
-        else:
-            stream = self._container.add_stream("mpeg4", rate=Fraction(self.fps).limit_denominator(1001))
-            stream.bit_rate, stream.gop_size = 8_000_000, gop
-        stream.width, stream.height = W + W % 2, H + H % 2
-        stream.pix_fmt = "yuv420p"
-        self._stream, self._size = stream, (H, W)
-
-    def write(self, frames: np.ndarray) -> None:
-        import av
-
-        arr = np.asarray(frames, np.uint8)
-        if not len(arr):
-            return
-        H, W = arr.shape[1:3]
-        if self._container is None:
-            self._open(H, W)
-        if H % 2 or W % 2:
-            arr = np.pad(arr, ((0, 0), (0, H % 2), (0, W % 2), (0, 0)), mode="edge")
-        for frame in arr:
-            for packet in self._stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")):
-                self._container.mux(packet)
-
-    def close(self) -> None:
-        if self._container is None:
-            return
-        try:
-            for packet in self._stream.encode():
-                self._container.mux(packet)
-        finally:
-            self._container.close()
-            self._container = None
 
 
 def live_for(request: dict[str, Any] | None, align_to_gt: bool, anchors: str | None) -> LiveExport | None:

@@ -118,12 +118,17 @@ class VideoWriter:
     from frames given in parts (each ``[t,H,W,3]`` uint8 or ``[t,3,H,W]`` float, all of one size),
     encoded as they come, so that a video of any length is never held whole in memory. The file
     is the same as :func:`write_video` of all the frames at once. The container is opened at the
-    first frame; closing without any frame is the same ``ValueError`` as :func:`write_video`'s."""
+    first frame; closing without any frame is the same ``ValueError`` as :func:`write_video`'s.
 
-    def __init__(self, path, fps: float = 15.0, crf: int = 18):
+    ``live``: an mp4 that players read while it is written instead (``run --follow --export mp4``):
+    ``empty_moov`` (the index first, empty), a fragment per frame written through to the file
+    (``flush_packets``), a keyframe a second, and x264 without look-ahead (``zerolatency``), so each frame is
+    readable in the file once the next one is encoded."""
+
+    def __init__(self, path, fps: float = 15.0, crf: int = 18, live: bool = False):
         if fps <= 0:
             raise ValueError(f"fps must be > 0, got {fps}")
-        self.path, self.fps, self.crf = Path(path), fps, crf
+        self.path, self.fps, self.crf, self.live = Path(path), fps, crf, live
         self.frames = 0
         self._container = self._stream = None
         self._size: tuple[int, int] | None = None
@@ -137,13 +142,21 @@ class VideoWriter:
         rate = Fraction(self.fps).limit_denominator(1001)
         # fast start: the index (moov atom) before the frames, so that a browser plays while it downloads
         mp4 = self.path.suffix.lower() in (".mp4", ".m4v", ".mov")
-        self._container = av.open(str(self.path), mode="w", options={"movflags": "+faststart"} if mp4 else {})
+        options = {"movflags": "+faststart"} if mp4 else {}
+        if self.live:
+            options = {"movflags": "frag_every_frame+empty_moov+default_base_moof", "flush_packets": "1"}
+        self._container = av.open(str(self.path), mode="w", options=options)
+        gop = max(1, round(self.fps))
         if "libx264" in av.codecs_available:
             stream = self._container.add_stream("libx264", rate=rate)
             stream.options = {"crf": str(self.crf), "preset": "fast"}
+            if self.live:
+                stream.options = {**stream.options, "tune": "zerolatency", "g": str(gop)}
         else:
             stream = self._container.add_stream("mpeg4", rate=rate)
             stream.bit_rate = 8_000_000
+            if self.live:
+                stream.gop_size = gop
         stream.width, stream.height = W + W % 2, H + H % 2
         stream.pix_fmt = "yuv420p"
         self._stream, self._size = stream, (H, W)
