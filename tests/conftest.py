@@ -217,6 +217,30 @@ def parse_python(path):
         return ast.parse(text)
 
 
+def sigterm_once(cmd, env, probe, enough, timeout=240.0):
+    """Start ``cmd`` in a session of its own, poll ``probe()`` every 50 ms and send SIGTERM once
+    ``enough(probe())`` (or give up after ``timeout`` seconds), then wait for it; a process still running
+    after that is killed with its group. Returns (the last probe's value, stdout, stderr, return code)."""
+    import signal
+
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+    value = None
+    try:
+        deadline = time.time() + timeout
+        while time.time() < deadline and proc.poll() is None:
+            value = probe()
+            if enough(value):
+                proc.send_signal(signal.SIGTERM)
+                break
+            time.sleep(0.05)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    return value, out, err, proc.returncode
+
+
 def run_cli(args, env, timeout=300, **kw) -> subprocess.CompletedProcess:
     """Run the installed ``depthsync`` console script."""
     return subprocess.run([str(BIN / "depthsync"), *args], env=env, capture_output=True, text=True,

@@ -6,15 +6,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
-import subprocess
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import BIN, complete_windows, run_cli, small_settings
+from conftest import BIN, complete_windows, run_cli, sigterm_once, small_settings
 from depthsync_flows import follow as F
 from depthsync_flows.video import run_video
 from depthsync_storage import DepthStore
@@ -115,24 +113,11 @@ def test_sigterm_while_following_leaves_a_store_that_resumes(full_scene, tmp_pat
     writer = Writer(full_scene, folder, interval=0.05)
     writer.start()
     cmd = [str(BIN / "depthsync"), "run", str(folder), "--store", store, "--follow", "--follow-idle", "60", *ARGS]
-    proc = subprocess.Popen(cmd, env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            stdin=subprocess.DEVNULL, start_new_session=True)
-    finished: list[int] = []
-    try:
-        deadline = time.time() + 240
-        while time.time() < deadline and proc.poll() is None:
-            finished = complete_windows(lambda: DepthStore.open(store, mode="r"))
-            if len(finished) >= 2:
-                proc.send_signal(signal.SIGTERM)
-                break
-            time.sleep(0.05)
-        out, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+    windows = lambda: complete_windows(lambda: DepthStore.open(store, mode="r"))  # noqa: E731
+    finished, out, err, rc = sigterm_once(cmd, cli_env, windows, lambda found: len(found) >= 2)
     writer.join(timeout=60)
-    assert len(finished) >= 2, err[-3000:]
-    assert proc.returncode == 130, err[-3000:]
+    assert len(finished or []) >= 2, err[-3000:]
+    assert rc == 130, err[-3000:]
     assert "Traceback" not in err
     kept = complete_windows(lambda: DepthStore.open(store, mode="r"))
     assert len(kept) >= len(finished)
@@ -151,7 +136,7 @@ def test_sigterm_while_following_leaves_a_store_that_resumes(full_scene, tmp_pat
 
 class VideoWriter(threading.Thread):
     """Writes ``full``'s colour frames into a fragmented mp4 at ``path``, one frame every ``interval`` seconds
-    (``follow_export.FragmentedMp4``: each frame reaches the file as it is encoded)."""
+    (``visualize.VideoWriter(live=True)``: each frame reaches the file as it is encoded)."""
 
     def __init__(self, full: Path, path: Path, interval: float):
         super().__init__(daemon=True)
@@ -159,9 +144,9 @@ class VideoWriter(threading.Thread):
 
     def run(self) -> None:
         import cv2
-        from depthsync_flows.follow_export import FragmentedMp4
+        from depthsync_tasks.outputs.visualize import VideoWriter as Mp4Writer
 
-        out = FragmentedMp4(self.path, 10.0) if self.path.suffix == ".mp4" else Mkv(self.path)
+        out = Mp4Writer(self.path, 10.0, live=True) if self.path.suffix == ".mp4" else Mkv(self.path)
         try:
             for f in sorted((self.full / "rgb").iterdir()):
                 out.write(cv2.imread(str(f))[None, ..., ::-1])
@@ -227,9 +212,9 @@ def test_what_cannot_be_followed_is_refused_in_one_line(full_scene, tmp_path, ca
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("depthsync: error:") and says in err[0], err
     assert F.mp4_fragmented(str(plain)) is False
-    from depthsync_flows.follow_export import FragmentedMp4
+    from depthsync_tasks.outputs.visualize import VideoWriter as Mp4Writer
 
-    frag = FragmentedMp4(tmp_path / "frag.mp4", 10.0)
+    frag = Mp4Writer(tmp_path / "frag.mp4", 10.0, live=True)
     frag.write(np.zeros((2, 32, 32, 3), np.uint8))  # still being written: mvex in its moov
     assert F.mp4_fragmented(str(frag.path)) is True and F.not_followable(str(frag.path)) is None
     frag.close()

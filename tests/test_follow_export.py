@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -15,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import BIN
+from conftest import BIN, sigterm_once
 from depthsync_flows import export as E
 from depthsync_flows.follow_export import STATE, live_folder
 from depthsync_flows.video import run_video
@@ -138,27 +137,16 @@ def test_sigterm_leaves_no_complete_export_and_a_rerun_finishes_it(full_scene, o
     writer.start()
     cmd = [str(BIN / "depthsync"), "run", str(folder), "--store", store, "--follow", "--follow-idle", "60", *ARGS,
            *EXPORT, "--export-dir", str(out)]
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            stdin=subprocess.DEVNULL, start_new_session=True)
-    held = 0
-    try:
-        deadline = time.time() + 240
-        while time.time() < deadline and proc.poll() is None:
-            try:
-                held = json.loads((live / STATE).read_text())["frames"]
-            except (OSError, ValueError, KeyError):
-                held = 0
-            if held >= 2 * (WINDOW - OVERLAP):  # two runs' frames appended
-                proc.send_signal(signal.SIGTERM)
-                break
-            time.sleep(0.05)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+    def held() -> int:
+        try:
+            return json.loads((live / STATE).read_text())["frames"]
+        except (OSError, ValueError, KeyError):
+            return 0
+
+    frames, _, err, rc = sigterm_once(cmd, _env(), held, lambda n: n >= 2 * (WINDOW - OVERLAP))  # two runs' frames
     writer.join(timeout=60)
-    assert held >= 2 * (WINDOW - OVERLAP), err[-3000:]
-    assert proc.returncode == 130, err[-3000:]
+    assert (frames or 0) >= 2 * (WINDOW - OVERLAP), err[-3000:]
+    assert rc == 130, err[-3000:]
     assert "Traceback" not in err
     # nothing under an export's final name; the live folder says it is not complete
     assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == [live.name]
