@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -75,3 +76,21 @@ def parse_sets(parser: argparse.ArgumentParser, items: list[str], example: str) 
         except json.JSONDecodeError:
             parser.error(f"--set {kv!r}: the value must be JSON (e.g. {example})")
     return out
+
+
+def grow_folder(full: str | Path, folder: str | Path, n: int) -> None:
+    """``folder`` holds the first ``n`` frames of the generic-format folder ``full`` (colour, depth, poses), as a
+    capture that goes on writes them: files already there are left as they are (their mtimes are part of the
+    input's fingerprint), and ``poses.txt`` is rewritten only when its first ``n`` lines differ."""
+    full, folder = Path(full), Path(folder)
+    for sub in ("rgb", "depth"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+        for f in sorted((full / sub).iterdir())[:n]:
+            if not (folder / sub / f.name).exists():
+                shutil.copy2(f, folder / sub / f.name)
+    for name in ("intrinsics.txt", "meta.json"):
+        if not (folder / name).exists():
+            shutil.copy2(full / name, folder / name)
+    poses = "\n".join((full / "poses.txt").read_text().splitlines()[:n]) + "\n"
+    if not (folder / "poses.txt").exists() or (folder / "poses.txt").read_text() != poses:
+        (folder / "poses.txt").write_text(poses)

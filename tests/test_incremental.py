@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from benchmarks.common import grow_folder
 from conftest import small_settings
 from depthsync_flows.tasks import incremental
 from depthsync_flows.video import run_video
@@ -28,19 +29,6 @@ def full_scene(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("grow") / "full"
     render_scene(seed=3, num_frames=STEPS[-1], height=64, width=64).write_folder(path)
     return path
-
-
-def _grow_to(full: Path, folder: Path, n: int) -> None:
-    """``folder`` holds the first ``n`` frames of ``full`` (colour, depth, poses): a capture that goes on."""
-    for sub in ("rgb", "depth"):
-        (folder / sub).mkdir(parents=True, exist_ok=True)
-        for f in sorted((full / sub).iterdir())[:n]:
-            if not (folder / sub / f.name).exists():
-                shutil.copy2(f, folder / sub / f.name)
-    for name in ("intrinsics.txt", "meta.json"):
-        shutil.copy2(full / name, folder / name)
-    lines = (full / "poses.txt").read_text().splitlines()[:n]
-    (folder / "poses.txt").write_text("\n".join(lines) + "\n")
 
 
 def _settings(store: Path, preset: str):
@@ -84,7 +72,7 @@ def _equal(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
 def test_appending_frames_in_three_steps_computes_only_the_new_work(full_scene, tmp_path, preset):
     folder, store = tmp_path / "capture", tmp_path / "grow.zarr"
     s = _settings(store, preset).to_dict()
-    _grow_to(full_scene, folder, STEPS[0])
+    grow_folder(full_scene, folder, STEPS[0])
     r = run_video(str(folder), s, plain=True)
     assert r["windows"] == 2 and r["windows_reused"]["reused"] == 0
     before = _writers(store, r["video"])
@@ -93,7 +81,7 @@ def test_appending_frames_in_three_steps_computes_only_the_new_work(full_scene, 
     # chunks before the first changed window's first frame (6, 12, 18): none, [0, 8), [0, 16)
     expect = {18: ([0], [1, 2], [1, 2], 0), 24: ([0, 1], [2, 3], [2, 3], 8), 30: ([0, 1, 2], [3, 4], [3, 4], 16)}
     for n in STEPS[1:]:
-        _grow_to(full_scene, folder, n)
+        grow_folder(full_scene, folder, n)
         r = run_video(str(folder), s, plain=True)
         after = _writers(store, r["video"])
         reused, windows, tracks, copied = expect[n]
@@ -119,7 +107,7 @@ def test_appending_frames_in_three_steps_computes_only_the_new_work(full_scene, 
 def test_an_edited_middle_frame_recomputes_from_that_frame_on(full_scene, tmp_path):
     folder, store = tmp_path / "capture", tmp_path / "edit.zarr"
     s = _settings(store, "baseline").to_dict()
-    _grow_to(full_scene, folder, STEPS[-1])
+    grow_folder(full_scene, folder, STEPS[-1])
     r = run_video(str(folder), s, plain=True)
     before = _writers(store, r["video"])
     frame = folder / "rgb" / sorted(p.name for p in (folder / "rgb").iterdir())[15]
@@ -198,9 +186,9 @@ def test_normals_of_a_grown_input_copy_whole_batches(tmp_path):
         v = DepthStore.open(store, mode="r").video(vid)
         return v.read(ref["path"]), v.read_attrs(ref["path"])
 
-    _grow_to(full, folder, n - 4)
+    grow_folder(full, folder, n - 4)
     first, _ = normals(tmp_path / "g.zarr", folder)
-    _grow_to(full, folder, n)
+    grow_folder(full, folder, n)
     grown, attrs = normals(tmp_path / "g.zarr", folder)
     assert attrs["reused"]["frames"] == tasks.NORMALS_BATCH
     one, attrs_one = normals(tmp_path / "one.zarr", full)

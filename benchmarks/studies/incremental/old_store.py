@@ -17,6 +17,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from benchmarks.common import grow_folder
+
 CHILD = r'''
 import json, sys
 which, old_tree, folder, store = sys.argv[1:5]
@@ -35,20 +37,6 @@ print(json.dumps({"code": which, "frames": r["frames"], "computed": r["computed"
 '''
 
 
-def _keep(full: Path, folder: Path, n: int) -> None:
-    for sub in ("rgb", "depth"):
-        (folder / sub).mkdir(parents=True, exist_ok=True)
-        for f in sorted((full / sub).iterdir())[:n]:
-            if not (folder / sub / f.name).exists():
-                shutil.copy2(f, folder / sub / f.name)
-    for name in ("intrinsics.txt", "meta.json"):
-        if not (folder / name).exists():  # untouched files keep their mtimes: the input's fingerprint
-            shutil.copy2(full / name, folder / name)
-    poses = "\n".join((full / "poses.txt").read_text().splitlines()[:n]) + "\n"
-    if not (folder / "poses.txt").exists() or (folder / "poses.txt").read_text() != poses:
-        (folder / "poses.txt").write_text(poses)
-
-
 def main() -> int:
     old_tree, work = Path(sys.argv[1]).resolve(), Path(sys.argv[2]).resolve()
     from depthsync_tasks.inputs.synthetic import render_scene
@@ -57,7 +45,7 @@ def main() -> int:
     full, folder, store = work / "full", work / "capture", work / "store.zarr"
     render_scene(seed=2, num_frames=24, height=64, width=64).write_folder(full)
     for which, n in (("old", 16), ("new", 16), ("new", 20), ("new", 24)):
-        _keep(full, folder, n)
+        grow_folder(full, folder, n)
         p = subprocess.run([sys.executable, "-c", CHILD, which, str(old_tree), str(folder), str(store)],
                            capture_output=True, text=True)
         if p.returncode != 0:
