@@ -60,14 +60,13 @@ def _slab_rows(shape: tuple[int, ...], chunks: tuple[int, ...], dtype: Any) -> i
     return max(1, SLAB_BYTES // max(row, 1))
 
 
-def _read_slab(arr: Any, first: int, shape: tuple[int, ...], chunks: tuple[int, ...]) -> tuple[int, Any]:
-    """``(first, values)`` of the rows of chunks from ``first`` on, read in one call (zarr fetches the chunks
-    together), or ``(first, None)`` when that read fails (a damaged chunk: the pass then reads each chunk of
-    the slab alone and names the one that fails)."""
-    rows = _slab_rows(shape, chunks, arr.dtype)
-    stop = min((first + rows) * int(chunks[0]), int(shape[0]))
+def _read_slab(arr: Any, first: int, rows: int) -> tuple[int, Any]:
+    """``(first, values)`` of ``rows`` rows of chunks from row ``first`` on, read in one call (zarr fetches the
+    chunks together), or ``(first, None)`` when that read fails (a damaged chunk: the pass then reads each chunk
+    of the slab alone and names the one that fails)."""
+    step = int(arr.chunks[0])
     try:
-        return first, np.asarray(arr[first * int(chunks[0]):stop])
+        return first, np.asarray(arr[first * step:min((first + rows) * step, int(arr.shape[0]))])
     except Exception:
         return first, None
 
@@ -336,11 +335,12 @@ class VideoGroup:
         grid = _grid(shape, chunks)
         out = []
         slab: tuple[int, np.ndarray | None] = (-1, None)  # (first row of chunks, its values) read in one call
+        rows = _slab_rows(shape, chunks, arr.dtype) if shape else 0
         for i, idx in enumerate(itertools.product(*(range(g) for g in grid))):
             at = f"{where}: chunk {i} ({'/'.join(map(str, idx)) or '0'})"
             region = _chunk_region(idx, shape, chunks)
-            if shape and (slab[0] < 0 or not slab[0] <= idx[0] < slab[0] + _slab_rows(shape, chunks, arr.dtype)):
-                slab = _read_slab(arr, idx[0], shape, chunks)
+            if shape and (slab[0] < 0 or not slab[0] <= idx[0] < slab[0] + rows):
+                slab = _read_slab(arr, idx[0], rows)
             try:
                 if slab[1] is not None:  # the chunk's values out of its slab: one read of the store per slab
                     off = slab[0] * chunks[0]
