@@ -125,8 +125,15 @@ def figure(g: list[dict], path: Path) -> None:
                  "estimator) along its error dial (numbers)\nheld-out walk 9,400,001, windows 90/30, 96x128; "
                  "stars: the shipped depthsync-small (its own benchmark reports)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png")
     plt.close(fig)
+    # a palette of 64 colours: the lines and labels unchanged to the eye, the file a quarter of the size
+    Image.open(buf).convert("RGB").quantize(colors=64, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
 
 
 def main(argv=None) -> int:
