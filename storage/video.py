@@ -5,9 +5,11 @@ module and ``depthsync_storage.store`` touch ``zarr``.
 """
 from __future__ import annotations
 
+import ctypes
 import itertools
 import math
 import os
+import sys
 import zlib
 from typing import Any, Iterable, Mapping
 
@@ -122,7 +124,7 @@ def _fsync(path: str) -> None:
 
 def _fsync_tree(folder: str, skip: str) -> None:
     """Flush every file under ``folder`` but ``skip`` (a node's own ``zarr.json``, its record), then its
-    sub-folders, deepest first (their entries name the files)."""
+    sub-folders, deepest first (their entries name the files): :func:`_flush_node`'s fallback."""
     for here, _, files in os.walk(folder, topdown=False):
         for name in files:
             path = os.path.join(here, name)
@@ -130,6 +132,54 @@ def _fsync_tree(folder: str, skip: str) -> None:
                 _fsync(path)
         if here != folder:
             _fsync(here)
+
+
+def _libc_syncfs() -> Any:
+    """libc's ``syncfs(2)`` (Linux since 2.6.39, glibc 2.14), or None where there is none (macOS, Windows)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).syncfs
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_int
+    return fn
+
+
+#: ``syncfs(2)``, or None: :func:`_flush_node` then flushes file by file
+_SYNCFS = _libc_syncfs()
+
+
+def _syncfs(folder: str) -> bool:
+    """One ``syncfs(2)`` of the filesystem that holds ``folder``; False where there is none or it fails."""
+    if _SYNCFS is None:
+        return False
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        return _SYNCFS(fd) == 0
+    finally:
+        os.close(fd)
+
+
+def _flush_node(folder: str, skip: str) -> None:
+    """Bring every file and sub-folder under ``folder`` to the disk before a record is set: one ``syncfs(2)``
+    of its filesystem, else (no syncfs, or it failed) an fsync of each file but ``skip``, then of each
+    sub-folder (:func:`_fsync_tree`).
+
+    One syncfs keeps the guarantee of the per-file pass: on Linux it returns after all of the filesystem's
+    dirty data and metadata are written (``syncfs(2)``: "sync() or
+    syncfs() provide the same guarantees as fsync() called on every file in the system or filesystem
+    respectively"; since Linux 5.8 it also reports a writeback error), which includes every chunk file of
+    the node, the folders that name them and the node's own metadata. It flushes other writers' dirty
+    data of the same filesystem too, which costs them nothing and this call the time to write it; a node
+    of many chunk files (a decode: about 9 files and folders a frame) pays one call instead of one
+    journal commit per file. The record is still written after it and fsynced on its own, then the
+    folders that name it (:meth:`VideoGroup._finish`)."""
+    if not _syncfs(folder):
+        _fsync_tree(folder, skip)
 
 
 def _sums_of(data: np.ndarray, chunks: tuple[int, ...]) -> dict[int, str]:
@@ -473,7 +523,7 @@ class VideoGroup:
         folder = os.path.join(self.store_url, self.video_id, *path.split("/")) if is_local(self.store_url) else None
         record_file = os.path.join(folder, "zarr.json") if folder is not None else ""
         if folder is not None:
-            _fsync_tree(folder, skip=record_file)
+            _flush_node(folder, skip=record_file)
         fresh.attrs.update(json_safe({**fields, "complete": True, "cache_key": cache_key, "completed_at": utc_now()}))
         if folder is not None:
             _fsync(record_file)

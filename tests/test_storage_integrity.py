@@ -156,7 +156,11 @@ def test_stale_metadata_of_one_writer_never_completes_another_writers_data(tmp_p
 def test_on_a_folder_the_data_is_fsynced_then_the_record_then_its_folder(tmp_path, monkeypatch, how):
     """Finding 7: a power loss must not leave a record without its data. Every file of the node is fsynced
     while its record still says incomplete, then the record's zarr.json, then the node's folder and the
-    folders above it."""
+    folders above it. (The fallback, file by file, where there is no syncfs(2); the one-flush path:
+    tests/test_storage_flush.py.)"""
+    import depthsync_storage.video as SV
+
+    monkeypatch.setattr(SV, "_SYNCFS", None)
     store, v = _video(tmp_path)
     node_dir = os.path.join(store.url, "clip", "stitched", "k")
     record_file = os.path.join(node_dir, "zarr.json")
