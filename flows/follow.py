@@ -19,8 +19,9 @@ A frame counts once the input reads (the reader's own checks: depth frames and p
 as the colour frames) and every frame's header is complete (a PNG to its IEND trailer): a writer
 that is half way through a frame is waited for. The frame folder kinds of ``depthsync_tasks.inputs``,
 and a video file that is read while it grows: a fragmented mp4 (``moof`` fragments, or ``mvex`` in
-its ``moov``) or an mkv, whose frames count once the container holds :data:`VIDEO_MARGIN` packets
-after them (a frame may need later packets: reordered B-frames); the decoded frames of the file so far
+its ``moov``) or a Matroska file (mkv, or webm: VP8/VP9 in Matroska), whose frames count once the
+container holds :data:`VIDEO_MARGIN` packets after them (a frame may need later packets: reordered
+B-frames, a VP8/VP9 alt-ref frame); the decoded frames of the file so far
 are those of the finished file, so the keys and results are as for a folder. A plain mp4 or mov (its
 ``moov`` index is written at the end), an avi (its index too) and a named pipe (each run reads the
 input from its first frame again) are refused in one line.
@@ -61,7 +62,9 @@ class FollowResult:
 #: packets of a growing video file not counted yet: the frames before them decode as in the finished file
 VIDEO_MARGIN = 8
 #: video files that can be followed (an mp4 or mov only when fragmented: :func:`not_followable`)
-FOLLOWED_VIDEOS = (".mp4", ".m4v", ".mov", ".mkv")
+FOLLOWED_VIDEOS = (".mp4", ".m4v", ".mov", ".mkv", ".webm")
+#: Matroska files: their clusters are readable as they are written
+MATROSKA = (".mkv", ".webm")
 
 
 def available(source: str, stride: int = 1, max_frames: int | None = None, final: bool = False) -> int:
@@ -110,7 +113,7 @@ def video_available(source: str, stride: int, max_frames: int | None, final: boo
 
 
 FOLLOWED = ("expected a folder being written, or a fragmented mp4 (ffmpeg -movflags frag_keyframe+empty_moov), "
-            "mkv file being written")
+            "mkv or webm file being written")
 
 
 def not_followable(path: str) -> str | None:
@@ -120,7 +123,7 @@ def not_followable(path: str) -> str | None:
         return "an avi cannot be followed: its index is written at its end"
     if suffix not in FOLLOWED_VIDEOS:
         return "not a video file that can be read while it grows"
-    if suffix == ".mkv":
+    if suffix in MATROSKA:
         return None
     if mp4_fragmented(path) is False:
         return ("a plain mp4 cannot be followed: its index (moov) describes every frame and is written once "

@@ -138,15 +138,16 @@ class VideoWriter(threading.Thread):
     """Writes ``full``'s colour frames into a fragmented mp4 at ``path``, one frame every ``interval`` seconds
     (``visualize.VideoWriter(live=True)``: each frame reaches the file as it is encoded)."""
 
-    def __init__(self, full: Path, path: Path, interval: float):
+    def __init__(self, full: Path, path: Path, interval: float, codec: str = "libx264"):
         super().__init__(daemon=True)
-        self.full, self.path, self.interval = full, path, interval
+        self.full, self.path, self.interval, self.codec = full, path, interval, codec
 
     def run(self) -> None:
         import cv2
         from depthsync_tasks.outputs.visualize import VideoWriter as Mp4Writer
 
-        out = Mp4Writer(self.path, 10.0, live=True) if self.path.suffix == ".mp4" else Mkv(self.path)
+        out = (Mp4Writer(self.path, 10.0, live=True) if self.path.suffix == ".mp4"
+               else Mkv(self.path, self.codec) if self.path.suffix == ".webm" else Mkv(self.path))
         try:
             for f in sorted((self.full / "rgb").iterdir()):
                 out.write(cv2.imread(str(f))[None, ..., ::-1])
@@ -155,18 +156,36 @@ class VideoWriter(threading.Thread):
             out.close()
 
 
-class Mkv:
-    """An mkv written as a live encoder writes it: x264 without look-ahead, a cluster every 100 ms of video
-    (the muxer's default keeps up to 5 s in memory), each written through."""
+#: a live encoder's options: no look-ahead (x264), or VP8/VP9 in real time without lagged (alt-ref) frames
+LIVE_OPTIONS = {"libx264": {"tune": "zerolatency"},
+                "libvpx": {"deadline": "realtime", "lag-in-frames": "0", "cpu-used": "8"},
+                "libvpx-vp9": {"deadline": "realtime", "lag-in-frames": "0", "cpu-used": "8"}}
 
-    def __init__(self, path: Path):
+
+def encoder_missing(codec: str) -> str | None:
+    """Why this PyAV cannot encode ``codec`` (its wheel was built without it), or None."""
+    import av
+
+    try:
+        av.codec.Codec(codec, "w")
+    except Exception as exc:  # av.codec.codec.UnknownCodecError, or an older PyAV's ValueError
+        return f"this PyAV ({av.__version__}) has no {codec} encoder: {exc}"
+    return None
+
+
+class Mkv:
+    """A Matroska file (mkv; webm for VP8/VP9) written as a live encoder writes it: ``codec`` without look-ahead
+    (:data:`LIVE_OPTIONS`), a cluster every 100 ms of video (the muxer's default keeps up to 5 s in memory),
+    each written through."""
+
+    def __init__(self, path: Path, codec: str = "libx264"):
         from fractions import Fraction
 
         import av
 
         self.c = av.open(str(path), mode="w", options={"flush_packets": "1", "cluster_time_limit": "100"})
-        self.s = self.c.add_stream("libx264", rate=Fraction(10))
-        self.s.options, self.s.pix_fmt = {"tune": "zerolatency"}, "yuv420p"
+        self.s = self.c.add_stream(codec, rate=Fraction(10))
+        self.s.options, self.s.pix_fmt = dict(LIVE_OPTIONS[codec]), "yuv420p"
         self.s.width = self.s.height = 64
 
     def write(self, frames: np.ndarray) -> None:
@@ -182,10 +201,13 @@ class Mkv:
         self.c.close()
 
 
-@pytest.mark.parametrize("suffix", [".mp4", ".mkv"])
-def test_follow_a_growing_video_file_ends_with_the_one_shot_result(full_scene, tmp_path, suffix):
+@pytest.mark.parametrize("suffix, codec", [(".mp4", "libx264"), (".mkv", "libx264"), (".webm", "libvpx"),
+                                           (".webm", "libvpx-vp9")])
+def test_follow_a_growing_video_file_ends_with_the_one_shot_result(full_scene, tmp_path, suffix, codec):
+    if encoder_missing(codec):
+        pytest.skip(encoder_missing(codec))
     path, store = tmp_path / f"capture{suffix}", tmp_path / "v.zarr"
-    writer = VideoWriter(full_scene, path, interval=0.15)
+    writer = VideoWriter(full_scene, path, interval=0.15, codec=codec)
     steps = []
     writer.start()
     got = F.follow(str(path), _settings(store), idle=3.0, on_step=lambda st, r: steps.append(st))
