@@ -3,7 +3,8 @@ folder at a set rate while ``flows.follow.follow`` processes it, for each preset
 
     python -m benchmarks.follow [--presets baseline,lite,fast] [--fps 5,10,30] [--frames 150]
                                 [--window 30 --overlap 10] [--model depthsync-small] [--out FILE.json]
-    python -m benchmarks.follow --decode 130 --frames 150     # where a grown folder's decode spends its time
+    python -m benchmarks.follow --decode 130 --frames 150 [--repeat 3]  # where a grown folder's decode spends its time
+    python -m benchmarks.follow --finish 150,1500 [--repeat 3]          # seconds to finish a node of N chunk files
 
 Per run: the delay of every window (when its record was complete minus when its last frame was
 written), the lag at the end (the final result minus the last frame written; the capture then writes a
@@ -126,51 +127,94 @@ class timed_decodes:
         tasks.decode_frames = self.task
 
 
-def decode_cost(full: Path, work: Path, first: int) -> dict:
+#: how the store brings a node's data to the disk before its record, in :func:`decode_cost` and :func:`finish_cost`:
+#: one syncfs(2) (the default where libc has it), an fsync of every file and folder (the fallback), or none
+#: (a lower bound, not durable)
+FLUSHES = ("syncfs", "per_file", "none")
+
+
+class flushes:
+    """``with flushes(how) as acc:``: the store's flushes done as ``how`` (:data:`FLUSHES`), each call's count
+    and seconds added up in ``acc`` (``{"syncfs"|"files"|"folders": [count, seconds]}``)."""
+
+    def __init__(self, how: str):
+        import collections
+
+        self.how, self.acc = how, collections.defaultdict(lambda: [0, 0.0])
+
+    def __enter__(self):
+        import depthsync_storage.video as SV
+
+        self.SV, self.saved = SV, (SV._fsync, SV._SYNCFS)
+        real_fsync, real_syncfs = self.saved
+        if self.how == "syncfs" and real_syncfs is None:
+            raise SystemExit("benchmarks.follow: this system's libc has no syncfs(2); expected Linux")
+        acc = self.acc
+
+        def fsync(path: str) -> None:
+            t = time.perf_counter()
+            real_fsync(path)
+            k = acc["folders" if os.path.isdir(path) else "files"]
+            k[0] += 1
+            k[1] += time.perf_counter() - t
+
+        def syncfs(fd: int) -> int:
+            t = time.perf_counter()
+            rc = real_syncfs(fd)
+            acc["syncfs"][0] += 1
+            acc["syncfs"][1] += time.perf_counter() - t
+            return rc
+
+        SV._fsync = (lambda path: None) if self.how == "none" else fsync
+        SV._SYNCFS = syncfs if self.how == "syncfs" else (lambda fd: 0) if self.how == "none" else None
+        return self.acc
+
+    def __exit__(self, *exc) -> None:
+        self.SV._fsync, self.SV._SYNCFS = self.saved
+
+
+def _flush_figures(acc) -> dict:
+    return {**{f"fsync_{k}" if k != "syncfs" else "syncfs": n for k, (n, _) in acc.items()},
+            **{f"fsync_{k}_s" if k != "syncfs" else "syncfs_s": round(x, 3) for k, (_, x) in acc.items()}}
+
+
+def decode_cost(full: Path, work: Path, first: int, repeat: int = 1) -> dict:
     """Where the decode of a grown folder spends its time: the decode of the first ``first`` frames, then of all
     of ``full``'s into the same store (a new decode: its key is the folder's fingerprint and frame cap), with the
-    seconds spent reading the frames and flushing the store's files and folders to the disk (``fsync``); then the
-    same two decodes into another store with the flushes left out (``no_fsync``: a lower bound, not durable)."""
-    import collections
-
-    import depthsync_storage.video as SV
+    seconds spent reading the frames and flushing the store's data to the disk; each of :data:`FLUSHES` into a
+    store of its own, the three taken in turn ``repeat`` times (so that the machine's load falls on each)."""
     from depthsync_flows.settings import RunSettings
     from depthsync_flows.tasks.decode import decode_frames
     from depthsync_storage import DepthStore
     from depthsync_tasks.inputs import open_input
 
     hw = [int(x) for x in open_input(str(full), max_frames=1).frames.shape[1:3]]  # the folder's own size
-    acc, flush = collections.defaultdict(lambda: [0, 0.0]), SV._fsync
-
-    def counted(path: str) -> None:
-        t = time.perf_counter()
-        flush(path)
-        k = "folders" if os.path.isdir(path) else "files"
-        acc[k][0] += 1
-        acc[k][1] += time.perf_counter() - t
-
     rows = []
-    for durable in (True, False):
-        store = work / ("decode.zarr" if durable else "decode-no-fsync.zarr")
-        shutil.rmtree(store, ignore_errors=True)
-        s = RunSettings(store=str(store), resolution=hw).to_dict()
-        vid = DepthStore.open(str(store)).claim_video("full", str(full), kind="generic")
-        SV._fsync = counted if durable else (lambda path: None)
-        try:
-            rows += _decodes(decode_frames, s, full, vid, first, acc, open_input, durable)
-        finally:
-            SV._fsync = flush
-    return {"mode": "decode", "runs": rows}
+    for rep in range(repeat):
+        for how in FLUSHES:
+            store = work / f"decode-{how}.zarr"
+            shutil.rmtree(store, ignore_errors=True)
+            s = RunSettings(store=str(store), resolution=hw).to_dict()
+            vid = DepthStore.open(str(store)).claim_video("full", str(full), kind="generic")
+            rows += _decodes(decode_frames, s, full, vid, first, open_input, how, rep)
+    return {"mode": "decode", "load_average": _load(), "runs": rows}
 
 
-def _decodes(decode_frames, s: dict, full: Path, vid: str, first: int, acc, open_input, durable: bool) -> list[dict]:
+def _load() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def _decodes(decode_frames, s: dict, full: Path, vid: str, first: int, open_input, how: str, rep: int) -> list[dict]:
     """The two decodes of :func:`decode_cost` into one store."""
     rows = []
     for cap in (first, None):
-        acc.clear()
-        t0 = time.perf_counter()
-        ref = decode_frames.fn({**s, "max_frames": cap}, str(full), vid)
-        total = time.perf_counter() - t0
+        with flushes(how) as acc:
+            t0 = time.perf_counter()
+            ref = decode_frames.fn({**s, "max_frames": cap}, str(full), vid)
+            total = time.perf_counter() - t0
         t1 = time.perf_counter()
         vi = open_input(str(full), resolution=(ref["height"], ref["width"]), max_frames=cap, lazy=True)
         for _ in vi.frames.chunks(32):
@@ -179,10 +223,39 @@ def _decodes(decode_frames, s: dict, full: Path, vid: str, first: int, acc, open
             for _ in vi.gt_depth.chunks(32):
                 pass
         read = time.perf_counter() - t1
-        rows.append({"frames": ref["frames"], "no_fsync": not durable, "decode_s": round(total, 2),
-                     "read_s": round(read, 2), **{f"fsync_{k}": n for k, (n, _) in acc.items()},
-                     **{f"fsync_{k}_s": round(x, 2) for k, (_, x) in acc.items()}})
+        rows.append({"repeat": rep, "flush": how, "frames": ref["frames"], "decode_s": round(total, 3),
+                     "read_s": round(read, 3), **_flush_figures(acc)})
     return rows
+
+
+def finish_cost(work: Path, sizes: list[int], repeat: int = 1) -> dict:
+    """Seconds to finish (``VideoGroup.finish``: checksums, flush, record) a node of ``n`` chunk files, for each
+    ``n`` of ``sizes`` and each of :data:`FLUSHES`: an array of ``n`` frames of 64x64 float32 (one chunk file a
+    frame, as the decode's), written frame by frame first; the flushes taken in turn ``repeat`` times."""
+    import numpy as np
+
+    from depthsync_storage import DepthStore
+
+    rows = []
+    for rep in range(repeat):
+        for n in sizes:
+            for how in FLUSHES:
+                store = work / f"finish-{how}.zarr"
+                shutil.rmtree(store, ignore_errors=True)
+                st = DepthStore.open(str(store))
+                st.claim_video("clip", "/nowhere/clip", kind="generic")
+                v = st.video("clip")
+                data = np.random.default_rng(n).random((n, 64, 64), dtype=np.float32) + 1
+                arr = v.create_array("stitched/k", data.shape, np.float32, cache_key="k")
+                for a in range(0, n, 32):
+                    arr[a:a + 32] = data[a:a + 32]
+                with flushes(how) as acc:
+                    t0 = time.perf_counter()
+                    v.finish("stitched/k", "k")
+                    took = time.perf_counter() - t0
+                rows.append({"repeat": rep, "chunk_files": n, "flush": how, "finish_s": round(took, 3),
+                             **_flush_figures(acc)})
+    return {"mode": "finish", "load_average": _load(), "runs": rows}
 
 
 def grow(full: Path, work: Path, preset: str, model: str, window: int, overlap: int, first: int) -> dict:
@@ -253,10 +326,23 @@ def main() -> int:
                          "one-shot run of all")
     ap.add_argument("--decode", type=int, default=None, metavar="N",
                     help="instead: the decode of the first N frames, then of all (--frames), and where its time goes")
+    ap.add_argument("--finish", default=None, metavar="N,N",
+                    help="instead: seconds to finish a node of N chunk files, for each way of flushing it")
+    ap.add_argument("--repeat", type=int, default=1, help="--decode and --finish: rounds, each way of flushing in turn")
     a = ap.parse_args()
     from depthsync_tasks.inputs.synthetic import render_scene
 
     work = Path(a.work or tempfile.mkdtemp(prefix="depthsync-follow-"))
+    work.mkdir(parents=True, exist_ok=True)
+    if a.finish is not None:
+        try:
+            sizes = [int(x) for x in a.finish.split(",")]
+        except ValueError:
+            print(f"benchmarks.follow: --finish {a.finish!r}: expected chunk-file counts such as 150,1500",
+                  file=sys.stderr)
+            return 2
+        print(json.dumps(finish_cost(work, sizes, a.repeat)), flush=True)
+        return 0
     full = work / "full"
     if not (full / "meta.json").exists():
         render_scene(seed=7, num_frames=a.frames, height=96, width=128).write_folder(full)
@@ -264,7 +350,7 @@ def main() -> int:
     out = Path(a.out)
     rows = json.loads(out.read_text()) if out.exists() else []
     if a.decode is not None:
-        print(json.dumps(decode_cost(full, work, a.decode)), flush=True)
+        print(json.dumps(decode_cost(full, work, a.decode, a.repeat)), flush=True)
         return 0
     if a.grow is not None:
         for preset in a.presets.split(","):
