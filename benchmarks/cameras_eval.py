@@ -14,6 +14,16 @@ estimator setting (``--settings``; see :data:`SETTINGS`):
    and ``baseline`` and ``known-cameras`` on the input's poses: AbsRel, delta1, drift (global minus
    per-window AbsRel), and how many windows were anchored, with why the others were not.
 
+The cost (issue 42's 1000 frames at 640 px): ``--size 480x640`` hands the estimators the frames at that size
+instead of the processing resolution, ``--depth ''`` skips the depth runs, ad-hoc settings
+``colmap[-selfcal]@K=V@...`` try the ``colmap`` options (:func:`setting_of`), and ``--timing`` prints each
+estimate's stages (PNG writes, extraction, matching, mapping), wall and CPU seconds per 100 frames, peak
+memory and the load average::
+
+    OMP_NUM_THREADS=1 nice -n 10 python -m benchmarks.cameras_eval --out benchmarks/report/cameras/speed \
+        --size 480x640 --depth '' --sequence tum_fr1_rpy=../shared/data/tum_fr1_rpy:300 \
+        --settings colmap-global-selfcal,colmap-selfcal@speed=fast
+
 Every item is written to ``OUT/results.json`` as soon as it is done, and a rerun skips what is there
 (``--redo`` to do it again), so a killed run goes on. Run it under ``nice`` on a shared machine::
 
@@ -45,6 +55,31 @@ SETTINGS: dict[str, tuple[str, dict[str, Any], bool]] = {
 RESOLUTION = (96, 128)
 
 
+def setting_of(setting: str) -> tuple[str, dict[str, Any], bool]:
+    """A name of :data:`SETTINGS`, or an ad-hoc ``colmap`` setting: ``colmap@K=V@K=V`` (the input's camera
+    handed to it) or ``colmap-selfcal@K=V...`` (self-calibrated), e.g. ``colmap-selfcal@speed=fast@overlap=5``."""
+    if setting in SETTINGS:
+        return SETTINGS[setting]
+    head, *pairs = setting.split("@")
+    if head not in ("colmap", "colmap-selfcal") or not pairs or not all("=" in p for p in pairs):
+        raise SystemExit(f"--settings: unknown {setting!r}; expected some of {', '.join(SETTINGS)} or "
+                         "colmap[-selfcal]@K=V[@K=V...]")
+    from depthsync_flows.cli.common import parse_value
+
+    return "colmap", {k: parse_value(v) for k, v in (p.split("=", 1) for p in pairs)}, head == "colmap"
+
+
+def _size(text: str | None) -> tuple[int, int]:
+    """``--size HxW``: the frames' size handed to the estimators (default :data:`RESOLUTION`, the processing
+    resolution; ``480x640`` the issue's 640-pixel case)."""
+    if not text:
+        return RESOLUTION
+    h, _, w = text.lower().partition("x")
+    if not (h.isdigit() and w.isdigit() and int(h) >= 8 and int(w) >= 8):
+        raise SystemExit(f"--size {text!r}: expected HxW, e.g. 480x640")
+    return int(h), int(w)
+
+
 def _sequence(text: str, synthetic_root: str) -> tuple[str, str, int]:
     name, _, rest = text.partition("=")
     if not name or not rest:
@@ -63,7 +98,7 @@ def _sequence(text: str, synthetic_root: str) -> tuple[str, str, int]:
 def _frames(path: str, frames: int):
     from depthsync_tasks.inputs import open_input
 
-    vi = open_input(path, resolution=RESOLUTION, max_frames=frames)
+    vi = open_input(path, resolution=_size(os.environ.get("CAMERAS_EVAL_SIZE")), max_frames=frames)
     return np.asarray(vi.frames), np.asarray(vi.intrinsics, np.float64), np.asarray(vi.gt_poses, np.float64)
 
 
@@ -79,8 +114,10 @@ def estimate_one(path: str, frames: int, setting: str, out_json: str, workdir: s
         ru = resource.getrusage(resource.RUSAGE_SELF)
         return ru.ru_utime + ru.ru_stime
 
+    t_read = time.perf_counter()
     rgb, K, gt = _frames(path, frames)
-    name, options, with_k = SETTINGS[setting]
+    read_s = time.perf_counter() - t_read
+    name, options, with_k = setting_of(setting)
     cpu0 = cpu()
     t0 = time.perf_counter()
     if name == "input":
@@ -101,9 +138,10 @@ def estimate_one(path: str, frames: int, setting: str, out_json: str, workdir: s
            "seconds_per_100": 100 * seconds / max(len(rgb), 1),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "accuracy": acc,
            "cpu_s": cpu() - cpu0, "cpu_s_per_100": 100 * (cpu() - cpu0) / max(len(rgb), 1),
-           "K": K.tolist(), "poses_txt": txt, "why": info.get("why"),
+           "K": K.tolist(), "poses_txt": txt, "why": info.get("why"), "read_s": read_s,
            "info": {k: v for k, v in info.items() if k in ("seconds", "points", "reprojection_error_px",
-                                                           "camera_params", "models", "chunks")}}
+                                                           "camera_params", "models", "chunks", "settings",
+                                                           "reused", "features")}}
     Path(out_json).write_text(json.dumps(res, indent=1, default=float))
 
 
@@ -301,6 +339,33 @@ def table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def timing_table(results: dict[str, Any]) -> str:
+    """Per sequence and estimate (markdown): frames, size, the setting, each stage's wall seconds (the PNG
+    writes, extraction, matching, mapping), registered frames, ATE / RPE, wall and CPU seconds (threads
+    included) per 100 frames, peak memory, and the load average at its start and end (the machine is shared)."""
+    head = ("| sequence | frames | size | setting | images s | extract s | match s | map s | total s | registered | "
+            "ATE (cm) / path (m) | RPE (cm) / step (cm) | s / 100 frames | CPU s / 100 frames | peak memory (MB) | "
+            "load avg |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for name, seq in results.items():
+        for s, cam in seq.get("cameras", {}).items():
+            secs = (cam.get("info") or {}).get("seconds")
+            if not secs:
+                continue
+            acc = cam.get("accuracy") or {}
+            ate = "—" if acc.get("ate") is None else f"{100 * acc['ate']:.2f} / {acc['gt_path']:.2f}"
+            rpe = "—" if acc.get("rpe_trans") is None else f"{100 * acc['rpe_trans']:.2f} / {100 * acc['gt_step']:.2f}"
+            size = "x".join(str(v) for v in cam.get("size") or [])
+            load = f"{_f(cam.get('load_avg_start'), '.1f')}–{_f(cam.get('load_avg'), '.1f')}"
+            lines.append(f"| {name} | {cam.get('frames')} | {size} | `{s}` | {_f(secs.get('images'), '.1f')} | "
+                         f"{_f(secs.get('extract'), '.1f')} | {_f(secs.get('match'), '.1f')} | "
+                         f"{_f(secs.get('map'), '.1f')} | {cam['seconds']:.1f} | {acc.get('registered', '—')} | "
+                         f"{ate} | {rpe} | {cam['seconds_per_100']:.1f} | {_f(cam.get('cpu_s_per_100'), '.1f')} | "
+                         f"{_f(cam.get('peak_rss_mb'), '.0f')} | "
+                         f"{load} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="folder of results.json, the poses files and the logs")
@@ -313,6 +378,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--synthetic-root", default="synthetic", help="where walks are rendered (once)")
     p.add_argument("--work", default=None, help="the estimators' folders and the stores (default OUT/work)")
     p.add_argument("--redo", action="store_true")
+    p.add_argument("--size", default=None, metavar="HxW", help="the frames' size handed to the estimators (default "
+                   f"{RESOLUTION[0]}x{RESOLUTION[1]}, the processing resolution); the depth runs keep theirs")
+    p.add_argument("--timing", action="store_true", help="print the timing table (stage seconds per estimate) of "
+                   "OUT/results.json and stop")
     p.add_argument("--one", nargs=5, metavar=("PATH", "FRAMES", "SETTING", "JSON", "WORKDIR"), help=argparse.SUPPRESS)
     p.add_argument("--table", action="store_true", help="print the table of OUT/results.json and stop")
     p.add_argument("--merge", metavar="JSON", help="add the sequences' entries of another results.json (a run "
@@ -342,13 +411,17 @@ def main(argv: list[str] | None = None) -> int:
     if a.table:
         print(table(json.loads((Path(a.out) / "results.json").read_text())))
         return 0
+    if a.timing:
+        print(timing_table(json.loads((Path(a.out) / "results.json").read_text())))
+        return 0
+    if a.size:
+        os.environ["CAMERAS_EVAL_SIZE"] = "%dx%d" % _size(a.size)  # the estimate processes read it
     if a.one:
         estimate_one(a.one[0], int(a.one[1]), a.one[2], a.one[3], a.one[4])
         return 0
     settings = [s for s in a.settings.split(",") if s]
     for s in settings:
-        if s not in SETTINGS:
-            raise SystemExit(f"--settings: unknown {s!r}; expected some of {', '.join(SETTINGS)}")
+        setting_of(s)
     out = Path(a.out)
     work = Path(a.work or out / "work")
     out.mkdir(parents=True, exist_ok=True)
@@ -372,7 +445,7 @@ def main(argv: list[str] | None = None) -> int:
                 seq["cameras"][s] = json.loads(Path(j).read_text())
                 save()
                 continue
-            t0 = time.time()
+            t0, load0 = time.time(), os.getloadavg()[0]
             proc = subprocess.Popen([sys.executable, "-m", "benchmarks.cameras_eval", "--out", a.out, "--one", path,
                                      str(frames), s, j, str(work / f"{name}.{s}.colmap")])
             _, status, ru = os.wait4(proc.pid, 0)
@@ -381,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 seq["cameras"][s] = {**json.loads(Path(j).read_text()), "child_peak_rss_mb": ru.ru_maxrss / 1024,
                                      "wall_s": time.time() - t0, "child_cpu_s": ru.ru_utime + ru.ru_stime,
-                                     "load_avg": os.getloadavg()[0]}
+                                     "load_avg": os.getloadavg()[0], "load_avg_start": load0}
             save()
             print(name, s, json.dumps(seq["cameras"][s].get("accuracy")), flush=True)
         for d in [x for x in a.depth.split(",") if x]:
