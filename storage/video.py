@@ -1,7 +1,8 @@
 """One video's group in a depthsync store: typed reads and writes with completion records.
 
 See ``depthsync_storage.layout`` for the names and the completion-record protocol. Only this
-module and ``depthsync_storage.store`` touch ``zarr``.
+module and ``depthsync_storage.store`` touch ``zarr`` (``chunk_files`` reads a local array's chunk files for
+the checksum pass).
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
+from depthsync_storage import chunk_files as _chunk_files
 from depthsync_storage import layout
 from depthsync_storage import lease as _lease
 from depthsync_storage import snapshot as _snapshot
@@ -62,12 +64,15 @@ def _slab_rows(shape: tuple[int, ...], chunks: tuple[int, ...], dtype: Any) -> i
     return max(1, SLAB_BYTES // max(row, 1))
 
 
-def _read_slab(arr: Any, first: int, rows: int) -> tuple[int, Any]:
+def _read_slab(arr: Any, first: int, rows: int, files: Any = None) -> tuple[int, Any]:
     """``(first, values)`` of ``rows`` rows of chunks from row ``first`` on, read in one call (zarr fetches the
-    chunks together), or ``(first, None)`` when that read fails (a damaged chunk: the pass then reads each chunk
-    of the slab alone and names the one that fails)."""
+    chunks together; ``files``, a ``chunk_files.plan`` of a local array, reads its chunk files directly), or
+    ``(first, None)`` when that read fails (a damaged chunk: the pass then reads each chunk of the slab alone
+    and names the one that fails)."""
     step = int(arr.chunks[0])
     try:
+        if files is not None:
+            return first, _chunk_files.read_rows(files, first, rows)
         return first, np.asarray(arr[first * step:min((first + rows) * step, int(arr.shape[0]))])
     except Exception:
         return first, None
@@ -386,11 +391,12 @@ class VideoGroup:
         out = []
         slab: tuple[int, np.ndarray | None] = (-1, None)  # (first row of chunks, its values) read in one call
         rows = _slab_rows(shape, chunks, arr.dtype) if shape else 0
+        files = _chunk_files.plan(arr) if shape else None  # a local array's chunk files, read without zarr
         for i, idx in enumerate(itertools.product(*(range(g) for g in grid))):
             at = f"{where}: chunk {i} ({'/'.join(map(str, idx)) or '0'})"
             region = _chunk_region(idx, shape, chunks)
             if shape and (slab[0] < 0 or not slab[0] <= idx[0] < slab[0] + rows):
-                slab = _read_slab(arr, idx[0], rows)
+                slab = _read_slab(arr, idx[0], rows, files)
             try:
                 if slab[1] is not None:  # the chunk's values out of its slab: one read of the store per slab
                     off = slab[0] * chunks[0]
