@@ -232,6 +232,15 @@ class PostConfig:
     #: (``geometry.camera_quality.relative_motion_check``) by more than this times the translation's parallax is
     #: left as predicted: the relative motion is wrong for its size; 0: no check. Set for estimated cameras
     anchor_max_motion_error: float = setting(0.0, Range(0, 1e6), hash_omits=0.0)
+    #: the motion gate's pairs: 0, frames 10 apart; N, frames 10, 20, 40, ... up to N apart, pooled with their
+    #: parallax as weight (``relative_motion_check``'s ``pool``: the longer baselines hold the reading where the
+    #: camera moves little). Set for estimated cameras
+    anchor_motion_pool: int = setting(0, Range(0, 100_000), hash_omits=0)
+    #: a window whose tracks, triangulated with its cameras, stand to the model's prediction (after the window's
+    #: one affine map) in ratios that spread over its frames by more than this factor (90th over 10th percentile,
+    #: ``geometry.camera_quality.translation_size_check``) is left as predicted: the cameras' translation does not
+    #: keep one size; 0: no check. Set for estimated cameras
+    anchor_max_size_spread: float = setting(0.0, Range(0, 1e6), hash_omits=0.0)
 
 
 @dataclass
@@ -269,7 +278,7 @@ class Config:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Config:
-        return cls().override(_flatten(data))
+        return cls()._set(_flatten(data))  # a fresh object: changed in place, no copy
 
     def override(self, values: dict[str, Any]) -> Config:
         """Return a copy with values changed by dotted key, e.g. ``{"window.size": 60}``.
@@ -278,7 +287,11 @@ class Config:
         cannot be converted to the field's type, ``ConfigValueError`` (a ``TypeError`` and a
         ``ValueError``) when it lies outside the key's declared range or choices.
         """
-        new = copy.deepcopy(self)
+        return copy.deepcopy(self)._set(values)
+
+    def _set(self, values: dict[str, Any]) -> Config:
+        """:meth:`override` on this object itself (which it returns)."""
+        new = self
         for key, value in values.items():
             parts = key.split(".")
             obj: Any = new
@@ -293,7 +306,7 @@ class Config:
             if dataclasses.is_dataclass(current):
                 if not isinstance(value, dict):
                     raise TypeError(f"configuration key {key!r} expects a mapping, got {value!r}")
-                new = new.override({f"{key}.{k}": v for k, v in _flatten(value).items()})
+                new._set({f"{key}.{k}": v for k, v in _flatten(value).items()})
                 continue
             setattr(obj, leaf, check_value(key, coerce(key, current, value), RANGES.get(key), CHOICES.get(key)))
         return new
