@@ -57,7 +57,10 @@ RESOLUTION = (96, 128)
 
 def setting_of(setting: str) -> tuple[str, dict[str, Any], bool]:
     """A name of :data:`SETTINGS`, or an ad-hoc ``colmap`` setting: ``colmap@K=V@K=V`` (the input's camera
-    handed to it) or ``colmap-selfcal@K=V...`` (self-calibrated), e.g. ``colmap-selfcal@speed=fast@overlap=5``."""
+    handed to it) or ``colmap-selfcal@K=V...`` (self-calibrated), e.g. ``colmap-selfcal@speed=fast@overlap=5``.
+    A suffix ``+growN`` (:func:`estimate_one`) estimates the first N frames first, then the whole sequence in a
+    sibling folder: the grown video's case."""
+    setting = setting.split("+grow", 1)[0]
     if setting in SETTINGS:
         return SETTINGS[setting]
     head, *pairs = setting.split("@")
@@ -125,6 +128,13 @@ def estimate_one(path: str, frames: int, setting: str, out_json: str, workdir: s
     else:
         est = components.load(ComponentSpec.from_dict({"kind": "cameras", "name": name, "options": options}))
         os.makedirs(workdir, exist_ok=True)
+        grow_from = int(setting.split("+grow", 1)[1]) if "+grow" in setting else 0
+        if grow_from:  # the prefix first (timed apart), then the grown sequence in a sibling folder
+            t_prefix = time.perf_counter()
+            est.estimate(rgb[:grow_from], K if with_k else None, workdir=os.path.join(workdir, "prefix"))
+            prefix_s = time.perf_counter() - t_prefix
+            cpu0, t0 = cpu(), time.perf_counter()
+            workdir = os.path.join(workdir, "grown")
         found = est.estimate(rgb, K if with_k else None, workdir=workdir)
         poses, reg, info = np.asarray(found.poses, np.float64), np.asarray(found.registered, bool), dict(found.info)
         K = np.asarray(found.intrinsics, np.float64)
@@ -141,7 +151,9 @@ def estimate_one(path: str, frames: int, setting: str, out_json: str, workdir: s
            "K": K.tolist(), "poses_txt": txt, "why": info.get("why"), "read_s": read_s,
            "info": {k: v for k, v in info.items() if k in ("seconds", "points", "reprojection_error_px",
                                                            "camera_params", "models", "chunks", "settings",
-                                                           "reused", "features")}}
+                                                           "reused", "features", "cpu_seconds")}}
+    if name != "input" and grow_from:
+        res["prefix"] = {"frames": grow_from, "seconds": prefix_s}
     Path(out_json).write_text(json.dumps(res, indent=1, default=float))
 
 
@@ -341,8 +353,9 @@ def table(results: dict[str, Any]) -> str:
 
 def timing_table(results: dict[str, Any]) -> str:
     """Per sequence and estimate (markdown): frames, size, the setting, each stage's wall seconds (the PNG
-    writes, extraction, matching, mapping), registered frames, ATE / RPE, wall and CPU seconds (threads
-    included) per 100 frames, peak memory, and the load average at its start and end (the machine is shared)."""
+    writes, extraction, matching, mapping; the process's CPU seconds in brackets where recorded), registered
+    frames, ATE / RPE, wall and CPU seconds (threads included) per 100 frames, peak memory, and the load average
+    at its start and end (the machine is shared)."""
     head = ("| sequence | frames | size | setting | images s | extract s | match s | map s | total s | registered | "
             "ATE (cm) / path (m) | RPE (cm) / step (cm) | s / 100 frames | CPU s / 100 frames | peak memory (MB) | "
             "load avg |")
@@ -357,9 +370,13 @@ def timing_table(results: dict[str, Any]) -> str:
             rpe = "—" if acc.get("rpe_trans") is None else f"{100 * acc['rpe_trans']:.2f} / {100 * acc['gt_step']:.2f}"
             size = "x".join(str(v) for v in cam.get("size") or [])
             load = f"{_f(cam.get('load_avg_start'), '.1f')}–{_f(cam.get('load_avg'), '.1f')}"
-            lines.append(f"| {name} | {cam.get('frames')} | {size} | `{s}` | {_f(secs.get('images'), '.1f')} | "
-                         f"{_f(secs.get('extract'), '.1f')} | {_f(secs.get('match'), '.1f')} | "
-                         f"{_f(secs.get('map'), '.1f')} | {cam['seconds']:.1f} | {acc.get('registered', '—')} | "
+            cpu = (cam.get("info") or {}).get("cpu_seconds") or {}
+
+            def st(k: str) -> str:  # wall seconds, and CPU seconds where recorded
+                return _f(secs.get(k), ".1f") + (f" ({cpu[k]:.0f})" if k in cpu else "")
+
+            lines.append(f"| {name} | {cam.get('frames')} | {size} | `{s}` | {st('images')} | {st('extract')} | "
+                         f"{st('match')} | {st('map')} | {cam['seconds']:.1f} | {acc.get('registered', '—')} | "
                          f"{ate} | {rpe} | {cam['seconds_per_100']:.1f} | {_f(cam.get('cpu_s_per_100'), '.1f')} | "
                          f"{_f(cam.get('peak_rss_mb'), '.0f')} | "
                          f"{load} |")

@@ -294,19 +294,21 @@ class ColmapCameras:
         images, db, sparse = work / "images", work / "database.db", work / "sparse"
         K_in = None if intrinsics is None else np.asarray(intrinsics, np.float64)
         seconds: dict[str, float] = {}
-        info: dict[str, Any] = {"settings": {**self.settings(), "speed": self.speed}}
+        cpu: dict[str, float] = {}  # the process's CPU seconds in each stage (every thread's)
+        info: dict[str, Any] = {"settings": {**self.settings(), "speed": self.speed}, "cpu_seconds": cpu}
 
         def stage(name: str, fn) -> None:
             marker = work / f"{name}.done"
             if marker.is_file():
-                seconds[name] = float(json.loads(marker.read_text()).get("seconds", 0.0))
+                done = json.loads(marker.read_text())
+                seconds[name], cpu[name] = float(done.get("seconds", 0.0)), float(done.get("cpu_seconds", 0.0))
                 return
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
-            seconds[name] = time.perf_counter() - t0
-            marker.write_text(json.dumps({"seconds": seconds[name]}))
+            seconds[name], cpu[name] = time.perf_counter() - t0, time.process_time() - c0
+            marker.write_text(json.dumps({"seconds": seconds[name], "cpu_seconds": cpu[name]}))
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         digests = frame_digests(frames)
         sig = self._signature(H, W, K_in)
         fresh = not (work / "extract.done").is_file()
@@ -331,11 +333,12 @@ class ColmapCameras:
         tmp = work / f".{MANIFEST}"
         tmp.write_text(json.dumps({"signature": sig, "digests": digests}))
         os.replace(tmp, work / MANIFEST)
-        seconds["images"] = time.perf_counter() - t0
+        seconds["images"], cpu["images"] = time.perf_counter() - t0, time.process_time() - c0
         if (work / "images.done").is_file():  # written before: the seconds of that first write
-            seconds["images"] = float(json.loads((work / "images.done").read_text()).get("seconds", 0.0))
+            done = json.loads((work / "images.done").read_text())
+            seconds["images"], cpu["images"] = float(done.get("seconds", 0.0)), float(done.get("cpu_seconds", 0.0))
         else:
-            (work / "images.done").write_text(json.dumps({"seconds": seconds["images"]}))
+            (work / "images.done").write_text(json.dumps({"seconds": seconds["images"], "cpu_seconds": cpu["images"]}))
         before = self._counts(db)
         if prefix is not None:
             (work / "reused.json").write_text(json.dumps({"from": str(prefix[0]), "frames": prefix[1],
@@ -352,16 +355,18 @@ class ColmapCameras:
             start = self._best_model(pc, Path(info["reused"]["from"]) / "sparse")
             info["reused"]["model"] = None if start is None else str(start)
         if not (work / "map.done").is_file():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             try:
                 self._map(pc, db, images, sparse, K_in is not None, start)
             except Exception as exc:  # the mappers raise when they find no initial pair: a result, not a crash
                 failure = f"the {self.mapper} mapper failed ({' '.join(str(exc).split())})"
-            seconds["map"] = time.perf_counter() - t0
-            (work / "map.done").write_text(json.dumps({"seconds": seconds["map"], "failure": failure}))
+            seconds["map"], cpu["map"] = time.perf_counter() - t0, time.process_time() - c0
+            (work / "map.done").write_text(json.dumps({"seconds": seconds["map"], "cpu_seconds": cpu["map"],
+                                                       "failure": failure}))
         else:
             done = json.loads((work / "map.done").read_text())
             seconds["map"], failure = float(done.get("seconds", 0.0)), done.get("failure")
+            cpu["map"] = float(done.get("cpu_seconds", 0.0))
         return self._read(pc, sparse, T, H, W, K_in, seconds, failure, str(work), info)
 
     @staticmethod
