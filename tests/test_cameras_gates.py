@@ -164,13 +164,15 @@ def test_the_anchoring_leaves_a_window_whose_relative_rotation_is_wrong_as_predi
     assert gated.anchor_max_motion_error == ESTIMATED_CAMERA_GATES["post.anchor_max_motion_error"] > 0
     out, info = anchor_window(values, "disparity", tr, K, torch.from_numpy(c2w), gated, None)
     assert info["anchored"], info.get("why")
-    assert info["motion"]["ratio"] < 0.1 and info["motion"]["pairs"] == 14
+    # read over frames 10 (14 pairs), 20 (4) and 23 (1: the window's longest baseline) apart
+    assert info["motion"]["ratio"] < 0.1 and info["motion"]["pairs"] == 19
     bad = torch.from_numpy(_drifting(c2w, 0.1))
     out, info = anchor_window(values, "disparity", tr, K, bad, gated, None)
     assert not info["anchored"] and torch.equal(out, values)
     assert info["why"].startswith("the cameras' rotation over 10+ frames differs from PnP's on the predicted depth by")
-    assert "post.anchor_max_motion_error 0.65" in info["why"] and "\n" not in info["why"]
-    assert info["reprojection_px"] < 1.0 and info["motion"]["ratio"] > 0.65
+    most = ESTIMATED_CAMERA_GATES["post.anchor_max_motion_error"]
+    assert f"post.anchor_max_motion_error {most:g}" in info["why"] and "\n" not in info["why"]
+    assert info["reprojection_px"] < 1.0 and info["motion"]["ratio"] > most
     # the gate off: the same cameras pass every other check and are anchored to
     _, info = anchor_window(values, "disparity", tr, K, bad, dataclasses.replace(gated, anchor_max_motion_error=0.0),
                             None)
@@ -187,18 +189,102 @@ def test_the_anchoring_leaves_a_window_whose_relative_rotation_is_wrong_as_predi
     assert not info["anchored"] and "cannot be checked" in info["why"] and torch.equal(out, flat)
 
 
+# ---------------------------------------------------------------- the size of the translation
+def _jumping(c2w, factor, at):
+    """``c2w`` whose steps from frame ``at`` on are ``factor`` times as long (an odometry's chunks linked with
+    the wrong scale), the rotations untouched."""
+    out = c2w.copy()
+    out[at:, :3, 3] = out[at - 1, :3, 3] + factor * (out[at:, :3, 3] - out[at - 1, :3, 3])
+    return out
+
+
+def _stepping_camera():
+    """A camera moving 2 cm a frame sideways at 2-3 units while it turns 0.3 degrees a frame, 24 frames."""
+    return turning_camera(0.3, 0.02, H, W, n=24, seed=3)
+
+
+def test_the_translation_size_check_reads_steps_that_change_size():
+    from depthsync_tasks.geometry.camera_quality import translation_size_check
+    from depthsync_tasks.geometry.poses import invert_pose
+    from depthsync_tasks.geometry.triangulation import triangulate_tracks
+
+    K, c2w, tr, values = _stepping_camera()
+    v = values.numpy().astype(np.float64)
+
+    def spread(cams, vals=v):
+        P = invert_pose(cams)
+        X, ok = triangulate_tracks(tr.points, tr.visible, K, P, min_parallax_deg=2.0)
+        return translation_size_check(vals, tr.points, tr.visible, P, X, ok)
+
+    true = spread(c2w)
+    assert true["frames"] == 24 and true["points"] > 500 and true["spread"] < 1.01 and true["range"] < 1.01, true
+    # the steps 4 times as long from frame 12 on: the second half's points twice as far, or more
+    jump = spread(_jumping(c2w, 4.0, 12))
+    assert jump["spread"] > 2.5 and jump["range"] >= jump["spread"], jump
+    # neither the cameras' units nor the prediction's affine units matter, only the steps' consistency
+    wider = c2w.copy()
+    wider[:, :3, 3] *= 3.0
+    assert spread(wider)["spread"] == pytest.approx(true["spread"], abs=1e-6)
+    assert spread(_jumping(c2w, 4.0, 12), 7.0 * v + 0.5)["spread"] == pytest.approx(jump["spread"], rel=1e-3)
+    # depth space: the same reading of depths
+    P = invert_pose(c2w)
+    X, ok = triangulate_tracks(tr.points, tr.visible, K, P, min_parallax_deg=2.0)
+    assert translation_size_check(1.0 / v, tr.points, tr.visible, P, X, ok, space="depth")["spread"] < 1.01
+    # too few frames see points: no reading
+    few = translation_size_check(v, tr.points, tr.visible, P, X, ok, min_frames=25)
+    assert few["frames"] == 24 and np.isnan(few["spread"])
+    with pytest.raises(ValueError, match=r"values must be \[T,H,W\] and w2c \[T,4,4\] with one T"):
+        translation_size_check(v[:-1], tr.points, tr.visible, P, X, ok)
+    with pytest.raises(ValueError, match="space must be 'disparity' or 'depth'"):
+        translation_size_check(v, tr.points, tr.visible, P, X, ok, space="metres")
+
+
+def test_the_anchoring_leaves_a_window_whose_translation_changes_size_as_predicted():
+    """The size gate (``post.anchor_max_size_spread``, on for estimated cameras): cameras whose steps are 4 times
+    as long from the middle of the window on explain the tracks under the 1-pixel gate, read a right relative
+    rotation and turn little enough for the rotation check, and are anchored to without the gate; with it the
+    window is left as predicted, and the true cameras are kept."""
+    from depthsync_tasks.method.anchoring import anchor_window
+    from depthsync_tasks.method.presets import ESTIMATED_CAMERA_GATES, presets, with_camera_gates
+
+    K, c2w, tr, values = _stepping_camera()
+    gated = with_camera_gates(presets()["known-cameras"]).post
+    widest = ESTIMATED_CAMERA_GATES["post.anchor_max_size_spread"]
+    assert gated.anchor_max_size_spread == widest > 0
+    out, info = anchor_window(values, "disparity", tr, K, torch.from_numpy(c2w), gated, None)
+    assert info["anchored"], info.get("why")
+    assert info["size"]["spread"] < 1.01 and info["size"]["frames"] == 24
+    bad = torch.from_numpy(_jumping(c2w, 4.0, 12))
+    out, info = anchor_window(values, "disparity", tr, K, bad, gated, None)
+    assert not info["anchored"] and torch.equal(out, values), info
+    assert info["why"].startswith("the triangulated points over the prediction, after the window's one affine map")
+    assert f"post.anchor_max_size_spread {widest:g}" in info["why"] and "\n" not in info["why"]
+    # every other gate passes
+    assert info["reprojection_px"] < gated.anchor_max_reprojection
+    assert info["motion"]["ratio"] < gated.anchor_max_motion_error and info["size"]["spread"] > widest
+    # the gate off: the same cameras pass every other check and are anchored to
+    _, info = anchor_window(values, "disparity", tr, K, bad, dataclasses.replace(gated, anchor_max_size_spread=0.0),
+                            None)
+    assert info["anchored"] and "size" not in info, info.get("why")
+
+
 def test_estimated_cameras_get_the_gates_and_the_presets_keep_their_keys():
     from depthsync_tasks.method.presets import ESTIMATED_CAMERA_GATES, get_preset, presets, with_camera_gates
 
     for name, cfg in presets().items():
         # no preset sets the gates: the keys of every preset are those of before (tests/test_layout.py)
         assert cfg.post.anchor_min_registered == 0 and cfg.post.anchor_max_reprojection == 0, name
-        assert cfg.post.anchor_max_motion_error == 0, name
+        assert cfg.post.anchor_max_motion_error == 0 and cfg.post.anchor_motion_pool == 0, name
+        assert cfg.post.anchor_max_size_spread == 0, name
         assert cfg.window_hash() == cfg.override({"post.anchor_min_registered": 0.0}).window_hash()
         assert cfg.window_hash() == cfg.override({"post.anchor_max_motion_error": 0.0}).window_hash()
+        assert cfg.window_hash() == cfg.override({"post.anchor_max_size_spread": 0.0,
+                                                  "post.anchor_motion_pool": 0}).window_hash()
     g = with_camera_gates(get_preset("known-cameras"))
     assert g.post.anchor_min_registered == ESTIMATED_CAMERA_GATES["post.anchor_min_registered"]
     assert g.post.anchor_max_reprojection == ESTIMATED_CAMERA_GATES["post.anchor_max_reprojection"]
+    assert g.post.anchor_max_size_spread == ESTIMATED_CAMERA_GATES["post.anchor_max_size_spread"]
+    assert g.post.anchor_motion_pool == ESTIMATED_CAMERA_GATES["post.anchor_motion_pool"]
     assert g.window_hash() != get_preset("known-cameras").window_hash()
     # a gate the user set is kept
     mine = with_camera_gates(get_preset("known-cameras").override({"post.anchor_max_reprojection": 3.0}))

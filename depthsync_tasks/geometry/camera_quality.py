@@ -1,6 +1,6 @@
 """How well a window's cameras explain its point tracks: the checks the anchoring makes before it trusts
 estimated cameras (``post.anchor_min_registered``, ``post.anchor_max_reprojection``,
-``post.anchor_max_motion_error``).
+``post.anchor_max_motion_error``, ``post.anchor_max_size_spread``).
 
 * :func:`track_reprojection` -- the median reprojection error (pixels) of the window's tracks, each
   triangulated with the cameras with no error threshold, so a camera that disagrees with the tracks shows
@@ -9,6 +9,10 @@ estimated cameras (``post.anchor_min_registered``, ``post.anchor_max_reprojectio
   rotation between frames ``gap`` apart by PnP on the model's own predicted depth with the window's tracks,
   against the cameras' rotation between them, over the translation's parallax between them (the error that
   the triangulation would carry, against the motion it measures depth by).
+* :func:`translation_size_check` -- whether the cameras' translations keep one size over the window: the
+  tracks triangulated with the cameras against the model's own prediction, after the window's one affine map
+  between them, frame by frame (a camera whose step is too long or too short for a stretch of the window puts
+  that stretch's points too far or too near, by the same factor for every point it sees).
 * :func:`camera_gate` -- the one-line reason a window's cameras are too poor to anchor to, or None.
 
 Conventions as in :mod:`depthsync_tasks.geometry` (world-to-camera ``[T,4,4]``, pixels x right, y down).
@@ -23,7 +27,7 @@ import torch
 from depthsync_tasks.geometry.camera import pixels_to_points, sample_bilinear
 from depthsync_tasks.geometry.triangulation import check_intrinsics, check_tracks, triangulate_tracks
 
-__all__ = ["MOTION_GAP", "camera_gate", "relative_motion_check", "track_reprojection"]
+__all__ = ["MOTION_GAP", "camera_gate", "relative_motion_check", "track_reprojection", "translation_size_check"]
 
 #: frames between the two of each pair :func:`relative_motion_check` reads (a window of 90 gives 80 pairs)
 MOTION_GAP = 10
@@ -73,7 +77,7 @@ def _angle_deg(R: np.ndarray) -> float:
 
 def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: Any, posed: Any,
                           gap: int = MOTION_GAP, min_points: int = 12, reprojection_error: float = 2.0,
-                          iterations: int = 200, seed: int = 0) -> dict[str, Any]:
+                          iterations: int = 200, seed: int = 0, pool: int = 0) -> dict[str, Any]:
     """The cameras' relative motion against an independent, scale-free reading of it.
 
     For each posed frame ``i`` and the first posed frame ``j >= i + gap`` (``gap`` shortened to ``T - 1`` in a
@@ -94,6 +98,13 @@ def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: An
     * ``size_spread``: over the pairs, the 90th over the 10th percentile of ``|t_ij| / |t_pnp|``, the cameras'
       step against PnP's: 1 where the cameras' steps keep one scale (recorded, not gated: PnP's step on the
       predicted depth spreads 2-7x under the true cameras of the validation walk).
+
+    With ``pool`` (frames, 0: off) the pairs are read at the gaps ``gap, 2 gap, 4 gap, ...`` up to ``pool``
+    (each shortened to ``T - 1`` as ``gap`` is, so a shorter window reads its longest baseline) and pooled with
+    their parallax as weight: ``rotation_deg`` and ``parallax_deg`` are then the means over all the pairs and
+    ``ratio`` their quotient, the parallax-weighted mean of the pairs' ratios. PnP's rotation on the predicted
+    depth errs by about a fixed angle where the parallax is small, so the longer baselines read the ratio
+    with less of that error; ``gap`` is the shortest gap read.
 
     Returns:
         ``{"pairs", "gap", "rotation_deg", "parallax_deg", "ratio", "direction_deg", "size_spread"}``, the
@@ -121,11 +132,12 @@ def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: An
     cv2.setRNGSeed(int(seed))
     rot, par, dirs, sizes = [], [], [], []
     usable = np.nonzero(ok_pose & np.isfinite(P).all(axis=(1, 2)))[0]
-    for i in usable:
-        later = usable[usable >= i + g]
-        if not later.size:
-            break
-        j = int(later[0])
+    gaps = [g]
+    while pool > 0 and gaps[-1] < min(int(pool), T - 1):
+        gaps.append(min(2 * gaps[-1], int(pool), T - 1))
+    pairs = [(int(i), int(later[0])) for k in gaps for i in usable
+             for later in [usable[usable >= i + k]] if later.size]
+    for i, j in pairs:
         sel = vis[:, i] & vis[:, j] & np.isfinite(pts[:, i]).all(1) & np.isfinite(pts[:, j]).all(1)
         xy, uv = pts[sel, i], pts[sel, j]
         inside = (xy[:, 0] >= 0) & (xy[:, 0] <= W - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= H - 1)
@@ -160,21 +172,91 @@ def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: An
         sizes.append(float(np.log(max(float(np.linalg.norm(tij)), 1e-300) / max(float(np.linalg.norm(tp)), 1e-300))))
     if not rot:
         return out
-    r, p = float(np.median(rot)), float(np.median(par))
+    r, p = (float(np.mean(rot)), float(np.mean(par))) if pool > 0 else (float(np.median(rot)), float(np.median(par)))
     out.update({"pairs": len(rot), "rotation_deg": r, "parallax_deg": p,
                 "ratio": r / p if p > 0 else float("inf"), "direction_deg": float(np.median(dirs)),
                 "size_spread": float(np.exp(np.subtract(*np.percentile(sizes, [90, 10]))))})
     return out
 
 
+def translation_size_check(values: Any, points: Any, visible: Any, w2c: Any, X: Any, ok: Any,
+                           space: str = "disparity", min_points: int = 8, min_frames: int = 4) -> dict[str, Any]:
+    """Whether the cameras' translations keep one size over the window, read against the model's prediction.
+
+    The triangulated tracks ``X, ok`` (``triangulation.triangulate_tracks`` with the cameras ``w2c``) give, in
+    each frame that sees them, a target: the points' inverse depths (``space="disparity"``) or depths. One
+    affine map of the prediction ``values [T,H,W]`` (sampled at the tracks' pixels) onto them is fitted over
+    the whole window (least squares, reweighted 5 times against the relative residual's median, so a few wrong
+    points do not move it); each frame's ratio is then the median over its points of the target over the
+    mapped prediction. The scale of the cameras does not matter (the map takes it), only its consistency: a
+    stretch of frames whose camera steps are ``s`` times too long has its points ``s`` times too far, its
+    ratios off by ``s``, while within a window the model's prediction keeps one scale.
+
+    Returns:
+        ``{"frames", "points", "spread", "range"}``: how many frames see ``min_points`` points with a positive
+        mapped prediction, how many tracks were triangulated, the 90th over the 10th percentile of the frames'
+        ratios (1 where every frame agrees) and their largest over their smallest; ``spread`` and ``range`` NaN
+        with fewer than ``min_frames`` such frames.
+    """
+    if space not in ("disparity", "depth"):
+        raise ValueError(f"space must be 'disparity' or 'depth', got {space!r}")
+    d = np.asarray(values, dtype=np.float64)
+    P = np.asarray(w2c, dtype=np.float64)
+    if d.ndim != 3 or P.shape != (d.shape[0], 4, 4):
+        raise ValueError(f"values must be [T,H,W] and w2c [T,4,4] with one T, got shapes {d.shape} and {P.shape}")
+    pts, vis = check_tracks(points, visible, d.shape[0])
+    Xw, okv = np.asarray(X, dtype=np.float64), np.asarray(ok, dtype=bool)
+    if Xw.shape != (pts.shape[0], 3) or okv.shape != (pts.shape[0],):
+        raise ValueError(f"X must be [N,3] and ok [N] with N={pts.shape[0]} (the tracks), got {Xw.shape} and "
+                         f"{okv.shape}")
+    nan = float("nan")
+    out: dict[str, Any] = {"frames": 0, "points": int(okv.sum()), "spread": nan, "range": nan}
+    pred, target, frame = [], [], []
+    for t in range(d.shape[0]):
+        sel = okv & vis[:, t]
+        if not sel.any():
+            continue
+        z = (Xw[sel] @ P[t, :3, :3].T + P[t, :3, 3])[:, 2]
+        front = z > 1e-9
+        if not front.any():
+            continue
+        p = sample_bilinear(torch.from_numpy(d[t:t + 1]), torch.from_numpy(pts[sel, t][front])[None])[0].numpy()
+        good = np.isfinite(p)
+        pred.append(p[good])
+        target.append((1.0 / z[front] if space == "disparity" else z[front])[good])
+        frame.append(np.full(int(good.sum()), t))
+    if not pred:
+        return out
+    p, y, f = np.concatenate(pred), np.concatenate(target), np.concatenate(frame)
+    A = np.stack([p, np.ones_like(p)], -1)
+    w = np.ones_like(y)
+    for _ in range(5):
+        ab = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
+        r = np.abs(A @ ab - y) / np.maximum(np.abs(y), 1e-12)
+        w = 1.0 / np.maximum(r / (np.median(r) + 1e-12), 1.0)
+    mapped = A @ ab
+    per = []
+    for t in np.unique(f):
+        m = (f == t) & (mapped > 0) & (y > 0)
+        if m.sum() >= min_points:
+            per.append(float(np.median(np.log(y[m] / mapped[m]))))
+    out["frames"] = len(per)
+    if len(per) >= min_frames:
+        lo, hi = np.percentile(per, [10, 90])
+        out.update({"spread": float(np.exp(hi - lo)), "range": float(np.exp(max(per) - min(per)))})
+    return out
+
+
 def camera_gate(posed: Any, post: Any, reprojection: dict[str, float] | None,
-                motion: dict[str, Any] | None = None) -> str | None:
+                motion: dict[str, Any] | None = None, size: dict[str, Any] | None = None) -> str | None:
     """Why the window's cameras are too poor to anchor to, or None: fewer of its frames posed than
     ``post.anchor_min_registered`` (a fraction), the tracks' median reprojection error
     (:func:`track_reprojection`) above ``post.anchor_max_reprojection`` pixels, or the cameras' relative
     rotation disagreeing with PnP on the predicted depth by more than ``post.anchor_max_motion_error`` times the
     translation's parallax (:func:`relative_motion_check`; a window where the motion could not be read at all
-    is left as predicted too: nothing vouches for its cameras) (0: each check off)."""
+    is left as predicted too: nothing vouches for its cameras), or the frames' ratios of the triangulated points
+    to the prediction spreading by more than ``post.anchor_max_size_spread`` (:func:`translation_size_check`;
+    likewise where it cannot be read) (0: each check off)."""
     have = np.asarray(posed, dtype=bool)
     least = float(getattr(post, "anchor_min_registered", 0.0))
     if least > 0 and have.size and have.mean() < least:
@@ -195,4 +277,14 @@ def camera_gate(posed: Any, post: Any, reprojection: dict[str, float] | None,
                     f"{motion['rotation_deg']:.3g} deg against a translation parallax of {motion['parallax_deg']:.3g} "
                     f"deg: {motion['ratio']:.3g} > post.anchor_max_motion_error {worst:g} (the relative motion is "
                     f"wrong for its size)")
+    widest = float(getattr(post, "anchor_max_size_spread", 0.0))
+    if widest > 0 and size is not None:
+        if not np.isfinite(size["spread"]):
+            return (f"only {size['frames']} frames see enough triangulated points to compare with the prediction "
+                    f"(post.anchor_max_size_spread {widest:g}): the size of the cameras' translation cannot be "
+                    f"checked")
+        if not size["spread"] <= widest:
+            return (f"the triangulated points over the prediction, after the window's one affine map, spread by "
+                    f"x{size['spread']:.3g} over the window's frames: > post.anchor_max_size_spread {widest:g} "
+                    f"(the cameras' translation does not keep one size)")
     return None

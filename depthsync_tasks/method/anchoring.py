@@ -286,9 +286,10 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
         X, ok = triangulate_tracks(pts, vis, Kn, w2c, min_parallax_deg=post.anchor_min_parallax_deg)
         info.update({"triangulated": int(ok.sum()), "tracks": int(len(ok)), "frames_without_pose": int((~known).sum())})
         gates = (getattr(post, "anchor_min_registered", 0.0), getattr(post, "anchor_max_reprojection", 0.0),
-                 getattr(post, "anchor_max_motion_error", 0.0))
+                 getattr(post, "anchor_max_motion_error", 0.0), getattr(post, "anchor_max_size_spread", 0.0))
         if any(g > 0 for g in gates):  # estimated cameras' gates (depthsync_tasks.geometry.camera_quality)
-            from depthsync_tasks.geometry.camera_quality import camera_gate, relative_motion_check, track_reprojection
+            from depthsync_tasks.geometry.camera_quality import (camera_gate, relative_motion_check, track_reprojection,
+                                                                 translation_size_check)
 
             rep = (track_reprojection(pts, vis, Kn, w2c, known, min_parallax_deg=post.anchor_min_parallax_deg)
                    if gates[1] > 0 else None)
@@ -299,9 +300,14 @@ def anchor_window(values: torch.Tensor, output_space: str, tracks: Tracks | None
 
                 depth = raw if output_space != "disparity" else (
                     depth_from_disparity(raw) if np.nanmax(raw) > 0 else np.full_like(raw, np.nan))  # none: unread
-                motion = relative_motion_check(depth, pts, vis, Kn, w2c, known)
+                motion = relative_motion_check(depth, pts, vis, Kn, w2c, known,
+                                               pool=int(getattr(post, "anchor_motion_pool", 0)))
                 info["motion"] = {k: (v if np.isfinite(v) else None) for k, v in motion.items()}
-            why = camera_gate(known, post, rep, motion)
+            size = None
+            if gates[3] > 0:  # the triangulated points against the prediction, frame by frame
+                size = translation_size_check(raw, pts, vis, w2c, X, ok, space=output_space)
+                info["size"] = {k: (v if np.isfinite(v) else None) for k, v in size.items()}
+            why = camera_gate(known, post, rep, motion, size)
             if why:
                 return left({**info, "anchored": False, "why": why, "map": prev_map})
         why = _turning([parallax_ratio(np.where(known[:, None, None], w2c, np.nan), X, ok, vis)[1]], post, info)

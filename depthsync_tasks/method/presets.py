@@ -46,11 +46,14 @@ PRESET_RUN_SETTINGS: dict[str, dict[str, Any]] = {
 
 #: what a configuration that anchors to cameras gets when its cameras are estimated (``--cameras`` other than
 #: ``input``), for each key it leaves at 0 (off): a window with too few registered frames, whose tracks the
-#: cameras do not explain, or whose relative motion disagrees with PnP on the predicted depth for its size, is
-#: left as predicted (docs/measurements.md, "Estimated cameras"; 0.65 set on the validation walk and TUM's first
-#: 90 frames, "The relative-motion gate")
+#: cameras do not explain, whose relative motion disagrees with PnP on the predicted depth for its size (read
+#: over frames 10 to 80 apart, pooled), or whose triangulated points stand to the prediction in ratios that
+#: spread over its frames (the translation's size), is left as predicted (docs/measurements.md, "Estimated
+#: cameras"; 0.7 and 2.2 set on the validation walk 9,100,004 and TUM's 300 frames, "The translation's size and
+#: the pooled motion reading")
 ESTIMATED_CAMERA_GATES: dict[str, float] = {"post.anchor_min_registered": 0.5, "post.anchor_max_reprojection": 1.0,
-                                            "post.anchor_max_motion_error": 0.65}
+                                            "post.anchor_max_motion_error": 0.7, "post.anchor_motion_pool": 80,
+                                            "post.anchor_max_size_spread": 2.2}
 
 
 def with_camera_gates(cfg: Config) -> Config:
