@@ -23,12 +23,14 @@ its ``moov``) or a Matroska file (mkv, or webm: VP8/VP9 in Matroska), whose fram
 container holds :data:`VIDEO_MARGIN` packets after them (a frame may need later packets: reordered
 B-frames, a VP8/VP9 alt-ref frame); the decoded frames of the file so far
 are those of the finished file, so the keys and results are as for a folder. A plain mp4 or mov (its
-``moov`` index is written at the end), an avi (its index too) and a named pipe (each run reads the
-input from its first frame again) are refused in one line.
+``moov`` index is written at the end), an avi (its index too) are refused in one line, and so is a named
+pipe (each run reads the input from its first frame again) unless it is copied into a file that is followed
+(``--copy-to FILE``, :func:`follow_pipe`).
 """
 from __future__ import annotations
 
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -189,8 +191,14 @@ def final_frames(frames: int, size: int, overlap: int, last: bool) -> int:
 
 
 def follow(source: str, settings: dict[str, Any], idle: float = 10.0, marker: str | None = None,
-           on_step: Callable[[Step, dict[str, Any]], None] | None = None, poll: float = POLL) -> FollowResult:
-    """Follow the folder or video file ``source`` (see the module); ``on_step`` is called after every run."""
+           on_step: Callable[[Step, dict[str, Any]], None] | None = None, poll: float = POLL,
+           until: Callable[[], str | None] | None = None, video_id: str | None = None,
+           last_source: Callable[[], str] | None = None) -> FollowResult:
+    """Follow the folder or video file ``source`` (see the module); ``on_step`` is called after every run.
+
+    ``until``: also ends following once it returns a reason (a pipe's copy: the pipe ended); ``video_id``: the
+    store's video group every run writes (else the one of ``source``); ``last_source``: called when following
+    ends, the path the last run reads (a pipe's copy under its final name)."""
     from depthsync_flows.settings import RunSettings
     from depthsync_flows.video import run_video
 
@@ -211,7 +219,7 @@ def follow(source: str, settings: dict[str, Any], idle: float = 10.0, marker: st
 
         t0 = time.monotonic()
         try:
-            r = run_video(source, {**settings, "max_frames": frames}, plain=True)
+            r = run_video(source, {**settings, "max_frames": frames}, video_id=video_id, plain=True)
         except InputError:
             if last:
                 raise
@@ -238,6 +246,10 @@ def follow(source: str, settings: dict[str, Any], idle: float = 10.0, marker: st
         if marker_path is not None and os.path.exists(marker_path):
             out.ended_by = f"the marker {marker_path}"
             break
+        why = until() if until is not None else None
+        if why:
+            out.ended_by = why
+            break
         if target > done_to:
             if run(target, last=False):
                 done_to = target
@@ -248,6 +260,8 @@ def follow(source: str, settings: dict[str, Any], idle: float = 10.0, marker: st
             out.ended_by = f"no new frame for {idle:g}s"
             break
         time.sleep(poll)
+    if last_source is not None:
+        source = last_source()
     n = available(source, s.stride, cap, final=True)
     if n == 0:
         from depthsync_tasks.inputs import InputError
@@ -276,8 +290,8 @@ def check_folder(source: str) -> None:
     if os.path.isdir(source):
         return
     if os.path.exists(source) and stat.S_ISFIFO(os.stat(source).st_mode):
-        raise InputError(f"{source}: a named pipe is not followed (each run reads the input from its first frame "
-                         f"again); write it to a file and follow that (cat {source} > capture.mkv); {FOLLOWED}")
+        raise InputError(f"{source}: a named pipe is followed through a copy that can be read again: add --copy-to "
+                         f"FILE.mkv (or .webm, or a fragmented .mp4, as the pipe's container is); {FOLLOWED}")
     if not os.path.isfile(source) or os.path.splitext(source)[1].lower() not in FOLLOWED_VIDEOS + (".avi",):
         raise InputError(f"{source}: --follow reads a folder that is being written or a video file that grows; "
                          f"{FOLLOWED}")
@@ -286,15 +300,172 @@ def check_folder(source: str) -> None:
         raise InputError(f"{source}: {why}; {FOLLOWED}")
 
 
+def is_pipe(path: str) -> bool:
+    import stat
+
+    try:
+        return stat.S_ISFIFO(os.stat(path).st_mode)
+    except OSError:
+        return False
+
+
+def partial_name(copy_to: str) -> str:
+    """Where a pipe's copy is written until the pipe ends: ``capture.mkv`` -> ``capture.partial.mkv`` (its
+    container's suffix kept, which is what the follow reads it by)."""
+    stem, suffix = os.path.splitext(copy_to)
+    return f"{stem}.partial{suffix}"
+
+
+def check_pipe_copy(pipe: str, copy_to: str) -> None:
+    """``--follow PIPE --copy-to FILE``'s arguments, else an :class:`InputError` in one line: PIPE a named pipe,
+    FILE a new file of a container that can be read while it grows, in a folder that exists."""
+    from depthsync_tasks.inputs import InputError
+
+    if not is_pipe(pipe):
+        raise InputError(f"{pipe}: --copy-to copies a named pipe into a file; expected a named pipe (mkfifo), or "
+                         "no --copy-to for a folder or video file")
+    suffix = os.path.splitext(copy_to)[1].lower()
+    if suffix not in FOLLOWED_VIDEOS:
+        raise InputError(f"--copy-to {copy_to}: expected a file name ending {', '.join(FOLLOWED_VIDEOS)} (the "
+                         "container the pipe carries: ffmpeg ... -f matroska for .mkv, -f webm for .webm)")
+    if os.path.exists(copy_to):
+        raise InputError(f"--copy-to {copy_to}: the file exists (a finished copy: run it without --follow); "
+                         "expected a new file name")
+    folder = os.path.dirname(os.path.abspath(copy_to))
+    if not os.path.isdir(folder):
+        raise InputError(f"--copy-to {copy_to}: its folder {folder} does not exist")
+
+
+class PipeCopy(threading.Thread):
+    """Copies the named pipe ``pipe`` into the file ``path`` (created empty before), each read written through at
+    once, so that a follow of ``path`` sees it grow, until the pipe's writer closes it (``eof``) or
+    :meth:`stop`; ``ended`` is set then, and ``error`` says why a read or write failed. The copy is fsynced
+    when it ends."""
+
+    def __init__(self, pipe: str, path: str):
+        super().__init__(daemon=True, name="depthsync-pipe-copy")
+        self.pipe, self.path = pipe, path
+        self.ended, self.opened, self._halt = threading.Event(), threading.Event(), threading.Event()
+        self.eof, self.error, self.bytes = False, "", 0
+
+    def run(self) -> None:
+        import select
+
+        src = out = None
+        try:
+            out = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+            src = os.open(self.pipe, os.O_RDONLY)  # waits for the pipe's writer
+            self.opened.set()
+            while not self._halt.is_set():
+                if not select.select([src], [], [], 0.2)[0]:
+                    continue
+                data = os.read(src, 1 << 20)
+                if not data:
+                    self.eof = True
+                    break
+                view = memoryview(data)
+                while view:
+                    view = view[os.write(out, view):]
+                self.bytes += len(data)
+            os.fsync(out)
+        except OSError as exc:
+            self.error = f"{exc.strerror or exc} ({exc.filename or self.pipe})"
+        finally:
+            for fd in (src, out):
+                if fd is not None:
+                    os.close(fd)
+            self.ended.set()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """End the copy (a writer still writing then gets SIGPIPE) and wait for it."""
+        self._halt.set()
+        if not self.opened.is_set():  # still waiting for a writer: be one, so that its open returns
+            try:
+                os.close(os.open(self.pipe, os.O_WRONLY | os.O_NONBLOCK))
+            except OSError:
+                pass
+        self.join(timeout)
+
+
+def follow_pipe(pipe: str, copy_to: str, settings: dict[str, Any],
+                on_step: Callable[[Step, dict[str, Any]], None] | None = None,
+                say: Callable[[str], None] = lambda line: None, poll: float = POLL) -> FollowResult:
+    """``--follow PIPE --copy-to FILE``: the pipe copied into ``partial_name(FILE)`` while that copy is followed
+    as a growing video file; when the pipe's writer closes it the copy is renamed ``FILE`` and the last run
+    reads it there. Following ends with the pipe (or the frame cap), not after an idle time (a pipe's writer
+    may pause) nor on a marker file. Every run writes the video group of ``FILE`` (claimed first), so a later
+    ``depthsync run FILE`` finds the whole result. A stopped run (SIGINT, SIGTERM) keeps the partial copy, which
+    holds every byte the pipe gave; rerun the same command and it runs that copy's frames (the pipe cannot give
+    them again) without reading the pipe, then renames it ``FILE``."""
+    from depthsync_flows.settings import RunSettings
+    from depthsync_flows.video import input_name
+    from depthsync_storage import DepthStore
+    from depthsync_tasks.inputs import InputError
+
+    copy_to = os.path.abspath(copy_to)
+    partial = partial_name(copy_to)
+    video_id = DepthStore.open(RunSettings.from_dict(settings).store).claim_video(input_name(copy_to), copy_to,
+                                                                                  kind="video")
+
+    def finished_copy() -> str:
+        os.replace(partial, copy_to)
+        try:  # the new name on the disk too
+            fd = os.open(os.path.dirname(copy_to), os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError:
+            pass
+        return copy_to
+
+    if os.path.exists(partial):  # left by a run that was stopped: its frames are only there now
+        say(f"follow: {partial} is the copy a stopped run left; running its frames (the pipe cannot give them "
+            f"again), then it becomes {copy_to}; the pipe is not read (a new capture: another --copy-to)")
+        return follow(partial, settings, idle=float("inf"), on_step=on_step, poll=poll,
+                      until=lambda: "the copy of a stopped run", video_id=video_id, last_source=finished_copy)
+    with open(partial, "xb"):
+        pass
+    copier = PipeCopy(pipe, partial)
+    copier.start()
+
+    def ended() -> str | None:
+        if not copier.ended.is_set():
+            return None
+        return f"the pipe's error: {copier.error}" if copier.error else "the end of the pipe"
+
+    def last() -> str:
+        copier.stop()
+        if copier.error:
+            raise InputError(f"{pipe}: copying it into {partial} failed: {copier.error} (the copy so far is kept)")
+        if copier.bytes == 0:
+            os.remove(partial)
+            raise InputError(f"{pipe}: the pipe ended before any byte came; expected a video stream written into "
+                             f"it (ffmpeg ... -f matroska {pipe})")
+        return finished_copy()
+
+    try:
+        return follow(partial, settings, idle=float("inf"), on_step=on_step, poll=poll, until=ended,
+                      video_id=video_id, last_source=last)
+    finally:
+        copier.stop()  # on SIGINT or SIGTERM: the copy so far stays under its partial name
+
+
 def run_following(source: str, settings: dict[str, Any], idle: float, marker: str | None,
-                  live: Any = None) -> dict[str, Any]:
+                  live: Any = None, copy_to: str | None = None) -> dict[str, Any]:
     """The command line's ``run --follow``: one log line per run, the last run's result with ``follow``
     (the runs, how following ended); ``live`` (a ``follow_export.LiveExport``) appends each run's final
-    frames to its files."""
+    frames to its files; ``copy_to``: ``source`` is a named pipe copied into that file (:func:`follow_pipe`)."""
     from depthsync_flows.cli.common import stderr_log
 
-    stderr_log(f"follow: {source}: a run each time a window's frames are there; ends after {idle:g}s without a new "
-               f"frame{f' or when {marker} exists' if marker else ''} (Ctrl-C or SIGTERM stop it; a rerun goes on)")
+    if copy_to is not None:
+        stderr_log(f"follow: {source}: copied into {partial_name(os.path.abspath(copy_to))} (renamed {copy_to} when "
+                   "the pipe ends), a run each time a window's frames are there; ends when the pipe's writer closes "
+                   "it (Ctrl-C or SIGTERM stop it and keep the copy; the same command again runs the copy)")
+    else:
+        stderr_log(f"follow: {source}: a run each time a window's frames are there; ends after {idle:g}s without a "
+                   f"new frame{f' or when {marker} exists' if marker else ''} (Ctrl-C or SIGTERM stop it; a rerun "
+                   "goes on)")
 
     if live is not None:
         live.say = stderr_log
@@ -305,7 +476,10 @@ def run_following(source: str, settings: dict[str, Any], idle: float, marker: st
             live.step(step, r)
 
     try:
-        got = follow(source, settings, idle=idle, marker=marker, on_step=on_step)
+        if copy_to is not None:
+            got = follow_pipe(source, copy_to, settings, on_step=on_step, say=stderr_log)
+        else:
+            got = follow(source, settings, idle=idle, marker=marker, on_step=on_step)
     finally:
         if live is not None:
             live.close()

@@ -229,7 +229,7 @@ def test_what_cannot_be_followed_is_refused_in_one_line(full_scene, tmp_path, ca
     write_video(np.zeros((3, 32, 32, 3), np.uint8), plain, fps=10)  # moov, no mvex: a plain mp4
     pipe = tmp_path / "pipe"
     os.mkfifo(pipe)
-    for target, says in ((plain, "a plain mp4 cannot be followed"), (pipe, "a named pipe is not followed")):
+    for target, says in ((plain, "a plain mp4 cannot be followed"), (pipe, "a named pipe is followed through a copy")):
         assert cli.main(["run", str(target), "--store", str(tmp_path / "s.zarr"), "--follow"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("depthsync: error:") and says in err[0], err

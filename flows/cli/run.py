@@ -24,6 +24,9 @@ def add_parser(sub: Any) -> None:
                    help="with --follow: end after S seconds without a new frame (default 10)")
     f.add_argument("--follow-marker", default=None, metavar="FILE",
                    help="with --follow: end once FILE exists (a path inside the folder unless absolute)")
+    f.add_argument("--copy-to", default=None, metavar="FILE",
+                   help="with --follow on a named pipe: copy it into FILE (.mkv, .webm or a fragmented .mp4, as the "
+                        "pipe carries) and follow the copy; ends when the pipe's writer closes it")
     e = p.add_argument_group("exports after the run (as `depthsync export`)")
     e.add_argument("--export", action="append", default=[], metavar="F",
                    help="write the result as F: mp4, npz, png16, exr, ply or cameras (repeatable)")
@@ -200,7 +203,19 @@ def command(args: argparse.Namespace) -> int:
 
             if not args.follow_idle > 0:
                 raise UsageError(f"--follow-idle {args.follow_idle!r}: expected a number of seconds > 0")
-            check_folder(os.path.abspath(args.input))
+            if args.copy_to is not None:  # a named pipe, copied into a file that is followed
+                from depthsync_flows.follow import check_pipe_copy, partial_name
+
+                if args.follow_marker is not None:
+                    raise UsageError("--follow-marker with --copy-to: a pipe's copy ends when the pipe's writer "
+                                     "closes it; expected one of them")
+                if not os.path.exists(partial_name(os.path.abspath(args.copy_to))):  # else: a stopped run's copy
+                    check_pipe_copy(os.path.abspath(args.input), os.path.abspath(args.copy_to))
+            else:
+                check_folder(os.path.abspath(args.input))
+        elif args.copy_to is not None:
+            raise UsageError(f"--copy-to {args.copy_to}: expected with --follow PIPE (it copies a named pipe that is "
+                             "followed)")
         else:
             check_input(args.input, strict=args.strict, settings=settings)
         request = check_export_request(args, settings.store)
@@ -220,7 +235,8 @@ def command(args: argparse.Namespace) -> int:
             from depthsync_flows.follow_export import live_for
 
             live = live_for(request, args.align_to_gt, args.anchors)  # files appended as frames are final
-            result = run_following(source, settings.to_dict(), args.follow_idle, args.follow_marker, live)
+            result = run_following(source, settings.to_dict(), args.follow_idle, args.follow_marker, live,
+                                   copy_to=args.copy_to)
         else:
             progress.set_phase("starting Prefect (a temporary local server unless PREFECT_API_URL is set)")
             result = run_one(source, settings.to_dict(), input_name(source), args.always_flow)
