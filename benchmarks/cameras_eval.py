@@ -192,7 +192,7 @@ def _windows(store: str, run: dict[str, Any]) -> list[dict[str, Any]]:
     for i in range(len(internals.get("window_keys") or [])):
         rec = v.record(f"windows/{internals['windows_set']}/w{i:03d}") or {}
         a = ((rec.get("info") or {}).get("post") or {}).get("anchor") or {}
-        out.append({k: a.get(k) for k in ("anchored", "why", "reprojection_px", "motion", "parallax_ratio",
+        out.append({k: a.get(k) for k in ("anchored", "why", "reprojection_px", "motion", "size", "parallax_ratio",
                                           "frames_without_pose", "triangulated")})
     return out
 
@@ -298,11 +298,12 @@ def _f(x: Any, spec: str = ".4f") -> str:
 
 #: the gate that left a window as predicted, from the start of its reason (``why``)
 GATE_REASONS = (("registered", "frames have a camera"), ("reprojection", "the tracks reproject"),
-                ("motion", "post.anchor_max_motion_error"), ("rotation", "the cameras mostly turn"))
+                ("motion", "post.anchor_max_motion_error"), ("rotation", "the cameras mostly turn"),
+                ("size", "post.anchor_max_size_spread"))
 
 
 def left_by(wins: list[dict[str, Any]]) -> str:
-    """How many windows each gate left as predicted: ``registered / reprojection / motion / rotation``, and
+    """How many windows each gate left as predicted: ``registered / reprojection / motion / rotation / size``, and
     ``+N other`` for windows left for another reason (too few points)."""
     counts = dict.fromkeys([g for g, _ in GATE_REASONS], 0)
     other = 0
@@ -321,7 +322,7 @@ def table(results: dict[str, Any]) -> str:
     """The report's table (markdown) from ``results.json``: one row per sequence and camera setting."""
     head = ("| sequence | cameras | registered | ATE (cm) / path (m) | RPE per frame (cm) / GT step (cm) | CPU s / 100 "
             "frames | peak memory (MB) | AbsRel | δ1 | drift | windows anchored | left by reg / rep / motion / "
-            "rotation |")
+            "rotation / size |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
 
     def anchored(d: dict[str, Any]) -> tuple[str, str]:
