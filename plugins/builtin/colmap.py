@@ -12,7 +12,7 @@ task's key): the frames as PNG, ``database.db``, the model in ``sparse/``. Each 
 it is complete, so a run killed after the extraction or the matching goes on from there, and one killed
 after the mapping reads the model back.
 
-Speed: ``speed=fast`` (:data:`SPEEDS`) extracts at a longest side of 480 pixels, 1024 features, and matches
+Speed: ``speed=fast`` (:data:`SPEEDS`) extracts at a longest side of 320 pixels, 1024 features, and matches
 5 neighbours without the quadratic overlap, with one round of the global mapper's bundle adjustment; each of
 these is an option of its own too. The options a user gives are the camera task's key (the flow keys the
 options as given), so ``speed`` left out keeps the keys and the cameras of before.
@@ -65,7 +65,7 @@ def pycolmap_version() -> str:
 SPEEDS: dict[str, dict[str, Any]] = {
     "default": {"features": 2048, "overlap": 10, "max_image_size": 0, "quadratic_overlap": True,
                 "ba_iterations": 0},
-    "fast": {"features": 1024, "overlap": 5, "max_image_size": 480, "quadratic_overlap": False,
+    "fast": {"features": 1024, "overlap": 5, "max_image_size": 320, "quadratic_overlap": False,
              "ba_iterations": 1},
 }
 
