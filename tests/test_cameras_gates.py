@@ -146,6 +146,11 @@ def test_the_relative_motion_reads_a_wrong_rotation_against_the_parallax():
     few[5:15] = False
     part = relative_motion_check(depth, tr.points, tr.visible, K, bad, few)
     assert part["pairs"] == 5 and part["ratio"] > 0.7  # frames 0-4, each with frame 15
+    # a depth with holes (a sensor's invalid pixels): the points on them are left out, the parallax still read
+    holed = depth.copy()
+    holed[:, ::4] = np.nan
+    part = relative_motion_check(holed, tr.points, tr.visible, K, invert_pose(c2w), posed)
+    assert part["pairs"] == 14 and 1.0 < part["parallax_deg"] < 1.5 and part["ratio"] < 0.1, part
     none = relative_motion_check(depth, tr.points, tr.visible, K, bad, np.arange(24) < 5)
     assert none["pairs"] == 0 and np.isnan(none["ratio"])
     with pytest.raises(ValueError, match=r"depth must be \[T,H,W\], w2c \[T,4,4\] and posed \[T\] bool"):

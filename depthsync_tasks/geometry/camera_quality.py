@@ -148,8 +148,8 @@ def relative_motion_check(depth: Any, points: Any, visible: Any, K: Any, w2c: An
         good = (torch.isfinite(z) & (z > 0)).numpy()
         if good.sum() < min_points:
             continue
-        xy, uv = xy[good], uv[good]
-        X = pixels_to_points(torch.from_numpy(xy), z[torch.from_numpy(good)], Kn).numpy()
+        xy, uv, z = xy[good], uv[good], z[torch.from_numpy(good)]
+        X = pixels_to_points(torch.from_numpy(xy), z, Kn).numpy()
         try:
             found, rvec, tvec, inl = cv2.solvePnPRansac(X.reshape(-1, 1, 3), uv.reshape(-1, 1, 2), Kn, None,
                                                         iterationsCount=int(iterations),
