@@ -181,7 +181,8 @@ def _flush_figures(acc) -> dict:
 def decode_cost(full: Path, work: Path, first: int, repeat: int = 1) -> dict:
     """Where the decode of a grown folder spends its time: the decode of the first ``first`` frames, then of all
     of ``full``'s into the same store (a new decode: its key is the folder's fingerprint and frame cap), with the
-    seconds spent reading the frames and flushing the store's data to the disk; each of :data:`FLUSHES` into a
+    seconds spent reading the frames (again, outside the decode), in the store's parts (:class:`timed_parts`;
+    ``records_s`` holds the flushes and ``checksums_s``) and flushing the store's data; each of :data:`FLUSHES` into a
     store of its own, the three taken in turn ``repeat`` times (so that the machine's load falls on each)."""
     from depthsync_flows.settings import RunSettings
     from depthsync_flows.tasks.decode import decode_frames
@@ -207,11 +208,46 @@ def _load() -> list[float] | None:
         return None
 
 
+class timed_parts:
+    """``with timed_parts() as acc:``: seconds spent in the store's parts of a decode: writing chunks
+    (``WritableArray.__setitem__``), checksums (``VideoGroup._checksums``, the pass over what was written) and
+    records (``VideoGroup._finish``: the writer checks, the flush, the record)."""
+
+    PARTS = (("write_chunks_s", "WritableArray", "__setitem__"), ("checksums_s", "VideoGroup", "_checksums"),
+             ("records_s", "VideoGroup", "_finish"))
+
+    def __enter__(self) -> dict:
+        import depthsync_storage.video as SV
+
+        self.SV, self.saved, self.acc = SV, [], {name: 0.0 for name, _, _ in self.PARTS}
+        for name, cls, meth in self.PARTS:
+            real = getattr(getattr(SV, cls), meth)
+            self.saved.append((cls, meth, real))
+            setattr(getattr(SV, cls), meth, self._timed(name, real))
+        return self.acc
+
+    def _timed(self, name: str, real):
+        acc = self.acc
+
+        def timed(*a, **k):
+            t = time.perf_counter()
+            try:
+                return real(*a, **k)
+            finally:
+                acc[name] += time.perf_counter() - t
+
+        return timed
+
+    def __exit__(self, *exc) -> None:
+        for cls, meth, real in self.saved:
+            setattr(getattr(self.SV, cls), meth, real)
+
+
 def _decodes(decode_frames, s: dict, full: Path, vid: str, first: int, open_input, how: str, rep: int) -> list[dict]:
     """The two decodes of :func:`decode_cost` into one store."""
     rows = []
     for cap in (first, None):
-        with flushes(how) as acc:
+        with flushes(how) as acc, timed_parts() as parts:
             t0 = time.perf_counter()
             ref = decode_frames.fn({**s, "max_frames": cap}, str(full), vid)
             total = time.perf_counter() - t0
@@ -224,7 +260,8 @@ def _decodes(decode_frames, s: dict, full: Path, vid: str, first: int, open_inpu
                 pass
         read = time.perf_counter() - t1
         rows.append({"repeat": rep, "flush": how, "frames": ref["frames"], "decode_s": round(total, 3),
-                     "read_s": round(read, 3), **_flush_figures(acc)})
+                     "read_s": round(read, 3), **{k: round(x, 3) for k, x in parts.items()},
+                     **_flush_figures(acc)})
     return rows
 
 
