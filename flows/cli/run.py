@@ -18,8 +18,8 @@ def add_parser(sub: Any) -> None:
     add_run_options(p)
     f = p.add_argument_group("a folder or video file still being written (docs/usage.md#inputs-that-grow)")
     f.add_argument("--follow", action="store_true",
-                   help="process each window as soon as its frames are in the folder (or fragmented mp4 or "
-                        "mkv file), until it stops growing")
+                   help="process each window as soon as its frames are in the folder (or fragmented mp4, mkv or "
+                        "webm file), until it stops growing")
     f.add_argument("--follow-idle", type=float, default=10.0, metavar="S",
                    help="with --follow: end after S seconds without a new frame (default 10)")
     f.add_argument("--follow-marker", default=None, metavar="FILE",
