@@ -153,11 +153,39 @@ def _libc_syncfs() -> Any:
 
 #: ``syncfs(2)``, or None: :func:`_flush_node` then flushes file by file
 _SYNCFS = _libc_syncfs()
+#: filesystems whose ``syncfs`` writes every dirty inode and commits their journal (or has nothing to write:
+#: tmpfs; overlay: its upper filesystem's); on any other (a FUSE or network mount, whose syncfs may return
+#: before the data is where fsync would put it) the store fsyncs file by file
+SYNCFS_FILESYSTEMS = frozenset({"ext2", "ext3", "ext4", "xfs", "btrfs", "f2fs", "zfs", "tmpfs", "overlay"})
+_fs_kinds: dict[int, str | None] = {}
+
+
+def _fs_kind(folder: str) -> str | None:
+    """The type of the filesystem that holds ``folder`` (``/proc/self/mountinfo``'s line of its device), or None."""
+    try:
+        dev = os.stat(folder).st_dev
+    except OSError:
+        return None
+    if dev not in _fs_kinds:
+        kind, want = None, f"{os.major(dev)}:{os.minor(dev)}"
+        try:
+            with open("/proc/self/mountinfo", encoding="utf-8", errors="replace") as f:
+                for line in f:
+                    left, sep, right = line.partition(" - ")
+                    fields = left.split()
+                    if sep and len(fields) > 2 and fields[2] == want and right.split():
+                        kind = right.split()[0]
+                        break
+        except OSError:
+            pass
+        _fs_kinds[dev] = kind
+    return _fs_kinds[dev]
 
 
 def _syncfs(folder: str) -> bool:
-    """One ``syncfs(2)`` of the filesystem that holds ``folder``; False where there is none or it fails."""
-    if _SYNCFS is None:
+    """One ``syncfs(2)`` of the filesystem that holds ``folder``; False where there is none, the filesystem is
+    not one of :data:`SYNCFS_FILESYSTEMS`, or the call fails."""
+    if _SYNCFS is None or _fs_kind(folder) not in SYNCFS_FILESYSTEMS:
         return False
     try:
         fd = os.open(folder, os.O_RDONLY)
@@ -178,8 +206,9 @@ def _flush_node(folder: str, skip: str) -> None:
     dirty data and metadata are written (``syncfs(2)``: "sync() or
     syncfs() provide the same guarantees as fsync() called on every file in the system or filesystem
     respectively"; since Linux 5.8 it also reports a writeback error), which includes every chunk file of
-    the node, the folders that name them and the node's own metadata. It flushes other writers' dirty
-    data of the same filesystem too, which costs them nothing and this call the time to write it; a node
+    the node, the folders that name them and the node's own metadata (on the filesystems where that holds:
+    :data:`SYNCFS_FILESYSTEMS`). It flushes other writers' dirty data of the same filesystem too, which
+    costs this call the time to write it; a node
     of many chunk files (a decode: about 9 files and folders a frame) pays one call instead of one
     journal commit per file. The record is still written after it and fsynced on its own, then the
     folders that name it (:meth:`VideoGroup._finish`)."""

@@ -135,5 +135,26 @@ def test_syncfs_is_looked_up_on_linux_only(monkeypatch):
 
 def test_a_folder_that_cannot_be_opened_is_no_flush(tmp_path, monkeypatch):
     monkeypatch.setattr(SV, "_SYNCFS", lambda fd: 0)
+    monkeypatch.setattr(SV, "_fs_kind", lambda folder: "ext4")
     assert SV._syncfs(str(tmp_path / "absent")) is False
     assert SV._syncfs(str(tmp_path)) is True
+
+
+def test_a_filesystem_not_known_to_sync_whole_is_fsynced_file_by_file(tmp_path, monkeypatch):
+    """A FUSE or network mount's syncfs may return before the data is where fsync puts it: file by file there."""
+    store, v = _video(tmp_path)
+    node_dir = os.path.join(store.url, "clip", "stitched", "k")
+    calls = _Calls(monkeypatch, node_dir)
+    monkeypatch.setattr(SV, "_fs_kind", lambda folder: "fuse.sshfs")
+    v.write_group("stitched/k", {"depth": DATA}, cache_key="k")
+    assert calls.of("syncfs") == []
+    synced = {c[1]: c[2] for c in calls.of("fsync")}
+    assert all(f in synced and synced[f] is False for f in _chunk_files(node_dir)), calls.calls
+
+
+@linux_only
+def test_the_filesystem_kind_is_read_from_mountinfo(tmp_path):
+    kind = SV._fs_kind(str(tmp_path))
+    assert isinstance(kind, str) and kind, kind  # this machine's tmp folder: a mount in /proc/self/mountinfo
+    assert SV._fs_kind("/proc") == "proc" and "proc" not in SV.SYNCFS_FILESYSTEMS
+    assert SV._fs_kind(str(tmp_path / "absent")) is None
