@@ -501,8 +501,11 @@ def main(argv: list[str] | None = None) -> int:
                 args += ["--set", f"post.anchor_min_parallax_ratio={float(variant[len('parallax'):])}"]
             elif variant.startswith("motion"):  # another relative-motion gate: +motion1e6 is the gate off
                 args += ["--set", f"post.anchor_max_motion_error={float(variant[len('motion'):])}"]
+            elif variant == "bridge":  # a window left as predicted fitted to the previous one on the overlap
+                args += ["--set", "post.anchor_bridge=true"]
             elif variant:
-                raise SystemExit(f"--depth {d!r}: the variants are +pnp, +parallaxRATIO, +motionRATIO and input+file")
+                raise SystemExit(f"--depth {d!r}: the variants are +pnp, +parallaxRATIO, +motionRATIO, +bridge and "
+                                 "input+file")
             seq["depth"][d] = _run_depth(path, frames, store, args, log)
             save()
             print(name, d, {k: seq["depth"][d].get(k) for k in ("abs_rel", "delta1", "drift", "error")}, flush=True)
