@@ -44,8 +44,10 @@ class PipeWriter(threading.Thread):
         import av
 
         try:
-            c = av.open(str(self.pipe), mode="w", format="matroska",
-                        options={"flush_packets": "1", "cluster_time_limit": "100"})
+            # opened here (the wait for the reader releases the GIL; PyAV's own open of a pipe would hold it, and the
+            # reader, a thread of this process, could never come)
+            sink = open(self.pipe, "wb", buffering=0)
+            c = av.open(sink, mode="w", format="matroska", options={"flush_packets": "1", "cluster_time_limit": "100"})
             s = c.add_stream("libx264", rate=Fraction(10))
             s.options, s.pix_fmt = {"tune": "zerolatency"}, "yuv420p"
             s.width = s.height = 64
@@ -58,6 +60,7 @@ class PipeWriter(threading.Thread):
             for p in s.encode():
                 c.mux(p)
             c.close()
+            sink.close()
         except Exception as exc:  # the reader went away (SIGTERM): av's error for EPIPE
             self.broken = str(exc) or type(exc).__name__
 
