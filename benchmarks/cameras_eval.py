@@ -384,6 +384,28 @@ def timing_table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def compare_cameras(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
+    """Two estimates of the same frames' c2w poses ``[T,4,4]`` (NaN rows where not registered), on the frames both
+    registered: the RMS of ``a``'s camera centres after the similarity that best maps them onto ``b``'s, over
+    the RMS spread of ``b``'s, and the median and largest disagreement (degrees) of consecutive frames' relative
+    rotations (a grown video's estimate against one from scratch)."""
+    both = np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=(1, 2))
+    A, B = a[both, :3, 3], b[both, :3, 3]
+    A0, B0 = A - A.mean(0), B - B.mean(0)
+    U, S, Vt = np.linalg.svd(B0.T @ A0)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    res = B0 - (S * np.diag(D)).sum() / (A0 ** 2).sum() * A0 @ R.T
+    ra, rb = a[both, :3, :3], b[both, :3, :3]
+    rel_a = np.einsum("nji,njk->nik", ra[:-1], ra[1:])
+    rel_b = np.einsum("nji,njk->nik", rb[:-1], rb[1:])
+    cos = (np.einsum("nji,njk->nik", rel_a, rel_b).trace(axis1=1, axis2=2) - 1) / 2
+    ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    return {"frames": int(both.sum()), "centre_rms_over_spread": float(np.sqrt((res ** 2).sum(1).mean()) /
+                                                                         np.sqrt((B0 ** 2).sum(1).mean())),
+            "rel_rot_median_deg": float(np.median(ang)), "rel_rot_max_deg": float(ang.max())}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="folder of results.json, the poses files and the logs")
@@ -398,6 +420,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--redo", action="store_true")
     p.add_argument("--size", default=None, metavar="HxW", help="the frames' size handed to the estimators (default "
                    f"{RESOLUTION[0]}x{RESOLUTION[1]}, the processing resolution); the depth runs keep theirs")
+    p.add_argument("--compare", nargs=3, metavar=("SEQUENCE", "SETTING", "OTHER"), help="print how two settings' "
+                   "cameras of a sequence in OUT/results.json agree (compare_cameras) and stop")
     p.add_argument("--timing", action="store_true", help="print the timing table (stage seconds per estimate) of "
                    "OUT/results.json and stop")
     p.add_argument("--one", nargs=5, metavar=("PATH", "FRAMES", "SETTING", "JSON", "WORKDIR"), help=argparse.SUPPRESS)
@@ -428,6 +452,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if a.table:
         print(table(json.loads((Path(a.out) / "results.json").read_text())))
+        return 0
+    if a.compare:
+        results = json.loads((Path(a.out) / "results.json").read_text())
+        seq, x, y = a.compare
+        txt = [results[seq]["cameras"][k]["poses_txt"] for k in (x, y)]
+        print(json.dumps(compare_cameras(*(np.loadtxt(t).reshape(-1, 4, 4) for t in txt))))
         return 0
     if a.timing:
         print(timing_table(json.loads((Path(a.out) / "results.json").read_text())))

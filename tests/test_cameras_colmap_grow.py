@@ -141,3 +141,20 @@ def test_cameras_eval_reads_ad_hoc_colmap_settings_and_tables_the_stages():
     row = timing_table({"tum": {"cameras": {"colmap-selfcal@speed=fast": cam}}}).splitlines()[-1]
     assert row == ("| tum | 300 | 480x640 | `colmap-selfcal@speed=fast` | 2.0 | 50.0 | 30.0 | 38.0 | 120.0 | 300 | "
                    "5.00 / 0.89 | 0.60 / 0.30 | 40.0 | 70.0 | 900 | 2.0–3.5 |")
+
+
+def test_compare_cameras_is_free_of_a_similarity_and_sees_a_rotation_error():
+    from benchmarks.cameras_eval import compare_cameras
+
+    _, truth, _ = _textured_room(T=6, H=16, W=16)
+    S = np.eye(4)
+    S[:3, :3], S[:3, 3] = 2.0 * Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix(), [1, 2, 3]
+    moved = S @ truth
+    moved[:, :3, :3] /= 2.0  # a similarity of the world: the rotations stay rotations
+    same = compare_cameras(moved, truth)
+    assert same["frames"] == 6 and same["centre_rms_over_spread"] < 1e-9 and same["rel_rot_max_deg"] < 1e-4
+    off = truth.copy()
+    off[3, :3, :3] = off[3, :3, :3] @ Rotation.from_euler("y", 1.0, degrees=True).as_matrix()
+    off[5] = np.nan  # not registered: left out
+    d = compare_cameras(off, truth)
+    assert d["frames"] == 5 and d["rel_rot_max_deg"] == pytest.approx(1.0, abs=1e-4)

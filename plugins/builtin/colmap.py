@@ -281,8 +281,9 @@ class ColmapCameras:
         """Grown video: when ``workdir`` is new and a sibling folder holds an estimate (same settings, size
         and camera) of a prefix of ``frames`` (``grow``, by each frame's digest in its :data:`MANIFEST`),
         its database is copied and only the new frames are extracted; the sequential matching skips the
-        pairs the database already has; the mapper (``grow_map``) maps the grown database from scratch.
-        ``info["reused"]`` says what was reused."""
+        pairs the database already has; the mapper maps the grown database from scratch (``grow_map=remap``)
+        or registers the new frames into the earlier model (``continue``). ``info["reused"]`` says what was
+        reused; ``info["features"]`` counts the database's images with features and its verified pairs."""
         pc = _pycolmap()
         pc.logging.minloglevel = 0 if self.verbose else 3  # glog: INFO, or FATAL only
         T, H, W = (int(v) for v in frames.shape[:3])
