@@ -16,10 +16,12 @@ satisfy them at start-up, with a message naming the plugin.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # only in annotations, but for the schedule's own computation: importing the protocols
+    import torch  # (the plugin registry does) needs no torch
 
 OutputSpace = Literal["disparity", "depth"]
 Invariance = Literal["affine", "scale", "metric"]
@@ -37,6 +39,8 @@ class SigmaSchedule:
     rho: float = 7.0
 
     def sigmas(self, num_steps: int) -> torch.Tensor:
+        import torch
+
         if num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
         ramp = torch.linspace(0, 1, num_steps, dtype=torch.float64)

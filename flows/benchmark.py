@@ -25,6 +25,10 @@ from typing import Any
 import numpy as np
 from prefect import flow
 
+from depthsync_flows import prefect_params
+
+prefect_params.install()  # the benchmark flow's recorded parameters: credentials masked
+
 #: the presets of the paper's comparison (issue: Tables 1 and 3)
 DEFAULT_PRESETS = ["baseline", "lite", "scale", "geometry", "paper", "post-both"]
 #: the paper's Table 1 lengths for 90-frame windows with overlap 30 (2 to 7 windows)

@@ -21,16 +21,16 @@ from __future__ import annotations
 
 import glob
 import os
+import threading
 import time
 from typing import Any, Callable
 
 from depthsync_flows import tasks
+from depthsync_flows.deferred import NO_CACHE, task
 from depthsync_flows.settings import RunSettings
-from depthsync_flows.video import input_kind, input_name, video_flow
+from depthsync_flows.video import input_kind, input_name
 from depthsync_storage import DepthStore
 from depthsync_storage.redact import redact_url
-from prefect import flow, task
-from prefect.cache_policies import NO_CACHE
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
 
@@ -40,11 +40,14 @@ class CollectionInputError(ValueError):
 
 
 def _is_single_input(path: str) -> bool:
-    """Whether a folder is one sequence (the input reader opens it) rather than a folder of them."""
+    """Whether a folder is one sequence (the input reader opens it, reading its first frame's header only)
+    rather than a folder of them."""
     from depthsync_tasks.inputs import open_input
+    from depthsync_tasks.inputs.base import headers_only
 
     try:
-        open_input(path, max_frames=1)
+        with headers_only():  # no frame decoded (nor OpenCV imported) to tell a sequence from a folder of them
+            open_input(path, max_frames=1)
         return True
     except Exception:
         return False
@@ -192,6 +195,8 @@ def _video_with_worker_info(source: str, settings: dict[str, Any], video_id: str
         if plain:
             result = run_video(source, settings, video_id, plain=True)
         else:
+            from depthsync_flows.video import video_flow
+
             result = video_flow(source, settings, video_id, name=video_id)
     result = dict(result)
     result["worker"] = info
@@ -454,12 +459,36 @@ def make_task_runner(runner: str):
 _RUNNER_EXPECTED = "runner {runner!r}: expected 'local', 'dask', 'dask://HOST:PORT' or 'dask+tls://HOST:PORT'"
 
 
-@flow(name="collection", validate_parameters=False)
-def collection_flow(sources: list[str], settings: dict[str, Any], parallel: bool = False,
-                    batch: int = 0, ids: list[str] | None = None, answer: bool = True) -> list[dict[str, Any]]:
+def _collection(sources: list[str], settings: dict[str, Any], parallel: bool = False,
+                batch: int = 0, ids: list[str] | None = None, answer: bool = True) -> list[dict[str, Any]]:
     """Every input of the collection through the ``video`` flow; a summary row per video (``ids``,
     ``answer``: see :func:`run_collection`)."""
     return run_collection(sources, settings, parallel, batch, ids=ids, answer=answer)
+
+
+_made = threading.Lock()
+
+
+def __getattr__(name: str) -> Any:
+    """``collection_flow``, the ``collection`` Prefect flow (the body above), made when first asked for: so
+    importing this module does not import Prefect, and a collection whose every video is answered from the
+    store never does (:func:`run`)."""
+    if name != "collection_flow":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    with _made:
+        if "collection_flow" not in globals():
+            from prefect import flow
+
+            from depthsync_flows import prefect_params
+
+            prefect_params.install()
+            globals()["collection_flow"] = flow(name="collection", validate_parameters=False)(_collection)
+    return globals()["collection_flow"]
+
+
+def _collection_flow():
+    """The flow as this module holds it now (a test may have replaced it)."""
+    return globals().get("collection_flow") or __getattr__("collection_flow")
 
 
 def api_for_workers():
@@ -526,10 +555,10 @@ def run(sources: list[str], settings: dict[str, Any], runner: str = "local", bat
         args = ([sources[i] for i in todo], settings)
         kw = {"batch": batch, "ids": [ids[i] for i in todo], "answer": False}
         if runner in ("local", "", None):
-            ran = collection_flow(*args, parallel=False, **kw)
+            ran = _collection_flow()(*args, parallel=False, **kw)
         else:
             task_runner = make_task_runner(runner)
             with api_for_workers():
-                ran = collection_flow.with_options(task_runner=task_runner)(*args, parallel=True, **kw)
+                ran = _collection_flow().with_options(task_runner=task_runner)(*args, parallel=True, **kw)
     done = {**answered, **refused, **dict(zip(todo, ran))}
     return [done[i] for i in range(len(sources))]

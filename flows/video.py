@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import threading
 import time
 from typing import Any
 
@@ -11,7 +12,6 @@ from depthsync_flows import tasks
 from depthsync_flows.settings import RunSettings
 from depthsync_storage import DepthStore
 from depthsync_storage.redact import redact_url
-from prefect import flow
 
 
 def _fmt(seconds: float) -> str:
@@ -260,10 +260,29 @@ def plural(n: int, word: str) -> str:
     return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
-@flow(name="video", flow_run_name="video-{name}", validate_parameters=False)
-def video_flow(source: str, settings: dict[str, Any], video_id: str | None = None, name: str = "run") -> dict[str, Any]:
+def _video(source: str, settings: dict[str, Any], video_id: str | None = None, name: str = "run") -> dict[str, Any]:
     """Consistent depth for one video into the store (every step cached in the store)."""
     return run_video(source, settings, video_id)
+
+
+_made = threading.Lock()
+
+
+def __getattr__(name: str) -> Any:
+    """``video_flow``, the ``video`` Prefect flow (the body above), made when first asked for: so importing
+    this module (``run_video``, ``answer_from_store``) does not import Prefect."""
+    if name != "video_flow":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    with _made:
+        if "video_flow" not in globals():
+            from prefect import flow
+
+            from depthsync_flows import prefect_params
+
+            prefect_params.install()
+            made = flow(name="video", flow_run_name="video-{name}", validate_parameters=False)(_video)
+            globals()["video_flow"] = made
+    return globals()["video_flow"]
 
 
 def answer_from_store(source: str, settings: dict[str, Any]) -> tuple[dict[str, Any], list[str]] | None:

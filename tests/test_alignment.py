@@ -179,3 +179,12 @@ def test_symmetric_fit_has_no_regression_dilution():
     s_back, _ = symmetric_scale_shift(b, a)
     assert s_sym * s_back == pytest.approx(1.0, rel=1e-9)
     assert s_ls * lstsq_scale_shift(b, a)[0] < 0.85
+
+
+def test_the_configuration_offers_every_fit_and_only_those():
+    """``scale.fit``'s declared choices (which the configuration, and so the command line, checks) are the
+    fits alignment has: a fit added to one must be added to the other."""
+    from depthsync_tasks.geometry.alignment import FITS
+    from depthsync_tasks.method.config import CHOICES
+
+    assert set(CHOICES["scale.fit"]) == set(FITS)

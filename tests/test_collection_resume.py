@@ -146,6 +146,32 @@ def test_the_command_line_reruns_a_finished_collection_without_a_prefect_api(fin
     assert table.stdout.splitlines()[-1].startswith("answered from the store: 2 of 2 videos, ")
 
 
+@pytest.mark.slow
+def test_answering_a_finished_collection_imports_neither_prefect_nor_torch(finished):
+    """A fresh process that answers every video from the store (``collection.run``, the command's path after its
+    settings) never imports Prefect, torch or OpenCV, about 4 s of a fresh interpreter's start: its tasks are
+    made on first use (``depthsync_flows.deferred``) and every module on the answer's path imports them only to
+    compute. The rows are the first run's."""
+    import subprocess
+    import sys
+
+    videos = finished["videos"]
+    settings = json.dumps(_settings(finished["store"]))
+    sources = json.dumps([str(videos / "alpha"), str(videos / "beta")])
+    code = ("import json, sys\n"
+            "from depthsync_flows import collection\n"
+            f"rows = collection.run(json.loads({sources!r}), json.loads({settings!r}), batch=2)\n"
+            "print(json.dumps({'rows': rows,\n"
+            "                  'imported': [m for m in ('prefect', 'torch', 'cv2') if m in sys.modules]}))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=200,
+                       stdin=subprocess.DEVNULL)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout.splitlines()[-1])
+    assert [row["answered_from_store"] for row in got["rows"]] == [True, True]
+    assert [_what(row) for row in got["rows"]] == [_what(finished["rows"][n]) for n in ("alpha", "beta")]
+    assert got["imported"] == []
+
+
 def test_an_unknown_runner_is_refused_before_the_store_is_read(tmp_path):
     """Also a collection with nothing left to run names a bad ``--runner`` (no store is opened)."""
     with pytest.raises(ValueError, match="runner 'spark': expected 'local', 'dask'"):

@@ -12,11 +12,12 @@ import re
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
-import cv2
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # OpenCV and torch are imported where frames are read or made tensors: opening an input
+    import torch  # (its kind, its files, a fingerprint) needs neither
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
 
@@ -79,6 +80,8 @@ class VideoInput:
 
     def rgb_float(self) -> torch.Tensor:
         """Frames as torch float32 ``[T,3,H,W]`` in ``[0,1]``."""
+        import torch
+
         return torch.from_numpy(np.asarray(self.frames)).permute(0, 3, 1, 2).float().div_(255.0).contiguous()
 
     def content_hash(self) -> str:
@@ -220,6 +223,8 @@ def read_rgb(path: Path) -> np.ndarray:
         info = image_header(path)
         state["shapes"][str(path)] = (info["height"], info["width"])
         return np.zeros((1, 1, 3), np.uint8)
+    import cv2
+
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"{path}: unreadable image; expected a PNG or JPEG colour frame")
@@ -235,6 +240,8 @@ def read_depth_png(path: Path) -> np.ndarray:
                              f"{info['channels']} channel(s) of {info['bit_depth']} bits")
         state["shapes"][str(path)] = (info["height"], info["width"])
         return np.zeros((1, 1), np.uint16)
+    import cv2
+
     d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if d is None:
         raise InputError(f"{path}: unreadable depth image; expected a 16-bit PNG")
@@ -293,6 +300,8 @@ def _sized_reader(reader, what: str, files: Sequence[Path]):
         h, w = _target_size(state["resolution"], *native)
         if (h, w) == native:
             return f
+        import cv2
+
         interp = cv2.INTER_NEAREST if f.ndim == 2 else cv2.INTER_AREA  # depth: nearest, as resize_input
         return cv2.resize(f, (w, h), interpolation=interp)
 
@@ -351,6 +360,8 @@ def resize_input(vi: VideoInput, resolution, native: tuple[int, int] | None = No
         return _scale_intrinsics(vi, H, W, h, w)
     if (h, w) == (H, W):
         return vi
+    import cv2
+
     vi.frames = map_frames(vi.frames,
                            lambda x: np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in x]),
                            (h, w) + tuple(vi.frames.shape[3:]), vi.frames.dtype)

@@ -8,7 +8,6 @@ import threading
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
 
 from depthsync_tasks.inputs.base import EXPECTED_INPUT, InputError, VideoInput
@@ -165,6 +164,8 @@ def iter_video(path: Path, stride: int, max_frames: int | None, status: dict | N
             return
     if kept:
         return
+    import cv2
+
     cap = cv2.VideoCapture(str(path))  # PyAV gave nothing: try OpenCV's decoders
     try:
         if cap.isOpened():

@@ -13,11 +13,12 @@ frame is the previous window's and the last one the current window's.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from depthsync_tasks.protocols import Tracks
+
+if TYPE_CHECKING:  # in annotations; blend_weights imports it: planning windows needs no torch
+    import torch
 
 
 def plan_windows(num_frames: int, size: int, overlap: int) -> list[tuple[int, int]]:
@@ -83,6 +84,8 @@ def blend_weights(overlap: int, device: torch.device | str | None = None) -> tor
     """
     if isinstance(overlap, bool) or not isinstance(overlap, int) or overlap < 0:
         raise ValueError(f"overlap must be an int >= 0, got {overlap!r}")
+    import torch
+
     return torch.linspace(0.0, 1.0, overlap, device=device)
 
 

@@ -24,11 +24,10 @@ import numpy as np
 import torch
 
 from depthsync_tasks.protocols import Tracks
+from depthsync_tasks.tracking.versions import DIS_VERSION, LK_VERSION
 
 __all__ = ["LucasKanadeTracker", "DISFlowTracker", "LK_VERSION", "DIS_VERSION", "to_gray_uint8"]
 
-LK_VERSION = "1.0.0"
-DIS_VERSION = "1.0.0"
 
 
 def to_gray_uint8(rgb) -> np.ndarray:

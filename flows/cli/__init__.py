@@ -107,15 +107,16 @@ def build_parser() -> argparse.ArgumentParser:
 def _setup_threads() -> None:
     """torch threads: ``DEPTHSYNC_THREADS`` (default 1). The small models of this project run no
     faster on more threads, and on a busy machine several threads per process spin and slow a
-    window down many times over (measured: 5 s with 1 thread, 144 s with 2 on a loaded 2-core box)."""
-    import torch
-
+    window down many times over (measured: 5 s with 1 thread, 144 s with 2 on a loaded 2-core box).
+    Applied when torch is imported (``torch_threads``): a command answered from the store never imports it."""
     try:
         n = int(os.environ.get("DEPTHSYNC_THREADS", "1"))
     except ValueError:
         raise UsageError(f"DEPTHSYNC_THREADS={os.environ['DEPTHSYNC_THREADS']!r}: "
                          "expected a positive integer") from None
-    torch.set_num_threads(max(1, n))
+    from depthsync_flows.cli.torch_threads import when_imported
+
+    when_imported(lambda torch: torch.set_num_threads(max(1, n)))
 
 
 def _setup_environment() -> None:

@@ -199,12 +199,6 @@ def build_config(args: argparse.Namespace, extra: dict[str, Any] | None = None):
         raise UsageError(
             f"--overlap {cfg.window.overlap}: expected fewer frames than the window size {cfg.window.size}"
         )
-    from depthsync_tasks.geometry.alignment import FITS
-
-    if cfg.scale.fit not in FITS:
-        raise UsageError(f"scale.fit {cfg.scale.fit!r}: expected one of {', '.join(FITS)}")
-    if cfg.scale.lr_mode not in ("paper", "contraction"):
-        raise UsageError(f"scale.lr_mode {cfg.scale.lr_mode!r}: expected paper or contraction")
     if cfg.sampler.num_steps < 1:
         raise UsageError(f"sampler.num_steps {cfg.sampler.num_steps}: expected >= 1")
     from depthsync_tasks.method.conflicts import config_conflict
@@ -215,16 +209,21 @@ def build_config(args: argparse.Namespace, extra: dict[str, Any] | None = None):
     return cfg
 
 
-def check_component(kind: str, name: str, options: dict[str, Any], flag: str, build: bool) -> dict[str, Any]:
-    """The plugin exists (and, when ``build``, accepts its options); its spec as a dict."""
+def check_component(kind: str, name: str, options: dict[str, Any], flag: str, build: bool | None) -> dict[str, Any]:
+    """The plugin exists (and, when ``build``, accepts its options); its spec as a dict. ``build=None``: built
+    when options are given or a plugin package offers it; a built-in component with its defaults is not
+    (its defaults are this project's, tested; building the built-in trackers and normal estimators imports
+    OpenCV and torch, which a run answered from the store never needs), only its version is checked."""
     from depthsync_flows import components
     from depthsync_plugins import PluginError
 
     reg = components.registry()
     try:
-        reg.get(kind, name)
+        entry = reg.get(kind, name)
     except KeyError as exc:
         raise UsageError(f"{flag} {name!r}: {exc.args[0]}") from None
+    if build is None:
+        build = bool(options) or entry.plugin_name != "depthsync.builtin"
     spec = components.ComponentSpec(kind, name, options)
     if build:
         try:
@@ -302,9 +301,10 @@ def _check_guidance_applies(name: str, cfg) -> None:
     """In-loop guidance asked of a regression base model (its factory says ``kind = "regression"``)
     is refused before any flow starts, with the sampler's one-line reason."""
     from depthsync_flows import components
-    from depthsync_tasks.method.sampler import in_loop_guidance_refusal
 
     if getattr(components.registry().get("model", name).registration.factory, "kind", None) == "regression":
+        from depthsync_tasks.method.sampler import in_loop_guidance_refusal
+
         why = in_loop_guidance_refusal(name, cfg)
         if why:
             raise UsageError(why)
@@ -319,9 +319,9 @@ def build_settings(args: argparse.Namespace, store_default: str, config_extra: d
     model = check_component("model", args.model, model_opts, "--model", build=bool(model_opts))
     _check_guidance_applies(args.model, cfg)
     tracker_name, tracker_opts, track_resolution = run_defaults(args, cfg.preset)
-    tracker = check_component("tracker", tracker_name, tracker_opts, "--tracker", build=True)
+    tracker = check_component("tracker", tracker_name, tracker_opts, "--tracker", build=None)
     normals = check_component("normals", args.normals, parse_pairs(args.normals_option, "--normals-option"),
-                              "--normals", build=True)
+                              "--normals", build=None)
     cameras = None
     cameras_opts = parse_pairs(getattr(args, "cameras_option", []) or [], "--cameras-option")
     if getattr(args, "cameras", None) is not None or cameras_opts:

@@ -10,7 +10,8 @@ Modules: one per task, ``decode``, ``cameras``, ``normals``, ``tracks``, ``windo
 ``evaluate``, ``upsampling`` (the exports' upsample task); and what they share: ``cache``
 (answering from the store, probe mode), ``store`` (the video's group, decoded paths, provenance)
 and ``runlog`` (the logger). Every name is re-exported here (``from depthsync_flows import tasks;
-tasks.denoise``).
+tasks.denoise``). The tasks are ``depthsync_flows.deferred`` tasks: importing them imports neither Prefect
+nor torch, so a process that answers finished videos from the store starts in a fraction of the time.
 """
 import sys
 
@@ -33,10 +34,6 @@ from depthsync_flows.tasks.windows import (  # noqa: F401
     window_key,
     windows_key,
 )
-
-from depthsync_flows import prefect_params  # noqa: E402
-
-prefect_params.install()  # the parameters Prefect records for the flows these tasks run in: credentials masked
 
 #: every task and key function imported above
 __all__ = sorted(n for n, v in dict(globals()).items() if not n.startswith("_") and not isinstance(v, type(sys)))

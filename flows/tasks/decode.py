@@ -15,10 +15,9 @@ import time
 from typing import Any
 
 import numpy as np
-from prefect import task
-from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components
+from depthsync_flows.deferred import NO_CACHE, task
 from depthsync_flows.resolution import resolve_resolution
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, fingerprint, key
 from depthsync_flows.tasks import cache, incremental

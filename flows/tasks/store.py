@@ -6,11 +6,15 @@ from __future__ import annotations
 
 from typing import Any
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
 
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings
 from depthsync_storage import DepthStore, VideoGroup, dumps, layout
+
+if TYPE_CHECKING:  # torch is imported where frames become a tensor, not to answer from the store
+    import torch
 from depthsync_storage.redact import redact_options
 from depthsync_tasks import __version__ as TASKS_VERSION
 
@@ -21,6 +25,8 @@ def open_video(store_url: str, video_id: str) -> VideoGroup:
 
 def rgb_float(frames: np.ndarray) -> torch.Tensor:
     """uint8 ``[T,H,W,3]`` (storage) -> float32 ``[T,3,H,W]`` in ``[0,1]``."""
+    import torch
+
     return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(255.0)
 
 

@@ -18,10 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from prefect import task
-from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
+from depthsync_flows.deferred import NO_CACHE, task
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
 from depthsync_flows.tasks import cache, incremental
 from depthsync_flows.tasks.runlog import log

@@ -11,9 +11,8 @@ import time
 from typing import Any
 
 import numpy as np
-from prefect import task
-from prefect.cache_policies import NO_CACHE
 
+from depthsync_flows.deferred import NO_CACHE, task
 from depthsync_flows.settings import key
 from depthsync_flows.tasks import cache
 from depthsync_flows.tasks.runlog import log

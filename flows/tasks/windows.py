@@ -4,19 +4,20 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from prefect import task
-from prefect.cache_policies import NO_CACHE
 
 from depthsync_flows import components, validate
+from depthsync_flows.deferred import NO_CACHE, task
 from depthsync_flows.settings import TASK_VERSIONS, RunSettings, key
 from depthsync_flows.tasks import cache, incremental
 from depthsync_flows.tasks.runlog import log
 from depthsync_flows.tasks.store import decoded_path, made_from, open_video, provenance, rgb_float
 from depthsync_storage import VideoGroup, layout
+
+if TYPE_CHECKING:  # torch is imported by the steps that compute, not to answer from the store
+    import torch
 
 
 # ---------------------------------------------------------------------- windows
@@ -52,10 +53,13 @@ def windows_key(
     settings: RunSettings, frames_ref: dict[str, Any], windows: list[tuple[int, int]], tracks_set: str,
     normals_ref: dict[str, Any], cameras_ref: dict[str, Any] | None = None,
 ) -> str:
-    from depthsync_tasks.geometry.odometry import ODOMETRY_VERSION
-
     cfg = settings.method()
     geo = uses_geometry(cfg)
+    odometry: Any = ()
+    if cfg.post.anchor and cfg.post.anchor_cameras == "tracks":  # only then: the odometry imports OpenCV and torch
+        from depthsync_tasks.geometry.odometry import ODOMETRY_VERSION
+
+        odometry = (("odometry", ODOMETRY_VERSION), "model_scale")
     content: Any = frames_ref["content"]
     plan: Any = [list(w) for w in windows]
     if incremental.is_incremental(frames_ref) and (not geo or incremental.tracks_incremental(settings, frames_ref)):
@@ -68,8 +72,7 @@ def windows_key(
                tracks_set if geo else None, normals_ref["key"] if geo else None,
                # "model_scale": since the anchoring records it (what stitch.scale_fusion reads), windows anchored to
                # the tracks' cameras have new keys, so that no cached window without it is found under them
-               *((("odometry", ODOMETRY_VERSION), "model_scale")
-                 if cfg.post.anchor and cfg.post.anchor_cameras == "tracks" else ()),
+               *odometry,
                # estimated cameras (--cameras other than input): their key; the input's poses add nothing
                *((("cameras", cameras_ref["key"]),) if cameras_ref is not None and uses_cameras(settings) else ()))
 
@@ -84,6 +87,8 @@ def window_key(windows_set: str, index: int, window: tuple[int, int], prev_key: 
 
 
 def _read_window(v: VideoGroup, path: str):
+    import torch
+
     from depthsync_tasks.method.sampler import WindowResult
 
     rec = v.record(path) or {}
@@ -113,9 +118,6 @@ def denoise(
     """Denoise window ``index`` (after window ``index-1``) of the decode ``frames_ref`` into
     ``windows/<key>/w###`` (``cameras_ref``: the cameras task's answer when the run estimates its cameras:
     the anchoring's poses and intrinsics come from it; ``content``: see :func:`window_key`)."""
-    from depthsync_tasks.method.sampler import denoise_window
-    from depthsync_tasks.method.windows import WindowInputs
-
     s = RunSettings.from_dict(settings)
     cfg = s.method()
     v = open_video(s.store, video_id)
@@ -127,6 +129,11 @@ def denoise(
     rec = cache.lookup(v, "window", path, k, f"window {index}")
     if rec is not None:
         return {"key": k, "path": path, "timing": rec.get("timing", {}), "cached": True}
+    import torch  # the sampler and torch only to compute: a window answered from the store needs neither
+
+    from depthsync_tasks.method.sampler import denoise_window
+    from depthsync_tasks.method.windows import WindowInputs
+
     prev = None
     if index > 0:
         prev_path = f"{layout.WINDOWS}/{windows_set}/{layout.window_name(index - 1)}"
@@ -214,6 +221,8 @@ DEPTH_CHUNK = 32
 
 def _read_latents(v: VideoGroup, path: str) -> torch.Tensor:
     """A window's latents ``[T_k,C,h,w]`` (all the stitch needs of it)."""
+    import torch
+
     return torch.from_numpy(v.read(f"{path}/latents"))
 
 
@@ -269,10 +278,6 @@ def stitch(
     the whole video) into pre-sized arrays, keeping the running maximum of the disparity; a second
     pass reads the disparity back in chunks and writes depth with the floor from that maximum
     over all frames. The group's record is set last, so a killed stitch leaves none."""
-    from depthsync_tasks.geometry.alignment import depth_from_disparity
-    from depthsync_tasks.method.fusion import rescale_latents
-    from depthsync_tasks.method.stitching import iter_stitched
-
     s = RunSettings.from_dict(settings)
     cfg = s.method()
     v = open_video(s.store, video_id)
@@ -281,6 +286,10 @@ def stitch(
     rec = cache.lookup(v, "stitch", path, k)
     if rec is not None:
         return {"key": k, "path": path, "space": rec.get("space"), "cached": True}
+    from depthsync_tasks.geometry.alignment import depth_from_disparity  # to compute (torch): not to answer
+    from depthsync_tasks.method.fusion import rescale_latents
+    from depthsync_tasks.method.stitching import iter_stitched
+
     t0 = time.perf_counter()
     model = components.load(s.spec("model"))
     wins = [(int(a), int(b)) for a, b in windows]

@@ -66,13 +66,13 @@ def _small_normals(**options: Any):
 
 
 def _small_version_for(weights: Any = None, **_: Any) -> str:
-    from depthsync_plugins.builtin.small import small_version
+    from depthsync_plugins.builtin.versions import small_version
 
     return small_version(weights)
 
 
 def _small_normals_version_for(weights: Any = None, **_: Any) -> str:
-    from depthsync_plugins.builtin.normals import small_normals_version
+    from depthsync_plugins.builtin.versions import small_normals_version
 
     return small_normals_version(weights)
 
@@ -161,8 +161,7 @@ def _marigold_normals_version_for(**options: Any) -> str:
 
 @hookimpl
 def depthsync_register_models() -> list[Registration]:
-    from depthsync_plugins.builtin.small import SMALL_VERSION
-    from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION, TOY_SVD_VERSION
+    from depthsync_plugins.builtin.versions import DEPTHCRAFTER_VERSION, SMALL_VERSION, TOY_SVD_VERSION
 
     return [
         Registration(
@@ -229,7 +228,7 @@ def depthsync_register_models() -> list[Registration]:
 
 @hookimpl
 def depthsync_register_trackers() -> list[Registration]:
-    from depthsync_tasks.tracking import DIS_VERSION, LK_VERSION
+    from depthsync_tasks.tracking.versions import DIS_VERSION, LK_VERSION
 
     return [
         Registration("lk", LK_VERSION, _lk,
@@ -250,7 +249,7 @@ def depthsync_register_trackers() -> list[Registration]:
 
 @hookimpl
 def depthsync_register_normal_estimators() -> list[Registration]:
-    from depthsync_plugins.builtin.normals import NO_NORMALS_VERSION, small_normals_version
+    from depthsync_plugins.builtin.versions import NO_NORMALS_VERSION, small_normals_version
 
     return [
         Registration("none", NO_NORMALS_VERSION, _no_normals, "no normal estimator: disables the normal loss"),

@@ -15,12 +15,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files, weights_version  # noqa: F401 (WEIGHTS_DIR: re-exported)
+from depthsync_plugins.builtin.versions import (  # noqa: F401 (re-exported)
+    NO_NORMALS_VERSION,
+    NORMALS_WEIGHTS_STEM,
+    SMALL_NORMALS_CODE_VERSION,
+    small_normals_version,
+)
+from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files  # noqa: F401 (WEIGHTS_DIR: re-exported)
 
-NO_NORMALS_VERSION = "1"
-#: code version of the small estimator's wrapper; the registered version adds the weights' digest
-SMALL_NORMALS_CODE_VERSION = "1"
-NORMALS_WEIGHTS_STEM = "depthsync-small-normals"
 log = logging.getLogger("depthsync.normals")
 
 
@@ -41,11 +43,6 @@ class NoNormals:
 def small_normals_paths(weights: str | Path | None = None) -> tuple[Path, Path]:
     """(``.safetensors``, ``.json``) of ``weights`` or of the shipped estimator."""
     return weight_files(weights, NORMALS_WEIGHTS_STEM)
-
-
-def small_normals_version(weights: str | Path | None = None) -> str:
-    """``"<code version>+<sha256[:12] of the weights>"`` (``+noweights`` when the file is absent)."""
-    return weights_version(SMALL_NORMALS_CODE_VERSION, weights, NORMALS_WEIGHTS_STEM)
 
 
 class SmallNormals:

@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files, weights_version  # noqa: F401 (WEIGHTS_DIR: re-exported)
+from depthsync_plugins.builtin.versions import SMALL_CODE_VERSION, SMALL_VERSION, WEIGHTS_STEM, small_version  # noqa: F401
+from depthsync_plugins.builtin.weights import WEIGHTS_DIR, weight_files  # noqa: F401 (WEIGHTS_DIR: re-exported)
 
 from depthsync_tasks.models.small_depth import (
     SmallModelConfig,
@@ -31,22 +32,9 @@ from depthsync_tasks.models.small_depth import (
 )
 from depthsync_tasks.protocols import SigmaSchedule
 
-#: code version of the wrapper; the registered version adds a digest of the shipped weights
-SMALL_CODE_VERSION = "1"
-WEIGHTS_STEM = "depthsync-small"
-
-
 def weights_paths(weights: str | Path | None = None) -> tuple[Path, Path]:
     """(``.safetensors``, ``.json``) of ``weights`` (a path with or without suffix) or of the shipped ones."""
     return weight_files(weights, WEIGHTS_STEM)
-
-
-def small_version(weights: str | Path | None = None) -> str:
-    """``"<code version>+<sha256[:12] of the weights>"`` (``+noweights`` when the file is absent)."""
-    return weights_version(SMALL_CODE_VERSION, weights, WEIGHTS_STEM)
-
-
-SMALL_VERSION = small_version()
 
 
 class SmallDepthModel:
