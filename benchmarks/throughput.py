@@ -271,8 +271,8 @@ def part_d(work: Path, clips: int, batch: int, preset: str, url: str) -> dict:
         "flow_runs_started": _flow_run_count(url) - runs0}
     print("rerun in-process", out["rerun in-process (collection.run)"], flush=True)
     out["rerun_process_start_s"] = round(out["rerun (finished store)"]["wall_s"] - wall, 1)  # the rest of its wall
-    # of which the interpreter and the imports the command needs before it reads the store (Prefect, torch, zarr,
-    # the plugins): the median of three fresh processes
+    # of which the interpreter and the imports the command needs before it reads the store (zarr, the plugins;
+    # Prefect and torch only where it computes): the median of three fresh processes
     imports = []
     for _ in range(3):
         t0 = time.perf_counter()
