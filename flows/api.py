@@ -219,7 +219,7 @@ def _text(value: Any) -> str:
 def _run_argv(argv: list[str], name: str | None, flow: bool) -> dict[str, Any]:
     from depthsync_flows.cli import build_parser
     from depthsync_flows.cli.common import build_settings, check_input
-    from depthsync_flows.video import answer_from_store, input_name, run_video, video_flow
+    from depthsync_flows.video import answer_from_store, input_name, run_video
 
     args = build_parser().parse_args(argv)
     settings = build_settings(args, "depthsync.zarr")
@@ -230,6 +230,8 @@ def _run_argv(argv: list[str], name: str | None, flow: bool) -> dict[str, Any]:
     if found is not None:
         return found[0]
     if flow:
+        from depthsync_flows.video import video_flow  # Prefect only for a video with work left
+
         return video_flow(source, settings.to_dict(), name=video_name)
     from depthsync_flows.video import input_kind
     from depthsync_storage import DepthStore

@@ -261,7 +261,7 @@ def command(args: argparse.Namespace) -> int:
 def run_one(source: str, settings: dict[str, Any], name: str, always_flow: bool = False) -> dict[str, Any]:
     """The video flow, or, when the store already holds every result of it, the answer read
     from the store (each task's "cached: <task> <key>" logged) without starting Prefect."""
-    from depthsync_flows.video import answer_from_store, video_flow
+    from depthsync_flows.video import answer_from_store
 
     if not always_flow:
         found = answer_from_store(source, settings)
@@ -272,4 +272,6 @@ def run_one(source: str, settings: dict[str, Any], name: str, always_flow: bool 
             stderr_log(f"video {result['video']}: every result is in the store ({len(lines)} tasks cached, "
                        "recomputed nothing); no flow started (--always-flow starts one)")
             return result
+    from depthsync_flows.video import video_flow  # the flow (and Prefect) only for a video with work left
+
     return video_flow(source, settings, name=name)
