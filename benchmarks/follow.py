@@ -143,9 +143,9 @@ class flushes:
         self.how, self.acc = how, collections.defaultdict(lambda: [0, 0.0])
 
     def __enter__(self):
-        import depthsync_storage.video as SV
+        import depthsync_storage.flush as SV
 
-        self.SV, self.saved = SV, (SV._fsync, SV._SYNCFS)
+        self.SV, self.saved = SV, (SV.fsync, SV.SYNCFS)
         real_fsync, real_syncfs = self.saved
         if self.how == "syncfs" and real_syncfs is None:
             raise SystemExit("benchmarks.follow: this system's libc has no syncfs(2); expected Linux")
@@ -165,12 +165,12 @@ class flushes:
             acc["syncfs"][1] += time.perf_counter() - t
             return rc
 
-        SV._fsync = (lambda path: None) if self.how == "none" else fsync
-        SV._SYNCFS = syncfs if self.how == "syncfs" else (lambda fd: 0) if self.how == "none" else None
+        SV.fsync = (lambda path: None) if self.how == "none" else fsync
+        SV.SYNCFS = syncfs if self.how == "syncfs" else (lambda fd: 0) if self.how == "none" else None
         return self.acc
 
     def __exit__(self, *exc) -> None:
-        self.SV._fsync, self.SV._SYNCFS = self.saved
+        self.SV.fsync, self.SV.SYNCFS = self.saved
 
 
 def _flush_figures(acc) -> dict:

@@ -51,8 +51,8 @@ and set the record last (one atomic rewrite of ``zarr.json``); readers treat any
 matching record as absent and overwrite it. The record also carries ``checksums``: for each array
 its shape, dtype, number of chunks and a CRC-32 per chunk of the values written; the tasks' cache
 checks read a cached node back against them and recompute one that fails (records from before
-checksums are trusted). On a local folder the node's files are fsynced before the record, the record
-before the folders above it.
+checksums are trusted). On a local folder the node's files reach the disk before the record (one syncfs of
+the filesystem, or an fsync of each file: ``depthsync_storage.flush``), the record before the folders above it.
 
 Writers of one video hold its lock (``<store>.locks/<video>.lock``: a private lock file, never
 followed through a link; on S3 a lease object whose fencing token every record written under it

@@ -6,11 +6,9 @@ the checksum pass).
 """
 from __future__ import annotations
 
-import ctypes
 import itertools
 import math
 import os
-import sys
 import zlib
 from typing import Any, Iterable, Mapping
 
@@ -19,6 +17,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from depthsync_storage import chunk_files as _chunk_files
+from depthsync_storage import flush as _flush
 from depthsync_storage import layout
 from depthsync_storage import lease as _lease
 from depthsync_storage import snapshot as _snapshot
@@ -110,111 +109,6 @@ def _region(key: Any, shape: tuple[int, ...]) -> tuple[list[tuple[int, int]], li
         else:
             return None
     return bounds, int_axes
-
-
-def _fsync(path: str) -> None:
-    """Flush a file or a folder to the disk; a filesystem that cannot (``EINVAL``, a folder on some
-    systems) is passed over."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _fsync_tree(folder: str, skip: str) -> None:
-    """Flush every file under ``folder`` but ``skip`` (a node's own ``zarr.json``, its record), then its
-    sub-folders, deepest first (their entries name the files): :func:`_flush_node`'s fallback."""
-    for here, _, files in os.walk(folder, topdown=False):
-        for name in files:
-            path = os.path.join(here, name)
-            if path != skip:
-                _fsync(path)
-        if here != folder:
-            _fsync(here)
-
-
-def _libc_syncfs() -> Any:
-    """libc's ``syncfs(2)`` (Linux since 2.6.39, glibc 2.14), or None where there is none (macOS, Windows)."""
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        fn = ctypes.CDLL(None, use_errno=True).syncfs
-    except (OSError, AttributeError):
-        return None
-    fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_int
-    return fn
-
-
-#: ``syncfs(2)``, or None: :func:`_flush_node` then flushes file by file
-_SYNCFS = _libc_syncfs()
-#: filesystems whose ``syncfs`` writes every dirty inode and commits their journal (or has nothing to write:
-#: tmpfs; overlay: its upper filesystem's); on any other (a FUSE or network mount, whose syncfs may return
-#: before the data is where fsync would put it) the store fsyncs file by file
-SYNCFS_FILESYSTEMS = frozenset({"ext2", "ext3", "ext4", "xfs", "btrfs", "f2fs", "zfs", "tmpfs", "overlay"})
-_fs_kinds: dict[int, str | None] = {}
-
-
-def _fs_kind(folder: str) -> str | None:
-    """The type of the filesystem that holds ``folder`` (``/proc/self/mountinfo``'s line of its device), or None."""
-    try:
-        dev = os.stat(folder).st_dev
-    except OSError:
-        return None
-    if dev not in _fs_kinds:
-        kind, want = None, f"{os.major(dev)}:{os.minor(dev)}"
-        try:
-            with open("/proc/self/mountinfo", encoding="utf-8", errors="replace") as f:
-                for line in f:
-                    left, sep, right = line.partition(" - ")
-                    fields = left.split()
-                    if sep and len(fields) > 2 and fields[2] == want and right.split():
-                        kind = right.split()[0]
-                        break
-        except OSError:
-            pass
-        _fs_kinds[dev] = kind
-    return _fs_kinds[dev]
-
-
-def _syncfs(folder: str) -> bool:
-    """One ``syncfs(2)`` of the filesystem that holds ``folder``; False where there is none, the filesystem is
-    not one of :data:`SYNCFS_FILESYSTEMS`, or the call fails."""
-    if _SYNCFS is None or _fs_kind(folder) not in SYNCFS_FILESYSTEMS:
-        return False
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        return _SYNCFS(fd) == 0
-    finally:
-        os.close(fd)
-
-
-def _flush_node(folder: str, skip: str) -> None:
-    """Bring every file and sub-folder under ``folder`` to the disk before a record is set: one ``syncfs(2)``
-    of its filesystem, else (no syncfs, or it failed) an fsync of each file but ``skip``, then of each
-    sub-folder (:func:`_fsync_tree`).
-
-    One syncfs keeps the guarantee of the per-file pass: on Linux it returns after all of the filesystem's
-    dirty data and metadata are written (``syncfs(2)``: "sync() or
-    syncfs() provide the same guarantees as fsync() called on every file in the system or filesystem
-    respectively"; since Linux 5.8 it also reports a writeback error), which includes every chunk file of
-    the node, the folders that name them and the node's own metadata (on the filesystems where that holds:
-    :data:`SYNCFS_FILESYSTEMS`). It flushes other writers' dirty data of the same filesystem too, which
-    costs this call the time to write it; a node
-    of many chunk files (a decode: about 9 files and folders a frame) pays one call instead of one
-    journal commit per file. The record is still written after it and fsynced on its own, then the
-    folders that name it (:meth:`VideoGroup._finish`)."""
-    if not _syncfs(folder):
-        _fsync_tree(folder, skip)
-
 
 def _sums_of(data: np.ndarray, chunks: tuple[int, ...]) -> dict[int, str]:
     """The checksum of every chunk of ``data`` (an array as it is written, whole), by flat chunk index."""
@@ -558,13 +452,13 @@ class VideoGroup:
         folder = os.path.join(self.store_url, self.video_id, *path.split("/")) if is_local(self.store_url) else None
         record_file = os.path.join(folder, "zarr.json") if folder is not None else ""
         if folder is not None:
-            _flush_node(folder, skip=record_file)
+            _flush.flush_node(folder, skip=record_file)
         fresh.attrs.update(json_safe({**fields, "complete": True, "cache_key": cache_key, "completed_at": utc_now()}))
         if folder is not None:
-            _fsync(record_file)
+            _flush.fsync(record_file)
             root, here = os.path.normpath(self.store_url), folder
             while len(here) >= len(root):
-                _fsync(here)
+                _flush.fsync(here)
                 here = os.path.dirname(here)
 
     @store_errors("write array")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from depthsync_storage import DepthStore
 
-import depthsync_storage.video as SV
+import depthsync_storage.flush as SV
 
 DATA = np.arange(6 * 5 * 6, dtype=np.float32).reshape(6, 5, 6) + 1  # no chunk is all fill value
 
@@ -40,7 +40,7 @@ class _Calls:
     def __init__(self, monkeypatch, node_dir: str, syncfs_rc: int | None = None):
         self.node_dir, self.record = node_dir, os.path.join(node_dir, "zarr.json")
         self.calls: list[tuple[str, str, bool, list[str]]] = []
-        real_fsync, real_syncfs = os.fsync, SV._SYNCFS
+        real_fsync, real_syncfs = os.fsync, SV.SYNCFS
 
         def note(kind: str, fd: int) -> None:
             path = os.readlink(f"/proc/self/fd/{fd}")
@@ -56,13 +56,13 @@ class _Calls:
             return real_syncfs(fd) if syncfs_rc is None else syncfs_rc
 
         monkeypatch.setattr(os, "fsync", fsync)
-        monkeypatch.setattr(SV, "_SYNCFS", syncfs)
+        monkeypatch.setattr(SV, "SYNCFS", syncfs)
 
     def of(self, kind: str) -> list[tuple[str, str, bool, list[str]]]:
         return [c for c in self.calls if c[0] == kind]
 
 
-linux_only = pytest.mark.skipif(SV._SYNCFS is None, reason="this system's libc has no syncfs(2) (Linux only)")
+linux_only = pytest.mark.skipif(SV.SYNCFS is None, reason="this system's libc has no syncfs(2) (Linux only)")
 
 
 @linux_only
@@ -111,7 +111,7 @@ def test_a_failing_syncfs_falls_back_to_each_file(tmp_path, monkeypatch):
 def test_without_syncfs_each_file_is_fsynced(tmp_path, monkeypatch):
     store, v = _video(tmp_path)
     node_dir = os.path.join(store.url, "clip", "stitched", "k")
-    monkeypatch.setattr(SV, "_SYNCFS", None)
+    monkeypatch.setattr(SV, "SYNCFS", None)
     seen: list[int] = []
     real = os.fsync
     monkeypatch.setattr(os, "fsync", lambda fd: (seen.append(fd), real(fd))[1])
@@ -121,9 +121,9 @@ def test_without_syncfs_each_file_is_fsynced(tmp_path, monkeypatch):
 
 def test_syncfs_is_looked_up_on_linux_only(monkeypatch):
     monkeypatch.setattr(sys, "platform", "darwin")
-    assert SV._libc_syncfs() is None
+    assert SV.libc_syncfs() is None
     monkeypatch.setattr(sys, "platform", "linux")
-    fn = SV._libc_syncfs()
+    fn = SV.libc_syncfs()
     if os.uname().sysname == "Linux":
         assert fn is not None
         fd = os.open(os.getcwd(), os.O_RDONLY)
@@ -134,10 +134,10 @@ def test_syncfs_is_looked_up_on_linux_only(monkeypatch):
 
 
 def test_a_folder_that_cannot_be_opened_is_no_flush(tmp_path, monkeypatch):
-    monkeypatch.setattr(SV, "_SYNCFS", lambda fd: 0)
-    monkeypatch.setattr(SV, "_fs_kind", lambda folder: "ext4")
-    assert SV._syncfs(str(tmp_path / "absent")) is False
-    assert SV._syncfs(str(tmp_path)) is True
+    monkeypatch.setattr(SV, "SYNCFS", lambda fd: 0)
+    monkeypatch.setattr(SV, "fs_kind", lambda folder: "ext4")
+    assert SV.syncfs(str(tmp_path / "absent")) is False
+    assert SV.syncfs(str(tmp_path)) is True
 
 
 def test_a_filesystem_not_known_to_sync_whole_is_fsynced_file_by_file(tmp_path, monkeypatch):
@@ -145,7 +145,7 @@ def test_a_filesystem_not_known_to_sync_whole_is_fsynced_file_by_file(tmp_path, 
     store, v = _video(tmp_path)
     node_dir = os.path.join(store.url, "clip", "stitched", "k")
     calls = _Calls(monkeypatch, node_dir)
-    monkeypatch.setattr(SV, "_fs_kind", lambda folder: "fuse.sshfs")
+    monkeypatch.setattr(SV, "fs_kind", lambda folder: "fuse.sshfs")
     v.write_group("stitched/k", {"depth": DATA}, cache_key="k")
     assert calls.of("syncfs") == []
     synced = {c[1]: c[2] for c in calls.of("fsync")}
@@ -154,7 +154,7 @@ def test_a_filesystem_not_known_to_sync_whole_is_fsynced_file_by_file(tmp_path, 
 
 @linux_only
 def test_the_filesystem_kind_is_read_from_mountinfo(tmp_path):
-    kind = SV._fs_kind(str(tmp_path))
+    kind = SV.fs_kind(str(tmp_path))
     assert isinstance(kind, str) and kind, kind  # this machine's tmp folder: a mount in /proc/self/mountinfo
-    assert SV._fs_kind("/proc") == "proc" and "proc" not in SV.SYNCFS_FILESYSTEMS
-    assert SV._fs_kind(str(tmp_path / "absent")) is None
+    assert SV.fs_kind("/proc") == "proc" and "proc" not in SV.SYNCFS_FILESYSTEMS
+    assert SV.fs_kind(str(tmp_path / "absent")) is None

@@ -158,9 +158,9 @@ def test_on_a_folder_the_data_is_fsynced_then_the_record_then_its_folder(tmp_pat
     while its record still says incomplete, then the record's zarr.json, then the node's folder and the
     folders above it. (The fallback, file by file, where there is no syncfs(2); the one-flush path:
     tests/test_storage_flush.py.)"""
-    import depthsync_storage.video as SV
+    import depthsync_storage.flush as SV
 
-    monkeypatch.setattr(SV, "_SYNCFS", None)
+    monkeypatch.setattr(SV, "SYNCFS", None)
     store, v = _video(tmp_path)
     node_dir = os.path.join(store.url, "clip", "stitched", "k")
     record_file = os.path.join(node_dir, "zarr.json")
