@@ -12,12 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import BIN, complete_windows, run_cli, sigterm_once, small_settings
+from conftest import BIN, complete_windows, run_cli, sigterm_once
 from depthsync_flows import follow as F
 from depthsync_flows.video import run_video
 from depthsync_storage import DepthStore
 
-WINDOW, OVERLAP, FRAMES = 8, 2, 30  # windows (0,8)(6,14)(12,20)(18,26)(24,30)
+from follow_helpers import FRAMES, OVERLAP, WINDOW
+from follow_helpers import follow_settings as _settings
+from follow_helpers import stitched_arrays as _stitched
 
 
 @pytest.fixture(scope="module")
@@ -63,17 +65,6 @@ class PipeWriter(threading.Thread):
             sink.close()
         except Exception as exc:  # the reader went away (SIGTERM): av's error for EPIPE
             self.broken = str(exc) or type(exc).__name__
-
-
-def _settings(store: Path) -> dict:
-    s = small_settings(store, preset="baseline")
-    s.config = s.method().override({"window.size": WINDOW, "window.overlap": OVERLAP}).to_dict()
-    return s.to_dict()
-
-
-def _stitched(store, result) -> dict[str, np.ndarray]:
-    v = DepthStore.open(store, mode="r").video(result["video"])
-    return {n: v.read(f"{result['stitched']}/{n}") for n in ("disparity", "depth")}
 
 
 def test_a_pipe_copied_and_followed_ends_with_the_one_shot_result(frames, tmp_path):
